@@ -1,0 +1,124 @@
+"""``python -m warprad [STAGE]``: bake a stage, write the layer and the preview."""
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from .errors import WarpradError
+from .settings import BakeSettings
+
+DEFAULT_STAGE = Path(__file__).resolve().parent.parent / "usd_scenes" / "cornell_box.usda"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = BakeSettings()
+    p = argparse.ArgumentParser(
+        prog="python -m warprad",
+        description="Bake radiosity (diffuse global illumination) into a USD stage as primvars in a new layer.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("stage", nargs="?", help="input stage (.usd/.usda/.usdc); default: the bundled Cornell box, "
+                   "written to ./cornell_box.radiosity.usda and .png")
+    p.add_argument("-o", "--output", help="output layer; default STEM.radiosity.usda beside the input")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--preview", help="PNG preview path; default: the output path with .png")
+    g.add_argument("--no-preview", action="store_true", help="do not render the PNG preview")
+    q = p.add_argument_group("quality (defaults meet the documented 1 %% accuracy)")
+    q.add_argument("--patch-size", type=float, default=None,
+                   help="longest patch edge in stage units (overrides --patch-size-rel)")
+    q.add_argument("--patch-size-rel", type=float, default=d.patch_size_rel,
+                   help="longest patch edge as a fraction of the scene's bounding-box diagonal")
+    q.add_argument("--rays-per-patch", type=int, default=d.rays_per_patch,
+                   help="cosine-distributed rays per patch for the form factors; error falls roughly as 1/rays")
+    q.add_argument("--tolerance", type=float, default=d.tolerance,
+                   help="Gauss-Seidel stops when max|residual| / max|emission| is below this")
+    q.add_argument("--max-iterations", type=int, default=d.max_iterations,
+                   help="Gauss-Seidel sweeps before giving up with an error")
+    q.add_argument("--seed", type=int, default=d.seed, help="random rotation of the ray sequence; same seed, same result")
+    q.add_argument("--crease-angle", type=float, default=d.crease_angle_deg,
+                   help="degrees; faces meeting at a sharper angle are not smoothed together in displayColor")
+    p.add_argument("--time", type=float, default=None, help="USD time code to read (default: the default time)")
+    p.add_argument("--refined-mesh", action="store_true",
+                   help="also write the patch mesh under /WarpradRefined and hide the source meshes in the layer")
+    p.add_argument("--resolution", type=int, default=512, help="preview width in pixels")
+    p.add_argument("--device", default=d.device, help="Warp device for the kernels, e.g. cpu or cuda:0")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress or summary")
+    return p
+
+
+def _settings(args) -> BakeSettings:
+    for name in ("patch_size", "patch_size_rel", "tolerance"):
+        value = getattr(args, name)
+        if value is not None and not value > 0:
+            raise WarpradError(None, f"--{name.replace('_', '-')} must be > 0")
+    for name in ("rays_per_patch", "max_iterations", "resolution"):
+        if getattr(args, name) < 1:
+            raise WarpradError(None, f"--{name.replace('_', '-')} must be >= 1")
+    return BakeSettings(
+        patch_size_rel=args.patch_size_rel, patch_size=args.patch_size, rays_per_patch=args.rays_per_patch,
+        tolerance=args.tolerance, max_iterations=args.max_iterations, seed=args.seed, time=args.time,
+        crease_angle_deg=args.crease_angle, device=args.device,
+    )
+
+
+def _paths(args):
+    if args.stage is None:
+        stage = DEFAULT_STAGE
+        output = Path(args.output) if args.output else Path.cwd() / "cornell_box.radiosity.usda"
+    else:
+        stage = Path(args.stage)
+        output = Path(args.output) if args.output else stage.with_name(f"{stage.stem}.radiosity.usda")
+    preview = None if args.no_preview else Path(args.preview) if args.preview else output.with_suffix(".png")
+    return stage, output, preview
+
+
+class _Progress:
+    def __init__(self, stream):
+        self.stream, self.tty, self.last = stream, stream.isatty(), -1
+
+    def __call__(self, stage, fraction):
+        percent = int(100 * fraction)
+        if self.tty:
+            self.stream.write(f"\r{stage}: {percent:3d} %" + ("\n" if fraction >= 1 else ""))
+        elif percent // 25 != self.last // 25 or fraction >= 1:
+            self.stream.write(f"{stage}: {percent} %\n")
+        self.last = percent
+        self.stream.flush()
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return _run(args)
+    except WarpradError as exc:
+        print(f"warprad: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("warprad: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # an unforeseen failure still gets one line, unless debugging
+        if os.environ.get("WARPRAD_DEBUG"):
+            raise
+        print(f"warprad: internal error: {type(exc).__name__}: {exc} (set WARPRAD_DEBUG=1 for a traceback)", file=sys.stderr)
+        return 1
+
+
+def _run(args) -> int:
+    from .pipeline import bake, print_summary
+    from .usd_out import check_output_path
+
+    settings = _settings(args)
+    stage, output, preview = _paths(args)
+    check_output_path(output, stage if stage.exists() else None)
+    if preview is not None:
+        check_output_path(preview, stage if stage.exists() else None)
+    progress = None if args.quiet else _Progress(sys.stderr)
+    result = bake(stage, settings, progress=progress)
+    for warning in result.scene.warnings:
+        print(f"warprad: warning: {stage}: {warning}", file=sys.stderr)
+    result.write(output, preview, refined_mesh=args.refined_mesh, resolution=args.resolution)
+    if not args.quiet:
+        print_summary(result)
+        print(f"wrote              {output}" + (f" and {preview}" if preview else ""))
+    return 0

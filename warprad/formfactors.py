@@ -1,0 +1,210 @@
+"""Form factors by cosine-weighted ray casting from each patch (Monte Carlo / QMC).
+
+For patch i, ``rays_per_patch`` rays start at points spread over the patch and
+leave in cosine-distributed directions; F_ij is the fraction of them whose
+closest hit is the front of patch j. This estimates
+
+    F_ij = 1/A_i  int_Ai int_Aj  cos(t_i) cos(t_j) / (pi r^2)  V dA_j dA_i
+
+without evaluating the 1/r^2 kernel, so it stays finite for patches that share
+an edge, each row sums to <= 1 (= 1 in a closed scene, less what leaks), and it
+converges to the analytic value as rays grow. The 4-D sample (point on the
+patch, direction) is a Kronecker (R4) low-discrepancy sequence with a random
+rotation per patch drawn from ``seed``, so results are deterministic per seed and
+converge faster than independent random rays. Rays that hit a back face are
+counted as blocked (absorbed behind the surface) and rays that hit nothing as
+escaped; neither is stored. Storage is CSR: only pairs that exchanged a ray.
+"""
+
+import os
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .patches import Patches
+from .warp_setup import init_warp
+
+RAY_ESCAPED = -1
+RAY_BLOCKED = -2
+# Generalised golden ratio for 4-D (root of x^5 = x + 1), as 32-bit fixed-point steps.
+_PHI4 = 1.1673039782614187
+KRONECKER_STEPS = tuple(int((1.0 / _PHI4 ** (d + 1)) % 1.0 * 2**32) for d in range(4))
+STEP_1, STEP_2, STEP_3, STEP_4 = (wp.constant(wp.uint32(step)) for step in KRONECKER_STEPS)
+RAYS_PER_LAUNCH = 1 << 20
+
+
+@dataclass
+class FormFactors:
+    """Sparse F in CSR: row i holds F_ij for the patches j that patch i sees."""
+
+    indptr: np.ndarray  # (n + 1,) int64
+    indices: np.ndarray  # (nnz,) int32
+    values: np.ndarray  # (nnz,) float32, fraction of row i's rays landing on j
+    escaped: np.ndarray  # (n,) float32 fraction of rays that hit nothing
+    blocked: np.ndarray  # (n,) float32 fraction of rays that hit a back face
+    rays_per_patch: int
+    rays_cast: int
+
+    @property
+    def count(self) -> int:
+        return len(self.indptr) - 1
+
+    @property
+    def nnz(self) -> int:
+        return int(self.indptr[-1])
+
+    def row_sums(self) -> np.ndarray:
+        rows = np.repeat(np.arange(self.count), np.diff(self.indptr))
+        return np.bincount(rows, weights=self.values.astype(np.float64), minlength=self.count)
+
+    def to_scipy(self):
+        import scipy.sparse
+
+        return scipy.sparse.csr_matrix((self.values, self.indices, self.indptr), shape=(self.count, self.count))
+
+
+@wp.func
+def kronecker(rotation: wp.uint32, step: wp.uint32, index: wp.uint32) -> float:
+    x = rotation + step * index  # wraps modulo 2^32: the fractional part
+    return float(x >> wp.uint32(8)) * (1.0 / 16777216.0)
+
+
+@wp.func
+def cosine_direction(u: float, v: float, n: wp.vec3, t: wp.vec3, b: wp.vec3) -> wp.vec3:
+    # Shirley-Chiu concentric square-to-disk map keeps the strata's shape.
+    a = 2.0 * u - 1.0
+    c = 2.0 * v - 1.0
+    r = float(0.0)
+    phi = float(0.0)
+    if wp.abs(a) > wp.abs(c):
+        r = a
+        phi = (wp.pi / 4.0) * (c / a)
+    elif c != 0.0:
+        r = c
+        phi = wp.pi / 2.0 - (wp.pi / 4.0) * (a / c)
+    x = r * wp.cos(phi)
+    y = r * wp.sin(phi)
+    z = wp.sqrt(wp.max(0.0, 1.0 - x * x - y * y))
+    return wp.normalize(x * t + y * b + z * n)
+
+
+@wp.kernel
+def cast_patch_rays(
+    mesh: wp.uint64,
+    corner0: wp.array(dtype=wp.vec3),
+    corner1: wp.array(dtype=wp.vec3),
+    corner2: wp.array(dtype=wp.vec3),
+    normals: wp.array(dtype=wp.vec3),
+    first_patch: int,
+    rays_per_patch: int,
+    seed: int,
+    ray_offset: float,
+    max_distance: float,
+    hit_patch: wp.array(dtype=wp.int32),
+):
+    tid = wp.tid()
+    local = tid // rays_per_patch
+    i = first_patch + local
+    n = normals[i]
+    if wp.length_sq(n) == 0.0:
+        hit_patch[tid] = RAY_BLOCKED
+        return
+    state = wp.rand_init(seed, i)
+    index = wp.uint32(tid - local * rays_per_patch)
+    u1 = kronecker(wp.uint32(wp.randi(state)), STEP_1, index)
+    u2 = kronecker(wp.uint32(wp.randi(state)), STEP_2, index)
+    u3 = kronecker(wp.uint32(wp.randi(state)), STEP_3, index)
+    u4 = kronecker(wp.uint32(wp.randi(state)), STEP_4, index)
+    a = corner0[i]
+    s = wp.sqrt(u1)
+    p = a * (1.0 - s) + corner1[i] * (s * (1.0 - u2)) + corner2[i] * (s * u2)
+    t = wp.normalize(corner1[i] - a)
+    d = cosine_direction(u3, u4, n, t, wp.cross(n, t))
+    query = wp.mesh_query_ray(mesh, p + n * ray_offset, d, max_distance)
+    hit = RAY_ESCAPED
+    if query.result:
+        hit = RAY_BLOCKED
+        if wp.dot(d, normals[query.face]) < 0.0:
+            hit = query.face
+    hit_patch[tid] = hit
+
+
+class RayScene:
+    """The patch mesh on a Warp device, centred on the origin for float32 precision."""
+
+    def __init__(self, patches: Patches, device):
+        self.device = init_warp(device)
+        lo, hi = patches.vertices.min(axis=0), patches.vertices.max(axis=0)
+        self.centre = 0.5 * (lo + hi)
+        self.diagonal = float(np.linalg.norm(hi - lo)) or 1.0
+        local = (patches.vertices - self.centre).astype(np.float32)
+        self.points = wp.array(local, dtype=wp.vec3, device=self.device)
+        self.mesh = wp.Mesh(
+            points=self.points,
+            indices=wp.array(patches.corners.reshape(-1).astype(np.int32), dtype=wp.int32, device=self.device),
+        )
+        corners = local[patches.corners]
+        self.corners = [wp.array(np.ascontiguousarray(corners[:, c]), dtype=wp.vec3, device=self.device) for c in range(3)]
+        self.normals = wp.array(patches.normal.astype(np.float32), dtype=wp.vec3, device=self.device)
+        # Scene-relative, well above float32 rounding of centred coordinates (~6e-8 * diagonal).
+        self.ray_offset = 1e-5 * self.diagonal
+        self.max_distance = 4.0 * self.diagonal
+
+
+def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, device="cpu", progress=None, ray_scene=None) -> FormFactors:
+    scene = ray_scene or RayScene(patches, device)
+    n = patches.count
+    per_launch = max(1, RAYS_PER_LAUNCH // rays_per_patch)
+    ranges = [(lo, min(n, lo + per_launch)) for lo in range(0, n, per_launch)]
+    wp.load_module(sys.modules[__name__], device=scene.device)  # compile before threads start
+    workers = (os.cpu_count() or 1) if scene.device.is_cpu else 1
+    done = [0]
+
+    def run(bounds):
+        result = _cast_range(scene, bounds, rays_per_patch, seed)
+        done[0] += bounds[1] - bounds[0]
+        if progress:
+            progress(done[0] / n)
+        return result
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        parts = list(pool.map(run, ranges))
+    return _assemble(parts, n, rays_per_patch)
+
+
+def _cast_range(scene: RayScene, bounds, rays_per_patch, seed):
+    lo, hi = bounds
+    hits = wp.empty((hi - lo) * rays_per_patch, dtype=wp.int32, device=scene.device)
+    wp.launch(
+        cast_patch_rays,
+        dim=hits.shape[0],
+        inputs=[scene.mesh.id, *scene.corners, scene.normals, lo, rays_per_patch, seed, scene.ray_offset, scene.max_distance],
+        outputs=[hits],
+        device=scene.device,
+    )
+    hits = hits.numpy().reshape(hi - lo, rays_per_patch)
+    escaped = (hits == RAY_ESCAPED).mean(axis=1)
+    blocked = (hits == RAY_BLOCKED).mean(axis=1)
+    rows = np.repeat(np.arange(lo, hi, dtype=np.int64), rays_per_patch).reshape(hits.shape)
+    ok = hits >= 0
+    keys, counts = np.unique(rows[ok] * scene.normals.shape[0] + hits[ok], return_counts=True)
+    return keys, counts, escaped, blocked
+
+
+def _assemble(parts, n, rays_per_patch) -> FormFactors:
+    keys = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, np.int64)
+    counts = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.int64)
+    rows, cols = np.divmod(keys, n)
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))]).astype(np.int64)
+    return FormFactors(
+        indptr=indptr,
+        indices=cols.astype(np.int32),
+        values=(counts / rays_per_patch).astype(np.float32),
+        escaped=np.concatenate([p[2] for p in parts]).astype(np.float32) if parts else np.zeros(0, np.float32),
+        blocked=np.concatenate([p[3] for p in parts]).astype(np.float32) if parts else np.zeros(0, np.float32),
+        rays_per_patch=rays_per_patch,
+        rays_cast=n * rays_per_patch,
+    )

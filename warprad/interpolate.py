@@ -1,0 +1,69 @@
+"""From patch radiosity to face values and smooth vertex values.
+
+Face value: area-weighted mean of the face's patches (radiance, as B).
+Vertex value (Cohen & Greenberg 1985): an interior vertex takes the mean of the
+patches that share it; a boundary vertex b is extrapolated from the mean B_m of
+its patches (taken at their mean centroid c) away from its nearest interior
+neighbour e: ``B_b = B_m + t (B_m - B_e)``, t being where b projects on the
+line e -> c in units of |c - e|. On a quad grid t = 1 and this is the classic
+rule ``B_b = B_1 + B_2 - B_e`` (corner: ``2 B_1 - B_e``). Values are clamped >= 0.
+"""
+
+import numpy as np
+
+
+def face_values(patch_face, patch_area, patch_values, face_count) -> np.ndarray:
+    weights = np.bincount(patch_face, weights=patch_area, minlength=face_count)
+    counts = np.bincount(patch_face, minlength=face_count)
+    out = np.zeros((face_count, patch_values.shape[1]))
+    for c in range(patch_values.shape[1]):
+        weighted = np.bincount(patch_face, weights=patch_area * patch_values[:, c], minlength=face_count)
+        plain = np.bincount(patch_face, weights=patch_values[:, c], minlength=face_count)
+        # A face whose patches all have zero area still gets their plain mean.
+        out[:, c] = np.where(weights > 0, weighted / np.where(weights > 0, weights, 1), plain / np.maximum(counts, 1))
+    return out
+
+
+def vertex_radiosity(corners, vertices, patch_values) -> np.ndarray:
+    """Cohen-Greenberg vertex values for polygonal patches ``corners`` (n, k)."""
+    n, k = corners.shape
+    flat = corners.reshape(-1)
+    owner = np.repeat(np.arange(n), k)
+    counts = np.bincount(flat, minlength=len(vertices))
+    mean = np.zeros((len(vertices), patch_values.shape[1]))
+    np.add.at(mean, flat, patch_values[owner])
+    mean /= np.maximum(counts, 1)[:, None]
+    centroid_sum = np.zeros_like(vertices)
+    np.add.at(centroid_sum, flat, vertices[corners].mean(axis=1)[owner])
+    centroid = centroid_sum / np.maximum(counts, 1)[:, None]
+
+    edges = np.sort(np.stack([corners, np.roll(corners, -1, axis=1)], axis=2).reshape(-1, 2), axis=1)
+    unique_edges, uses = np.unique(edges, axis=0, return_counts=True)
+    boundary = np.zeros(len(vertices), dtype=bool)
+    boundary[unique_edges[uses == 1].reshape(-1)] = True
+    b, e = _nearest_interior_neighbour(unique_edges, boundary, vertices)
+    values = mean.copy()
+    toward = centroid[b] - vertices[e]
+    t = np.einsum("ij,ij->i", vertices[b] - centroid[b], toward) / np.maximum(np.einsum("ij,ij->i", toward, toward), 1e-300)
+    values[b] = mean[b] + np.clip(t, 0.0, 2.0)[:, None] * (mean[b] - mean[e])
+    return np.maximum(values, 0.0)
+
+
+def _nearest_interior_neighbour(edges, boundary, vertices):
+    directed = np.concatenate([edges, edges[:, ::-1]])
+    candidates = directed[boundary[directed[:, 0]] & ~boundary[directed[:, 1]]]
+    if len(candidates) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    dist = np.linalg.norm(vertices[candidates[:, 0]] - vertices[candidates[:, 1]], axis=1)
+    candidates = candidates[np.lexsort((dist, candidates[:, 0]))]
+    first = np.unique(candidates[:, 0], return_index=True)[1]
+    return candidates[first, 0], candidates[first, 1]
+
+
+def source_point_values(vertex_source_point, vertex_values, point_count) -> np.ndarray:
+    """Per scene point: mean of the patch vertices sitting on it (across creases)."""
+    has = vertex_source_point >= 0
+    out = np.zeros((point_count, vertex_values.shape[1]))
+    np.add.at(out, vertex_source_point[has], vertex_values[has])
+    counts = np.bincount(vertex_source_point[has], minlength=point_count)
+    return out / np.maximum(counts, 1)[:, None]

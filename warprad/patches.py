@@ -1,0 +1,117 @@
+"""Split source faces into small flat triangular patches.
+
+Each source face gets one subdivision count ``k`` (so the two halves of a
+triangulated quad stay conforming) chosen so that no patch edge is longer than
+the patch size; each of its triangles is cut into ``k * k`` similar triangles.
+Patch vertices are welded by position within a smoothing group: faces of one
+mesh meeting at less than the crease angle. The welded mesh is what the
+vertex radiosity is computed on and what ``--refined-mesh`` writes.
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from .scene import Scene
+
+
+@dataclass
+class Patches:
+    vertices: np.ndarray  # (V, 3) float64 world positions of the welded patch vertices
+    corners: np.ndarray  # (n, 3) int64 vertex indices per patch, counter-clockwise from the front
+    face: np.ndarray  # (n,) int64 source face of each patch
+    area: np.ndarray  # (n,) float64, stage units squared
+    normal: np.ndarray  # (n, 3) float64 unit front normal (zero for degenerate patches)
+    vertex_source_point: np.ndarray  # (V,) int64 scene point the vertex sits on, or -1
+    patch_size: float  # longest allowed patch edge, stage units
+
+    @property
+    def count(self) -> int:
+        return int(self.face.shape[0])
+
+
+def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0) -> Patches:
+    tri_pos = scene.points[scene.triangles]  # (T, 3, 3)
+    k_per_tri = _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size)
+    group = _smoothing_groups(scene, math.radians(crease_angle_deg))
+    pieces = [_subdivide(tri_pos[sel], scene.triangles[sel], int(k)) + (sel,) for k, sel in _by_value(k_per_tri)]
+    points = np.concatenate([p[0] for p in pieces])
+    offsets = np.cumsum([0] + [len(p[0]) for p in pieces[:-1]])
+    corners = np.concatenate([p[1] + offset for p, offset in zip(pieces, offsets)])
+    source_point = np.concatenate([p[2] for p in pieces])
+    point_tri = np.concatenate([np.repeat(p[4], p[0].shape[0] // len(p[4])) for p in pieces])
+    patch_tri = np.concatenate([np.repeat(p[4], p[3]) for p in pieces])
+    vertices, remap, vertex_source = _weld(points, group[point_tri], source_point, scene.diagonal())
+    corners = remap[corners]
+    pos = vertices[corners]
+    cross = np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
+    length = np.linalg.norm(cross, axis=1)
+    normal = np.divide(cross, length[:, None], out=np.zeros_like(cross), where=length[:, None] > 0)
+    return Patches(vertices, corners, scene.triangle_face[patch_tri], 0.5 * length, normal, vertex_source, patch_size)
+
+
+def _subdivisions(tri_pos, triangle_face, face_count, patch_size):
+    edges = np.linalg.norm(tri_pos - np.roll(tri_pos, 1, axis=1), axis=2).max(axis=1)
+    face_edge = np.zeros(face_count)
+    np.maximum.at(face_edge, triangle_face, edges)
+    k_face = np.maximum(np.ceil(face_edge / patch_size - 1e-9), 1).astype(np.int64)
+    return k_face[triangle_face]
+
+
+def _by_value(values):
+    for value in np.unique(values):
+        yield value, np.flatnonzero(values == value)
+
+
+def _template(k: int):
+    """Barycentric grid (i, j) / k and the sub-triangles over it, counter-clockwise."""
+    ij = np.array([(i, j) for i in range(k + 1) for j in range(k + 1 - i)], dtype=np.int64)
+    index = {tuple(p): n for n, p in enumerate(ij)}
+    tris = []
+    for i in range(k):
+        for j in range(k - i):
+            tris.append((index[i, j], index[i + 1, j], index[i, j + 1]))
+            if i + j < k - 1:
+                tris.append((index[i + 1, j], index[i + 1, j + 1], index[i, j + 1]))
+    return ij, np.array(tris, dtype=np.int64)
+
+
+def _subdivide(tri_pos, tri_points, k):
+    """Points, sub-triangle corners, scene point per grid point, sub-triangles per triangle."""
+    ij, sub = _template(k)
+    a, b, c = tri_pos[:, 0:1], tri_pos[:, 1:2], tri_pos[:, 2:3]
+    w = ij[None, :, :, None] / k
+    pts = a + (b - a) * w[:, :, 0] + (c - a) * w[:, :, 1]
+    m, g = len(tri_pos), len(ij)
+    corners = sub[None] + (np.arange(m) * g)[:, None, None]
+    src = np.full((m, g), -1, dtype=np.int64)
+    for grid_index, corner in ((0, 0), (g - 1, 1), (k, 2)):
+        src[:, grid_index] = tri_points[:, corner]
+    return pts.reshape(-1, 3), corners.reshape(-1, 3), src.reshape(-1), len(sub)
+
+
+def _smoothing_groups(scene: Scene, crease_rad: float) -> np.ndarray:
+    group = np.zeros(len(scene.triangles), dtype=np.int64)
+    next_label = 0
+    for mesh in scene.meshes:
+        sel = np.flatnonzero((scene.triangle_face >= mesh.first_face) & (scene.triangle_face < mesh.first_face + mesh.face_count))
+        if sel.size == 0:
+            continue
+        tm = trimesh.Trimesh(scene.points, scene.triangles[sel], process=False, validate=False)
+        smooth = tm.face_adjacency[tm.face_adjacency_angles < crease_rad]
+        labels = trimesh.graph.connected_component_labels(smooth, node_count=len(sel))
+        group[sel] = labels + next_label
+        next_label += int(labels.max()) + 1
+    return group
+
+
+def _weld(points, group, source_point, diagonal):
+    quantum = max(diagonal, 1e-30) * 1e-7
+    key = np.concatenate([group[:, None], np.round(points / quantum).astype(np.int64)], axis=1)
+    _, first, remap = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    vertex_source = np.full(len(first), -1, dtype=np.int64)
+    has_source = source_point >= 0
+    vertex_source[remap[has_source]] = source_point[has_source]
+    return points[first], remap.reshape(-1), vertex_source

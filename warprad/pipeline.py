@@ -1,0 +1,178 @@
+"""``bake()``: the whole pipeline as one call, stage by stage, timed.
+
+USD in -> scene -> patches -> form factors -> solver -> interpolation; the
+returned :class:`BakeResult` writes the USD layer and the PNG preview.
+"""
+
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import warp as wp
+
+from . import formfactors, preview, solver
+from .errors import WarpradError
+from .formfactors import FormFactors, RayScene, compute_form_factors
+from .interpolate import face_values, source_point_values, vertex_radiosity
+from .patches import Patches, make_patches
+from .scene import Scene
+from .settings import BakeSettings
+from .solver import SolveResult, solve_gauss_seidel
+from .usd_in import read_scene
+from .warp_setup import init_warp
+
+
+@dataclass
+class BakeResult:
+    """Everything a bake produced. Radiosity arrays are RGB outgoing radiance."""
+
+    scene: Scene
+    patches: Patches
+    form_factors: FormFactors
+    solve: SolveResult
+    settings: BakeSettings
+    patch_radiosity: np.ndarray  # (n, 3)
+    face_radiosity: np.ndarray  # (F, 3)
+    vertex_radiosity: np.ndarray  # (V, 3) on the welded patch vertices
+    point_radiosity: np.ndarray  # (P, 3) on the scene's source points
+    display_scale: float  # displayColor = clip(radiosity * display_scale, 0, 1)
+    ray_scene: RayScene
+    timings_s: dict = field(default_factory=dict)
+    summary: dict = field(default_factory=dict)
+
+    def write(self, output_path, preview_path=None, refined_mesh=False, resolution=512):
+        """Write the USD layer (and the PNG preview), each whole or not at all."""
+        from .usd_out import write_outputs
+
+        write_outputs(self, output_path, preview_path, refined_mesh, resolution)
+
+
+class _Timer:
+    def __init__(self):
+        self.timings_s = {}
+
+    @contextmanager
+    def stage(self, name):
+        start = time.perf_counter()
+        yield
+        self.timings_s[name] = self.timings_s.get(name, 0.0) + time.perf_counter() - start
+
+
+def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **overrides) -> BakeResult:
+    """Bake radiosity for a USD stage (a ``Usd.Stage`` or a file path).
+
+    ``settings`` (or keyword overrides of :class:`BakeSettings` fields) sets the
+    quality knobs; ``progress(stage_name, fraction)`` is called on long stages.
+    """
+    settings = replace(settings or BakeSettings(), **overrides)
+    timer = _Timer()
+    with timer.stage("read_usd"):
+        scene = read_scene(stage_or_path, settings.time)
+    source = scene.source_path
+    with timer.stage("kernel_load"):
+        device = init_warp(settings.device)
+        for module in (formfactors, solver, preview):
+            wp.load_module(module, device=device)
+    with timer.stage("patches"):
+        patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
+        if not patch_size > 0:
+            raise WarpradError(source, "the scene has no extent (all points coincide)")
+        patches = make_patches(scene, patch_size, settings.crease_angle_deg)
+    with timer.stage("bvh_build"):
+        ray_scene = RayScene(patches, device)
+    with timer.stage("form_factors"):
+        report = (lambda f: progress("form factors", f)) if progress else None
+        ff = compute_form_factors(patches, settings.rays_per_patch, settings.seed, device, report, ray_scene)
+    with timer.stage("solve"):
+        rho, emission, channels = _patch_channels(scene, patches)
+        solution = solve_gauss_seidel(ff, rho, emission, settings.tolerance, settings.max_iterations, device, source)
+    with timer.stage("interpolate"):
+        patch_b = np.broadcast_to(solution.radiosity, (patches.count, 3)).copy()
+        faces = face_values(patches.face, patches.area, patch_b, scene.face_count)
+        vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b)
+        points = source_point_values(patches.vertex_source_point, vertices, len(scene.points))
+    result = BakeResult(
+        scene, patches, ff, solution, settings, patch_b, faces, vertices, points,
+        display_scale(patch_b, scene.face_emission[patches.face], patches.area), ray_scene, timer.timings_s,
+    )
+    result.summary = summarize(result, channels)
+    return result
+
+
+def _patch_channels(scene: Scene, patches: Patches):
+    """Per-patch rho and E; one channel when every rho and E is grey."""
+    rho = scene.face_rho[patches.face]
+    emission = scene.face_emission[patches.face]
+    grey = np.all(rho == rho[:, :1]) and np.all(emission == emission[:, :1])
+    return (rho[:, :1], emission[:, :1], 1) if grey else (rho, emission, 3)
+
+
+def display_scale(patch_b, patch_emission, area) -> float:
+    """1 / the 99th area-weighted percentile of the brightest channel on non-emitting patches."""
+    lit = ~np.any(patch_emission > 0, axis=1)
+    values = patch_b[lit].max(axis=1) if np.any(lit) else patch_b.max(axis=1)
+    weights = area[lit] if np.any(lit) else area
+    if values.size == 0 or values.max() <= 0:
+        return 1.0
+    order = np.argsort(values)
+    cumulative = np.cumsum(weights[order])
+    level = values[order][np.searchsorted(cumulative, 0.99 * cumulative[-1])] if cumulative[-1] > 0 else values.max()
+    return float(1.0 / level) if level > 0 else float(1.0 / values.max())
+
+
+def energy_balance(result: BakeResult) -> dict:
+    """Power bookkeeping in units of radiance x area x pi (watts if radiance is W/(sr m^2)).
+
+    emitted = absorbed + escaped + blocked (behind back faces), each summed
+    over channels; the imbalance is the estimator's reciprocity error plus the
+    solver's residual.
+    """
+    ff, p = result.form_factors, result.patches
+    b = result.patch_radiosity
+    rows = np.repeat(np.arange(ff.count), np.diff(ff.indptr))
+    incident = np.stack([np.bincount(rows, weights=ff.values * b[ff.indices, c], minlength=ff.count) for c in range(3)], axis=1)
+    rho = result.scene.face_rho[p.face]
+    emission = result.scene.face_emission[p.face]
+    area = p.area[:, None]
+    emitted = float(np.pi * (area * emission).sum())
+    absorbed = float(np.pi * (area * (1.0 - rho) * incident).sum())
+    escaped = float(np.pi * (area * b * ff.escaped[:, None]).sum())
+    blocked = float(np.pi * (area * b * ff.blocked[:, None]).sum())
+    imbalance = (emitted - absorbed - escaped - blocked) / emitted if emitted > 0 else 0.0
+    return {"emitted": emitted, "absorbed": absorbed, "escaped": escaped, "blocked": blocked, "relative_imbalance": imbalance}
+
+
+def summarize(result: BakeResult, channels: int) -> dict:
+    s = result.solve
+    return {
+        "meshes": len(result.scene.meshes),
+        "faces": result.scene.face_count,
+        "patches": result.patches.count,
+        "patch_size": result.patches.patch_size,
+        "channels": channels,
+        "form_factor_links": result.form_factors.nnz,
+        "rays_cast": result.form_factors.rays_cast,
+        "solver_iterations": s.iterations,
+        "solver_relative_residual": s.relative_residual,
+        "solver_relative_error_bound": s.relative_error_bound,
+        "energy": energy_balance(result),
+        "display_scale": result.display_scale,
+        "warnings": len(result.scene.warnings),
+    }
+
+
+def print_summary(result: BakeResult, stream=sys.stdout):
+    s, e = result.summary, result.summary["energy"]
+    lines = [
+        f"patches            {s['patches']} (from {s['faces']} faces in {s['meshes']} meshes, patch size {s['patch_size']:.4g})",
+        f"form-factor links  {s['form_factor_links']} ({s['form_factor_links'] / max(s['patches'], 1):.1f} per patch)",
+        f"rays cast          {s['rays_cast']}",
+        f"solver             {s['solver_iterations']} Gauss-Seidel sweeps, {s['channels']} channel(s), relative residual "
+        f"{s['solver_relative_residual']:.2e}, error bound {s['solver_relative_error_bound']:.2e}",
+        f"energy balance     emitted {e['emitted']:.4g} = absorbed {e['absorbed']:.4g} + escaped {e['escaped']:.4g} "
+        f"+ blocked {e['blocked']:.4g} (imbalance {100 * e['relative_imbalance']:+.3f} %)",
+        "time per stage     " + ", ".join(f"{k} {v:.2f}s" for k, v in result.timings_s.items()),
+    ]
+    print("\n".join(lines), file=stream)

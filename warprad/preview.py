@@ -1,0 +1,97 @@
+"""Render the bake from the stage's camera with a Warp ray-cast kernel.
+
+Each pixel's primary ray finds the closest patch; its colour interpolates the
+patch's three Cohen-Greenberg vertex values with the hit's barycentrics. The
+image is tone-mapped like displayColor (linear x display scale, clipped) and
+then sRGB-encoded. Without a camera, an automatic three-quarter view frames the
+scene's bounding sphere.
+"""
+
+import math
+
+import numpy as np
+import warp as wp
+
+from .scene import Camera
+
+BACK_FACE_GREY = 0.02  # back faces show dark so holes and flipped faces are visible
+
+
+@wp.kernel
+def render_radiosity(
+    mesh: wp.uint64,
+    corner_value0: wp.array(dtype=wp.vec3),
+    corner_value1: wp.array(dtype=wp.vec3),
+    corner_value2: wp.array(dtype=wp.vec3),
+    position: wp.vec3,
+    forward: wp.vec3,
+    right: wp.vec3,
+    up: wp.vec3,
+    tan_half_width: float,
+    tan_half_height: float,
+    max_distance: float,
+    image: wp.array2d(dtype=wp.vec3),
+):
+    y, x = wp.tid()
+    height = image.shape[0]
+    width = image.shape[1]
+    sx = (2.0 * (float(x) + 0.5) / float(width) - 1.0) * tan_half_width
+    sy = (1.0 - 2.0 * (float(y) + 0.5) / float(height)) * tan_half_height
+    d = wp.normalize(forward + sx * right + sy * up)
+    query = wp.mesh_query_ray(mesh, position, d, max_distance)
+    colour = wp.vec3(0.0)
+    if query.result:
+        f = query.face
+        if query.sign > 0.0:
+            colour = corner_value0[f] * query.u + corner_value1[f] * query.v + corner_value2[f] * (1.0 - query.u - query.v)
+        else:
+            colour = wp.vec3(BACK_FACE_GREY)
+    image[y, x] = colour
+
+
+def auto_camera(lo, hi, up_axis="Y") -> Camera:
+    centre, radius = 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo)) or 1.0
+    up = np.array([0.0, 0.0, 1.0]) if up_axis == "Z" else np.array([0.0, 1.0, 0.0])
+    side = np.array([1.0, 0.0, 0.0])
+    depth = np.cross(side, up)
+    view = _unit(0.6 * side + 0.45 * up - 1.0 * depth)  # from the camera towards the scene is -view
+    half_fov = math.radians(20.0)
+    forward = -view
+    right = _unit(np.cross(forward, up))
+    return Camera(centre + view * radius / math.sin(half_fov), forward, np.cross(right, forward), right, math.tan(half_fov), math.tan(half_fov))
+
+
+def _unit(v):
+    return v / np.linalg.norm(v)
+
+
+def render_preview(result, resolution=512) -> np.ndarray:
+    """The preview as (H, W, 3) uint8 sRGB."""
+    rs = result.ray_scene
+    scene = result.scene
+    camera = scene.camera or auto_camera(*scene.bounds(), scene.up_axis)
+    width = int(resolution)
+    height = max(1, int(round(width * camera.tan_half_height / camera.tan_half_width)))
+    corner_values = result.vertex_radiosity[result.patches.corners].astype(np.float32)
+    dev = rs.device
+    values = [wp.array(np.ascontiguousarray(corner_values[:, c]), dtype=wp.vec3, device=dev) for c in range(3)]
+    image = wp.zeros((height, width), dtype=wp.vec3, device=dev)
+    distance_to_scene = float(np.linalg.norm(camera.position - rs.centre))
+    wp.launch(
+        render_radiosity,
+        dim=(height, width),
+        inputs=[
+            rs.mesh.id, *values, wp.vec3(*(camera.position - rs.centre)), wp.vec3(*camera.forward),
+            wp.vec3(*camera.right), wp.vec3(*camera.up), camera.tan_half_width, camera.tan_half_height,
+            distance_to_scene + 2.0 * rs.diagonal,
+        ],
+        outputs=[image],
+        device=dev,
+    )
+    return tone_map(image.numpy(), result.display_scale)
+
+
+def tone_map(linear, scale) -> np.ndarray:
+    v = np.clip(linear * scale, 0.0, 1.0)
+    srgb = np.where(v <= 0.0031308, 12.92 * v, 1.055 * np.power(v, 1.0 / 2.4) - 0.055)
+    return np.round(srgb * 255.0).astype(np.uint8)

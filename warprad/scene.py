@@ -1,0 +1,98 @@
+"""Plain scene data that the USD reader produces and every later stage reads.
+
+Conventions: positions are world-space stage units (float64); a face is one
+polygon of a source ``UsdGeom.Mesh``; reflectance ``rho`` is the Lambertian
+albedo per RGB channel in [0, 1); ``emission`` is the outgoing radiance the
+face emits (the units of UsdPreviewSurface ``emissiveColor``).
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class SourceMesh:
+    """One ``UsdGeom.Mesh`` prim: where its faces and points sit in the scene arrays."""
+
+    prim_path: str
+    first_face: int
+    face_count: int
+    first_point: int
+    point_count: int
+    # True when the source authors primvars:displayColor:indices, which an
+    # output displayColor must block.
+    display_color_indexed: bool = False
+
+
+@dataclass
+class Camera:
+    """A pinhole camera in world space; ``forward``/``up``/``right`` are unit vectors."""
+
+    position: np.ndarray
+    forward: np.ndarray
+    up: np.ndarray
+    right: np.ndarray
+    tan_half_width: float  # tan of half the horizontal field of view
+    tan_half_height: float
+    prim_path: str | None = None
+
+
+@dataclass
+class Scene:
+    meshes: list[SourceMesh]
+    points: np.ndarray  # (P, 3) float64, world space, all meshes concatenated
+    triangles: np.ndarray  # (T, 3) int64 indices into points, counter-clockwise seen from the front
+    triangle_face: np.ndarray  # (T,) int64 global face index of each triangle
+    face_rho: np.ndarray  # (F, 3) float64
+    face_emission: np.ndarray  # (F, 3) float64, radiance
+    meters_per_unit: float = 1.0
+    up_axis: str = "Y"
+    camera: Camera | None = None
+    source_path: str | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def face_count(self) -> int:
+        return int(self.face_rho.shape[0])
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        used = self.points[np.unique(self.triangles)]
+        return used.min(axis=0), used.max(axis=0)
+
+    def diagonal(self) -> float:
+        lo, hi = self.bounds()
+        return float(np.linalg.norm(hi - lo))
+
+
+def scene_from_polygons(polygons, rho, emission, mesh_names=None) -> Scene:
+    """A scene of one mesh per polygon list, for tests and scripted use.
+
+    ``polygons[m]`` is a list of faces, each a (k, 3) array of corners
+    (counter-clockwise seen from the front); ``rho[m]``/``emission[m]`` are RGB
+    triples for all faces of mesh m.
+    """
+    meshes, points, tris, tri_face, face_rho, face_e = [], [], [], [], [], []
+    n_points = n_faces = 0
+    for m, faces in enumerate(polygons):
+        first_point, first_face = n_points, n_faces
+        for face in faces:
+            face = np.asarray(face, dtype=np.float64)
+            k = len(face)
+            points.append(face)
+            tris += [(n_points, n_points + i, n_points + i + 1) for i in range(1, k - 1)]
+            tri_face += [n_faces] * (k - 2)
+            face_rho.append(rho[m])
+            face_e.append(emission[m])
+            n_points += k
+            n_faces += 1
+        name = mesh_names[m] if mesh_names else f"/mesh{m}"
+        meshes.append(SourceMesh(name, first_face, n_faces - first_face, first_point, n_points - first_point))
+    return Scene(
+        meshes=meshes,
+        points=np.concatenate(points),
+        triangles=np.asarray(tris, dtype=np.int64),
+        triangle_face=np.asarray(tri_face, dtype=np.int64),
+        face_rho=np.asarray(face_rho, dtype=np.float64),
+        face_emission=np.asarray(face_e, dtype=np.float64),
+    )

@@ -1,0 +1,31 @@
+"""Quality knobs of a bake, with defaults that meet the documented accuracy.
+
+Lengths are in stage units unless the name says otherwise.
+"""
+
+from dataclasses import asdict, dataclass
+
+
+@dataclass(frozen=True)
+class BakeSettings:
+    # Longest patch edge as a fraction of the scene's bounding-box diagonal.
+    # 1/24 keeps the analytic test cases (unit squares) within 1 %.
+    patch_size_rel: float = 1.0 / 24.0
+    # Absolute longest patch edge in stage units; overrides patch_size_rel.
+    patch_size: float | None = None
+    # Cosine-distributed rays cast from each patch to estimate its row of F.
+    rays_per_patch: int = 512
+    # Stop Gauss-Seidel when max|residual| / max|E| falls below this.
+    tolerance: float = 1e-5
+    max_iterations: int = 10000
+    seed: int = 0
+    # USD time code at which geometry, transforms and materials are read.
+    time: float | None = None
+    # Faces meeting at a dihedral angle above this are not smoothed together
+    # in the vertex radiosity (the displayColor and the preview).
+    crease_angle_deg: float = 30.0
+    # Warp device for the kernels ("cpu", "cuda:0", ...).
+    device: str = "cpu"
+
+    def as_dict(self) -> dict:
+        return {k: v for k, v in asdict(self).items() if v is not None}

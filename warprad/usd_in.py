@@ -1,0 +1,270 @@
+"""Read a USD stage into a :class:`~warprad.scene.Scene`.
+
+Every visible ``UsdGeom.Mesh`` of purpose ``default`` or ``render`` is read in
+world space (``UsdGeom.XformCache`` at the bake's time code), polygons are fan
+triangulated as Hydra does, and each triangle remembers its source face.
+Triangles wind counter-clockwise around the face's front normal: a
+``leftHanded`` orientation or a mirroring transform flips the winding.
+
+Reflectance per face comes from the bound UsdPreviewSurface ``diffuseColor``,
+then ``primvars:displayColor``, then :data:`DEFAULT_RHO` (UsdPreviewSurface's own
+default). Emission is ``emissiveColor`` (radiance), 0 when absent.
+"""
+
+from pathlib import Path
+
+import numpy as np
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdShade
+
+from .errors import WarpradError
+from .scene import Camera, Scene, SourceMesh
+
+DEFAULT_RHO = (0.18, 0.18, 0.18)
+MAX_RHO = 0.999  # rho = 1 makes (I - rho F) singular in a closed scene
+BAKED_PURPOSES = (UsdGeom.Tokens.default_, UsdGeom.Tokens.render)
+
+
+def open_stage(path) -> Usd.Stage:
+    path = Path(path)
+    if not path.exists():
+        raise WarpradError(path, "no such file")
+    if not path.is_file():
+        raise WarpradError(path, "not a file")
+    if not Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".") or "none"):
+        raise WarpradError(path, f"not a USD file (unknown extension '{path.suffix}')")
+    try:
+        stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
+    except Tf.ErrorException as exc:
+        raise WarpradError(path, f"cannot read USD: {_first_line(exc)}") from None
+    if stage is None:
+        raise WarpradError(path, "cannot read USD")
+    return stage
+
+
+def _first_line(exc: Exception) -> str:
+    text = " ".join(str(exc).split())
+    return text[:300]
+
+
+def read_scene(stage_or_path, time: float | None = None) -> Scene:
+    stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
+    source = stage.GetRootLayer().realPath or stage.GetRootLayer().identifier
+    time_code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
+    reader = _MeshReader(source, time_code)
+    camera = None
+    for prim in Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()):
+        if prim.IsA(UsdGeom.Mesh) and _is_baked(prim, time_code):
+            reader.add(UsdGeom.Mesh(prim))
+        elif camera is None and prim.IsA(UsdGeom.Camera):
+            camera = read_camera(UsdGeom.Camera(prim), reader.xform_cache, time_code)
+    if not reader.meshes:
+        raise WarpradError(source, "the stage has no visible meshes to bake")
+    scene = reader.finish()
+    scene.meters_per_unit = float(UsdGeom.GetStageMetersPerUnit(stage))
+    scene.up_axis = str(UsdGeom.GetStageUpAxis(stage))
+    scene.camera = camera
+    scene.source_path = source
+    if not np.any(scene.face_emission > 0):
+        scene.warnings.append("the stage has no emissive surface: the bake is black")
+    return scene
+
+
+def _is_baked(prim: Usd.Prim, time_code) -> bool:
+    imageable = UsdGeom.Imageable(prim)
+    if imageable.ComputeVisibility(time_code) == UsdGeom.Tokens.invisible:
+        return False
+    return imageable.ComputePurpose() in BAKED_PURPOSES
+
+
+class _MeshReader:
+    """Accumulates meshes into flat arrays, validating as it goes."""
+
+    def __init__(self, source: str, time_code):
+        self.source = source
+        self.time_code = time_code
+        self.xform_cache = UsdGeom.XformCache(time_code)
+        self.meshes: list[SourceMesh] = []
+        self.points, self.triangles, self.triangle_face = [], [], []
+        self.rho, self.emission = [], []
+        self.warnings: list[str] = []
+        self.point_total = 0
+        self.face_total = 0
+
+    def fail(self, prim_path, message):
+        raise WarpradError(self.source, f"{prim_path}: {message}")
+
+    def add(self, mesh: UsdGeom.Mesh):
+        path = mesh.GetPath()
+        points = np.asarray(mesh.GetPointsAttr().Get(self.time_code) or [], dtype=np.float64).reshape(-1, 3)
+        counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(self.time_code) or [], dtype=np.int64)
+        indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(self.time_code) or [], dtype=np.int64)
+        if counts.size == 0:
+            self.warnings.append(f"{path}: mesh has no faces, skipped")
+            return
+        if not np.all(np.isfinite(points)):
+            self.fail(path, "points contain NaN or Inf")
+        if counts.sum() != indices.size or np.any(counts < 0):
+            self.fail(path, f"faceVertexCounts sum to {counts.sum()} but there are {indices.size} faceVertexIndices")
+        if indices.size and (indices.min() < 0 or indices.max() >= len(points)):
+            self.fail(path, f"faceVertexIndices out of range (mesh has {len(points)} points)")
+        world = np.array(self.xform_cache.GetLocalToWorldTransform(mesh.GetPrim()), dtype=np.float64)
+        points_world = points @ world[:3, :3] + world[3, :3]
+        flip = (mesh.GetOrientationAttr().Get(self.time_code) == UsdGeom.Tokens.leftHanded) != (
+            np.linalg.det(world[:3, :3]) < 0
+        )
+        tris, tri_face = fan_triangulate(counts, indices, flip, _hole_mask(mesh, counts, self.time_code))
+        rho, emission = read_face_materials(mesh, counts, indices, self.time_code, self.warnings)
+        indexed = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("displayColor").IsIndexed()
+        self.meshes.append(SourceMesh(str(path), self.face_total, len(counts), self.point_total, len(points), indexed))
+        self.points.append(points_world)
+        self.triangles.append(tris + self.point_total)
+        self.triangle_face.append(tri_face + self.face_total)
+        self.rho.append(_clamp_rho(rho, path, self.warnings))
+        self.emission.append(self._check_emission(emission, path))
+        self.point_total += len(points)
+        self.face_total += len(counts)
+
+    def _check_emission(self, emission, path):
+        if not np.all(np.isfinite(emission)) or np.any(emission < 0):
+            self.fail(path, "emissiveColor must be finite and >= 0")
+        return emission
+
+    def finish(self) -> Scene:
+        return Scene(
+            meshes=self.meshes,
+            points=np.concatenate(self.points),
+            triangles=np.concatenate(self.triangles),
+            triangle_face=np.concatenate(self.triangle_face),
+            face_rho=np.concatenate(self.rho),
+            face_emission=np.concatenate(self.emission),
+            warnings=self.warnings,
+        )
+
+
+def _hole_mask(mesh, counts, time_code) -> np.ndarray:
+    holes = np.asarray(mesh.GetHoleIndicesAttr().Get(time_code) or [], dtype=np.int64)
+    mask = np.zeros(len(counts), dtype=bool)
+    mask[holes[(holes >= 0) & (holes < len(counts))]] = True
+    return mask
+
+
+def fan_triangulate(counts, indices, flip: bool, hole_mask=None):
+    """Fan-triangulate polygons (as Hydra does); returns (triangles, source face per triangle).
+
+    Faces with fewer than 3 vertices and hole faces produce no triangle.
+    """
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    tri_count = np.maximum(counts - 2, 0)
+    if hole_mask is not None:
+        tri_count[hole_mask] = 0
+    face = np.repeat(np.arange(len(counts)), tri_count)
+    k = np.arange(tri_count.sum()) - np.repeat(np.cumsum(tri_count) - tri_count, tri_count)
+    base = starts[face]
+    a, b, c = indices[base], indices[base + k + 1], indices[base + k + 2]
+    tris = np.stack([a, c, b] if flip else [a, b, c], axis=1)
+    return tris.astype(np.int64), face.astype(np.int64)
+
+
+def _clamp_rho(rho, path, warnings):
+    bad = ~np.isfinite(rho)
+    if np.any(bad):
+        raise WarpradError(None, f"{path}: reflectance is NaN or Inf")
+    clamped = np.clip(rho, 0.0, MAX_RHO)
+    if np.any(clamped != rho):
+        warnings.append(f"{path}: reflectance outside [0, {MAX_RHO}] clamped")
+    return clamped
+
+
+def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings):
+    """Per-face (rho, emission), each (F, 3) float64, from bindings and displayColor."""
+    face_count = len(counts)
+    rho = np.tile(np.asarray(DEFAULT_RHO, dtype=np.float64), (face_count, 1))
+    display = _display_color_per_face(mesh, counts, indices, time_code)
+    if display is not None:
+        rho[:] = display
+    emission = np.zeros((face_count, 3), dtype=np.float64)
+    binding = UsdShade.MaterialBindingAPI(mesh.GetPrim())
+    _apply_material(binding.ComputeBoundMaterial()[0], slice(None), rho, emission, time_code, warnings)
+    for subset in binding.GetMaterialBindSubsets():
+        faces = np.asarray(subset.GetIndicesAttr().Get(time_code) or [], dtype=np.int64)
+        faces = faces[(faces >= 0) & (faces < face_count)]
+        material = UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()[0]
+        _apply_material(material, faces, rho, emission, time_code, warnings)
+    return rho, emission
+
+
+def _apply_material(material, faces, rho, emission, time_code, warnings):
+    if not material:
+        return
+    shader = material.ComputeSurfaceSource()[0]
+    if not shader or shader.GetIdAttr().Get() != "UsdPreviewSurface":
+        warnings.append(f"{material.GetPath()}: no UsdPreviewSurface surface; using displayColor or default")
+        return
+    diffuse = _shader_color(shader, "diffuseColor", DEFAULT_RHO, time_code, warnings)
+    emissive = _shader_color(shader, "emissiveColor", (0.0, 0.0, 0.0), time_code, warnings)
+    rho[faces] = diffuse
+    emission[faces] = emissive
+
+
+def _shader_color(shader, name, default, time_code, warnings):
+    """The input's value, following connections to material interface inputs."""
+    shader_input = shader.GetInput(name)
+    if not shader_input:
+        return np.asarray(default, dtype=np.float64)
+    value = shader_input.Get(time_code)
+    for attr in shader_input.GetValueProducingAttributes():
+        if UsdShade.Utils.GetType(attr.GetName()) == UsdShade.AttributeType.Input:
+            value = attr.Get(time_code)
+        else:
+            warnings.append(f"{shader.GetPath()}.{name}: connected to a shader output (texture), not read yet")
+    if value is None:
+        return np.asarray(default, dtype=np.float64)
+    return np.asarray(value, dtype=np.float64).reshape(3)
+
+
+def _display_color_per_face(mesh, counts, indices, time_code):
+    primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("displayColor")
+    if not primvar or not primvar.HasValue():
+        return None
+    values = primvar.ComputeFlattened(time_code)
+    if values is None or len(values) == 0:
+        return None
+    values = np.asarray(values, dtype=np.float64).reshape(-1, 3)
+    interp = primvar.GetInterpolation()
+    face_of_corner = np.repeat(np.arange(len(counts)), counts)
+    if interp == UsdGeom.Tokens.constant or len(values) == 1:
+        return np.tile(values[0], (len(counts), 1))
+    if interp == UsdGeom.Tokens.uniform and len(values) == len(counts):
+        return values
+    if interp in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying) and indices.size and len(values) > indices.max():
+        return _mean_per_face(values[indices], face_of_corner, len(counts))
+    if interp == UsdGeom.Tokens.faceVarying and len(values) == indices.size:
+        return _mean_per_face(values, face_of_corner, len(counts))
+    return None
+
+
+def _mean_per_face(corner_values, face_of_corner, face_count):
+    sums = np.zeros((face_count, 3))
+    np.add.at(sums, face_of_corner, corner_values)
+    return sums / np.maximum(np.bincount(face_of_corner, minlength=face_count), 1)[:, None]
+
+
+def read_camera(camera: UsdGeom.Camera, xform_cache, time_code) -> Camera:
+    """A pinhole from the camera's world transform; USD cameras look down local -Z."""
+    gf = camera.GetCamera(time_code)
+    world = np.array(xform_cache.GetLocalToWorldTransform(camera.GetPrim()), dtype=np.float64)
+    right, up, back = (_unit(world[i, :3]) for i in range(3))
+    focal = gf.focalLength
+    return Camera(
+        position=world[3, :3].copy(),
+        forward=-back,
+        up=up,
+        right=right,
+        tan_half_width=0.5 * gf.horizontalAperture / focal,
+        tan_half_height=0.5 * gf.verticalAperture / focal,
+        prim_path=str(camera.GetPath()),
+    )
+
+
+def _unit(v):
+    return v / np.linalg.norm(v)

@@ -1,0 +1,190 @@
+"""Write the bake as a non-destructive USD layer (and the PNG preview).
+
+The layer sublayers the input by relative path and holds only ``over``s on the
+input's mesh prims: ``primvars:radiosity`` (color3f[], uniform, one value per
+source face, outgoing radiance in the units of ``emissiveColor``) and
+``primvars:displayColor`` (color3f[], vertex, Cohen-Greenberg vertex radiosity
+times the display scale, clipped to [0, 1], linear). With ``refined_mesh`` the
+welded patch mesh of every source mesh is written under ``/WarpradRefined``
+in world space with the same two primvars, and the source meshes are made
+invisible in this layer so viewers show the finer bake. Each file is written
+to a temporary file beside its target and renamed: whole or not at all.
+"""
+
+import os
+import re
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from pxr import Sdf, Vt
+
+from . import __version__
+from .errors import WarpradError
+
+RADIOSITY_DOC = (
+    "warprad baked radiosity: outgoing radiance per face, area-weighted mean over its patches, "
+    "in the units of UsdPreviewSurface emissiveColor (a face emitting E with no incoming light reads E)."
+)
+DISPLAY_DOC = (
+    "warprad vertex radiosity (Cohen-Greenberg) for display: linear radiance x {scale:.6g} "
+    "(the layer's customLayerData warprad.display_scale), clipped to [0, 1]."
+)
+REFINED_ROOT = "/WarpradRefined"
+
+
+def check_output_path(output_path, source_path):
+    out = Path(output_path)
+    if source_path and out.resolve() == Path(source_path).resolve():
+        raise WarpradError(out, "output path is the input file; choose another -o")
+    folder = out.resolve().parent
+    if not folder.is_dir():
+        raise WarpradError(out, "output folder does not exist")
+    if not os.access(folder, os.W_OK):
+        raise WarpradError(out, "output folder is not writable")
+    if out.is_dir():
+        raise WarpradError(out, "output path is a folder")
+
+
+def write_outputs(result, output_path, preview_path=None, refined_mesh=False, resolution=512):
+    import time
+
+    from .preview import render_preview
+
+    source = result.scene.source_path
+    check_output_path(output_path, source)
+    if preview_path is not None:
+        check_output_path(preview_path, source)
+    start = time.perf_counter()
+    image = render_preview(result, resolution) if preview_path is not None else None
+    result.timings_s["preview"] = time.perf_counter() - start
+    start = time.perf_counter()
+    text = build_layer(result, output_path, refined_mesh).ExportToString()
+    _write_atomic(output_path, lambda f: f.write(text.encode()))
+    if image is not None:
+        _write_atomic(preview_path, lambda f: Image.fromarray(image).save(f, format="PNG"))
+    result.timings_s["write"] = time.perf_counter() - start
+
+
+def _write_atomic(path, write):
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.resolve().parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def build_layer(result, output_path, refined_mesh=False) -> Sdf.Layer:
+    scene = result.scene
+    source = scene.source_path
+    if not source or not Path(source).is_file():
+        raise WarpradError(source, "the stage is not saved to a file, so the output cannot sublayer it")
+    layer = Sdf.Layer.CreateAnonymous(".usda")
+    layer.subLayerPaths.append(Path(os.path.relpath(Path(source).resolve(), Path(output_path).resolve().parent)).as_posix())
+    _copy_stage_metadata(Sdf.Layer.FindOrOpen(source), layer)
+    display = np.clip(result.point_radiosity * result.display_scale, 0.0, 1.0)
+    for mesh in scene.meshes:
+        spec = Sdf.CreatePrimInLayer(layer, mesh.prim_path)
+        faces = slice(mesh.first_face, mesh.first_face + mesh.face_count)
+        _color_primvar(spec, "radiosity", result.face_radiosity[faces], "uniform", RADIOSITY_DOC)
+        points = slice(mesh.first_point, mesh.first_point + mesh.point_count)
+        _color_primvar(spec, "displayColor", display[points], "vertex", DISPLAY_DOC.format(scale=result.display_scale))
+        if mesh.display_color_indexed:
+            indices = Sdf.AttributeSpec(spec, "primvars:displayColor:indices", Sdf.ValueTypeNames.IntArray)
+            indices.default = Sdf.ValueBlock()
+        if refined_mesh:
+            _token_attr(spec, "visibility", "invisible")
+    if refined_mesh:
+        _write_refined_meshes(layer, result, display_scale=result.display_scale)
+    layer.customLayerData = {"warprad": _metadata(result)}
+    return layer
+
+
+def _copy_stage_metadata(source_layer, layer):
+    if source_layer is None:
+        return
+    for key in ("defaultPrim", "metersPerUnit", "upAxis", "startTimeCode", "endTimeCode", "timeCodesPerSecond", "framesPerSecond"):
+        if source_layer.pseudoRoot.HasInfo(key):
+            layer.pseudoRoot.SetInfo(key, source_layer.pseudoRoot.GetInfo(key))
+
+
+def _color_primvar(spec, name, values, interpolation, doc):
+    attr = Sdf.AttributeSpec(spec, f"primvars:{name}", Sdf.ValueTypeNames.Color3fArray)
+    attr.default = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(values, dtype=np.float32))
+    attr.SetInfo("interpolation", interpolation)
+    attr.documentation = doc
+
+
+def _token_attr(spec, name, value):
+    attr = Sdf.AttributeSpec(spec, name, Sdf.ValueTypeNames.Token, Sdf.VariabilityUniform)
+    attr.default = value
+
+
+def _write_refined_meshes(layer, result, display_scale):
+    p = result.patches
+    root = Sdf.CreatePrimInLayer(layer, REFINED_ROOT)
+    root.specifier = Sdf.SpecifierDef
+    root.typeName = "Scope"
+    display = np.clip(result.vertex_radiosity * display_scale, 0.0, 1.0)
+    for mesh in result.scene.meshes:
+        sel = np.flatnonzero((p.face >= mesh.first_face) & (p.face < mesh.first_face + mesh.face_count))
+        if sel.size == 0:
+            continue
+        used, local = np.unique(p.corners[sel], return_inverse=True)
+        spec = Sdf.CreatePrimInLayer(layer, f"{REFINED_ROOT}/{_prim_name(mesh.prim_path)}")
+        spec.specifier = Sdf.SpecifierDef
+        spec.typeName = "Mesh"
+        _array_attr(spec, "points", Sdf.ValueTypeNames.Point3fArray, Vt.Vec3fArray.FromNumpy(p.vertices[used].astype(np.float32)))
+        _array_attr(spec, "faceVertexCounts", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(np.full(sel.size, 3, np.int32)))
+        _array_attr(spec, "faceVertexIndices", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(local.astype(np.int32).reshape(-1)))
+        _token_attr(spec, "subdivisionScheme", "none")
+        _color_primvar(spec, "radiosity", result.patch_radiosity[sel], "uniform", RADIOSITY_DOC.replace("per face", "per patch"))
+        _color_primvar(spec, "displayColor", display[used], "vertex", DISPLAY_DOC.format(scale=display_scale))
+        source = spec.GetInfo("customData") if spec.HasInfo("customData") else {}
+        spec.SetInfo("customData", dict(source, warprad_source_prim=mesh.prim_path))
+
+
+def _array_attr(spec, name, type_name, value):
+    attr = Sdf.AttributeSpec(spec, name, type_name)
+    attr.default = value
+
+
+def _prim_name(prim_path: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_]", "_", prim_path.strip("/")) or "root"
+
+
+def _metadata(result) -> dict:
+    return {
+        "version": __version__,
+        "source": Path(result.scene.source_path).name,
+        "settings": result.settings.as_dict(),
+        "summary": _plain(result.summary),
+        "timings_s": _plain(result.timings_s),
+        "display_scale": float(result.display_scale),
+        "radiosity_units": "outgoing radiance, units of emissiveColor",
+    }
+
+
+def _plain(value):
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value)
+    return str(value)
