@@ -4,7 +4,7 @@ Face value: area-weighted mean of the face's patches (radiance, as B).
 Vertex value (Cohen & Greenberg 1985): an interior vertex takes the mean of the
 patches that share it; a boundary vertex b is extrapolated from the mean B_m of
 its patches (taken at their mean centroid c) away from its nearest interior
-neighbour e: ``B_b = B_m + t (B_m - B_e)``, t being where b projects on the
+neighbour e (a vertex of one of b's patches): ``B_b = B_m + t (B_m - B_e)``, t being where b projects on the
 line e -> c in units of |c - e|. On a quad grid t = 1 and this is the classic
 rule ``B_b = B_1 + B_2 - B_e`` (corner: ``2 B_1 - B_e``). Values are clamped >= 0.
 """
@@ -41,7 +41,7 @@ def vertex_radiosity(corners, vertices, patch_values) -> np.ndarray:
     unique_edges, uses = np.unique(edges, axis=0, return_counts=True)
     boundary = np.zeros(len(vertices), dtype=bool)
     boundary[unique_edges[uses == 1].reshape(-1)] = True
-    b, e = _nearest_interior_neighbour(unique_edges, boundary, vertices)
+    b, e = _nearest_interior_neighbour(corners, boundary, vertices)
     values = mean.copy()
     toward = centroid[b] - vertices[e]
     t = np.einsum("ij,ij->i", vertices[b] - centroid[b], toward) / np.maximum(np.einsum("ij,ij->i", toward, toward), 1e-300)
@@ -49,9 +49,11 @@ def vertex_radiosity(corners, vertices, patch_values) -> np.ndarray:
     return np.maximum(values, 0.0)
 
 
-def _nearest_interior_neighbour(edges, boundary, vertices):
-    directed = np.concatenate([edges, edges[:, ::-1]])
-    candidates = directed[boundary[directed[:, 0]] & ~boundary[directed[:, 1]]]
+def _nearest_interior_neighbour(corners, boundary, vertices):
+    """For each boundary vertex, the nearest interior vertex of a patch it belongs to."""
+    k = corners.shape[1]
+    pairs = np.concatenate([corners[:, [a, c]] for a in range(k) for c in range(k) if a != c])
+    candidates = pairs[boundary[pairs[:, 0]] & ~boundary[pairs[:, 1]]]
     if len(candidates) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     dist = np.linalg.norm(vertices[candidates[:, 0]] - vertices[candidates[:, 1]], axis=1)

@@ -1,0 +1,68 @@
+"""Default-settings accuracy, read back from the written USD layer."""
+
+import numpy as np
+import pytest
+
+import warprad
+from conftest import author_stage, box_faces, parallel_rectangles_ff, perpendicular_rectangles_ff, read_primvar
+
+
+def bake_and_read(stage_path, prim_path, **settings):
+    result = warprad.bake(stage_path, **settings)
+    out = stage_path.with_name("out.usda")
+    result.write(out)
+    return read_primvar(out, prim_path)[0], result
+
+
+def test_analytic_references_match_the_catalogue():
+    assert parallel_rectangles_ff(1, 1, 1) == pytest.approx(0.199825, abs=1e-6)
+    assert perpendicular_rectangles_ff(1, 1, 1) == pytest.approx(0.200044, abs=1e-6)
+
+
+def test_parallel_unit_squares_receiver_within_1_percent(two_squares):
+    values, _ = bake_and_read(two_squares, "/World/Receiver")
+    expected = 0.5 * parallel_rectangles_ff(1, 1, 1) * 1.0
+    np.testing.assert_allclose(values[0], expected, rtol=0.01)
+
+
+def test_perpendicular_unit_squares_sharing_an_edge_within_1_percent(tmp_path):
+    receiver = [[(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]]  # z = 0, faces +z
+    emitter = [[(0, 0, 0), (0, 1, 0), (0, 1, 1), (0, 0, 1)]]  # x = 0, faces +x
+    stage = author_stage(tmp_path / "perp.usda", [
+        {"name": "Receiver", "faces": receiver, "diffuse": (0.5, 0.5, 0.5)},
+        {"name": "Emitter", "faces": emitter, "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+    ])
+    values, _ = bake_and_read(stage, "/World/Receiver")
+    np.testing.assert_allclose(values[0], 0.5 * perpendicular_rectangles_ff(1, 1, 1), rtol=0.01)
+
+
+def test_white_furnace_closed_box_rho_0_9_within_1_percent(tmp_path):
+    stage = author_stage(tmp_path / "furnace.usda", [
+        {"name": "Box", "faces": [q for wall in box_faces() for q in wall], "diffuse": (0.9,) * 3, "emissive": (1, 1, 1)},
+    ])
+    values, result = bake_and_read(stage, "/World/Box")
+    assert values.shape == (6, 3)
+    np.testing.assert_allclose(values, 1.0 / (1.0 - 0.9), rtol=0.01)
+    assert result.summary["channels"] == 1  # grey scene: one channel solved
+
+
+def test_cornell_box_floor_bleeds_the_wall_colours(tmp_path):
+    """Floor faces next to the red wall are redder than those next to the green wall."""
+    from pxr import Usd, UsdGeom
+
+    from conftest import CORNELL, grid_quads
+
+    stage = Usd.Stage.Open(str(CORNELL))
+    floor = UsdGeom.Mesh(stage.GetPrimAtPath("/CornellBox/Floor"))
+    quads = grid_quads((0, 0, 0), (556, 0, 0), (0, 0, 559.2), 4, 4)  # x = 556 is the red wall
+    quads = [q[::-1] for q in quads]  # face up
+    floor.GetPointsAttr().Set([tuple(map(float, p)) for q in quads for p in q])
+    floor.GetFaceVertexCountsAttr().Set([4] * len(quads))
+    floor.GetFaceVertexIndicesAttr().Set(list(range(4 * len(quads))))
+    path = tmp_path / "cornell_grid.usda"
+    stage.GetRootLayer().Export(str(path))
+    values, _ = bake_and_read(path, "/CornellBox/Floor")
+    columns = np.arange(16) % 4  # column 3 borders the red wall (x = 556), column 0 the green (x = 0)
+    red_side, green_side = values[columns == 3].mean(axis=0), values[columns == 0].mean(axis=0)
+    assert red_side[0] / red_side[1] > 1.1 * green_side[0] / green_side[1]
+    assert green_side[1] / green_side[0] > 1.1 * red_side[1] / red_side[0]

@@ -1,0 +1,78 @@
+"""The command line end to end, and bad input that loses nothing."""
+
+import hashlib
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from conftest import ROOT, author_stage
+
+SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
+
+
+def run_cli(*args, cwd):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "warprad", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+
+
+def test_default_bakes_the_bundled_cornell_box(tmp_path):
+    proc = run_cli(cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    for word in ("patches", "form-factor links", "rays cast", "Gauss-Seidel sweeps", "energy balance", "time per stage"):
+        assert word in proc.stdout
+    assert (tmp_path / "cornell_box.radiosity.usda").is_file()
+    image = np.asarray(Image.open(tmp_path / "cornell_box.radiosity.png").convert("RGB"), dtype=float)
+    assert image.shape == (512, 512, 3)
+    left, right = image[:, :100].mean(axis=(0, 1)), image[:, -100:].mean(axis=(0, 1))
+    assert left[0] > left[1] and right[1] > right[0]  # red wall on the left, green on the right
+
+
+def test_output_goes_beside_the_input_by_default(tmp_path):
+    stage = author_stage(tmp_path / "lamp.usda", [{"name": "L", "faces": [SQUARE], "emissive": (1, 1, 1)}])
+    proc = run_cli(str(stage), "--no-preview", "-q", "--rays-per-patch", "16", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lamp.radiosity.usda", "lamp.usda"]
+
+
+def test_help_explains_every_knob(tmp_path):
+    out = run_cli("--help", cwd=tmp_path).stdout
+    for flag in ("--patch-size", "--patch-size-rel", "--rays-per-patch", "--tolerance", "--max-iterations", "--seed", "--refined-mesh"):
+        assert flag in out
+
+
+def bad_inputs(tmp_path):
+    good = author_stage(tmp_path / "good.usda", [{"name": "L", "faces": [SQUARE], "emissive": (1, 1, 1)}])
+    (tmp_path / "notusd.usda").write_text("this is not a USD file\n")
+    (tmp_path / "broken.usda").write_text(good.read_text()[: len(good.read_text()) // 2])
+    (tmp_path / "empty.usda").write_text('#usda 1.0\ndef Xform "World" {}\n')
+    (tmp_path / "text.txt").write_text("hello")
+    (tmp_path / "nan.usda").write_text(good.read_text().replace("(1, 0, 0)", "(nan, 0, 0)", 1))
+    (tmp_path / "range.usda").write_text(good.read_text().replace("[0, 1, 2, 3]", "[0, 1, 2, 9]"))
+    return {
+        "missing": ([str(tmp_path / "nope.usda")], "no such file"),
+        "not usd": ([str(tmp_path / "notusd.usda")], "cannot read USD"),
+        "truncated": ([str(tmp_path / "broken.usda")], "cannot read USD"),
+        "no meshes": ([str(tmp_path / "empty.usda")], "no visible meshes"),
+        "extension": ([str(tmp_path / "text.txt")], "not a USD file"),
+        "nan points": ([str(tmp_path / "nan.usda")], "NaN"),
+        "index range": ([str(tmp_path / "range.usda")], "out of range"),
+        "output is input": ([str(good), "-o", str(good)], "output path is the input"),
+        "missing folder": ([str(good), "-o", str(tmp_path / "no" / "o.usda")], "output folder does not exist"),
+    }
+
+
+def test_bad_input_gets_one_line_and_no_output(tmp_path):
+    cases = bad_inputs(tmp_path)
+    snapshot = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.iterdir()}
+    for name, (args, message) in cases.items():
+        proc = run_cli(*args, cwd=tmp_path)
+        assert proc.returncode != 0, name
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in proc.stderr, (name, proc.stderr)
+        assert message in lines[0] and lines[0].startswith("warprad: error: "), (name, lines[0])
+    after = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.iterdir()}
+    assert after == snapshot  # inputs untouched, no output written

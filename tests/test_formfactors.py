@@ -1,0 +1,86 @@
+"""Form-factor estimator: analytic values, reciprocity, row sums, determinism."""
+
+import numpy as np
+import pytest
+
+import warprad
+from conftest import author_stage, box_faces, parallel_rectangles_ff, perpendicular_rectangles_ff
+
+
+def face_form_factors(result):
+    """Face-to-face F_IJ = sum_{i in I} A_i F_ij / A_I from the patch CSR."""
+    ff, p = result.form_factors, result.patches
+    rows = np.repeat(np.arange(ff.count), np.diff(ff.indptr))
+    nf = result.scene.face_count
+    F = np.zeros((nf, nf))
+    np.add.at(F, (p.face[rows], p.face[ff.indices]), p.area[rows] * ff.values)
+    area = np.bincount(p.face, weights=p.area, minlength=nf)
+    return F / area[:, None], area
+
+
+@pytest.fixture(scope="module")
+def cube_result(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cube") / "cube.usda"
+    faces = [q for wall in box_faces() for q in wall]
+    author_stage(path, [{"name": "Cube", "faces": faces, "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)}])
+    return warprad.bake(path)
+
+
+def test_closed_cube_rows_sum_to_one(cube_result):
+    sums = cube_result.form_factors.row_sums()
+    assert np.all(sums <= 1.0 + 1e-6)
+    assert np.mean(sums) > 1.0 - 1e-4  # what leaks through seams is negligible
+    assert np.all(cube_result.form_factors.values > 0)
+
+
+def test_cube_face_factors_match_analytic(cube_result):
+    F, _ = face_form_factors(cube_result)
+    assert np.allclose(np.diag(F), 0.0)
+    opposite = {0: 1, 1: 0, 2: 3, 3: 2, 4: 5, 5: 4}
+    for i in range(6):
+        for j in range(6):
+            if i == j:
+                continue
+            exact = parallel_rectangles_ff(1, 1, 1) if opposite[i] == j else perpendicular_rectangles_ff(1, 1, 1)
+            assert F[i, j] == pytest.approx(exact, rel=0.01), (i, j)
+
+
+def test_reciprocity_within_estimator_error(tmp_path):
+    # Faces of very different sizes: a 4 x 4 grid floor under a unit box's other walls.
+    walls = box_faces(n=1)
+    walls[2] = box_faces(n=4)[2]
+    path = author_stage(tmp_path / "mixed.usda", [{"name": "Box", "faces": [q for w in walls for q in w], "diffuse": (0.5,) * 3}])
+    result = warprad.bake(path)
+    F, area = face_form_factors(result)
+    flow = area[:, None] * F
+    big = flow > 0.002 * area.max()
+    np.testing.assert_allclose(flow[big], flow.T[big], rtol=0.03)
+
+
+def test_same_seed_same_factors_other_seed_other_factors(two_squares):
+    a = warprad.bake(two_squares, seed=3).form_factors
+    b = warprad.bake(two_squares, seed=3).form_factors
+    c = warprad.bake(two_squares, seed=4).form_factors
+    assert np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
+    assert np.array_equal(a.values, b.values)
+    assert not (np.array_equal(a.indptr, c.indptr) and np.array_equal(a.values, c.values))
+
+
+def test_converges_to_analytic_as_rays_grow(two_squares):
+    exact = parallel_rectangles_ff(1, 1, 1)
+    errors = []
+    for rays in (16, 256, 4096):
+        r = warprad.bake(two_squares, rays_per_patch=rays, patch_size_rel=1 / 8)
+        receiver = r.patches.face == 0
+        F = (r.form_factors.row_sums()[receiver] * r.patches.area[receiver]).sum() / r.patches.area[receiver].sum()
+        errors.append(abs(F - exact))
+    assert errors[2] < errors[0] and errors[2] < 1e-3
+
+
+def test_sparse_storage_only_holds_pairs_that_exchange_light(two_squares):
+    r = warprad.bake(two_squares)
+    ff, p = r.form_factors, r.patches
+    rows = np.repeat(np.arange(ff.count), np.diff(ff.indptr))
+    # Two coplanar-free squares: links only go between the two faces, never within one.
+    assert np.all(p.face[rows] != p.face[ff.indices])
+    assert ff.nnz < ff.count * ff.rays_per_patch

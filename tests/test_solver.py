@@ -1,0 +1,54 @@
+"""Gauss-Seidel against a direct solve, and its stopping rules."""
+
+import numpy as np
+import pytest
+import scipy.sparse
+import scipy.sparse.linalg
+
+from warprad.errors import WarpradError
+from warprad.formfactors import FormFactors
+from warprad.solver import solve_gauss_seidel
+
+
+def random_system(n=60, channels=3, seed=1, rho_max=0.95):
+    rng = np.random.default_rng(seed)
+    dense = rng.random((n, n)) * (rng.random((n, n)) < 0.2)
+    np.fill_diagonal(dense, 0.0)
+    dense /= np.maximum(dense.sum(axis=1, keepdims=True), 1e-12) / rng.uniform(0.5, 1.0, (n, 1))
+    csr = scipy.sparse.csr_matrix(dense.astype(np.float32))
+    ff = FormFactors(csr.indptr.astype(np.int64), csr.indices.astype(np.int32), csr.data.astype(np.float32),
+                     np.zeros(n, np.float32), np.zeros(n, np.float32), 0, 0)
+    rho = rng.uniform(0.1, rho_max, (n, channels))
+    emission = rng.uniform(0, 1, (n, channels)) * (rng.random((n, 1)) < 0.3)
+    return ff, csr, rho, emission
+
+
+def test_gauss_seidel_matches_direct_solve():
+    ff, csr, rho, emission = random_system()
+    result = solve_gauss_seidel(ff, rho, emission, tolerance=1e-10)
+    for c in range(3):
+        system = scipy.sparse.identity(ff.count) - scipy.sparse.diags(rho[:, c]) @ csr.astype(np.float64)
+        direct = scipy.sparse.linalg.spsolve(system.tocsc(), emission[:, c])
+        np.testing.assert_allclose(result.radiosity[:, c], direct, rtol=1e-8, atol=1e-12)
+    assert result.iterations > 1
+    assert result.relative_residual <= 1e-10
+
+
+def test_error_bound_bounds_the_true_error():
+    ff, csr, rho, emission = random_system(seed=2)
+    loose = solve_gauss_seidel(ff, rho, emission, tolerance=1e-3)
+    exact = solve_gauss_seidel(ff, rho, emission, tolerance=1e-12).radiosity
+    true_error = np.abs(loose.radiosity - exact).max() / np.abs(exact).max()
+    assert true_error <= loose.relative_error_bound * 1.0001
+
+
+def test_non_convergence_is_an_error():
+    ff, _, rho, emission = random_system()
+    with pytest.raises(WarpradError, match="did not converge"):
+        solve_gauss_seidel(ff, rho, emission, tolerance=1e-12, max_iterations=2)
+
+
+def test_no_emission_gives_black_without_iterating():
+    ff, _, rho, emission = random_system()
+    result = solve_gauss_seidel(ff, rho, np.zeros_like(emission))
+    assert result.iterations == 0 and not result.radiosity.any()
