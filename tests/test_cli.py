@@ -22,7 +22,7 @@ def run_cli(*args, cwd):
 def test_default_bakes_the_bundled_cornell_box(tmp_path):
     proc = run_cli(cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    for word in ("patches", "form-factor links", "rays cast", "Gauss-Seidel sweeps", "energy balance", "time per stage"):
+    for word in ("patches", "form-factor links", "rays cast", "gauss-seidel sweeps", "energy balance", "time per stage"):
         assert word in proc.stdout
     assert (tmp_path / "cornell_box.radiosity.usda").is_file()
     image = np.asarray(Image.open(tmp_path / "cornell_box.radiosity.png").convert("RGB"), dtype=float)

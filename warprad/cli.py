@@ -35,6 +35,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Gauss-Seidel stops when max|residual| / max|emission| is below this")
     q.add_argument("--max-iterations", type=int, default=d.max_iterations,
                    help="Gauss-Seidel sweeps before giving up with an error")
+    q.add_argument("--solver", choices=("gauss-seidel", "sor", "jacobi"), default=d.solver,
+                   help="iteration: Gauss-Seidel (rows in order), SOR (Gauss-Seidel over-relaxed by --sor-omega) or Jacobi")
+    q.add_argument("--sor-omega", type=float, default=d.sor_omega, help="over-relaxation factor for --solver sor, in (0, 2)")
+    q.add_argument("--no-coarse-correction", action="store_true",
+                   help="disable the uniform-mode correction that keeps rho -> 1 scenes fast")
     q.add_argument("--seed", type=int, default=d.seed, help="random rotation of the ray sequence; same seed, same result")
     q.add_argument("--crease-angle", type=float, default=d.crease_angle_deg,
                    help="degrees; faces meeting at a sharper angle are not smoothed together in displayColor")
@@ -55,10 +60,13 @@ def _settings(args) -> BakeSettings:
     for name in ("rays_per_patch", "max_iterations", "resolution"):
         if getattr(args, name) < 1:
             raise WarpradError(None, f"--{name.replace('_', '-')} must be >= 1")
+    if not 0 < args.sor_omega < 2:
+        raise WarpradError(None, "--sor-omega must be in (0, 2)")
     return BakeSettings(
         patch_size_rel=args.patch_size_rel, patch_size=args.patch_size, rays_per_patch=args.rays_per_patch,
         tolerance=args.tolerance, max_iterations=args.max_iterations, seed=args.seed, time=args.time,
-        crease_angle_deg=args.crease_angle, device=args.device,
+        crease_angle_deg=args.crease_angle, device=args.device, solver=args.solver, sor_omega=args.sor_omega,
+        coarse_correction=not args.no_coarse_correction,
     )
 
 

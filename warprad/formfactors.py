@@ -10,7 +10,8 @@ without evaluating the 1/r^2 kernel, so it stays finite for patches that share
 an edge, each row sums to <= 1 (= 1 in a closed scene, less what leaks), and it
 converges to the analytic value as rays grow. The 4-D sample (point on the
 patch, direction) is a Kronecker (R4) low-discrepancy sequence with a random
-rotation per patch drawn from ``seed``, so results are deterministic per seed and
+rotation per patch drawn from ``seed`` and the patch's identity (prim path,
+triangle, sub-triangle), so results are deterministic per seed and
 converge faster than independent random rays. Rays that hit a back face are
 counted as blocked (absorbed behind the surface) and rays that hit nothing as
 escaped; neither is stored. Storage is CSR: only pairs that exchanged a ray.
@@ -98,6 +99,7 @@ def cast_patch_rays(
     corner1: wp.array(dtype=wp.vec3),
     corner2: wp.array(dtype=wp.vec3),
     normals: wp.array(dtype=wp.vec3),
+    seed_keys: wp.array(dtype=wp.int32),
     first_patch: int,
     rays_per_patch: int,
     seed: int,
@@ -112,7 +114,7 @@ def cast_patch_rays(
     if wp.length_sq(n) == 0.0:
         hit_patch[tid] = RAY_BLOCKED
         return
-    state = wp.rand_init(seed, i)
+    state = wp.rand_init(seed, seed_keys[i])
     index = wp.uint32(tid - local * rays_per_patch)
     u1 = kronecker(wp.uint32(wp.randi(state)), STEP_1, index)
     u2 = kronecker(wp.uint32(wp.randi(state)), STEP_2, index)
@@ -149,6 +151,7 @@ class RayScene:
         corners = local[patches.corners]
         self.corners = [wp.array(np.ascontiguousarray(corners[:, c]), dtype=wp.vec3, device=self.device) for c in range(3)]
         self.normals = wp.array(patches.normal.astype(np.float32), dtype=wp.vec3, device=self.device)
+        self.seed_keys = wp.array(patches.seed_key.view(np.int32), dtype=wp.int32, device=self.device)
         # Scene-relative, well above float32 rounding of centred coordinates (~6e-8 * diagonal).
         self.ray_offset = 1e-5 * self.diagonal
         self.max_distance = 4.0 * self.diagonal
@@ -181,7 +184,7 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed):
     wp.launch(
         cast_patch_rays,
         dim=hits.shape[0],
-        inputs=[scene.mesh.id, *scene.corners, scene.normals, lo, rays_per_patch, seed, scene.ray_offset, scene.max_distance],
+        inputs=[scene.mesh.id, *scene.corners, scene.normals, scene.seed_keys, lo, rays_per_patch, seed, scene.ray_offset, scene.max_distance],
         outputs=[hits],
         device=scene.device,
     )

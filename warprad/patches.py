@@ -9,6 +9,7 @@ vertex radiosity is computed on and what ``--refined-mesh`` writes.
 """
 
 import math
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,9 @@ class Patches:
     normal: np.ndarray  # (n, 3) float64 unit front normal (zero for degenerate patches)
     vertex_source_point: np.ndarray  # (V,) int64 scene point the vertex sits on, or -1
     patch_size: float  # longest allowed patch edge, stage units
+    # Per-patch random-stream key from (prim path, triangle in mesh, sub-triangle):
+    # the same patch draws the same rays whatever order the meshes come in.
+    seed_key: np.ndarray  # (n,) uint32
 
     @property
     def count(self) -> int:
@@ -43,13 +47,35 @@ def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0
     source_point = np.concatenate([p[2] for p in pieces])
     point_tri = np.concatenate([np.repeat(p[4], p[0].shape[0] // len(p[4])) for p in pieces])
     patch_tri = np.concatenate([np.repeat(p[4], p[3]) for p in pieces])
+    sub_index = np.concatenate([np.tile(np.arange(p[3]), len(p[4])) for p in pieces])
     vertices, remap, vertex_source = _weld(points, group[point_tri], source_point, scene.diagonal())
     corners = remap[corners]
     pos = vertices[corners]
     cross = np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
     length = np.linalg.norm(cross, axis=1)
     normal = np.divide(cross, length[:, None], out=np.zeros_like(cross), where=length[:, None] > 0)
-    return Patches(vertices, corners, scene.triangle_face[patch_tri], 0.5 * length, normal, vertex_source, patch_size)
+    seed_key = _seed_keys(scene, patch_tri, sub_index)
+    return Patches(vertices, corners, scene.triangle_face[patch_tri], 0.5 * length, normal, vertex_source, patch_size, seed_key)
+
+
+def _seed_keys(scene: Scene, patch_tri, sub_index):
+    first_faces = np.array([m.first_face for m in scene.meshes])
+    tri_mesh = np.searchsorted(first_faces, scene.triangle_face, side="right") - 1
+    first_tri = np.searchsorted(tri_mesh, np.arange(len(scene.meshes)))  # triangles are grouped by mesh
+    path_hash = np.array([zlib.crc32(m.prim_path.encode()) for m in scene.meshes], dtype=np.uint64)
+    mesh = tri_mesh[patch_tri]
+    x = path_hash[mesh] << np.uint64(32)
+    x ^= (patch_tri - first_tri[mesh]).astype(np.uint64) << np.uint64(12)
+    x ^= sub_index.astype(np.uint64)
+    return (_splitmix64(x) >> np.uint64(32)).astype(np.uint32)
+
+
+def _splitmix64(x):
+    with np.errstate(over="ignore"):
+        x = x + np.uint64(0x9E3779B97F4A7C15)
+        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return x ^ (x >> np.uint64(31))
 
 
 def _subdivisions(tri_pos, triangle_face, face_count, patch_size):

@@ -19,7 +19,7 @@ from .interpolate import face_values, source_point_values, vertex_radiosity
 from .patches import Patches, make_patches
 from .scene import Scene
 from .settings import BakeSettings
-from .solver import SolveResult, solve_gauss_seidel
+from .solver import SolveResult, solve_radiosity
 from .usd_in import read_scene
 from .warp_setup import init_warp
 
@@ -87,7 +87,10 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         ff = compute_form_factors(patches, settings.rays_per_patch, settings.seed, device, report, ray_scene)
     with timer.stage("solve"):
         rho, emission, channels = _patch_channels(scene, patches)
-        solution = solve_gauss_seidel(ff, rho, emission, settings.tolerance, settings.max_iterations, device, source)
+        solution = solve_radiosity(
+            ff, rho, emission, settings.tolerance, settings.max_iterations, device, source,
+            settings.solver, settings.sor_omega, settings.coarse_correction, patches.area,
+        )
     with timer.stage("interpolate"):
         patch_b = np.broadcast_to(solution.radiosity, (patches.count, 3)).copy()
         faces = face_values(patches.face, patches.area, patch_b, scene.face_count)
@@ -154,6 +157,7 @@ def summarize(result: BakeResult, channels: int) -> dict:
         "channels": channels,
         "form_factor_links": result.form_factors.nnz,
         "rays_cast": result.form_factors.rays_cast,
+        "solver": s.method,
         "solver_iterations": s.iterations,
         "solver_relative_residual": s.relative_residual,
         "solver_relative_error_bound": s.relative_error_bound,
@@ -169,7 +173,7 @@ def print_summary(result: BakeResult, stream=sys.stdout):
         f"patches            {s['patches']} (from {s['faces']} faces in {s['meshes']} meshes, patch size {s['patch_size']:.4g})",
         f"form-factor links  {s['form_factor_links']} ({s['form_factor_links'] / max(s['patches'], 1):.1f} per patch)",
         f"rays cast          {s['rays_cast']}",
-        f"solver             {s['solver_iterations']} Gauss-Seidel sweeps, {s['channels']} channel(s), relative residual "
+        f"solver             {s['solver_iterations']} {s['solver']} sweeps, {s['channels']} channel(s), relative residual "
         f"{s['solver_relative_residual']:.2e}, error bound {s['solver_relative_error_bound']:.2e}",
         f"energy balance     emitted {e['emitted']:.4g} = absorbed {e['absorbed']:.4g} + escaped {e['escaped']:.4g} "
         f"+ blocked {e['blocked']:.4g} (imbalance {100 * e['relative_imbalance']:+.3f} %)",

@@ -18,6 +18,11 @@ class BakeSettings:
     # Stop Gauss-Seidel when max|residual| / max|E| falls below this.
     tolerance: float = 1e-5
     max_iterations: int = 10000
+    # "gauss-seidel", "sor" (with sor_omega) or "jacobi"; see warprad.solver.
+    solver: str = "gauss-seidel"
+    sor_omega: float = 1.0
+    # Remove the slow uniform error mode after each sweep (fast as rho -> 1).
+    coarse_correction: bool = True
     seed: int = 0
     # USD time code at which geometry, transforms and materials are read.
     time: float | None = None

@@ -4,8 +4,18 @@ B and E are outgoing radiance per patch and channel (the units of
 ``emissiveColor``); rho is per patch and channel. The system is strictly
 diagonally dominant when rho < 1 and row sums <= 1, so the sweeps converge;
 the contraction factor q = max_i rho_i sum_j F_ij bounds the true error:
-``max|B - B*| <= max|residual| / (1 - q)``. F is float32 as estimated; B,
-E, rho and all accumulation are float64.
+``max|B - B*| <= max|residual| / (1 - q)``, whatever method produced B.
+
+As rho -> 1 plain sweeps slow down (about log(tol) / log(rho) of them) because
+the slowest error is the nearly uniform 'ambient' mode that every sweep only
+shrinks by ~rho. ``coarse_correction`` removes that mode after each sweep:
+a one-unknown-per-channel Galerkin correction B += c with
+c = sum_i A_i r_i / sum_i A_i (1 - rho_i s_i) (r the residual, s the row sums),
+which makes a closed room at rho = 0.999 converge in a few sweeps.
+
+Methods: "gauss-seidel" (default; "sor" with ``omega`` != 1 over-relaxes) runs
+its rows in order on one thread, "jacobi" updates all rows in parallel.
+F is float32 as estimated; B, E, rho and all accumulation are float64.
 """
 
 from dataclasses import dataclass
@@ -17,6 +27,8 @@ from .errors import WarpradError
 from .formfactors import FormFactors
 from .warp_setup import init_warp
 
+METHODS = ("gauss-seidel", "sor", "jacobi")
+
 
 @dataclass
 class SolveResult:
@@ -25,6 +37,23 @@ class SolveResult:
     relative_residual: float  # max|E + rho F B - B| / max|E|
     relative_error_bound: float  # bound on max|B - B*| / max|B|
     contraction: float  # q = max_i rho_i * rowsum_i
+    method: str = "gauss-seidel"
+
+
+@wp.func
+def gather(indptr: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.float32),
+           radiosity: wp.array2d(dtype=wp.float64), i: int, c: int, skip_self: int) -> wp.vec2d:
+    """(sum_j F_ij B_j over j != i when skip_self, F_ii)."""
+    gathered = wp.float64(0.0)
+    self_factor = wp.float64(0.0)
+    for k in range(indptr[i], indptr[i + 1]):
+        j = indices[k]
+        f = wp.float64(values[k])
+        if j == i and skip_self != 0:
+            self_factor += f
+        else:
+            gathered += f * radiosity[j, c]
+    return wp.vec2d(gathered, self_factor)
 
 
 @wp.kernel
@@ -34,24 +63,32 @@ def gauss_seidel_sweep(
     values: wp.array(dtype=wp.float32),
     rho: wp.array2d(dtype=wp.float64),
     emission: wp.array2d(dtype=wp.float64),
+    omega: wp.float64,
     radiosity: wp.array2d(dtype=wp.float64),
 ):
     # One thread walks the rows in order: each row sees the rows above it
     # already updated, which is what makes this Gauss-Seidel and not Jacobi.
     n = indptr.shape[0] - 1
-    channels = radiosity.shape[1]
     for i in range(n):
-        for c in range(channels):
-            gathered = wp.float64(0.0)
-            self_factor = wp.float64(0.0)
-            for k in range(indptr[i], indptr[i + 1]):
-                j = indices[k]
-                f = wp.float64(values[k])
-                if j == i:
-                    self_factor += f
-                else:
-                    gathered += f * radiosity[j, c]
-            radiosity[i, c] = (emission[i, c] + rho[i, c] * gathered) / (wp.float64(1.0) - rho[i, c] * self_factor)
+        for c in range(radiosity.shape[1]):
+            g = gather(indptr, indices, values, radiosity, i, c, 1)
+            solved = (emission[i, c] + rho[i, c] * g[0]) / (wp.float64(1.0) - rho[i, c] * g[1])
+            radiosity[i, c] = radiosity[i, c] + omega * (solved - radiosity[i, c])
+
+
+@wp.kernel
+def jacobi_sweep(
+    indptr: wp.array(dtype=wp.int32),
+    indices: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=wp.float32),
+    rho: wp.array2d(dtype=wp.float64),
+    emission: wp.array2d(dtype=wp.float64),
+    radiosity: wp.array2d(dtype=wp.float64),
+    updated: wp.array2d(dtype=wp.float64),
+):
+    i, c = wp.tid()
+    g = gather(indptr, indices, values, radiosity, i, c, 1)
+    updated[i, c] = (emission[i, c] + rho[i, c] * g[0]) / (wp.float64(1.0) - rho[i, c] * g[1])
 
 
 @wp.kernel
@@ -65,38 +102,78 @@ def radiosity_residual(
     residual: wp.array2d(dtype=wp.float64),
 ):
     i, c = wp.tid()
-    gathered = wp.float64(0.0)
-    for k in range(indptr[i], indptr[i + 1]):
-        gathered += wp.float64(values[k]) * radiosity[indices[k], c]
-    residual[i, c] = emission[i, c] + rho[i, c] * gathered - radiosity[i, c]
+    g = gather(indptr, indices, values, radiosity, i, c, 0)
+    residual[i, c] = emission[i, c] + rho[i, c] * g[0] - radiosity[i, c]
 
 
-def solve_gauss_seidel(ff: FormFactors, rho, emission, tolerance=1e-5, max_iterations=10000, device="cpu", source=None) -> SolveResult:
-    """Sweep until max|residual| <= tolerance * max|E|; raise if that never happens."""
+@wp.kernel
+def add_per_channel(correction: wp.array(dtype=wp.float64), radiosity: wp.array2d(dtype=wp.float64)):
+    i, c = wp.tid()
+    radiosity[i, c] = radiosity[i, c] + correction[c]
+
+
+class _System:
+    """The CSR system on a device, with the host-side pieces the stopping rule needs."""
+
+    def __init__(self, ff: FormFactors, rho, emission, area, device):
+        self.device = init_warp(device)
+        self.csr = [wp.array(a, device=self.device) for a in (ff.indptr.astype(np.int32), ff.indices, ff.values)]
+        self.rho = wp.array(rho, device=self.device)
+        self.emission = wp.array(emission, device=self.device)
+        self.shape = emission.shape
+        weights = np.ones(ff.count) if area is None else np.asarray(area, dtype=np.float64)
+        self.weights = weights
+        # sum_i A_i (1 - rho_i s_i) per channel: the coarse operator R K P.
+        self.coarse_diagonal = weights @ (1.0 - rho * ff.row_sums()[:, None])
+
+    def residual(self, radiosity, out):
+        wp.launch(radiosity_residual, dim=self.shape, inputs=[*self.csr, self.rho, self.emission, radiosity], outputs=[out], device=self.device)
+        return out.numpy()
+
+    def correct(self, residual, radiosity):
+        shift = (self.weights @ residual) / np.maximum(self.coarse_diagonal, 1e-300)
+        wp.launch(add_per_channel, dim=self.shape, inputs=[wp.array(shift, dtype=wp.float64, device=self.device)], outputs=[radiosity], device=self.device)
+
+
+def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iterations=10000, device="cpu", source=None,
+                    method="gauss-seidel", omega=1.0, coarse_correction=True, area=None) -> SolveResult:
+    """Iterate until max|residual| <= tolerance * max|E|; raise if that never happens."""
+    if method not in METHODS:
+        raise WarpradError(source, f"unknown solver method '{method}' (choose from {', '.join(METHODS)})")
     rho = np.ascontiguousarray(rho, dtype=np.float64)
     emission = np.ascontiguousarray(emission, dtype=np.float64)
     contraction = float(np.max(rho.max(axis=1) * ff.row_sums(), initial=0.0))
     scale = float(np.abs(emission).max(initial=0.0))
     if scale == 0.0:
-        return SolveResult(np.zeros_like(emission), 0, 0.0, 0.0, contraction)
+        return SolveResult(np.zeros_like(emission), 0, 0.0, 0.0, contraction, method)
     if ff.nnz >= 2**31:
         raise WarpradError(source, f"{ff.nnz} form-factor links exceed the solver's int32 indexing")
-    dev = init_warp(device)
-    csr = [wp.array(a, device=dev) for a in (ff.indptr.astype(np.int32), ff.indices, ff.values)]
-    rho_wp, e_wp = wp.array(rho, device=dev), wp.array(emission, device=dev)
-    b_wp = wp.array(emission, device=dev)  # start from the emission: B >= E throughout
-    r_wp = wp.zeros_like(b_wp)
+    system = _System(ff, rho, emission, area, device)
+    b = wp.array(emission, device=system.device)  # start from the emission: B >= E throughout
+    spare, r_wp = wp.zeros_like(b), wp.zeros_like(b)
+    relax = wp.float64(omega if method == "sor" else 1.0)
     relative = np.inf
     for sweep in range(1, max_iterations + 1):
-        wp.launch(gauss_seidel_sweep, dim=1, inputs=[*csr, rho_wp, e_wp, b_wp], device=dev)
-        wp.launch(radiosity_residual, dim=emission.shape, inputs=[*csr, rho_wp, e_wp, b_wp], outputs=[r_wp], device=dev)
-        relative = float(np.abs(r_wp.numpy()).max()) / scale
+        if method == "jacobi":
+            wp.launch(jacobi_sweep, dim=system.shape, inputs=[*system.csr, system.rho, system.emission, b], outputs=[spare], device=system.device)
+            b, spare = spare, b
+        else:
+            wp.launch(gauss_seidel_sweep, dim=1, inputs=[*system.csr, system.rho, system.emission, relax], outputs=[b], device=system.device)
+        residual = system.residual(b, r_wp)
+        if coarse_correction:
+            system.correct(residual, b)
+            residual = system.residual(b, r_wp)
+        relative = float(np.abs(residual).max()) / scale
         if relative <= tolerance:
-            b = b_wp.numpy()
-            bound = relative * scale / max(1.0 - contraction, 1e-300) / max(float(np.abs(b).max()), 1e-300)
-            return SolveResult(b, sweep, relative, bound, contraction)
+            values = b.numpy().copy()
+            bound = relative * scale / max(1.0 - contraction, 1e-300) / max(float(np.abs(values).max()), 1e-300)
+            return SolveResult(values, sweep, relative, bound, contraction, method)
     raise WarpradError(
         source,
-        f"Gauss-Seidel did not converge: relative residual {relative:.3g} after {max_iterations} sweeps "
+        f"{method} did not converge: relative residual {relative:.3g} after {max_iterations} sweeps "
         f"(tolerance {tolerance:g}, contraction {contraction:.6f}); raise --max-iterations or --tolerance",
     )
+
+
+def solve_gauss_seidel(ff, rho, emission, tolerance=1e-5, max_iterations=10000, device="cpu", source=None, **options):
+    return solve_radiosity(ff, rho, emission, tolerance, max_iterations, device, source, "gauss-seidel", **options)
