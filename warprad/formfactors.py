@@ -13,7 +13,8 @@ patch, direction) is a Kronecker (R4) low-discrepancy sequence with a random
 rotation per patch drawn from ``seed`` and the patch's identity (prim path,
 triangle, sub-triangle), so results are deterministic per seed and
 converge faster than independent random rays. Rays that hit a back face are
-counted as blocked (absorbed behind the surface) and rays that hit nothing as
+counted as blocked (absorbed behind the surface) unless the patch is double
+sided, when its back-to-back twin receives them, and rays that hit nothing as
 escaped; neither is stored. Storage is CSR: only pairs that exchanged a ray.
 """
 
@@ -100,6 +101,7 @@ def cast_patch_rays(
     corner2: wp.array(dtype=wp.vec3),
     normals: wp.array(dtype=wp.vec3),
     seed_keys: wp.array(dtype=wp.int32),
+    twins: wp.array(dtype=wp.int32),
     first_patch: int,
     rays_per_patch: int,
     seed: int,
@@ -128,9 +130,11 @@ def cast_patch_rays(
     query = wp.mesh_query_ray(mesh, p + n * ray_offset, d, max_distance)
     hit = RAY_ESCAPED
     if query.result:
-        hit = RAY_BLOCKED
-        if wp.dot(d, normals[query.face]) < 0.0:
-            hit = query.face
+        hit = query.face
+        if wp.dot(d, normals[hit]) >= 0.0:
+            hit = twins[hit]  # the back of a double-sided patch is its twin
+        if hit < 0:
+            hit = RAY_BLOCKED
     hit_patch[tid] = hit
 
 
@@ -152,6 +156,8 @@ class RayScene:
         self.corners = [wp.array(np.ascontiguousarray(corners[:, c]), dtype=wp.vec3, device=self.device) for c in range(3)]
         self.normals = wp.array(patches.normal.astype(np.float32), dtype=wp.vec3, device=self.device)
         self.seed_keys = wp.array(patches.seed_key.view(np.int32), dtype=wp.int32, device=self.device)
+        twin = patches.twin if patches.twin is not None else np.full(patches.count, -1)
+        self.twins = wp.array(twin.astype(np.int32), dtype=wp.int32, device=self.device)
         # Scene-relative, well above float32 rounding of centred coordinates (~6e-8 * diagonal).
         self.ray_offset = 1e-5 * self.diagonal
         self.max_distance = 4.0 * self.diagonal
@@ -184,7 +190,7 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed):
     wp.launch(
         cast_patch_rays,
         dim=hits.shape[0],
-        inputs=[scene.mesh.id, *scene.corners, scene.normals, scene.seed_keys, lo, rays_per_patch, seed, scene.ray_offset, scene.max_distance],
+        inputs=[scene.mesh.id, *scene.corners, scene.normals, scene.seed_keys, scene.twins, lo, rays_per_patch, seed, scene.ray_offset, scene.max_distance],
         outputs=[hits],
         device=scene.device,
     )

@@ -30,6 +30,8 @@ class Patches:
     # Per-patch random-stream key from (prim path, triangle in mesh, sub-triangle):
     # the same patch draws the same rays whatever order the meshes come in.
     seed_key: np.ndarray  # (n,) uint32
+    # Back-to-back twin of each patch of a doubleSided face, else -1.
+    twin: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -55,7 +57,26 @@ def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0
     length = np.linalg.norm(cross, axis=1)
     normal = np.divide(cross, length[:, None], out=np.zeros_like(cross), where=length[:, None] > 0)
     seed_key = _seed_keys(scene, patch_tri, sub_index)
-    return Patches(vertices, corners, scene.triangle_face[patch_tri], 0.5 * length, normal, vertex_source, patch_size, seed_key)
+    patches = Patches(vertices, corners, scene.triangle_face[patch_tri], 0.5 * length, normal, vertex_source, patch_size, seed_key)
+    patches.twin = np.full(patches.count, -1, dtype=np.int64)
+    if scene.face_double_sided is not None and scene.face_double_sided.any():
+        _add_back_sides(patches, np.flatnonzero(scene.face_double_sided[patches.face]))
+    return patches
+
+
+def _add_back_sides(p: Patches, front):
+    """Give each patch of a doubleSided face a reversed twin with its own vertices."""
+    used, local = np.unique(p.corners[front], return_inverse=True)
+    n, v = p.count, len(p.vertices)
+    p.vertices = np.concatenate([p.vertices, p.vertices[used]])
+    p.vertex_source_point = np.concatenate([p.vertex_source_point, p.vertex_source_point[used]])
+    p.corners = np.concatenate([p.corners, v + local.reshape(-1, 3)[:, ::-1]])
+    p.face = np.concatenate([p.face, p.face[front]])
+    p.area = np.concatenate([p.area, p.area[front]])
+    p.normal = np.concatenate([p.normal, -p.normal[front]])
+    p.seed_key = np.concatenate([p.seed_key, p.seed_key[front] ^ np.uint32(0x5BD1E995)])
+    p.twin = np.concatenate([p.twin, front])
+    p.twin[front] = n + np.arange(len(front))
 
 
 def _seed_keys(scene: Scene, patch_tri, sub_index):

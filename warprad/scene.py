@@ -46,6 +46,8 @@ class Scene:
     triangle_face: np.ndarray  # (T,) int64 global face index of each triangle
     face_rho: np.ndarray  # (F, 3) float64
     face_emission: np.ndarray  # (F, 3) float64, radiance
+    # Faces of doubleSided meshes reflect and receive on both sides (None: none do).
+    face_double_sided: np.ndarray | None = None
     meters_per_unit: float = 1.0
     up_axis: str = "Y"
     camera: Camera | None = None

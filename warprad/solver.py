@@ -160,14 +160,15 @@ def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iteratio
         else:
             wp.launch(gauss_seidel_sweep, dim=1, inputs=[*system.csr, system.rho, system.emission, relax], outputs=[b], device=system.device)
         residual = system.residual(b, r_wp)
-        if coarse_correction:
-            system.correct(residual, b)
-            residual = system.residual(b, r_wp)
         relative = float(np.abs(residual).max()) / scale
         if relative <= tolerance:
             values = b.numpy().copy()
             bound = relative * scale / max(1.0 - contraction, 1e-300) / max(float(np.abs(values).max()), 1e-300)
             return SolveResult(values, sweep, relative, bound, contraction, method)
+        if coarse_correction:
+            # Correct only between sweeps: the answer always comes from a sweep, so
+            # a patch that sees nothing keeps exactly B = E.
+            system.correct(residual, b)
     raise WarpradError(
         source,
         f"{method} did not converge: relative residual {relative:.3g} after {max_iterations} sweeps "

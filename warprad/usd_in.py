@@ -8,7 +8,10 @@ Triangles wind counter-clockwise around the face's front normal: a
 
 Reflectance per face comes from the bound UsdPreviewSurface ``diffuseColor``,
 then ``primvars:displayColor``, then :data:`DEFAULT_RHO` (UsdPreviewSurface's own
-default). Emission is ``emissiveColor`` (radiance), 0 when absent.
+default). Reflectance outside [0, 1] is refused; above 0.999 it is clamped
+to 0.999 with a warning. Emission is ``emissiveColor`` (radiance), 0 when
+absent; negative or NaN emission is refused. ``doubleSided`` meshes reflect and
+receive on both sides.
 """
 
 from pathlib import Path
@@ -85,7 +88,7 @@ class _MeshReader:
         self.xform_cache = UsdGeom.XformCache(time_code)
         self.meshes: list[SourceMesh] = []
         self.points, self.triangles, self.triangle_face = [], [], []
-        self.rho, self.emission = [], []
+        self.rho, self.emission, self.double_sided = [], [], []
         self.warnings: list[str] = []
         self.point_total = 0
         self.face_total = 0
@@ -119,10 +122,24 @@ class _MeshReader:
         self.points.append(points_world)
         self.triangles.append(tris + self.point_total)
         self.triangle_face.append(tri_face + self.face_total)
-        self.rho.append(_clamp_rho(rho, path, self.warnings))
+        try:
+            self.rho.append(_clamp_rho(rho, path, self.warnings))
+        except WarpradError as exc:
+            raise WarpradError(self.source, exc.message) from None
         self.emission.append(self._check_emission(emission, path))
+        self.double_sided.append(np.full(len(counts), bool(mesh.GetDoubleSidedAttr().Get(self.time_code))))
+        self._warn_degenerate(path, points_world, tris, tri_face, len(counts))
         self.point_total += len(points)
         self.face_total += len(counts)
+
+    def _warn_degenerate(self, path, points, tris, tri_face, face_count):
+        p = points[tris]
+        area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+        extent = np.ptp(points, axis=0).max() if len(points) else 0.0
+        face_area = np.bincount(tri_face, weights=area, minlength=face_count)
+        flat = int(np.count_nonzero(face_area <= 1e-12 * extent**2))
+        if flat:
+            self.warnings.append(f"{path}: {flat} face(s) have zero area; they get values but exchange no light")
 
     def _check_emission(self, emission, path):
         if not np.all(np.isfinite(emission)) or np.any(emission < 0):
@@ -137,6 +154,7 @@ class _MeshReader:
             triangle_face=np.concatenate(self.triangle_face),
             face_rho=np.concatenate(self.rho),
             face_emission=np.concatenate(self.emission),
+            face_double_sided=np.concatenate(self.double_sided),
             warnings=self.warnings,
         )
 
@@ -166,13 +184,12 @@ def fan_triangulate(counts, indices, flip: bool, hole_mask=None):
 
 
 def _clamp_rho(rho, path, warnings):
-    bad = ~np.isfinite(rho)
-    if np.any(bad):
-        raise WarpradError(None, f"{path}: reflectance is NaN or Inf")
-    clamped = np.clip(rho, 0.0, MAX_RHO)
-    if np.any(clamped != rho):
-        warnings.append(f"{path}: reflectance outside [0, {MAX_RHO}] clamped")
-    return clamped
+    """Refuse reflectance outside [0, 1]; clamp [MAX_RHO, 1] (e.g. authored white) with a warning."""
+    if not np.all(np.isfinite(rho)) or np.any(rho < 0) or np.any(rho > 1):
+        raise WarpradError(None, f"{path}: reflectance (diffuseColor or displayColor) must be within [0, 1]")
+    if np.any(rho > MAX_RHO):
+        warnings.append(f"{path}: reflectance above {MAX_RHO} clamped to {MAX_RHO} (rho = 1 never converges)")
+    return np.minimum(rho, MAX_RHO)
 
 
 def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings):
