@@ -52,7 +52,14 @@ def bad_inputs(tmp_path):
     (tmp_path / "text.txt").write_text("hello")
     (tmp_path / "nan.usda").write_text(good.read_text().replace("(1, 0, 0)", "(nan, 0, 0)", 1))
     (tmp_path / "range.usda").write_text(good.read_text().replace("[0, 1, 2, 3]", "[0, 1, 2, 9]"))
+    for name, material in {"rho_over_one": {"diffuse": (1.2, 0.5, 0.5)}, "negative_e": {"emissive": (-1, 0, 0)},
+                           "nan_e": {"emissive": (float("nan"), 0, 0)}}.items():
+        author_stage(tmp_path / f"{name}.usda", [{"name": "L", "faces": [SQUARE], **material}])
     return {
+        "rho > 1": ([str(tmp_path / "rho_over_one.usda")], "reflectance"),
+        "negative emission": ([str(tmp_path / "negative_e.usda")], "emissiveColor must be finite and >= 0"),
+        "nan emission": ([str(tmp_path / "nan_e.usda")], "emissiveColor must be finite and >= 0"),
+        "unwritable": ([str(good), "-o", "/proc/warprad.usda", "--no-preview"], "cannot write"),
         "missing": ([str(tmp_path / "nope.usda")], "no such file"),
         "not usd": ([str(tmp_path / "notusd.usda")], "cannot read USD"),
         "truncated": ([str(tmp_path / "broken.usda")], "cannot read USD"),
@@ -76,3 +83,19 @@ def test_bad_input_gets_one_line_and_no_output(tmp_path):
         assert message in lines[0] and lines[0].startswith("warprad: error: "), (name, lines[0])
     after = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.iterdir()}
     assert after == snapshot  # inputs untouched, no output written
+
+
+def test_a_stage_without_light_bakes_black_with_a_warning(tmp_path):
+    stage = author_stage(tmp_path / "dark.usda", [{"name": "Wall", "faces": [SQUARE], "diffuse": (0.5,) * 3}])
+    proc = run_cli(str(stage), "--no-preview", "-q", cwd=tmp_path)
+    assert proc.returncode == 0 and "warning" in proc.stderr and "no emissive surface" in proc.stderr
+    from conftest import read_primvar
+
+    values, _ = read_primvar(tmp_path / "dark.radiosity.usda", "/World/Wall")
+    assert not values.any()
+
+
+def test_white_reflectance_is_clamped_with_a_warning(tmp_path):
+    stage = author_stage(tmp_path / "white.usda", [{"name": "L", "faces": [SQUARE], "diffuse": (1, 1, 1), "emissive": (1, 1, 1)}])
+    proc = run_cli(str(stage), "--no-preview", "-q", cwd=tmp_path)
+    assert proc.returncode == 0 and "clamped to 0.999" in proc.stderr

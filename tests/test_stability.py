@@ -180,3 +180,15 @@ def test_open_scene_reports_the_escaping_energy(tmp_path):
 def test_b_is_never_below_e(tmp_path):
     result = warprad.bake(furnace(tmp_path, 0.5))
     assert np.all(result.patch_radiosity >= 1.0 - 1e-12)
+
+
+def test_float64_accumulation_is_what_reaches_tolerance_at_rho_0_999(tmp_path):
+    """float32 sums stall: rounding of B ~ 6e-8 B is amplified by 1 / (1 - rho) = 1000."""
+    path = furnace(tmp_path, 0.999)
+    exact = 1.0 / (1.0 - 0.999)
+    double = warprad.bake(path, patch_size_rel=1 / 8, tolerance=1e-5)
+    assert np.abs(double.face_radiosity / exact - 1).max() < 1e-6
+    with pytest.raises(warprad.WarpradError, match="did not converge"):
+        warprad.bake(path, patch_size_rel=1 / 8, tolerance=1e-5, solver_precision="float32", max_iterations=200)
+    single = warprad.bake(path, patch_size_rel=1 / 8, tolerance=1e-2, solver_precision="float32")
+    assert np.abs(single.face_radiosity / exact - 1).max() > 100 * np.abs(double.face_radiosity / exact - 1).max()

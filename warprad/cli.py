@@ -40,6 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--sor-omega", type=float, default=d.sor_omega, help="over-relaxation factor for --solver sor, in (0, 2)")
     q.add_argument("--no-coarse-correction", action="store_true",
                    help="disable the uniform-mode correction that keeps rho -> 1 scenes fast")
+    q.add_argument("--solver-precision", choices=("float64", "float32"), default=d.solver_precision,
+                   help="solver arithmetic; float32 cannot reach tight tolerances as rho -> 1 (kept to show it)")
     q.add_argument("--seed", type=int, default=d.seed, help="random rotation of the ray sequence; same seed, same result")
     q.add_argument("--crease-angle", type=float, default=d.crease_angle_deg,
                    help="degrees; faces meeting at a sharper angle are not smoothed together in displayColor")
@@ -66,7 +68,7 @@ def _settings(args) -> BakeSettings:
         patch_size_rel=args.patch_size_rel, patch_size=args.patch_size, rays_per_patch=args.rays_per_patch,
         tolerance=args.tolerance, max_iterations=args.max_iterations, seed=args.seed, time=args.time,
         crease_angle_deg=args.crease_angle, device=args.device, solver=args.solver, sor_omega=args.sor_omega,
-        coarse_correction=not args.no_coarse_correction,
+        coarse_correction=not args.no_coarse_correction, solver_precision=args.solver_precision,
     )
 
 

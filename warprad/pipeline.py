@@ -89,7 +89,7 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         rho, emission, channels = _patch_channels(scene, patches)
         solution = solve_radiosity(
             ff, rho, emission, settings.tolerance, settings.max_iterations, device, source,
-            settings.solver, settings.sor_omega, settings.coarse_correction, patches.area,
+            settings.solver, settings.sor_omega, settings.coarse_correction, patches.area, settings.solver_precision,
         )
     with timer.stage("interpolate"):
         patch_b = np.broadcast_to(solution.radiosity, (patches.count, 3)).copy()
@@ -128,21 +128,23 @@ def display_scale(patch_b, patch_emission, area) -> float:
 def energy_balance(result: BakeResult) -> dict:
     """Power bookkeeping in units of radiance x area x pi (watts if radiance is W/(sr m^2)).
 
-    emitted = absorbed + escaped + blocked (behind back faces), each summed
-    over channels; the imbalance is the estimator's reciprocity error plus the
-    solver's residual.
+    Power leaving patch i is pi A_i B_i; its rays split it into what reaches
+    each patch j (F_ij), what escapes and what is blocked behind back faces.
+    ``absorbed`` is sum_j (1 - rho_j) x the power reaching j, so
+    emitted = absorbed + escaped + blocked up to ``relative_imbalance`` =
+    sum_j rho_j (power reaching j - pi A_j sum_k F_jk B_k) / emitted: the
+    estimator's reciprocity error (plus the solver's residual), summed over channels.
     """
     ff, p = result.form_factors, result.patches
     b = result.patch_radiosity
     rows = np.repeat(np.arange(ff.count), np.diff(ff.indptr))
-    incident = np.stack([np.bincount(rows, weights=ff.values * b[ff.indices, c], minlength=ff.count) for c in range(3)], axis=1)
+    leaving = np.pi * p.area[:, None] * b
+    arriving = np.stack([np.bincount(ff.indices, weights=ff.values * leaving[rows, c], minlength=ff.count) for c in range(3)], axis=1)
     rho = result.scene.face_rho[p.face]
-    emission = result.scene.face_emission[p.face]
-    area = p.area[:, None]
-    emitted = float(np.pi * (area * emission).sum())
-    absorbed = float(np.pi * (area * (1.0 - rho) * incident).sum())
-    escaped = float(np.pi * (area * b * ff.escaped[:, None]).sum())
-    blocked = float(np.pi * (area * b * ff.blocked[:, None]).sum())
+    emitted = float(np.pi * (p.area[:, None] * result.scene.face_emission[p.face]).sum())
+    absorbed = float(((1.0 - rho) * arriving).sum())
+    escaped = float((leaving * ff.escaped[:, None]).sum())
+    blocked = float((leaving * ff.blocked[:, None]).sum())
     imbalance = (emitted - absorbed - escaped - blocked) / emitted if emitted > 0 else 0.0
     return {"emitted": emitted, "absorbed": absorbed, "escaped": escaped, "blocked": blocked, "relative_imbalance": imbalance}
 

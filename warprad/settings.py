@@ -23,6 +23,8 @@ class BakeSettings:
     sor_omega: float = 1.0
     # Remove the slow uniform error mode after each sweep (fast as rho -> 1).
     coarse_correction: bool = True
+    # Solver arithmetic: "float64" (default) or "float32" (only to show why not).
+    solver_precision: str = "float64"
     seed: int = 0
     # USD time code at which geometry, transforms and materials are read.
     time: float | None = None

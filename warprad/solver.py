@@ -15,10 +15,16 @@ which makes a closed room at rho = 0.999 converge in a few sweeps.
 
 Methods: "gauss-seidel" (default; "sor" with ``omega`` != 1 over-relaxes) runs
 its rows in order on one thread, "jacobi" updates all rows in parallel.
-F is float32 as estimated; B, E, rho and all accumulation are float64.
+Precision: F is stored as float32, which is exact for its values (hit counts
+/ rays_per_patch, dyadic when rays_per_patch is a power of two, and any count
+below 2^24). B, E, rho and every sum are float64 by default: in float32 the
+rounding of B (~6e-8 B) is amplified by 1 / (1 - rho), so at rho = 0.999 the
+residual stalls near 1e-4 of E and the solve cannot reach a 1e-5 tolerance
+(``precision="float32"`` exists to show this; see tests/test_stability.py).
 """
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import warp as wp
@@ -42,18 +48,19 @@ class SolveResult:
 
 @wp.func
 def gather(indptr: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.float32),
-           radiosity: wp.array2d(dtype=wp.float64), i: int, c: int, skip_self: int) -> wp.vec2d:
-    """(sum_j F_ij B_j over j != i when skip_self, F_ii)."""
-    gathered = wp.float64(0.0)
-    self_factor = wp.float64(0.0)
+           radiosity: wp.array2d(dtype=Any), i: int, c: int, skip_self: int):
+    """(sum_j F_ij B_j over j != i when skip_self, F_ii), accumulated in B's precision."""
+    zero = type(radiosity[i, c])(0.0)
+    gathered = zero
+    self_factor = zero
     for k in range(indptr[i], indptr[i + 1]):
         j = indices[k]
-        f = wp.float64(values[k])
+        f = type(zero)(values[k])
         if j == i and skip_self != 0:
             self_factor += f
         else:
             gathered += f * radiosity[j, c]
-    return wp.vec2d(gathered, self_factor)
+    return gathered, self_factor
 
 
 @wp.kernel
@@ -61,18 +68,18 @@ def gauss_seidel_sweep(
     indptr: wp.array(dtype=wp.int32),
     indices: wp.array(dtype=wp.int32),
     values: wp.array(dtype=wp.float32),
-    rho: wp.array2d(dtype=wp.float64),
-    emission: wp.array2d(dtype=wp.float64),
-    omega: wp.float64,
-    radiosity: wp.array2d(dtype=wp.float64),
+    rho: wp.array2d(dtype=Any),
+    emission: wp.array2d(dtype=Any),
+    omega: Any,
+    radiosity: wp.array2d(dtype=Any),
 ):
     # One thread walks the rows in order: each row sees the rows above it
     # already updated, which is what makes this Gauss-Seidel and not Jacobi.
     n = indptr.shape[0] - 1
     for i in range(n):
         for c in range(radiosity.shape[1]):
-            g = gather(indptr, indices, values, radiosity, i, c, 1)
-            solved = (emission[i, c] + rho[i, c] * g[0]) / (wp.float64(1.0) - rho[i, c] * g[1])
+            gathered, self_factor = gather(indptr, indices, values, radiosity, i, c, 1)
+            solved = (emission[i, c] + rho[i, c] * gathered) / (type(omega)(1.0) - rho[i, c] * self_factor)
             radiosity[i, c] = radiosity[i, c] + omega * (solved - radiosity[i, c])
 
 
@@ -81,14 +88,14 @@ def jacobi_sweep(
     indptr: wp.array(dtype=wp.int32),
     indices: wp.array(dtype=wp.int32),
     values: wp.array(dtype=wp.float32),
-    rho: wp.array2d(dtype=wp.float64),
-    emission: wp.array2d(dtype=wp.float64),
-    radiosity: wp.array2d(dtype=wp.float64),
-    updated: wp.array2d(dtype=wp.float64),
+    rho: wp.array2d(dtype=Any),
+    emission: wp.array2d(dtype=Any),
+    radiosity: wp.array2d(dtype=Any),
+    updated: wp.array2d(dtype=Any),
 ):
     i, c = wp.tid()
-    g = gather(indptr, indices, values, radiosity, i, c, 1)
-    updated[i, c] = (emission[i, c] + rho[i, c] * g[0]) / (wp.float64(1.0) - rho[i, c] * g[1])
+    gathered, self_factor = gather(indptr, indices, values, radiosity, i, c, 1)
+    updated[i, c] = (emission[i, c] + rho[i, c] * gathered) / (type(gathered)(1.0) - rho[i, c] * self_factor)
 
 
 @wp.kernel
@@ -96,30 +103,44 @@ def radiosity_residual(
     indptr: wp.array(dtype=wp.int32),
     indices: wp.array(dtype=wp.int32),
     values: wp.array(dtype=wp.float32),
-    rho: wp.array2d(dtype=wp.float64),
-    emission: wp.array2d(dtype=wp.float64),
-    radiosity: wp.array2d(dtype=wp.float64),
-    residual: wp.array2d(dtype=wp.float64),
+    rho: wp.array2d(dtype=Any),
+    emission: wp.array2d(dtype=Any),
+    radiosity: wp.array2d(dtype=Any),
+    residual: wp.array2d(dtype=Any),
 ):
     i, c = wp.tid()
-    g = gather(indptr, indices, values, radiosity, i, c, 0)
-    residual[i, c] = emission[i, c] + rho[i, c] * g[0] - radiosity[i, c]
+    gathered, self_factor = gather(indptr, indices, values, radiosity, i, c, 0)
+    residual[i, c] = emission[i, c] + rho[i, c] * gathered - radiosity[i, c]
 
 
 @wp.kernel
-def add_per_channel(correction: wp.array(dtype=wp.float64), radiosity: wp.array2d(dtype=wp.float64)):
+def add_per_channel(correction: wp.array(dtype=Any), radiosity: wp.array2d(dtype=Any)):
     i, c = wp.tid()
     radiosity[i, c] = radiosity[i, c] + correction[c]
+
+
+def _declare_overloads(scalar):
+    """Instantiate the generic kernels for one precision (float64 ships precompiled with the module)."""
+    matrix = wp.array2d(dtype=scalar)
+    wp.overload(gauss_seidel_sweep, {"rho": matrix, "emission": matrix, "omega": scalar, "radiosity": matrix})
+    wp.overload(jacobi_sweep, {"rho": matrix, "emission": matrix, "radiosity": matrix, "updated": matrix})
+    wp.overload(radiosity_residual, {"rho": matrix, "emission": matrix, "radiosity": matrix, "residual": matrix})
+    wp.overload(add_per_channel, {"correction": wp.array(dtype=scalar), "radiosity": matrix})
+
+
+_declare_overloads(wp.float64)
+PRECISIONS = {"float64": (np.float64, wp.float64), "float32": (np.float32, wp.float32)}
 
 
 class _System:
     """The CSR system on a device, with the host-side pieces the stopping rule needs."""
 
-    def __init__(self, ff: FormFactors, rho, emission, area, device):
+    def __init__(self, ff: FormFactors, rho, emission, area, device, precision):
         self.device = init_warp(device)
+        self.np_type, self.wp_type = PRECISIONS[precision]
         self.csr = [wp.array(a, device=self.device) for a in (ff.indptr.astype(np.int32), ff.indices, ff.values)]
-        self.rho = wp.array(rho, device=self.device)
-        self.emission = wp.array(emission, device=self.device)
+        self.rho = wp.array(rho.astype(self.np_type), device=self.device)
+        self.emission = wp.array(emission.astype(self.np_type), device=self.device)
         self.shape = emission.shape
         weights = np.ones(ff.count) if area is None else np.asarray(area, dtype=np.float64)
         self.weights = weights
@@ -132,12 +153,14 @@ class _System:
 
     def correct(self, residual, radiosity):
         shift = (self.weights @ residual) / np.maximum(self.coarse_diagonal, 1e-300)
-        wp.launch(add_per_channel, dim=self.shape, inputs=[wp.array(shift, dtype=wp.float64, device=self.device)], outputs=[radiosity], device=self.device)
+        wp.launch(add_per_channel, dim=self.shape, inputs=[wp.array(shift.astype(self.np_type), device=self.device)], outputs=[radiosity], device=self.device)
 
 
 def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iterations=10000, device="cpu", source=None,
-                    method="gauss-seidel", omega=1.0, coarse_correction=True, area=None) -> SolveResult:
+                    method="gauss-seidel", omega=1.0, coarse_correction=True, area=None, precision="float64") -> SolveResult:
     """Iterate until max|residual| <= tolerance * max|E|; raise if that never happens."""
+    if precision not in PRECISIONS:
+        raise WarpradError(source, f"unknown solver precision '{precision}' (choose from {', '.join(PRECISIONS)})")
     if method not in METHODS:
         raise WarpradError(source, f"unknown solver method '{method}' (choose from {', '.join(METHODS)})")
     rho = np.ascontiguousarray(rho, dtype=np.float64)
@@ -148,10 +171,10 @@ def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iteratio
         return SolveResult(np.zeros_like(emission), 0, 0.0, 0.0, contraction, method)
     if ff.nnz >= 2**31:
         raise WarpradError(source, f"{ff.nnz} form-factor links exceed the solver's int32 indexing")
-    system = _System(ff, rho, emission, area, device)
-    b = wp.array(emission, device=system.device)  # start from the emission: B >= E throughout
+    system = _System(ff, rho, emission, area, device, precision)
+    b = wp.array(emission.astype(system.np_type), device=system.device)  # start from the emission: B >= E throughout
     spare, r_wp = wp.zeros_like(b), wp.zeros_like(b)
-    relax = wp.float64(omega if method == "sor" else 1.0)
+    relax = system.wp_type(omega if method == "sor" else 1.0)
     relative = np.inf
     for sweep in range(1, max_iterations + 1):
         if method == "jacobi":
@@ -162,7 +185,7 @@ def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iteratio
         residual = system.residual(b, r_wp)
         relative = float(np.abs(residual).max()) / scale
         if relative <= tolerance:
-            values = b.numpy().copy()
+            values = b.numpy().astype(np.float64)
             bound = relative * scale / max(1.0 - contraction, 1e-300) / max(float(np.abs(values).max()), 1e-300)
             return SolveResult(values, sweep, relative, bound, contraction, method)
         if coarse_correction:

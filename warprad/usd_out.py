@@ -41,10 +41,13 @@ def check_output_path(output_path, source_path):
     folder = out.resolve().parent
     if not folder.is_dir():
         raise WarpradError(out, "output folder does not exist")
-    if not os.access(folder, os.W_OK):
-        raise WarpradError(out, "output folder is not writable")
     if out.is_dir():
         raise WarpradError(out, "output path is a folder")
+    try:  # find out before the bake, not after it, that nothing can be written here
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise WarpradError(out, f"cannot write: {exc.strerror}") from None
 
 
 def write_outputs(result, output_path, preview_path=None, refined_mesh=False, resolution=512):
