@@ -192,3 +192,14 @@ def test_float64_accumulation_is_what_reaches_tolerance_at_rho_0_999(tmp_path):
         warprad.bake(path, patch_size_rel=1 / 8, tolerance=1e-5, solver_precision="float32", max_iterations=200)
     single = warprad.bake(path, patch_size_rel=1 / 8, tolerance=1e-2, solver_precision="float32")
     assert np.abs(single.face_radiosity / exact - 1).max() > 100 * np.abs(double.face_radiosity / exact - 1).max()
+
+
+def test_flipped_faces_in_a_closed_mesh_are_warned_about(tmp_path):
+    walls = [q for wall in box_faces() for q in wall]
+    walls[3] = walls[3][::-1]
+    path = author_stage(tmp_path / "flipped.usda", [{"name": "Box", "faces": walls, "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)}])
+    result = warprad.bake(path)
+    assert any("flipped normals" in w for w in result.scene.warnings)
+    assert np.all(np.isfinite(result.face_radiosity))
+    consistent = author_stage(tmp_path / "ok.usda", [{"name": "Box", "faces": [q for w in box_faces() for q in w], "emissive": (1, 1, 1)}])
+    assert not any("flipped" in w for w in warprad.bake(consistent).scene.warnings)

@@ -17,6 +17,7 @@ receive on both sides.
 from pathlib import Path
 
 import numpy as np
+import trimesh
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdShade
 
 from .errors import WarpradError
@@ -140,6 +141,11 @@ class _MeshReader:
         flat = int(np.count_nonzero(face_area <= 1e-12 * extent**2))
         if flat:
             self.warnings.append(f"{path}: {flat} face(s) have zero area; they get values but exchange no light")
+        welded = trimesh.Trimesh(points, tris, process=False, validate=False)
+        welded.merge_vertices()
+        if not welded.is_winding_consistent:
+            self.warnings.append(f"{path}: neighbouring faces wind in opposite directions (flipped normals?); "
+                                 "each face is lit on its front side only")
 
     def _check_emission(self, emission, path):
         if not np.all(np.isfinite(emission)) or np.any(emission < 0):
