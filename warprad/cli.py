@@ -48,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time", type=float, default=None, help="USD time code to read (default: the default time)")
     p.add_argument("--refined-mesh", action="store_true",
                    help="also write the patch mesh under /WarpradRefined and hide the source meshes in the layer")
+    p.add_argument("--export-form-factors", metavar="FILE.npz",
+                   help="also write the sparse patch form factors, patch areas and patch -> face map (numpy .npz)")
     p.add_argument("--resolution", type=int, default=512, help="preview width in pixels")
     p.add_argument("--device", default=d.device, help="Warp device for the kernels, e.g. cpu or cuda:0")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress or summary")
@@ -123,11 +125,15 @@ def _run(args) -> int:
     check_output_path(output, stage if stage.exists() else None)
     if preview is not None:
         check_output_path(preview, stage if stage.exists() else None)
+    if args.export_form_factors:
+        check_output_path(args.export_form_factors, stage if stage.exists() else None)
     progress = None if args.quiet else _Progress(sys.stderr)
     result = bake(stage, settings, progress=progress)
     for warning in result.scene.warnings:
         print(f"warprad: warning: {stage}: {warning}", file=sys.stderr)
     result.write(output, preview, refined_mesh=args.refined_mesh, resolution=args.resolution)
+    if args.export_form_factors:
+        result.export_form_factors(args.export_form_factors)
     if not args.quiet:
         print_summary(result)
         print(f"wrote              {output}" + (f" and {preview}" if preview else ""))

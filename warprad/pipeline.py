@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import warp as wp
 
-from . import formfactors, preview, solver
+from . import formfactors, preview, sky, solver
 from .errors import WarpradError
 from .formfactors import FormFactors, RayScene, compute_form_factors
 from .interpolate import face_values, source_point_values, vertex_radiosity
@@ -39,6 +39,7 @@ class BakeResult:
     point_radiosity: np.ndarray  # (P, 3) on the scene's source points
     display_scale: float  # displayColor = clip(radiosity * display_scale, 0, 1)
     ray_scene: RayScene
+    external_incident: np.ndarray | None = None  # (n, 3) radiance arriving from the dome and suns
     timings_s: dict = field(default_factory=dict)
     summary: dict = field(default_factory=dict)
 
@@ -47,6 +48,46 @@ class BakeResult:
         from .usd_out import write_outputs
 
         write_outputs(self, output_path, preview_path, refined_mesh, resolution)
+
+
+    def face_form_factors(self):
+        """Face-to-face view factors F_IJ = sum_{i in I} A_i F_ij / A_I as a scipy CSR matrix.
+
+        Faces are numbered as in the scene (``scene.meshes`` gives each mesh's
+        range); rows of emitter-only UsdLux lights are included.
+        """
+        import scipy.sparse
+
+        ff, p = self.form_factors, self.patches
+        rows = np.repeat(np.arange(ff.count), np.diff(ff.indptr))
+        n = self.scene.face_count
+        flow = scipy.sparse.coo_matrix((p.area[rows] * ff.values, (p.face[rows], p.face[ff.indices])), shape=(n, n)).tocsr()
+        area = np.bincount(p.face, weights=p.area, minlength=n)
+        return scipy.sparse.diags(np.divide(1.0, area, out=np.zeros(n), where=area > 0)) @ flow
+
+    def export_form_factors(self, path):
+        """Write the patch form factors (CSR), patch areas and the patch -> face map as .npz.
+
+        Arrays: ``indptr``, ``indices``, ``values`` (F_ij, dimensionless, row i
+        = fraction of patch i's emitted power reaching j), ``patch_area``
+        (stage units^2), ``patch_face`` (global face index), ``mesh_paths`` and
+        ``mesh_first_face`` (face ranges per mesh), ``escaped`` and ``blocked``
+        per patch, and ``meters_per_unit``. Written whole or not at all.
+        """
+        import io
+
+        from .usd_out import _write_atomic
+
+        ff, p = self.form_factors, self.patches
+        arrays = {
+            "indptr": ff.indptr, "indices": ff.indices, "values": ff.values, "patch_area": p.area, "patch_face": p.face,
+            "mesh_paths": np.array([m.prim_path for m in self.scene.meshes]),
+            "mesh_first_face": np.array([m.first_face for m in self.scene.meshes]),
+            "escaped": ff.escaped, "blocked": ff.blocked, "meters_per_unit": np.float64(self.scene.meters_per_unit),
+        }
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **arrays)
+        _write_atomic(path, lambda f: f.write(buffer.getvalue()))
 
 
 class _Timer:
@@ -73,7 +114,7 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     source = scene.source_path
     with timer.stage("kernel_load"):
         device = init_warp(settings.device)
-        for module in (formfactors, solver, preview):
+        for module in (formfactors, solver, preview, sky):
             wp.load_module(module, device=device)
     with timer.stage("patches"):
         patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
@@ -85,8 +126,10 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     with timer.stage("form_factors"):
         report = (lambda f: progress("form factors", f)) if progress else None
         ff = compute_form_factors(patches, settings.rays_per_patch, settings.seed, device, report, ray_scene)
+    with timer.stage("external_light"):
+        external = sky.external_incident(scene, patches, ff, ray_scene, settings.sun_rays_per_patch, settings.seed)
     with timer.stage("solve"):
-        rho, emission, channels = _patch_channels(scene, patches)
+        rho, emission, channels = _patch_channels(scene, patches, external)
         solution = solve_radiosity(
             ff, rho, emission, settings.tolerance, settings.max_iterations, device, source,
             settings.solver, settings.sor_omega, settings.coarse_correction, patches.area, settings.solver_precision,
@@ -98,16 +141,18 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         points = source_point_values(patches.vertex_source_point, vertices, len(scene.points))
     result = BakeResult(
         scene, patches, ff, solution, settings, patch_b, faces, vertices, points,
-        display_scale(patch_b, scene.face_emission[patches.face], patches.area), ray_scene, timer.timings_s,
+        display_scale(patch_b, scene.face_emission[patches.face], patches.area), ray_scene, external, timer.timings_s,
     )
     result.summary = summarize(result, channels)
     return result
 
 
-def _patch_channels(scene: Scene, patches: Patches):
-    """Per-patch rho and E; one channel when every rho and E is grey."""
+def _patch_channels(scene: Scene, patches: Patches, external=None):
+    """Per-patch rho and E (+ rho x light from outside); one channel when all is grey."""
     rho = scene.face_rho[patches.face]
     emission = scene.face_emission[patches.face]
+    if external is not None:
+        emission = emission + rho * external
     grey = np.all(rho == rho[:, :1]) and np.all(emission == emission[:, :1])
     return (rho[:, :1], emission[:, :1], 1) if grey else (rho, emission, 3)
 
@@ -145,8 +190,14 @@ def energy_balance(result: BakeResult) -> dict:
     absorbed = float(((1.0 - rho) * arriving).sum())
     escaped = float((leaving * ff.escaped[:, None]).sum())
     blocked = float((leaving * ff.blocked[:, None]).sum())
-    imbalance = (emitted - absorbed - escaped - blocked) / emitted if emitted > 0 else 0.0
-    return {"emitted": emitted, "absorbed": absorbed, "escaped": escaped, "blocked": blocked, "relative_imbalance": imbalance}
+    external = 0.0
+    if result.external_incident is not None:  # sky and sun: what arrives, and what of it is absorbed at once
+        external = float(np.pi * (p.area[:, None] * result.external_incident).sum())
+        absorbed += float(np.pi * (p.area[:, None] * (1.0 - rho) * result.external_incident).sum())
+    source = emitted + external
+    imbalance = (source - absorbed - escaped - blocked) / source if source > 0 else 0.0
+    return {"emitted": emitted, "external": external, "absorbed": absorbed, "escaped": escaped, "blocked": blocked,
+            "relative_imbalance": imbalance}
 
 
 def summarize(result: BakeResult, channels: int) -> dict:
@@ -177,7 +228,8 @@ def print_summary(result: BakeResult, stream=sys.stdout):
         f"rays cast          {s['rays_cast']}",
         f"solver             {s['solver_iterations']} {s['solver']} sweeps, {s['channels']} channel(s), relative residual "
         f"{s['solver_relative_residual']:.2e}, error bound {s['solver_relative_error_bound']:.2e}",
-        f"energy balance     emitted {e['emitted']:.4g} = absorbed {e['absorbed']:.4g} + escaped {e['escaped']:.4g} "
+        f"energy balance     emitted {e['emitted']:.4g}" + (f" + sky/sun {e['external']:.4g}" if e["external"] else "")
+        + f" = absorbed {e['absorbed']:.4g} + escaped {e['escaped']:.4g} "
         f"+ blocked {e['blocked']:.4g} (imbalance {100 * e['relative_imbalance']:+.3f} %)",
         "time per stage     " + ", ".join(f"{k} {v:.2f}s" for k, v in result.timings_s.items()),
     ]

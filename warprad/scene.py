@@ -23,6 +23,17 @@ class SourceMesh:
     # True when the source authors primvars:displayColor:indices, which an
     # output displayColor must block.
     display_color_indexed: bool = False
+    # How the output layer carries this mesh's bake: "mesh" (overs on
+    # prim_path), "instance" (a new world-space Mesh for one PointInstancer
+    # instance; prim_path names it) or "light" (a UsdLux emitter: nothing written).
+    output: str = "mesh"
+    # Instance prims above an instance proxy: the output de-instances them.
+    instance_roots: tuple = ()
+    # Topology for "instance" outputs, and the prototype mesh they came from.
+    face_vertex_counts: np.ndarray | None = None
+    face_vertex_indices: np.ndarray | None = None
+    source_prim: str | None = None
+    instancer: str | None = None
 
 
 @dataclass
@@ -48,6 +59,9 @@ class Scene:
     face_emission: np.ndarray  # (F, 3) float64, radiance
     # Faces of doubleSided meshes reflect and receive on both sides (None: none do).
     face_double_sided: np.ndarray | None = None
+    # Light from outside the scene: a uniform DomeLight radiance (3,) and suns.
+    dome_radiance: np.ndarray | None = None
+    distant_lights: list = field(default_factory=list)
     meters_per_unit: float = 1.0
     up_axis: str = "Y"
     camera: Camera | None = None

@@ -26,6 +26,8 @@ class BakeSettings:
     # Solver arithmetic: "float64" (default) or "float32" (only to show why not).
     solver_precision: str = "float64"
     seed: int = 0
+    # Shadow rays per patch towards each UsdLux DistantLight (sun).
+    sun_rays_per_patch: int = 64
     # USD time code at which geometry, transforms and materials are read.
     time: float | None = None
     # Faces meeting at a dihedral angle above this are not smoothed together

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-from pxr import Sdf, Tf, Usd, UsdGeom, UsdShade
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade
 
+from . import usd_lights
 from .errors import WarpradError
 from .scene import Camera, Scene, SourceMesh
 
@@ -55,22 +56,54 @@ def read_scene(stage_or_path, time: float | None = None) -> Scene:
     source = stage.GetRootLayer().realPath or stage.GetRootLayer().identifier
     time_code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
     reader = _MeshReader(source, time_code)
-    camera = None
-    for prim in Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()):
-        if prim.IsA(UsdGeom.Mesh) and _is_baked(prim, time_code):
-            reader.add(UsdGeom.Mesh(prim))
+    camera, dome, suns = None, None, []
+    prototypes = _point_instancer_prototypes(stage)
+    walk = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()))
+    for prim in walk:
+        if prim.GetPath() in prototypes:
+            walk.PruneChildren()  # drawn only where an instancer places them
+        elif not _is_baked(prim, time_code):
+            if prim.IsA(UsdGeom.Imageable):
+                walk.PruneChildren()
+        elif prim.IsA(UsdGeom.Mesh):
+            reader.add(UsdGeom.Mesh(prim), instance_roots=_instance_roots(prim))
+        elif prim.IsA(UsdGeom.PointInstancer):
+            reader.add_point_instancer(UsdGeom.PointInstancer(prim))
+            walk.PruneChildren()
+        elif usd_lights.is_light(prim):
+            dome = reader.add_light(prim, dome, suns)
         elif camera is None and prim.IsA(UsdGeom.Camera):
             camera = read_camera(UsdGeom.Camera(prim), reader.xform_cache, time_code)
-    if not reader.meshes:
+    if not any(m.output != "light" for m in reader.meshes):
         raise WarpradError(source, "the stage has no visible meshes to bake")
     scene = reader.finish()
     scene.meters_per_unit = float(UsdGeom.GetStageMetersPerUnit(stage))
     scene.up_axis = str(UsdGeom.GetStageUpAxis(stage))
     scene.camera = camera
     scene.source_path = source
-    if not np.any(scene.face_emission > 0):
-        scene.warnings.append("the stage has no emissive surface: the bake is black")
+    scene.dome_radiance, scene.distant_lights = dome, suns
+    if not np.any(scene.face_emission > 0) and dome is None and not suns:
+        scene.warnings.append("the stage has no emissive surface or light: the bake is black")
     return scene
+
+
+def _point_instancer_prototypes(stage) -> set:
+    paths = set()
+    for prim in Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()):
+        if prim.IsA(UsdGeom.PointInstancer):
+            paths.update(UsdGeom.PointInstancer(prim).GetPrototypesRel().GetForwardedTargets())
+    return paths
+
+
+def _instance_roots(prim) -> tuple:
+    if not prim.IsInstanceProxy():
+        return ()
+    roots, parent = [], prim.GetParent()
+    while parent and not parent.IsPseudoRoot():
+        if parent.IsInstance():
+            roots.append(str(parent.GetPath()))
+        parent = parent.GetParent()
+    return tuple(reversed(roots))
 
 
 def _is_baked(prim: Usd.Prim, time_code) -> bool:
@@ -97,7 +130,7 @@ class _MeshReader:
     def fail(self, prim_path, message):
         raise WarpradError(self.source, f"{prim_path}: {message}")
 
-    def add(self, mesh: UsdGeom.Mesh):
+    def add(self, mesh: UsdGeom.Mesh, world=None, label=None, output="mesh", instance_roots=()):
         path = mesh.GetPath()
         points = np.asarray(mesh.GetPointsAttr().Get(self.time_code) or [], dtype=np.float64).reshape(-1, 3)
         counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(self.time_code) or [], dtype=np.int64)
@@ -111,27 +144,83 @@ class _MeshReader:
             self.fail(path, f"faceVertexCounts sum to {counts.sum()} but there are {indices.size} faceVertexIndices")
         if indices.size and (indices.min() < 0 or indices.max() >= len(points)):
             self.fail(path, f"faceVertexIndices out of range (mesh has {len(points)} points)")
-        world = np.array(self.xform_cache.GetLocalToWorldTransform(mesh.GetPrim()), dtype=np.float64)
-        points_world = points @ world[:3, :3] + world[3, :3]
-        flip = (mesh.GetOrientationAttr().Get(self.time_code) == UsdGeom.Tokens.leftHanded) != (
-            np.linalg.det(world[:3, :3]) < 0
-        )
-        tris, tri_face = fan_triangulate(counts, indices, flip, _hole_mask(mesh, counts, self.time_code))
+        if world is None:
+            world = np.array(self.xform_cache.GetLocalToWorldTransform(mesh.GetPrim()), dtype=np.float64)
         rho, emission = read_face_materials(mesh, counts, indices, self.time_code, self.warnings)
-        indexed = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("displayColor").IsIndexed()
-        self.meshes.append(SourceMesh(str(path), self.face_total, len(counts), self.point_total, len(points), indexed))
+        try:
+            rho = _clamp_rho(rho, path, self.warnings)
+        except WarpradError as exc:
+            raise WarpradError(self.source, exc.message) from None
+        left_handed = mesh.GetOrientationAttr().Get(self.time_code) == UsdGeom.Tokens.leftHanded
+        info = SourceMesh(
+            label or str(path), self.face_total, len(counts), self.point_total, len(points),
+            UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("displayColor").IsIndexed(), output, tuple(instance_roots),
+        )
+        if output == "instance":
+            info.face_vertex_counts, info.face_vertex_indices, info.source_prim = counts, indices, str(path)
+        self._append(info, points, world, counts, indices, left_handed, _hole_mask(mesh, counts, self.time_code),
+                     rho, self._check_emission(emission, path), bool(mesh.GetDoubleSidedAttr().Get(self.time_code)))
+
+    def _append(self, info, points, world, counts, indices, left_handed, holes, rho, emission, double_sided):
+        points_world = points @ world[:3, :3] + world[3, :3]
+        flip = left_handed != (np.linalg.det(world[:3, :3]) < 0)
+        tris, tri_face = fan_triangulate(counts, indices, flip, holes)
+        self.meshes.append(info)
         self.points.append(points_world)
         self.triangles.append(tris + self.point_total)
         self.triangle_face.append(tri_face + self.face_total)
-        try:
-            self.rho.append(_clamp_rho(rho, path, self.warnings))
-        except WarpradError as exc:
-            raise WarpradError(self.source, exc.message) from None
-        self.emission.append(self._check_emission(emission, path))
-        self.double_sided.append(np.full(len(counts), bool(mesh.GetDoubleSidedAttr().Get(self.time_code))))
-        self._warn_degenerate(path, points_world, tris, tri_face, len(counts))
+        self.rho.append(rho)
+        self.emission.append(emission)
+        self.double_sided.append(np.full(len(counts), double_sided))
+        if info.output != "light":
+            self._warn_degenerate(info.prim_path, points_world, tris, tri_face, len(counts))
         self.point_total += len(points)
         self.face_total += len(counts)
+
+    def add_point_instancer(self, instancer: UsdGeom.PointInstancer):
+        """Each instance of each prototype mesh becomes its own source mesh (baked apart)."""
+        stage = instancer.GetPrim().GetStage()
+        prototypes = instancer.GetPrototypesRel().GetForwardedTargets()
+        transforms = instancer.ComputeInstanceTransformsAtTime(self.time_code, self.time_code)
+        proto_indices = np.asarray(instancer.GetProtoIndicesAttr().Get(self.time_code) or [], dtype=np.int64)
+        ids = np.arange(len(proto_indices))
+        kept = instancer.ComputeMaskAtTime(self.time_code)
+        ids = ids[np.asarray(kept, dtype=bool)] if kept else ids
+        instancer_world = np.array(self.xform_cache.GetLocalToWorldTransform(instancer.GetPrim()), dtype=np.float64)
+        base = str(instancer.GetPath())
+        for instance, transform in zip(ids, transforms):
+            proto = stage.GetPrimAtPath(prototypes[int(proto_indices[instance])])
+            proto_world_inv = np.linalg.inv(np.array(self.xform_cache.GetLocalToWorldTransform(proto), dtype=np.float64))
+            for prim in Usd.PrimRange(proto, Usd.TraverseInstanceProxies()):
+                if prim.IsA(UsdGeom.Mesh) and _is_baked(prim, self.time_code):
+                    local = np.array(self.xform_cache.GetLocalToWorldTransform(prim), dtype=np.float64) @ proto_world_inv
+                    world = local @ np.array(transform, dtype=np.float64) @ instancer_world
+                    relative = str(prim.GetPath().MakeRelativePath(proto.GetPath().GetParentPath()))
+                    self.add(UsdGeom.Mesh(prim), world, f"{base}/instance_{instance}/{relative}", "instance")
+                    self.meshes[-1].instancer = base
+
+    def add_light(self, prim, dome, suns):
+        """Area lights become emitter meshes; returns the dome radiance (None without a dome)."""
+        path = prim.GetPath()
+        for name in usd_lights.ignored_attributes(prim):
+            self.warnings.append(f"{path}: '{name}' is not honoured by radiosity and is ignored")
+        world = np.array(self.xform_cache.GetLocalToWorldTransform(prim), dtype=np.float64)
+        radiance = usd_lights.light_radiance(prim, self.time_code)
+        if prim.IsA(UsdLux.DomeLight):
+            return radiance if dome is None else dome + radiance
+        if prim.IsA(UsdLux.DistantLight):
+            suns.append(usd_lights.distant_light(prim, world, self.time_code))
+            return dome
+        if not any(prim.IsA(t) for t in usd_lights.AREA_LIGHTS):
+            self.warnings.append(f"{path}: light type {prim.GetTypeName()} is not supported and is ignored")
+            return dome
+        points, counts, indices = usd_lights.area_light_polygons(prim, self.time_code)
+        if usd_lights.normalize_enabled(prim, self.time_code):
+            radiance = radiance / max(usd_lights.polygon_area(points @ world[:3, :3], counts, indices), 1e-300)
+        info = SourceMesh(str(path), self.face_total, len(counts), self.point_total, len(points), output="light")
+        self._append(info, points, world, counts, indices, False, None, np.zeros((len(counts), 3)),
+                     self._check_emission(np.tile(radiance, (len(counts), 1)), path), False)
+        return dome
 
     def _warn_degenerate(self, path, points, tris, tri_face, face_count):
         p = points[tris]

@@ -1,13 +1,20 @@
 """Write the bake as a non-destructive USD layer (and the PNG preview).
 
 The layer sublayers the input by relative path and holds only ``over``s on the
-input's mesh prims: ``primvars:radiosity`` (color3f[], uniform, one value per
+input's mesh prims (plus the de-instancing below): ``primvars:radiosity`` (color3f[], uniform, one value per
 source face, outgoing radiance in the units of ``emissiveColor``) and
 ``primvars:displayColor`` (color3f[], vertex, Cohen-Greenberg vertex radiosity
 times the display scale, clipped to [0, 1], linear). With ``refined_mesh`` the
 welded patch mesh of every source mesh is written under ``/WarpradRefined``
 in world space with the same two primvars, and the source meshes are made
-invisible in this layer so viewers show the finer bake. Each file is written
+invisible in this layer so viewers show the finer bake.
+
+Instances: an instance proxy's bake is its own, so every instance root above a
+baked proxy gets ``instanceable = false`` in this layer and the overs land on
+the now-real prims. Each PointInstancer instance is written as its own
+world-space Mesh under ``/WarpradInstances`` (customData names the prototype
+mesh and the instancer) and the PointInstancer is made invisible. UsdLux
+lights get no primvars. Each file is written
 to a temporary file beside its target and renamed: whole or not at all.
 """
 
@@ -32,6 +39,7 @@ DISPLAY_DOC = (
     "(the layer's customLayerData warprad.display_scale), clipped to [0, 1]."
 )
 REFINED_ROOT = "/WarpradRefined"
+INSTANCES_ROOT = "/WarpradInstances"
 
 
 def check_output_path(output_path, source_path):
@@ -104,20 +112,55 @@ def build_layer(result, output_path, refined_mesh=False) -> Sdf.Layer:
     _copy_stage_metadata(Sdf.Layer.FindOrOpen(source), layer)
     display = np.clip(result.point_radiosity * result.display_scale, 0.0, 1.0)
     for mesh in scene.meshes:
-        spec = Sdf.CreatePrimInLayer(layer, mesh.prim_path)
+        if mesh.output == "light":
+            continue
+        spec = _instance_spec(layer, mesh, scene) if mesh.output == "instance" else Sdf.CreatePrimInLayer(layer, mesh.prim_path)
         faces = slice(mesh.first_face, mesh.first_face + mesh.face_count)
         _color_primvar(spec, "radiosity", result.face_radiosity[faces], "uniform", RADIOSITY_DOC)
         points = slice(mesh.first_point, mesh.first_point + mesh.point_count)
         _color_primvar(spec, "displayColor", display[points], "vertex", DISPLAY_DOC.format(scale=result.display_scale))
-        if mesh.display_color_indexed:
+        if mesh.display_color_indexed and mesh.output == "mesh":
             indices = Sdf.AttributeSpec(spec, "primvars:displayColor:indices", Sdf.ValueTypeNames.IntArray)
             indices.default = Sdf.ValueBlock()
         if refined_mesh:
             _token_attr(spec, "visibility", "invisible")
+    _deinstance(layer, scene.meshes)
     if refined_mesh:
         _write_refined_meshes(layer, result, display_scale=result.display_scale)
     layer.customLayerData = {"warprad": _metadata(result)}
     return layer
+
+
+def _instance_spec(layer, mesh, scene):
+    """A world-space Mesh for one PointInstancer instance, under INSTANCES_ROOT."""
+    _scope(layer, INSTANCES_ROOT)
+    spec = Sdf.CreatePrimInLayer(layer, f"{INSTANCES_ROOT}/{_prim_name(mesh.prim_path)}")
+    spec.specifier = Sdf.SpecifierDef
+    spec.typeName = "Mesh"
+    points = scene.points[mesh.first_point:mesh.first_point + mesh.point_count]
+    _array_attr(spec, "points", Sdf.ValueTypeNames.Point3fArray, Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
+    _array_attr(spec, "faceVertexCounts", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(mesh.face_vertex_counts.astype(np.int32)))
+    _array_attr(spec, "faceVertexIndices", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(mesh.face_vertex_indices.astype(np.int32)))
+    _token_attr(spec, "subdivisionScheme", "none")
+    spec.SetInfo("customData", {"warprad_source_prim": mesh.source_prim, "warprad_instancer": mesh.instancer})
+    return spec
+
+
+def _deinstance(layer, meshes):
+    """Instances lit differently cannot share a bake: make instance roots plain prims
+    (their proxies' overs then apply) and hide PointInstancers whose instances
+    were written out as meshes."""
+    for root in sorted({r for m in meshes for r in m.instance_roots}):
+        Sdf.CreatePrimInLayer(layer, root).SetInfo("instanceable", False)
+    for instancer in sorted({m.instancer for m in meshes if m.instancer}):
+        _token_attr(Sdf.CreatePrimInLayer(layer, instancer), "visibility", "invisible")
+
+
+def _scope(layer, path):
+    spec = layer.GetPrimAtPath(path) or Sdf.CreatePrimInLayer(layer, path)
+    spec.specifier = Sdf.SpecifierDef
+    spec.typeName = "Scope"
+    return spec
 
 
 def _copy_stage_metadata(source_layer, layer):
@@ -142,11 +185,11 @@ def _token_attr(spec, name, value):
 
 def _write_refined_meshes(layer, result, display_scale):
     p = result.patches
-    root = Sdf.CreatePrimInLayer(layer, REFINED_ROOT)
-    root.specifier = Sdf.SpecifierDef
-    root.typeName = "Scope"
+    _scope(layer, REFINED_ROOT)
     display = np.clip(result.vertex_radiosity * display_scale, 0.0, 1.0)
     for mesh in result.scene.meshes:
+        if mesh.output == "light":
+            continue
         sel = np.flatnonzero((p.face >= mesh.first_face) & (p.face < mesh.first_face + mesh.face_count))
         if sel.size == 0:
             continue

@@ -1,0 +1,87 @@
+"""Light from outside the scene: a UsdLux DomeLight (sky) and DistantLights (suns).
+
+Both become an incident radiance H_ext per patch and channel (radiance units,
+irradiance / pi) that the solver adds as ``rho * H_ext`` to the emission:
+
+- dome: H = L_dome x the fraction of the patch's cosine-weighted rays that
+  escape the scene, i.e. the same rays as its form factors (no extra cost);
+- sun: H = E_sun / pi x mean over shadow rays of cos(theta) x visibility, the
+  rays spread over the patch and the sun's disk (``sun_rays_per_patch``).
+
+A scene with neither costs nothing here.
+"""
+
+import numpy as np
+import warp as wp
+
+from .formfactors import RayScene, STEP_1, STEP_2, STEP_3, STEP_4, kronecker
+
+
+@wp.kernel
+def sun_exposure(
+    mesh: wp.uint64,
+    corner0: wp.array(dtype=wp.vec3),
+    corner1: wp.array(dtype=wp.vec3),
+    corner2: wp.array(dtype=wp.vec3),
+    normals: wp.array(dtype=wp.vec3),
+    seed_keys: wp.array(dtype=wp.int32),
+    seed: int,
+    rays: int,
+    to_light: wp.vec3,
+    cos_half_angle: float,
+    ray_offset: float,
+    max_distance: float,
+    exposure: wp.array(dtype=float),
+):
+    i = wp.tid()
+    n = normals[i]
+    if wp.length_sq(n) == 0.0:
+        exposure[i] = 0.0
+        return
+    state = wp.rand_init(seed + 7919, seed_keys[i])
+    r1 = wp.uint32(wp.randi(state))
+    r2 = wp.uint32(wp.randi(state))
+    r3 = wp.uint32(wp.randi(state))
+    r4 = wp.uint32(wp.randi(state))
+    # A frame around the sun direction for sampling its disk.
+    helper = wp.vec3(1.0, 0.0, 0.0)
+    if wp.abs(to_light[0]) > 0.9:
+        helper = wp.vec3(0.0, 1.0, 0.0)
+    t = wp.normalize(wp.cross(helper, to_light))
+    b = wp.cross(to_light, t)
+    total = float(0.0)
+    for r in range(rays):
+        index = wp.uint32(r)
+        s = wp.sqrt(kronecker(r1, STEP_1, index))
+        u2 = kronecker(r2, STEP_2, index)
+        p = corner0[i] * (1.0 - s) + corner1[i] * (s * (1.0 - u2)) + corner2[i] * (s * u2)
+        cos_t = 1.0 - kronecker(r3, STEP_3, index) * (1.0 - cos_half_angle)
+        sin_t = wp.sqrt(wp.max(0.0, 1.0 - cos_t * cos_t))
+        phi = 2.0 * wp.pi * kronecker(r4, STEP_4, index)
+        d = wp.normalize(cos_t * to_light + sin_t * wp.cos(phi) * t + sin_t * wp.sin(phi) * b)
+        facing = wp.dot(n, d)
+        if facing > 0.0:
+            if not wp.mesh_query_ray_anyhit(mesh, p + n * ray_offset, d, max_distance):
+                total += facing
+    exposure[i] = total / float(rays)
+
+
+def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patch: int, seed: int):
+    """(n, 3) incident radiance from the dome and the suns, or None when there are none."""
+    if scene.dome_radiance is None and not scene.distant_lights:
+        return None
+    incident = np.zeros((patches.count, 3))
+    if scene.dome_radiance is not None:
+        incident += ff.escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]
+    for sun in scene.distant_lights:
+        exposure = wp.zeros(patches.count, dtype=float, device=ray_scene.device)
+        wp.launch(
+            sun_exposure,
+            dim=patches.count,
+            inputs=[ray_scene.mesh.id, *ray_scene.corners, ray_scene.normals, ray_scene.seed_keys, seed, sun_rays_per_patch,
+                    wp.vec3(*sun.to_light), sun.cos_half_angle, ray_scene.ray_offset, ray_scene.max_distance],
+            outputs=[exposure],
+            device=ray_scene.device,
+        )
+        incident += exposure.numpy()[:, None].astype(np.float64) * sun.irradiance[None, :] / np.pi
+    return incident

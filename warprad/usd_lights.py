@@ -1,0 +1,109 @@
+"""UsdLux lights as warprad emitters.
+
+Honoured, per the UsdLux schema (radiance L = intensity x 2^exposure x color
+x blackbody(colorTemperature) when enableColorTemperature, x inputs:diffuse):
+
+- ``RectLight`` (width x height) and ``DiskLight`` (radius, a 32-gon) emit from
+  their local -Z side; ``SphereLight`` (radius, an icosphere) and
+  ``CylinderLight`` (length along X, radius; its side) emit outwards. With
+  ``normalize`` their radiance is divided by their world-space area. They
+  become black (rho = 0), one-sided emitter patches: they block light behind them.
+- ``DomeLight``: a uniform sky of radiance L all around; patches see it
+  through the rays of theirs that escape the scene.
+- ``DistantLight``: a sun along its local -Z with angular diameter ``angle``;
+  its irradiance on a surface facing it is L x the sun's solid angle, or
+  intensity x 2^exposure x color directly when ``normalize`` is on. Patches see
+  it through shadow rays.
+
+Ignored, with a warning when authored: textures (``inputs:texture:file``),
+shaping (cone, focus, IES), ``treatAsPoint``/``treatAsLine``, shadow controls,
+light filters and ``inputs:specular`` (radiosity is diffuse only).
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from pxr import Usd, UsdLux
+
+AREA_LIGHTS = (UsdLux.RectLight, UsdLux.DiskLight, UsdLux.SphereLight, UsdLux.CylinderLight)
+IGNORED_PREFIXES = ("inputs:texture:", "inputs:shaping:", "shaping:", "inputs:shadow:", "shadow:", "light:filters")
+IGNORED_NAMES = ("treatAsPoint", "treatAsLine", "inputs:specular")
+DISK_SIDES = 32
+
+
+@dataclass
+class DistantLight:
+    to_light: np.ndarray  # (3,) unit vector from the scene towards the sun
+    irradiance: np.ndarray  # (3,) on a surface facing the sun, radiance x steradian
+    cos_half_angle: float
+    prim_path: str
+
+
+def is_light(prim: Usd.Prim) -> bool:
+    return prim.HasAPI(UsdLux.LightAPI) or any(prim.IsA(t) for t in AREA_LIGHTS + (UsdLux.DomeLight, UsdLux.DistantLight))
+
+
+def light_radiance(prim: Usd.Prim, time_code) -> np.ndarray:
+    light = UsdLux.LightAPI(prim)
+    get = lambda attr, default: attr.Get(time_code) if attr and attr.HasValue() else default  # noqa: E731
+    radiance = get(light.GetIntensityAttr(), 1.0) * 2.0 ** get(light.GetExposureAttr(), 0.0)
+    radiance *= get(light.GetDiffuseAttr(), 1.0)
+    rgb = np.asarray(get(light.GetColorAttr(), (1.0, 1.0, 1.0)), dtype=np.float64) * radiance
+    if get(light.GetEnableColorTemperatureAttr(), False):
+        rgb = rgb * np.asarray(UsdLux.BlackbodyTemperatureAsRgb(get(light.GetColorTemperatureAttr(), 6500.0)))
+    return rgb
+
+
+def ignored_attributes(prim: Usd.Prim) -> list[str]:
+    names = [a.GetName() for a in prim.GetAuthoredAttributes()] + [r.GetName() for r in prim.GetAuthoredRelationships()]
+    return [n for n in names if n.startswith(IGNORED_PREFIXES) or n in IGNORED_NAMES]
+
+
+def area_light_polygons(prim: Usd.Prim, time_code):
+    """Local-space (points, faceVertexCounts, faceVertexIndices) of an area light, fronts emitting."""
+    get = lambda attr, default: attr.Get(time_code) if attr and attr.HasValue() else default  # noqa: E731
+    if prim.IsA(UsdLux.RectLight):
+        rect = UsdLux.RectLight(prim)
+        w, h = 0.5 * get(rect.GetWidthAttr(), 1.0), 0.5 * get(rect.GetHeightAttr(), 1.0)
+        points = np.array([(-w, -h, 0), (-w, h, 0), (w, h, 0), (w, -h, 0)], dtype=np.float64)  # normal -Z
+        return points, np.array([4]), np.arange(4)
+    if prim.IsA(UsdLux.DiskLight):
+        r = get(UsdLux.DiskLight(prim).GetRadiusAttr(), 0.5)
+        a = -np.linspace(0.0, 2.0 * math.pi, DISK_SIDES, endpoint=False)  # clockwise seen from +Z: normal -Z
+        return np.stack([r * np.cos(a), r * np.sin(a), np.zeros_like(a)], axis=1), np.array([DISK_SIDES]), np.arange(DISK_SIDES)
+    if prim.IsA(UsdLux.SphereLight):
+        sphere = trimesh.creation.icosphere(subdivisions=2, radius=get(UsdLux.SphereLight(prim).GetRadiusAttr(), 0.5))
+        return sphere.vertices, np.full(len(sphere.faces), 3), sphere.faces.reshape(-1)
+    cyl = UsdLux.CylinderLight(prim)
+    r, length = get(cyl.GetRadiusAttr(), 0.5), get(cyl.GetLengthAttr(), 1.0)
+    tube = trimesh.creation.cylinder(radius=r, height=length, sections=DISK_SIDES)
+    tube.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [0, 1, 0]))  # axis Z -> X
+    side = np.abs(tube.face_normals[:, 0]) < 0.5  # the caps do not emit in UsdLux
+    return tube.vertices, np.full(int(side.sum()), 3), tube.faces[side].reshape(-1)
+
+
+def polygon_area(points_world, counts, indices) -> float:
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    total = 0.0
+    for start, count in zip(starts, counts):
+        p = points_world[indices[start:start + count]]
+        total += 0.5 * np.linalg.norm(np.cross(p[1:-1] - p[0], p[2:] - p[0]).sum(axis=0))
+    return total
+
+
+def normalize_enabled(prim: Usd.Prim, time_code) -> bool:
+    attr = UsdLux.LightAPI(prim).GetNormalizeAttr()
+    return bool(attr.Get(time_code)) if attr and attr.HasValue() else False
+
+
+def distant_light(prim: Usd.Prim, world: np.ndarray, time_code) -> DistantLight:
+    attr = UsdLux.DistantLight(prim).GetAngleAttr()
+    angle_deg = attr.Get(time_code) if attr and attr.HasValue() else 0.53
+    half = math.radians(max(angle_deg, 1e-4)) / 2.0
+    radiance = light_radiance(prim, time_code)
+    solid_angle = 2.0 * math.pi * (1.0 - math.cos(half))
+    irradiance = radiance if normalize_enabled(prim, time_code) else radiance * solid_angle
+    to_light = world[2, :3] / np.linalg.norm(world[2, :3])  # light travels along local -Z
+    return DistantLight(to_light, irradiance, math.cos(half), str(prim.GetPath()))
