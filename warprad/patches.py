@@ -11,6 +11,7 @@ vertex radiosity is computed on and what ``--refined-mesh`` writes.
 import math
 import zlib
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import trimesh
@@ -32,6 +33,10 @@ class Patches:
     seed_key: np.ndarray  # (n,) uint32
     # Back-to-back twin of each patch of a doubleSided face, else -1.
     twin: np.ndarray | None = None
+    # Source triangle of each patch and its corners' barycentric weights on that
+    # triangle's corners (n, 3 corners, 3 weights): for UVs, normals and textures.
+    triangle: np.ndarray | None = None
+    bary: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -42,14 +47,15 @@ def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0
     tri_pos = scene.points[scene.triangles]  # (T, 3, 3)
     k_per_tri = _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size)
     group = _smoothing_groups(scene, math.radians(crease_angle_deg))
-    pieces = [_subdivide(tri_pos[sel], scene.triangles[sel], int(k)) + (sel,) for k, sel in _by_value(k_per_tri)]
-    points = np.concatenate([p[0] for p in pieces])
-    offsets = np.cumsum([0] + [len(p[0]) for p in pieces[:-1]])
-    corners = np.concatenate([p[1] + offset for p, offset in zip(pieces, offsets)])
-    source_point = np.concatenate([p[2] for p in pieces])
-    point_tri = np.concatenate([np.repeat(p[4], p[0].shape[0] // len(p[4])) for p in pieces])
-    patch_tri = np.concatenate([np.repeat(p[4], p[3]) for p in pieces])
-    sub_index = np.concatenate([np.tile(np.arange(p[3]), len(p[4])) for p in pieces])
+    pieces = [_subdivide(tri_pos[sel], scene.triangles[sel], int(k), sel) for k, sel in _by_value(k_per_tri)]
+    points = np.concatenate([p.points for p in pieces])
+    offsets = np.cumsum([0] + [len(p.points) for p in pieces[:-1]])
+    corners = np.concatenate([p.corners + offset for p, offset in zip(pieces, offsets)])
+    source_point = np.concatenate([p.source_point for p in pieces])
+    point_tri = np.concatenate([np.repeat(p.triangles, len(p.points) // len(p.triangles)) for p in pieces])
+    patch_tri = np.concatenate([np.repeat(p.triangles, len(p.sub_bary)) for p in pieces])
+    sub_index = np.concatenate([np.tile(np.arange(len(p.sub_bary)), len(p.triangles)) for p in pieces])
+    bary = np.concatenate([np.tile(p.sub_bary, (len(p.triangles), 1, 1)) for p in pieces])
     vertices, remap, vertex_source = _weld(points, group[point_tri], source_point, scene.diagonal())
     corners = remap[corners]
     pos = vertices[corners]
@@ -59,6 +65,7 @@ def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0
     seed_key = _seed_keys(scene, patch_tri, sub_index)
     patches = Patches(vertices, corners, scene.triangle_face[patch_tri], 0.5 * length, normal, vertex_source, patch_size, seed_key)
     patches.twin = np.full(patches.count, -1, dtype=np.int64)
+    patches.triangle, patches.bary = patch_tri, bary
     if scene.face_double_sided is not None and scene.face_double_sided.any():
         _add_back_sides(patches, np.flatnonzero(scene.face_double_sided[patches.face]))
     return patches
@@ -75,6 +82,8 @@ def _add_back_sides(p: Patches, front):
     p.area = np.concatenate([p.area, p.area[front]])
     p.normal = np.concatenate([p.normal, -p.normal[front]])
     p.seed_key = np.concatenate([p.seed_key, p.seed_key[front] ^ np.uint32(0x5BD1E995)])
+    p.triangle = np.concatenate([p.triangle, p.triangle[front]])
+    p.bary = np.concatenate([p.bary, p.bary[front][:, ::-1]])
     p.twin = np.concatenate([p.twin, front])
     p.twin[front] = n + np.arange(len(front))
 
@@ -125,18 +134,24 @@ def _template(k: int):
     return ij, np.array(tris, dtype=np.int64)
 
 
-def _subdivide(tri_pos, tri_points, k):
-    """Points, sub-triangle corners, scene point per grid point, sub-triangles per triangle."""
+class _Piece(NamedTuple):
+    points: np.ndarray  # (m * g, 3) grid points of m triangles
+    corners: np.ndarray  # (m * s, 3) sub-triangles, indices into points
+    source_point: np.ndarray  # (m * g,) scene point under each grid point, or -1
+    sub_bary: np.ndarray  # (s, 3, 3) barycentric weights of each sub-triangle's corners
+    triangles: np.ndarray  # (m,) scene triangle indices
+
+
+def _subdivide(tri_pos, tri_points, k, triangles) -> _Piece:
     ij, sub = _template(k)
-    a, b, c = tri_pos[:, 0:1], tri_pos[:, 1:2], tri_pos[:, 2:3]
-    w = ij[None, :, :, None] / k
-    pts = a + (b - a) * w[:, :, 0] + (c - a) * w[:, :, 1]
+    weights = np.stack([1.0 - ij.sum(axis=1) / k, ij[:, 0] / k, ij[:, 1] / k], axis=1)  # on corners a, b, c
+    pts = np.einsum("gc,mcd->mgd", weights, tri_pos)
     m, g = len(tri_pos), len(ij)
     corners = sub[None] + (np.arange(m) * g)[:, None, None]
     src = np.full((m, g), -1, dtype=np.int64)
     for grid_index, corner in ((0, 0), (g - 1, 1), (k, 2)):
         src[:, grid_index] = tri_points[:, corner]
-    return pts.reshape(-1, 3), corners.reshape(-1, 3), src.reshape(-1), len(sub)
+    return _Piece(pts.reshape(-1, 3), corners.reshape(-1, 3), src.reshape(-1), weights[sub], triangles)
 
 
 def _smoothing_groups(scene: Scene, crease_rad: float) -> np.ndarray:
@@ -162,3 +177,8 @@ def _weld(points, group, source_point, diagonal):
     has_source = source_point >= 0
     vertex_source[remap[has_source]] = source_point[has_source]
     return points[first], remap.reshape(-1), vertex_source
+
+
+def corner_attribute(patches: Patches, per_triangle_corner) -> np.ndarray:
+    """Interpolate a (T, 3, d) per-triangle-corner attribute to the patches' corners: (n, 3, d)."""
+    return np.einsum("nck,nkd->ncd", patches.bary, per_triangle_corner[patches.triangle])

@@ -16,11 +16,12 @@ from . import formfactors, preview, sky, solver
 from .errors import WarpradError
 from .formfactors import FormFactors, RayScene, compute_form_factors
 from .interpolate import face_values, source_point_values, vertex_radiosity
-from .patches import Patches, make_patches
+from .patches import Patches, corner_attribute, make_patches
 from .scene import Scene
 from .settings import BakeSettings
 from .solver import SolveResult, solve_radiosity
-from .usd_in import read_scene
+from .usd_in import MAX_RHO, read_scene
+from .usd_textures import patch_means
 from .warp_setup import init_warp
 
 
@@ -40,6 +41,8 @@ class BakeResult:
     display_scale: float  # displayColor = clip(radiosity * display_scale, 0, 1)
     ray_scene: RayScene
     external_incident: np.ndarray | None = None  # (n, 3) radiance arriving from the dome and suns
+    patch_rho: np.ndarray | None = None  # (n, 3) reflectance per patch (textures averaged)
+    patch_emission: np.ndarray | None = None  # (n, 3) emitted radiance per patch
     timings_s: dict = field(default_factory=dict)
     summary: dict = field(default_factory=dict)
 
@@ -121,6 +124,7 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         if not patch_size > 0:
             raise WarpradError(source, "the scene has no extent (all points coincide)")
         patches = make_patches(scene, patch_size, settings.crease_angle_deg)
+        patch_rho, patch_emission = patch_materials(scene, patches)
     with timer.stage("bvh_build"):
         ray_scene = RayScene(patches, device)
     with timer.stage("form_factors"):
@@ -129,7 +133,7 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     with timer.stage("external_light"):
         external = sky.external_incident(scene, patches, ff, ray_scene, settings.sun_rays_per_patch, settings.seed)
     with timer.stage("solve"):
-        rho, emission, channels = _patch_channels(scene, patches, external)
+        rho, emission, channels = _patch_channels(patch_rho, patch_emission, external)
         solution = solve_radiosity(
             ff, rho, emission, settings.tolerance, settings.max_iterations, device, source,
             settings.solver, settings.sor_omega, settings.coarse_correction, patches.area, settings.solver_precision,
@@ -141,16 +145,31 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         points = source_point_values(patches.vertex_source_point, vertices, len(scene.points))
     result = BakeResult(
         scene, patches, ff, solution, settings, patch_b, faces, vertices, points,
-        display_scale(patch_b, scene.face_emission[patches.face], patches.area), ray_scene, external, timer.timings_s,
+        display_scale(patch_b, patch_emission, patches.area), ray_scene, external, timer.timings_s,
     )
+    result.patch_rho, result.patch_emission = patch_rho, patch_emission
     result.summary = summarize(result, channels)
     return result
 
 
-def _patch_channels(scene: Scene, patches: Patches, external=None):
-    """Per-patch rho and E (+ rho x light from outside); one channel when all is grey."""
+def patch_materials(scene: Scene, patches: Patches):
+    """Per-patch rho and E: the face's, or the mean of its texture over the patch."""
     rho = scene.face_rho[patches.face]
     emission = scene.face_emission[patches.face]
+    if scene.textures:
+        uv = corner_attribute(patches, scene.triangle_uv)
+        for kind, faces, texture in scene.textures:
+            sel = np.flatnonzero(np.isin(patches.face, faces) & np.all(np.isfinite(uv), axis=(1, 2)))
+            values = patch_means(texture, uv[sel])
+            if kind == "rho":
+                rho[sel] = np.clip(values, 0.0, MAX_RHO)
+            else:
+                emission[sel] = np.maximum(values, 0.0)
+    return rho, emission
+
+
+def _patch_channels(rho, emission, external=None):
+    """The solver's rho and E (+ rho x light from outside); one channel when all is grey."""
     if external is not None:
         emission = emission + rho * external
     grey = np.all(rho == rho[:, :1]) and np.all(emission == emission[:, :1])
@@ -185,8 +204,8 @@ def energy_balance(result: BakeResult) -> dict:
     rows = np.repeat(np.arange(ff.count), np.diff(ff.indptr))
     leaving = np.pi * p.area[:, None] * b
     arriving = np.stack([np.bincount(ff.indices, weights=ff.values * leaving[rows, c], minlength=ff.count) for c in range(3)], axis=1)
-    rho = result.scene.face_rho[p.face]
-    emitted = float(np.pi * (p.area[:, None] * result.scene.face_emission[p.face]).sum())
+    rho = result.patch_rho
+    emitted = float(np.pi * (p.area[:, None] * result.patch_emission).sum())
     absorbed = float(((1.0 - rho) * arriving).sum())
     escaped = float((leaving * ff.escaped[:, None]).sum())
     blocked = float((leaving * ff.blocked[:, None]).sum())

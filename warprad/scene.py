@@ -59,6 +59,12 @@ class Scene:
     face_emission: np.ndarray  # (F, 3) float64, radiance
     # Faces of doubleSided meshes reflect and receive on both sides (None: none do).
     face_double_sided: np.ndarray | None = None
+    # Per triangle corner: UVs (the texture's primvar, else "st") and world-space
+    # authored normals; NaN where the mesh has none.
+    triangle_uv: np.ndarray | None = None  # (T, 3, 2)
+    triangle_normal: np.ndarray | None = None  # (T, 3, 3)
+    # Textured inputs: (kind "rho" | "emission", global face indices, usd_textures.Texture).
+    textures: list = field(default_factory=list)
     # Light from outside the scene: a uniform DomeLight radiance (3,) and suns.
     dome_radiance: np.ndarray | None = None
     distant_lights: list = field(default_factory=list)

@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade
 
-from . import usd_lights
+from . import usd_lights, usd_textures
 from .errors import WarpradError
 from .scene import Camera, Scene, SourceMesh
 
@@ -123,6 +123,7 @@ class _MeshReader:
         self.meshes: list[SourceMesh] = []
         self.points, self.triangles, self.triangle_face = [], [], []
         self.rho, self.emission, self.double_sided = [], [], []
+        self.uvs, self.normals, self.textures = [], [], []
         self.warnings: list[str] = []
         self.point_total = 0
         self.face_total = 0
@@ -146,7 +147,7 @@ class _MeshReader:
             self.fail(path, f"faceVertexIndices out of range (mesh has {len(points)} points)")
         if world is None:
             world = np.array(self.xform_cache.GetLocalToWorldTransform(mesh.GetPrim()), dtype=np.float64)
-        rho, emission = read_face_materials(mesh, counts, indices, self.time_code, self.warnings)
+        rho, emission, textures = read_face_materials(mesh, counts, indices, self.time_code, self.warnings)
         try:
             rho = _clamp_rho(rho, path, self.warnings)
         except WarpradError as exc:
@@ -159,12 +160,18 @@ class _MeshReader:
         if output == "instance":
             info.face_vertex_counts, info.face_vertex_indices, info.source_prim = counts, indices, str(path)
         self._append(info, points, world, counts, indices, left_handed, _hole_mask(mesh, counts, self.time_code),
-                     rho, self._check_emission(emission, path), bool(mesh.GetDoubleSidedAttr().Get(self.time_code)))
+                     rho, self._check_emission(emission, path), bool(mesh.GetDoubleSidedAttr().Get(self.time_code)), mesh, textures)
 
-    def _append(self, info, points, world, counts, indices, left_handed, holes, rho, emission, double_sided):
+    def _append(self, info, points, world, counts, indices, left_handed, holes, rho, emission, double_sided, mesh=None, textures=()):
         points_world = points @ world[:3, :3] + world[3, :3]
         flip = left_handed != (np.linalg.det(world[:3, :3]) < 0)
-        tris, tri_face = fan_triangulate(counts, indices, flip, holes)
+        tris, tri_face, tri_fv = fan_triangulate(counts, indices, flip, holes)
+        uv_name = next((t.uv_primvar for _, _, t in textures), "st")
+        self.uvs.append(_corner_values(mesh, uv_name, counts, indices, tri_face, tri_fv, 2, self.time_code))
+        normals = _corner_values(mesh, "normals", counts, indices, tri_face, tri_fv, 3, self.time_code)
+        self.normals.append(_to_world_normals(normals, world))
+        for kind, faces, texture in textures:
+            self.textures.append((kind, faces + self.face_total, texture))
         self.meshes.append(info)
         self.points.append(points_world)
         self.triangles.append(tris + self.point_total)
@@ -250,6 +257,9 @@ class _MeshReader:
             face_rho=np.concatenate(self.rho),
             face_emission=np.concatenate(self.emission),
             face_double_sided=np.concatenate(self.double_sided),
+            triangle_uv=np.concatenate(self.uvs),
+            triangle_normal=np.concatenate(self.normals),
+            textures=self.textures,
             warnings=self.warnings,
         )
 
@@ -262,7 +272,10 @@ def _hole_mask(mesh, counts, time_code) -> np.ndarray:
 
 
 def fan_triangulate(counts, indices, flip: bool, hole_mask=None):
-    """Fan-triangulate polygons (as Hydra does); returns (triangles, source face per triangle).
+    """Fan-triangulate polygons (as Hydra does).
+
+    Returns (triangles as point indices, source face per triangle, triangle
+    corners as positions in the face-vertex list, for faceVarying primvars).
 
     Faces with fewer than 3 vertices and hole faces produce no triangle.
     """
@@ -273,9 +286,8 @@ def fan_triangulate(counts, indices, flip: bool, hole_mask=None):
     face = np.repeat(np.arange(len(counts)), tri_count)
     k = np.arange(tri_count.sum()) - np.repeat(np.cumsum(tri_count) - tri_count, tri_count)
     base = starts[face]
-    a, b, c = indices[base], indices[base + k + 1], indices[base + k + 2]
-    tris = np.stack([a, c, b] if flip else [a, b, c], axis=1)
-    return tris.astype(np.int64), face.astype(np.int64)
+    fv = np.stack([base, base + k + 2, base + k + 1] if flip else [base, base + k + 1, base + k + 2], axis=1)
+    return indices[fv].astype(np.int64), face.astype(np.int64), fv.astype(np.int64)
 
 
 def _clamp_rho(rho, path, warnings):
@@ -288,37 +300,47 @@ def _clamp_rho(rho, path, warnings):
 
 
 def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings):
-    """Per-face (rho, emission), each (F, 3) float64, from bindings and displayColor."""
+    """Per-face (rho, emission), each (F, 3) float64, and the textures bound to faces.
+
+    Textures are (kind "rho" or "emission", local face indices, Texture); the
+    per-face arrays then hold the texture's mean as a fallback.
+    """
     face_count = len(counts)
     rho = np.tile(np.asarray(DEFAULT_RHO, dtype=np.float64), (face_count, 1))
     display = _display_color_per_face(mesh, counts, indices, time_code)
     if display is not None:
         rho[:] = display
     emission = np.zeros((face_count, 3), dtype=np.float64)
+    textures = []
     binding = UsdShade.MaterialBindingAPI(mesh.GetPrim())
-    _apply_material(binding.ComputeBoundMaterial()[0], slice(None), rho, emission, time_code, warnings)
+    everything = np.arange(face_count)
+    _apply_material(binding.ComputeBoundMaterial()[0], everything, rho, emission, textures, time_code, warnings)
     for subset in binding.GetMaterialBindSubsets():
         faces = np.asarray(subset.GetIndicesAttr().Get(time_code) or [], dtype=np.int64)
         faces = faces[(faces >= 0) & (faces < face_count)]
         material = UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()[0]
-        _apply_material(material, faces, rho, emission, time_code, warnings)
-    return rho, emission
+        textures = [(k, np.setdiff1d(f, faces), t) for k, f, t in textures]
+        _apply_material(material, faces, rho, emission, textures, time_code, warnings)
+    return rho, emission, [t for t in textures if len(t[1])]
 
 
-def _apply_material(material, faces, rho, emission, time_code, warnings):
+def _apply_material(material, faces, rho, emission, textures, time_code, warnings):
     if not material:
         return
     shader = material.ComputeSurfaceSource()[0]
     if not shader or shader.GetIdAttr().Get() != "UsdPreviewSurface":
         warnings.append(f"{material.GetPath()}: no UsdPreviewSurface surface; using displayColor or default")
         return
-    diffuse = _shader_color(shader, "diffuseColor", DEFAULT_RHO, time_code, warnings)
-    emissive = _shader_color(shader, "emissiveColor", (0.0, 0.0, 0.0), time_code, warnings)
-    rho[faces] = diffuse
-    emission[faces] = emissive
+    for kind, name, default, target in (("rho", "diffuseColor", DEFAULT_RHO, rho), ("emission", "emissiveColor", (0.0, 0.0, 0.0), emission)):
+        target[faces] = _shader_color(shader, name, default, time_code)
+        shader_input = shader.GetInput(name)
+        texture = usd_textures.connected_texture(shader_input, time_code, warnings) if shader_input else None
+        if texture is not None:
+            target[faces] = np.clip(texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0), 0.0, None)
+            textures.append((kind, np.asarray(faces), texture))
 
 
-def _shader_color(shader, name, default, time_code, warnings):
+def _shader_color(shader, name, default, time_code):
     """The input's value, following connections to material interface inputs."""
     shader_input = shader.GetInput(name)
     if not shader_input:
@@ -327,11 +349,40 @@ def _shader_color(shader, name, default, time_code, warnings):
     for attr in shader_input.GetValueProducingAttributes():
         if UsdShade.Utils.GetType(attr.GetName()) == UsdShade.AttributeType.Input:
             value = attr.Get(time_code)
-        else:
-            warnings.append(f"{shader.GetPath()}.{name}: connected to a shader output (texture), not read yet")
     if value is None:
         return np.asarray(default, dtype=np.float64)
     return np.asarray(value, dtype=np.float64).reshape(3)
+
+
+def _corner_values(mesh, name, counts, indices, tri_face, tri_fv, dim, time_code):
+    """(T, 3, dim) values of a primvar (or the normals attribute) at triangle corners; NaN if absent."""
+    out = np.full((len(tri_face), 3, dim), np.nan)
+    if mesh is None:
+        return out
+    primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar(name)
+    if primvar and primvar.HasValue():
+        values, interp = primvar.ComputeFlattened(time_code), primvar.GetInterpolation()
+    elif name == "normals" and mesh.GetNormalsAttr().HasValue():
+        values, interp = mesh.GetNormalsAttr().Get(time_code), mesh.GetNormalsInterpolation()
+    else:
+        return out
+    values = np.asarray(values, dtype=np.float64).reshape(-1, dim) if values is not None else np.zeros((0, dim))
+    if interp in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying) and indices.size and len(values) > indices.max():
+        return values[indices[tri_fv]]
+    if interp == UsdGeom.Tokens.faceVarying and len(values) == indices.size:
+        return values[tri_fv]
+    if interp == UsdGeom.Tokens.uniform and len(values) == len(counts):
+        return np.repeat(values[tri_face][:, None], 3, axis=1)
+    if interp == UsdGeom.Tokens.constant and len(values) >= 1:
+        return np.broadcast_to(values[0], out.shape).copy()
+    return out
+
+
+def _to_world_normals(normals, world):
+    """Normals transform by the inverse transpose of the linear part (row vectors: n @ inv(M)^T)."""
+    n = normals.reshape(-1, 3) @ np.linalg.inv(world[:3, :3]).T
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, length, out=np.full_like(n, np.nan), where=length > 0).reshape(normals.shape)
 
 
 def _display_color_per_face(mesh, counts, indices, time_code):

@@ -6,7 +6,9 @@ source face, outgoing radiance in the units of ``emissiveColor``) and
 ``primvars:displayColor`` (color3f[], vertex, Cohen-Greenberg vertex radiosity
 times the display scale, clipped to [0, 1], linear). With ``refined_mesh`` the
 welded patch mesh of every source mesh is written under ``/WarpradRefined``
-in world space with the same two primvars, and the source meshes are made
+in world space with the same two primvars, the source's UVs (``primvars:st``)
+and authored normals interpolated per patch corner (faceVarying), and the
+source meshes are made
 invisible in this layer so viewers show the finer bake.
 
 Instances: an instance proxy's bake is its own, so every instance root above a
@@ -29,6 +31,7 @@ from pxr import Sdf, Vt
 
 from . import __version__
 from .errors import WarpradError
+from .patches import corner_attribute
 
 RADIOSITY_DOC = (
     "warprad baked radiosity: outgoing radiance per face, area-weighted mean over its patches, "
@@ -203,8 +206,26 @@ def _write_refined_meshes(layer, result, display_scale):
         _token_attr(spec, "subdivisionScheme", "none")
         _color_primvar(spec, "radiosity", result.patch_radiosity[sel], "uniform", RADIOSITY_DOC.replace("per face", "per patch"))
         _color_primvar(spec, "displayColor", display[used], "vertex", DISPLAY_DOC.format(scale=display_scale))
-        source = spec.GetInfo("customData") if spec.HasInfo("customData") else {}
-        spec.SetInfo("customData", dict(source, warprad_source_prim=mesh.prim_path))
+        _carry_corner_attributes(spec, result, sel)
+        spec.SetInfo("customData", {"warprad_source_prim": mesh.prim_path})
+
+
+def _carry_corner_attributes(spec, result, sel):
+    """UVs and authored normals of the source, interpolated to the patch corners (faceVarying)."""
+    scene = result.scene
+    for values, name, type_name in ((scene.triangle_uv, "primvars:st", Sdf.ValueTypeNames.TexCoord2fArray),
+                                    (scene.triangle_normal, "normals", Sdf.ValueTypeNames.Normal3fArray)):
+        if values is None:
+            continue
+        corners = corner_attribute(result.patches, values)[sel]
+        if not np.all(np.isfinite(corners)):
+            continue
+        if name == "normals":
+            corners /= np.linalg.norm(corners, axis=2, keepdims=True)
+        attr = Sdf.AttributeSpec(spec, name, type_name)
+        flat = np.ascontiguousarray(corners.reshape(-1, corners.shape[2]), dtype=np.float32)
+        attr.default = (Vt.Vec2fArray if corners.shape[2] == 2 else Vt.Vec3fArray).FromNumpy(flat)
+        attr.SetInfo("interpolation", "faceVarying")
 
 
 def _array_attr(spec, name, type_name, value):

@@ -1,0 +1,79 @@
+"""UsdUVTexture inputs averaged per patch, and UVs and normals carried to the refined mesh."""
+
+import numpy as np
+import pytest
+from PIL import Image
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
+
+import warprad
+from conftest import author_stage, parallel_rectangles_ff
+
+SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
+EMITTER = {"name": "Emitter", "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}
+
+
+def srgb_encode(linear):
+    return np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
+
+
+def textured_floor(tmp_path, pixels, varname="st"):
+    Image.fromarray(pixels).save(tmp_path / "albedo.png")
+    path = author_stage(tmp_path / "textured.usda", [{"name": "Floor", "faces": [SQUARE]}, EMITTER])
+    stage = Usd.Stage.Open(str(path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Floor"))
+    st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(varname, Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+    st.Set(Vt.Vec2fArray([(0, 0), (1, 0), (1, 1), (0, 1)]))
+    mesh.CreateNormalsAttr([(0, 0, 1)] * 4)
+    mesh.SetNormalsInterpolation(UsdGeom.Tokens.faceVarying)
+    material = UsdShade.Material.Define(stage, "/World/Looks/Albedo")
+    surface = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Surface")
+    surface.CreateIdAttr("UsdPreviewSurface")
+    texture = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Texture")
+    texture.CreateIdAttr("UsdUVTexture")
+    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set("albedo.png")
+    reader = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/UV")
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set(varname)
+    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(texture.ConnectableAPI(), "rgb")
+    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+    stage.Save()
+    return path
+
+
+def test_uniform_srgb_texture_equals_the_constant_colour(tmp_path):
+    pixels = np.full((8, 8, 3), np.round(255 * srgb_encode(np.array(0.5))), dtype=np.uint8)
+    result = warprad.bake(textured_floor(tmp_path, pixels))
+    assert result.face_radiosity[0, 0] == pytest.approx(0.5 * parallel_rectangles_ff(1, 1, 1), rel=0.01)
+
+
+def test_texture_detail_survives_in_the_patches(tmp_path):
+    pixels = np.zeros((4, 8, 3), dtype=np.uint8)
+    pixels[:, 4:] = 255  # right half white (u > 0.5), left half black
+    result = warprad.bake(textured_floor(tmp_path, pixels, varname="uvs"))
+    p = result.patches
+    floor = p.face == 0
+    u = p.vertices[p.corners][:, :, 0]  # u = x on this floor; keep clear of bilinear blending at pixel edges
+    left = floor & np.all((u > 0.07) & (u < 0.43), axis=1)
+    right = floor & np.all((u > 0.57) & (u < 0.93), axis=1)
+    assert np.all(result.patch_rho[left] < 0.01) and np.all(result.patch_rho[right] > 0.99)
+    assert result.patch_radiosity[left].max() == 0.0 and result.patch_radiosity[right].min() > 0.1
+    # the face value is the area mean: about half the white floor's
+    assert result.face_radiosity[0, 0] == pytest.approx(0.5 * 0.999 * parallel_rectangles_ff(1, 1, 1), rel=0.05)
+
+
+def test_refined_mesh_carries_uvs_and_normals(tmp_path):
+    pixels = np.full((2, 2, 3), 128, dtype=np.uint8)
+    path = textured_floor(tmp_path, pixels)
+    out = tmp_path / "o.usda"
+    warprad.bake(path).write(out, refined_mesh=True)
+    stage = Usd.Stage.Open(str(out))
+    refined = UsdGeom.Mesh(stage.GetPrimAtPath("/WarpradRefined/World_Floor"))
+    points = np.asarray(refined.GetPointsAttr().Get())
+    indices = np.asarray(refined.GetFaceVertexIndicesAttr().Get())
+    st = UsdGeom.PrimvarsAPI(refined).GetPrimvar("st")
+    assert st.GetInterpolation() == "faceVarying"
+    np.testing.assert_allclose(np.asarray(st.Get()), points[indices][:, :2], atol=1e-6)  # st = (x, y) on this floor
+    normals = np.asarray(refined.GetNormalsAttr().Get())
+    assert refined.GetNormalsInterpolation() == "faceVarying" and np.allclose(normals, (0, 0, 1))

@@ -1,0 +1,123 @@
+"""UsdUVTexture inputs of UsdPreviewSurface, averaged over each patch through its UVs.
+
+A ``diffuseColor`` or ``emissiveColor`` connected to a ``UsdUVTexture`` output
+is read from its ``inputs:file`` (Pillow), decoded from sRGB when
+``sourceColorSpace`` is ``sRGB`` (or ``auto`` and the image is 8-bit), then
+``value * scale + bias``; ``wrapS``/``wrapT`` repeat, mirror, clamp or black;
+the UVs come from the primvar named by the ``UsdPrimvarReader_float2`` on
+``inputs:st`` (``st`` if none). USD's st (0, 0) is the image's bottom-left.
+Each patch takes the mean of bilinear lookups at a few points spread over it.
+"""
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from pxr import Sdf, UsdShade
+
+# Barycentric sample points per patch: the centroid and three inner points.
+PATCH_SAMPLES = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
+OUTPUT_CHANNELS = {"rgb": [0, 1, 2], "r": [0, 0, 0], "g": [1, 1, 1], "b": [2, 2, 2], "a": [3, 3, 3]}
+
+
+@dataclass
+class Texture:
+    image: np.ndarray  # (H, W, 4) float64, linear, scale and bias applied
+    channels: list
+    wrap: tuple  # (wrapS, wrapT)
+    uv_primvar: str
+    path: str
+
+
+def connected_texture(shader_input, time_code, warnings) -> Texture | None:
+    """The UsdUVTexture driving this input, or None when it is a plain value."""
+    for attr in shader_input.GetValueProducingAttributes():
+        if UsdShade.Utils.GetType(attr.GetName()) != UsdShade.AttributeType.Output:
+            continue
+        shader = UsdShade.Shader(attr.GetPrim())
+        if shader.GetIdAttr().Get() != "UsdUVTexture":
+            warnings.append(f"{shader.GetPath()}: shader '{shader.GetIdAttr().Get()}' is not read; using the input's value")
+            return None
+        return _read_texture(shader, UsdShade.Utils.GetBaseNameAndType(attr.GetName())[0], time_code, warnings)
+    return None
+
+
+def _value(shader, name, default, time_code):
+    shader_input = shader.GetInput(name)
+    if not shader_input:
+        return default
+    for attr in shader_input.GetValueProducingAttributes():
+        if UsdShade.Utils.GetType(attr.GetName()) == UsdShade.AttributeType.Input and attr.HasValue():
+            return attr.Get(time_code)
+    return default
+
+
+def _read_texture(shader, output_name, time_code, warnings) -> Texture | None:
+    asset = _value(shader, "file", None, time_code)
+    path = asset.resolvedPath if isinstance(asset, Sdf.AssetPath) else None
+    if not path or not Path(path).is_file():
+        warnings.append(f"{shader.GetPath()}: texture file {asset} not found; using the fallback")
+        return None
+    with Image.open(path) as img:
+        eight_bit = img.mode in ("L", "LA", "P", "RGB", "RGBA")
+        pixels = np.asarray(img.convert("RGBA"), dtype=np.float64) / 255.0 if eight_bit else _float_image(img)
+    colour_space = _value(shader, "sourceColorSpace", "auto", time_code)
+    if colour_space == "sRGB" or (colour_space == "auto" and eight_bit):
+        rgb = pixels[..., :3]
+        pixels[..., :3] = np.where(rgb <= 0.04045, rgb / 12.92, ((rgb + 0.055) / 1.055) ** 2.4)
+    scale = np.asarray(_value(shader, "scale", (1, 1, 1, 1), time_code), dtype=np.float64)
+    bias = np.asarray(_value(shader, "bias", (0, 0, 0, 0), time_code), dtype=np.float64)
+    wrap = (str(_value(shader, "wrapS", "useMetadata", time_code)), str(_value(shader, "wrapT", "useMetadata", time_code)))
+    return Texture(pixels * scale + bias, OUTPUT_CHANNELS.get(output_name, [0, 1, 2]), wrap, _uv_name(shader, time_code), path)
+
+
+def _float_image(img) -> np.ndarray:
+    data = np.asarray(img, dtype=np.float64)
+    data = data[..., None] if data.ndim == 2 else data
+    rgba = np.ones(data.shape[:2] + (4,))
+    rgba[..., : min(3, data.shape[2])] = data[..., :3]
+    if data.shape[2] == 1:
+        rgba[..., 1] = rgba[..., 2] = data[..., 0]
+    return rgba
+
+
+def _uv_name(shader, time_code) -> str:
+    st = shader.GetInput("st")
+    for attr in st.GetValueProducingAttributes() if st else []:
+        reader = UsdShade.Shader(attr.GetPrim())
+        if reader and str(reader.GetIdAttr().Get()).startswith("UsdPrimvarReader"):
+            return str(_value(reader, "varname", "st", time_code))
+    return "st"
+
+
+def _wrap(coord, mode, size):
+    if mode == "clamp":
+        return np.clip(coord, 0, size - 1), np.ones(coord.shape, bool)
+    if mode == "mirror":
+        period = np.mod(coord, 2 * size)
+        return np.where(period < size, period, 2 * size - 1 - period), np.ones(coord.shape, bool)
+    if mode == "black":
+        return np.clip(coord, 0, size - 1), (coord >= 0) & (coord < size)
+    return np.mod(coord, size), np.ones(coord.shape, bool)  # repeat, also for useMetadata
+
+
+def sample(texture: Texture, uv) -> np.ndarray:
+    """Bilinear lookup at (N, 2) st coordinates -> (N, 3) linear values."""
+    h, w = texture.image.shape[:2]
+    x = uv[:, 0] * w - 0.5
+    y = (1.0 - uv[:, 1]) * h - 0.5
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    out = np.zeros((len(uv), 4))
+    for dx, dy, weight in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        xi, xin = _wrap(x0 + dx, texture.wrap[0], w)
+        yi, yin = _wrap(y0 + dy, texture.wrap[1], h)
+        out += weight * texture.image[yi, xi] * (xin & yin)[:, None]
+    return out[:, texture.channels]
+
+
+def patch_means(texture: Texture, patch_uv) -> np.ndarray:
+    """(n, 3) mean texture value over patches whose corners have UVs ``patch_uv`` (n, 3, 2)."""
+    points = np.einsum("sc,ncd->nsd", PATCH_SAMPLES, patch_uv).reshape(-1, 2)
+    return sample(texture, points).reshape(len(patch_uv), len(PATCH_SAMPLES), 3).mean(axis=1)
