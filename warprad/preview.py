@@ -1,7 +1,9 @@
 """Render the bake from the stage's camera with a Warp ray-cast kernel.
 
 Each pixel's primary ray finds the closest patch; its colour interpolates the
-patch's three Cohen-Greenberg vertex values with the hit's barycentrics. The
+patch's three Cohen-Greenberg vertex values with the hit's barycentrics; back
+faces are see-through (surfaces are one-sided), so a closed room can be
+looked into from an outside camera. The
 image is tone-mapped like displayColor (linear x display scale, clipped) and
 then sRGB-encoded. Without a camera, an automatic three-quarter view frames the
 scene's bounding sphere.
@@ -14,7 +16,7 @@ import warp as wp
 
 from .scene import Camera
 
-BACK_FACE_GREY = 0.02  # back faces show dark so holes and flipped faces are visible
+MAX_BACK_FACES = 8  # back faces a primary ray may pass through before it gives up
 
 
 @wp.kernel
@@ -30,6 +32,7 @@ def render_radiosity(
     tan_half_width: float,
     tan_half_height: float,
     max_distance: float,
+    skip_distance: float,
     image: wp.array2d(dtype=wp.vec3),
 ):
     y, x = wp.tid()
@@ -38,14 +41,21 @@ def render_radiosity(
     sx = (2.0 * (float(x) + 0.5) / float(width) - 1.0) * tan_half_width
     sy = (1.0 - 2.0 * (float(y) + 0.5) / float(height)) * tan_half_height
     d = wp.normalize(forward + sx * right + sy * up)
-    query = wp.mesh_query_ray(mesh, position, d, max_distance)
+    origin = position
+    remaining = max_distance
     colour = wp.vec3(0.0)
-    if query.result:
+    for _layer in range(MAX_BACK_FACES):
+        query = wp.mesh_query_ray(mesh, origin, d, remaining)
+        if not query.result:
+            break
         f = query.face
         if query.sign > 0.0:
             colour = corner_value0[f] * query.u + corner_value1[f] * query.v + corner_value2[f] * (1.0 - query.u - query.v)
-        else:
-            colour = wp.vec3(BACK_FACE_GREY)
+            break
+        # Surfaces are one-sided: look through back faces (into a closed room from outside).
+        step = query.t + skip_distance
+        origin = origin + d * step
+        remaining = remaining - step
     image[y, x] = colour
 
 
@@ -83,7 +93,7 @@ def render_preview(result, resolution=512) -> np.ndarray:
         inputs=[
             rs.mesh.id, *values, wp.vec3(*(camera.position - rs.centre)), wp.vec3(*camera.forward),
             wp.vec3(*camera.right), wp.vec3(*camera.up), camera.tan_half_width, camera.tan_half_height,
-            distance_to_scene + 2.0 * rs.diagonal,
+            distance_to_scene + 2.0 * rs.diagonal, rs.ray_offset,
         ],
         outputs=[image],
         device=dev,
