@@ -226,3 +226,23 @@ def test_form_factor_export_round_trips(two_squares, tmp_path):
     assert faces[0, 1] == pytest.approx(parallel_rectangles_ff(1, 1, 1), rel=0.01) and faces[0, 0] == 0
     area = np.bincount(data["patch_face"], weights=data["patch_area"])
     assert area[0] * faces[0, 1] == pytest.approx(area[1] * faces[1, 0], rel=0.01)  # reciprocity
+
+
+def test_display_color_fallback_honours_its_interpolation(tmp_path):
+    path = author_stage(tmp_path / "dc.usda", [{"name": "Two", "faces": [[(0, 0, 0), (1, 0, 0), (1, 1, 0)], [(0, 0, 0), (1, 1, 0), (0, 1, 0)]]}])
+    stage = Usd.Stage.Open(str(path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Two"))
+    mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.uniform).Set([(0.1, 0.2, 0.3), (0.4, 0.5, 0.6)])
+    stage.Save()
+    from warprad.usd_in import read_scene
+
+    np.testing.assert_allclose(read_scene(path).face_rho, [(0.1, 0.2, 0.3), (0.4, 0.5, 0.6)])
+    mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex).Set([(0.0, 0.0, 0.0), (0.3, 0.3, 0.3), (0.6, 0.6, 0.6)] * 2)
+    stage.Save()
+    np.testing.assert_allclose(read_scene(path).face_rho[:, 0], [0.3, 0.3])
+
+
+def test_bake_accepts_an_open_stage(two_squares):
+    stage = Usd.Stage.Open(str(two_squares))
+    result = warprad.bake(stage)
+    assert result.face_radiosity[0, 0] == pytest.approx(0.5 * parallel_rectangles_ff(1, 1, 1), rel=0.01)

@@ -145,9 +145,9 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         points = source_point_values(patches.vertex_source_point, vertices, len(scene.points))
     result = BakeResult(
         scene, patches, ff, solution, settings, patch_b, faces, vertices, points,
-        display_scale(patch_b, patch_emission, patches.area), ray_scene, external, timer.timings_s,
+        display_scale(patch_b, patch_emission, patches.area), ray_scene, external_incident=external,
+        patch_rho=patch_rho, patch_emission=patch_emission, timings_s=timer.timings_s,
     )
-    result.patch_rho, result.patch_emission = patch_rho, patch_emission
     result.summary = summarize(result, channels)
     return result
 
