@@ -9,9 +9,9 @@ closest hit is the front of patch j. This estimates
 without evaluating the 1/r^2 kernel, so it stays finite for patches that share
 an edge, each row sums to <= 1 (= 1 in a closed scene, less what leaks), and it
 converges to the analytic value as rays grow. The 4-D sample (point on the
-patch, direction) is a Kronecker (R4) low-discrepancy sequence, one per face
-(each patch takes its own block of it), randomly rotated by ``seed`` and the
-face's identity (prim path, face index), so results are deterministic per seed and
+patch, direction) is a Kronecker (R4) low-discrepancy sequence with a random
+rotation per patch drawn from ``seed`` and the patch's identity (prim path,
+triangle, sub-triangle), so results are deterministic per seed and
 converge faster than independent random rays. Rays that hit a back face are
 counted as blocked (absorbed behind the surface) unless the patch is double
 sided, when its back-to-back twin receives them, and rays that hit nothing as
@@ -101,7 +101,6 @@ def cast_patch_rays(
     corner2: wp.array(dtype=wp.vec3),
     normals: wp.array(dtype=wp.vec3),
     seed_keys: wp.array(dtype=wp.int32),
-    face_ranks: wp.array(dtype=wp.int32),
     twins: wp.array(dtype=wp.int32),
     first_patch: int,
     rays_per_patch: int,
@@ -118,7 +117,7 @@ def cast_patch_rays(
         hit_patch[tid] = RAY_BLOCKED
         return
     state = wp.rand_init(seed, seed_keys[i])
-    index = wp.uint32(face_ranks[i]) * wp.uint32(rays_per_patch) + wp.uint32(tid - local * rays_per_patch)
+    index = wp.uint32(tid - local * rays_per_patch)
     u1 = kronecker(wp.uint32(wp.randi(state)), STEP_1, index)
     u2 = kronecker(wp.uint32(wp.randi(state)), STEP_2, index)
     u3 = kronecker(wp.uint32(wp.randi(state)), STEP_3, index)
@@ -157,7 +156,6 @@ class RayScene:
         self.corners = [wp.array(np.ascontiguousarray(corners[:, c]), dtype=wp.vec3, device=self.device) for c in range(3)]
         self.normals = wp.array(patches.normal.astype(np.float32), dtype=wp.vec3, device=self.device)
         self.seed_keys = wp.array(patches.seed_key.view(np.int32), dtype=wp.int32, device=self.device)
-        self.face_ranks = wp.array(patches.face_rank.view(np.int32), dtype=wp.int32, device=self.device)
         twin = patches.twin if patches.twin is not None else np.full(patches.count, -1)
         self.twins = wp.array(twin.astype(np.int32), dtype=wp.int32, device=self.device)
         # Scene-relative, well above float32 rounding of centred coordinates (~6e-8 * diagonal).
@@ -192,7 +190,7 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed):
     wp.launch(
         cast_patch_rays,
         dim=hits.shape[0],
-        inputs=[scene.mesh.id, *scene.corners, scene.normals, scene.seed_keys, scene.face_ranks, scene.twins, lo, rays_per_patch, seed, scene.ray_offset, scene.max_distance],
+        inputs=[scene.mesh.id, *scene.corners, scene.normals, scene.seed_keys, scene.twins, lo, rays_per_patch, seed, scene.ray_offset, scene.max_distance],
         outputs=[hits],
         device=scene.device,
     )

@@ -28,11 +28,9 @@ class Patches:
     normal: np.ndarray  # (n, 3) float64 unit front normal (zero for degenerate patches)
     vertex_source_point: np.ndarray  # (V,) int64 scene point the vertex sits on, or -1
     patch_size: float  # longest allowed patch edge, stage units
-    # Ray streams (see _ray_streams): the face's rotation key and the patch's
-    # block in the face's sequence; the same patch draws the same rays whatever
-    # order the meshes come in.
+    # Per-patch random-stream key from (prim path, triangle in mesh, sub-triangle):
+    # the same patch draws the same rays whatever order the meshes come in.
     seed_key: np.ndarray  # (n,) uint32
-    face_rank: np.ndarray | None = None  # (n,) uint32
     # Back-to-back twin of each patch of a doubleSided face, else -1.
     twin: np.ndarray | None = None
     # Source triangle of each patch and its corners' barycentric weights on that
@@ -64,9 +62,8 @@ def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0
     cross = np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
     length = np.linalg.norm(cross, axis=1)
     normal = np.divide(cross, length[:, None], out=np.zeros_like(cross), where=length[:, None] > 0)
-    seed_key, face_rank = _ray_streams(scene, patch_tri, sub_index)
+    seed_key = _seed_keys(scene, patch_tri, sub_index)
     patches = Patches(vertices, corners, scene.triangle_face[patch_tri], 0.5 * length, normal, vertex_source, patch_size, seed_key)
-    patches.face_rank = face_rank
     patches.twin = np.full(patches.count, -1, dtype=np.int64)
     patches.triangle, patches.bary = patch_tri, bary
     if scene.face_double_sided is not None and scene.face_double_sided.any():
@@ -85,32 +82,22 @@ def _add_back_sides(p: Patches, front):
     p.area = np.concatenate([p.area, p.area[front]])
     p.normal = np.concatenate([p.normal, -p.normal[front]])
     p.seed_key = np.concatenate([p.seed_key, p.seed_key[front] ^ np.uint32(0x5BD1E995)])
-    p.face_rank = np.concatenate([p.face_rank, p.face_rank[front]])
     p.triangle = np.concatenate([p.triangle, p.triangle[front]])
     p.bary = np.concatenate([p.bary, p.bary[front][:, ::-1]])
     p.twin = np.concatenate([p.twin, front])
     p.twin[front] = n + np.arange(len(front))
 
 
-def _ray_streams(scene: Scene, patch_tri, sub_index):
-    """Per patch: the random-rotation key of its face, and its rank among the face's patches.
-
-    All patches of a face share one rotated low-discrepancy sequence, patch r
-    taking its r-th block of rays, so the face as a whole is sampled by one
-    sequence (its form factors converge like QMC, not like independent patches).
-    Keys come from (prim path, face in mesh), ranks from (triangle, sub-triangle):
-    neither depends on the order the meshes come in.
-    """
+def _seed_keys(scene: Scene, patch_tri, sub_index):
     first_faces = np.array([m.first_face for m in scene.meshes])
-    face = scene.triangle_face[patch_tri]
-    mesh = np.searchsorted(first_faces, face, side="right") - 1
+    tri_mesh = np.searchsorted(first_faces, scene.triangle_face, side="right") - 1
+    first_tri = np.searchsorted(tri_mesh, np.arange(len(scene.meshes)))  # triangles are grouped by mesh
     path_hash = np.array([zlib.crc32(m.prim_path.encode()) for m in scene.meshes], dtype=np.uint64)
-    key = path_hash[mesh] << np.uint64(32) ^ (face - first_faces[mesh]).astype(np.uint64)
-    order = np.lexsort((sub_index, patch_tri, face))
-    group_start = np.searchsorted(face[order], face[order], side="left")
-    rank = np.empty(len(face), dtype=np.int64)
-    rank[order] = np.arange(len(face)) - group_start
-    return (_splitmix64(key) >> np.uint64(32)).astype(np.uint32), rank.astype(np.uint32)
+    mesh = tri_mesh[patch_tri]
+    x = path_hash[mesh] << np.uint64(32)
+    x ^= (patch_tri - first_tri[mesh]).astype(np.uint64) << np.uint64(12)
+    x ^= sub_index.astype(np.uint64)
+    return (_splitmix64(x) >> np.uint64(32)).astype(np.uint32)
 
 
 def _splitmix64(x):
