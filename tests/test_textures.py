@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 from PIL import Image
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
+from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
 import warprad
 from conftest import author_stage, parallel_rectangles_ff

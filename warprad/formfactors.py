@@ -107,6 +107,7 @@ def cast_patch_rays(
     seed: int,
     ray_offset: float,
     max_distance: float,
+    independent: int,
     hit_patch: wp.array(dtype=wp.int32),
 ):
     tid = wp.tid()
@@ -122,6 +123,12 @@ def cast_patch_rays(
     u2 = kronecker(wp.uint32(wp.randi(state)), STEP_2, index)
     u3 = kronecker(wp.uint32(wp.randi(state)), STEP_3, index)
     u4 = kronecker(wp.uint32(wp.randi(state)), STEP_4, index)
+    if independent != 0:  # plain Monte Carlo, for comparison
+        ray_state = wp.rand_init(seed_keys[i] ^ seed, int(index))
+        u1 = wp.randf(ray_state)
+        u2 = wp.randf(ray_state)
+        u3 = wp.randf(ray_state)
+        u4 = wp.randf(ray_state)
     a = corner0[i]
     s = wp.sqrt(u1)
     p = a * (1.0 - s) + corner1[i] * (s * (1.0 - u2)) + corner2[i] * (s * u2)
@@ -163,7 +170,12 @@ class RayScene:
         self.max_distance = 4.0 * self.diagonal
 
 
-def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, device="cpu", progress=None, ray_scene=None) -> FormFactors:
+SAMPLERS = ("qmc", "random")
+
+
+def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, device="cpu", progress=None, ray_scene=None,
+                         sampler="qmc") -> FormFactors:
+    """Estimate F; ``sampler`` "qmc" (rotated Kronecker, default) or "random" (independent rays)."""
     scene = ray_scene or RayScene(patches, device)
     n = patches.count
     per_launch = max(1, RAYS_PER_LAUNCH // rays_per_patch)
@@ -173,7 +185,7 @@ def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, d
     done = [0]
 
     def run(bounds):
-        result = _cast_range(scene, bounds, rays_per_patch, seed)
+        result = _cast_range(scene, bounds, rays_per_patch, seed, int(sampler == "random"))
         done[0] += bounds[1] - bounds[0]
         if progress:
             progress(done[0] / n)
@@ -184,13 +196,13 @@ def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, d
     return _assemble(parts, n, rays_per_patch)
 
 
-def _cast_range(scene: RayScene, bounds, rays_per_patch, seed):
+def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, independent):
     lo, hi = bounds
     hits = wp.empty((hi - lo) * rays_per_patch, dtype=wp.int32, device=scene.device)
     wp.launch(
         cast_patch_rays,
         dim=hits.shape[0],
-        inputs=[scene.mesh.id, *scene.corners, scene.normals, scene.seed_keys, scene.twins, lo, rays_per_patch, seed, scene.ray_offset, scene.max_distance],
+        inputs=[scene.mesh.id, *scene.corners, scene.normals, scene.seed_keys, scene.twins, lo, rays_per_patch, seed, scene.ray_offset, scene.max_distance, independent],
         outputs=[hits],
         device=scene.device,
     )

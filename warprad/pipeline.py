@@ -14,7 +14,7 @@ import warp as wp
 
 from . import formfactors, preview, sky, solver
 from .errors import WarpradError
-from .formfactors import FormFactors, RayScene, compute_form_factors
+from .formfactors import SAMPLERS, FormFactors, RayScene, compute_form_factors
 from .interpolate import face_values, source_point_values, vertex_radiosity
 from .patches import Patches, corner_attribute, make_patches
 from .scene import Scene
@@ -129,7 +129,9 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         ray_scene = RayScene(patches, device)
     with timer.stage("form_factors"):
         report = (lambda f: progress("form factors", f)) if progress else None
-        ff = compute_form_factors(patches, settings.rays_per_patch, settings.seed, device, report, ray_scene)
+        if settings.sampler not in SAMPLERS:
+            raise WarpradError(source, f"unknown sampler '{settings.sampler}' (choose from {', '.join(SAMPLERS)})")
+        ff = compute_form_factors(patches, settings.rays_per_patch, settings.seed, device, report, ray_scene, settings.sampler)
     with timer.stage("external_light"):
         external = sky.external_incident(scene, patches, ff, ray_scene, settings.sun_rays_per_patch, settings.seed)
     with timer.stage("solve"):

@@ -15,6 +15,8 @@ class BakeSettings:
     patch_size: float | None = None
     # Cosine-distributed rays cast from each patch to estimate its row of F.
     rays_per_patch: int = 512
+    # "qmc": a randomly rotated low-discrepancy sequence per patch; "random": independent rays.
+    sampler: str = "qmc"
     # Stop Gauss-Seidel when max|residual| / max|E| falls below this.
     tolerance: float = 1e-5
     max_iterations: int = 10000

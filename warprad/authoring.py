@@ -1,0 +1,78 @@
+"""Small stages authored from Python: grids, boxes and meshes with materials.
+
+Used by the tests, the benchmark and the examples. Positions are in stage
+units; faces wind counter-clockwise seen from their front.
+"""
+
+from pathlib import Path
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade
+
+
+def grid_quads(origin, u, v, nu, nv):
+    """nu x nv quads spanning origin + [0,1]u + [0,1]v, counter-clockwise around u x v."""
+    o, u, v = (np.asarray(x, dtype=float) for x in (origin, u, v))
+    return [
+        [o + u * i / nu + v * j / nv, o + u * (i + 1) / nu + v * j / nv, o + u * (i + 1) / nu + v * (j + 1) / nv, o + u * i / nu + v * (j + 1) / nv]
+        for j in range(nv)
+        for i in range(nu)
+    ]
+
+
+def box_faces(size=1.0, inward=True, n=1):
+    """The six walls of the cube [0, size]^3, each an n x n grid of quads facing in (or out)."""
+    s = float(size)
+    walls = [
+        ((0, 0, 0), (s, 0, 0), (0, s, 0)), ((0, 0, s), (s, 0, 0), (0, s, 0)),
+        ((0, 0, 0), (s, 0, 0), (0, 0, s)), ((0, s, 0), (s, 0, 0), (0, 0, s)),
+        ((0, 0, 0), (0, s, 0), (0, 0, s)), ((s, 0, 0), (0, s, 0), (0, 0, s)),
+    ]
+    centre = np.full(3, s / 2)
+    faces = []
+    for origin, u, v in walls:
+        quads = grid_quads(origin, u, v, n, n)
+        into = np.dot(np.cross(u, v), centre - np.asarray(origin, float)) > 0
+        faces.append([q if into == inward else q[::-1] for q in quads])
+    return faces
+
+
+def author_stage(path, meshes, meters_per_unit=1.0, up_axis="Y"):
+    """Write a stage of meshes: dicts with name, faces, and optional diffuse,
+    emissive, display_color, orientation, translate, scale."""
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageMetersPerUnit(stage, meters_per_unit)
+    UsdGeom.SetStageUpAxis(stage, up_axis)
+    root = UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(root.GetPrim())
+    for m in meshes:
+        points, counts, indices = [], [], []
+        for face in m["faces"]:
+            counts.append(len(face))
+            for p in face:
+                indices.append(len(points))
+                points.append(Gf.Vec3f(*map(float, p)))
+        mesh = UsdGeom.Mesh.Define(stage, f"/World/{m['name']}")
+        mesh.CreatePointsAttr(points)
+        mesh.CreateFaceVertexCountsAttr(counts)
+        mesh.CreateFaceVertexIndicesAttr(indices)
+        if "orientation" in m:
+            mesh.CreateOrientationAttr(m["orientation"])
+        if "translate" in m:
+            mesh.AddTranslateOp().Set(Gf.Vec3d(*m["translate"]))
+        if "scale" in m:
+            mesh.AddScaleOp().Set(Gf.Vec3f(*m["scale"]))
+        if "display_color" in m:
+            mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set([Gf.Vec3f(*m["display_color"])])
+        if "diffuse" in m or "emissive" in m:
+            material = UsdShade.Material.Define(stage, f"/World/Looks/{m['name']}")
+            shader = UsdShade.Shader.Define(stage, f"/World/Looks/{m['name']}/Surface")
+            shader.CreateIdAttr("UsdPreviewSurface")
+            if "diffuse" in m:
+                shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*m["diffuse"]))
+            if "emissive" in m:
+                shader.CreateInput("emissiveColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*m["emissive"]))
+            material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+            UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+    stage.GetRootLayer().Save()
+    return Path(path)
