@@ -52,3 +52,25 @@ def test_no_emission_gives_black_without_iterating():
     ff, _, rho, emission = random_system()
     result = solve_gauss_seidel(ff, rho, np.zeros_like(emission))
     assert result.iterations == 0 and not result.radiosity.any()
+
+
+def test_progressive_refinement_solves_the_shooting_system():
+    """With exactly reciprocal F (A_i F_ij = A_j F_ji), shooting and gathering agree."""
+    from warprad.solver import solve_progressive
+
+    rng = np.random.default_rng(5)
+    n = 40
+    area = rng.uniform(0.5, 2.0, n)
+    sym = rng.random((n, n)) * (rng.random((n, n)) < 0.3)
+    sym = sym + sym.T
+    np.fill_diagonal(sym, 0)
+    sym /= sym.sum(axis=1).max() / area.min()  # A_i F_ij = sym_ij keeps every row sum below 1
+    dense = sym / area[:, None]
+    csr = scipy.sparse.csr_matrix(dense.astype(np.float32))
+    ff = FormFactors(csr.indptr.astype(np.int64), csr.indices.astype(np.int32), csr.data.astype(np.float32),
+                     np.zeros(n, np.float32), np.zeros(n, np.float32), 0, 0)
+    rho = np.full((n, 1), 0.8)
+    emission = (rng.random((n, 1)) < 0.2).astype(float)
+    shot = solve_progressive(ff, rho, emission, area, tolerance=1e-10)
+    gathered = solve_gauss_seidel(ff, rho, emission, tolerance=1e-12)
+    np.testing.assert_allclose(shot.radiosity, gathered.radiosity, rtol=1e-5, atol=1e-9)

@@ -201,3 +201,37 @@ def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iteratio
 
 def solve_gauss_seidel(ff, rho, emission, tolerance=1e-5, max_iterations=10000, device="cpu", source=None, **options):
     return solve_radiosity(ff, rho, emission, tolerance, max_iterations, device, source, "gauss-seidel", **options)
+
+
+def solve_progressive(ff: FormFactors, rho, emission, area, tolerance=1e-5, max_shots=1_000_000) -> SolveResult:
+    """Progressive refinement (Southwell shooting, Cohen et al. 1988), a NumPy reference.
+
+    Repeatedly shoots the patch with the most unshot power A_i dB_i, using
+    reciprocity (F_ji = A_i F_ij / A_j) to spread it along row i of F; stops when
+    the largest unshot power is below ``tolerance`` x the emitted power. Because
+    it relies on reciprocity, it solves the transpose of the gathering system:
+    with estimated F its answer differs from Gauss-Seidel's by the estimator's
+    reciprocity error.
+    """
+    rho = np.asarray(rho, dtype=np.float64)
+    b = np.array(emission, dtype=np.float64)
+    unshot = b.copy()
+    area = np.asarray(area, dtype=np.float64)
+    power = area * unshot.sum(axis=1)
+    emitted = float(power.sum())
+    shots = 0
+    while shots < max_shots and emitted > 0:
+        i = int(np.argmax(power))
+        if power[i] <= tolerance * emitted:
+            break
+        lo, hi = ff.indptr[i], ff.indptr[i + 1]
+        j = ff.indices[lo:hi]
+        gain = rho[j] * ((area[i] * ff.values[lo:hi]) / np.maximum(area[j], 1e-300))[:, None] * unshot[i]
+        b[j] += gain
+        unshot[j] += gain
+        unshot[i] = 0.0
+        power[j] = area[j] * unshot[j].sum(axis=1)
+        power[i] = 0.0
+        shots += 1
+    relative = float(power.max(initial=0.0)) / emitted if emitted > 0 else 0.0
+    return SolveResult(b, shots, relative, float("nan"), float(np.max(rho.max(axis=1) * ff.row_sums(), initial=0.0)), "progressive")

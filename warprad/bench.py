@@ -1,0 +1,343 @@
+"""``python -m warprad.bench``: speed against error, where the time goes, and peers.
+
+Prints tables and writes ``bench_out/bench.json`` and ``bench_out/error_vs_time.png``.
+All timings are wall-clock seconds on this machine, medians over seeds, taken
+side by side in one run; errors are relative (|value / reference - 1|), RMS
+over seeds. ``--quick`` runs a reduced sweep.
+"""
+
+import argparse
+import json
+import math
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import warprad
+from warprad.analytic import coaxial_disks_ff, parallel_rectangles_ff, perpendicular_rectangles_ff
+from warprad.authoring import author_stage, box_faces
+
+ROOT = Path(__file__).resolve().parent.parent
+CORNELL = ROOT / "usd_scenes" / "cornell_box.usda"
+CORNELL_GRID = ROOT / "usd_scenes" / "cornell_grid.usda"
+MITSUBA_REFERENCE = ROOT / "tests" / "data" / "cornell_grid_mitsuba.json"
+SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
+
+
+def _emitter_receiver(folder, name, emitter_face):
+    return author_stage(folder / f"{name}.usda", [
+        {"name": "Receiver", "faces": [SQUARE], "diffuse": (0.5,) * 3},
+        {"name": "Emitter", "faces": [emitter_face], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+    ])
+
+
+def build_cases(folder: Path) -> dict:
+    """name -> (stage path, error function of a BakeResult)."""
+    parallel = _emitter_receiver(folder, "parallel", [(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)])
+    perpendicular = _emitter_receiver(folder, "perpendicular", [(0, 0, 0), (0, 1, 0), (0, 1, 1), (0, 0, 1)])
+    ring = np.linspace(0, 2 * math.pi, 128, endpoint=False)  # inscribed 128-gons: area within 0.04 % of the disks
+    disk = lambda z: [(math.cos(a), math.sin(a), z) for a in ring]  # noqa: E731
+    disks = author_stage(folder / "disks.usda", [
+        {"name": "Receiver", "faces": [disk(0.0)], "diffuse": (0.5,) * 3},
+        {"name": "Emitter", "faces": [disk(1.0)[::-1]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+    ])
+    walls = box_faces()
+    power = author_stage(folder / "power.usda", [
+        {"name": "Box", "faces": [q for w in walls[1:] for q in w], "diffuse": (0.9,) * 3},
+        {"name": "Light", "faces": walls[0], "diffuse": (0.9,) * 3, "emissive": (1, 1, 1)},
+    ])
+    cases = {
+        "parallel squares": (parallel, lambda r: abs(r.face_radiosity[0, 0] / (0.5 * parallel_rectangles_ff(1, 1, 1)) - 1)),
+        "perpendicular squares": (perpendicular, lambda r: abs(r.face_radiosity[0, 0] / (0.5 * perpendicular_rectangles_ff(1, 1, 1)) - 1)),
+        "coaxial disks": (disks, lambda r: abs(r.face_radiosity[0, 0] / (0.5 * coaxial_disks_ff(1, 1, 1)) - 1)),
+        "power balance rho=0.9": (power, _power_error),
+    }
+    if MITSUBA_REFERENCE.is_file() and CORNELL_GRID.is_file():
+        cases["cornell vs mitsuba (rms)"] = (CORNELL_GRID, cornell_error)
+    return cases
+
+
+def _power_error(r):
+    total = (r.patches.area[:, None] * r.patch_radiosity).sum() / 3
+    return abs(total / (1.0 / (1 - 0.9)) - 1)  # the light face has area 1 and E = 1
+
+
+def cornell_error(r, reduce=lambda e: float(np.sqrt(np.mean(e**2)))):
+    reference = json.loads(MITSUBA_REFERENCE.read_text())
+    faces = reference.get("faces", reference)
+    errors = []
+    for mesh in r.scene.meshes:
+        ref = faces.get(mesh.prim_path)
+        if ref is None:
+            continue
+        mean = np.asarray(ref["mean"] if isinstance(ref, dict) else [f[0] for f in ref], dtype=float)
+        ours = r.face_radiosity[mesh.first_face:mesh.first_face + mesh.face_count]
+        lit = mean.mean(axis=1) > 1e-3 * mean.max()
+        errors.append((ours[lit] / np.maximum(mean[lit], 1e-12) - 1).reshape(-1))
+    return reduce(np.concatenate(errors)) if errors else float("nan")
+
+
+def bake_seconds(result) -> float:
+    return sum(v for k, v in result.timings_s.items() if k not in ("kernel_load", "write", "preview"))
+
+
+def sweep(cases, quick):
+    knobs = {
+        "rays_per_patch": [64, 256, 1024] if quick else [64, 128, 256, 512, 1024, 2048],
+        "patch_size_rel": [1 / 8, 1 / 24] if quick else [1 / 8, 1 / 16, 1 / 24, 1 / 32],
+        "sampler=random, rays_per_patch": [64, 256, 1024] if quick else [64, 128, 256, 512, 1024, 2048],
+        "tolerance": [1e-2, 1e-5] if quick else [1e-2, 1e-3, 1e-5, 1e-7],
+    }
+    seeds = range(2 if quick else 5)
+    rows = []
+    for case, (path, error_of) in cases.items():
+        for knob, values in knobs.items():
+            for value in values:
+                setting = {"rays_per_patch" if "rays" in knob else knob: value}
+                if knob.startswith("sampler=random"):
+                    setting["sampler"] = "random"
+                runs = [warprad.bake(path, seed=s, **setting) for s in (seeds if "cornell" not in case else [0])]
+                errors = [error_of(r) for r in runs]
+                rows.append({"case": case, "knob": knob, "value": value, "time_s": float(np.median([bake_seconds(r) for r in runs])),
+                             "error": float(np.sqrt(np.mean(np.square(errors)))), "patches": runs[0].patches.count})
+                print(f"  {case:26s} {knob:32s} {value:<10.4g} {rows[-1]['time_s']:8.3f} s  error {100 * rows[-1]['error']:8.4f} %", flush=True)
+    return rows
+
+
+def stage_times():
+    """Where the time goes on the bundled Cornell box, warm and with a cold kernel cache."""
+    with tempfile.TemporaryDirectory() as folder:
+        result = warprad.bake(CORNELL)
+        result.write(Path(folder) / "c.usda", Path(folder) / "c.png")
+        warm = dict(result.timings_s)
+        code = ("import json, sys, warp; warp.config.kernel_cache_dir = sys.argv[1]; import warprad, time; t = time.perf_counter(); "
+                "r = warprad.bake(sys.argv[2]); print(json.dumps(dict(r.timings_s, total_process=time.perf_counter() - t)))")
+        cold = json.loads(subprocess.run([sys.executable, "-c", code, str(Path(folder) / "cache"), str(CORNELL)],
+                                         capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1])
+    return {"warm": warm, "cold": cold, "patches": result.patches.count, "rays": result.form_factors.rays_cast}
+
+
+import warp as wp  # noqa: E402
+
+
+@wp.kernel
+def _closest_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), max_t: float,
+                    hit: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    q = wp.mesh_query_ray(mesh, origins[i], dirs[i], max_t)
+    hit[i] = wp.where(q.result, q.face, -1)
+
+
+@wp.kernel
+def _anyhit_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), max_t: float,
+                   hit: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    hit[i] = wp.where(wp.mesh_query_ray_anyhit(mesh, origins[i], dirs[i], max_t), 1, 0)
+
+
+def _threaded_rate(kernel, rs, o, d, hit, n):
+    """Disjoint halves launched from threads (Warp's CPU launch releases the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    workers = os.cpu_count() or 1
+    bounds = np.linspace(0, n, workers + 1).astype(int)
+
+    def run(k):
+        lo, hi = bounds[k], bounds[k + 1]
+        wp.launch(kernel, dim=hi - lo, inputs=[rs.mesh.id, o[lo:hi], d[lo:hi], rs.max_distance], outputs=[hit[lo:hi]])
+
+    start = time.perf_counter()
+    with ThreadPoolExecutor(workers) as pool:
+        list(pool.map(run, range(workers)))
+    return n / (time.perf_counter() - start) / 1e6
+
+
+def ray_throughput(quick):
+    """Warp closest-hit and any-hit against Embree on the same rays, per core."""
+    from warprad.formfactors import RayScene
+    from warprad.patches import make_patches
+    from warprad.usd_in import read_scene
+
+    scene = read_scene(CORNELL)
+    patches = make_patches(scene, scene.diagonal() / (100 if quick else 180))
+    rs = RayScene(patches, "cpu")
+    rng = np.random.default_rng(0)
+    n = 200_000 if quick else 1_000_000
+    lo, hi = patches.vertices.min(axis=0), patches.vertices.max(axis=0)
+    origins = (rng.uniform(lo + 0.05 * (hi - lo), hi - 0.05 * (hi - lo), (n, 3)) - rs.centre).astype(np.float32)
+    dirs = rng.normal(size=(n, 3))
+    dirs = (dirs / np.linalg.norm(dirs, axis=1, keepdims=True)).astype(np.float32)
+    o, d = wp.array(origins, dtype=wp.vec3), wp.array(dirs, dtype=wp.vec3)
+    hit = wp.zeros(n, dtype=wp.int32)
+    out = {"triangles": int(patches.count), "rays": n}
+    for name, kernel in (("warp closest-hit", _closest_kernel), ("warp any-hit", _anyhit_kernel)):
+        wp.launch(kernel, dim=n, inputs=[rs.mesh.id, o, d, rs.max_distance], outputs=[hit])  # compile, warm up
+        start = time.perf_counter()
+        wp.launch(kernel, dim=n, inputs=[rs.mesh.id, o, d, rs.max_distance], outputs=[hit])
+        wp.synchronize()
+        out[name] = n / (time.perf_counter() - start) / 1e6
+        out[name + ", all cores"] = _threaded_rate(kernel, rs, o, d, hit, n)
+    try:
+        import trimesh
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+        tm = trimesh.Trimesh(patches.vertices - rs.centre, patches.corners, process=False)
+        embree = RayMeshIntersector(tm)
+        for name, call in (("embree closest-hit", embree.intersects_first), ("embree any-hit", embree.intersects_any)):
+            call(origins[:1000], dirs[:1000])
+            start = time.perf_counter()
+            call(origins, dirs)
+            out[name] = n / (time.perf_counter() - start) / 1e6
+    except ImportError as exc:
+        out["embree"] = f"not installed ({exc})"
+    return out
+
+
+def solver_comparison(folder: Path, quick):
+    from warprad.pipeline import bake
+    from warprad.solver import solve_progressive, solve_radiosity
+
+    rows = []
+    for rho in (0.5, 0.9, 0.99):
+        path = author_stage(folder / f"furnace_{rho}.usda", [{"name": "Box", "faces": [q for w in box_faces() for q in w],
+                                                            "diffuse": (rho,) * 3, "emissive": (1, 1, 1)}])
+        base = bake(path, patch_size_rel=1 / 8)
+        ff, area = base.form_factors, base.patches.area
+        r, e = np.full((ff.count, 1), rho), np.ones((ff.count, 1))
+        exact = 1 / (1 - rho)
+        methods = [("gauss-seidel", {}), ("gauss-seidel + coarse", {"coarse_correction": True}), ("jacobi", {"method": "jacobi"}),
+                   ("jacobi + coarse", {"method": "jacobi", "coarse_correction": True}), ("sor 1.5", {"method": "sor", "omega": 1.5})]
+        for name, options in methods:
+            options = {"coarse_correction": False, **options}
+            start = time.perf_counter()
+            s = solve_radiosity(ff, r, e, 1e-6, 100000, "cpu", None, area=area, **options)
+            rows.append({"rho": rho, "method": name, "iterations": s.iterations, "time_s": time.perf_counter() - start,
+                         "error": float(np.abs(s.radiosity / exact - 1).max())})
+        start = time.perf_counter()
+        s = solve_progressive(ff, r, e, area, 1e-6)
+        rows.append({"rho": rho, "method": "progressive (numpy)", "iterations": s.iterations, "time_s": time.perf_counter() - start,
+                     "error": float(np.abs(s.radiosity / exact - 1).max())})
+    return rows
+
+
+def scaling(quick):
+    code = ("import json, resource, sys, time, warprad; t = time.perf_counter(); r = warprad.bake(sys.argv[1], patch_size_rel=float(sys.argv[2])); "
+            "print(json.dumps({'patches': r.patches.count, 'links': r.form_factors.nnz, 'time_s': time.perf_counter() - t, "
+            "'bake_s': sum(v for k, v in r.timings_s.items() if k != 'kernel_load'), "
+            "'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))")
+    rows = []
+    for rel in ([1 / 12, 1 / 40] if quick else [1 / 12, 1 / 40, 1 / 80, 1 / 120]):
+        proc = subprocess.run([sys.executable, "-c", code, str(CORNELL), str(rel)], capture_output=True, text=True, check=True)
+        rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        print(f"  {rows[-1]['patches']:8d} patches  {rows[-1]['bake_s']:8.2f} s  {rows[-1]['peak_rss_mb']:8.0f} MB", flush=True)
+    n = np.log([r["patches"] for r in rows])
+    fit = {"time_exponent": float(np.polyfit(n, np.log([r["bake_s"] for r in rows]), 1)[0]),
+           "memory_exponent": float(np.polyfit(n, np.log([r["peak_rss_mb"] for r in rows]), 1)[0])}
+    return rows, fit
+
+
+def what_the_scene_needs(folder: Path):
+    """What the grey channel and hemisphere casting save, and what a link threshold would drop."""
+    from warprad.solver import solve_radiosity
+
+    furnace = author_stage(folder / "grey.usda", [{"name": "Box", "faces": [q for w in box_faces() for q in w],
+                                                   "diffuse": (0.9,) * 3, "emissive": (1, 1, 1)}])
+    r = warprad.bake(furnace, patch_size_rel=1 / 16)
+    times = {}
+    for channels in (1, 3):
+        start = time.perf_counter()
+        solve_radiosity(r.form_factors, np.full((r.patches.count, channels), 0.9), np.ones((r.patches.count, channels)), 1e-6,
+                        area=r.patches.area)
+        times[channels] = time.perf_counter() - start
+    cornell = warprad.bake(CORNELL)
+    p = cornell.patches
+    centroid = p.vertices[p.corners].mean(axis=1)
+    rng = np.random.default_rng(1)
+    i, j = rng.integers(0, p.count, 200_000), rng.integers(0, p.count, 200_000)
+    towards = centroid[j] - centroid[i]
+    away = (np.einsum("ij,ij->i", p.normal[i], towards) <= 0) | (np.einsum("ij,ij->i", p.normal[j], -towards) <= 0)
+    counts = np.round(cornell.form_factors.values * cornell.form_factors.rays_per_patch)
+    return {"grey_solve_s": times[1], "rgb_solve_s": times[3],
+            "pairs_facing_away_fraction": float(away.mean()), "patch_pairs": int(p.count) ** 2,
+            "single_ray_links_fraction": float((counts == 1).mean()),
+            "single_ray_links_row_mass_mean": float((cornell.form_factors.values * (counts == 1)).sum() / p.count)}
+
+
+def plot(rows, path):
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print(f"  (matplotlib not installed: no plot; pip install -e '.[bench]')")
+        return
+    cases = sorted({r["case"] for r in rows})
+    fig, axes = plt.subplots(1, len(cases), figsize=(4.2 * len(cases), 3.8), squeeze=False)
+    for ax, case in zip(axes[0], cases):
+        for knob in sorted({r["knob"] for r in rows}):
+            sel = [r for r in rows if r["case"] == case and r["knob"] == knob]
+            ax.loglog([r["time_s"] for r in sel], [max(r["error"], 1e-7) * 100 for r in sel], "o-", label=knob, markersize=3)
+        ax.set_title(case, fontsize=9)
+        ax.set_xlabel("bake time (s)")
+        ax.set_ylabel("error (%)")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m warprad.bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="a reduced sweep (a few minutes)")
+    parser.add_argument("--out", type=Path, default=Path("bench_out"))
+    parser.add_argument("--only", nargs="*", default=None,
+                        help="sections: sweep stages rays solvers scaling needs")
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    only = set(args.only or ["sweep", "stages", "rays", "solvers", "scaling", "needs"])
+    report = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}", "warprad": warprad.__version__}
+    print(f"warprad {warprad.__version__} benchmark on {report['machine']}")
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        if "sweep" in only:
+            print("\nspeed against error (median bake time over seeds, RMS error)")
+            report["sweep"] = sweep(build_cases(folder), args.quick)
+            plot(report["sweep"], args.out / "error_vs_time.png")
+        if "stages" in only:
+            print("\nwhere the time goes: bundled Cornell box at default settings")
+            report["stages"] = stage_times()
+            for mode in ("warm", "cold"):
+                print(f"  {mode:5s} " + ", ".join(f"{k} {v:.2f}s" for k, v in report["stages"][mode].items()))
+        if "rays" in only:
+            print("\nray throughput, Mrays/s (same rays, same mesh; one core unless it says all cores)")
+            report["rays"] = ray_throughput(args.quick)
+            for k, v in report["rays"].items():
+                print(f"  {k:22s} {v if isinstance(v, (int, str)) else f'{v:.2f}'}")
+        if "solvers" in only:
+            print("\nsolvers on the closed furnace box (tolerance 1e-6): sweeps, time, max error against E / (1 - rho)")
+            report["solvers"] = solver_comparison(folder, args.quick)
+            for r in report["solvers"]:
+                print(f"  rho {r['rho']:<5} {r['method']:22s} {r['iterations']:7d} it  {r['time_s']:8.3f} s  error {r['error']:.2e}")
+        if "scaling" in only:
+            print("\nscaling on the Cornell box (512 rays per patch)")
+            report["scaling"], report["scaling_fit"] = scaling(args.quick)
+            print(f"  time ~ patches^{report['scaling_fit']['time_exponent']:.2f}, peak memory ~ patches^{report['scaling_fit']['memory_exponent']:.2f}")
+        if "needs" in only:
+            print("\nmodel only what the scene needs")
+            report["needs"] = what_the_scene_needs(folder)
+            for k, v in report["needs"].items():
+                print(f"  {k:34s} {v:.4g}")
+    (args.out / "bench.json").write_text(json.dumps(report, indent=1))
+    print(f"\nwrote {args.out / 'bench.json'}" + (f" and {args.out / 'error_vs_time.png'}" if "sweep" in only else ""))
+
+
+if __name__ == "__main__":
+    main()
