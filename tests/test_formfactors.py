@@ -8,14 +8,12 @@ from conftest import author_stage, box_faces, parallel_rectangles_ff, perpendicu
 
 
 def face_form_factors(result):
-    """Face-to-face F_IJ = sum_{i in I} A_i F_ij / A_I from the patch CSR."""
-    ff, p = result.form_factors, result.patches
-    rows = np.repeat(np.arange(ff.count), np.diff(ff.indptr))
-    nf = result.scene.face_count
-    F = np.zeros((nf, nf))
-    np.add.at(F, (p.face[rows], p.face[ff.indices]), p.area[rows] * ff.values)
-    area = np.bincount(p.face, weights=p.area, minlength=nf)
-    return F / area[:, None], area
+    """Face-to-face F_IJ and the faces' visible areas."""
+    from warprad.pipeline import visible_area
+
+    p = result.patches
+    area = np.bincount(p.face, weights=visible_area(p, result.form_factors), minlength=result.scene.face_count)
+    return result.face_form_factors().toarray(), area
 
 
 @pytest.fixture(scope="module")

@@ -72,7 +72,8 @@ def test_rows_reciprocity_energy_and_b_at_least_e(scene):
     ff = r.form_factors
     sums = ff.row_sums()
     assert np.all(sums <= 1 + 1e-6)
-    np.testing.assert_allclose(sums + ff.escaped + ff.blocked, np.where(r.patches.area > 0, 1.0, 0.0) + (r.patches.area == 0) * ff.blocked, atol=1e-6)
+    seen = (r.patches.area > 0) & (ff.covered < 1)  # patches with a visible part account for every ray from it
+    np.testing.assert_allclose((sums + ff.escaped + ff.blocked)[seen], 1.0, atol=1e-6)
     if closed:  # only the bottoms of blocks resting on the floor see out, and they carry no light
         assert r.summary["energy"]["escaped"] <= 1e-3 * r.summary["energy"]["emitted"]
     F, area = face_form_factors(r)

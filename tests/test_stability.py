@@ -203,3 +203,21 @@ def test_flipped_faces_in_a_closed_mesh_are_warned_about(tmp_path):
     assert np.all(np.isfinite(result.face_radiosity))
     consistent = author_stage(tmp_path / "ok.usda", [{"name": "Box", "faces": [q for w in box_faces() for q in w], "emissive": (1, 1, 1)}])
     assert not any("flipped" in w for w in warprad.bake(consistent).scene.warnings)
+
+
+def test_a_floor_running_under_a_block_equals_one_cut_around_it(tmp_path):
+    """Buried floor must not dilute the light the visible floor passes on (covered rays)."""
+    block = [[tuple(np.asarray(p) * 0.5 + (0.5, 0.5, 0)) for p in q] for wall in box_faces(inward=False) for q in wall]
+    emitter = {"name": "E", "faces": [[(-1, -1, 2), (-1, 2, 2), (2, 2, 2), (2, -1, 2)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}
+    whole = [[(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]]
+    cut = grid_quads((0, 0, 0), (1, 0, 0), (0, 1, 0), 2, 2)[:3]  # the quarter under the block left out
+    values = {}
+    for name, floor in (("whole", whole), ("cut", cut)):
+        path = author_stage(tmp_path / f"{name}.usda", [{"name": "Floor", "faces": floor, "diffuse": (0.8,) * 3},
+                                                        {"name": "Block", "faces": block, "diffuse": (0.8,) * 3}, emitter])
+        result = warprad.bake(path)
+        block_mesh = result.scene.meshes[1]
+        values[name] = result.face_radiosity[block_mesh.first_face:block_mesh.first_face + 6, 0]
+        if name == "whole":
+            assert result.form_factors.covered[result.patches.face == 0].mean() == pytest.approx(0.25, abs=0.01)
+    np.testing.assert_allclose(values["whole"], values["cut"], rtol=0.01)  # Monte Carlo noise: other patches

@@ -11,7 +11,6 @@ import json
 import math
 import os
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -69,19 +68,10 @@ def _power_error(r):
     return abs(total / (1.0 / (1 - 0.9)) - 1)  # the light face has area 1 and E = 1
 
 
-def cornell_error(r, reduce=lambda e: float(np.sqrt(np.mean(e**2)))):
-    reference = json.loads(MITSUBA_REFERENCE.read_text())
-    faces = reference.get("faces", reference)
-    errors = []
-    for mesh in r.scene.meshes:
-        ref = faces.get(mesh.prim_path)
-        if ref is None:
-            continue
-        mean = np.asarray(ref["mean"] if isinstance(ref, dict) else [f[0] for f in ref], dtype=float)
-        ours = r.face_radiosity[mesh.first_face:mesh.first_face + mesh.face_count]
-        lit = mean.mean(axis=1) > 1e-3 * mean.max()
-        errors.append((ours[lit] / np.maximum(mean[lit], 1e-12) - 1).reshape(-1))
-    return reduce(np.concatenate(errors)) if errors else float("nan")
+def cornell_error(r):
+    from warprad.validation import load_reference, relative_errors, rms_and_max
+
+    return rms_and_max(relative_errors(r, load_reference(MITSUBA_REFERENCE))[1])[0]
 
 
 def bake_seconds(result) -> float:
@@ -277,7 +267,7 @@ def plot(rows, path):
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        print(f"  (matplotlib not installed: no plot; pip install -e '.[bench]')")
+        print("  (matplotlib not installed: no plot; pip install -e '.[bench]')")
         return
     cases = sorted({r["case"] for r in rows})
     fig, axes = plt.subplots(1, len(cases), figsize=(4.2 * len(cases), 3.8), squeeze=False)

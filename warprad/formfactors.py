@@ -14,7 +14,11 @@ rotation per patch drawn from ``seed`` and the patch's identity (prim path,
 triangle, sub-triangle), so results are deterministic per seed and
 converge faster than independent random rays. Rays that hit a back face are
 counted as blocked (absorbed behind the surface) unless the patch is double
-sided, when its back-to-back twin receives them, and rays that hit nothing as
+sided, when its back-to-back twin receives them. A blocked ray whose origin is
+buried (its normal and four 60-degree probes all meet back faces too, as
+under a block standing on the floor) is "covered": it is left out, so F is
+estimated over the patch's visible part only and a partly covered patch does
+not pass a diluted radiosity on to what sees it. Rays that hit nothing are
 escaped; neither is stored. Storage is CSR: only pairs that exchanged a ray.
 """
 
@@ -31,6 +35,8 @@ from .warp_setup import init_warp
 
 RAY_ESCAPED = -1
 RAY_BLOCKED = -2
+RAY_COVERED = -3  # started at a point buried under other geometry (e.g. floor under a block)
+COVER_PROBE_TILT = 0.5  # cos of the probes' tilt from the normal (60 degrees)
 # Generalised golden ratio for 4-D (root of x^5 = x + 1), as 32-bit fixed-point steps.
 _PHI4 = 1.1673039782614187
 KRONECKER_STEPS = tuple(int((1.0 / _PHI4 ** (d + 1)) % 1.0 * 2**32) for d in range(4))
@@ -49,6 +55,10 @@ class FormFactors:
     blocked: np.ndarray  # (n,) float32 fraction of rays that hit a back face
     rays_per_patch: int
     rays_cast: int
+    # Fraction of each patch buried under other geometry (rays from there all met
+    # back faces, as do normal and tilted probes): F, escaped and blocked are per
+    # ray from the visible part, which is what other patches see.
+    covered: np.ndarray | None = None  # (n,) float32
 
     @property
     def count(self) -> int:
@@ -134,7 +144,20 @@ def cast_patch_rays(
     p = a * (1.0 - s) + corner1[i] * (s * (1.0 - u2)) + corner2[i] * (s * u2)
     t = wp.normalize(corner1[i] - a)
     d = cosine_direction(u3, u4, n, t, wp.cross(n, t))
-    query = wp.mesh_query_ray(mesh, p + n * ray_offset, d, max_distance)
+    origin = p + n * ray_offset
+    hit = front_hit(mesh, normals, twins, origin, d, max_distance)
+    if hit == RAY_BLOCKED:
+        b = wp.cross(n, t)
+        if back_face_everywhere(mesh, normals, twins, origin, n, t, b, max_distance):
+            hit = RAY_COVERED
+    hit_patch[tid] = hit
+
+
+@wp.func
+def front_hit(mesh: wp.uint64, normals: wp.array(dtype=wp.vec3), twins: wp.array(dtype=wp.int32), origin: wp.vec3,
+              d: wp.vec3, max_distance: float) -> int:
+    """The patch whose front the ray hits first, or RAY_ESCAPED / RAY_BLOCKED."""
+    query = wp.mesh_query_ray(mesh, origin, d, max_distance)
     hit = RAY_ESCAPED
     if query.result:
         hit = query.face
@@ -142,7 +165,27 @@ def cast_patch_rays(
             hit = twins[hit]  # the back of a double-sided patch is its twin
         if hit < 0:
             hit = RAY_BLOCKED
-    hit_patch[tid] = hit
+    return hit
+
+
+@wp.func
+def back_face_everywhere(mesh: wp.uint64, normals: wp.array(dtype=wp.vec3), twins: wp.array(dtype=wp.int32),
+                         origin: wp.vec3, n: wp.vec3, t: wp.vec3, b: wp.vec3, max_distance: float) -> bool:
+    """True when the normal and four 60-degree probes all hit back faces: the point is buried."""
+    if front_hit(mesh, normals, twins, origin, n, max_distance) != RAY_BLOCKED:
+        return False
+    sin_tilt = wp.sqrt(1.0 - COVER_PROBE_TILT * COVER_PROBE_TILT)
+    for k in range(4):
+        side = t
+        if k == 1:
+            side = b
+        elif k == 2:
+            side = -t
+        elif k == 3:
+            side = -b
+        if front_hit(mesh, normals, twins, origin, COVER_PROBE_TILT * n + sin_tilt * side, max_distance) != RAY_BLOCKED:
+            return False
+    return True
 
 
 class RayScene:
@@ -207,25 +250,28 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, independent):
         device=scene.device,
     )
     hits = hits.numpy().reshape(hi - lo, rays_per_patch)
-    escaped = (hits == RAY_ESCAPED).mean(axis=1)
-    blocked = (hits == RAY_BLOCKED).mean(axis=1)
+    covered = (hits == RAY_COVERED).sum(axis=1)
+    uncovered = np.maximum(rays_per_patch - covered, 1)  # rays from the patch's visible part
+    escaped = (hits == RAY_ESCAPED).sum(axis=1) / uncovered
+    blocked = (hits == RAY_BLOCKED).sum(axis=1) / uncovered
     rows = np.repeat(np.arange(lo, hi, dtype=np.int64), rays_per_patch).reshape(hits.shape)
     ok = hits >= 0
     keys, counts = np.unique(rows[ok] * scene.normals.shape[0] + hits[ok], return_counts=True)
-    return keys, counts, escaped, blocked
+    return keys, counts, escaped, blocked, covered / rays_per_patch, uncovered
 
 
 def _assemble(parts, n, rays_per_patch) -> FormFactors:
-    keys = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, np.int64)
-    counts = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.int64)
+    join = lambda k, dtype: np.concatenate([p[k] for p in parts]).astype(dtype) if parts else np.zeros(0, dtype)  # noqa: E731
+    keys, counts, uncovered = join(0, np.int64), join(1, np.int64), join(5, np.int64)
     rows, cols = np.divmod(keys, n)
     indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))]).astype(np.int64)
     return FormFactors(
         indptr=indptr,
         indices=cols.astype(np.int32),
-        values=(counts / rays_per_patch).astype(np.float32),
-        escaped=np.concatenate([p[2] for p in parts]).astype(np.float32) if parts else np.zeros(0, np.float32),
-        blocked=np.concatenate([p[3] for p in parts]).astype(np.float32) if parts else np.zeros(0, np.float32),
+        values=(counts / uncovered[rows]).astype(np.float32),
+        escaped=join(2, np.float32),
+        blocked=join(3, np.float32),
         rays_per_patch=rays_per_patch,
         rays_cast=n * rays_per_patch,
+        covered=join(4, np.float32),
     )

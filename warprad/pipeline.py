@@ -57,15 +57,17 @@ class BakeResult:
         """Face-to-face view factors F_IJ = sum_{i in I} A_i F_ij / A_I as a scipy CSR matrix.
 
         Faces are numbered as in the scene (``scene.meshes`` gives each mesh's
-        range); rows of emitter-only UsdLux lights are included.
+        range); rows of emitter-only UsdLux lights are included. Areas are the
+        visible ones (parts buried under other geometry left out).
         """
         import scipy.sparse
 
         ff, p = self.form_factors, self.patches
         rows = np.repeat(np.arange(ff.count), np.diff(ff.indptr))
         n = self.scene.face_count
-        flow = scipy.sparse.coo_matrix((p.area[rows] * ff.values, (p.face[rows], p.face[ff.indices])), shape=(n, n)).tocsr()
-        area = np.bincount(p.face, weights=p.area, minlength=n)
+        visible = visible_area(p, ff)
+        flow = scipy.sparse.coo_matrix((visible[rows] * ff.values, (p.face[rows], p.face[ff.indices])), shape=(n, n)).tocsr()
+        area = np.bincount(p.face, weights=visible, minlength=n)
         return scipy.sparse.diags(np.divide(1.0, area, out=np.zeros(n), where=area > 0)) @ flow
 
     def export_form_factors(self, path):
@@ -74,8 +76,9 @@ class BakeResult:
         Arrays: ``indptr``, ``indices``, ``values`` (F_ij, dimensionless, row i
         = fraction of patch i's emitted power reaching j), ``patch_area``
         (stage units^2), ``patch_face`` (global face index), ``mesh_paths`` and
-        ``mesh_first_face`` (face ranges per mesh), ``escaped`` and ``blocked``
-        per patch, and ``meters_per_unit``. Written whole or not at all.
+        ``mesh_first_face`` (face ranges per mesh), ``escaped``, ``blocked`` and
+        ``covered`` (buried fraction; rows are per visible area) per patch, and
+        ``meters_per_unit``. Written whole or not at all.
         """
         import io
 
@@ -86,7 +89,8 @@ class BakeResult:
             "indptr": ff.indptr, "indices": ff.indices, "values": ff.values, "patch_area": p.area, "patch_face": p.face,
             "mesh_paths": np.array([m.prim_path for m in self.scene.meshes]),
             "mesh_first_face": np.array([m.first_face for m in self.scene.meshes]),
-            "escaped": ff.escaped, "blocked": ff.blocked, "meters_per_unit": np.float64(self.scene.meters_per_unit),
+            "escaped": ff.escaped, "blocked": ff.blocked, "covered": ff.covered,
+            "meters_per_unit": np.float64(self.scene.meters_per_unit),
         }
         buffer = io.BytesIO()
         np.savez_compressed(buffer, **arrays)
@@ -138,11 +142,12 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         rho, emission, channels = _patch_channels(patch_rho, patch_emission, external)
         solution = solve_radiosity(
             ff, rho, emission, settings.tolerance, settings.max_iterations, device, source,
-            settings.solver, settings.sor_omega, settings.coarse_correction, patches.area, settings.solver_precision,
+            settings.solver, settings.sor_omega, settings.coarse_correction, visible_area(patches, ff), settings.solver_precision,
         )
     with timer.stage("interpolate"):
         patch_b = np.broadcast_to(solution.radiosity, (patches.count, 3)).copy()
-        faces = face_values(patches.face, patches.area, patch_b, scene.face_count)
+        covered = ff.covered[:, None]  # buried parts keep B = E: they receive nothing
+        faces = face_values(patches.face, patches.area, (1 - covered) * patch_b + covered * patch_emission, scene.face_count)
         vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b)
         points = source_point_values(patches.vertex_source_point, vertices, len(scene.points))
     result = BakeResult(
@@ -152,6 +157,11 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     )
     result.summary = summarize(result, channels)
     return result
+
+
+def visible_area(patches: Patches, ff: FormFactors) -> np.ndarray:
+    """Patch areas less what lies buried under other geometry (stage units^2)."""
+    return patches.area * (1.0 - ff.covered) if ff.covered is not None else patches.area
 
 
 def patch_materials(scene: Scene, patches: Patches):
@@ -204,13 +214,15 @@ def energy_balance(result: BakeResult) -> dict:
     ff, p = result.form_factors, result.patches
     b = result.patch_radiosity
     rows = np.repeat(np.arange(ff.count), np.diff(ff.indptr))
-    leaving = np.pi * p.area[:, None] * b
+    visible = visible_area(p, ff)[:, None]
+    leaving = np.pi * visible * b
     arriving = np.stack([np.bincount(ff.indices, weights=ff.values * leaving[rows, c], minlength=ff.count) for c in range(3)], axis=1)
     rho = result.patch_rho
     emitted = float(np.pi * (p.area[:, None] * result.patch_emission).sum())
     absorbed = float(((1.0 - rho) * arriving).sum())
     escaped = float((leaving * ff.escaped[:, None]).sum())
-    blocked = float((leaving * ff.blocked[:, None]).sum())
+    buried = np.pi * (p.area[:, None] - visible) * result.patch_emission  # emitted where nothing can see it
+    blocked = float((leaving * ff.blocked[:, None]).sum() + buried.sum())
     external = 0.0
     if result.external_incident is not None:  # sky and sun: what arrives, and what of it is absorbed at once
         external = float(np.pi * (p.area[:, None] * result.external_incident).sum())

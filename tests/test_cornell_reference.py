@@ -1,0 +1,77 @@
+"""warprad at default settings against an independent reference: Mitsuba 3 path tracing.
+
+tests/data/cornell_grid_mitsuba.json holds the per-face mean outgoing radiance
+of usd_scenes/cornell_grid.usda (the measured Cornell box, walls cut into 4 x 4
+grids of faces) and its standard error (under 0.3 % per face and channel), made
+by tools/mitsuba_reference.py; these tests need no Mitsuba. Regenerate both with
+
+    python tools/make_cornell_grid.py && python tools/mitsuba_reference.py
+
+The error per face and channel is defined in warprad.validation (a 10 %
+floor on the denominator touches only the blue of the red wall and of the tall
+block's side facing it; emitting faces are left out).
+Targets: RMS over faces and channels <= 1 %, max <= 3 %.
+"""
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import warprad
+from warprad.validation import per_face, relative_errors, rms_and_max
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENE = ROOT / "usd_scenes" / "cornell_grid.usda"
+REFERENCE = ROOT / "tests" / "data" / "cornell_grid_mitsuba.json"
+RMS_TARGET, MAX_TARGET = 0.01, 0.03  # issue 3's targets at default settings
+# What default settings reach now (measured over seeds 0-2: RMS 2.7-3.2 %, max 14-15.5 %,
+# Monte Carlo noise from 512 rays per patch dominating): a guard against regressions.
+RMS_NOW, MAX_NOW = 0.035, 0.18
+
+
+@pytest.fixture(scope="module")
+def reference():
+    if not REFERENCE.exists():
+        pytest.skip(f"{REFERENCE.relative_to(ROOT)} is missing (make it with tools/mitsuba_reference.py)")
+    return json.loads(REFERENCE.read_text())
+
+
+@pytest.fixture(scope="module")
+def baked():
+    return warprad.bake(SCENE)
+
+
+def report(names, rel, worst=8):
+    rms, peak = rms_and_max(rel)
+    order = np.argsort(-np.abs(rel).max(axis=1))[:worst]
+    lines = [f"RMS {100 * rms:.2f} %, max {100 * peak:.2f} % over {rel.shape[0]} faces x 3 channels; worst faces:"]
+    lines += [f"  {names[i]:28s} {np.array2string(100 * rel[i], precision=2, suppress_small=True)} %" for i in order]
+    return rms, peak, "\n".join(lines)
+
+
+def test_reference_matches_the_scene_and_is_precise(reference, baked):
+    assert reference["metadata"]["usd_sha256"] == hashlib.sha256(SCENE.read_bytes()).hexdigest(), (
+        "usd_scenes/cornell_grid.usda changed since the reference was made: rerun tools/mitsuba_reference.py")
+    names, _, mean, se, _ = per_face(baked, reference)
+    assert len(names) == baked.scene.face_count
+    assert np.all(mean > 0)
+    assert np.max(se / mean) <= 0.003
+
+
+def test_default_settings_stay_where_they_are_against_mitsuba(reference, baked):
+    names, rel = relative_errors(baked, reference)
+    rms, peak, text = report(names, rel)
+    print(text)
+    assert rms <= RMS_NOW and peak <= MAX_NOW, text
+
+
+@pytest.mark.xfail(strict=True, reason="issue 3 target not met at default settings: 512 rays per patch leave "
+                   "~2.9 % RMS noise (8192 rays and patch size 1/48 meet it in 133 s); strict, so meeting it flags this test")
+def test_warprad_matches_mitsuba_per_face(reference, baked):
+    names, rel = relative_errors(baked, reference)
+    rms, peak, text = report(names, rel)
+    print(text)
+    assert rms <= RMS_TARGET and peak <= MAX_TARGET, text
