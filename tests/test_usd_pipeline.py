@@ -246,3 +246,15 @@ def test_bake_accepts_an_open_stage(two_squares):
     stage = Usd.Stage.Open(str(two_squares))
     result = warprad.bake(stage)
     assert result.face_radiosity[0, 0] == pytest.approx(0.5 * parallel_rectangles_ff(1, 1, 1), rel=0.01)
+
+
+def test_cylinder_light_emits_from_its_side(tmp_path):
+    plain = floor_under(tmp_path, "CylinderLight", radius=0.1, length=1.0, intensity=2.0)
+    result = warprad.bake(plain)
+    assert result.face_radiosity[0, 0] > 0
+    light = next(m for m in result.scene.meshes if m.output == "light")
+    assert light.face_count > 0 and np.all(result.scene.face_emission[light.first_face:] == 2.0)
+    normalized = floor_under(tmp_path / "..", "CylinderLight", radius=0.1, length=1.0, intensity=2.0, normalize=True)
+    side_area = sum(f for f in [warprad.bake(normalized).scene.face_emission[light.first_face, 0]])
+    # normalize divides by the emitting (side) area of the 32-sided tube, about 2 pi r L
+    assert 2.0 / side_area == pytest.approx(2 * math.pi * 0.1 * 1.0, rel=0.01)

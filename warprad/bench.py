@@ -78,6 +78,10 @@ def bake_seconds(result) -> float:
     return sum(v for k, v in result.timings_s.items() if k not in ("kernel_load", "write", "preview"))
 
 
+# Fan-triangulated 128-gons become ~10^5 sliver patches, and the Cornell grid takes seconds: fewer points.
+SLOW_CASES = ("coaxial disks", "cornell vs mitsuba (rms)")
+
+
 def sweep(cases, quick):
     knobs = {
         "rays_per_patch": [64, 256, 1024] if quick else [64, 128, 256, 512, 1024, 2048],
@@ -89,11 +93,13 @@ def sweep(cases, quick):
     rows = []
     for case, (path, error_of) in cases.items():
         for knob, values in knobs.items():
-            for value in values:
+            if case in SLOW_CASES and knob not in ("rays_per_patch", "sampler=random, rays_per_patch"):
+                continue
+            for value in (values[::2] if case in SLOW_CASES else values):
                 setting = {"rays_per_patch" if "rays" in knob else knob: value}
                 if knob.startswith("sampler=random"):
                     setting["sampler"] = "random"
-                runs = [warprad.bake(path, seed=s, **setting) for s in (seeds if "cornell" not in case else [0])]
+                runs = [warprad.bake(path, seed=s, **setting) for s in (seeds if case not in SLOW_CASES else range(2))]
                 errors = [error_of(r) for r in runs]
                 rows.append({"case": case, "knob": knob, "value": value, "time_s": float(np.median([bake_seconds(r) for r in runs])),
                              "error": float(np.sqrt(np.mean(np.square(errors)))), "patches": runs[0].patches.count})
@@ -217,11 +223,19 @@ def solver_comparison(folder: Path, quick):
     return rows
 
 
+def peak_rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 def scaling(quick):
-    code = ("import json, resource, sys, time, warprad; t = time.perf_counter(); r = warprad.bake(sys.argv[1], patch_size_rel=float(sys.argv[2])); "
+    # VmHWM, not ru_maxrss: the latter inherits the parent's peak across fork.
+    code = ("import json, sys, time, warprad; from warprad.bench import peak_rss_mb; t = time.perf_counter(); r = warprad.bake(sys.argv[1], patch_size_rel=float(sys.argv[2])); "
             "print(json.dumps({'patches': r.patches.count, 'links': r.form_factors.nnz, 'time_s': time.perf_counter() - t, "
             "'bake_s': sum(v for k, v in r.timings_s.items() if k != 'kernel_load'), "
-            "'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))")
+            "'peak_rss_mb': peak_rss_mb()}))")
     rows = []
     for rel in ([1 / 12, 1 / 40] if quick else [1 / 12, 1 / 40, 1 / 80, 1 / 120]):
         proc = subprocess.run([sys.executable, "-c", code, str(CORNELL), str(rel)], capture_output=True, text=True, check=True)
