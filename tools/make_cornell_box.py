@@ -74,23 +74,30 @@ def add_camera(stage, cam):
     xform.AddRotateYOp().Set(180.0)  # USD cameras look down -Z; the data looks down +Z
 
 
-def main(data_path, out_path):
-    data = json.loads(Path(data_path).read_text())
-    centre = np.array([278.0, 274.4, 279.6])
-    walls = {"Floor": "floor", "Ceiling": None, "BackWall": "back_wall", "RedWall": "red_wall", "GreenWall": "green_wall"}
+WALLS = {"Floor": "floor", "Ceiling": "ceiling", "BackWall": "back_wall", "RedWall": "red_wall", "GreenWall": "green_wall"}
+CENTRE = np.array([278.0, 274.4, 279.6])  # inside the box
+
+
+def single_faces(prim, data):
+    """The walls as the data's quads, the ceiling cut around the light."""
+    return ceiling_around_light(data["ceiling"], data["light"]) if prim == "Ceiling" else [data[WALLS[prim]]]
+
+
+def build_stage(data, wall_quads, documentation) -> str:
+    """The Cornell box as USDA text; ``wall_quads(prim, data)`` gives each wall's faces."""
     stage = Usd.Stage.CreateInMemory()
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
     UsdGeom.SetStageMetersPerUnit(stage, 0.001)
     root = UsdGeom.Xform.Define(stage, "/CornellBox")
     stage.SetDefaultPrim(root.GetPrim())
-    stage.GetRootLayer().documentation = "Cornell box from the Cornell Program of Computer Graphics' measured data (mm, Y up), written by tools/make_cornell_box.py"
+    stage.GetRootLayer().documentation = documentation
     UsdGeom.Scope.Define(stage, "/CornellBox/Materials")
     mats = {name: add_material(stage, name.capitalize(), rgb) for name, rgb in COLOURS.items()}
     light_mat = add_material(stage, "Light", COLOURS["white"], LIGHT_RADIANCE)
-    for prim, key in walls.items():
-        quads = ceiling_around_light(data["ceiling"], data["light"]) if key is None else [data[key]]
+    for prim in WALLS:
+        quads = wall_quads(prim, data)
         for q in quads:
-            assert np.dot(normal(q), centre - np.mean(q, axis=0)) > 0, f"{prim} must face into the box"
+            assert np.dot(normal(q), CENTRE - np.mean(q, axis=0)) > 0, f"{prim} must face into the box"
         colour = "red" if prim == "RedWall" else "green" if prim == "GreenWall" else "white"
         add_mesh(stage, f"/CornellBox/{prim}", quads, mats[colour])
     assert normal(data["light"])[1] < -0.99, "the light must face down"
@@ -102,7 +109,13 @@ def main(data_path, out_path):
             assert np.dot(normal(q), np.mean(q, axis=0) - block_centre) > 0, f"{prim} faces must face out"
         add_mesh(stage, f"/CornellBox/{prim}", quads, mats["white"])
     add_camera(stage, data["camera"])
-    Path(out_path).write_text(stage.GetRootLayer().ExportToString())
+    return stage.GetRootLayer().ExportToString()
+
+
+def main(data_path, out_path):
+    data = json.loads(Path(data_path).read_text())
+    doc = "Cornell box from the Cornell Program of Computer Graphics' measured data (mm, Y up), written by tools/make_cornell_box.py"
+    Path(out_path).write_text(build_stage(data, single_faces, doc))
     print(f"wrote {out_path}")
 
 

@@ -23,14 +23,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from pxr import Usd, UsdGeom
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from make_cornell_box import COLOURS, LIGHT_RADIANCE, add_camera, add_material, add_mesh, normal  # noqa: E402
+from make_cornell_box import WALLS, build_stage  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-CENTRE = np.array([278.0, 274.4, 279.6])  # inside the box, as in make_cornell_box.py
-WALLS = {"Floor": "floor", "Ceiling": "ceiling", "BackWall": "back_wall", "RedWall": "red_wall", "GreenWall": "green_wall"}
 
 
 def bilinear(quad, u, v):
@@ -89,35 +86,14 @@ def ceiling_grid(ceiling, light, n):
 
 def main(data_path, out_path, n=4):
     data = json.loads(Path(data_path).read_text())
-    stage = Usd.Stage.CreateInMemory()
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    UsdGeom.SetStageMetersPerUnit(stage, 0.001)
-    root = UsdGeom.Xform.Define(stage, "/CornellBox")
-    stage.SetDefaultPrim(root.GetPrim())
-    stage.GetRootLayer().documentation = (
-        "Cornell box from the Cornell Program of Computer Graphics' measured data (mm, Y up), walls cut into "
-        f"{n} x {n} grids of faces (the ceiling along the light's edges), written by tools/make_cornell_grid.py"
-    )
-    UsdGeom.Scope.Define(stage, "/CornellBox/Materials")
-    mats = {name: add_material(stage, name.capitalize(), rgb) for name, rgb in COLOURS.items()}
-    light_mat = add_material(stage, "Light", COLOURS["white"], LIGHT_RADIANCE)
     steps = np.linspace(0.0, 1.0, n + 1)
-    for prim, key in WALLS.items():
-        quads = ceiling_grid(data[key], data["light"], n) if prim == "Ceiling" else grid(data[key], steps, steps)
-        for q in quads:
-            assert np.dot(normal(q), CENTRE - np.mean(q, axis=0)) > 0, f"{prim} must face into the box"
-        colour = "red" if prim == "RedWall" else "green" if prim == "GreenWall" else "white"
-        add_mesh(stage, f"/CornellBox/{prim}", quads, mats[colour])
-    assert normal(data["light"])[1] < -0.99, "the light must face down"
-    add_mesh(stage, "/CornellBox/Light", [data["light"]], light_mat)
-    for prim, key in (("ShortBlock", "short_block"), ("TallBlock", "tall_block")):
-        quads = data[key]
-        block_centre = np.mean([np.mean(q, axis=0) for q in quads], axis=0)
-        for q in quads:
-            assert np.dot(normal(q), np.mean(q, axis=0) - block_centre) > 0, f"{prim} faces must face out"
-        add_mesh(stage, f"/CornellBox/{prim}", quads, mats["white"])
-    add_camera(stage, data["camera"])
-    Path(out_path).write_text(stage.GetRootLayer().ExportToString())
+
+    def wall_quads(prim, data):
+        return ceiling_grid(data["ceiling"], data["light"], n) if prim == "Ceiling" else grid(data[WALLS[prim]], steps, steps)
+
+    doc = ("Cornell box from the Cornell Program of Computer Graphics' measured data (mm, Y up), walls cut into "
+           f"{n} x {n} grids of faces (the ceiling along the light's edges), written by tools/make_cornell_grid.py")
+    Path(out_path).write_text(build_stage(data, wall_quads, doc))
     print(f"wrote {out_path}")
 
 

@@ -63,6 +63,14 @@ def gather(indptr: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), 
     return gathered, self_factor
 
 
+@wp.func
+def solved_row(indptr: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.float32),
+               rho: wp.array2d(dtype=Any), emission: wp.array2d(dtype=Any), radiosity: wp.array2d(dtype=Any), i: int, c: int):
+    """Row i solved for B_i with the other B_j held: (E_i + rho_i sum_j F_ij B_j) / (1 - rho_i F_ii)."""
+    gathered, self_factor = gather(indptr, indices, values, radiosity, i, c, 1)
+    return (emission[i, c] + rho[i, c] * gathered) / (type(gathered)(1.0) - rho[i, c] * self_factor)
+
+
 @wp.kernel
 def gauss_seidel_sweep(
     indptr: wp.array(dtype=wp.int32),
@@ -78,8 +86,7 @@ def gauss_seidel_sweep(
     n = indptr.shape[0] - 1
     for i in range(n):
         for c in range(radiosity.shape[1]):
-            gathered, self_factor = gather(indptr, indices, values, radiosity, i, c, 1)
-            solved = (emission[i, c] + rho[i, c] * gathered) / (type(omega)(1.0) - rho[i, c] * self_factor)
+            solved = solved_row(indptr, indices, values, rho, emission, radiosity, i, c)
             radiosity[i, c] = radiosity[i, c] + omega * (solved - radiosity[i, c])
 
 
@@ -94,8 +101,7 @@ def jacobi_sweep(
     updated: wp.array2d(dtype=Any),
 ):
     i, c = wp.tid()
-    gathered, self_factor = gather(indptr, indices, values, radiosity, i, c, 1)
-    updated[i, c] = (emission[i, c] + rho[i, c] * gathered) / (type(gathered)(1.0) - rho[i, c] * self_factor)
+    updated[i, c] = solved_row(indptr, indices, values, rho, emission, radiosity, i, c)
 
 
 @wp.kernel
