@@ -4,6 +4,7 @@ USD in -> scene -> patches -> form factors -> solver -> interpolation; the
 returned :class:`BakeResult` writes the USD layer and the PNG preview.
 """
 
+import os
 import sys
 import time
 from contextlib import contextmanager
@@ -121,8 +122,9 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     source = scene.source_path
     with timer.stage("kernel_load"):
         device = init_warp(settings.device)
-        for module in (formfactors, solver, preview, sky):
-            wp.load_module(module, device=device)
+        # Compile (or load from the cache) every kernel module at once, one per core.
+        modules = [wp.get_module(m.__name__) for m in (formfactors, solver, preview, sky)]
+        wp.force_load(device=device, modules=modules, max_workers=os.cpu_count() or 1)
     with timer.stage("patches"):
         patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
         if not patch_size > 0:
