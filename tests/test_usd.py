@@ -30,6 +30,7 @@ def test_output_layer_is_a_non_destructive_sublayer(two_squares, tmp_path):
     prims = [s for s in specs if isinstance(s, Sdf.PrimSpec)]
     assert prims and all(s.specifier == Sdf.SpecifierOver for s in prims)
     data = layer.customLayerData["warprad"]
+    assert data["version"] == warprad.__version__
     assert data["settings"]["rays_per_patch"] == 512
     assert data["summary"]["patches"] == result.patches.count
     assert sorted(p.name for p in out_dir.iterdir()) == ["preview.png", "squares.radiosity.usda"]
