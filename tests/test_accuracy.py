@@ -66,3 +66,22 @@ def test_cornell_box_floor_bleeds_the_wall_colours(tmp_path):
     red_side, green_side = values[columns == 3].mean(axis=0), values[columns == 0].mean(axis=0)
     assert red_side[0] / red_side[1] > 1.1 * green_side[0] / green_side[1]
     assert green_side[1] / green_side[0] > 1.1 * red_side[1] / red_side[0]
+
+
+def test_small_light_is_sampled_directly_and_matches_the_analytic_factor(tmp_path):
+    """A 0.2 m light over a 0.2 m receiver in a 4 m floor: emitter sampling, not hemisphere luck."""
+    from warprad.direct import SMALL_EMITTER_FRACTION
+
+    s = 0.2
+    floor = [[(-2, -2, -0.001), (2, -2, -0.001), (2, 2, -0.001), (-2, 2, -0.001)]]
+    stage = author_stage(tmp_path / "small_light.usda", [
+        {"name": "Receiver", "faces": [[(0, 0, 0), (s, 0, 0), (s, s, 0), (0, s, 0)]], "diffuse": (0.5,) * 3},
+        {"name": "Light", "faces": [[(0, 0, 1), (0, s, 1), (s, s, 1), (s, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+        {"name": "Floor", "faces": floor, "diffuse": (0.0,) * 3},
+    ])
+    expected = 0.5 * parallel_rectangles_ff(s, s, 1)
+    sampled = bake_and_read(stage, "/World/Receiver")[0][0]
+    hemisphere_only = bake_and_read(stage, "/World/Receiver", emitter_samples_per_patch=0)[0][0]
+    assert s * s < SMALL_EMITTER_FRACTION * 16  # the light counts as small here
+    np.testing.assert_allclose(sampled, expected, rtol=0.01)
+    assert abs(sampled[0] / expected - 1) < abs(hemisphere_only[0] / expected - 1)

@@ -27,9 +27,9 @@ ROOT = Path(__file__).resolve().parent.parent
 SCENE = ROOT / "usd_scenes" / "cornell_grid.usda"
 REFERENCE = ROOT / "tests" / "data" / "cornell_grid_mitsuba.json"
 RMS_TARGET, MAX_TARGET = 0.01, 0.03  # issue 3's targets at default settings
-# What default settings reach now (measured over seeds 0-2: RMS 2.7-3.2 %, max 14-15.5 %,
-# Monte Carlo noise from 512 rays per patch dominating): a guard against regressions.
-RMS_NOW, MAX_NOW = 0.035, 0.18
+# What default settings reach now, with emitter sampling for the small light (seeds 0-2:
+# RMS 0.36-0.54 %, max 2.5-4.1 %, the short block's face ShortBlock[2] worst): a guard against regressions.
+RMS_NOW, MAX_NOW = 0.01, 0.05
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +68,8 @@ def test_default_settings_stay_where_they_are_against_mitsuba(reference, baked):
     assert rms <= RMS_NOW and peak <= MAX_NOW, text
 
 
-@pytest.mark.xfail(strict=True, reason="issue 3 target not met at default settings: 512 rays per patch leave "
-                   "~2.9 % RMS noise (8192 rays and patch size 1/48 meet it in 133 s); strict, so meeting it flags this test")
+@pytest.mark.xfail(strict=True, reason="issue 3 target only half met at default settings: RMS 0.49 % meets 1 %, but "
+                   "ShortBlock[2] reads +3.4 % against the 3 % max; strict, so meeting it flags this test")
 def test_warprad_matches_mitsuba_per_face(reference, baked):
     names, rel = relative_errors(baked, reference)
     rms, peak, text = report(names, rel)

@@ -64,7 +64,7 @@ def test_sphere_light_irradiance_falls_as_inverse_square(tmp_path):
     tiny = {"name": "Floor", "faces": [[(-e, -e, 0), (e, -e, 0), (e, e, 0), (-e, e, 0)]], "diffuse": (0.5,) * 3}
     path = author_stage(tmp_path / "sphere.usda", [tiny], up_axis="Z")
     add_light(path, "SphereLight", translate=(0, 0, 2), radius=0.5, intensity=8.0)
-    result = warprad.bake(path, rays_per_patch=8192)
+    result = warprad.bake(path, rays_per_patch=8192)  # the emitter samples follow: 2048
     # A Lambertian sphere of radiance L seen from d: irradiance pi L (r / d)^2.
     assert result.face_radiosity[0, 0] == pytest.approx(0.5 * 8.0 * (0.5 / 2) ** 2, rel=0.03)
 

@@ -304,6 +304,7 @@ def main(argv=None):
     parser.add_argument("--out", type=Path, default=Path("bench_out"))
     parser.add_argument("--only", nargs="*", default=None,
                         help="sections: sweep stages rays solvers scaling needs")
+    parser.add_argument("--cases", nargs="*", default=None, help="sweep only the cases whose name contains one of these words")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     only = set(args.only or ["sweep", "stages", "rays", "solvers", "scaling", "needs"])
@@ -313,7 +314,8 @@ def main(argv=None):
         folder = Path(folder)
         if "sweep" in only:
             print("\nspeed against error (median bake time over seeds, RMS error)")
-            report["sweep"] = sweep(build_cases(folder), args.quick)
+            cases = {k: v for k, v in build_cases(folder).items() if not args.cases or any(w in k for w in args.cases)}
+            report["sweep"] = sweep(cases, args.quick)
             plot(report["sweep"], args.out / "error_vs_time.png")
         if "stages" in only:
             print("\nwhere the time goes: bundled Cornell box at default settings")

@@ -33,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cosine-distributed rays per patch for the form factors; error falls roughly as 1/rays")
     q.add_argument("--sampler", choices=("qmc", "random"), default=d.sampler,
                    help="ray sampling: rotated low-discrepancy sequence per patch, or independent random rays")
+    q.add_argument("--emitter-samples", type=int, default=None,
+                   help="shadow rays per patch to small emitters for direct light (default rays-per-patch / 4; 0: off)")
     q.add_argument("--tolerance", type=float, default=d.tolerance,
                    help="Gauss-Seidel stops when max|residual| / max|emission| is below this")
     q.add_argument("--max-iterations", type=int, default=d.max_iterations,
@@ -66,10 +68,13 @@ def _settings(args) -> BakeSettings:
     for name in ("rays_per_patch", "max_iterations", "resolution"):
         if getattr(args, name) < 1:
             raise WarpradError(None, f"--{name.replace('_', '-')} must be >= 1")
+    if args.emitter_samples is not None and args.emitter_samples < 0:
+        raise WarpradError(None, "--emitter-samples must be >= 0")
     if not 0 < args.sor_omega < 2:
         raise WarpradError(None, "--sor-omega must be in (0, 2)")
     return BakeSettings(
         patch_size_rel=args.patch_size_rel, patch_size=args.patch_size, rays_per_patch=args.rays_per_patch, sampler=args.sampler,
+        emitter_samples_per_patch=args.emitter_samples,
         tolerance=args.tolerance, max_iterations=args.max_iterations, seed=args.seed, time=args.time,
         crease_angle_deg=args.crease_angle, device=args.device, solver=args.solver, sor_omega=args.sor_omega,
         coarse_correction=not args.no_coarse_correction, solver_precision=args.solver_precision,

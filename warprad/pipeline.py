@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import warp as wp
 
-from . import formfactors, preview, sky, solver
+from . import direct, formfactors, preview, sky, solver
 from .errors import WarpradError
 from .formfactors import SAMPLERS, FormFactors, RayScene, compute_form_factors
 from .interpolate import face_values, source_point_values, vertex_radiosity
@@ -123,7 +123,7 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     with timer.stage("kernel_load"):
         device = init_warp(settings.device)
         # Compile (or load from the cache) every kernel module at once, one per core.
-        modules = [wp.get_module(m.__name__) for m in (formfactors, solver, preview, sky)]
+        modules = [wp.get_module(m.__name__) for m in (formfactors, solver, preview, sky, direct)]
         wp.force_load(device=device, modules=modules, max_workers=os.cpu_count() or 1)
     with timer.stage("patches"):
         patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
@@ -140,14 +140,25 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         ff = compute_form_factors(patches, settings.rays_per_patch, settings.seed, device, report, ray_scene, settings.sampler)
     with timer.stage("external_light"):
         external = sky.external_incident(scene, patches, ff, ray_scene, settings.sun_rays_per_patch, settings.seed)
+    with timer.stage("direct_light"):
+        samples = settings.emitter_samples_per_patch
+        samples = max(1, settings.rays_per_patch // 4) if samples is None else samples
+        sampled = direct.direct_incident(scene, patches, ff, ray_scene, patch_emission, samples, settings.seed)
+        solved_emission, incident = patch_emission, external
+        if sampled is not None:  # small emitters' direct light comes from emitter sampling, not from F
+            small, direct_light = sampled
+            solved_emission = np.where(small[:, None], 0.0, patch_emission)
+            incident = direct_light if external is None else external + direct_light
     with timer.stage("solve"):
-        rho, emission, channels = _patch_channels(patch_rho, patch_emission, external)
+        rho, emission, channels = _patch_channels(patch_rho, solved_emission, incident)
         solution = solve_radiosity(
             ff, rho, emission, settings.tolerance, settings.max_iterations, device, source,
             settings.solver, settings.sor_omega, settings.coarse_correction, visible_area(patches, ff), settings.solver_precision,
         )
     with timer.stage("interpolate"):
         patch_b = np.broadcast_to(solution.radiosity, (patches.count, 3)).copy()
+        if sampled is not None:
+            patch_b += np.where(sampled[0][:, None], patch_emission, 0.0)
         covered = ff.covered[:, None]  # buried parts keep B = E: they receive nothing
         faces = face_values(patches.face, patches.area, (1 - covered) * patch_b + covered * patch_emission, scene.face_count)
         vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b)

@@ -28,6 +28,9 @@ class BakeSettings:
     # Solver arithmetic: "float64" (default) or "float32" (only to show why not).
     solver_precision: str = "float64"
     seed: int = 0
+    # Shadow rays per patch to points on small emitters (direct light; 0 turns it
+    # off); None: rays_per_patch / 4, so one knob sets the noise.
+    emitter_samples_per_patch: int | None = None
     # Shadow rays per patch towards each UsdLux DistantLight (sun).
     sun_rays_per_patch: int = 64
     # USD time code at which geometry, transforms and materials are read.
