@@ -20,7 +20,7 @@ rays and keep them.
 import numpy as np
 import warp as wp
 
-from .formfactors import STEP_1, STEP_2, STEP_3, STEP_4, RayScene, kronecker
+from .formfactors import STEP_1, STEP_2, STEP_3, STEP_4, RayScene, kronecker, point_on_triangle, sequence_rotation
 
 SMALL_EMITTER_FRACTION = 0.05
 NEAR_PATCHES = 2.5
@@ -50,17 +50,11 @@ def sample_emitters(
     if wp.length_sq(n) == 0.0:
         direct[i] = total
         return
-    state = wp.rand_init(seed + 104729, seed_keys[i])
-    r1 = wp.uint32(wp.randi(state))
-    r2 = wp.uint32(wp.randi(state))
-    r3 = wp.uint32(wp.randi(state))
-    r4 = wp.uint32(wp.randi(state))
+    r1, r2, r3, r4 = sequence_rotation(seed + 104729, seed_keys[i])
     count = emitters.shape[0]
     for s_index in range(samples):
         index = wp.uint32(s_index)
-        s = wp.sqrt(kronecker(r1, STEP_1, index))
-        u2 = kronecker(r2, STEP_2, index)
-        x = corner0[i] * (1.0 - s) + corner1[i] * (s * (1.0 - u2)) + corner2[i] * (s * u2)
+        x = point_on_triangle(corner0[i], corner1[i], corner2[i], kronecker(r1, STEP_1, index), kronecker(r2, STEP_2, index))
         # pick an emitter patch by power (binary search in the CDF)
         u3 = kronecker(r3, STEP_3, index)
         lo = int(0)
@@ -79,9 +73,7 @@ def sample_emitters(
         if lo > 0:
             previous = emitter_cdf[lo - 1]
         v = wp.clamp((u3 - previous) / wp.max(emitter_cdf[lo] - previous, 1.0e-12), 0.0, 1.0)
-        sy = wp.sqrt(v)
-        w = kronecker(r4, STEP_4, index)
-        y = corner0[j] * (1.0 - sy) + corner1[j] * (sy * (1.0 - w)) + corner2[j] * (sy * w)
+        y = point_on_triangle(corner0[j], corner1[j], corner2[j], v, kronecker(r4, STEP_4, index))
         d = y - x
         r2_len = wp.dot(d, d)
         dist = wp.sqrt(r2_len)

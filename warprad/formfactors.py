@@ -85,6 +85,24 @@ def kronecker(rotation: wp.uint32, step: wp.uint32, index: wp.uint32) -> float:
 
 
 @wp.func
+def sequence_rotation(seed: int, key: int):
+    """The four random 32-bit rotations of a patch's low-discrepancy sequence."""
+    state = wp.rand_init(seed, key)
+    r1 = wp.uint32(wp.randi(state))
+    r2 = wp.uint32(wp.randi(state))
+    r3 = wp.uint32(wp.randi(state))
+    r4 = wp.uint32(wp.randi(state))
+    return r1, r2, r3, r4
+
+
+@wp.func
+def point_on_triangle(a: wp.vec3, b: wp.vec3, c: wp.vec3, u: float, v: float) -> wp.vec3:
+    """Uniform over the triangle for (u, v) uniform over the unit square."""
+    s = wp.sqrt(u)
+    return a * (1.0 - s) + b * (s * (1.0 - v)) + c * (s * v)
+
+
+@wp.func
 def cosine_direction(u: float, v: float, n: wp.vec3, t: wp.vec3, b: wp.vec3) -> wp.vec3:
     # Shirley-Chiu concentric square-to-disk map keeps the strata's shape.
     a = 2.0 * u - 1.0
@@ -127,12 +145,12 @@ def cast_patch_rays(
     if wp.length_sq(n) == 0.0:
         hit_patch[tid] = RAY_BLOCKED
         return
-    state = wp.rand_init(seed, seed_keys[i])
+    r1, r2, r3, r4 = sequence_rotation(seed, seed_keys[i])
     index = wp.uint32(tid - local * rays_per_patch)
-    u1 = kronecker(wp.uint32(wp.randi(state)), STEP_1, index)
-    u2 = kronecker(wp.uint32(wp.randi(state)), STEP_2, index)
-    u3 = kronecker(wp.uint32(wp.randi(state)), STEP_3, index)
-    u4 = kronecker(wp.uint32(wp.randi(state)), STEP_4, index)
+    u1 = kronecker(r1, STEP_1, index)
+    u2 = kronecker(r2, STEP_2, index)
+    u3 = kronecker(r3, STEP_3, index)
+    u4 = kronecker(r4, STEP_4, index)
     if independent != 0:  # plain Monte Carlo, for comparison
         ray_state = wp.rand_init(seed_keys[i] ^ seed, int(index))
         u1 = wp.randf(ray_state)
@@ -140,8 +158,7 @@ def cast_patch_rays(
         u3 = wp.randf(ray_state)
         u4 = wp.randf(ray_state)
     a = corner0[i]
-    s = wp.sqrt(u1)
-    p = a * (1.0 - s) + corner1[i] * (s * (1.0 - u2)) + corner2[i] * (s * u2)
+    p = point_on_triangle(a, corner1[i], corner2[i], u1, u2)
     t = wp.normalize(corner1[i] - a)
     d = cosine_direction(u3, u4, n, t, wp.cross(n, t))
     origin = p + n * ray_offset

@@ -14,7 +14,7 @@ A scene with neither costs nothing here.
 import numpy as np
 import warp as wp
 
-from .formfactors import RayScene, STEP_1, STEP_2, STEP_3, STEP_4, kronecker
+from .formfactors import STEP_1, STEP_2, STEP_3, STEP_4, RayScene, kronecker, point_on_triangle, sequence_rotation
 
 
 @wp.kernel
@@ -38,11 +38,7 @@ def sun_exposure(
     if wp.length_sq(n) == 0.0:
         exposure[i] = 0.0
         return
-    state = wp.rand_init(seed + 7919, seed_keys[i])
-    r1 = wp.uint32(wp.randi(state))
-    r2 = wp.uint32(wp.randi(state))
-    r3 = wp.uint32(wp.randi(state))
-    r4 = wp.uint32(wp.randi(state))
+    r1, r2, r3, r4 = sequence_rotation(seed + 7919, seed_keys[i])
     # A frame around the sun direction for sampling its disk.
     helper = wp.vec3(1.0, 0.0, 0.0)
     if wp.abs(to_light[0]) > 0.9:
@@ -52,9 +48,7 @@ def sun_exposure(
     total = float(0.0)
     for r in range(rays):
         index = wp.uint32(r)
-        s = wp.sqrt(kronecker(r1, STEP_1, index))
-        u2 = kronecker(r2, STEP_2, index)
-        p = corner0[i] * (1.0 - s) + corner1[i] * (s * (1.0 - u2)) + corner2[i] * (s * u2)
+        p = point_on_triangle(corner0[i], corner1[i], corner2[i], kronecker(r1, STEP_1, index), kronecker(r2, STEP_2, index))
         cos_t = 1.0 - kronecker(r3, STEP_3, index) * (1.0 - cos_half_angle)
         sin_t = wp.sqrt(wp.max(0.0, 1.0 - cos_t * cos_t))
         phi = 2.0 * wp.pi * kronecker(r4, STEP_4, index)
