@@ -20,7 +20,7 @@ rays and keep them.
 import numpy as np
 import warp as wp
 
-from .formfactors import STEP_1, STEP_2, STEP_3, STEP_4, RayScene, kronecker, point_on_triangle, sequence_rotation
+from .formfactors import STEP_1, STEP_2, STEP_3, STEP_4, PatchGeometry, RayScene, kronecker, point_on_triangle, sequence_rotation
 
 SMALL_EMITTER_FRACTION = 0.05
 NEAR_PATCHES = 2.5
@@ -28,12 +28,7 @@ NEAR_PATCHES = 2.5
 
 @wp.kernel
 def sample_emitters(
-    mesh: wp.uint64,
-    corner0: wp.array(dtype=wp.vec3),
-    corner1: wp.array(dtype=wp.vec3),
-    corner2: wp.array(dtype=wp.vec3),
-    normals: wp.array(dtype=wp.vec3),
-    seed_keys: wp.array(dtype=wp.int32),
+    geo: PatchGeometry,
     centroids: wp.array(dtype=wp.vec3),
     emitters: wp.array(dtype=wp.int32),
     emitter_cdf: wp.array(dtype=float),
@@ -41,20 +36,19 @@ def sample_emitters(
     near_distance: float,
     samples: int,
     seed: int,
-    ray_offset: float,
     direct: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
-    n = normals[i]
+    n = geo.normals[i]
     total = wp.vec3(0.0)
     if wp.length_sq(n) == 0.0:
         direct[i] = total
         return
-    r1, r2, r3, r4 = sequence_rotation(seed + 104729, seed_keys[i])
+    r1, r2, r3, r4 = sequence_rotation(seed + 104729, geo.seed_keys[i])
     count = emitters.shape[0]
     for s_index in range(samples):
         index = wp.uint32(s_index)
-        x = point_on_triangle(corner0[i], corner1[i], corner2[i], kronecker(r1, STEP_1, index), kronecker(r2, STEP_2, index))
+        x = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], kronecker(r1, STEP_1, index), kronecker(r2, STEP_2, index))
         # pick an emitter patch by power (binary search in the CDF)
         u3 = kronecker(r3, STEP_3, index)
         lo = int(0)
@@ -73,17 +67,17 @@ def sample_emitters(
         if lo > 0:
             previous = emitter_cdf[lo - 1]
         v = wp.clamp((u3 - previous) / wp.max(emitter_cdf[lo] - previous, 1.0e-12), 0.0, 1.0)
-        y = point_on_triangle(corner0[j], corner1[j], corner2[j], v, kronecker(r4, STEP_4, index))
+        y = point_on_triangle(geo.corner0[j], geo.corner1[j], geo.corner2[j], v, kronecker(r4, STEP_4, index))
         d = y - x
         r2_len = wp.dot(d, d)
         dist = wp.sqrt(r2_len)
         d = d / dist
         cos_i = wp.dot(n, d)
-        cos_j = -wp.dot(normals[j], d)
+        cos_j = -wp.dot(geo.normals[j], d)
         if cos_i <= 0.0 or cos_j <= 0.0:
             continue
-        start = x + n * ray_offset
-        if wp.mesh_query_ray_anyhit(mesh, start, d, dist * (1.0 - 1.0e-4) - ray_offset):
+        start = x + n * geo.ray_offset
+        if wp.mesh_query_ray_anyhit(geo.mesh, start, d, dist * (1.0 - 1.0e-4) - geo.ray_offset):
             continue
         # E_j cos cos / (pi r^2) divided by the pdf (p_j / A_j): emitter_weight holds E_j A_j / p_j
         total += emitter_weight[lo] * (cos_i * cos_j / (wp.pi * r2_len))
@@ -113,12 +107,12 @@ def direct_incident(scene, patches, ff, ray_scene: RayScene, patch_emission, sam
         sample_emitters,
         dim=patches.count,
         inputs=[
-            ray_scene.mesh.id, *ray_scene.corners, ray_scene.normals, ray_scene.seed_keys,
+            ray_scene.geometry,
             wp.array((centroids - ray_scene.centre).astype(np.float32), dtype=wp.vec3, device=dev),
             wp.array(emitters.astype(np.int32), device=dev),
             wp.array(np.cumsum(probability).astype(np.float32), device=dev),
             wp.array((patch_emission[emitters] * (patches.area[emitters] / probability)[:, None]).astype(np.float32), dtype=wp.vec3, device=dev),
-            float(near_distance), int(samples_per_patch), int(seed), ray_scene.ray_offset,
+            float(near_distance), int(samples_per_patch), int(seed),
         ],
         outputs=[direct],
         device=dev,

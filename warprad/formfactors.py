@@ -78,6 +78,21 @@ class FormFactors:
         return scipy.sparse.csr_matrix((self.values, self.indices, self.indptr), shape=(self.count, self.count))
 
 
+@wp.struct
+class PatchGeometry:
+    """The patch mesh as the kernels see it: centred float32 coordinates and the BVH."""
+
+    mesh: wp.uint64
+    corner0: wp.array(dtype=wp.vec3)
+    corner1: wp.array(dtype=wp.vec3)
+    corner2: wp.array(dtype=wp.vec3)
+    normals: wp.array(dtype=wp.vec3)
+    seed_keys: wp.array(dtype=wp.int32)
+    twins: wp.array(dtype=wp.int32)
+    ray_offset: float
+    max_distance: float
+
+
 @wp.func
 def kronecker(rotation: wp.uint32, step: wp.uint32, index: wp.uint32) -> float:
     x = rotation + step * index  # wraps modulo 2^32: the fractional part
@@ -123,73 +138,62 @@ def cosine_direction(u: float, v: float, n: wp.vec3, t: wp.vec3, b: wp.vec3) -> 
 
 @wp.kernel
 def cast_patch_rays(
-    mesh: wp.uint64,
-    corner0: wp.array(dtype=wp.vec3),
-    corner1: wp.array(dtype=wp.vec3),
-    corner2: wp.array(dtype=wp.vec3),
-    normals: wp.array(dtype=wp.vec3),
-    seed_keys: wp.array(dtype=wp.int32),
-    twins: wp.array(dtype=wp.int32),
+    geo: PatchGeometry,
     first_patch: int,
     rays_per_patch: int,
     seed: int,
-    ray_offset: float,
-    max_distance: float,
     independent: int,
     hit_patch: wp.array(dtype=wp.int32),
 ):
     tid = wp.tid()
     local = tid // rays_per_patch
     i = first_patch + local
-    n = normals[i]
+    n = geo.normals[i]
     if wp.length_sq(n) == 0.0:
         hit_patch[tid] = RAY_BLOCKED
         return
-    r1, r2, r3, r4 = sequence_rotation(seed, seed_keys[i])
+    r1, r2, r3, r4 = sequence_rotation(seed, geo.seed_keys[i])
     index = wp.uint32(tid - local * rays_per_patch)
     u1 = kronecker(r1, STEP_1, index)
     u2 = kronecker(r2, STEP_2, index)
     u3 = kronecker(r3, STEP_3, index)
     u4 = kronecker(r4, STEP_4, index)
     if independent != 0:  # plain Monte Carlo, for comparison
-        ray_state = wp.rand_init(seed_keys[i] ^ seed, int(index))
+        ray_state = wp.rand_init(geo.seed_keys[i] ^ seed, int(index))
         u1 = wp.randf(ray_state)
         u2 = wp.randf(ray_state)
         u3 = wp.randf(ray_state)
         u4 = wp.randf(ray_state)
-    a = corner0[i]
-    p = point_on_triangle(a, corner1[i], corner2[i], u1, u2)
-    t = wp.normalize(corner1[i] - a)
+    a = geo.corner0[i]
+    p = point_on_triangle(a, geo.corner1[i], geo.corner2[i], u1, u2)
+    t = wp.normalize(geo.corner1[i] - a)
     d = cosine_direction(u3, u4, n, t, wp.cross(n, t))
-    origin = p + n * ray_offset
-    hit = front_hit(mesh, normals, twins, origin, d, max_distance)
+    origin = p + n * geo.ray_offset
+    hit = front_hit(geo, origin, d)
     if hit == RAY_BLOCKED:
-        b = wp.cross(n, t)
-        if back_face_everywhere(mesh, normals, twins, origin, n, t, b, max_distance):
+        if back_face_everywhere(geo, origin, n, t, wp.cross(n, t)):
             hit = RAY_COVERED
     hit_patch[tid] = hit
 
 
 @wp.func
-def front_hit(mesh: wp.uint64, normals: wp.array(dtype=wp.vec3), twins: wp.array(dtype=wp.int32), origin: wp.vec3,
-              d: wp.vec3, max_distance: float) -> int:
+def front_hit(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3) -> int:
     """The patch whose front the ray hits first, or RAY_ESCAPED / RAY_BLOCKED."""
-    query = wp.mesh_query_ray(mesh, origin, d, max_distance)
+    query = wp.mesh_query_ray(geo.mesh, origin, d, geo.max_distance)
     hit = RAY_ESCAPED
     if query.result:
         hit = query.face
-        if wp.dot(d, normals[hit]) >= 0.0:
-            hit = twins[hit]  # the back of a double-sided patch is its twin
+        if wp.dot(d, geo.normals[hit]) >= 0.0:
+            hit = geo.twins[hit]  # the back of a double-sided patch is its twin
         if hit < 0:
             hit = RAY_BLOCKED
     return hit
 
 
 @wp.func
-def back_face_everywhere(mesh: wp.uint64, normals: wp.array(dtype=wp.vec3), twins: wp.array(dtype=wp.int32),
-                         origin: wp.vec3, n: wp.vec3, t: wp.vec3, b: wp.vec3, max_distance: float) -> bool:
+def back_face_everywhere(geo: PatchGeometry, origin: wp.vec3, n: wp.vec3, t: wp.vec3, b: wp.vec3) -> bool:
     """True when the normal and four 60-degree probes all hit back faces: the point is buried."""
-    if front_hit(mesh, normals, twins, origin, n, max_distance) != RAY_BLOCKED:
+    if front_hit(geo, origin, n) != RAY_BLOCKED:
         return False
     sin_tilt = wp.sqrt(1.0 - COVER_PROBE_TILT * COVER_PROBE_TILT)
     for k in range(4):
@@ -200,7 +204,7 @@ def back_face_everywhere(mesh: wp.uint64, normals: wp.array(dtype=wp.vec3), twin
             side = -t
         elif k == 3:
             side = -b
-        if front_hit(mesh, normals, twins, origin, COVER_PROBE_TILT * n + sin_tilt * side, max_distance) != RAY_BLOCKED:
+        if front_hit(geo, origin, COVER_PROBE_TILT * n + sin_tilt * side) != RAY_BLOCKED:
             return False
     return True
 
@@ -228,6 +232,11 @@ class RayScene:
         # Scene-relative, well above float32 rounding of centred coordinates (~6e-8 * diagonal).
         self.ray_offset = 1e-5 * self.diagonal
         self.max_distance = 4.0 * self.diagonal
+        self.geometry = PatchGeometry()
+        for name, value in (("mesh", self.mesh.id), ("corner0", self.corners[0]), ("corner1", self.corners[1]),
+                            ("corner2", self.corners[2]), ("normals", self.normals), ("seed_keys", self.seed_keys),
+                            ("twins", self.twins), ("ray_offset", self.ray_offset), ("max_distance", self.max_distance)):
+            setattr(self.geometry, name, value)
 
 
 SAMPLERS = ("qmc", "random")
@@ -262,7 +271,7 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, independent):
     wp.launch(
         cast_patch_rays,
         dim=hits.shape[0],
-        inputs=[scene.mesh.id, *scene.corners, scene.normals, scene.seed_keys, scene.twins, lo, rays_per_patch, seed, scene.ray_offset, scene.max_distance, independent],
+        inputs=[scene.geometry, lo, rays_per_patch, seed, independent],
         outputs=[hits],
         device=scene.device,
     )

@@ -14,31 +14,24 @@ A scene with neither costs nothing here.
 import numpy as np
 import warp as wp
 
-from .formfactors import STEP_1, STEP_2, STEP_3, STEP_4, RayScene, kronecker, point_on_triangle, sequence_rotation
+from .formfactors import STEP_1, STEP_2, STEP_3, STEP_4, PatchGeometry, RayScene, kronecker, point_on_triangle, sequence_rotation
 
 
 @wp.kernel
 def sun_exposure(
-    mesh: wp.uint64,
-    corner0: wp.array(dtype=wp.vec3),
-    corner1: wp.array(dtype=wp.vec3),
-    corner2: wp.array(dtype=wp.vec3),
-    normals: wp.array(dtype=wp.vec3),
-    seed_keys: wp.array(dtype=wp.int32),
+    geo: PatchGeometry,
     seed: int,
     rays: int,
     to_light: wp.vec3,
     cos_half_angle: float,
-    ray_offset: float,
-    max_distance: float,
     exposure: wp.array(dtype=float),
 ):
     i = wp.tid()
-    n = normals[i]
+    n = geo.normals[i]
     if wp.length_sq(n) == 0.0:
         exposure[i] = 0.0
         return
-    r1, r2, r3, r4 = sequence_rotation(seed + 7919, seed_keys[i])
+    r1, r2, r3, r4 = sequence_rotation(seed + 7919, geo.seed_keys[i])
     # A frame around the sun direction for sampling its disk.
     helper = wp.vec3(1.0, 0.0, 0.0)
     if wp.abs(to_light[0]) > 0.9:
@@ -48,14 +41,14 @@ def sun_exposure(
     total = float(0.0)
     for r in range(rays):
         index = wp.uint32(r)
-        p = point_on_triangle(corner0[i], corner1[i], corner2[i], kronecker(r1, STEP_1, index), kronecker(r2, STEP_2, index))
+        p = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], kronecker(r1, STEP_1, index), kronecker(r2, STEP_2, index))
         cos_t = 1.0 - kronecker(r3, STEP_3, index) * (1.0 - cos_half_angle)
         sin_t = wp.sqrt(wp.max(0.0, 1.0 - cos_t * cos_t))
         phi = 2.0 * wp.pi * kronecker(r4, STEP_4, index)
         d = wp.normalize(cos_t * to_light + sin_t * wp.cos(phi) * t + sin_t * wp.sin(phi) * b)
         facing = wp.dot(n, d)
         if facing > 0.0:
-            if not wp.mesh_query_ray_anyhit(mesh, p + n * ray_offset, d, max_distance):
+            if not wp.mesh_query_ray_anyhit(geo.mesh, p + n * geo.ray_offset, d, geo.max_distance):
                 total += facing
     exposure[i] = total / float(rays)
 
@@ -72,8 +65,7 @@ def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patc
         wp.launch(
             sun_exposure,
             dim=patches.count,
-            inputs=[ray_scene.mesh.id, *ray_scene.corners, ray_scene.normals, ray_scene.seed_keys, seed, sun_rays_per_patch,
-                    wp.vec3(*sun.to_light), sun.cos_half_angle, ray_scene.ray_offset, ray_scene.max_distance],
+            inputs=[ray_scene.geometry, seed, sun_rays_per_patch, wp.vec3(*sun.to_light), sun.cos_half_angle],
             outputs=[exposure],
             device=ray_scene.device,
         )
