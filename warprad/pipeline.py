@@ -141,14 +141,7 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     with timer.stage("external_light"):
         external = sky.external_incident(scene, patches, ff, ray_scene, settings.sun_rays_per_patch, settings.seed)
     with timer.stage("direct_light"):
-        samples = settings.emitter_samples_per_patch
-        samples = max(1, settings.rays_per_patch // 4) if samples is None else samples
-        sampled = direct.direct_incident(scene, patches, ff, ray_scene, patch_emission, samples, settings.seed)
-        solved_emission, incident = patch_emission, external
-        if sampled is not None:  # small emitters' direct light comes from emitter sampling, not from F
-            small, direct_light = sampled
-            solved_emission = np.where(small[:, None], 0.0, patch_emission)
-            incident = direct_light if external is None else external + direct_light
+        solved_emission, incident, small = _solver_sources(scene, patches, ff, ray_scene, patch_emission, external, settings)
     with timer.stage("solve"):
         rho, emission, channels = _patch_channels(patch_rho, solved_emission, incident)
         solution = solve_radiosity(
@@ -157,12 +150,9 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         )
     with timer.stage("interpolate"):
         patch_b = np.broadcast_to(solution.radiosity, (patches.count, 3)).copy()
-        if sampled is not None:
-            patch_b += np.where(sampled[0][:, None], patch_emission, 0.0)
-        covered = ff.covered[:, None]  # buried parts keep B = E: they receive nothing
-        faces = face_values(patches.face, patches.area, (1 - covered) * patch_b + covered * patch_emission, scene.face_count)
-        vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b)
-        points = source_point_values(patches.vertex_source_point, vertices, len(scene.points))
+        if small is not None:
+            patch_b += np.where(small[:, None], patch_emission, 0.0)
+        faces, vertices, points = _smooth_values(scene, patches, ff, patch_b, patch_emission)
     result = BakeResult(
         scene, patches, ff, solution, settings, patch_b, faces, vertices, points,
         display_scale(patch_b, patch_emission, patches.area), ray_scene, external_incident=external,
@@ -170,6 +160,30 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     )
     result.summary = summarize(result, channels)
     return result
+
+
+def _solver_sources(scene, patches, ff, ray_scene, patch_emission, external, settings):
+    """(emission to solve for, incident light, small-emitter mask or None).
+
+    Small emitters' direct light is estimated by sampling them (warprad.direct)
+    rather than through F; their emission is added back after the solve.
+    """
+    samples = settings.emitter_samples_per_patch
+    samples = max(1, settings.rays_per_patch // 4) if samples is None else samples
+    sampled = direct.direct_incident(scene, patches, ff, ray_scene, patch_emission, samples, settings.seed)
+    if sampled is None:
+        return patch_emission, external, None
+    small, direct_light = sampled
+    incident = direct_light if external is None else external + direct_light
+    return np.where(small[:, None], 0.0, patch_emission), incident, small
+
+
+def _smooth_values(scene, patches, ff, patch_b, patch_emission):
+    """Face values (buried parts keep B = E: they receive nothing), patch-vertex and scene-point values."""
+    covered = ff.covered[:, None]
+    faces = face_values(patches.face, patches.area, (1 - covered) * patch_b + covered * patch_emission, scene.face_count)
+    vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b)
+    return faces, vertices, source_point_values(patches.vertex_source_point, vertices, len(scene.points))
 
 
 def visible_area(patches: Patches, ff: FormFactors) -> np.ndarray:
