@@ -223,21 +223,19 @@ class RayScene:
             points=self.points,
             indices=wp.array(patches.corners.reshape(-1).astype(np.int32), dtype=wp.int32, device=self.device),
         )
-        corners = local[patches.corners]
-        self.corners = [wp.array(np.ascontiguousarray(corners[:, c]), dtype=wp.vec3, device=self.device) for c in range(3)]
-        self.normals = wp.array(patches.normal.astype(np.float32), dtype=wp.vec3, device=self.device)
-        self.seed_keys = wp.array(patches.seed_key.view(np.int32), dtype=wp.int32, device=self.device)
-        twin = patches.twin if patches.twin is not None else np.full(patches.count, -1)
-        self.twins = wp.array(twin.astype(np.int32), dtype=wp.int32, device=self.device)
+        self.count = patches.count
         # Scene-relative, well above float32 rounding of centred coordinates (~6e-8 * diagonal).
         self.ray_offset = 1e-5 * self.diagonal
         self.max_distance = 4.0 * self.diagonal
-        self.geometry = PatchGeometry()
-        for name, value in (("mesh", self.mesh.id), ("corner0", self.corners[0]), ("corner1", self.corners[1]),
-                            ("corner2", self.corners[2]), ("normals", self.normals), ("seed_keys", self.seed_keys),
-                            ("twins", self.twins), ("ray_offset", self.ray_offset), ("max_distance", self.max_distance)):
-            setattr(self.geometry, name, value)
-
+        corners = local[patches.corners]
+        twin = patches.twin if patches.twin is not None else np.full(patches.count, -1)
+        as_vec3 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.float32), dtype=wp.vec3, device=self.device)  # noqa: E731
+        g = self.geometry = PatchGeometry()
+        g.mesh, g.ray_offset, g.max_distance = self.mesh.id, self.ray_offset, self.max_distance
+        g.corner0, g.corner1, g.corner2 = (as_vec3(corners[:, c]) for c in range(3))
+        g.normals = as_vec3(patches.normal)
+        g.seed_keys = wp.array(patches.seed_key.view(np.int32), dtype=wp.int32, device=self.device)
+        g.twins = wp.array(twin.astype(np.int32), dtype=wp.int32, device=self.device)
 
 SAMPLERS = ("qmc", "random")
 
@@ -282,7 +280,7 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, independent):
     blocked = (hits == RAY_BLOCKED).sum(axis=1) / uncovered
     rows = np.repeat(np.arange(lo, hi, dtype=np.int64), rays_per_patch).reshape(hits.shape)
     ok = hits >= 0
-    keys, counts = np.unique(rows[ok] * scene.normals.shape[0] + hits[ok], return_counts=True)
+    keys, counts = np.unique(rows[ok] * scene.count + hits[ok], return_counts=True)
     return keys, counts, escaped, blocked, covered / rays_per_patch, uncovered
 
 

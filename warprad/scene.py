@@ -86,35 +86,3 @@ class Scene:
         lo, hi = self.bounds()
         return float(np.linalg.norm(hi - lo))
 
-
-def scene_from_polygons(polygons, rho, emission, mesh_names=None) -> Scene:
-    """A scene of one mesh per polygon list, for tests and scripted use.
-
-    ``polygons[m]`` is a list of faces, each a (k, 3) array of corners
-    (counter-clockwise seen from the front); ``rho[m]``/``emission[m]`` are RGB
-    triples for all faces of mesh m.
-    """
-    meshes, points, tris, tri_face, face_rho, face_e = [], [], [], [], [], []
-    n_points = n_faces = 0
-    for m, faces in enumerate(polygons):
-        first_point, first_face = n_points, n_faces
-        for face in faces:
-            face = np.asarray(face, dtype=np.float64)
-            k = len(face)
-            points.append(face)
-            tris += [(n_points, n_points + i, n_points + i + 1) for i in range(1, k - 1)]
-            tri_face += [n_faces] * (k - 2)
-            face_rho.append(rho[m])
-            face_e.append(emission[m])
-            n_points += k
-            n_faces += 1
-        name = mesh_names[m] if mesh_names else f"/mesh{m}"
-        meshes.append(SourceMesh(name, first_face, n_faces - first_face, first_point, n_points - first_point))
-    return Scene(
-        meshes=meshes,
-        points=np.concatenate(points),
-        triangles=np.asarray(tris, dtype=np.int64),
-        triangle_face=np.asarray(tri_face, dtype=np.int64),
-        face_rho=np.asarray(face_rho, dtype=np.float64),
-        face_emission=np.asarray(face_e, dtype=np.float64),
-    )
