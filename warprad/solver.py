@@ -46,16 +46,24 @@ class SolveResult:
     method: str = "gauss-seidel"
 
 
+@wp.struct
+class SparseRows:
+    """F in CSR, as the solver kernels see it."""
+
+    indptr: wp.array(dtype=wp.int32)
+    indices: wp.array(dtype=wp.int32)
+    values: wp.array(dtype=wp.float32)
+
+
 @wp.func
-def gather(indptr: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.float32),
-           radiosity: wp.array2d(dtype=Any), i: int, c: int, skip_self: int):
+def gather(rows: SparseRows, radiosity: wp.array2d(dtype=Any), i: int, c: int, skip_self: int):
     """(sum_j F_ij B_j over j != i when skip_self, F_ii), accumulated in B's precision."""
     zero = type(radiosity[i, c])(0.0)
     gathered = zero
     self_factor = zero
-    for k in range(indptr[i], indptr[i + 1]):
-        j = indices[k]
-        f = type(zero)(values[k])
+    for k in range(rows.indptr[i], rows.indptr[i + 1]):
+        j = rows.indices[k]
+        f = type(zero)(rows.values[k])
         if j == i and skip_self != 0:
             self_factor += f
         else:
@@ -64,18 +72,16 @@ def gather(indptr: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), 
 
 
 @wp.func
-def solved_row(indptr: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.float32),
-               rho: wp.array2d(dtype=Any), emission: wp.array2d(dtype=Any), radiosity: wp.array2d(dtype=Any), i: int, c: int):
+def solved_row(rows: SparseRows, rho: wp.array2d(dtype=Any), emission: wp.array2d(dtype=Any), radiosity: wp.array2d(dtype=Any),
+               i: int, c: int):
     """Row i solved for B_i with the other B_j held: (E_i + rho_i sum_j F_ij B_j) / (1 - rho_i F_ii)."""
-    gathered, self_factor = gather(indptr, indices, values, radiosity, i, c, 1)
+    gathered, self_factor = gather(rows, radiosity, i, c, 1)
     return (emission[i, c] + rho[i, c] * gathered) / (type(gathered)(1.0) - rho[i, c] * self_factor)
 
 
 @wp.kernel
 def gauss_seidel_sweep(
-    indptr: wp.array(dtype=wp.int32),
-    indices: wp.array(dtype=wp.int32),
-    values: wp.array(dtype=wp.float32),
+    rows: SparseRows,
     rho: wp.array2d(dtype=Any),
     emission: wp.array2d(dtype=Any),
     omega: Any,
@@ -83,39 +89,35 @@ def gauss_seidel_sweep(
 ):
     # One thread walks the rows in order: each row sees the rows above it
     # already updated, which is what makes this Gauss-Seidel and not Jacobi.
-    n = indptr.shape[0] - 1
+    n = rows.indptr.shape[0] - 1
     for i in range(n):
         for c in range(radiosity.shape[1]):
-            solved = solved_row(indptr, indices, values, rho, emission, radiosity, i, c)
+            solved = solved_row(rows, rho, emission, radiosity, i, c)
             radiosity[i, c] = radiosity[i, c] + omega * (solved - radiosity[i, c])
 
 
 @wp.kernel
 def jacobi_sweep(
-    indptr: wp.array(dtype=wp.int32),
-    indices: wp.array(dtype=wp.int32),
-    values: wp.array(dtype=wp.float32),
+    rows: SparseRows,
     rho: wp.array2d(dtype=Any),
     emission: wp.array2d(dtype=Any),
     radiosity: wp.array2d(dtype=Any),
     updated: wp.array2d(dtype=Any),
 ):
     i, c = wp.tid()
-    updated[i, c] = solved_row(indptr, indices, values, rho, emission, radiosity, i, c)
+    updated[i, c] = solved_row(rows, rho, emission, radiosity, i, c)
 
 
 @wp.kernel
 def radiosity_residual(
-    indptr: wp.array(dtype=wp.int32),
-    indices: wp.array(dtype=wp.int32),
-    values: wp.array(dtype=wp.float32),
+    rows: SparseRows,
     rho: wp.array2d(dtype=Any),
     emission: wp.array2d(dtype=Any),
     radiosity: wp.array2d(dtype=Any),
     residual: wp.array2d(dtype=Any),
 ):
     i, c = wp.tid()
-    gathered, self_factor = gather(indptr, indices, values, radiosity, i, c, 0)
+    gathered, self_factor = gather(rows, radiosity, i, c, 0)
     residual[i, c] = emission[i, c] + rho[i, c] * gathered - radiosity[i, c]
 
 
@@ -144,7 +146,10 @@ class _System:
     def __init__(self, ff: FormFactors, rho, emission, area, device, precision):
         self.device = init_warp(device)
         self.np_type, self.wp_type = PRECISIONS[precision]
-        self.csr = [wp.array(a, device=self.device) for a in (ff.indptr.astype(np.int32), ff.indices, ff.values)]
+        self.csr = SparseRows()
+        self.csr.indptr = wp.array(ff.indptr.astype(np.int32), device=self.device)
+        self.csr.indices = wp.array(ff.indices, device=self.device)
+        self.csr.values = wp.array(ff.values, device=self.device)
         self.rho = wp.array(rho.astype(self.np_type), device=self.device)
         self.emission = wp.array(emission.astype(self.np_type), device=self.device)
         self.shape = emission.shape
@@ -154,7 +159,7 @@ class _System:
         self.coarse_diagonal = weights @ (1.0 - rho * ff.row_sums()[:, None])
 
     def residual(self, radiosity, out):
-        wp.launch(radiosity_residual, dim=self.shape, inputs=[*self.csr, self.rho, self.emission, radiosity], outputs=[out], device=self.device)
+        wp.launch(radiosity_residual, dim=self.shape, inputs=[self.csr, self.rho, self.emission, radiosity], outputs=[out], device=self.device)
         return out.numpy()
 
     def correct(self, residual, radiosity):
@@ -184,10 +189,10 @@ def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iteratio
     relative = np.inf
     for sweep in range(1, max_iterations + 1):
         if method == "jacobi":
-            wp.launch(jacobi_sweep, dim=system.shape, inputs=[*system.csr, system.rho, system.emission, b], outputs=[spare], device=system.device)
+            wp.launch(jacobi_sweep, dim=system.shape, inputs=[system.csr, system.rho, system.emission, b], outputs=[spare], device=system.device)
             b, spare = spare, b
         else:
-            wp.launch(gauss_seidel_sweep, dim=1, inputs=[*system.csr, system.rho, system.emission, relax], outputs=[b], device=system.device)
+            wp.launch(gauss_seidel_sweep, dim=1, inputs=[system.csr, system.rho, system.emission, relax], outputs=[b], device=system.device)
         residual = system.residual(b, r_wp)
         relative = float(np.abs(residual).max()) / scale
         if relative <= tolerance:
