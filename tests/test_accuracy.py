@@ -85,3 +85,67 @@ def test_small_light_is_sampled_directly_and_matches_the_analytic_factor(tmp_pat
     assert s * s < SMALL_EMITTER_FRACTION * 16  # the light counts as small here
     np.testing.assert_allclose(sampled, expected, rtol=0.01)
     assert abs(sampled[0] / expected - 1) < abs(hemisphere_only[0] / expected - 1)
+
+
+def _sphere_stage(tmp_path, n_lon, n_lat, emitting_rings, rho=0.5):
+    """A UV sphere seen from inside; the first rings (from +y) emit E = 1 with rho = 0.
+
+    In a sphere F_ij = A_j / A for every pair, so every point receives the same
+    irradiance H = P / A, where the total power P = P_E / (1 - <rho>_area)
+    follows from the energy balance: every receiving face reads rho P_E / (A (1 - <rho>)).
+    Areas are the polygons' (the inscribed polyhedron's), not the sphere's.
+    """
+    from warprad.authoring import uv_sphere
+
+    faces = uv_sphere(n_lon, n_lat)
+    split = n_lon * emitting_rings
+    area = np.array([0.5 * np.linalg.norm(sum(np.cross(f[k], f[(k + 1) % len(f)]) for k in range(len(f)))) for f in faces])
+    stage = author_stage(tmp_path / "sphere.usda", [
+        {"name": "Light", "faces": faces[:split], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+        {"name": "Rest", "faces": faces[split:], "diffuse": (rho,) * 3},
+    ])
+    mean_rho = rho * area[split:].sum() / area.sum()
+    return stage, rho * area[:split].sum() / (area.sum() * (1 - mean_rho))
+
+
+def _face_errors(stage, expected, **settings):
+    values, result = bake_and_read(stage, "/World/Rest", **settings)
+    return values[:, 0] / expected - 1, result
+
+
+def test_sphere_interior_every_face_gets_the_area_fraction_of_a_large_light(tmp_path):
+    """Half the sphere emits, from 1024 faces small enough to be sampled: 1024 receiving faces within noise."""
+    stage, expected = _sphere_stage(tmp_path, 64, 32, 16)
+    err, _ = _face_errors(stage, expected)
+    rms = np.sqrt(np.mean(err ** 2))
+    print(f"sphere, half emitting: RMS {100 * rms:.3f} %, max {100 * np.abs(err).max():.3f} %, mean {100 * err.mean():+.3f} %")
+    assert rms <= 0.005 and abs(err.mean()) <= 0.001  # issue 3's 0.5 %, and no bias above 0.1 %
+    assert np.abs(err).max() <= 0.015  # measured 0.8-1.2 %: QMC noise on the smallest faces
+
+
+@pytest.mark.xfail(strict=True, reason="issue 3: every sphere face within 0.5 % at default settings is not met "
+                   "(max 0.8-1.2 % on small faces with 512-1024 rays each; RMS 0.24 % meets it)")
+def test_sphere_interior_each_face_within_half_a_percent(tmp_path):
+    stage, expected = _sphere_stage(tmp_path, 64, 32, 16)
+    err, _ = _face_errors(stage, expected)
+    assert np.abs(err).max() <= 0.005
+
+
+def test_sphere_interior_small_light_by_multiple_importance_sampling(tmp_path):
+    """A 1 % polar cap light: MIS gives the faces the area fraction; hemisphere rays alone are 20x noisier.
+
+    The ring touching the cap is worst (measured up to 8 %): its light comes at
+    grazing angles from the facets just across the edge, where both strategies
+    are weak (rare hemisphere hits; a 1/r^2-like emitter-sampling integrand).
+    The next rings read 1.3-1.4 %, 0.9-1.1 %, 0.8 %: emitter-sampling noise
+    (128 samples per patch) while the cap still fills a wide cone.
+    """
+    stage, expected = _sphere_stage(tmp_path, 64, 32, 2)
+    err, result = _face_errors(stage, expected)
+    assert result.form_factors.emitter_share is not None  # the cap is a small light: sampled
+    ring = np.arange(err.size) // 64  # 0: the ring touching the cap
+    rms, touching, far = np.sqrt(np.mean(err ** 2)), np.abs(err[ring == 0]).max(), np.abs(err[ring >= 4]).max()
+    print(f"sphere, cap light: RMS {100 * rms:.3f} %, max {100 * touching:.3f} % next to it, {100 * far:.3f} % from 4 rings on")
+    assert rms <= 0.005 and far <= 0.01 and touching <= 0.1
+    hemisphere_only, _ = _face_errors(stage, expected, emitter_samples_per_patch=0)
+    assert np.sqrt(np.mean(hemisphere_only ** 2)) > 10 * rms  # measured 8.6-9.0 % against 0.37-0.39 %

@@ -37,6 +37,22 @@ def box_faces(size=1.0, inward=True, n=1):
     return faces
 
 
+def uv_sphere(n_lon: int, n_lat: int, radius=1.0, inward=True):
+    """Faces of a UV sphere inscribed in the given radius, ring by ring from +y (triangles at the poles)."""
+
+    def point(i, j):
+        theta, phi = np.pi * j / n_lat, 2 * np.pi * i / n_lon
+        return radius * np.array([np.sin(theta) * np.cos(phi), np.cos(theta), np.sin(theta) * np.sin(phi)])
+
+    faces = []
+    for j in range(n_lat):
+        for i in range(n_lon):
+            quad = [point(i, j), point(i, j + 1), point(i + 1, j + 1), point(i + 1, j)]  # counter-clockwise seen from inside
+            face = quad[1:] if j == 0 else quad[:2] + quad[3:] if j == n_lat - 1 else quad
+            faces.append(face if inward else face[::-1])
+    return faces
+
+
 def author_stage(path, meshes, meters_per_unit=1.0, up_axis="Y"):
     """Write a stage of meshes: dicts with name, faces, and optional diffuse,
     emissive, display_color, orientation, translate, scale."""

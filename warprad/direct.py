@@ -1,40 +1,42 @@
-"""Direct light from small emitters by sampling the emitters (next-event estimation).
+"""Direct light from small emitters by multiple importance sampling (MIS).
 
 A hemisphere ray from a floor patch finds a small ceiling light only a few
-times in 512, so the light it receives directly is noisy. For emitter patches on
-*small* emitter faces (each below ``SMALL_EMITTER_FRACTION`` of the scene's
-area), warprad instead estimates the direct incident radiance
+times in 512, so the light it receives directly through F is noisy. For emitter
+patches on *small* emitter faces (each below ``SMALL_EMITTER_FRACTION`` of the
+scene's area), warprad instead estimates the direct incident radiance
 
     D_i = sum_{j small emitter} F_ij E_j
 
-with shadow rays to points sampled on those emitters in proportion to their
-power (area x brightest channel), and solves only for the rest:
-B = E_small + B', B' = E_other + rho (D + H_ext + F B'). Pairs whose centroids
-are closer than ``NEAR_PATCHES`` patch sizes keep the hemisphere estimate
-(F_ij E_j from the stored F), where 1/r^2 would make the sampled estimate
-ill-behaved; every pair is counted by exactly one of the two estimators.
-Large emitters (a glowing wall, the furnace) are sampled well by the hemisphere
-rays and keep them.
+with two strategies combined by the power heuristic (Veach 1997): the
+form-factor pass's cosine rays that hit those emitters (no extra rays), and
+shadow rays to points sampled on the emitters in proportion to their power
+(area x brightest channel); see ``formfactors.mis_direct`` for the weights.
+Far pairs get the low-noise emitter estimate, near pairs (where 1/r^2 blows
+up) the bounded hemisphere one, with no distance threshold. The power
+heuristic rather than the balance one, because the emitter estimate is nearly
+noise-free far away (exactly so inside a sphere) and the balance heuristic
+would still mix in the hemisphere rays' noise there. The solve is then only for the
+rest: B = E_small + B', B' = E_other + rho (D + H_ext + F B'). Large emitters
+(a glowing wall, the furnace) are sampled well by the hemisphere rays and
+keep them.
 """
+
+from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
-from .formfactors import STEP_1, STEP_2, STEP_3, STEP_4, PatchGeometry, RayScene, kronecker, point_on_triangle, sequence_rotation
+from .formfactors import STEP_1, STEP_2, STEP_3, STEP_4, FormFactors, PatchGeometry, RayScene, SampledEmitters, kronecker, mis_direct, point_on_triangle, sequence_rotation
 
 SMALL_EMITTER_FRACTION = 0.05
-NEAR_PATCHES = 2.5
 
 
 @wp.kernel
 def sample_emitters(
     geo: PatchGeometry,
-    centroids: wp.array(dtype=wp.vec3),
+    em: SampledEmitters,
     emitters: wp.array(dtype=wp.int32),
     emitter_cdf: wp.array(dtype=float),
-    emitter_weight: wp.array(dtype=wp.vec3),
-    near_distance: float,
-    samples: int,
     seed: int,
     direct: wp.array(dtype=wp.vec3),
 ):
@@ -46,7 +48,7 @@ def sample_emitters(
         return
     r1, r2, r3, r4 = sequence_rotation(seed + 104729, geo.seed_keys[i])
     count = emitters.shape[0]
-    for s_index in range(samples):
+    for s_index in range(int(em.light_samples)):
         index = wp.uint32(s_index)
         x = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], kronecker(r1, STEP_1, index), kronecker(r2, STEP_2, index))
         # pick an emitter patch by power (binary search in the CDF)
@@ -60,8 +62,6 @@ def sample_emitters(
             else:
                 hi = mid
         j = emitters[lo]
-        if j == i or wp.length(centroids[j] - centroids[i]) < near_distance:
-            continue  # near pairs are counted from the hemisphere rays
         # a point on it, reusing u3's position within the chosen CDF bin
         previous = float(0.0)
         if lo > 0:
@@ -79,9 +79,18 @@ def sample_emitters(
         start = x + n * geo.ray_offset
         if wp.mesh_query_ray_anyhit(geo.mesh, start, d, dist * (1.0 - 1.0e-4) - geo.ray_offset):
             continue
-        # E_j cos cos / (pi r^2) divided by the pdf (p_j / A_j): emitter_weight holds E_j A_j / p_j
-        total += emitter_weight[lo] * (cos_i * cos_j / (wp.pi * r2_len))
-    direct[i] = total / float(samples)
+        total += mis_direct(em, j, cos_i, cos_j, r2_len, True)
+    direct[i] = total
+
+
+@dataclass
+class EmitterSampling:
+    """The small emitters and the probability of each being sampled."""
+
+    small: np.ndarray  # (n,) bool: patches whose emission is sampled
+    emitters: np.ndarray  # (m,) int32 their indices
+    probability: np.ndarray  # (m,) float64, by power
+    kernel_view: SampledEmitters
 
 
 def small_emitter_patches(scene, patches, patch_emission) -> np.ndarray:
@@ -91,39 +100,36 @@ def small_emitter_patches(scene, patches, patch_emission) -> np.ndarray:
     return np.any(patch_emission > 0, axis=1) & small_face[patches.face] & (patches.area > 0)
 
 
-def direct_incident(scene, patches, ff, ray_scene: RayScene, patch_emission, samples_per_patch: int, seed: int):
-    """(mask of the small-emitter patches, (n, 3) direct incident radiance from them), or None."""
+def plan_emitter_sampling(scene, patches, patch_emission, light_samples: int, rays_per_patch: int, device) -> EmitterSampling | None:
+    """What to sample, before the form-factor pass (its rays take their MIS share); None if nothing."""
     small = small_emitter_patches(scene, patches, patch_emission)
-    if not small.any() or samples_per_patch <= 0:
+    if not small.any() or light_samples <= 0:
         return None
     emitters = np.flatnonzero(small)
     power = patches.area[emitters] * patch_emission[emitters].max(axis=1)
     probability = power / power.sum()
-    centroids = patches.vertices[patches.corners].mean(axis=1)
-    near_distance = NEAR_PATCHES * patches.patch_size
+    area_pdf = np.zeros(patches.count)
+    area_pdf[emitters] = probability / patches.area[emitters]
+    em = SampledEmitters()
+    em.area_pdf = wp.array(area_pdf.astype(np.float32), dtype=float, device=device)
+    em.emission = wp.array(np.where(small[:, None], patch_emission, 0).astype(np.float32), dtype=wp.vec3, device=device)
+    em.light_samples, em.hemisphere_rays = float(light_samples), float(rays_per_patch)
+    return EmitterSampling(small, emitters.astype(np.int32), probability, em)
+
+
+def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, seed: int) -> np.ndarray:
+    """(n, 3) direct incident radiance D from the small emitters: both MIS strategies, per visible area."""
     dev = ray_scene.device
-    direct = wp.zeros(patches.count, dtype=wp.vec3, device=dev)
+    direct = wp.zeros(ff.count, dtype=wp.vec3, device=dev)
     wp.launch(
         sample_emitters,
-        dim=patches.count,
-        inputs=[
-            ray_scene.geometry,
-            wp.array((centroids - ray_scene.centre).astype(np.float32), dtype=wp.vec3, device=dev),
-            wp.array(emitters.astype(np.int32), device=dev),
-            wp.array(np.cumsum(probability).astype(np.float32), device=dev),
-            wp.array((patch_emission[emitters] * (patches.area[emitters] / probability)[:, None]).astype(np.float32), dtype=wp.vec3, device=dev),
-            float(near_distance), int(samples_per_patch), int(seed),
-        ],
+        dim=ff.count,
+        inputs=[ray_scene.geometry, plan.kernel_view, wp.array(plan.emitters, device=dev),
+                wp.array(np.cumsum(plan.probability).astype(np.float32), device=dev), int(seed)],
         outputs=[direct],
         device=dev,
     )
-    # Buried points' shadow rays all meet back faces: rescale to the visible part, as F is.
-    visible = 1.0 - ff.covered.astype(np.float64) if ff.covered is not None else np.ones(patches.count)
-    d = direct.numpy().astype(np.float64) / np.maximum(visible, 1e-12)[:, None] * (visible > 0)[:, None]
-    # near pairs: the hemisphere estimate F_ij E_j from the stored links
-    rows = np.repeat(np.arange(ff.count), np.diff(ff.indptr))
-    cols = ff.indices
-    near = small[cols] & (np.linalg.norm(centroids[rows] - centroids[cols], axis=1) < near_distance)
-    for c in range(3):
-        d[:, c] += np.bincount(rows[near], weights=ff.values[near] * patch_emission[cols[near], c], minlength=ff.count)
-    return small, d
+    d = direct.numpy().astype(np.float64) + ff.emitter_share
+    # Buried points' rays all meet back faces: rescale to the visible part, as F is.
+    visible = 1.0 - ff.covered.astype(np.float64) if ff.covered is not None else np.ones(ff.count)
+    return d / np.maximum(visible, 1e-12)[:, None] * (visible > 0)[:, None]

@@ -20,6 +20,10 @@ under a block standing on the floor) is "covered": it is left out, so F is
 estimated over the patch's visible part only and a partly covered patch does
 not pass a diluted radiosity on to what sees it. Rays that hit nothing are
 escaped; neither is stored. Storage is CSR: only pairs that exchanged a ray.
+
+When warprad.direct samples small emitters, the same hemisphere rays also
+give their multiple-importance-sampling share of the direct light (see
+``mis_direct``), so the hemisphere half of that estimate costs no extra rays.
 """
 
 import os
@@ -59,6 +63,9 @@ class FormFactors:
     # back faces, as do normal and tilted probes): F, escaped and blocked are per
     # ray from the visible part, which is what other patches see.
     covered: np.ndarray | None = None  # (n,) float32
+    # Sum over each patch's hemisphere rays of their MIS-weighted direct radiance
+    # from sampled emitters (see mis_direct); None when no emitter is sampled.
+    emitter_share: np.ndarray | None = None  # (n, 3) float64, in the units of E (radiance)
 
     @property
     def count(self) -> int:
@@ -91,6 +98,33 @@ class PatchGeometry:
     twins: wp.array(dtype=wp.int32)
     ray_offset: float
     max_distance: float
+
+
+@wp.struct
+class SampledEmitters:
+    """How warprad.direct samples small emitters, for the MIS weights of both strategies."""
+
+    area_pdf: wp.array(dtype=float)  # per patch: P(pick patch) / area (1/stage unit^2); 0 if not sampled
+    emission: wp.array(dtype=wp.vec3)  # per patch E (radiance, linear RGB)
+    light_samples: float  # emitter samples per patch (n_l); 0 when nothing is sampled
+    hemisphere_rays: float  # cosine rays per patch (n_h)
+
+
+@wp.func
+def mis_direct(em: SampledEmitters, j: int, cos_i: float, cos_j: float, r2: float, from_emitter: bool) -> wp.vec3:
+    """One sample's power-heuristic (beta = 2) contribution to D_i = sum_j F_ij E_j.
+
+    With a = n_h cos_i/pi (cosine rays, pdf per solid angle) and b = n_l area_pdf_j
+    r^2 / cos_j (emitter samples), a sample contributes E_j (cos_i/pi) own / (a^2 + b^2),
+    own being a or b for the strategy that drew it. Both are bounded by E_j / n_h,
+    so near pairs (1/r^2) need no near/far split; scaled here by (pi cos_j)^2.
+    """
+    a = em.hemisphere_rays * cos_i * cos_j
+    b = em.light_samples * wp.pi * em.area_pdf[j] * r2
+    own = a
+    if from_emitter:
+        own = b
+    return em.emission[j] * (cos_i * cos_j * own / (a * a + b * b))
 
 
 @wp.func
@@ -143,7 +177,9 @@ def cast_patch_rays(
     rays_per_patch: int,
     seed: int,
     independent: int,
+    emitters: SampledEmitters,
     hit_patch: wp.array(dtype=wp.int32),
+    emitter_share: wp.array(dtype=wp.vec3),
 ):
     tid = wp.tid()
     local = tid // rays_per_patch
@@ -169,7 +205,11 @@ def cast_patch_rays(
     t = wp.normalize(geo.corner1[i] - a)
     d = cosine_direction(u3, u4, n, t, wp.cross(n, t))
     origin = p + n * geo.ray_offset
-    hit = front_hit(geo, origin, d)
+    hit, distance = front_hit_distance(geo, origin, d)
+    if hit >= 0 and emitters.light_samples > 0.0:
+        if emitters.area_pdf[hit] > 0.0:
+            share = mis_direct(emitters, hit, wp.dot(d, n), -wp.dot(d, geo.normals[hit]), distance * distance, False)
+            wp.atomic_add(emitter_share, local, share)  # one launch per output array: safe on CPU threads
     if hit == RAY_BLOCKED:
         if back_face_everywhere(geo, origin, n, t, wp.cross(n, t)):
             hit = RAY_COVERED
@@ -177,16 +217,24 @@ def cast_patch_rays(
 
 
 @wp.func
-def front_hit(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3) -> int:
-    """The patch whose front the ray hits first, or RAY_ESCAPED / RAY_BLOCKED."""
+def front_hit_distance(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3):
+    """(the patch whose front the ray hits first, or RAY_ESCAPED / RAY_BLOCKED; hit distance)."""
     query = wp.mesh_query_ray(geo.mesh, origin, d, geo.max_distance)
     hit = RAY_ESCAPED
+    distance = float(0.0)
     if query.result:
         hit = query.face
+        distance = query.t
         if wp.dot(d, geo.normals[hit]) >= 0.0:
             hit = geo.twins[hit]  # the back of a double-sided patch is its twin
         if hit < 0:
             hit = RAY_BLOCKED
+    return hit, distance
+
+
+@wp.func
+def front_hit(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3) -> int:
+    hit, distance = front_hit_distance(geo, origin, d)
     return hit
 
 
@@ -240,10 +288,22 @@ class RayScene:
 SAMPLERS = ("qmc", "random")
 
 
+def no_sampled_emitters(device) -> SampledEmitters:
+    em = SampledEmitters()
+    em.area_pdf = wp.zeros(1, dtype=float, device=device)
+    em.emission = wp.zeros(1, dtype=wp.vec3, device=device)
+    em.light_samples, em.hemisphere_rays = 0.0, 1.0
+    return em
+
+
 def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, device="cpu", progress=None, ray_scene=None,
-                         sampler="qmc") -> FormFactors:
-    """Estimate F; ``sampler`` "qmc" (rotated Kronecker, default) or "random" (independent rays)."""
+                         sampler="qmc", emitters=None) -> FormFactors:
+    """Estimate F; ``sampler`` "qmc" (rotated Kronecker, default) or "random" (independent rays).
+
+    ``emitters`` (a SampledEmitters from warprad.direct) also collects the rays' MIS share of direct light.
+    """
     scene = ray_scene or RayScene(patches, device)
+    emitters = emitters or no_sampled_emitters(scene.device)
     n = patches.count
     per_launch = max(1, RAYS_PER_LAUNCH // rays_per_patch)
     ranges = [(lo, min(n, lo + per_launch)) for lo in range(0, n, per_launch)]
@@ -252,7 +312,7 @@ def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, d
     done = [0]
 
     def run(bounds):
-        result = _cast_range(scene, bounds, rays_per_patch, seed, int(sampler == "random"))
+        result = _cast_range(scene, bounds, rays_per_patch, seed, int(sampler == "random"), emitters)
         done[0] += bounds[1] - bounds[0]
         if progress:
             progress(done[0] / n)
@@ -260,17 +320,21 @@ def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, d
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
         parts = list(pool.map(run, ranges))
-    return _assemble(parts, n, rays_per_patch)
+    ff = _assemble(parts, n, rays_per_patch)
+    if emitters.light_samples > 0:
+        ff.emitter_share = np.concatenate([p[6] for p in parts]).astype(np.float64)
+    return ff
 
 
-def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, independent):
+def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, independent, emitters):
     lo, hi = bounds
     hits = wp.empty((hi - lo) * rays_per_patch, dtype=wp.int32, device=scene.device)
+    share = wp.zeros(hi - lo, dtype=wp.vec3, device=scene.device)
     wp.launch(
         cast_patch_rays,
         dim=hits.shape[0],
-        inputs=[scene.geometry, lo, rays_per_patch, seed, independent],
-        outputs=[hits],
+        inputs=[scene.geometry, lo, rays_per_patch, seed, independent, emitters],
+        outputs=[hits, share],
         device=scene.device,
     )
     hits = hits.numpy().reshape(hi - lo, rays_per_patch)
@@ -281,7 +345,7 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, independent):
     rows = np.repeat(np.arange(lo, hi, dtype=np.int64), rays_per_patch).reshape(hits.shape)
     ok = hits >= 0
     keys, counts = np.unique(rows[ok] * scene.count + hits[ok], return_counts=True)
-    return keys, counts, escaped, blocked, covered / rays_per_patch, uncovered
+    return keys, counts, escaped, blocked, covered / rays_per_patch, uncovered, share.numpy()
 
 
 def _assemble(parts, n, rays_per_patch) -> FormFactors:

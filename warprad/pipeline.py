@@ -137,11 +137,13 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         report = (lambda f: progress("form factors", f)) if progress else None
         if settings.sampler not in SAMPLERS:
             raise WarpradError(source, f"unknown sampler '{settings.sampler}' (choose from {', '.join(SAMPLERS)})")
-        ff = compute_form_factors(patches, settings.rays_per_patch, settings.seed, device, report, ray_scene, settings.sampler)
+        plan = direct.plan_emitter_sampling(scene, patches, patch_emission, _light_samples(settings), settings.rays_per_patch, device)
+        ff = compute_form_factors(patches, settings.rays_per_patch, settings.seed, device, report, ray_scene, settings.sampler,
+                                  plan.kernel_view if plan else None)
     with timer.stage("external_light"):
         external = sky.external_incident(scene, patches, ff, ray_scene, settings.sun_rays_per_patch, settings.seed)
     with timer.stage("direct_light"):
-        solved_emission, incident, small = _solver_sources(scene, patches, ff, ray_scene, patch_emission, external, settings)
+        solved_emission, incident, small = _solver_sources(plan, ff, ray_scene, patch_emission, external, settings.seed)
     with timer.stage("solve"):
         rho, emission, channels = _patch_channels(patch_rho, solved_emission, incident)
         solution = solve_radiosity(
@@ -162,20 +164,22 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     return result
 
 
-def _solver_sources(scene, patches, ff, ray_scene, patch_emission, external, settings):
+def _light_samples(settings: BakeSettings) -> int:
+    samples = settings.emitter_samples_per_patch
+    return max(1, settings.rays_per_patch // 4) if samples is None else samples
+
+
+def _solver_sources(plan, ff, ray_scene, patch_emission, external, seed):
     """(emission to solve for, incident light, small-emitter mask or None).
 
-    Small emitters' direct light is estimated by sampling them (warprad.direct)
-    rather than through F; their emission is added back after the solve.
+    Small emitters' direct light is estimated by MIS (warprad.direct) rather
+    than through F; their emission is added back after the solve.
     """
-    samples = settings.emitter_samples_per_patch
-    samples = max(1, settings.rays_per_patch // 4) if samples is None else samples
-    sampled = direct.direct_incident(scene, patches, ff, ray_scene, patch_emission, samples, settings.seed)
-    if sampled is None:
+    if plan is None:
         return patch_emission, external, None
-    small, direct_light = sampled
+    direct_light = direct.direct_incident(plan, ff, ray_scene, seed)
     incident = direct_light if external is None else external + direct_light
-    return np.where(small[:, None], 0.0, patch_emission), incident, small
+    return np.where(plan.small[:, None], 0.0, patch_emission), incident, plan.small
 
 
 def _smooth_values(scene, patches, ff, patch_b, patch_emission):
