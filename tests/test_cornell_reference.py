@@ -27,9 +27,9 @@ ROOT = Path(__file__).resolve().parent.parent
 SCENE = ROOT / "usd_scenes" / "cornell_grid.usda"
 REFERENCE = ROOT / "tests" / "data" / "cornell_grid_mitsuba.json"
 RMS_TARGET, MAX_TARGET = 0.01, 0.03  # issue 3's targets at default settings
-# What default settings reach now, with emitter sampling for the small light (seeds 0-2:
-# RMS 0.36-0.54 %, max 2.5-4.1 %, the short block's face ShortBlock[2] worst): a guard against regressions.
-RMS_NOW, MAX_NOW = 0.01, 0.05
+# Measured at defaults (MIS for the light, adaptive refinement of 10 faces), seeds 0-2:
+# RMS 0.30-0.36 %, max 1.43-1.81 %. Without refinement the short block's face
+# ShortBlock[2] read +2.5 to +4.1 % (constant patches across its contact shadow).
 
 
 @pytest.fixture(scope="module")
@@ -61,17 +61,20 @@ def test_reference_matches_the_scene_and_is_precise(reference, baked):
     assert np.max(se / mean) <= 0.003
 
 
-def test_default_settings_stay_where_they_are_against_mitsuba(reference, baked):
-    names, rel = relative_errors(baked, reference)
-    rms, peak, text = report(names, rel)
-    print(text)
-    assert rms <= RMS_NOW and peak <= MAX_NOW, text
-
-
-@pytest.mark.xfail(strict=True, reason="issue 3 target only half met at default settings: RMS 0.49 % meets 1 %, but "
-                   "ShortBlock[2] reads +3.4 % against the 3 % max; strict, so meeting it flags this test")
 def test_warprad_matches_mitsuba_per_face(reference, baked):
     names, rel = relative_errors(baked, reference)
     rms, peak, text = report(names, rel)
     print(text)
     assert rms <= RMS_TARGET and peak <= MAX_TARGET, text
+    assert baked.summary["refined_faces"] > 0
+
+
+def test_refinement_is_what_brings_the_contact_faces_in(reference, baked):
+    """Without the refinement pass the faces beside the short block's contact read high."""
+    unrefined = warprad.bake(SCENE, refine_threshold=None)
+    names, rel = relative_errors(unrefined, reference)
+    _, refined_rel = relative_errors(baked, reference)
+    worst = int(np.argmax(np.abs(rel).max(axis=1)))
+    print(f"unrefined worst {names[worst]} {np.array2string(100 * rel[worst], precision=2)} %")
+    assert np.abs(rel).max() > np.abs(refined_rel).max() + 0.005
+    assert unrefined.summary["refined_faces"] == 0 and unrefined.patches.count < baked.patches.count

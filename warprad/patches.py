@@ -43,9 +43,12 @@ class Patches:
         return int(self.face.shape[0])
 
 
-def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0) -> Patches:
+def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0, face_refinement=None) -> Patches:
+    """``face_refinement``: optional (F,) integer factor on each face's subdivision count."""
     tri_pos = scene.points[scene.triangles]  # (T, 3, 3)
     k_per_tri = _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size)
+    if face_refinement is not None:
+        k_per_tri = k_per_tri * np.asarray(face_refinement, dtype=np.int64)[scene.triangle_face]
     group = _smoothing_groups(scene, math.radians(crease_angle_deg))
     pieces = [_subdivide(tri_pos[sel], scene.triangles[sel], int(k), sel) for k, sel in _by_value(k_per_tri)]
     points = np.concatenate([p.points for p in pieces])

@@ -18,6 +18,7 @@ from .errors import WarpradError
 from .formfactors import SAMPLERS, FormFactors, RayScene, compute_form_factors
 from .interpolate import face_values, source_point_values, vertex_radiosity
 from .patches import Patches, corner_attribute, make_patches
+from .refine import faces_to_refine
 from .scene import Scene
 from .settings import BakeSettings
 from .solver import SolveResult, solve_radiosity
@@ -119,24 +120,43 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     timer = _Timer()
     with timer.stage("read_usd"):
         scene = read_scene(stage_or_path, settings.time)
-    source = scene.source_path
     with timer.stage("kernel_load"):
         device = init_warp(settings.device)
         # Compile (or load from the cache) every kernel module at once, one per core.
         modules = [wp.get_module(m.__name__) for m in (formfactors, solver, preview, sky, direct)]
         wp.force_load(device=device, modules=modules, max_workers=os.cpu_count() or 1)
+    patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
+    if not patch_size > 0:
+        raise WarpradError(scene.source_path, "the scene has no extent (all points coincide)")
+    if settings.sampler not in SAMPLERS:
+        raise WarpradError(scene.source_path, f"unknown sampler '{settings.sampler}' (choose from {', '.join(SAMPLERS)})")
+    refinement = None
+    if settings.refine_threshold:
+        with timer.stage("refine_pilot"):
+            refinement = _pilot_refinement(scene, settings, device, patch_size)
+    result = _bake_patches(scene, settings, device, patch_size, refinement, timer, progress)
+    result.summary["refined_faces"] = 0 if refinement is None else int((refinement > 1).sum())
+    return result
+
+
+def _pilot_refinement(scene, settings, device, patch_size):
+    """(F,) subdivision factor per face from a pilot bake at a quarter of the rays, or None."""
+    pilot_settings = replace(settings, rays_per_patch=max(1, settings.rays_per_patch // 4))
+    pilot = _bake_patches(scene, pilot_settings, device, patch_size, None, _Timer(), None)
+    refine = faces_to_refine(pilot.patches, pilot.patch_radiosity, pilot.patch_emission, 1.0 / pilot.display_scale,
+                             settings.refine_threshold, scene.face_count)
+    return np.where(refine, settings.refine_factor, 1) if refine.any() else None
+
+
+def _bake_patches(scene, settings, device, patch_size, refinement, timer, progress) -> BakeResult:
+    """Patches -> form factors -> light -> solve -> interpolation, timed stage by stage."""
     with timer.stage("patches"):
-        patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
-        if not patch_size > 0:
-            raise WarpradError(source, "the scene has no extent (all points coincide)")
-        patches = make_patches(scene, patch_size, settings.crease_angle_deg)
+        patches = make_patches(scene, patch_size, settings.crease_angle_deg, refinement)
         patch_rho, patch_emission = patch_materials(scene, patches)
     with timer.stage("bvh_build"):
         ray_scene = RayScene(patches, device)
     with timer.stage("form_factors"):
         report = (lambda f: progress("form factors", f)) if progress else None
-        if settings.sampler not in SAMPLERS:
-            raise WarpradError(source, f"unknown sampler '{settings.sampler}' (choose from {', '.join(SAMPLERS)})")
         plan = direct.plan_emitter_sampling(scene, patches, patch_emission, _light_samples(settings), settings.rays_per_patch, device)
         ff = compute_form_factors(patches, settings.rays_per_patch, settings.seed, device, report, ray_scene, settings.sampler,
                                   plan.kernel_view if plan else None)
@@ -147,7 +167,7 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     with timer.stage("solve"):
         rho, emission, channels = _patch_channels(patch_rho, solved_emission, incident)
         solution = solve_radiosity(
-            ff, rho, emission, settings.tolerance, settings.max_iterations, device, source,
+            ff, rho, emission, settings.tolerance, settings.max_iterations, device, scene.source_path,
             settings.solver, settings.sor_omega, settings.coarse_correction, visible_area(patches, ff), settings.solver_precision,
         )
     with timer.stage("interpolate"):

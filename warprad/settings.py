@@ -31,6 +31,12 @@ class BakeSettings:
     # Shadow rays per patch to points on small emitters (direct light; 0 turns it
     # off); None: rays_per_patch / 4, so one knob sets the noise.
     emitter_samples_per_patch: int | None = None
+    # Adaptive refinement (warprad.refine): a pilot bake with a quarter of the rays
+    # finds faces where neighbouring patches differ by more than this fraction
+    # of the display level; the bake then cuts them refine_factor times finer.
+    # None turns it off.
+    refine_threshold: float | None = 0.2
+    refine_factor: int = 2
     # Shadow rays per patch towards each UsdLux DistantLight (sun).
     sun_rays_per_patch: int = 64
     # USD time code at which geometry, transforms and materials are read.
