@@ -82,3 +82,24 @@ def test_sparse_storage_only_holds_pairs_that_exchange_light(two_squares):
     # Two coplanar-free squares: links only go between the two faces, never within one.
     assert np.all(p.face[rows] != p.face[ff.indices])
     assert ff.nnz < ff.count * ff.rays_per_patch
+
+
+def test_link_threshold_change_of_b_stays_within_the_reported_bound(tmp_path):
+    """One glowing wall (E = 1) in a grey box: dropping links moves B by no more than the bound says."""
+    walls = box_faces(n=2)
+    path = author_stage(tmp_path / "box.usda", [
+        {"name": "Box", "faces": [q for w in walls[1:] for q in w], "diffuse": (0.5,) * 3},
+        {"name": "Light", "faces": walls[0], "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)},
+    ])
+    full = warprad.bake(path, rays_per_patch=256, refine_threshold=None)
+    cut = warprad.bake(path, rays_per_patch=256, refine_threshold=None, link_threshold=1.5 / 256)  # single-ray links go
+    change = np.abs(cut.patch_radiosity - full.patch_radiosity).max() / np.abs(full.patch_radiosity).max()
+    bound = cut.summary["link_threshold_error_bound"]
+    dropped = cut.form_factors.dropped
+    print(f"links {full.form_factors.nnz} -> {cut.form_factors.nnz}, max dropped row mass {dropped.max():.3f}, "
+          f"change {change:.4f} <= bound {bound:.4f}")
+    assert cut.form_factors.nnz < 0.8 * full.form_factors.nnz and dropped.max() > 0
+    assert 0 < change <= bound
+    np.testing.assert_allclose(cut.form_factors.row_sums() + dropped, full.form_factors.row_sums(), atol=1e-5)
+    assert cut.summary["energy"]["dropped"] > 0  # booked apart (it also breaks reciprocity: the imbalance grows)
+    assert full.summary["link_threshold_error_bound"] == 0.0

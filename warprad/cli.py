@@ -35,6 +35,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ray sampling: rotated low-discrepancy sequence per patch, or independent random rays")
     q.add_argument("--emitter-samples", type=int, default=None,
                    help="shadow rays per patch to small emitters for direct light (default rays-per-patch / 4; 0: off)")
+    q.add_argument("--refine-threshold", type=float, default=d.refine_threshold,
+                   help="refine faces where neighbouring patches differ by more than this fraction of the display level "
+                   "(a pilot bake at a quarter of the rays finds them)")
+    q.add_argument("--no-refine", action="store_true", help="no adaptive refinement (and no pilot bake)")
+    q.add_argument("--link-threshold", type=float, default=None,
+                   help="drop form-factor links below this F to save memory; the bound on the change of B is printed")
     q.add_argument("--tolerance", type=float, default=d.tolerance,
                    help="Gauss-Seidel stops when max|residual| / max|emission| is below this")
     q.add_argument("--max-iterations", type=int, default=d.max_iterations,
@@ -61,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _settings(args) -> BakeSettings:
-    for name in ("patch_size", "patch_size_rel", "tolerance"):
+    for name in ("patch_size", "patch_size_rel", "tolerance", "refine_threshold", "link_threshold"):
         value = getattr(args, name)
         if value is not None and not value > 0:
             raise WarpradError(None, f"--{name.replace('_', '-')} must be > 0")
@@ -74,7 +80,8 @@ def _settings(args) -> BakeSettings:
         raise WarpradError(None, "--sor-omega must be in (0, 2)")
     return BakeSettings(
         patch_size_rel=args.patch_size_rel, patch_size=args.patch_size, rays_per_patch=args.rays_per_patch, sampler=args.sampler,
-        emitter_samples_per_patch=args.emitter_samples,
+        emitter_samples_per_patch=args.emitter_samples, link_threshold=args.link_threshold,
+        refine_threshold=None if args.no_refine else args.refine_threshold,
         tolerance=args.tolerance, max_iterations=args.max_iterations, seed=args.seed, time=args.time,
         crease_angle_deg=args.crease_angle, device=args.device, solver=args.solver, sor_omega=args.sor_omega,
         coarse_correction=not args.no_coarse_correction, solver_precision=args.solver_precision,

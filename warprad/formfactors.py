@@ -29,7 +29,7 @@ give their multiple-importance-sampling share of the direct light (see
 import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import warp as wp
@@ -66,6 +66,8 @@ class FormFactors:
     # Sum over each patch's hemisphere rays of their MIS-weighted direct radiance
     # from sampled emitters (see mis_direct); None when no emitter is sampled.
     emitter_share: np.ndarray | None = None  # (n, 3) float64, in the units of E (radiance)
+    # Row mass of the links dropped below a link threshold (drop_small_links); None if none.
+    dropped: np.ndarray | None = None  # (n,) float64
 
     @property
     def count(self) -> int:
@@ -83,6 +85,22 @@ class FormFactors:
         import scipy.sparse
 
         return scipy.sparse.csr_matrix((self.values, self.indices, self.indptr), shape=(self.count, self.count))
+
+
+def drop_small_links(ff: FormFactors, threshold: float) -> FormFactors:
+    """F without the links below ``threshold`` (dimensionless); their row mass goes to ``dropped``.
+
+    Dropping mass d_i from row i changes the solution by at most
+    max_i(rho_i d_i) max|B| / (1 - q) (q: the solver's contraction), which is
+    what the bake reports. With one ray = 1 / rays_per_patch of a row, any
+    threshold above that drops single-ray links, which at default settings
+    hold about half of each row's mass: a bias, not noise.
+    """
+    rows = np.repeat(np.arange(ff.count), np.diff(ff.indptr))
+    keep = ff.values >= threshold
+    dropped = np.bincount(rows[~keep], weights=ff.values[~keep].astype(np.float64), minlength=ff.count)
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows[keep], minlength=ff.count))]).astype(np.int64)
+    return replace(ff, indptr=indptr, indices=ff.indices[keep], values=ff.values[keep], dropped=dropped)
 
 
 @wp.struct

@@ -15,7 +15,7 @@ import warp as wp
 
 from . import direct, formfactors, preview, sky, solver
 from .errors import WarpradError
-from .formfactors import SAMPLERS, FormFactors, RayScene, compute_form_factors
+from .formfactors import SAMPLERS, FormFactors, RayScene, compute_form_factors, drop_small_links
 from .interpolate import face_values, source_point_values, vertex_radiosity
 from .patches import Patches, corner_attribute, make_patches
 from .refine import faces_to_refine
@@ -160,6 +160,8 @@ def _bake_patches(scene, settings, device, patch_size, refinement, timer, progre
         plan = direct.plan_emitter_sampling(scene, patches, patch_emission, _light_samples(settings), settings.rays_per_patch, device)
         ff = compute_form_factors(patches, settings.rays_per_patch, settings.seed, device, report, ray_scene, settings.sampler,
                                   plan.kernel_view if plan else None)
+        if settings.link_threshold:
+            ff = drop_small_links(ff, settings.link_threshold)
     with timer.stage("external_light"):
         external = sky.external_incident(scene, patches, ff, ray_scene, settings.sun_rays_per_patch, settings.seed)
     with timer.stage("direct_light"):
@@ -274,14 +276,24 @@ def energy_balance(result: BakeResult) -> dict:
     escaped = float((leaving * ff.escaped[:, None]).sum())
     buried = np.pi * (p.area[:, None] - visible) * result.patch_emission  # emitted where nothing can see it
     blocked = float((leaving * ff.blocked[:, None]).sum() + buried.sum())
+    dropped = float((leaving * ff.dropped[:, None]).sum()) if ff.dropped is not None else 0.0  # below the link threshold
     external = 0.0
     if result.external_incident is not None:  # sky and sun: what arrives, and what of it is absorbed at once
         external = float(np.pi * (p.area[:, None] * result.external_incident).sum())
         absorbed += float(np.pi * (p.area[:, None] * (1.0 - rho) * result.external_incident).sum())
     source = emitted + external
-    imbalance = (source - absorbed - escaped - blocked) / source if source > 0 else 0.0
-    return {"emitted": emitted, "external": external, "absorbed": absorbed, "escaped": escaped, "blocked": blocked,
+    imbalance = (source - absorbed - escaped - blocked - dropped) / source if source > 0 else 0.0
+    return {"emitted": emitted, "external": external, "absorbed": absorbed, "escaped": escaped, "blocked": blocked, "dropped": dropped,
             "relative_imbalance": imbalance}
+
+
+def link_threshold_error_bound(result: BakeResult) -> float:
+    """Bound on max|B - B_all links| / max|B| from dropping links: max_i(rho_i d_i) / (1 - q)."""
+    dropped = result.form_factors.dropped
+    if dropped is None:
+        return 0.0
+    worst = float(np.max(result.patch_rho.max(axis=1) * dropped, initial=0.0))
+    return worst / max(1.0 - result.solve.contraction, 1e-300)
 
 
 def summarize(result: BakeResult, channels: int) -> dict:
@@ -298,6 +310,7 @@ def summarize(result: BakeResult, channels: int) -> dict:
         "solver_iterations": s.iterations,
         "solver_relative_residual": s.relative_residual,
         "solver_relative_error_bound": s.relative_error_bound,
+        "link_threshold_error_bound": link_threshold_error_bound(result),
         "energy": energy_balance(result),
         "display_scale": result.display_scale,
         "warnings": len(result.scene.warnings),
@@ -307,14 +320,16 @@ def summarize(result: BakeResult, channels: int) -> dict:
 def print_summary(result: BakeResult, stream=sys.stdout):
     s, e = result.summary, result.summary["energy"]
     lines = [
-        f"patches            {s['patches']} (from {s['faces']} faces in {s['meshes']} meshes, patch size {s['patch_size']:.4g})",
-        f"form-factor links  {s['form_factor_links']} ({s['form_factor_links'] / max(s['patches'], 1):.1f} per patch)",
+        f"patches            {s['patches']} (from {s['faces']} faces in {s['meshes']} meshes, patch size {s['patch_size']:.4g}, "
+        f"{s.get('refined_faces', 0)} faces refined)",
+        f"form-factor links  {s['form_factor_links']} ({s['form_factor_links'] / max(s['patches'], 1):.1f} per patch)"
+        + (f", links below the threshold dropped: |dB|/max B <= {s['link_threshold_error_bound']:.2e}" if s["link_threshold_error_bound"] else ""),
         f"rays cast          {s['rays_cast']}",
         f"solver             {s['solver_iterations']} {s['solver']} sweeps, {s['channels']} channel(s), relative residual "
         f"{s['solver_relative_residual']:.2e}, error bound {s['solver_relative_error_bound']:.2e}",
         f"energy balance     emitted {e['emitted']:.4g}" + (f" + sky/sun {e['external']:.4g}" if e["external"] else "")
         + f" = absorbed {e['absorbed']:.4g} + escaped {e['escaped']:.4g} "
-        f"+ blocked {e['blocked']:.4g} (imbalance {100 * e['relative_imbalance']:+.3f} %)",
+        f"+ blocked {e['blocked']:.4g}" + (f" + dropped links {e['dropped']:.4g}" if e["dropped"] else "") + " (imbalance {100 * e['relative_imbalance']:+.3f} %)",
         "time per stage     " + ", ".join(f"{k} {v:.2f}s" for k, v in result.timings_s.items()),
     ]
     print("\n".join(lines), file=stream)

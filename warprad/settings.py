@@ -37,6 +37,11 @@ class BakeSettings:
     # None turns it off.
     refine_threshold: float | None = 0.2
     refine_factor: int = 2
+    # Drop form-factor links below this F (dimensionless) to save memory; the
+    # bound on the change of B is reported (summary "link_threshold_error_bound").
+    # None keeps every link: below one ray (1 / rays_per_patch) nothing is stored
+    # anyway, and above it the dropped links carry a large share of each row.
+    link_threshold: float | None = None
     # Shadow rays per patch towards each UsdLux DistantLight (sun).
     sun_rays_per_patch: int = 64
     # USD time code at which geometry, transforms and materials are read.
