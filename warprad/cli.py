@@ -31,6 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="longest patch edge as a fraction of the scene's bounding-box diagonal")
     q.add_argument("--rays-per-patch", type=int, default=d.rays_per_patch,
                    help="cosine-distributed rays per patch for the form factors; error falls roughly as 1/rays")
+    q.add_argument("--form-factors", choices=("rays", "analytic"), default=d.form_factors,
+                   help="analytic: exact contour-integral factors for the rows the rays show unoccluded (O(n^2); "
+                   "for view-factor matrices)")
     q.add_argument("--sampler", choices=("qmc", "random"), default=d.sampler,
                    help="ray sampling: rotated low-discrepancy sequence per patch, or independent random rays")
     q.add_argument("--emitter-samples", type=int, default=None,
@@ -79,7 +82,7 @@ def _settings(args) -> BakeSettings:
     if not 0 < args.sor_omega < 2:
         raise WarpradError(None, "--sor-omega must be in (0, 2)")
     return BakeSettings(
-        patch_size_rel=args.patch_size_rel, patch_size=args.patch_size, rays_per_patch=args.rays_per_patch, sampler=args.sampler,
+        patch_size_rel=args.patch_size_rel, patch_size=args.patch_size, rays_per_patch=args.rays_per_patch, sampler=args.sampler, form_factors=args.form_factors,
         emitter_samples_per_patch=args.emitter_samples, link_threshold=args.link_threshold,
         refine_threshold=None if args.no_refine else args.refine_threshold,
         tolerance=args.tolerance, max_iterations=args.max_iterations, seed=args.seed, time=args.time,

@@ -68,6 +68,8 @@ class FormFactors:
     emitter_share: np.ndarray | None = None  # (n, 3) float64, in the units of E (radiance)
     # Row mass of the links dropped below a link threshold (drop_small_links); None if none.
     dropped: np.ndarray | None = None  # (n,) float64
+    # Rows given their analytic (contour-integral) values by warprad.viewfactors; None if none.
+    analytic: np.ndarray | None = None  # (n,) bool
 
     @property
     def count(self) -> int:

@@ -27,6 +27,9 @@ from .usd_textures import patch_means
 from .warp_setup import init_warp
 
 
+FORM_FACTOR_METHODS = ("rays", "analytic")
+
+
 @dataclass
 class BakeResult:
     """Everything a bake produced. Radiosity arrays are RGB outgoing radiance."""
@@ -128,6 +131,8 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
     if not patch_size > 0:
         raise WarpradError(scene.source_path, "the scene has no extent (all points coincide)")
+    if settings.form_factors not in FORM_FACTOR_METHODS:
+        raise WarpradError(scene.source_path, f"unknown form-factor method '{settings.form_factors}' (choose from rays, analytic)")
     if settings.sampler not in SAMPLERS:
         raise WarpradError(scene.source_path, f"unknown sampler '{settings.sampler}' (choose from {', '.join(SAMPLERS)})")
     refinement = None
@@ -160,6 +165,10 @@ def _bake_patches(scene, settings, device, patch_size, refinement, timer, progre
         plan = direct.plan_emitter_sampling(scene, patches, patch_emission, _light_samples(settings), settings.rays_per_patch, device)
         ff = compute_form_factors(patches, settings.rays_per_patch, settings.seed, device, report, ray_scene, settings.sampler,
                                   plan.kernel_view if plan else None)
+        if settings.form_factors == "analytic":
+            from .viewfactors import analytic_rows  # compiled only when asked for
+
+            ff = analytic_rows(ff, ray_scene)
         if settings.link_threshold:
             ff = drop_small_links(ff, settings.link_threshold)
     with timer.stage("external_light"):
@@ -311,6 +320,7 @@ def summarize(result: BakeResult, channels: int) -> dict:
         "solver_relative_residual": s.relative_residual,
         "solver_relative_error_bound": s.relative_error_bound,
         "link_threshold_error_bound": link_threshold_error_bound(result),
+        "analytic_rows": int(result.form_factors.analytic.sum()) if result.form_factors.analytic is not None else 0,
         "energy": energy_balance(result),
         "display_scale": result.display_scale,
         "warnings": len(result.scene.warnings),
@@ -323,7 +333,8 @@ def print_summary(result: BakeResult, stream=sys.stdout):
         f"patches            {s['patches']} (from {s['faces']} faces in {s['meshes']} meshes, patch size {s['patch_size']:.4g}, "
         f"{s.get('refined_faces', 0)} faces refined)",
         f"form-factor links  {s['form_factor_links']} ({s['form_factor_links'] / max(s['patches'], 1):.1f} per patch)"
-        + (f", links below the threshold dropped: |dB|/max B <= {s['link_threshold_error_bound']:.2e}" if s["link_threshold_error_bound"] else ""),
+        + (f", links below the threshold dropped: |dB|/max B <= {s['link_threshold_error_bound']:.2e}" if s["link_threshold_error_bound"] else "")
+        + (f", {s['analytic_rows']} rows analytic" if s["analytic_rows"] else ""),
         f"rays cast          {s['rays_cast']}",
         f"solver             {s['solver_iterations']} {s['solver']} sweeps, {s['channels']} channel(s), relative residual "
         f"{s['solver_relative_residual']:.2e}, error bound {s['solver_relative_error_bound']:.2e}",

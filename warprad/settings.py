@@ -15,6 +15,10 @@ class BakeSettings:
     patch_size: float | None = None
     # Cosine-distributed rays cast from each patch to estimate its row of F.
     rays_per_patch: int = 512
+    # "rays": Monte Carlo rows (warprad.formfactors); "analytic": rows the rays show
+    # unoccluded get the contour-integral factors of warprad.viewfactors (O(n^2)
+    # pair tests: for view-factor matrices of moderate size).
+    form_factors: str = "rays"
     # "qmc": a randomly rotated low-discrepancy sequence per patch; "random": independent rays.
     sampler: str = "qmc"
     # Stop Gauss-Seidel when max|residual| / max|E| falls below this.

@@ -1,0 +1,238 @@
+"""Deterministic view factors: the analytic point-to-triangle factor, integrated over the sender.
+
+For view-factor work (``form_factors="analytic"``) the Monte Carlo rows of
+warprad.formfactors are replaced, where the rays show a row to be unoccluded,
+by
+
+    F_ij = 1/A_i int_Ai F_dA(x)->j dA,   F_dA(x)->j = 1/(2 pi) sum_edges gamma_k n . (r_k+1 x r_k) / |r_k+1 x r_k|
+
+(Lambert's contour formula for the part of triangle j in front of patch i's
+plane; r_k are j's corners seen from x, gamma_k the angle between them). The
+integral over i uses a 3-point rule on s x s sub-triangles, s from 1 (far) to
+16 (touching), by the centroid distance over i's longest edge, and the centroid
+alone beyond FAR_RATIO. Only pairs j > i are integrated; F_ji = A_i F_ij / A_j
+(reciprocity, exact for the analytic factors). On the 6 x 16 x 16 cube the
+wall-to-wall factors come out within 3e-6 of Howell's values and patch rows
+sum to 1 within 1e-4 (the log singularity along shared edges converges slowest).
+
+Occlusion: the formula ignores it, so each row is checked against its rays.
+In a row without occlusion the factors tile the visible hemisphere, and their
+sum equals the rays' row sum (exactly 1 in a closed scene); where something
+hides part of another patch, the unoccluded sum exceeds it. Rows whose sums
+differ by more than ``tolerance`` (plus 3 standard errors of the rays' row
+sum) keep their ray estimate. Cost is O(n^2) pair tests: this is for
+engineering view-factor matrices of moderate size, not for production bakes.
+"""
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+
+import numpy as np
+import warp as wp
+
+from .formfactors import FormFactors, PatchGeometry, RayScene
+
+FAR_RATIO = 16.0  # beyond this centroid distance / longest edge of i, one point (the centroid) does
+TOUCHING = wp.constant(16)  # centroid distance < 0.75 x longest edge: F_dA varies like log(distance) near a shared edge
+PLANE_EPS = 1e-6  # x the scene diagonal: corners this close to a plane lie on it
+
+
+@wp.func
+def edge_term(x: wp.vec3, n: wp.vec3, p: wp.vec3, q: wp.vec3) -> float:
+    rp = p - x
+    rq = q - x
+    c = wp.cross(rq, rp)
+    length = wp.length(c)
+    if length <= 1.0e-30:
+        return 0.0
+    return wp.atan2(length, wp.dot(rp, rq)) * wp.dot(n, c) / length
+
+
+@wp.func
+def clipped_point_factor(x: wp.vec3, n: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, da: float, db: float, dc: float) -> float:
+    """F from the point (x, n) to the part of triangle abc with plane distance d > 0 (Sutherland-Hodgman)."""
+    total = float(0.0)
+    first = wp.vec3(0.0)
+    prev = wp.vec3(0.0)
+    emitted = int(0)
+    for k in range(3):
+        p = a
+        dp = da
+        q = b
+        dq = db
+        if k == 1:
+            p = b
+            dp = db
+            q = c
+            dq = dc
+        elif k == 2:
+            p = c
+            dp = dc
+            q = a
+            dq = da
+        for m in range(2):
+            v = p
+            emit = False
+            if m == 0 and dp > 0.0:
+                emit = True
+            if m == 1 and (dp > 0.0) != (dq > 0.0):
+                v = p + (q - p) * (dp / (dp - dq))
+                emit = True
+            if emit:
+                if emitted == 0:
+                    first = v
+                else:
+                    total += edge_term(x, n, prev, v)
+                prev = v
+                emitted += 1
+    if emitted >= 3:
+        total += edge_term(x, n, prev, first)
+    return total / (2.0 * wp.pi)
+
+
+@wp.func
+def patch_pair_factor(geo: PatchGeometry, i: int, j: int, plane_eps: float, far_ratio: float) -> float:
+    """F_ij ignoring occlusion; 0 when j has nothing in front of i or i nothing in front of j."""
+    ni = geo.normals[i]
+    nj = geo.normals[j]
+    ai = geo.corner0[i]
+    bi = geo.corner1[i]
+    ci = geo.corner2[i]
+    aj = geo.corner0[j]
+    bj = geo.corner1[j]
+    cj = geo.corner2[j]
+    da = wp.dot(aj - ai, ni)
+    db = wp.dot(bj - ai, ni)
+    dc = wp.dot(cj - ai, ni)
+    if wp.max(da, wp.max(db, dc)) <= plane_eps:
+        return 0.0
+    if wp.max(wp.dot(ai - aj, nj), wp.max(wp.dot(bi - aj, nj), wp.dot(ci - aj, nj))) <= plane_eps:
+        return 0.0
+    h = wp.max(wp.length(bi - ai), wp.max(wp.length(ci - bi), wp.length(ai - ci)))
+    centroid = (ai + bi + ci) / 3.0
+    ratio = wp.length(centroid - (aj + bj + cj) / 3.0) / h
+    if ratio > far_ratio:  # one point: the centroid
+        if wp.dot(centroid - aj, nj) > 0.0:
+            return clipped_point_factor(centroid, ni, aj, bj, cj, da, db, dc)
+        return 0.0
+    s = int(TOUCHING)
+    if ratio > 6.0:
+        s = 1
+    elif ratio > 3.0:
+        s = 2
+    elif ratio > 1.5:
+        s = 4
+    elif ratio > 0.75:
+        s = 8
+    u = (bi - ai) / float(s)
+    v = (ci - ai) / float(s)
+    total = float(0.0)
+    for p in range(s):
+        for q in range(s - p):
+            for flip in range(2):
+                if flip == 1 and p + q >= s - 1:
+                    continue
+                o = ai + u * float(p) + v * float(q)
+                e1 = u
+                e2 = v
+                if flip == 1:
+                    o = ai + u * float(p + 1) + v * float(q + 1)
+                    e1 = -v
+                    e2 = -u
+                # 3-point rule (degree 2) on the sub-triangle o, o + e1, o + e2
+                for r in range(3):
+                    w1 = 1.0 / 6.0
+                    w2 = 1.0 / 6.0
+                    if r == 1:
+                        w1 = 2.0 / 3.0
+                    elif r == 2:
+                        w2 = 2.0 / 3.0
+                    x = o + e1 * w1 + e2 * w2
+                    if wp.dot(x - aj, nj) > 0.0:  # x sees j's front
+                        total += clipped_point_factor(x, ni, aj, bj, cj, da, db, dc)
+    return total / float(3 * s * s)
+
+
+@wp.kernel
+def count_pairs(geo: PatchGeometry, first: int, plane_eps: float, counts: wp.array(dtype=wp.int32)):
+    local, j = wp.tid()
+    i = first + local
+    if j > i and wp.length_sq(geo.normals[i]) > 0.0 and wp.length_sq(geo.normals[j]) > 0.0:
+        ni = geo.normals[i]
+        d = wp.max(wp.dot(geo.corner0[j] - geo.corner0[i], ni), wp.max(wp.dot(geo.corner1[j] - geo.corner0[i], ni), wp.dot(geo.corner2[j] - geo.corner0[i], ni)))
+        nj = geo.normals[j]
+        e = wp.max(wp.dot(geo.corner0[i] - geo.corner0[j], nj), wp.max(wp.dot(geo.corner1[i] - geo.corner0[j], nj), wp.dot(geo.corner2[i] - geo.corner0[j], nj)))
+        if d > plane_eps and e > plane_eps:
+            wp.atomic_add(counts, local, 1)  # one launch per output array: safe on CPU threads
+
+
+@wp.kernel
+def fill_pairs(geo: PatchGeometry, first: int, n: int, plane_eps: float, far_ratio: float, indptr: wp.array(dtype=wp.int32),
+               indices: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.float32)):
+    local = wp.tid()
+    i = first + local
+    slot = indptr[local]
+    end = indptr[local + 1]
+    for j in range(i + 1, n):
+        if slot < end:
+            f = patch_pair_factor(geo, i, j, plane_eps, far_ratio)
+            if f > 0.0:
+                indices[slot] = j
+                values[slot] = f
+                slot += 1
+    for k in range(slot, end):  # pairs that passed the cheap test but have no factor
+        indices[k] = -1
+
+
+def _rows(scene: RayScene, lo: int, hi: int, plane_eps: float):
+    dev, n = scene.device, scene.count
+    counts = wp.zeros(hi - lo, dtype=wp.int32, device=dev)
+    wp.launch(count_pairs, dim=(hi - lo, n), inputs=[scene.geometry, lo, plane_eps], outputs=[counts], device=dev)
+    indptr = np.concatenate([[0], np.cumsum(counts.numpy())]).astype(np.int32)
+    m = int(indptr[-1])
+    indices = wp.empty(max(m, 1), dtype=wp.int32, device=dev)
+    values = wp.zeros(max(m, 1), dtype=wp.float32, device=dev)
+    wp.launch(fill_pairs, dim=hi - lo, inputs=[scene.geometry, lo, n, plane_eps, FAR_RATIO, wp.array(indptr, device=dev)],
+              outputs=[indices, values], device=dev)
+    rows = np.repeat(np.arange(lo, hi), np.diff(indptr))
+    idx, val = indices.numpy()[:m], values.numpy()[:m]
+    keep = idx >= 0
+    return rows[keep], idx[keep], val[keep]
+
+
+def patch_areas(scene: RayScene) -> np.ndarray:
+    g = scene.geometry
+    a, b, c = (x.numpy().astype(np.float64) for x in (g.corner0, g.corner1, g.corner2))
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+def analytic_rows(ray_ff: FormFactors, scene: RayScene, tolerance: float = 1e-3):
+    """FormFactors with the unoccluded rows replaced by their analytic values (marked in ``analytic``)."""
+    n = scene.count
+    step = max(1, min(256, n // (4 * (os.cpu_count() or 1)) or 1))
+    ranges = [(lo, min(n, lo + step)) for lo in range(0, n, step)]
+    wp.load_module(__name__, device=scene.device)
+    workers = (os.cpu_count() or 1) if scene.device.is_cpu else 1
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        parts = list(pool.map(lambda r: _rows(scene, r[0], r[1], PLANE_EPS * scene.diagonal), ranges))
+    upper_rows, upper_cols, upper_vals = (np.concatenate([p[k] for p in parts]) for k in range(3))
+    area = patch_areas(scene)
+    rows = np.concatenate([upper_rows, upper_cols])
+    cols = np.concatenate([upper_cols, upper_rows])
+    vals = np.concatenate([upper_vals, upper_vals * (area[upper_rows] / np.maximum(area[upper_cols], 1e-300))])
+    analytic_sum = np.bincount(rows, weights=vals.astype(np.float64), minlength=n)
+    ray_sum = ray_ff.row_sums()
+    standard_error = np.sqrt(np.clip(ray_sum * (1 - ray_sum), 0, None) / ray_ff.rays_per_patch)
+    unoccluded = np.abs(analytic_sum - ray_sum) <= tolerance + 3 * standard_error
+    if ray_ff.covered is not None:
+        unoccluded &= ray_ff.covered == 0
+    ray_rows = np.repeat(np.arange(n), np.diff(ray_ff.indptr))
+    keep_ray = ~unoccluded[ray_rows]
+    take = unoccluded[rows]
+    all_rows = np.concatenate([ray_rows[keep_ray], rows[take]])
+    order = np.argsort(all_rows, kind="stable")
+    indices = np.concatenate([ray_ff.indices[keep_ray], cols[take]])[order].astype(np.int32)
+    values = np.concatenate([ray_ff.values[keep_ray], vals[take]])[order].astype(np.float32)
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(all_rows, minlength=n))]).astype(np.int64)
+    return replace(ray_ff, indptr=indptr, indices=indices, values=values, analytic=unoccluded)
