@@ -9,7 +9,7 @@ by
 (Lambert's contour formula for the part of triangle j in front of patch i's
 plane; r_k are j's corners seen from x, gamma_k the angle between them). The
 integral over i uses a 3-point rule on s x s sub-triangles, s from 1 (far) to
-16 (touching), by the centroid distance over i's longest edge, and the centroid
+8 (near), 16 for pairs sharing a corner, by the centroid distance over i's longest edge, and the centroid
 alone beyond FAR_RATIO. Only pairs j > i are integrated; F_ji = A_i F_ij / A_j
 (reciprocity, exact for the analytic factors). On the 6 x 16 x 16 cube the
 wall-to-wall factors come out within 3e-6 of Howell's values and patch rows
@@ -34,7 +34,7 @@ import warp as wp
 from .formfactors import FormFactors, PatchGeometry, RayScene
 
 FAR_RATIO = 16.0  # beyond this centroid distance / longest edge of i, one point (the centroid) does
-TOUCHING = wp.constant(16)  # centroid distance < 0.75 x longest edge: F_dA varies like log(distance) near a shared edge
+TOUCHING = wp.constant(16)  # pairs sharing a corner: F_dA varies like log(distance) near a shared edge
 PLANE_EPS = 1e-6  # x the scene diagonal: corners this close to a plane lie on it
 
 
@@ -92,6 +92,19 @@ def clipped_point_factor(x: wp.vec3, n: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.v
 
 
 @wp.func
+def share_a_corner(ai: wp.vec3, bi: wp.vec3, ci: wp.vec3, aj: wp.vec3, bj: wp.vec3, cj: wp.vec3, eps: float) -> bool:
+    closest = float(1.0e30)
+    for k in range(3):
+        p = ai
+        if k == 1:
+            p = bi
+        elif k == 2:
+            p = ci
+        closest = wp.min(closest, wp.min(wp.length(p - aj), wp.min(wp.length(p - bj), wp.length(p - cj))))
+    return closest <= eps
+
+
+@wp.func
 def patch_pair_factor(geo: PatchGeometry, i: int, j: int, plane_eps: float, far_ratio: float) -> float:
     """F_ij ignoring occlusion; 0 when j has nothing in front of i or i nothing in front of j."""
     ni = geo.normals[i]
@@ -123,7 +136,7 @@ def patch_pair_factor(geo: PatchGeometry, i: int, j: int, plane_eps: float, far_
         s = 2
     elif ratio > 1.5:
         s = 4
-    elif ratio > 0.75:
+    elif not share_a_corner(ai, bi, ci, aj, bj, cj, plane_eps):
         s = 8
     u = (bi - ai) / float(s)
     v = (ci - ai) / float(s)
