@@ -80,8 +80,8 @@ class FormFactors:
         return int(self.indptr[-1])
 
     def row_sums(self) -> np.ndarray:
-        rows = np.repeat(np.arange(self.count), np.diff(self.indptr))
-        return np.bincount(rows, weights=self.values.astype(np.float64), minlength=self.count)
+        running = np.concatenate([[0.0], np.cumsum(self.values, dtype=np.float64)])
+        return running[self.indptr[1:]] - running[self.indptr[:-1]]
 
     def to_scipy(self):
         import scipy.sparse
@@ -362,24 +362,31 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, independent, emit
     uncovered = np.maximum(rays_per_patch - covered, 1)  # rays from the patch's visible part
     escaped = (hits == RAY_ESCAPED).sum(axis=1) / uncovered
     blocked = (hits == RAY_BLOCKED).sum(axis=1) / uncovered
-    rows = np.repeat(np.arange(lo, hi, dtype=np.int64), rays_per_patch).reshape(hits.shape)
-    ok = hits >= 0
-    keys, counts = np.unique(rows[ok] * scene.count + hits[ok], return_counts=True)
-    return keys, counts, escaped, blocked, covered / rays_per_patch, uncovered, share.numpy()
+    # Sorted, a row's hits are runs of one patch each (misses, negative, come first): its links.
+    ordered = np.sort(hits, axis=1)
+    first = np.ones(ordered.shape, dtype=bool)
+    first[:, 1:] = ordered[:, 1:] != ordered[:, :-1]
+    first &= ordered >= 0
+    row, start = np.nonzero(first)
+    flat = row * rays_per_patch + start
+    ends = np.minimum(np.append(flat[1:], ordered.size), (row + 1) * rays_per_patch)  # a run ends at the next or at its row's end
+    counts = ends - flat
+    cols = ordered.reshape(-1)[flat]
+    values = (counts / uncovered[row]).astype(np.float32)
+    links_per_row = np.bincount(row, minlength=hi - lo)
+    return links_per_row, cols, values, escaped, blocked, covered / rays_per_patch, share.numpy()
 
 
 def _assemble(parts, n, rays_per_patch) -> FormFactors:
-    join = lambda k, dtype: np.concatenate([p[k] for p in parts]).astype(dtype) if parts else np.zeros(0, dtype)  # noqa: E731
-    keys, counts, uncovered = join(0, np.int64), join(1, np.int64), join(5, np.int64)
-    rows, cols = np.divmod(keys, n)
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))]).astype(np.int64)
+    join = lambda k, dtype: np.concatenate([p[k] for p in parts]).astype(dtype, copy=False) if parts else np.zeros(0, dtype)  # noqa: E731
+    indptr = np.concatenate([[0], np.cumsum(join(0, np.int64))]).astype(np.int64)
     return FormFactors(
         indptr=indptr,
-        indices=cols.astype(np.int32),
-        values=(counts / uncovered[rows]).astype(np.float32),
-        escaped=join(2, np.float32),
-        blocked=join(3, np.float32),
+        indices=join(1, np.int32),
+        values=join(2, np.float32),
+        escaped=join(3, np.float32),
+        blocked=join(4, np.float32),
         rays_per_patch=rays_per_patch,
         rays_cast=n * rays_per_patch,
-        covered=join(4, np.float32),
+        covered=join(5, np.float32),
     )

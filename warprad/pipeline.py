@@ -275,10 +275,9 @@ def energy_balance(result: BakeResult) -> dict:
     """
     ff, p = result.form_factors, result.patches
     b = result.patch_radiosity
-    rows = np.repeat(np.arange(ff.count), np.diff(ff.indptr))
     visible = visible_area(p, ff)[:, None]
     leaving = np.pi * visible * b
-    arriving = np.stack([np.bincount(ff.indices, weights=ff.values * leaving[rows, c], minlength=ff.count) for c in range(3)], axis=1)
+    arriving = ff.to_scipy().T @ leaving  # power landing on each patch, without nnz-sized temporaries
     rho = result.patch_rho
     emitted = float(np.pi * (p.area[:, None] * result.patch_emission).sum())
     absorbed = float(((1.0 - rho) * arriving).sum())
