@@ -80,6 +80,23 @@ def bake_seconds(result) -> float:
 
 # Fan-triangulated 128-gons become ~10^5 sliver patches, and the Cornell grid takes seconds: fewer points.
 SLOW_CASES = ("coaxial disks", "cornell vs mitsuba (rms)")
+# Knobs that only make sense for some cases ("name=value, knob" fixes name and sweeps knob).
+CASE_KNOBS = {
+    "cornell vs mitsuba (rms)": {"refine_threshold=None, rays_per_patch": [256, 512, 1024],
+                                 "emitter_samples_per_patch=0, rays_per_patch": [512]},
+    "parallel squares": {"form_factors=analytic, patch_size_rel": [1 / 8, 1 / 24]},
+    "perpendicular squares": {"form_factors=analytic, patch_size_rel": [1 / 8, 1 / 24]},
+}
+
+
+def knob_setting(knob: str, value) -> dict:
+    """"sampler=random, rays_per_patch" and 512 -> {"sampler": "random", "rays_per_patch": 512}."""
+    *fixed, swept = knob.split(", ")
+    setting = {swept: value}
+    for item in fixed:
+        name, text = item.split("=")
+        setting[name] = None if text == "None" else int(text) if text.isdigit() else text
+    return setting
 
 
 def sweep(cases, quick):
@@ -92,19 +109,38 @@ def sweep(cases, quick):
     seeds = range(2 if quick else 5)
     rows = []
     for case, (path, error_of) in cases.items():
-        for knob, values in knobs.items():
-            if case in SLOW_CASES and knob not in ("rays_per_patch", "sampler=random, rays_per_patch"):
+        for knob, values in {**knobs, **CASE_KNOBS.get(case, {})}.items():
+            if case in SLOW_CASES and "rays_per_patch" not in knob:
                 continue
-            for value in (values[::2] if case in SLOW_CASES else values):
-                setting = {"rays_per_patch" if "rays" in knob else knob: value}
-                if knob.startswith("sampler=random"):
-                    setting["sampler"] = "random"
-                runs = [warprad.bake(path, seed=s, **setting) for s in (seeds if case not in SLOW_CASES else range(2))]
+            for value in (values[::2] if case in SLOW_CASES and knob in knobs else values):
+                runs = [warprad.bake(path, seed=s, **knob_setting(knob, value)) for s in (seeds if case not in SLOW_CASES else range(3))]
                 errors = [error_of(r) for r in runs]
                 rows.append({"case": case, "knob": knob, "value": value, "time_s": float(np.median([bake_seconds(r) for r in runs])),
                              "error": float(np.sqrt(np.mean(np.square(errors)))), "patches": runs[0].patches.count})
-                print(f"  {case:26s} {knob:32s} {value:<10.4g} {rows[-1]['time_s']:8.3f} s  error {100 * rows[-1]['error']:8.4f} %", flush=True)
+                print(f"  {case:26s} {knob:44s} {value:<10.4g} {rows[-1]['time_s']:8.3f} s  error {100 * rows[-1]['error']:8.4f} %", flush=True)
     return rows
+
+
+# Mitsuba 3 (llvm_ad_rgb, one thread, this machine type, 2026-12-13) on the Cornell grid's
+# faces: (seconds, RMS per-face error against the reference). Between the points, log-log.
+MITSUBA_SECONDS_AND_ERROR = [(0.35, 0.029), (2.0, 0.010), (45.0, 0.0026)]
+
+
+def mitsuba_seconds(error: float) -> float:
+    t, e = np.log([m[0] for m in MITSUBA_SECONDS_AND_ERROR]), np.log([m[1] for m in MITSUBA_SECONDS_AND_ERROR])
+    return float(np.exp(np.interp(-np.log(error), -e, t, left=np.nan, right=np.nan)))
+
+
+def against_mitsuba(rows) -> list:
+    """warprad's Cornell rows beside the time Mitsuba needs for the same per-face error."""
+    out = []
+    for r in rows:
+        if r["case"].startswith("cornell") and "rays_per_patch" in r["knob"]:
+            m = mitsuba_seconds(r["error"])
+            out.append({**r, "mitsuba_s": m, "speedup": m / r["time_s"]})
+            print(f"  {r['knob']:44s} {r['value']:<6} warprad {r['time_s']:6.2f} s at {100 * r['error']:.2f} %   "
+                  f"Mitsuba {m:7.2f} s   {m / r['time_s']:5.1f}x")
+    return out
 
 
 def stage_times():
@@ -268,10 +304,22 @@ def what_the_scene_needs(folder: Path):
     towards = centroid[j] - centroid[i]
     away = (np.einsum("ij,ij->i", p.normal[i], towards) <= 0) | (np.einsum("ij,ij->i", p.normal[j], -towards) <= 0)
     counts = np.round(cornell.form_factors.values * cornell.form_factors.rays_per_patch)
-    return {"grey_solve_s": times[1], "rgb_solve_s": times[3],
-            "pairs_facing_away_fraction": float(away.mean()), "patch_pairs": int(p.count) ** 2,
-            "single_ray_links_fraction": float((counts == 1).mean()),
-            "single_ray_links_row_mass_mean": float((cornell.form_factors.values * (counts == 1)).sum() / p.count)}
+    needs = {"grey_solve_s": times[1], "rgb_solve_s": times[3],
+             "pairs_facing_away_fraction": float(away.mean()), "patch_pairs": int(p.count) ** 2,
+             "single_ray_links_fraction": float((counts == 1).mean()),
+             "single_ray_links_row_mass_mean": float((cornell.form_factors.values * (counts == 1)).sum() / p.count)}
+    return {**needs, **_link_threshold_effect()}
+
+
+def _link_threshold_effect() -> dict:
+    """Links, error against Mitsuba and the reported bound, with every link and without single-ray ones."""
+    if not MITSUBA_REFERENCE.is_file():
+        return {}
+    full = warprad.bake(CORNELL_GRID)
+    cut = warprad.bake(CORNELL_GRID, link_threshold=1.5 / full.settings.rays_per_patch)
+    return {"grid_links": full.form_factors.nnz, "grid_links_without_single_ray": cut.form_factors.nnz,
+            "grid_error_all_links": cornell_error(full), "grid_error_without_single_ray": cornell_error(cut),
+            "grid_link_threshold_bound": cut.summary["link_threshold_error_bound"]}
 
 
 def plot(rows, path):
@@ -317,6 +365,8 @@ def main(argv=None):
             cases = {k: v for k, v in build_cases(folder).items() if not args.cases or any(w in k for w in args.cases)}
             report["sweep"] = sweep(cases, args.quick)
             plot(report["sweep"], args.out / "error_vs_time.png")
+            print("\nwarprad against Mitsuba 3 at equal per-face error (Cornell grid)")
+            report["mitsuba"] = against_mitsuba(report["sweep"])
         if "stages" in only:
             print("\nwhere the time goes: bundled Cornell box at default settings")
             report["stages"] = stage_times()

@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="shadow rays per patch to small emitters for direct light (default rays-per-patch / 4; 0: off)")
     q.add_argument("--refine-threshold", type=float, default=d.refine_threshold,
                    help="refine faces where neighbouring patches differ by more than this fraction of the display level "
-                   "(a pilot bake at a quarter of the rays finds them)")
+                   "(a pilot bake at an eighth of the rays finds them)")
     q.add_argument("--no-refine", action="store_true", help="no adaptive refinement (and no pilot bake)")
     q.add_argument("--link-threshold", type=float, default=None,
                    help="drop form-factor links below this F to save memory; the bound on the change of B is printed")

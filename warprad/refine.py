@@ -3,7 +3,7 @@
 Constant patches cannot follow a steep change of radiosity, such as the
 contact shadow where a block stands on the floor: the face next to it then
 reads several percent high against a path tracer, and finer patches
-everywhere would cost four times the rays. Instead a pilot bake (a quarter of
+everywhere would cost four times the rays. Instead a pilot bake (an eighth of
 the rays) marks every face holding a patch whose radiosity differs from a
 patch sharing one of its vertices by more than ``threshold`` x the display
 level (the 99th percentile of the brightest channel, as in ``display_scale``);

@@ -35,7 +35,7 @@ class BakeSettings:
     # Shadow rays per patch to points on small emitters (direct light; 0 turns it
     # off); None: rays_per_patch / 4, so one knob sets the noise.
     emitter_samples_per_patch: int | None = None
-    # Adaptive refinement (warprad.refine): a pilot bake with a quarter of the rays
+    # Adaptive refinement (warprad.refine): a pilot bake with an eighth of the rays
     # finds faces where neighbouring patches differ by more than this fraction
     # of the display level; the bake then cuts them refine_factor times finer.
     # None turns it off.
