@@ -7,12 +7,15 @@ tiny case, so Numba compilation is excluded and reported as ``warmup_s``.
 Errors are relative to Howell's analytic factors, |F / reference - 1|; the
 128-gon "disks" are compared with the true disks, which their area (0.04 %
 below) shifts by about 1.8e-4. Matrices here are row = sender: F[i, j] is the
-fraction of the power leaving i that reaches j.
+fraction of the power leaving i that reaches j. Both peers run Numba threads on
+all cores; raystrack launches thousands of small parallel regions, so other
+work on the machine slows it several-fold: each row records the load average.
 """
 
 import importlib
 import importlib.metadata
 import math
+import os
 import time
 
 import numpy as np
@@ -39,7 +42,9 @@ def available() -> dict:
 
 def pair_cases() -> dict:
     """name -> (receiver, emitter, reference); the same polygons and windings as bench.build_cases."""
-    disk = lambda z: [(math.cos(a), math.sin(a), z) for a in RING]  # noqa: E731
+    def disk(z):
+        return [(math.cos(a), math.sin(a), z) for a in RING]
+
     return {"parallel squares": (SQUARE, [(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)], OPPOSITE),
             "perpendicular squares": (SQUARE, [(0, 0, 0), (0, 1, 0), (0, 1, 1), (0, 0, 1)], ADJACENT),
             "coaxial disks": (disk(0.0), disk(1.0)[::-1], coaxial_disks_ff(1, 1, 1))}
@@ -78,7 +83,7 @@ def _pv_mesh(polys):
     import pyvista as pv
 
     sizes = [len(p) for p in polys]
-    starts = np.cumsum([0] + sizes[:-1])
+    starts = np.cumsum([0, *sizes[:-1]])
     faces = np.concatenate([[k, *range(s, s + k)] for k, s in zip(sizes, starts)])
     return pv.PolyData(np.concatenate([np.asarray(p, float) for p in polys]), faces=faces)
 
@@ -96,14 +101,14 @@ def pvf_matrix(polys):
     return pvf.compute_viewfactor_matrix(_pv_mesh(polys)).T  # pyviewfactor stores F[i, j] = F(j -> i)
 
 
-def rs_matrix(polys, rays_per_cell, replicates=4, senders=None, seed=1):
+def rs_matrix(polys, rays_per_cell, replicates=2, senders=None, seed=1):
     """Rows of raystrack's matrix (front sides) and the rays cast: per sender and replicate,
     rays_per_cell x its emission cells (max(4, ceil(sqrt(16 area)))^2 at the default density 16)."""
     import raystrack as rs
 
     ids = [f"p{i}" for i in range(len(polys))]
-    fan = lambda k: np.array([[0, i, i + 1] for i in range(1, k - 1)], np.int32)  # noqa: E731  the winding is the front
-    scene = rs.Scene.from_meshes({s: rs.Mesh(np.asarray(p, np.float32), fan(len(p))) for s, p in zip(ids, polys)})
+    fan = [np.array([[0, i, i + 1] for i in range(1, len(p) - 1)], np.int32) for p in polys]  # raystrack: winding = front
+    scene = rs.Scene.from_meshes({s: rs.Mesh(np.asarray(p, np.float32), f) for s, p, f in zip(ids, polys, fan)})
     # tolerance 0 and a fixed replicate count: a fixed ray budget, rather than early stopping, sets the cost
     options = rs.SolveOptions(rs.Sampling(rays_per_cell=rays_per_cell, seed=seed),
                               rs.Accuracy(max_replicates=replicates, min_replicates=replicates, tolerance=0.0))
@@ -114,15 +119,15 @@ def rs_matrix(polys, rays_per_cell, replicates=4, senders=None, seed=1):
     return result.dense()[:, [column[rs.Channel("surface", s, "front")] for s in ids]], result.cumulative_rays
 
 
-def _timed(call, repeats=1):
-    """Median wall time of repeats, the last result, and the CPU/wall ratio (about the cores in use)."""
-    walls, cpus = [], []
+def _timed(call, *args, repeats=1, **kwargs):
+    """The last result, with the median wall time, CPU / wall time (about the cores busy) and the machine's load."""
+    walls, cpus, load = [], [], os.getloadavg()[0]  # the 1-minute load before: other work on the machine skews times
     for _ in range(repeats):
         w, c = time.perf_counter(), time.process_time()
-        out = call()
+        out = call(*args, **kwargs)
         walls.append(time.perf_counter() - w)
         cpus.append(time.process_time() - c)
-    return float(np.median(walls)), out, sum(cpus) / sum(walls)
+    return out, {"time_s": float(np.median(walls)), "cores": sum(cpus) / sum(walls), "load": load}
 
 
 def _warmup(tool):
@@ -139,19 +144,17 @@ def _warmup(tool):
 def _cube_row(F, n, **row):
     level = cube_face_level(F, np.full(6 * n * n, 1.0 / (n * n)), n)
     return {"case": f"cube {6 * n * n} patches", "error": level["max_rel_error"], "abs_error": level["max_abs_error"],
-            "row_sum_max_dev": level["row_sum_max_dev"], "note": "worst wall-level factor; single run", **row}
+            "row_sum_max_dev": level["row_sum_max_dev"], "note": "error: the worst wall-level factor; one run", **row}
 
 
 def _pvf_rows(sizes):
     rows = []
     for case, (r, e, ref) in pair_cases().items():
-        t, f, cores = _timed(lambda: pvf_pair(r, e), 5)
-        rows.append({"case": case, "setting": "compute_viewfactor", "time_s": t, "error": abs(f / ref - 1), "cores": cores,
-                     "note": "median of 5"})
+        f, stats = _timed(pvf_pair, r, e, repeats=5)
+        rows.append({"case": case, "setting": "compute_viewfactor", "error": abs(f / ref - 1), "note": "median of 5", **stats})
     for n in sizes:
-        quads = cube_quads(n)
-        t, F, cores = _timed(lambda: pvf_matrix(quads))
-        rows.append(_cube_row(F, n, setting="compute_viewfactor_matrix", time_s=t, cores=cores))
+        F, stats = _timed(pvf_matrix, cube_quads(n))
+        rows.append(_cube_row(F, n, setting="compute_viewfactor_matrix", **stats))
     return rows
 
 
@@ -159,22 +162,21 @@ def _rs_rows(cube_settings):
     rows = []
     for case, (r, e, ref) in pair_cases().items():
         for rpc in (16, 64, 256, 1024, 4096):
-            runs = [_timed(lambda: rs_matrix([r, e], rpc, 2, senders=[1], seed=s)) for s in (1, 2, 3)]  # the emitter's row
-            errors = [F[0, 0] / ref - 1 for _, (F, _), _ in runs]
-            rows.append({"case": case, "setting": f"rays_per_cell={rpc}, 2 replicates", "rays": runs[0][1][1],
-                         "time_s": float(np.median([t for t, _, _ in runs])), "cores": runs[0][2],
-                         "error": float(np.sqrt(np.mean(np.square(errors)))), "note": "median time, RMS error over 3 seeds"})
+            runs = [_timed(rs_matrix, [r, e], rpc, senders=[1], seed=s) for s in (1, 2, 3)]  # the emitter's row
+            error = np.sqrt(np.mean([(F[0, 0] / ref - 1) ** 2 for (F, _), _ in runs]))
+            rows.append({"case": case, "setting": f"rays_per_cell={rpc}, 2 replicates", "rays": runs[0][0][1],
+                         "error": float(error), "note": "median time, RMS error over 3 seeds",
+                         **runs[0][1], "time_s": float(np.median([stats["time_s"] for _, stats in runs]))})
     for n, rpc in cube_settings:
-        quads = cube_quads(n)
-        t, (F, rays), cores = _timed(lambda: rs_matrix(quads, rpc, 2))
-        rows.append(_cube_row(F, n, setting=f"rays_per_cell={rpc}, 2 replicates", time_s=t, rays=rays, cores=cores))
+        (F, rays), stats = _timed(rs_matrix, cube_quads(n), rpc)
+        rows.append(_cube_row(F, n, setting=f"rays_per_cell={rpc}, 2 replicates", rays=rays, **stats))
     return rows
 
 
 def run_peers(quick: bool = False) -> list:
-    """Rows {tool, case, setting, time_s, error, ...} for each installed peer (``cores``: CPU / wall time).
+    """Rows {tool, case, setting, time_s, error, ...} for each installed peer; also warmup_s, cores, load, rays, note.
 
-    quick: an 8 x 8 per wall cube only (about a minute); else also 16 x 16 (about 8 minutes, mostly raystrack).
+    quick: an 8 x 8 per wall cube only (about 15 s on an idle 2-core machine); else also 16 x 16 (about 4 minutes).
     """
     sizes = [8] if quick else [8, 16]
     # raystrack's cube time is per-sender scheduling overhead, nearly flat in rays: few points, far apart
