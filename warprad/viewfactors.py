@@ -229,23 +229,21 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, tolerance: float = 1e-3)
     workers = (os.cpu_count() or 1) if scene.device.is_cpu else 1
     with ThreadPoolExecutor(max_workers=workers) as pool:
         parts = list(pool.map(lambda r: _rows(scene, r[0], r[1], PLANE_EPS * scene.diagonal), ranges))
+    import scipy.sparse as sp
+
     upper_rows, upper_cols, upper_vals = (np.concatenate([p[k] for p in parts]) for k in range(3))
+    upper = sp.csr_matrix((upper_vals, (upper_rows, upper_cols)), shape=(n, n), dtype=np.float64)
     area = patch_areas(scene)
-    rows = np.concatenate([upper_rows, upper_cols])
-    cols = np.concatenate([upper_cols, upper_rows])
-    vals = np.concatenate([upper_vals, upper_vals * (area[upper_rows] / np.maximum(area[upper_cols], 1e-300))])
-    analytic_sum = np.bincount(rows, weights=vals.astype(np.float64), minlength=n)
+    lower = (sp.diags(area) @ upper @ sp.diags(1.0 / np.maximum(area, 1e-300))).T  # F_ji = A_i F_ij / A_j
+    analytic = (upper + lower).tocsr()
+    analytic_sum = np.asarray(analytic.sum(axis=1)).ravel()
     ray_sum = ray_ff.row_sums()
     standard_error = np.sqrt(np.clip(ray_sum * (1 - ray_sum), 0, None) / ray_ff.rays_per_patch)
     unoccluded = np.abs(analytic_sum - ray_sum) <= tolerance + 3 * standard_error
     if ray_ff.covered is not None:
         unoccluded &= ray_ff.covered == 0
-    ray_rows = np.repeat(np.arange(n), np.diff(ray_ff.indptr))
-    keep_ray = ~unoccluded[ray_rows]
-    take = unoccluded[rows]
-    all_rows = np.concatenate([ray_rows[keep_ray], rows[take]])
-    order = np.argsort(all_rows, kind="stable")
-    indices = np.concatenate([ray_ff.indices[keep_ray], cols[take]])[order].astype(np.int32)
-    values = np.concatenate([ray_ff.values[keep_ray], vals[take]])[order].astype(np.float32)
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(all_rows, minlength=n))]).astype(np.int64)
+    merged = (sp.diags(unoccluded.astype(float)) @ analytic + sp.diags((~unoccluded).astype(float)) @ ray_ff.to_scipy()).tocsr()
+    merged.eliminate_zeros()
+    merged.sort_indices()
+    indptr, indices, values = merged.indptr.astype(np.int64), merged.indices.astype(np.int32), merged.data.astype(np.float32)
     return replace(ray_ff, indptr=indptr, indices=indices, values=values, analytic=unoccluded)
