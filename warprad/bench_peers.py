@@ -187,3 +187,36 @@ def run_peers(quick: bool = False) -> list:
             warmup = _warmup(tool)
             rows += [{"tool": tool, "warmup_s": warmup, **row} for row in make()]
     return rows
+
+
+def warprad_rows(folder, quick: bool = False) -> list:
+    """warprad on the same cases, rows as run_peers': Monte Carlo at defaults and analytic view factors.
+
+    The cube is one mesh of cube_quads(n), each quad two patches (patch size just
+    above the quad's diagonal); the error is at wall level from the face matrix.
+    Times are bake seconds without kernel compile, median of 3 (one cube run).
+    """
+    import warprad
+    from warprad.authoring import author_stage
+    from warprad.bench import bake_seconds
+
+    rows = []
+    settings = {"rays, default": {}, "analytic": {"form_factors": "analytic", "rays_per_patch": 64}}
+    for case, (receiver, emitter, ref) in pair_cases().items():
+        path = author_stage(folder / f"peer_{case.replace(' ', '_')}.usda", [
+            {"name": "Receiver", "faces": [receiver], "diffuse": (0.5,) * 3},
+            {"name": "Emitter", "faces": [emitter], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}])
+        for name, setting in settings.items():
+            if case == "coaxial disks" and name == "analytic":
+                continue  # 10^5 fan-sliver patches: O(n^2) pairs
+            runs = [warprad.bake(path, seed=s, refine_threshold=None, **setting) for s in range(3)]
+            error = np.sqrt(np.mean([(r.face_form_factors()[1, 0] / ref - 1) ** 2 for r in runs]))
+            rows.append({"tool": "warprad", "case": case, "setting": name, "time_s": float(np.median([bake_seconds(r) for r in runs])),
+                         "error": float(error), "note": "RMS error over 3 seeds"})
+    for n in [8] if quick else [8, 16]:
+        path = author_stage(folder / f"peer_cube_{n}.usda", [{"name": "Cube", "faces": cube_quads(n), "diffuse": (0.5,) * 3}])
+        for name, setting in settings.items():
+            r = warprad.bake(path, refine_threshold=None, patch_size=1.01 * math.sqrt(2) / n, **setting)
+            rows.append(_cube_row(r.face_form_factors(), n, tool="warprad", setting=name, time_s=bake_seconds(r),
+                                  rays=r.form_factors.rays_cast))
+    return rows

@@ -29,6 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 
 import numpy as np
+import scipy.sparse as sp
 import warp as wp
 
 from .formfactors import FormFactors, PatchGeometry, RayScene
@@ -52,6 +53,8 @@ def edge_term(x: wp.vec3, n: wp.vec3, p: wp.vec3, q: wp.vec3) -> float:
 @wp.func
 def clipped_point_factor(x: wp.vec3, n: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, da: float, db: float, dc: float) -> float:
     """F from the point (x, n) to the part of triangle abc with plane distance d > 0 (Sutherland-Hodgman)."""
+    if da > 0.0 and db > 0.0 and dc > 0.0:  # wholly in front: the common case
+        return (edge_term(x, n, a, b) + edge_term(x, n, b, c) + edge_term(x, n, c, a)) / (2.0 * wp.pi)
     total = float(0.0)
     first = wp.vec3(0.0)
     prev = wp.vec3(0.0)
@@ -168,50 +171,33 @@ def patch_pair_factor(geo: PatchGeometry, i: int, j: int, plane_eps: float, far_
 
 
 @wp.kernel
-def count_pairs(geo: PatchGeometry, first: int, plane_eps: float, counts: wp.array(dtype=wp.int32)):
-    local, j = wp.tid()
-    i = first + local
-    if j > i and wp.length_sq(geo.normals[i]) > 0.0 and wp.length_sq(geo.normals[j]) > 0.0:
-        ni = geo.normals[i]
-        d = wp.max(wp.dot(geo.corner0[j] - geo.corner0[i], ni), wp.max(wp.dot(geo.corner1[j] - geo.corner0[i], ni), wp.dot(geo.corner2[j] - geo.corner0[i], ni)))
-        nj = geo.normals[j]
-        e = wp.max(wp.dot(geo.corner0[i] - geo.corner0[j], nj), wp.max(wp.dot(geo.corner1[i] - geo.corner0[j], nj), wp.dot(geo.corner2[i] - geo.corner0[j], nj)))
-        if d > plane_eps and e > plane_eps:
-            wp.atomic_add(counts, local, 1)  # one launch per output array: safe on CPU threads
-
-
-@wp.kernel
-def fill_pairs(geo: PatchGeometry, first: int, n: int, plane_eps: float, far_ratio: float, indptr: wp.array(dtype=wp.int32),
-               indices: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.float32)):
+def fill_pairs(geo: PatchGeometry, first: int, n: int, plane_eps: float, far_ratio: float,
+               counts: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.float32)):
+    """Row first + tid's factors to j > i, packed from the row's slot tid * n."""
     local = wp.tid()
     i = first + local
-    slot = indptr[local]
-    end = indptr[local + 1]
-    for j in range(i + 1, n):
-        if slot < end:
-            f = patch_pair_factor(geo, i, j, plane_eps, far_ratio)
-            if f > 0.0:
-                indices[slot] = j
-                values[slot] = f
-                slot += 1
-    for k in range(slot, end):  # pairs that passed the cheap test but have no factor
-        indices[k] = -1
+    slot = local * n
+    if wp.length_sq(geo.normals[i]) > 0.0:
+        for j in range(i + 1, n):
+            if wp.length_sq(geo.normals[j]) > 0.0:
+                f = patch_pair_factor(geo, i, j, plane_eps, far_ratio)
+                if f > 0.0:
+                    indices[slot] = j
+                    values[slot] = f
+                    slot += 1
+    counts[local] = slot - local * n
 
 
 def _rows(scene: RayScene, lo: int, hi: int, plane_eps: float):
     dev, n = scene.device, scene.count
     counts = wp.zeros(hi - lo, dtype=wp.int32, device=dev)
-    wp.launch(count_pairs, dim=(hi - lo, n), inputs=[scene.geometry, lo, plane_eps], outputs=[counts], device=dev)
-    indptr = np.concatenate([[0], np.cumsum(counts.numpy())]).astype(np.int32)
-    m = int(indptr[-1])
-    indices = wp.empty(max(m, 1), dtype=wp.int32, device=dev)
-    values = wp.zeros(max(m, 1), dtype=wp.float32, device=dev)
-    wp.launch(fill_pairs, dim=hi - lo, inputs=[scene.geometry, lo, n, plane_eps, FAR_RATIO, wp.array(indptr, device=dev)],
-              outputs=[indices, values], device=dev)
-    rows = np.repeat(np.arange(lo, hi), np.diff(indptr))
-    idx, val = indices.numpy()[:m], values.numpy()[:m]
-    keep = idx >= 0
-    return rows[keep], idx[keep], val[keep]
+    indices = wp.empty((hi - lo) * n, dtype=wp.int32, device=dev)
+    values = wp.empty((hi - lo) * n, dtype=wp.float32, device=dev)
+    wp.launch(fill_pairs, dim=hi - lo, inputs=[scene.geometry, lo, n, plane_eps, FAR_RATIO], outputs=[counts, indices, values], device=dev)
+    count = counts.numpy()
+    used = (np.arange(n)[None, :] < count[:, None]).reshape(-1)
+    rows = np.repeat(np.arange(lo, hi), count)
+    return rows, indices.numpy()[used], values.numpy()[used]
 
 
 def patch_areas(scene: RayScene) -> np.ndarray:
@@ -223,27 +209,26 @@ def patch_areas(scene: RayScene) -> np.ndarray:
 def analytic_rows(ray_ff: FormFactors, scene: RayScene, tolerance: float = 1e-3):
     """FormFactors with the unoccluded rows replaced by their analytic values (marked in ``analytic``)."""
     n = scene.count
-    step = max(1, min(256, n // (4 * (os.cpu_count() or 1)) or 1))
+    step = max(1, min(256, n // (4 * (os.cpu_count() or 1)), (1 << 22) // max(n, 1)))  # a chunk holds step x n slots
     ranges = [(lo, min(n, lo + step)) for lo in range(0, n, step)]
     wp.load_module(__name__, device=scene.device)
     workers = (os.cpu_count() or 1) if scene.device.is_cpu else 1
     with ThreadPoolExecutor(max_workers=workers) as pool:
         parts = list(pool.map(lambda r: _rows(scene, r[0], r[1], PLANE_EPS * scene.diagonal), ranges))
-    import scipy.sparse as sp
-
     upper_rows, upper_cols, upper_vals = (np.concatenate([p[k] for p in parts]) for k in range(3))
-    upper = sp.csr_matrix((upper_vals, (upper_rows, upper_cols)), shape=(n, n), dtype=np.float64)
     area = patch_areas(scene)
-    lower = (sp.diags(area) @ upper @ sp.diags(1.0 / np.maximum(area, 1e-300))).T  # F_ji = A_i F_ij / A_j
-    analytic = (upper + lower).tocsr()
-    analytic_sum = np.asarray(analytic.sum(axis=1)).ravel()
+    lower_vals = upper_vals * (area[upper_rows] / np.maximum(area[upper_cols], 1e-300))  # F_ji = A_i F_ij / A_j
+    analytic = sp.csr_matrix((np.concatenate([upper_vals, lower_vals]).astype(np.float32),
+                              (np.concatenate([upper_rows, upper_cols]), np.concatenate([upper_cols, upper_rows]))), shape=(n, n))
+    analytic_sum = analytic.sum(axis=1, dtype=np.float64).A1
     ray_sum = ray_ff.row_sums()
     standard_error = np.sqrt(np.clip(ray_sum * (1 - ray_sum), 0, None) / ray_ff.rays_per_patch)
     unoccluded = np.abs(analytic_sum - ray_sum) <= tolerance + 3 * standard_error
     if ray_ff.covered is not None:
         unoccluded &= ray_ff.covered == 0
-    merged = (sp.diags(unoccluded.astype(float)) @ analytic + sp.diags((~unoccluded).astype(float)) @ ray_ff.to_scipy()).tocsr()
-    merged.eliminate_zeros()
-    merged.sort_indices()
+    merged = analytic
+    if not unoccluded.all():
+        merged = (sp.diags(unoccluded.astype(np.float32)) @ analytic + sp.diags((~unoccluded).astype(np.float32)) @ ray_ff.to_scipy()).tocsr()
+        merged.eliminate_zeros()
     indptr, indices, values = merged.indptr.astype(np.int64), merged.indices.astype(np.int32), merged.data.astype(np.float32)
     return replace(ray_ff, indptr=indptr, indices=indices, values=values, analytic=unoccluded)
