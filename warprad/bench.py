@@ -22,6 +22,8 @@ import numpy as np
 import warprad
 from warprad.analytic import coaxial_disks_ff, parallel_rectangles_ff, perpendicular_rectangles_ff
 from warprad.authoring import author_stage, box_faces
+from warprad.bench_peers import run_peers, warprad_rows
+from warprad.bench_rays import ray_throughput
 
 ROOT = Path(__file__).resolve().parent.parent
 CORNELL = ROOT / "usd_scenes" / "cornell_box.usda"
@@ -156,82 +158,6 @@ def stage_times():
     return {"warm": warm, "cold": cold, "patches": result.patches.count, "rays": result.form_factors.rays_cast}
 
 
-import warp as wp  # noqa: E402
-
-
-@wp.kernel
-def _closest_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), max_t: float,
-                    hit: wp.array(dtype=wp.int32)):
-    i = wp.tid()
-    q = wp.mesh_query_ray(mesh, origins[i], dirs[i], max_t)
-    hit[i] = wp.where(q.result, q.face, -1)
-
-
-@wp.kernel
-def _anyhit_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), max_t: float,
-                   hit: wp.array(dtype=wp.int32)):
-    i = wp.tid()
-    hit[i] = wp.where(wp.mesh_query_ray_anyhit(mesh, origins[i], dirs[i], max_t), 1, 0)
-
-
-def _threaded_rate(kernel, rs, o, d, hit, n):
-    """Disjoint halves launched from threads (Warp's CPU launch releases the GIL)."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    workers = os.cpu_count() or 1
-    bounds = np.linspace(0, n, workers + 1).astype(int)
-
-    def run(k):
-        lo, hi = bounds[k], bounds[k + 1]
-        wp.launch(kernel, dim=hi - lo, inputs=[rs.mesh.id, o[lo:hi], d[lo:hi], rs.max_distance], outputs=[hit[lo:hi]])
-
-    start = time.perf_counter()
-    with ThreadPoolExecutor(workers) as pool:
-        list(pool.map(run, range(workers)))
-    return n / (time.perf_counter() - start) / 1e6
-
-
-def ray_throughput(quick):
-    """Warp closest-hit and any-hit against Embree on the same rays, per core."""
-    from warprad.formfactors import RayScene
-    from warprad.patches import make_patches
-    from warprad.usd_in import read_scene
-
-    scene = read_scene(CORNELL)
-    patches = make_patches(scene, scene.diagonal() / (100 if quick else 180))
-    rs = RayScene(patches, "cpu")
-    rng = np.random.default_rng(0)
-    n = 200_000 if quick else 1_000_000
-    lo, hi = patches.vertices.min(axis=0), patches.vertices.max(axis=0)
-    origins = (rng.uniform(lo + 0.05 * (hi - lo), hi - 0.05 * (hi - lo), (n, 3)) - rs.centre).astype(np.float32)
-    dirs = rng.normal(size=(n, 3))
-    dirs = (dirs / np.linalg.norm(dirs, axis=1, keepdims=True)).astype(np.float32)
-    o, d = wp.array(origins, dtype=wp.vec3), wp.array(dirs, dtype=wp.vec3)
-    hit = wp.zeros(n, dtype=wp.int32)
-    out = {"triangles": int(patches.count), "rays": n}
-    for name, kernel in (("warp closest-hit", _closest_kernel), ("warp any-hit", _anyhit_kernel)):
-        wp.launch(kernel, dim=n, inputs=[rs.mesh.id, o, d, rs.max_distance], outputs=[hit])  # compile, warm up
-        start = time.perf_counter()
-        wp.launch(kernel, dim=n, inputs=[rs.mesh.id, o, d, rs.max_distance], outputs=[hit])
-        wp.synchronize()
-        out[name] = n / (time.perf_counter() - start) / 1e6
-        out[name + ", all cores"] = _threaded_rate(kernel, rs, o, d, hit, n)
-    try:
-        import trimesh
-        from trimesh.ray.ray_pyembree import RayMeshIntersector
-
-        tm = trimesh.Trimesh(patches.vertices - rs.centre, patches.corners, process=False)
-        embree = RayMeshIntersector(tm)
-        for name, call in (("embree closest-hit", embree.intersects_first), ("embree any-hit", embree.intersects_any)):
-            call(origins[:1000], dirs[:1000])
-            start = time.perf_counter()
-            call(origins, dirs)
-            out[name] = n / (time.perf_counter() - start) / 1e6
-    except ImportError as exc:
-        out["embree"] = f"not installed ({exc})"
-    return out
-
-
 def solver_comparison(folder: Path, quick):
     from warprad.pipeline import bake
     from warprad.solver import solve_progressive, solve_radiosity
@@ -257,6 +183,17 @@ def solver_comparison(folder: Path, quick):
         rows.append({"rho": rho, "method": "progressive (numpy)", "iterations": s.iterations, "time_s": time.perf_counter() - start,
                      "error": float(np.abs(s.radiosity / exact - 1).max())})
     return rows
+
+
+def print_peers(rows):
+    for r in sorted(rows, key=lambda r: (r["case"], r["tool"])):
+        extra = f"  ({r['rays']} rays)" if "rays" in r else ""
+        print(f"  {r['case']:22s} {r['tool']:13s} {r['setting']:34s} {r['time_s']:8.3f} s  error {r['error']:.2e}{extra}")
+    cube = {(r["tool"], r["setting"]): r for r in rows if r["case"] == "cube 1536 patches"}
+    ours, exact = cube.get(("warprad", "analytic")), cube.get(("pyviewfactor", "compute_viewfactor_matrix"))
+    if ours and exact:
+        print(f"  1536-patch cube: warprad analytic {ours['time_s']:.2f} s against pyviewfactor {exact['time_s']:.2f} s: "
+              f"{exact['time_s'] / ours['time_s']:.1f}x, wall-level error {ours['abs_error']:.1e} / {exact['abs_error']:.1e}")
 
 
 def peak_rss_mb() -> float:
@@ -351,11 +288,11 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="a reduced sweep (a few minutes)")
     parser.add_argument("--out", type=Path, default=Path("bench_out"))
     parser.add_argument("--only", nargs="*", default=None,
-                        help="sections: sweep stages rays solvers scaling needs")
+                        help="sections: sweep stages rays peers solvers scaling needs")
     parser.add_argument("--cases", nargs="*", default=None, help="sweep only the cases whose name contains one of these words")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    only = set(args.only or ["sweep", "stages", "rays", "solvers", "scaling", "needs"])
+    only = set(args.only or ["sweep", "stages", "rays", "peers", "solvers", "scaling", "needs"])
     report = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}", "warprad": warprad.__version__}
     print(f"warprad {warprad.__version__} benchmark on {report['machine']}")
     with tempfile.TemporaryDirectory() as folder:
@@ -377,6 +314,10 @@ def main(argv=None):
             report["rays"] = ray_throughput(args.quick)
             for k, v in report["rays"].items():
                 print(f"  {k:22s} {v if isinstance(v, (int, str)) else f'{v:.2f}'}")
+        if "peers" in only:
+            print("\npeers on the form-factor cases (time s, relative error; cube: worst wall-level factor)")
+            report["peers"] = warprad_rows(folder, args.quick) + run_peers(args.quick)
+            print_peers(report["peers"])
         if "solvers" in only:
             print("\nsolvers on the closed furnace box (tolerance 1e-6): sweeps, time, max error against E / (1 - rho)")
             report["solvers"] = solver_comparison(folder, args.quick)

@@ -1,0 +1,88 @@
+"""Ray throughput of Warp's BVH queries against Embree, on the same rays and mesh (for ``warprad.bench``).
+
+Rates are millions of rays per second, wall clock, one core unless a key
+says all cores (disjoint halves launched from threads: Warp's CPU launch
+releases the GIL). Embree is called through trimesh (embreex), one core.
+"""
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+CORNELL = Path(__file__).resolve().parent.parent / "usd_scenes" / "cornell_box.usda"
+
+
+@wp.kernel
+def _closest_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), max_t: float,
+                    hit: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    q = wp.mesh_query_ray(mesh, origins[i], dirs[i], max_t)
+    hit[i] = wp.where(q.result, q.face, -1)
+
+
+@wp.kernel
+def _anyhit_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), max_t: float,
+                   hit: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    hit[i] = wp.where(wp.mesh_query_ray_anyhit(mesh, origins[i], dirs[i], max_t), 1, 0)
+
+
+def _threaded_rate(kernel, rs, o, d, hit, n):
+    """Disjoint halves launched from threads (Warp's CPU launch releases the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    workers = os.cpu_count() or 1
+    bounds = np.linspace(0, n, workers + 1).astype(int)
+
+    def run(k):
+        lo, hi = bounds[k], bounds[k + 1]
+        wp.launch(kernel, dim=hi - lo, inputs=[rs.mesh.id, o[lo:hi], d[lo:hi], rs.max_distance], outputs=[hit[lo:hi]])
+
+    start = time.perf_counter()
+    with ThreadPoolExecutor(workers) as pool:
+        list(pool.map(run, range(workers)))
+    return n / (time.perf_counter() - start) / 1e6
+
+
+def ray_throughput(quick):
+    """Warp closest-hit and any-hit against Embree on the same rays, per core."""
+    from warprad.formfactors import RayScene
+    from warprad.patches import make_patches
+    from warprad.usd_in import read_scene
+
+    scene = read_scene(CORNELL)
+    patches = make_patches(scene, scene.diagonal() / (100 if quick else 180))
+    rs = RayScene(patches, "cpu")
+    rng = np.random.default_rng(0)
+    n = 200_000 if quick else 1_000_000
+    lo, hi = patches.vertices.min(axis=0), patches.vertices.max(axis=0)
+    origins = (rng.uniform(lo + 0.05 * (hi - lo), hi - 0.05 * (hi - lo), (n, 3)) - rs.centre).astype(np.float32)
+    dirs = rng.normal(size=(n, 3))
+    dirs = (dirs / np.linalg.norm(dirs, axis=1, keepdims=True)).astype(np.float32)
+    o, d = wp.array(origins, dtype=wp.vec3), wp.array(dirs, dtype=wp.vec3)
+    hit = wp.zeros(n, dtype=wp.int32)
+    out = {"triangles": int(patches.count), "rays": n}
+    for name, kernel in (("warp closest-hit", _closest_kernel), ("warp any-hit", _anyhit_kernel)):
+        wp.launch(kernel, dim=n, inputs=[rs.mesh.id, o, d, rs.max_distance], outputs=[hit])  # compile, warm up
+        start = time.perf_counter()
+        wp.launch(kernel, dim=n, inputs=[rs.mesh.id, o, d, rs.max_distance], outputs=[hit])
+        wp.synchronize()
+        out[name] = n / (time.perf_counter() - start) / 1e6
+        out[name + ", all cores"] = _threaded_rate(kernel, rs, o, d, hit, n)
+    try:
+        import trimesh
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+        tm = trimesh.Trimesh(patches.vertices - rs.centre, patches.corners, process=False)
+        embree = RayMeshIntersector(tm)
+        for name, call in (("embree closest-hit", embree.intersects_first), ("embree any-hit", embree.intersects_any)):
+            call(origins[:1000], dirs[:1000])
+            start = time.perf_counter()
+            call(origins, dirs)
+            out[name] = n / (time.perf_counter() - start) / 1e6
+    except ImportError as exc:
+        out["embree"] = f"not installed ({exc})"
+    return out
