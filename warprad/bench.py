@@ -101,6 +101,11 @@ def knob_setting(knob: str, value) -> dict:
     return setting
 
 
+def slow_values(values):
+    """Every other value, and the default 512 rays wherever rays are swept."""
+    return sorted(set(values[::2]) | ({512} & set(values)))
+
+
 def sweep(cases, quick):
     knobs = {
         "rays_per_patch": [64, 256, 1024] if quick else [64, 128, 256, 512, 1024, 2048],
@@ -114,7 +119,7 @@ def sweep(cases, quick):
         for knob, values in {**knobs, **CASE_KNOBS.get(case, {})}.items():
             if case in SLOW_CASES and "rays_per_patch" not in knob:
                 continue
-            for value in (values[::2] if case in SLOW_CASES and knob in knobs else values):
+            for value in (slow_values(values) if case in SLOW_CASES and knob in knobs else values):
                 runs = [warprad.bake(path, seed=s, **knob_setting(knob, value)) for s in (seeds if case not in SLOW_CASES else range(3))]
                 errors = [error_of(r) for r in runs]
                 rows.append({"case": case, "knob": knob, "value": value, "time_s": float(np.median([bake_seconds(r) for r in runs])),
@@ -123,14 +128,20 @@ def sweep(cases, quick):
     return rows
 
 
-# Mitsuba 3 (llvm_ad_rgb, one thread, this machine type, 2026-12-13) on the Cornell grid's
-# faces: (seconds, RMS per-face error against the reference). Between the points, log-log.
-MITSUBA_SECONDS_AND_ERROR = [(0.35, 0.029), (2.0, 0.010), (45.0, 0.0026)]
+def mitsuba_convergence() -> list:
+    """(seconds, RMS relative standard error per face and channel) of Mitsuba 3 (llvm_ad_rgb, one
+    thread) on the Cornell grid, as its reference run recorded them (tools/mitsuba_reference.py)."""
+    rows = json.loads(MITSUBA_REFERENCE.read_text())["convergence"]
+    return sorted((r["wall_clock_s"], r["rel_stderr"]["rms"]) for r in rows)
 
 
 def mitsuba_seconds(error: float) -> float:
-    t, e = np.log([m[0] for m in MITSUBA_SECONDS_AND_ERROR]), np.log([m[1] for m in MITSUBA_SECONDS_AND_ERROR])
-    return float(np.exp(np.interp(-np.log(error), -e, t, left=np.nan, right=np.nan)))
+    """Mitsuba's time to a per-face error, log-log between its recorded points; past them error ~ 1/sqrt(t)."""
+    points = mitsuba_convergence()
+    t, e = np.log([p[0] for p in points]), np.log([p[1] for p in points])
+    if error < points[-1][1]:
+        return float(np.exp(t[-1] + 2 * (e[-1] - np.log(error))))
+    return float(np.exp(np.interp(-np.log(error), -e, t, left=np.nan)))
 
 
 def against_mitsuba(rows) -> list:

@@ -145,12 +145,13 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
 
 
 def _pilot_refinement(scene, settings, device, patch_size):
-    """(F,) subdivision factor per face from a pilot bake at an eighth of the rays, or None.
+    """(F,) subdivision factor per face from a pilot bake at an eighth of the rays (32 at least), or None.
 
     The pilot only has to find steep steps (20 % of the display level by
     default), well above its noise, so it also stops at a 1e-3 residual.
     """
-    pilot_settings = replace(settings, rays_per_patch=max(1, settings.rays_per_patch // 8), tolerance=max(settings.tolerance, 1e-3))
+    pilot_rays = max(settings.rays_per_patch // 8, min(settings.rays_per_patch, 32))  # fewer are too noisy to judge steps
+    pilot_settings = replace(settings, rays_per_patch=pilot_rays, tolerance=max(settings.tolerance, 1e-3))
     pilot = _bake_patches(scene, pilot_settings, device, patch_size, None, _Timer(), None)
     refine = faces_to_refine(pilot.patches, pilot.patch_radiosity, pilot.patch_emission, 1.0 / pilot.display_scale,
                              settings.refine_threshold, scene.face_count)
