@@ -39,7 +39,8 @@ def test_output_goes_beside_the_input_by_default(tmp_path):
 
 def test_help_explains_every_knob(tmp_path):
     out = run_cli("--help", cwd=tmp_path).stdout
-    for flag in ("--patch-size", "--patch-size-rel", "--rays-per-patch", "--tolerance", "--max-iterations", "--seed", "--refined-mesh"):
+    for flag in ("--patch-size", "--patch-size-rel", "--rays-per-patch", "--tolerance", "--max-iterations", "--seed", "--refined-mesh",
+                 "--form-factors", "--refine-threshold", "--no-refine", "--link-threshold", "--emitter-samples"):
         assert flag in out
 
 
@@ -68,6 +69,8 @@ def bad_inputs(tmp_path):
         "index range": ([str(tmp_path / "range.usda")], "out of range"),
         "output is input": ([str(good), "-o", str(good)], "output path is the input"),
         "missing folder": ([str(good), "-o", str(tmp_path / "no" / "o.usda")], "output folder does not exist"),
+        "refine threshold": ([str(good), "--refine-threshold", "0"], "--refine-threshold must be > 0"),
+        "link threshold": ([str(good), "--link-threshold", "-1"], "--link-threshold must be > 0"),
     }
 
 
