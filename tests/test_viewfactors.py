@@ -43,8 +43,6 @@ def test_parallel_squares_receiver_to_1e_5(two_squares):
 
 def test_occluded_rows_keep_their_rays(tmp_path):
     """A block inside a lit box hides walls from each other: those rows keep the Monte Carlo estimate."""
-    from warprad.authoring import grid_quads
-
     walls = box_faces(size=4.0, n=2)
     block = [q[::-1] for w in box_faces(size=1.0) for q in w]  # outward
     path = author_stage(tmp_path / "room.usda", [

@@ -26,7 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .formfactors import STEP_1, STEP_2, STEP_3, STEP_4, FormFactors, PatchGeometry, RayScene, SampledEmitters, kronecker, mis_direct, point_on_triangle, sequence_rotation
+from .formfactors import FormFactors, PatchGeometry, RayScene
+from .sampling import STEP_1, STEP_2, STEP_3, STEP_4, SampledEmitters, kronecker, mis_direct, point_on_triangle, sequence_rotation
 
 SMALL_EMITTER_FRACTION = 0.05
 

@@ -151,7 +151,8 @@ def _pilot_refinement(scene, settings, device, patch_size):
     default), well above its noise, so it also stops at a 1e-3 residual.
     """
     pilot_rays = max(settings.rays_per_patch // 8, min(settings.rays_per_patch, 32))  # fewer are too noisy to judge steps
-    pilot_settings = replace(settings, rays_per_patch=pilot_rays, tolerance=max(settings.tolerance, 1e-3))
+    pilot_settings = replace(settings, rays_per_patch=pilot_rays, tolerance=max(settings.tolerance, 1e-3), form_factors="rays",
+                             link_threshold=None)
     pilot = _bake_patches(scene, pilot_settings, device, patch_size, None, _Timer(), None)
     refine = faces_to_refine(pilot.patches, pilot.patch_radiosity, pilot.patch_emission, 1.0 / pilot.display_scale,
                              settings.refine_threshold, scene.face_count)

@@ -14,7 +14,8 @@ A scene with neither costs nothing here.
 import numpy as np
 import warp as wp
 
-from .formfactors import STEP_1, STEP_2, STEP_3, STEP_4, PatchGeometry, RayScene, kronecker, point_on_triangle, sequence_rotation
+from .formfactors import PatchGeometry, RayScene
+from .sampling import STEP_1, STEP_2, STEP_3, STEP_4, kronecker, point_on_triangle, sequence_rotation
 
 
 @wp.kernel
