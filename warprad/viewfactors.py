@@ -196,8 +196,7 @@ def _rows(scene: RayScene, lo: int, hi: int, plane_eps: float):
     wp.launch(fill_pairs, dim=hi - lo, inputs=[scene.geometry, lo, n, plane_eps, FAR_RATIO], outputs=[counts, indices, values], device=dev)
     count = counts.numpy()
     used = (np.arange(n)[None, :] < count[:, None]).reshape(-1)
-    rows = np.repeat(np.arange(lo, hi), count)
-    return rows, indices.numpy()[used], values.numpy()[used]
+    return count, indices.numpy()[used], values.numpy()[used]
 
 
 def patch_areas(scene: RayScene) -> np.ndarray:
@@ -215,11 +214,11 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, tolerance: float = 1e-3)
     workers = (os.cpu_count() or 1) if scene.device.is_cpu else 1
     with ThreadPoolExecutor(max_workers=workers) as pool:
         parts = list(pool.map(lambda r: _rows(scene, r[0], r[1], PLANE_EPS * scene.diagonal), ranges))
-    upper_rows, upper_cols, upper_vals = (np.concatenate([p[k] for p in parts]) for k in range(3))
-    area = patch_areas(scene)
-    lower_vals = upper_vals * (area[upper_rows] / np.maximum(area[upper_cols], 1e-300))  # F_ji = A_i F_ij / A_j
-    analytic = sp.csr_matrix((np.concatenate([upper_vals, lower_vals]).astype(np.float32),
-                              (np.concatenate([upper_rows, upper_cols]), np.concatenate([upper_cols, upper_rows]))), shape=(n, n))
+    counts, cols, vals = (np.concatenate([p[k] for p in parts]) for k in range(3))
+    upper = sp.csr_matrix((vals, cols, np.concatenate([[0], np.cumsum(counts)])), shape=(n, n))  # rows come sorted
+    area = patch_areas(scene).astype(np.float32)
+    lower = sp.diags(1.0 / np.maximum(area, 1e-30)) @ upper.T.tocsr() @ sp.diags(area)  # F_ji = A_i F_ij / A_j
+    analytic = (upper + lower).tocsr()
     analytic_sum = analytic.sum(axis=1, dtype=np.float64).A1
     ray_sum = ray_ff.row_sums()
     standard_error = np.sqrt(np.clip(ray_sum * (1 - ray_sum), 0, None) / ray_ff.rays_per_patch)
