@@ -194,7 +194,7 @@ def warprad_rows(folder, quick: bool = False) -> list:
 
     The cube is one mesh of cube_quads(n), each quad two patches (patch size just
     above the quad's diagonal); the error is at wall level from the face matrix.
-    Times are bake seconds without kernel compile, median of 3 (one cube run).
+    Times are bake seconds without kernel compile, medians of 3 runs.
     """
     import warprad
     from warprad.authoring import author_stage
@@ -216,7 +216,7 @@ def warprad_rows(folder, quick: bool = False) -> list:
     for n in [8] if quick else [8, 16]:
         path = author_stage(folder / f"peer_cube_{n}.usda", [{"name": "Cube", "faces": cube_quads(n), "diffuse": (0.5,) * 3}])
         for name, setting in settings.items():
-            r = warprad.bake(path, refine_threshold=None, patch_size=1.01 * math.sqrt(2) / n, **setting)
-            rows.append(_cube_row(r.face_form_factors(), n, tool="warprad", setting=name, time_s=bake_seconds(r),
-                                  rays=r.form_factors.rays_cast))
+            runs = [warprad.bake(path, refine_threshold=None, patch_size=1.01 * math.sqrt(2) / n, **setting) for _ in range(3)]
+            rows.append(_cube_row(runs[-1].face_form_factors(), n, tool="warprad", setting=name, rays=runs[-1].form_factors.rays_cast,
+                                  time_s=float(np.median([bake_seconds(r) for r in runs]))) | {"note": "median time of 3 runs"})
     return rows
