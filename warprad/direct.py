@@ -10,7 +10,7 @@ scene's area), warprad instead estimates the direct incident radiance
 with two strategies combined by the power heuristic (Veach 1997): the
 form-factor pass's cosine rays that hit those emitters (no extra rays), and
 shadow rays to points sampled on the emitters in proportion to their power
-(area x brightest channel); see ``formfactors.mis_direct`` for the weights.
+(area x brightest channel); see ``sampling.mis_direct`` for the weights.
 Far pairs get the low-noise emitter estimate, near pairs (where 1/r^2 blows
 up) the bounded hemisphere one, with no distance threshold. The power
 heuristic rather than the balance one, because the emitter estimate is nearly

@@ -23,7 +23,7 @@ escaped; neither is stored. Storage is CSR: only pairs that exchanged a ray.
 
 When warprad.direct samples small emitters, the same hemisphere rays also
 give their multiple-importance-sampling share of the direct light (see
-``mis_direct``), so the hemisphere half of that estimate costs no extra rays.
+``sampling.mis_direct``), so the hemisphere half of that estimate costs no extra rays.
 """
 
 import os
