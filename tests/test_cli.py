@@ -23,6 +23,9 @@ def test_default_bakes_the_bundled_cornell_box(tmp_path):
     assert proc.returncode == 0, proc.stderr
     for word in ("patches", "form-factor links", "rays cast", "gauss-seidel sweeps", "energy balance", "time per stage"):
         assert word in proc.stdout
+    assert "{" not in proc.stdout  # every summary field is filled in
+    imbalance = float(proc.stdout.split("(imbalance ")[1].split(" %")[0])
+    assert abs(imbalance) < 1.0
     assert (tmp_path / "cornell_box.radiosity.usda").is_file()
     image = np.asarray(Image.open(tmp_path / "cornell_box.radiosity.png").convert("RGB"), dtype=float)
     assert image.shape == (512, 512, 3)

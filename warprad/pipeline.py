@@ -345,7 +345,7 @@ def print_summary(result: BakeResult, stream=sys.stdout):
         f"{s['solver_relative_residual']:.2e}, error bound {s['solver_relative_error_bound']:.2e}",
         f"energy balance     emitted {e['emitted']:.4g}" + (f" + sky/sun {e['external']:.4g}" if e["external"] else "")
         + f" = absorbed {e['absorbed']:.4g} + escaped {e['escaped']:.4g} "
-        f"+ blocked {e['blocked']:.4g}" + (f" + dropped links {e['dropped']:.4g}" if e["dropped"] else "") + " (imbalance {100 * e['relative_imbalance']:+.3f} %)",
+        f"+ blocked {e['blocked']:.4g}" + (f" + dropped links {e['dropped']:.4g}" if e["dropped"] else "") + f" (imbalance {100 * e['relative_imbalance']:+.3f} %)",
         "time per stage     " + ", ".join(f"{k} {v:.2f}s" for k, v in result.timings_s.items()),
     ]
     print("\n".join(lines), file=stream)
