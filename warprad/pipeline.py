@@ -174,7 +174,7 @@ def _bake_patches(scene, settings, device, patch_size, refinement, timer, progre
         if settings.form_factors == "analytic":
             from .viewfactors import analytic_rows  # compiled only when asked for
 
-            ff = analytic_rows(ff, ray_scene)
+            ff = analytic_rows(ff, ray_scene, patches.area)
         if settings.link_threshold:
             ff = drop_small_links(ff, settings.link_threshold)
     with timer.stage("external_light"):

@@ -199,14 +199,11 @@ def _rows(scene: RayScene, lo: int, hi: int, plane_eps: float):
     return count, indices.numpy()[used], values.numpy()[used]
 
 
-def patch_areas(scene: RayScene) -> np.ndarray:
-    g = scene.geometry
-    a, b, c = (x.numpy().astype(np.float64) for x in (g.corner0, g.corner1, g.corner2))
-    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, tolerance: float = 1e-3):
+    """FormFactors with the unoccluded rows replaced by their analytic values (marked in ``analytic``).
 
-
-def analytic_rows(ray_ff: FormFactors, scene: RayScene, tolerance: float = 1e-3):
-    """FormFactors with the unoccluded rows replaced by their analytic values (marked in ``analytic``)."""
+    ``patch_area``: (n,) the patches' areas (Patches.area), for reciprocity.
+    """
     n = scene.count
     step = max(1, min(256, n // (4 * (os.cpu_count() or 1)), (1 << 22) // max(n, 1)))  # a chunk holds step x n slots
     ranges = [(lo, min(n, lo + step)) for lo in range(0, n, step)]
@@ -216,7 +213,7 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, tolerance: float = 1e-3)
         parts = list(pool.map(lambda r: _rows(scene, r[0], r[1], PLANE_EPS * scene.diagonal), ranges))
     counts, cols, vals = (np.concatenate([p[k] for p in parts]) for k in range(3))
     upper = sp.csr_matrix((vals, cols, np.concatenate([[0], np.cumsum(counts)])), shape=(n, n))  # rows come sorted
-    area = patch_areas(scene).astype(np.float32)
+    area = np.asarray(patch_area, dtype=np.float32)
     lower = sp.diags(1.0 / np.maximum(area, 1e-30)) @ upper.T.tocsr() @ sp.diags(area)  # F_ji = A_i F_ij / A_j
     analytic = (upper + lower).tocsr()
     analytic_sum = analytic.sum(axis=1, dtype=np.float64).A1
