@@ -7,8 +7,8 @@ over seeds. ``--quick`` runs a reduced sweep.
 """
 
 import argparse
+import functools
 import json
-import math
 import os
 import platform
 import subprocess
@@ -20,46 +20,28 @@ from pathlib import Path
 import numpy as np
 
 import warprad
-from warprad.analytic import coaxial_disks_ff, parallel_rectangles_ff, perpendicular_rectangles_ff
 from warprad.authoring import author_stage, box_faces
-from warprad.bench_peers import run_peers, warprad_rows
+from warprad.bench_peers import emitter_receiver_stage, pair_cases, run_peers, warprad_rows
 from warprad.bench_rays import ray_throughput
 
 ROOT = Path(__file__).resolve().parent.parent
 CORNELL = ROOT / "usd_scenes" / "cornell_box.usda"
 CORNELL_GRID = ROOT / "usd_scenes" / "cornell_grid.usda"
 MITSUBA_REFERENCE = ROOT / "tests" / "data" / "cornell_grid_mitsuba.json"
-SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
-
-
-def _emitter_receiver(folder, name, emitter_face):
-    return author_stage(folder / f"{name}.usda", [
-        {"name": "Receiver", "faces": [SQUARE], "diffuse": (0.5,) * 3},
-        {"name": "Emitter", "faces": [emitter_face], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-    ])
 
 
 def build_cases(folder: Path) -> dict:
     """name -> (stage path, error function of a BakeResult)."""
-    parallel = _emitter_receiver(folder, "parallel", [(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)])
-    perpendicular = _emitter_receiver(folder, "perpendicular", [(0, 0, 0), (0, 1, 0), (0, 1, 1), (0, 0, 1)])
-    ring = np.linspace(0, 2 * math.pi, 128, endpoint=False)  # inscribed 128-gons: area within 0.04 % of the disks
-    disk = lambda z: [(math.cos(a), math.sin(a), z) for a in ring]  # noqa: E731
-    disks = author_stage(folder / "disks.usda", [
-        {"name": "Receiver", "faces": [disk(0.0)], "diffuse": (0.5,) * 3},
-        {"name": "Emitter", "faces": [disk(1.0)[::-1]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-    ])
+    cases = {}
+    for name, (receiver, emitter, reference) in pair_cases().items():  # the peers' polygons
+        path = emitter_receiver_stage(folder / f"{name.replace(' ', '_')}.usda", receiver, emitter)
+        cases[name] = (path, lambda r, reference=reference: abs(r.face_radiosity[0, 0] / (0.5 * reference) - 1))
     walls = box_faces()
     power = author_stage(folder / "power.usda", [
         {"name": "Box", "faces": [q for w in walls[1:] for q in w], "diffuse": (0.9,) * 3},
         {"name": "Light", "faces": walls[0], "diffuse": (0.9,) * 3, "emissive": (1, 1, 1)},
     ])
-    cases = {
-        "parallel squares": (parallel, lambda r: abs(r.face_radiosity[0, 0] / (0.5 * parallel_rectangles_ff(1, 1, 1)) - 1)),
-        "perpendicular squares": (perpendicular, lambda r: abs(r.face_radiosity[0, 0] / (0.5 * perpendicular_rectangles_ff(1, 1, 1)) - 1)),
-        "coaxial disks": (disks, lambda r: abs(r.face_radiosity[0, 0] / (0.5 * coaxial_disks_ff(1, 1, 1)) - 1)),
-        "power balance rho=0.9": (power, _power_error),
-    }
+    cases["power balance rho=0.9"] = (power, _power_error)
     if MITSUBA_REFERENCE.is_file() and CORNELL_GRID.is_file():
         cases["cornell vs mitsuba (rms)"] = (CORNELL_GRID, cornell_error)
     return cases
@@ -128,11 +110,12 @@ def sweep(cases, quick):
     return rows
 
 
-def mitsuba_convergence() -> list:
+@functools.cache
+def mitsuba_convergence() -> tuple:
     """(seconds, RMS relative standard error per face and channel) of Mitsuba 3 (llvm_ad_rgb, one
     thread) on the Cornell grid, as its reference run recorded them (tools/mitsuba_reference.py)."""
     rows = json.loads(MITSUBA_REFERENCE.read_text())["convergence"]
-    return sorted((r["wall_clock_s"], r["rel_stderr"]["rms"]) for r in rows)
+    return tuple(sorted((r["wall_clock_s"], r["rel_stderr"]["rms"]) for r in rows))
 
 
 def mitsuba_seconds(error: float) -> float:

@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 from warprad.analytic import coaxial_disks_ff, parallel_rectangles_ff, perpendicular_rectangles_ff
-from warprad.authoring import box_faces
+from warprad.authoring import author_stage, box_faces
 
 OPPOSITE, ADJACENT = parallel_rectangles_ff(1, 1, 1), perpendicular_rectangles_ff(1, 1, 1)
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
@@ -48,6 +48,13 @@ def pair_cases() -> dict:
     return {"parallel squares": (SQUARE, [(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)], OPPOSITE),
             "perpendicular squares": (SQUARE, [(0, 0, 0), (0, 1, 0), (0, 1, 1), (0, 0, 1)], ADJACENT),
             "coaxial disks": (disk(0.0), disk(1.0)[::-1], coaxial_disks_ff(1, 1, 1))}
+
+
+def emitter_receiver_stage(path, receiver, emitter):
+    """Receiver (rho = 0.5) and emitter (E = 1, rho = 0) polygons as a stage: B_receiver = 0.5 F."""
+    return author_stage(path, [
+        {"name": "Receiver", "faces": [receiver], "diffuse": (0.5,) * 3},
+        {"name": "Emitter", "faces": [emitter], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}])
 
 
 def cube_quads(n: int) -> list:
@@ -197,15 +204,12 @@ def warprad_rows(folder, quick: bool = False) -> list:
     Times are bake seconds without kernel compile, medians of 3 runs.
     """
     import warprad
-    from warprad.authoring import author_stage
     from warprad.bench import bake_seconds
 
     rows = []
     settings = {"rays, default": {}, "analytic": {"form_factors": "analytic", "rays_per_patch": 64}}
     for case, (receiver, emitter, ref) in pair_cases().items():
-        path = author_stage(folder / f"peer_{case.replace(' ', '_')}.usda", [
-            {"name": "Receiver", "faces": [receiver], "diffuse": (0.5,) * 3},
-            {"name": "Emitter", "faces": [emitter], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}])
+        path = emitter_receiver_stage(folder / f"peer_{case.replace(' ', '_')}.usda", receiver, emitter)
         for name, setting in settings.items():
             if case == "coaxial disks" and name == "analytic":
                 continue  # 10^5 fan-sliver patches: O(n^2) pairs
