@@ -26,8 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .formfactors import FormFactors, PatchGeometry, RayScene
+from .formfactors import RAYS_PER_LAUNCH, FormFactors, PatchGeometry, RayScene
 from .sampling import STEP_1, STEP_2, STEP_3, STEP_4, SampledEmitters, kronecker, mis_direct, point_on_triangle, sequence_rotation
+from .warp_setup import over_row_ranges
 
 SMALL_EMITTER_FRACTION = 0.05
 
@@ -39,13 +40,15 @@ def sample_emitters(
     emitters: wp.array(dtype=wp.int32),
     emitter_cdf: wp.array(dtype=float),
     seed: int,
+    first: int,
     direct: wp.array(dtype=wp.vec3),
 ):
-    i = wp.tid()
+    local = wp.tid()
+    i = first + local
     n = geo.normals[i]
     total = wp.vec3(0.0)
     if wp.length_sq(n) == 0.0:
-        direct[i] = total
+        direct[local] = total
         return
     r1, r2, r3, r4 = sequence_rotation(seed + 104729, geo.seed_keys[i])
     count = emitters.shape[0]
@@ -81,7 +84,7 @@ def sample_emitters(
         if wp.mesh_query_ray_anyhit(geo.mesh, start, d, dist * (1.0 - 1.0e-4) - geo.ray_offset):
             continue
         total += mis_direct(em, j, cos_i, cos_j, r2_len, True)
-    direct[i] = total
+    direct[local] = total
 
 
 @dataclass
@@ -121,16 +124,17 @@ def plan_emitter_sampling(scene, patches, patch_emission, light_samples: int, ra
 def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, seed: int) -> np.ndarray:
     """(n, 3) direct incident radiance D from the small emitters: both MIS strategies, per visible area."""
     dev = ray_scene.device
-    direct = wp.zeros(ff.count, dtype=wp.vec3, device=dev)
-    wp.launch(
-        sample_emitters,
-        dim=ff.count,
-        inputs=[ray_scene.geometry, plan.kernel_view, wp.array(plan.emitters, device=dev),
-                wp.array(np.cumsum(plan.probability).astype(np.float32), device=dev), int(seed)],
-        outputs=[direct],
-        device=dev,
-    )
-    d = direct.numpy().astype(np.float64) + ff.emitter_share
+    emitters = wp.array(plan.emitters, device=dev)
+    cdf = wp.array(np.cumsum(plan.probability).astype(np.float32), device=dev)
+
+    def sample(lo, hi):
+        direct = wp.zeros(hi - lo, dtype=wp.vec3, device=dev)
+        wp.launch(sample_emitters, dim=hi - lo, inputs=[ray_scene.geometry, plan.kernel_view, emitters, cdf, int(seed), lo],
+                  outputs=[direct], device=dev)
+        return direct.numpy()
+
+    rows = max(1, RAYS_PER_LAUNCH // max(1, int(plan.kernel_view.light_samples)))
+    d = np.concatenate(over_row_ranges(dev, __name__, ff.count, rows, sample)).astype(np.float64) + ff.emitter_share
     # Buried points' rays all meet back faces: rescale to the visible part, as F is.
     visible = 1.0 - ff.covered.astype(np.float64) if ff.covered is not None else np.ones(ff.count)
     return d / np.maximum(visible, 1e-12)[:, None] * (visible > 0)[:, None]

@@ -26,9 +26,6 @@ give their multiple-importance-sampling share of the direct light (see
 ``sampling.mis_direct``), so the hemisphere half of that estimate costs no extra rays.
 """
 
-import os
-import sys
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -36,7 +33,7 @@ import warp as wp
 
 from .patches import Patches
 from .sampling import STEP_1, STEP_2, STEP_3, STEP_4, SampledEmitters, cosine_direction, kronecker, mis_direct, no_sampled_emitters, point_on_triangle, sequence_rotation
-from .warp_setup import init_warp
+from .warp_setup import init_warp, over_row_ranges
 
 RAY_ESCAPED = -1
 RAY_BLOCKED = -2
@@ -244,21 +241,16 @@ def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, d
     scene = ray_scene or RayScene(patches, device)
     emitters = emitters or no_sampled_emitters(scene.device)
     n = patches.count
-    per_launch = max(1, RAYS_PER_LAUNCH // rays_per_patch)
-    ranges = [(lo, min(n, lo + per_launch)) for lo in range(0, n, per_launch)]
-    wp.load_module(sys.modules[__name__], device=scene.device)  # compile before threads start
-    workers = (os.cpu_count() or 1) if scene.device.is_cpu else 1
     done = [0]
 
-    def run(bounds):
-        result = _cast_range(scene, bounds, rays_per_patch, seed, int(sampler == "random"), emitters)
-        done[0] += bounds[1] - bounds[0]
+    def run(lo, hi):
+        result = _cast_range(scene, (lo, hi), rays_per_patch, seed, int(sampler == "random"), emitters)
+        done[0] += hi - lo
         if progress:
             progress(done[0] / n)
         return result
 
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        parts = list(pool.map(run, ranges))
+    parts = over_row_ranges(scene.device, __name__, n, max(1, RAYS_PER_LAUNCH // rays_per_patch), run)
     ff = _assemble(parts, n, rays_per_patch)
     if emitters.light_samples > 0:
         ff.emitter_share = np.concatenate([p[6] for p in parts]).astype(np.float64)

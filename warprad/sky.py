@@ -14,8 +14,9 @@ A scene with neither costs nothing here.
 import numpy as np
 import warp as wp
 
-from .formfactors import PatchGeometry, RayScene
+from .formfactors import RAYS_PER_LAUNCH, PatchGeometry, RayScene
 from .sampling import STEP_1, STEP_2, STEP_3, STEP_4, kronecker, point_on_triangle, sequence_rotation
+from .warp_setup import over_row_ranges
 
 
 @wp.kernel
@@ -25,12 +26,14 @@ def sun_exposure(
     rays: int,
     to_light: wp.vec3,
     cos_half_angle: float,
+    first: int,
     exposure: wp.array(dtype=float),
 ):
-    i = wp.tid()
+    local = wp.tid()
+    i = first + local
     n = geo.normals[i]
     if wp.length_sq(n) == 0.0:
-        exposure[i] = 0.0
+        exposure[local] = 0.0
         return
     r1, r2, r3, r4 = sequence_rotation(seed + 7919, geo.seed_keys[i])
     # A frame around the sun direction for sampling its disk.
@@ -51,7 +54,7 @@ def sun_exposure(
         if facing > 0.0:
             if not wp.mesh_query_ray_anyhit(geo.mesh, p + n * geo.ray_offset, d, geo.max_distance):
                 total += facing
-    exposure[i] = total / float(rays)
+    exposure[local] = total / float(rays)
 
 
 def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patch: int, seed: int):
@@ -62,13 +65,13 @@ def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patc
     if scene.dome_radiance is not None:
         incident += ff.escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]
     for sun in scene.distant_lights:
-        exposure = wp.zeros(patches.count, dtype=float, device=ray_scene.device)
-        wp.launch(
-            sun_exposure,
-            dim=patches.count,
-            inputs=[ray_scene.geometry, seed, sun_rays_per_patch, wp.vec3(*sun.to_light), sun.cos_half_angle],
-            outputs=[exposure],
-            device=ray_scene.device,
-        )
-        incident += exposure.numpy()[:, None].astype(np.float64) * sun.irradiance[None, :] / np.pi
+        def expose(lo, hi, sun=sun):
+            exposure = wp.zeros(hi - lo, dtype=float, device=ray_scene.device)
+            wp.launch(sun_exposure, dim=hi - lo, inputs=[ray_scene.geometry, seed, sun_rays_per_patch, wp.vec3(*sun.to_light),
+                                                         sun.cos_half_angle, lo], outputs=[exposure], device=ray_scene.device)
+            return exposure.numpy()
+
+        rows = max(1, RAYS_PER_LAUNCH // max(1, sun_rays_per_patch))
+        exposure = np.concatenate(over_row_ranges(ray_scene.device, __name__, patches.count, rows, expose))
+        incident += exposure[:, None].astype(np.float64) * sun.irradiance[None, :] / np.pi
     return incident

@@ -25,7 +25,6 @@ engineering view-factor matrices of moderate size, not for production bakes.
 """
 
 import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 
 import numpy as np
@@ -33,6 +32,7 @@ import scipy.sparse as sp
 import warp as wp
 
 from .formfactors import FormFactors, PatchGeometry, RayScene
+from .warp_setup import over_row_ranges
 
 FAR_RATIO = 16.0  # beyond this centroid distance / longest edge of i, one point (the centroid) does
 TOUCHING = wp.constant(16)  # pairs sharing a corner: F_dA varies like log(distance) near a shared edge
@@ -206,11 +206,8 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, 
     """
     n = scene.count
     step = max(1, min(256, n // (4 * (os.cpu_count() or 1)), (1 << 22) // max(n, 1)))  # a chunk holds step x n slots
-    ranges = [(lo, min(n, lo + step)) for lo in range(0, n, step)]
-    wp.load_module(__name__, device=scene.device)
-    workers = (os.cpu_count() or 1) if scene.device.is_cpu else 1
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        parts = list(pool.map(lambda r: _rows(scene, r[0], r[1], PLANE_EPS * scene.diagonal), ranges))
+    plane_eps = PLANE_EPS * scene.diagonal
+    parts = over_row_ranges(scene.device, __name__, n, step, lambda lo, hi: _rows(scene, lo, hi, plane_eps))
     counts, cols, vals = (np.concatenate([p[k] for p in parts]) for k in range(3))
     upper = sp.csr_matrix((vals, cols, np.concatenate([[0], np.cumsum(counts)])), shape=(n, n))  # rows come sorted
     area = np.asarray(patch_area, dtype=np.float32)

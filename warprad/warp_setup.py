@@ -37,3 +37,25 @@ def _init_without_driver_warning():
     finally:
         os.dup2(saved, 2)
         os.close(saved)
+
+
+def over_row_ranges(device, module: str, count: int, rows_per_range: int, work) -> list:
+    """``work(lo, hi)`` over [0, count) in chunks, from one Python thread per CPU core.
+
+    ``module`` (a module's name) holds the kernels ``work`` launches: it is
+    compiled or loaded first, so threads never race to build it.
+
+    Warp runs a CPU kernel as one serial loop, but a launch releases the GIL, so
+    disjoint row ranges launched from threads use every core. Each range must
+    write only its own outputs (CPU atomics are not atomic across threads).
+    On a GPU one thread launches the ranges in turn. Returns the results in order.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    wp.load_module(module, device=device)
+    ranges = [(lo, min(count, lo + rows_per_range)) for lo in range(0, count, max(1, rows_per_range))]
+    workers = (os.cpu_count() or 1) if device.is_cpu else 1
+    if workers == 1 or len(ranges) <= 1:
+        return [work(lo, hi) for lo, hi in ranges]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(lambda r: work(*r), ranges))
