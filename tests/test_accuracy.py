@@ -139,31 +139,25 @@ def _face_errors(stage, expected, **settings):
 
 
 def test_sphere_interior_every_face_gets_the_area_fraction_of_a_large_light(tmp_path):
-    """Half the sphere emits, from 1024 faces small enough to be sampled: 1024 receiving faces within noise."""
+    """Half the sphere emits, from 1024 faces small enough to be sampled: each of the
+    1024 receiving faces within issue 3's 0.5 % (measured max 0.34-0.42 % over seeds
+    0-2, RMS 0.10-0.11 %; it was 0.9-1.0 % with the Kronecker sampler and rays/4
+    emitter samples), and no bias above 0.1 %."""
     stage, expected = _sphere_stage(tmp_path, 64, 32, 16)
     err, _ = _face_errors(stage, expected)
     rms = np.sqrt(np.mean(err ** 2))
     print(f"sphere, half emitting: RMS {100 * rms:.3f} %, max {100 * np.abs(err).max():.3f} %, mean {100 * err.mean():+.3f} %")
-    assert rms <= 0.005 and abs(err.mean()) <= 0.001  # issue 3's 0.5 %, and no bias above 0.1 %
-    assert np.abs(err).max() <= 0.015  # measured 0.8-1.2 %: QMC noise on the smallest faces
-
-
-@pytest.mark.xfail(strict=True, reason="issue 3: every sphere face within 0.5 % at default settings is not met "
-                   "(max 0.8-1.2 % on small faces with 512-1024 rays each; RMS 0.24 % meets it)")
-def test_sphere_interior_each_face_within_half_a_percent(tmp_path):
-    stage, expected = _sphere_stage(tmp_path, 64, 32, 16)
-    err, _ = _face_errors(stage, expected)
-    assert np.abs(err).max() <= 0.005
+    assert np.abs(err).max() <= 0.005 and abs(err.mean()) <= 0.001
 
 
 def test_sphere_interior_small_light_by_multiple_importance_sampling(tmp_path):
     """A 1 % polar cap light: MIS gives the faces the area fraction; hemisphere rays alone are 20x noisier.
 
-    The ring touching the cap is worst (measured up to 8 %): its light comes at
-    grazing angles from the facets just across the edge, where both strategies
-    are weak (rare hemisphere hits; a 1/r^2-like emitter-sampling integrand).
-    The next rings read 1.3-1.4 %, 0.9-1.1 %, 0.8 %: emitter-sampling noise
-    (128 samples per patch) while the cap still fills a wide cone.
+    The ring touching the cap is worst (measured 3.2-4.5 % over seeds 0-2): its
+    light comes at grazing angles from the facets just across the edge, where both
+    strategies are weak (rare hemisphere hits; a 1/r^2-like emitter-sampling
+    integrand). From 4 rings on faces read 0.46-0.55 % at most: emitter-sampling
+    noise (256 samples per patch) while the cap still fills a wide cone.
     """
     stage, expected = _sphere_stage(tmp_path, 64, 32, 2)
     err, result = _face_errors(stage, expected)
@@ -173,4 +167,4 @@ def test_sphere_interior_small_light_by_multiple_importance_sampling(tmp_path):
     print(f"sphere, cap light: RMS {100 * rms:.3f} %, max {100 * touching:.3f} % next to it, {100 * far:.3f} % from 4 rings on")
     assert rms <= 0.005 and far <= 0.01 and touching <= 0.1
     hemisphere_only, _ = _face_errors(stage, expected, emitter_samples_per_patch=0)
-    assert np.sqrt(np.mean(hemisphere_only ** 2)) > 10 * rms  # measured 8.6-9.0 % against 0.37-0.39 %
+    assert np.sqrt(np.mean(hemisphere_only ** 2)) > 10 * rms

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from .errors import WarpradError
-from .settings import BakeSettings
+from .settings import SAMPLERS, BakeSettings
 
 DEFAULT_STAGE = Path(__file__).resolve().parent.parent / "usd_scenes" / "cornell_box.usda"
 
@@ -34,10 +34,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--form-factors", choices=("rays", "analytic"), default=d.form_factors,
                    help="analytic: exact contour-integral factors for the rows the rays show unoccluded (O(n^2); "
                    "for view-factor matrices)")
-    q.add_argument("--sampler", choices=("qmc", "random"), default=d.sampler,
-                   help="ray sampling: rotated low-discrepancy sequence per patch, or independent random rays")
+    q.add_argument("--sampler", choices=SAMPLERS, default=d.sampler,
+                   help="ray samples: scrambled Sobol pairs (default), a rotated Kronecker sequence, or independent random rays")
     q.add_argument("--emitter-samples", type=int, default=None,
-                   help="shadow rays per patch to small emitters for direct light (default rays-per-patch / 4; 0: off)")
+                   help="shadow rays per patch to small emitters for direct light (default rays-per-patch / 2; 0: off)")
     q.add_argument("--refine-threshold", type=float, default=d.refine_threshold,
                    help="refine faces where neighbouring patches differ by more than this fraction of the display level "
                    "(a pilot bake at an eighth of the rays finds them)")

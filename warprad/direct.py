@@ -27,7 +27,7 @@ import numpy as np
 import warp as wp
 
 from .formfactors import RAYS_PER_LAUNCH, FormFactors, PatchGeometry, RayScene
-from .sampling import STEP_1, STEP_2, STEP_3, STEP_4, SampledEmitters, kronecker, mis_direct, point_on_triangle, sequence_rotation
+from .sampling import SAMPLERS, SampledEmitters, mis_direct, patch_sample, point_on_triangle
 from .warp_setup import over_row_ranges
 
 SMALL_EMITTER_FRACTION = 0.05
@@ -40,6 +40,7 @@ def sample_emitters(
     emitters: wp.array(dtype=wp.int32),
     emitter_cdf: wp.array(dtype=float),
     seed: int,
+    sampler: int,
     first: int,
     direct: wp.array(dtype=wp.vec3),
 ):
@@ -50,13 +51,12 @@ def sample_emitters(
     if wp.length_sq(n) == 0.0:
         direct[local] = total
         return
-    r1, r2, r3, r4 = sequence_rotation(seed + 104729, geo.seed_keys[i])
     count = emitters.shape[0]
     for s_index in range(int(em.light_samples)):
-        index = wp.uint32(s_index)
-        x = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], kronecker(r1, STEP_1, index), kronecker(r2, STEP_2, index))
+        u = patch_sample(sampler, seed + 104729, geo.seed_keys[i], s_index, int(em.light_samples))
+        x = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], u[0], u[1])
         # pick an emitter patch by power (binary search in the CDF)
-        u3 = kronecker(r3, STEP_3, index)
+        u3 = u[2]
         lo = int(0)
         hi = count - 1
         while lo < hi:
@@ -71,7 +71,7 @@ def sample_emitters(
         if lo > 0:
             previous = emitter_cdf[lo - 1]
         v = wp.clamp((u3 - previous) / wp.max(emitter_cdf[lo] - previous, 1.0e-12), 0.0, 1.0)
-        y = point_on_triangle(geo.corner0[j], geo.corner1[j], geo.corner2[j], v, kronecker(r4, STEP_4, index))
+        y = point_on_triangle(geo.corner0[j], geo.corner1[j], geo.corner2[j], v, u[3])
         d = y - x
         r2_len = wp.dot(d, d)
         dist = wp.sqrt(r2_len)
@@ -121,7 +121,7 @@ def plan_emitter_sampling(scene, patches, patch_emission, light_samples: int, ra
     return EmitterSampling(small, emitters.astype(np.int32), probability, em)
 
 
-def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, seed: int) -> np.ndarray:
+def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, seed: int, sampler: str = "sobol") -> np.ndarray:
     """(n, 3) direct incident radiance D from the small emitters: both MIS strategies, per visible area."""
     dev = ray_scene.device
     emitters = wp.array(plan.emitters, device=dev)
@@ -129,7 +129,7 @@ def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene,
 
     def sample(lo, hi):
         direct = wp.zeros(hi - lo, dtype=wp.vec3, device=dev)
-        wp.launch(sample_emitters, dim=hi - lo, inputs=[ray_scene.geometry, plan.kernel_view, emitters, cdf, int(seed), lo],
+        wp.launch(sample_emitters, dim=hi - lo, inputs=[ray_scene.geometry, plan.kernel_view, emitters, cdf, int(seed), SAMPLERS.index(sampler), lo],
                   outputs=[direct], device=dev)
         return direct.numpy()
 

@@ -9,10 +9,10 @@ closest hit is the front of patch j. This estimates
 without evaluating the 1/r^2 kernel, so it stays finite for patches that share
 an edge, each row sums to <= 1 (= 1 in a closed scene, less what leaks), and it
 converges to the analytic value as rays grow. The 4-D sample (point on the
-patch, direction) is a Kronecker (R4) low-discrepancy sequence with a random
-rotation per patch drawn from ``seed`` and the patch's identity (prim path,
-triangle, sub-triangle), so results are deterministic per seed and
-converge faster than independent random rays. Rays that hit a back face are
+patch, direction) is a scrambled low-discrepancy sequence (warprad.sampling)
+seeded from ``seed`` and the patch's identity (prim path, triangle,
+sub-triangle), so results are deterministic per seed and converge faster than
+independent random rays. Rays that hit a back face are
 counted as blocked (absorbed behind the surface) unless the patch is double
 sided, when its back-to-back twin receives them. A blocked ray whose origin is
 buried (its normal and four 60-degree probes all meet back faces too, as
@@ -32,14 +32,16 @@ import numpy as np
 import warp as wp
 
 from .patches import Patches
-from .sampling import STEP_1, STEP_2, STEP_3, STEP_4, SampledEmitters, cosine_direction, kronecker, mis_direct, no_sampled_emitters, point_on_triangle, sequence_rotation
+from .sampling import SAMPLERS, SampledEmitters, cosine_direction, mis_direct, no_sampled_emitters, patch_sample, point_on_triangle
 from .warp_setup import init_warp, over_row_ranges
 
 RAY_ESCAPED = -1
 RAY_BLOCKED = -2
 RAY_COVERED = -3  # started at a point buried under other geometry (e.g. floor under a block)
 COVER_PROBE_TILT = 0.5  # cos of the probes' tilt from the normal (60 degrees)
-RAYS_PER_LAUNCH = 1 << 20
+# Rays per kernel launch: small enough that the launches balance across the CPU threads
+# (3 launches on 2 cores left one idle a third of the time), large next to the ~30 us launch cost.
+RAYS_PER_LAUNCH = 1 << 18
 
 
 @dataclass
@@ -120,11 +122,12 @@ def cast_patch_rays(
     first_patch: int,
     rays_per_patch: int,
     seed: int,
-    independent: int,
+    sampler: int,
     emitters: SampledEmitters,
     hit_patch: wp.array(dtype=wp.int32),
     emitter_share: wp.array(dtype=wp.vec3),
 ):
+    """``sampler``: the position of a name in sampling.SAMPLERS."""
     tid = wp.tid()
     local = tid // rays_per_patch
     i = first_patch + local
@@ -132,22 +135,11 @@ def cast_patch_rays(
     if wp.length_sq(n) == 0.0:
         hit_patch[tid] = RAY_BLOCKED
         return
-    r1, r2, r3, r4 = sequence_rotation(seed, geo.seed_keys[i])
-    index = wp.uint32(tid - local * rays_per_patch)
-    u1 = kronecker(r1, STEP_1, index)
-    u2 = kronecker(r2, STEP_2, index)
-    u3 = kronecker(r3, STEP_3, index)
-    u4 = kronecker(r4, STEP_4, index)
-    if independent != 0:  # plain Monte Carlo, for comparison
-        ray_state = wp.rand_init(geo.seed_keys[i] ^ seed, int(index))
-        u1 = wp.randf(ray_state)
-        u2 = wp.randf(ray_state)
-        u3 = wp.randf(ray_state)
-        u4 = wp.randf(ray_state)
+    u = patch_sample(sampler, seed, geo.seed_keys[i], tid - local * rays_per_patch, rays_per_patch)
     a = geo.corner0[i]
-    p = point_on_triangle(a, geo.corner1[i], geo.corner2[i], u1, u2)
+    p = point_on_triangle(a, geo.corner1[i], geo.corner2[i], u[0], u[1])
     t = wp.normalize(geo.corner1[i] - a)
-    d = cosine_direction(u3, u4, n, t, wp.cross(n, t))
+    d = cosine_direction(u[2], u[3], n, t, wp.cross(n, t))
     origin = p + n * geo.ray_offset
     hit, distance = front_hit_distance(geo, origin, d)
     if hit >= 0 and emitters.light_samples > 0.0:
@@ -229,12 +221,11 @@ class RayScene:
         g.seed_keys = wp.array(patches.seed_key.view(np.int32), dtype=wp.int32, device=self.device)
         g.twins = wp.array(twin.astype(np.int32), dtype=wp.int32, device=self.device)
 
-SAMPLERS = ("qmc", "random")
 
 
 def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, device="cpu", progress=None, ray_scene=None,
-                         sampler="qmc", emitters=None) -> FormFactors:
-    """Estimate F; ``sampler`` "qmc" (rotated Kronecker, default) or "random" (independent rays).
+                         sampler="sobol", emitters=None) -> FormFactors:
+    """Estimate F by cosine rays; ``sampler`` is one of sampling.SAMPLERS.
 
     ``emitters`` (a SampledEmitters from warprad.direct) also collects the rays' MIS share of direct light.
     """
@@ -244,7 +235,7 @@ def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, d
     done = [0]
 
     def run(lo, hi):
-        result = _cast_range(scene, (lo, hi), rays_per_patch, seed, int(sampler == "random"), emitters)
+        result = _cast_range(scene, (lo, hi), rays_per_patch, seed, SAMPLERS.index(sampler), emitters)
         done[0] += hi - lo
         if progress:
             progress(done[0] / n)
@@ -257,14 +248,14 @@ def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, d
     return ff
 
 
-def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, independent, emitters):
+def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emitters):
     lo, hi = bounds
     hits = wp.empty((hi - lo) * rays_per_patch, dtype=wp.int32, device=scene.device)
     share = wp.zeros(hi - lo, dtype=wp.vec3, device=scene.device)
     wp.launch(
         cast_patch_rays,
         dim=hits.shape[0],
-        inputs=[scene.geometry, lo, rays_per_patch, seed, independent, emitters],
+        inputs=[scene.geometry, lo, rays_per_patch, seed, sampler, emitters],
         outputs=[hits, share],
         device=scene.device,
     )

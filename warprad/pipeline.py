@@ -15,12 +15,12 @@ import warp as wp
 
 from . import direct, formfactors, preview, sky, solver
 from .errors import WarpradError
-from .formfactors import SAMPLERS, FormFactors, RayScene, compute_form_factors, drop_small_links
+from .formfactors import FormFactors, RayScene, compute_form_factors, drop_small_links
 from .interpolate import face_values, source_point_values, vertex_radiosity
 from .patches import Patches, corner_attribute, make_patches
 from .refine import faces_to_refine
 from .scene import Scene
-from .settings import BakeSettings
+from .settings import SAMPLERS, BakeSettings
 from .solver import SolveResult, solve_radiosity
 from .usd_in import MAX_RHO, read_scene
 from .usd_textures import patch_means
@@ -178,9 +178,9 @@ def _bake_patches(scene, settings, device, patch_size, refinement, timer, progre
         if settings.link_threshold:
             ff = drop_small_links(ff, settings.link_threshold)
     with timer.stage("external_light"):
-        external = sky.external_incident(scene, patches, ff, ray_scene, settings.sun_rays_per_patch, settings.seed)
+        external = sky.external_incident(scene, patches, ff, ray_scene, settings.sun_rays_per_patch, settings.seed, settings.sampler)
     with timer.stage("direct_light"):
-        solved_emission, incident, small = _solver_sources(plan, ff, ray_scene, patch_emission, external, settings.seed)
+        solved_emission, incident, small = _solver_sources(plan, ff, ray_scene, patch_emission, external, settings)
     with timer.stage("solve"):
         rho, emission, channels = _patch_channels(patch_rho, solved_emission, incident)
         solution = solve_radiosity(
@@ -203,10 +203,10 @@ def _bake_patches(scene, settings, device, patch_size, refinement, timer, progre
 
 def _light_samples(settings: BakeSettings) -> int:
     samples = settings.emitter_samples_per_patch
-    return max(1, settings.rays_per_patch // 4) if samples is None else samples
+    return max(1, settings.rays_per_patch // 2) if samples is None else samples
 
 
-def _solver_sources(plan, ff, ray_scene, patch_emission, external, seed):
+def _solver_sources(plan, ff, ray_scene, patch_emission, external, settings):
     """(emission to solve for, incident light, small-emitter mask or None).
 
     Small emitters' direct light is estimated by MIS (warprad.direct) rather
@@ -214,7 +214,7 @@ def _solver_sources(plan, ff, ray_scene, patch_emission, external, seed):
     """
     if plan is None:
         return patch_emission, external, None
-    direct_light = direct.direct_incident(plan, ff, ray_scene, seed)
+    direct_light = direct.direct_incident(plan, ff, ray_scene, settings.seed, settings.sampler)
     incident = direct_light if external is None else external + direct_light
     return np.where(plan.small[:, None], 0.0, patch_emission), incident, plan.small
 

@@ -5,6 +5,9 @@ Lengths are in stage units unless the name says otherwise.
 
 from dataclasses import asdict, dataclass
 
+# Ray-sample sequences (warprad.sampling), by name; kernels take the position.
+SAMPLERS = ("sobol", "kronecker", "random")
+
 
 @dataclass(frozen=True)
 class BakeSettings:
@@ -19,8 +22,9 @@ class BakeSettings:
     # unoccluded get the contour-integral factors of warprad.viewfactors (O(n^2)
     # pair tests: for view-factor matrices of moderate size).
     form_factors: str = "rays"
-    # "qmc": a randomly rotated low-discrepancy sequence per patch; "random": independent rays.
-    sampler: str = "qmc"
+    # Ray samples (warprad.sampling): "sobol" (scrambled Sobol pairs), "kronecker"
+    # (a rotated R4 sequence, the default before) or "random" (independent rays).
+    sampler: str = "sobol"
     # Stop Gauss-Seidel when max|residual| / max|E| falls below this.
     tolerance: float = 1e-5
     max_iterations: int = 10000
@@ -33,7 +37,9 @@ class BakeSettings:
     solver_precision: str = "float64"
     seed: int = 0
     # Shadow rays per patch to points on small emitters (direct light; 0 turns it
-    # off); None: rays_per_patch / 4, so one knob sets the noise.
+    # off); None: rays_per_patch / 2, so one knob sets the noise. Half rather than a
+    # quarter: inside a sphere of small emitting faces it halved the per-face error
+    # (RMS 0.29 % -> 0.13 %) for +0.3 s of shadow rays; the Cornell grid was unchanged.
     emitter_samples_per_patch: int | None = None
     # Adaptive refinement (warprad.refine): a pilot bake with an eighth of the rays
     # finds faces where neighbouring patches differ by more than this fraction

@@ -15,7 +15,7 @@ import numpy as np
 import warp as wp
 
 from .formfactors import RAYS_PER_LAUNCH, PatchGeometry, RayScene
-from .sampling import STEP_1, STEP_2, STEP_3, STEP_4, kronecker, point_on_triangle, sequence_rotation
+from .sampling import SAMPLERS, patch_sample, point_on_triangle
 from .warp_setup import over_row_ranges
 
 
@@ -23,6 +23,7 @@ from .warp_setup import over_row_ranges
 def sun_exposure(
     geo: PatchGeometry,
     seed: int,
+    sampler: int,
     rays: int,
     to_light: wp.vec3,
     cos_half_angle: float,
@@ -35,7 +36,6 @@ def sun_exposure(
     if wp.length_sq(n) == 0.0:
         exposure[local] = 0.0
         return
-    r1, r2, r3, r4 = sequence_rotation(seed + 7919, geo.seed_keys[i])
     # A frame around the sun direction for sampling its disk.
     helper = wp.vec3(1.0, 0.0, 0.0)
     if wp.abs(to_light[0]) > 0.9:
@@ -44,11 +44,11 @@ def sun_exposure(
     b = wp.cross(to_light, t)
     total = float(0.0)
     for r in range(rays):
-        index = wp.uint32(r)
-        p = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], kronecker(r1, STEP_1, index), kronecker(r2, STEP_2, index))
-        cos_t = 1.0 - kronecker(r3, STEP_3, index) * (1.0 - cos_half_angle)
+        u = patch_sample(sampler, seed + 7919, geo.seed_keys[i], r, rays)
+        p = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], u[0], u[1])
+        cos_t = 1.0 - u[2] * (1.0 - cos_half_angle)
         sin_t = wp.sqrt(wp.max(0.0, 1.0 - cos_t * cos_t))
-        phi = 2.0 * wp.pi * kronecker(r4, STEP_4, index)
+        phi = 2.0 * wp.pi * u[3]
         d = wp.normalize(cos_t * to_light + sin_t * wp.cos(phi) * t + sin_t * wp.sin(phi) * b)
         facing = wp.dot(n, d)
         if facing > 0.0:
@@ -57,7 +57,7 @@ def sun_exposure(
     exposure[local] = total / float(rays)
 
 
-def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patch: int, seed: int):
+def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patch: int, seed: int, sampler: str = "sobol"):
     """(n, 3) incident radiance from the dome and the suns, or None when there are none."""
     if scene.dome_radiance is None and not scene.distant_lights:
         return None
@@ -67,7 +67,7 @@ def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patc
     for sun in scene.distant_lights:
         def expose(lo, hi, sun=sun):
             exposure = wp.zeros(hi - lo, dtype=float, device=ray_scene.device)
-            wp.launch(sun_exposure, dim=hi - lo, inputs=[ray_scene.geometry, seed, sun_rays_per_patch, wp.vec3(*sun.to_light),
+            wp.launch(sun_exposure, dim=hi - lo, inputs=[ray_scene.geometry, seed, SAMPLERS.index(sampler), sun_rays_per_patch, wp.vec3(*sun.to_light),
                                                          sun.cos_half_angle, lo], outputs=[exposure], device=ray_scene.device)
             return exposure.numpy()
 
