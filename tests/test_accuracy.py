@@ -112,25 +112,10 @@ def test_small_light_is_sampled_directly_and_matches_the_analytic_factor(tmp_pat
     assert abs(sampled[0] / expected - 1) < abs(hemisphere_only[0] / expected - 1)
 
 
-def _sphere_stage(tmp_path, n_lon, n_lat, emitting_rings, rho=0.5):
-    """A UV sphere seen from inside; the first rings (from +y) emit E = 1 with rho = 0.
+def _sphere_stage(tmp_path, n_lon, n_lat, emitting_rings):
+    from warprad.authoring import sphere_light_stage
 
-    In a sphere F_ij = A_j / A for every pair, so every point receives the same
-    irradiance H = P / A, where the total power P = P_E / (1 - <rho>_area)
-    follows from the energy balance: every receiving face reads rho P_E / (A (1 - <rho>)).
-    Areas are the polygons' (the inscribed polyhedron's), not the sphere's.
-    """
-    from warprad.authoring import uv_sphere
-
-    faces = uv_sphere(n_lon, n_lat)
-    split = n_lon * emitting_rings
-    area = np.array([0.5 * np.linalg.norm(sum(np.cross(f[k], f[(k + 1) % len(f)]) for k in range(len(f)))) for f in faces])
-    stage = author_stage(tmp_path / "sphere.usda", [
-        {"name": "Light", "faces": faces[:split], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-        {"name": "Rest", "faces": faces[split:], "diffuse": (rho,) * 3},
-    ])
-    mean_rho = rho * area[split:].sum() / area.sum()
-    return stage, rho * area[:split].sum() / (area.sum() * (1 - mean_rho))
+    return sphere_light_stage(tmp_path / "sphere.usda", n_lon, n_lat, emitting_rings)
 
 
 def _face_errors(stage, expected, **settings):

@@ -53,6 +53,26 @@ def uv_sphere(n_lon: int, n_lat: int, radius=1.0, inward=True):
     return faces
 
 
+def sphere_light_stage(path, n_lon: int, n_lat: int, emitting_rings: int, rho=0.5):
+    """A UV sphere seen from inside whose first rings (from +y) emit E = 1 with rho = 0,
+    the rest ("/World/Rest") reflecting ``rho``: (stage path, radiosity every Rest face should read).
+
+    In a sphere F_ij = A_j / A for every pair, so every point receives the same
+    irradiance H = P / A, where the total power P = P_E / (1 - <rho>_area)
+    follows from the energy balance: every receiving face reads rho P_E / (A (1 - <rho>)).
+    Areas are the polygons' (the inscribed polyhedron's), not the sphere's.
+    """
+    faces = uv_sphere(n_lon, n_lat)
+    split = n_lon * emitting_rings
+    area = np.array([0.5 * np.linalg.norm(sum(np.cross(f[k], f[(k + 1) % len(f)]) for k in range(len(f)))) for f in faces])
+    stage = author_stage(path, [
+        {"name": "Light", "faces": faces[:split], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+        {"name": "Rest", "faces": faces[split:], "diffuse": (rho,) * 3},
+    ])
+    mean_rho = rho * area[split:].sum() / area.sum()
+    return stage, rho * area[:split].sum() / (area.sum() * (1 - mean_rho))
+
+
 def author_stage(path, meshes, meters_per_unit=1.0, up_axis="Y"):
     """Write a stage of meshes: dicts with name, faces, and optional diffuse,
     emissive, display_color, orientation, translate, scale."""

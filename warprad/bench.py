@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import warprad
-from warprad.authoring import author_stage, box_faces
+from warprad.authoring import author_stage, box_faces, sphere_light_stage
 from warprad.bench_peers import emitter_receiver_stage, pair_cases, run_peers, warprad_rows
 from warprad.bench_rays import ray_throughput
 
@@ -42,6 +42,8 @@ def build_cases(folder: Path) -> dict:
         {"name": "Light", "faces": walls[0], "diffuse": (0.9,) * 3, "emissive": (1, 1, 1)},
     ])
     cases["power balance rho=0.9"] = (power, _power_error)
+    sphere, expected = sphere_light_stage(folder / "sphere.usda", 64, 32, 16)
+    cases["sphere interior (worst face)"] = (sphere, lambda r, expected=expected: _worst_receiving_face(r, expected))
     if MITSUBA_REFERENCE.is_file() and CORNELL_GRID.is_file():
         cases["cornell vs mitsuba (rms)"] = (CORNELL_GRID, cornell_error)
     return cases
@@ -50,6 +52,11 @@ def build_cases(folder: Path) -> dict:
 def _power_error(r):
     total = (r.patches.area[:, None] * r.patch_radiosity).sum() / 3
     return abs(total / (1.0 / (1 - 0.9)) - 1)  # the light face has area 1 and E = 1
+
+
+def _worst_receiving_face(r, expected):
+    receiving = r.scene.face_emission[:, 0] == 0
+    return float(np.abs(r.face_radiosity[receiving, 0] / expected - 1).max())
 
 
 def cornell_error(r):
@@ -63,11 +70,14 @@ def bake_seconds(result) -> float:
 
 
 # Fan-triangulated 128-gons become ~10^5 sliver patches, and the Cornell grid takes seconds: fewer points.
-SLOW_CASES = ("coaxial disks", "cornell vs mitsuba (rms)")
+SLOW_CASES = ("coaxial disks", "cornell vs mitsuba (rms)", "sphere interior (worst face)")
 # Knobs that only make sense for some cases ("name=value, knob" fixes name and sweeps knob).
 CASE_KNOBS = {
     "cornell vs mitsuba (rms)": {"refine_threshold=None, rays_per_patch": [256, 512, 1024],
-                                 "emitter_samples_per_patch=0, rays_per_patch": [512]},
+                                 "emitter_samples_per_patch=0, rays_per_patch": [512],
+                                 "emitter_samples_per_patch": [128, 512]},
+    "sphere interior (worst face)": {"emitter_samples_per_patch": [128, 512],
+                                     "sampler=kronecker, emitter_samples_per_patch": [128]},
     "parallel squares": {"form_factors=analytic, patch_size_rel": [1 / 8, 1 / 24]},
     "perpendicular squares": {"form_factors=analytic, patch_size_rel": [1 / 8, 1 / 24]},
 }
@@ -93,14 +103,15 @@ def sweep(cases, quick):
         "rays_per_patch": [64, 256, 1024] if quick else [64, 128, 256, 512, 1024, 2048],
         "patch_size_rel": [1 / 8, 1 / 24] if quick else [1 / 8, 1 / 16, 1 / 24, 1 / 32],
         "sampler=random, rays_per_patch": [64, 256, 1024] if quick else [64, 128, 256, 512, 1024, 2048],
+        "sampler=kronecker, rays_per_patch": [512],
         "tolerance": [1e-2, 1e-5] if quick else [1e-2, 1e-3, 1e-5, 1e-7],
     }
     seeds = range(2 if quick else 5)
     rows = []
     for case, (path, error_of) in cases.items():
         for knob, values in {**knobs, **CASE_KNOBS.get(case, {})}.items():
-            if case in SLOW_CASES and "rays_per_patch" not in knob:
-                continue
+            if case in SLOW_CASES and knob in knobs and "rays_per_patch" not in knob:
+                continue  # the slow cases sweep rays and their own knobs only
             for value in (slow_values(values) if case in SLOW_CASES and knob in knobs else values):
                 runs = [warprad.bake(path, seed=s, **knob_setting(knob, value)) for s in (seeds if case not in SLOW_CASES else range(3))]
                 errors = [error_of(r) for r in runs]
