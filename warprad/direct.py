@@ -27,7 +27,7 @@ import numpy as np
 import warp as wp
 
 from .formfactors import RAYS_PER_LAUNCH, FormFactors, PatchGeometry, RayScene
-from .sampling import SAMPLERS, SampledEmitters, mis_direct, patch_sample, point_on_triangle
+from .sampling import SAMPLERS, SampledEmitters, mis_direct, point_on_triangle, rotated_sample, sequence_rotation
 from .warp_setup import over_row_ranges
 
 SMALL_EMITTER_FRACTION = 0.05
@@ -52,8 +52,9 @@ def sample_emitters(
         direct[local] = total
         return
     count = emitters.shape[0]
+    r1, r2, r3, r4 = sequence_rotation(seed + 104729, geo.seed_keys[i])
     for s_index in range(int(em.light_samples)):
-        u = patch_sample(sampler, seed + 104729, geo.seed_keys[i], s_index, int(em.light_samples))
+        u = rotated_sample(sampler, r1, r2, r3, r4, (seed + 104729) ^ geo.seed_keys[i], s_index, int(em.light_samples))
         x = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], u[0], u[1])
         # pick an emitter patch by power (binary search in the CDF)
         u3 = u[2]

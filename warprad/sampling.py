@@ -31,7 +31,6 @@ STEP_1, STEP_2, STEP_3, STEP_4 = (wp.constant(wp.uint32(step)) for step in KRONE
 # Multipliers of the hash-based Owen scrambling (Burley 2020) and of the index permutation (Kensler 2013).
 OWEN_1, OWEN_2, OWEN_3 = (wp.constant(wp.uint32(m)) for m in (0x3D20ADEA, 0x05526C56, 0x53A22864))
 SHUFFLE_1, SHUFFLE_2, SHUFFLE_3, SHUFFLE_4 = (wp.constant(wp.uint32(m)) for m in (0xE170893D, 0x0929EB3F, 0x6935FA69, 0x74DCB303))
-TOP_BIT = wp.constant(wp.uint32(0x80000000))
 TO_UNIT = wp.constant(1.0 / 16777216.0)  # 24 bits: the float32 mantissa
 
 
@@ -58,16 +57,23 @@ def patch_sample(sampler: int, seed: int, key: int, index: int, count: int) -> w
 
     ``sampler`` is the position of a name in SAMPLERS; ``seed`` tells the kernels' streams apart.
     """
-    if sampler == 2:
-        state = wp.rand_init(seed ^ key, index)
-        return wp.vec4(wp.randf(state), wp.randf(state), wp.randf(state), wp.randf(state))
     r1, r2, r3, r4 = sequence_rotation(seed, key)
+    return rotated_sample(sampler, r1, r2, r3, r4, seed ^ key, index, count)
+
+
+@wp.func
+def rotated_sample(sampler: int, r1: wp.uint32, r2: wp.uint32, r3: wp.uint32, r4: wp.uint32, stream: int, index: int, count: int) -> wp.vec4:
+    """``patch_sample`` with the patch's scrambling seeds (sequence_rotation) drawn once, for kernels that loop over samples."""
+    if sampler == 2:
+        state = wp.rand_init(stream, index)
+        return wp.vec4(wp.randf(state), wp.randf(state), wp.randf(state), wp.randf(state))
     i = wp.uint32(index)
     if sampler == 1:
         return wp.vec4(kronecker(r1, STEP_1, i), kronecker(r2, STEP_2, i), kronecker(r3, STEP_3, i), kronecker(r4, STEP_4, i))
     origin = sobol_pair(shuffled_index(i, wp.uint32(count), r1), r2, r3)
     direction = sobol_pair(i, r4, r1 ^ r3)
     return wp.vec4(origin[0], origin[1], direction[0], direction[1])
+
 
 @wp.func
 def point_on_triangle(a: wp.vec3, b: wp.vec3, c: wp.vec3, u: float, v: float) -> wp.vec3:
@@ -140,36 +146,39 @@ def reverse_bits(x: wp.uint32) -> wp.uint32:
 
 
 @wp.func
-def owen_scramble(x: wp.uint32, seed: wp.uint32) -> wp.uint32:
-    """Nested uniform (Owen) scrambling of a base-2 fraction, by a hash on its reversed bits.
+def owen_hash(reversed_bits: wp.uint32, seed: wp.uint32) -> wp.uint32:
+    """Nested uniform (Owen) scrambling of a base-2 fraction, given and returned bit-reversed.
 
-    In reversed order each bit is changed only by the bits below it, i.e. by the
-    fraction's leading bits: the nesting Owen scrambling needs (Laine & Karras 2011,
-    with Burley's 2020 constants).
+    A hash whose bits each depend only on the bits below them (Laine & Karras 2011,
+    with Burley's 2020 constants) is, on the reversed fraction, a scramble whose
+    every digit depends only on the digits before it: the nesting Owen's needs.
     """
-    x = reverse_bits(x)
-    x = x ^ (x * OWEN_1)
+    x = reversed_bits ^ (reversed_bits * OWEN_1)
     x = x + seed
     x = x * ((seed >> wp.uint32(16)) | wp.uint32(1))
     x = x ^ (x * OWEN_2)
-    x = x ^ (x * OWEN_3)
-    return reverse_bits(x)
+    return x ^ (x * OWEN_3)
 
 
 @wp.func
 def sobol_pair(index: wp.uint32, seed_u: wp.uint32, seed_v: wp.uint32) -> wp.vec2:
-    """Point ``index`` of the first two Sobol dimensions, each Owen-scrambled: a (0, 2)-sequence."""
-    u = reverse_bits(index)  # dimension 0: van der Corput
-    v = wp.uint32(0)  # dimension 1: generator matrix = Pascal's triangle mod 2
-    column = TOP_BIT
+    """Point ``index`` of the first two Sobol dimensions, each Owen-scrambled: a (0, 2)-sequence.
+
+    Both dimensions are built bit-reversed, which is what the scrambling hash
+    takes: dimension 0 (van der Corput) reversed is the index itself, and
+    dimension 1 (generator matrix: Pascal's triangle mod 2) reversed has the
+    columns c_0 = 1, c_(k+1) = c_k ^ (c_k << 1).
+    """
+    v = wp.uint32(0)
+    column = wp.uint32(1)
     i = index
     while i != wp.uint32(0):
         if (i & wp.uint32(1)) != wp.uint32(0):
             v = v ^ column
         i = i >> wp.uint32(1)
-        column = column ^ (column >> wp.uint32(1))
-    u = owen_scramble(u, seed_u)
-    v = owen_scramble(v, seed_v)
+        column = column ^ (column << wp.uint32(1))
+    u = reverse_bits(owen_hash(index, seed_u))
+    v = reverse_bits(owen_hash(v, seed_v))
     return wp.vec2(float(u >> wp.uint32(8)) * TO_UNIT, float(v >> wp.uint32(8)) * TO_UNIT)
 
 
