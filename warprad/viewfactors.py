@@ -209,9 +209,13 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, 
     plane_eps = PLANE_EPS * scene.diagonal
     parts = over_row_ranges(scene.device, __name__, n, step, lambda lo, hi: _rows(scene, lo, hi, plane_eps))
     counts, cols, vals = (np.concatenate([p[k] for p in parts]) for k in range(3))
-    upper = sp.csr_matrix((vals, cols, np.concatenate([[0], np.cumsum(counts)])), shape=(n, n))  # rows come sorted
-    area = np.asarray(patch_area, dtype=np.float32)
-    lower = sp.diags(1.0 / np.maximum(area, 1e-30)) @ upper.T.tocsr() @ sp.diags(area)  # F_ji = A_i F_ij / A_j
+    indptr = np.concatenate([[0], np.cumsum(counts)])
+    upper = sp.csr_matrix((vals, cols, indptr), shape=(n, n))  # rows come sorted
+    area = np.asarray(patch_area, dtype=np.float64)
+    rows = np.repeat(np.arange(n), counts)
+    # F_ji = A_i F_ij / A_j: upper's arrays read as CSC are its transpose, so this is one conversion.
+    lower_data = (vals * (area[rows] / np.maximum(area[cols], 1e-30))).astype(np.float32)
+    lower = sp.csc_matrix((lower_data, cols, indptr), shape=(n, n)).tocsr()
     analytic = (upper + lower).tocsr()
     analytic_sum = analytic.sum(axis=1, dtype=np.float64).A1
     ray_sum = ray_ff.row_sums()
