@@ -38,8 +38,10 @@ class BakeSettings:
     seed: int = 0
     # Shadow rays per patch to points on small emitters (direct light; 0 turns it
     # off); None: rays_per_patch / 2, so one knob sets the noise. Half rather than a
-    # quarter: inside a sphere of small emitting faces it halved the per-face error
-    # (RMS 0.29 % -> 0.13 %) for +0.3 s of shadow rays; the Cornell grid was unchanged.
+    # quarter: inside a sphere of small emitting faces the direct estimate's noise fell
+    # from 0.73 % to 0.47 % RMS per patch and the worst face from 0.80 % to 0.39 %
+    # (part of that is the MIS hemisphere share's noise cancelling the indirect
+    # term's there); on the Cornell grid it changed nothing measurable.
     emitter_samples_per_patch: int | None = None
     # Adaptive refinement (warprad.refine): a pilot bake with an eighth of the rays
     # finds faces where neighbouring patches differ by more than this fraction
