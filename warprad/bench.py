@@ -42,6 +42,9 @@ def build_cases(folder: Path) -> dict:
         {"name": "Light", "faces": walls[0], "diffuse": (0.9,) * 3, "emissive": (1, 1, 1)},
     ])
     cases["power balance rho=0.9"] = (power, _power_error)
+    furnace = author_stage(folder / "furnace_sweep.usda", [
+        {"name": "Box", "faces": [q for w in walls for q in w], "diffuse": (0.99,) * 3, "emissive": (1, 1, 1)}])
+    cases["white furnace rho=0.99 (worst face)"] = (furnace, lambda r: float(np.abs(r.face_radiosity / (1.0 / (1 - 0.99)) - 1).max()))
     sphere, expected = sphere_light_stage(folder / "sphere.usda", 64, 32, 16)
     cases["sphere interior (worst face)"] = (sphere, lambda r, expected=expected: _worst_receiving_face(r, expected))
     if MITSUBA_REFERENCE.is_file() and CORNELL_GRID.is_file():
