@@ -130,8 +130,8 @@ def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene,
 
     def sample(lo, hi):
         direct = wp.zeros(hi - lo, dtype=wp.vec3, device=dev)
-        wp.launch(sample_emitters, dim=hi - lo, inputs=[ray_scene.geometry, plan.kernel_view, emitters, cdf, int(seed), SAMPLERS.index(sampler), lo],
-                  outputs=[direct], device=dev)
+        inputs = [ray_scene.geometry, plan.kernel_view, emitters, cdf, int(seed), SAMPLERS.index(sampler), lo]
+        wp.launch(sample_emitters, dim=hi - lo, inputs=inputs, outputs=[direct], device=dev)
         return direct.numpy()
 
     rows = max(1, RAYS_PER_LAUNCH // max(1, int(plan.kernel_view.light_samples)))

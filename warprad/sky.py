@@ -66,13 +66,20 @@ def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patc
     if scene.dome_radiance is not None:
         incident += ff.escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]
     for sun in scene.distant_lights:
-        def expose(lo, hi, sun=sun):
-            exposure = wp.zeros(hi - lo, dtype=float, device=ray_scene.device)
-            wp.launch(sun_exposure, dim=hi - lo, inputs=[ray_scene.geometry, seed, SAMPLERS.index(sampler), sun_rays_per_patch, wp.vec3(*sun.to_light),
-                                                         sun.cos_half_angle, lo], outputs=[exposure], device=ray_scene.device)
-            return exposure.numpy()
-
-        rows = max(1, RAYS_PER_LAUNCH // max(1, sun_rays_per_patch))
-        exposure = np.concatenate(over_row_ranges(ray_scene.device, __name__, patches.count, rows, expose))
-        incident += exposure[:, None].astype(np.float64) * sun.irradiance[None, :] / np.pi
+        exposure = _sun_exposure(ray_scene, sun, sun_rays_per_patch, seed, sampler)
+        incident += exposure[:, None] * sun.irradiance[None, :] / np.pi
     return incident
+
+
+def _sun_exposure(ray_scene: RayScene, sun, rays_per_patch: int, seed: int, sampler: str) -> np.ndarray:
+    """(n,) mean cos(theta) x visibility of each patch towards the sun's disk, row ranges on every core."""
+    dev = ray_scene.device
+
+    def expose(lo, hi):
+        exposure = wp.zeros(hi - lo, dtype=float, device=dev)
+        inputs = [ray_scene.geometry, seed, SAMPLERS.index(sampler), rays_per_patch, wp.vec3(*sun.to_light), sun.cos_half_angle, lo]
+        wp.launch(sun_exposure, dim=hi - lo, inputs=inputs, outputs=[exposure], device=dev)
+        return exposure.numpy()
+
+    rows = max(1, RAYS_PER_LAUNCH // max(1, rays_per_patch))
+    return np.concatenate(over_row_ranges(dev, __name__, ray_scene.count, rows, expose)).astype(np.float64)
