@@ -4,7 +4,10 @@ import numpy as np
 import pytest
 
 import warprad
-from conftest import author_stage, box_faces, coaxial_disks_ff, parallel_rectangles_ff, perpendicular_rectangles_ff, read_primvar
+from conftest import author_stage, coaxial_disks_ff, parallel_rectangles_ff, perpendicular_rectangles_ff, read_primvar
+
+from warprad.authoring import furnace_stage, glowing_wall_stage
+from warprad.bench_peers import emitter_receiver_stage, pair_cases
 
 
 def bake_and_read(stage_path, prim_path, **settings):
@@ -26,35 +29,21 @@ def test_parallel_unit_squares_receiver_within_half_a_percent(two_squares):
 
 
 def test_perpendicular_unit_squares_sharing_an_edge_within_half_a_percent(tmp_path):
-    receiver = [[(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]]  # z = 0, faces +z
-    emitter = [[(0, 0, 0), (0, 1, 0), (0, 1, 1), (0, 0, 1)]]  # x = 0, faces +x
-    stage = author_stage(tmp_path / "perp.usda", [
-        {"name": "Receiver", "faces": receiver, "diffuse": (0.5, 0.5, 0.5)},
-        {"name": "Emitter", "faces": emitter, "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-    ])
-    values, _ = bake_and_read(stage, "/World/Receiver")
+    receiver, emitter, _ = pair_cases()["perpendicular squares"]  # z = 0 facing +z; x = 0 facing +x
+    values, _ = bake_and_read(emitter_receiver_stage(tmp_path / "perp.usda", receiver, emitter), "/World/Receiver")
     np.testing.assert_allclose(values[0], 0.5 * perpendicular_rectangles_ff(1, 1, 1), rtol=0.005)
 
 
 def test_coaxial_unit_disks_as_128_gons_within_half_a_percent(tmp_path):
     """Howell's coaxial disks (0.38197); the inscribed 128-gons' area is 0.04 % below the disks'."""
-    ring = np.linspace(0, 2 * np.pi, 128, endpoint=False)
-    disk = lambda z: [(np.cos(a), np.sin(a), z) for a in ring]  # noqa: E731
-    stage = author_stage(tmp_path / "disks.usda", [
-        {"name": "Receiver", "faces": [disk(0.0)], "diffuse": (0.5,) * 3},
-        {"name": "Emitter", "faces": [disk(1.0)[::-1]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-    ])
-    values, _ = bake_and_read(stage, "/World/Receiver")
+    receiver, emitter, _ = pair_cases()["coaxial disks"]
+    values, _ = bake_and_read(emitter_receiver_stage(tmp_path / "disks.usda", receiver, emitter), "/World/Receiver")
     np.testing.assert_allclose(values[0], 0.5 * coaxial_disks_ff(1, 1, 1), rtol=0.005)
 
 
 def test_one_glowing_face_power_balance_within_half_a_percent(tmp_path):
     """Closed box, rho = 0.9 everywhere, one face emits: sum A B = sum A E / (1 - rho)."""
-    walls = box_faces()
-    stage = author_stage(tmp_path / "power.usda", [
-        {"name": "Box", "faces": [q for w in walls[1:] for q in w], "diffuse": (0.9,) * 3},
-        {"name": "Light", "faces": walls[0], "diffuse": (0.9,) * 3, "emissive": (1, 1, 1)},
-    ])
+    stage = glowing_wall_stage(tmp_path / "power.usda", 0.9)
     values, result = bake_and_read(stage, "/World/Box")
     light, _ = read_primvar(stage.with_name("out.usda"), "/World/Light")
     total = values[:, 0].sum() + light[0, 0]  # unit faces
@@ -62,10 +51,7 @@ def test_one_glowing_face_power_balance_within_half_a_percent(tmp_path):
 
 
 def test_white_furnace_closed_box_rho_0_9_within_half_a_percent(tmp_path):
-    stage = author_stage(tmp_path / "furnace.usda", [
-        {"name": "Box", "faces": [q for wall in box_faces() for q in wall], "diffuse": (0.9,) * 3, "emissive": (1, 1, 1)},
-    ])
-    values, result = bake_and_read(stage, "/World/Box")
+    values, result = bake_and_read(furnace_stage(tmp_path / "furnace.usda", 0.9), "/World/Box")
     assert values.shape == (6, 3)
     np.testing.assert_allclose(values, 1.0 / (1.0 - 0.9), rtol=0.005)
     assert result.summary["channels"] == 1  # grey scene: one channel solved

@@ -6,6 +6,8 @@ import pytest
 import warprad
 from conftest import author_stage, box_faces, parallel_rectangles_ff, perpendicular_rectangles_ff
 
+from warprad.authoring import glowing_wall_stage
+
 
 def face_form_factors(result):
     """Face-to-face F_IJ and the faces' visible areas."""
@@ -86,11 +88,7 @@ def test_sparse_storage_only_holds_pairs_that_exchange_light(two_squares):
 
 def test_link_threshold_change_of_b_stays_within_the_reported_bound(tmp_path):
     """One glowing wall (E = 1) in a grey box: dropping links moves B by no more than the bound says."""
-    walls = box_faces(n=2)
-    path = author_stage(tmp_path / "box.usda", [
-        {"name": "Box", "faces": [q for w in walls[1:] for q in w], "diffuse": (0.5,) * 3},
-        {"name": "Light", "faces": walls[0], "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)},
-    ])
+    path = glowing_wall_stage(tmp_path / "box.usda", 0.5, n=2)
     full = warprad.bake(path, rays_per_patch=256, refine_threshold=None)
     cut = warprad.bake(path, rays_per_patch=256, refine_threshold=None, link_threshold=1.5 / 256)  # single-ray links go
     change = np.abs(cut.patch_radiosity - full.patch_radiosity).max() / np.abs(full.patch_radiosity).max()

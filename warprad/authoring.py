@@ -73,6 +73,23 @@ def sphere_light_stage(path, n_lon: int, n_lat: int, emitting_rings: int, rho=0.
     return stage, rho * area[:split].sum() / (area.sum() * (1 - mean_rho))
 
 
+def furnace_stage(path, rho: float):
+    """The closed unit box facing in, every wall emitting E = 1 with reflectance rho: B = E / (1 - rho) everywhere."""
+    return author_stage(path, [{"name": "Box", "faces": [q for w in box_faces() for q in w], "diffuse": (rho,) * 3, "emissive": (1, 1, 1)}])
+
+
+def glowing_wall_stage(path, rho: float, n: int = 1):
+    """The closed unit box facing in (n x n quads per wall), reflectance rho everywhere; wall 0 ("/World/Light") emits E = 1.
+
+    Power balance: sum A B = sum A E / (1 - rho) = 1 / (1 - rho).
+    """
+    walls = box_faces(n=n)
+    return author_stage(path, [
+        {"name": "Box", "faces": [q for w in walls[1:] for q in w], "diffuse": (rho,) * 3},
+        {"name": "Light", "faces": walls[0], "diffuse": (rho,) * 3, "emissive": (1, 1, 1)},
+    ])
+
+
 def author_stage(path, meshes, meters_per_unit=1.0, up_axis="Y"):
     """Write a stage of meshes: dicts with name, faces, and optional diffuse,
     emissive, display_color, orientation, translate, scale."""

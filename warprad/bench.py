@@ -20,12 +20,12 @@ from pathlib import Path
 import numpy as np
 
 import warprad
-from warprad.authoring import author_stage, box_faces, sphere_light_stage
+from warprad.authoring import furnace_stage, glowing_wall_stage, sphere_light_stage
 from warprad.bench_peers import emitter_receiver_stage, pair_cases, run_peers, warprad_rows
 from warprad.bench_rays import ray_throughput
+from warprad.cli import DEFAULT_STAGE as CORNELL
 
 ROOT = Path(__file__).resolve().parent.parent
-CORNELL = ROOT / "usd_scenes" / "cornell_box.usda"
 CORNELL_GRID = ROOT / "usd_scenes" / "cornell_grid.usda"
 MITSUBA_REFERENCE = ROOT / "tests" / "data" / "cornell_grid_mitsuba.json"
 
@@ -36,14 +36,8 @@ def build_cases(folder: Path) -> dict:
     for name, (receiver, emitter, reference) in pair_cases().items():  # the peers' polygons
         path = emitter_receiver_stage(folder / f"{name.replace(' ', '_')}.usda", receiver, emitter)
         cases[name] = (path, lambda r, reference=reference: abs(r.face_radiosity[0, 0] / (0.5 * reference) - 1))
-    walls = box_faces()
-    power = author_stage(folder / "power.usda", [
-        {"name": "Box", "faces": [q for w in walls[1:] for q in w], "diffuse": (0.9,) * 3},
-        {"name": "Light", "faces": walls[0], "diffuse": (0.9,) * 3, "emissive": (1, 1, 1)},
-    ])
-    cases["power balance rho=0.9"] = (power, _power_error)
-    furnace = author_stage(folder / "furnace_sweep.usda", [
-        {"name": "Box", "faces": [q for w in walls for q in w], "diffuse": (0.99,) * 3, "emissive": (1, 1, 1)}])
+    cases["power balance rho=0.9"] = (glowing_wall_stage(folder / "power.usda", 0.9), _power_error)
+    furnace = furnace_stage(folder / "furnace_sweep.usda", 0.99)
     cases["white furnace rho=0.99 (worst face)"] = (furnace, lambda r: float(np.abs(r.face_radiosity / (1.0 / (1 - 0.99)) - 1).max()))
     sphere, expected = sphere_light_stage(folder / "sphere.usda", 64, 32, 16)
     cases["sphere interior (worst face)"] = (sphere, lambda r, expected=expected: _worst_receiving_face(r, expected))
@@ -172,9 +166,7 @@ def solver_comparison(folder: Path, quick):
 
     rows = []
     for rho in (0.5, 0.9, 0.99):
-        path = author_stage(folder / f"furnace_{rho}.usda", [{"name": "Box", "faces": [q for w in box_faces() for q in w],
-                                                            "diffuse": (rho,) * 3, "emissive": (1, 1, 1)}])
-        base = bake(path, patch_size_rel=1 / 8)
+        base = bake(furnace_stage(folder / f"furnace_{rho}.usda", rho), patch_size_rel=1 / 8)
         ff, area = base.form_factors, base.patches.area
         r, e = np.full((ff.count, 1), rho), np.ones((ff.count, 1))
         exact = 1 / (1 - rho)
@@ -232,9 +224,7 @@ def what_the_scene_needs(folder: Path):
     """What the grey channel and hemisphere casting save, and what a link threshold would drop."""
     from warprad.solver import solve_radiosity
 
-    furnace = author_stage(folder / "grey.usda", [{"name": "Box", "faces": [q for w in box_faces() for q in w],
-                                                   "diffuse": (0.9,) * 3, "emissive": (1, 1, 1)}])
-    r = warprad.bake(furnace, patch_size_rel=1 / 16)
+    r = warprad.bake(furnace_stage(folder / "grey.usda", 0.9), patch_size_rel=1 / 16)
     times = {}
     for channels in (1, 3):
         start = time.perf_counter()
