@@ -7,12 +7,11 @@ releases the GIL). Embree is called through trimesh (embreex), one core.
 
 import os
 import time
-from pathlib import Path
 
 import numpy as np
 import warp as wp
 
-CORNELL = Path(__file__).resolve().parent.parent / "usd_scenes" / "cornell_box.usda"
+from warprad.cli import DEFAULT_STAGE as CORNELL
 
 
 @wp.kernel
@@ -31,19 +30,14 @@ def _anyhit_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), dirs: wp.a
 
 
 def _threaded_rate(kernel, rs, o, d, hit, n):
-    """Disjoint halves launched from threads (Warp's CPU launch releases the GIL)."""
-    from concurrent.futures import ThreadPoolExecutor
+    """Disjoint ranges, one per core, launched from threads (Warp's CPU launch releases the GIL)."""
+    from warprad.warp_setup import over_row_ranges
 
-    workers = os.cpu_count() or 1
-    bounds = np.linspace(0, n, workers + 1).astype(int)
-
-    def run(k):
-        lo, hi = bounds[k], bounds[k + 1]
+    def run(lo, hi):
         wp.launch(kernel, dim=hi - lo, inputs=[rs.mesh.id, o[lo:hi], d[lo:hi], rs.max_distance], outputs=[hit[lo:hi]])
 
     start = time.perf_counter()
-    with ThreadPoolExecutor(workers) as pool:
-        list(pool.map(run, range(workers)))
+    over_row_ranges(rs.device, __name__, n, -(-n // (os.cpu_count() or 1)), run)
     return n / (time.perf_counter() - start) / 1e6
 
 
