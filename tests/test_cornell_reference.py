@@ -27,9 +27,10 @@ ROOT = Path(__file__).resolve().parent.parent
 SCENE = ROOT / "usd_scenes" / "cornell_grid.usda"
 REFERENCE = ROOT / "tests" / "data" / "cornell_grid_mitsuba.json"
 RMS_TARGET, MAX_TARGET = 0.01, 0.03  # issue 3's targets at default settings
-# Measured at defaults (MIS for the light, adaptive refinement of 10 faces), seeds 0-2:
-# RMS 0.30-0.36 %, max 1.43-1.81 %. Without refinement the short block's face
-# ShortBlock[2] read +2.5 to +4.1 % (constant patches across its contact shadow).
+# Measured at defaults (Sobol samples, MIS for the light, adaptive refinement of 10 faces),
+# seeds 0-2: RMS 0.23-0.30 %, max 0.77-1.24 %. Without refinement the short block's face
+# ShortBlock[2] reads up to +2.4 % at seed 0 (+2.5 to +4.1 % with the earlier Kronecker
+# sampler): constant patches across its contact shadow.
 
 
 @pytest.fixture(scope="module")

@@ -25,7 +25,7 @@ from warprad.authoring import author_stage, box_faces
 
 OPPOSITE, ADJACENT = parallel_rectangles_ff(1, 1, 1), perpendicular_rectangles_ff(1, 1, 1)
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
-RING = np.linspace(0, 2 * math.pi, 128, endpoint=False)  # bench.build_cases' inscribed 128-gon
+RING = np.linspace(0, 2 * math.pi, 128, endpoint=False)  # the inscribed 128-gon of the disks case
 
 
 def available() -> dict:
@@ -41,7 +41,7 @@ def available() -> dict:
 
 
 def pair_cases() -> dict:
-    """name -> (receiver, emitter, reference); the same polygons and windings as bench.build_cases."""
+    """name -> (receiver, emitter, reference): the pair cases that bench.build_cases, the peers and the tests share."""
     def disk(z):
         return [(math.cos(a), math.sin(a), z) for a in RING]
 

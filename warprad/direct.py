@@ -52,9 +52,10 @@ def sample_emitters(
         direct[local] = total
         return
     count = emitters.shape[0]
-    r1, r2, r3, r4 = sequence_rotation(seed + 104729, geo.seed_keys[i])
+    stream = seed + 104729  # this kernel's own sample stream
+    r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
     for s_index in range(int(em.light_samples)):
-        u = rotated_sample(sampler, r1, r2, r3, r4, (seed + 104729) ^ geo.seed_keys[i], s_index, int(em.light_samples))
+        u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], s_index, int(em.light_samples))
         x = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], u[0], u[1])
         # pick an emitter patch by power (binary search in the CDF)
         u3 = u[2]

@@ -222,7 +222,6 @@ class RayScene:
         g.twins = wp.array(twin.astype(np.int32), dtype=wp.int32, device=self.device)
 
 
-
 def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, device="cpu", progress=None, ray_scene=None,
                          sampler="sobol", emitters=None) -> FormFactors:
     """Estimate F by cosine rays; ``sampler`` is one of sampling.SAMPLERS.

@@ -36,7 +36,8 @@ def sun_exposure(
     if wp.length_sq(n) == 0.0:
         exposure[local] = 0.0
         return
-    r1, r2, r3, r4 = sequence_rotation(seed + 7919, geo.seed_keys[i])
+    stream = seed + 7919  # this kernel's own sample stream
+    r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
     # A frame around the sun direction for sampling its disk.
     helper = wp.vec3(1.0, 0.0, 0.0)
     if wp.abs(to_light[0]) > 0.9:
@@ -45,7 +46,7 @@ def sun_exposure(
     b = wp.cross(to_light, t)
     total = float(0.0)
     for r in range(rays):
-        u = rotated_sample(sampler, r1, r2, r3, r4, (seed + 7919) ^ geo.seed_keys[i], r, rays)
+        u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], r, rays)
         p = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], u[0], u[1])
         cos_t = 1.0 - u[2] * (1.0 - cos_half_angle)
         sin_t = wp.sqrt(wp.max(0.0, 1.0 - cos_t * cos_t))
