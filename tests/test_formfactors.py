@@ -101,3 +101,17 @@ def test_link_threshold_change_of_b_stays_within_the_reported_bound(tmp_path):
     np.testing.assert_allclose(cut.form_factors.row_sums() + dropped, full.form_factors.row_sums(), atol=1e-5)
     assert cut.summary["energy"]["dropped"] > 0  # booked apart (it also breaks reciprocity: the imbalance grows)
     assert full.summary["link_threshold_error_bound"] == 0.0
+
+
+def test_row_sums_with_empty_rows_match_float64_sums():
+    """Rows with no links (first, inner, last) sum to 0; the others match a float64 sum of their values."""
+    from warprad.formfactors import FormFactors
+
+    rng = np.random.default_rng(3)
+    counts = rng.integers(0, 6, 400)
+    counts[[0, 1, 200, 201, 398, 399]] = 0
+    indptr = np.concatenate([[0], np.cumsum(counts)])
+    values = rng.random(indptr[-1]).astype(np.float32)
+    ff = FormFactors(indptr, np.zeros(len(values), np.int32), values, None, None, rays_per_patch=1, rays_cast=0)
+    expected = [values[a:b].astype(np.float64).sum() for a, b in zip(indptr[:-1], indptr[1:])]
+    np.testing.assert_array_equal(ff.row_sums(), expected)

@@ -76,8 +76,12 @@ class FormFactors:
         return int(self.indptr[-1])
 
     def row_sums(self) -> np.ndarray:
-        running = np.concatenate([[0.0], np.cumsum(self.values, dtype=np.float64)])
-        return running[self.indptr[1:]] - running[self.indptr[:-1]]
+        """sum_j F_ij per row, accumulated in float64 without an nnz-sized temporary."""
+        sums = np.zeros(self.count)
+        filled = np.diff(self.indptr) > 0  # reduceat reads an empty row as its next element
+        if filled.any():
+            sums[filled] = np.add.reduceat(self.values, self.indptr[:-1][filled], dtype=np.float64)
+        return sums
 
     def to_scipy(self):
         import scipy.sparse

@@ -212,9 +212,12 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, 
     indptr = np.concatenate([[0], np.cumsum(counts)])
     upper = sp.csr_matrix((vals, cols, indptr), shape=(n, n))  # rows come sorted
     area = np.asarray(patch_area, dtype=np.float64)
-    rows = np.repeat(np.arange(n), counts)
     # F_ji = A_i F_ij / A_j: upper's arrays read as CSC are its transpose, so this is one conversion.
-    lower_data = (vals * (area[rows] / np.maximum(area[cols], 1e-30))).astype(np.float32)
+    # In place and in float32: nnz-sized float64 temporaries cost more than the arithmetic.
+    area32 = np.maximum(area, 1e-30).astype(np.float32)
+    lower_data = area32[cols]
+    np.divide(vals, lower_data, out=lower_data)
+    lower_data *= np.repeat(area32, counts)
     lower = sp.csc_matrix((lower_data, cols, indptr), shape=(n, n)).tocsr()
     analytic = (upper + lower).tocsr()
     analytic_sum = analytic.sum(axis=1, dtype=np.float64).A1
@@ -227,5 +230,6 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, 
     if not unoccluded.all():
         merged = (sp.diags(unoccluded.astype(np.float32)) @ analytic + sp.diags((~unoccluded).astype(np.float32)) @ ray_ff.to_scipy()).tocsr()
         merged.eliminate_zeros()
-    indptr, indices, values = merged.indptr.astype(np.int64), merged.indices.astype(np.int32), merged.data.astype(np.float32)
+    indptr = merged.indptr.astype(np.int64)
+    indices, values = merged.indices.astype(np.int32, copy=False), merged.data.astype(np.float32, copy=False)
     return replace(ray_ff, indptr=indptr, indices=indices, values=values, analytic=unoccluded)
