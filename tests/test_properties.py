@@ -61,6 +61,17 @@ def imbalance_sigma(r):
     return float(np.sqrt((rho**2 * (var_gather + var_shoot)).sum()))
 
 
+def one_ray_power(r):
+    """Reflected power of one ray from the brightest patch: the imbalance's floor.
+
+    Where rays from an emitter never hit a small receiver its variance estimate is
+    zero, but that receiver's direct light (MIS, warprad.direct) still finds it.
+    """
+    p = r.patches
+    rho = r.scene.face_rho[p.face].max()
+    return float(rho * np.pi * (p.area[:, None] * r.patch_radiosity).max() / r.form_factors.rays_per_patch)
+
+
 PROPERTY = settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -79,10 +90,12 @@ def test_rows_reciprocity_energy_and_b_at_least_e(scene):
     F, area = face_form_factors(r)
     rays = np.bincount(r.patches.face, minlength=len(area)) * ff.rays_per_patch
     flow = area[:, None] * F
-    sigma = area[:, None] * np.sqrt(F / np.maximum(rays, 1)[:, None])
+    # Poisson with at least one count: a pair one side never hit still has a ray's worth of spread.
+    per_ray = 1.0 / np.maximum(rays, 1)[:, None]
+    sigma = area[:, None] * np.sqrt(np.maximum(F, per_ray) * per_ray)
     assert np.all(np.abs(flow - flow.T) <= 5 * (sigma + sigma.T) + 1e-9 * area.max())
     energy = r.summary["energy"]
-    assert abs(energy["relative_imbalance"]) * energy["emitted"] <= 5 * imbalance_sigma(r) + 1e-9 * energy["emitted"]
+    assert abs(energy["relative_imbalance"]) * energy["emitted"] <= 5 * imbalance_sigma(r) + 3 * one_ray_power(r) + 1e-9 * energy["emitted"]
     emission = r.scene.face_emission[r.patches.face]
     assert np.all(r.patch_radiosity >= emission - 1e-9)
 
