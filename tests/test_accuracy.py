@@ -41,6 +41,15 @@ def test_coaxial_unit_disks_as_128_gons_within_half_a_percent(tmp_path):
     np.testing.assert_allclose(values[0], 0.5 * coaxial_disks_ff(1, 1, 1), rtol=0.005)
 
 
+def test_coaxial_128_gons_analytic_view_factor_within_a_tenth_of_a_percent(tmp_path):
+    """Analytic mode on the remeshed n-gons (warprad.polygons): measured -0.02 % from the disks' value."""
+    receiver, emitter, _ = pair_cases()["coaxial disks"]
+    path = emitter_receiver_stage(tmp_path / "disks.usda", receiver, emitter)
+    result = warprad.bake(path, form_factors="analytic", rays_per_patch=64, refine_threshold=None)
+    assert result.form_factors.analytic.all()
+    assert result.face_form_factors()[1, 0] == pytest.approx(coaxial_disks_ff(1, 1, 1), rel=0.001)
+
+
 def test_one_glowing_face_power_balance_within_half_a_percent(tmp_path):
     """Closed box, rho = 0.9 everywhere, one face emits: sum A B = sum A E / (1 - rho)."""
     stage = glowing_wall_stage(tmp_path / "power.usda", 0.9)

@@ -66,8 +66,8 @@ def bake_seconds(result) -> float:
     return sum(v for k, v in result.timings_s.items() if k not in ("kernel_load", "write", "preview"))
 
 
-# Fan-triangulated 128-gons become ~10^5 sliver patches, and the Cornell grid takes seconds: fewer points.
-SLOW_CASES = ("coaxial disks", "cornell vs mitsuba (rms)", "sphere interior (worst face)")
+# The Cornell grid and the sphere take seconds a bake: fewer points.
+SLOW_CASES = ("cornell vs mitsuba (rms)", "sphere interior (worst face)")
 # Knobs that only make sense for some cases ("name=value, knob" fixes name and sweeps knob).
 CASE_KNOBS = {
     "cornell vs mitsuba (rms)": {"refine_threshold=None, rays_per_patch": [256, 512, 1024],
@@ -77,6 +77,7 @@ CASE_KNOBS = {
                                      "sampler=kronecker, emitter_samples_per_patch": [128]},
     "parallel squares": {"form_factors=analytic, patch_size_rel": [1 / 8, 1 / 24]},
     "perpendicular squares": {"form_factors=analytic, patch_size_rel": [1 / 8, 1 / 24]},
+    "coaxial disks": {"form_factors=analytic, patch_size_rel": [1 / 8, 1 / 24]},
 }
 
 

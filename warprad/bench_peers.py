@@ -211,8 +211,6 @@ def warprad_rows(folder, quick: bool = False) -> list:
     for case, (receiver, emitter, ref) in pair_cases().items():
         path = emitter_receiver_stage(folder / f"peer_{case.replace(' ', '_')}.usda", receiver, emitter)
         for name, setting in settings.items():
-            if case == "coaxial disks" and name == "analytic":
-                continue  # 10^5 fan-sliver patches: O(n^2) pairs
             runs = [warprad.bake(path, seed=s, refine_threshold=None, **setting) for s in range(3)]
             error = np.sqrt(np.mean([(r.face_form_factors()[1, 0] / ref - 1) ** 2 for r in runs]))
             rows.append({"tool": "warprad", "case": case, "setting": name, "time_s": float(np.median([bake_seconds(r) for r in runs])),

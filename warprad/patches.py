@@ -3,6 +3,8 @@
 Each source face gets one subdivision count ``k`` (so the two halves of a
 triangulated quad stay conforming) chosen so that no patch edge is longer than
 the patch size; each of its triangles is cut into ``k * k`` similar triangles.
+Large convex polygons with more than four corners (disks as n-gons) are
+meshed anew instead, by warprad.polygons: cutting their fan's slivers makes needles.
 Patch vertices are welded by position within a smoothing group: faces of one
 mesh meeting at less than the crease angle. The welded mesh is what the
 vertex radiosity is computed on and what ``--refined-mesh`` writes.
@@ -11,11 +13,11 @@ vertex radiosity is computed on and what ``--refined-mesh`` writes.
 import math
 import zlib
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 import trimesh
 
+from .polygons import PolygonPiece, remesh_large_polygons
 from .scene import Scene
 
 
@@ -46,26 +48,25 @@ class Patches:
 def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0, face_refinement=None) -> Patches:
     """``face_refinement``: optional (F,) integer factor on each face's subdivision count."""
     tri_pos = scene.points[scene.triangles]  # (T, 3, 3)
-    k_per_tri = _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size)
-    if face_refinement is not None:
-        k_per_tri = k_per_tri * np.asarray(face_refinement, dtype=np.int64)[scene.triangle_face]
+    refinement = np.ones(scene.face_count, dtype=np.int64) if face_refinement is None else np.asarray(face_refinement, dtype=np.int64)
+    remeshed, polygon_pieces = remesh_large_polygons(scene, patch_size / refinement)
+    k_per_tri = _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size) * refinement[scene.triangle_face]
+    gridded = ~remeshed[scene.triangle_face]
     group = _smoothing_groups(scene, math.radians(crease_angle_deg))
-    pieces = [_subdivide(tri_pos[sel], scene.triangles[sel], int(k), sel) for k, sel in _by_value(k_per_tri)]
+    pieces = [_subdivide(tri_pos[sel], scene.triangles[sel], int(k), sel) for k, sel in _by_value(k_per_tri, gridded)]
+    pieces += polygon_pieces
     points = np.concatenate([p.points for p in pieces])
     offsets = np.cumsum([0] + [len(p.points) for p in pieces[:-1]])
     corners = np.concatenate([p.corners + offset for p, offset in zip(pieces, offsets)])
-    source_point = np.concatenate([p.source_point for p in pieces])
-    point_tri = np.concatenate([np.repeat(p.triangles, len(p.points) // len(p.triangles)) for p in pieces])
-    patch_tri = np.concatenate([np.repeat(p.triangles, len(p.sub_bary)) for p in pieces])
-    sub_index = np.concatenate([np.tile(np.arange(len(p.sub_bary)), len(p.triangles)) for p in pieces])
-    bary = np.concatenate([np.tile(p.sub_bary, (len(p.triangles), 1, 1)) for p in pieces])
-    vertices, remap, vertex_source = _weld(points, group[point_tri], source_point, scene.diagonal())
+    join = lambda field: np.concatenate([getattr(p, field) for p in pieces])  # noqa: E731
+    patch_tri, bary = join("patch_triangle"), join("bary")
+    vertices, remap, vertex_source = _weld(points, group[join("point_triangle")], join("source_point"), scene.diagonal())
     corners = remap[corners]
     pos = vertices[corners]
     cross = np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
     length = np.linalg.norm(cross, axis=1)
     normal = np.divide(cross, length[:, None], out=np.zeros_like(cross), where=length[:, None] > 0)
-    seed_key = _seed_keys(scene, patch_tri, sub_index)
+    seed_key = _seed_keys(scene, patch_tri, join("sub_index"))
     patches = Patches(vertices, corners, scene.triangle_face[patch_tri], 0.5 * length, normal, vertex_source, patch_size, seed_key)
     patches.twin = np.full(patches.count, -1, dtype=np.int64)
     patches.triangle, patches.bary = patch_tri, bary
@@ -119,9 +120,9 @@ def _subdivisions(tri_pos, triangle_face, face_count, patch_size):
     return k_face[triangle_face]
 
 
-def _by_value(values):
-    for value in np.unique(values):
-        yield value, np.flatnonzero(values == value)
+def _by_value(values, selected):
+    for value in np.unique(values[selected]):
+        yield value, np.flatnonzero((values == value) & selected)
 
 
 def _template(k: int):
@@ -137,15 +138,8 @@ def _template(k: int):
     return ij, np.array(tris, dtype=np.int64)
 
 
-class _Piece(NamedTuple):
-    points: np.ndarray  # (m * g, 3) grid points of m triangles
-    corners: np.ndarray  # (m * s, 3) sub-triangles, indices into points
-    source_point: np.ndarray  # (m * g,) scene point under each grid point, or -1
-    sub_bary: np.ndarray  # (s, 3, 3) barycentric weights of each sub-triangle's corners
-    triangles: np.ndarray  # (m,) scene triangle indices
-
-
-def _subdivide(tri_pos, tri_points, k, triangles) -> _Piece:
+def _subdivide(tri_pos, tri_points, k, triangles) -> PolygonPiece:
+    """Triangles ``triangles`` (m,) cut k x k times each: a piece with the fields of polygons.PolygonPiece."""
     ij, sub = _template(k)
     weights = np.stack([1.0 - ij.sum(axis=1) / k, ij[:, 0] / k, ij[:, 1] / k], axis=1)  # on corners a, b, c
     pts = np.einsum("gc,mcd->mgd", weights, tri_pos)
@@ -154,7 +148,8 @@ def _subdivide(tri_pos, tri_points, k, triangles) -> _Piece:
     src = np.full((m, g), -1, dtype=np.int64)
     for grid_index, corner in ((0, 0), (g - 1, 1), (k, 2)):
         src[:, grid_index] = tri_points[:, corner]
-    return _Piece(pts.reshape(-1, 3), corners.reshape(-1, 3), src.reshape(-1), weights[sub], triangles)
+    return PolygonPiece(pts.reshape(-1, 3), corners.reshape(-1, 3), src.reshape(-1), np.repeat(triangles, g), np.repeat(triangles, len(sub)),
+                        np.tile(np.arange(len(sub)), m), np.tile(weights[sub], (m, 1, 1)))
 
 
 def _smoothing_groups(scene: Scene, crease_rad: float) -> np.ndarray:

@@ -1,0 +1,92 @@
+"""Large convex n-gons are meshed anew (warprad.polygons): well-shaped patches that tile the face exactly."""
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import author_stage
+from warprad.patches import make_patches
+from warprad.polygons import LATTICE_SPACING, boundary_loop, remesh_large_polygons
+from warprad.usd_in import read_scene
+
+RING = [(math.cos(2 * math.pi * k / 128), math.sin(2 * math.pi * k / 128), 0.0) for k in range(128)]
+DISK_AREA = 0.5 * 128 * math.sin(2 * math.pi / 128)  # the inscribed 128-gon's
+
+
+def smallest_angles_deg(pos):
+    out = []
+    for k in range(3):
+        a, b = pos[:, (k + 1) % 3] - pos[:, k], pos[:, (k + 2) % 3] - pos[:, k]
+        cos = (a * b).sum(axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+        out.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    return np.min(out, axis=0)
+
+
+@pytest.fixture(scope="module")
+def disk(tmp_path_factory):
+    path = author_stage(tmp_path_factory.mktemp("disk") / "disk.usda", [{"name": "Disk", "faces": [RING], "diffuse": (0.5,) * 3}])
+    scene = read_scene(path)
+    return scene, make_patches(scene, 0.1)
+
+
+def test_disk_patches_tile_the_polygon_with_well_shaped_triangles(disk):
+    scene, p = disk
+    pos = p.vertices[p.corners]
+    edges = np.linalg.norm(pos - np.roll(pos, 1, axis=1), axis=2)
+    # A fan of 126 slivers, each cut k x k = 20 x 20 times, would be 50,400 patches.
+    assert p.count < 0.05 * 126 * 20 * 20
+    assert p.count == pytest.approx(DISK_AREA / (0.25 * (LATTICE_SPACING * 0.1) ** 2 * math.sqrt(3)), rel=0.15)
+    assert p.area.sum() == pytest.approx(scene_area(scene), rel=1e-12)  # USD's float32 points: not quite DISK_AREA
+    assert edges.max() <= 1.25 * p.patch_size
+    assert smallest_angles_deg(pos).min() > 15.0
+    np.testing.assert_allclose(p.normal, np.tile([0.0, 0.0, 1.0], (p.count, 1)), atol=1e-12)  # front side kept
+
+
+def test_corner_weights_on_the_source_triangle_rebuild_the_patch_corners(disk):
+    """What UVs, normals and textures are interpolated with: affine on the plane, so exact."""
+    scene, p = disk
+    rebuilt = np.einsum("nck,nkd->ncd", p.bary, scene.points[scene.triangles[p.triangle]])
+    np.testing.assert_allclose(rebuilt, p.vertices[p.corners], atol=1e-12)
+    assert p.bary.mean(axis=1).min() > -1e-9  # the centroid lies in its source triangle
+
+
+def test_every_polygon_corner_is_a_patch_vertex_on_its_scene_point(disk):
+    scene, p = disk
+    mapped = p.vertex_source_point >= 0
+    np.testing.assert_array_equal(np.sort(p.vertex_source_point[mapped]), np.arange(128))
+    np.testing.assert_allclose(p.vertices[mapped], scene.points[p.vertex_source_point[mapped]], atol=1e-12)
+
+
+def test_seed_keys_stay_distinct(disk):
+    _, p = disk
+    assert len(np.unique(p.seed_key)) == p.count
+
+
+def test_refinement_halves_the_spacing(disk):
+    scene, p = disk
+    finer = make_patches(scene, 0.1, face_refinement=np.array([2]))
+    assert 3.5 < finer.count / p.count < 4.5
+
+
+def test_boundary_loop_of_a_fan_is_the_polygon_in_order():
+    fan = np.array([[0, k, k + 1] for k in range(1, 7)])
+    np.testing.assert_array_equal(boundary_loop(fan), np.arange(8))
+    assert boundary_loop(np.array([[0, 1, 2], [0, 3, 4]])) is None  # two triangles touching at a corner
+
+
+@pytest.mark.parametrize("corners, why", [
+    ([(0, 0, 0), (2, 0, 0), (2, 1, 0), (1, 1, 0), (1, 2, 0), (0, 2, 0)], "concave (an L)"),
+    ([(0, 0, 0), (2, 0, 0), (2.5, 1, 0.4), (2, 2, 0), (0, 2, 0)], "not flat"),
+    ([(0, 0, 0), (0.04, 0, 0), (0.05, 0.02, 0), (0.04, 0.04, 0), (0, 0.04, 0)], "smaller than one patch"),
+])
+def test_other_faces_keep_the_grid(tmp_path, corners, why):
+    scene = read_scene(author_stage(tmp_path / "face.usda", [{"name": "Face", "faces": [corners], "diffuse": (0.5,) * 3}]))
+    remeshed, pieces = remesh_large_polygons(scene, np.array([0.1]))
+    assert not remeshed[0] and not pieces, why
+    assert make_patches(scene, 0.1).area.sum() == pytest.approx(scene_area(scene), rel=1e-9)
+
+
+def scene_area(scene):
+    a, b, c = (scene.points[scene.triangles[:, k]] for k in range(3))
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()

@@ -1,0 +1,201 @@
+"""Well-shaped patches for large convex polygons (disks and cylinder caps authored as n-gons).
+
+patches.py cuts every triangle of a face k x k times, k set by the face's
+longest edge. On a fan-triangulated n-gon that multiplies slivers: a 128-gon
+disk became ~10^5 needle patches (a 44 s bake for one disk pair). A planar,
+convex face with more than four corners that is wider than one patch is
+meshed anew instead: its boundary sampled at the patch spacing, an
+equilateral lattice inside (kept half a spacing clear of the boundary), and
+the Delaunay triangulation of those points, which for a convex polygon
+covers it exactly. A unit 128-gon disk at the default patch size (1/24 of
+the disk pair's diagonal) gets 852 patches.
+
+Each new patch keeps a source triangle, the face's fan triangle holding its
+centroid, and its corners' barycentric weights on that triangle. On a planar
+face these extend affinely past the triangle, so UVs, normals and textures
+interpolate as they would on the fan.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .scene import Scene
+
+MIN_CORNERS = 5  # triangles and quads keep the k x k grid: well shaped already
+PLANAR_TOLERANCE = 1e-6  # x the face's size: corners this far off its plane make it non-planar
+CLEARANCE = 0.5  # lattice points this many spacings from the boundary and nearer are dropped
+# Lattice spacing / patch size: equilateral patches of this side have the area of
+# the k x k grid's right triangles on a square (a quarter of the patch size squared),
+# and their longest edges, by the boundary, come to about 1.2 patch sizes.
+LATTICE_SPACING = 0.76
+
+
+class PolygonPiece(NamedTuple):
+    """One face's new patches; fields as patches._Piece."""
+
+    points: np.ndarray  # (P, 3) float64
+    corners: np.ndarray  # (s, 3) int64 into points, counter-clockwise from the front
+    source_point: np.ndarray  # (P,) int64 scene point under each point (the polygon's corners), else -1
+    point_triangle: np.ndarray  # (P,) int64 a scene triangle of the face (for its smoothing group)
+    patch_triangle: np.ndarray  # (s,) int64 the fan triangle holding each patch's centroid
+    sub_index: np.ndarray  # (s,) int64 rank of the patch among those of its source triangle
+    bary: np.ndarray  # (s, 3, 3) corner weights on the source triangle's corners
+
+
+def remesh_large_polygons(scene: Scene, face_spacing: np.ndarray) -> tuple[np.ndarray, list]:
+    """(mask of remeshed faces (F,), their PolygonPieces); ``face_spacing``: (F,) patch size per face."""
+    order = np.argsort(scene.triangle_face, kind="stable")
+    tri_count = np.bincount(scene.triangle_face, minlength=scene.face_count)
+    first = np.concatenate([[0], np.cumsum(tri_count)[:-1]])
+    candidates = np.flatnonzero(tri_count >= MIN_CORNERS - 2)
+    remeshed = np.zeros(scene.face_count, dtype=bool)
+    pieces = []
+    for face in candidates:
+        triangles = order[first[face]:first[face] + tri_count[face]]
+        piece = _remesh_face(scene, triangles, LATTICE_SPACING * float(face_spacing[face]))
+        if piece is not None:
+            remeshed[face] = True
+            pieces.append(piece)
+    return remeshed, pieces
+
+
+def boundary_loop(corners: np.ndarray) -> np.ndarray | None:
+    """The one boundary cycle of triangles ``corners`` (m, 3), in their winding; None if there is not exactly one."""
+    directed = np.concatenate([corners[:, [0, 1]], corners[:, [1, 2]], corners[:, [2, 0]]])
+    inner = {(int(a), int(b)) for a, b in directed}
+    following = {}
+    for a, b in directed:
+        if (int(b), int(a)) not in inner:
+            if int(a) in following:
+                return None  # the boundary touches itself
+            following[int(a)] = int(b)
+    if not following:
+        return None
+    loop = [next(iter(following))]
+    while len(loop) <= len(following):
+        step = following.get(loop[-1])
+        if step is None or step == loop[0]:
+            break
+        loop.append(step)
+    return np.array(loop, dtype=np.int64) if len(loop) == len(following) else None
+
+
+def _remesh_face(scene: Scene, triangles: np.ndarray, spacing: float) -> PolygonPiece | None:
+    loop = boundary_loop(scene.triangles[triangles])
+    if loop is None or len(loop) < MIN_CORNERS:
+        return None
+    corners3 = scene.points[loop]
+    frame = _plane_frame(scene.points[scene.triangles[triangles]])
+    if frame is None:
+        return None
+    origin, u, v, normal = frame
+    size = float(np.ptp(corners3, axis=0).max())
+    if not size > spacing or np.abs((corners3 - origin) @ normal).max() > PLANAR_TOLERANCE * size:
+        return None  # one patch wide (the fan is fine) or not flat
+    corners2 = np.stack([(corners3 - origin) @ u, (corners3 - origin) @ v], axis=1)
+    if not _is_convex(corners2, size):
+        return None
+    edge_points3, edge_points2 = _edge_samples(corners3, corners2, spacing)
+    inner2 = _lattice_inside(corners2, spacing)
+    points2 = np.concatenate([corners2, edge_points2, inner2])
+    points3 = np.concatenate([corners3, edge_points3, origin + inner2[:, :1] * u + inner2[:, 1:] * v])
+    patch_corners = _delaunay(points2, spacing)
+    source_tri, bary = _source_triangles(scene, triangles, loop, corners2, points2, patch_corners)
+    source_point = np.concatenate([loop, np.full(len(points2) - len(loop), -1, dtype=np.int64)])
+    return PolygonPiece(points3, patch_corners, source_point, np.full(len(points2), triangles[0]), source_tri,
+                        _rank_within(source_tri), bary)
+
+
+def _plane_frame(triangle_positions):
+    """(origin, u, v, front normal) of the face's plane, or None if it has no area."""
+    a, b, c = triangle_positions[:, 0], triangle_positions[:, 1], triangle_positions[:, 2]
+    summed = np.cross(b - a, c - a).sum(axis=0)
+    length = np.linalg.norm(summed)
+    if not length > 0:
+        return None
+    normal = summed / length
+    origin = triangle_positions[0, 0]
+    edge = triangle_positions[0, 1] - origin
+    u = edge - normal * (edge @ normal)
+    if not np.linalg.norm(u) > 0:
+        return None
+    u /= np.linalg.norm(u)
+    return origin, u, np.cross(normal, u), normal
+
+
+def _is_convex(corners2, size) -> bool:
+    """Counter-clockwise and no reflex corner (collinear corners allowed)."""
+    d1 = np.roll(corners2, -1, axis=0) - corners2
+    d2 = np.roll(d1, -1, axis=0)
+    turn = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    return bool(np.all(turn >= -1e-12 * size * size))
+
+
+def _edge_samples(corners3, corners2, spacing):
+    """Points along each edge, at most ``spacing`` apart (the corners themselves excluded)."""
+    out3, out2 = [], []
+    for i in range(len(corners2)):
+        j = (i + 1) % len(corners2)
+        pieces = int(np.ceil(np.linalg.norm(corners2[j] - corners2[i]) / spacing - 1e-9))
+        t = (np.arange(1, max(pieces, 1)) / max(pieces, 1))[:, None]
+        out3.append(corners3[i] + t * (corners3[j] - corners3[i]))
+        out2.append(corners2[i] + t * (corners2[j] - corners2[i]))
+    return np.concatenate(out3), np.concatenate(out2)
+
+
+def _lattice_inside(corners2, spacing):
+    """Equilateral lattice points at least CLEARANCE * spacing inside every edge."""
+    lo, hi = corners2.min(axis=0), corners2.max(axis=0)
+    row_step = spacing * np.sqrt(3.0) / 2.0
+    rows = np.arange(lo[1], hi[1] + row_step, row_step)
+    columns = np.arange(lo[0] - spacing, hi[0] + spacing, spacing)
+    x = columns[None, :] + 0.5 * spacing * (np.arange(len(rows)) % 2)[:, None]
+    grid = np.stack([x.reshape(-1), np.repeat(rows, len(columns))], axis=1)
+    a, b = corners2, np.roll(corners2, -1, axis=0)
+    edge = b - a
+    length = np.maximum(np.linalg.norm(edge, axis=1), 1e-300)
+    rel = grid[:, None, :] - a[None]
+    inside = (edge[None, :, 0] * rel[..., 1] - edge[None, :, 1] * rel[..., 0]) / length  # distance left of each edge
+    return grid[np.all(inside >= CLEARANCE * spacing, axis=1)]
+
+
+def _delaunay(points2, spacing):
+    """Counter-clockwise Delaunay triangles of the points, without zero-area ones."""
+    from scipy.spatial import Delaunay
+
+    tris = Delaunay(points2).simplices.astype(np.int64)
+    p = points2[tris]
+    area2 = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 1, 1] - p[:, 0, 1]) * (p[:, 2, 0] - p[:, 0, 0])
+    tris[area2 < 0] = tris[area2 < 0][:, [0, 2, 1]]
+    return tris[np.abs(area2) > 1e-12 * spacing * spacing]
+
+
+def _source_triangles(scene, triangles, loop, corners2, points2, patch_corners):
+    """Per patch: the fan triangle holding its centroid (most inside), and its corners' weights on it."""
+    position = {int(p): k for k, p in enumerate(loop)}
+    fan2 = corners2[np.vectorize(position.get)(scene.triangles[triangles])]  # (T, 3, 2)
+    edges = np.stack([fan2[:, 1] - fan2[:, 0], fan2[:, 2] - fan2[:, 0]], axis=2)  # (T, 2, 2) columns b - a, c - a
+    det = np.linalg.det(edges)
+    usable = np.abs(det) > 1e-12 * np.ptp(corners2, axis=0).max() ** 2  # collinear corners make empty fan triangles
+    inverse = np.zeros_like(edges)
+    inverse[usable] = np.linalg.inv(edges[usable])
+    centroid = points2[patch_corners].mean(axis=1)
+    lam = np.einsum("tij,ptj->pti", inverse, centroid[:, None, :] - fan2[None, :, 0])
+    weights = np.concatenate([1.0 - lam.sum(axis=2, keepdims=True), lam], axis=2)  # (P, T, 3)
+    score = np.where(usable[None], weights.min(axis=2), -np.inf)
+    best = np.argmax(score, axis=1)
+    rel = points2[patch_corners] - fan2[best][:, None, 0]  # (P, 3 corners, 2)
+    lam_c = np.einsum("pij,pcj->pci", inverse[best], rel)
+    bary = np.concatenate([1.0 - lam_c.sum(axis=2, keepdims=True), lam_c], axis=2)
+    return triangles[best], bary
+
+
+def _rank_within(groups):
+    """0, 1, 2, ... within each group value, in order of appearance."""
+    order = np.argsort(groups, kind="stable")
+    sorted_groups = groups[order]
+    starts = np.flatnonzero(np.r_[True, sorted_groups[1:] != sorted_groups[:-1]])
+    rank = np.empty(len(groups), dtype=np.int64)
+    rank[order] = np.arange(len(groups)) - np.repeat(starts, np.diff(np.r_[starts, len(groups)]))
+    return rank
