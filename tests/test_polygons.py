@@ -7,7 +7,7 @@ import pytest
 
 from conftest import author_stage
 from warprad.patches import make_patches
-from warprad.polygons import LATTICE_SPACING, boundary_loop, remesh_large_polygons
+from warprad.polygons import LATTICE_SPACING, boundary_loop
 from warprad.usd_in import read_scene
 
 RING = [(math.cos(2 * math.pi * k / 128), math.sin(2 * math.pi * k / 128), 0.0) for k in range(128)]
@@ -75,16 +75,37 @@ def test_boundary_loop_of_a_fan_is_the_polygon_in_order():
     assert boundary_loop(np.array([[0, 1, 2], [0, 3, 4]])) is None  # two triangles touching at a corner
 
 
+def grid_count(corners, patch_size):
+    """Patches of the k x k grid on a fan-triangulated face: (corners - 2) k^2, k from its longest edge."""
+    c = np.asarray(corners, dtype=float)
+    longest = max(np.linalg.norm(c[i] - c[j]) for i in range(len(c)) for j in (0, i - 1))
+    return (len(c) - 2) * math.ceil(longest / patch_size - 1e-9) ** 2
+
+
 @pytest.mark.parametrize("corners, why", [
     ([(0, 0, 0), (2, 0, 0), (2, 1, 0), (1, 1, 0), (1, 2, 0), (0, 2, 0)], "concave (an L)"),
     ([(0, 0, 0), (2, 0, 0), (2.5, 1, 0.4), (2, 2, 0), (0, 2, 0)], "not flat"),
     ([(0, 0, 0), (0.04, 0, 0), (0.05, 0.02, 0), (0.04, 0.04, 0), (0, 0.04, 0)], "smaller than one patch"),
+    ([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)], "a square: the grid is as economical"),
+    ([(0, 0, 0), (2, 0, 0), (2, 1, 0), (0, 1, 0)], "2:1, as the Cornell box's block sides"),
 ])
 def test_other_faces_keep_the_grid(tmp_path, corners, why):
     scene = read_scene(author_stage(tmp_path / "face.usda", [{"name": "Face", "faces": [corners], "diffuse": (0.5,) * 3}]))
-    remeshed, pieces = remesh_large_polygons(scene, np.array([0.1]))
-    assert not remeshed[0] and not pieces, why
-    assert make_patches(scene, 0.1).area.sum() == pytest.approx(scene_area(scene), rel=1e-9)
+    p = make_patches(scene, 0.1)
+    assert p.count == grid_count(corners, 0.1), why
+    assert p.area.sum() == pytest.approx(scene_area(scene), rel=1e-9)
+
+
+def test_a_long_strip_is_remeshed(tmp_path):
+    """10 x 0.5: the grid's k follows the long edge, so it would make 20 times the patches."""
+    corners = [(0, 0, 0), (10, 0, 0), (10, 0.5, 0), (0, 0.5, 0)]
+    scene = read_scene(author_stage(tmp_path / "strip.usda", [{"name": "Strip", "faces": [corners], "diffuse": (0.5,) * 3}]))
+    p = make_patches(scene, 0.1)
+    pos = p.vertices[p.corners]
+    assert p.count < 0.15 * grid_count(corners, 0.1)
+    assert p.area.sum() == pytest.approx(scene_area(scene), rel=1e-12)
+    assert np.linalg.norm(pos - np.roll(pos, 1, axis=1), axis=2).max() <= 1.25 * 0.1
+    assert smallest_angles_deg(pos).min() > 15.0
 
 
 def scene_area(scene):

@@ -3,8 +3,8 @@
 Each source face gets one subdivision count ``k`` (so the two halves of a
 triangulated quad stay conforming) chosen so that no patch edge is longer than
 the patch size; each of its triangles is cut into ``k * k`` similar triangles.
-Large convex polygons with more than four corners (disks as n-gons) are
-meshed anew instead, by warprad.polygons: cutting their fan's slivers makes needles.
+Flat convex faces the grid would cut into needles (n-gon disks, long strips)
+are meshed anew instead, by warprad.polygons.
 Patch vertices are welded by position within a smoothing group: faces of one
 mesh meeting at less than the crease angle. The welded mesh is what the
 vertex radiosity is computed on and what ``--refined-mesh`` writes.
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from .polygons import PolygonPiece, remesh_large_polygons
+from .polygons import PatchPiece, remesh_large_polygons
 from .scene import Scene
 
 
@@ -49,8 +49,9 @@ def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0
     """``face_refinement``: optional (F,) integer factor on each face's subdivision count."""
     tri_pos = scene.points[scene.triangles]  # (T, 3, 3)
     refinement = np.ones(scene.face_count, dtype=np.int64) if face_refinement is None else np.asarray(face_refinement, dtype=np.int64)
-    remeshed, polygon_pieces = remesh_large_polygons(scene, patch_size / refinement)
     k_per_tri = _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size) * refinement[scene.triangle_face]
+    grid_patches = np.bincount(scene.triangle_face, weights=k_per_tri**2, minlength=scene.face_count)
+    remeshed, polygon_pieces = remesh_large_polygons(scene, patch_size / refinement, grid_patches)
     gridded = ~remeshed[scene.triangle_face]
     group = _smoothing_groups(scene, math.radians(crease_angle_deg))
     pieces = [_subdivide(tri_pos[sel], scene.triangles[sel], int(k), sel) for k, sel in _by_value(k_per_tri, gridded)]
@@ -138,8 +139,8 @@ def _template(k: int):
     return ij, np.array(tris, dtype=np.int64)
 
 
-def _subdivide(tri_pos, tri_points, k, triangles) -> PolygonPiece:
-    """Triangles ``triangles`` (m,) cut k x k times each: a piece with the fields of polygons.PolygonPiece."""
+def _subdivide(tri_pos, tri_points, k, triangles) -> PatchPiece:
+    """Triangles ``triangles`` (m,) cut k x k times each: a piece with the fields of polygons.PatchPiece."""
     ij, sub = _template(k)
     weights = np.stack([1.0 - ij.sum(axis=1) / k, ij[:, 0] / k, ij[:, 1] / k], axis=1)  # on corners a, b, c
     pts = np.einsum("gc,mcd->mgd", weights, tri_pos)
@@ -148,7 +149,7 @@ def _subdivide(tri_pos, tri_points, k, triangles) -> PolygonPiece:
     src = np.full((m, g), -1, dtype=np.int64)
     for grid_index, corner in ((0, 0), (g - 1, 1), (k, 2)):
         src[:, grid_index] = tri_points[:, corner]
-    return PolygonPiece(pts.reshape(-1, 3), corners.reshape(-1, 3), src.reshape(-1), np.repeat(triangles, g), np.repeat(triangles, len(sub)),
+    return PatchPiece(pts.reshape(-1, 3), corners.reshape(-1, 3), src.reshape(-1), np.repeat(triangles, g), np.repeat(triangles, len(sub)),
                         np.tile(np.arange(len(sub)), m), np.tile(weights[sub], (m, 1, 1)))
 
 

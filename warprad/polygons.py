@@ -1,17 +1,19 @@
-"""Well-shaped patches for large convex polygons (disks and cylinder caps authored as n-gons).
+"""Well-shaped patches for faces the k x k grid would cut into needles.
 
 patches.py cuts every triangle of a face k x k times, k set by the face's
-longest edge. On a fan-triangulated n-gon that multiplies slivers: a 128-gon
-disk became ~10^5 needle patches (a 44 s bake for one disk pair). A planar,
-convex face with more than four corners that is wider than one patch is
-meshed anew instead: its boundary sampled at the patch spacing, an
-equilateral lattice inside (kept half a spacing clear of the boundary), and
-the Delaunay triangulation of those points, which for a convex polygon
-covers it exactly. A unit 128-gon disk at the default patch size (1/24 of
-the disk pair's diagonal) gets 852 patches.
+longest edge. That is right for squares and compact triangles, but it
+multiplies slivers: a 128-gon disk, fan-triangulated, became ~10^5 needle
+patches (a 44 s bake for one disk pair), and a 100:1 strip (trim, a plank's
+edge) gets 100 times the patches its area needs. A flat, convex face for which
+the grid would make more than WASTE_RATIO times the patches of an equilateral
+lattice is meshed anew instead: its boundary sampled at the lattice spacing,
+the lattice inside (kept half a spacing clear of the boundary), and the
+Delaunay triangulation of those points, which for a convex polygon covers it
+exactly. A unit 128-gon disk at the default patch size (1/24 of the disk
+pair's diagonal) gets 852 patches.
 
 Each new patch keeps a source triangle, the face's fan triangle holding its
-centroid, and its corners' barycentric weights on that triangle. On a planar
+centroid, and its corners' barycentric weights on that triangle. On a flat
 face these extend affinely past the triangle, so UVs, normals and textures
 interpolate as they would on the fan.
 """
@@ -22,7 +24,9 @@ import numpy as np
 
 from .scene import Scene
 
-MIN_CORNERS = 5  # triangles and quads keep the k x k grid: well shaped already
+# Remesh where the grid would make more than this many times the lattice's patches:
+# a 4:1 quad (grid 2.1x) is remeshed, the Cornell box's 2:1 block sides (1.25x) are not.
+WASTE_RATIO = 2.0
 PLANAR_TOLERANCE = 1e-6  # x the face's size: corners this far off its plane make it non-planar
 CLEARANCE = 0.5  # lattice points this many spacings from the boundary and nearer are dropped
 # Lattice spacing / patch size: equilateral patches of this side have the area of
@@ -31,8 +35,8 @@ CLEARANCE = 0.5  # lattice points this many spacings from the boundary and neare
 LATTICE_SPACING = 0.76
 
 
-class PolygonPiece(NamedTuple):
-    """One face's new patches; fields as patches._Piece."""
+class PatchPiece(NamedTuple):
+    """Patches before welding, as the grid (patches.py) and the lattice (here) make them."""
 
     points: np.ndarray  # (P, 3) float64
     corners: np.ndarray  # (s, 3) int64 into points, counter-clockwise from the front
@@ -43,21 +47,32 @@ class PolygonPiece(NamedTuple):
     bary: np.ndarray  # (s, 3, 3) corner weights on the source triangle's corners
 
 
-def remesh_large_polygons(scene: Scene, face_spacing: np.ndarray) -> tuple[np.ndarray, list]:
-    """(mask of remeshed faces (F,), their PolygonPieces); ``face_spacing``: (F,) patch size per face."""
+def remesh_large_polygons(scene: Scene, face_spacing: np.ndarray, grid_patches: np.ndarray) -> tuple[np.ndarray, list]:
+    """(mask of remeshed faces (F,), their PatchPieces).
+
+    ``face_spacing``: (F,) patch size per face; ``grid_patches``: (F,) patches the k x k grid would make.
+    """
     order = np.argsort(scene.triangle_face, kind="stable")
     tri_count = np.bincount(scene.triangle_face, minlength=scene.face_count)
     first = np.concatenate([[0], np.cumsum(tri_count)[:-1]])
-    candidates = np.flatnonzero(tri_count >= MIN_CORNERS - 2)
+    spacing = LATTICE_SPACING * np.asarray(face_spacing, dtype=np.float64)
+    # Area alone undercounts the lattice (its boundary ring), so this only preselects.
+    lattice_lower = _face_area(scene) / (np.sqrt(3.0) / 4.0 * spacing**2)
+    candidates = np.flatnonzero((grid_patches > tri_count) & (grid_patches > WASTE_RATIO * np.maximum(lattice_lower, 1.0)))
     remeshed = np.zeros(scene.face_count, dtype=bool)
     pieces = []
     for face in candidates:
         triangles = order[first[face]:first[face] + tri_count[face]]
-        piece = _remesh_face(scene, triangles, LATTICE_SPACING * float(face_spacing[face]))
-        if piece is not None:
+        piece = _remesh_face(scene, triangles, float(spacing[face]))
+        if piece is not None and grid_patches[face] > WASTE_RATIO * len(piece.corners):
             remeshed[face] = True
             pieces.append(piece)
     return remeshed, pieces
+
+
+def _face_area(scene: Scene) -> np.ndarray:
+    a, b, c = (scene.points[scene.triangles[:, k]] for k in range(3))
+    return np.bincount(scene.triangle_face, weights=0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1), minlength=scene.face_count)
 
 
 def boundary_loop(corners: np.ndarray) -> np.ndarray | None:
@@ -81,9 +96,9 @@ def boundary_loop(corners: np.ndarray) -> np.ndarray | None:
     return np.array(loop, dtype=np.int64) if len(loop) == len(following) else None
 
 
-def _remesh_face(scene: Scene, triangles: np.ndarray, spacing: float) -> PolygonPiece | None:
+def _remesh_face(scene: Scene, triangles: np.ndarray, spacing: float) -> PatchPiece | None:
     loop = boundary_loop(scene.triangles[triangles])
-    if loop is None or len(loop) < MIN_CORNERS:
+    if loop is None or len(loop) < 3:
         return None
     corners3 = scene.points[loop]
     frame = _plane_frame(scene.points[scene.triangles[triangles]])
@@ -91,8 +106,8 @@ def _remesh_face(scene: Scene, triangles: np.ndarray, spacing: float) -> Polygon
         return None
     origin, u, v, normal = frame
     size = float(np.ptp(corners3, axis=0).max())
-    if not size > spacing or np.abs((corners3 - origin) @ normal).max() > PLANAR_TOLERANCE * size:
-        return None  # one patch wide (the fan is fine) or not flat
+    if np.abs((corners3 - origin) @ normal).max() > PLANAR_TOLERANCE * size:
+        return None  # not flat
     corners2 = np.stack([(corners3 - origin) @ u, (corners3 - origin) @ v], axis=1)
     if not _is_convex(corners2, size):
         return None
@@ -101,9 +116,11 @@ def _remesh_face(scene: Scene, triangles: np.ndarray, spacing: float) -> Polygon
     points2 = np.concatenate([corners2, edge_points2, inner2])
     points3 = np.concatenate([corners3, edge_points3, origin + inner2[:, :1] * u + inner2[:, 1:] * v])
     patch_corners = _delaunay(points2, spacing)
+    if patch_corners is None:
+        return None
     source_tri, bary = _source_triangles(scene, triangles, loop, corners2, points2, patch_corners)
     source_point = np.concatenate([loop, np.full(len(points2) - len(loop), -1, dtype=np.int64)])
-    return PolygonPiece(points3, patch_corners, source_point, np.full(len(points2), triangles[0]), source_tri,
+    return PatchPiece(points3, patch_corners, source_point, np.full(len(points2), triangles[0]), source_tri,
                         _rank_within(source_tri), bary)
 
 
@@ -162,9 +179,12 @@ def _lattice_inside(corners2, spacing):
 
 def _delaunay(points2, spacing):
     """Counter-clockwise Delaunay triangles of the points, without zero-area ones."""
-    from scipy.spatial import Delaunay
+    from scipy.spatial import Delaunay, QhullError
 
-    tris = Delaunay(points2).simplices.astype(np.int64)
+    try:
+        tris = Delaunay(points2).simplices.astype(np.int64)
+    except QhullError:  # degenerate input: the grid will do
+        return None
     p = points2[tris]
     area2 = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 1, 1] - p[:, 0, 1]) * (p[:, 2, 0] - p[:, 0, 0])
     tris[area2 < 0] = tris[area2 < 0][:, [0, 2, 1]]
