@@ -111,3 +111,23 @@ def test_a_long_strip_is_remeshed(tmp_path):
 def scene_area(scene):
     a, b, c = (scene.points[scene.triangles[:, k]] for k in range(3))
     return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
+
+
+def test_lattice_rows_find_exactly_the_points_clear_of_every_edge():
+    """The per-row intervals against a brute-force test of every lattice point on every edge."""
+    from warprad.polygons import CLEARANCE, _lattice_inside
+
+    rng = np.random.default_rng(5)
+    angles = np.sort(rng.uniform(0, 2 * np.pi, 9))
+    polygon = np.stack([np.cos(angles) * 2.0, np.sin(angles) * 1.3], axis=1)  # convex, counter-clockwise
+    spacing = 0.17
+    found = _lattice_inside(polygon, spacing)
+    y = np.arange(polygon[:, 1].min(), polygon[:, 1].max() + spacing, spacing * np.sqrt(3) / 2)
+    x = polygon[:, 0].min() + spacing * np.arange(-2, 40)
+    grid = np.array([(xi + 0.5 * spacing * (r % 2), yr) for r, yr in enumerate(y) for xi in x])
+    a, b = polygon, np.roll(polygon, -1, axis=0)
+    edge = b - a
+    left = (edge[None, :, 0] * (grid[:, None, 1] - a[None, :, 1]) - edge[None, :, 1] * (grid[:, None, 0] - a[None, :, 0]))
+    expected = grid[np.all(left / np.linalg.norm(edge, axis=1) >= CLEARANCE * spacing, axis=1)]
+    assert len(found) == len(expected) > 50
+    np.testing.assert_allclose(found[np.lexsort(found.T)], expected[np.lexsort(expected.T)], atol=1e-12)

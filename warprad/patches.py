@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from .polygons import PatchPiece, remesh_large_polygons
+from .polygons import PatchPiece, lattice_remesh
 from .scene import Scene
 
 
@@ -51,7 +51,7 @@ def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0
     refinement = np.ones(scene.face_count, dtype=np.int64) if face_refinement is None else np.asarray(face_refinement, dtype=np.int64)
     k_per_tri = _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size) * refinement[scene.triangle_face]
     grid_patches = np.bincount(scene.triangle_face, weights=k_per_tri**2, minlength=scene.face_count)
-    remeshed, polygon_pieces = remesh_large_polygons(scene, patch_size / refinement, grid_patches)
+    remeshed, polygon_pieces = lattice_remesh(scene, patch_size / refinement, grid_patches)
     gridded = ~remeshed[scene.triangle_face]
     group = _smoothing_groups(scene, math.radians(crease_angle_deg))
     pieces = [_subdivide(tri_pos[sel], scene.triangles[sel], int(k), sel) for k, sel in _by_value(k_per_tri, gridded)]

@@ -27,7 +27,7 @@ from .scene import Scene
 # Remesh where the grid would make more than this many times the lattice's patches:
 # a 4:1 quad (grid 2.1x) is remeshed, the Cornell box's 2:1 block sides (1.25x) are not.
 WASTE_RATIO = 2.0
-PLANAR_TOLERANCE = 1e-6  # x the face's size: corners this far off its plane make it non-planar
+PLANAR_TOLERANCE = 1e-6  # x (size + |coordinates|): corners this far off the face's plane make it not flat
 CLEARANCE = 0.5  # lattice points this many spacings from the boundary and nearer are dropped
 # Lattice spacing / patch size: equilateral patches of this side have the area of
 # the k x k grid's right triangles on a square (a quarter of the patch size squared),
@@ -47,7 +47,7 @@ class PatchPiece(NamedTuple):
     bary: np.ndarray  # (s, 3, 3) corner weights on the source triangle's corners
 
 
-def remesh_large_polygons(scene: Scene, face_spacing: np.ndarray, grid_patches: np.ndarray) -> tuple[np.ndarray, list]:
+def lattice_remesh(scene: Scene, face_spacing: np.ndarray, grid_patches: np.ndarray) -> tuple[np.ndarray, list]:
     """(mask of remeshed faces (F,), their PatchPieces).
 
     ``face_spacing``: (F,) patch size per face; ``grid_patches``: (F,) patches the k x k grid would make.
@@ -106,7 +106,8 @@ def _remesh_face(scene: Scene, triangles: np.ndarray, spacing: float) -> PatchPi
         return None
     origin, u, v, normal = frame
     size = float(np.ptp(corners3, axis=0).max())
-    if np.abs((corners3 - origin) @ normal).max() > PLANAR_TOLERANCE * size:
+    # Relative to the size, and to the coordinates too: USD points are float32.
+    if np.abs((corners3 - origin) @ normal).max() > PLANAR_TOLERANCE * (size + np.abs(corners3).max()):
         return None  # not flat
     corners2 = np.stack([(corners3 - origin) @ u, (corners3 - origin) @ v], axis=1)
     if not _is_convex(corners2, size):
@@ -121,7 +122,7 @@ def _remesh_face(scene: Scene, triangles: np.ndarray, spacing: float) -> PatchPi
     source_tri, bary = _source_triangles(scene, triangles, loop, corners2, points2, patch_corners)
     source_point = np.concatenate([loop, np.full(len(points2) - len(loop), -1, dtype=np.int64)])
     return PatchPiece(points3, patch_corners, source_point, np.full(len(points2), triangles[0]), source_tri,
-                        _rank_within(source_tri), bary)
+                      _rank_within(source_tri), bary)
 
 
 def _plane_frame(triangle_positions):
@@ -162,19 +163,32 @@ def _edge_samples(corners3, corners2, spacing):
 
 
 def _lattice_inside(corners2, spacing):
-    """Equilateral lattice points at least CLEARANCE * spacing inside every edge."""
-    lo, hi = corners2.min(axis=0), corners2.max(axis=0)
-    row_step = spacing * np.sqrt(3.0) / 2.0
-    rows = np.arange(lo[1], hi[1] + row_step, row_step)
-    columns = np.arange(lo[0] - spacing, hi[0] + spacing, spacing)
-    x = columns[None, :] + 0.5 * spacing * (np.arange(len(rows)) % 2)[:, None]
-    grid = np.stack([x.reshape(-1), np.repeat(rows, len(columns))], axis=1)
+    """Equilateral lattice points at least CLEARANCE * spacing inside every edge (a convex, CCW polygon).
+
+    Each lattice row meets the polygon shrunk by the clearance in one interval,
+    found from the edges' half-planes: O(rows x edges), not O(points x edges).
+    """
     a, b = corners2, np.roll(corners2, -1, axis=0)
-    edge = b - a
-    length = np.maximum(np.linalg.norm(edge, axis=1), 1e-300)
-    rel = grid[:, None, :] - a[None]
-    inside = (edge[None, :, 0] * rel[..., 1] - edge[None, :, 1] * rel[..., 0]) / length  # distance left of each edge
-    return grid[np.all(inside >= CLEARANCE * spacing, axis=1)]
+    length = np.linalg.norm(b - a, axis=1)
+    keep = length > 0
+    inward = np.stack([-(b - a)[keep, 1], (b - a)[keep, 0]], axis=1) / length[keep, None]
+    bound = (inward * a[keep]).sum(axis=1) + CLEARANCE * spacing  # inward . p >= bound on every edge
+    row_step = spacing * np.sqrt(3.0) / 2.0
+    lo, hi = corners2.min(axis=0), corners2.max(axis=0)
+    y = np.arange(lo[1], hi[1] + row_step, row_step)
+    rhs = bound[None, :] - inward[None, :, 1] * y[:, None]  # inward_x * x >= rhs, per row and edge
+    nx = inward[None, :, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        left = np.where(nx > 1e-12, rhs / nx, -np.inf).max(axis=1)
+        right = np.where(nx < -1e-12, rhs / nx, np.inf).min(axis=1)
+    flat = np.abs(nx) <= 1e-12
+    right[np.any(flat & (rhs > 0), axis=1)] = -np.inf  # a horizontal edge's clearance excludes the row
+    offset = lo[0] + 0.5 * spacing * (np.arange(len(y)) % 2)
+    first = np.ceil((left - offset) / spacing)
+    count = np.maximum(np.floor((right - offset) / spacing) - first + 1, 0).astype(np.int64)
+    row = np.repeat(np.arange(len(y)), count)
+    step = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    return np.stack([offset[row] + (first[row] + step) * spacing, y[row]], axis=1)
 
 
 def _delaunay(points2, spacing):
@@ -196,19 +210,19 @@ def _source_triangles(scene, triangles, loop, corners2, points2, patch_corners):
     position = {int(p): k for k, p in enumerate(loop)}
     fan2 = corners2[np.vectorize(position.get)(scene.triangles[triangles])]  # (T, 3, 2)
     edges = np.stack([fan2[:, 1] - fan2[:, 0], fan2[:, 2] - fan2[:, 0]], axis=2)  # (T, 2, 2) columns b - a, c - a
-    det = np.linalg.det(edges)
-    usable = np.abs(det) > 1e-12 * np.ptp(corners2, axis=0).max() ** 2  # collinear corners make empty fan triangles
+    usable = np.abs(np.linalg.det(edges)) > 1e-12 * np.ptp(corners2, axis=0).max() ** 2  # collinear corners: empty triangles
     inverse = np.zeros_like(edges)
     inverse[usable] = np.linalg.inv(edges[usable])
     centroid = points2[patch_corners].mean(axis=1)
-    lam = np.einsum("tij,ptj->pti", inverse, centroid[:, None, :] - fan2[None, :, 0])
-    weights = np.concatenate([1.0 - lam.sum(axis=2, keepdims=True), lam], axis=2)  # (P, T, 3)
-    score = np.where(usable[None], weights.min(axis=2), -np.inf)
-    best = np.argmax(score, axis=1)
+    best = np.empty(len(centroid), dtype=np.int64)
+    chunk = max(1, (1 << 20) // len(fan2))  # patches x triangles x 3 weights stays ~25 MB
+    for lo in range(0, len(centroid), chunk):
+        lam = np.einsum("tij,ptj->pti", inverse, centroid[lo:lo + chunk, None, :] - fan2[None, :, 0])
+        least = np.minimum(1.0 - lam.sum(axis=2), lam.min(axis=2))  # the smallest barycentric weight
+        best[lo:lo + chunk] = np.argmax(np.where(usable[None], least, -np.inf), axis=1)
     rel = points2[patch_corners] - fan2[best][:, None, 0]  # (P, 3 corners, 2)
     lam_c = np.einsum("pij,pcj->pci", inverse[best], rel)
-    bary = np.concatenate([1.0 - lam_c.sum(axis=2, keepdims=True), lam_c], axis=2)
-    return triangles[best], bary
+    return triangles[best], np.concatenate([1.0 - lam_c.sum(axis=2, keepdims=True), lam_c], axis=2)
 
 
 def _rank_within(groups):
