@@ -51,11 +51,11 @@ def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0
     refinement = np.ones(scene.face_count, dtype=np.int64) if face_refinement is None else np.asarray(face_refinement, dtype=np.int64)
     k_per_tri = _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size) * refinement[scene.triangle_face]
     grid_patches = np.bincount(scene.triangle_face, weights=k_per_tri**2, minlength=scene.face_count)
-    remeshed, polygon_pieces = lattice_remesh(scene, patch_size / refinement, grid_patches)
+    remeshed, lattice_pieces = lattice_remesh(scene, patch_size / refinement, grid_patches)
     gridded = ~remeshed[scene.triangle_face]
     group = _smoothing_groups(scene, math.radians(crease_angle_deg))
     pieces = [_subdivide(tri_pos[sel], scene.triangles[sel], int(k), sel) for k, sel in _by_value(k_per_tri, gridded)]
-    pieces += polygon_pieces
+    pieces += lattice_pieces
     points = np.concatenate([p.points for p in pieces])
     offsets = np.cumsum([0] + [len(p.points) for p in pieces[:-1]])
     corners = np.concatenate([p.corners + offset for p, offset in zip(pieces, offsets)])
@@ -150,7 +150,7 @@ def _subdivide(tri_pos, tri_points, k, triangles) -> PatchPiece:
     for grid_index, corner in ((0, 0), (g - 1, 1), (k, 2)):
         src[:, grid_index] = tri_points[:, corner]
     return PatchPiece(pts.reshape(-1, 3), corners.reshape(-1, 3), src.reshape(-1), np.repeat(triangles, g), np.repeat(triangles, len(sub)),
-                        np.tile(np.arange(len(sub)), m), np.tile(weights[sub], (m, 1, 1)))
+                      np.tile(np.arange(len(sub)), m), np.tile(weights[sub], (m, 1, 1)))
 
 
 def _smoothing_groups(scene: Scene, crease_rad: float) -> np.ndarray:

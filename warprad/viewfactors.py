@@ -31,6 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 import warp as wp
 
+from .errors import WarpradError
 from .formfactors import FormFactors, PatchGeometry, RayScene
 from .warp_setup import over_row_ranges
 
@@ -199,37 +200,94 @@ def _rows(scene: RayScene, lo: int, hi: int, plane_eps: float):
     return count, indices.numpy()[used], values.numpy()[used]
 
 
+@wp.struct
+class RowSet:
+    """A CSR matrix as the assembly kernels read it."""
+
+    indptr: wp.array(dtype=wp.int32)
+    indices: wp.array(dtype=wp.int32)
+    values: wp.array(dtype=wp.float32)
+
+
+def _row_set(indptr, indices, values, device) -> RowSet:
+    rows = RowSet()
+    rows.indptr = wp.array(np.asarray(indptr, dtype=np.int32), dtype=wp.int32, device=device)  # nnz < 2^31: checked
+    rows.indices = wp.array(np.asarray(indices, dtype=np.int32), dtype=wp.int32, device=device)
+    rows.values = wp.array(np.asarray(values, dtype=np.float32), dtype=wp.float32, device=device)
+    return rows
+
+
+@wp.func
+def mirrored(lower: RowSet, area: wp.array(dtype=wp.float64), i: int, k: int) -> wp.float32:
+    """F_ij from F_ji (row j of the upper half, read here as row i of its transpose): A_j F_ji / A_i."""
+    return wp.float32(wp.float64(lower.values[k]) * area[lower.indices[k]] / area[i])
+
+
+@wp.kernel
+def analytic_row_sums(upper: RowSet, lower: RowSet, area: wp.array(dtype=wp.float64), sums: wp.array(dtype=wp.float64)):
+    i = wp.tid()
+    total = wp.float64(0.0)
+    for k in range(lower.indptr[i], lower.indptr[i + 1]):
+        total += wp.float64(mirrored(lower, area, i, k))
+    for k in range(upper.indptr[i], upper.indptr[i + 1]):
+        total += wp.float64(upper.values[k])
+    sums[i] = total
+
+
+@wp.kernel
+def merge_rows(upper: RowSet, lower: RowSet, area: wp.array(dtype=wp.float64), rays: RowSet, use_analytic: wp.array(dtype=wp.int32),
+               out: RowSet):
+    """Row i from the analytic halves (columns < i, then > i: already in order) or from the rays."""
+    i = wp.tid()
+    o = out.indptr[i]
+    if use_analytic[i] != 0:
+        for k in range(lower.indptr[i], lower.indptr[i + 1]):
+            out.indices[o] = lower.indices[k]
+            out.values[o] = mirrored(lower, area, i, k)
+            o += 1
+        for k in range(upper.indptr[i], upper.indptr[i + 1]):
+            out.indices[o] = upper.indices[k]
+            out.values[o] = upper.values[k]
+            o += 1
+    else:
+        for k in range(rays.indptr[i], rays.indptr[i + 1]):
+            out.indices[o] = rays.indices[k]
+            out.values[o] = rays.values[k]
+            o += 1
+
+
 def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, tolerance: float = 1e-3):
     """FormFactors with the unoccluded rows replaced by their analytic values (marked in ``analytic``).
 
     ``patch_area``: (n,) the patches' areas (Patches.area), for reciprocity.
+    Assembly runs in two row kernels: nnz-sized NumPy/SciPy temporaries cost
+    more than the arithmetic, and their page faults made its time vary 2x.
     """
-    n = scene.count
+    n, dev = scene.count, scene.device
     step = max(1, min(256, n // (4 * (os.cpu_count() or 1)), (1 << 22) // max(n, 1)))  # a chunk holds step x n slots
     plane_eps = PLANE_EPS * scene.diagonal
-    parts = over_row_ranges(scene.device, __name__, n, step, lambda lo, hi: _rows(scene, lo, hi, plane_eps))
+    parts = over_row_ranges(dev, __name__, n, step, lambda lo, hi: _rows(scene, lo, hi, plane_eps))
     counts, cols, vals = (np.concatenate([p[k] for p in parts]) for k in range(3))
     indptr = np.concatenate([[0], np.cumsum(counts)])
-    upper = sp.csr_matrix((vals, cols, indptr), shape=(n, n))  # rows come sorted
-    area = np.asarray(patch_area, dtype=np.float64)
-    # F_ji = A_i F_ij / A_j: upper's arrays read as CSC are its transpose, so this is one conversion.
-    # In place and in float32: nnz-sized float64 temporaries cost more than the arithmetic.
-    area32 = np.maximum(area, 1e-30).astype(np.float32)
-    lower_data = area32[cols]
-    np.divide(vals, lower_data, out=lower_data)
-    lower_data *= np.repeat(area32, counts)
-    lower = sp.csc_matrix((lower_data, cols, indptr), shape=(n, n)).tocsr()
-    analytic = (upper + lower).tocsr()
-    analytic_sum = analytic.sum(axis=1, dtype=np.float64).A1
+    if 2 * indptr[-1] >= 2**31:
+        raise WarpradError(None, f"{2 * indptr[-1]} analytic view-factor links exceed int32 indexing: use fewer patches")
+    # Row j's factors to i > j, read as CSC, are column i: the other half's sources, in order.
+    transposed = sp.csr_matrix((vals, cols, indptr), shape=(n, n)).tocsc()
+    upper = _row_set(indptr, cols, vals, dev)
+    lower = _row_set(transposed.indptr, transposed.indices, transposed.data, dev)
+    del transposed
+    area = wp.array(np.maximum(np.asarray(patch_area, dtype=np.float64), 1e-300), dtype=wp.float64, device=dev)
+    sums = wp.zeros(n, dtype=wp.float64, device=dev)
+    wp.launch(analytic_row_sums, dim=n, inputs=[upper, lower, area], outputs=[sums], device=dev)
     ray_sum = ray_ff.row_sums()
     standard_error = np.sqrt(np.clip(ray_sum * (1 - ray_sum), 0, None) / ray_ff.rays_per_patch)
-    unoccluded = np.abs(analytic_sum - ray_sum) <= tolerance + 3 * standard_error
+    unoccluded = np.abs(sums.numpy() - ray_sum) <= tolerance + 3 * standard_error
     if ray_ff.covered is not None:
         unoccluded &= ray_ff.covered == 0
-    merged = analytic
-    if not unoccluded.all():
-        merged = (sp.diags(unoccluded.astype(np.float32)) @ analytic + sp.diags((~unoccluded).astype(np.float32)) @ ray_ff.to_scipy()).tocsr()
-        merged.eliminate_zeros()
-    indptr = merged.indptr.astype(np.int64)
-    indices, values = merged.indices.astype(np.int32, copy=False), merged.data.astype(np.float32, copy=False)
-    return replace(ray_ff, indptr=indptr, indices=indices, values=values, analytic=unoccluded)
+    analytic_count = np.diff(upper.indptr.numpy()) + np.diff(lower.indptr.numpy())
+    out_indptr = np.concatenate([[0], np.cumsum(np.where(unoccluded, analytic_count, np.diff(ray_ff.indptr)))]).astype(np.int64)
+    out = _row_set(out_indptr, np.empty(out_indptr[-1], np.int32), np.empty(out_indptr[-1], np.float32), dev)
+    rays = _row_set(ray_ff.indptr, ray_ff.indices, ray_ff.values, dev)
+    wp.launch(merge_rows, dim=n, inputs=[upper, lower, area, rays, wp.array(unoccluded.astype(np.int32), device=dev)], outputs=[out],
+              device=dev)
+    return replace(ray_ff, indptr=out_indptr, indices=out.indices.numpy(), values=out.values.numpy(), analytic=unoccluded)
