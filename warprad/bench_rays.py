@@ -12,6 +12,9 @@ import numpy as np
 import warp as wp
 
 from warprad.cli import DEFAULT_STAGE as CORNELL
+from warprad.warp_setup import FORWARD_ONLY
+
+wp.set_module_options(FORWARD_ONLY)
 
 
 @wp.kernel

@@ -28,7 +28,9 @@ import warp as wp
 
 from .formfactors import RAYS_PER_LAUNCH, FormFactors, PatchGeometry, RayScene
 from .sampling import SAMPLERS, SampledEmitters, mis_direct, point_on_triangle, rotated_sample, sequence_rotation
-from .warp_setup import over_row_ranges
+from .warp_setup import FORWARD_ONLY, over_row_ranges
+
+wp.set_module_options(FORWARD_ONLY)
 
 SMALL_EMITTER_FRACTION = 0.05
 

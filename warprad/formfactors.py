@@ -33,7 +33,9 @@ import warp as wp
 
 from .patches import Patches
 from .sampling import SAMPLERS, SampledEmitters, cosine_direction, mis_direct, no_sampled_emitters, patch_sample, point_on_triangle
-from .warp_setup import init_warp, over_row_ranges
+from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
+
+wp.set_module_options(FORWARD_ONLY)
 
 RAY_ESCAPED = -1
 RAY_BLOCKED = -2

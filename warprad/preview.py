@@ -15,6 +15,9 @@ import numpy as np
 import warp as wp
 
 from .scene import Camera
+from .warp_setup import FORWARD_ONLY
+
+wp.set_module_options(FORWARD_ONLY)
 
 MAX_BACK_FACES = 8  # back faces a primary ray may pass through before it gives up
 

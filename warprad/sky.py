@@ -16,7 +16,9 @@ import warp as wp
 
 from .formfactors import RAYS_PER_LAUNCH, PatchGeometry, RayScene
 from .sampling import SAMPLERS, point_on_triangle, rotated_sample, sequence_rotation
-from .warp_setup import over_row_ranges
+from .warp_setup import FORWARD_ONLY, over_row_ranges
+
+wp.set_module_options(FORWARD_ONLY)
 
 
 @wp.kernel

@@ -31,7 +31,9 @@ import warp as wp
 
 from .errors import WarpradError
 from .formfactors import FormFactors
-from .warp_setup import init_warp
+from .warp_setup import FORWARD_ONLY, init_warp
+
+wp.set_module_options(FORWARD_ONLY)
 
 METHODS = ("gauss-seidel", "sor", "jacobi")
 

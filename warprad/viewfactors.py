@@ -33,7 +33,9 @@ import warp as wp
 
 from .errors import WarpradError
 from .formfactors import FormFactors, PatchGeometry, RayScene
-from .warp_setup import over_row_ranges
+from .warp_setup import FORWARD_ONLY, over_row_ranges
+
+wp.set_module_options(FORWARD_ONLY)
 
 FAR_RATIO = 16.0  # beyond this centroid distance / longest edge of i, one point (the centroid) does
 TOUCHING = wp.constant(16)  # pairs sharing a corner: F_dA varies like log(distance) near a shared edge

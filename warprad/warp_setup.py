@@ -7,6 +7,11 @@ import warp as wp
 
 wp.config.log_level = logging.WARNING
 _ready = False
+# Module options for every warprad kernel module (wp.set_module_options(FORWARD_ONLY)):
+# nothing warprad launches is differentiated, and without adjoint code a cold
+# compile took 2.6 s instead of 6.0 s (formfactors) and 0.8 s instead of 3.6 s
+# (viewfactors). warp.config is left alone: it belongs to the host application.
+FORWARD_ONLY = {"enable_backward": False}
 
 
 def init_warp(device: str = "cpu") -> "wp.Device":
