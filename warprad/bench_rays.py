@@ -32,7 +32,7 @@ def _anyhit_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), dirs: wp.a
     hit[i] = wp.where(wp.mesh_query_ray_anyhit(mesh, origins[i], dirs[i], max_t), 1, 0)
 
 
-def _threaded_rate(kernel, rs, o, d, hit, n):
+def _threaded_seconds(kernel, rs, o, d, hit, n):
     """Disjoint ranges, one per core, launched from threads (Warp's CPU launch releases the GIL)."""
     from warprad.warp_setup import over_row_ranges
 
@@ -41,11 +41,22 @@ def _threaded_rate(kernel, rs, o, d, hit, n):
 
     start = time.perf_counter()
     over_row_ranges(rs.device, __name__, n, -(-n // (os.cpu_count() or 1)), run)
-    return n / (time.perf_counter() - start) / 1e6
+    return time.perf_counter() - start
+
+
+def _timed(call):
+    start = time.perf_counter()
+    call()
+    wp.synchronize()
+    return time.perf_counter() - start
 
 
 def ray_throughput(quick):
-    """Warp closest-hit and any-hit against Embree on the same rays, per core."""
+    """Warp closest-hit and any-hit against Embree on the same rays, per core.
+
+    Each rate is the median over rounds that take every measurement in turn,
+    so a slow spell of this shared machine touches all of them alike.
+    """
     from warprad.formfactors import RayScene
     from warprad.patches import make_patches
     from warprad.usd_in import read_scene
@@ -61,25 +72,25 @@ def ray_throughput(quick):
     dirs = (dirs / np.linalg.norm(dirs, axis=1, keepdims=True)).astype(np.float32)
     o, d = wp.array(origins, dtype=wp.vec3), wp.array(dirs, dtype=wp.vec3)
     hit = wp.zeros(n, dtype=wp.int32)
-    out = {"triangles": int(patches.count), "rays": n}
+    runs = {}
     for name, kernel in (("warp closest-hit", _closest_kernel), ("warp any-hit", _anyhit_kernel)):
-        wp.launch(kernel, dim=n, inputs=[rs.mesh.id, o, d, rs.max_distance], outputs=[hit])  # compile, warm up
-        start = time.perf_counter()
-        wp.launch(kernel, dim=n, inputs=[rs.mesh.id, o, d, rs.max_distance], outputs=[hit])
-        wp.synchronize()
-        out[name] = n / (time.perf_counter() - start) / 1e6
-        out[name + ", all cores"] = _threaded_rate(kernel, rs, o, d, hit, n)
+        launch = lambda kernel=kernel: wp.launch(kernel, dim=n, inputs=[rs.mesh.id, o, d, rs.max_distance], outputs=[hit])  # noqa: E731
+        launch()  # compile, warm up
+        runs[name] = launch
+        runs[name + ", all cores"] = lambda kernel=kernel: _threaded_seconds(kernel, rs, o, d, hit, n)
+    out = {"triangles": int(patches.count), "rays": n, "rounds": 2 if quick else 5}
     try:
         import trimesh
         from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-        tm = trimesh.Trimesh(patches.vertices - rs.centre, patches.corners, process=False)
-        embree = RayMeshIntersector(tm)
+        embree = RayMeshIntersector(trimesh.Trimesh(patches.vertices - rs.centre, patches.corners, process=False))
         for name, call in (("embree closest-hit", embree.intersects_first), ("embree any-hit", embree.intersects_any)):
             call(origins[:1000], dirs[:1000])
-            start = time.perf_counter()
-            call(origins, dirs)
-            out[name] = n / (time.perf_counter() - start) / 1e6
+            runs[name] = lambda call=call: call(origins, dirs)
     except ImportError as exc:
         out["embree"] = f"not installed ({exc})"
-    return out
+    seconds = {name: [] for name in runs}
+    for _ in range(out["rounds"]):
+        for name, run in runs.items():
+            seconds[name].append(_timed(run))
+    return out | {name: n / float(np.median(times)) / 1e6 for name, times in seconds.items()}
