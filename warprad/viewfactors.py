@@ -44,13 +44,22 @@ PLANE_EPS = 1e-6  # x the scene diagonal: corners this close to a plane lie on i
 
 @wp.func
 def edge_term(x: wp.vec3, n: wp.vec3, p: wp.vec3, q: wp.vec3) -> float:
+    """gamma n . (r_q x r_p) / |r_q x r_p|, gamma the angle p-x-q (one edge of Lambert's contour sum)."""
     rp = p - x
     rq = q - x
     c = wp.cross(rq, rp)
-    length = wp.length(c)
+    cosine = wp.dot(rp, rq)
+    sine_sq = wp.dot(c, c)
+    # Most pairs are far: the edge subtends a small angle, and gamma / sin(gamma) x cos(gamma)
+    # = atan(t) / t (t = tan gamma) is a short series, with no atan2 or square root.
+    # Truncated after t^6, its relative error is below t^8 / 9 < 3e-7 for t < 0.2.
+    if cosine > 0.0 and sine_sq < 0.04 * cosine * cosine:
+        t2 = sine_sq / (cosine * cosine)
+        return wp.dot(n, c) / cosine * (1.0 - t2 * (1.0 / 3.0 - t2 * (0.2 - t2 / 7.0)))
+    length = wp.sqrt(sine_sq)
     if length <= 1.0e-30:
         return 0.0
-    return wp.atan2(length, wp.dot(rp, rq)) * wp.dot(n, c) / length
+    return wp.atan2(length, cosine) * wp.dot(n, c) / length
 
 
 @wp.func
