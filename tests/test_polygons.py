@@ -131,3 +131,21 @@ def test_lattice_rows_find_exactly_the_points_clear_of_every_edge():
     expected = grid[np.all(left / np.linalg.norm(edge, axis=1) >= CLEARANCE * spacing, axis=1)]
     assert len(found) == len(expected) > 50
     np.testing.assert_allclose(found[np.lexsort(found.T)], expected[np.lexsort(expected.T)], atol=1e-12)
+
+
+@pytest.mark.parametrize("orientation, front", [("rightHanded", 1.0), ("leftHanded", -1.0)])
+def test_remeshed_double_sided_disk_keeps_winding_and_twins(tmp_path, orientation, front):
+    from pxr import Usd, UsdGeom
+
+    path = author_stage(tmp_path / "disk.usda", [{"name": "Disk", "faces": [RING], "diffuse": (0.5,) * 3, "orientation": orientation}])
+    stage = Usd.Stage.Open(str(path))
+    UsdGeom.Mesh(stage.GetPrimAtPath("/World/Disk")).CreateDoubleSidedAttr(True)
+    stage.Save()
+    scene = read_scene(path)
+    p = make_patches(scene, 0.1)
+    sides = p.twin >= 0
+    assert sides.all() and np.array_equal(p.twin[p.twin], np.arange(p.count))
+    half = p.count // 2
+    np.testing.assert_allclose(p.normal[:half, 2], front)  # the side the authored winding faces
+    np.testing.assert_allclose(p.normal[half:, 2], -front)
+    assert p.area[:half].sum() == pytest.approx(scene_area(scene), rel=1e-12)
