@@ -32,16 +32,14 @@ def _anyhit_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), dirs: wp.a
     hit[i] = wp.where(wp.mesh_query_ray_anyhit(mesh, origins[i], dirs[i], max_t), 1, 0)
 
 
-def _threaded_seconds(kernel, rs, o, d, hit, n):
+def _threaded_launch(kernel, rs, o, d, hit, n):
     """Disjoint ranges, one per core, launched from threads (Warp's CPU launch releases the GIL)."""
     from warprad.warp_setup import over_row_ranges
 
     def run(lo, hi):
         wp.launch(kernel, dim=hi - lo, inputs=[rs.mesh.id, o[lo:hi], d[lo:hi], rs.max_distance], outputs=[hit[lo:hi]])
 
-    start = time.perf_counter()
     over_row_ranges(rs.device, __name__, n, -(-n // (os.cpu_count() or 1)), run)
-    return time.perf_counter() - start
 
 
 def _timed(call):
@@ -77,7 +75,7 @@ def ray_throughput(quick):
         launch = lambda kernel=kernel: wp.launch(kernel, dim=n, inputs=[rs.mesh.id, o, d, rs.max_distance], outputs=[hit])  # noqa: E731
         launch()  # compile, warm up
         runs[name] = launch
-        runs[name + ", all cores"] = lambda kernel=kernel: _threaded_seconds(kernel, rs, o, d, hit, n)
+        runs[name + ", all cores"] = lambda kernel=kernel: _threaded_launch(kernel, rs, o, d, hit, n)
     out = {"triangles": int(patches.count), "rays": n, "rounds": 2 if quick else 5}
     try:
         import trimesh

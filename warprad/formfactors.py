@@ -91,6 +91,23 @@ class FormFactors:
         return scipy.sparse.csr_matrix((self.values, self.indices, self.indptr), shape=(self.count, self.count))
 
 
+@wp.struct
+class SparseRows:
+    """A CSR matrix (F, or a part of it) as the kernels read it; int32 row starts: nnz < 2^31."""
+
+    indptr: wp.array(dtype=wp.int32)
+    indices: wp.array(dtype=wp.int32)
+    values: wp.array(dtype=wp.float32)
+
+
+def sparse_rows(indptr, indices, values, device) -> SparseRows:
+    rows = SparseRows()
+    rows.indptr = wp.array(np.asarray(indptr, dtype=np.int32), dtype=wp.int32, device=device)
+    rows.indices = wp.array(np.asarray(indices, dtype=np.int32), dtype=wp.int32, device=device)
+    rows.values = wp.array(np.asarray(values, dtype=np.float32), dtype=wp.float32, device=device)
+    return rows
+
+
 def drop_small_links(ff: FormFactors, threshold: float) -> FormFactors:
     """F without the links below ``threshold`` (dimensionless); their row mass goes to ``dropped``.
 

@@ -30,7 +30,7 @@ import numpy as np
 import warp as wp
 
 from .errors import WarpradError
-from .formfactors import FormFactors
+from .formfactors import FormFactors, SparseRows, sparse_rows
 from .warp_setup import FORWARD_ONLY, init_warp
 
 wp.set_module_options(FORWARD_ONLY)
@@ -46,15 +46,6 @@ class SolveResult:
     relative_error_bound: float  # bound on max|B - B*| / max|B|
     contraction: float  # q = max_i rho_i * rowsum_i
     method: str = "gauss-seidel"
-
-
-@wp.struct
-class SparseRows:
-    """F in CSR, as the solver kernels see it."""
-
-    indptr: wp.array(dtype=wp.int32)
-    indices: wp.array(dtype=wp.int32)
-    values: wp.array(dtype=wp.float32)
 
 
 @wp.func
@@ -148,10 +139,7 @@ class _System:
     def __init__(self, ff: FormFactors, rho, emission, area, device, precision):
         self.device = init_warp(device)
         self.np_type, self.wp_type = PRECISIONS[precision]
-        self.csr = SparseRows()
-        self.csr.indptr = wp.array(ff.indptr.astype(np.int32), device=self.device)
-        self.csr.indices = wp.array(ff.indices, device=self.device)
-        self.csr.values = wp.array(ff.values, device=self.device)
+        self.csr = sparse_rows(ff.indptr, ff.indices, ff.values, self.device)
         self.rho = wp.array(rho.astype(self.np_type), device=self.device)
         self.emission = wp.array(emission.astype(self.np_type), device=self.device)
         self.shape = emission.shape

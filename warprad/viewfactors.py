@@ -32,7 +32,7 @@ import scipy.sparse as sp
 import warp as wp
 
 from .errors import WarpradError
-from .formfactors import FormFactors, PatchGeometry, RayScene
+from .formfactors import FormFactors, PatchGeometry, RayScene, SparseRows, sparse_rows
 from .warp_setup import FORWARD_ONLY, over_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
@@ -211,31 +211,14 @@ def _rows(scene: RayScene, lo: int, hi: int, plane_eps: float):
     return count, indices.numpy()[used], values.numpy()[used]
 
 
-@wp.struct
-class RowSet:
-    """A CSR matrix as the assembly kernels read it."""
-
-    indptr: wp.array(dtype=wp.int32)
-    indices: wp.array(dtype=wp.int32)
-    values: wp.array(dtype=wp.float32)
-
-
-def _row_set(indptr, indices, values, device) -> RowSet:
-    rows = RowSet()
-    rows.indptr = wp.array(np.asarray(indptr, dtype=np.int32), dtype=wp.int32, device=device)  # nnz < 2^31: checked
-    rows.indices = wp.array(np.asarray(indices, dtype=np.int32), dtype=wp.int32, device=device)
-    rows.values = wp.array(np.asarray(values, dtype=np.float32), dtype=wp.float32, device=device)
-    return rows
-
-
 @wp.func
-def mirrored(lower: RowSet, area: wp.array(dtype=wp.float64), i: int, k: int) -> wp.float32:
+def mirrored(lower: SparseRows, area: wp.array(dtype=wp.float64), i: int, k: int) -> wp.float32:
     """F_ij from F_ji (row j of the upper half, read here as row i of its transpose): A_j F_ji / A_i."""
     return wp.float32(wp.float64(lower.values[k]) * area[lower.indices[k]] / area[i])
 
 
 @wp.kernel
-def analytic_row_sums(upper: RowSet, lower: RowSet, area: wp.array(dtype=wp.float64), sums: wp.array(dtype=wp.float64)):
+def analytic_row_sums(upper: SparseRows, lower: SparseRows, area: wp.array(dtype=wp.float64), sums: wp.array(dtype=wp.float64)):
     i = wp.tid()
     total = wp.float64(0.0)
     for k in range(lower.indptr[i], lower.indptr[i + 1]):
@@ -246,8 +229,8 @@ def analytic_row_sums(upper: RowSet, lower: RowSet, area: wp.array(dtype=wp.floa
 
 
 @wp.kernel
-def merge_rows(upper: RowSet, lower: RowSet, area: wp.array(dtype=wp.float64), rays: RowSet, use_analytic: wp.array(dtype=wp.int32),
-               out: RowSet):
+def merge_rows(upper: SparseRows, lower: SparseRows, area: wp.array(dtype=wp.float64), rays: SparseRows,
+               use_analytic: wp.array(dtype=wp.int32), out: SparseRows):
     """Row i from the analytic halves (columns < i, then > i: already in order) or from the rays."""
     i = wp.tid()
     o = out.indptr[i]
@@ -284,8 +267,9 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, 
         raise WarpradError(None, f"{2 * indptr[-1]} analytic view-factor links exceed int32 indexing: use fewer patches")
     # Row j's factors to i > j, read as CSC, are column i: the other half's sources, in order.
     transposed = sp.csr_matrix((vals, cols, indptr), shape=(n, n)).tocsc()
-    upper = _row_set(indptr, cols, vals, dev)
-    lower = _row_set(transposed.indptr, transposed.indices, transposed.data, dev)
+    upper = sparse_rows(indptr, cols, vals, dev)
+    lower = sparse_rows(transposed.indptr, transposed.indices, transposed.data, dev)
+    analytic_count = counts + np.diff(transposed.indptr)
     del transposed
     area = wp.array(np.maximum(np.asarray(patch_area, dtype=np.float64), 1e-300), dtype=wp.float64, device=dev)
     sums = wp.zeros(n, dtype=wp.float64, device=dev)
@@ -295,10 +279,9 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, 
     unoccluded = np.abs(sums.numpy() - ray_sum) <= tolerance + 3 * standard_error
     if ray_ff.covered is not None:
         unoccluded &= ray_ff.covered == 0
-    analytic_count = np.diff(upper.indptr.numpy()) + np.diff(lower.indptr.numpy())
     out_indptr = np.concatenate([[0], np.cumsum(np.where(unoccluded, analytic_count, np.diff(ray_ff.indptr)))]).astype(np.int64)
-    out = _row_set(out_indptr, np.empty(out_indptr[-1], np.int32), np.empty(out_indptr[-1], np.float32), dev)
-    rays = _row_set(ray_ff.indptr, ray_ff.indices, ray_ff.values, dev)
+    out = sparse_rows(out_indptr, np.empty(out_indptr[-1], np.int32), np.empty(out_indptr[-1], np.float32), dev)
+    rays = sparse_rows(ray_ff.indptr, ray_ff.indices, ray_ff.values, dev)
     wp.launch(merge_rows, dim=n, inputs=[upper, lower, area, rays, wp.array(unoccluded.astype(np.int32), device=dev)], outputs=[out],
               device=dev)
     return replace(ray_ff, indptr=out_indptr, indices=out.indices.numpy(), values=out.values.numpy(), analytic=unoccluded)
