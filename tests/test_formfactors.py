@@ -2,11 +2,13 @@
 
 import numpy as np
 import pytest
+import warp as wp
 
 import warprad
 from conftest import author_stage, box_faces, parallel_rectangles_ff, perpendicular_rectangles_ff
 
 from warprad.authoring import glowing_wall_stage
+from warprad.formfactors import PatchGeometry, RayScene, front_hit
 
 
 def face_form_factors(result):
@@ -115,3 +117,54 @@ def test_row_sums_with_empty_rows_match_float64_sums():
     ff = FormFactors(indptr, np.zeros(len(values), np.int32), values, None, None, rays_per_patch=1, rays_cast=0)
     expected = [values[a:b].astype(np.float64).sum() for a, b in zip(indptr[:-1], indptr[1:])]
     np.testing.assert_array_equal(ff.row_sums(), expected)
+
+
+@wp.kernel
+def _front_hits(geo: PatchGeometry, origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3), hits: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    hits[i] = front_hit(geo, origins[i], directions[i])
+
+
+def _aimed_hits(patches, offset_rel):
+    """The patch front_hit finds from just in front of each patch's centroid, looking back at it."""
+    rs = RayScene(patches, "cpu")
+    centroid = patches.vertices[patches.corners].mean(axis=1) - rs.centre
+    as_vec3 = lambda a: wp.array(np.asarray(a, dtype=np.float32), dtype=wp.vec3)  # noqa: E731
+    hits = wp.zeros(patches.count, dtype=wp.int32)
+    origins = as_vec3(centroid + patches.normal * offset_rel * rs.diagonal)
+    wp.launch(_front_hits, dim=patches.count, inputs=[rs.geometry, origins, as_vec3(-patches.normal)], outputs=[hits])
+    return hits.numpy(), rs
+
+
+@pytest.mark.parametrize("refine, size_rel", [(False, 1 / 24), (True, 1 / 24), (False, 2.0)])
+def test_ray_surface_hits_the_patch_under_every_centroid(refine, size_rel):
+    """Rays trace the source triangles; the hit's barycentrics must name the patch itself, for every k."""
+    from warprad.cli import DEFAULT_STAGE
+    from warprad.patches import make_patches
+    from warprad.usd_in import read_scene
+
+    scene = read_scene(DEFAULT_STAGE)
+    factor = np.random.default_rng(3).integers(1, 4, scene.face_count) if refine else None
+    patches = make_patches(scene, size_rel * scene.diagonal(), face_refinement=factor)
+    hits, rs = _aimed_hits(patches, 1e-4)
+    assert len(rs.points) // 3 < patches.count or size_rel > 1
+    np.testing.assert_array_equal(hits, np.arange(patches.count))
+
+
+def test_ray_surface_gives_double_sided_backs_their_twins(tmp_path):
+    from pxr import Usd, UsdGeom
+
+    from warprad.patches import make_patches
+    from warprad.usd_in import read_scene
+
+    ring = [(np.cos(2 * np.pi * k / 64), np.sin(2 * np.pi * k / 64), 0.0) for k in range(64)]  # remeshed by the lattice
+    quad = [(-1, -1, 2), (1, -1, 2), (1, 1, 2), (-1, 1, 2)]  # gridded
+    path = author_stage(tmp_path / "sheets.usda", [{"name": "Disk", "faces": [ring]}, {"name": "Sheet", "faces": [quad]}])
+    stage = Usd.Stage.Open(str(path))
+    for name in ("Disk", "Sheet"):
+        UsdGeom.Mesh(stage.GetPrimAtPath(f"/World/{name}")).CreateDoubleSidedAttr(True)
+    stage.Save()
+    patches = make_patches(read_scene(path), 0.2)
+    assert (patches.twin >= 0).all()
+    hits, _ = _aimed_hits(patches, 1e-4)
+    np.testing.assert_array_equal(hits, np.arange(patches.count))  # backs (the second half) included

@@ -1,8 +1,9 @@
 """Render the bake from the stage's camera with a Warp ray-cast kernel.
 
-Each pixel's primary ray finds the closest patch; its colour interpolates the
-patch's three Cohen-Greenberg vertex values with the hit's barycentrics; back
-faces are see-through (surfaces are one-sided), so a closed room can be
+Each pixel's primary ray finds the closest patch on the ray surface; its
+colour interpolates the patch's three Cohen-Greenberg vertex values with the
+hit point's barycentrics on the patch; back faces are see-through (surfaces
+are one-sided, and a doubleSided face shows its twin), so a closed room can be
 looked into from an outside camera. The
 image is tone-mapped like displayColor (linear x display scale, clipped) and
 then sRGB-encoded. Without a camera, an automatic three-quarter view frames the
@@ -14,6 +15,7 @@ import math
 import numpy as np
 import warp as wp
 
+from .formfactors import PatchGeometry, patch_at
 from .scene import Camera
 from .warp_setup import FORWARD_ONLY
 
@@ -24,7 +26,7 @@ MAX_BACK_FACES = 8  # back faces a primary ray may pass through before it gives 
 
 @wp.kernel
 def render_radiosity(
-    mesh: wp.uint64,
+    geo: PatchGeometry,
     corner_value0: wp.array(dtype=wp.vec3),
     corner_value1: wp.array(dtype=wp.vec3),
     corner_value2: wp.array(dtype=wp.vec3),
@@ -48,18 +50,37 @@ def render_radiosity(
     remaining = max_distance
     colour = wp.vec3(0.0)
     for _layer in range(MAX_BACK_FACES):
-        query = wp.mesh_query_ray(mesh, origin, d, remaining)
+        query = wp.mesh_query_ray(geo.mesh, origin, d, remaining)
         if not query.result:
             break
-        f = query.face
-        if query.sign > 0.0:
-            colour = corner_value0[f] * query.u + corner_value1[f] * query.v + corner_value2[f] * (1.0 - query.u - query.v)
+        f = patch_at(geo, query.face, query.u, query.v)
+        if query.sign <= 0.0:
+            f = geo.twins[f]
+        if f >= 0:
+            w = patch_weights(geo, f, origin + d * query.t)
+            colour = corner_value0[f] * w[0] + corner_value1[f] * w[1] + corner_value2[f] * w[2]
             break
         # Surfaces are one-sided: look through back faces (into a closed room from outside).
         step = query.t + skip_distance
         origin = origin + d * step
         remaining = remaining - step
     image[y, x] = colour
+
+
+@wp.func
+def patch_weights(geo: PatchGeometry, f: int, x: wp.vec3) -> wp.vec3:
+    """Barycentric weights of point ``x`` on patch ``f``'s corners (a third each if it is degenerate)."""
+    a = geo.corner0[f]
+    e1 = geo.corner1[f] - a
+    e2 = geo.corner2[f] - a
+    r = x - a
+    d11, d12, d22 = wp.dot(e1, e1), wp.dot(e1, e2), wp.dot(e2, e2)
+    det = d11 * d22 - d12 * d12
+    if det <= 0.0:
+        return wp.vec3(1.0 / 3.0)
+    w1 = (d22 * wp.dot(r, e1) - d12 * wp.dot(r, e2)) / det
+    w2 = (d11 * wp.dot(r, e2) - d12 * wp.dot(r, e1)) / det
+    return wp.vec3(1.0 - w1 - w2, w1, w2)
 
 
 def auto_camera(lo, hi, up_axis="Y") -> Camera:
@@ -94,7 +115,7 @@ def render_preview(result, resolution=512) -> np.ndarray:
         render_radiosity,
         dim=(height, width),
         inputs=[
-            rs.mesh.id, *values, wp.vec3(*(camera.position - rs.centre)), wp.vec3(*camera.forward),
+            rs.geometry, *values, wp.vec3(*(camera.position - rs.centre)), wp.vec3(*camera.forward),
             wp.vec3(*camera.right), wp.vec3(*camera.up), camera.tan_half_width, camera.tan_half_height,
             distance_to_scene + 2.0 * rs.diagonal, rs.ray_offset,
         ],
