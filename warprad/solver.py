@@ -14,7 +14,9 @@ c = sum_i A_i r_i / sum_i A_i (1 - rho_i s_i) (r the residual, s the row sums),
 which makes a closed room at rho = 0.999 converge in a few sweeps.
 
 Methods: "gauss-seidel" (default; "sor" with ``omega`` != 1 over-relaxes) runs
-its rows in order on one thread, "jacobi" updates all rows in parallel.
+its rows in order on one thread, "jacobi" updates all rows in parallel. Each
+row's links are read once for all its channels (1 or 3), and the residual that
+decides when to stop is computed on every CPU core.
 Precision: F is stored as float32, which is exact for its values (hit counts
 / rays_per_patch, dyadic when rays_per_patch is a power of two, and any count
 below 2^24). B, E, rho and every sum are float64 by default: in float32 the
@@ -26,12 +28,14 @@ residual stalls near 1e-4 of E and the solve cannot reach a 1e-5 tolerance
 from dataclasses import dataclass
 from typing import Any
 
+import os
+
 import numpy as np
 import warp as wp
 
 from .errors import WarpradError
 from .formfactors import FormFactors, SparseRows, sparse_rows
-from .warp_setup import FORWARD_ONLY, init_warp
+from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -49,27 +53,38 @@ class SolveResult:
 
 
 @wp.func
-def gather(rows: SparseRows, radiosity: wp.array2d(dtype=Any), i: int, c: int, skip_self: int):
-    """(sum_j F_ij B_j over j != i when skip_self, F_ii), accumulated in B's precision."""
-    zero = type(radiosity[i, c])(0.0)
-    gathered = zero
+def gather(rows: SparseRows, radiosity: wp.array2d(dtype=Any), i: int, skip_self: int):
+    """(sum_j F_ij B_j for channels 0, 1, 2 over j != i when skip_self, F_ii), in B's precision.
+
+    One pass over the row serves every channel (1 or 3): the links are read once.
+    """
+    zero = type(radiosity[i, 0])(0.0)
+    g0 = zero
+    g1 = zero
+    g2 = zero
     self_factor = zero
+    rgb = radiosity.shape[1] == 3
     for k in range(rows.indptr[i], rows.indptr[i + 1]):
         j = rows.indices[k]
         f = type(zero)(rows.values[k])
         if j == i and skip_self != 0:
             self_factor += f
         else:
-            gathered += f * radiosity[j, c]
-    return gathered, self_factor
+            g0 += f * radiosity[j, 0]
+            if rgb:
+                g1 += f * radiosity[j, 1]
+                g2 += f * radiosity[j, 2]
+    return g0, g1, g2, self_factor
 
 
 @wp.func
-def solved_row(rows: SparseRows, rho: wp.array2d(dtype=Any), emission: wp.array2d(dtype=Any), radiosity: wp.array2d(dtype=Any),
-               i: int, c: int):
-    """Row i solved for B_i with the other B_j held: (E_i + rho_i sum_j F_ij B_j) / (1 - rho_i F_ii)."""
-    gathered, self_factor = gather(rows, radiosity, i, c, 1)
-    return (emission[i, c] + rho[i, c] * gathered) / (type(gathered)(1.0) - rho[i, c] * self_factor)
+def channel(c: int, g0: Any, g1: Any, g2: Any):
+    g = g0
+    if c == 1:
+        g = g1
+    elif c == 2:
+        g = g2
+    return g
 
 
 @wp.kernel
@@ -82,10 +97,13 @@ def gauss_seidel_sweep(
 ):
     # One thread walks the rows in order: each row sees the rows above it
     # already updated, which is what makes this Gauss-Seidel and not Jacobi.
+    # Row i is solved for B_i with the other B_j held: (E_i + rho_i sum_j F_ij B_j) / (1 - rho_i F_ii).
     n = rows.indptr.shape[0] - 1
+    one = type(omega)(1.0)
     for i in range(n):
+        g0, g1, g2, self_factor = gather(rows, radiosity, i, 1)
         for c in range(radiosity.shape[1]):
-            solved = solved_row(rows, rho, emission, radiosity, i, c)
+            solved = (emission[i, c] + rho[i, c] * channel(c, g0, g1, g2)) / (one - rho[i, c] * self_factor)
             radiosity[i, c] = radiosity[i, c] + omega * (solved - radiosity[i, c])
 
 
@@ -97,8 +115,11 @@ def jacobi_sweep(
     radiosity: wp.array2d(dtype=Any),
     updated: wp.array2d(dtype=Any),
 ):
-    i, c = wp.tid()
-    updated[i, c] = solved_row(rows, rho, emission, radiosity, i, c)
+    i = wp.tid()
+    g0, g1, g2, self_factor = gather(rows, radiosity, i, 1)
+    one = type(self_factor)(1.0)
+    for c in range(radiosity.shape[1]):
+        updated[i, c] = (emission[i, c] + rho[i, c] * channel(c, g0, g1, g2)) / (one - rho[i, c] * self_factor)
 
 
 @wp.kernel
@@ -107,11 +128,13 @@ def radiosity_residual(
     rho: wp.array2d(dtype=Any),
     emission: wp.array2d(dtype=Any),
     radiosity: wp.array2d(dtype=Any),
+    first_row: int,
     residual: wp.array2d(dtype=Any),
 ):
-    i, c = wp.tid()
-    gathered, self_factor = gather(rows, radiosity, i, c, 0)
-    residual[i, c] = emission[i, c] + rho[i, c] * gathered - radiosity[i, c]
+    i = first_row + wp.tid()
+    g0, g1, g2, self_factor = gather(rows, radiosity, i, 0)
+    for c in range(radiosity.shape[1]):
+        residual[i, c] = emission[i, c] + rho[i, c] * channel(c, g0, g1, g2) - radiosity[i, c]
 
 
 @wp.kernel
@@ -125,7 +148,7 @@ def _declare_overloads(scalar):
     matrix = wp.array2d(dtype=scalar)
     wp.overload(gauss_seidel_sweep, {"rho": matrix, "emission": matrix, "omega": scalar, "radiosity": matrix})
     wp.overload(jacobi_sweep, {"rho": matrix, "emission": matrix, "radiosity": matrix, "updated": matrix})
-    wp.overload(radiosity_residual, {"rho": matrix, "emission": matrix, "radiosity": matrix, "residual": matrix})
+    wp.overload(radiosity_residual, {"rho": matrix, "emission": matrix, "radiosity": matrix, "first_row": int, "residual": matrix})
     wp.overload(add_per_channel, {"correction": wp.array(dtype=scalar), "radiosity": matrix})
 
 
@@ -149,7 +172,13 @@ class _System:
         self.coarse_diagonal = weights @ (1.0 - rho * ff.row_sums()[:, None])
 
     def residual(self, radiosity, out):
-        wp.launch(radiosity_residual, dim=self.shape, inputs=[self.csr, self.rho, self.emission, radiosity], outputs=[out], device=self.device)
+        """E + rho F B - B, its rows split over the CPU cores (each range writes only its own)."""
+
+        def rows(lo, hi):
+            inputs = [self.csr, self.rho, self.emission, radiosity, lo]
+            wp.launch(radiosity_residual, dim=hi - lo, inputs=inputs, outputs=[out], device=self.device)
+
+        over_row_ranges(self.device, __name__, self.shape[0], -(-self.shape[0] // (os.cpu_count() or 1)), rows)
         return out.numpy()
 
     def correct(self, residual, radiosity):
@@ -166,6 +195,8 @@ def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iteratio
         raise WarpradError(source, f"unknown solver method '{method}' (choose from {', '.join(METHODS)})")
     rho = np.ascontiguousarray(rho, dtype=np.float64)
     emission = np.ascontiguousarray(emission, dtype=np.float64)
+    if emission.ndim != 2 or emission.shape[1] not in (1, 3):
+        raise WarpradError(source, f"radiosity needs 1 (grey) or 3 (RGB) channels per patch, not shape {emission.shape}")
     contraction = float(np.max(rho.max(axis=1) * ff.row_sums(), initial=0.0))
     scale = float(np.abs(emission).max(initial=0.0))
     if scale == 0.0:
@@ -179,7 +210,7 @@ def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iteratio
     relative = np.inf
     for sweep in range(1, max_iterations + 1):
         if method == "jacobi":
-            wp.launch(jacobi_sweep, dim=system.shape, inputs=[system.csr, system.rho, system.emission, b], outputs=[spare], device=system.device)
+            wp.launch(jacobi_sweep, dim=system.shape[0], inputs=[system.csr, system.rho, system.emission, b], outputs=[spare], device=system.device)
             b, spare = spare, b
         else:
             wp.launch(gauss_seidel_sweep, dim=1, inputs=[system.csr, system.rho, system.emission, relax], outputs=[b], device=system.device)
