@@ -8,7 +8,7 @@ import warprad
 from conftest import author_stage, box_faces, parallel_rectangles_ff, perpendicular_rectangles_ff
 
 from warprad.authoring import glowing_wall_stage
-from warprad.formfactors import PatchGeometry, RayScene, front_hit
+from warprad.formfactors import PatchGeometry, RayScene, front_hit_distance
 
 
 def face_form_factors(result):
@@ -122,7 +122,8 @@ def test_row_sums_with_empty_rows_match_float64_sums():
 @wp.kernel
 def _front_hits(geo: PatchGeometry, origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3), hits: wp.array(dtype=wp.int32)):
     i = wp.tid()
-    hits[i] = front_hit(geo, origins[i], directions[i])
+    hit, distance = front_hit_distance(geo, origins[i], directions[i])
+    hits[i] = hit
 
 
 def _aimed_hits(patches, offset_rel):

@@ -41,6 +41,7 @@ RAY_ESCAPED = -1
 RAY_BLOCKED = -2
 RAY_COVERED = -3  # started at a point buried under other geometry (e.g. floor under a block)
 COVER_PROBE_TILT = 0.5  # cos of the probes' tilt from the normal (60 degrees)
+COVER_PROBES = 5  # the normal and four tilted probes
 # Rays per kernel launch: small enough that the launches balance across the CPU threads
 # (3 launches on 2 cores left one idle a third of the time), large next to the ~30 us launch cost.
 RAYS_PER_LAUNCH = 1 << 18
@@ -169,14 +170,26 @@ def cast_patch_rays(
     t = wp.normalize(geo.corner1[i] - a)
     d = cosine_direction(u[2], u[3], n, t, wp.cross(n, t))
     origin = p + n * geo.ray_offset
-    hit, distance = front_hit_distance(geo, origin, d)
+    hit = RAY_BLOCKED
+    distance = float(0.0)
+    # The ray (cast 0), then while everything met is a back face the cover probes
+    # (1-5). One call site: Warp inlines the ray query at each, and the kernel's
+    # cold compile was 3.4 s with the probes in their own function.
+    cast = int(0)
+    while cast <= COVER_PROBES:
+        found, found_at = front_hit_distance(geo, origin, probe_direction(cast, d, n, t))
+        if cast == 0:
+            hit = found
+            distance = found_at
+        if found != RAY_BLOCKED:
+            break
+        cast += 1
+    if cast > COVER_PROBES:
+        hit = RAY_COVERED
     if hit >= 0 and emitters.light_samples > 0.0:
         if emitters.area_pdf[hit] > 0.0:
             share = mis_direct(emitters, hit, wp.dot(d, n), -wp.dot(d, geo.normals[hit]), distance * distance, False)
             wp.atomic_add(emitter_share, local, share)  # one launch per output array: safe on CPU threads
-    if hit == RAY_BLOCKED:
-        if back_face_everywhere(geo, origin, n, t, wp.cross(n, t)):
-            hit = RAY_COVERED
     hit_patch[tid] = hit
 
 
@@ -218,28 +231,20 @@ def patch_at(geo: PatchGeometry, face: int, u: float, v: float, point: wp.vec3) 
 
 
 @wp.func
-def front_hit(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3) -> int:
-    hit, distance = front_hit_distance(geo, origin, d)
-    return hit
-
-
-@wp.func
-def back_face_everywhere(geo: PatchGeometry, origin: wp.vec3, n: wp.vec3, t: wp.vec3, b: wp.vec3) -> bool:
-    """True when the normal and four 60-degree probes all hit back faces: the point is buried."""
-    if front_hit(geo, origin, n) != RAY_BLOCKED:
-        return False
-    sin_tilt = wp.sqrt(1.0 - COVER_PROBE_TILT * COVER_PROBE_TILT)
-    for k in range(4):
-        side = t
-        if k == 1:
-            side = b
-        elif k == 2:
-            side = -t
-        elif k == 3:
-            side = -b
-        if front_hit(geo, origin, COVER_PROBE_TILT * n + sin_tilt * side) != RAY_BLOCKED:
-            return False
-    return True
+def probe_direction(cast: int, ray: wp.vec3, n: wp.vec3, t: wp.vec3) -> wp.vec3:
+    """Cast 0 is the ray; the cover probes are the normal (1) and four 60-degree tilts (2-5)."""
+    if cast == 0:
+        return ray
+    if cast == 1:
+        return n
+    side = t
+    if cast == 3:
+        side = wp.cross(n, t)
+    elif cast == 4:
+        side = -t
+    elif cast == 5:
+        side = -wp.cross(n, t)
+    return COVER_PROBE_TILT * n + wp.sqrt(1.0 - COVER_PROBE_TILT * COVER_PROBE_TILT) * side
 
 
 class RayScene:
