@@ -7,7 +7,7 @@ import scipy.sparse.linalg
 
 from warprad.errors import WarpradError
 from warprad.formfactors import FormFactors
-from warprad.solver import solve_gauss_seidel
+from warprad.solver import solve_gauss_seidel, solve_radiosity
 
 
 def random_system(n=60, channels=3, seed=1, rho_max=0.95):
@@ -32,6 +32,23 @@ def test_gauss_seidel_matches_direct_solve():
         np.testing.assert_allclose(result.radiosity[:, c], direct, rtol=1e-8, atol=1e-12)
     assert result.iterations > 1
     assert result.relative_residual <= 1e-10
+
+
+@pytest.mark.parametrize("channels", [1, 3])
+@pytest.mark.parametrize("method, omega", [("gauss-seidel", 1.0), ("sor", 1.3), ("jacobi", 1.0)])
+def test_every_method_and_channel_count_matches_direct_solve(method, omega, channels):
+    ff, csr, rho, emission = random_system(channels=channels, seed=4)
+    result = solve_radiosity(ff, rho, emission, 1e-11, method=method, omega=omega)
+    for c in range(channels):
+        system = scipy.sparse.identity(ff.count) - scipy.sparse.diags(rho[:, c]) @ csr.astype(np.float64)
+        direct = scipy.sparse.linalg.spsolve(system.tocsc(), emission[:, c])
+        np.testing.assert_allclose(result.radiosity[:, c], direct, rtol=1e-8, atol=1e-12)
+
+
+def test_two_channels_are_refused():
+    ff, _, rho, emission = random_system(channels=2)
+    with pytest.raises(WarpradError, match="1 \\(grey\\) or 3 \\(RGB\\) channels"):
+        solve_gauss_seidel(ff, rho, emission)
 
 
 def test_error_bound_bounds_the_true_error():
