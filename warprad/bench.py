@@ -211,7 +211,7 @@ def scaling(quick):
             "'bake_s': sum(v for k, v in r.timings_s.items() if k != 'kernel_load'), "
             "'peak_rss_mb': peak_rss_mb()}))")
     rows = []
-    for rel in ([1 / 12, 1 / 40] if quick else [1 / 12, 1 / 40, 1 / 80, 1 / 120]):
+    for rel in ([1 / 12, 1 / 40] if quick else [1 / 12, 1 / 40, 1 / 80, 1 / 120, 1 / 170]):
         proc = subprocess.run([sys.executable, "-c", code, str(CORNELL), str(rel)], capture_output=True, text=True, check=True)
         rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         print(f"  {rows[-1]['patches']:8d} patches  {rows[-1]['bake_s']:8.2f} s  {rows[-1]['peak_rss_mb']:8.0f} MB", flush=True)
