@@ -13,8 +13,8 @@ from conftest import ROOT, author_stage
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
 
 
-def run_cli(*args, cwd):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+def run_cli(*args, cwd, **env_vars):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), **env_vars)
     return subprocess.run([sys.executable, "-m", "warprad", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
 
 
@@ -31,6 +31,16 @@ def test_default_bakes_the_bundled_cornell_box(tmp_path):
     assert image.shape == (512, 512, 3)
     left, right = image[:, :100].mean(axis=(0, 1)), image[:, -100:].mean(axis=(0, 1))
     assert left[0] > left[1] and right[1] > right[0]  # red wall on the left, green on the right
+
+
+def test_precompile_fills_the_kernel_cache_and_writes_nothing_else(tmp_path):
+    cache = tmp_path / "cache"
+    proc = run_cli("--precompile", cwd=tmp_path, WARP_CACHE_PATH=str(cache))
+    assert proc.returncode == 0, proc.stderr
+    assert str(cache) in proc.stdout.replace("\n", "")
+    modules = {p.name.split("_")[1].removeprefix("warprad.") for p in cache.glob("*/wp_warprad.*")}
+    assert modules == {"formfactors", "solver", "preview", "sky", "direct", "viewfactors"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache"]
 
 
 def test_output_goes_beside_the_input_by_default(tmp_path):

@@ -66,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", type=int, default=512, help="preview width in pixels")
     p.add_argument("--device", default=d.device, help="Warp device for the kernels, e.g. cpu or cuda:0")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress or summary")
+    p.add_argument("--precompile", action="store_true",
+                   help="compile every kernel into Warp's kernel cache (WARP_CACHE_PATH) and exit, e.g. when building a "
+                        "container image, so that the first bake does not wait for the compiler")
     return p
 
 
@@ -100,6 +103,21 @@ def _paths(args):
         output = Path(args.output) if args.output else stage.with_name(f"{stage.stem}.radiosity.usda")
     preview = None if args.no_preview else Path(args.preview) if args.preview else output.with_suffix(".png")
     return stage, output, preview
+
+
+def _precompile(device: str, quiet: bool) -> int:
+    import time
+
+    import warp as wp
+
+    from .pipeline import load_kernels
+    from .warp_setup import init_warp
+
+    start = time.perf_counter()
+    load_kernels(init_warp(device), analytic=True)
+    if not quiet:
+        print(f"warprad: kernels for {device} ready in {wp.config.kernel_cache_dir} ({time.perf_counter() - start:.1f} s)")
+    return 0
 
 
 class _Progress:
@@ -138,6 +156,8 @@ def _run(args) -> int:
     from .usd_out import check_output_path
 
     settings = _settings(args)
+    if args.precompile:
+        return _precompile(settings.device, args.quiet)
     stage, output, preview = _paths(args)
     check_output_path(output, stage if stage.exists() else None)
     if preview is not None:

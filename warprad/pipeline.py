@@ -113,6 +113,19 @@ class _Timer:
         self.timings_s[name] = self.timings_s.get(name, 0.0) + time.perf_counter() - start
 
 
+def load_kernels(device, analytic: bool = False):
+    """Compile every kernel module a bake launches, or load it from Warp's kernel cache, one module per core.
+
+    ``analytic`` adds warprad.viewfactors (otherwise compiled when first asked for).
+    """
+    modules = [formfactors, solver, preview, sky, direct]
+    if analytic:
+        from . import viewfactors
+
+        modules.append(viewfactors)
+    wp.force_load(device=device, modules=[wp.get_module(m.__name__) for m in modules], max_workers=os.cpu_count() or 1)
+
+
 def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **overrides) -> BakeResult:
     """Bake radiosity for a USD stage (a ``Usd.Stage`` or a file path).
 
@@ -125,9 +138,7 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         scene = read_scene(stage_or_path, settings.time)
     with timer.stage("kernel_load"):
         device = init_warp(settings.device)
-        # Compile (or load from the cache) every kernel module at once, one per core.
-        modules = [wp.get_module(m.__name__) for m in (formfactors, solver, preview, sky, direct)]
-        wp.force_load(device=device, modules=modules, max_workers=os.cpu_count() or 1)
+        load_kernels(device)
     patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
     if not patch_size > 0:
         raise WarpradError(scene.source_path, "the scene has no extent (all points coincide)")

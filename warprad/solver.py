@@ -40,6 +40,10 @@ from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
 wp.set_module_options(FORWARD_ONLY)
 
 METHODS = ("gauss-seidel", "sor", "jacobi")
+# Below this many links a residual pass (~3 ns a link) is shorter than starting the
+# threads that would share it (~1.5 ms): a 588-patch furnace's 723 sweeps took 1.55 s
+# threaded against 0.63 s on one core.
+PARALLEL_RESIDUAL_LINKS = 1 << 20
 
 
 @dataclass
@@ -178,7 +182,8 @@ class _System:
             inputs = [self.csr, self.rho, self.emission, radiosity, lo]
             wp.launch(radiosity_residual, dim=hi - lo, inputs=inputs, outputs=[out], device=self.device)
 
-        over_row_ranges(self.device, __name__, self.shape[0], -(-self.shape[0] // (os.cpu_count() or 1)), rows)
+        threads = (os.cpu_count() or 1) if self.csr.indices.shape[0] >= PARALLEL_RESIDUAL_LINKS else 1
+        over_row_ranges(self.device, __name__, self.shape[0], -(-self.shape[0] // threads), rows)
         return out.numpy()
 
     def correct(self, residual, radiosity):
