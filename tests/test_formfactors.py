@@ -166,6 +166,6 @@ def test_ray_surface_gives_double_sided_backs_their_twins(tmp_path):
         UsdGeom.Mesh(stage.GetPrimAtPath(f"/World/{name}")).CreateDoubleSidedAttr(True)
     stage.Save()
     patches = make_patches(read_scene(path), 0.2)
-    assert (patches.twin >= 0).all() and set(patches.ray_subdivisions) == {0, 15}  # the disk's lattice, the sheet's grid
+    assert (patches.twin >= 0).all() and set(patches.ray_subdivisions) == {1, 15}  # the disk's lattice, the sheet's grid
     hits, _ = _aimed_hits(patches, 1e-4)
     np.testing.assert_array_equal(hits, np.arange(patches.count))  # backs (the second half) included

@@ -133,8 +133,6 @@ class PatchGeometry:
     mesh: wp.uint64
     ray_first_patch: wp.array(dtype=wp.int32)
     ray_subdivisions: wp.array(dtype=wp.int32)
-    lattice_mesh: wp.uint64  # the remeshed faces' front patches (0 when there are none)
-    lattice_patches: wp.array(dtype=wp.int32)
     corner0: wp.array(dtype=wp.vec3)
     corner1: wp.array(dtype=wp.vec3)
     corner2: wp.array(dtype=wp.vec3)
@@ -200,8 +198,8 @@ def front_hit_distance(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3):
     hit = RAY_ESCAPED
     distance = float(0.0)
     if query.result:
+        hit = patch_at(geo, query.face, query.u, query.v)
         distance = query.t
-        hit = patch_at(geo, query.face, query.u, query.v, origin + d * distance)
         if wp.dot(d, geo.normals[hit]) >= 0.0:
             hit = geo.twins[hit]  # the back of a double-sided patch is its twin
         if hit < 0:
@@ -210,15 +208,12 @@ def front_hit_distance(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3):
 
 
 @wp.func
-def patch_at(geo: PatchGeometry, face: int, u: float, v: float, point: wp.vec3) -> int:
-    """The patch under ``point``, at (u, v) on ray triangle ``face`` (Warp's barycentrics: weights of corners 0 and 1)."""
+def patch_at(geo: PatchGeometry, face: int, u: float, v: float) -> int:
+    """The patch under the point (u, v) of ray triangle ``face`` (Warp's barycentrics: weights of corners 0 and 1)."""
     k = geo.ray_subdivisions[face]
     first = geo.ray_first_patch[face]
     if k == 1:
         return first
-    if k == 0:  # a remeshed face: its lattice patch nearest the point (at distance ~0)
-        near = wp.mesh_query_point_no_sign(geo.lattice_mesh, point, geo.max_distance)
-        return geo.lattice_patches[near.face]
     # Grid coordinates of patches._template: i steps towards corner 1, j towards corner 2.
     x = v * float(k)
     y = (1.0 - u - v) * float(k)
@@ -262,11 +257,9 @@ class RayScene:
         self.centre = 0.5 * (lo + hi)
         self.diagonal = float(np.linalg.norm(hi - lo)) or 1.0
         local = (patches.vertices - self.centre).astype(np.float32)
-        ray_triangles, ray_first_patch, ray_subdivisions, lattice_patches = ray_surface(patches)
+        ray_triangles, ray_first_patch, ray_subdivisions = ray_surface(patches)
         self.points = wp.array((ray_triangles.reshape(-1, 3) - self.centre).astype(np.float32), dtype=wp.vec3, device=self.device)
-        self.mesh = self._mesh(self.points)
-        lattice_points = local[patches.corners[lattice_patches]].reshape(-1, 3)
-        self.lattice_mesh = self._mesh(wp.array(lattice_points, dtype=wp.vec3, device=self.device)) if len(lattice_patches) else None
+        self.mesh = wp.Mesh(points=self.points, indices=wp.array(np.arange(3 * len(ray_triangles), dtype=np.int32), device=self.device))
         self.count = patches.count
         # Scene-relative, well above float32 rounding of centred coordinates (~6e-8 * diagonal).
         self.ray_offset = 1e-5 * self.diagonal
@@ -276,17 +269,12 @@ class RayScene:
         as_vec3 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.float32), dtype=wp.vec3, device=self.device)  # noqa: E731
         g = self.geometry = PatchGeometry()
         g.mesh, g.ray_offset, g.max_distance = self.mesh.id, self.ray_offset, self.max_distance
-        as_int32 = lambda a: wp.array(np.asarray(a, dtype=np.int32), dtype=wp.int32, device=self.device)  # noqa: E731
-        g.ray_first_patch, g.ray_subdivisions = as_int32(ray_first_patch), as_int32(ray_subdivisions)
-        g.lattice_mesh = self.lattice_mesh.id if self.lattice_mesh else 0
-        g.lattice_patches = as_int32(lattice_patches)
+        g.ray_first_patch = wp.array(ray_first_patch.astype(np.int32), dtype=wp.int32, device=self.device)
+        g.ray_subdivisions = wp.array(ray_subdivisions.astype(np.int32), dtype=wp.int32, device=self.device)
         g.corner0, g.corner1, g.corner2 = (as_vec3(corners[:, c]) for c in range(3))
         g.normals = as_vec3(patches.normal)
         g.seed_keys = wp.array(patches.seed_key.view(np.int32), dtype=wp.int32, device=self.device)
         g.twins = wp.array(twin.astype(np.int32), dtype=wp.int32, device=self.device)
-
-    def _mesh(self, points):
-        return wp.Mesh(points=points, indices=wp.array(np.arange(len(points), dtype=np.int32), device=self.device))
 
 
 def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, device="cpu", progress=None, ray_scene=None,

@@ -39,15 +39,14 @@ class Patches:
     # triangle's corners (n, 3 corners, 3 weights): for UVs, normals and textures.
     triangle: np.ndarray | None = None
     bary: np.ndarray | None = None
-    # The surface rays are traced against (warprad.formfactors): the source triangles,
-    # fewer than the patches where faces are large. Ray triangle t is cut
-    # k = ray_subdivisions[t] times per edge into the patches ray_first_patch[t] +
-    # (0 .. k^2 - 1), in _template order; k = 0: a remeshed face's triangle, whose
-    # patch is the nearest of lattice_patches. None: each front patch traces as itself.
+    # The surface rays are traced against (warprad.formfactors): triangles whose union
+    # is the front patches, fewer than the patches where source faces are large.
+    # Ray triangle t is cut k = ray_subdivisions[t] times per edge into the patches
+    # ray_first_patch[t] + (0 .. k^2 - 1), in _template order (k = 1: the patch itself).
+    # None: each front patch is its own ray triangle.
     ray_triangles: np.ndarray | None = None  # (m, 3, 3) float64 world positions
     ray_first_patch: np.ndarray | None = None  # (m,) int64
     ray_subdivisions: np.ndarray | None = None  # (m,) int64
-    lattice_patches: np.ndarray | None = None  # (l,) int64 front patches of remeshed faces
 
     @property
     def count(self) -> int:
@@ -80,31 +79,32 @@ def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0
     patches = Patches(vertices, corners, scene.triangle_face[patch_tri], 0.5 * length, normal, vertex_source, patch_size, seed_key)
     patches.twin = np.full(patches.count, -1, dtype=np.int64)
     patches.triangle, patches.bary = patch_tri, bary
-    _set_ray_surface(patches, tri_pos, grid_groups, np.flatnonzero(remeshed[scene.triangle_face]))
+    _set_ray_surface(patches, tri_pos, grid_groups)
     if scene.face_double_sided is not None and scene.face_double_sided.any():
         _add_back_sides(patches, np.flatnonzero(scene.face_double_sided[patches.face]))
     return patches
 
 
-def _set_ray_surface(p: Patches, tri_pos, grid_groups, remeshed_triangles):
-    """Every source triangle traces as itself: gridded ones with their k, remeshed ones with k = 0."""
-    first, ks, firsts = 0, [], []
+def _set_ray_surface(p: Patches, tri_pos, grid_groups):
+    """Gridded source triangles trace as themselves; lattice patches (after them) as their own triangles."""
+    first, grid_tris, ks, firsts = 0, [], [], []
     for k, sel in grid_groups:
+        grid_tris.append(tri_pos[sel])
         ks.append(np.full(len(sel), k))
         firsts.append(first + np.arange(len(sel)) * k * k)
         first += len(sel) * k * k
-    p.lattice_patches = np.arange(first, p.count)  # the lattice pieces come after the grid's
-    p.ray_triangles = np.concatenate([tri_pos[sel] for _, sel in grid_groups] + [tri_pos[remeshed_triangles]])
-    p.ray_subdivisions = np.concatenate(ks + [np.zeros(len(remeshed_triangles), dtype=np.int64)]).astype(np.int64)
-    p.ray_first_patch = np.concatenate(firsts + [np.full(len(remeshed_triangles), -1)]).astype(np.int64)
+    lattice = np.arange(first, p.count)
+    p.ray_triangles = np.concatenate(grid_tris + [p.vertices[p.corners[lattice]]])
+    p.ray_subdivisions = np.concatenate(ks + [np.ones(len(lattice), dtype=np.int64)]).astype(np.int64)
+    p.ray_first_patch = np.concatenate(firsts + [lattice]).astype(np.int64)
 
 
 def ray_surface(p: Patches):
-    """(triangles (m, 3, 3), first patch (m,), subdivisions (m,), lattice patches (l,)) that rays are traced against."""
+    """(triangles (m, 3, 3), first patch (m,), subdivisions (m,)) of the surface rays are traced against."""
     if p.ray_triangles is not None:
-        return p.ray_triangles, p.ray_first_patch, p.ray_subdivisions, p.lattice_patches
+        return p.ray_triangles, p.ray_first_patch, p.ray_subdivisions
     front = np.flatnonzero((p.twin < 0) | (np.arange(p.count) < p.twin)) if p.twin is not None else np.arange(p.count)
-    return p.vertices[p.corners[front]], front, np.ones(len(front), dtype=np.int64), np.zeros(0, dtype=np.int64)
+    return p.vertices[p.corners[front]], front, np.ones(len(front), dtype=np.int64)
 
 
 def _add_back_sides(p: Patches, front):

@@ -53,7 +53,7 @@ def render_radiosity(
         query = wp.mesh_query_ray(geo.mesh, origin, d, remaining)
         if not query.result:
             break
-        f = patch_at(geo, query.face, query.u, query.v, origin + d * query.t)
+        f = patch_at(geo, query.face, query.u, query.v)
         if query.sign <= 0.0:
             f = geo.twins[f]
         if f >= 0:
