@@ -53,8 +53,8 @@ def ray_throughput(quick):
     """Warp closest-hit and any-hit against Embree on the same rays, per core, on two meshes.
 
     "patches": every patch a triangle (279 k on the full run), Warp's BVH against
-    Embree's on one mesh. "ray surface": what the bake traces (patches.ray_surface,
-    the box's 38 source triangles), both again. Each rate is the median over
+    Embree's on one mesh. "ray surface": what the bake traces (patches.ray_surface:
+    the box's gridded source triangles and its remeshed faces' patches), both again. Each rate is the median over
     rounds that take every measurement in turn, so a slow spell of this shared
     machine touches all of them alike.
     """

@@ -171,8 +171,9 @@ def cast_patch_rays(
     hit = RAY_BLOCKED
     distance = float(0.0)
     # The ray (cast 0), then while everything met is a back face the cover probes
-    # (1-5). One call site: Warp inlines the ray query at each, and the kernel's
-    # cold compile was 3.4 s with the probes in their own function.
+    # (1-5). One call site: Warp inlines the ray query at each, and with the probes
+    # in their own function (a range() loop, unrolled) the module took 3.4-3.6 s to
+    # compile instead of 2.4-2.5 s.
     cast = int(0)
     while cast <= COVER_PROBES:
         found, found_at = front_hit_distance(geo, origin, probe_direction(cast, d, n, t))
@@ -247,7 +248,7 @@ class RayScene:
 
     Rays are traced against the ray surface (patches.ray_surface): the source
     triangles, each holding its k x k patches, so a ray's cost does not grow
-    with the patch count where faces are large (the bundled box: 38 triangles
+    with the patch count where faces are large (the bundled box: 386 triangles
     for 8234 patches). The hit point's barycentrics give the patch (patch_at).
     """
 
