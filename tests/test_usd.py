@@ -87,6 +87,37 @@ def test_ngons_are_triangulated_and_mapped_back(tmp_path):
     assert np.bincount(scene.triangle_face).tolist() == [4, 2]
 
 
+# An L, listed from beside its reflex corner (1, 1): the fan from (2, 1) folds over the
+# missing quarter x, y > 1 and leaves half of the L's lower arm bare.
+L_SHAPE = [(2, 1, 0), (1, 1, 0), (1, 2, 0), (0, 2, 0), (0, 0, 0), (2, 0, 0)]
+L_HALVES = [[(0, 0, 0), (2, 0, 0), (2, 1, 0), (0, 1, 0)], [(0, 1, 0), (1, 1, 0), (1, 2, 0), (0, 2, 0)]]
+
+
+@pytest.mark.parametrize("orientation", ["rightHanded", "leftHanded"])
+def test_concave_polygons_are_ear_clipped_not_fanned(tmp_path, orientation):
+    from warprad.patches import make_patches
+
+    path = author_stage(tmp_path / "l.usda", [{"name": "L", "faces": [L_SHAPE], "orientation": orientation}])
+    scene = read_scene(path)
+    corners = scene.points[scene.triangles]
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    assert 0.5 * np.linalg.norm(cross, axis=1).sum() == pytest.approx(3.0, rel=1e-12)  # the L's area, no fold
+    assert len(set(np.sign(cross[:, 2]))) == 1  # one winding
+    assert make_patches(scene, 0.25).area.sum() == pytest.approx(3.0, rel=1e-9)
+
+
+def test_concave_face_bakes_like_its_convex_halves(tmp_path):
+    """Light received by an L-shaped face, exact view factors: as one concave face, as two rectangles."""
+    light = {"name": "Light", "faces": [[(0, 0, 1), (0, 2, 1), (2, 2, 1), (2, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}
+    received = []
+    for name, faces in (("one", [L_SHAPE]), ("halves", L_HALVES)):
+        path = author_stage(tmp_path / f"{name}.usda", [{"name": "L", "faces": faces, "diffuse": (0.5,) * 3}, light])
+        r = warprad.bake(path, form_factors="analytic", refine_threshold=None)
+        receiver = r.patches.face < len(faces)
+        received.append(float((r.patches.area * r.patch_radiosity[:, 0])[receiver].sum()))
+    assert received[0] == pytest.approx(received[1], rel=2e-3)
+
+
 def test_material_fallbacks(tmp_path):
     path = author_stage(tmp_path / "m.usda", [
         {"name": "Painted", "faces": [SQUARE], "display_color": (0.2, 0.4, 0.6)},

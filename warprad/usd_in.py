@@ -1,8 +1,9 @@
 """Read a USD stage into a :class:`~warprad.scene.Scene`.
 
 Every visible ``UsdGeom.Mesh`` of purpose ``default`` or ``render`` is read in
-world space (``UsdGeom.XformCache`` at the bake's time code), polygons are fan
-triangulated as Hydra does, and each triangle remembers its source face.
+world space (``UsdGeom.XformCache`` at the bake's time code), convex polygons are
+fan triangulated as Hydra does and concave ones ear-clipped, and each triangle
+remembers its source face.
 Triangles wind counter-clockwise around the face's front normal: a
 ``leftHanded`` orientation or a mirroring transform flips the winding.
 
@@ -16,6 +17,7 @@ receive on both sides.
 
 from pathlib import Path
 
+import mapbox_earcut
 import numpy as np
 import trimesh
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade
@@ -165,7 +167,7 @@ class _MeshReader:
     def _append(self, info, points, world, counts, indices, left_handed, holes, rho, emission, double_sided, mesh=None, textures=()):
         points_world = points @ world[:3, :3] + world[3, :3]
         flip = left_handed != (np.linalg.det(world[:3, :3]) < 0)
-        tris, tri_face, tri_fv = fan_triangulate(counts, indices, flip, holes)
+        tris, tri_face, tri_fv = triangulate(points, counts, indices, flip, holes)
         uv_name = next((t.uv_primvar for _, _, t in textures), "st")
         self.uvs.append(_corner_values(mesh, uv_name, counts, indices, tri_face, tri_fv, 2, self.time_code))
         normals = _corner_values(mesh, "normals", counts, indices, tri_face, tri_fv, 3, self.time_code)
@@ -269,6 +271,69 @@ def _hole_mask(mesh, counts, time_code) -> np.ndarray:
     mask = np.zeros(len(counts), dtype=bool)
     mask[holes[(holes >= 0) & (holes < len(counts))]] = True
     return mask
+
+
+def triangulate(points, counts, indices, flip: bool, hole_mask=None):
+    """Fan-triangulate convex polygons (as Hydra does) and ear-clip concave ones.
+
+    A fan folds over itself on a concave polygon (an L-shaped floor), covering area
+    outside it twice and leaving part of it bare; mapbox_earcut cuts those in the
+    polygon's plane (its Newell normal) instead. Same returns as fan_triangulate.
+    """
+    tris, face, fv = fan_triangulate(counts, indices, flip, hole_mask)
+    concave = np.flatnonzero(_concave_faces(points, counts, indices, hole_mask))
+    if concave.size == 0:
+        return tris, face, fv
+    keep = ~np.isin(face, concave)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    cut = [_ear_clip(points[indices[starts[f]:starts[f] + counts[f]]], flip) + starts[f] for f in concave]
+    fv = np.concatenate([fv[keep]] + cut)
+    face = np.concatenate([face[keep]] + [np.full(len(c), f) for c, f in zip(cut, concave)])
+    order = np.argsort(face, kind="stable")  # triangles stay grouped by face, in face order
+    return indices[fv[order]].astype(np.int64), face[order].astype(np.int64), fv[order].astype(np.int64)
+
+
+def _concave_faces(points, counts, indices, hole_mask=None) -> np.ndarray:
+    """(F,) True for polygons with a corner turning against their Newell normal."""
+    concave = np.zeros(len(counts), dtype=bool)
+    polygons = np.flatnonzero(counts > 3)
+    if hole_mask is not None:
+        polygons = polygons[~hole_mask[polygons]]
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    # In chunks: whole-mesh temporaries took 4.7 s of page faults on 500 k quads, chunks 0.6 s.
+    for chunk in np.array_split(polygons, -(-polygons.size // 65536)) if polygons.size else ():
+        concave[chunk] = _turns_against_normal(points, indices, starts[chunk], counts[chunk])
+    return concave
+
+
+def _turns_against_normal(points, indices, starts, size) -> np.ndarray:
+    face = np.repeat(np.arange(len(size)), size)
+    at = np.arange(size.sum()) - np.repeat(np.cumsum(size) - size, size)
+    corner = lambda shift: points[indices[starts[face] + (at + shift) % size[face]]].T  # noqa: E731  (3, corners)
+    p, p_next, p_prev = corner(0), corner(1), corner(-1)
+    newell = np.stack([np.bincount(face, weights=c, minlength=len(size)) for c in _cross(p, p_next)])[:, face]
+    turn = (_cross(p - p_prev, p_next - p) * newell).sum(axis=0)
+    scale = np.sqrt(((p - p_prev) ** 2).sum(axis=0) * ((p_next - p) ** 2).sum(axis=0) * (newell**2).sum(axis=0))
+    return np.bincount(face, weights=turn < -1e-9 * scale, minlength=len(size)) > 0
+
+
+def _cross(a, b):
+    """Cross products of (3, n) column vectors (NumPy's cross is slow on long arrays)."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _ear_clip(polygon: np.ndarray, flip: bool) -> np.ndarray:
+    """(t, 3) corner positions within ``polygon`` (its points in order), wound as its fan would be."""
+    centred = polygon - polygon.mean(axis=0)
+    normal = np.cross(centred, np.roll(centred, -1, axis=0)).sum(axis=0)
+    normal /= np.linalg.norm(normal)
+    e1 = np.linalg.svd(centred - np.outer(centred @ normal, normal))[2][0]
+    flat = np.stack([centred @ e1, centred @ np.cross(normal, e1)], axis=1)
+    tri = mapbox_earcut.triangulate_float64(flat, np.array([len(polygon)], dtype=np.uint32)).reshape(-1, 3).astype(np.int64)
+    a, b, c = flat[tri[:, 0]], flat[tri[:, 1]], flat[tri[:, 2]]
+    clockwise = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]) < 0
+    tri[clockwise] = tri[clockwise][:, ::-1]  # counter-clockwise about the normal, as the listed order is
+    return tri[:, ::-1] if flip else tri
 
 
 def fan_triangulate(counts, indices, flip: bool, hole_mask=None):
