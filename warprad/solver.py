@@ -25,10 +25,9 @@ residual stalls near 1e-4 of E and the solve cannot reach a 1e-5 tolerance
 (``precision="float32"`` exists to show this; see tests/test_stability.py).
 """
 
+import os
 from dataclasses import dataclass
 from typing import Any
-
-import os
 
 import numpy as np
 import warp as wp
@@ -91,6 +90,12 @@ def channel(c: int, g0: Any, g1: Any, g2: Any):
     return g
 
 
+@wp.func
+def solved(rho: wp.array2d(dtype=Any), emission: wp.array2d(dtype=Any), i: int, c: int, gathered: Any, self_factor: Any):
+    """Row i solved for B_i with the other B_j held: (E_i + rho_i sum_j F_ij B_j) / (1 - rho_i F_ii)."""
+    return (emission[i, c] + rho[i, c] * gathered) / (type(gathered)(1.0) - rho[i, c] * self_factor)
+
+
 @wp.kernel
 def gauss_seidel_sweep(
     rows: SparseRows,
@@ -101,14 +106,12 @@ def gauss_seidel_sweep(
 ):
     # One thread walks the rows in order: each row sees the rows above it
     # already updated, which is what makes this Gauss-Seidel and not Jacobi.
-    # Row i is solved for B_i with the other B_j held: (E_i + rho_i sum_j F_ij B_j) / (1 - rho_i F_ii).
     n = rows.indptr.shape[0] - 1
-    one = type(omega)(1.0)
     for i in range(n):
         g0, g1, g2, self_factor = gather(rows, radiosity, i, 1)
         for c in range(radiosity.shape[1]):
-            solved = (emission[i, c] + rho[i, c] * channel(c, g0, g1, g2)) / (one - rho[i, c] * self_factor)
-            radiosity[i, c] = radiosity[i, c] + omega * (solved - radiosity[i, c])
+            row = solved(rho, emission, i, c, channel(c, g0, g1, g2), self_factor)
+            radiosity[i, c] = radiosity[i, c] + omega * (row - radiosity[i, c])
 
 
 @wp.kernel
@@ -121,9 +124,8 @@ def jacobi_sweep(
 ):
     i = wp.tid()
     g0, g1, g2, self_factor = gather(rows, radiosity, i, 1)
-    one = type(self_factor)(1.0)
     for c in range(radiosity.shape[1]):
-        updated[i, c] = (emission[i, c] + rho[i, c] * channel(c, g0, g1, g2)) / (one - rho[i, c] * self_factor)
+        updated[i, c] = solved(rho, emission, i, c, channel(c, g0, g1, g2), self_factor)
 
 
 @wp.kernel

@@ -281,11 +281,11 @@ def triangulate(points, counts, indices, flip: bool, hole_mask=None):
     polygon's plane (its Newell normal) instead. Same returns as fan_triangulate.
     """
     tris, face, fv = fan_triangulate(counts, indices, flip, hole_mask)
-    concave = np.flatnonzero(_concave_faces(points, counts, indices, hole_mask))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    concave = np.flatnonzero(_concave_faces(points, counts, starts, indices, hole_mask))
     if concave.size == 0:
         return tris, face, fv
     keep = ~np.isin(face, concave)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     cut = [_ear_clip(points[indices[starts[f]:starts[f] + counts[f]]], flip) + starts[f] for f in concave]
     fv = np.concatenate([fv[keep]] + cut)
     face = np.concatenate([face[keep]] + [np.full(len(c), f) for c, f in zip(cut, concave)])
@@ -293,13 +293,12 @@ def triangulate(points, counts, indices, flip: bool, hole_mask=None):
     return indices[fv[order]].astype(np.int64), face[order].astype(np.int64), fv[order].astype(np.int64)
 
 
-def _concave_faces(points, counts, indices, hole_mask=None) -> np.ndarray:
-    """(F,) True for polygons with a corner turning against their Newell normal."""
+def _concave_faces(points, counts, starts, indices, hole_mask=None) -> np.ndarray:
+    """(F,) True for polygons with a corner turning against their Newell normal (``starts``: each face's first face-vertex)."""
     concave = np.zeros(len(counts), dtype=bool)
     polygons = np.flatnonzero(counts > 3)
     if hole_mask is not None:
         polygons = polygons[~hole_mask[polygons]]
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     # In chunks: whole-mesh temporaries took 4.7 s of page faults on 500 k quads, chunks 0.6 s.
     for chunk in np.array_split(polygons, -(-polygons.size // 65536)) if polygons.size else ():
         concave[chunk] = _turns_against_normal(points, indices, starts[chunk], counts[chunk])

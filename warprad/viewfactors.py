@@ -270,7 +270,6 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, 
     upper = sparse_rows(indptr, cols, vals, dev)
     lower = sparse_rows(transposed.indptr, transposed.indices, transposed.data, dev)
     analytic_count = counts + np.diff(transposed.indptr)
-    del transposed
     area = wp.array(np.maximum(np.asarray(patch_area, dtype=np.float64), 1e-300), dtype=wp.float64, device=dev)
     sums = wp.zeros(n, dtype=wp.float64, device=dev)
     wp.launch(analytic_row_sums, dim=n, inputs=[upper, lower, area], outputs=[sums], device=dev)
