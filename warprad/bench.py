@@ -21,6 +21,7 @@ import numpy as np
 
 import warprad
 from warprad.authoring import furnace_stage, glowing_wall_stage, sphere_light_stage
+from warprad.bench_links import link_storage, plot_link_storage, print_link_storage
 from warprad.bench_peers import emitter_receiver_stage, pair_cases, run_peers, warprad_rows
 from warprad.bench_rays import ray_throughput
 from warprad.cli import DEFAULT_STAGE as CORNELL
@@ -222,7 +223,7 @@ def scaling(quick):
 
 
 def what_the_scene_needs(folder: Path):
-    """What the grey channel and hemisphere casting save, and what a link threshold would drop."""
+    """What the grey channel and hemisphere casting save, and how much of F single-ray links hold."""
     from warprad.solver import solve_radiosity
 
     r = warprad.bake(furnace_stage(folder / "grey.usda", 0.9), patch_size_rel=1 / 16)
@@ -244,18 +245,7 @@ def what_the_scene_needs(folder: Path):
              "pairs_facing_away_fraction": float(away.mean()), "patch_pairs": int(p.count) ** 2,
              "single_ray_links_fraction": float((counts == 1).mean()),
              "single_ray_links_row_mass_mean": float((cornell.form_factors.values * (counts == 1)).sum() / p.count)}
-    return {**needs, **_link_threshold_effect()}
-
-
-def _link_threshold_effect() -> dict:
-    """Links, error against Mitsuba and the reported bound, with every link and without single-ray ones."""
-    if not MITSUBA_REFERENCE.is_file():
-        return {}
-    full = warprad.bake(CORNELL_GRID)
-    cut = warprad.bake(CORNELL_GRID, link_threshold=1.5 / full.settings.rays_per_patch)
-    return {"grid_links": full.form_factors.nnz, "grid_links_without_single_ray": cut.form_factors.nnz,
-            "grid_error_all_links": cornell_error(full), "grid_error_without_single_ray": cornell_error(cut),
-            "grid_link_threshold_bound": cut.summary["link_threshold_error_bound"]}
+    return needs
 
 
 def plot(rows, path):
@@ -287,11 +277,11 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="a reduced sweep (a few minutes)")
     parser.add_argument("--out", type=Path, default=Path("bench_out"))
     parser.add_argument("--only", nargs="*", default=None,
-                        help="sections: sweep stages rays peers solvers scaling needs")
+                        help="sections: sweep stages rays peers solvers scaling needs links")
     parser.add_argument("--cases", nargs="*", default=None, help="sweep only the cases whose name contains one of these words")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    only = set(args.only or ["sweep", "stages", "rays", "peers", "solvers", "scaling", "needs"])
+    only = set(args.only or ["sweep", "stages", "rays", "peers", "solvers", "scaling", "needs", "links"])
     report = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}", "warprad": warprad.__version__}
     print(f"warprad {warprad.__version__} benchmark on {report['machine']}")
     with tempfile.TemporaryDirectory() as folder:
@@ -331,8 +321,17 @@ def main(argv=None):
             report["needs"] = what_the_scene_needs(folder)
             for k, v in report["needs"].items():
                 print(f"  {k:34s} {v:.4g}")
+        if "links" in only and MITSUBA_REFERENCE.is_file():
+            print("\nlink storage against error on the Cornell grid (seeds 0-2; clusters and the cut from the 512-ray bakes)")
+            from warprad.validation import load_reference
+
+            report["links"] = link_storage(CORNELL_GRID, load_reference(MITSUBA_REFERENCE), seeds=(0, 1) if args.quick else (0, 1, 2),
+                                           quick=args.quick)
+            print_link_storage(report["links"])
+            plot_link_storage(report["links"], args.out / "links_vs_error.png")
     (args.out / "bench.json").write_text(json.dumps(report, indent=1))
-    print(f"\nwrote {args.out / 'bench.json'}" + (f" and {args.out / 'error_vs_time.png'}" if "sweep" in only else ""))
+    plots = [name for name, section in (("error_vs_time.png", "sweep"), ("links_vs_error.png", "links")) if section in only]
+    print(f"\nwrote {args.out / 'bench.json'}" + "".join(f" and {args.out / name}" for name in plots))
 
 
 if __name__ == "__main__":
