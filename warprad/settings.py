@@ -53,10 +53,9 @@ class BakeSettings:
     # bound on the change of B is reported (summary "link_threshold_error_bound").
     # None keeps every link: below one ray (1 / rays_per_patch) nothing is stored
     # anyway, and above it the dropped links carry a large share of each row.
-    # Lumping them into clusters instead (each small link replaced by one to the
-    # area-mean B of a block of same-face patches) was tried on the Cornell grid:
-    # 2x fewer links doubled the RMS error against Mitsuba (0.30 -> 0.56 %), and
-    # links only to clusters 4 cluster widths away saved 13 % for +0.04 %.
+    # Neither this cut nor hierarchical cluster links (warprad.bench_links) store
+    # fewer bytes for the error than fewer rays do (Cornell grid: order-1 clusters
+    # at theta 0.5, 13.2 MB for 0.38 % RMS; 256 rays, 9.4 MB for 0.36 %).
     link_threshold: float | None = None
     # Shadow rays per patch towards each UsdLux DistantLight (sun).
     sun_rays_per_patch: int = 64
