@@ -105,10 +105,14 @@ def test_link_threshold_change_of_b_stays_within_the_reported_bound(tmp_path):
     assert full.summary["link_threshold_error_bound"] == 0.0
 
 
-def test_row_sums_with_empty_rows_match_float64_sums():
-    """Rows with no links (first, inner, last) sum to 0; the others match a float64 sum of their values."""
+@pytest.mark.parametrize("block_links", [1, 5, 7, 1 << 20])
+def test_row_sums_with_empty_rows_match_float64_sums(monkeypatch, block_links):
+    """Rows with no links (first, inner, last) sum to 0; the others match a float64 sum of their values,
+    whatever blocks of rows the sums are taken in (a block of 1 link still holds a whole row)."""
+    from warprad import formfactors
     from warprad.formfactors import FormFactors
 
+    monkeypatch.setattr(formfactors, "ROW_SUM_BLOCK_LINKS", block_links)
     rng = np.random.default_rng(3)
     counts = rng.integers(0, 6, 400)
     counts[[0, 1, 200, 201, 398, 399]] = 0

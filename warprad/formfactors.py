@@ -45,6 +45,7 @@ COVER_PROBES = 5  # the normal and four tilted probes
 # Rays per kernel launch: small enough that the launches balance across the CPU threads
 # (3 launches on 2 cores left one idle a third of the time), large next to the ~30 us launch cost.
 RAYS_PER_LAUNCH = 1 << 18
+ROW_SUM_BLOCK_LINKS = 1 << 20  # links per block of FormFactors.row_sums: an 8 MB float64 temporary
 
 
 @dataclass
@@ -79,11 +80,22 @@ class FormFactors:
         return int(self.indptr[-1])
 
     def row_sums(self) -> np.ndarray:
-        """sum_j F_ij per row, accumulated in float64 without an nnz-sized temporary."""
+        """sum_j F_ij per row, accumulated in float64 a block of rows at a time.
+
+        Casting all of F to float64 at once took 1.2 s at 30 M links on this
+        machine, nearly all of it the first touch of the 240 MB temporary.
+        """
         sums = np.zeros(self.count)
         filled = np.diff(self.indptr) > 0  # reduceat reads an empty row as its next element
-        if filled.any():
-            sums[filled] = np.add.reduceat(self.values, self.indptr[:-1][filled], dtype=np.float64)
+        row = 0
+        while row < self.count:
+            end = int(np.searchsorted(self.indptr, self.indptr[row] + ROW_SUM_BLOCK_LINKS, side="right")) - 1
+            end = min(max(end, row + 1), self.count)
+            lo, hi = self.indptr[row], self.indptr[end]
+            rows = np.flatnonzero(filled[row:end]) + row
+            if rows.size:
+                sums[rows] = np.add.reduceat(self.values[lo:hi].astype(np.float64), self.indptr[rows] - lo)
+            row = end
         return sums
 
     def to_scipy(self):

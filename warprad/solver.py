@@ -165,7 +165,7 @@ PRECISIONS = {"float64": (np.float64, wp.float64), "float32": (np.float32, wp.fl
 class _System:
     """The CSR system on a device, with the host-side pieces the stopping rule needs."""
 
-    def __init__(self, ff: FormFactors, rho, emission, area, device, precision):
+    def __init__(self, ff: FormFactors, row_sums, rho, emission, area, device, precision):
         self.device = init_warp(device)
         self.np_type, self.wp_type = PRECISIONS[precision]
         self.csr = sparse_rows(ff.indptr, ff.indices, ff.values, self.device)
@@ -175,7 +175,7 @@ class _System:
         weights = np.ones(ff.count) if area is None else np.asarray(area, dtype=np.float64)
         self.weights = weights
         # sum_i A_i (1 - rho_i s_i) per channel: the coarse operator R K P.
-        self.coarse_diagonal = weights @ (1.0 - rho * ff.row_sums()[:, None])
+        self.coarse_diagonal = weights @ (1.0 - rho * row_sums[:, None])
 
     def residual(self, radiosity, out):
         """E + rho F B - B, its rows split over the CPU cores (each range writes only its own)."""
@@ -204,13 +204,14 @@ def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iteratio
     emission = np.ascontiguousarray(emission, dtype=np.float64)
     if emission.ndim != 2 or emission.shape[1] not in (1, 3):
         raise WarpradError(source, f"radiosity needs 1 (grey) or 3 (RGB) channels per patch, not shape {emission.shape}")
-    contraction = float(np.max(rho.max(axis=1) * ff.row_sums(), initial=0.0))
+    row_sums = ff.row_sums()
+    contraction = float(np.max(rho.max(axis=1) * row_sums, initial=0.0))
     scale = float(np.abs(emission).max(initial=0.0))
     if scale == 0.0:
         return SolveResult(np.zeros_like(emission), 0, 0.0, 0.0, contraction, method)
     if ff.nnz >= 2**31:
         raise WarpradError(source, f"{ff.nnz} form-factor links exceed the solver's int32 indexing")
-    system = _System(ff, rho, emission, area, device, precision)
+    system = _System(ff, row_sums, rho, emission, area, device, precision)
     b = wp.array(emission.astype(system.np_type), device=system.device)  # start from the emission: B >= E throughout
     spare, r_wp = wp.zeros_like(b), wp.zeros_like(b)
     relax = system.wp_type(omega if method == "sor" else 1.0)
