@@ -33,7 +33,7 @@ import warp as wp
 
 from .patches import Patches, ray_surface
 from .sampling import SAMPLERS, SampledEmitters, cosine_direction, mis_direct, no_sampled_emitters, patch_sample, point_on_triangle
-from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
+from .warp_setup import FORWARD_ONLY, init_warp, iter_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -311,10 +311,9 @@ def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, d
             progress(done[0] / n)
         return result
 
-    parts = over_row_ranges(scene.device, __name__, n, max(1, RAYS_PER_LAUNCH // rays_per_patch), run)
-    ff = _assemble(parts, n, rays_per_patch)
+    ff, share = _assemble(iter_row_ranges(scene.device, __name__, n, max(1, RAYS_PER_LAUNCH // rays_per_patch), run), n, rays_per_patch)
     if emitters.light_samples > 0:
-        ff.emitter_share = np.concatenate([p[6] for p in parts]).astype(np.float64)
+        ff.emitter_share = share.astype(np.float64)
     return ff
 
 
@@ -349,16 +348,33 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emi
     return links_per_row, cols, values, escaped, blocked, covered / rays_per_patch, share.numpy()
 
 
-def _assemble(parts, n, rays_per_patch) -> FormFactors:
-    join = lambda k, dtype: np.concatenate([p[k] for p in parts]).astype(dtype, copy=False) if parts else np.zeros(0, dtype)  # noqa: E731
-    indptr = np.concatenate([[0], np.cumsum(join(0, np.int64))]).astype(np.int64)
-    return FormFactors(
-        indptr=indptr,
-        indices=join(1, np.int32),
-        values=join(2, np.float32),
-        escaped=join(3, np.float32),
-        blocked=join(4, np.float32),
+def _assemble(parts, n, rays_per_patch):
+    """(FormFactors, emitter share (n, 3)) from the ranges' outputs, each range's links copied into place
+    as it arrives and then freed.
+
+    The link arrays are reserved at one link per ray, the most there can be, and
+    only the part written is ever touched. Concatenating the ranges at the end
+    instead held the links twice, and on this machine the first touch of the
+    concatenation's 240 MB at 30 M links took 2.3 s, with the cores idle.
+    """
+    indices, values = np.empty(n * rays_per_patch, dtype=np.int32), np.empty(n * rays_per_patch, dtype=np.float32)
+    per_row = [], [], [], [], []  # links per row, escaped, blocked, covered, emitter share
+    nnz = 0
+    for part in parts:
+        links = len(part[1])
+        indices[nnz:nnz + links], values[nnz:nnz + links] = part[1], part[2]
+        nnz += links
+        for rows, column in zip(per_row, (0, 3, 4, 5, 6)):
+            rows.append(part[column])
+    join = lambda rows, dtype: np.concatenate(rows).astype(dtype, copy=False) if rows else np.zeros(0, dtype)  # noqa: E731
+    ff = FormFactors(
+        indptr=np.concatenate([[0], np.cumsum(join(per_row[0], np.int64))]).astype(np.int64),
+        indices=indices[:nnz],
+        values=values[:nnz],
+        escaped=join(per_row[1], np.float32),
+        blocked=join(per_row[2], np.float32),
         rays_per_patch=rays_per_patch,
         rays_cast=n * rays_per_patch,
-        covered=join(5, np.float32),
+        covered=join(per_row[3], np.float32),
     )
+    return ff, join(per_row[4], np.float32).reshape(-1, 3)

@@ -55,12 +55,19 @@ def over_row_ranges(device, module: str, count: int, rows_per_range: int, work) 
     write only its own outputs (CPU atomics are not atomic across threads).
     On a GPU one thread launches the ranges in turn. Returns the results in order.
     """
+    return list(iter_row_ranges(device, module, count, rows_per_range, work))
+
+
+def iter_row_ranges(device, module: str, count: int, rows_per_range: int, work):
+    """``over_row_ranges`` as an iterator: each result in order as soon as it and those before it are done,
+    so the caller can consume (and free) a range's output while later ranges run."""
     from concurrent.futures import ThreadPoolExecutor
 
     wp.load_module(module, device=device)
     ranges = [(lo, min(count, lo + rows_per_range)) for lo in range(0, count, max(1, rows_per_range))]
     workers = (os.cpu_count() or 1) if device.is_cpu else 1
     if workers == 1 or len(ranges) <= 1:
-        return [work(lo, hi) for lo, hi in ranges]
+        yield from (work(lo, hi) for lo, hi in ranges)
+        return
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(lambda r: work(*r), ranges))
+        yield from pool.map(lambda r: work(*r), ranges)
