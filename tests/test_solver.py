@@ -7,7 +7,7 @@ import scipy.sparse.linalg
 
 from warprad.errors import WarpradError
 from warprad.formfactors import FormFactors
-from warprad.solver import solve_gauss_seidel, solve_radiosity
+from warprad.solver import form_factor_product, solve_gauss_seidel, solve_radiosity
 
 
 def random_system(n=60, channels=3, seed=1, rho_max=0.95):
@@ -43,6 +43,23 @@ def test_every_method_and_channel_count_matches_direct_solve(method, omega, chan
         system = scipy.sparse.identity(ff.count) - scipy.sparse.diags(rho[:, c]) @ csr.astype(np.float64)
         direct = scipy.sparse.linalg.spsolve(system.tocsc(), emission[:, c])
         np.testing.assert_allclose(result.radiosity[:, c], direct, rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", [(60,), (60, 1), (60, 3)])
+def test_form_factor_product_is_the_float64_matrix_product(monkeypatch, shape):
+    """On one thread and on the CPU's threads (the threshold lowered so that a small F is split)."""
+    from warprad import solver
+
+    ff, csr, _, _ = random_system(seed=7)
+    x = np.random.default_rng(2).random(shape)
+    expected = csr.astype(np.float64) @ x
+    np.testing.assert_allclose(form_factor_product(ff, x), expected, rtol=1e-12)
+    monkeypatch.setattr(solver, "PARALLEL_RESIDUAL_LINKS", 1)
+    product = form_factor_product(ff, x)
+    assert product.shape == shape
+    np.testing.assert_allclose(product, expected, rtol=1e-12)
+    with pytest.raises(ValueError, match="1 or 3 columns"):
+        form_factor_product(ff, np.ones((60, 2)))
 
 
 def test_two_channels_are_refused():

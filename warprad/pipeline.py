@@ -294,10 +294,10 @@ def energy_balance(result: BakeResult) -> dict:
     b = result.patch_radiosity
     visible = visible_area(p, ff)[:, None]
     leaving = np.pi * visible * b
-    arriving = ff.to_scipy().T @ leaving  # power landing on each patch, without nnz-sized temporaries
     rho = result.patch_rho
     emitted = float(np.pi * (p.area[:, None] * result.patch_emission).sum())
-    absorbed = float(((1.0 - rho) * arriving).sum())
+    # sum_j (1 - rho_j) sum_i F_ij leaving_i, gathered row by row as sum_i leaving_i (F (1 - rho))_i.
+    absorbed = float((leaving * solver.form_factor_product(ff, 1.0 - rho, result.ray_scene.device)).sum())
     escaped = float((leaving * ff.escaped[:, None]).sum())
     buried = np.pi * (p.area[:, None] - visible) * result.patch_emission  # emitted where nothing can see it
     blocked = float((leaving * ff.blocked[:, None]).sum() + buried.sum())

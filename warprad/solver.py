@@ -144,6 +144,37 @@ def radiosity_residual(
 
 
 @wp.kernel
+def multiply_rows(rows: SparseRows, x: wp.array2d(dtype=wp.float64), first_row: int, out: wp.array2d(dtype=wp.float64)):
+    i = first_row + wp.tid()
+    g0, g1, g2, self_factor = gather(rows, x, i, 0)
+    for c in range(x.shape[1]):
+        out[i, c] = channel(c, g0, g1, g2)
+
+
+def form_factor_product(ff: FormFactors, x, device="cpu") -> np.ndarray:
+    """F @ x in float64 for x of shape (n,), (n, 1) or (n, 3), straight from F's float32 links.
+
+    scipy would first cast the links to float64: an nnz-sized temporary whose
+    first touch took 2.5 s at 30 M links on this machine, against ~0.1 s here.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    columns = x.reshape(len(x), -1)
+    if columns.shape[1] not in (1, 3):
+        raise ValueError(f"form_factor_product takes 1 or 3 columns, not {columns.shape[1]}")
+    dev = init_warp(device)
+    rows = sparse_rows(ff.indptr, ff.indices, ff.values, dev)
+    x_wp = wp.array(np.ascontiguousarray(columns), dtype=wp.float64, device=dev)
+    out = wp.zeros_like(x_wp)
+
+    def launch(lo, hi):
+        wp.launch(multiply_rows, dim=hi - lo, inputs=[rows, x_wp, lo], outputs=[out], device=dev)
+
+    threads = (os.cpu_count() or 1) if ff.nnz >= PARALLEL_RESIDUAL_LINKS else 1
+    over_row_ranges(dev, __name__, ff.count, -(-ff.count // threads), launch)
+    return out.numpy().reshape(x.shape)
+
+
+@wp.kernel
 def add_per_channel(correction: wp.array(dtype=Any), radiosity: wp.array2d(dtype=Any)):
     i, c = wp.tid()
     radiosity[i, c] = radiosity[i, c] + correction[c]
