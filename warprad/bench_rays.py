@@ -58,7 +58,7 @@ def ray_throughput(quick):
     rounds that take every measurement in turn, so a slow spell of this shared
     machine touches all of them alike.
     """
-    from warprad.formfactors import RayScene
+    from warprad.formfactors import BVH_LEAF_SIZE, RayScene
     from warprad.patches import make_patches, ray_surface
     from warprad.usd_in import read_scene
 
@@ -78,7 +78,7 @@ def ray_throughput(quick):
     runs = {}
     for surface, tris in surfaces.items():
         flat = tris.reshape(-1, 3).astype(np.float32)
-        mesh = wp.Mesh(points=wp.array(flat, dtype=wp.vec3), indices=wp.array(np.arange(len(flat), dtype=np.int32)))
+        mesh = wp.Mesh(points=wp.array(flat, dtype=wp.vec3), indices=wp.array(np.arange(len(flat), dtype=np.int32)), bvh_leaf_size=BVH_LEAF_SIZE)
         for name, kernel in (("warp closest-hit", _closest_kernel), ("warp any-hit", _anyhit_kernel)):
             launch = lambda kernel=kernel, mesh=mesh: wp.launch(kernel, dim=n, inputs=[mesh.id, o, d, rs.max_distance], outputs=[hit])  # noqa: E731
             launch()  # compile, warm up

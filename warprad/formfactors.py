@@ -45,6 +45,11 @@ COVER_PROBES = 5  # the normal and four tilted probes
 # Rays per kernel launch: small enough that the launches balance across the CPU threads
 # (3 launches on 2 cores left one idle a third of the time), large next to the ~30 us launch cost.
 RAYS_PER_LAUNCH = 1 << 18
+# Triangles per BVH leaf. 2 against Warp's default 4: the form-factor kernel 6-9 % faster on
+# the bundled box, the Cornell grid and a 56 k-patch box (1 and 8 slower still), random
+# closest-hit rays on the box's ray surface 21 % faster; on meshes of uniform small
+# triangles (8 k to 279 k) within +-5 % either way. Same hits.
+BVH_LEAF_SIZE = 2
 ROW_SUM_BLOCK_LINKS = 1 << 20  # links per block of FormFactors.row_sums: an 8 MB float64 temporary
 
 
@@ -275,7 +280,8 @@ class RayScene:
         local = (patches.vertices - self.centre).astype(np.float32)
         ray_triangles, ray_first_patch, ray_subdivisions = ray_surface(patches)
         self.points = wp.array((ray_triangles.reshape(-1, 3) - self.centre).astype(np.float32), dtype=wp.vec3, device=self.device)
-        self.mesh = wp.Mesh(points=self.points, indices=wp.array(np.arange(3 * len(ray_triangles), dtype=np.int32), device=self.device))
+        self.mesh = wp.Mesh(points=self.points, indices=wp.array(np.arange(3 * len(ray_triangles), dtype=np.int32), device=self.device),
+                            bvh_leaf_size=BVH_LEAF_SIZE)
         self.count = patches.count
         # Scene-relative, well above float32 rounding of centred coordinates (~6e-8 * diagonal).
         self.ray_offset = 1e-5 * self.diagonal
