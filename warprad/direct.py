@@ -45,13 +45,16 @@ def sample_emitters(
     sampler: int,
     first: int,
     direct: wp.array(dtype=wp.vec3),
+    direct_square: wp.array(dtype=wp.vec3),
 ):
     local = wp.tid()
     i = first + local
     n = geo.normals[i]
     total = wp.vec3(0.0)
+    square = wp.vec3(0.0)
     if wp.length_sq(n) == 0.0:
         direct[local] = total
+        direct_square[local] = square
         return
     count = emitters.shape[0]
     stream = seed + 104729  # this kernel's own sample stream
@@ -87,8 +90,11 @@ def sample_emitters(
         start = x + n * geo.ray_offset
         if wp.mesh_query_ray_anyhit(geo.mesh, start, d, dist * (1.0 - 1.0e-4) - geo.ray_offset):
             continue
-        total += mis_direct(em, j, cos_i, cos_j, r2_len, True)
+        sample = mis_direct(em, j, cos_i, cos_j, r2_len, True)
+        total += sample
+        square += wp.cw_mul(sample, sample)
     direct[local] = total
+    direct_square[local] = square
 
 
 @dataclass
@@ -125,20 +131,35 @@ def plan_emitter_sampling(scene, patches, patch_emission, light_samples: int, ra
     return EmitterSampling(small, emitters.astype(np.int32), probability, em)
 
 
-def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, seed: int, sampler: str = "sobol") -> np.ndarray:
-    """(n, 3) direct incident radiance D from the small emitters: both MIS strategies, per visible area."""
+def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, seed: int, sampler: str = "sobol"):
+    """((n, 3) direct incident radiance D from the small emitters, both MIS strategies, per visible area;
+    (n, 3) the variance of its estimate, radiance^2).
+
+    Each strategy's estimate is a sum of n independent samples Y, whose variance
+    is estimated as (sum Y^2 - (sum Y)^2 / n) n / (n - 1) (see warprad.noise).
+    """
     dev = ray_scene.device
     emitters = wp.array(plan.emitters, device=dev)
     cdf = wp.array(np.cumsum(plan.probability).astype(np.float32), device=dev)
 
     def sample(lo, hi):
-        direct = wp.zeros(hi - lo, dtype=wp.vec3, device=dev)
+        direct, square = wp.zeros(hi - lo, dtype=wp.vec3, device=dev), wp.zeros(hi - lo, dtype=wp.vec3, device=dev)
         inputs = [ray_scene.geometry, plan.kernel_view, emitters, cdf, int(seed), SAMPLERS.index(sampler), lo]
-        wp.launch(sample_emitters, dim=hi - lo, inputs=inputs, outputs=[direct], device=dev)
-        return direct.numpy()
+        wp.launch(sample_emitters, dim=hi - lo, inputs=inputs, outputs=[direct, square], device=dev)
+        return direct.numpy(), square.numpy()
 
     rows = max(1, RAYS_PER_LAUNCH // max(1, int(plan.kernel_view.light_samples)))
-    d = np.concatenate(over_row_ranges(dev, __name__, ff.count, rows, sample)).astype(np.float64) + ff.emitter_share
+    parts = over_row_ranges(dev, __name__, ff.count, rows, sample)
+    light, light_square = (np.concatenate([p[k] for p in parts]).astype(np.float64) for k in range(2))
+    variance = (_sum_variance(light, light_square, plan.kernel_view.light_samples)
+                + _sum_variance(ff.emitter_share, ff.emitter_share_square, plan.kernel_view.hemisphere_rays))
     # Buried points' rays all meet back faces: rescale to the visible part, as F is.
     visible = 1.0 - ff.covered.astype(np.float64) if ff.covered is not None else np.ones(ff.count)
-    return d / np.maximum(visible, 1e-12)[:, None] * (visible > 0)[:, None]
+    seen, part = (visible > 0)[:, None], np.maximum(visible, 1e-12)[:, None]
+    return (light + ff.emitter_share) / part * seen, variance / part**2 * seen
+
+
+def _sum_variance(total, square, samples):
+    """Variance of a sum of ``samples`` independent terms, from their sum and their sum of squares (unbiased)."""
+    n = max(float(samples), 2.0)
+    return np.maximum(square - total**2 / n, 0.0) * n / (n - 1.0)

@@ -69,8 +69,10 @@ class FormFactors:
     # ray from the visible part, which is what other patches see.
     covered: np.ndarray | None = None  # (n,) float32
     # Sum over each patch's hemisphere rays of their MIS-weighted direct radiance
-    # from sampled emitters (see mis_direct); None when no emitter is sampled.
+    # from sampled emitters (see mis_direct), and of its square (for the sampling
+    # noise, warprad.noise); None when no emitter is sampled.
     emitter_share: np.ndarray | None = None  # (n, 3) float64, in the units of E (radiance)
+    emitter_share_square: np.ndarray | None = None  # (n, 3) float64, radiance^2
     # Row mass of the links dropped below a link threshold (drop_small_links); None if none.
     dropped: np.ndarray | None = None  # (n,) float64
     # Rows given their analytic (contour-integral) values by warprad.viewfactors; None if none.
@@ -173,6 +175,7 @@ def cast_patch_rays(
     emitters: SampledEmitters,
     hit_patch: wp.array(dtype=wp.int32),
     emitter_share: wp.array(dtype=wp.vec3),
+    emitter_share_square: wp.array(dtype=wp.vec3),
 ):
     """``sampler``: the position of a name in sampling.SAMPLERS."""
     tid = wp.tid()
@@ -209,6 +212,7 @@ def cast_patch_rays(
         if emitters.area_pdf[hit] > 0.0:
             share = mis_direct(emitters, hit, wp.dot(d, n), -wp.dot(d, geo.normals[hit]), distance * distance, False)
             wp.atomic_add(emitter_share, local, share)  # one launch per output array: safe on CPU threads
+            wp.atomic_add(emitter_share_square, local, wp.cw_mul(share, share))
     hit_patch[tid] = hit
 
 
@@ -317,9 +321,9 @@ def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, d
             progress(done[0] / n)
         return result
 
-    ff, share = _assemble(iter_row_ranges(scene.device, __name__, n, max(1, RAYS_PER_LAUNCH // rays_per_patch), run), n, rays_per_patch)
+    ff, share, square = _assemble(iter_row_ranges(scene.device, __name__, n, max(1, RAYS_PER_LAUNCH // rays_per_patch), run), n, rays_per_patch)
     if emitters.light_samples > 0:
-        ff.emitter_share = share.astype(np.float64)
+        ff.emitter_share, ff.emitter_share_square = share.astype(np.float64), square.astype(np.float64)
     return ff
 
 
@@ -327,11 +331,12 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emi
     lo, hi = bounds
     hits = wp.empty((hi - lo) * rays_per_patch, dtype=wp.int32, device=scene.device)
     share = wp.zeros(hi - lo, dtype=wp.vec3, device=scene.device)
+    square = wp.zeros(hi - lo, dtype=wp.vec3, device=scene.device)
     wp.launch(
         cast_patch_rays,
         dim=hits.shape[0],
         inputs=[scene.geometry, lo, rays_per_patch, seed, sampler, emitters],
-        outputs=[hits, share],
+        outputs=[hits, share, square],
         device=scene.device,
     )
     hits = hits.numpy().reshape(hi - lo, rays_per_patch)
@@ -351,12 +356,12 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emi
     cols = ordered.reshape(-1)[flat]
     values = (counts / uncovered[row]).astype(np.float32)
     links_per_row = np.bincount(row, minlength=hi - lo)
-    return links_per_row, cols, values, escaped, blocked, covered / rays_per_patch, share.numpy()
+    return links_per_row, cols, values, escaped, blocked, covered / rays_per_patch, share.numpy(), square.numpy()
 
 
 def _assemble(parts, n, rays_per_patch):
-    """(FormFactors, emitter share (n, 3)) from the ranges' outputs, each range's links copied into place
-    as it arrives and then freed.
+    """(FormFactors, emitter share (n, 3), its square (n, 3)) from the ranges' outputs, each range's links
+    copied into place as it arrives and then freed.
 
     The link arrays are reserved at one link per ray, the most there can be, and
     only the part written is ever touched. Concatenating the ranges at the end
@@ -364,13 +369,13 @@ def _assemble(parts, n, rays_per_patch):
     concatenation's 240 MB at 30 M links took 2.3 s, with the cores idle.
     """
     indices, values = np.empty(n * rays_per_patch, dtype=np.int32), np.empty(n * rays_per_patch, dtype=np.float32)
-    per_row = [], [], [], [], []  # links per row, escaped, blocked, covered, emitter share
+    per_row = [], [], [], [], [], []  # links per row, escaped, blocked, covered, emitter share and its square
     nnz = 0
     for part in parts:
         links = len(part[1])
         indices[nnz:nnz + links], values[nnz:nnz + links] = part[1], part[2]
         nnz += links
-        for rows, column in zip(per_row, (0, 3, 4, 5, 6)):
+        for rows, column in zip(per_row, (0, 3, 4, 5, 6, 7)):
             rows.append(part[column])
     join = lambda rows, dtype: np.concatenate(rows).astype(dtype, copy=False) if rows else np.zeros(0, dtype)  # noqa: E731
     ff = FormFactors(
@@ -383,4 +388,4 @@ def _assemble(parts, n, rays_per_patch):
         rays_cast=n * rays_per_patch,
         covered=join(per_row[3], np.float32),
     )
-    return ff, join(per_row[4], np.float32).reshape(-1, 3)
+    return ff, join(per_row[4], np.float32).reshape(-1, 3), join(per_row[5], np.float32).reshape(-1, 3)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import warp as wp
 
-from . import direct, formfactors, preview, sky, solver
+from . import direct, formfactors, noise, preview, sky, solver
 from .errors import WarpradError
 from .formfactors import FormFactors, RayScene, compute_form_factors, drop_small_links
 from .interpolate import face_values, source_point_values, vertex_radiosity
@@ -46,6 +46,10 @@ class BakeResult:
     display_scale: float  # displayColor = clip(radiosity * display_scale, 0, 1)
     ray_scene: RayScene
     external_incident: np.ndarray | None = None  # (n, 3) radiance arriving from the dome and suns
+    # Sampling noise (warprad.noise): standard error of each patch's and face's radiosity from
+    # its own rays, radiance; an upper estimate for the default Sobol rays.
+    patch_noise: np.ndarray | None = None  # (n, 3)
+    face_noise: np.ndarray | None = None  # (F, 3)
     patch_rho: np.ndarray | None = None  # (n, 3) reflectance per patch (textures averaged)
     patch_emission: np.ndarray | None = None  # (n, 3) emitted radiance per patch
     timings_s: dict = field(default_factory=dict)
@@ -189,15 +193,21 @@ def _bake_patches(scene, settings, device, patch_size, refinement, timer, progre
         if settings.link_threshold:
             ff = drop_small_links(ff, settings.link_threshold)
     with timer.stage("external_light"):
-        external = sky.external_incident(scene, patches, ff, ray_scene, settings.sun_rays_per_patch, settings.seed, settings.sampler)
+        external, sun_variance = sky.external_incident(scene, patches, ff, ray_scene, settings.sun_rays_per_patch, settings.seed,
+                                                       settings.sampler)
     with timer.stage("direct_light"):
-        solved_emission, incident, small = _solver_sources(plan, ff, ray_scene, patch_emission, external, settings)
+        solved_emission, incident, incident_variance, small = _solver_sources(plan, ff, ray_scene, patch_emission, external,
+                                                                              sun_variance, settings)
     with timer.stage("solve"):
         rho, emission, channels = _patch_channels(patch_rho, solved_emission, incident)
         solution = solve_radiosity(
             ff, rho, emission, settings.tolerance, settings.max_iterations, device, scene.source_path,
             settings.solver, settings.sor_omega, settings.coarse_correction, visible_area(patches, ff), settings.solver_precision,
         )
+    with timer.stage("noise"):
+        sigma = noise.patch_noise(ff, solution.radiosity, rho, scene.dome_radiance, incident_variance, device)
+        sigma = np.broadcast_to(sigma, (patches.count, 3)).copy()
+        face_sigma = noise.face_noise(patches.face, patches.area, ff.covered, sigma, scene.face_count)
     with timer.stage("interpolate"):
         patch_b = np.broadcast_to(solution.radiosity, (patches.count, 3)).copy()
         if small is not None:
@@ -206,7 +216,7 @@ def _bake_patches(scene, settings, device, patch_size, refinement, timer, progre
     result = BakeResult(
         scene, patches, ff, solution, settings, patch_b, faces, vertices, points,
         display_scale(patch_b, patch_emission, patches.area), ray_scene, external_incident=external,
-        patch_rho=patch_rho, patch_emission=patch_emission, timings_s=timer.timings_s,
+        patch_rho=patch_rho, patch_emission=patch_emission, patch_noise=sigma, face_noise=face_sigma, timings_s=timer.timings_s,
     )
     result.summary = summarize(result, channels)
     return result
@@ -217,17 +227,18 @@ def _light_samples(settings: BakeSettings) -> int:
     return max(1, settings.rays_per_patch // 2) if samples is None else samples
 
 
-def _solver_sources(plan, ff, ray_scene, patch_emission, external, settings):
-    """(emission to solve for, incident light, small-emitter mask or None).
+def _solver_sources(plan, ff, ray_scene, patch_emission, external, external_variance, settings):
+    """(emission to solve for, incident light, its estimate's variance, small-emitter mask or None).
 
     Small emitters' direct light is estimated by MIS (warprad.direct) rather
     than through F; their emission is added back after the solve.
     """
     if plan is None:
-        return patch_emission, external, None
-    direct_light = direct.direct_incident(plan, ff, ray_scene, settings.seed, settings.sampler)
+        return patch_emission, external, external_variance, None
+    direct_light, direct_variance = direct.direct_incident(plan, ff, ray_scene, settings.seed, settings.sampler)
     incident = direct_light if external is None else external + direct_light
-    return np.where(plan.small[:, None], 0.0, patch_emission), incident, plan.small
+    variance = direct_variance if external_variance is None else external_variance + direct_variance
+    return np.where(plan.small[:, None], 0.0, patch_emission), incident, variance, plan.small
 
 
 def _smooth_values(scene, patches, ff, patch_b, patch_emission):
@@ -323,6 +334,8 @@ def link_threshold_error_bound(result: BakeResult) -> float:
 
 def summarize(result: BakeResult, channels: int) -> dict:
     s = result.solve
+    emitting = np.any(result.scene.face_emission > 0, axis=1)
+    noise_median, noise_max = noise.relative_face_noise(result.face_noise, result.face_radiosity, emitting)
     return {
         "meshes": len(result.scene.meshes),
         "faces": result.scene.face_count,
@@ -335,6 +348,8 @@ def summarize(result: BakeResult, channels: int) -> dict:
         "solver_iterations": s.iterations,
         "solver_relative_residual": s.relative_residual,
         "solver_relative_error_bound": s.relative_error_bound,
+        "face_noise_relative_median": noise_median,
+        "face_noise_relative_max": noise_max,
         "link_threshold_error_bound": link_threshold_error_bound(result),
         "analytic_rows": int(result.form_factors.analytic.sum()) if result.form_factors.analytic is not None else 0,
         "energy": energy_balance(result),
@@ -354,6 +369,8 @@ def print_summary(result: BakeResult, stream=sys.stdout):
         f"rays cast          {s['rays_cast']}",
         f"solver             {s['solver_iterations']} {s['solver']} sweeps, {s['channels']} channel(s), relative residual "
         f"{s['solver_relative_residual']:.2e}, error bound {s['solver_relative_error_bound']:.2e}",
+        f"sampling noise     face standard error {100 * s['face_noise_relative_median']:.2g} % median, "
+        f"{100 * s['face_noise_relative_max']:.2g} % max (independent-ray estimate: an upper one for the default Sobol rays)",
         f"energy balance     emitted {e['emitted']:.4g}" + (f" + sky/sun {e['external']:.4g}" if e["external"] else "")
         + f" = absorbed {e['absorbed']:.4g} + escaped {e['escaped']:.4g} "
         f"+ blocked {e['blocked']:.4g}" + (f" + dropped links {e['dropped']:.4g}" if e["dropped"] else "") + f" (imbalance {100 * e['relative_imbalance']:+.3f} %)",

@@ -31,12 +31,14 @@ def sun_exposure(
     cos_half_angle: float,
     first: int,
     exposure: wp.array(dtype=float),
+    exposure_square: wp.array(dtype=float),
 ):
     local = wp.tid()
     i = first + local
     n = geo.normals[i]
     if wp.length_sq(n) == 0.0:
         exposure[local] = 0.0
+        exposure_square[local] = 0.0
         return
     stream = seed + 7919  # this kernel's own sample stream
     r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
@@ -47,6 +49,7 @@ def sun_exposure(
     t = wp.normalize(wp.cross(helper, to_light))
     b = wp.cross(to_light, t)
     total = float(0.0)
+    square = float(0.0)
     for r in range(rays):
         u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], r, rays)
         p = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], u[0], u[1])
@@ -58,31 +61,38 @@ def sun_exposure(
         if facing > 0.0:
             if not wp.mesh_query_ray_anyhit(geo.mesh, p + n * geo.ray_offset, d, geo.max_distance):
                 total += facing
+                square += facing * facing
     exposure[local] = total / float(rays)
+    exposure_square[local] = square / float(rays)
 
 
 def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patch: int, seed: int, sampler: str = "sobol"):
-    """(n, 3) incident radiance from the dome and the suns, or None when there are none."""
+    """((n, 3) incident radiance from the dome and the suns, (n, 3) the variance of the suns' estimate),
+    both None when there are none. The dome's noise is the form-factor rays' own (warprad.noise)."""
     if scene.dome_radiance is None and not scene.distant_lights:
-        return None
-    incident = np.zeros((patches.count, 3))
+        return None, None
+    incident, variance = np.zeros((patches.count, 3)), np.zeros((patches.count, 3))
     if scene.dome_radiance is not None:
         incident += ff.escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]
     for sun in scene.distant_lights:
-        exposure = _sun_exposure(ray_scene, sun, sun_rays_per_patch, seed, sampler)
+        exposure, square = _sun_exposure(ray_scene, sun, sun_rays_per_patch, seed, sampler)
         incident += exposure[:, None] * sun.irradiance[None, :] / np.pi
-    return incident
+        # the mean of sun_rays_per_patch independent rays' cos x visibility (Bessel-corrected)
+        spread = np.maximum(square - exposure**2, 0.0) / max(sun_rays_per_patch - 1, 1)
+        variance += spread[:, None] * (sun.irradiance[None, :] / np.pi) ** 2
+    return incident, variance
 
 
-def _sun_exposure(ray_scene: RayScene, sun, rays_per_patch: int, seed: int, sampler: str) -> np.ndarray:
-    """(n,) mean cos(theta) x visibility of each patch towards the sun's disk, row ranges on every core."""
+def _sun_exposure(ray_scene: RayScene, sun, rays_per_patch: int, seed: int, sampler: str):
+    """((n,) mean cos(theta) x visibility of each patch towards the sun's disk, (n,) mean of its square),
+    row ranges on every core."""
     dev = ray_scene.device
 
     def expose(lo, hi):
-        exposure = wp.zeros(hi - lo, dtype=float, device=dev)
+        exposure, square = wp.zeros(hi - lo, dtype=float, device=dev), wp.zeros(hi - lo, dtype=float, device=dev)
         inputs = [ray_scene.geometry, seed, SAMPLERS.index(sampler), rays_per_patch, wp.vec3(*sun.to_light), sun.cos_half_angle, lo]
-        wp.launch(sun_exposure, dim=hi - lo, inputs=inputs, outputs=[exposure], device=dev)
-        return exposure.numpy()
+        wp.launch(sun_exposure, dim=hi - lo, inputs=inputs, outputs=[exposure, square], device=dev)
+        return exposure.numpy(), square.numpy()
 
-    rows = max(1, RAYS_PER_LAUNCH // max(1, rays_per_patch))
-    return np.concatenate(over_row_ranges(dev, __name__, ray_scene.count, rows, expose)).astype(np.float64)
+    parts = over_row_ranges(dev, __name__, ray_scene.count, max(1, RAYS_PER_LAUNCH // max(1, rays_per_patch)), expose)
+    return tuple(np.concatenate([p[k] for p in parts]).astype(np.float64) for k in range(2))

@@ -2,11 +2,12 @@
 
 The layer sublayers the input by relative path and holds only ``over``s on the
 input's mesh prims (plus the de-instancing below): ``primvars:radiosity`` (color3f[], uniform, one value per
-source face, outgoing radiance in the units of ``emissiveColor``) and
+source face, outgoing radiance in the units of ``emissiveColor``), its sampling
+noise ``primvars:radiosityNoise`` (color3f[], uniform, warprad.noise) and
 ``primvars:displayColor`` (color3f[], vertex, Cohen-Greenberg vertex radiosity
 times the display scale, clipped to [0, 1], linear). With ``refined_mesh`` the
 welded patch mesh of every source mesh is written under ``/WarpradRefined``
-in world space with the same two primvars, the source's UVs (``primvars:st``)
+in world space with the same primvars per patch, the source's UVs (``primvars:st``)
 and authored normals interpolated per patch corner (faceVarying), and the
 source meshes are made
 invisible in this layer so viewers show the finer bake.
@@ -36,6 +37,10 @@ from .patches import corner_attribute
 RADIOSITY_DOC = (
     "warprad baked radiosity: outgoing radiance per face, area-weighted mean over its patches, "
     "in the units of UsdPreviewSurface emissiveColor (a face emitting E with no incoming light reads E)."
+)
+NOISE_DOC = (
+    "warprad sampling noise of primvars:radiosity per face: the standard error of independent rays "
+    "(warprad.noise; 1 sigma, radiance), an upper estimate for the default Sobol rays."
 )
 DISPLAY_DOC = (
     "warprad vertex radiosity (Cohen-Greenberg) for display: linear radiance x {scale:.6g} "
@@ -120,6 +125,8 @@ def build_layer(result, output_path, refined_mesh=False) -> Sdf.Layer:
         spec = _instance_spec(layer, mesh, scene) if mesh.output == "instance" else Sdf.CreatePrimInLayer(layer, mesh.prim_path)
         faces = slice(mesh.first_face, mesh.first_face + mesh.face_count)
         _color_primvar(spec, "radiosity", result.face_radiosity[faces], "uniform", RADIOSITY_DOC)
+        if result.face_noise is not None:
+            _color_primvar(spec, "radiosityNoise", result.face_noise[faces], "uniform", NOISE_DOC)
         points = slice(mesh.first_point, mesh.first_point + mesh.point_count)
         _color_primvar(spec, "displayColor", display[points], "vertex", DISPLAY_DOC.format(scale=result.display_scale))
         if mesh.display_color_indexed and mesh.output == "mesh":
@@ -205,6 +212,8 @@ def _write_refined_meshes(layer, result, display_scale):
         _array_attr(spec, "faceVertexIndices", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(local.astype(np.int32).reshape(-1)))
         _token_attr(spec, "subdivisionScheme", "none")
         _color_primvar(spec, "radiosity", result.patch_radiosity[sel], "uniform", RADIOSITY_DOC.replace("per face", "per patch"))
+        if result.patch_noise is not None:
+            _color_primvar(spec, "radiosityNoise", result.patch_noise[sel], "uniform", NOISE_DOC.replace("per face", "per patch"))
         _color_primvar(spec, "displayColor", display[used], "vertex", DISPLAY_DOC.format(scale=display_scale))
         _carry_corner_attributes(spec, result, sel)
         spec.SetInfo("customData", {"warprad_source_prim": mesh.prim_path})

@@ -1,0 +1,76 @@
+"""Sampling noise of a bake: the standard error of each patch's and face's radiosity.
+
+Every estimate a bake makes is a mean or a sum over its own random samples:
+row i's gather G_i = sum_j F_ij B_j is the mean over the patch's N_i uncovered
+rays of X = the B of the patch a ray hits (the dome's radiance L if it escapes,
+0 if it is blocked); the small emitters' direct light D_i is a sum of MIS
+samples of two strategies (warprad.direct); a sun's light is a mean over
+shadow rays (warprad.sky). For independent samples the variance of each
+follows from the samples' second moment:
+
+    Var G_i = (sum_j F_ij B_j^2 + esc_i L^2 - (G_i + esc_i L)^2) / (N_i - 1)
+
+and the noise a patch adds to its own radiosity is, to first order,
+sigma_i = rho_i sqrt(Var G_i + Var D_i + Var H_sun,i), in the units of B
+(radiance), per channel. A face's patches draw their own rays, so a face
+value's is sqrt(sum_i (a_i sigma_i)^2) / A_face (a_i: the patch's visible area,
+as in the face value). Rows from --form-factors analytic have no noise.
+
+Left out: the noise other patches' rows pass on through the solve, which
+averages out over the many patches each row gathers from. Measured on the
+Cornell grid over 6-8 seeds: with independent rays (``--sampler random``) the
+faces' seed-to-seed spread was 1.0-1.1x this estimate (median over faces),
+0.6-2x over the middle 80 % of faces. The default Sobol rays are not
+independent and spread less, 0.34x of it at default settings, so for them it is
+an upper estimate, not a standard error.
+"""
+
+import numpy as np
+
+from .formfactors import FormFactors
+from .solver import form_factor_product
+
+
+def patch_noise(ff: FormFactors, radiosity, rho, dome_radiance=None, incident_variance=None, device="cpu") -> np.ndarray:
+    """(n, channels) standard error of each patch's B from its own samples (radiance).
+
+    ``radiosity``, ``rho``: the solve's (n, channels), 1 or 3 channels;
+    ``dome_radiance``: (3,) or None; ``incident_variance``: (n, 3) variance of
+    light estimated outside F (direct light from small emitters, suns), or None.
+    """
+    b = np.asarray(radiosity, dtype=np.float64)
+    channels = b.shape[1]
+    first, second = form_factor_product(ff, b, device), form_factor_product(ff, b * b, device)
+    if dome_radiance is not None:
+        escaped, sky = ff.escaped.astype(np.float64)[:, None], np.asarray(dome_radiance, dtype=np.float64)[None, :channels]
+        first, second = first + escaped * sky, second + escaped * sky**2
+    covered = ff.covered.astype(np.float64) if ff.covered is not None else np.zeros(ff.count)
+    rays = np.maximum(ff.rays_per_patch * (1.0 - covered), 2.0)[:, None]
+    variance = np.maximum(second - first**2, 0.0) / (rays - 1.0)  # Bessel: the mean is estimated too
+    if ff.analytic is not None:
+        variance[ff.analytic] = 0.0
+    if incident_variance is not None:
+        variance += incident_variance[:, :channels]
+    return np.asarray(rho, dtype=np.float64) * np.sqrt(variance)
+
+
+def face_noise(face, area, covered, sigma, face_count: int) -> np.ndarray:
+    """(F, 3) standard error of each face value from its patches' (F, 3) ``sigma``, patches independent.
+
+    ``area``: patch areas; ``covered``: the buried fraction of each patch (its
+    part of the face value is the exact emission, without noise).
+    """
+    weight = np.asarray(area, dtype=np.float64) * (1.0 - np.asarray(covered, dtype=np.float64))
+    total = np.bincount(face, weights=area, minlength=face_count)
+    spread = np.stack([np.bincount(face, weights=(weight * sigma[:, c]) ** 2, minlength=face_count) for c in range(sigma.shape[1])], axis=1)
+    return np.sqrt(spread) / np.maximum(total, 1e-300)[:, None]
+
+
+def relative_face_noise(face_noise_values, face_radiosity, emitting) -> tuple[float, float]:
+    """(median, max) over non-emitting faces of the face noise relative to the face's brightest channel."""
+    level = face_radiosity.max(axis=1)
+    lit = ~emitting & (level > 0)
+    if not lit.any():
+        return 0.0, 0.0
+    relative = face_noise_values[lit].max(axis=1) / level[lit]
+    return float(np.median(relative)), float(relative.max())
