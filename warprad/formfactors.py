@@ -45,11 +45,11 @@ COVER_PROBES = 5  # the normal and four tilted probes
 # Rays per kernel launch: small enough that the launches balance across the CPU threads
 # (3 launches on 2 cores left one idle a third of the time), large next to the ~30 us launch cost.
 RAYS_PER_LAUNCH = 1 << 18
-# Triangles per BVH leaf. 2 against Warp's default 4: the form-factor kernel 6-9 % faster on
-# the bundled box, the Cornell grid and a 56 k-patch box (1 and 8 slower still), random
-# closest-hit rays on the box's ray surface 21 % faster; on meshes of uniform small
-# triangles (8 k to 279 k) within +-5 % either way. Same hits.
-BVH_LEAF_SIZE = 2
+# Triangles per BVH leaf: Warp's default. 2 cast the form-factor rays 6-9 % faster on the
+# bundled box, the Cornell grid and a 56 k-patch box (closest-hit on the box's ray surface
+# +21 %), but it changes which of two coplanar overlapping faces a ray meets first, and
+# the energy imbalance of a decal lying on a floor went from 0.57 % to 1.47 %.
+BVH_LEAF_SIZE = 4
 ROW_SUM_BLOCK_LINKS = 1 << 20  # links per block of FormFactors.row_sums: an 8 MB float64 temporary
 
 
