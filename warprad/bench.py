@@ -115,8 +115,10 @@ def sweep(cases, quick):
                 runs = [warprad.bake(path, seed=s, **knob_setting(knob, value)) for s in (seeds if case not in SLOW_CASES else range(3))]
                 errors = [error_of(r) for r in runs]
                 rows.append({"case": case, "knob": knob, "value": value, "time_s": float(np.median([bake_seconds(r) for r in runs])),
-                             "error": float(np.sqrt(np.mean(np.square(errors)))), "patches": runs[0].patches.count})
-                print(f"  {case:26s} {knob:44s} {value:<10.4g} {rows[-1]['time_s']:8.3f} s  error {100 * rows[-1]['error']:8.4f} %", flush=True)
+                             "error": float(np.sqrt(np.mean(np.square(errors)))), "patches": runs[0].patches.count,
+                             "reported_noise": float(np.median([r.summary["face_noise_relative_median"] for r in runs]))})
+                print(f"  {case:26s} {knob:44s} {value:<10.4g} {rows[-1]['time_s']:8.3f} s  error {100 * rows[-1]['error']:8.4f} %"
+                      f"  (reported face noise, median {100 * rows[-1]['reported_noise']:.3f} %)", flush=True)
     return rows
 
 
