@@ -22,7 +22,7 @@ import numpy as np
 import warprad
 from warprad.authoring import furnace_stage, glowing_wall_stage, sphere_light_stage
 from warprad.bench_links import link_storage, plot_link_storage, print_link_storage
-from warprad.bench_peers import emitter_receiver_stage, pair_cases, run_peers, warprad_rows
+from warprad.bench_peers import cube_head_to_head, emitter_receiver_stage, pair_cases, run_peers, warprad_rows
 from warprad.bench_rays import ray_throughput
 from warprad.cli import DEFAULT_STAGE as CORNELL
 
@@ -279,11 +279,11 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="a reduced sweep (a few minutes)")
     parser.add_argument("--out", type=Path, default=Path("bench_out"))
     parser.add_argument("--only", nargs="*", default=None,
-                        help="sections: sweep stages rays peers solvers scaling needs links")
+                        help="sections: sweep stages rays peers cube solvers scaling needs links")
     parser.add_argument("--cases", nargs="*", default=None, help="sweep only the cases whose name contains one of these words")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    only = set(args.only or ["sweep", "stages", "rays", "peers", "solvers", "scaling", "needs", "links"])
+    only = set(args.only or ["sweep", "stages", "rays", "peers", "cube", "solvers", "scaling", "needs", "links"])
     report = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}", "warprad": warprad.__version__}
     print(f"warprad {warprad.__version__} benchmark on {report['machine']}")
     with tempfile.TemporaryDirectory() as folder:
@@ -309,6 +309,13 @@ def main(argv=None):
             print("\npeers on the form-factor cases (time s, relative error; cube: worst wall-level factor)")
             report["peers"] = warprad_rows(folder, args.quick) + run_peers(args.quick)
             print_peers(report["peers"])
+        if "cube" in only:
+            print("\nthe 1536-patch cube, warprad analytic against pyviewfactor, timed in turn (rounds)")
+            report["cube_head_to_head"] = head = cube_head_to_head(folder, 8 if args.quick else 16, 2 if args.quick else 5)
+            if head:
+                print(f"  warprad {', '.join(f'{t:.2f}' for t in head['warprad_s'])} s, pyviewfactor "
+                      f"{', '.join(f'{t:.1f}' for t in head['pyviewfactor_s'])} s: {head['ratio_median']:.1f}x "
+                      f"(rounds {head['ratio_min']:.1f}-{head['ratio_max']:.1f}x)")
         if "solvers" in only:
             print("\nsolvers on the closed furnace box (tolerance 1e-6): sweeps, time, max error against E / (1 - rho)")
             report["solvers"] = solver_comparison(folder, args.quick)

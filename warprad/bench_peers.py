@@ -222,3 +222,28 @@ def warprad_rows(folder, quick: bool = False) -> list:
             rows.append(_cube_row(runs[-1].face_form_factors(), n, tool="warprad", setting=name, rays=runs[-1].form_factors.rays_cast,
                                   time_s=float(np.median([bake_seconds(r) for r in runs]))) | {"note": "median time of 3 runs"})
     return rows
+
+
+def cube_head_to_head(folder, n: int = 16, rounds: int = 3) -> dict:
+    """warprad's analytic matrix against pyviewfactor's on the 6 x n x n cube, timed in turn round by round.
+
+    Each round times one warprad bake (bake seconds, kernels compiled) and then one
+    pyviewfactor matrix, so a slow spell of the machine touches both; the ratio
+    reported is the median of the rounds' ratios. None when pyviewfactor is missing.
+    """
+    if not available()["pyviewfactor"]:
+        return None
+    import warprad
+    from warprad.bench import bake_seconds
+
+    path = author_stage(folder / f"head_to_head_{n}.usda", [{"name": "Cube", "faces": cube_quads(n), "diffuse": (0.5,) * 3}])
+    settings = {"refine_threshold": None, "patch_size": 1.01 * math.sqrt(2) / n, "form_factors": "analytic", "rays_per_patch": 64}
+    warprad.bake(path, **settings)  # compile and warm up both
+    _warmup("pyviewfactor")
+    ours, theirs = [], []
+    for _ in range(rounds):
+        ours.append(bake_seconds(warprad.bake(path, **settings)))
+        theirs.append(_timed(pvf_matrix, cube_quads(n))[1]["time_s"])
+    ratios = np.array(theirs) / np.array(ours)
+    return {"patches": 6 * n * n, "rounds": rounds, "warprad_s": ours, "pyviewfactor_s": theirs,
+            "ratio_median": float(np.median(ratios)), "ratio_min": float(ratios.min()), "ratio_max": float(ratios.max())}
