@@ -42,6 +42,7 @@ def test_face_noise_adds_independent_patches_in_quadrature():
     faces = face_noise(np.array([0, 0, 1]), area, np.array([0.0, 0.0, 0.5]), sigma, 2)
     np.testing.assert_allclose(faces[0], 5.0 / 2.0)  # sqrt(3^2 + 4^2) / 2
     np.testing.assert_allclose(faces[1], 0.5)  # half buried: only its visible half is noisy
+    np.testing.assert_allclose(face_noise(np.array([0, 0, 1]), area, None, sigma, 2)[1], 1.0)  # nothing buried
 
 
 def spread_and_estimate(path, sampler, seeds=10, **settings):

@@ -57,10 +57,11 @@ def patch_noise(ff: FormFactors, radiosity, rho, dome_radiance=None, incident_va
 def face_noise(face, area, covered, sigma, face_count: int) -> np.ndarray:
     """(F, 3) standard error of each face value from its patches' (F, 3) ``sigma``, patches independent.
 
-    ``area``: patch areas; ``covered``: the buried fraction of each patch (its
-    part of the face value is the exact emission, without noise).
+    ``area``: patch areas; ``covered``: the buried fraction of each patch, or None
+    (its part of the face value is the exact emission, without noise).
     """
-    weight = np.asarray(area, dtype=np.float64) * (1.0 - np.asarray(covered, dtype=np.float64))
+    buried = np.zeros(len(area)) if covered is None else np.asarray(covered, dtype=np.float64)
+    weight = np.asarray(area, dtype=np.float64) * (1.0 - buried)
     total = np.bincount(face, weights=area, minlength=face_count)
     spread = np.stack([np.bincount(face, weights=(weight * sigma[:, c]) ** 2, minlength=face_count) for c in range(sigma.shape[1])], axis=1)
     return np.sqrt(spread) / np.maximum(total, 1e-300)[:, None]
