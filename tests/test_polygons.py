@@ -149,3 +149,59 @@ def test_remeshed_double_sided_disk_keeps_winding_and_twins(tmp_path, orientatio
     np.testing.assert_allclose(p.normal[:half, 2], front)  # the side the authored winding faces
     np.testing.assert_allclose(p.normal[half:, 2], -front)
     assert p.area[:half].sum() == pytest.approx(scene_area(scene), rel=1e-12)
+
+
+# A comb: a 0.3 spine and three 0.3-wide teeth, 3 long. Ear-clipped, its teeth become long
+# slivers, which the k x k grid would cut into ~2000 needles at a 0.25 patch size.
+COMB = [(0, 0, 0), (3.3, 0, 0), (3.3, 3, 0), (3.0, 3, 0), (3.0, 0.3, 0), (2.0, 0.3, 0), (2.0, 3, 0), (1.7, 3, 0),
+        (1.7, 0.3, 0), (0.3, 0.3, 0), (0.3, 3, 0), (0, 3, 0)]
+COMB_PIECES = [[(0, 0, 0), (3.3, 0, 0), (3.3, 0.3, 0), (0, 0.3, 0)]] + [
+    [(x, 0.3, 0), (x + 0.3, 0.3, 0), (x + 0.3, 3, 0), (x, 3, 0)] for x in (0.0, 1.7, 3.0)]
+
+
+def test_a_concave_comb_gets_the_lattice_inside_it_only(tmp_path):
+    from warprad.polygons import _inside
+
+    scene = read_scene(author_stage(tmp_path / "comb.usda", [{"name": "Comb", "faces": [COMB], "diffuse": (0.5,) * 3}]))
+    p = make_patches(scene, 0.25)
+    pos = p.vertices[p.corners]
+    assert p.count < 0.2 * 1960  # the grid over the ears: 1960 patches, edge aspect up to 25
+    assert p.area.sum() == pytest.approx(scene_area(scene), rel=1e-9)  # tiles the comb: nothing over the gaps
+    assert np.all(_inside(pos.mean(axis=1)[:, :2], np.asarray(COMB)[:, :2]))
+    assert np.linalg.norm(pos - np.roll(pos, 1, axis=1), axis=2).max() <= 1.4 * 0.25
+    assert smallest_angles_deg(pos).min() > 10.0
+    rebuilt = np.einsum("nck,nkd->ncd", p.bary, scene.points[scene.triangles[p.triangle]])
+    np.testing.assert_allclose(rebuilt, pos, atol=1e-9)  # UVs and textures interpolate as on the ears
+
+
+def test_a_concave_comb_bakes_like_its_rectangles(tmp_path):
+    import warprad
+
+    light = {"name": "Light", "faces": [[(0, 0, 1), (0, 3, 1), (3.3, 3, 1), (3.3, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}
+    received = []
+    for name, faces in (("one", [COMB]), ("pieces", COMB_PIECES)):
+        path = author_stage(tmp_path / f"{name}.usda", [{"name": "Comb", "faces": faces, "diffuse": (0.5,) * 3}, light])
+        r = warprad.bake(path, form_factors="analytic", refine_threshold=None)
+        receiver = r.patches.face < len(faces)
+        received.append(float((r.patches.area * r.patch_radiosity[:, 0])[receiver].sum()))
+    assert received[0] == pytest.approx(received[1], rel=2e-3)
+
+
+def test_a_concave_face_whose_lattice_does_not_tile_it_keeps_the_grid(tmp_path, monkeypatch):
+    from warprad import polygons
+
+    monkeypatch.setattr(polygons, "_inside_only", lambda points2, triangles, corners2: None)  # as if a triangle straddled an edge
+    scene = read_scene(author_stage(tmp_path / "comb.usda", [{"name": "Comb", "faces": [COMB], "diffuse": (0.5,) * 3}]))
+    p = make_patches(scene, 0.25)
+    assert p.count == 1960
+    assert p.area.sum() == pytest.approx(scene_area(scene), rel=1e-9)
+
+
+def test_inside_only_refuses_triangles_that_straddle_the_boundary():
+    from warprad.polygons import _inside_only
+
+    square = np.array([(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)])
+    points = np.concatenate([square, [(1.5, 0.5)]])
+    halves = np.array([[0, 1, 2], [0, 2, 3]])
+    np.testing.assert_array_equal(_inside_only(points, np.concatenate([halves, [[1, 4, 2]]]), square), halves)  # outside: dropped
+    assert _inside_only(points, np.array([[0, 1, 2], [0, 4, 3]]), square) is None  # centroid inside, reaching out

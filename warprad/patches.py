@@ -3,8 +3,8 @@
 Each source face gets one subdivision count ``k`` (so the two halves of a
 triangulated quad stay conforming) chosen so that no patch edge is longer than
 the patch size; each of its triangles is cut into ``k * k`` similar triangles.
-Flat convex faces the grid would cut into needles (n-gon disks, long strips)
-are meshed anew instead, by warprad.polygons.
+Flat faces the grid would cut into needles (n-gon disks, long strips, concave
+faces with sliver ears) are meshed anew instead, by warprad.polygons.
 Patch vertices are welded by position within a smoothing group: faces of one
 mesh meeting at less than the crease angle. The welded mesh is what the
 vertex radiosity is computed on and what ``--refined-mesh`` writes.

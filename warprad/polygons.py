@@ -4,13 +4,15 @@ patches.py cuts every triangle of a face k x k times, k set by the face's
 longest edge. That is right for squares and compact triangles, but it
 multiplies slivers: a 128-gon disk, fan-triangulated, became ~10^5 needle
 patches (a 44 s bake for one disk pair), and a 100:1 strip (trim, a plank's
-edge) gets 100 times the patches its area needs. A flat, convex face for which
+edge) gets 100 times the patches its area needs. A flat face for which
 the grid would make more than WASTE_RATIO times the patches of an equilateral
 lattice is meshed anew instead: its boundary sampled at the lattice spacing,
 the lattice inside (kept half a spacing clear of the boundary), and the
 Delaunay triangulation of those points, which for a convex polygon covers it
 exactly. A unit 128-gon disk at the default patch size (1/24 of the disk
-pair's diagonal) gets 852 patches.
+pair's diagonal) gets 852 patches. A concave face (ear-clipped by usd_in, whose
+ears can be slivers too) keeps the Delaunay triangles whose centroids lie inside
+it, if they tile it exactly (their areas sum to the polygon's); else the grid.
 
 Each new patch keeps a source triangle, the face's fan triangle holding its
 centroid, and its corners' barycentric weights on that triangle. On a flat
@@ -110,13 +112,16 @@ def _remesh_face(scene: Scene, triangles: np.ndarray, spacing: float) -> PatchPi
     if np.abs((corners3 - origin) @ normal).max() > PLANAR_TOLERANCE * (size + np.abs(corners3).max()):
         return None  # not flat
     corners2 = np.stack([(corners3 - origin) @ u, (corners3 - origin) @ v], axis=1)
-    if not _is_convex(corners2, size):
+    convex = _is_convex(corners2, size)
+    if not convex and not _signed_area(corners2) > 0:
         return None
     edge_points3, edge_points2 = _edge_samples(corners3, corners2, spacing)
-    inner2 = _lattice_inside(corners2, spacing)
+    inner2 = _lattice_inside(corners2, spacing) if convex else _lattice_inside_concave(corners2, spacing)
     points2 = np.concatenate([corners2, edge_points2, inner2])
     points3 = np.concatenate([corners3, edge_points3, origin + inner2[:, :1] * u + inner2[:, 1:] * v])
     patch_corners = _delaunay(points2, spacing)
+    if patch_corners is not None and not convex:
+        patch_corners = _inside_only(points2, patch_corners, corners2)
     if patch_corners is None:
         return None
     source_tri, bary = _source_triangles(scene, triangles, loop, corners2, points2, patch_corners)
@@ -148,6 +153,58 @@ def _is_convex(corners2, size) -> bool:
     d2 = np.roll(d1, -1, axis=0)
     turn = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
     return bool(np.all(turn >= -1e-12 * size * size))
+
+
+def _signed_area(corners2) -> float:
+    x, y = corners2[:, 0], corners2[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+
+
+def _inside(points2, corners2) -> np.ndarray:
+    """Even-odd point-in-polygon test, vectorised over the edges."""
+    a, b = corners2, np.roll(corners2, -1, axis=0)
+    x, y = points2[:, :1], points2[:, 1:]
+    spans = (a[None, :, 1] > y) != (b[None, :, 1] > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        crossing_x = a[None, :, 0] + (y - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / (b[None, :, 1] - a[None, :, 1])
+    return (np.count_nonzero(spans & (x < crossing_x), axis=1) % 2) == 1
+
+
+def _distance_to_edges(points2, corners2) -> np.ndarray:
+    a, b = corners2, np.roll(corners2, -1, axis=0)
+    d = b - a
+    t = np.clip(((points2[:, None, :] - a[None]) * d[None]).sum(axis=2) / np.maximum((d * d).sum(axis=1), 1e-300)[None], 0.0, 1.0)
+    return np.linalg.norm(points2[:, None, :] - (a[None] + t[:, :, None] * d[None]), axis=2).min(axis=1)
+
+
+def _lattice_inside_concave(corners2, spacing):
+    """The equilateral lattice over the bounding box, kept where inside and CLEARANCE * spacing clear of every edge."""
+    row_step = spacing * np.sqrt(3.0) / 2.0
+    lo, hi = corners2.min(axis=0), corners2.max(axis=0)
+    y = np.arange(lo[1], hi[1] + row_step, row_step)
+    x = np.arange(lo[0], hi[0] + spacing, spacing)
+    grid = np.stack(np.broadcast_arrays(x[None, :] + 0.5 * spacing * (np.arange(len(y)) % 2)[:, None], y[:, None]), axis=2).reshape(-1, 2)
+    keep = np.zeros(len(grid), dtype=bool)
+    chunk = max(1, (1 << 20) // len(corners2))  # points x edges temporaries stay a few MB
+    for start in range(0, len(grid), chunk):
+        part = grid[start:start + chunk]
+        keep[start:start + chunk] = _inside(part, corners2) & (_distance_to_edges(part, corners2) > CLEARANCE * spacing)
+    return grid[keep]
+
+
+def _inside_only(points2, triangles, corners2):
+    """The Delaunay triangles inside a concave polygon, or None unless they tile it exactly.
+
+    Delaunay covers the convex hull; the triangles over the notches go by their
+    centroids. A triangle that straddles the boundary (a boundary segment that is
+    not a Delaunay edge, possible by a reflex corner) shows as a wrong total
+    area, and the face then keeps the grid.
+    """
+    inside = triangles[_inside(points2[triangles].mean(axis=1), corners2)]
+    p = points2[inside]
+    area = 0.5 * np.abs((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 1, 1] - p[:, 0, 1]) * (p[:, 2, 0] - p[:, 0, 0])).sum()
+    target = _signed_area(corners2)
+    return inside if abs(area - target) <= 1e-9 * target else None
 
 
 def _edge_samples(corners3, corners2, spacing):
