@@ -83,7 +83,7 @@ def grid_count(corners, patch_size):
 
 
 @pytest.mark.parametrize("corners, why", [
-    ([(0, 0, 0), (2, 0, 0), (2, 1, 0), (1, 1, 0), (1, 2, 0), (0, 2, 0)], "concave (an L)"),
+    ([(0, 0, 0), (2, 0, 0), (2, 1, 0), (1, 1, 0), (1, 2, 0), (0, 2, 0)], "an L: its ears are compact, the grid as economical"),
     ([(0, 0, 0), (2, 0, 0), (2.5, 1, 0.4), (2, 2, 0), (0, 2, 0)], "not flat"),
     ([(0, 0, 0), (0.04, 0, 0), (0.05, 0.02, 0), (0.04, 0.04, 0), (0, 0.04, 0)], "smaller than one patch"),
     ([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)], "a square: the grid is as economical"),
