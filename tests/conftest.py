@@ -31,3 +31,16 @@ def two_squares(tmp_path):
         {"name": "Receiver", "faces": receiver, "diffuse": (0.5, 0.5, 0.5)},
         {"name": "Emitter", "faces": emitter, "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
     ])
+
+
+def power_received(tmp_path, variants: dict, light: dict) -> list:
+    """sum A B on the receiver, under ``light``, for each way of authoring it (name -> faces), exact view factors."""
+    import warprad
+
+    received = []
+    for name, faces in variants.items():
+        path = author_stage(tmp_path / f"{name}.usda", [{"name": "Receiver", "faces": faces, "diffuse": (0.5,) * 3}, light])
+        r = warprad.bake(path, form_factors="analytic", refine_threshold=None)
+        receiver = r.patches.face < len(faces)
+        received.append(float((r.patches.area * r.patch_radiosity[:, 0])[receiver].sum()))
+    return received

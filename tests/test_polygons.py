@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import author_stage
+from conftest import author_stage, power_received
 from warprad.patches import make_patches
 from warprad.polygons import LATTICE_SPACING, boundary_loop
 from warprad.usd_in import read_scene
@@ -175,16 +175,9 @@ def test_a_concave_comb_gets_the_lattice_inside_it_only(tmp_path):
 
 
 def test_a_concave_comb_bakes_like_its_rectangles(tmp_path):
-    import warprad
-
     light = {"name": "Light", "faces": [[(0, 0, 1), (0, 3, 1), (3.3, 3, 1), (3.3, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}
-    received = []
-    for name, faces in (("one", [COMB]), ("pieces", COMB_PIECES)):
-        path = author_stage(tmp_path / f"{name}.usda", [{"name": "Comb", "faces": faces, "diffuse": (0.5,) * 3}, light])
-        r = warprad.bake(path, form_factors="analytic", refine_threshold=None)
-        receiver = r.patches.face < len(faces)
-        received.append(float((r.patches.area * r.patch_radiosity[:, 0])[receiver].sum()))
-    assert received[0] == pytest.approx(received[1], rel=2e-3)
+    one, pieces = power_received(tmp_path, {"one": [COMB], "pieces": COMB_PIECES}, light)
+    assert one == pytest.approx(pieces, rel=2e-3)
 
 
 def test_a_concave_face_whose_lattice_does_not_tile_it_keeps_the_grid(tmp_path, monkeypatch):

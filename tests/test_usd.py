@@ -8,7 +8,7 @@ import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade
 
 import warprad
-from conftest import author_stage, read_primvar
+from conftest import author_stage, power_received, read_primvar
 from warprad.usd_in import DEFAULT_RHO, read_scene
 
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]  # faces +z
@@ -109,13 +109,8 @@ def test_concave_polygons_are_ear_clipped_not_fanned(tmp_path, orientation):
 def test_concave_face_bakes_like_its_convex_halves(tmp_path):
     """Light received by an L-shaped face, exact view factors: as one concave face, as two rectangles."""
     light = {"name": "Light", "faces": [[(0, 0, 1), (0, 2, 1), (2, 2, 1), (2, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}
-    received = []
-    for name, faces in (("one", [L_SHAPE]), ("halves", L_HALVES)):
-        path = author_stage(tmp_path / f"{name}.usda", [{"name": "L", "faces": faces, "diffuse": (0.5,) * 3}, light])
-        r = warprad.bake(path, form_factors="analytic", refine_threshold=None)
-        receiver = r.patches.face < len(faces)
-        received.append(float((r.patches.area * r.patch_radiosity[:, 0])[receiver].sum()))
-    assert received[0] == pytest.approx(received[1], rel=2e-3)
+    one, halves = power_received(tmp_path, {"one": [L_SHAPE], "halves": L_HALVES}, light)
+    assert one == pytest.approx(halves, rel=2e-3)
 
 
 def test_material_fallbacks(tmp_path):
