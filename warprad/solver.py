@@ -169,9 +169,14 @@ def form_factor_product(ff: FormFactors, x, device="cpu") -> np.ndarray:
     def launch(lo, hi):
         wp.launch(multiply_rows, dim=hi - lo, inputs=[rows, x_wp, lo], outputs=[out], device=dev)
 
-    threads = (os.cpu_count() or 1) if ff.nnz >= PARALLEL_RESIDUAL_LINKS else 1
-    over_row_ranges(dev, __name__, ff.count, -(-ff.count // threads), launch)
+    _over_rows(dev, ff.count, ff.nnz, launch)
     return out.numpy().reshape(x.shape)
+
+
+def _over_rows(device, count: int, links: int, launch):
+    """``launch(lo, hi)`` over [0, count) rows: one range per CPU core from PARALLEL_RESIDUAL_LINKS links up, else one."""
+    threads = (os.cpu_count() or 1) if links >= PARALLEL_RESIDUAL_LINKS else 1
+    over_row_ranges(device, __name__, count, -(-count // threads), launch)
 
 
 @wp.kernel
@@ -215,8 +220,7 @@ class _System:
             inputs = [self.csr, self.rho, self.emission, radiosity, lo]
             wp.launch(radiosity_residual, dim=hi - lo, inputs=inputs, outputs=[out], device=self.device)
 
-        threads = (os.cpu_count() or 1) if self.csr.indices.shape[0] >= PARALLEL_RESIDUAL_LINKS else 1
-        over_row_ranges(self.device, __name__, self.shape[0], -(-self.shape[0] // threads), rows)
+        _over_rows(self.device, self.shape[0], self.csr.indices.shape[0], rows)
         return out.numpy()
 
     def correct(self, residual, radiosity):
