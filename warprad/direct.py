@@ -27,6 +27,7 @@ import numpy as np
 import warp as wp
 
 from .formfactors import RAYS_PER_LAUNCH, FormFactors, PatchGeometry, RayScene
+from .noise import variance_of_mean
 from .sampling import SAMPLERS, SampledEmitters, mis_direct, point_on_triangle, rotated_sample, sequence_rotation
 from .warp_setup import FORWARD_ONLY, over_row_ranges
 
@@ -135,8 +136,8 @@ def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene,
     """((n, 3) direct incident radiance D from the small emitters, both MIS strategies, per visible area;
     (n, 3) the variance of its estimate, radiance^2).
 
-    Each strategy's estimate is a sum of n independent samples Y, whose variance
-    is estimated as (sum Y^2 - (sum Y)^2 / n) n / (n - 1) (see warprad.noise).
+    Each strategy's estimate is a sum of n independent samples Y: n^2 times the
+    variance of their mean (noise.variance_of_mean).
     """
     dev = ray_scene.device
     emitters = wp.array(plan.emitters, device=dev)
@@ -160,6 +161,6 @@ def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene,
 
 
 def _sum_variance(total, square, samples):
-    """Variance of a sum of ``samples`` independent terms, from their sum and their sum of squares (unbiased)."""
-    n = max(float(samples), 2.0)
-    return np.maximum(square - total**2 / n, 0.0) * n / (n - 1.0)
+    """Variance of a sum of ``samples`` independent terms, from their sum and their sum of squares."""
+    n = float(samples)
+    return n * n * variance_of_mean(total / n, square / n, n)

@@ -31,6 +31,16 @@ from .formfactors import FormFactors
 from .solver import form_factor_product
 
 
+def variance_of_mean(mean, mean_square, samples):
+    """Unbiased variance of the mean of ``samples`` independent values, from their mean and mean square.
+
+    Bessel's correction: the spread is measured about the estimated mean. ``samples``
+    may be an array (broadcast); fewer than 2 count as 2.
+    """
+    n = np.maximum(np.asarray(samples, dtype=np.float64), 2.0)
+    return np.maximum(mean_square - mean**2, 0.0) / (n - 1.0)
+
+
 def patch_noise(ff: FormFactors, radiosity, rho, dome_radiance=None, incident_variance=None, device="cpu") -> np.ndarray:
     """(n, channels) standard error of each patch's B from its own samples (radiance).
 
@@ -45,8 +55,7 @@ def patch_noise(ff: FormFactors, radiosity, rho, dome_radiance=None, incident_va
         escaped, sky = ff.escaped.astype(np.float64)[:, None], np.asarray(dome_radiance, dtype=np.float64)[None, :channels]
         first, second = first + escaped * sky, second + escaped * sky**2
     covered = ff.covered.astype(np.float64) if ff.covered is not None else np.zeros(ff.count)
-    rays = np.maximum(ff.rays_per_patch * (1.0 - covered), 2.0)[:, None]
-    variance = np.maximum(second - first**2, 0.0) / (rays - 1.0)  # Bessel: the mean is estimated too
+    variance = variance_of_mean(first, second, (ff.rays_per_patch * (1.0 - covered))[:, None])
     if ff.analytic is not None:
         variance[ff.analytic] = 0.0
     if incident_variance is not None:

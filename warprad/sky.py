@@ -15,6 +15,7 @@ import numpy as np
 import warp as wp
 
 from .formfactors import RAYS_PER_LAUNCH, PatchGeometry, RayScene
+from .noise import variance_of_mean
 from .sampling import SAMPLERS, point_on_triangle, rotated_sample, sequence_rotation
 from .warp_setup import FORWARD_ONLY, over_row_ranges
 
@@ -77,9 +78,8 @@ def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patc
     for sun in scene.distant_lights:
         exposure, square = _sun_exposure(ray_scene, sun, sun_rays_per_patch, seed, sampler)
         incident += exposure[:, None] * sun.irradiance[None, :] / np.pi
-        # the mean of sun_rays_per_patch independent rays' cos x visibility (Bessel-corrected)
-        spread = np.maximum(square - exposure**2, 0.0) / max(sun_rays_per_patch - 1, 1)
-        variance += spread[:, None] * (sun.irradiance[None, :] / np.pi) ** 2
+        # the mean of sun_rays_per_patch independent rays' cos x visibility
+        variance += variance_of_mean(exposure, square, sun_rays_per_patch)[:, None] * (sun.irradiance[None, :] / np.pi) ** 2
     return incident, variance
 
 
