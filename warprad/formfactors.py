@@ -27,6 +27,7 @@ give their multiple-importance-sampling share of the direct light (see
 """
 
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 import warp as wp
@@ -327,7 +328,20 @@ def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, d
     return ff
 
 
-def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emitters):
+class RangeRays(NamedTuple):
+    """What one range of rows' rays give: its links, and per row the fractions and the MIS share."""
+
+    links_per_row: np.ndarray
+    columns: np.ndarray
+    values: np.ndarray
+    escaped: np.ndarray
+    blocked: np.ndarray
+    covered: np.ndarray
+    emitter_share: np.ndarray
+    emitter_share_square: np.ndarray
+
+
+def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emitters) -> RangeRays:
     lo, hi = bounds
     hits = wp.empty((hi - lo) * rays_per_patch, dtype=wp.int32, device=scene.device)
     share = wp.zeros(hi - lo, dtype=wp.vec3, device=scene.device)
@@ -356,7 +370,7 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emi
     cols = ordered.reshape(-1)[flat]
     values = (counts / uncovered[row]).astype(np.float32)
     links_per_row = np.bincount(row, minlength=hi - lo)
-    return links_per_row, cols, values, escaped, blocked, covered / rays_per_patch, share.numpy(), square.numpy()
+    return RangeRays(links_per_row, cols, values, escaped, blocked, covered / rays_per_patch, share.numpy(), square.numpy())
 
 
 def _assemble(parts, n, rays_per_patch):
@@ -369,23 +383,23 @@ def _assemble(parts, n, rays_per_patch):
     concatenation's 240 MB at 30 M links took 2.3 s, with the cores idle.
     """
     indices, values = np.empty(n * rays_per_patch, dtype=np.int32), np.empty(n * rays_per_patch, dtype=np.float32)
-    per_row = [], [], [], [], [], []  # links per row, escaped, blocked, covered, emitter share and its square
+    per_row = {field: [] for field in ("links_per_row", "escaped", "blocked", "covered", "emitter_share", "emitter_share_square")}
     nnz = 0
     for part in parts:
-        links = len(part[1])
-        indices[nnz:nnz + links], values[nnz:nnz + links] = part[1], part[2]
+        links = len(part.columns)
+        indices[nnz:nnz + links], values[nnz:nnz + links] = part.columns, part.values
         nnz += links
-        for rows, column in zip(per_row, (0, 3, 4, 5, 6, 7)):
-            rows.append(part[column])
-    join = lambda rows, dtype: np.concatenate(rows).astype(dtype, copy=False) if rows else np.zeros(0, dtype)  # noqa: E731
+        for field, rows in per_row.items():
+            rows.append(getattr(part, field))
+    join = lambda field, dtype: np.concatenate(per_row[field]).astype(dtype, copy=False) if per_row[field] else np.zeros(0, dtype)  # noqa: E731
     ff = FormFactors(
-        indptr=np.concatenate([[0], np.cumsum(join(per_row[0], np.int64))]).astype(np.int64),
+        indptr=np.concatenate([[0], np.cumsum(join("links_per_row", np.int64))]).astype(np.int64),
         indices=indices[:nnz],
         values=values[:nnz],
-        escaped=join(per_row[1], np.float32),
-        blocked=join(per_row[2], np.float32),
+        escaped=join("escaped", np.float32),
+        blocked=join("blocked", np.float32),
         rays_per_patch=rays_per_patch,
         rays_cast=n * rays_per_patch,
-        covered=join(per_row[3], np.float32),
+        covered=join("covered", np.float32),
     )
-    return ff, join(per_row[4], np.float32).reshape(-1, 3), join(per_row[5], np.float32).reshape(-1, 3)
+    return ff, join("emitter_share", np.float32).reshape(-1, 3), join("emitter_share_square", np.float32).reshape(-1, 3)
