@@ -140,9 +140,6 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     timer = _Timer()
     with timer.stage("read_usd"):
         scene = read_scene(stage_or_path, settings.time)
-    with timer.stage("kernel_load"):
-        device = init_warp(settings.device)
-        load_kernels(device)
     patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
     if not patch_size > 0:
         raise WarpradError(scene.source_path, "the scene has no extent (all points coincide)")
@@ -150,12 +147,53 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         raise WarpradError(scene.source_path, f"unknown form-factor method '{settings.form_factors}' (choose from rays, analytic)")
     if settings.sampler not in SAMPLERS:
         raise WarpradError(scene.source_path, f"unknown sampler '{settings.sampler}' (choose from {', '.join(SAMPLERS)})")
+    if not emits_light(scene):
+        return _dark_result(scene, settings, patch_size, timer)
+    with timer.stage("kernel_load"):
+        device = init_warp(settings.device)
+        load_kernels(device)
     refinement = None
     if settings.refine_threshold:
         with timer.stage("refine_pilot"):
             refinement = _pilot_refinement(scene, settings, device, patch_size)
     result = _bake_patches(scene, settings, device, patch_size, refinement, timer, progress)
     result.summary["refined_faces"] = 0 if refinement is None else int((refinement > 1).sum())
+    return result
+
+
+def emits_light(scene: Scene) -> bool:
+    """Whether anything can light the stage: an emitting face (UsdLux area lights are emitting faces),
+    a dome or a sun with radiance above zero."""
+    dome = scene.dome_radiance is not None and np.any(np.asarray(scene.dome_radiance) > 0)
+    return bool(np.any(scene.face_emission > 0) or dome or any(np.any(np.asarray(s.irradiance) > 0) for s in scene.distant_lights))
+
+
+def _dark_result(scene: Scene, settings: BakeSettings, patch_size: float, timer) -> BakeResult:
+    """The bake of a stage where nothing emits: every value is exactly 0, known without patches or rays.
+
+    The black layer is written as any other (uniform radiosity per face, displayColor per point);
+    the result holds no patches and no form factors, and the preview is black.
+    """
+    with timer.stage("dark"):
+        patches = Patches(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)),
+                          np.zeros(0, np.int64), patch_size,
+                          np.zeros(0, np.uint32), twin=np.zeros(0, np.int64), triangle=np.zeros(0, np.int64),
+                          bary=np.zeros((0, 3, 3)))
+        ff = FormFactors(np.zeros(1, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, np.float32),
+                         np.zeros(0, np.float32), settings.rays_per_patch, 0, covered=np.zeros(0, np.float32))
+        solution = SolveResult(np.zeros((0, 1)), 0, 0.0, 0.0, 0.0, settings.solver)
+        faces, points = np.zeros((scene.face_count, 3)), np.zeros((len(scene.points), 3))
+        result = BakeResult(scene, patches, ff, solution, settings, np.zeros((0, 3)), faces, np.zeros((0, 3)), points, 1.0, None,
+                            patch_rho=np.zeros((0, 3)), patch_emission=np.zeros((0, 3)), patch_noise=np.zeros((0, 3)),
+                            face_noise=np.zeros((scene.face_count, 3)), timings_s=timer.timings_s)
+    energy = dict.fromkeys(("emitted", "external", "absorbed", "escaped", "blocked", "dropped", "relative_imbalance"), 0.0)
+    result.summary = {
+        "meshes": len(scene.meshes), "faces": scene.face_count, "patches": 0, "patch_size": patches.patch_size, "channels": 1,
+        "form_factor_links": 0, "rays_cast": 0, "solver": settings.solver, "solver_iterations": 0, "solver_relative_residual": 0.0,
+        "solver_relative_error_bound": 0.0, "face_noise_relative_median": 0.0, "face_noise_relative_max": 0.0,
+        "link_threshold_error_bound": 0.0, "analytic_rows": 0, "energy": energy, "display_scale": 1.0,
+        "warnings": len(scene.warnings), "refined_faces": 0,
+    }
     return result
 
 

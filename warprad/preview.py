@@ -106,6 +106,8 @@ def render_preview(result, resolution=512) -> np.ndarray:
     camera = scene.camera or auto_camera(*scene.bounds(), scene.up_axis)
     width = int(resolution)
     height = max(1, int(round(width * camera.tan_half_height / camera.tan_half_width)))
+    if rs is None:  # a stage where nothing emits (pipeline._dark_result): black, no rays
+        return tone_map(np.zeros((height, width, 3)), result.display_scale)
     corner_values = result.vertex_radiosity[result.patches.corners].astype(np.float32)
     dev = rs.device
     values = [wp.array(np.ascontiguousarray(corner_values[:, c]), dtype=wp.vec3, device=dev) for c in range(3)]
