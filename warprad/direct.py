@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .formfactors import RAYS_PER_LAUNCH, FormFactors, PatchGeometry, RayScene
+from .formfactors import RAYS_PER_LAUNCH, FormFactors, PatchGeometry, RayScene, patch_point
 from .noise import variance_of_mean
-from .sampling import SAMPLERS, SampledEmitters, mis_direct, point_on_triangle, rotated_sample, sequence_rotation
+from .sampling import SAMPLERS, SampledEmitters, mis_direct, rotated_sample, sequence_rotation
 from .warp_setup import FORWARD_ONLY, over_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
@@ -62,7 +62,7 @@ def sample_emitters(
     r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
     for s_index in range(int(em.light_samples)):
         u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], s_index, int(em.light_samples))
-        x = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], u[0], u[1])
+        x, n, _tangent = patch_point(geo, i, u[0], u[1])
         # pick an emitter patch by power (binary search in the CDF)
         u3 = u[2]
         lo = int(0)
@@ -79,13 +79,13 @@ def sample_emitters(
         if lo > 0:
             previous = emitter_cdf[lo - 1]
         v = wp.clamp((u3 - previous) / wp.max(emitter_cdf[lo] - previous, 1.0e-12), 0.0, 1.0)
-        y = point_on_triangle(geo.corner0[j], geo.corner1[j], geo.corner2[j], v, u[3])
+        y, n_j, _tangent_j = patch_point(geo, j, v, u[3])
         d = y - x
         r2_len = wp.dot(d, d)
         dist = wp.sqrt(r2_len)
         d = d / dist
         cos_i = wp.dot(n, d)
-        cos_j = -wp.dot(geo.normals[j], d)
+        cos_j = -wp.dot(n_j, d)
         if cos_i <= 0.0 or cos_j <= 0.0:
             continue
         start = x + n * geo.ray_offset

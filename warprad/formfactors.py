@@ -162,8 +162,54 @@ class PatchGeometry:
     normals: wp.array(dtype=wp.vec3)
     seed_keys: wp.array(dtype=wp.int32)
     twins: wp.array(dtype=wp.int32)
+    # Cluster patches (warprad.clusters): CSR patch -> member ray triangles (empty rows for
+    # the other patches), the members' area CDF within each cluster, and the ray surface's
+    # corners (ray triangle t: ray_points[3t .. 3t + 2]).
+    member_start: wp.array(dtype=wp.int32)
+    member_triangle: wp.array(dtype=wp.int32)
+    member_cdf: wp.array(dtype=float)
+    ray_points: wp.array(dtype=wp.vec3)
     ray_offset: float
     max_distance: float
+
+
+@wp.func
+def is_cluster(geo: PatchGeometry, i: int) -> bool:
+    return geo.member_start[i + 1] > geo.member_start[i]
+
+
+@wp.func
+def patch_point(geo: PatchGeometry, i: int, u: float, v: float):
+    """(a point uniform over patch i for (u, v) uniform over the unit square, the unit normal there, a unit tangent).
+
+    A triangle patch: its corners and its normal. A cluster: the member triangle holding u in the
+    members' area CDF, u rescaled within its bin, and that triangle's own normal.
+    """
+    a = geo.corner0[i]
+    b = geo.corner1[i]
+    c = geo.corner2[i]
+    n = geo.normals[i]
+    w = u
+    if is_cluster(geo, i):
+        lo = geo.member_start[i]
+        hi = geo.member_start[i + 1] - 1
+        first = lo
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if geo.member_cdf[mid] < u:
+                lo = mid + 1
+            else:
+                hi = mid
+        previous = float(0.0)
+        if lo > first:
+            previous = geo.member_cdf[lo - 1]
+        w = wp.clamp((u - previous) / wp.max(geo.member_cdf[lo] - previous, 1.0e-12), 0.0, 1.0)
+        t = geo.member_triangle[lo]
+        a = geo.ray_points[3 * t]
+        b = geo.ray_points[3 * t + 1]
+        c = geo.ray_points[3 * t + 2]
+        n = wp.normalize(wp.cross(b - a, c - a))
+    return point_on_triangle(a, b, c, w, v), n, wp.normalize(b - a)
 
 
 @wp.kernel
@@ -187,23 +233,23 @@ def cast_patch_rays(
         hit_patch[tid] = RAY_BLOCKED
         return
     u = patch_sample(sampler, seed, geo.seed_keys[i], tid - local * rays_per_patch, rays_per_patch)
-    a = geo.corner0[i]
-    p = point_on_triangle(a, geo.corner1[i], geo.corner2[i], u[0], u[1])
-    t = wp.normalize(geo.corner1[i] - a)
+    p, n, t = patch_point(geo, i, u[0], u[1])
     d = cosine_direction(u[2], u[3], n, t, wp.cross(n, t))
     origin = p + n * geo.ray_offset
     hit = RAY_BLOCKED
     distance = float(0.0)
+    hit_normal = wp.vec3(0.0)
     # The ray (cast 0), then while everything met is a back face the cover probes
     # (1-5). One call site: Warp inlines the ray query at each, and with the probes
     # in their own function (a range() loop, unrolled) the module took 3.4-3.6 s to
     # compile instead of 2.4-2.5 s.
     cast = int(0)
     while cast <= COVER_PROBES:
-        found, found_at = front_hit_distance(geo, origin, probe_direction(cast, d, n, t))
+        found, found_at, found_normal = front_hit_distance(geo, origin, probe_direction(cast, d, n, t))
         if cast == 0:
             hit = found
             distance = found_at
+            hit_normal = found_normal
         if found != RAY_BLOCKED:
             break
         cast += 1
@@ -211,7 +257,7 @@ def cast_patch_rays(
         hit = RAY_COVERED
     if hit >= 0 and emitters.light_samples > 0.0:
         if emitters.area_pdf[hit] > 0.0:
-            share = mis_direct(emitters, hit, wp.dot(d, n), -wp.dot(d, geo.normals[hit]), distance * distance, False)
+            share = mis_direct(emitters, hit, wp.dot(d, n), -wp.dot(d, hit_normal), distance * distance, False)
             wp.atomic_add(emitter_share, local, share)  # one launch per output array: safe on CPU threads
             wp.atomic_add(emitter_share_square, local, wp.cw_mul(share, share))
     hit_patch[tid] = hit
@@ -219,18 +265,25 @@ def cast_patch_rays(
 
 @wp.func
 def front_hit_distance(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3):
-    """(the patch whose front the ray hits first, or RAY_ESCAPED / RAY_BLOCKED; hit distance)."""
+    """(the patch whose front the ray hits first, or RAY_ESCAPED / RAY_BLOCKED; hit distance; the surface
+    normal there: the patch's, or for a cluster its hit member triangle's)."""
     query = wp.mesh_query_ray(geo.mesh, origin, d, geo.max_distance)
     hit = RAY_ESCAPED
     distance = float(0.0)
+    normal = wp.vec3(0.0)
     if query.result:
         hit = patch_at(geo, query.face, query.u, query.v)
         distance = query.t
-        if wp.dot(d, geo.normals[hit]) >= 0.0:
+        normal = geo.normals[hit]
+        if is_cluster(geo, hit):
+            normal = wp.normalize(query.normal)
+        if wp.dot(d, normal) >= 0.0:
             hit = geo.twins[hit]  # the back of a double-sided patch is its twin
+            if hit >= 0:
+                normal = geo.normals[hit]
         if hit < 0:
             hit = RAY_BLOCKED
-    return hit, distance
+    return hit, distance, normal
 
 
 @wp.func
@@ -302,6 +355,28 @@ class RayScene:
         g.normals = as_vec3(patches.normal)
         g.seed_keys = wp.array(patches.seed_key.view(np.int32), dtype=wp.int32, device=self.device)
         g.twins = wp.array(twin.astype(np.int32), dtype=wp.int32, device=self.device)
+        g.ray_points = self.points
+        start, member, cdf = _members(patches, ray_triangles)
+        g.member_start = wp.array(start, dtype=wp.int32, device=self.device)
+        g.member_triangle = wp.array(member, dtype=wp.int32, device=self.device)
+        g.member_cdf = wp.array(cdf, dtype=float, device=self.device)
+
+
+def _members(patches: Patches, ray_triangles):
+    """(member_start (n + 1,), member ray triangle (M,), area CDF within each patch (M,)) for the kernels;
+    one dummy member where no patch is a cluster (Warp arrays cannot be empty here)."""
+    c = patches.clusters
+    if c is None:
+        return np.zeros(patches.count + 1, np.int32), np.zeros(1, np.int32), np.ones(1, np.float32)
+    pos = ray_triangles[c.member_triangle]
+    area = 0.5 * np.linalg.norm(np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0]), axis=1)
+    owner = np.repeat(np.arange(patches.count), np.diff(c.member_start))
+    running = np.cumsum(area)
+    before = np.concatenate([[0.0], running])[c.member_start[:-1]][owner]  # running total before each patch's first
+    total = np.bincount(owner, weights=area, minlength=patches.count)[owner]
+    cdf = np.divide(running - before, total, out=np.ones_like(area), where=total > 0)
+    cdf[c.member_start[1:][np.diff(c.member_start) > 0] - 1] = 1.0  # the last member closes each CDF exactly
+    return c.member_start.astype(np.int32), c.member_triangle.astype(np.int32), cdf.astype(np.float32)
 
 
 def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, device="cpu", progress=None, ray_scene=None,

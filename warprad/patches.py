@@ -47,6 +47,8 @@ class Patches:
     ray_triangles: np.ndarray | None = None  # (m, 3, 3) float64 world positions
     ray_first_patch: np.ndarray | None = None  # (m,) int64
     ray_subdivisions: np.ndarray | None = None  # (m,) int64
+    # Clusters of small source faces, each one patch (warprad.clusters.FaceClusters); None: none.
+    clusters: object | None = None
 
     @property
     def count(self) -> int:

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import warp as wp
 
-from . import direct, formfactors, noise, preview, sky, solver
+from . import clusters, direct, formfactors, noise, preview, sky, solver
 from .errors import WarpradError
 from .formfactors import FormFactors, RayScene, compute_form_factors, drop_small_links
 from .interpolate import face_values, source_point_values, vertex_radiosity
@@ -215,8 +215,7 @@ def _pilot_refinement(scene, settings, device, patch_size):
 def _bake_patches(scene, settings, device, patch_size, refinement, timer, progress) -> BakeResult:
     """Patches -> form factors -> light -> solve -> interpolation, timed stage by stage."""
     with timer.stage("patches"):
-        patches = make_patches(scene, patch_size, settings.crease_angle_deg, refinement)
-        patch_rho, patch_emission = patch_materials(scene, patches)
+        patches, patch_rho, patch_emission = _make_patches(scene, settings, patch_size, refinement)
     with timer.stage("bvh_build"):
         ray_scene = RayScene(patches, device)
     with timer.stage("form_factors"):
@@ -245,7 +244,11 @@ def _bake_patches(scene, settings, device, patch_size, refinement, timer, progre
     with timer.stage("noise"):
         sigma = noise.patch_noise(ff, solution.radiosity, rho, scene.dome_radiance, incident_variance, device)
         sigma = np.broadcast_to(sigma, (patches.count, 3)).copy()
-        face_sigma = noise.face_noise(patches.face, patches.area, ff.covered, sigma, scene.face_count)
+        plain = clusters.plain_patches(patches)
+        face_sigma = noise.face_noise(patches.face[plain], patches.area[plain], ff.covered[plain], sigma[plain], scene.face_count)
+        if patches.clusters is not None:  # a clustered face reads its cluster (a linear function of it and its neighbours)
+            clustered_faces = np.flatnonzero(patches.clusters.face_patch >= 0)
+            face_sigma[clustered_faces] = sigma[patches.clusters.face_patch[clustered_faces]]
     with timer.stage("interpolate"):
         patch_b = np.broadcast_to(solution.radiosity, (patches.count, 3)).copy()
         if small is not None:
@@ -258,6 +261,27 @@ def _bake_patches(scene, settings, device, patch_size, refinement, timer, progre
     )
     result.summary = summarize(result, channels)
     return result
+
+
+def _make_patches(scene, settings, patch_size, refinement):
+    """(Patches, rho, emission): warprad.patches' patches, with neighbouring small faces clustered (warprad.clusters).
+
+    Refinement of a face that clusters unrefined divides its cluster size limits instead of cutting
+    its triangles (a refined small face becomes a smaller cluster, down to a single face).
+    """
+    face_cluster = None
+    if settings.cluster_cone_deg is not None and settings.form_factors != "analytic":
+        face_cluster, pairs = clusters.cluster_faces(scene, patch_size, settings.cluster_cone_deg)
+        if refinement is not None and (face_cluster >= 0).any():
+            clustered = face_cluster >= 0
+            face_cluster, pairs = clusters.cluster_faces(scene, patch_size, settings.cluster_cone_deg,
+                                                         np.where(clustered, refinement, 1))
+            refinement = np.where(clustered, 1, refinement)
+    patches = make_patches(scene, patch_size, settings.crease_angle_deg, refinement)
+    patch_rho, patch_emission = patch_materials(scene, patches)
+    if face_cluster is None or not (face_cluster >= 0).any():
+        return patches, patch_rho, patch_emission
+    return clusters.merge_clusters(scene, patches, patch_rho, patch_emission, face_cluster, pairs)
 
 
 def _light_samples(settings: BakeSettings) -> int:
@@ -280,11 +304,37 @@ def _solver_sources(plan, ff, ray_scene, patch_emission, external, external_vari
 
 
 def _smooth_values(scene, patches, ff, patch_b, patch_emission):
-    """Face values (buried parts keep B = E: they receive nothing), patch-vertex and scene-point values."""
+    """Face values (buried parts keep B = E: they receive nothing), patch-vertex and scene-point values.
+
+    Clustered faces and their points take the clusters' linear reconstruction (clusters.source_values).
+    """
     covered = ff.covered[:, None]
-    faces = face_values(patches.face, patches.area, (1 - covered) * patch_b + covered * patch_emission, scene.face_count)
-    vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b)
-    return faces, vertices, source_point_values(patches.vertex_source_point, vertices, len(scene.points))
+    mixed = (1 - covered) * patch_b + covered * patch_emission
+    if patches.clusters is None:
+        faces = face_values(patches.face, patches.area, mixed, scene.face_count)
+        vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b)
+        return faces, vertices, source_point_values(patches.vertex_source_point, vertices, len(scene.points))
+    return _clustered_smooth_values(scene, patches, mixed, patch_b)
+
+
+def _clustered_smooth_values(scene, patches, mixed, patch_b):
+    plain = clusters.plain_patches(patches)
+    faces = face_values(patches.face[plain], patches.area[plain], mixed[plain], scene.face_count)
+    vertices = vertex_radiosity(patches.corners[plain], patches.vertices, patch_b[plain])
+    used = np.zeros(len(patches.vertices), dtype=bool)
+    used[patches.corners[plain]] = True
+    plain_points = source_point_values(np.where(used, patches.vertex_source_point, -1), vertices, len(scene.points))
+    plain_count = np.bincount(patches.vertex_source_point[used & (patches.vertex_source_point >= 0)], minlength=len(scene.points))
+    cluster_faces, cluster_points, weight = clusters.source_values(scene, patches, np.concatenate([mixed, patch_b], axis=1))
+    clustered = patches.clusters.face_patch >= 0
+    faces[clustered] = cluster_faces[clustered, :3]
+    # A point on both takes the mean of the plain vertices on it and the clusters' value, one vote each.
+    near = weight > 0
+    points = plain_points.copy()
+    points[near] = (plain_points[near] * plain_count[near, None] + cluster_points[near, 3:]) / (plain_count[near, None] + 1)
+    on_point = patches.vertex_source_point >= 0
+    vertices[~used & on_point] = points[patches.vertex_source_point[~used & on_point]]
+    return faces, vertices, points
 
 
 def visible_area(patches: Patches, ff: FormFactors) -> np.ndarray:

@@ -64,6 +64,10 @@ class BakeSettings:
     # Faces meeting at a dihedral angle above this are not smoothed together
     # in the vertex radiosity (the displayColor and the preview).
     crease_angle_deg: float = 30.0
+    # Neighbouring source faces smaller than the patch size are grouped into one patch
+    # when their normals lie within a cone of this full angle (warprad.clusters,
+    # docs/dense-meshes.md). None: one patch per source triangle, as before clustering.
+    cluster_cone_deg: float | None = 12.0
     # Warp device for the kernels ("cpu", "cuda:0", ...).
     device: str = "cpu"
 

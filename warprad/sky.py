@@ -14,9 +14,9 @@ A scene with neither costs nothing here.
 import numpy as np
 import warp as wp
 
-from .formfactors import RAYS_PER_LAUNCH, PatchGeometry, RayScene
+from .formfactors import RAYS_PER_LAUNCH, PatchGeometry, RayScene, patch_point
 from .noise import variance_of_mean
-from .sampling import SAMPLERS, point_on_triangle, rotated_sample, sequence_rotation
+from .sampling import SAMPLERS, rotated_sample, sequence_rotation
 from .warp_setup import FORWARD_ONLY, over_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
@@ -53,7 +53,7 @@ def sun_exposure(
     square = float(0.0)
     for r in range(rays):
         u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], r, rays)
-        p = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], u[0], u[1])
+        p, n, _tangent = patch_point(geo, i, u[0], u[1])
         cos_t = 1.0 - u[2] * (1.0 - cos_half_angle)
         sin_t = wp.sqrt(wp.max(0.0, 1.0 - cos_t * cos_t))
         phi = 2.0 * wp.pi * u[3]

@@ -1,0 +1,371 @@
+"""Patches from clusters of small source faces (dense production meshes).
+
+Where a source face is smaller than the patch size (its longest triangle edge
+at most the patch size: the k x k grid of warprad.patches would give it k = 1),
+neighbouring faces are grouped into one patch, so the cost follows the patch
+size, not the triangle count. A cluster is a set of source faces that is
+
+- connected over shared edges (positions welded, as usd_in's meshes need not share points),
+- within one mesh, one material (rho and emission per face equal) and one texture binding,
+- within a normal cone: every member face's normal within CONE_DEG / 2 of the
+  cluster's area-weighted normal, so any two members within CONE_DEG,
+- within the patch size: members whose centroids fall in one cell of a grid of
+  side CELL_FRACTION x the patch size, and the members' bounding-box diagonal
+  at most the patch size (a cluster breaking either is split in two, again
+  and again, along its longest axis or its normals' spread).
+
+Faces that are doubleSided, belong to a UsdLux light or have no area are not
+clustered, and a cluster of a single face keeps today's patches (one per
+triangle), so a scene without neighbouring small faces bakes bit-identically.
+
+Rays still trace the source triangles (patches.ray_surface): a clustered
+triangle's ray triangle points at its cluster, so the triangle -> patch table
+is ``ray_first_patch`` and patch_at is unchanged. A cluster patch's ray
+origins are drawn over its member triangles, one chosen by its area (a CDF over
+the members), then a uniform point in it, with the member's own normal: the
+exact estimator of the cluster's area-mean form factor. The cluster's
+``corners`` are those of its largest member triangle and its ``normal`` the
+area-weighted mean; both only stand in for the patch where a triangle is asked for.
+
+Output per source face and point (``source_values``): a linear function per
+cluster, L(x) = B + g . (x - c) on the cluster's area centroid c, its gradient
+g fitted by least squares to the neighbouring clusters of the same material
+and normal cone and limited (Barth and Jespersen 1989) so that L stays within
+the neighbours' values at every member corner. A face reads L at its centroid
+(the area-weighted mean of its face values is the cluster's B, exactly, where the
+limiter leaves L alone); a source point reads the area-weighted mean over the
+clustered triangles around it of their cluster's L at the point.
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+from scipy.sparse.csgraph import connected_components
+
+from .patches import Patches, _subdivisions
+from .scene import Scene
+
+CONE_DEG = 12.0  # full cone of the member normals: no cluster crosses a crease sharper than this
+CELL_FRACTION = 0.5  # cell side / patch size: a flat cluster about as large as two grid patches
+MAX_SPLITS = 48  # rounds of splitting; what still breaks a rule after them is left as single faces
+
+
+@dataclass
+class FaceClusters:
+    """The clusters of a Patches (``Patches.clusters``); patch indices are the Patches' own."""
+
+    face_patch: np.ndarray  # (F,) int64 cluster patch of each clustered source face, -1 elsewhere
+    # CSR patch -> member ray triangles (rows of patches.ray_triangles); empty rows for other patches.
+    member_start: np.ndarray  # (n + 1,) int64
+    member_triangle: np.ndarray  # (M,) int64 ray triangle of each member
+    member_source_triangle: np.ndarray  # (M,) int64 scene triangle of each member (the same triangle)
+    face_pairs: np.ndarray  # (E, 2) int64 clustered faces sharing an edge, in different clusters
+    first_cluster: int  # patches from this index on are clusters
+
+
+def eligible_faces(scene: Scene, patch_size: float) -> np.ndarray:
+    """(F,) bool: faces the grid gives k = 1 at ``patch_size``, single-sided, with area, not a UsdLux light."""
+    tri_pos = scene.points[scene.triangles]
+    k_face = np.zeros(scene.face_count, dtype=np.int64)
+    np.maximum.at(k_face, scene.triangle_face, _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size))
+    area = _bincount(scene.triangle_face, weights=_triangle_areas(tri_pos), minlength=scene.face_count)
+    ok = (k_face == 1) & (area > 0)
+    if scene.face_double_sided is not None:
+        ok &= ~scene.face_double_sided
+    for mesh in scene.meshes:
+        if mesh.output == "light":
+            ok[mesh.first_face:mesh.first_face + mesh.face_count] = False
+    return ok
+
+
+def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, face_refinement=None):
+    """((F,) int64 cluster of each face, -1 where a face stays alone or is not eligible; (E, 2) face pairs).
+
+    ``face_refinement``: optional (F,) factor dividing the cluster size limits of each face
+    (faces of different factors never share a cluster). The pairs are the eligible faces sharing an edge.
+    """
+    eligible = eligible_faces(scene, patch_size)
+    factor = np.ones(scene.face_count) if face_refinement is None else np.asarray(face_refinement, dtype=np.float64)
+    faces = np.flatnonzero(eligible)
+    tri = np.flatnonzero(eligible[scene.triangle_face])
+    geometry = _face_geometry(scene, tri, scene.face_count)
+    pairs = _face_pairs(scene, tri)
+    cos_half = math.cos(math.radians(cone_deg) / 2.0)
+    # First cut: one cell per (mesh, material, refinement, grid cell of the centroid).
+    cell = np.floor(geometry.centroid[faces] / (CELL_FRACTION * patch_size / factor[faces, None])).astype(np.int64)
+    key = np.column_stack([_material_key(scene)[faces], np.round(np.log2(factor[faces]) * 64).astype(np.int64), cell])
+    labels = np.full(scene.face_count, -1, dtype=np.int64)
+    labels[faces] = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
+    labels = _components(labels, pairs, scene.face_count)
+    limit = patch_size / factor
+    for _ in range(MAX_SPLITS):
+        side, bad = _split(labels, faces, geometry, limit, cos_half)
+        if not bad.any():
+            break
+        labels[faces] = 2 * labels[faces] + side
+        labels = _components(labels, pairs, scene.face_count)
+    else:  # still breaking a rule: those faces stay alone
+        _, bad = _split(labels, faces, geometry, limit, cos_half)
+        alone = faces[bad[labels[faces]]]
+        labels[alone] = labels.max() + 1 + np.arange(len(alone))
+    size = _bincount(labels[faces], minlength=labels.max() + 1)
+    grouped = faces[size[labels[faces]] >= 2]
+    cluster = np.full(scene.face_count, -1, dtype=np.int64)
+    cluster[grouped] = np.unique(labels[grouped], return_inverse=True)[1].reshape(-1)
+    return cluster, pairs
+
+
+@dataclass
+class _FaceGeometry:
+    area: np.ndarray  # (F,)
+    normal: np.ndarray  # (F, 3) unit, area-weighted over the face's triangles
+    centroid: np.ndarray  # (F, 3) area centroid
+    lo: np.ndarray  # (F, 3) bounding box
+    hi: np.ndarray
+
+
+def _bincount(index, weights=None, minlength=0):
+    """np.bincount, float64 whenever weights are given (np.bincount of nothing is int64)."""
+    counts = np.bincount(index, weights=weights, minlength=minlength)
+    return counts.astype(np.float64) if weights is not None else counts
+
+
+def _triangle_areas(tri_pos):
+    return 0.5 * np.linalg.norm(np.cross(tri_pos[:, 1] - tri_pos[:, 0], tri_pos[:, 2] - tri_pos[:, 0]), axis=1)
+
+
+def _face_geometry(scene: Scene, tri, face_count) -> _FaceGeometry:
+    pos = scene.points[scene.triangles[tri]]
+    face = scene.triangle_face[tri]
+    cross = 0.5 * np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
+    area = np.linalg.norm(cross, axis=1)
+    face_area = _bincount(face, weights=area, minlength=face_count)
+    summed = np.stack([_bincount(face, weights=cross[:, c], minlength=face_count) for c in range(3)], axis=1)
+    length = np.linalg.norm(summed, axis=1)
+    normal = np.divide(summed, length[:, None], out=np.zeros_like(summed), where=length[:, None] > 0)
+    centre = pos.mean(axis=1)
+    centroid = np.stack([_bincount(face, weights=area * centre[:, c], minlength=face_count) for c in range(3)], axis=1)
+    centroid /= np.maximum(face_area, 1e-300)[:, None]
+    lo, hi = np.full((face_count, 3), np.inf), np.full((face_count, 3), -np.inf)
+    np.minimum.at(lo, face, pos.min(axis=1))
+    np.maximum.at(hi, face, pos.max(axis=1))
+    return _FaceGeometry(face_area, normal, centroid, lo, hi)
+
+
+def _welded_points(scene: Scene, used) -> np.ndarray:
+    """(P,) id per scene point, equal for points of one mesh at one position (a 1e-7 x diagonal quantum)."""
+    quantum = max(scene.diagonal(), 1e-30) * 1e-7
+    mesh = np.repeat(np.arange(len(scene.meshes)), [m.point_count for m in scene.meshes])
+    ids = np.full(len(scene.points), -1, dtype=np.int64)
+    key = np.column_stack([mesh[used], np.round(scene.points[used] / quantum).astype(np.int64)])
+    ids[used] = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
+    return ids
+
+
+def _face_pairs(scene: Scene, tri) -> np.ndarray:
+    """(E, 2) distinct faces whose triangles ``tri`` share an edge (welded), each pair once, lower face first."""
+    if tri.size == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    corners = scene.triangles[tri]
+    welded = _welded_points(scene, np.unique(corners))[corners]
+    a, b = welded.reshape(-1), welded[:, [1, 2, 0]].reshape(-1)
+    width = int(welded.max()) + 1
+    edge = np.minimum(a, b) * width + np.maximum(a, b)
+    face = np.repeat(scene.triangle_face[tri], 3)
+    order = np.lexsort((face, edge))
+    edge, face = edge[order], face[order]
+    same = (edge[1:] == edge[:-1]) & (face[1:] != face[:-1])
+    pairs = np.stack([face[:-1][same], face[1:][same]], axis=1)
+    pairs.sort(axis=1)
+    return np.unique(pairs, axis=0) if len(pairs) else pairs.reshape(0, 2)
+
+
+def _material_key(scene: Scene) -> np.ndarray:
+    """(F,) int64, equal for faces of one mesh with equal rho, emission and texture bindings."""
+    mesh = np.repeat(np.arange(len(scene.meshes)), [m.face_count for m in scene.meshes])
+    texture = np.zeros(scene.face_count, dtype=np.int64)
+    for index, (_, faces, _) in enumerate(scene.textures):
+        texture[faces] = texture[faces] * (len(scene.textures) + 1) + index + 1
+    bits = lambda a: np.ascontiguousarray(a, dtype=np.float64).view(np.int64)  # noqa: E731  (exact equality)
+    rows = np.column_stack([mesh, bits(scene.face_rho), bits(scene.face_emission), texture])
+    return np.unique(rows, axis=0, return_inverse=True)[1].reshape(-1)
+
+
+def _components(labels, pairs, face_count) -> np.ndarray:
+    """Labels split into their parts connected over ``pairs`` (faces labelled -1 stay -1)."""
+    keep = (labels[pairs[:, 0]] == labels[pairs[:, 1]]) & (labels[pairs[:, 0]] >= 0)
+    a, b = pairs[keep, 0], pairs[keep, 1]
+    graph = scipy.sparse.coo_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(face_count, face_count))
+    _, parts = connected_components(graph, directed=False)
+    out = np.full(face_count, -1, dtype=np.int64)
+    used = labels >= 0
+    out[used] = np.unique(parts[used], return_inverse=True)[1].reshape(-1)
+    return out
+
+
+def _split(labels, faces, g: _FaceGeometry, limit, cos_half):
+    """((faces,) side 0/1 of each face, (L,) bool labels breaking the cone or the extent rule).
+
+    A label whose normals spread too far splits by the sign of each normal's
+    deviation from the mean along the most deviating member's; one too large
+    splits at its area centroid across the longest axis of its bounding box.
+    """
+    lab = labels[faces]
+    count = _bincount(lab)
+    n_labels = len(count)
+    area = g.area[faces]
+    normal_sum = np.stack([_bincount(lab, weights=area * g.normal[faces, c], minlength=n_labels) for c in range(3)], axis=1)
+    mean = normal_sum / np.maximum(np.linalg.norm(normal_sum, axis=1), 1e-300)[:, None]
+    dot = (g.normal[faces] * mean[lab]).sum(axis=1)
+    worst = np.full(n_labels, np.inf)
+    np.minimum.at(worst, lab, dot)
+    lo, hi = np.full((n_labels, 3), np.inf), np.full((n_labels, 3), -np.inf)
+    np.minimum.at(lo, lab, g.lo[faces])
+    np.maximum.at(hi, lab, g.hi[faces])
+    label_limit = np.zeros(n_labels)
+    label_limit[lab] = limit[faces]
+    wide = np.linalg.norm(hi - lo, axis=1) > label_limit
+    spread = worst < cos_half
+    bad = (count >= 2) & (wide | spread)
+    side = np.zeros(len(faces), dtype=np.int64)
+    if not bad.any():
+        return side, bad
+    # Spread: the most deviating member of each label, by the lowest dot product.
+    order = np.lexsort((dot, lab))
+    first = order[np.searchsorted(lab[order], np.arange(n_labels))]
+    deviation = g.normal[faces[first]] - mean
+    by_normal = ((g.normal[faces] - mean[lab]) * deviation[lab]).sum(axis=1) > 0
+    # Extent: across the longest axis at the area centroid.
+    axis = np.argmax(hi - lo, axis=1)
+    centre = np.stack([_bincount(lab, weights=area * g.centroid[faces, c], minlength=n_labels) for c in range(3)], axis=1)
+    centre /= np.maximum(_bincount(lab, weights=area, minlength=n_labels), 1e-300)[:, None]
+    by_place = g.centroid[faces, axis[lab]] > centre[lab, axis[lab]]
+    side[:] = np.where(spread[lab], by_normal, by_place)
+    side[~bad[lab]] = 0
+    return side, bad
+
+
+def merge_clusters(scene: Scene, patches: Patches, patch_rho, patch_emission, face_cluster, face_pairs):
+    """(Patches, rho (n, 3), emission (n, 3)) with each cluster's patches (one per member triangle:
+    its faces have k = 1) merged into one patch, appended after the patches kept as they are (in their order).
+
+    Rho and emission of a cluster are its members' area-weighted means (one material; a texture's
+    mean over the cluster where one is bound).
+    """
+    element_cluster = face_cluster[patches.face]
+    clustered = element_cluster >= 0
+    keep = np.flatnonzero(~clustered)
+    n_keep = len(keep)
+    members = np.flatnonzero(clustered)
+    cluster = element_cluster[members]
+    n_clusters = int(face_cluster.max()) + 1
+    new_index = np.empty(patches.count, dtype=np.int64)
+    new_index[keep] = np.arange(n_keep)
+    new_index[members] = n_keep + cluster
+    area = patches.area[members]
+    cluster_area = _bincount(cluster, weights=area, minlength=n_clusters)
+    weighted = lambda values: np.stack([_bincount(cluster, weights=area * values[members, c], minlength=n_clusters)  # noqa: E731
+                                        for c in range(values.shape[1])], axis=1) / np.maximum(cluster_area, 1e-300)[:, None]
+    normal = weighted(patches.normal)
+    length = np.linalg.norm(normal, axis=1)
+    normal = np.divide(normal, length[:, None], out=np.zeros_like(normal), where=length[:, None] > 0)
+    largest = members[np.lexsort((-area, cluster))[np.searchsorted(np.sort(cluster), np.arange(n_clusters))]]
+    first = members[np.unique(cluster, return_index=True)[1]]  # lowest index: its seed key
+    join = lambda field: np.concatenate([getattr(patches, field)[keep], getattr(patches, field)[largest]])  # noqa: E731
+    twin = patches.twin[keep] if patches.twin is not None else np.full(n_keep, -1)
+    twin = np.concatenate([np.where(twin >= 0, new_index[np.maximum(twin, 0)], -1), np.full(n_clusters, -1)])
+    merged = Patches(patches.vertices, join("corners"), join("face"), np.concatenate([patches.area[keep], cluster_area]),
+                     np.concatenate([patches.normal[keep], normal]), patches.vertex_source_point, patches.patch_size,
+                     np.concatenate([patches.seed_key[keep], patches.seed_key[first]]), twin=twin,
+                     triangle=join("triangle"), bary=join("bary"))
+    ray_triangles, ray_first_patch, ray_subdivisions = patches.ray_triangles, patches.ray_first_patch, patches.ray_subdivisions
+    merged.ray_triangles, merged.ray_subdivisions = ray_triangles, ray_subdivisions
+    merged.ray_first_patch = new_index[ray_first_patch]
+    member_rays = np.flatnonzero((ray_subdivisions == 1) & clustered[ray_first_patch])
+    member_cluster = element_cluster[ray_first_patch[member_rays]]
+    order = np.argsort(member_cluster, kind="stable")
+    start = np.concatenate([np.zeros(n_keep + 1, dtype=np.int64), np.cumsum(_bincount(member_cluster, minlength=n_clusters))])
+    face_patch = np.where(face_cluster >= 0, n_keep + face_cluster, -1)
+    pairs = face_pairs[(face_cluster[face_pairs[:, 0]] >= 0) & (face_cluster[face_pairs[:, 1]] >= 0)]
+    pairs = pairs[face_cluster[pairs[:, 0]] != face_cluster[pairs[:, 1]]]
+    merged.clusters = FaceClusters(face_patch, start, member_rays[order], patches.triangle[ray_first_patch[member_rays[order]]], pairs,
+                                   n_keep)
+    rho = np.concatenate([patch_rho[keep], weighted(patch_rho)])
+    emission = np.concatenate([patch_emission[keep], weighted(patch_emission)])
+    return merged, rho, emission
+
+
+def plain_patches(patches: Patches) -> np.ndarray:
+    """Indices of the patches that are not clusters."""
+    if patches.clusters is None:
+        return np.arange(patches.count)
+    return np.flatnonzero(np.diff(patches.clusters.member_start) == 0)
+
+
+def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: float = CONE_DEG):
+    """Values (n, c) per patch carried onto the clustered source faces and points (see the module doc).
+
+    Returns ((F, c) face values, (P, c) point values, (P,) weight of each point's value:
+    the area of the clustered triangles around it, 0 where it has none).
+    """
+    fc = patches.clusters
+    first = fc.first_cluster
+    cluster_of_face = fc.face_patch - first
+    faces = np.flatnonzero(fc.face_patch >= 0)
+    n_clusters = patches.count - first
+    tri = np.flatnonzero(fc.face_patch[scene.triangle_face] >= 0)
+    g = _face_geometry(scene, tri, scene.face_count)
+    k_face = cluster_of_face[faces]
+    area = g.area[faces]
+    cluster_area = _bincount(k_face, weights=area, minlength=n_clusters)
+    centre = np.stack([_bincount(k_face, weights=area * g.centroid[faces, c], minlength=n_clusters) for c in range(3)], axis=1)
+    centre /= np.maximum(cluster_area, 1e-300)[:, None]
+    b = np.asarray(values, dtype=np.float64)[first:]
+    normal = patches.normal[first:]
+    # Neighbouring clusters of one material, normals within the cone: both directions.
+    ka, kb = cluster_of_face[fc.face_pairs[:, 0]], cluster_of_face[fc.face_pairs[:, 1]]
+    a_face, b_face = fc.face_pairs[:, 0], fc.face_pairs[:, 1]
+    same = (np.all(scene.face_rho[a_face] == scene.face_rho[b_face], axis=1)
+            & np.all(scene.face_emission[a_face] == scene.face_emission[b_face], axis=1)
+            & ((normal[ka] * normal[kb]).sum(axis=1) >= math.cos(math.radians(cone_deg))))
+    links = np.unique(np.concatenate([np.stack([ka, kb], 1)[same], np.stack([kb, ka], 1)[same]]), axis=0).reshape(-1, 2)
+    gradient = _gradients(links, centre, normal, b, n_clusters)
+    # Barth-Jespersen: L within the neighbours' range at every member corner.
+    low, high = b.copy(), b.copy()
+    np.minimum.at(low, links[:, 0], b[links[:, 1]])
+    np.maximum.at(high, links[:, 0], b[links[:, 1]])
+    corner_k = np.repeat(cluster_of_face[scene.triangle_face[tri]], 3)
+    corner_point = scene.triangles[tri].reshape(-1)
+    step = np.einsum("ij,ijc->ic", scene.points[corner_point] - centre[corner_k], gradient[corner_k])
+    base = b[corner_k]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        room = np.where(step > 0, (high[corner_k] - base) / step, np.where(step < 0, (low[corner_k] - base) / step, np.inf))
+    limiter = np.ones_like(b)
+    np.minimum.at(limiter, corner_k, np.clip(room, 0.0, 1.0))
+    gradient *= limiter[:, None, :]
+    face_out = np.zeros((scene.face_count, b.shape[1]))
+    face_out[faces] = b[k_face] + np.einsum("ij,ijc->ic", g.centroid[faces] - centre[k_face], gradient[k_face])
+    # Points: area-weighted mean over the clustered triangles around each of their cluster's L.
+    tri_area = np.repeat(_triangle_areas(scene.points[scene.triangles[tri]]), 3)
+    at_point = base + np.einsum("ij,ijc->ic", scene.points[corner_point] - centre[corner_k], gradient[corner_k])
+    weight = _bincount(corner_point, weights=tri_area, minlength=len(scene.points))
+    point_out = np.stack([_bincount(corner_point, weights=tri_area * at_point[:, c], minlength=len(scene.points))
+                          for c in range(b.shape[1])], axis=1) / np.maximum(weight, 1e-300)[:, None]
+    return np.maximum(face_out, 0.0), np.maximum(point_out, 0.0), weight
+
+
+def _gradients(links, centre, normal, b, n_clusters):
+    """(K, 3, c) least-squares gradients in each cluster's plane from its linked clusters' values."""
+    d = centre[links[:, 1]] - centre[links[:, 0]]
+    n = normal[links[:, 0]]
+    d -= n * (d * n).sum(axis=1, keepdims=True)
+    moment = np.zeros((n_clusters, 3, 3))
+    np.add.at(moment, links[:, 0], d[:, :, None] * d[:, None, :])
+    rhs = np.zeros((n_clusters, 3, b.shape[1]))
+    np.add.at(rhs, links[:, 0], d[:, :, None] * (b[links[:, 1]] - b[links[:, 0]])[:, None, :])
+    scale = np.trace(moment, axis1=1, axis2=2)[:, None, None]
+    # The normal direction and a direction with one neighbour only get no slope (Tikhonov, 1e-3 of the trace).
+    moment += scale * normal[:, :, None] * normal[:, None, :] + (1e-3 * scale + 1e-300) * np.eye(3)[None]
+    return np.linalg.solve(moment, rhs)
