@@ -24,3 +24,129 @@ def test_a_stage_where_nothing_emits_bakes_black_without_a_ray(tmp_path):
     from PIL import Image
 
     assert not np.asarray(Image.open(tmp_path / "dark.png")).any()
+
+
+# --- clusters: the triangle -> patch table, the rules a cluster keeps ---------------------------------------
+
+import json  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from warprad.clusters import CONE_DEG, cluster_faces  # noqa: E402
+from warprad.pipeline import _make_patches  # noqa: E402
+from warprad.settings import BakeSettings  # noqa: E402
+from warprad.usd_in import read_scene  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def folded_sheet(n, crease_deg):
+    """A 2 x 1 sheet of 2n x n quads folded by crease_deg along x = 1 (the right half tilts up)."""
+    tilt = math.radians(crease_deg)
+    def lift(p):
+        x, y, z = p
+        return (x, y, z) if x <= 1 else (1 + (x - 1) * math.cos(tilt), y, (x - 1) * math.sin(tilt))
+    return [[lift(p) for p in q] for q in grid_quads((0, 0, 0), (2, 0, 0), (0, 1, 0), 2 * n, n)]
+
+
+@pytest.fixture(scope="module")
+def sheets(tmp_path_factory):
+    """A folded sheet (20-degree crease), a flat one of two materials, and a flat one half emitting."""
+    folder = tmp_path_factory.mktemp("sheets")
+    flat = grid_quads((0, 0, 0), (2, 0, 0), (0, 1, 0), 40, 20)
+    left = [q for q in flat if np.mean(q, axis=0)[0] < 1]
+    right = [q for q in flat if np.mean(q, axis=0)[0] > 1]
+    path = author_stage(folder / "sheets.usda", [
+        {"name": "Folded", "faces": folded_sheet(20, 20.0), "diffuse": (0.5,) * 3},
+        {"name": "Left", "faces": [[(x, y + 2, z) for x, y, z in q] for q in left], "diffuse": (0.5,) * 3},
+        {"name": "Right", "faces": [[(x, y + 2, z) for x, y, z in q] for q in right], "diffuse": (0.2,) * 3},
+        {"name": "Lamp", "faces": [[(x, y + 4, z) for x, y, z in q] for q in left], "diffuse": (0.5,) * 3, "emissive": (1,) * 3},
+        {"name": "Unlit", "faces": [[(x, y + 4, z) for x, y, z in q] for q in right], "diffuse": (0.5,) * 3},
+    ])
+    return read_scene(path)
+
+
+def face_normals(scene):
+    p = scene.points[scene.triangles]
+    cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    summed = np.stack([np.bincount(scene.triangle_face, weights=cross[:, c], minlength=scene.face_count) for c in range(3)], axis=1)
+    return summed / np.linalg.norm(summed, axis=1, keepdims=True)
+
+
+def test_clusters_keep_to_the_cone_the_material_and_the_emission(sheets):
+    scene = sheets
+    cluster, _ = cluster_faces(scene, 0.3)
+    assert (cluster >= 0).mean() > 0.95  # 0.05-wide quads at a 0.3 patch size: nearly all grouped
+    normal = face_normals(scene)
+    mesh = np.repeat(np.arange(len(scene.meshes)), [m.face_count for m in scene.meshes])
+    cos_cone = math.cos(math.radians(CONE_DEG))
+    for k in range(cluster.max() + 1):
+        faces = np.flatnonzero(cluster == k)
+        assert len(faces) >= 2 and len(np.unique(mesh[faces])) == 1
+        assert np.all(scene.face_rho[faces] == scene.face_rho[faces[0]])
+        assert np.all(scene.face_emission[faces] == scene.face_emission[faces[0]])
+        assert (normal[faces] @ normal[faces].T).min() >= cos_cone - 1e-12  # any two members within the cone
+    folded = scene.meshes[0]
+    centre_x = scene.points[scene.triangles].mean(axis=1)[:, 0]
+    side = np.bincount(scene.triangle_face, weights=centre_x, minlength=scene.face_count) / np.bincount(scene.triangle_face) > 1
+    span = slice(folded.first_face, folded.first_face + folded.face_count)
+    for k in np.unique(cluster[span]):
+        assert len(np.unique(side[span][cluster[span] == k])) == 1, "a cluster crosses the 20-degree crease"
+
+
+def test_a_crease_inside_the_cone_is_clustered_across(tmp_path):
+    """The same fold at 8 degrees (inside the 12-degree cone): clusters do span it, so the cone is what stops them."""
+    scene = read_scene(author_stage(tmp_path / "fold.usda", [{"name": "Folded", "faces": folded_sheet(20, 8.0)}]))
+    cluster, _ = cluster_faces(scene, 0.3)
+    centre_x = np.bincount(scene.triangle_face, weights=scene.points[scene.triangles].mean(axis=1)[:, 0]) / np.bincount(scene.triangle_face)
+    across = [k for k in np.unique(cluster[cluster >= 0]) if len(np.unique(centre_x[cluster == k] > 1)) == 2]
+    assert across
+
+
+def test_the_triangle_to_patch_table(sheets):
+    """Every source triangle lies in exactly one patch; a clustered face's triangles all in its cluster;
+    the patch areas sum to the meshes'; each cluster within the patch size; the members' CSR matches the table."""
+    scene = sheets
+    patches, rho, emission = _make_patches(scene, BakeSettings(), 0.3, None)
+    c = patches.clusters
+    assert c is not None and patches.count < 0.1 * len(scene.triangles)
+    tri_pos = scene.points[scene.triangles]
+    area = 0.5 * np.linalg.norm(np.cross(tri_pos[:, 1] - tri_pos[:, 0], tri_pos[:, 2] - tri_pos[:, 0]), axis=1)
+    assert patches.area.sum() == pytest.approx(area.sum(), rel=1e-12)
+    # The ray surface here is the source triangles (all faces have k = 1), in order, one patch each.
+    assert len(patches.ray_triangles) == len(scene.triangles) and np.all(patches.ray_subdivisions == 1)
+    np.testing.assert_allclose(patches.ray_triangles, tri_pos)
+    table = patches.ray_first_patch
+    clustered = c.face_patch[scene.triangle_face] >= 0
+    np.testing.assert_array_equal(table[clustered], c.face_patch[scene.triangle_face[clustered]])
+    assert len(np.unique(table[~clustered])) == (~clustered).sum() and np.all(table[~clustered] < c.first_cluster)
+    np.testing.assert_allclose(np.bincount(table, weights=area, minlength=patches.count), patches.area, rtol=1e-9)
+    owner = np.repeat(np.arange(patches.count), np.diff(c.member_start))
+    np.testing.assert_array_equal(np.sort(c.member_triangle), np.flatnonzero(clustered))
+    np.testing.assert_array_equal(table[c.member_triangle], owner)
+    np.testing.assert_array_equal(c.member_source_triangle, c.member_triangle)
+    for k in range(c.first_cluster, patches.count):
+        corners = tri_pos[c.member_triangle[owner == k]].reshape(-1, 3)
+        assert np.linalg.norm(np.ptp(corners, axis=0)) <= 0.3 + 1e-9
+    # One material per cluster: its rho and emission are its faces'.
+    np.testing.assert_allclose(rho[table], scene.face_rho[scene.triangle_face], rtol=1e-12)
+    np.testing.assert_allclose(emission[table], scene.face_emission[scene.triangle_face], rtol=1e-12)
+
+
+def test_faces_larger_than_the_patch_size_keep_todays_patches():
+    """The bundled scenes have no neighbouring small faces: no cluster, so their patches (and bakes) are today's."""
+    from warprad.patches import make_patches
+    from warprad.pipeline import patch_materials
+
+    for name in ("cornell_box.usda", "cornell_grid.usda"):
+        scene = read_scene(ROOT / "usd_scenes" / name)
+        ps = scene.diagonal() / 24
+        cluster, _ = cluster_faces(scene, ps)
+        assert not (cluster >= 0).any()
+        patches, rho, _ = _make_patches(scene, BakeSettings(), ps, None)
+        today = make_patches(scene, ps)
+        assert patches.clusters is None
+        np.testing.assert_array_equal(patches.corners, today.corners)
+        np.testing.assert_array_equal(patches.ray_first_patch, today.ray_first_patch)
+        np.testing.assert_array_equal(rho, patch_materials(scene, today)[0])

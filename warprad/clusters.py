@@ -369,3 +369,38 @@ def _gradients(links, centre, normal, b, n_clusters):
     # The normal direction and a direction with one neighbour only get no slope (Tikhonov, 1e-3 of the trace).
     moment += scale * normal[:, :, None] * normal[:, None, :] + (1e-3 * scale + 1e-300) * np.eye(3)[None]
     return np.linalg.solve(moment, rhs)
+
+
+def faces_to_refine(scene: Scene, patches: Patches, patch_b, patch_emission, level: float, threshold: float) -> np.ndarray:
+    """(F,) bool: warprad.refine's rule on a clustered bake. A cluster is steep where its value differs
+    by more than threshold x level from a neighbouring cluster's (sharing an edge) or from a patch
+    with a vertex on one of its source points; the plain patches keep refine.faces_to_refine."""
+    from dataclasses import replace
+
+    from .refine import faces_to_refine as plain_faces_to_refine
+
+    plain = plain_patches(patches)
+    subset = replace(patches, corners=patches.corners[plain], face=patches.face[plain], clusters=None)
+    refine = plain_faces_to_refine(subset, patch_b[plain], patch_emission[plain], level, threshold, scene.face_count)
+    fc = patches.clusters
+    value = np.where(np.any(patch_emission > 0, axis=1), np.nan, np.asarray(patch_b).max(axis=1))  # emitters: no gradient
+    steep = np.zeros(patches.count, dtype=bool)
+    a, b = fc.face_patch[fc.face_pairs[:, 0]], fc.face_patch[fc.face_pairs[:, 1]]
+    jump = np.abs(value[a] - value[b]) > threshold * level  # NaN (an emitter) compares False
+    steep[a[jump]] = steep[b[jump]] = True
+    # Against the plain patches, through the scene points they share.
+    lowest, highest = np.full(len(scene.points), np.inf), np.full(len(scene.points), -np.inf)
+    corner_point = patches.vertex_source_point[patches.corners[plain]]
+    corner_value = np.repeat(value[plain], 3)
+    on = (corner_point.reshape(-1) >= 0) & np.isfinite(corner_value)
+    np.minimum.at(lowest, corner_point.reshape(-1)[on], corner_value[on])
+    np.maximum.at(highest, corner_point.reshape(-1)[on], corner_value[on])
+    owner = np.repeat(np.arange(patches.count), np.diff(fc.member_start))
+    member_points = scene.triangles[fc.member_source_triangle]  # (M, 3)
+    member_value = value[owner][:, None]
+    far = np.isfinite(member_value) & (np.maximum(highest[member_points] - member_value, member_value - lowest[member_points])
+                                       > threshold * level)
+    steep[owner[far.any(axis=1)]] = True
+    clustered = np.flatnonzero(fc.face_patch >= 0)
+    refine[clustered] |= steep[fc.face_patch[clustered]]
+    return refine

@@ -207,8 +207,12 @@ def _pilot_refinement(scene, settings, device, patch_size):
     pilot_settings = replace(settings, rays_per_patch=pilot_rays, tolerance=max(settings.tolerance, 1e-3), form_factors="rays",
                              link_threshold=None)
     pilot = _bake_patches(scene, pilot_settings, device, patch_size, None, _Timer(), None)
-    refine = faces_to_refine(pilot.patches, pilot.patch_radiosity, pilot.patch_emission, 1.0 / pilot.display_scale,
-                             settings.refine_threshold, scene.face_count)
+    if pilot.patches.clusters is None:
+        refine = faces_to_refine(pilot.patches, pilot.patch_radiosity, pilot.patch_emission, 1.0 / pilot.display_scale,
+                                 settings.refine_threshold, scene.face_count)
+    else:
+        refine = clusters.faces_to_refine(scene, pilot.patches, pilot.patch_radiosity, pilot.patch_emission,
+                                          1.0 / pilot.display_scale, settings.refine_threshold)
     return np.where(refine, settings.refine_factor, 1) if refine.any() else None
 
 
