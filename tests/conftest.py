@@ -1,19 +1,16 @@
 """Stages authored in the tests, and analytic reference values."""
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from pxr import Usd, UsdGeom
 
+from benchmarks.analytic import coaxial_disks_ff, parallel_rectangles_ff, perpendicular_rectangles_ff  # noqa: F401
+from warprad.authoring import author_stage, box_faces, grid_quads  # noqa: F401
+
 ROOT = Path(__file__).resolve().parent.parent
 CORNELL = ROOT / "usd_scenes" / "cornell_box.usda"
-sys.path.insert(0, str(ROOT))
-
-
-from warprad.analytic import coaxial_disks_ff, parallel_rectangles_ff, perpendicular_rectangles_ff  # noqa: E402,F401
-from warprad.authoring import author_stage, box_faces, grid_quads  # noqa: E402,F401
 
 
 def read_primvar(layer_path, prim_path, name="radiosity"):

@@ -2,12 +2,11 @@
 
 import numpy as np
 import pytest
-
-import warprad
 from conftest import author_stage, coaxial_disks_ff, parallel_rectangles_ff, perpendicular_rectangles_ff, read_primvar
 
+import warprad
+from benchmarks.peers import emitter_receiver_stage, pair_cases
 from warprad.authoring import furnace_stage, glowing_wall_stage
-from warprad.bench_peers import emitter_receiver_stage, pair_cases
 
 
 def bake_and_read(stage_path, prim_path, **settings):
@@ -68,9 +67,8 @@ def test_white_furnace_closed_box_rho_0_9_within_half_a_percent(tmp_path):
 
 def test_cornell_box_floor_bleeds_the_wall_colours(tmp_path):
     """Floor faces next to the red wall are redder than those next to the green wall."""
-    from pxr import Usd, UsdGeom
-
     from conftest import CORNELL, grid_quads
+    from pxr import Usd, UsdGeom
 
     stage = Usd.Stage.Open(str(CORNELL))
     floor = UsdGeom.Mesh(stage.GetPrimAtPath("/CornellBox/Floor"))

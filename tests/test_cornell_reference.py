@@ -1,13 +1,13 @@
 """warprad at default settings against an independent reference: Mitsuba 3 path tracing.
 
-tests/data/cornell_grid_mitsuba.json holds the per-face mean outgoing radiance
+benchmarks/data/cornell_grid_mitsuba.json holds the per-face mean outgoing radiance
 of usd_scenes/cornell_grid.usda (the measured Cornell box, walls cut into 4 x 4
 grids of faces) and its standard error (under 0.3 % per face and channel), made
 by tools/mitsuba_reference.py; these tests need no Mitsuba. Regenerate both with
 
     python tools/make_cornell_grid.py && python tools/mitsuba_reference.py
 
-The error per face and channel is defined in warprad.validation (a 10 %
+The error per face and channel is defined in benchmarks.validation (a 10 %
 floor on the denominator touches only the blue of the red wall and of the tall
 block's side facing it; emitting faces are left out).
 Targets: RMS over faces and channels <= 1 %, max <= 3 %.
@@ -21,11 +21,11 @@ import numpy as np
 import pytest
 
 import warprad
-from warprad.validation import per_face, relative_errors, rms_and_max
+from benchmarks.validation import per_face, relative_errors, rms_and_max
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENE = ROOT / "usd_scenes" / "cornell_grid.usda"
-REFERENCE = ROOT / "tests" / "data" / "cornell_grid_mitsuba.json"
+REFERENCE = ROOT / "benchmarks" / "data" / "cornell_grid_mitsuba.json"
 RMS_TARGET, MAX_TARGET = 0.01, 0.03  # issue 3's targets at default settings
 # Measured at defaults (Sobol samples, MIS for the light, adaptive refinement of 10 faces),
 # seeds 0-2: RMS 0.23-0.30 %, max 0.77-1.24 %. Without refinement the short block's face

@@ -5,9 +5,8 @@ import subprocess
 import sys
 
 import numpy as np
-from pxr import Usd, UsdGeom
-
 from conftest import ROOT
+from pxr import Usd, UsdGeom
 
 
 def run_example(name, *args, cwd):

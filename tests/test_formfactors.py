@@ -3,17 +3,16 @@
 import numpy as np
 import pytest
 import warp as wp
-
-import warprad
 from conftest import author_stage, box_faces, parallel_rectangles_ff, perpendicular_rectangles_ff
 
+import warprad
 from warprad.authoring import glowing_wall_stage
-from warprad.formfactors import PatchGeometry, RayScene, front_hit_distance
+from warprad.raytrace import PatchGeometry, RayScene, front_hit_distance
 
 
 def face_form_factors(result):
     """Face-to-face F_IJ and the faces' visible areas."""
-    from warprad.pipeline import visible_area
+    from warprad.result import visible_area
 
     p = result.patches
     area = np.bincount(p.face, weights=visible_area(p, result.form_factors), minlength=result.scene.face_count)
@@ -109,10 +108,10 @@ def test_link_threshold_change_of_b_stays_within_the_reported_bound(tmp_path):
 def test_row_sums_with_empty_rows_match_float64_sums(monkeypatch, block_links):
     """Rows with no links (first, inner, last) sum to 0; the others match a float64 sum of their values,
     whatever blocks of rows the sums are taken in (a block of 1 link still holds a whole row)."""
-    from warprad import formfactors
-    from warprad.formfactors import FormFactors
+    from warprad import sparse
+    from warprad.sparse import FormFactors
 
-    monkeypatch.setattr(formfactors, "ROW_SUM_BLOCK_LINKS", block_links)
+    monkeypatch.setattr(sparse, "ROW_SUM_BLOCK_LINKS", block_links)
     rng = np.random.default_rng(3)
     counts = rng.integers(0, 6, 400)
     counts[[0, 1, 200, 201, 398, 399]] = 0

@@ -13,8 +13,8 @@ from conftest import CORNELL, author_stage, box_faces, grid_quads
 from pxr import Gf, Usd, UsdLux
 
 import warprad
-from warprad.formfactors import FormFactors
 from warprad.noise import face_noise, patch_noise
+from warprad.sparse import FormFactors
 
 
 def test_row_variance_is_that_of_the_rays_own_values():

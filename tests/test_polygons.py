@@ -4,8 +4,8 @@ import math
 
 import numpy as np
 import pytest
-
 from conftest import author_stage, power_received
+
 from warprad.patches import make_patches
 from warprad.polygons import LATTICE_SPACING, boundary_loop
 from warprad.usd_in import read_scene

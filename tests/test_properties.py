@@ -4,12 +4,12 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from conftest import author_stage, box_faces
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_formfactors import face_form_factors
 
 import warprad
-from conftest import author_stage, box_faces
-from test_formfactors import face_form_factors
 
 FAST = {"patch_size_rel": 1 / 6, "rays_per_patch": 128, "tolerance": 1e-8}
 

@@ -6,8 +6,13 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from warprad.errors import WarpradError
-from warprad.formfactors import FormFactors
-from warprad.solver import form_factor_product, solve_gauss_seidel, solve_radiosity
+from warprad.settings import BakeSettings
+from warprad.solver import solve_radiosity
+from warprad.sparse import FormFactors, form_factor_product
+
+
+def solve_gauss_seidel(ff, rho, emission, **settings):
+    return solve_radiosity(ff, rho, emission, BakeSettings(**settings))
 
 
 def random_system(n=60, channels=3, seed=1, rho_max=0.95):
@@ -38,7 +43,7 @@ def test_gauss_seidel_matches_direct_solve():
 @pytest.mark.parametrize("method, omega", [("gauss-seidel", 1.0), ("sor", 1.3), ("jacobi", 1.0)])
 def test_every_method_and_channel_count_matches_direct_solve(method, omega, channels):
     ff, csr, rho, emission = random_system(channels=channels, seed=4)
-    result = solve_radiosity(ff, rho, emission, 1e-11, method=method, omega=omega)
+    result = solve_radiosity(ff, rho, emission, BakeSettings(tolerance=1e-11, solver=method, sor_omega=omega))
     for c in range(channels):
         system = scipy.sparse.identity(ff.count) - scipy.sparse.diags(rho[:, c]) @ csr.astype(np.float64)
         direct = scipy.sparse.linalg.spsolve(system.tocsc(), emission[:, c])
@@ -48,13 +53,13 @@ def test_every_method_and_channel_count_matches_direct_solve(method, omega, chan
 @pytest.mark.parametrize("shape", [(60,), (60, 1), (60, 3)])
 def test_form_factor_product_is_the_float64_matrix_product(monkeypatch, shape):
     """On one thread and on the CPU's threads (the threshold lowered so that a small F is split)."""
-    from warprad import solver
+    from warprad import sparse
 
     ff, csr, _, _ = random_system(seed=7)
     x = np.random.default_rng(2).random(shape)
     expected = csr.astype(np.float64) @ x
     np.testing.assert_allclose(form_factor_product(ff, x), expected, rtol=1e-12)
-    monkeypatch.setattr(solver, "PARALLEL_RESIDUAL_LINKS", 1)
+    monkeypatch.setattr(sparse, "PARALLEL_ROW_LINKS", 1)
     product = form_factor_product(ff, x)
     assert product.shape == shape
     np.testing.assert_allclose(product, expected, rtol=1e-12)

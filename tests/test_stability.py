@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from conftest import author_stage, box_faces, grid_quads, parallel_rectangles_ff, perpendicular_rectangles_ff
 
 import warprad
-from conftest import author_stage, box_faces, grid_quads, parallel_rectangles_ff, perpendicular_rectangles_ff
 
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]  # faces +z
 EMITTER_ABOVE = [(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]  # faces -z

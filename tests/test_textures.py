@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+from conftest import author_stage, parallel_rectangles_ff
 from PIL import Image
 from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
 import warprad
-from conftest import author_stage, parallel_rectangles_ff
 
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
 EMITTER = {"name": "Emitter", "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}

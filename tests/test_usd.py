@@ -5,10 +5,10 @@ import math
 
 import numpy as np
 import pytest
+from conftest import author_stage, power_received, read_primvar
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade
 
 import warprad
-from conftest import author_stage, power_received, read_primvar
 from warprad.usd_in import DEFAULT_RHO, read_scene
 
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]  # faces +z

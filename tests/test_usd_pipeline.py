@@ -4,10 +4,10 @@ import math
 
 import numpy as np
 import pytest
+from conftest import author_stage, parallel_rectangles_ff, read_primvar
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdValidation
 
 import warprad
-from conftest import author_stage, parallel_rectangles_ff, read_primvar
 
 FLOOR = {"name": "Floor", "faces": [[(-0.5, -0.5, 0), (0.5, -0.5, 0), (0.5, 0.5, 0), (-0.5, 0.5, 0)]], "diffuse": (0.5,) * 3}
 

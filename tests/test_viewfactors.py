@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from conftest import author_stage, box_faces, parallel_rectangles_ff, perpendicular_rectangles_ff
 
 import warprad
-from conftest import author_stage, box_faces, parallel_rectangles_ff, perpendicular_rectangles_ff
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ the light. The blocks keep their 5 faces each; the light is one face.
 Every face winds counter-clockwise seen from its front (right-handed,
 ``orientation`` left at its default): walls face into the box, blocks out, the
 light down. The script asserts it. The faces are the per-face reference cells
-of tools/mitsuba_reference.py (tests/data/cornell_grid_mitsuba.json).
+of tools/mitsuba_reference.py (benchmarks/data/cornell_grid_mitsuba.json).
 """
 
 import json

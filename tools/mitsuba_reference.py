@@ -5,7 +5,7 @@ Usage (Mitsuba is an optional benchmark dependency, not one of warprad's):
     pip install mitsuba                  # 3.x (made with 3.9.1, drjit 1.5.0)
     apt-get install -y libllvm19         # for the llvm_ad_rgb variant; Debian 12's libLLVM 14/15
                                          # crash compiling the path tracer's kernel
-    python tools/mitsuba_reference.py [usd_scenes/cornell_grid.usda] [tests/data/cornell_grid_mitsuba.json]
+    python tools/mitsuba_reference.py [usd_scenes/cornell_grid.usda] [benchmarks/data/cornell_grid_mitsuba.json]
         [--variant llvm_ad_rgb|cuda_ad_rgb] [--target 0.001] [--seeds 8] [--budget-s 2400]
 
 At the defaults it takes 200-310 s on one core of the 2-core CPU, depending on
@@ -260,7 +260,7 @@ def to_json(out):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("usd", nargs="?", default=ROOT / "usd_scenes" / "cornell_grid.usda", type=Path)
-    parser.add_argument("out", nargs="?", default=ROOT / "tests" / "data" / "cornell_grid_mitsuba.json", type=Path)
+    parser.add_argument("out", nargs="?", default=ROOT / "benchmarks" / "data" / "cornell_grid_mitsuba.json", type=Path)
     parser.add_argument("--variant", default="llvm_ad_rgb", choices=("llvm_ad_rgb", "cuda_ad_rgb"),
                         help="a vectorised RGB variant (the rays are traced as wavefronts; scalar_rgb would need a Python loop)")
     parser.add_argument("--target", type=float, default=0.001, help="relative standard error aimed at per face and channel")

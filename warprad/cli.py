@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from .errors import WarpradError
-from .settings import SAMPLERS, BakeSettings
+from .settings import FORM_FACTOR_METHODS, SAMPLERS, SOLVER_METHODS, SOLVER_PRECISIONS, BakeSettings
 
 DEFAULT_STAGE = Path(__file__).resolve().parent.parent / "usd_scenes" / "cornell_box.usda"
 
@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="longest patch edge as a fraction of the scene's bounding-box diagonal")
     q.add_argument("--rays-per-patch", type=int, default=d.rays_per_patch,
                    help="cosine-distributed rays per patch for the form factors; error falls roughly as 1/rays")
-    q.add_argument("--form-factors", choices=("rays", "analytic"), default=d.form_factors,
+    q.add_argument("--form-factors", choices=FORM_FACTOR_METHODS, default=d.form_factors,
                    help="analytic: exact contour-integral factors for the rows the rays show unoccluded (O(n^2); "
                    "for view-factor matrices)")
     q.add_argument("--sampler", choices=SAMPLERS, default=d.sampler,
@@ -48,12 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Gauss-Seidel stops when max|residual| / max|emission| is below this")
     q.add_argument("--max-iterations", type=int, default=d.max_iterations,
                    help="Gauss-Seidel sweeps before giving up with an error")
-    q.add_argument("--solver", choices=("gauss-seidel", "sor", "jacobi"), default=d.solver,
+    q.add_argument("--solver", choices=SOLVER_METHODS, default=d.solver,
                    help="iteration: Gauss-Seidel (rows in order), SOR (Gauss-Seidel over-relaxed by --sor-omega) or Jacobi")
     q.add_argument("--sor-omega", type=float, default=d.sor_omega, help="over-relaxation factor for --solver sor, in (0, 2)")
     q.add_argument("--no-coarse-correction", action="store_true",
                    help="disable the uniform-mode correction that keeps rho -> 1 scenes fast")
-    q.add_argument("--solver-precision", choices=("float64", "float32"), default=d.solver_precision,
+    q.add_argument("--solver-precision", choices=SOLVER_PRECISIONS, default=d.solver_precision,
                    help="solver arithmetic; float32 cannot reach tight tolerances as rho -> 1 (kept to show it)")
     q.add_argument("--seed", type=int, default=d.seed, help="random rotation of the ray sequence; same seed, same result")
     q.add_argument("--crease-angle", type=float, default=d.crease_angle_deg,
@@ -73,17 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _settings(args) -> BakeSettings:
-    for name in ("patch_size", "patch_size_rel", "tolerance", "refine_threshold", "link_threshold"):
-        value = getattr(args, name)
-        if value is not None and not value > 0:
-            raise WarpradError(None, f"--{name.replace('_', '-')} must be > 0")
-    for name in ("rays_per_patch", "max_iterations", "resolution"):
-        if getattr(args, name) < 1:
-            raise WarpradError(None, f"--{name.replace('_', '-')} must be >= 1")
-    if args.emitter_samples is not None and args.emitter_samples < 0:
-        raise WarpradError(None, "--emitter-samples must be >= 0")
-    if not 0 < args.sor_omega < 2:
-        raise WarpradError(None, "--sor-omega must be in (0, 2)")
+    """The bake's settings from the flags (BakeSettings checks them) after the CLI's own (--resolution)."""
+    if args.resolution < 1:
+        raise WarpradError(None, "--resolution must be >= 1")
     return BakeSettings(
         patch_size_rel=args.patch_size_rel, patch_size=args.patch_size, rays_per_patch=args.rays_per_patch, sampler=args.sampler, form_factors=args.form_factors,
         emitter_samples_per_patch=args.emitter_samples, link_threshold=args.link_threshold,
@@ -152,8 +144,9 @@ def main(argv=None) -> int:
 
 
 def _run(args) -> int:
-    from .pipeline import bake, print_summary
-    from .usd_out import check_output_path
+    from .files import check_output_path
+    from .pipeline import bake
+    from .report import print_summary
 
     settings = _settings(args)
     if args.precompile:
@@ -168,10 +161,10 @@ def _run(args) -> int:
     result = bake(stage, settings, progress=progress)
     for warning in result.scene.warnings:
         print(f"warprad: warning: {stage}: {warning}", file=sys.stderr)
-    result.write(output, preview, refined_mesh=args.refined_mesh, resolution=args.resolution)
+    output_timings_s = result.write(output, preview, refined_mesh=args.refined_mesh, resolution=args.resolution)
     if args.export_form_factors:
         result.export_form_factors(args.export_form_factors)
     if not args.quiet:
-        print_summary(result)
+        print_summary(result, output_timings_s=output_timings_s)
         print(f"wrote              {output}" + (f" and {preview}" if preview else ""))
     return 0

@@ -26,10 +26,20 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .formfactors import RAYS_PER_LAUNCH, FormFactors, PatchGeometry, RayScene
 from .noise import variance_of_mean
-from .sampling import SAMPLERS, SampledEmitters, mis_direct, point_on_triangle, rotated_sample, sequence_rotation
-from .warp_setup import FORWARD_ONLY, over_row_ranges
+from .raytrace import PatchGeometry, RayScene
+from .sampling import (
+    DIRECT_LIGHT_STREAM,
+    SAMPLERS,
+    SampledEmitters,
+    mis_direct,
+    point_on_triangle,
+    rotated_sample,
+    sequence_rotation,
+)
+from .settings import BakeSettings
+from .sparse import FormFactors
+from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, concatenated_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -58,7 +68,7 @@ def sample_emitters(
         direct_square[local] = square
         return
     count = emitters.shape[0]
-    stream = seed + 104729  # this kernel's own sample stream
+    stream = seed + DIRECT_LIGHT_STREAM
     r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
     for s_index in range(int(em.light_samples)):
         u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], s_index, int(em.light_samples))
@@ -132,14 +142,14 @@ def plan_emitter_sampling(scene, patches, patch_emission, light_samples: int, ra
     return EmitterSampling(small, emitters.astype(np.int32), probability, em)
 
 
-def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, seed: int, sampler: str = "sobol"):
+def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, settings: BakeSettings):
     """((n, 3) direct incident radiance D from the small emitters, both MIS strategies, per visible area;
     (n, 3) the variance of its estimate, radiance^2).
 
     Each strategy's estimate is a sum of n independent samples Y: n^2 times the
     variance of their mean (noise.variance_of_mean).
     """
-    dev = ray_scene.device
+    dev, seed, sampler = ray_scene.device, settings.seed, settings.sampler
     emitters = wp.array(plan.emitters, device=dev)
     cdf = wp.array(np.cumsum(plan.probability).astype(np.float32), device=dev)
 
@@ -150,8 +160,7 @@ def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene,
         return direct.numpy(), square.numpy()
 
     rows = max(1, RAYS_PER_LAUNCH // max(1, int(plan.kernel_view.light_samples)))
-    parts = over_row_ranges(dev, __name__, ff.count, rows, sample)
-    light, light_square = (np.concatenate([p[k] for p in parts]).astype(np.float64) for k in range(2))
+    light, light_square = (part.astype(np.float64) for part in concatenated_row_ranges(dev, __name__, ff.count, rows, sample))
     variance = (_sum_variance(light, light_square, plan.kernel_view.light_samples)
                 + _sum_variance(ff.emitter_share, ff.emitter_share_square, plan.kernel_view.hemisphere_rays))
     # Buried points' rays all meet back faces: rescale to the visible part, as F is.

@@ -27,8 +27,7 @@ an upper estimate, not a standard error.
 
 import numpy as np
 
-from .formfactors import FormFactors
-from .solver import form_factor_product
+from .sparse import FormFactors, form_factor_product
 
 
 def variance_of_mean(mean, mean_square, samples):

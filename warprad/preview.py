@@ -15,7 +15,7 @@ import math
 import numpy as np
 import warp as wp
 
-from .formfactors import PatchGeometry, patch_at
+from .raytrace import PatchGeometry, patch_at
 from .scene import Camera
 from .warp_setup import FORWARD_ONLY
 

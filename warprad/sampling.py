@@ -22,7 +22,14 @@ warprad.sky (sun rays).
 
 import warp as wp
 
-from .settings import SAMPLERS  # noqa: F401  (the names the kernels' sampler ids index)
+from .settings import SAMPLERS
+
+# The kernels take a sampler as its position in SAMPLERS.
+SAMPLER_SOBOL, SAMPLER_KRONECKER, SAMPLER_RANDOM = (SAMPLERS.index(name) for name in ("sobol", "kronecker", "random"))
+# Seed offsets that give each ray kernel a sample stream of its own (primes, far apart), so that
+# the emitter and sun samples of a patch are not correlated with its form-factor rays (offset 0).
+DIRECT_LIGHT_STREAM = 104729
+SUN_STREAM = 7919
 
 # Generalised golden ratio for 4-D (root of x^5 = x + 1), as 32-bit fixed-point steps.
 _PHI4 = 1.1673039782614187
@@ -64,11 +71,11 @@ def patch_sample(sampler: int, seed: int, key: int, index: int, count: int) -> w
 @wp.func
 def rotated_sample(sampler: int, r1: wp.uint32, r2: wp.uint32, r3: wp.uint32, r4: wp.uint32, stream: int, index: int, count: int) -> wp.vec4:
     """``patch_sample`` with the patch's scrambling seeds (sequence_rotation) drawn once, for kernels that loop over samples."""
-    if sampler == 2:
+    if sampler == SAMPLER_RANDOM:
         state = wp.rand_init(stream, index)
         return wp.vec4(wp.randf(state), wp.randf(state), wp.randf(state), wp.randf(state))
     i = wp.uint32(index)
-    if sampler == 1:
+    if sampler == SAMPLER_KRONECKER:
         return wp.vec4(kronecker(r1, STEP_1, i), kronecker(r2, STEP_2, i), kronecker(r3, STEP_3, i), kronecker(r4, STEP_4, i))
     origin = sobol_pair(shuffled_index(i, wp.uint32(count), r1), r2, r3)
     direction = sobol_pair(i, r4, r1 ^ r3)

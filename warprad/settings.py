@@ -1,12 +1,22 @@
 """Quality knobs of a bake, with defaults that meet the documented accuracy.
 
-Lengths are in stage units unless the name says otherwise.
+Lengths are in stage units unless the name says otherwise. ``BakeSettings``
+checks every field when it is made, with the messages the command line prints
+(each names its flag and its field), so the Python API refuses what the CLI refuses.
 """
 
+import math
+import numbers
 from dataclasses import asdict, dataclass
 
+from .errors import WarpradError
+
+# The allowed values of the fields that name a method; argparse offers these.
 # Ray-sample sequences (warprad.sampling), by name; kernels take the position.
 SAMPLERS = ("sobol", "kronecker", "random")
+FORM_FACTOR_METHODS = ("rays", "analytic")
+SOLVER_METHODS = ("gauss-seidel", "sor", "jacobi")
+SOLVER_PRECISIONS = ("float64", "float32")
 
 
 @dataclass(frozen=True)
@@ -23,7 +33,7 @@ class BakeSettings:
     # pair tests: for view-factor matrices of moderate size).
     form_factors: str = "rays"
     # Ray samples (warprad.sampling): "sobol" (scrambled Sobol pairs), "kronecker"
-    # (a rotated R4 sequence, the default before) or "random" (independent rays).
+    # (a rotated R4 sequence) or "random" (independent rays).
     sampler: str = "sobol"
     # Stop Gauss-Seidel when max|residual| / max|E| falls below this.
     tolerance: float = 1e-5
@@ -37,11 +47,8 @@ class BakeSettings:
     solver_precision: str = "float64"
     seed: int = 0
     # Shadow rays per patch to points on small emitters (direct light; 0 turns it
-    # off); None: rays_per_patch / 2, so one knob sets the noise. Half rather than a
-    # quarter: inside a sphere of small emitting faces the direct estimate's noise fell
-    # from 0.73 % to 0.47 % RMS per patch and the worst face from 0.80 % to 0.39 %
-    # (part of that is the MIS hemisphere share's noise cancelling the indirect
-    # term's there); on the Cornell grid it changed nothing measurable.
+    # off); None: rays_per_patch / 2, so one knob sets the noise (docs/method.md
+    # gives the measured case for a half rather than a quarter).
     emitter_samples_per_patch: int | None = None
     # Adaptive refinement (warprad.refine): a pilot bake with an eighth of the rays
     # finds faces where neighbouring patches differ by more than this fraction
@@ -53,9 +60,8 @@ class BakeSettings:
     # bound on the change of B is reported (summary "link_threshold_error_bound").
     # None keeps every link: below one ray (1 / rays_per_patch) nothing is stored
     # anyway, and above it the dropped links carry a large share of each row.
-    # Neither this cut nor hierarchical cluster links (warprad.bench_links) store
-    # fewer bytes for the error than fewer rays do (Cornell grid: order-1 clusters
-    # at theta 0.5, 13.2 MB for 0.38 % RMS; 256 rays, 9.4 MB for 0.36 %).
+    # Fewer rays store fewer bytes for the same error than this cut does
+    # (docs/benchmarks.md, link storage).
     link_threshold: float | None = None
     # Shadow rays per patch towards each UsdLux DistantLight (sun).
     sun_rays_per_patch: int = 64
@@ -67,5 +73,77 @@ class BakeSettings:
     # Warp device for the kernels ("cpu", "cuda:0", ...).
     device: str = "cpu"
 
+    def __post_init__(self):
+        _positive(self, "patch_size_rel")
+        _positive(self, "patch_size", optional=True)
+        _at_least(self, "rays_per_patch", 1)
+        _one_of(self, "form_factors", FORM_FACTOR_METHODS)
+        _one_of(self, "sampler", SAMPLERS)
+        _positive(self, "tolerance")
+        _at_least(self, "max_iterations", 1)
+        _one_of(self, "solver", SOLVER_METHODS)
+        if not (_is_real(self.sor_omega) and 0 < self.sor_omega < 2):
+            _refuse("sor_omega", "must be in (0, 2)", self.sor_omega)
+        if not isinstance(self.coarse_correction, bool):
+            _refuse("coarse_correction", "must be True or False", self.coarse_correction)
+        _one_of(self, "solver_precision", SOLVER_PRECISIONS)
+        if not _is_integer(self.seed):
+            _refuse("seed", "must be an integer", self.seed)
+        _at_least(self, "emitter_samples_per_patch", 0, optional=True)
+        _positive(self, "refine_threshold", optional=True)
+        _at_least(self, "refine_factor", 2)
+        _positive(self, "link_threshold", optional=True)
+        _at_least(self, "sun_rays_per_patch", 1)
+        if self.time is not None and not (_is_real(self.time) and math.isfinite(self.time)):
+            _refuse("time", "must be a finite time code", self.time)
+        if not (_is_real(self.crease_angle_deg) and 0 <= self.crease_angle_deg <= 180):
+            _refuse("crease_angle_deg", "must be in [0, 180] degrees", self.crease_angle_deg)
+        if not isinstance(self.device, str) or not self.device:
+            _refuse("device", "must name a Warp device, e.g. cpu or cuda:0", self.device)
+
     def as_dict(self) -> dict:
         return {k: v for k, v in asdict(self).items() if v is not None}
+
+
+# The command-line flag of each field whose flag is not the field's name.
+CLI_FLAGS = {"emitter_samples_per_patch": "--emitter-samples", "crease_angle_deg": "--crease-angle",
+             "coarse_correction": "--no-coarse-correction"}
+
+
+def cli_flag(name: str) -> str:
+    return CLI_FLAGS.get(name, "--" + name.replace("_", "-"))
+
+
+def _refuse(name, rule, value):
+    raise WarpradError(None, f"{cli_flag(name)} {rule} (BakeSettings.{name} = {value!r})")
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _is_integer(value) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _positive(settings, name, optional=False):
+    value = getattr(settings, name)
+    if value is None and optional:
+        return
+    if not (_is_real(value) and math.isfinite(value) and value > 0):
+        _refuse(name, "must be > 0", value)
+
+
+def _at_least(settings, name, low, optional=False):
+    value = getattr(settings, name)
+    if value is None and optional:
+        return
+    if not (_is_integer(value) and value >= low):
+        _refuse(name, f"must be an integer >= {low}", value)
+
+
+def _one_of(settings, name, allowed):
+    value = getattr(settings, name)
+    if value not in allowed:
+        _refuse(name, f"must be one of {', '.join(allowed)}", value)
+

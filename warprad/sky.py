@@ -14,10 +14,11 @@ A scene with neither costs nothing here.
 import numpy as np
 import warp as wp
 
-from .formfactors import RAYS_PER_LAUNCH, PatchGeometry, RayScene
 from .noise import variance_of_mean
-from .sampling import SAMPLERS, point_on_triangle, rotated_sample, sequence_rotation
-from .warp_setup import FORWARD_ONLY, over_row_ranges
+from .raytrace import PatchGeometry, RayScene
+from .sampling import SAMPLERS, SUN_STREAM, point_on_triangle, rotated_sample, sequence_rotation
+from .settings import BakeSettings
+from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, concatenated_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -41,7 +42,7 @@ def sun_exposure(
         exposure[local] = 0.0
         exposure_square[local] = 0.0
         return
-    stream = seed + 7919  # this kernel's own sample stream
+    stream = seed + SUN_STREAM
     r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
     # A frame around the sun direction for sampling its disk.
     helper = wp.vec3(1.0, 0.0, 0.0)
@@ -67,9 +68,12 @@ def sun_exposure(
     exposure_square[local] = square / float(rays)
 
 
-def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patch: int, seed: int, sampler: str = "sobol"):
+def external_incident(scene, patches, ff, ray_scene: RayScene, settings: BakeSettings):
     """((n, 3) incident radiance from the dome and the suns, (n, 3) the variance of the suns' estimate),
-    both None when there are none. The dome's noise is the form-factor rays' own (warprad.noise)."""
+    both None when there are none. The dome's noise is the form-factor rays' own (warprad.noise).
+
+    Each sun casts ``settings.sun_rays_per_patch`` shadow rays a patch, drawn by ``settings.sampler``."""
+    sun_rays_per_patch, seed, sampler = settings.sun_rays_per_patch, settings.seed, settings.sampler
     if scene.dome_radiance is None and not scene.distant_lights:
         return None, None
     incident, variance = np.zeros((patches.count, 3)), np.zeros((patches.count, 3))
@@ -94,5 +98,5 @@ def _sun_exposure(ray_scene: RayScene, sun, rays_per_patch: int, seed: int, samp
         wp.launch(sun_exposure, dim=hi - lo, inputs=inputs, outputs=[exposure, square], device=dev)
         return exposure.numpy(), square.numpy()
 
-    parts = over_row_ranges(dev, __name__, ray_scene.count, max(1, RAYS_PER_LAUNCH // max(1, rays_per_patch)), expose)
-    return tuple(np.concatenate([p[k] for p in parts]).astype(np.float64) for k in range(2))
+    rows = max(1, RAYS_PER_LAUNCH // max(1, rays_per_patch))
+    return tuple(part.astype(np.float64) for part in concatenated_row_ranges(dev, __name__, ray_scene.count, rows, expose))

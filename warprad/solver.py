@@ -25,7 +25,6 @@ residual stalls near 1e-4 of E and the solve cannot reach a 1e-5 tolerance
 (``precision="float32"`` exists to show this; see tests/test_stability.py).
 """
 
-import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,16 +32,12 @@ import numpy as np
 import warp as wp
 
 from .errors import WarpradError
-from .formfactors import FormFactors, SparseRows, sparse_rows
-from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
+from .settings import BakeSettings
+from .sparse import FormFactors, SparseRows, channel, gather, over_rows, sparse_rows
+from .warp_setup import FORWARD_ONLY, init_warp
 
 wp.set_module_options(FORWARD_ONLY)
 
-METHODS = ("gauss-seidel", "sor", "jacobi")
-# Below this many links a residual pass (~3 ns a link) is shorter than starting the
-# threads that would share it (~1.5 ms): a 588-patch furnace's 723 sweeps took 1.55 s
-# threaded against 0.63 s on one core.
-PARALLEL_RESIDUAL_LINKS = 1 << 20
 
 
 @dataclass
@@ -53,41 +48,6 @@ class SolveResult:
     relative_error_bound: float  # bound on max|B - B*| / max|B|
     contraction: float  # q = max_i rho_i * rowsum_i
     method: str = "gauss-seidel"
-
-
-@wp.func
-def gather(rows: SparseRows, radiosity: wp.array2d(dtype=Any), i: int, skip_self: int):
-    """(sum_j F_ij B_j for channels 0, 1, 2 over j != i when skip_self, F_ii), in B's precision.
-
-    One pass over the row serves every channel (1 or 3): the links are read once.
-    """
-    zero = type(radiosity[i, 0])(0.0)
-    g0 = zero
-    g1 = zero
-    g2 = zero
-    self_factor = zero
-    rgb = radiosity.shape[1] == 3
-    for k in range(rows.indptr[i], rows.indptr[i + 1]):
-        j = rows.indices[k]
-        f = type(zero)(rows.values[k])
-        if j == i and skip_self != 0:
-            self_factor += f
-        else:
-            g0 += f * radiosity[j, 0]
-            if rgb:
-                g1 += f * radiosity[j, 1]
-                g2 += f * radiosity[j, 2]
-    return g0, g1, g2, self_factor
-
-
-@wp.func
-def channel(c: int, g0: Any, g1: Any, g2: Any):
-    g = g0
-    if c == 1:
-        g = g1
-    elif c == 2:
-        g = g2
-    return g
 
 
 @wp.func
@@ -144,42 +104,6 @@ def radiosity_residual(
 
 
 @wp.kernel
-def multiply_rows(rows: SparseRows, x: wp.array2d(dtype=wp.float64), first_row: int, out: wp.array2d(dtype=wp.float64)):
-    i = first_row + wp.tid()
-    g0, g1, g2, self_factor = gather(rows, x, i, 0)
-    for c in range(x.shape[1]):
-        out[i, c] = channel(c, g0, g1, g2)
-
-
-def form_factor_product(ff: FormFactors, x, device="cpu") -> np.ndarray:
-    """F @ x in float64 for x of shape (n,), (n, 1) or (n, 3), straight from F's float32 links.
-
-    scipy would first cast the links to float64: an nnz-sized temporary whose
-    first touch took 2.5 s at 30 M links on this machine, against ~0.1 s here.
-    """
-    x = np.asarray(x, dtype=np.float64)
-    columns = x.reshape(len(x), -1)
-    if columns.shape[1] not in (1, 3):
-        raise ValueError(f"form_factor_product takes 1 or 3 columns, not {columns.shape[1]}")
-    dev = init_warp(device)
-    rows = sparse_rows(ff.indptr, ff.indices, ff.values, dev)
-    x_wp = wp.array(np.ascontiguousarray(columns), dtype=wp.float64, device=dev)
-    out = wp.zeros_like(x_wp)
-
-    def launch(lo, hi):
-        wp.launch(multiply_rows, dim=hi - lo, inputs=[rows, x_wp, lo], outputs=[out], device=dev)
-
-    _over_rows(dev, ff.count, ff.nnz, launch)
-    return out.numpy().reshape(x.shape)
-
-
-def _over_rows(device, count: int, links: int, launch):
-    """``launch(lo, hi)`` over [0, count) rows: one range per CPU core from PARALLEL_RESIDUAL_LINKS links up, else one."""
-    threads = (os.cpu_count() or 1) if links >= PARALLEL_RESIDUAL_LINKS else 1
-    over_row_ranges(device, __name__, count, -(-count // threads), launch)
-
-
-@wp.kernel
 def add_per_channel(correction: wp.array(dtype=Any), radiosity: wp.array2d(dtype=Any)):
     i, c = wp.tid()
     radiosity[i, c] = radiosity[i, c] + correction[c]
@@ -195,7 +119,7 @@ def _declare_overloads(scalar):
 
 
 _declare_overloads(wp.float64)
-PRECISIONS = {"float64": (np.float64, wp.float64), "float32": (np.float32, wp.float32)}
+PRECISIONS = {"float64": (np.float64, wp.float64), "float32": (np.float32, wp.float32)}  # settings.SOLVER_PRECISIONS
 
 
 class _System:
@@ -220,7 +144,7 @@ class _System:
             inputs = [self.csr, self.rho, self.emission, radiosity, lo]
             wp.launch(radiosity_residual, dim=hi - lo, inputs=inputs, outputs=[out], device=self.device)
 
-        _over_rows(self.device, self.shape[0], self.csr.indices.shape[0], rows)
+        over_rows(self.device, __name__, self.shape[0], self.csr.indices.shape[0], rows)
         return out.numpy()
 
     def correct(self, residual, radiosity):
@@ -228,13 +152,16 @@ class _System:
         wp.launch(add_per_channel, dim=self.shape, inputs=[wp.array(shift.astype(self.np_type), device=self.device)], outputs=[radiosity], device=self.device)
 
 
-def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iterations=10000, device="cpu", source=None,
-                    method="gauss-seidel", omega=1.0, coarse_correction=True, area=None, precision="float64") -> SolveResult:
-    """Iterate until max|residual| <= tolerance * max|E|; raise if that never happens."""
-    if precision not in PRECISIONS:
-        raise WarpradError(source, f"unknown solver precision '{precision}' (choose from {', '.join(PRECISIONS)})")
-    if method not in METHODS:
-        raise WarpradError(source, f"unknown solver method '{method}' (choose from {', '.join(METHODS)})")
+def solve_radiosity(ff: FormFactors, rho, emission, settings: BakeSettings | None = None, area=None, source=None) -> SolveResult:
+    """Iterate until max|residual| <= tolerance * max|E|; raise if that never happens.
+
+    ``settings`` gives the method (``solver``, ``sor_omega``, ``coarse_correction``,
+    ``solver_precision``), the stopping rule (``tolerance``, ``max_iterations``) and
+    the device; ``area`` (n,) weights the coarse correction (None: equal weights);
+    ``source`` names the stage in errors.
+    """
+    settings = settings or BakeSettings()
+    method, omega, tolerance, max_iterations = settings.solver, settings.sor_omega, settings.tolerance, settings.max_iterations
     rho = np.ascontiguousarray(rho, dtype=np.float64)
     emission = np.ascontiguousarray(emission, dtype=np.float64)
     if emission.ndim != 2 or emission.shape[1] not in (1, 3):
@@ -246,7 +173,7 @@ def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iteratio
         return SolveResult(np.zeros_like(emission), 0, 0.0, 0.0, contraction, method)
     if ff.nnz >= 2**31:
         raise WarpradError(source, f"{ff.nnz} form-factor links exceed the solver's int32 indexing")
-    system = _System(ff, row_sums, rho, emission, area, device, precision)
+    system = _System(ff, row_sums, rho, emission, area, settings.device, settings.solver_precision)
     b = wp.array(emission.astype(system.np_type), device=system.device)  # start from the emission: B >= E throughout
     spare, r_wp = wp.zeros_like(b), wp.zeros_like(b)
     relax = system.wp_type(omega if method == "sor" else 1.0)
@@ -263,7 +190,7 @@ def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iteratio
             values = b.numpy().astype(np.float64)
             bound = relative * scale / max(1.0 - contraction, 1e-300) / max(float(np.abs(values).max()), 1e-300)
             return SolveResult(values, sweep, relative, bound, contraction, method)
-        if coarse_correction:
+        if settings.coarse_correction:
             # Correct only between sweeps: the answer always comes from a sweep, so
             # a patch that sees nothing keeps exactly B = E.
             system.correct(residual, b)
@@ -272,10 +199,6 @@ def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iteratio
         f"{method} did not converge: relative residual {relative:.3g} after {max_iterations} sweeps "
         f"(tolerance {tolerance:g}, contraction {contraction:.6f}); raise --max-iterations or --tolerance",
     )
-
-
-def solve_gauss_seidel(ff, rho, emission, tolerance=1e-5, max_iterations=10000, device="cpu", source=None, **options):
-    return solve_radiosity(ff, rho, emission, tolerance, max_iterations, device, source, "gauss-seidel", **options)
 
 
 def solve_progressive(ff: FormFactors, rho, emission, area, tolerance=1e-5, max_shots=1_000_000) -> SolveResult:

@@ -23,7 +23,6 @@ to a temporary file beside its target and renamed: whole or not at all.
 
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +31,7 @@ from pxr import Sdf, Vt
 
 from . import __version__
 from .errors import WarpradError
+from .files import check_output_path, write_atomic
 from .patches import corner_attribute
 
 RADIOSITY_DOC = (
@@ -50,23 +50,9 @@ REFINED_ROOT = "/WarpradRefined"
 INSTANCES_ROOT = "/WarpradInstances"
 
 
-def check_output_path(output_path, source_path):
-    out = Path(output_path)
-    if source_path and out.resolve() == Path(source_path).resolve():
-        raise WarpradError(out, "output path is the input file; choose another -o")
-    folder = out.resolve().parent
-    if not folder.is_dir():
-        raise WarpradError(out, "output folder does not exist")
-    if out.is_dir():
-        raise WarpradError(out, "output path is a folder")
-    try:  # find out before the bake, not after it, that nothing can be written here
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as exc:
-        raise WarpradError(out, f"cannot write: {exc.strerror}") from None
-
-
-def write_outputs(result, output_path, preview_path=None, refined_mesh=False, resolution=512):
+def write_outputs(result, output_path, preview_path=None, refined_mesh=False, resolution=512) -> dict:
+    """Render the preview and write the layer (and the PNG); returns their times in seconds
+    (``preview``, ``write``). The layer's metadata holds the bake's times and the preview's."""
     import time
 
     from .preview import render_preview
@@ -77,40 +63,17 @@ def write_outputs(result, output_path, preview_path=None, refined_mesh=False, re
         check_output_path(preview_path, source)
     start = time.perf_counter()
     image = render_preview(result, resolution) if preview_path is not None else None
-    result.timings_s["preview"] = time.perf_counter() - start
+    timings_s = {"preview": time.perf_counter() - start}
     start = time.perf_counter()
-    text = build_layer(result, output_path, refined_mesh).ExportToString()
-    _write_atomic(output_path, lambda f: f.write(text.encode()))
+    text = build_layer(result, output_path, refined_mesh, timings_s).ExportToString()
+    write_atomic(output_path, lambda f: f.write(text.encode()))
     if image is not None:
-        _write_atomic(preview_path, lambda f: Image.fromarray(image).save(f, format="PNG"))
-    result.timings_s["write"] = time.perf_counter() - start
+        write_atomic(preview_path, lambda f: Image.fromarray(image).save(f, format="PNG"))
+    timings_s["write"] = time.perf_counter() - start
+    return timings_s
 
 
-def _write_atomic(path, write):
-    path = Path(path)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.resolve().parent)
-    except OSError as exc:
-        raise WarpradError(path, f"cannot write: {exc.strerror}") from None
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise WarpradError(path, f"cannot write: {exc.strerror}") from None
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def build_layer(result, output_path, refined_mesh=False) -> Sdf.Layer:
+def build_layer(result, output_path, refined_mesh=False, output_timings_s=None) -> Sdf.Layer:
     scene = result.scene
     source = scene.source_path
     if not source or not Path(source).is_file():
@@ -137,7 +100,7 @@ def build_layer(result, output_path, refined_mesh=False) -> Sdf.Layer:
     _deinstance(layer, scene.meshes)
     if refined_mesh:
         _write_refined_meshes(layer, result, display_scale=result.display_scale)
-    layer.customLayerData = {"warprad": _metadata(result)}
+    layer.customLayerData = {"warprad": _metadata(result, output_timings_s)}
     return layer
 
 
@@ -246,13 +209,13 @@ def _prim_name(prim_path: str) -> str:
     return re.sub(r"[^A-Za-z0-9_]", "_", prim_path.strip("/")) or "root"
 
 
-def _metadata(result) -> dict:
+def _metadata(result, output_timings_s=None) -> dict:
     return {
         "version": __version__,
         "source": Path(result.scene.source_path).name,
         "settings": result.settings.as_dict(),
         "summary": _plain(result.summary),
-        "timings_s": _plain(result.timings_s),
+        "timings_s": _plain({**result.timings_s, **(output_timings_s or {})}),
         "display_scale": float(result.display_scale),
         "radiosity_units": "outgoing radiance, units of emissiveColor",
     }

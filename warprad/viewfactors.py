@@ -32,8 +32,9 @@ import scipy.sparse as sp
 import warp as wp
 
 from .errors import WarpradError
-from .formfactors import FormFactors, PatchGeometry, RayScene, SparseRows, sparse_rows
-from .warp_setup import FORWARD_ONLY, over_row_ranges
+from .raytrace import PatchGeometry, RayScene
+from .sparse import FormFactors, SparseRows, sparse_rows
+from .warp_setup import FORWARD_ONLY, concatenated_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -260,8 +261,7 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, 
     n, dev = scene.count, scene.device
     step = max(1, min(256, n // (4 * (os.cpu_count() or 1)), (1 << 22) // max(n, 1)))  # a chunk holds step x n slots
     plane_eps = PLANE_EPS * scene.diagonal
-    parts = over_row_ranges(dev, __name__, n, step, lambda lo, hi: _rows(scene, lo, hi, plane_eps))
-    counts, cols, vals = (np.concatenate([p[k] for p in parts]) for k in range(3))
+    counts, cols, vals = concatenated_row_ranges(dev, __name__, n, step, lambda lo, hi: _rows(scene, lo, hi, plane_eps))
     indptr = np.concatenate([[0], np.cumsum(counts)])
     if 2 * indptr[-1] >= 2**31:
         raise WarpradError(None, f"{2 * indptr[-1]} analytic view-factor links exceed int32 indexing: use fewer patches")

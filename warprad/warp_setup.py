@@ -3,15 +3,19 @@
 import logging
 import os
 
+import numpy as np
 import warp as wp
 
 wp.config.log_level = logging.WARNING
 _ready = False
 # Module options for every warprad kernel module (wp.set_module_options(FORWARD_ONLY)):
 # nothing warprad launches is differentiated, and without adjoint code a cold
-# compile took 2.6 s instead of 6.0 s (formfactors) and 0.8 s instead of 3.6 s
-# (viewfactors). warp.config is left alone: it belongs to the host application.
+# compile takes less than half the time. warp.config is left alone: it belongs to
+# the host application.
 FORWARD_ONLY = {"enable_backward": False}
+# Rays per kernel launch: small enough that the launches balance across the CPU threads,
+# large next to the ~30 us launch cost.
+RAYS_PER_LAUNCH = 1 << 18
 
 
 def init_warp(device: str = "cpu") -> "wp.Device":
@@ -71,3 +75,10 @@ def iter_row_ranges(device, module: str, count: int, rows_per_range: int, work):
         return
     with ThreadPoolExecutor(max_workers=workers) as pool:
         yield from pool.map(lambda r: work(*r), ranges)
+
+
+def concatenated_row_ranges(device, module: str, count: int, rows_per_range: int, work) -> tuple:
+    """``over_row_ranges`` for a ``work(lo, hi)`` that returns a tuple of per-row arrays:
+    each of them concatenated over the ranges, in row order."""
+    parts = over_row_ranges(device, module, count, rows_per_range, work)
+    return tuple(np.concatenate([part[k] for part in parts]) for k in range(len(parts[0]))) if parts else ()

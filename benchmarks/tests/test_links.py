@@ -1,4 +1,4 @@
-"""The cluster links of warprad.bench_links: exact where they claim to be, and bounded where not.
+"""The cluster links of benchmarks.links: exact where they claim to be, and bounded where not.
 
 The benchmark's conclusion (fewer rays beat every link cut on bytes against
 error) rests on these operators being the ones described, so each claim is
@@ -7,10 +7,10 @@ checked here on a small bake of the bundled box.
 
 import numpy as np
 import pytest
-from conftest import CORNELL
 
 import warprad
-from warprad.bench_links import clustered_bake, cluster_tree, clustered_links
+from benchmarks.links import cluster_tree, clustered_bake, clustered_links
+from benchmarks.run import CORNELL
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Per-face comparison of a bake with the Mitsuba 3 reference in tests/data.
+"""Per-face comparison of a bake with the Mitsuba 3 reference in benchmarks/data.
 
 The reference (made by tools/mitsuba_reference.py) maps each Mesh prim path
 to one ``[[R, G, B] mean, [R, G, B] standard error]`` per USD face: the face's
@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 
 FLOOR = 0.1
+# The Cornell grid (usd_scenes/cornell_grid.usda) rendered by Mitsuba 3 (tools/mitsuba_reference.py).
+MITSUBA_REFERENCE = Path(__file__).resolve().parent / "data" / "cornell_grid_mitsuba.json"
 
 
 def load_reference(path) -> dict:

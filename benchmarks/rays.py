@@ -1,4 +1,4 @@
-"""Ray throughput of Warp's BVH queries against Embree, on the same rays and mesh (for ``warprad.bench``).
+"""Ray throughput of Warp's BVH queries against Embree, on the same rays and mesh (for ``python -m benchmarks``).
 
 Rates are millions of rays per second, wall clock, one core unless a key
 says all cores (disjoint halves launched from threads: Warp's CPU launch
@@ -58,8 +58,8 @@ def ray_throughput(quick):
     rounds that take every measurement in turn, so a slow spell of this shared
     machine touches all of them alike.
     """
-    from warprad.formfactors import BVH_LEAF_SIZE, RayScene
     from warprad.patches import make_patches, ray_surface
+    from warprad.raytrace import BVH_LEAF_SIZE, RayScene
     from warprad.usd_in import read_scene
 
     scene = read_scene(CORNELL)

@@ -1,10 +1,10 @@
-"""bench_peers: the cube geometry and the wall-level aggregation, without the peers; the peers where installed."""
+"""benchmarks.peers: the cube geometry and the wall-level aggregation, without the peers; the peers where installed."""
 
 import numpy as np
 import pytest
 import scipy.sparse
 
-from warprad.bench_peers import ADJACENT, OPPOSITE, cube_face_level, cube_quads, pair_cases
+from benchmarks.peers import ADJACENT, OPPOSITE, cube_face_level, cube_quads, pair_cases
 
 
 def _newell(quad):
@@ -56,7 +56,7 @@ def test_cube_face_level_on_a_known_matrix():
 
 def test_pyviewfactor_matches_howell():
     pytest.importorskip("pyviewfactor")
-    from warprad.bench_peers import pvf_pair
+    from benchmarks.peers import pvf_pair
 
     for receiver, emitter, reference in list(pair_cases().values())[:2]:
         assert pvf_pair(receiver, emitter) == pytest.approx(reference, rel=1e-5)
@@ -64,7 +64,7 @@ def test_pyviewfactor_matches_howell():
 
 def test_raystrack_cube_rows_close():
     pytest.importorskip("raystrack")
-    from warprad.bench_peers import rs_matrix
+    from benchmarks.peers import rs_matrix
 
     F, rays = rs_matrix(cube_quads(1), 64, 2)
     assert rays == 6 * 2 * 16 * 64  # replicates x emission cells x rays per cell, per wall

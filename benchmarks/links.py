@@ -5,7 +5,7 @@ answer is bounded and reported". The rays already store only pairs that
 exchanged a ray (a pair with F_ij below 1 / rays_per_patch is stored with
 probability ~ rays_per_patch x F_ij, unbiased), so any further cut has to beat
 the plain knob, fewer rays, on bytes against error. Three are measured here,
-each against Mitsuba (per-face RMS over faces and channels, tests/data):
+each against Mitsuba (per-face RMS over faces and channels, benchmarks/data):
 
 - fewer rays per patch (a link is an int32 column and a float32 F: 8 bytes);
 - dropping links below a threshold (warprad's ``--link-threshold``);
@@ -108,7 +108,7 @@ def _cluster_moments(patches, centroid, parent, members) -> ClusterTree:
 def cluster_columns(ff, centroid, tree: ClusterTree, theta: float) -> np.ndarray:
     """Each link's column: its patch, or the coarsest cluster above it with 2 r_C <= theta |x_i - x_C|."""
     n = ff.count
-    rows = np.repeat(np.arange(n), np.diff(ff.indptr))
+    rows = ff.row_index()
     chosen = ff.indices.astype(np.int64)
     candidate = tree.parent[chosen]
     active = np.flatnonzero(candidate >= 0)
@@ -162,7 +162,7 @@ class ClusteredLinks:
 
 def clustered_links(ff, centroid, tree: ClusterTree, theta: float, order: int) -> ClusteredLinks:
     n = ff.count
-    rows = np.repeat(np.arange(n), np.diff(ff.indptr))
+    rows = ff.row_index()
     values = ff.values.astype(np.float64)
     column = cluster_columns(ff, centroid, tree, theta)
     fine = column < n
@@ -195,7 +195,7 @@ def clustered_bake(result, theta: float, order: int, tree: ClusterTree | None = 
     The system solved is the bake's own: its emission term is recovered as
     E = B - rho F B from the bake's solution (exact up to the solver's residual).
     """
-    from .interpolate import face_values
+    from warprad.interpolate import face_values
 
     ff, p = result.form_factors, result.patches
     centroid = p.vertices[p.corners].mean(axis=1)
@@ -221,7 +221,7 @@ def clustered_bake(result, theta: float, order: int, tree: ClusterTree | None = 
 def link_storage(grid_stage, reference, seeds=(0, 1, 2), quick=False) -> list:
     """Rows of (method, knob, links, MB, RMS and max error against Mitsuba, bound) on the Cornell grid, per method."""
     import warprad
-    from .validation import relative_errors, rms_and_max
+    from benchmarks.validation import relative_errors, rms_and_max
 
     def errors(result, faces=None):
         rel = relative_errors(result if faces is None else replace(result, face_radiosity=faces), reference)[1]

@@ -1,4 +1,4 @@
-"""Peer view-factor libraries on warprad's form-factor cases, for ``warprad.bench``.
+"""Peer view-factor libraries on warprad's form-factor cases, for ``python -m benchmarks``.
 
 Peers: pyviewfactor (exact SA-30 contour integration of polygon pairs, Numba)
 and raystrack (quasi Monte Carlo cosine ray tracing, Numba), both optional.
@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from warprad.analytic import coaxial_disks_ff, parallel_rectangles_ff, perpendicular_rectangles_ff
+from benchmarks.analytic import coaxial_disks_ff, parallel_rectangles_ff, perpendicular_rectangles_ff
 from warprad.authoring import author_stage, box_faces
 
 OPPOSITE, ADJACENT = parallel_rectangles_ff(1, 1, 1), perpendicular_rectangles_ff(1, 1, 1)
@@ -41,7 +41,7 @@ def available() -> dict:
 
 
 def pair_cases() -> dict:
-    """name -> (receiver, emitter, reference): the pair cases that bench.build_cases, the peers and the tests share."""
+    """name -> (receiver, emitter, reference): the pair cases that benchmarks.run.build_cases, the peers and the tests share."""
     def disk(z):
         return [(math.cos(a), math.sin(a), z) for a in RING]
 
@@ -204,7 +204,7 @@ def warprad_rows(folder, quick: bool = False) -> list:
     Times are bake seconds without kernel compile, medians of 3 runs.
     """
     import warprad
-    from warprad.bench import bake_seconds
+    from benchmarks.run import bake_seconds
 
     rows = []
     settings = {"rays, default": {}, "analytic": {"form_factors": "analytic", "rays_per_patch": 64}}
@@ -234,7 +234,7 @@ def cube_head_to_head(folder, n: int = 16, rounds: int = 3) -> dict:
     if not available()["pyviewfactor"]:
         return None
     import warprad
-    from warprad.bench import bake_seconds
+    from benchmarks.run import bake_seconds
 
     path = author_stage(folder / f"head_to_head_{n}.usda", [{"name": "Cube", "faces": cube_quads(n), "diffuse": (0.5,) * 3}])
     settings = {"refine_threshold": None, "patch_size": 1.01 * math.sqrt(2) / n, "form_factors": "analytic", "rays_per_patch": 64}

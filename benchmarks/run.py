@@ -1,4 +1,4 @@
-"""``python -m warprad.bench``: speed against error, where the time goes, and peers.
+"""``python -m benchmarks``: speed against error, where the time goes, and peers.
 
 Prints tables and writes ``bench_out/bench.json`` and ``bench_out/error_vs_time.png``.
 All timings are wall-clock seconds on this machine, medians over seeds, taken
@@ -20,15 +20,15 @@ from pathlib import Path
 import numpy as np
 
 import warprad
+from benchmarks.links import link_storage, plot_link_storage, print_link_storage
+from benchmarks.peers import cube_head_to_head, emitter_receiver_stage, pair_cases, run_peers, warprad_rows
+from benchmarks.rays import ray_throughput
+from benchmarks.validation import MITSUBA_REFERENCE
 from warprad.authoring import furnace_stage, glowing_wall_stage, sphere_light_stage
-from warprad.bench_links import link_storage, plot_link_storage, print_link_storage
-from warprad.bench_peers import cube_head_to_head, emitter_receiver_stage, pair_cases, run_peers, warprad_rows
-from warprad.bench_rays import ray_throughput
 from warprad.cli import DEFAULT_STAGE as CORNELL
 
 ROOT = Path(__file__).resolve().parent.parent
 CORNELL_GRID = ROOT / "usd_scenes" / "cornell_grid.usda"
-MITSUBA_REFERENCE = ROOT / "tests" / "data" / "cornell_grid_mitsuba.json"
 
 
 def build_cases(folder: Path) -> dict:
@@ -58,7 +58,7 @@ def _worst_receiving_face(r, expected):
 
 
 def cornell_error(r):
-    from warprad.validation import load_reference, relative_errors, rms_and_max
+    from benchmarks.validation import load_reference, relative_errors, rms_and_max
 
     return rms_and_max(relative_errors(r, load_reference(MITSUBA_REFERENCE))[1])[0]
 
@@ -166,6 +166,7 @@ def stage_times():
 
 def solver_comparison(folder: Path, quick):
     from warprad.pipeline import bake
+    from warprad.settings import BakeSettings
     from warprad.solver import solve_progressive, solve_radiosity
 
     rows = []
@@ -174,12 +175,12 @@ def solver_comparison(folder: Path, quick):
         ff, area = base.form_factors, base.patches.area
         r, e = np.full((ff.count, 1), rho), np.ones((ff.count, 1))
         exact = 1 / (1 - rho)
-        methods = [("gauss-seidel", {}), ("gauss-seidel + coarse", {"coarse_correction": True}), ("jacobi", {"method": "jacobi"}),
-                   ("jacobi + coarse", {"method": "jacobi", "coarse_correction": True}), ("sor 1.5", {"method": "sor", "omega": 1.5})]
+        methods = [("gauss-seidel", {}), ("gauss-seidel + coarse", {"coarse_correction": True}), ("jacobi", {"solver": "jacobi"}),
+                   ("jacobi + coarse", {"solver": "jacobi", "coarse_correction": True}), ("sor 1.5", {"solver": "sor", "sor_omega": 1.5})]
         for name, options in methods:
-            options = {"coarse_correction": False, **options}
+            settings = BakeSettings(**{"tolerance": 1e-6, "max_iterations": 100000, "coarse_correction": False, **options})
             start = time.perf_counter()
-            s = solve_radiosity(ff, r, e, 1e-6, 100000, "cpu", None, area=area, **options)
+            s = solve_radiosity(ff, r, e, settings, area=area)
             rows.append({"rho": rho, "method": name, "iterations": s.iterations, "time_s": time.perf_counter() - start,
                          "error": float(np.abs(s.radiosity / exact - 1).max())})
         start = time.perf_counter()
@@ -209,13 +210,13 @@ def peak_rss_mb() -> float:
 
 def scaling(quick):
     # VmHWM, not ru_maxrss: the latter inherits the parent's peak across fork.
-    code = ("import json, sys, time, warprad; from warprad.bench import peak_rss_mb; t = time.perf_counter(); r = warprad.bake(sys.argv[1], patch_size_rel=float(sys.argv[2])); "
+    code = ("import json, sys, time, warprad; from benchmarks.run import peak_rss_mb; t = time.perf_counter(); r = warprad.bake(sys.argv[1], patch_size_rel=float(sys.argv[2])); "
             "print(json.dumps({'patches': r.patches.count, 'links': r.form_factors.nnz, 'time_s': time.perf_counter() - t, "
             "'bake_s': sum(v for k, v in r.timings_s.items() if k != 'kernel_load'), "
             "'peak_rss_mb': peak_rss_mb()}))")
     rows = []
     for rel in ([1 / 12, 1 / 40] if quick else [1 / 12, 1 / 40, 1 / 80, 1 / 120, 1 / 170]):
-        proc = subprocess.run([sys.executable, "-c", code, str(CORNELL), str(rel)], capture_output=True, text=True, check=True)
+        proc = subprocess.run([sys.executable, "-c", code, str(CORNELL), str(rel)], capture_output=True, text=True, check=True, cwd=ROOT)
         rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         print(f"  {rows[-1]['patches']:8d} patches  {rows[-1]['bake_s']:8.2f} s  {rows[-1]['peak_rss_mb']:8.0f} MB", flush=True)
     n = np.log([r["patches"] for r in rows])
@@ -226,14 +227,15 @@ def scaling(quick):
 
 def what_the_scene_needs(folder: Path):
     """What the grey channel and hemisphere casting save, and how much of F single-ray links hold."""
+    from warprad.settings import BakeSettings
     from warprad.solver import solve_radiosity
 
     r = warprad.bake(furnace_stage(folder / "grey.usda", 0.9), patch_size_rel=1 / 16)
     times = {}
     for channels in (1, 3):
         start = time.perf_counter()
-        solve_radiosity(r.form_factors, np.full((r.patches.count, channels), 0.9), np.ones((r.patches.count, channels)), 1e-6,
-                        area=r.patches.area)
+        solve_radiosity(r.form_factors, np.full((r.patches.count, channels), 0.9), np.ones((r.patches.count, channels)),
+                        BakeSettings(tolerance=1e-6), area=r.patches.area)
         times[channels] = time.perf_counter() - start
     cornell = warprad.bake(CORNELL)
     p = cornell.patches
@@ -275,7 +277,7 @@ def plot(rows, path):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m warprad.bench", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a reduced sweep (a few minutes)")
     parser.add_argument("--out", type=Path, default=Path("bench_out"))
     parser.add_argument("--only", nargs="*", default=None,
@@ -332,7 +334,7 @@ def main(argv=None):
                 print(f"  {k:34s} {v:.4g}")
         if "links" in only and MITSUBA_REFERENCE.is_file():
             print("\nlink storage against error on the Cornell grid (seeds 0-2; clusters and the cut from the 512-ray bakes)")
-            from warprad.validation import load_reference
+            from benchmarks.validation import load_reference
 
             report["links"] = link_storage(CORNELL_GRID, load_reference(MITSUBA_REFERENCE), seeds=(0, 1) if args.quick else (0, 1, 2),
                                            quick=args.quick)

@@ -1,0 +1,1 @@
+"""warprad's benchmarks: speed against error, where the time goes, and peers (``python -m benchmarks``)."""

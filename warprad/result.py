@@ -1,0 +1,95 @@
+"""What a bake returns: the scene, its patches, form factors and solution, and their exports.
+
+Radiosity arrays are RGB outgoing radiance, in the units of ``emissiveColor``.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .files import write_atomic
+from .patches import Patches
+from .raytrace import RayScene
+from .scene import Scene
+from .settings import BakeSettings
+from .solver import SolveResult
+from .sparse import FormFactors
+
+
+@dataclass
+class BakeResult:
+    """Everything a bake produced. Radiosity arrays are RGB outgoing radiance."""
+
+    scene: Scene
+    patches: Patches
+    form_factors: FormFactors
+    solve: SolveResult
+    settings: BakeSettings
+    patch_radiosity: np.ndarray  # (n, 3)
+    face_radiosity: np.ndarray  # (F, 3)
+    vertex_radiosity: np.ndarray  # (V, 3) on the welded patch vertices
+    point_radiosity: np.ndarray  # (P, 3) on the scene's source points
+    display_scale: float  # displayColor = clip(radiosity * display_scale, 0, 1)
+    ray_scene: RayScene
+    external_incident: np.ndarray | None = None  # (n, 3) radiance arriving from the dome and suns
+    # Sampling noise (warprad.noise): standard error of each patch's and face's radiosity from
+    # its own rays, radiance; an upper estimate for the default Sobol rays.
+    patch_noise: np.ndarray | None = None  # (n, 3)
+    face_noise: np.ndarray | None = None  # (F, 3)
+    patch_rho: np.ndarray | None = None  # (n, 3) reflectance per patch (textures averaged)
+    patch_emission: np.ndarray | None = None  # (n, 3) emitted radiance per patch
+    timings_s: dict = field(default_factory=dict)
+    summary: dict = field(default_factory=dict)
+
+    def write(self, output_path, preview_path=None, refined_mesh=False, resolution=512) -> dict:
+        """Write the USD layer (and the PNG preview), each whole or not at all; returns the
+        seconds spent rendering the preview and writing (``preview``, ``write``)."""
+        from .usd_out import write_outputs
+
+        return write_outputs(self, output_path, preview_path, refined_mesh, resolution)
+
+    def face_form_factors(self):
+        """Face-to-face view factors F_IJ = sum_{i in I} A_i F_ij / A_I as a scipy CSR matrix.
+
+        Faces are numbered as in the scene (``scene.meshes`` gives each mesh's
+        range); rows of emitter-only UsdLux lights are included. Areas are the
+        visible ones (parts buried under other geometry left out).
+        """
+        import scipy.sparse
+
+        ff, p = self.form_factors, self.patches
+        rows = ff.row_index()
+        n = self.scene.face_count
+        visible = visible_area(p, ff)
+        flow = scipy.sparse.coo_matrix((visible[rows] * ff.values, (p.face[rows], p.face[ff.indices])), shape=(n, n)).tocsr()
+        area = np.bincount(p.face, weights=visible, minlength=n)
+        return scipy.sparse.diags(np.divide(1.0, area, out=np.zeros(n), where=area > 0)) @ flow
+
+    def export_form_factors(self, path):
+        """Write the patch form factors (CSR), patch areas and the patch -> face map as .npz.
+
+        Arrays: ``indptr``, ``indices``, ``values`` (F_ij, dimensionless, row i
+        = fraction of patch i's emitted power reaching j), ``patch_area``
+        (stage units^2), ``patch_face`` (global face index), ``mesh_paths`` and
+        ``mesh_first_face`` (face ranges per mesh), ``escaped``, ``blocked`` and
+        ``covered`` (buried fraction; rows are per visible area) per patch, and
+        ``meters_per_unit``. Written whole or not at all.
+        """
+        import io
+
+        ff, p = self.form_factors, self.patches
+        arrays = {
+            "indptr": ff.indptr, "indices": ff.indices, "values": ff.values, "patch_area": p.area, "patch_face": p.face,
+            "mesh_paths": np.array([m.prim_path for m in self.scene.meshes]),
+            "mesh_first_face": np.array([m.first_face for m in self.scene.meshes]),
+            "escaped": ff.escaped, "blocked": ff.blocked, "covered": ff.covered,
+            "meters_per_unit": np.float64(self.scene.meters_per_unit),
+        }
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **arrays)
+        write_atomic(path, lambda f: f.write(buffer.getvalue()))
+
+
+def visible_area(patches: Patches, ff: FormFactors) -> np.ndarray:
+    """Patch areas less what lies buried under other geometry (stage units^2)."""
+    return patches.area * (1.0 - ff.covered) if ff.covered is not None else patches.area
