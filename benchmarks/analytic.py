@@ -9,12 +9,16 @@ import math
 def parallel_rectangles_ff(a, b, c):
     """Howell: directly opposed a x b rectangles at distance c."""
     x, y = a / c, b / c
-    return 2 / (math.pi * x * y) * (
-        math.log(math.sqrt((1 + x * x) * (1 + y * y) / (1 + x * x + y * y)))
-        + x * math.sqrt(1 + y * y) * math.atan(x / math.sqrt(1 + y * y))
-        + y * math.sqrt(1 + x * x) * math.atan(y / math.sqrt(1 + x * x))
-        - x * math.atan(x)
-        - y * math.atan(y)
+    return (
+        2
+        / (math.pi * x * y)
+        * (
+            math.log(math.sqrt((1 + x * x) * (1 + y * y) / (1 + x * x + y * y)))
+            + x * math.sqrt(1 + y * y) * math.atan(x / math.sqrt(1 + y * y))
+            + y * math.sqrt(1 + x * x) * math.atan(y / math.sqrt(1 + x * x))
+            - x * math.atan(x)
+            - y * math.atan(y)
+        )
     )
 
 
@@ -25,7 +29,9 @@ def perpendicular_rectangles_ff(edge, w, h):
     b = (W * W * (1 + W * W + H * H) / ((1 + W * W) * (W * W + H * H))) ** (W * W)
     c = (H * H * (1 + W * W + H * H) / ((1 + H * H) * (W * W + H * H))) ** (H * H)
     return (1 / (math.pi * W)) * (
-        W * math.atan(1 / W) + H * math.atan(1 / H) - math.sqrt(H * H + W * W) * math.atan(1 / math.sqrt(H * H + W * W))
+        W * math.atan(1 / W)
+        + H * math.atan(1 / H)
+        - math.sqrt(H * H + W * W) * math.atan(1 / math.sqrt(H * H + W * W))
         + 0.25 * math.log(a * b * c)
     )
 

@@ -92,9 +92,13 @@ def _cluster_moments(patches, centroid, parent, members) -> ClusterTree:
     area = patches.area[patch]
     total = np.bincount(cluster, weights=area, minlength=m)
     weight = area / total[cluster]
-    centre = np.stack([np.bincount(cluster, weights=weight * centroid[patch, a], minlength=m) for a in range(3)], axis=1)
+    centre = np.stack(
+        [np.bincount(cluster, weights=weight * centroid[patch, a], minlength=m) for a in range(3)], axis=1
+    )
     offset = centroid[patch] - centre[cluster]
-    corner_reach = np.linalg.norm(patches.vertices[patches.corners[patch]] - centre[cluster][:, None], axis=2).max(axis=1)
+    corner_reach = np.linalg.norm(patches.vertices[patches.corners[patch]] - centre[cluster][:, None], axis=2).max(
+        axis=1
+    )
     radius = np.zeros(m)
     np.maximum.at(radius, cluster, corner_reach)
     second = np.zeros((m, 3, 3))
@@ -102,7 +106,9 @@ def _cluster_moments(patches, centroid, parent, members) -> ClusterTree:
     # The members are coplanar: the second moment has rank 2 and its pseudo-inverse the in-plane gradient.
     coefficient = np.einsum("kab,kb->ka", np.linalg.pinv(second, rcond=1e-9)[cluster], weight[:, None] * offset)
     matrix = lambda values: scipy.sparse.csr_matrix((values, (cluster, patch)), shape=(m, n))  # noqa: E731
-    return ClusterTree(parent, centre, radius, cluster, patch, matrix(weight), tuple(matrix(coefficient[:, a]) for a in range(3)))
+    return ClusterTree(
+        parent, centre, radius, cluster, patch, matrix(weight), tuple(matrix(coefficient[:, a]) for a in range(3))
+    )
 
 
 def cluster_columns(ff, centroid, tree: ClusterTree, theta: float) -> np.ndarray:
@@ -154,7 +160,7 @@ class ClusteredLinks:
         if self.moments:
             centroid_offset = self.centroid[t.member_patch] - t.centre[t.member_cluster]
             for a, gradient in enumerate(t.gradient):
-                model += centroid_offset[:, a:a + 1] * (gradient @ b)[t.member_cluster]
+                model += centroid_offset[:, a : a + 1] * (gradient @ b)[t.member_cluster]
         dev = np.zeros((t.count, b.shape[1]))
         np.maximum.at(dev, t.member_cluster, np.abs(b[t.member_patch] - model))
         return dev
@@ -182,7 +188,9 @@ def solve_system(gather, rho, rhs):
     out = np.zeros_like(rhs)
     for c in range(rhs.shape[1]):
         r = rho[:, c]
-        operator = scipy.sparse.linalg.LinearOperator((len(r), len(r)), matvec=lambda b, r=r: b - r * gather(b), dtype=np.float64)
+        operator = scipy.sparse.linalg.LinearOperator(
+            (len(r), len(r)), matvec=lambda b, r=r: b - r * gather(b), dtype=np.float64
+        )
         out[:, c], info = scipy.sparse.linalg.bicgstab(operator, rhs[:, c], x0=rhs[:, c], rtol=1e-11, maxiter=5000)
         if info != 0:
             raise RuntimeError(f"BiCGSTAB did not converge (info {info})")
@@ -209,12 +217,17 @@ def clustered_bake(result, theta: float, order: int, tree: ClusterTree | None = 
     delta = rho * (links.to_cluster @ links.deviation(b))
     bound = solve_system(lambda x: matrix @ x, rho, delta)
     scale = float(np.abs(fine_b).max())
-    change = {"max_change": float(np.abs(b - fine_b).max()) / scale, "elementwise_bound": float(bound.max()) / scale,
-              "global_bound": float(delta.max()) / max(1.0 - result.solve.contraction, 1e-300) / scale,
-              "bound_holds": bool(np.all(np.abs(b - fine_b) <= bound * (1 + 1e-6) + 1e-9 * scale))}
+    change = {
+        "max_change": float(np.abs(b - fine_b).max()) / scale,
+        "elementwise_bound": float(bound.max()) / scale,
+        "global_bound": float(delta.max()) / max(1.0 - result.solve.contraction, 1e-300) / scale,
+        "bound_holds": bool(np.all(np.abs(b - fine_b) <= bound * (1 + 1e-6) + 1e-9 * scale)),
+    }
     patch_b = b + (result.patch_radiosity - fine_b)  # small emitters' own emission, added back after the solve
     covered = ff.covered[:, None]
-    faces = face_values(p.face, p.area, (1 - covered) * patch_b + covered * result.patch_emission, result.scene.face_count)
+    faces = face_values(
+        p.face, p.area, (1 - covered) * patch_b + covered * result.patch_emission, result.scene.face_count
+    )
     return faces, links, change
 
 
@@ -237,21 +250,32 @@ def link_storage(grid_stage, reference, seeds=(0, 1, 2), quick=False) -> list:
                 continue
             cut = warprad.bake(grid_stage, seed=seed, link_threshold=1.5 / n_rays)
             samples.setdefault(("drop single-ray links", 1.5 / n_rays), []).append(
-                {"links": cut.form_factors.nnz, "error": errors(cut), "global_bound": cut.summary["link_threshold_error_bound"]})
+                {
+                    "links": cut.form_factors.nnz,
+                    "error": errors(cut),
+                    "global_bound": cut.summary["link_threshold_error_bound"],
+                }
+            )
             tree = cluster_tree(r.patches, r.scene)
             for order in (0, 1):
-                for theta in ((0.5,) if quick else (0.25, 0.5, 1.0)):
+                for theta in (0.5,) if quick else (0.25, 0.5, 1.0):
                     faces, links, change = clustered_bake(r, theta, order, tree)
                     samples.setdefault((f"clusters, order {order}", theta), []).append(
-                        {"links": links.links, "bytes": links.bytes, "error": errors(r, faces), **change})
+                        {"links": links.links, "bytes": links.bytes, "error": errors(r, faces), **change}
+                    )
     return [_summary_row(method, knob, runs) for (method, knob), runs in samples.items()]
 
 
 def _summary_row(method, knob, runs) -> dict:
-    row = {"method": method, "knob": knob, "links": int(np.median([s["links"] for s in runs])),
-           "mb": float(np.median([s.get("bytes", FINE_LINK_BYTES * s["links"]) for s in runs])) / 1e6,
-           "rms_error": float(np.sqrt(np.mean([s["error"][0] ** 2 for s in runs]))),
-           "max_error": float(np.max([s["error"][1] for s in runs])), "seeds": len(runs)}
+    row = {
+        "method": method,
+        "knob": knob,
+        "links": int(np.median([s["links"] for s in runs])),
+        "mb": float(np.median([s.get("bytes", FINE_LINK_BYTES * s["links"]) for s in runs])) / 1e6,
+        "rms_error": float(np.sqrt(np.mean([s["error"][0] ** 2 for s in runs]))),
+        "max_error": float(np.max([s["error"][1] for s in runs])),
+        "seeds": len(runs),
+    }
     for key in ("max_change", "elementwise_bound", "global_bound"):
         if key in runs[0]:
             row[key] = float(np.max([s[key] for s in runs]))
@@ -261,11 +285,20 @@ def _summary_row(method, knob, runs) -> dict:
 
 
 def print_link_storage(rows):
-    print(f"  {'method':24s} {'knob':>8s} {'links':>9s} {'MB':>6s} {'RMS':>7s} {'max':>7s}  change / bound (max|dB| / max B)")
+    print(
+        f"  {'method':24s} {'knob':>8s} {'links':>9s} {'MB':>6s} {'RMS':>7s} {'max':>7s}  change / bound (max|dB| / "
+        "max B)"
+    )
     for r in rows:
-        bound = f"  {r['max_change']:.1e} / {r['elementwise_bound']:.1e} (global {r['global_bound']:.1e})" if "max_change" in r else (
-            f"  - / global {r['global_bound']:.1e}" if "global_bound" in r else "")
-        print(f"  {r['method']:24s} {r['knob']:8.4g} {r['links']:9d} {r['mb']:6.1f} {100 * r['rms_error']:6.2f}% {100 * r['max_error']:6.2f}%{bound}")
+        bound = (
+            f"  {r['max_change']:.1e} / {r['elementwise_bound']:.1e} (global {r['global_bound']:.1e})"
+            if "max_change" in r
+            else (f"  - / global {r['global_bound']:.1e}" if "global_bound" in r else "")
+        )
+        print(
+            f"  {r['method']:24s} {r['knob']:8.4g} {r['links']:9d} {r['mb']:6.1f} {100 * r['rms_error']:6.2f}% "
+            f"{100 * r['max_error']:6.2f}%{bound}"
+        )
 
 
 def plot_link_storage(rows, path):
@@ -279,11 +312,19 @@ def plot_link_storage(rows, path):
         mine = sorted((r for r in rows if r["method"] == method), key=lambda r: r["mb"])
         ax.plot([r["mb"] for r in mine], [100 * r["rms_error"] for r in mine], "o-", label=method)
         for r in mine:
-            ax.annotate(f"{r['knob']:.4g}", (r["mb"], 100 * r["rms_error"]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+            ax.annotate(
+                f"{r['knob']:.4g}",
+                (r["mb"], 100 * r["rms_error"]),
+                fontsize=7,
+                xytext=(3, 3),
+                textcoords="offset points",
+            )
     ax.set_xlabel("form-factor links, MB")
     ax.set_ylabel("RMS per-face error against Mitsuba, %")
     ax.set_yscale("log")
-    ax.set_title("Cornell grid: link storage against error\n(labels: rays per patch, link threshold, theta)", fontsize=10)
+    ax.set_title(
+        "Cornell grid: link storage against error\n(labels: rays per patch, link threshold, theta)", fontsize=10
+    )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -41,20 +41,28 @@ def available() -> dict:
 
 
 def pair_cases() -> dict:
-    """name -> (receiver, emitter, reference): the pair cases that benchmarks.run.build_cases, the peers and the tests share."""
+    """name -> (receiver, emitter, reference): the pair cases that benchmarks.run.build_cases, the peers and the tests
+    share."""
+
     def disk(z):
         return [(math.cos(a), math.sin(a), z) for a in RING]
 
-    return {"parallel squares": (SQUARE, [(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)], OPPOSITE),
-            "perpendicular squares": (SQUARE, [(0, 0, 0), (0, 1, 0), (0, 1, 1), (0, 0, 1)], ADJACENT),
-            "coaxial disks": (disk(0.0), disk(1.0)[::-1], coaxial_disks_ff(1, 1, 1))}
+    return {
+        "parallel squares": (SQUARE, [(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)], OPPOSITE),
+        "perpendicular squares": (SQUARE, [(0, 0, 0), (0, 1, 0), (0, 1, 1), (0, 0, 1)], ADJACENT),
+        "coaxial disks": (disk(0.0), disk(1.0)[::-1], coaxial_disks_ff(1, 1, 1)),
+    }
 
 
 def emitter_receiver_stage(path, receiver, emitter):
     """Receiver (rho = 0.5) and emitter (E = 1, rho = 0) polygons as a stage: B_receiver = 0.5 F."""
-    return author_stage(path, [
-        {"name": "Receiver", "faces": [receiver], "diffuse": (0.5,) * 3},
-        {"name": "Emitter", "faces": [emitter], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}])
+    return author_stage(
+        path,
+        [
+            {"name": "Receiver", "faces": [receiver], "diffuse": (0.5,) * 3},
+            {"name": "Emitter", "faces": [emitter], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+        ],
+    )
 
 
 def cube_quads(n: int) -> list:
@@ -77,10 +85,13 @@ def cube_face_level(F, areas, n, quad_of=None) -> dict:
     walls = np.asarray((S.T @ scipy.sparse.diags(areas) @ F @ S).todense()) / np.bincount(wall, areas, 6)[:, None]
     a, b = np.meshgrid(range(6), range(6), indexing="ij")
     opposite, adjacent = (a != b) & (a // 2 == b // 2), a // 2 != b // 2  # box_faces pairs walls 0-1, 2-3, 4-5
-    out = {"opposite_max_abs_error": float(np.abs(walls[opposite] - OPPOSITE).max()),
-           "adjacent_max_abs_error": float(np.abs(walls[adjacent] - ADJACENT).max()),
-           "self_max": float(np.abs(np.diag(walls)).max()),
-           "row_sum_max_dev": float(np.abs(np.asarray(F.sum(axis=1)).ravel() - 1).max()), "walls": walls}
+    out = {
+        "opposite_max_abs_error": float(np.abs(walls[opposite] - OPPOSITE).max()),
+        "adjacent_max_abs_error": float(np.abs(walls[adjacent] - ADJACENT).max()),
+        "self_max": float(np.abs(np.diag(walls)).max()),
+        "row_sum_max_dev": float(np.abs(np.asarray(F.sum(axis=1)).ravel() - 1).max()),
+        "walls": walls,
+    }
     out["max_abs_error"] = max(out["opposite_max_abs_error"], out["adjacent_max_abs_error"])
     out["max_rel_error"] = max(out["opposite_max_abs_error"] / OPPOSITE, out["adjacent_max_abs_error"] / ADJACENT)
     return out
@@ -114,11 +125,15 @@ def rs_matrix(polys, rays_per_cell, replicates=2, senders=None, seed=1):
     import raystrack as rs
 
     ids = [f"p{i}" for i in range(len(polys))]
-    fan = [np.array([[0, i, i + 1] for i in range(1, len(p) - 1)], np.int32) for p in polys]  # raystrack: winding = front
+    fan = [
+        np.array([[0, i, i + 1] for i in range(1, len(p) - 1)], np.int32) for p in polys
+    ]  # raystrack: winding = front
     scene = rs.Scene.from_meshes({s: rs.Mesh(np.asarray(p, np.float32), f) for s, p, f in zip(ids, polys, fan)})
     # tolerance 0 and a fixed replicate count: a fixed ray budget, rather than early stopping, sets the cost
-    options = rs.SolveOptions(rs.Sampling(rays_per_cell=rays_per_cell, seed=seed),
-                              rs.Accuracy(max_replicates=replicates, min_replicates=replicates, tolerance=0.0))
+    options = rs.SolveOptions(
+        rs.Sampling(rays_per_cell=rays_per_cell, seed=seed),
+        rs.Accuracy(max_replicates=replicates, min_replicates=replicates, tolerance=0.0),
+    )
     senders = ids if senders is None else [ids[i] for i in senders]
     with rs.Solver(scene, device="cpu", auto_tune=False) as solver:
         result = solver.solve(rs.Query.matrix(senders, receiver_sides=("front",)), options)
@@ -150,15 +165,23 @@ def _warmup(tool):
 
 def _cube_row(F, n, **row):
     level = cube_face_level(F, np.full(6 * n * n, 1.0 / (n * n)), n)
-    return {"case": f"cube {6 * n * n} patches", "error": level["max_rel_error"], "abs_error": level["max_abs_error"],
-            "row_sum_max_dev": level["row_sum_max_dev"], "note": "error: the worst wall-level factor; one run", **row}
+    return {
+        "case": f"cube {6 * n * n} patches",
+        "error": level["max_rel_error"],
+        "abs_error": level["max_abs_error"],
+        "row_sum_max_dev": level["row_sum_max_dev"],
+        "note": "error: the worst wall-level factor; one run",
+        **row,
+    }
 
 
 def _pvf_rows(sizes):
     rows = []
     for case, (r, e, ref) in pair_cases().items():
         f, stats = _timed(pvf_pair, r, e, repeats=5)
-        rows.append({"case": case, "setting": "compute_viewfactor", "error": abs(f / ref - 1), "note": "median of 5", **stats})
+        rows.append(
+            {"case": case, "setting": "compute_viewfactor", "error": abs(f / ref - 1), "note": "median of 5", **stats}
+        )
     for n in sizes:
         F, stats = _timed(pvf_matrix, cube_quads(n))
         rows.append(_cube_row(F, n, setting="compute_viewfactor_matrix", **stats))
@@ -171,9 +194,17 @@ def _rs_rows(cube_settings):
         for rpc in (16, 64, 256, 1024, 4096):
             runs = [_timed(rs_matrix, [r, e], rpc, senders=[1], seed=s) for s in (1, 2, 3)]  # the emitter's row
             error = np.sqrt(np.mean([(F[0, 0] / ref - 1) ** 2 for (F, _), _ in runs]))
-            rows.append({"case": case, "setting": f"rays_per_cell={rpc}, 2 replicates", "rays": runs[0][0][1],
-                         "error": float(error), "note": "median time, RMS error over 3 seeds",
-                         **runs[0][1], "time_s": float(np.median([stats["time_s"] for _, stats in runs]))})
+            rows.append(
+                {
+                    "case": case,
+                    "setting": f"rays_per_cell={rpc}, 2 replicates",
+                    "rays": runs[0][0][1],
+                    "error": float(error),
+                    "note": "median time, RMS error over 3 seeds",
+                    **runs[0][1],
+                    "time_s": float(np.median([stats["time_s"] for _, stats in runs])),
+                }
+            )
     for n, rpc in cube_settings:
         (F, rays), stats = _timed(rs_matrix, cube_quads(n), rpc)
         rows.append(_cube_row(F, n, setting=f"rays_per_cell={rpc}, 2 replicates", rays=rays, **stats))
@@ -213,14 +244,36 @@ def warprad_rows(folder, quick: bool = False) -> list:
         for name, setting in settings.items():
             runs = [warprad.bake(path, seed=s, refine_threshold=None, **setting) for s in range(3)]
             error = np.sqrt(np.mean([(r.face_form_factors()[1, 0] / ref - 1) ** 2 for r in runs]))
-            rows.append({"tool": "warprad", "case": case, "setting": name, "time_s": float(np.median([bake_seconds(r) for r in runs])),
-                         "error": float(error), "note": "RMS error over 3 seeds"})
+            rows.append(
+                {
+                    "tool": "warprad",
+                    "case": case,
+                    "setting": name,
+                    "time_s": float(np.median([bake_seconds(r) for r in runs])),
+                    "error": float(error),
+                    "note": "RMS error over 3 seeds",
+                }
+            )
     for n in [8] if quick else [8, 16]:
-        path = author_stage(folder / f"peer_cube_{n}.usda", [{"name": "Cube", "faces": cube_quads(n), "diffuse": (0.5,) * 3}])
+        path = author_stage(
+            folder / f"peer_cube_{n}.usda", [{"name": "Cube", "faces": cube_quads(n), "diffuse": (0.5,) * 3}]
+        )
         for name, setting in settings.items():
-            runs = [warprad.bake(path, refine_threshold=None, patch_size=1.01 * math.sqrt(2) / n, **setting) for _ in range(3)]
-            rows.append(_cube_row(runs[-1].face_form_factors(), n, tool="warprad", setting=name, rays=runs[-1].form_factors.rays_cast,
-                                  time_s=float(np.median([bake_seconds(r) for r in runs]))) | {"note": "median time of 3 runs"})
+            runs = [
+                warprad.bake(path, refine_threshold=None, patch_size=1.01 * math.sqrt(2) / n, **setting)
+                for _ in range(3)
+            ]
+            rows.append(
+                _cube_row(
+                    runs[-1].face_form_factors(),
+                    n,
+                    tool="warprad",
+                    setting=name,
+                    rays=runs[-1].form_factors.rays_cast,
+                    time_s=float(np.median([bake_seconds(r) for r in runs])),
+                )
+                | {"note": "median time of 3 runs"}
+            )
     return rows
 
 
@@ -236,8 +289,15 @@ def cube_head_to_head(folder, n: int = 16, rounds: int = 3) -> dict:
     import warprad
     from benchmarks.run import bake_seconds
 
-    path = author_stage(folder / f"head_to_head_{n}.usda", [{"name": "Cube", "faces": cube_quads(n), "diffuse": (0.5,) * 3}])
-    settings = {"refine_threshold": None, "patch_size": 1.01 * math.sqrt(2) / n, "form_factors": "analytic", "rays_per_patch": 64}
+    path = author_stage(
+        folder / f"head_to_head_{n}.usda", [{"name": "Cube", "faces": cube_quads(n), "diffuse": (0.5,) * 3}]
+    )
+    settings = {
+        "refine_threshold": None,
+        "patch_size": 1.01 * math.sqrt(2) / n,
+        "form_factors": "analytic",
+        "rays_per_patch": 64,
+    }
     warprad.bake(path, **settings)  # compile and warm up both
     _warmup("pyviewfactor")
     ours, theirs = [], []
@@ -245,5 +305,12 @@ def cube_head_to_head(folder, n: int = 16, rounds: int = 3) -> dict:
         ours.append(bake_seconds(warprad.bake(path, **settings)))
         theirs.append(_timed(pvf_matrix, cube_quads(n))[1]["time_s"])
     ratios = np.array(theirs) / np.array(ours)
-    return {"patches": 6 * n * n, "rounds": rounds, "warprad_s": ours, "pyviewfactor_s": theirs,
-            "ratio_median": float(np.median(ratios)), "ratio_min": float(ratios.min()), "ratio_max": float(ratios.max())}
+    return {
+        "patches": 6 * n * n,
+        "rounds": rounds,
+        "warprad_s": ours,
+        "pyviewfactor_s": theirs,
+        "ratio_median": float(np.median(ratios)),
+        "ratio_min": float(ratios.min()),
+        "ratio_max": float(ratios.max()),
+    }

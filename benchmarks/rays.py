@@ -18,16 +18,26 @@ wp.set_module_options(FORWARD_ONLY)
 
 
 @wp.kernel
-def _closest_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), max_t: float,
-                    hit: wp.array(dtype=wp.int32)):
+def _closest_kernel(
+    mesh: wp.uint64,
+    origins: wp.array(dtype=wp.vec3),
+    dirs: wp.array(dtype=wp.vec3),
+    max_t: float,
+    hit: wp.array(dtype=wp.int32),
+):
     i = wp.tid()
     q = wp.mesh_query_ray(mesh, origins[i], dirs[i], max_t)
     hit[i] = wp.where(q.result, q.face, -1)
 
 
 @wp.kernel
-def _anyhit_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), max_t: float,
-                   hit: wp.array(dtype=wp.int32)):
+def _anyhit_kernel(
+    mesh: wp.uint64,
+    origins: wp.array(dtype=wp.vec3),
+    dirs: wp.array(dtype=wp.vec3),
+    max_t: float,
+    hit: wp.array(dtype=wp.int32),
+):
     i = wp.tid()
     hit[i] = wp.where(wp.mesh_query_ray_anyhit(mesh, origins[i], dirs[i], max_t), 1, 0)
 
@@ -73,17 +83,28 @@ def ray_throughput(quick):
     dirs = (dirs / np.linalg.norm(dirs, axis=1, keepdims=True)).astype(np.float32)
     o, d = wp.array(origins, dtype=wp.vec3), wp.array(dirs, dtype=wp.vec3)
     hit = wp.zeros(n, dtype=wp.int32)
-    surfaces = {"patches": (patches.vertices[patches.corners] - rs.centre), "ray surface": ray_surface(patches)[0] - rs.centre}
+    surfaces = {
+        "patches": (patches.vertices[patches.corners] - rs.centre),
+        "ray surface": ray_surface(patches)[0] - rs.centre,
+    }
     out = {"rays": n, "rounds": 2 if quick else 5} | {f"{name} triangles": len(tris) for name, tris in surfaces.items()}
     runs = {}
     for surface, tris in surfaces.items():
         flat = tris.reshape(-1, 3).astype(np.float32)
-        mesh = wp.Mesh(points=wp.array(flat, dtype=wp.vec3), indices=wp.array(np.arange(len(flat), dtype=np.int32)), bvh_leaf_size=BVH_LEAF_SIZE)
+        mesh = wp.Mesh(
+            points=wp.array(flat, dtype=wp.vec3),
+            indices=wp.array(np.arange(len(flat), dtype=np.int32)),
+            bvh_leaf_size=BVH_LEAF_SIZE,
+        )
         for name, kernel in (("warp closest-hit", _closest_kernel), ("warp any-hit", _anyhit_kernel)):
-            launch = lambda kernel=kernel, mesh=mesh: wp.launch(kernel, dim=n, inputs=[mesh.id, o, d, rs.max_distance], outputs=[hit])  # noqa: E731
+            launch = lambda kernel=kernel, mesh=mesh: wp.launch(
+                kernel, dim=n, inputs=[mesh.id, o, d, rs.max_distance], outputs=[hit]
+            )  # noqa: E731
             launch()  # compile, warm up
             runs[f"{surface}: {name}"] = launch
-            runs[f"{surface}: {name}, all cores"] = lambda kernel=kernel, mesh=mesh: _threaded_launch(kernel, mesh, rs.max_distance, o, d, hit, n)
+            runs[f"{surface}: {name}, all cores"] = lambda kernel=kernel, mesh=mesh: _threaded_launch(
+                kernel, mesh, rs.max_distance, o, d, hit, n
+            )
         runs |= _embree_runs(surface, flat, origins, dirs, out)
     seconds = {name: [] for name in runs}
     for _ in range(out["rounds"]):

@@ -39,7 +39,10 @@ def build_cases(folder: Path) -> dict:
         cases[name] = (path, lambda r, reference=reference: abs(r.face_radiosity[0, 0] / (0.5 * reference) - 1))
     cases["power balance rho=0.9"] = (glowing_wall_stage(folder / "power.usda", 0.9), _power_error)
     furnace = furnace_stage(folder / "furnace_sweep.usda", 0.99)
-    cases["white furnace rho=0.99 (worst face)"] = (furnace, lambda r: float(np.abs(r.face_radiosity / (1.0 / (1 - 0.99)) - 1).max()))
+    cases["white furnace rho=0.99 (worst face)"] = (
+        furnace,
+        lambda r: float(np.abs(r.face_radiosity / (1.0 / (1 - 0.99)) - 1).max()),
+    )
     sphere, expected = sphere_light_stage(folder / "sphere.usda", 64, 32, 16)
     cases["sphere interior (worst face)"] = (sphere, lambda r, expected=expected: _worst_receiving_face(r, expected))
     if MITSUBA_REFERENCE.is_file() and CORNELL_GRID.is_file():
@@ -71,11 +74,15 @@ def bake_seconds(result) -> float:
 SLOW_CASES = ("cornell vs mitsuba (rms)", "sphere interior (worst face)")
 # Knobs that only make sense for some cases ("name=value, knob" fixes name and sweeps knob).
 CASE_KNOBS = {
-    "cornell vs mitsuba (rms)": {"refine_threshold=None, rays_per_patch": [256, 512, 1024],
-                                 "emitter_samples_per_patch=0, rays_per_patch": [512],
-                                 "emitter_samples_per_patch": [128, 512]},
-    "sphere interior (worst face)": {"emitter_samples_per_patch": [128, 512],
-                                     "sampler=kronecker, emitter_samples_per_patch": [128]},
+    "cornell vs mitsuba (rms)": {
+        "refine_threshold=None, rays_per_patch": [256, 512, 1024],
+        "emitter_samples_per_patch=0, rays_per_patch": [512],
+        "emitter_samples_per_patch": [128, 512],
+    },
+    "sphere interior (worst face)": {
+        "emitter_samples_per_patch": [128, 512],
+        "sampler=kronecker, emitter_samples_per_patch": [128],
+    },
     "parallel squares": {"form_factors=analytic, patch_size_rel": [1 / 8, 1 / 24]},
     "perpendicular squares": {"form_factors=analytic, patch_size_rel": [1 / 8, 1 / 24]},
     "coaxial disks": {"form_factors=analytic, patch_size_rel": [1 / 8, 1 / 24]},
@@ -83,7 +90,7 @@ CASE_KNOBS = {
 
 
 def knob_setting(knob: str, value) -> dict:
-    """"sampler=random, rays_per_patch" and 512 -> {"sampler": "random", "rays_per_patch": 512}."""
+    """ "sampler=random, rays_per_patch" and 512 -> {"sampler": "random", "rays_per_patch": 512}."""
     *fixed, swept = knob.split(", ")
     setting = {swept: value}
     for item in fixed:
@@ -111,14 +118,29 @@ def sweep(cases, quick):
         for knob, values in {**knobs, **CASE_KNOBS.get(case, {})}.items():
             if case in SLOW_CASES and knob in knobs and "rays_per_patch" not in knob:
                 continue  # the slow cases sweep rays and their own knobs only
-            for value in (slow_values(values) if case in SLOW_CASES and knob in knobs else values):
-                runs = [warprad.bake(path, seed=s, **knob_setting(knob, value)) for s in (seeds if case not in SLOW_CASES else range(3))]
+            for value in slow_values(values) if case in SLOW_CASES and knob in knobs else values:
+                runs = [
+                    warprad.bake(path, seed=s, **knob_setting(knob, value))
+                    for s in (seeds if case not in SLOW_CASES else range(3))
+                ]
                 errors = [error_of(r) for r in runs]
-                rows.append({"case": case, "knob": knob, "value": value, "time_s": float(np.median([bake_seconds(r) for r in runs])),
-                             "error": float(np.sqrt(np.mean(np.square(errors)))), "patches": runs[0].patches.count,
-                             "reported_noise": float(np.median([r.summary["face_noise_relative_median"] for r in runs]))})
-                print(f"  {case:26s} {knob:44s} {value:<10.4g} {rows[-1]['time_s']:8.3f} s  error {100 * rows[-1]['error']:8.4f} %"
-                      f"  (reported face noise, median {100 * rows[-1]['reported_noise']:.3f} %)", flush=True)
+                rows.append(
+                    {
+                        "case": case,
+                        "knob": knob,
+                        "value": value,
+                        "time_s": float(np.median([bake_seconds(r) for r in runs])),
+                        "error": float(np.sqrt(np.mean(np.square(errors)))),
+                        "patches": runs[0].patches.count,
+                        "reported_noise": float(np.median([r.summary["face_noise_relative_median"] for r in runs])),
+                    }
+                )
+                print(
+                    f"  {case:26s} {knob:44s} {value:<10.4g} {rows[-1]['time_s']:8.3f} s  error "
+                    f"{100 * rows[-1]['error']:8.4f} %"
+                    f"  (reported face noise, median {100 * rows[-1]['reported_noise']:.3f} %)",
+                    flush=True,
+                )
     return rows
 
 
@@ -146,8 +168,10 @@ def against_mitsuba(rows) -> list:
         if r["case"].startswith("cornell") and "rays_per_patch" in r["knob"]:
             m = mitsuba_seconds(r["error"])
             out.append({**r, "mitsuba_s": m, "speedup": m / r["time_s"]})
-            print(f"  {r['knob']:44s} {r['value']:<6} warprad {r['time_s']:6.2f} s at {100 * r['error']:.2f} %   "
-                  f"Mitsuba {m:7.2f} s   {m / r['time_s']:5.1f}x")
+            print(
+                f"  {r['knob']:44s} {r['value']:<6} warprad {r['time_s']:6.2f} s at {100 * r['error']:.2f} %   "
+                f"Mitsuba {m:7.2f} s   {m / r['time_s']:5.1f}x"
+            )
     return out
 
 
@@ -157,10 +181,21 @@ def stage_times():
         result = warprad.bake(CORNELL)
         result.write(Path(folder) / "c.usda", Path(folder) / "c.png")
         warm = dict(result.timings_s)
-        code = ("import json, sys, warp; warp.config.kernel_cache_dir = sys.argv[1]; import warprad, time; t = time.perf_counter(); "
-                "r = warprad.bake(sys.argv[2]); print(json.dumps(dict(r.timings_s, total_process=time.perf_counter() - t)))")
-        cold = json.loads(subprocess.run([sys.executable, "-c", code, str(Path(folder) / "cache"), str(CORNELL)],
-                                         capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1])
+        code = (
+            "import json, sys, warp; warp.config.kernel_cache_dir = sys.argv[1]; import warprad, time; t = "
+            "time.perf_counter(); "
+            "r = warprad.bake(sys.argv[2]); print(json.dumps(dict(r.timings_s, total_process=time.perf_counter() - t)))"
+        )
+        cold = json.loads(
+            subprocess.run(
+                [sys.executable, "-c", code, str(Path(folder) / "cache"), str(CORNELL)],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            .stdout.strip()
+            .splitlines()[-1]
+        )
     return {"warm": warm, "cold": cold, "patches": result.patches.count, "rays": result.form_factors.rays_cast}
 
 
@@ -175,30 +210,56 @@ def solver_comparison(folder: Path, quick):
         ff, area = base.form_factors, base.patches.area
         r, e = np.full((ff.count, 1), rho), np.ones((ff.count, 1))
         exact = 1 / (1 - rho)
-        methods = [("gauss-seidel", {}), ("gauss-seidel + coarse", {"coarse_correction": True}), ("jacobi", {"solver": "jacobi"}),
-                   ("jacobi + coarse", {"solver": "jacobi", "coarse_correction": True}), ("sor 1.5", {"solver": "sor", "sor_omega": 1.5})]
+        methods = [
+            ("gauss-seidel", {}),
+            ("gauss-seidel + coarse", {"coarse_correction": True}),
+            ("jacobi", {"solver": "jacobi"}),
+            ("jacobi + coarse", {"solver": "jacobi", "coarse_correction": True}),
+            ("sor 1.5", {"solver": "sor", "sor_omega": 1.5}),
+        ]
         for name, options in methods:
-            settings = BakeSettings(**{"tolerance": 1e-6, "max_iterations": 100000, "coarse_correction": False, **options})
+            settings = BakeSettings(
+                **{"tolerance": 1e-6, "max_iterations": 100000, "coarse_correction": False, **options}
+            )
             start = time.perf_counter()
             s = solve_radiosity(ff, r, e, settings, area=area)
-            rows.append({"rho": rho, "method": name, "iterations": s.iterations, "time_s": time.perf_counter() - start,
-                         "error": float(np.abs(s.radiosity / exact - 1).max())})
+            rows.append(
+                {
+                    "rho": rho,
+                    "method": name,
+                    "iterations": s.iterations,
+                    "time_s": time.perf_counter() - start,
+                    "error": float(np.abs(s.radiosity / exact - 1).max()),
+                }
+            )
         start = time.perf_counter()
         s = solve_progressive(ff, r, e, area, 1e-6)
-        rows.append({"rho": rho, "method": "progressive (numpy)", "iterations": s.iterations, "time_s": time.perf_counter() - start,
-                     "error": float(np.abs(s.radiosity / exact - 1).max())})
+        rows.append(
+            {
+                "rho": rho,
+                "method": "progressive (numpy)",
+                "iterations": s.iterations,
+                "time_s": time.perf_counter() - start,
+                "error": float(np.abs(s.radiosity / exact - 1).max()),
+            }
+        )
     return rows
 
 
 def print_peers(rows):
     for r in sorted(rows, key=lambda r: (r["case"], r["tool"])):
         extra = f"  ({r['rays']} rays)" if "rays" in r else ""
-        print(f"  {r['case']:22s} {r['tool']:13s} {r['setting']:34s} {r['time_s']:8.3f} s  error {r['error']:.2e}{extra}")
+        print(
+            f"  {r['case']:22s} {r['tool']:13s} {r['setting']:34s} {r['time_s']:8.3f} s  error {r['error']:.2e}{extra}"
+        )
     cube = {(r["tool"], r["setting"]): r for r in rows if r["case"] == "cube 1536 patches"}
     ours, exact = cube.get(("warprad", "analytic")), cube.get(("pyviewfactor", "compute_viewfactor_matrix"))
     if ours and exact:
-        print(f"  1536-patch cube: warprad analytic {ours['time_s']:.2f} s against pyviewfactor {exact['time_s']:.2f} s: "
-              f"{exact['time_s'] / ours['time_s']:.1f}x, wall-level error {ours['abs_error']:.1e} / {exact['abs_error']:.1e}")
+        print(
+            f"  1536-patch cube: warprad analytic {ours['time_s']:.2f} s against pyviewfactor {exact['time_s']:.2f} s: "
+            f"{exact['time_s'] / ours['time_s']:.1f}x, wall-level error {ours['abs_error']:.1e} / "
+            f"{exact['abs_error']:.1e}"
+        )
 
 
 def peak_rss_mb() -> float:
@@ -210,18 +271,28 @@ def peak_rss_mb() -> float:
 
 def scaling(quick):
     # VmHWM, not ru_maxrss: the latter inherits the parent's peak across fork.
-    code = ("import json, sys, time, warprad; from benchmarks.run import peak_rss_mb; t = time.perf_counter(); r = warprad.bake(sys.argv[1], patch_size_rel=float(sys.argv[2])); "
-            "print(json.dumps({'patches': r.patches.count, 'links': r.form_factors.nnz, 'time_s': time.perf_counter() - t, "
-            "'bake_s': sum(v for k, v in r.timings_s.items() if k != 'kernel_load'), "
-            "'peak_rss_mb': peak_rss_mb()}))")
+    code = (
+        "import json, sys, time, warprad; from benchmarks.run import peak_rss_mb; t = time.perf_counter(); r = "
+        "warprad.bake(sys.argv[1], patch_size_rel=float(sys.argv[2])); "
+        "print(json.dumps({'patches': r.patches.count, 'links': r.form_factors.nnz, 'time_s': time.perf_counter() - t, "
+        "'bake_s': sum(v for k, v in r.timings_s.items() if k != 'kernel_load'), "
+        "'peak_rss_mb': peak_rss_mb()}))"
+    )
     rows = []
-    for rel in ([1 / 12, 1 / 40] if quick else [1 / 12, 1 / 40, 1 / 80, 1 / 120, 1 / 170]):
-        proc = subprocess.run([sys.executable, "-c", code, str(CORNELL), str(rel)], capture_output=True, text=True, check=True, cwd=ROOT)
+    for rel in [1 / 12, 1 / 40] if quick else [1 / 12, 1 / 40, 1 / 80, 1 / 120, 1 / 170]:
+        proc = subprocess.run(
+            [sys.executable, "-c", code, str(CORNELL), str(rel)], capture_output=True, text=True, check=True, cwd=ROOT
+        )
         rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-        print(f"  {rows[-1]['patches']:8d} patches  {rows[-1]['bake_s']:8.2f} s  {rows[-1]['peak_rss_mb']:8.0f} MB", flush=True)
+        print(
+            f"  {rows[-1]['patches']:8d} patches  {rows[-1]['bake_s']:8.2f} s  {rows[-1]['peak_rss_mb']:8.0f} MB",
+            flush=True,
+        )
     n = np.log([r["patches"] for r in rows])
-    fit = {"time_exponent": float(np.polyfit(n, np.log([r["bake_s"] for r in rows]), 1)[0]),
-           "memory_exponent": float(np.polyfit(n, np.log([r["peak_rss_mb"] for r in rows]), 1)[0])}
+    fit = {
+        "time_exponent": float(np.polyfit(n, np.log([r["bake_s"] for r in rows]), 1)[0]),
+        "memory_exponent": float(np.polyfit(n, np.log([r["peak_rss_mb"] for r in rows]), 1)[0]),
+    }
     return rows, fit
 
 
@@ -234,8 +305,13 @@ def what_the_scene_needs(folder: Path):
     times = {}
     for channels in (1, 3):
         start = time.perf_counter()
-        solve_radiosity(r.form_factors, np.full((r.patches.count, channels), 0.9), np.ones((r.patches.count, channels)),
-                        BakeSettings(tolerance=1e-6), area=r.patches.area)
+        solve_radiosity(
+            r.form_factors,
+            np.full((r.patches.count, channels), 0.9),
+            np.ones((r.patches.count, channels)),
+            BakeSettings(tolerance=1e-6),
+            area=r.patches.area,
+        )
         times[channels] = time.perf_counter() - start
     cornell = warprad.bake(CORNELL)
     p = cornell.patches
@@ -245,10 +321,14 @@ def what_the_scene_needs(folder: Path):
     towards = centroid[j] - centroid[i]
     away = (np.einsum("ij,ij->i", p.normal[i], towards) <= 0) | (np.einsum("ij,ij->i", p.normal[j], -towards) <= 0)
     counts = np.round(cornell.form_factors.values * cornell.form_factors.rays_per_patch)
-    needs = {"grey_solve_s": times[1], "rgb_solve_s": times[3],
-             "pairs_facing_away_fraction": float(away.mean()), "patch_pairs": int(p.count) ** 2,
-             "single_ray_links_fraction": float((counts == 1).mean()),
-             "single_ray_links_row_mass_mean": float((cornell.form_factors.values * (counts == 1)).sum() / p.count)}
+    needs = {
+        "grey_solve_s": times[1],
+        "rgb_solve_s": times[3],
+        "pairs_facing_away_fraction": float(away.mean()),
+        "patch_pairs": int(p.count) ** 2,
+        "single_ray_links_fraction": float((counts == 1).mean()),
+        "single_ray_links_row_mass_mean": float((cornell.form_factors.values * (counts == 1)).sum() / p.count),
+    }
     return needs
 
 
@@ -266,7 +346,9 @@ def plot(rows, path):
     for ax, case in zip(axes[0], cases):
         for knob in sorted({r["knob"] for r in rows}):
             sel = [r for r in rows if r["case"] == case and r["knob"] == knob]
-            ax.loglog([r["time_s"] for r in sel], [max(r["error"], 1e-7) * 100 for r in sel], "o-", label=knob, markersize=3)
+            ax.loglog(
+                [r["time_s"] for r in sel], [max(r["error"], 1e-7) * 100 for r in sel], "o-", label=knob, markersize=3
+            )
         ax.set_title(case, fontsize=9)
         ax.set_xlabel("bake time (s)")
         ax.set_ylabel("error (%)")
@@ -280,13 +362,19 @@ def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a reduced sweep (a few minutes)")
     parser.add_argument("--out", type=Path, default=Path("bench_out"))
-    parser.add_argument("--only", nargs="*", default=None,
-                        help="sections: sweep stages rays peers cube solvers scaling needs links")
-    parser.add_argument("--cases", nargs="*", default=None, help="sweep only the cases whose name contains one of these words")
+    parser.add_argument(
+        "--only", nargs="*", default=None, help="sections: sweep stages rays peers cube solvers scaling needs links"
+    )
+    parser.add_argument(
+        "--cases", nargs="*", default=None, help="sweep only the cases whose name contains one of these words"
+    )
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     only = set(args.only or ["sweep", "stages", "rays", "peers", "cube", "solvers", "scaling", "needs", "links"])
-    report = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}", "warprad": warprad.__version__}
+    report = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
+        "warprad": warprad.__version__,
+    }
     print(f"warprad {warprad.__version__} benchmark on {report['machine']}")
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
@@ -313,35 +401,54 @@ def main(argv=None):
             print_peers(report["peers"])
         if "cube" in only:
             print("\nthe 1536-patch cube, warprad analytic against pyviewfactor, timed in turn (rounds)")
-            report["cube_head_to_head"] = head = cube_head_to_head(folder, 8 if args.quick else 16, 2 if args.quick else 5)
+            report["cube_head_to_head"] = head = cube_head_to_head(
+                folder, 8 if args.quick else 16, 2 if args.quick else 5
+            )
             if head:
-                print(f"  warprad {', '.join(f'{t:.2f}' for t in head['warprad_s'])} s, pyviewfactor "
-                      f"{', '.join(f'{t:.1f}' for t in head['pyviewfactor_s'])} s: {head['ratio_median']:.1f}x "
-                      f"(rounds {head['ratio_min']:.1f}-{head['ratio_max']:.1f}x)")
+                print(
+                    f"  warprad {', '.join(f'{t:.2f}' for t in head['warprad_s'])} s, pyviewfactor "
+                    f"{', '.join(f'{t:.1f}' for t in head['pyviewfactor_s'])} s: {head['ratio_median']:.1f}x "
+                    f"(rounds {head['ratio_min']:.1f}-{head['ratio_max']:.1f}x)"
+                )
         if "solvers" in only:
             print("\nsolvers on the closed furnace box (tolerance 1e-6): sweeps, time, max error against E / (1 - rho)")
             report["solvers"] = solver_comparison(folder, args.quick)
             for r in report["solvers"]:
-                print(f"  rho {r['rho']:<5} {r['method']:22s} {r['iterations']:7d} it  {r['time_s']:8.3f} s  error {r['error']:.2e}")
+                print(
+                    f"  rho {r['rho']:<5} {r['method']:22s} {r['iterations']:7d} it  {r['time_s']:8.3f} s  error "
+                    f"{r['error']:.2e}"
+                )
         if "scaling" in only:
             print("\nscaling on the Cornell box (512 rays per patch)")
             report["scaling"], report["scaling_fit"] = scaling(args.quick)
-            print(f"  time ~ patches^{report['scaling_fit']['time_exponent']:.2f}, peak memory ~ patches^{report['scaling_fit']['memory_exponent']:.2f}")
+            print(
+                f"  time ~ patches^{report['scaling_fit']['time_exponent']:.2f}, peak memory ~ "
+                f"patches^{report['scaling_fit']['memory_exponent']:.2f}"
+            )
         if "needs" in only:
             print("\nmodel only what the scene needs")
             report["needs"] = what_the_scene_needs(folder)
             for k, v in report["needs"].items():
                 print(f"  {k:34s} {v:.4g}")
         if "links" in only and MITSUBA_REFERENCE.is_file():
-            print("\nlink storage against error on the Cornell grid (seeds 0-2; clusters and the cut from the 512-ray bakes)")
+            print(
+                "\nlink storage against error on the Cornell grid (seeds 0-2; clusters and the cut from the 512-ray "
+                "bakes)"
+            )
             from benchmarks.validation import load_reference
 
-            report["links"] = link_storage(CORNELL_GRID, load_reference(MITSUBA_REFERENCE), seeds=(0, 1) if args.quick else (0, 1, 2),
-                                           quick=args.quick)
+            report["links"] = link_storage(
+                CORNELL_GRID,
+                load_reference(MITSUBA_REFERENCE),
+                seeds=(0, 1) if args.quick else (0, 1, 2),
+                quick=args.quick,
+            )
             print_link_storage(report["links"])
             plot_link_storage(report["links"], args.out / "links_vs_error.png")
     (args.out / "bench.json").write_text(json.dumps(report, indent=1))
-    plots = [name for name, section in (("error_vs_time.png", "sweep"), ("links_vs_error.png", "links")) if section in only]
+    plots = [
+        name for name, section in (("error_vs_time.png", "sweep"), ("links_vs_error.png", "links")) if section in only
+    ]
     print(f"\nwrote {args.out / 'bench.json'}" + "".join(f" and {args.out / name}" for name in plots))
 
 

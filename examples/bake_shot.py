@@ -28,8 +28,13 @@ def bake_into_shot(asset: Path, shot_dir: Path, **settings) -> Path:
     source = Sdf.Layer.FindOrOpen(str(asset))
     if source.HasDefaultPrim():
         shot.defaultPrim = source.defaultPrim
-    shot.customLayerData = {"bake": {"layer": bake_layer.name, "patches": result.summary["patches"],
-                                     "solver_relative_residual": result.summary["solver_relative_residual"]}}
+    shot.customLayerData = {
+        "bake": {
+            "layer": bake_layer.name,
+            "patches": result.summary["patches"],
+            "solver_relative_residual": result.summary["solver_relative_residual"],
+        }
+    }
     shot_path = shot_dir / "shot.usda"
     shot.Export(str(shot_path))
     return shot_path

@@ -70,7 +70,10 @@ def main(out_dir):
     result = warprad.bake(author(out_dir / "instanced_props.usda"))
     result.write(out_dir / "instanced_props.radiosity.usda", out_dir / "instanced_props.radiosity.png")
     for mesh in result.scene.meshes:
-        print(f"{mesh.prim_path:45s} {mesh.output:8s} {result.face_radiosity[mesh.first_face:mesh.first_face + mesh.face_count].mean():.4f}")
+        print(
+            f"{mesh.prim_path:45s} {mesh.output:8s} "
+            f"{result.face_radiosity[mesh.first_face : mesh.first_face + mesh.face_count].mean():.4f}"
+        )
 
 
 if __name__ == "__main__":

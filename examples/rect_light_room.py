@@ -16,7 +16,9 @@ import warprad
 
 def box(stage, path, size, centre, colour, inward=False):
     (sx, sy, sz), (cx, cy, cz) = size, centre
-    corners = [(cx + dx * sx / 2, cy + dy * sy / 2, cz + dz * sz / 2) for dz in (-1, 1) for dy in (-1, 1) for dx in (-1, 1)]
+    corners = [
+        (cx + dx * sx / 2, cy + dy * sy / 2, cz + dz * sz / 2) for dz in (-1, 1) for dy in (-1, 1) for dx in (-1, 1)
+    ]
     quads = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]  # outward
     mesh = UsdGeom.Mesh.Define(stage, path)
     mesh.CreatePointsAttr(corners)

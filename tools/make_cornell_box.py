@@ -74,7 +74,13 @@ def add_camera(stage, cam):
     xform.AddRotateYOp().Set(180.0)  # USD cameras look down -Z; the data looks down +Z
 
 
-WALLS = {"Floor": "floor", "Ceiling": "ceiling", "BackWall": "back_wall", "RedWall": "red_wall", "GreenWall": "green_wall"}
+WALLS = {
+    "Floor": "floor",
+    "Ceiling": "ceiling",
+    "BackWall": "back_wall",
+    "RedWall": "red_wall",
+    "GreenWall": "green_wall",
+}
 CENTRE = np.array([278.0, 274.4, 279.6])  # inside the box
 
 
@@ -114,11 +120,16 @@ def build_stage(data, wall_quads, documentation) -> str:
 
 def main(data_path, out_path):
     data = json.loads(Path(data_path).read_text())
-    doc = "Cornell box from the Cornell Program of Computer Graphics' measured data (mm, Y up), written by tools/make_cornell_box.py"
+    doc = (
+        "Cornell box from the Cornell Program of Computer Graphics' measured data (mm, Y up), "
+        "written by tools/make_cornell_box.py"
+    )
     Path(out_path).write_text(build_stage(data, single_faces, doc))
     print(f"wrote {out_path}")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else ROOT.parent / "shared" / "data" / "cornell_box.json",
-         sys.argv[2] if len(sys.argv) > 2 else ROOT / "usd_scenes" / "cornell_box.usda")
+    main(
+        sys.argv[1] if len(sys.argv) > 1 else ROOT.parent / "shared" / "data" / "cornell_box.json",
+        sys.argv[2] if len(sys.argv) > 2 else ROOT / "usd_scenes" / "cornell_box.usda",
+    )

@@ -43,8 +43,14 @@ def grid(quad, us, vs, skip=()):
         for i in range(len(us) - 1):
             if (i, j) in skip:
                 continue
-            quads.append([bilinear(quad, us[i], vs[j]), bilinear(quad, us[i + 1], vs[j]),
-                          bilinear(quad, us[i + 1], vs[j + 1]), bilinear(quad, us[i], vs[j + 1])])
+            quads.append(
+                [
+                    bilinear(quad, us[i], vs[j]),
+                    bilinear(quad, us[i + 1], vs[j]),
+                    bilinear(quad, us[i + 1], vs[j + 1]),
+                    bilinear(quad, us[i], vs[j + 1]),
+                ]
+            )
     return quads
 
 
@@ -78,7 +84,7 @@ def ceiling_grid(ceiling, light, n):
     hole = (ucuts.index(us[0]), vcuts.index(vs[0]))
     assert ucuts[hole[0] + 1] == us[1] and vcuts[hole[1] + 1] == vs[1], "the light must be one cell"
     quads = grid(q, ucuts, vcuts, skip={hole})
-    cell = grid(q, ucuts[hole[0]:hole[0] + 2], vcuts[hole[1]:hole[1] + 2])[0]
+    cell = grid(q, ucuts[hole[0] : hole[0] + 2], vcuts[hole[1] : hole[1] + 2])[0]
     for corner in cell:  # the hole is exactly the light
         assert min(np.linalg.norm(corner - np.asarray(p, float)) for p in light) < 1e-6
     return quads
@@ -89,15 +95,23 @@ def main(data_path, out_path, n=4):
     steps = np.linspace(0.0, 1.0, n + 1)
 
     def wall_quads(prim, data):
-        return ceiling_grid(data["ceiling"], data["light"], n) if prim == "Ceiling" else grid(data[WALLS[prim]], steps, steps)
+        return (
+            ceiling_grid(data["ceiling"], data["light"], n)
+            if prim == "Ceiling"
+            else grid(data[WALLS[prim]], steps, steps)
+        )
 
-    doc = ("Cornell box from the Cornell Program of Computer Graphics' measured data (mm, Y up), walls cut into "
-           f"{n} x {n} grids of faces (the ceiling along the light's edges), written by tools/make_cornell_grid.py")
+    doc = (
+        "Cornell box from the Cornell Program of Computer Graphics' measured data (mm, Y up), walls cut into "
+        f"{n} x {n} grids of faces (the ceiling along the light's edges), written by tools/make_cornell_grid.py"
+    )
     Path(out_path).write_text(build_stage(data, wall_quads, doc))
     print(f"wrote {out_path}")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else ROOT.parent / "shared" / "data" / "cornell_box.json",
-         sys.argv[2] if len(sys.argv) > 2 else ROOT / "usd_scenes" / "cornell_grid.usda",
-         int(sys.argv[3]) if len(sys.argv) > 3 else 4)
+    main(
+        sys.argv[1] if len(sys.argv) > 1 else ROOT.parent / "shared" / "data" / "cornell_box.json",
+        sys.argv[2] if len(sys.argv) > 2 else ROOT / "usd_scenes" / "cornell_grid.usda",
+        int(sys.argv[3]) if len(sys.argv) > 3 else 4,
+    )

@@ -73,6 +73,7 @@ PILOT_SEED = 100  # pilot passes use seeds 100, 101, ...; the main passes 1, 2, 
 
 # ----------------------------------------------------------------------------- USD
 
+
 def read_faces(usd_path):
     """[(prim_path, [face, ...])] in stage order; a face is a dict of world points, fan triangles, rho, emission."""
     stage = Usd.Stage.Open(str(usd_path))
@@ -84,7 +85,9 @@ def read_faces(usd_path):
         mesh = UsdGeom.Mesh(prim)
         imageable = UsdGeom.Imageable(prim)
         if imageable.ComputeVisibility() == UsdGeom.Tokens.invisible or imageable.ComputePurpose() not in (
-                UsdGeom.Tokens.default_, UsdGeom.Tokens.render):
+            UsdGeom.Tokens.default_,
+            UsdGeom.Tokens.render,
+        ):
             continue
         binding = UsdShade.MaterialBindingAPI(prim)
         assert not binding.GetMaterialBindSubsets(), f"{prim.GetPath()}: GeomSubset bindings are not handled here"
@@ -97,7 +100,7 @@ def read_faces(usd_path):
         indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(), dtype=np.int64)
         faces, start = [], 0
         for count in counts:
-            corner = points[indices[start:start + count]]
+            corner = points[indices[start : start + count]]
             start += count
             tris = np.array([[0, k + 2, k + 1] if flip else [0, k + 1, k + 2] for k in range(count - 2)])
             faces.append({"points": corner, "tris": tris, "rho": rho, "emission": emission})
@@ -129,6 +132,7 @@ def face_triangles(face):
 
 # ----------------------------------------------------------------------------- Mitsuba
 
+
 def build_scene(mi, dr, meshes):
     bsdfs = {}
     shapes = {}
@@ -140,10 +144,18 @@ def build_scene(mi, dr, meshes):
             props = mi.Properties()
             props["bsdf"] = bsdfs[rho]
             if any(c > 0 for c in face["emission"]):
-                props["emitter"] = mi.load_dict({"type": "area", "radiance": {"type": "rgb", "value": list(face["emission"])}})
+                props["emitter"] = mi.load_dict(
+                    {"type": "area", "radiance": {"type": "rgb", "value": list(face["emission"])}}
+                )
             name = f"{prim_path.strip('/').replace('/', '_')}_{i}"
-            mesh = mi.Mesh(name, len(face["points"]), len(face["tris"]), props=props,
-                           has_vertex_normals=False, has_vertex_texcoords=False)
+            mesh = mi.Mesh(
+                name,
+                len(face["points"]),
+                len(face["tris"]),
+                props=props,
+                has_vertex_normals=False,
+                has_vertex_texcoords=False,
+            )
             params = mi.traverse(mesh)
             params["vertex_positions"] = mi.Float(face["points"].astype(np.float32).ravel())
             params["faces"] = mi.UInt32(face["tris"].astype(np.uint32).ravel())
@@ -239,19 +251,22 @@ def run_pass(fs, counts, seed, rng_seed, check_hits=False):
 
 
 def stats(rel):
-    return {"rms": float(np.sqrt(np.mean(rel ** 2))), "median": float(np.median(rel)), "max": float(rel.max())}
+    return {"rms": float(np.sqrt(np.mean(rel**2))), "median": float(np.median(rel)), "max": float(rel.max())}
 
 
 def to_json(out):
     """Indented JSON with one line per convergence row, per face in 'faces' and per mesh in 'samples'."""
+
     def lines(items, indent):
         return ",\n".join(f"{indent}{item}" for item in items)
 
-    faces = [f'  {json.dumps(k)}: [\n{lines(map(json.dumps, v), "   ")}\n  ]' for k, v in out["faces"].items()]
+    faces = [f"  {json.dumps(k)}: [\n{lines(map(json.dumps, v), '   ')}\n  ]" for k, v in out["faces"].items()]
     parts = [
         ' "metadata": ' + json.dumps(out["metadata"], indent=1).replace("\n", "\n "),
         ' "convergence": [\n' + lines(map(json.dumps, out["convergence"]), "  ") + "\n ]",
-        ' "samples": {\n' + lines((f"{json.dumps(k)}: {json.dumps(v)}" for k, v in out["samples"].items()), "  ") + "\n }",
+        ' "samples": {\n'
+        + lines((f"{json.dumps(k)}: {json.dumps(v)}" for k, v in out["samples"].items()), "  ")
+        + "\n }",
         ' "faces": {\n' + ",\n".join(faces) + "\n }",
     ]
     return "{\n" + ",\n".join(parts) + "\n}\n"
@@ -261,9 +276,15 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("usd", nargs="?", default=ROOT / "usd_scenes" / "cornell_grid.usda", type=Path)
     parser.add_argument("out", nargs="?", default=ROOT / "benchmarks" / "data" / "cornell_grid_mitsuba.json", type=Path)
-    parser.add_argument("--variant", default="llvm_ad_rgb", choices=("llvm_ad_rgb", "cuda_ad_rgb"),
-                        help="a vectorised RGB variant (the rays are traced as wavefronts; scalar_rgb would need a Python loop)")
-    parser.add_argument("--target", type=float, default=0.001, help="relative standard error aimed at per face and channel")
+    parser.add_argument(
+        "--variant",
+        default="llvm_ad_rgb",
+        choices=("llvm_ad_rgb", "cuda_ad_rgb"),
+        help="a vectorised RGB variant (the rays are traced as wavefronts; scalar_rgb would need a Python loop)",
+    )
+    parser.add_argument(
+        "--target", type=float, default=0.001, help="relative standard error aimed at per face and channel"
+    )
     parser.add_argument("--seeds", type=int, default=8, help="independent passes the main samples are split into")
     parser.add_argument("--pilot", type=int, default=16384, help="samples per face in the pilot")
     parser.add_argument("--pilot-passes", type=int, default=16, help="independent passes the pilot is split into")
@@ -284,29 +305,49 @@ def main(argv=None):
     scene = build_scene(mi, dr, meshes)
     fs = FaceSampler(mi, dr, scene, faces, args.max_depth, args.rr_depth)
     F = len(faces)
-    print(f"{F} faces in {len(meshes)} meshes, Mitsuba {mi.__version__} {args.variant}, scene built in {time.perf_counter() - t0:.1f} s")
+    print(
+        f"{F} faces in {len(meshes)} meshes, Mitsuba {mi.__version__} {args.variant}, scene built in "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
 
     convergence = []
     pilot, misses = Tally(F), 0
     for j in range(args.pilot_passes):  # error vs samples at uniform counts: 1, 2, 4, ... pilot passes
-        tally, m = run_pass(fs, np.full(F, args.pilot // args.pilot_passes), seed=PILOT_SEED + j,
-                            rng_seed=PILOT_SEED + j, check_hits=True)
+        tally, m = run_pass(
+            fs,
+            np.full(F, args.pilot // args.pilot_passes),
+            seed=PILOT_SEED + j,
+            rng_seed=PILOT_SEED + j,
+            check_hits=True,
+        )
         pilot.merge(tally)
         misses += m
         if (j + 1) & j == 0 or j + 1 == args.pilot_passes:
             n = int(pilot.n[0])
-            convergence.append({"pass": f"pilot seeds {PILOT_SEED}..{PILOT_SEED + j} (not in the result)",
-                                "samples_per_face": [n, n], "total_samples": int(pilot.n.sum()),
-                                "wall_clock_s": round(time.perf_counter() - t0, 2), "rel_stderr": stats(pilot.rel_stderr())})
+            convergence.append(
+                {
+                    "pass": f"pilot seeds {PILOT_SEED}..{PILOT_SEED + j} (not in the result)",
+                    "samples_per_face": [n, n],
+                    "total_samples": int(pilot.n.sum()),
+                    "wall_clock_s": round(time.perf_counter() - t0, 2),
+                    "rel_stderr": stats(pilot.rel_stderr()),
+                }
+            )
     rel = pilot.rel_stderr()
     assert misses <= 1e-4 * pilot.n.sum(), f"{misses} of {int(pilot.n.sum())} pilot rays first hit another face"
     t_pilot = time.perf_counter() - t0
-    print(f"pilot: {int(pilot.n[0])} samples per face, {misses} rays first hit another face, rel. stderr {stats(rel)}, {t_pilot:.1f} s")
+    print(
+        f"pilot: {int(pilot.n[0])} samples per face, {misses} rays first hit another face, rel. stderr {stats(rel)}, "
+        f"{t_pilot:.1f} s"
+    )
 
     # samples for the target, per face, from the worst channel's per-sample relative std
     sigma = rel.max(axis=1) * np.sqrt(pilot.n)
     per_seed = np.ceil((sigma / target) ** 2 / args.seeds / 256).astype(np.int64) * 256
-    print(f"main: {args.seeds} seeds x {int(per_seed.sum())} samples ({per_seed.min()}..{per_seed.max()} per face and seed)")
+    print(
+        f"main: {args.seeds} seeds x {int(per_seed.sum())} samples ({per_seed.min()}..{per_seed.max()} per face and "
+        "seed)"
+    )
     total = Tally(F)
     seed_means = []
     seeds = []
@@ -317,9 +358,16 @@ def main(argv=None):
         seeds.append(k)
         rel = total.rel_stderr()
         t = time.perf_counter() - t0
-        convergence.append({"pass": f"after seed {k}", "samples_per_face": [int(total.n.min()), int(total.n.max())],
-                            "total_samples": int(total.n.sum()), "wall_clock_s": round(t, 2),
-                            "wall_clock_without_pilot_s": round(t - t_pilot, 2), "rel_stderr": stats(rel)})
+        convergence.append(
+            {
+                "pass": f"after seed {k}",
+                "samples_per_face": [int(total.n.min()), int(total.n.max())],
+                "total_samples": int(total.n.sum()),
+                "wall_clock_s": round(t, 2),
+                "wall_clock_without_pilot_s": round(t - t_pilot, 2),
+                "rel_stderr": stats(rel),
+            }
+        )
         print(f"seed {k}: rel. stderr rms {stats(rel)['rms']:.5f} max {rel.max():.5f}, {t:.1f} s", flush=True)
     seed_spread = np.std(seed_means, axis=0, ddof=1) / math.sqrt(len(seed_means))
 
@@ -333,24 +381,37 @@ def main(argv=None):
         seeds.append(k)
         t = time.perf_counter() - t0
         rel = total.rel_stderr()
-        convergence.append({"pass": f"top-up seed {k} ({int(np.count_nonzero(need))} faces)",
-                            "samples_per_face": [int(total.n.min()), int(total.n.max())], "total_samples": int(total.n.sum()),
-                            "wall_clock_s": round(t, 2), "rel_stderr": stats(rel)})
-        print(f"top-up seed {k}: {int(np.count_nonzero(need))} faces, rel. stderr max {rel.max():.5f}, {t:.1f} s", flush=True)
+        convergence.append(
+            {
+                "pass": f"top-up seed {k} ({int(np.count_nonzero(need))} faces)",
+                "samples_per_face": [int(total.n.min()), int(total.n.max())],
+                "total_samples": int(total.n.sum()),
+                "wall_clock_s": round(t, 2),
+                "rel_stderr": stats(rel),
+            }
+        )
+        print(
+            f"top-up seed {k}: {int(np.count_nonzero(need))} faces, rel. stderr max {rel.max():.5f}, {t:.1f} s",
+            flush=True,
+        )
 
     wall = time.perf_counter() - t0
     mean, se, rel = total.mean(), total.stderr(), total.rel_stderr()
     ratio = seed_spread / np.maximum(se * np.sqrt(total.n / (per_seed * args.seeds))[:, None], 1e-300)
-    print(f"final: rel. stderr rms {stats(rel)['rms']:.5f} max {rel.max():.5f} (face {int(np.argmax(rel.max(axis=1)))}); "
-          f"seed-spread / pooled stderr median {np.median(ratio):.3f}; {int(total.n.sum())} samples; {wall:.1f} s")
+    print(
+        f"final: rel. stderr rms {stats(rel)['rms']:.5f} max {rel.max():.5f} (face {int(np.argmax(rel.max(axis=1)))}); "
+        f"seed-spread / pooled stderr median {np.median(ratio):.3f}; {int(total.n.sum())} samples; {wall:.1f} s"
+    )
     assert rel.max() <= MAX_REL_SE, f"standard error {rel.max():.4f} above {MAX_REL_SE} (raise --budget-s)"
 
     out = {
         "metadata": {
-            "what": "per-face area-mean outgoing radiance (RGB, units of emissiveColor) of the USD stage below, by Mitsuba 3 "
-                    "path tracing; 'faces' maps each Mesh prim path to one [[R, G, B] mean, [R, G, B] standard error] per "
-                    "USD face, in face order",
-            "usd": str(Path(args.usd).resolve().relative_to(ROOT)) if Path(args.usd).resolve().is_relative_to(ROOT) else str(args.usd),
+            "what": "per-face area-mean outgoing radiance (RGB, units of emissiveColor) of the USD stage below, "
+            "by Mitsuba 3 path tracing; 'faces' maps each Mesh prim path to one "
+            "[[R, G, B] mean, [R, G, B] standard error] per USD face, in face order",
+            "usd": str(Path(args.usd).resolve().relative_to(ROOT))
+            if Path(args.usd).resolve().is_relative_to(ROOT)
+            else str(args.usd),
             "usd_sha256": hashlib.sha256(Path(args.usd).read_bytes()).hexdigest(),
             "script": "tools/mitsuba_reference.py",
             "command": " ".join(["python tools/mitsuba_reference.py", *(argv if argv is not None else sys.argv[1:])]),
@@ -361,11 +422,11 @@ def main(argv=None):
             "threads": 1,
             "integrator": {"type": "path", "max_depth": args.max_depth, "rr_depth": args.rr_depth},
             "measurement": f"uniform area samples per face, ray from {EPS} stage units in front along -normal "
-                           "(an orthographic sensor whose film is exactly the face)",
+            "(an orthographic sensor whose film is exactly the face)",
             "samples_per_face": {"min": int(total.n.min()), "max": int(total.n.max()), "total": int(total.n.sum())},
             "seeds": seeds,
             "seed_note": "pass k uses sampler seeds k * 1000 + launch and numpy default_rng(k) for the face points; "
-                         f"the pilot (seeds {PILOT_SEED}.., not in the result) sets the samples per face",
+            f"the pilot (seeds {PILOT_SEED}.., not in the result) sets the samples per face",
             "target_rel_stderr": target,
             "rel_stderr": stats(rel),
             "seed_spread_over_pooled_stderr_median": float(np.median(ratio)),
@@ -380,8 +441,9 @@ def main(argv=None):
     }
     f = 0
     for prim_path, fl in meshes:
-        out["faces"][prim_path] = [[[float(f"{v:.6g}") for v in mean[f + i]], [float(f"{v:.3g}") for v in se[f + i]]]
-                                   for i in range(len(fl))]
+        out["faces"][prim_path] = [
+            [[float(f"{v:.6g}") for v in mean[f + i]], [float(f"{v:.3g}") for v in se[f + i]]] for i in range(len(fl))
+        ]
         out["samples"][prim_path] = [int(total.n[f + i]) for i in range(len(fl))]
         f += len(fl)
     args.out.parent.mkdir(parents=True, exist_ok=True)
