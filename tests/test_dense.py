@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from conftest import author_stage, grid_quads, read_primvar
 
 import warprad
-from conftest import author_stage, grid_quads, read_primvar
 
 
 def test_a_stage_where_nothing_emits_bakes_black_without_a_ray(tmp_path):
@@ -28,9 +28,7 @@ def test_a_stage_where_nothing_emits_bakes_black_without_a_ray(tmp_path):
 
 # --- clusters: the triangle -> patch table, the rules a cluster keeps ---------------------------------------
 
-import json  # noqa: E402
 import math  # noqa: E402
-import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from warprad.clusters import CONE_DEG, cluster_faces  # noqa: E402

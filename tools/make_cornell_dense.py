@@ -4,7 +4,7 @@ Usage: python tools/make_cornell_dense.py [SIZE_MM] [OUT.usda] [../shared/data/c
 
 Each 4 x 4-grid face of the walls (tools/make_cornell_grid.py, n = 4) and each block
 face is cut bilinearly into m x l quads of about SIZE mm a side, so every dense face
-lies inside one face of the Mitsuba reference (tests/data/cornell_grid_mitsuba.json):
+lies inside one face of the Mitsuba reference (benchmarks/data/cornell_grid_mitsuba.json):
 ``regions(...)`` gives, per mesh, the reference face of each dense face, for region
 means. The light stays one face. Same materials, camera and conventions as
 tools/make_cornell_box.py; points are welded per mesh.
@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
+from pxr import Usd, UsdGeom, UsdShade, Vt
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from make_cornell_box import COLOURS, LIGHT_RADIANCE, WALLS, add_camera, add_material  # noqa: E402
@@ -108,8 +108,8 @@ def write(out_path, size_mm=None, data_path=DATA, walls_split=None):
 
 def region_errors(result, regions, reference):
     """(F_ref,) names and (F_ref, 3) relative errors of the area-weighted region means against the reference,
-    non-emitting regions only, with warprad.validation's floor on the denominator."""
-    from warprad.validation import FLOOR
+    non-emitting regions only, with benchmarks.validation's floor on the denominator."""
+    from benchmarks.validation import FLOOR
 
     scene = result.scene
     tri_pos = scene.points[scene.triangles]
