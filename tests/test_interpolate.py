@@ -9,7 +9,9 @@ def quad_grid(n):
     xs = np.arange(n + 1, dtype=float)
     vertices = np.array([(x, y, 0.0) for y in xs for x in xs])
     vid = lambda i, j: j * (n + 1) + i  # noqa: E731
-    corners = np.array([(vid(i, j), vid(i + 1, j), vid(i + 1, j + 1), vid(i, j + 1)) for j in range(n) for i in range(n)])
+    corners = np.array(
+        [(vid(i, j), vid(i + 1, j), vid(i + 1, j + 1), vid(i, j + 1)) for j in range(n) for i in range(n)]
+    )
     return vertices, corners, vid
 
 

@@ -19,9 +19,16 @@ from warprad.sparse import FormFactors
 
 def test_row_variance_is_that_of_the_rays_own_values():
     """Patch 0's 8 rays: 2 on patch 1, 2 on patch 2, 3 escape to the dome, 1 is blocked."""
-    ff = FormFactors(np.array([0, 2, 2, 2]), np.array([1, 2], np.int32), np.array([0.25, 0.25], np.float32),
-                     escaped=np.array([0.375, 0, 0], np.float32), blocked=np.array([0.125, 0, 0], np.float32),
-                     rays_per_patch=8, rays_cast=24, covered=np.zeros(3, np.float32))
+    ff = FormFactors(
+        np.array([0, 2, 2, 2]),
+        np.array([1, 2], np.int32),
+        np.array([0.25, 0.25], np.float32),
+        escaped=np.array([0.375, 0, 0], np.float32),
+        blocked=np.array([0.125, 0, 0], np.float32),
+        rays_per_patch=8,
+        rays_cast=24,
+        covered=np.zeros(3, np.float32),
+    )
     b = np.array([[0.0, 0.0, 0.0], [2.0, 1.0, 0.0], [4.0, 1.0, 0.5]])
     dome = np.array([1.0, 1.0, 2.0])
     rays = np.array([b[1], b[1], b[2], b[2], dome, dome, dome, np.zeros(3)])  # what each ray brings back
@@ -52,8 +59,10 @@ def spread_and_estimate(path, sampler, seeds=10, **settings):
     """
     bakes = [warprad.bake(path, seed=seed, sampler=sampler, **settings) for seed in range(seeds)]
     ratios = []
-    for values, estimates, emitting in (("patch_radiosity", "patch_noise", bakes[0].patch_emission),
-                                        ("face_radiosity", "face_noise", bakes[0].scene.face_emission)):
+    for values, estimates, emitting in (
+        ("patch_radiosity", "patch_noise", bakes[0].patch_emission),
+        ("face_radiosity", "face_noise", bakes[0].scene.face_emission),
+    ):
         lit = ~np.any(emitting > 0, axis=1)
         spread = np.std([getattr(b, values) for b in bakes], axis=0, ddof=1)[lit]
         estimate = np.mean([getattr(b, estimates) for b in bakes], axis=0)[lit]
@@ -69,7 +78,9 @@ COARSE_BOX = dict(patch_size_rel=1 / 12, rays_per_patch=256, refine_threshold=No
 def test_independent_rays_spread_as_estimated_in_the_cornell_box():
     """The box's small light goes through MIS (both strategies' variances) and every wall through F."""
     patches, faces = spread_and_estimate(CORNELL, "random", **COARSE_BOX)
-    assert 0.9 <= patches <= 1.05  # 0.96-0.97 over four sets of 10 seeds: the median of 10-sample deviations is 0.96 sigma
+    assert (
+        0.9 <= patches <= 1.05
+    )  # 0.96-0.97 over four sets of 10 seeds: the median of 10-sample deviations is 0.96 sigma
     assert 0.8 <= faces <= 1.4  # 1.04-1.23: the noise patches pass on to each other does not average out over a face
 
 
@@ -84,8 +95,14 @@ def sun_and_sky(tmp_path_factory):
     folder = tmp_path_factory.mktemp("sun")
     floor = [list(map(tuple, q)) for q in grid_quads((-1.5, -1.5, 0), (3, 0, 0), (0, 3, 0), 6, 6)]
     block = [[tuple(np.asarray(p) - (0.25, 0.25, 0)) for p in q] for wall in box_faces(0.5, inward=False) for q in wall]
-    path = author_stage(folder / "sun.usda", [{"name": "Floor", "faces": floor, "diffuse": (0.6,) * 3},
-                                              {"name": "Block", "faces": block, "diffuse": (0.4,) * 3}], up_axis="Z")
+    path = author_stage(
+        folder / "sun.usda",
+        [
+            {"name": "Floor", "faces": floor, "diffuse": (0.6,) * 3},
+            {"name": "Block", "faces": block, "diffuse": (0.4,) * 3},
+        ],
+        up_axis="Z",
+    )
     stage = Usd.Stage.Open(str(path))
     sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
     sun.CreateIntensityAttr(2.0)
@@ -100,8 +117,14 @@ def sun_and_sky(tmp_path_factory):
 def test_independent_rays_spread_as_estimated_under_sun_and_sky(sun_and_sky, sun_rays):
     """With 4 sun rays a patch the sun's own noise dominates in the penumbrae, with 256 the sky's
     (each left out, the spread reads 1.4-1.9x the estimate)."""
-    patches, faces = spread_and_estimate(sun_and_sky, "random", patch_size_rel=1 / 16, rays_per_patch=128, sun_rays_per_patch=sun_rays,
-                                         refine_threshold=None)
+    patches, faces = spread_and_estimate(
+        sun_and_sky,
+        "random",
+        patch_size_rel=1 / 16,
+        rays_per_patch=128,
+        sun_rays_per_patch=sun_rays,
+        refine_threshold=None,
+    )
     assert 0.9 <= patches <= 1.1  # 1.00-1.02 over three sets of 10 seeds, each sun-ray count
     assert 0.8 <= faces <= 1.4  # 0.96-1.03
 
@@ -113,4 +136,6 @@ def test_noise_is_in_the_summary_and_the_layer(tmp_path):
     stage = Usd.Stage.Open(str(tmp_path / "out.usda"))
     mesh = result.scene.meshes[0]
     written = np.array(stage.GetPrimAtPath(mesh.prim_path).GetAttribute("primvars:radiosityNoise").Get())
-    np.testing.assert_allclose(written, result.face_noise[mesh.first_face:mesh.first_face + mesh.face_count], rtol=1e-6)
+    np.testing.assert_allclose(
+        written, result.face_noise[mesh.first_face : mesh.first_face + mesh.face_count], rtol=1e-6
+    )

@@ -25,7 +25,9 @@ def smallest_angles_deg(pos):
 
 @pytest.fixture(scope="module")
 def disk(tmp_path_factory):
-    path = author_stage(tmp_path_factory.mktemp("disk") / "disk.usda", [{"name": "Disk", "faces": [RING], "diffuse": (0.5,) * 3}])
+    path = author_stage(
+        tmp_path_factory.mktemp("disk") / "disk.usda", [{"name": "Disk", "faces": [RING], "diffuse": (0.5,) * 3}]
+    )
     scene = read_scene(path)
     return scene, make_patches(scene, 0.1)
 
@@ -82,15 +84,23 @@ def grid_count(corners, patch_size):
     return (len(c) - 2) * math.ceil(longest / patch_size - 1e-9) ** 2
 
 
-@pytest.mark.parametrize("corners, why", [
-    ([(0, 0, 0), (2, 0, 0), (2, 1, 0), (1, 1, 0), (1, 2, 0), (0, 2, 0)], "an L: its ears are compact, the grid as economical"),
-    ([(0, 0, 0), (2, 0, 0), (2.5, 1, 0.4), (2, 2, 0), (0, 2, 0)], "not flat"),
-    ([(0, 0, 0), (0.04, 0, 0), (0.05, 0.02, 0), (0.04, 0.04, 0), (0, 0.04, 0)], "smaller than one patch"),
-    ([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)], "a square: the grid is as economical"),
-    ([(0, 0, 0), (2, 0, 0), (2, 1, 0), (0, 1, 0)], "2:1, as the Cornell box's block sides"),
-])
+@pytest.mark.parametrize(
+    "corners, why",
+    [
+        (
+            [(0, 0, 0), (2, 0, 0), (2, 1, 0), (1, 1, 0), (1, 2, 0), (0, 2, 0)],
+            "an L: its ears are compact, the grid as economical",
+        ),
+        ([(0, 0, 0), (2, 0, 0), (2.5, 1, 0.4), (2, 2, 0), (0, 2, 0)], "not flat"),
+        ([(0, 0, 0), (0.04, 0, 0), (0.05, 0.02, 0), (0.04, 0.04, 0), (0, 0.04, 0)], "smaller than one patch"),
+        ([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)], "a square: the grid is as economical"),
+        ([(0, 0, 0), (2, 0, 0), (2, 1, 0), (0, 1, 0)], "2:1, as the Cornell box's block sides"),
+    ],
+)
 def test_other_faces_keep_the_grid(tmp_path, corners, why):
-    scene = read_scene(author_stage(tmp_path / "face.usda", [{"name": "Face", "faces": [corners], "diffuse": (0.5,) * 3}]))
+    scene = read_scene(
+        author_stage(tmp_path / "face.usda", [{"name": "Face", "faces": [corners], "diffuse": (0.5,) * 3}])
+    )
     p = make_patches(scene, 0.1)
     assert p.count == grid_count(corners, 0.1), why
     assert p.area.sum() == pytest.approx(scene_area(scene), rel=1e-9)
@@ -99,7 +109,9 @@ def test_other_faces_keep_the_grid(tmp_path, corners, why):
 def test_a_long_strip_is_remeshed(tmp_path):
     """10 x 0.5: the grid's k follows the long edge, so it would make 20 times the patches."""
     corners = [(0, 0, 0), (10, 0, 0), (10, 0.5, 0), (0, 0.5, 0)]
-    scene = read_scene(author_stage(tmp_path / "strip.usda", [{"name": "Strip", "faces": [corners], "diffuse": (0.5,) * 3}]))
+    scene = read_scene(
+        author_stage(tmp_path / "strip.usda", [{"name": "Strip", "faces": [corners], "diffuse": (0.5,) * 3}])
+    )
     p = make_patches(scene, 0.1)
     pos = p.vertices[p.corners]
     assert p.count < 0.15 * grid_count(corners, 0.1)
@@ -127,7 +139,7 @@ def test_lattice_rows_find_exactly_the_points_clear_of_every_edge():
     grid = np.array([(xi + 0.5 * spacing * (r % 2), yr) for r, yr in enumerate(y) for xi in x])
     a, b = polygon, np.roll(polygon, -1, axis=0)
     edge = b - a
-    left = (edge[None, :, 0] * (grid[:, None, 1] - a[None, :, 1]) - edge[None, :, 1] * (grid[:, None, 0] - a[None, :, 0]))
+    left = edge[None, :, 0] * (grid[:, None, 1] - a[None, :, 1]) - edge[None, :, 1] * (grid[:, None, 0] - a[None, :, 0])
     expected = grid[np.all(left / np.linalg.norm(edge, axis=1) >= CLEARANCE * spacing, axis=1)]
     assert len(found) == len(expected) > 50
     np.testing.assert_allclose(found[np.lexsort(found.T)], expected[np.lexsort(expected.T)], atol=1e-12)
@@ -137,7 +149,9 @@ def test_lattice_rows_find_exactly_the_points_clear_of_every_edge():
 def test_remeshed_double_sided_disk_keeps_winding_and_twins(tmp_path, orientation, front):
     from pxr import Usd, UsdGeom
 
-    path = author_stage(tmp_path / "disk.usda", [{"name": "Disk", "faces": [RING], "diffuse": (0.5,) * 3, "orientation": orientation}])
+    path = author_stage(
+        tmp_path / "disk.usda", [{"name": "Disk", "faces": [RING], "diffuse": (0.5,) * 3, "orientation": orientation}]
+    )
     stage = Usd.Stage.Open(str(path))
     UsdGeom.Mesh(stage.GetPrimAtPath("/World/Disk")).CreateDoubleSidedAttr(True)
     stage.Save()
@@ -153,10 +167,23 @@ def test_remeshed_double_sided_disk_keeps_winding_and_twins(tmp_path, orientatio
 
 # A comb: a 0.3 spine and three 0.3-wide teeth, 3 long. Ear-clipped, its teeth become long
 # slivers, which the k x k grid would cut into ~2000 needles at a 0.25 patch size.
-COMB = [(0, 0, 0), (3.3, 0, 0), (3.3, 3, 0), (3.0, 3, 0), (3.0, 0.3, 0), (2.0, 0.3, 0), (2.0, 3, 0), (1.7, 3, 0),
-        (1.7, 0.3, 0), (0.3, 0.3, 0), (0.3, 3, 0), (0, 3, 0)]
+COMB = [
+    (0, 0, 0),
+    (3.3, 0, 0),
+    (3.3, 3, 0),
+    (3.0, 3, 0),
+    (3.0, 0.3, 0),
+    (2.0, 0.3, 0),
+    (2.0, 3, 0),
+    (1.7, 3, 0),
+    (1.7, 0.3, 0),
+    (0.3, 0.3, 0),
+    (0.3, 3, 0),
+    (0, 3, 0),
+]
 COMB_PIECES = [[(0, 0, 0), (3.3, 0, 0), (3.3, 0.3, 0), (0, 0.3, 0)]] + [
-    [(x, 0.3, 0), (x + 0.3, 0.3, 0), (x + 0.3, 3, 0), (x, 3, 0)] for x in (0.0, 1.7, 3.0)]
+    [(x, 0.3, 0), (x + 0.3, 0.3, 0), (x + 0.3, 3, 0), (x, 3, 0)] for x in (0.0, 1.7, 3.0)
+]
 
 
 def test_a_concave_comb_gets_the_lattice_inside_it_only(tmp_path):
@@ -175,7 +202,12 @@ def test_a_concave_comb_gets_the_lattice_inside_it_only(tmp_path):
 
 
 def test_a_concave_comb_bakes_like_its_rectangles(tmp_path):
-    light = {"name": "Light", "faces": [[(0, 0, 1), (0, 3, 1), (3.3, 3, 1), (3.3, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}
+    light = {
+        "name": "Light",
+        "faces": [[(0, 0, 1), (0, 3, 1), (3.3, 3, 1), (3.3, 0, 1)]],
+        "diffuse": (0, 0, 0),
+        "emissive": (1, 1, 1),
+    }
     one, pieces = power_received(tmp_path, {"one": [COMB], "pieces": COMB_PIECES}, light)
     assert one == pytest.approx(pieces, rel=2e-3)
 
@@ -183,7 +215,9 @@ def test_a_concave_comb_bakes_like_its_rectangles(tmp_path):
 def test_a_concave_face_whose_lattice_does_not_tile_it_keeps_the_grid(tmp_path, monkeypatch):
     from warprad import polygons
 
-    monkeypatch.setattr(polygons, "_inside_only", lambda points2, triangles, corners2: None)  # as if a triangle straddled an edge
+    monkeypatch.setattr(
+        polygons, "_inside_only", lambda points2, triangles, corners2: None
+    )  # as if a triangle straddled an edge
     scene = read_scene(author_stage(tmp_path / "comb.usda", [{"name": "Comb", "faces": [COMB], "diffuse": (0.5,) * 3}]))
     p = make_patches(scene, 0.25)
     assert p.count == 1960
@@ -196,5 +230,7 @@ def test_inside_only_refuses_triangles_that_straddle_the_boundary():
     square = np.array([(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)])
     points = np.concatenate([square, [(1.5, 0.5)]])
     halves = np.array([[0, 1, 2], [0, 2, 3]])
-    np.testing.assert_array_equal(_inside_only(points, np.concatenate([halves, [[1, 4, 2]]]), square), halves)  # outside: dropped
+    np.testing.assert_array_equal(
+        _inside_only(points, np.concatenate([halves, [[1, 4, 2]]]), square), halves
+    )  # outside: dropped
     assert _inside_only(points, np.array([[0, 1, 2], [0, 4, 3]]), square) is None  # centroid inside, reaching out

@@ -24,7 +24,9 @@ def scenes(draw):
     closed = draw(st.booleans())
     meshes = []
     if closed:
-        meshes.append({"name": "Room", "faces": scaled_box(room, (0, 0, 0), True), "diffuse": (draw(st.floats(0.0, 0.95)),) * 3})
+        meshes.append(
+            {"name": "Room", "faces": scaled_box(room, (0, 0, 0), True), "diffuse": (draw(st.floats(0.0, 0.95)),) * 3}
+        )
     else:
         floor = [(0, 0, 0), (room[0], 0, 0), (room[0], room[1], 0), (0, room[1], 0)]
         meshes.append({"name": "Floor", "faces": [floor], "diffuse": (draw(st.floats(0.0, 0.95)),) * 3})
@@ -36,7 +38,9 @@ def scenes(draw):
     hx, hy = room[0] * draw(st.floats(0.1, 0.25)), room[1] * draw(st.floats(0.1, 0.25))
     lx, ly, z = room[0] * cx, room[1] * cy, room[2] * 0.98
     light = [(lx - hx, ly - hy, z), (lx - hx, ly + hy, z), (lx + hx, ly + hy, z), (lx + hx, ly - hy, z)]  # faces -z
-    meshes.append({"name": "Light", "faces": [light], "diffuse": (0.0,) * 3, "emissive": (draw(st.floats(0.5, 20)),) * 3})
+    meshes.append(
+        {"name": "Light", "faces": [light], "diffuse": (0.0,) * 3, "emissive": (draw(st.floats(0.5, 20)),) * 3}
+    )
     return meshes, closed
 
 
@@ -53,8 +57,12 @@ def imbalance_sigma(r):
     n = ff.rays_per_patch
     rows = np.repeat(np.arange(ff.count), np.diff(ff.indptr))
     rho = r.scene.face_rho[p.face]
-    gathered = np.stack([np.bincount(rows, weights=ff.values * b[ff.indices, c], minlength=ff.count) for c in range(3)], 1)
-    gathered_sq = np.stack([np.bincount(rows, weights=ff.values * b[ff.indices, c] ** 2, minlength=ff.count) for c in range(3)], 1)
+    gathered = np.stack(
+        [np.bincount(rows, weights=ff.values * b[ff.indices, c], minlength=ff.count) for c in range(3)], 1
+    )
+    gathered_sq = np.stack(
+        [np.bincount(rows, weights=ff.values * b[ff.indices, c] ** 2, minlength=ff.count) for c in range(3)], 1
+    )
     var_gather = (np.pi * p.area[:, None]) ** 2 * np.maximum(gathered_sq - gathered**2, 0) / n
     shot = (np.pi * p.area[rows, None] * b[rows]) ** 2 * (ff.values * (1 - ff.values))[:, None] / n
     var_shoot = np.stack([np.bincount(ff.indices, weights=shot[:, c], minlength=ff.count) for c in range(3)], 1)
@@ -95,7 +103,10 @@ def test_rows_reciprocity_energy_and_b_at_least_e(scene):
     sigma = area[:, None] * np.sqrt(np.maximum(F, per_ray) * per_ray)
     assert np.all(np.abs(flow - flow.T) <= 5 * (sigma + sigma.T) + 1e-9 * area.max())
     energy = r.summary["energy"]
-    assert abs(energy["relative_imbalance"]) * energy["emitted"] <= 5 * imbalance_sigma(r) + 3 * one_ray_power(r) + 1e-9 * energy["emitted"]
+    assert (
+        abs(energy["relative_imbalance"]) * energy["emitted"]
+        <= 5 * imbalance_sigma(r) + 3 * one_ray_power(r) + 1e-9 * energy["emitted"]
+    )
     emission = r.scene.face_emission[r.patches.face]
     assert np.all(r.patch_radiosity >= emission - 1e-9)
 
@@ -109,7 +120,9 @@ def test_same_seed_is_bit_identical_and_mesh_order_does_not_matter(scene, seed):
     assert np.array_equal(a.form_factors.values, b.form_factors.values)
     assert np.array_equal(a.patch_radiosity, b.patch_radiosity)
     c = bake(meshes[::-1], seed=seed)
-    by_name = lambda r: {m.prim_path: r.face_radiosity[m.first_face:m.first_face + m.face_count] for m in r.scene.meshes}  # noqa: E731
+    by_name = lambda r: {
+        m.prim_path: r.face_radiosity[m.first_face : m.first_face + m.face_count] for m in r.scene.meshes
+    }  # noqa: E731
     forward, backward = by_name(a), by_name(c)
     scale = a.face_radiosity.max()
     for name in forward:

@@ -12,8 +12,16 @@ def strip_of_patches(values):
     vertices = np.array([(x, y, 0.0) for x in range(n + 1) for y in (0, 1)])
     corners = np.array([(2 * k, 2 * k + 2, 2 * k + 1) for k in range(n)])
     zeros = np.zeros(n)
-    return Patches(vertices, corners, np.arange(n), zeros + 0.5, np.tile([0, 0, 1.0], (n, 1)), np.full(len(vertices), -1), 1.0,
-                   zeros.astype(np.uint32)), np.repeat(np.asarray(values, float)[:, None], 3, axis=1)
+    return Patches(
+        vertices,
+        corners,
+        np.arange(n),
+        zeros + 0.5,
+        np.tile([0, 0, 1.0], (n, 1)),
+        np.full(len(vertices), -1),
+        1.0,
+        zeros.astype(np.uint32),
+    ), np.repeat(np.asarray(values, float)[:, None], 3, axis=1)
 
 
 def test_a_step_above_the_threshold_marks_the_faces_on_both_sides():

@@ -33,7 +33,7 @@ def test_sobol_pairs_are_a_0_m_2_net():
     points, _ = samples("sobol", 512)
     for pair in (points[:, :2], points[:, 2:]):
         for a in range(10):
-            cells = np.floor(pair[:, 0] * 2 ** a) * 2 ** (9 - a) + np.floor(pair[:, 1] * 2 ** (9 - a))
+            cells = np.floor(pair[:, 0] * 2**a) * 2 ** (9 - a) + np.floor(pair[:, 1] * 2 ** (9 - a))
             assert np.bincount(cells.astype(int), minlength=512).max() == 1
 
 

@@ -48,11 +48,20 @@ def test_the_api_refuses_before_reading_the_stage(tmp_path):
 
 def test_defaults_and_every_allowed_value_are_accepted():
     BakeSettings()
-    for field, allowed in (("form_factors", FORM_FACTOR_METHODS), ("sampler", SAMPLERS), ("solver", SOLVER_METHODS),
-                           ("solver_precision", SOLVER_PRECISIONS)):
+    for field, allowed in (
+        ("form_factors", FORM_FACTOR_METHODS),
+        ("sampler", SAMPLERS),
+        ("solver", SOLVER_METHODS),
+        ("solver_precision", SOLVER_PRECISIONS),
+    ):
         for value in allowed:
             assert getattr(BakeSettings(**{field: value}), field) == value
-    assert BakeSettings(patch_size=None, refine_threshold=None, link_threshold=None, emitter_samples_per_patch=0).refine_threshold is None
+    assert (
+        BakeSettings(
+            patch_size=None, refine_threshold=None, link_threshold=None, emitter_samples_per_patch=0
+        ).refine_threshold
+        is None
+    )
 
 
 def test_the_cli_offers_the_allowed_values_settings_define():

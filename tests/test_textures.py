@@ -9,7 +9,12 @@ from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 import warprad
 
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
-EMITTER = {"name": "Emitter", "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}
+EMITTER = {
+    "name": "Emitter",
+    "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]],
+    "diffuse": (0, 0, 0),
+    "emissive": (1, 1, 1),
+}
 
 
 def srgb_encode(linear):
@@ -21,7 +26,9 @@ def textured_floor(tmp_path, pixels, varname="st"):
     path = author_stage(tmp_path / "textured.usda", [{"name": "Floor", "faces": [SQUARE]}, EMITTER])
     stage = Usd.Stage.Open(str(path))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Floor"))
-    st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(varname, Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+    st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(
+        varname, Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying
+    )
     st.Set(Vt.Vec2fArray([(0, 0), (1, 0), (1, 1), (0, 1)]))
     mesh.CreateNormalsAttr([(0, 0, 1)] * 4)
     mesh.SetNormalsInterpolation(UsdGeom.Tokens.faceVarying)

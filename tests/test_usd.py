@@ -12,7 +12,12 @@ import warprad
 from warprad.usd_in import DEFAULT_RHO, read_scene
 
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]  # faces +z
-EMITTER_ABOVE = {"name": "Emitter", "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}
+EMITTER_ABOVE = {
+    "name": "Emitter",
+    "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]],
+    "diffuse": (0, 0, 0),
+    "emissive": (1, 1, 1),
+}
 
 
 def test_output_layer_is_a_non_destructive_sublayer(two_squares, tmp_path):
@@ -54,7 +59,9 @@ def test_primvars_have_documented_interpolation_and_lengths(two_squares, tmp_pat
 
 
 def test_emitter_alone_reads_its_emission(tmp_path):
-    path = author_stage(tmp_path / "e.usda", [{"name": "Light", "faces": [SQUARE], "diffuse": (0.5,) * 3, "emissive": (3, 2, 1)}])
+    path = author_stage(
+        tmp_path / "e.usda", [{"name": "Light", "faces": [SQUARE], "diffuse": (0.5,) * 3, "emissive": (3, 2, 1)}]
+    )
     out = tmp_path / "o.usda"
     warprad.bake(path).write(out)
     np.testing.assert_allclose(read_primvar(out, "/World/Light")[0], [[3, 2, 1]], rtol=1e-6)
@@ -65,10 +72,13 @@ def lit_receiver(tmp_path, receiver, name="r.usda"):
     return warprad.bake(path).face_radiosity[0, 0]
 
 
-@pytest.mark.parametrize("variant", [
-    {"orientation": "leftHanded"},
-    {"scale": (1, 1, -1)},  # mirrored in its own plane
-])
+@pytest.mark.parametrize(
+    "variant",
+    [
+        {"orientation": "leftHanded"},
+        {"scale": (1, 1, -1)},  # mirrored in its own plane
+    ],
+)
 def test_winding_follows_orientation_and_mirroring(tmp_path, variant):
     facing_up = lit_receiver(tmp_path, {"name": "R", "faces": [SQUARE], "diffuse": (0.5,) * 3})
     if "scale" in variant:  # mirror a square that faces down: it ends up facing up
@@ -108,17 +118,25 @@ def test_concave_polygons_are_ear_clipped_not_fanned(tmp_path, orientation):
 
 def test_concave_face_bakes_like_its_convex_halves(tmp_path):
     """Light received by an L-shaped face, exact view factors: as one concave face, as two rectangles."""
-    light = {"name": "Light", "faces": [[(0, 0, 1), (0, 2, 1), (2, 2, 1), (2, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}
+    light = {
+        "name": "Light",
+        "faces": [[(0, 0, 1), (0, 2, 1), (2, 2, 1), (2, 0, 1)]],
+        "diffuse": (0, 0, 0),
+        "emissive": (1, 1, 1),
+    }
     one, halves = power_received(tmp_path, {"one": [L_SHAPE], "halves": L_HALVES}, light)
     assert one == pytest.approx(halves, rel=2e-3)
 
 
 def test_material_fallbacks(tmp_path):
-    path = author_stage(tmp_path / "m.usda", [
-        {"name": "Painted", "faces": [SQUARE], "display_color": (0.2, 0.4, 0.6)},
-        {"name": "Bare", "faces": [SQUARE]},
-        {"name": "Shaded", "faces": [SQUARE], "display_color": (0.9, 0.9, 0.9), "diffuse": (0.1, 0.2, 0.3)},
-    ])
+    path = author_stage(
+        tmp_path / "m.usda",
+        [
+            {"name": "Painted", "faces": [SQUARE], "display_color": (0.2, 0.4, 0.6)},
+            {"name": "Bare", "faces": [SQUARE]},
+            {"name": "Shaded", "faces": [SQUARE], "display_color": (0.9, 0.9, 0.9), "diffuse": (0.1, 0.2, 0.3)},
+        ],
+    )
     scene = read_scene(path)
     np.testing.assert_allclose(scene.face_rho, [(0.2, 0.4, 0.6), DEFAULT_RHO, (0.1, 0.2, 0.3)])
     assert not scene.face_emission.any()
@@ -158,7 +176,12 @@ def test_refined_mesh_keeps_the_patch_detail(two_squares, tmp_path):
 
 
 def test_stage_metadata_carries_to_the_output(tmp_path):
-    path = author_stage(tmp_path / "mm.usda", [{"name": "Light", "faces": [SQUARE], "emissive": (1, 1, 1)}], meters_per_unit=0.001, up_axis="Z")
+    path = author_stage(
+        tmp_path / "mm.usda",
+        [{"name": "Light", "faces": [SQUARE], "emissive": (1, 1, 1)}],
+        meters_per_unit=0.001,
+        up_axis="Z",
+    )
     out = tmp_path / "o.usda"
     warprad.bake(path).write(out)
     stage = Usd.Stage.Open(str(out))

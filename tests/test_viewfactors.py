@@ -11,7 +11,17 @@ import warprad
 def cube(tmp_path_factory):
     """The unit cube, 8 x 8 quads per wall, each quad two patches."""
     path = tmp_path_factory.mktemp("cube") / "cube.usda"
-    author_stage(path, [{"name": "Cube", "faces": [q for w in box_faces(n=8) for q in w], "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)}])
+    author_stage(
+        path,
+        [
+            {
+                "name": "Cube",
+                "faces": [q for w in box_faces(n=8) for q in w],
+                "diffuse": (0.5,) * 3,
+                "emissive": (1, 1, 1),
+            }
+        ],
+    )
     return warprad.bake(path, form_factors="analytic", patch_size=0.18, refine_threshold=None)
 
 
@@ -45,11 +55,14 @@ def test_occluded_rows_keep_their_rays(tmp_path):
     """A block inside a lit box hides walls from each other: those rows keep the Monte Carlo estimate."""
     walls = box_faces(size=4.0, n=2)
     block = [q[::-1] for w in box_faces(size=1.0) for q in w]  # outward
-    path = author_stage(tmp_path / "room.usda", [
-        {"name": "Room", "faces": [q for w in walls[1:] for q in w], "diffuse": (0.5,) * 3},
-        {"name": "Light", "faces": walls[0], "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)},
-        {"name": "Block", "faces": block, "diffuse": (0.5,) * 3, "translate": (1.5, 1.5, 1.5)},
-    ])
+    path = author_stage(
+        tmp_path / "room.usda",
+        [
+            {"name": "Room", "faces": [q for w in walls[1:] for q in w], "diffuse": (0.5,) * 3},
+            {"name": "Light", "faces": walls[0], "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)},
+            {"name": "Block", "faces": block, "diffuse": (0.5,) * 3, "translate": (1.5, 1.5, 1.5)},
+        ],
+    )
     rays = warprad.bake(path, refine_threshold=None)
     analytic = warprad.bake(path, refine_threshold=None, form_factors="analytic")
     mask = analytic.form_factors.analytic

@@ -60,11 +60,13 @@ def lattice_remesh(scene: Scene, face_spacing: np.ndarray, grid_patches: np.ndar
     spacing = LATTICE_SPACING * np.asarray(face_spacing, dtype=np.float64)
     # Area alone undercounts the lattice (its boundary ring), so this only preselects.
     lattice_lower = _face_area(scene) / (np.sqrt(3.0) / 4.0 * spacing**2)
-    candidates = np.flatnonzero((grid_patches > tri_count) & (grid_patches > WASTE_RATIO * np.maximum(lattice_lower, 1.0)))
+    candidates = np.flatnonzero(
+        (grid_patches > tri_count) & (grid_patches > WASTE_RATIO * np.maximum(lattice_lower, 1.0))
+    )
     remeshed = np.zeros(scene.face_count, dtype=bool)
     pieces = []
     for face in candidates:
-        triangles = order[first[face]:first[face] + tri_count[face]]
+        triangles = order[first[face] : first[face] + tri_count[face]]
         piece = _remesh_face(scene, triangles, float(spacing[face]))
         if piece is not None and grid_patches[face] > WASTE_RATIO * len(piece.corners):
             remeshed[face] = True
@@ -74,7 +76,9 @@ def lattice_remesh(scene: Scene, face_spacing: np.ndarray, grid_patches: np.ndar
 
 def _face_area(scene: Scene) -> np.ndarray:
     a, b, c = (scene.points[scene.triangles[:, k]] for k in range(3))
-    return np.bincount(scene.triangle_face, weights=0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1), minlength=scene.face_count)
+    return np.bincount(
+        scene.triangle_face, weights=0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1), minlength=scene.face_count
+    )
 
 
 def boundary_loop(corners: np.ndarray) -> np.ndarray | None:
@@ -126,8 +130,15 @@ def _remesh_face(scene: Scene, triangles: np.ndarray, spacing: float) -> PatchPi
         return None
     source_tri, bary = _source_triangles(scene, triangles, loop, corners2, points2, patch_corners)
     source_point = np.concatenate([loop, np.full(len(points2) - len(loop), -1, dtype=np.int64)])
-    return PatchPiece(points3, patch_corners, source_point, np.full(len(points2), triangles[0]), source_tri,
-                      _rank_within(source_tri), bary)
+    return PatchPiece(
+        points3,
+        patch_corners,
+        source_point,
+        np.full(len(points2), triangles[0]),
+        source_tri,
+        _rank_within(source_tri),
+        bary,
+    )
 
 
 def _plane_frame(triangle_positions):
@@ -166,14 +177,20 @@ def _inside(points2, corners2) -> np.ndarray:
     x, y = points2[:, :1], points2[:, 1:]
     spans = (a[None, :, 1] > y) != (b[None, :, 1] > y)
     with np.errstate(divide="ignore", invalid="ignore"):
-        crossing_x = a[None, :, 0] + (y - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / (b[None, :, 1] - a[None, :, 1])
+        crossing_x = a[None, :, 0] + (y - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / (
+            b[None, :, 1] - a[None, :, 1]
+        )
     return (np.count_nonzero(spans & (x < crossing_x), axis=1) % 2) == 1
 
 
 def _distance_to_edges(points2, corners2) -> np.ndarray:
     a, b = corners2, np.roll(corners2, -1, axis=0)
     d = b - a
-    t = np.clip(((points2[:, None, :] - a[None]) * d[None]).sum(axis=2) / np.maximum((d * d).sum(axis=1), 1e-300)[None], 0.0, 1.0)
+    t = np.clip(
+        ((points2[:, None, :] - a[None]) * d[None]).sum(axis=2) / np.maximum((d * d).sum(axis=1), 1e-300)[None],
+        0.0,
+        1.0,
+    )
     return np.linalg.norm(points2[:, None, :] - (a[None] + t[:, :, None] * d[None]), axis=2).min(axis=1)
 
 
@@ -183,12 +200,16 @@ def _lattice_inside_concave(corners2, spacing):
     lo, hi = corners2.min(axis=0), corners2.max(axis=0)
     y = np.arange(lo[1], hi[1] + row_step, row_step)
     x = np.arange(lo[0], hi[0] + spacing, spacing)
-    grid = np.stack(np.broadcast_arrays(x[None, :] + 0.5 * spacing * (np.arange(len(y)) % 2)[:, None], y[:, None]), axis=2).reshape(-1, 2)
+    grid = np.stack(
+        np.broadcast_arrays(x[None, :] + 0.5 * spacing * (np.arange(len(y)) % 2)[:, None], y[:, None]), axis=2
+    ).reshape(-1, 2)
     keep = np.zeros(len(grid), dtype=bool)
     chunk = max(1, (1 << 20) // len(corners2))  # points x edges temporaries stay a few MB
     for start in range(0, len(grid), chunk):
-        part = grid[start:start + chunk]
-        keep[start:start + chunk] = _inside(part, corners2) & (_distance_to_edges(part, corners2) > CLEARANCE * spacing)
+        part = grid[start : start + chunk]
+        keep[start : start + chunk] = _inside(part, corners2) & (
+            _distance_to_edges(part, corners2) > CLEARANCE * spacing
+        )
     return grid[keep]
 
 
@@ -202,7 +223,13 @@ def _inside_only(points2, triangles, corners2):
     """
     inside = triangles[_inside(points2[triangles].mean(axis=1), corners2)]
     p = points2[inside]
-    area = 0.5 * np.abs((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 1, 1] - p[:, 0, 1]) * (p[:, 2, 0] - p[:, 0, 0])).sum()
+    area = (
+        0.5
+        * np.abs(
+            (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
+            - (p[:, 1, 1] - p[:, 0, 1]) * (p[:, 2, 0] - p[:, 0, 0])
+        ).sum()
+    )
     target = _signed_area(corners2)
     return inside if abs(area - target) <= 1e-9 * target else None
 
@@ -257,7 +284,9 @@ def _delaunay(points2, spacing):
     except QhullError:  # degenerate input: the grid will do
         return None
     p = points2[tris]
-    area2 = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 1, 1] - p[:, 0, 1]) * (p[:, 2, 0] - p[:, 0, 0])
+    area2 = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 1, 1] - p[:, 0, 1]) * (
+        p[:, 2, 0] - p[:, 0, 0]
+    )
     tris[area2 < 0] = tris[area2 < 0][:, [0, 2, 1]]
     return tris[np.abs(area2) > 1e-12 * spacing * spacing]
 
@@ -267,16 +296,18 @@ def _source_triangles(scene, triangles, loop, corners2, points2, patch_corners):
     position = {int(p): k for k, p in enumerate(loop)}
     fan2 = corners2[np.vectorize(position.get)(scene.triangles[triangles])]  # (T, 3, 2)
     edges = np.stack([fan2[:, 1] - fan2[:, 0], fan2[:, 2] - fan2[:, 0]], axis=2)  # (T, 2, 2) columns b - a, c - a
-    usable = np.abs(np.linalg.det(edges)) > 1e-12 * np.ptp(corners2, axis=0).max() ** 2  # collinear corners: empty triangles
+    usable = (
+        np.abs(np.linalg.det(edges)) > 1e-12 * np.ptp(corners2, axis=0).max() ** 2
+    )  # collinear corners: empty triangles
     inverse = np.zeros_like(edges)
     inverse[usable] = np.linalg.inv(edges[usable])
     centroid = points2[patch_corners].mean(axis=1)
     best = np.empty(len(centroid), dtype=np.int64)
     chunk = max(1, (1 << 20) // len(fan2))  # patches x triangles x 3 weights stays ~25 MB
     for lo in range(0, len(centroid), chunk):
-        lam = np.einsum("tij,ptj->pti", inverse, centroid[lo:lo + chunk, None, :] - fan2[None, :, 0])
+        lam = np.einsum("tij,ptj->pti", inverse, centroid[lo : lo + chunk, None, :] - fan2[None, :, 0])
         least = np.minimum(1.0 - lam.sum(axis=2), lam.min(axis=2))  # the smallest barycentric weight
-        best[lo:lo + chunk] = np.argmax(np.where(usable[None], least, -np.inf), axis=1)
+        best[lo : lo + chunk] = np.argmax(np.where(usable[None], least, -np.inf), axis=1)
     rel = points2[patch_corners] - fan2[best][:, None, 0]  # (P, 3 corners, 2)
     lam_c = np.einsum("pij,pcj->pci", inverse[best], rel)
     return triangles[best], np.concatenate([1.0 - lam_c.sum(axis=2, keepdims=True), lam_c], axis=2)

@@ -87,9 +87,14 @@ class RayScene:
         self.diagonal = float(np.linalg.norm(hi - lo)) or 1.0
         local = (patches.vertices - self.centre).astype(np.float32)
         ray_triangles, ray_first_patch, ray_subdivisions = ray_surface(patches)
-        self.points = wp.array((ray_triangles.reshape(-1, 3) - self.centre).astype(np.float32), dtype=wp.vec3, device=self.device)
-        self.mesh = wp.Mesh(points=self.points, indices=wp.array(np.arange(3 * len(ray_triangles), dtype=np.int32), device=self.device),
-                            bvh_leaf_size=BVH_LEAF_SIZE)
+        self.points = wp.array(
+            (ray_triangles.reshape(-1, 3) - self.centre).astype(np.float32), dtype=wp.vec3, device=self.device
+        )
+        self.mesh = wp.Mesh(
+            points=self.points,
+            indices=wp.array(np.arange(3 * len(ray_triangles), dtype=np.int32), device=self.device),
+            bvh_leaf_size=BVH_LEAF_SIZE,
+        )
         self.count = patches.count
         # Scene-relative, well above float32 rounding of centred coordinates (~6e-8 * diagonal).
         self.ray_offset = 1e-5 * self.diagonal

@@ -16,8 +16,9 @@ import numpy as np
 from .patches import Patches
 
 
-def faces_to_refine(patches: Patches, patch_b: np.ndarray, patch_emission: np.ndarray, level: float, threshold: float,
-                    face_count: int) -> np.ndarray:
+def faces_to_refine(
+    patches: Patches, patch_b: np.ndarray, patch_emission: np.ndarray, level: float, threshold: float, face_count: int
+) -> np.ndarray:
     """(face_count,) bool: faces with a patch-to-neighbour radiosity step above threshold x level."""
     lit = np.flatnonzero(~np.any(patch_emission > 0, axis=1))
     value = patch_b[lit].max(axis=1)

@@ -43,15 +43,24 @@ def energy_balance(result: BakeResult) -> dict:
     escaped = float((leaving * ff.escaped[:, None]).sum())
     buried = np.pi * (p.area[:, None] - visible) * result.patch_emission  # emitted where nothing can see it
     blocked = float((leaving * ff.blocked[:, None]).sum() + buried.sum())
-    dropped = float((leaving * ff.dropped[:, None]).sum()) if ff.dropped is not None else 0.0  # below the link threshold
+    dropped = (
+        float((leaving * ff.dropped[:, None]).sum()) if ff.dropped is not None else 0.0
+    )  # below the link threshold
     external = 0.0
     if result.external_incident is not None:  # sky and sun: what arrives, and what of it is absorbed at once
         external = float(np.pi * (p.area[:, None] * result.external_incident).sum())
         absorbed += float(np.pi * (p.area[:, None] * (1.0 - rho) * result.external_incident).sum())
     source = emitted + external
     imbalance = (source - absorbed - escaped - blocked - dropped) / source if source > 0 else 0.0
-    return {"emitted": emitted, "external": external, "absorbed": absorbed, "escaped": escaped, "blocked": blocked, "dropped": dropped,
-            "relative_imbalance": imbalance}
+    return {
+        "emitted": emitted,
+        "external": external,
+        "absorbed": absorbed,
+        "escaped": escaped,
+        "blocked": blocked,
+        "dropped": dropped,
+        "relative_imbalance": imbalance,
+    }
 
 
 def link_threshold_error_bound(result: BakeResult) -> float:
@@ -90,23 +99,34 @@ def summarize(result: BakeResult, channels: int) -> dict:
 
 
 def print_summary(result: BakeResult, stream=sys.stdout, output_timings_s=None):
-    """The summary as the command line prints it; ``output_timings_s`` (from ``result.write``) joins the bake's times."""
+    """The summary as the command line prints it; ``output_timings_s`` (from ``result.write``) joins the bake's
+    times."""
     s, e = result.summary, result.summary["energy"]
     timings_s = {**result.timings_s, **(output_timings_s or {})}
     lines = [
-        f"patches            {s['patches']} (from {s['faces']} faces in {s['meshes']} meshes, patch size {s['patch_size']:.4g}, "
+        f"patches            {s['patches']} (from {s['faces']} faces in {s['meshes']} meshes, patch size "
+        f"{s['patch_size']:.4g}, "
         f"{s.get('refined_faces', 0)} faces refined)",
         f"form-factor links  {s['form_factor_links']} ({s['form_factor_links'] / max(s['patches'], 1):.1f} per patch)"
-        + (f", links below the threshold dropped: |dB|/max B <= {s['link_threshold_error_bound']:.2e}" if s["link_threshold_error_bound"] else "")
+        + (
+            f", links below the threshold dropped: |dB|/max B <= {s['link_threshold_error_bound']:.2e}"
+            if s["link_threshold_error_bound"]
+            else ""
+        )
         + (f", {s['analytic_rows']} rows analytic" if s["analytic_rows"] else ""),
         f"rays cast          {s['rays_cast']}",
-        f"solver             {s['solver_iterations']} {s['solver']} sweeps, {s['channels']} channel(s), relative residual "
+        f"solver             {s['solver_iterations']} {s['solver']} sweeps, {s['channels']} channel(s), relative "
+        "residual "
         f"{s['solver_relative_residual']:.2e}, error bound {s['solver_relative_error_bound']:.2e}",
         f"sampling noise     face standard error {100 * s['face_noise_relative_median']:.2g} % median, "
-        f"{100 * s['face_noise_relative_max']:.2g} % max (independent-ray estimate: an upper one for the default Sobol rays)",
-        f"energy balance     emitted {e['emitted']:.4g}" + (f" + sky/sun {e['external']:.4g}" if e["external"] else "")
+        f"{100 * s['face_noise_relative_max']:.2g} % max (independent-ray estimate: an upper one for the default "
+        "Sobol rays)",
+        f"energy balance     emitted {e['emitted']:.4g}"
+        + (f" + sky/sun {e['external']:.4g}" if e["external"] else "")
         + f" = absorbed {e['absorbed']:.4g} + escaped {e['escaped']:.4g} "
-        f"+ blocked {e['blocked']:.4g}" + (f" + dropped links {e['dropped']:.4g}" if e["dropped"] else "") + f" (imbalance {100 * e['relative_imbalance']:+.3f} %)",
+        f"+ blocked {e['blocked']:.4g}"
+        + (f" + dropped links {e['dropped']:.4g}" if e["dropped"] else "")
+        + f" (imbalance {100 * e['relative_imbalance']:+.3f} %)",
         "time per stage     " + ", ".join(f"{k} {v:.2f}s" for k, v in timings_s.items()),
     ]
     print("\n".join(lines), file=stream)

@@ -61,7 +61,9 @@ class BakeResult:
         rows = ff.row_index()
         n = self.scene.face_count
         visible = visible_area(p, ff)
-        flow = scipy.sparse.coo_matrix((visible[rows] * ff.values, (p.face[rows], p.face[ff.indices])), shape=(n, n)).tocsr()
+        flow = scipy.sparse.coo_matrix(
+            (visible[rows] * ff.values, (p.face[rows], p.face[ff.indices])), shape=(n, n)
+        ).tocsr()
         area = np.bincount(p.face, weights=visible, minlength=n)
         return scipy.sparse.diags(np.divide(1.0, area, out=np.zeros(n), where=area > 0)) @ flow
 
@@ -79,10 +81,16 @@ class BakeResult:
 
         ff, p = self.form_factors, self.patches
         arrays = {
-            "indptr": ff.indptr, "indices": ff.indices, "values": ff.values, "patch_area": p.area, "patch_face": p.face,
+            "indptr": ff.indptr,
+            "indices": ff.indices,
+            "values": ff.values,
+            "patch_area": p.area,
+            "patch_face": p.face,
             "mesh_paths": np.array([m.prim_path for m in self.scene.meshes]),
             "mesh_first_face": np.array([m.first_face for m in self.scene.meshes]),
-            "escaped": ff.escaped, "blocked": ff.blocked, "covered": ff.covered,
+            "escaped": ff.escaped,
+            "blocked": ff.blocked,
+            "covered": ff.covered,
             "meters_per_unit": np.float64(self.scene.meters_per_unit),
         }
         buffer = io.BytesIO()

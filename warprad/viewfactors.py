@@ -64,7 +64,9 @@ def edge_term(x: wp.vec3, n: wp.vec3, p: wp.vec3, q: wp.vec3) -> float:
 
 
 @wp.func
-def clipped_point_factor(x: wp.vec3, n: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, da: float, db: float, dc: float) -> float:
+def clipped_point_factor(
+    x: wp.vec3, n: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, da: float, db: float, dc: float
+) -> float:
     """F from the point (x, n) to the part of triangle abc with plane distance d > 0 (Sutherland-Hodgman)."""
     if da > 0.0 and db > 0.0 and dc > 0.0:  # wholly in front: the common case
         return (edge_term(x, n, a, b) + edge_term(x, n, b, c) + edge_term(x, n, c, a)) / (2.0 * wp.pi)
@@ -184,8 +186,16 @@ def patch_pair_factor(geo: PatchGeometry, i: int, j: int, plane_eps: float, far_
 
 
 @wp.kernel
-def fill_pairs(geo: PatchGeometry, first: int, n: int, plane_eps: float, far_ratio: float,
-               counts: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.float32)):
+def fill_pairs(
+    geo: PatchGeometry,
+    first: int,
+    n: int,
+    plane_eps: float,
+    far_ratio: float,
+    counts: wp.array(dtype=wp.int32),
+    indices: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=wp.float32),
+):
     """Row first + tid's factors to j > i, packed from the row's slot tid * n."""
     local = wp.tid()
     i = first + local
@@ -206,7 +216,13 @@ def _rows(scene: RayScene, lo: int, hi: int, plane_eps: float):
     counts = wp.zeros(hi - lo, dtype=wp.int32, device=dev)
     indices = wp.empty((hi - lo) * n, dtype=wp.int32, device=dev)
     values = wp.empty((hi - lo) * n, dtype=wp.float32, device=dev)
-    wp.launch(fill_pairs, dim=hi - lo, inputs=[scene.geometry, lo, n, plane_eps, FAR_RATIO], outputs=[counts, indices, values], device=dev)
+    wp.launch(
+        fill_pairs,
+        dim=hi - lo,
+        inputs=[scene.geometry, lo, n, plane_eps, FAR_RATIO],
+        outputs=[counts, indices, values],
+        device=dev,
+    )
     count = counts.numpy()
     used = (np.arange(n)[None, :] < count[:, None]).reshape(-1)
     return count, indices.numpy()[used], values.numpy()[used]
@@ -219,7 +235,9 @@ def mirrored(lower: SparseRows, area: wp.array(dtype=wp.float64), i: int, k: int
 
 
 @wp.kernel
-def analytic_row_sums(upper: SparseRows, lower: SparseRows, area: wp.array(dtype=wp.float64), sums: wp.array(dtype=wp.float64)):
+def analytic_row_sums(
+    upper: SparseRows, lower: SparseRows, area: wp.array(dtype=wp.float64), sums: wp.array(dtype=wp.float64)
+):
     i = wp.tid()
     total = wp.float64(0.0)
     for k in range(lower.indptr[i], lower.indptr[i + 1]):
@@ -230,8 +248,14 @@ def analytic_row_sums(upper: SparseRows, lower: SparseRows, area: wp.array(dtype
 
 
 @wp.kernel
-def merge_rows(upper: SparseRows, lower: SparseRows, area: wp.array(dtype=wp.float64), rays: SparseRows,
-               use_analytic: wp.array(dtype=wp.int32), out: SparseRows):
+def merge_rows(
+    upper: SparseRows,
+    lower: SparseRows,
+    area: wp.array(dtype=wp.float64),
+    rays: SparseRows,
+    use_analytic: wp.array(dtype=wp.int32),
+    out: SparseRows,
+):
     """Row i from the analytic halves (columns < i, then > i: already in order) or from the rays."""
     i = wp.tid()
     o = out.indptr[i]
@@ -264,7 +288,9 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, 
     counts, cols, vals = concatenated_row_ranges(dev, __name__, n, step, lambda lo, hi: _rows(scene, lo, hi, plane_eps))
     indptr = np.concatenate([[0], np.cumsum(counts)])
     if 2 * indptr[-1] >= 2**31:
-        raise WarpradError(None, f"{2 * indptr[-1]} analytic view-factor links exceed int32 indexing: use fewer patches")
+        raise WarpradError(
+            None, f"{2 * indptr[-1]} analytic view-factor links exceed int32 indexing: use fewer patches"
+        )
     # Row j's factors to i > j, read as CSC, are column i: the other half's sources, in order.
     transposed = sp.csr_matrix((vals, cols, indptr), shape=(n, n)).tocsc()
     upper = sparse_rows(indptr, cols, vals, dev)
@@ -278,9 +304,18 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, 
     unoccluded = np.abs(sums.numpy() - ray_sum) <= tolerance + 3 * standard_error
     if ray_ff.covered is not None:
         unoccluded &= ray_ff.covered == 0
-    out_indptr = np.concatenate([[0], np.cumsum(np.where(unoccluded, analytic_count, np.diff(ray_ff.indptr)))]).astype(np.int64)
+    out_indptr = np.concatenate([[0], np.cumsum(np.where(unoccluded, analytic_count, np.diff(ray_ff.indptr)))]).astype(
+        np.int64
+    )
     out = sparse_rows(out_indptr, np.empty(out_indptr[-1], np.int32), np.empty(out_indptr[-1], np.float32), dev)
     rays = sparse_rows(ray_ff.indptr, ray_ff.indices, ray_ff.values, dev)
-    wp.launch(merge_rows, dim=n, inputs=[upper, lower, area, rays, wp.array(unoccluded.astype(np.int32), device=dev)], outputs=[out],
-              device=dev)
-    return replace(ray_ff, indptr=out_indptr, indices=out.indices.numpy(), values=out.values.numpy(), analytic=unoccluded)
+    wp.launch(
+        merge_rows,
+        dim=n,
+        inputs=[upper, lower, area, rays, wp.array(unoccluded.astype(np.int32), device=dev)],
+        outputs=[out],
+        device=dev,
+    )
+    return replace(
+        ray_ff, indptr=out_indptr, indices=out.indices.numpy(), values=out.values.numpy(), analytic=unoccluded
+    )
