@@ -2,9 +2,9 @@
 
 patches.py cuts every triangle of a face k x k times, k set by the face's
 longest edge. That is right for squares and compact triangles, but it
-multiplies slivers: a 128-gon disk, fan-triangulated, became ~10^5 needle
-patches (a 44 s bake for one disk pair), and a 100:1 strip (trim, a plank's
-edge) gets 100 times the patches its area needs. A flat face for which
+multiplies slivers: a 128-gon disk, fan-triangulated, would become ~10^5
+needle patches, and a 100:1 strip (trim, a plank's edge) 100 times the patches
+its area needs. A flat face for which
 the grid would make more than WASTE_RATIO times the patches of an equilateral
 lattice is meshed anew instead: its boundary sampled at the lattice spacing,
 the lattice inside (kept half a spacing clear of the boundary), and the
