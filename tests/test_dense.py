@@ -1,10 +1,23 @@
 """Dense meshes (docs/dense-meshes.md): no light, no work; patches from clusters of small source faces."""
 
+import json
+import math
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
-from conftest import author_stage, grid_quads, read_primvar
+from conftest import author_stage, box_faces, grid_quads, read_primvar
 
 import warprad
+from benchmarks.validation import MITSUBA_REFERENCE, rms_and_max
+from warprad.clusters import CONE_DEG, cluster_faces
+from warprad.pipeline import _make_patches
+from warprad.settings import BakeSettings
+from warprad.usd_in import read_scene
+
+ROOT = Path(__file__).resolve().parent.parent
+CORNELL_DATA = ROOT.parent / "shared" / "data" / "cornell_box.json"
 
 
 def test_a_stage_where_nothing_emits_bakes_black_without_a_ray(tmp_path):
@@ -28,15 +41,6 @@ def test_a_stage_where_nothing_emits_bakes_black_without_a_ray(tmp_path):
 
 # --- clusters: the triangle -> patch table, the rules a cluster keeps ---------------------------------------
 
-import math  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-from warprad.clusters import CONE_DEG, cluster_faces  # noqa: E402
-from warprad.pipeline import _make_patches  # noqa: E402
-from warprad.settings import BakeSettings  # noqa: E402
-from warprad.usd_in import read_scene  # noqa: E402
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 def folded_sheet(n, crease_deg):
@@ -148,3 +152,82 @@ def test_faces_larger_than_the_patch_size_keep_todays_patches():
         np.testing.assert_array_equal(patches.corners, today.corners)
         np.testing.assert_array_equal(patches.ray_first_patch, today.ray_first_patch)
         np.testing.assert_array_equal(rho, patch_materials(scene, today)[0])
+
+
+# --- bakes: a contact shadow on a dense floor, the dense Cornell box --------------------------------------------
+
+
+def contact_stage(path, n=80):
+    """A 2 m floor of n x n quads, a 0.2 m block standing on it (no bottom face), a small lamp 1 m above."""
+    floor = grid_quads((0, 0, 0), (2, 0, 0), (0, 0, -2), n, n)
+    block = [[(0.9 + 0.2 * x, 0.2 * y, -1.1 + 0.2 * z) for x, y, z in q] for wall in box_faces(1.0, inward=False) for q in wall]
+    block = [f for f in block if not all(abs(p[1]) < 1e-12 for p in f)]
+    lamp = [[(0.85, 1.0, -0.85), (0.85, 1.0, -0.95), (0.95, 1.0, -0.95), (0.95, 1.0, -0.85)]]
+    return author_stage(path, [{"name": "Floor", "faces": floor, "diffuse": (0.5,) * 3},
+                               {"name": "Block", "faces": block, "diffuse": (0.5,) * 3},
+                               {"name": "Lamp", "faces": lamp, "emissive": (100,) * 3, "diffuse": (0,) * 3}])
+
+
+def ring_means(result, n=80):
+    """Mean floor face value in rings one face wide around the block's footprint, nearest first."""
+    s = result.scene
+    centre = s.points[s.triangles].mean(axis=1)
+    count = np.bincount(s.triangle_face)
+    x = np.bincount(s.triangle_face, weights=centre[:, 0]) / count
+    z = np.bincount(s.triangle_face, weights=centre[:, 2]) / count
+    outside = (np.maximum(np.abs(x - 1.0), np.abs(z + 1.0)) - 0.1)[:n * n]
+    width = 2.0 / n
+    return np.array([result.face_radiosity[:n * n][(outside > r * width) & (outside < (r + 1) * width), 0].mean() for r in range(6)])
+
+
+def test_a_contact_shadow_on_a_dense_floor_stays_as_sharp_as_one_patch_per_triangle(tmp_path):
+    """The pilot's steps split the clusters by the block down to single faces: the rings of faces around it
+    read as in a bake with one patch per triangle (12,898 patches; the clustered bake has about 2,000).
+
+    Measured at seed 0: the first two rings within 0.15 % of one patch per triangle; without the refinement
+    the first ring reads 6 % high (the shadow smeared over 5 cm clusters). Tolerance 1.5 %: the rings'
+    sampling noise (face noise ~0.4 %, ~300 faces a ring) with room."""
+    path = contact_stage(tmp_path / "contact.usda")
+    per_triangle = warprad.bake(path, patch_size=0.1, cluster_cone_deg=None, refine_threshold=None)
+    clustered = warprad.bake(path, patch_size=0.1)
+    unrefined = warprad.bake(path, patch_size=0.1, refine_threshold=None)
+    assert clustered.patches.count < 0.2 * per_triangle.patches.count and clustered.summary["refined_faces"] > 0
+    reference, refined, blurred = ring_means(per_triangle), ring_means(clustered), ring_means(unrefined)
+    assert reference[0] < 0.7 * reference[3]  # a contact shadow to keep
+    np.testing.assert_allclose(refined, reference, rtol=0.015)
+    assert abs(blurred[0] / reference[0] - 1) > 0.03  # the test can tell a smeared shadow
+
+
+@pytest.fixture(scope="module")
+def dense_boxes(tmp_path_factory):
+    if not CORNELL_DATA.exists():
+        pytest.skip(f"{CORNELL_DATA} is missing")
+    sys.path.insert(0, str(ROOT / "tools"))
+    from make_cornell_dense import write
+
+    folder = tmp_path_factory.mktemp("dense")
+    return {name: (folder / f"{name}.usda", write(folder / f"{name}.usda", data_path=CORNELL_DATA, **kw))
+            for name, kw in (("grid8", {"walls_split": 2}), ("quads10mm", {"size_mm": 10.0}))}
+
+
+def test_a_dense_cornell_box_bakes_like_the_8x8_box(dense_boxes):
+    """Every face of the box but the light in ~10 mm quads (19,743 faces) against the 8 x 8-grid box (363 faces):
+    both within the issue's targets against Mitsuba (RMS <= 1 %, max <= 3 % over the reference faces' region
+    means), with no more patches than the 8 x 8 box. Measured at seed 0: 8 x 8 RMS 0.26 %, max 1.10 %, 7,898
+    patches; 10 mm RMS 0.46 %, max 2.21 %, 6,000 patches; region means 0.4 % RMS apart. (The 10 mm box with
+    one patch per triangle, 39,534 patches, reads RMS 0.14 %, max 0.54 %, in 88 s.)"""
+    from make_cornell_dense import region_errors
+
+    reference = json.loads(MITSUBA_REFERENCE.read_text())
+    results, errors = {}, {}
+    for name, (path, regions) in dense_boxes.items():
+        results[name] = warprad.bake(path)
+        errors[name] = region_errors(results[name], regions, reference)[1]
+        rms, peak = rms_and_max(errors[name])
+        print(f"{name}: {results[name].scene.face_count} faces, {results[name].patches.count} patches, "
+              f"RMS {100 * rms:.2f} %, max {100 * peak:.2f} %")
+        assert rms <= 0.01 and peak <= 0.03, name
+    assert results["quads10mm"].patches.clusters is not None
+    assert results["quads10mm"].patches.count <= results["grid8"].patches.count
+    apart = (errors["quads10mm"] - errors["grid8"]) / (1 + errors["grid8"])
+    assert np.sqrt(np.mean(apart**2)) <= 0.01
