@@ -15,7 +15,7 @@ import math
 import numpy as np
 import warp as wp
 
-from .raytrace import PatchGeometry, patch_at
+from .raytrace import PatchGeometry, is_cluster, patch_at
 from .scene import Camera
 from .warp_setup import FORWARD_ONLY
 
@@ -30,6 +30,9 @@ def render_radiosity(
     corner_value0: wp.array(dtype=wp.vec3),
     corner_value1: wp.array(dtype=wp.vec3),
     corner_value2: wp.array(dtype=wp.vec3),
+    ray_value0: wp.array(dtype=wp.vec3),
+    ray_value1: wp.array(dtype=wp.vec3),
+    ray_value2: wp.array(dtype=wp.vec3),
     position: wp.vec3,
     forward: wp.vec3,
     right: wp.vec3,
@@ -56,6 +59,10 @@ def render_radiosity(
         f = patch_at(geo, query.face, query.u, query.v)
         if query.sign <= 0.0:
             f = geo.twins[f]
+        if f >= 0 and is_cluster(geo, f):  # a cluster: its hit member triangle's source point values
+            t = query.face
+            colour = ray_value0[t] * query.u + ray_value1[t] * query.v + ray_value2[t] * (1.0 - query.u - query.v)
+            break
         if f >= 0:
             w = patch_weights(geo, f, origin + d * query.t)
             colour = corner_value0[f] * w[0] + corner_value1[f] * w[1] + corner_value2[f] * w[2]
@@ -111,6 +118,7 @@ def render_preview(result, resolution=512) -> np.ndarray:
     corner_values = result.vertex_radiosity[result.patches.corners].astype(np.float32)
     dev = rs.device
     values = [wp.array(np.ascontiguousarray(corner_values[:, c]), dtype=wp.vec3, device=dev) for c in range(3)]
+    values += [wp.array(np.ascontiguousarray(v), dtype=wp.vec3, device=dev) for v in _member_corner_values(result)]
     image = wp.zeros((height, width), dtype=wp.vec3, device=dev)
     distance_to_scene = float(np.linalg.norm(camera.position - rs.centre))
     wp.launch(
@@ -125,6 +133,18 @@ def render_preview(result, resolution=512) -> np.ndarray:
         device=dev,
     )
     return tone_map(image.numpy(), result.display_scale)
+
+
+def _member_corner_values(result):
+    """Per ray triangle, for clusters' members: the point values at its corners, (3, m, 3) float32 (one dummy if none)."""
+    c = result.patches.clusters
+    if c is None:
+        return np.zeros((3, 1, 3), np.float32)
+    out = np.zeros((3, len(result.patches.ray_triangles), 3), np.float32)
+    corners = result.scene.triangles[c.member_source_triangle]  # the member's corners, in its ray triangle's order
+    for k in range(3):
+        out[k, c.member_triangle] = result.point_radiosity[corners[:, k]]
+    return out
 
 
 def tone_map(linear, scale) -> np.ndarray:
