@@ -116,20 +116,26 @@ def test_the_triangle_to_patch_table(sheets):
     tri_pos = scene.points[scene.triangles]
     area = 0.5 * np.linalg.norm(np.cross(tri_pos[:, 1] - tri_pos[:, 0], tri_pos[:, 2] - tri_pos[:, 0]), axis=1)
     assert patches.area.sum() == pytest.approx(area.sum(), rel=1e-12)
-    # The ray surface here is the source triangles (all faces have k = 1), in order, one patch each.
+    # All faces have k = 1 here: the ray surface is the source triangles, each once, in some order.
     assert len(patches.ray_triangles) == len(scene.triangles) and np.all(patches.ray_subdivisions == 1)
-    np.testing.assert_allclose(patches.ray_triangles, tri_pos)
-    table = patches.ray_first_patch
+    source = patches.triangle[patches.ray_first_patch]  # a plain patch's own triangle
+    member = np.zeros(len(patches.ray_triangles), dtype=bool)
+    member[c.member_triangle] = True
+    source[c.member_triangle] = c.member_source_triangle
+    np.testing.assert_array_equal(np.sort(source), np.arange(len(scene.triangles)))
+    np.testing.assert_allclose(patches.ray_triangles, tri_pos[source])
+    table = np.empty(len(scene.triangles), dtype=np.int64)  # source triangle -> patch
+    table[source] = patches.ray_first_patch
     clustered = c.face_patch[scene.triangle_face] >= 0
+    np.testing.assert_array_equal(member, clustered[source])
     np.testing.assert_array_equal(table[clustered], c.face_patch[scene.triangle_face[clustered]])
     assert len(np.unique(table[~clustered])) == (~clustered).sum() and np.all(table[~clustered] < c.first_cluster)
     np.testing.assert_allclose(np.bincount(table, weights=area, minlength=patches.count), patches.area, rtol=1e-9)
     owner = np.repeat(np.arange(patches.count), np.diff(c.member_start))
-    np.testing.assert_array_equal(np.sort(c.member_triangle), np.flatnonzero(clustered))
-    np.testing.assert_array_equal(table[c.member_triangle], owner)
-    np.testing.assert_array_equal(c.member_source_triangle, c.member_triangle)
+    np.testing.assert_array_equal(patches.ray_first_patch[c.member_triangle], owner)
+    tri_pos_of_member = patches.ray_triangles[c.member_triangle]
     for k in range(c.first_cluster, patches.count):
-        corners = tri_pos[c.member_triangle[owner == k]].reshape(-1, 3)
+        corners = tri_pos_of_member[owner == k].reshape(-1, 3)
         assert np.linalg.norm(np.ptp(corners, axis=0)) <= 0.3 + 1e-9
     # One material per cluster: its rho and emission are its faces'.
     np.testing.assert_allclose(rho[table], scene.face_rho[scene.triangle_face], rtol=1e-12)

@@ -38,13 +38,14 @@ clustered triangles around it of their cluster's L at the point.
 """
 
 import math
-from dataclasses import dataclass
+import weakref
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse
 from scipy.sparse.csgraph import connected_components
 
-from .patches import Patches, _subdivisions
+from .patches import Patches, _seed_keys, _subdivisions
 from .scene import Scene
 
 CONE_DEG = 12.0  # full cone of the member normals: no cluster crosses a crease sharper than this
@@ -247,54 +248,121 @@ def _split(labels, faces, g: _FaceGeometry, limit, cos_half):
     return side, bad
 
 
-def merge_clusters(scene: Scene, patches: Patches, patch_rho, patch_emission, face_cluster, face_pairs):
-    """(Patches, rho (n, 3), emission (n, 3)) with each cluster's patches (one per member triangle:
-    its faces have k = 1) merged into one patch, appended after the patches kept as they are (in their order).
+def make_clustered_patches(scene: Scene, patch_size: float, cone_deg: float, crease_angle_deg: float, face_refinement=None):
+    """(Patches, rho (n, 3), emission (n, 3)): neighbouring small faces clustered, the other faces patched by
+    warprad.patches as before (in the same order); None where no cluster forms, for the caller to patch as before.
 
-    Rho and emission of a cluster are its members' area-weighted means (one material; a texture's
-    mean over the cluster where one is bound).
+    Refinement of a face that clusters unrefined divides its cluster size limits instead of cutting its
+    triangles (a refined small face becomes a smaller cluster, down to a single face).
     """
-    element_cluster = face_cluster[patches.face]
-    clustered = element_cluster >= 0
-    keep = np.flatnonzero(~clustered)
-    n_keep = len(keep)
-    members = np.flatnonzero(clustered)
-    cluster = element_cluster[members]
-    n_clusters = int(face_cluster.max()) + 1
-    new_index = np.empty(patches.count, dtype=np.int64)
-    new_index[keep] = np.arange(n_keep)
-    new_index[members] = n_keep + cluster
-    area = patches.area[members]
+    face_cluster, pairs = _cached_clusters(scene, patch_size, cone_deg, None)
+    if not (face_cluster >= 0).any():
+        return None
+    if face_refinement is not None:
+        clustered = face_cluster >= 0
+        face_cluster, pairs = _cached_clusters(scene, patch_size, cone_deg, np.where(clustered, face_refinement, 1))
+        face_refinement = np.where(clustered, 1, face_refinement)
+    return build_patches(scene, patch_size, crease_angle_deg, face_refinement, face_cluster, pairs)
+
+
+_last_clusters: dict = {}  # the last clustering per (patch size, cone, refinement): the pilot's is the bake's
+
+
+def _cached_clusters(scene, patch_size, cone_deg, face_refinement):
+    key = (float(patch_size), float(cone_deg), None if face_refinement is None else np.asarray(face_refinement).tobytes())
+    cached = _last_clusters.get(key)
+    if cached is not None and cached[0]() is scene:
+        return cached[1]
+    result = cluster_faces(scene, patch_size, cone_deg, face_refinement)
+    if len(_last_clusters) > 4:
+        _last_clusters.clear()
+    _last_clusters[key] = (weakref.ref(scene), result)
+    return result
+
+
+def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, face_cluster, face_pairs):
+    """(Patches, rho, emission): the faces outside clusters patched by warprad.patches, then one patch per cluster.
+
+    A cluster patch's ray triangles are its member source triangles, appended to the ray surface;
+    its rho and emission are its faces' (one material), or its texture's area mean over the members.
+    """
+    from .materials import patch_materials
+    from .patches import make_patches
+
+    in_cluster = face_cluster[scene.triangle_face] >= 0
+    outside = np.flatnonzero(~in_cluster)
+    if outside.size:
+        rest = replace(scene, triangles=scene.triangles[outside], triangle_face=scene.triangle_face[outside],
+                       triangle_uv=None if scene.triangle_uv is None else scene.triangle_uv[outside],
+                       triangle_normal=None if scene.triangle_normal is None else scene.triangle_normal[outside])
+        plain = make_patches(rest, patch_size, crease_angle_deg, face_refinement)
+        plain.triangle = outside[plain.triangle]  # scene triangles, for UVs, normals and textures
+        rho, emission = patch_materials(scene, plain)
+    else:
+        plain, rho, emission = _no_patches(patch_size), np.zeros((0, 3)), np.zeros((0, 3))
+    tris = np.flatnonzero(in_cluster)
+    cluster = face_cluster[scene.triangle_face[tris]]
+    order = np.argsort(cluster, kind="stable")
+    tris, cluster = tris[order], cluster[order]
+    n_clusters, n_plain = int(face_cluster.max()) + 1, plain.count
+    pos = scene.points[scene.triangles[tris]]
+    cross = 0.5 * np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
+    area = np.linalg.norm(cross, axis=1)
     cluster_area = _bincount(cluster, weights=area, minlength=n_clusters)
-    weighted = lambda values: np.stack([_bincount(cluster, weights=area * values[members, c], minlength=n_clusters)  # noqa: E731
-                                        for c in range(values.shape[1])], axis=1) / np.maximum(cluster_area, 1e-300)[:, None]
-    normal = weighted(patches.normal)
+    normal = np.stack([_bincount(cluster, weights=cross[:, c], minlength=n_clusters) for c in range(3)], axis=1)
     length = np.linalg.norm(normal, axis=1)
     normal = np.divide(normal, length[:, None], out=np.zeros_like(normal), where=length[:, None] > 0)
-    largest = members[np.lexsort((-area, cluster))[np.searchsorted(np.sort(cluster), np.arange(n_clusters))]]
-    first = members[np.unique(cluster, return_index=True)[1]]  # lowest index: its seed key
-    join = lambda field: np.concatenate([getattr(patches, field)[keep], getattr(patches, field)[largest]])  # noqa: E731
-    twin = patches.twin[keep] if patches.twin is not None else np.full(n_keep, -1)
-    twin = np.concatenate([np.where(twin >= 0, new_index[np.maximum(twin, 0)], -1), np.full(n_clusters, -1)])
-    merged = Patches(patches.vertices, join("corners"), join("face"), np.concatenate([patches.area[keep], cluster_area]),
-                     np.concatenate([patches.normal[keep], normal]), patches.vertex_source_point, patches.patch_size,
-                     np.concatenate([patches.seed_key[keep], patches.seed_key[first]]), twin=twin,
-                     triangle=join("triangle"), bary=join("bary"))
-    ray_triangles, ray_first_patch, ray_subdivisions = patches.ray_triangles, patches.ray_first_patch, patches.ray_subdivisions
-    merged.ray_triangles, merged.ray_subdivisions = ray_triangles, ray_subdivisions
-    merged.ray_first_patch = new_index[ray_first_patch]
-    member_rays = np.flatnonzero((ray_subdivisions == 1) & clustered[ray_first_patch])
-    member_cluster = element_cluster[ray_first_patch[member_rays]]
-    order = np.argsort(member_cluster, kind="stable")
-    start = np.concatenate([np.zeros(n_keep + 1, dtype=np.int64), np.cumsum(_bincount(member_cluster, minlength=n_clusters))])
-    face_patch = np.where(face_cluster >= 0, n_keep + face_cluster, -1)
+    starts = np.searchsorted(cluster, np.arange(n_clusters))
+    largest = tris[np.lexsort((-area, cluster))[starts]]  # stands in where a triangle is asked for
+    seed_key = _seed_keys(scene, np.minimum.reduceat(tris, starts), np.zeros(n_clusters, dtype=np.int64))
+    corners = len(plain.vertices) + np.arange(3 * n_clusters).reshape(-1, 3)
+    patches = Patches(np.concatenate([plain.vertices, scene.points[scene.triangles[largest]].reshape(-1, 3)]),
+                      np.concatenate([plain.corners, corners]), np.concatenate([plain.face, scene.triangle_face[largest]]),
+                      np.concatenate([plain.area, cluster_area]), np.concatenate([plain.normal, normal]),
+                      np.concatenate([plain.vertex_source_point, scene.triangles[largest].reshape(-1)]), patch_size,
+                      np.concatenate([plain.seed_key, seed_key]), twin=np.concatenate([plain.twin, np.full(n_clusters, -1)]),
+                      triangle=np.concatenate([plain.triangle, largest]),
+                      bary=np.concatenate([plain.bary, np.tile(np.eye(3), (n_clusters, 1, 1))]))
+    first_ray = len(plain.ray_triangles)
+    patches.ray_triangles = np.concatenate([plain.ray_triangles, pos])
+    patches.ray_first_patch = np.concatenate([plain.ray_first_patch, n_plain + cluster]).astype(np.int64)
+    patches.ray_subdivisions = np.concatenate([plain.ray_subdivisions, np.ones(len(tris), dtype=np.int64)]).astype(np.int64)
+    member_start = np.concatenate([np.zeros(n_plain + 1, dtype=np.int64), np.cumsum(np.bincount(cluster, minlength=n_clusters))])
     pairs = face_pairs[(face_cluster[face_pairs[:, 0]] >= 0) & (face_cluster[face_pairs[:, 1]] >= 0)]
     pairs = pairs[face_cluster[pairs[:, 0]] != face_cluster[pairs[:, 1]]]
-    merged.clusters = FaceClusters(face_patch, start, member_rays[order], patches.triangle[ray_first_patch[member_rays[order]]], pairs,
-                                   n_keep)
-    rho = np.concatenate([patch_rho[keep], weighted(patch_rho)])
-    emission = np.concatenate([patch_emission[keep], weighted(patch_emission)])
-    return merged, rho, emission
+    patches.clusters = FaceClusters(np.where(face_cluster >= 0, n_plain + face_cluster, -1), member_start,
+                                    first_ray + np.arange(len(tris)), tris, pairs, n_plain)
+    cluster_rho, cluster_emission = _cluster_materials(scene, tris, cluster, area, cluster_area, largest)
+    return patches, np.concatenate([rho, cluster_rho]), np.concatenate([emission, cluster_emission])
+
+
+def _cluster_materials(scene, tris, cluster, area, cluster_area, largest):
+    """(K, 3) rho and emission per cluster: its faces' (equal by construction), or a bound texture's area mean."""
+    face = scene.triangle_face[largest]
+    rho, emission = scene.face_rho[face].copy(), scene.face_emission[face].copy()
+    if not scene.textures:
+        return rho, emission
+    from .materials import patch_materials
+
+    textured = np.isin(scene.triangle_face[tris], np.concatenate([faces for _, faces, _ in scene.textures]))
+    members = Patches(np.zeros((0, 3)), np.zeros((0, 3), np.int64), scene.triangle_face[tris[textured]], area[textured],
+                      np.zeros((0, 3)), np.zeros(0, np.int64), 0.0, np.zeros(0, np.uint32), triangle=tris[textured],
+                      bary=np.tile(np.eye(3), (int(textured.sum()), 1, 1)))
+    member_rho, member_emission = patch_materials(scene, members)
+    k = cluster[textured]
+    for target, values in ((rho, member_rho), (emission, member_emission)):
+        mean = np.stack([_bincount(k, weights=area[textured] * values[:, c], minlength=len(rho)) for c in range(3)], axis=1)
+        has = np.unique(k)
+        target[has] = mean[has] / cluster_area[has, None]
+    return rho, emission
+
+
+def _no_patches(patch_size) -> Patches:
+    p = Patches(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)),
+                np.zeros(0, np.int64), patch_size, np.zeros(0, np.uint32), twin=np.zeros(0, np.int64),
+                triangle=np.zeros(0, np.int64), bary=np.zeros((0, 3, 3)))
+    p.ray_triangles, p.ray_first_patch, p.ray_subdivisions = np.zeros((0, 3, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return p
 
 
 def plain_patches(patches: Patches) -> np.ndarray:

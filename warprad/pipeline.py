@@ -213,24 +213,14 @@ def _finish(s: _Solved, timer) -> BakeResult:
 
 
 def _make_patches(scene, settings, patch_size, refinement):
-    """(Patches, rho, emission): warprad.patches' patches, with neighbouring small faces clustered (warprad.clusters).
-
-    Refinement of a face that clusters unrefined divides its cluster size limits instead of cutting
-    its triangles (a refined small face becomes a smaller cluster, down to a single face).
-    """
-    face_cluster = None
+    """(Patches, rho, emission): neighbouring small faces clustered (warprad.clusters), the rest by warprad.patches."""
     if settings.cluster_cone_deg is not None and settings.form_factors != "analytic":
-        face_cluster, pairs = clusters.cluster_faces(scene, patch_size, settings.cluster_cone_deg)
-        if refinement is not None and (face_cluster >= 0).any():
-            clustered = face_cluster >= 0
-            face_cluster, pairs = clusters.cluster_faces(scene, patch_size, settings.cluster_cone_deg,
-                                                         np.where(clustered, refinement, 1))
-            refinement = np.where(clustered, 1, refinement)
+        made = clusters.make_clustered_patches(scene, patch_size, settings.cluster_cone_deg, settings.crease_angle_deg,
+                                               refinement)
+        if made is not None:
+            return made
     patches = make_patches(scene, patch_size, settings.crease_angle_deg, refinement)
-    patch_rho, patch_emission = patch_materials(scene, patches)
-    if face_cluster is None or not (face_cluster >= 0).any():
-        return patches, patch_rho, patch_emission
-    return clusters.merge_clusters(scene, patches, patch_rho, patch_emission, face_cluster, pairs)
+    return (patches, *patch_materials(scene, patches))
 
 
 def _light_samples(settings: BakeSettings) -> int:

@@ -1,0 +1,271 @@
+"""Dense meshes (docs/dense-meshes.md): the cost follows the patch size, not the triangle count.
+
+Usage: python -m benchmarks.dense [--big] [--out docs/bench]
+
+1. The measured Cornell box as the 8 x 8-grid box (tools/make_cornell_dense.py, walls split 2 x 2
+   per reference face, blocks whole) and with every face but the light cut into ~3 mm quads
+   (``--big`` adds 1 mm): bake time (all stages but kernel loading), peak memory (VmHWM of a
+   process of its own), patches, and RMS / max of the region means against Mitsuba
+   (benchmarks/data/cornell_grid_mitsuba.json, benchmarks.validation's error). Target: the dense
+   boxes within 2x of the 8 x 8 box's time and within the targets (RMS <= 1 %, max <= 3 %).
+2. Subdivided tori on a floor under a dome and a sun, clustered against one patch per source
+   triangle (``cluster_cone_deg=None``): time, memory, and the change of region means (each torus
+   in 8 sectors x 2 halves, inner and outer; the floor in 4 x 4 cells). Target: >= 10x faster at
+   <= 2 % RMS change.
+
+Prints a table, writes dense.json and dense.png into ``--out``. Sizes are chosen to finish in a
+few minutes on a 2-core machine; ``--big`` runs the larger rows.
+"""
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+CORNELL_DATA = ROOT.parent / "shared" / "data" / "cornell_box.json"
+
+# One bake in a process of its own: its peak memory is its own (VmHWM, see benchmarks.run).
+BAKE = """
+import json, sys, time
+import numpy as np
+import warprad
+from benchmarks.run import peak_rss_mb
+settings = json.loads(sys.argv[2])
+start = time.perf_counter()
+r = warprad.bake(sys.argv[1], **settings)
+wall = time.perf_counter() - start
+np.save(sys.argv[3], r.face_radiosity)
+print(json.dumps({"faces": r.scene.face_count, "triangles": len(r.scene.triangles), "patches": r.patches.count,
+                  "rays": r.summary["rays_cast"], "refined_faces": r.summary["refined_faces"],
+                  "bake_s": sum(v for k, v in r.timings_s.items() if k != "kernel_load"), "wall_s": wall,
+                  "peak_mb": peak_rss_mb(), "timings_s": r.timings_s}))
+"""
+
+
+def bake_in_process(path, settings, faces_out):
+    proc = subprocess.run([sys.executable, "-c", BAKE, str(path), json.dumps(settings), str(faces_out)],
+                          capture_output=True, text=True, cwd=ROOT)
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "bake failed")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def cornell_rows(folder: Path, big: bool):
+    sys.path.insert(0, str(ROOT / "tools"))
+    from make_cornell_dense import write
+
+    from benchmarks.validation import FLOOR, MITSUBA_REFERENCE, rms_and_max
+    from warprad.usd_in import read_scene
+
+    reference = json.loads(MITSUBA_REFERENCE.read_text())
+    cases = [("8x8 grid", {"walls_split": 2}), ("3 mm quads", {"size_mm": 3.0})] + ([("1 mm quads", {"size_mm": 1.0})] if big else [])
+    rows = []
+    for name, kw in cases:
+        path = folder / f"cornell_{name.replace(' ', '_')}.usda"
+        regions = write(path, data_path=CORNELL_DATA, **kw)
+        row = bake_in_process(path, {}, folder / "faces.npy")
+        faces = np.load(folder / "faces.npy")
+        rel = _region_errors(read_scene(path), faces, regions, reference, FLOOR)
+        row["rms"], row["max"] = rms_and_max(rel)
+        rows.append({"case": name, **row})
+        _print_row(rows[-1], f"RMS {100 * row['rms']:.2f} %  max {100 * row['max']:.2f} %")
+    return rows
+
+
+def _region_errors(scene, face_radiosity, regions, reference, floor):
+    """Relative errors of the non-emitting reference faces' area-weighted region means (as benchmarks.validation)."""
+    area = _face_areas(scene)
+    meshes = {m.prim_path: m for m in scene.meshes}
+    ours, mean, emitting = [], [], []
+    for prim_path, faces in reference["faces"].items():
+        mesh, region = meshes[prim_path], regions[prim_path]
+        span = slice(mesh.first_face, mesh.first_face + mesh.face_count)
+        ours.append(_region_means(region, area[span], face_radiosity[span], len(faces)))
+        emitting.append(np.bincount(region, weights=np.any(scene.face_emission[span] > 0, axis=1), minlength=len(faces)) > 0)
+        mean += [f[0] for f in faces]
+    ours, mean, emitting = np.concatenate(ours), np.array(mean), np.concatenate(emitting)
+    return ((ours - mean) / np.maximum(mean, floor * mean.mean(axis=1, keepdims=True)))[~emitting]
+
+
+def _face_areas(scene):
+    p = scene.points[scene.triangles]
+    tri = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    return np.bincount(scene.triangle_face, weights=tri, minlength=scene.face_count)
+
+
+def _region_means(region, area, values, count):
+    total = np.bincount(region, weights=area, minlength=count)
+    return np.stack([np.bincount(region, weights=area * values[:, c], minlength=count) for c in range(values.shape[1])],
+                    axis=1) / np.maximum(total, 1e-300)[:, None]
+
+
+def torus_quads(centre, major, minor, n_around, n_tube):
+    """(n_around n_tube, 4, 3) quads of a torus about +Y, wound counter-clockwise seen from outside."""
+    u = 2 * np.pi * np.arange(n_around + 1) / n_around
+    v = 2 * np.pi * np.arange(n_tube + 1) / n_tube
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    ring = major + minor * np.cos(vv)
+    p = np.stack([ring * np.cos(uu), minor * np.sin(vv), ring * np.sin(uu)], axis=-1) + np.asarray(centre, dtype=float)
+    i, j = np.meshgrid(np.arange(n_around), np.arange(n_tube), indexing="ij")
+    i, j = i.reshape(-1), j.reshape(-1)
+    quads = np.stack([p[i, j], p[i, j + 1], p[i + 1, j + 1], p[i + 1, j]], axis=1)
+    outward = quads.mean(axis=1) - (np.asarray(centre) + np.stack([major * np.cos(u[i] + np.pi / n_around), np.zeros(len(i)),
+                                                                  major * np.sin(u[i] + np.pi / n_around)], axis=1))
+    normal = np.cross(quads[:, 1] - quads[:, 0], quads[:, 2] - quads[:, 0])
+    flip = (normal * outward).sum(axis=1) < 0
+    quads[flip] = quads[flip][:, ::-1]
+    return quads
+
+
+def tori_stage(path, n_around, n_tube):
+    """Three tori (major 0.3 m, minor 0.1 m) resting on a 3 m floor, under a dome and a sun; regions per face."""
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
+
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    UsdGeom.Xform.Define(stage, "/World")
+    regions = {}
+
+    def mesh(name, quads, colour):
+        points, index = np.unique(np.round(quads.reshape(-1, 3), 9), axis=0, return_inverse=True)
+        m = UsdGeom.Mesh.Define(stage, f"/World/{name}")
+        m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
+        m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(quads), 4, np.int32)))
+        m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(index.reshape(-1).astype(np.int32)))
+        material = UsdShade.Material.Define(stage, f"/World/Looks/{name}")
+        shader = UsdShade.Shader.Define(stage, f"/World/Looks/{name}/Surface")
+        shader.CreateIdAttr("UsdPreviewSurface")
+        shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*colour))
+        material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+        UsdShade.MaterialBindingAPI.Apply(m.GetPrim()).Bind(material)
+
+    floor = np.array([[[-1.5, 0, 1.5], [1.5, 0, 1.5], [1.5, 0, -1.5], [-1.5, 0, -1.5]]])
+    mesh("Floor", floor, (0.5, 0.5, 0.5))
+    regions["/World/Floor"] = ("cells", None)
+    for k, (x, z, colour) in enumerate([(-0.75, 0.3, (0.7, 0.3, 0.2)), (0.0, -0.4, (0.3, 0.6, 0.3)), (0.75, 0.3, (0.6, 0.6, 0.7))]):
+        centre = np.array([x, 0.1, z])
+        quads = torus_quads(centre, 0.3, 0.1, n_around, n_tube)
+        mesh(f"Torus{k}", quads, colour)
+        c = quads.mean(axis=1) - centre
+        sector = np.floor((np.arctan2(c[:, 2], c[:, 0]) + np.pi) / (2 * np.pi) * 8).astype(np.int64) % 8
+        outer = (np.hypot(c[:, 0], c[:, 2]) > 0.3).astype(np.int64)
+        regions[f"/World/Torus{k}"] = ("sectors", 2 * sector + outer)
+    dome = UsdLux.DomeLight.Define(stage, "/World/Sky")
+    dome.CreateIntensityAttr(0.3)
+    sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
+    sun.CreateIntensityAttr(3.0)
+    sun.CreateAngleAttr(0.53)
+    UsdGeom.Xformable(sun).AddRotateXYZOp().Set(Gf.Vec3f(-50.0, 30.0, 0.0))
+    stage.GetRootLayer().Save()
+    return regions
+
+
+def tori_region_means(scene, faces, regions):
+    area = _face_areas(scene)
+    out = []
+    for m in scene.meshes:
+        span = slice(m.first_face, m.first_face + m.face_count)
+        kind, region = regions[m.prim_path]
+        if kind == "cells":  # the floor is one face: its value
+            out.append(faces[span])
+        else:
+            out.append(_region_means(region, area[span], faces[span], 16))
+    return np.concatenate(out)
+
+
+def tori_rows(folder: Path, big: bool):
+    from warprad.usd_in import read_scene
+
+    n_around, n_tube = (400, 160) if big else (160, 64)
+    path = folder / "tori.usda"
+    regions = tori_stage(path, n_around, n_tube)
+    scene = read_scene(path)
+    rows, means = [], {}
+    for name, settings in (("clustered", {}), ("one patch per triangle", {"cluster_cone_deg": None})):
+        row = bake_in_process(path, settings, folder / "faces.npy")
+        means[name] = tori_region_means(scene, np.load(folder / "faces.npy"), regions)
+        rows.append({"case": f"tori {n_around}x{n_tube}: {name}", **row})
+    base, ours = means["one patch per triangle"], means["clustered"]
+    change = (ours - base) / np.maximum(base, 0.1 * base.mean(axis=1, keepdims=True))
+    rows[0]["rms_change"], rows[0]["max_change"] = float(np.sqrt(np.mean(change**2))), float(np.abs(change).max())
+    rows[0]["speedup"] = rows[1]["bake_s"] / rows[0]["bake_s"]
+    for row in rows:
+        extra = (f"region means {100 * row['rms_change']:.2f} % RMS, {100 * row['max_change']:.2f} % max from one patch "
+                 f"per triangle; {row['speedup']:.1f}x faster") if "speedup" in row else ""
+        _print_row(row, extra)
+    return rows
+
+
+def _print_row(row, extra):
+    print(f"  {row['case']:40s} {row['faces']:9d} faces {row['patches']:8d} patches {row['bake_s']:8.1f} s "
+          f"{row['peak_mb']:7.0f} MB  {extra}", flush=True)
+
+
+def plot(rows, out: Path):
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("  (matplotlib not installed: no plot)")
+        return
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    box = [r for r in rows if "rms" in r]
+    for r in box:
+        left.scatter(r["bake_s"], 100 * r["rms"], s=40)
+        left.annotate(f"{r['case']} ({r['patches']} patches, {r['peak_mb']:.0f} MB)", (r["bake_s"], 100 * r["rms"]), fontsize=8)
+    left.set_xlabel("bake time (s)")
+    left.set_ylabel("RMS of region means vs Mitsuba (%)")
+    left.set_title("Cornell box: 8 x 8 grid vs dense quads")
+    left.set_xscale("log")
+    tori = [r for r in rows if r["case"].startswith("tori")]
+    right.bar([r["case"].split(": ")[1] for r in tori], [r["bake_s"] for r in tori])
+    right.set_ylabel("bake time (s)")
+    right.set_yscale("log")
+    right.set_title(tori[0]["case"].split(": ")[0] if tori else "tori")
+    fig.tight_layout()
+    fig.savefig(out / "dense.png", dpi=120)
+    print(f"  wrote {out / 'dense.png'}")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--big", action="store_true", help="add the 1 mm box and the larger tori (the lead's machine)")
+    parser.add_argument("--out", default=str(ROOT / "docs" / "bench"), help="folder for dense.json and dense.png")
+    parser.add_argument("--skip-cornell", action="store_true")
+    parser.add_argument("--skip-tori", action="store_true")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        if not args.skip_cornell:
+            if not CORNELL_DATA.exists():
+                print(f"  {CORNELL_DATA} missing: no Cornell rows")
+            else:
+                print("Cornell box (region means of the 4 x 4-grid reference faces):")
+                rows += cornell_rows(Path(tmp), args.big)
+                base = rows[0]
+                for r in rows[1:]:
+                    print(f"  {r['case']}: {r['bake_s'] / base['bake_s']:.2f}x the 8x8 box's time (target <= 2), "
+                          f"{r['peak_mb'] / base['peak_mb']:.2f}x its memory")
+        if not args.skip_tori:
+            print("Tori under a dome and a sun:")
+            rows += tori_rows(Path(tmp), args.big)
+    (out / "dense.json").write_text(json.dumps(rows, indent=1, default=float))
+    print(f"  wrote {out / 'dense.json'}")
+    if rows:
+        plot(rows, out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
