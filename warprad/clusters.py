@@ -137,7 +137,7 @@ def _triangle_areas(tri_pos):
     return 0.5 * np.linalg.norm(np.cross(tri_pos[:, 1] - tri_pos[:, 0], tri_pos[:, 2] - tri_pos[:, 0]), axis=1)
 
 
-def _face_geometry(scene: Scene, tri, face_count) -> _FaceGeometry:
+def _face_geometry(scene: Scene, tri, face_count, bounds=True) -> _FaceGeometry:
     pos = scene.points[scene.triangles[tri]]
     face = scene.triangle_face[tri]
     cross = 0.5 * np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
@@ -150,8 +150,9 @@ def _face_geometry(scene: Scene, tri, face_count) -> _FaceGeometry:
     centroid = np.stack([_bincount(face, weights=area * centre[:, c], minlength=face_count) for c in range(3)], axis=1)
     centroid /= np.maximum(face_area, 1e-300)[:, None]
     lo, hi = np.full((face_count, 3), np.inf), np.full((face_count, 3), -np.inf)
-    np.minimum.at(lo, face, pos.min(axis=1))
-    np.maximum.at(hi, face, pos.max(axis=1))
+    if bounds:
+        np.minimum.at(lo, face, pos.min(axis=1))
+        np.maximum.at(hi, face, pos.max(axis=1))
     return _FaceGeometry(face_area, normal, centroid, lo, hi)
 
 
@@ -384,7 +385,7 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
     faces = np.flatnonzero(fc.face_patch >= 0)
     n_clusters = patches.count - first
     tri = np.flatnonzero(fc.face_patch[scene.triangle_face] >= 0)
-    g = _face_geometry(scene, tri, scene.face_count)
+    g = _face_geometry(scene, tri, scene.face_count, bounds=False)
     k_face = cluster_of_face[faces]
     area = g.area[faces]
     cluster_area = _bincount(k_face, weights=area, minlength=n_clusters)
@@ -398,30 +399,52 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
     same = (np.all(scene.face_rho[a_face] == scene.face_rho[b_face], axis=1)
             & np.all(scene.face_emission[a_face] == scene.face_emission[b_face], axis=1)
             & ((normal[ka] * normal[kb]).sum(axis=1) >= math.cos(math.radians(cone_deg))))
-    links = np.unique(np.concatenate([np.stack([ka, kb], 1)[same], np.stack([kb, ka], 1)[same]]), axis=0).reshape(-1, 2)
+    key = np.unique(np.concatenate([ka[same] * n_clusters + kb[same], kb[same] * n_clusters + ka[same]]))
+    links = np.stack([key // n_clusters, key % n_clusters], axis=1)
     gradient = _gradients(links, centre, normal, b, n_clusters)
     # Barth-Jespersen: L within the neighbours' range at every member corner.
     low, high = b.copy(), b.copy()
     np.minimum.at(low, links[:, 0], b[links[:, 1]])
     np.maximum.at(high, links[:, 0], b[links[:, 1]])
-    corner_k = np.repeat(cluster_of_face[scene.triangle_face[tri]], 3)
-    corner_point = scene.triangles[tri].reshape(-1)
-    step = np.einsum("ij,ijc->ic", scene.points[corner_point] - centre[corner_k], gradient[corner_k])
-    base = b[corner_k]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        room = np.where(step > 0, (high[corner_k] - base) / step, np.where(step < 0, (low[corner_k] - base) / step, np.inf))
+    tri = tri[np.argsort(cluster_of_face[scene.triangle_face[tri]], kind="stable")]  # corners grouped by cluster
     limiter = np.ones_like(b)
-    np.minimum.at(limiter, corner_k, np.clip(room, 0.0, 1.0))
+    for part in _chunks(len(tri)):
+        corner_k = np.repeat(cluster_of_face[scene.triangle_face[tri[part]]], 3)
+        step = _linear_step(scene.points[scene.triangles[tri[part]].reshape(-1)], centre, gradient, corner_k)
+        room = np.full_like(step, np.inf)
+        np.divide(high[corner_k] - b[corner_k], step, out=room, where=step > 0)
+        np.divide(low[corner_k] - b[corner_k], step, out=room, where=step < 0)
+        starts = np.flatnonzero(np.r_[True, corner_k[1:] != corner_k[:-1]])
+        np.minimum.at(limiter, corner_k[starts], np.minimum.reduceat(np.clip(room, 0.0, 1.0), starts, axis=0))
     gradient *= limiter[:, None, :]
     face_out = np.zeros((scene.face_count, b.shape[1]))
-    face_out[faces] = b[k_face] + np.einsum("ij,ijc->ic", g.centroid[faces] - centre[k_face], gradient[k_face])
+    face_out[faces] = b[k_face] + _linear_step(g.centroid[faces], centre, gradient, k_face)
     # Points: area-weighted mean over the clustered triangles around each of their cluster's L.
-    tri_area = np.repeat(_triangle_areas(scene.points[scene.triangles[tri]]), 3)
-    at_point = base + np.einsum("ij,ijc->ic", scene.points[corner_point] - centre[corner_k], gradient[corner_k])
-    weight = _bincount(corner_point, weights=tri_area, minlength=len(scene.points))
-    point_out = np.stack([_bincount(corner_point, weights=tri_area * at_point[:, c], minlength=len(scene.points))
-                          for c in range(b.shape[1])], axis=1) / np.maximum(weight, 1e-300)[:, None]
+    weight = np.zeros(len(scene.points))
+    point_out = np.zeros((len(scene.points), b.shape[1]))
+    for part in _chunks(len(tri)):
+        corner_k = np.repeat(cluster_of_face[scene.triangle_face[tri[part]]], 3)
+        corner_point = scene.triangles[tri[part]].reshape(-1)
+        tri_area = np.repeat(_triangle_areas(scene.points[scene.triangles[tri[part]]]), 3)
+        at_point = b[corner_k] + _linear_step(scene.points[corner_point], centre, gradient, corner_k)
+        weight += _bincount(corner_point, weights=tri_area, minlength=len(scene.points))
+        for c in range(b.shape[1]):
+            point_out[:, c] += _bincount(corner_point, weights=tri_area * at_point[:, c], minlength=len(scene.points))
+    point_out /= np.maximum(weight, 1e-300)[:, None]
     return np.maximum(face_out, 0.0), np.maximum(point_out, 0.0), weight
+
+
+def _chunks(count, size=1 << 18):
+    """Slices of ``size`` triangles: per-corner temporaries stay tens of MB however large the mesh."""
+    return [slice(lo, min(lo + size, count)) for lo in range(0, count, size)]
+
+
+def _linear_step(x, centre, gradient, k):
+    """(len(x), c) g_k . (x - c_k), one coordinate at a time (no (len(x), 3, c) temporary)."""
+    out = np.zeros((len(x), gradient.shape[2]))
+    for axis in range(3):
+        out += (x[:, axis] - centre[k, axis])[:, None] * gradient[k, axis]
+    return out
 
 
 def _gradients(links, centre, normal, b, n_clusters):
