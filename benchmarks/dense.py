@@ -183,7 +183,7 @@ def tori_region_means(scene, faces, regions):
 def tori_rows(folder: Path, big: bool):
     from warprad.usd_in import read_scene
 
-    n_around, n_tube = (400, 160) if big else (160, 64)
+    n_around, n_tube = (400, 160) if big else (256, 96)
     path = folder / "tori.usda"
     regions = tori_stage(path, n_around, n_tube)
     scene = read_scene(path)

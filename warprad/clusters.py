@@ -105,7 +105,12 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
         side, bad = _split(labels, faces, geometry, limit, cos_half)
         if not bad.any():
             break
-        labels[faces] = 2 * labels[faces] + side
+        lab = labels[faces]
+        ones = np.bincount(lab, weights=side, minlength=len(bad))
+        stuck = bad & ((ones == 0) | (ones == np.bincount(lab, minlength=len(bad))))
+        labels[faces] = 2 * lab + side
+        alone = faces[stuck[lab]]  # no split separates them (coincident centroids, equal normals): single faces
+        labels[alone] = labels.max() + 1 + np.arange(len(alone))
         labels = _components(labels, pairs, scene.face_count)
     else:  # still breaking a rule: those faces stay alone
         _, bad = _split(labels, faces, geometry, limit, cos_half)
@@ -210,9 +215,9 @@ def _components(labels, pairs, face_count) -> np.ndarray:
 def _split(labels, faces, g: _FaceGeometry, limit, cos_half):
     """((faces,) side 0/1 of each face, (L,) bool labels breaking the cone or the extent rule).
 
-    A label whose normals spread too far splits by the sign of each normal's
-    deviation from the mean along the most deviating member's; one too large
-    splits at its area centroid across the longest axis of its bounding box.
+    A label whose normals spread too far splits at the area-weighted mean of its normals'
+    components along the most deviating member's deviation from the mean normal; one too
+    large splits at its area centroid across the axis along which its face centroids spread most.
     """
     lab = labels[faces]
     count = _bincount(lab)
@@ -238,11 +243,16 @@ def _split(labels, faces, g: _FaceGeometry, limit, cos_half):
     order = np.lexsort((dot, lab))
     first = order[np.searchsorted(lab[order], np.arange(n_labels))]
     deviation = g.normal[faces[first]] - mean
-    by_normal = ((g.normal[faces] - mean[lab]) * deviation[lab]).sum(axis=1) > 0
-    # Extent: across the longest axis at the area centroid.
-    axis = np.argmax(hi - lo, axis=1)
+    along = (g.normal[faces] * deviation[lab]).sum(axis=1)
+    total = np.maximum(_bincount(lab, weights=area, minlength=n_labels), 1e-300)
+    by_normal = along > (_bincount(lab, weights=area * along, minlength=n_labels) / total)[lab]
+    # Extent: across the axis of the widest spread of face centroids, at the area centroid.
+    c_lo, c_hi = np.full((n_labels, 3), np.inf), np.full((n_labels, 3), -np.inf)
+    np.minimum.at(c_lo, lab, g.centroid[faces])
+    np.maximum.at(c_hi, lab, g.centroid[faces])
+    axis = np.argmax(c_hi - c_lo, axis=1)
     centre = np.stack([_bincount(lab, weights=area * g.centroid[faces, c], minlength=n_labels) for c in range(3)], axis=1)
-    centre /= np.maximum(_bincount(lab, weights=area, minlength=n_labels), 1e-300)[:, None]
+    centre /= total[:, None]
     by_place = g.centroid[faces, axis[lab]] > centre[lab, axis[lab]]
     side[:] = np.where(spread[lab], by_normal, by_place)
     side[~bad[lab]] = 0
