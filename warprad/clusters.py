@@ -43,14 +43,49 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse
+import warp as wp
 from scipy.sparse.csgraph import connected_components
 
 from .patches import Patches, _seed_keys, _subdivisions
 from .scene import Scene
+from .warp_setup import FORWARD_ONLY, init_warp
+
+wp.set_module_options(FORWARD_ONLY)
 
 CONE_DEG = 12.0  # full cone of the member normals: no cluster crosses a crease sharper than this
 CELL_FRACTION = 0.5  # cell side / patch size: a flat cluster about as large as two grid patches
 MAX_SPLITS = 48  # rounds of splitting; what still breaks a rule after them is left as single faces
+BURIED_PROBE_TILT = 0.5  # cos of the tilted probes' angle from the normal, as formfactors' cover probes
+
+
+@wp.kernel
+def buried_faces(mesh: wp.uint64, centroid: wp.array(dtype=wp.vec3), normal: wp.array(dtype=wp.vec3), offset: float,
+                 max_distance: float, buried: wp.array(dtype=wp.int32)):
+    """1 where the face's centroid is buried: its normal and four 60-degree probes all meet back faces first."""
+    i = wp.tid()
+    n = normal[i]
+    helper = wp.vec3(1.0, 0.0, 0.0)
+    if wp.abs(n[0]) > 0.9:
+        helper = wp.vec3(0.0, 1.0, 0.0)
+    t = wp.normalize(wp.cross(n, helper))
+    b = wp.cross(n, t)
+    origin = centroid[i] + n * offset
+    side = wp.sqrt(1.0 - BURIED_PROBE_TILT * BURIED_PROBE_TILT)
+    result = int(1)
+    for probe in range(5):
+        d = n
+        if probe == 1:
+            d = BURIED_PROBE_TILT * n + side * t
+        elif probe == 2:
+            d = BURIED_PROBE_TILT * n - side * t
+        elif probe == 3:
+            d = BURIED_PROBE_TILT * n + side * b
+        elif probe == 4:
+            d = BURIED_PROBE_TILT * n - side * b
+        query = wp.mesh_query_ray(mesh, origin, d, max_distance)
+        if not query.result or wp.dot(d, query.normal) < 0.0:
+            result = 0
+    buried[i] = result
 
 
 @dataclass
@@ -81,11 +116,13 @@ def eligible_faces(scene: Scene, patch_size: float) -> np.ndarray:
     return ok
 
 
-def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, face_refinement=None):
+def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, face_refinement=None, device="cpu"):
     """((F,) int64 cluster of each face, -1 where a face stays alone or is not eligible; (E, 2) face pairs).
 
     ``face_refinement``: optional (F,) factor dividing the cluster size limits of each face
     (faces of different factors never share a cluster). The pairs are the eligible faces sharing an edge.
+    Faces whose centroid is buried under other geometry (``buried_faces``: the floor under a block)
+    never share a cluster with open ones, so a cluster's buried fraction is 0 or 1 but at its edge faces.
     """
     eligible = eligible_faces(scene, patch_size)
     factor = np.ones(scene.face_count) if face_refinement is None else np.asarray(face_refinement, dtype=np.float64)
@@ -94,9 +131,10 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     geometry = _face_geometry(scene, tri, scene.face_count)
     pairs = _face_pairs(scene, tri)
     cos_half = math.cos(math.radians(cone_deg) / 2.0)
-    # First cut: one cell per (mesh, material, refinement, grid cell of the centroid).
+    buried = _buried(scene, geometry.centroid[faces], geometry.normal[faces], device)
+    # First cut: one cell per (mesh, material, buried or not, refinement, grid cell of the centroid).
     cell = np.floor(geometry.centroid[faces] / (CELL_FRACTION * patch_size / factor[faces, None])).astype(np.int64)
-    key = np.column_stack([_material_key(scene)[faces], np.round(np.log2(factor[faces]) * 64).astype(np.int64), cell])
+    key = np.column_stack([_material_key(scene)[faces], buried, np.round(np.log2(factor[faces]) * 64).astype(np.int64), cell])
     labels = np.full(scene.face_count, -1, dtype=np.int64)
     labels[faces] = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
     labels = _components(labels, pairs, scene.face_count)
@@ -121,6 +159,23 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     cluster = np.full(scene.face_count, -1, dtype=np.int64)
     cluster[grouped] = np.unique(labels[grouped], return_inverse=True)[1].reshape(-1)
     return cluster, pairs
+
+
+def _buried(scene: Scene, centroid, normal, device) -> np.ndarray:
+    """(len(centroid),) int64 1 where a face centroid is buried (kernel buried_faces), against all the scene's triangles."""
+    if len(centroid) == 0:
+        return np.zeros(0, dtype=np.int64)
+    device = init_warp(device)
+    lo, hi = scene.bounds()
+    centre, diagonal = 0.5 * (lo + hi), float(np.linalg.norm(hi - lo)) or 1.0
+    points = wp.array((scene.points - centre).astype(np.float32), dtype=wp.vec3, device=device)
+    mesh = wp.Mesh(points=points, indices=wp.array(scene.triangles.astype(np.int32).reshape(-1), device=device))
+    out = wp.zeros(len(centroid), dtype=wp.int32, device=device)
+    # The ray offset of raytrace.RayScene: well above float32 rounding of centred coordinates.
+    wp.launch(buried_faces, dim=len(centroid), inputs=[mesh.id, wp.array((centroid - centre).astype(np.float32), dtype=wp.vec3,
+              device=device), wp.array(normal.astype(np.float32), dtype=wp.vec3, device=device), 1e-5 * diagonal,
+              4.0 * diagonal], outputs=[out], device=device)
+    return out.numpy().astype(np.int64)
 
 
 @dataclass
@@ -259,19 +314,20 @@ def _split(labels, faces, g: _FaceGeometry, limit, cos_half):
     return side, bad
 
 
-def make_clustered_patches(scene: Scene, patch_size: float, cone_deg: float, crease_angle_deg: float, face_refinement=None):
+def make_clustered_patches(scene: Scene, patch_size: float, cone_deg: float, crease_angle_deg: float, face_refinement=None,
+                           device="cpu"):
     """(Patches, rho (n, 3), emission (n, 3)): neighbouring small faces clustered, the other faces patched by
     warprad.patches as before (in the same order); None where no cluster forms, for the caller to patch as before.
 
     Refinement of a face that clusters unrefined divides its cluster size limits instead of cutting its
     triangles (a refined small face becomes a smaller cluster, down to a single face).
     """
-    face_cluster, pairs = _cached_clusters(scene, patch_size, cone_deg, None)
+    face_cluster, pairs = _cached_clusters(scene, patch_size, cone_deg, None, device)
     if not (face_cluster >= 0).any():
         return None
     if face_refinement is not None:
         clustered = face_cluster >= 0
-        face_cluster, pairs = _cached_clusters(scene, patch_size, cone_deg, np.where(clustered, face_refinement, 1))
+        face_cluster, pairs = _cached_clusters(scene, patch_size, cone_deg, np.where(clustered, face_refinement, 1), device)
         face_refinement = np.where(clustered, 1, face_refinement)
     return build_patches(scene, patch_size, crease_angle_deg, face_refinement, face_cluster, pairs)
 
@@ -279,12 +335,12 @@ def make_clustered_patches(scene: Scene, patch_size: float, cone_deg: float, cre
 _last_clusters: dict = {}  # the last clustering per (patch size, cone, refinement): the pilot's is the bake's
 
 
-def _cached_clusters(scene, patch_size, cone_deg, face_refinement):
+def _cached_clusters(scene, patch_size, cone_deg, face_refinement, device):
     key = (float(patch_size), float(cone_deg), None if face_refinement is None else np.asarray(face_refinement).tobytes())
     cached = _last_clusters.get(key)
     if cached is not None and cached[0]() is scene:
         return cached[1]
-    result = cluster_faces(scene, patch_size, cone_deg, face_refinement)
+    result = cluster_faces(scene, patch_size, cone_deg, face_refinement, device)
     if len(_last_clusters) > 4:
         _last_clusters.clear()
     _last_clusters[key] = (weakref.ref(scene), result)

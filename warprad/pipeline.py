@@ -46,7 +46,7 @@ def load_kernels(device, analytic: bool = False):
 
     ``analytic`` adds warprad.viewfactors (otherwise compiled when first asked for).
     """
-    modules = [formfactors, sparse, solver, preview, sky, direct]
+    modules = [formfactors, sparse, solver, preview, sky, direct, clusters]
     if analytic:
         from . import viewfactors
 
@@ -216,7 +216,7 @@ def _make_patches(scene, settings, patch_size, refinement):
     """(Patches, rho, emission): neighbouring small faces clustered (warprad.clusters), the rest by warprad.patches."""
     if settings.cluster_cone_deg is not None and settings.form_factors != "analytic":
         made = clusters.make_clustered_patches(scene, patch_size, settings.cluster_cone_deg, settings.crease_angle_deg,
-                                               refinement)
+                                               refinement, settings.device)
         if made is not None:
             return made
     patches = make_patches(scene, patch_size, settings.crease_angle_deg, refinement)
