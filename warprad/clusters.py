@@ -124,17 +124,12 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     Faces whose centroid is buried under other geometry (``buried_faces``: the floor under a block)
     never share a cluster with open ones, so a cluster's buried fraction is 0 or 1 but at its edge faces.
     """
-    eligible = eligible_faces(scene, patch_size)
+    faces, geometry, pairs, kind = _face_data(scene, patch_size, device)
     factor = np.ones(scene.face_count) if face_refinement is None else np.asarray(face_refinement, dtype=np.float64)
-    faces = np.flatnonzero(eligible)
-    tri = np.flatnonzero(eligible[scene.triangle_face])
-    geometry = _face_geometry(scene, tri, scene.face_count)
-    pairs = _face_pairs(scene, tri)
     cos_half = math.cos(math.radians(cone_deg) / 2.0)
-    buried = _buried(scene, geometry.centroid[faces], geometry.normal[faces], device)
     # First cut: one cell per (mesh, material, buried or not, refinement, grid cell of the centroid).
     cell = np.floor(geometry.centroid[faces] / (CELL_FRACTION * patch_size / factor[faces, None])).astype(np.int64)
-    key = np.column_stack([_material_key(scene)[faces], buried, np.round(np.log2(factor[faces]) * 64).astype(np.int64), cell])
+    key = np.column_stack([kind, np.round(np.log2(factor[faces]) * 64).astype(np.int64), cell])
     labels = np.full(scene.face_count, -1, dtype=np.int64)
     labels[faces] = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
     labels = _components(labels, pairs, scene.face_count)
@@ -159,6 +154,28 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     cluster = np.full(scene.face_count, -1, dtype=np.int64)
     cluster[grouped] = np.unique(labels[grouped], return_inverse=True)[1].reshape(-1)
     return cluster, pairs
+
+
+_last_face_data: dict = {}  # what clustering needs of the faces, whatever the refinement: one scene's, reused
+
+
+def _face_data(scene: Scene, patch_size, device):
+    """(eligible faces, their _FaceGeometry (F rows), (E, 2) pairs sharing an edge, (len(faces),) int64 kind:
+    equal for faces of one mesh, material, texture binding and buried state)."""
+    key = (float(patch_size), str(device))
+    cached = _last_face_data.get("value")
+    if cached is not None and cached[0]() is scene and cached[1] == key:
+        return cached[2]
+    eligible = eligible_faces(scene, patch_size)
+    faces = np.flatnonzero(eligible)
+    tri = np.flatnonzero(eligible[scene.triangle_face])
+    geometry = _face_geometry(scene, tri, scene.face_count)
+    pairs = _face_pairs(scene, tri)
+    buried = _buried(scene, geometry.centroid[faces], geometry.normal[faces], device)
+    kind = np.unique(np.column_stack([_material_key(scene)[faces], buried]), axis=0, return_inverse=True)[1].reshape(-1)
+    value = (faces, geometry, pairs, kind)
+    _last_face_data["value"] = (weakref.ref(scene), key, value)
+    return value
 
 
 def _buried(scene: Scene, centroid, normal, device) -> np.ndarray:
