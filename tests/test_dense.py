@@ -237,3 +237,27 @@ def test_a_dense_cornell_box_bakes_like_the_8x8_box(dense_boxes):
     assert results["quads10mm"].patches.count <= results["grid8"].patches.count
     apart = (errors["quads10mm"] - errors["grid8"]) / (1 + errors["grid8"])
     assert np.sqrt(np.mean(apart**2)) <= 0.01
+
+
+def test_face_form_factors_spread_a_cluster_over_its_faces(tmp_path):
+    """Two facing unit squares of 20 x 20 quads, 1 apart: the face-to-face matrix of a clustered bake sums to the
+    analytic square-to-square factor (0.19982), each face's row and column its cluster's, shared by area."""
+    from benchmarks.analytic import parallel_rectangles_ff
+
+    lower = grid_quads((0, 0, 0), (1, 0, 0), (0, 1, 0), 20, 20)
+    upper = [q[::-1] for q in grid_quads((0, 0, 1), (1, 0, 0), (0, 1, 0), 20, 20)]
+    path = author_stage(tmp_path / "squares.usda", [{"name": "Lower", "faces": lower, "diffuse": (0.5,) * 3},
+                                                    {"name": "Upper", "faces": upper, "diffuse": (0.5,) * 3, "emissive": (1,) * 3}])
+    r = warprad.bake(path, patch_size=0.2, refine_threshold=None)
+    assert r.patches.clusters is not None and r.patches.count <= 200  # 2 x 2 quads a cluster
+    ff = r.face_form_factors()
+    exact = parallel_rectangles_ff(1.0, 1.0, 1.0)
+    area = np.full(400, 1 / 400)
+    lower_to_upper = float(area @ ff[:400, 400:].sum(axis=1).A1) / area.sum()
+    upper_to_lower = float(area @ ff[400:, :400].sum(axis=1).A1) / area.sum()
+    assert lower_to_upper == pytest.approx(exact, rel=0.01) and upper_to_lower == pytest.approx(exact, rel=0.01)
+    # Within a cluster every face has its cluster's row: equal rows for faces of one cluster.
+    fp = r.patches.clusters.face_patch
+    same = np.flatnonzero(fp[:400] == fp[0])
+    assert len(same) > 1
+    np.testing.assert_allclose(ff[same].sum(axis=1).A1, ff[same[0]].sum(), rtol=1e-9)

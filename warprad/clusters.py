@@ -578,3 +578,19 @@ def faces_to_refine(scene: Scene, patches: Patches, patch_b, patch_emission, lev
     clustered = np.flatnonzero(fc.face_patch >= 0)
     refine[clustered] |= steep[fc.face_patch[clustered]]
     return refine
+
+
+def patch_face_shares(scene: Scene, patches: Patches):
+    """(n, F) scipy CSR: the fraction of each patch's area lying on each source face (1 on its face for a
+    plain patch; a cluster's faces' areas over its area), for face-level sums of patch quantities."""
+    fc = patches.clusters
+    plain = plain_patches(patches)
+    faces = np.flatnonzero(fc.face_patch >= 0)
+    tri = np.flatnonzero(fc.face_patch[scene.triangle_face] >= 0)
+    face_area = _bincount(scene.triangle_face[tri], weights=_triangle_areas(scene.points[scene.triangles[tri]]),
+                          minlength=scene.face_count)
+    owner = fc.face_patch[faces]
+    rows = np.concatenate([plain, owner])
+    cols = np.concatenate([patches.face[plain], faces])
+    share = np.concatenate([np.ones(len(plain)), face_area[faces] / np.maximum(patches.area[owner], 1e-300)])
+    return scipy.sparse.csr_matrix((share, (rows, cols)), shape=(patches.count, scene.face_count))

@@ -58,6 +58,8 @@ class BakeResult:
         import scipy.sparse
 
         ff, p = self.form_factors, self.patches
+        if p.clusters is not None:  # a cluster's row and column spread over its faces by area (warprad.clusters)
+            return self._clustered_face_form_factors()
         rows = ff.row_index()
         n = self.scene.face_count
         visible = visible_area(p, ff)
@@ -67,6 +69,19 @@ class BakeResult:
         area = np.bincount(p.face, weights=visible, minlength=n)
         return scipy.sparse.diags(np.divide(1.0, area, out=np.zeros(n), where=area > 0)) @ flow
 
+    def _clustered_face_form_factors(self):
+        """F_IJ = sum_ij A_iI F_ij S_jJ / A_I, S_jJ the share of patch j's area on face J, A_iI = S_iI x visible A_i."""
+        import scipy.sparse
+
+        from .clusters import patch_face_shares
+
+        shares = patch_face_shares(self.scene, self.patches)
+        visible = visible_area(self.patches, self.form_factors)
+        weighted = shares.T @ scipy.sparse.diags(visible)  # (F, n): A_iI
+        flow = weighted @ self.form_factors.to_scipy().astype(np.float64) @ shares
+        area = np.asarray(weighted.sum(axis=1)).reshape(-1)
+        return scipy.sparse.diags(np.divide(1.0, area, out=np.zeros(len(area)), where=area > 0)) @ flow.tocsr()
+
     def export_form_factors(self, path):
         """Write the patch form factors (CSR), patch areas and the patch -> face map as .npz.
 
@@ -75,7 +90,8 @@ class BakeResult:
         (stage units^2), ``patch_face`` (global face index), ``mesh_paths`` and
         ``mesh_first_face`` (face ranges per mesh), ``escaped``, ``blocked`` and
         ``covered`` (buried fraction; rows are per visible area) per patch, and
-        ``meters_per_unit``. Written whole or not at all.
+        ``meters_per_unit``. With clusters (warprad.clusters) also ``face_patch``: the patch of each
+        clustered face, -1 elsewhere (a cluster's ``patch_face`` is its largest member's). Written whole or not at all.
         """
         import io
 
@@ -93,6 +109,8 @@ class BakeResult:
             "covered": ff.covered,
             "meters_per_unit": np.float64(self.scene.meters_per_unit),
         }
+        if p.clusters is not None:
+            arrays["face_patch"] = p.clusters.face_patch
         buffer = io.BytesIO()
         np.savez_compressed(buffer, **arrays)
         write_atomic(path, lambda f: f.write(buffer.getvalue()))
