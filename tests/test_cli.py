@@ -38,7 +38,7 @@ def test_precompile_fills_the_kernel_cache_and_writes_nothing_else(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert str(cache) in proc.stdout.replace("\n", "")
     modules = {p.name.split("_")[1].removeprefix("warprad.") for p in cache.glob("*/wp_warprad.*")}
-    assert modules == {"formfactors", "sparse", "solver", "preview", "sky", "direct", "viewfactors"}
+    assert modules == {"formfactors", "sparse", "solver", "preview", "sky", "direct", "clusters", "viewfactors"}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cache"]
 
 
