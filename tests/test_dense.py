@@ -261,3 +261,9 @@ def test_face_form_factors_spread_a_cluster_over_its_faces(tmp_path):
     same = np.flatnonzero(fp[:400] == fp[0])
     assert len(same) > 1
     np.testing.assert_allclose(ff[same].sum(axis=1).A1, ff[same[0]].sum(), rtol=1e-9)
+
+    # --refined-mesh writes each cluster as its member triangles, with their faces' values.
+    r.write(tmp_path / "squares.radiosity.usda", refined_mesh=True)
+    values, interpolation = read_primvar(tmp_path / "squares.radiosity.usda", "/WarpradRefined/World_Lower")
+    assert interpolation == "uniform" and len(values) == 800  # 400 quads, 2 triangles each
+    np.testing.assert_allclose(values.mean(axis=0), r.face_radiosity[:400].mean(axis=0), rtol=1e-6)

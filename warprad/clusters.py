@@ -594,3 +594,34 @@ def patch_face_shares(scene: Scene, patches: Patches):
     cols = np.concatenate([patches.face[plain], faces])
     share = np.concatenate([np.ones(len(plain)), face_area[faces] / np.maximum(patches.area[owner], 1e-300)])
     return scipy.sparse.csr_matrix((share, (rows, cols)), shape=(patches.count, scene.face_count))
+
+
+@dataclass
+class RefinedElements:
+    """What ``--refined-mesh`` writes: the plain patches, and each cluster as its member source triangles."""
+
+    vertices: np.ndarray  # (V, 3) world positions
+    corners: np.ndarray  # (m, 3) into vertices
+    face: np.ndarray  # (m,) source face
+    radiosity: np.ndarray  # (m, 3): a plain patch's B; a member triangle its face's value (source_values)
+    noise: np.ndarray | None  # (m, 3) standard error: the patch's, or its cluster's
+    vertex_values: np.ndarray  # (V, 3): the welded patch vertices' values, then the scene points'
+    triangle: np.ndarray  # (m,) scene triangle, for UVs and normals (corner_attribute)
+    bary: np.ndarray  # (m, 3, 3) corner weights on that triangle
+
+
+def refined_elements(result) -> RefinedElements:
+    """``result``: a BakeResult whose patches have clusters."""
+    p, scene = result.patches, result.scene
+    fc = p.clusters
+    plain = plain_patches(p)
+    tri = fc.member_source_triangle
+    owner = np.repeat(np.arange(p.count), np.diff(fc.member_start))
+    member_face = scene.triangle_face[tri]
+    noise = None if result.patch_noise is None else np.concatenate([result.patch_noise[plain], result.patch_noise[owner]])
+    return RefinedElements(
+        np.concatenate([p.vertices, scene.points]), np.concatenate([p.corners[plain], len(p.vertices) + scene.triangles[tri]]),
+        np.concatenate([p.face[plain], member_face]),
+        np.concatenate([result.patch_radiosity[plain], result.face_radiosity[member_face]]), noise,
+        np.concatenate([result.vertex_radiosity, result.point_radiosity]), np.concatenate([p.triangle[plain], tri]),
+        np.concatenate([p.bary[plain], np.tile(np.eye(3), (len(tri), 1, 1))]))

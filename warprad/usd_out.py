@@ -24,6 +24,7 @@ to a temporary file beside its target and renamed: whole or not at all.
 import os
 import re
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 from PIL import Image
@@ -157,9 +158,9 @@ def _token_attr(spec, name, value):
 
 
 def _write_refined_meshes(layer, result, display_scale):
-    p = result.patches
+    p = _refined_elements(result)
     _scope(layer, REFINED_ROOT)
-    display = np.clip(result.vertex_radiosity * display_scale, 0.0, 1.0)
+    display = np.clip(p.vertex_values * display_scale, 0.0, 1.0)
     for mesh in result.scene.meshes:
         if mesh.output == "light":
             continue
@@ -174,22 +175,33 @@ def _write_refined_meshes(layer, result, display_scale):
         _array_attr(spec, "faceVertexCounts", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(np.full(sel.size, 3, np.int32)))
         _array_attr(spec, "faceVertexIndices", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(local.astype(np.int32).reshape(-1)))
         _token_attr(spec, "subdivisionScheme", "none")
-        _color_primvar(spec, "radiosity", result.patch_radiosity[sel], "uniform", RADIOSITY_DOC.replace("per face", "per patch"))
-        if result.patch_noise is not None:
-            _color_primvar(spec, "radiosityNoise", result.patch_noise[sel], "uniform", NOISE_DOC.replace("per face", "per patch"))
+        _color_primvar(spec, "radiosity", p.radiosity[sel], "uniform", RADIOSITY_DOC.replace("per face", "per patch"))
+        if p.noise is not None:
+            _color_primvar(spec, "radiosityNoise", p.noise[sel], "uniform", NOISE_DOC.replace("per face", "per patch"))
         _color_primvar(spec, "displayColor", display[used], "vertex", DISPLAY_DOC.format(scale=display_scale))
-        _carry_corner_attributes(spec, result, sel)
+        _carry_corner_attributes(spec, result, p, sel)
         spec.SetInfo("customData", {"warprad_source_prim": mesh.prim_path})
 
 
-def _carry_corner_attributes(spec, result, sel):
+def _refined_elements(result):
+    """The triangles --refined-mesh writes: the patches, or with clusters their member triangles (clusters.refined_elements)."""
+    p = result.patches
+    if p.clusters is not None:
+        from .clusters import refined_elements
+
+        return refined_elements(result)
+    return SimpleNamespace(vertices=p.vertices, corners=p.corners, face=p.face, radiosity=result.patch_radiosity,
+                           noise=result.patch_noise, vertex_values=result.vertex_radiosity, triangle=p.triangle, bary=p.bary)
+
+
+def _carry_corner_attributes(spec, result, elements, sel):
     """UVs and authored normals of the source, interpolated to the patch corners (faceVarying)."""
     scene = result.scene
     for values, name, type_name in ((scene.triangle_uv, "primvars:st", Sdf.ValueTypeNames.TexCoord2fArray),
                                     (scene.triangle_normal, "normals", Sdf.ValueTypeNames.Normal3fArray)):
         if values is None:
             continue
-        corners = corner_attribute(result.patches, values)[sel]
+        corners = corner_attribute(elements, values)[sel]
         if not np.all(np.isfinite(corners)):
             continue
         if name == "normals":
