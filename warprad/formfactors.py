@@ -32,7 +32,7 @@ import numpy as np
 import warp as wp
 
 from .patches import Patches
-from .raytrace import RAY_BLOCKED, RAY_ESCAPED, PatchGeometry, RayScene, front_hit_distance, patch_point
+from .raytrace import RAY_BLOCKED, RAY_ESCAPED, PatchGeometry, RayScene, front_hit, patch_point
 from .sampling import (
     SAMPLERS,
     SampledEmitters,
@@ -84,7 +84,7 @@ def cast_patch_rays(
     # function of their own (an unrolled range() loop) make the module compile slower.
     cast = int(0)
     while cast <= COVER_PROBES:
-        found, found_at, found_normal = front_hit_distance(geo, origin, probe_direction(cast, d, n, t))
+        found, found_at, found_normal = front_hit(geo, origin, probe_direction(cast, d, n, t))
         if cast == 0:
             hit = found
             distance = found_at

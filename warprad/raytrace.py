@@ -91,8 +91,14 @@ def patch_point(geo: PatchGeometry, i: int, u: float, v: float):
 
 @wp.func
 def front_hit_distance(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3):
-    """(the patch whose front the ray hits first, or RAY_ESCAPED / RAY_BLOCKED; hit distance; the surface
-    normal there: the patch's, or for a cluster its hit member triangle's)."""
+    """(the patch whose front the ray hits first, or RAY_ESCAPED / RAY_BLOCKED; hit distance)."""
+    hit, distance, normal = front_hit(geo, origin, d)
+    return hit, distance
+
+
+@wp.func
+def front_hit(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3):
+    """``front_hit_distance`` and the surface normal there: the patch's, or for a cluster its hit member triangle's."""
     query = wp.mesh_query_ray(geo.mesh, origin, d, geo.max_distance)
     hit = RAY_ESCAPED
     distance = float(0.0)
