@@ -6,8 +6,13 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from warprad.errors import WarpradError
-from warprad.formfactors import FormFactors
-from warprad.solver import form_factor_product, solve_gauss_seidel, solve_radiosity
+from warprad.settings import BakeSettings
+from warprad.solver import solve_radiosity
+from warprad.sparse import FormFactors, form_factor_product
+
+
+def solve_gauss_seidel(ff, rho, emission, **settings):
+    return solve_radiosity(ff, rho, emission, BakeSettings(**settings))
 
 
 def random_system(n=60, channels=3, seed=1, rho_max=0.95):
@@ -16,8 +21,15 @@ def random_system(n=60, channels=3, seed=1, rho_max=0.95):
     np.fill_diagonal(dense, 0.0)
     dense /= np.maximum(dense.sum(axis=1, keepdims=True), 1e-12) / rng.uniform(0.5, 1.0, (n, 1))
     csr = scipy.sparse.csr_matrix(dense.astype(np.float32))
-    ff = FormFactors(csr.indptr.astype(np.int64), csr.indices.astype(np.int32), csr.data.astype(np.float32),
-                     np.zeros(n, np.float32), np.zeros(n, np.float32), 0, 0)
+    ff = FormFactors(
+        csr.indptr.astype(np.int64),
+        csr.indices.astype(np.int32),
+        csr.data.astype(np.float32),
+        np.zeros(n, np.float32),
+        np.zeros(n, np.float32),
+        0,
+        0,
+    )
     rho = rng.uniform(0.1, rho_max, (n, channels))
     emission = rng.uniform(0, 1, (n, channels)) * (rng.random((n, 1)) < 0.3)
     return ff, csr, rho, emission
@@ -38,7 +50,7 @@ def test_gauss_seidel_matches_direct_solve():
 @pytest.mark.parametrize("method, omega", [("gauss-seidel", 1.0), ("sor", 1.3), ("jacobi", 1.0)])
 def test_every_method_and_channel_count_matches_direct_solve(method, omega, channels):
     ff, csr, rho, emission = random_system(channels=channels, seed=4)
-    result = solve_radiosity(ff, rho, emission, 1e-11, method=method, omega=omega)
+    result = solve_radiosity(ff, rho, emission, BakeSettings(tolerance=1e-11, solver=method, sor_omega=omega))
     for c in range(channels):
         system = scipy.sparse.identity(ff.count) - scipy.sparse.diags(rho[:, c]) @ csr.astype(np.float64)
         direct = scipy.sparse.linalg.spsolve(system.tocsc(), emission[:, c])
@@ -48,13 +60,13 @@ def test_every_method_and_channel_count_matches_direct_solve(method, omega, chan
 @pytest.mark.parametrize("shape", [(60,), (60, 1), (60, 3)])
 def test_form_factor_product_is_the_float64_matrix_product(monkeypatch, shape):
     """On one thread and on the CPU's threads (the threshold lowered so that a small F is split)."""
-    from warprad import solver
+    from warprad import sparse
 
     ff, csr, _, _ = random_system(seed=7)
     x = np.random.default_rng(2).random(shape)
     expected = csr.astype(np.float64) @ x
     np.testing.assert_allclose(form_factor_product(ff, x), expected, rtol=1e-12)
-    monkeypatch.setattr(solver, "PARALLEL_RESIDUAL_LINKS", 1)
+    monkeypatch.setattr(sparse, "PARALLEL_ROW_LINKS", 1)
     product = form_factor_product(ff, x)
     assert product.shape == shape
     np.testing.assert_allclose(product, expected, rtol=1e-12)
@@ -101,8 +113,15 @@ def test_progressive_refinement_solves_the_shooting_system():
     sym /= sym.sum(axis=1).max() / area.min()  # A_i F_ij = sym_ij keeps every row sum below 1
     dense = sym / area[:, None]
     csr = scipy.sparse.csr_matrix(dense.astype(np.float32))
-    ff = FormFactors(csr.indptr.astype(np.int64), csr.indices.astype(np.int32), csr.data.astype(np.float32),
-                     np.zeros(n, np.float32), np.zeros(n, np.float32), 0, 0)
+    ff = FormFactors(
+        csr.indptr.astype(np.int64),
+        csr.indices.astype(np.int32),
+        csr.data.astype(np.float32),
+        np.zeros(n, np.float32),
+        np.zeros(n, np.float32),
+        0,
+        0,
+    )
     rho = np.full((n, 1), 0.8)
     emission = (rng.random((n, 1)) < 0.2).astype(float)
     shot = solve_progressive(ff, rho, emission, area, tolerance=1e-10)
