@@ -2,6 +2,7 @@
 
 import argparse
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -65,6 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the sparse patch form factors, patch areas and patch -> face map (numpy .npz)")
     p.add_argument("--resolution", type=int, default=512, help="preview width in pixels")
     p.add_argument("--device", default=d.device, help="Warp device for the kernels, e.g. cpu or cuda:0")
+    p.add_argument("--max-memory", type=float, default=None, metavar="GB",
+                   help="refuse, before allocating, a bake estimated to need more memory than this (GB, 1e9 bytes); "
+                   "default: 80 %% of the memory available when the bake starts")
+    p.add_argument("--strict", action="store_true",
+                   help="make USD composition problems (missing references, payloads, sublayers, assets) errors, not warnings")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress or summary")
     p.add_argument("--precompile", action="store_true",
                    help="compile every kernel into Warp's kernel cache (WARP_CACHE_PATH) and exit, e.g. when building a "
@@ -73,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _settings(args) -> BakeSettings:
-    for name in ("patch_size", "patch_size_rel", "tolerance", "refine_threshold", "link_threshold"):
+    for name in ("patch_size", "patch_size_rel", "tolerance", "refine_threshold", "link_threshold", "max_memory"):
         value = getattr(args, name)
         if value is not None and not value > 0:
             raise WarpradError(None, f"--{name.replace('_', '-')} must be > 0")
@@ -91,6 +97,7 @@ def _settings(args) -> BakeSettings:
         tolerance=args.tolerance, max_iterations=args.max_iterations, seed=args.seed, time=args.time,
         crease_angle_deg=args.crease_angle, device=args.device, solver=args.solver, sor_omega=args.sor_omega,
         coarse_correction=not args.no_coarse_correction, solver_precision=args.solver_precision,
+        max_memory_gb=args.max_memory, strict=args.strict,
     )
 
 
@@ -134,44 +141,68 @@ class _Progress:
         self.stream.flush()
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread like Ctrl-C, so that the same clean-up runs."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated(signum)
+
+
+def _install_signal_handlers() -> dict:
+    """SIGTERM and SIGHUP raise :class:`Terminated` (unless ignored, as under nohup); returns the old handlers."""
+    previous = {}
+    for name in ("SIGTERM", "SIGHUP"):
+        signum = getattr(signal, name, None)
+        if signum is None or signal.getsignal(signum) == signal.SIG_IGN:
+            continue
+        previous[signum] = signal.signal(signum, _raise_terminated)
+    return previous
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    previous = _install_signal_handlers()
     try:
         return _run(args)
     except WarpradError as exc:
         print(f"warprad: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("warprad: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # outputs not yet renamed into place are removed on the way here
+        signum = getattr(exc, "signum", signal.SIGINT)
+        print(f"warprad: interrupted ({signal.Signals(signum).name}); nothing was written", file=sys.stderr)
+        return 128 + signum
     except Exception as exc:  # an unforeseen failure still gets one line, unless debugging
         if os.environ.get("WARPRAD_DEBUG"):
             raise
         print(f"warprad: internal error: {type(exc).__name__}: {exc} (set WARPRAD_DEBUG=1 for a traceback)", file=sys.stderr)
         return 1
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def _run(args) -> int:
     from .pipeline import bake, print_summary
-    from .usd_out import check_output_path
+    from .usd_out import output_targets
 
     settings = _settings(args)
     if args.precompile:
         return _precompile(settings.device, args.quiet)
     stage, output, preview = _paths(args)
-    check_output_path(output, stage if stage.exists() else None)
-    if preview is not None:
-        check_output_path(preview, stage if stage.exists() else None)
-    if args.export_form_factors:
-        check_output_path(args.export_form_factors, stage if stage.exists() else None)
+    output_targets(output, preview, args.export_form_factors, stage)  # refused now, not after the bake
     progress = None if args.quiet else _Progress(sys.stderr)
     result = bake(stage, settings, progress=progress)
     for warning in result.scene.warnings:
         print(f"warprad: warning: {stage}: {warning}", file=sys.stderr)
-    result.write(output, preview, refined_mesh=args.refined_mesh, resolution=args.resolution)
-    if args.export_form_factors:
-        result.export_form_factors(args.export_form_factors)
+    result.write(output, preview, refined_mesh=args.refined_mesh, resolution=args.resolution,
+                 form_factors_path=args.export_form_factors)
     if not args.quiet:
         print_summary(result)
-        print(f"wrote              {output}" + (f" and {preview}" if preview else ""))
+        written = [str(p) for p in (output, preview, args.export_form_factors) if p]
+        print(f"wrote              {', '.join(written)}")
     return 0

@@ -52,6 +52,9 @@ RAYS_PER_LAUNCH = 1 << 18
 # the energy imbalance of a decal lying on a floor went from 0.57 % to 1.47 %.
 BVH_LEAF_SIZE = 4
 ROW_SUM_BLOCK_LINKS = 1 << 20  # links per block of FormFactors.row_sums: an 8 MB float64 temporary
+# Rays start this fraction of the scene diagonal off their patch: scene-relative, well above the float32
+# rounding of centred coordinates (~6e-8 x diagonal).
+RAY_OFFSET_REL = 1e-5
 
 
 @dataclass
@@ -288,8 +291,7 @@ class RayScene:
         self.mesh = wp.Mesh(points=self.points, indices=wp.array(np.arange(3 * len(ray_triangles), dtype=np.int32), device=self.device),
                             bvh_leaf_size=BVH_LEAF_SIZE)
         self.count = patches.count
-        # Scene-relative, well above float32 rounding of centred coordinates (~6e-8 * diagonal).
-        self.ray_offset = 1e-5 * self.diagonal
+        self.ray_offset = RAY_OFFSET_REL * self.diagonal
         self.max_distance = 4.0 * self.diagonal
         corners = local[patches.corners]
         twin = patches.twin if patches.twin is not None else np.full(patches.count, -1)

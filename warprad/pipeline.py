@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import warp as wp
 
-from . import direct, formfactors, noise, preview, sky, solver
+from . import direct, formfactors, noise, preflight, preview, sky, solver
 from .errors import WarpradError
 from .formfactors import FormFactors, RayScene, compute_form_factors, drop_small_links
 from .interpolate import face_values, source_point_values, vertex_radiosity
@@ -55,11 +55,12 @@ class BakeResult:
     timings_s: dict = field(default_factory=dict)
     summary: dict = field(default_factory=dict)
 
-    def write(self, output_path, preview_path=None, refined_mesh=False, resolution=512):
-        """Write the USD layer (and the PNG preview), each whole or not at all."""
+    def write(self, output_path, preview_path=None, refined_mesh=False, resolution=512, form_factors_path=None):
+        """Write the USD layer (and the PNG preview, and the form factors as by :meth:`export_form_factors`):
+        all of them, each whole, or none (warprad.files)."""
         from .usd_out import write_outputs
 
-        write_outputs(self, output_path, preview_path, refined_mesh, resolution)
+        write_outputs(self, output_path, preview_path, refined_mesh, resolution, form_factors_path)
 
 
     def face_form_factors(self):
@@ -89,9 +90,14 @@ class BakeResult:
         ``covered`` (buried fraction; rows are per visible area) per patch, and
         ``meters_per_unit``. Written whole or not at all.
         """
-        import io
+        from .files import write_atomic
 
-        from .usd_out import _write_atomic
+        npz = self.form_factors_npz()
+        write_atomic(path, lambda f: f.write(npz), "form factors")
+
+    def form_factors_npz(self) -> bytes:
+        """The bytes :meth:`export_form_factors` writes."""
+        import io
 
         ff, p = self.form_factors, self.patches
         arrays = {
@@ -103,7 +109,7 @@ class BakeResult:
         }
         buffer = io.BytesIO()
         np.savez_compressed(buffer, **arrays)
-        _write_atomic(path, lambda f: f.write(buffer.getvalue()))
+        return buffer.getvalue()
 
 
 class _Timer:
@@ -138,11 +144,9 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     """
     settings = replace(settings or BakeSettings(), **overrides)
     timer = _Timer()
+    budget = preflight.memory_budget_bytes(settings.max_memory_gb)
     with timer.stage("read_usd"):
-        scene = read_scene(stage_or_path, settings.time)
-    with timer.stage("kernel_load"):
-        device = init_warp(settings.device)
-        load_kernels(device)
+        scene = read_scene(stage_or_path, settings.time, settings.strict, budget)
     patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
     if not patch_size > 0:
         raise WarpradError(scene.source_path, "the scene has no extent (all points coincide)")
@@ -150,10 +154,17 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         raise WarpradError(scene.source_path, f"unknown form-factor method '{settings.form_factors}' (choose from rays, analytic)")
     if settings.sampler not in SAMPLERS:
         raise WarpradError(scene.source_path, f"unknown sampler '{settings.sampler}' (choose from {', '.join(SAMPLERS)})")
+    preflight.check_float32_range(scene, formfactors.RAY_OFFSET_REL)
+    preflight.check_bake_memory(scene, settings, patch_size, budget)
+    with timer.stage("kernel_load"):
+        device = init_warp(settings.device)
+        load_kernels(device)
     refinement = None
     if settings.refine_threshold:
         with timer.stage("refine_pilot"):
             refinement = _pilot_refinement(scene, settings, device, patch_size)
+        if refinement is not None:
+            preflight.check_bake_memory(scene, settings, patch_size, budget, refinement)
     result = _bake_patches(scene, settings, device, patch_size, refinement, timer, progress)
     result.summary["refined_faces"] = 0 if refinement is None else int((refinement > 1).sum())
     return result

@@ -34,6 +34,9 @@ class SourceMesh:
     face_vertex_indices: np.ndarray | None = None
     source_prim: str | None = None
     instancer: str | None = None
+    # Largest |coordinate| of the authored (float32) points, in the mesh's own space:
+    # their rounding step is this x float32 epsilon (warprad.preflight).
+    authored_coordinate_max: float = 0.0
 
 
 @dataclass

@@ -66,6 +66,12 @@ class BakeSettings:
     crease_angle_deg: float = 30.0
     # Warp device for the kernels ("cpu", "cuda:0", ...).
     device: str = "cpu"
+    # Memory budget in GB (1e9 bytes): a bake whose estimate (warprad.preflight) exceeds it
+    # fails before allocating. None: 80 % of the memory available when the bake starts.
+    max_memory_gb: float | None = None
+    # USD composition problems (unresolved references, payloads, sublayers, assets) are
+    # warnings; strict makes them errors.
+    strict: bool = False
 
     def as_dict(self) -> dict:
         return {k: v for k, v in asdict(self).items() if v is not None}

@@ -11,8 +11,11 @@ Reflectance per face comes from the bound UsdPreviewSurface ``diffuseColor``,
 then ``primvars:displayColor``, then :data:`DEFAULT_RHO` (UsdPreviewSurface's own
 default). Reflectance outside [0, 1] is refused; above 0.999 it is clamped
 to 0.999 with a warning. Emission is ``emissiveColor`` (radiance), 0 when
-absent; negative or NaN emission is refused. ``doubleSided`` meshes reflect and
-receive on both sides.
+absent; negative or NaN emission, and emission above :data:`MAX_RADIANCE`, is refused.
+``doubleSided`` meshes reflect and receive on both sides.
+
+USD's composition errors (a sublayer, reference or payload that cannot be opened)
+become warnings naming the asset and the prim, or errors with ``strict``.
 """
 
 from pathlib import Path
@@ -22,12 +25,15 @@ import numpy as np
 import trimesh
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade
 
-from . import usd_lights, usd_textures
+from . import preflight, usd_lights, usd_textures
 from .errors import WarpradError
 from .scene import Camera, Scene, SourceMesh
 
 DEFAULT_RHO = (0.18, 0.18, 0.18)
 MAX_RHO = 0.999  # rho = 1 makes (I - rho F) singular in a closed scene
+# Radiosity is at most emission / (1 - max rho) (F's rows sum to <= 1), so emission up to
+# this keeps every output radiance within float32 (the layer's color3f).
+MAX_RADIANCE = float(np.finfo(np.float32).max) * (1.0 - MAX_RHO)
 BAKED_PURPOSES = (UsdGeom.Tokens.default_, UsdGeom.Tokens.render)
 
 
@@ -39,27 +45,59 @@ def open_stage(path) -> Usd.Stage:
         raise WarpradError(path, "not a file")
     if not Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".") or "none"):
         raise WarpradError(path, f"not a USD file (unknown extension '{path.suffix}')")
-    try:
-        stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
-    except Tf.ErrorException as exc:
-        raise WarpradError(path, f"cannot read USD: {_first_line(exc)}") from None
+    with Tf.DiagnosticTrap() as trap:  # USD's own warnings become the reader's (see composition_warnings)
+        try:
+            stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
+        except Tf.ErrorException as exc:
+            trap.Clear()
+            raise WarpradError(path, f"cannot read USD: {usd_error_reason(exc)}") from None
+        trap.Clear()
     if stage is None:
         raise WarpradError(path, "cannot read USD")
     return stage
 
 
-def _first_line(exc: Exception) -> str:
-    text = " ".join(str(exc).split())
+def usd_error_reason(exc: Exception) -> str:
+    """The first error's own text from a Tf.ErrorException, not the C++ function that raised it."""
+    reasons = [" ".join(str(getattr(e, "commentary", "")).split()) for e in exc.args]
+    reasons = [r for r in reasons if r]
+    text = reasons[0] if reasons else " ".join(str(exc).split())
     return text[:300]
 
 
-def read_scene(stage_or_path, time: float | None = None) -> Scene:
+def composition_problems(stage: Usd.Stage) -> list[str]:
+    """USD's composition errors (missing or unreadable sublayers, references, payloads), one line each."""
+    problems = []
+    for error in stage.GetCompositionErrors():
+        text = " ".join(str(error).split())
+        site = getattr(error, "rootSite", None)
+        prim = str(site.path) if site is not None else ""
+        problems.append(text if not prim or prim == "/" or prim in text else f"{prim}: {text}")
+    return list(dict.fromkeys(problems))
+
+
+def read_scene(stage_or_path, time: float | None = None, strict: bool = False, memory_budget_bytes: float | None = None) -> Scene:
+    """The stage's meshes and lights as a Scene.
+
+    Composition problems are warnings, or with ``strict`` errors. With a
+    ``memory_budget_bytes`` the triangles are counted from faceVertexCounts first and a
+    stage that would not fit is refused before its points are read (warprad.preflight).
+    """
     stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
     source = stage.GetRootLayer().realPath or stage.GetRootLayer().identifier
     time_code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
-    reader = _MeshReader(source, time_code)
-    camera, dome, suns = None, None, []
+    problems = composition_problems(stage)
+    if strict and problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise WarpradError(source, f"composition error: {problems[0]}{more}")
     prototypes = _point_instancer_prototypes(stage)
+    if memory_budget_bytes is not None:
+        triangles = preflight.triangle_count(_meshes_to_count(stage, prototypes, time_code))
+        preflight.check_memory(source, f"reading {triangles} triangles", preflight.read_bytes(triangles), memory_budget_bytes,
+                               "bake a part of the stage (a smaller asset or a variant)")
+    reader = _MeshReader(source, time_code)
+    reader.warnings.extend(f"composition: {p}; the bake is missing what it would bring in" for p in problems)
+    camera, dome, suns = None, None, []
     walk = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()))
     for prim in walk:
         if prim.GetPath() in prototypes:
@@ -78,6 +116,9 @@ def read_scene(stage_or_path, time: float | None = None) -> Scene:
             camera = read_camera(UsdGeom.Camera(prim), reader.xform_cache, time_code)
     if not any(m.output != "light" for m in reader.meshes):
         raise WarpradError(source, "the stage has no visible meshes to bake")
+    if reader.baked_triangles == 0:
+        raise WarpradError(source, "the stage's meshes have no polygon of three or more vertices that is not a hole: "
+                                   "nothing to bake")
     scene = reader.finish()
     scene.meters_per_unit = float(UsdGeom.GetStageMetersPerUnit(stage))
     scene.up_axis = str(UsdGeom.GetStageUpAxis(stage))
@@ -87,6 +128,26 @@ def read_scene(stage_or_path, time: float | None = None) -> Scene:
     if not np.any(scene.face_emission > 0) and dome is None and not suns:
         scene.warnings.append("the stage has no emissive surface or light: the bake is black")
     return scene
+
+
+def _meshes_to_count(stage, prototypes, time_code):
+    """(UsdGeom.Mesh, time code, copies) for the memory estimate: every mesh as drawn, visible or not."""
+    walk = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()))
+    for prim in walk:
+        if prim.GetPath() in prototypes:
+            walk.PruneChildren()
+        elif prim.IsA(UsdGeom.Mesh):
+            yield UsdGeom.Mesh(prim), time_code, 1
+        elif prim.IsA(UsdGeom.PointInstancer):
+            instancer = UsdGeom.PointInstancer(prim)
+            targets = instancer.GetPrototypesRel().GetForwardedTargets()
+            indices = np.asarray(instancer.GetProtoIndicesAttr().Get(time_code) or [], dtype=np.int64)
+            uses = np.bincount(indices[(indices >= 0) & (indices < len(targets))], minlength=len(targets))
+            for target, copies in zip(targets, uses):
+                for inner in Usd.PrimRange(stage.GetPrimAtPath(target), Usd.TraverseInstanceProxies()):
+                    if copies and inner.IsA(UsdGeom.Mesh):
+                        yield UsdGeom.Mesh(inner), time_code, int(copies)
+            walk.PruneChildren()
 
 
 def _point_instancer_prototypes(stage) -> set:
@@ -129,6 +190,7 @@ class _MeshReader:
         self.warnings: list[str] = []
         self.point_total = 0
         self.face_total = 0
+        self.baked_triangles = 0  # of meshes, lights not counted
 
     def fail(self, prim_path, message):
         raise WarpradError(self.source, f"{prim_path}: {message}")
@@ -143,7 +205,9 @@ class _MeshReader:
             return
         if not np.all(np.isfinite(points)):
             self.fail(path, "points contain NaN or Inf")
-        if counts.sum() != indices.size or np.any(counts < 0):
+        if np.any(counts < 0):
+            self.fail(path, f"faceVertexCounts has a negative count ({int(counts.min())}) at face {int(np.argmax(counts < 0))}")
+        if counts.sum() != indices.size:
             self.fail(path, f"faceVertexCounts sum to {counts.sum()} but there are {indices.size} faceVertexIndices")
         if indices.size and (indices.min() < 0 or indices.max() >= len(points)):
             self.fail(path, f"faceVertexIndices out of range (mesh has {len(points)} points)")
@@ -159,6 +223,7 @@ class _MeshReader:
             label or str(path), self.face_total, len(counts), self.point_total, len(points),
             UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("displayColor").IsIndexed(), output, tuple(instance_roots),
         )
+        info.authored_coordinate_max = float(np.abs(points).max()) if points.size else 0.0
         if output == "instance":
             info.face_vertex_counts, info.face_vertex_indices, info.source_prim = counts, indices, str(path)
         self._append(info, points, world, counts, indices, left_handed, _hole_mask(mesh, counts, self.time_code),
@@ -182,6 +247,7 @@ class _MeshReader:
         self.emission.append(emission)
         self.double_sided.append(np.full(len(counts), double_sided))
         if info.output != "light":
+            self.baked_triangles += len(tris)
             self._warn_degenerate(info.prim_path, points_world, tris, tri_face, len(counts))
         self.point_total += len(points)
         self.face_total += len(counts)
@@ -214,11 +280,17 @@ class _MeshReader:
         for name in usd_lights.ignored_attributes(prim):
             self.warnings.append(f"{path}: '{name}' is not honoured by radiosity and is ignored")
         world = np.array(self.xform_cache.GetLocalToWorldTransform(prim), dtype=np.float64)
-        radiance = usd_lights.light_radiance(prim, self.time_code)
+        try:
+            usd_lights.check_light_inputs(prim, self.time_code)
+        except ValueError as exc:
+            self.fail(path, str(exc))
+        radiance = self._check_radiance(usd_lights.light_radiance(prim, self.time_code), path)
         if prim.IsA(UsdLux.DomeLight):
-            return radiance if dome is None else dome + radiance
+            return radiance if dome is None else self._check_radiance(dome + radiance, path)
         if prim.IsA(UsdLux.DistantLight):
-            suns.append(usd_lights.distant_light(prim, world, self.time_code))
+            sun = usd_lights.distant_light(prim, world, self.time_code)
+            self._check_radiance(sun.irradiance, path)
+            suns.append(sun)
             return dome
         if not any(prim.IsA(t) for t in usd_lights.AREA_LIGHTS):
             self.warnings.append(f"{path}: light type {prim.GetTypeName()} is not supported and is ignored")
@@ -226,6 +298,7 @@ class _MeshReader:
         points, counts, indices = usd_lights.area_light_polygons(prim, self.time_code)
         if usd_lights.normalize_enabled(prim, self.time_code):
             radiance = radiance / max(usd_lights.polygon_area(points @ world[:3, :3], counts, indices), 1e-300)
+            self._check_radiance(radiance, path)
         info = SourceMesh(str(path), self.face_total, len(counts), self.point_total, len(points), output="light")
         self._append(info, points, world, counts, indices, False, None, np.zeros((len(counts), 3)),
                      self._check_emission(np.tile(radiance, (len(counts), 1)), path), False)
@@ -248,7 +321,20 @@ class _MeshReader:
     def _check_emission(self, emission, path):
         if not np.all(np.isfinite(emission)) or np.any(emission < 0):
             self.fail(path, "emissiveColor must be finite and >= 0")
+        if np.any(emission > MAX_RADIANCE):
+            self.fail(path, f"emission {emission.max():.3g} is above {MAX_RADIANCE:.3g}, where the radiosity "
+                            "(up to emission / (1 - 0.999)) would overflow the float32 outputs")
         return emission
+
+    def _check_radiance(self, radiance, path):
+        """A light's radiance (or a sun's irradiance) must be finite, >= 0 and within MAX_RADIANCE."""
+        with np.errstate(invalid="ignore"):
+            if not np.all(np.isfinite(radiance)) or np.any(radiance > MAX_RADIANCE):
+                self.fail(path, f"the light's radiance (intensity x 2^exposure x color) is {_show_rgb(radiance)}, not "
+                                f"finite or above {MAX_RADIANCE:.3g}, where the radiosity would overflow the float32 outputs")
+            if np.any(radiance < 0):
+                self.fail(path, f"the light's radiance is negative ({_show_rgb(radiance)})")
+        return radiance
 
     def finish(self) -> Scene:
         return Scene(
@@ -264,6 +350,10 @@ class _MeshReader:
             textures=self.textures,
             warnings=self.warnings,
         )
+
+
+def _show_rgb(values) -> str:
+    return "(" + ", ".join(f"{v:.3g}" for v in np.asarray(values, dtype=np.float64).reshape(-1)) + ")"
 
 
 def _hole_mask(mesh, counts, time_code) -> np.ndarray:

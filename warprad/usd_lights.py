@@ -15,6 +15,13 @@ x blackbody(colorTemperature) when enableColorTemperature, x inputs:diffuse):
   intensity x 2^exposure x color directly when ``normalize`` is on. Patches see
   it through shadow rays.
 
+Refused (warprad.usd_in turns the ValueError of :func:`check_light_inputs` into an error
+naming the stage and the prim): a NaN or infinite ``intensity``, ``exposure``, ``diffuse``,
+``color``, ``colorTemperature``, ``angle`` or size; a negative intensity, diffuse, colour
+channel or size; a colour temperature <= 0; an ``angle`` outside [0, 180] degrees.
+A negative ``exposure`` is a dimmer light (2^exposure), not an error. The reader also
+refuses a resulting radiance that is not finite or exceeds what float32 outputs can hold.
+
 Ignored, with a warning when authored: textures (``inputs:texture:file``),
 shaping (cone, focus, IES), ``treatAsPoint``/``treatAsLine``, shadow controls,
 light filters and ``inputs:specular`` (radiosity is diffuse only).
@@ -45,12 +52,48 @@ def is_light(prim: Usd.Prim) -> bool:
     return prim.HasAPI(UsdLux.LightAPI) or any(prim.IsA(t) for t in AREA_LIGHTS + (UsdLux.DomeLight, UsdLux.DistantLight))
 
 
+def check_light_inputs(prim: Usd.Prim, time_code):
+    """Raise ValueError naming the first authored input no light can have (see the module docstring)."""
+    light = UsdLux.LightAPI(prim)
+    checks = [(light.GetIntensityAttr(), 0.0, math.inf), (light.GetExposureAttr(), -math.inf, math.inf),
+              (light.GetDiffuseAttr(), 0.0, math.inf), (light.GetColorAttr(), 0.0, math.inf)]
+    if _get(light.GetEnableColorTemperatureAttr(), time_code, False):
+        checks.append((light.GetColorTemperatureAttr(), math.ulp(0.0), math.inf))
+    if prim.IsA(UsdLux.DistantLight):
+        checks.append((UsdLux.DistantLight(prim).GetAngleAttr(), 0.0, 180.0))
+    for schema, names in ((UsdLux.RectLight, ("Width", "Height")), (UsdLux.DiskLight, ("Radius",)),
+                          (UsdLux.SphereLight, ("Radius",)), (UsdLux.CylinderLight, ("Radius", "Length"))):
+        if prim.IsA(schema):
+            checks += [(getattr(schema(prim), f"Get{name}Attr")(), 0.0, math.inf) for name in names]
+    for attr, lowest, highest in checks:
+        value = _get(attr, time_code, None)
+        if value is None:
+            continue
+        values = np.asarray(value, dtype=np.float64).reshape(-1)
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"{attr.GetName()} must be finite (it is {_show(value)})")
+        if np.any(values < lowest) or np.any(values > highest):
+            bound = f"within [{lowest:g}, {highest:g}]" if math.isfinite(highest) else (">= 0" if lowest == 0 else "> 0")
+            raise ValueError(f"{attr.GetName()} must be {bound} (it is {_show(value)})")
+
+
+def _get(attr, time_code, default):
+    return attr.Get(time_code) if attr and attr.HasValue() else default
+
+
+def _show(value) -> str:
+    return f"{value:g}" if isinstance(value, (int, float)) else "(" + ", ".join(f"{v:g}" for v in value) + ")"
+
+
 def light_radiance(prim: Usd.Prim, time_code) -> np.ndarray:
+    """RGB radiance of the light's inputs (float64; inf or NaN where exposure overflows, for the caller to refuse)."""
     light = UsdLux.LightAPI(prim)
     get = lambda attr, default: attr.Get(time_code) if attr and attr.HasValue() else default  # noqa: E731
-    radiance = get(light.GetIntensityAttr(), 1.0) * 2.0 ** get(light.GetExposureAttr(), 0.0)
+    exposure = get(light.GetExposureAttr(), 0.0)
+    radiance = get(light.GetIntensityAttr(), 1.0) * (2.0 ** exposure if exposure < 1024 else math.inf)
     radiance *= get(light.GetDiffuseAttr(), 1.0)
-    rgb = np.asarray(get(light.GetColorAttr(), (1.0, 1.0, 1.0)), dtype=np.float64) * radiance
+    with np.errstate(over="ignore", invalid="ignore"):
+        rgb = np.asarray(get(light.GetColorAttr(), (1.0, 1.0, 1.0)), dtype=np.float64) * radiance
     if get(light.GetEnableColorTemperatureAttr(), False):
         rgb = rgb * np.asarray(UsdLux.BlackbodyTemperatureAsRgb(get(light.GetColorTemperatureAttr(), 6500.0)))
     return rgb

@@ -17,13 +17,13 @@ baked proxy gets ``instanceable = false`` in this layer and the overs land on
 the now-real prims. Each PointInstancer instance is written as its own
 world-space Mesh under ``/WarpradInstances`` (customData names the prototype
 mesh and the instancer) and the PointInstancer is made invisible. UsdLux
-lights get no primvars. Each file is written
-to a temporary file beside its target and renamed: whole or not at all.
+lights get no primvars. The layer, the preview and the form factors of a bake are
+written as one transaction (warprad.files): each to a temporary beside its target,
+all renamed into place once all are written, or none.
 """
 
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +32,7 @@ from pxr import Sdf, Vt
 
 from . import __version__
 from .errors import WarpradError
+from .files import OutputTransaction, check_outputs
 from .patches import corner_attribute
 
 RADIOSITY_DOC = (
@@ -50,64 +51,32 @@ REFINED_ROOT = "/WarpradRefined"
 INSTANCES_ROOT = "/WarpradInstances"
 
 
-def check_output_path(output_path, source_path):
-    out = Path(output_path)
-    if source_path and out.resolve() == Path(source_path).resolve():
-        raise WarpradError(out, "output path is the input file; choose another -o")
-    folder = out.resolve().parent
-    if not folder.is_dir():
-        raise WarpradError(out, "output folder does not exist")
-    if out.is_dir():
-        raise WarpradError(out, "output path is a folder")
-    try:  # find out before the bake, not after it, that nothing can be written here
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as exc:
-        raise WarpradError(out, f"cannot write: {exc.strerror}") from None
+def output_targets(output_path, preview_path=None, form_factors_path=None, source_path=None) -> dict:
+    """Check a bake's outputs before it starts (warprad.files): ``{label: OutputTarget}``."""
+    return check_outputs({"output": output_path, "preview": preview_path, "form factors": form_factors_path}, source_path)
 
 
-def write_outputs(result, output_path, preview_path=None, refined_mesh=False, resolution=512):
+def write_outputs(result, output_path, preview_path=None, refined_mesh=False, resolution=512, form_factors_path=None):
+    """Write the layer, the preview and the form factors as one transaction: all of them or none."""
     import time
 
     from .preview import render_preview
 
-    source = result.scene.source_path
-    check_output_path(output_path, source)
-    if preview_path is not None:
-        check_output_path(preview_path, source)
+    targets = output_targets(output_path, preview_path, form_factors_path, result.scene.source_path)
     start = time.perf_counter()
     image = render_preview(result, resolution) if preview_path is not None else None
     result.timings_s["preview"] = time.perf_counter() - start
     start = time.perf_counter()
     text = build_layer(result, output_path, refined_mesh).ExportToString()
-    _write_atomic(output_path, lambda f: f.write(text.encode()))
-    if image is not None:
-        _write_atomic(preview_path, lambda f: Image.fromarray(image).save(f, format="PNG"))
+    with OutputTransaction() as transaction:
+        transaction.add(targets["output"], lambda f: f.write(text.encode()))
+        if image is not None:
+            transaction.add(targets["preview"], lambda f: Image.fromarray(image).save(f, format="PNG"))
+        if form_factors_path is not None:
+            npz = result.form_factors_npz()
+            transaction.add(targets["form factors"], lambda f: f.write(npz))
+        transaction.commit()
     result.timings_s["write"] = time.perf_counter() - start
-
-
-def _write_atomic(path, write):
-    path = Path(path)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.resolve().parent)
-    except OSError as exc:
-        raise WarpradError(path, f"cannot write: {exc.strerror}") from None
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise WarpradError(path, f"cannot write: {exc.strerror}") from None
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def build_layer(result, output_path, refined_mesh=False) -> Sdf.Layer:
