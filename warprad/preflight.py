@@ -7,8 +7,9 @@ default 80 % of the machine's available memory). The estimate is a linear model 
   about one point per two triangles), the triangles counted from ``faceVertexCounts`` alone
   (sum of max(count - 2, 0)) before the points and indices are read;
 - baking: ``BYTES_PER_PATCH`` x patches + ``BYTES_PER_LINK`` x links, the patches counted as
-  make_patches will cut them (each face's subdivision count k from its longest edge,
-  k^2 patches per triangle, twice for doubleSided faces) and the links bounded by
+  make_patches grids them (each face's subdivision count k from its longest edge,
+  k^2 patches per triangle, twice for doubleSided faces; an upper estimate, as faces meshed
+  anew get fewer) and the links bounded by
   patches x min(rays per patch, patches) (a row holds at most one link per ray).
 
 The coefficients are measured peak resident sizes above the interpreter's own, rounded
@@ -80,7 +81,8 @@ def bake_bytes(patches: float, rays_per_patch: int) -> float:
 
 
 def patch_count(scene, patch_size: float, refinement=None) -> float:
-    """Patches make_patches cuts at ``patch_size`` (float: it may exceed int64 for absurd sizes)."""
+    """An upper estimate of the patches make_patches cuts at ``patch_size``: each triangle's k^2 grid
+    (faces warprad.polygons meshes anew get fewer). A float: it may exceed int64 for absurd sizes."""
     tri_pos = scene.points[scene.triangles]
     edges = np.linalg.norm(tri_pos - np.roll(tri_pos, 1, axis=1), axis=2).max(axis=1)
     face_edge = np.zeros(scene.face_count)

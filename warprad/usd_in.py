@@ -69,10 +69,10 @@ def composition_problems(stage: Usd.Stage) -> list[str]:
     """USD's composition errors (missing or unreadable sublayers, references, payloads), one line each."""
     problems = []
     for error in stage.GetCompositionErrors():
-        text = " ".join(str(error).split())
+        text = " ".join(str(error).split()).removesuffix(".").removesuffix("; skipping")
         site = getattr(error, "rootSite", None)
         prim = str(site.path) if site is not None else ""
-        problems.append(text if not prim or prim == "/" or prim in text else f"{prim}: {text}")
+        problems.append(text if prim in ("", "/") else f"{prim}: {text}")
     return list(dict.fromkeys(problems))
 
 
@@ -96,7 +96,7 @@ def read_scene(stage_or_path, time: float | None = None, strict: bool = False, m
         preflight.check_memory(source, f"reading {triangles} triangles", preflight.read_bytes(triangles), memory_budget_bytes,
                                "bake a part of the stage (a smaller asset or a variant)")
     reader = _MeshReader(source, time_code)
-    reader.warnings.extend(f"composition: {p}; the bake is missing what it would bring in" for p in problems)
+    reader.warnings.extend(f"composition: {p} (the bake leaves out what it would bring in)" for p in problems)
     camera, dome, suns = None, None, []
     walk = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()))
     for prim in walk:
@@ -313,7 +313,8 @@ class _MeshReader:
         if flat:
             self.warnings.append(f"{path}: {flat} face(s) have zero area; they get values but exchange no light")
         welded = trimesh.Trimesh(points, tris, process=False, validate=False)
-        welded.merge_vertices()
+        with np.errstate(invalid="ignore"):  # trimesh rounds coordinates to int64, which huge scenes overflow
+            welded.merge_vertices()
         if not welded.is_winding_consistent:
             self.warnings.append(f"{path}: neighbouring faces wind in opposite directions (flipped normals?); "
                                  "each face is lit on its front side only")
