@@ -392,9 +392,11 @@ def test_a_stage_too_big_to_read_fails_before_its_points_are_read(tmp_path, capf
     mesh.CreatePointsAttr([Gf.Vec3f(0, 0, 0)])
     stage.GetRootLayer().Save()
     monkeypatch.setattr("warprad.usd_in._MeshReader.add", lambda *a, **k: pytest.fail("read a mesh"))
-    line = assert_refused(capfd, [tmp_path / "big.usdc", "--max-memory", "0.01"], f"reading {2 * n * n} triangles", tmp_path)
-    assert f"would need about {2 * n * n * preflight.READ_BYTES_PER_TRIANGLE / 1e9:.3g} GB" in line
-    assert "over the 0.01 GB budget (--max-memory)" in line
+    line = assert_refused(capfd, [tmp_path / "big.usdc", "--max-memory", "0.1", "--rays-per-patch", "64"],
+                          f"{2 * n * n} triangles (one patch each at least, 64 rays per patch)", tmp_path)
+    triangles = 2 * n * n  # at least one patch each: read, patch and 64 links per triangle
+    needed = triangles * (preflight.READ_BYTES_PER_TRIANGLE + preflight.BYTES_PER_PATCH + 64 * preflight.BYTES_PER_LINK)
+    assert f"would need about {needed / 1e9:.3g} GB" in line and "over the 0.1 GB budget (--max-memory)" in line
 
 
 def test_the_patch_estimate_bounds_the_bake_it_predicts(tmp_path):
@@ -490,9 +492,10 @@ def test_a_file_that_is_not_usd_reports_the_reason(tmp_path, capfd):
 
 # ---- 12: mesh order ----
 
-def test_mesh_order_changes_values_only_within_the_solver_tolerance(tmp_path):
-    """Rays are keyed per patch, so reversing the prims changes only the Gauss-Seidel order: B agrees to
-    the tolerance's order at the default and to rounding at 1e-12 (docs/input-errors.md)."""
+def test_mesh_order_changes_values_only_within_the_solvers_error_bound(tmp_path):
+    """Rays are keyed per patch, so reversing the prims changes only the Gauss-Seidel order: the two answers
+    differ by no more than the sum of the two solves' relative error bounds (measured: 9e-8 of max B at the
+    default tolerance, bounds 6e-6 each; 3e-14 at 1e-12), as docs/input-errors.md states."""
     walls = box_faces(n=2)
     meshes = [{"name": f"W{i}", "faces": wall, "diffuse": (0.7,) * 3, **({"emissive": (1,) * 3} if i == 0 else {})}
               for i, wall in enumerate(walls)]
@@ -500,9 +503,11 @@ def test_mesh_order_changes_values_only_within_the_solver_tolerance(tmp_path):
 
     def by_name(path, tolerance):
         result = warprad.bake(path, rays_per_patch=64, refine_threshold=None, tolerance=tolerance)
-        return {m.prim_path: result.face_radiosity[m.first_face:m.first_face + m.face_count] for m in result.scene.meshes}
+        faces = {m.prim_path: result.face_radiosity[m.first_face:m.first_face + m.face_count] for m in result.scene.meshes}
+        return faces, result.summary["solver_relative_error_bound"]
 
-    for tolerance, bound in ((1e-5, 1e-4), (1e-12, 1e-9)):
-        a, b = by_name(forward, tolerance), by_name(backward, tolerance)
-        worst = max(float(np.abs(a[k] - b[k]).max()) for k in a)
-        assert worst <= bound * max(float(np.abs(v).max()) for v in a.values()), (tolerance, worst)
+    for tolerance in (1e-5, 1e-12):
+        (a, bound_a), (b, bound_b) = by_name(forward, tolerance), by_name(backward, tolerance)
+        assert sorted(a) == sorted(b)
+        worst = max(float(np.abs(a[k] - b[k]).max()) for k in a) / max(float(np.abs(v).max()) for v in a.values())
+        assert worst <= bound_a + bound_b, (tolerance, worst, bound_a, bound_b)

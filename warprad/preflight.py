@@ -5,7 +5,9 @@ default 80 % of the machine's available memory). The estimate is a linear model 
 
 - reading: ``READ_BYTES_PER_TRIANGLE`` x triangles (points included, as a welded mesh has
   about one point per two triangles), the triangles counted from ``faceVertexCounts`` alone
-  (sum of max(count - 2, 0)) before the points and indices are read;
+  (sum of max(count - 2, 0)) before the points and indices are read; the stage is refused
+  then if reading plus a bake of one patch per triangle (the fewest there can be) would
+  not fit;
 - baking: ``BYTES_PER_PATCH`` x patches + ``BYTES_PER_LINK`` x links, the patches counted as
   make_patches grids them (each face's subdivision count k from its longest edge,
   k^2 patches per triangle, twice for doubleSided faces; an upper estimate, as faces meshed
@@ -94,6 +96,13 @@ def patch_count(scene, patch_size: float, refinement=None) -> float:
     if scene.face_double_sided is not None:
         per_triangle = per_triangle * np.where(scene.face_double_sided[scene.triangle_face], 2.0, 1.0)
     return float(per_triangle.sum())
+
+
+def check_stage_memory(source, triangles: int, rays_per_patch: int, budget_bytes: float | None):
+    """Refuse, before reading it, a stage whose triangles alone (one patch each at least) would not fit."""
+    needed = read_bytes(triangles) + bake_bytes(float(triangles), rays_per_patch)
+    check_memory(source, f"{triangles} triangles (one patch each at least, {rays_per_patch} rays per patch)", needed,
+                 budget_bytes, "bake a part of the stage (a smaller asset, a variant, a purpose) or use fewer --rays-per-patch")
 
 
 def check_bake_memory(scene, settings, patch_size: float, budget_bytes: float | None, refinement=None) -> float:

@@ -76,12 +76,13 @@ def composition_problems(stage: Usd.Stage) -> list[str]:
     return list(dict.fromkeys(problems))
 
 
-def read_scene(stage_or_path, time: float | None = None, strict: bool = False, memory_budget_bytes: float | None = None) -> Scene:
+def read_scene(stage_or_path, time: float | None = None, strict: bool = False, memory_check=None) -> Scene:
     """The stage's meshes and lights as a Scene.
 
-    Composition problems are warnings, or with ``strict`` errors. With a
-    ``memory_budget_bytes`` the triangles are counted from faceVertexCounts first and a
-    stage that would not fit is refused before its points are read (warprad.preflight).
+    Composition problems are warnings, or with ``strict`` errors. ``memory_check(source,
+    triangles)``, if given, is called with the triangles counted from faceVertexCounts alone,
+    before any points or indices are read, to refuse a stage that would not fit
+    (warprad.preflight.check_stage_memory).
     """
     stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
     source = stage.GetRootLayer().realPath or stage.GetRootLayer().identifier
@@ -91,10 +92,8 @@ def read_scene(stage_or_path, time: float | None = None, strict: bool = False, m
         more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
         raise WarpradError(source, f"composition error: {problems[0]}{more}")
     prototypes = _point_instancer_prototypes(stage)
-    if memory_budget_bytes is not None:
-        triangles = preflight.triangle_count(_meshes_to_count(stage, prototypes, time_code))
-        preflight.check_memory(source, f"reading {triangles} triangles", preflight.read_bytes(triangles), memory_budget_bytes,
-                               "bake a part of the stage (a smaller asset or a variant)")
+    if memory_check is not None:
+        memory_check(source, preflight.triangle_count(_meshes_to_count(stage, prototypes, time_code)))
     reader = _MeshReader(source, time_code)
     reader.warnings.extend(f"composition: {p} (the bake leaves out what it would bring in)" for p in problems)
     camera, dome, suns = None, None, []
