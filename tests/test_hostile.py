@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import CORNELL, author_stage, box_faces
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
 
 import warprad
-from conftest import CORNELL, author_stage, box_faces, read_primvar
 from warprad import cli, files, preflight
 from warprad.errors import WarpradError
 from warprad.usd_in import read_scene
@@ -31,11 +31,18 @@ FAST = ["-q", "--rays-per-patch", "16", "--no-refine"]
 def squares(path, scale=1.0, offset=0.0):
     """A receiver (rho 0.5) under an emitter (E = 1), unit squares one apart, times ``scale`` plus ``offset``."""
     place = lambda face: [tuple(offset + scale * c for c in p) for p in face]  # noqa: E731
-    return author_stage(path, [
-        {"name": "Receiver", "faces": [place(SQUARE)], "diffuse": (0.5,) * 3},
-        {"name": "Emitter", "faces": [place([(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)])], "diffuse": (0, 0, 0),
-         "emissive": (1, 1, 1)},
-    ])
+    return author_stage(
+        path,
+        [
+            {"name": "Receiver", "faces": [place(SQUARE)], "diffuse": (0.5,) * 3},
+            {
+                "name": "Emitter",
+                "faces": [place([(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)])],
+                "diffuse": (0, 0, 0),
+                "emissive": (1, 1, 1),
+            },
+        ],
+    )
 
 
 def snapshot(folder: Path) -> dict:
@@ -44,7 +51,13 @@ def snapshot(folder: Path) -> dict:
     for p in sorted(folder.rglob("*")):
         st = os.lstat(p)
         kind = stat.S_IFMT(st.st_mode)
-        digest = hashlib.sha256(p.read_bytes()).hexdigest() if stat.S_ISREG(st.st_mode) else os.readlink(p) if p.is_symlink() else ""
+        digest = (
+            hashlib.sha256(p.read_bytes()).hexdigest()
+            if stat.S_ISREG(st.st_mode)
+            else os.readlink(p)
+            if p.is_symlink()
+            else ""
+        )
         out[str(p.relative_to(folder))] = (kind, stat.S_IMODE(st.st_mode), digest)
     return out
 
@@ -72,6 +85,7 @@ def temporaries(folder: Path) -> list:
 
 # ---- 1, 5: where outputs may go ----
 
+
 def test_outputs_that_are_not_regular_files_are_refused_before_the_bake(tmp_path, capfd):
     stage = squares(tmp_path / "in.usda")
     os.mkfifo(tmp_path / "fifo.usda")
@@ -82,11 +96,17 @@ def test_outputs_that_are_not_regular_files_are_refused_before_the_bake(tmp_path
         assert_refused(capfd, [stage, "-o", "/dev/null", "--no-preview"], "output path is a character device", tmp_path)
         assert stat.S_ISCHR(os.stat("/dev/null").st_mode)
         assert_refused(capfd, [stage, "-o", tmp_path / "fifo.usda", "--no-preview"], "output path is a FIFO", tmp_path)
-        assert_refused(capfd, [stage, "-o", tmp_path / "sock.usda", "--no-preview"], "output path is a socket", tmp_path)
+        assert_refused(
+            capfd, [stage, "-o", tmp_path / "sock.usda", "--no-preview"], "output path is a socket", tmp_path
+        )
         assert_refused(capfd, [stage, "-o", tmp_path / "folder.usda"], "output path is a folder", tmp_path)
         assert_refused(capfd, [stage, "--preview", "/dev/null"], "preview path is a character device", tmp_path)
-        assert_refused(capfd, [stage, "--no-preview", "--export-form-factors", tmp_path / "fifo.usda"],
-                       "form factors path is a FIFO", tmp_path)
+        assert_refused(
+            capfd,
+            [stage, "--no-preview", "--export-form-factors", tmp_path / "fifo.usda"],
+            "form factors path is a FIFO",
+            tmp_path,
+        )
     finally:
         server.close()
 
@@ -110,17 +130,30 @@ def test_outputs_that_collide_with_each_other_or_the_input_are_refused(tmp_path,
     (tmp_path / "preview_link.png").symlink_to(out)
     cases = {
         "-o = --preview": ([stage, "-o", out, "--preview", out], "preview path is the same file as the output path"),
-        "-o = npz": ([stage, "-o", out, "--no-preview", "--export-form-factors", out],
-                     "form factors path is the same file as the output path"),
-        "preview = npz": ([stage, "-o", out, "--preview", tmp_path / "p.png", "--export-form-factors", tmp_path / "p.png"],
-                          "form factors path is the same file as the preview path"),
-        "preview is a link to -o": ([stage, "-o", out, "--preview", tmp_path / "preview_link.png"], "same file as the output"),
-        "hard link": ([stage, "-o", tmp_path / "old.usda", "--preview", tmp_path / "hard.png"], "same file as the output"),
+        "-o = npz": (
+            [stage, "-o", out, "--no-preview", "--export-form-factors", out],
+            "form factors path is the same file as the output path",
+        ),
+        "preview = npz": (
+            [stage, "-o", out, "--preview", tmp_path / "p.png", "--export-form-factors", tmp_path / "p.png"],
+            "form factors path is the same file as the preview path",
+        ),
+        "preview is a link to -o": (
+            [stage, "-o", out, "--preview", tmp_path / "preview_link.png"],
+            "same file as the output",
+        ),
+        "hard link": (
+            [stage, "-o", tmp_path / "old.usda", "--preview", tmp_path / "hard.png"],
+            "same file as the output",
+        ),
         "-o links to the input": ([stage, "-o", tmp_path / "link.usda"], "output path is the input file"),
-        "relative spelling of the input": ([stage, "-o", tmp_path / "sub" / ".." / "in.usda"], "output path is the input file"),
+        "relative spelling of the input": (
+            [stage, "-o", tmp_path / "sub" / ".." / "in.usda"],
+            "output path is the input file",
+        ),
     }
     (tmp_path / "sub").mkdir()
-    for name, (args, message) in cases.items():
+    for args, message in cases.values():
         assert_refused(capfd, args, message, tmp_path)
     assert not out.exists()
 
@@ -165,18 +198,28 @@ def test_an_unwritable_folder_is_found_before_the_bake(tmp_path, capfd, monkeypa
         if os.access(locked, os.W_OK):
             pytest.skip("running as a user who can write anywhere")
         monkeypatch.setattr("warprad.pipeline.bake", lambda *a, **k: pytest.fail("the bake ran"))
-        assert_refused(capfd, [stage, "-o", locked / "out.usda", "--no-preview"], "cannot write: Permission denied", tmp_path)
+        assert_refused(
+            capfd, [stage, "-o", locked / "out.usda", "--no-preview"], "cannot write: Permission denied", tmp_path
+        )
     finally:
         locked.chmod(0o755)
 
 
 # ---- 6: all outputs of a run or none ----
 
+
 @pytest.fixture
 def previous_run(tmp_path, capfd):
     """A stage baked once with all three outputs: (stage, output args, snapshot of the folder)."""
     stage = squares(tmp_path / "in.usda")
-    outputs = ["-o", tmp_path / "out.usda", "--preview", tmp_path / "out.png", "--export-form-factors", tmp_path / "ff.npz"]
+    outputs = [
+        "-o",
+        tmp_path / "out.usda",
+        "--preview",
+        tmp_path / "out.png",
+        "--export-form-factors",
+        tmp_path / "ff.npz",
+    ]
     code, lines = run(capfd, stage, *outputs, *FAST, "--seed", "1")
     assert code == 0, lines
     return stage, outputs, snapshot(tmp_path)
@@ -247,7 +290,7 @@ def test_a_signal_during_the_renames_waits_until_all_are_done(tmp_path, capfd, p
     _fail_on_call(monkeypatch, files.os, "replace", 1, signal_then_rename)
     code, _ = run(capfd, stage, *outputs, *FAST, "--seed", "2")
     assert code == 128 + signal.SIGTERM
-    replaced = [name for name, inode in zip(names, inodes) if os.stat(tmp_path / name).st_ino != inode]
+    replaced = [name for name, inode in zip(names, inodes, strict=True) if os.stat(tmp_path / name).st_ino != inode]
     assert replaced == list(names)  # all three renamed before the signal was acted on
     assert snapshot(tmp_path)["out.usda"] != before["out.usda"] and temporaries(tmp_path) == []
 
@@ -271,6 +314,7 @@ def test_write_atomic_keeps_the_replaced_files_mode(tmp_path):
 
 
 # ---- 4: lights ----
+
 
 def light_stage(path, kind, **inputs):
     """The squares stage plus one UsdLux light of ``kind`` at /World/Light with the given inputs."""
@@ -347,6 +391,7 @@ def test_a_negative_exposure_dims_the_dome(tmp_path):
 
 # ---- 7: degenerate topology ----
 
+
 def raw_mesh_stage(path, counts, indices, holes=None):
     stage = Usd.Stage.CreateNew(str(path))
     mesh = UsdGeom.Mesh.Define(stage, "/World/M")
@@ -364,23 +409,31 @@ def test_stages_with_nothing_to_bake_or_self_contradicting_counts_get_one_line(t
     all_holes = raw_mesh_stage(tmp_path / "holes.usda", [4], [0, 1, 2, 3], holes=[0])
     negative = raw_mesh_stage(tmp_path / "negative.usda", [-1, 5], [0, 1, 2, 3])
     for path in (lines_only, all_holes):
-        assert_refused(capfd, [path, "--no-preview"], "no polygon of three or more vertices that is not a hole", tmp_path)
-    assert_refused(capfd, [negative, "--no-preview"], "/World/M: faceVertexCounts has a negative count (-1) at face 0", tmp_path)
+        assert_refused(
+            capfd, [path, "--no-preview"], "no polygon of three or more vertices that is not a hole", tmp_path
+        )
+    assert_refused(
+        capfd, [negative, "--no-preview"], "/World/M: faceVertexCounts has a negative count (-1) at face 0", tmp_path
+    )
 
 
 # ---- 8: sizes that must fail fast ----
 
+
 def test_a_patch_size_that_cannot_fit_fails_before_any_allocation(tmp_path, capfd, monkeypatch):
     monkeypatch.setattr("warprad.pipeline.init_warp", lambda *a: pytest.fail("got as far as loading kernels"))
     monkeypatch.setattr("warprad.pipeline.make_patches", lambda *a, **k: pytest.fail("got as far as cutting patches"))
-    line = assert_refused(capfd, [CORNELL, "-o", tmp_path / "o.usda", "--patch-size", "1e-4"], "patches at patch size 0.0001",
-                          tmp_path)
+    line = assert_refused(
+        capfd, [CORNELL, "-o", tmp_path / "o.usda", "--patch-size", "1e-4"], "patches at patch size 0.0001", tmp_path
+    )
     needed = float(line.split("would need about ")[1].split(" GB")[0])
     patches = float(line.split(f"{CORNELL}: ")[1].split(" patches")[0])
     # The box's 19 faces (555 mm walls) at 1e-4 mm: about 2 x (5.55e6)^2 patches per wall; each costs BYTES_PER_PATCH
     # and its 512 links BYTES_PER_LINK each.
     assert patches > 1e14
-    assert needed == pytest.approx(patches * (preflight.BYTES_PER_PATCH + 512 * preflight.BYTES_PER_LINK) / 1e9, rel=1e-2)
+    assert needed == pytest.approx(
+        patches * (preflight.BYTES_PER_PATCH + 512 * preflight.BYTES_PER_LINK) / 1e9, rel=1e-2
+    )
 
 
 def test_a_stage_too_big_to_read_fails_before_its_points_are_read(tmp_path, capfd, monkeypatch):
@@ -392,8 +445,12 @@ def test_a_stage_too_big_to_read_fails_before_its_points_are_read(tmp_path, capf
     mesh.CreatePointsAttr([Gf.Vec3f(0, 0, 0)])
     stage.GetRootLayer().Save()
     monkeypatch.setattr("warprad.usd_in._MeshReader.add", lambda *a, **k: pytest.fail("read a mesh"))
-    line = assert_refused(capfd, [tmp_path / "big.usdc", "--max-memory", "0.1", "--rays-per-patch", "64"],
-                          f"{2 * n * n} triangles (one patch each at least, 64 rays per patch)", tmp_path)
+    line = assert_refused(
+        capfd,
+        [tmp_path / "big.usdc", "--max-memory", "0.1", "--rays-per-patch", "64"],
+        f"{2 * n * n} triangles (one patch each at least, 64 rays per patch)",
+        tmp_path,
+    )
     triangles = 2 * n * n  # at least one patch each: read, patch and 64 links per triangle
     needed = triangles * (preflight.READ_BYTES_PER_TRIANGLE + preflight.BYTES_PER_PATCH + 64 * preflight.BYTES_PER_LINK)
     assert f"would need about {needed / 1e9:.3g} GB" in line and "over the 0.1 GB budget (--max-memory)" in line
@@ -412,16 +469,24 @@ def test_the_patch_estimate_bounds_the_bake_it_predicts(tmp_path):
 
 # ---- 9: float32 range ----
 
+
 def test_scenes_beyond_float32s_range_are_refused(tmp_path, capfd):
     for scale in (1e13, 1e-14):
         path = squares(tmp_path / f"s{scale:g}.usda", scale)
         assert_refused(capfd, [path, "--no-preview"], "outside what float32 ray tracing can resolve", tmp_path)
 
 
-@pytest.mark.parametrize(("scale", "offset", "warned"), [
-    (1.0, 0.0, None), (1e6, 0.0, None), (1e12, 0.0, "near the limits of float32"), (1e-13, 0.0, "near the limits of float32"),
-    (1.0, 1e3, "rounded to"), (1.0, 1.0, None),
-])
+@pytest.mark.parametrize(
+    ("scale", "offset", "warned"),
+    [
+        (1.0, 0.0, None),
+        (1e6, 0.0, None),
+        (1e12, 0.0, "near the limits of float32"),
+        (1e-13, 0.0, "near the limits of float32"),
+        (1.0, 1e3, "rounded to"),
+        (1.0, 1.0, None),
+    ],
+)
 def test_scenes_near_float32s_limits_get_a_warning(tmp_path, scale, offset, warned):
     from warprad.formfactors import RAY_OFFSET_REL
 
@@ -437,13 +502,16 @@ def test_scenes_near_float32s_limits_get_a_warning(tmp_path, scale, offset, warn
 def test_an_offset_moved_into_a_transform_keeps_its_precision(tmp_path):
     from warprad.formfactors import RAY_OFFSET_REL
 
-    path = author_stage(tmp_path / "t.usda", [{"name": "R", "faces": [SQUARE], "translate": (1e3, 1e3, 1e3), "emissive": (1,) * 3}])
+    path = author_stage(
+        tmp_path / "t.usda", [{"name": "R", "faces": [SQUARE], "translate": (1e3, 1e3, 1e3), "emissive": (1,) * 3}]
+    )
     scene = read_scene(path)
     preflight.check_float32_range(scene, RAY_OFFSET_REL)
     assert not [w for w in scene.warnings if "float32" in w]
 
 
 # ---- 10: composition and unreadable USD ----
+
 
 def composed_stage(folder: Path) -> Path:
     squares(folder / "base.usda")
@@ -469,7 +537,9 @@ def test_missing_composition_arcs_are_warnings_naming_asset_and_prim(tmp_path, c
     code, lines = run(capfd, path, "-o", tmp_path / "o.usda", *FAST, "--no-preview")
     assert code == 0
     composition = [line for line in lines if "composition:" in line]
-    assert len(composition) == 3 and all(line.startswith(f"warprad: warning: {path}: composition: ") for line in composition)
+    assert len(composition) == 3 and all(
+        line.startswith(f"warprad: warning: {path}: composition: ") for line in composition
+    )
     text = "\n".join(composition)
     assert "missing_sub.usda" in text and "/World: " in text and "missing_ref.usda" in text
     assert "/World/Receiver: " in text and "missing_payload.usda" in text
@@ -492,18 +562,23 @@ def test_a_file_that_is_not_usd_reports_the_reason(tmp_path, capfd):
 
 # ---- 12: mesh order ----
 
+
 def test_mesh_order_changes_values_only_within_the_solvers_error_bound(tmp_path):
     """Rays are keyed per patch, so reversing the prims changes only the Gauss-Seidel order: the two answers
     differ by no more than the sum of the two solves' relative error bounds (measured: 9e-8 of max B at the
     default tolerance, bounds 6e-6 each; 3e-14 at 1e-12), as docs/input-errors.md states."""
     walls = box_faces(n=2)
-    meshes = [{"name": f"W{i}", "faces": wall, "diffuse": (0.7,) * 3, **({"emissive": (1,) * 3} if i == 0 else {})}
-              for i, wall in enumerate(walls)]
+    meshes = [
+        {"name": f"W{i}", "faces": wall, "diffuse": (0.7,) * 3, **({"emissive": (1,) * 3} if i == 0 else {})}
+        for i, wall in enumerate(walls)
+    ]
     forward, backward = author_stage(tmp_path / "f.usda", meshes), author_stage(tmp_path / "b.usda", meshes[::-1])
 
     def by_name(path, tolerance):
         result = warprad.bake(path, rays_per_patch=64, refine_threshold=None, tolerance=tolerance)
-        faces = {m.prim_path: result.face_radiosity[m.first_face:m.first_face + m.face_count] for m in result.scene.meshes}
+        faces = {
+            m.prim_path: result.face_radiosity[m.first_face : m.first_face + m.face_count] for m in result.scene.meshes
+        }
         return faces, result.summary["solver_relative_error_bound"]
 
     for tolerance in (1e-5, 1e-12):

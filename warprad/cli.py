@@ -70,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refuse, before allocating, a bake estimated to need more memory than this (GB, 1e9 bytes); "
                    "default: 80 %% of the memory available when the bake starts")
     p.add_argument("--strict", action="store_true",
-                   help="make USD composition problems (missing references, payloads, sublayers, assets) errors, not warnings")
+                   help="make USD composition problems (missing references, payloads, sublayers, assets) errors, "
+                   "not warnings")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress or summary")
     p.add_argument("--precompile", action="store_true",
                    help="compile every kernel into Warp's kernel cache (WARP_CACHE_PATH) and exit, e.g. when building a "

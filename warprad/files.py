@@ -58,10 +58,15 @@ def check_output(path, label: str = "output") -> OutputTarget:
         if stat.S_ISDIR(st.st_mode):
             raise WarpradError(path, f"{label} path is a folder")
         if not stat.S_ISREG(st.st_mode):
-            raise WarpradError(path, f"{label} path is a {_kind(st.st_mode)}, not a regular file; warprad writes only regular files")
+            raise WarpradError(
+                path, f"{label} path is a {_kind(st.st_mode)}, not a regular file; warprad writes only regular files"
+            )
         if not st.st_mode & 0o222 or not os.access(real, os.W_OK):
-            raise WarpradError(path, f"{label} file is read-only (mode {stat.S_IMODE(st.st_mode):04o}); "
-                                     "make it writable or remove it to have it replaced")
+            raise WarpradError(
+                path,
+                f"{label} file is read-only (mode {stat.S_IMODE(st.st_mode):04o}); "
+                "make it writable or remove it to have it replaced",
+            )
     _probe_folder(path, folder)
     return OutputTarget(path, real, label)
 
@@ -78,7 +83,9 @@ def check_outputs(outputs: dict, source=None) -> dict:
             if _same_file(target.real, other):
                 if other_label == "input":
                     raise WarpradError(target.path, f"{label} path is the input file; choose another path")
-                raise WarpradError(target.path, f"{label} path is the same file as the {other_label} path; give them different paths")
+                raise WarpradError(
+                    target.path, f"{label} path is the same file as the {other_label} path; give them different paths"
+                )
         seen.append((label, target.real))
     return targets
 
@@ -242,8 +249,12 @@ def _same_file(a: Path, b: Path) -> bool:
 
 
 def _kind(mode: int) -> str:
-    for test, name in ((stat.S_ISCHR, "character device"), (stat.S_ISBLK, "block device"), (stat.S_ISFIFO, "FIFO"),
-                       (stat.S_ISSOCK, "socket")):
+    for test, name in (
+        (stat.S_ISCHR, "character device"),
+        (stat.S_ISBLK, "block device"),
+        (stat.S_ISFIFO, "FIFO"),
+        (stat.S_ISSOCK, "socket"),
+    ):
         if test(mode):
             return name
     return "special file"

@@ -145,9 +145,12 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     settings = replace(settings or BakeSettings(), **overrides)
     timer = _Timer()
     budget = preflight.memory_budget_bytes(settings.max_memory_gb)
+
+    def memory_check(source, triangles):
+        preflight.check_stage_memory(source, triangles, settings.rays_per_patch, budget)
+
     with timer.stage("read_usd"):
-        scene = read_scene(stage_or_path, settings.time, settings.strict,
-                           lambda source, triangles: preflight.check_stage_memory(source, triangles, settings.rays_per_patch, budget))
+        scene = read_scene(stage_or_path, settings.time, settings.strict, memory_check)
     patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
     if not patch_size > 0:
         raise WarpradError(scene.source_path, "the scene has no extent (all points coincide)")

@@ -70,8 +70,11 @@ def memory_budget_bytes(max_memory_gb: float | None) -> float | None:
 
 def check_memory(source, what: str, needed_bytes: float, budget_bytes: float | None, hint: str):
     if budget_bytes is not None and needed_bytes > budget_bytes:
-        raise WarpradError(source, f"{what} would need about {needed_bytes / GB:.3g} GB of memory, over the "
-                                   f"{budget_bytes / GB:.3g} GB budget (--max-memory); {hint}")
+        raise WarpradError(
+            source,
+            f"{what} would need about {needed_bytes / GB:.3g} GB of memory, over the "
+            f"{budget_bytes / GB:.3g} GB budget (--max-memory); {hint}",
+        )
 
 
 def read_bytes(triangles: int) -> float:
@@ -101,17 +104,26 @@ def patch_count(scene, patch_size: float, refinement=None) -> float:
 def check_stage_memory(source, triangles: int, rays_per_patch: int, budget_bytes: float | None):
     """Refuse, before reading it, a stage whose triangles alone (one patch each at least) would not fit."""
     needed = read_bytes(triangles) + bake_bytes(float(triangles), rays_per_patch)
-    check_memory(source, f"{triangles} triangles (one patch each at least, {rays_per_patch} rays per patch)", needed,
-                 budget_bytes, "bake a part of the stage (a smaller asset, a variant, a purpose) or use fewer --rays-per-patch")
+    check_memory(
+        source,
+        f"{triangles} triangles (one patch each at least, {rays_per_patch} rays per patch)",
+        needed,
+        budget_bytes,
+        "bake a part of the stage (a smaller asset, a variant, a purpose) or use fewer --rays-per-patch",
+    )
 
 
 def check_bake_memory(scene, settings, patch_size: float, budget_bytes: float | None, refinement=None) -> float:
     """Refuse a bake whose patches and links would not fit; returns the estimated patch count."""
     patches = patch_count(scene, patch_size, refinement)
     needed = bake_bytes(patches, settings.rays_per_patch)
-    check_memory(scene.source_path, f"{patches:.3g} patches at patch size {patch_size:.3g} with "
-                 f"{settings.rays_per_patch} rays per patch", needed, budget_bytes,
-                 "use a larger --patch-size or --patch-size-rel, or fewer --rays-per-patch")
+    check_memory(
+        scene.source_path,
+        f"{patches:.3g} patches at patch size {patch_size:.3g} with {settings.rays_per_patch} rays per patch",
+        needed,
+        budget_bytes,
+        "use a larger --patch-size or --patch-size-rel, or fewer --rays-per-patch",
+    )
     return patches
 
 
@@ -121,12 +133,17 @@ def check_float32_range(scene, ray_offset_rel: float):
     diagonal = scene.diagonal()
     cube = diagonal**3
     if cube > FLOAT32_MAX or cube < FLOAT32_MIN_NORMAL / 16:
-        raise WarpradError(scene.source_path, f"the scene's size ({diagonal:.3g} stage units across) is outside what "
-                           f"float32 ray tracing can resolve ({_size_limits()}); rescale the stage "
-                           "(metersPerUnit) or a transform above the meshes")
+        raise WarpradError(
+            scene.source_path,
+            f"the scene's size ({diagonal:.3g} stage units across) is outside what "
+            f"float32 ray tracing can resolve ({_size_limits()}); rescale the stage "
+            "(metersPerUnit) or a transform above the meshes",
+        )
     if cube > FLOAT32_MAX / RANGE_WARNING_MARGIN or cube < FLOAT32_MIN_NORMAL * RANGE_WARNING_MARGIN / 16:
-        scene.warnings.append(f"the scene's size ({diagonal:.3g} stage units across) is near the limits of float32 "
-                              f"ray tracing ({_size_limits()}); results may lose precision")
+        scene.warnings.append(
+            f"the scene's size ({diagonal:.3g} stage units across) is near the limits of float32 "
+            f"ray tracing ({_size_limits()}); results may lose precision"
+        )
     ray_offset = ray_offset_rel * diagonal
     for mesh in scene.meshes:
         step = mesh.authored_coordinate_max * FLOAT32_EPS
@@ -134,7 +151,8 @@ def check_float32_range(scene, ray_offset_rel: float):
             scene.warnings.append(
                 f"{mesh.prim_path}: points authored at up to {mesh.authored_coordinate_max:.3g} from their origin are "
                 f"rounded to {step:.2g} in float32, {step / ray_offset:.2g} x the ray offset ({ray_offset:.2g}); "
-                "move the offset into a transform (xformOp:translate) to keep the geometry's precision")
+                "move the offset into a transform (xformOp:translate) to keep the geometry's precision"
+            )
 
 
 def _size_limits() -> str:

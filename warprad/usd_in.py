@@ -205,7 +205,8 @@ class _MeshReader:
         if not np.all(np.isfinite(points)):
             self.fail(path, "points contain NaN or Inf")
         if np.any(counts < 0):
-            self.fail(path, f"faceVertexCounts has a negative count ({int(counts.min())}) at face {int(np.argmax(counts < 0))}")
+            first = int(np.argmax(counts < 0))
+            self.fail(path, f"faceVertexCounts has a negative count ({int(counts[first])}) at face {first}")
         if counts.sum() != indices.size:
             self.fail(path, f"faceVertexCounts sum to {counts.sum()} but there are {indices.size} faceVertexIndices")
         if indices.size and (indices.min() < 0 or indices.max() >= len(points)):
@@ -330,8 +331,9 @@ class _MeshReader:
         """A light's radiance (or a sun's irradiance) must be finite, >= 0 and within MAX_RADIANCE."""
         with np.errstate(invalid="ignore"):
             if not np.all(np.isfinite(radiance)) or np.any(radiance > MAX_RADIANCE):
-                self.fail(path, f"the light's radiance (intensity x 2^exposure x color) is {_show_rgb(radiance)}, not "
-                                f"finite or above {MAX_RADIANCE:.3g}, where the radiosity would overflow the float32 outputs")
+                self.fail(path, f"the light's radiance (intensity x 2^exposure x color) is {_show_rgb(radiance)}, "
+                                f"not finite or above {MAX_RADIANCE:.3g}, where the radiosity would overflow the "
+                                "float32 outputs")
             if np.any(radiance < 0):
                 self.fail(path, f"the light's radiance is negative ({_show_rgb(radiance)})")
         return radiance

@@ -73,7 +73,10 @@ def check_light_inputs(prim: Usd.Prim, time_code):
         if not np.all(np.isfinite(values)):
             raise ValueError(f"{attr.GetName()} must be finite (it is {_show(value)})")
         if np.any(values < lowest) or np.any(values > highest):
-            bound = f"within [{lowest:g}, {highest:g}]" if math.isfinite(highest) else (">= 0" if lowest == 0 else "> 0")
+            if math.isfinite(highest):
+                bound = f"within [{lowest:g}, {highest:g}]"
+            else:
+                bound = ">= 0" if lowest == 0 else "> 0"
             raise ValueError(f"{attr.GetName()} must be {bound} (it is {_show(value)})")
 
 

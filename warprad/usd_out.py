@@ -53,7 +53,8 @@ INSTANCES_ROOT = "/WarpradInstances"
 
 def output_targets(output_path, preview_path=None, form_factors_path=None, source_path=None) -> dict:
     """Check a bake's outputs before it starts (warprad.files): ``{label: OutputTarget}``."""
-    return check_outputs({"output": output_path, "preview": preview_path, "form factors": form_factors_path}, source_path)
+    paths = {"output": output_path, "preview": preview_path, "form factors": form_factors_path}
+    return check_outputs(paths, source_path)
 
 
 def write_outputs(result, output_path, preview_path=None, refined_mesh=False, resolution=512, form_factors_path=None):
