@@ -3,8 +3,9 @@
 Rules (docs/input-errors.md lists the messages):
 
 - An output is a regular file. A device node, FIFO, socket or folder at the path is
-  refused, as is a path that names the input stage or another output of the same run
-  (compared after following symlinks, and by inode for hard links).
+  refused, as is a path that names the input stage, a layer the stage is composed of
+  (checked when writing, once the stage has been read), or another output of the same
+  run (compared after following symlinks, and by inode for hard links).
 - A symlink is followed: its target is replaced, atomically, in the target's folder,
   and the link stays a link. A dangling link creates its target.
 - An existing read-only file (no write permission for this user, or no write bit at
@@ -71,18 +72,23 @@ def check_output(path, label: str = "output") -> OutputTarget:
     return OutputTarget(path, real, label)
 
 
-def check_outputs(outputs: dict, source=None) -> dict:
+def check_outputs(outputs: dict, source=None, input_layers=()) -> dict:
     """``{label: path or None}`` -> ``{label: OutputTarget}``; also refuses outputs that are the
-    input ``source`` or each other (same file after symlinks, or the same inode)."""
+    input ``source``, a layer the stage is composed of (``input_layers``: sublayers, references,
+    payloads), or each other (same file after symlinks, or the same inode)."""
     targets = {label: check_output(path, label) for label, path in outputs.items() if path is not None}
     seen = []
     if source is not None and Path(source).exists():
         seen.append(("input", Path(os.path.realpath(source))))
+    seen += [("layer", Path(os.path.realpath(layer))) for layer in input_layers if layer and Path(layer).exists()]
     for label, target in targets.items():
         for other_label, other in seen:
             if _same_file(target.real, other):
                 if other_label == "input":
                     raise WarpradError(target.path, f"{label} path is the input file; choose another path")
+                if other_label == "layer":
+                    raise WarpradError(target.path, f"{label} path is a layer the input stage is composed of; "
+                                                    "choose another path")
                 raise WarpradError(
                     target.path, f"{label} path is the same file as the {other_label} path; give them different paths"
                 )

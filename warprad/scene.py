@@ -75,6 +75,8 @@ class Scene:
     up_axis: str = "Y"
     camera: Camera | None = None
     source_path: str | None = None
+    # Files of the layers the stage is composed of (sublayers, references, payloads): no output may replace them.
+    input_layers: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
     @property

@@ -123,6 +123,7 @@ def read_scene(stage_or_path, time: float | None = None, strict: bool = False, m
     scene.up_axis = str(UsdGeom.GetStageUpAxis(stage))
     scene.camera = camera
     scene.source_path = source
+    scene.input_layers = sorted({layer.realPath for layer in stage.GetUsedLayers() if layer.realPath})
     scene.dome_radiance, scene.distant_lights = dome, suns
     if not np.any(scene.face_emission > 0) and dome is None and not suns:
         scene.warnings.append("the stage has no emissive surface or light: the bake is black")

@@ -51,10 +51,10 @@ REFINED_ROOT = "/WarpradRefined"
 INSTANCES_ROOT = "/WarpradInstances"
 
 
-def output_targets(output_path, preview_path=None, form_factors_path=None, source_path=None) -> dict:
-    """Check a bake's outputs before it starts (warprad.files): ``{label: OutputTarget}``."""
+def output_targets(output_path, preview_path=None, form_factors_path=None, source_path=None, input_layers=()) -> dict:
+    """Check a bake's outputs (warprad.files): ``{label: OutputTarget}``."""
     paths = {"output": output_path, "preview": preview_path, "form factors": form_factors_path}
-    return check_outputs(paths, source_path)
+    return check_outputs(paths, source_path, input_layers)
 
 
 def write_outputs(result, output_path, preview_path=None, refined_mesh=False, resolution=512, form_factors_path=None):
@@ -63,7 +63,8 @@ def write_outputs(result, output_path, preview_path=None, refined_mesh=False, re
 
     from .preview import render_preview
 
-    targets = output_targets(output_path, preview_path, form_factors_path, result.scene.source_path)
+    scene = result.scene
+    targets = output_targets(output_path, preview_path, form_factors_path, scene.source_path, scene.input_layers)
     start = time.perf_counter()
     image = render_preview(result, resolution) if preview_path is not None else None
     result.timings_s["preview"] = time.perf_counter() - start
