@@ -296,8 +296,9 @@ def test_a_signal_during_the_renames_waits_until_all_are_done(tmp_path, capfd, p
     names = ("out.usda", "out.png", "ff.npz")
     inodes = [os.stat(tmp_path / name).st_ino for name in names]
     _fail_on_call(monkeypatch, files.os, "replace", 1, signal_then_rename)
-    code, _ = run(capfd, stage, *outputs, *FAST, "--seed", "2")
+    code, lines = run(capfd, stage, *outputs, *FAST, "--seed", "2")
     assert code == 128 + signal.SIGTERM
+    assert lines == ["warprad: interrupted (SIGTERM); the outputs were written"]
     replaced = [name for name, inode in zip(names, inodes, strict=True) if os.stat(tmp_path / name).st_ino != inode]
     assert replaced == list(names)  # all three renamed before the signal was acted on
     assert snapshot(tmp_path)["out.usda"] != before["out.usda"] and temporaries(tmp_path) == []

@@ -175,7 +175,8 @@ def main(argv=None) -> int:
         return 2
     except KeyboardInterrupt as exc:  # outputs not yet renamed into place are removed on the way here
         signum = getattr(exc, "signum", signal.SIGINT)
-        print(f"warprad: interrupted ({signal.Signals(signum).name}); nothing was written", file=sys.stderr)
+        written = "the outputs were written" if getattr(exc, "outputs_written", False) else "nothing was written"
+        print(f"warprad: interrupted ({signal.Signals(signum).name}); {written}", file=sys.stderr)
         return 128 + signum
     except Exception as exc:  # an unforeseen failure still gets one line, unless debugging
         if os.environ.get("WARPRAD_DEBUG"):

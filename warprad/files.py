@@ -140,7 +140,18 @@ class OutputTransaction:
             raise WarpradError(target.path, f"cannot write: {exc.strerror or exc}") from None
 
     def commit(self):
-        """Rename every temporary onto its target; on a failed rename put back what was there."""
+        """Rename every temporary onto its target; on a failed rename put back what was there.
+
+        A signal held back during the renames is raised once they are done, marked
+        ``outputs_written = True`` so the caller can say that the outputs are in place.
+        """
+        try:
+            self._rename_all()
+        except KeyboardInterrupt as exc:
+            exc.outputs_written = self._committed
+            raise
+
+    def _rename_all(self):
         with held_signals():
             previous = {}  # target -> (it existed, a hard link to its old version or None)
             try:
