@@ -497,7 +497,7 @@ def test_scenes_beyond_float32s_range_are_refused(tmp_path, capfd):
     ],
 )
 def test_scenes_near_float32s_limits_get_a_warning(tmp_path, scale, offset, warned):
-    from warprad.formfactors import RAY_OFFSET_REL
+    from warprad.raytrace import RAY_OFFSET_REL
 
     scene = read_scene(squares(tmp_path / "s.usda", scale, offset))
     preflight.check_float32_range(scene, RAY_OFFSET_REL)
@@ -509,7 +509,7 @@ def test_scenes_near_float32s_limits_get_a_warning(tmp_path, scale, offset, warn
 
 
 def test_an_offset_moved_into_a_transform_keeps_its_precision(tmp_path):
-    from warprad.formfactors import RAY_OFFSET_REL
+    from warprad.raytrace import RAY_OFFSET_REL
 
     path = author_stage(
         tmp_path / "t.usda", [{"name": "R", "faces": [SQUARE], "translate": (1e3, 1e3, 1e3), "emissive": (1,) * 3}]

@@ -57,8 +57,11 @@ def output_targets(output_path, preview_path=None, form_factors_path=None, sourc
     return check_outputs(paths, source_path, input_layers)
 
 
-def write_outputs(result, output_path, preview_path=None, refined_mesh=False, resolution=512, form_factors_path=None):
-    """Write the layer, the preview and the form factors as one transaction: all of them or none."""
+def write_outputs(result, output_path, preview_path=None, refined_mesh=False, resolution=512,
+                  form_factors_path=None) -> dict:
+    """Render the preview and write the layer, the PNG and the form factors as one transaction: all of
+    them or none (warprad.files). Returns their times in seconds (``preview``, ``write``); the layer's
+    metadata holds the bake's times and the preview's."""
     import time
 
     from .preview import render_preview
@@ -67,9 +70,9 @@ def write_outputs(result, output_path, preview_path=None, refined_mesh=False, re
     targets = output_targets(output_path, preview_path, form_factors_path, scene.source_path, scene.input_layers)
     start = time.perf_counter()
     image = render_preview(result, resolution) if preview_path is not None else None
-    result.timings_s["preview"] = time.perf_counter() - start
+    timings_s = {"preview": time.perf_counter() - start}
     start = time.perf_counter()
-    text = build_layer(result, output_path, refined_mesh).ExportToString()
+    text = build_layer(result, output_path, refined_mesh, timings_s).ExportToString()
     with OutputTransaction() as transaction:
         transaction.add(targets["output"], lambda f: f.write(text.encode()))
         if image is not None:
@@ -78,10 +81,11 @@ def write_outputs(result, output_path, preview_path=None, refined_mesh=False, re
             npz = result.form_factors_npz()
             transaction.add(targets["form factors"], lambda f: f.write(npz))
         transaction.commit()
-    result.timings_s["write"] = time.perf_counter() - start
+    timings_s["write"] = time.perf_counter() - start
+    return timings_s
 
 
-def build_layer(result, output_path, refined_mesh=False) -> Sdf.Layer:
+def build_layer(result, output_path, refined_mesh=False, output_timings_s=None) -> Sdf.Layer:
     scene = result.scene
     source = scene.source_path
     if not source or not Path(source).is_file():
@@ -108,7 +112,7 @@ def build_layer(result, output_path, refined_mesh=False) -> Sdf.Layer:
     _deinstance(layer, scene.meshes)
     if refined_mesh:
         _write_refined_meshes(layer, result, display_scale=result.display_scale)
-    layer.customLayerData = {"warprad": _metadata(result)}
+    layer.customLayerData = {"warprad": _metadata(result, output_timings_s)}
     return layer
 
 
@@ -217,13 +221,13 @@ def _prim_name(prim_path: str) -> str:
     return re.sub(r"[^A-Za-z0-9_]", "_", prim_path.strip("/")) or "root"
 
 
-def _metadata(result) -> dict:
+def _metadata(result, output_timings_s=None) -> dict:
     return {
         "version": __version__,
         "source": Path(result.scene.source_path).name,
         "settings": result.settings.as_dict(),
         "summary": _plain(result.summary),
-        "timings_s": _plain(result.timings_s),
+        "timings_s": _plain({**result.timings_s, **(output_timings_s or {})}),
         "display_scale": float(result.display_scale),
         "radiosity_units": "outgoing radiance, units of emissiveColor",
     }
