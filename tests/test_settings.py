@@ -27,6 +27,8 @@ BAD = {
     "crease_angle_deg": (200.0, "--crease-angle must be in [0, 180] degrees"),
     "coarse_correction": ("yes", "--no-coarse-correction must be True or False"),
     "device": ("", "--device must name a Warp device"),
+    "max_memory_gb": (0.0, "--max-memory must be > 0"),
+    "strict": ("no", "--strict must be True or False"),
 }
 
 

@@ -34,6 +34,9 @@ class SourceMesh:
     face_vertex_indices: np.ndarray | None = None
     source_prim: str | None = None
     instancer: str | None = None
+    # Largest |coordinate| of the authored (float32) points, in the mesh's own space:
+    # their rounding step is this x float32 epsilon (warprad.preflight).
+    authored_coordinate_max: float = 0.0
 
 
 @dataclass
@@ -72,6 +75,8 @@ class Scene:
     up_axis: str = "Y"
     camera: Camera | None = None
     source_path: str | None = None
+    # Files of the layers the stage is composed of (sublayers, references, payloads): no output may replace them.
+    input_layers: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
     @property

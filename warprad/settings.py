@@ -72,6 +72,12 @@ class BakeSettings:
     crease_angle_deg: float = 30.0
     # Warp device for the kernels ("cpu", "cuda:0", ...).
     device: str = "cpu"
+    # Memory budget in GB (1e9 bytes): a bake whose estimate (warprad.preflight) exceeds it
+    # fails before allocating. None: 80 % of the memory available when the bake starts.
+    max_memory_gb: float | None = None
+    # USD composition problems (unresolved references, payloads, sublayers, assets) are
+    # warnings; strict makes them errors.
+    strict: bool = False
 
     def __post_init__(self):
         _positive(self, "patch_size_rel")
@@ -100,6 +106,9 @@ class BakeSettings:
             _refuse("crease_angle_deg", "must be in [0, 180] degrees", self.crease_angle_deg)
         if not isinstance(self.device, str) or not self.device:
             _refuse("device", "must name a Warp device, e.g. cpu or cuda:0", self.device)
+        _positive(self, "max_memory_gb", optional=True)
+        if not isinstance(self.strict, bool):
+            _refuse("strict", "must be True or False", self.strict)
 
     def as_dict(self) -> dict:
         return {k: v for k, v in asdict(self).items() if v is not None}
@@ -107,7 +116,7 @@ class BakeSettings:
 
 # The command-line flag of each field whose flag is not the field's name.
 CLI_FLAGS = {"emitter_samples_per_patch": "--emitter-samples", "crease_angle_deg": "--crease-angle",
-             "coarse_correction": "--no-coarse-correction"}
+             "coarse_correction": "--no-coarse-correction", "max_memory_gb": "--max-memory"}
 
 
 def cli_flag(name: str) -> str:
