@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=d.seed, help="random rotation of the ray sequence; same seed, same result")
     q.add_argument("--crease-angle", type=float, default=d.crease_angle_deg,
                    help="degrees; faces meeting at a sharper angle are not smoothed together in displayColor")
+    p.add_argument("--max-texture-megapixels", type=float, default=d.max_texture_megapixels,
+                   help="texture images larger than this are not read (a warning; the input's value is used), "
+                   "unless they hold a MIP level within it")
     p.add_argument("--time", type=float, default=None, help="USD time code to read (default: the default time)")
     p.add_argument("--refined-mesh", action="store_true",
                    help="also write the patch mesh under /WarpradRefined and hide the source meshes in the layer")
@@ -73,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _settings(args) -> BakeSettings:
-    for name in ("patch_size", "patch_size_rel", "tolerance", "refine_threshold", "link_threshold"):
+    for name in ("patch_size", "patch_size_rel", "tolerance", "refine_threshold", "link_threshold", "max_texture_megapixels"):
         value = getattr(args, name)
         if value is not None and not value > 0:
             raise WarpradError(None, f"--{name.replace('_', '-')} must be > 0")
@@ -91,6 +94,7 @@ def _settings(args) -> BakeSettings:
         tolerance=args.tolerance, max_iterations=args.max_iterations, seed=args.seed, time=args.time,
         crease_angle_deg=args.crease_angle, device=args.device, solver=args.solver, sor_omega=args.sor_omega,
         coarse_correction=not args.no_coarse_correction, solver_precision=args.solver_precision,
+        max_texture_megapixels=args.max_texture_megapixels,
     )
 
 

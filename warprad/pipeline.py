@@ -139,7 +139,7 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     settings = replace(settings or BakeSettings(), **overrides)
     timer = _Timer()
     with timer.stage("read_usd"):
-        scene = read_scene(stage_or_path, settings.time)
+        scene = read_scene(stage_or_path, settings.time, settings.max_texture_megapixels)
     with timer.stage("kernel_load"):
         device = init_warp(settings.device)
         load_kernels(device)

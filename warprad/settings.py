@@ -64,6 +64,10 @@ class BakeSettings:
     # Faces meeting at a dihedral angle above this are not smoothed together
     # in the vertex radiosity (the displayColor and the preview).
     crease_angle_deg: float = 30.0
+    # Texture images (warprad.images) larger than this many megapixels (10^6 pixels) are
+    # refused from their header (or read at their largest MIP level within it): a
+    # 64-Mpx RGBA image is 1 GB as float32, and a PNG of a few hundred KB can claim gigapixels.
+    max_texture_megapixels: float = 64.0
     # Warp device for the kernels ("cpu", "cuda:0", ...).
     device: str = "cpu"
 

@@ -24,6 +24,7 @@ from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade
 
 from . import usd_lights, usd_textures
 from .errors import WarpradError
+from .images import DEFAULT_MAX_MEGAPIXELS
 from .scene import Camera, Scene, SourceMesh
 
 DEFAULT_RHO = (0.18, 0.18, 0.18)
@@ -53,11 +54,12 @@ def _first_line(exc: Exception) -> str:
     return text[:300]
 
 
-def read_scene(stage_or_path, time: float | None = None) -> Scene:
+def read_scene(stage_or_path, time: float | None = None, max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> Scene:
+    """The stage at ``time``; texture images above ``max_texture_megapixels`` are not read (warprad.images)."""
     stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
     source = stage.GetRootLayer().realPath or stage.GetRootLayer().identifier
     time_code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
-    reader = _MeshReader(source, time_code)
+    reader = _MeshReader(source, time_code, max_texture_megapixels)
     camera, dome, suns = None, None, []
     prototypes = _point_instancer_prototypes(stage)
     walk = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()))
@@ -118,9 +120,10 @@ def _is_baked(prim: Usd.Prim, time_code) -> bool:
 class _MeshReader:
     """Accumulates meshes into flat arrays, validating as it goes."""
 
-    def __init__(self, source: str, time_code):
+    def __init__(self, source: str, time_code, max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS):
         self.source = source
         self.time_code = time_code
+        self.max_texture_megapixels = max_texture_megapixels
         self.xform_cache = UsdGeom.XformCache(time_code)
         self.meshes: list[SourceMesh] = []
         self.points, self.triangles, self.triangle_face = [], [], []
@@ -149,7 +152,8 @@ class _MeshReader:
             self.fail(path, f"faceVertexIndices out of range (mesh has {len(points)} points)")
         if world is None:
             world = np.array(self.xform_cache.GetLocalToWorldTransform(mesh.GetPrim()), dtype=np.float64)
-        rho, emission, textures = read_face_materials(mesh, counts, indices, self.time_code, self.warnings)
+        rho, emission, textures = read_face_materials(mesh, counts, indices, self.time_code, self.warnings,
+                                                      self.max_texture_megapixels)
         try:
             rho = _clamp_rho(rho, path, self.warnings)
         except WarpradError as exc:
@@ -363,7 +367,7 @@ def _clamp_rho(rho, path, warnings):
     return np.minimum(rho, MAX_RHO)
 
 
-def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings):
+def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings, max_texture_megapixels=DEFAULT_MAX_MEGAPIXELS):
     """Per-face (rho, emission), each (F, 3) float64, and the textures bound to faces.
 
     Textures are (kind "rho" or "emission", local face indices, Texture); the
@@ -378,17 +382,18 @@ def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings
     textures = []
     binding = UsdShade.MaterialBindingAPI(mesh.GetPrim())
     everything = np.arange(face_count)
-    _apply_material(binding.ComputeBoundMaterial()[0], everything, rho, emission, textures, time_code, warnings)
+    _apply_material(binding.ComputeBoundMaterial()[0], everything, rho, emission, textures, time_code, warnings,
+                    max_texture_megapixels)
     for subset in binding.GetMaterialBindSubsets():
         faces = np.asarray(subset.GetIndicesAttr().Get(time_code) or [], dtype=np.int64)
         faces = faces[(faces >= 0) & (faces < face_count)]
         material = UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()[0]
         textures = [(k, np.setdiff1d(f, faces), t) for k, f, t in textures]
-        _apply_material(material, faces, rho, emission, textures, time_code, warnings)
+        _apply_material(material, faces, rho, emission, textures, time_code, warnings, max_texture_megapixels)
     return rho, emission, [t for t in textures if len(t[1])]
 
 
-def _apply_material(material, faces, rho, emission, textures, time_code, warnings):
+def _apply_material(material, faces, rho, emission, textures, time_code, warnings, max_texture_megapixels):
     if not material:
         return
     shader = material.ComputeSurfaceSource()[0]
@@ -398,9 +403,9 @@ def _apply_material(material, faces, rho, emission, textures, time_code, warning
     for kind, name, default, target in (("rho", "diffuseColor", DEFAULT_RHO, rho), ("emission", "emissiveColor", (0.0, 0.0, 0.0), emission)):
         target[faces] = _shader_color(shader, name, default, time_code)
         shader_input = shader.GetInput(name)
-        texture = usd_textures.connected_texture(shader_input, time_code, warnings) if shader_input else None
+        texture = usd_textures.connected_texture(shader_input, time_code, warnings, max_texture_megapixels) if shader_input else None
         if texture is not None:
-            target[faces] = np.clip(texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0), 0.0, None)
+            target[faces] = np.clip(texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0, dtype=np.float64), 0.0, None)
             textures.append((kind, np.asarray(faces), texture))
 
 

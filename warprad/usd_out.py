@@ -32,6 +32,7 @@ from pxr import Sdf, Vt
 
 from . import __version__
 from .errors import WarpradError
+from .images import WORKING_COLOR_SPACE
 from .patches import corner_attribute
 
 RADIOSITY_DOC = (
@@ -255,6 +256,7 @@ def _metadata(result) -> dict:
         "timings_s": _plain(result.timings_s),
         "display_scale": float(result.display_scale),
         "radiosity_units": "outgoing radiance, units of emissiveColor",
+        "working_color_space": WORKING_COLOR_SPACE,
     }
 
 

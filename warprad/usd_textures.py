@@ -1,9 +1,10 @@
 """UsdUVTexture inputs of UsdPreviewSurface, averaged over each patch through its UVs.
 
 A ``diffuseColor`` or ``emissiveColor`` connected to a ``UsdUVTexture`` output
-is read from its ``inputs:file`` (Pillow), decoded from sRGB when
-``sourceColorSpace`` is ``sRGB`` (or ``auto`` and the image is 8-bit), then
-``value * scale + bias``; ``wrapS``/``wrapT`` repeat, mirror, clamp or black;
+is read from its ``inputs:file`` by warprad.images (OpenImageIO) into the linear
+working colour space, from the encoding ``sourceColorSpace`` names (``auto``,
+``sRGB``, ``raw``; when it is ``auto`` and the file input carries USD
+``colorSpace`` metadata, that name), then ``value * scale + bias``; ``wrapS``/``wrapT`` repeat, mirror, clamp or black;
 the UVs come from the primvar named by the ``UsdPrimvarReader_float2`` on
 ``inputs:st`` (``st`` if none). USD's st (0, 0) is the image's bottom-left.
 Each patch takes the mean of bilinear lookups at a few points spread over it.
@@ -13,8 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 from pxr import Sdf, UsdShade
+
+from .images import DEFAULT_MAX_MEGAPIXELS, read_texture_image
 
 # Barycentric sample points per patch: the centroid and three inner points.
 PATCH_SAMPLES = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
@@ -23,15 +25,15 @@ OUTPUT_CHANNELS = {"rgb": [0, 1, 2], "r": [0, 0, 0], "g": [1, 1, 1], "b": [2, 2,
 
 @dataclass
 class Texture:
-    image: np.ndarray  # (H, W, 4) float64, linear, scale and bias applied
+    image: np.ndarray  # (H, W, 4) float32, linear (images.WORKING_COLOR_SPACE), scale and bias applied
     channels: list
     wrap: tuple  # (wrapS, wrapT)
     uv_primvar: str
     path: str
 
 
-def connected_texture(shader_input, time_code, warnings) -> Texture | None:
-    """The UsdUVTexture driving this input, or None when it is a plain value."""
+def connected_texture(shader_input, time_code, warnings, max_megapixels=DEFAULT_MAX_MEGAPIXELS) -> Texture | None:
+    """The UsdUVTexture driving this input, or None when it is a plain value or its image cannot be read."""
     for attr in shader_input.GetValueProducingAttributes():
         if UsdShade.Utils.GetType(attr.GetName()) != UsdShade.AttributeType.Output:
             continue
@@ -39,7 +41,7 @@ def connected_texture(shader_input, time_code, warnings) -> Texture | None:
         if shader.GetIdAttr().Get() != "UsdUVTexture":
             warnings.append(f"{shader.GetPath()}: shader '{shader.GetIdAttr().Get()}' is not read; using the input's value")
             return None
-        return _read_texture(shader, UsdShade.Utils.GetBaseNameAndType(attr.GetName())[0], time_code, warnings)
+        return _read_texture(shader, UsdShade.Utils.GetBaseNameAndType(attr.GetName())[0], time_code, warnings, max_megapixels)
     return None
 
 
@@ -53,33 +55,27 @@ def _value(shader, name, default, time_code):
     return default
 
 
-def _read_texture(shader, output_name, time_code, warnings) -> Texture | None:
+def _read_texture(shader, output_name, time_code, warnings, max_megapixels) -> Texture | None:
     asset = _value(shader, "file", None, time_code)
     path = asset.resolvedPath if isinstance(asset, Sdf.AssetPath) else None
     if not path or not Path(path).is_file():
         warnings.append(f"{shader.GetPath()}: texture file {asset} not found; using the fallback")
         return None
-    with Image.open(path) as img:
-        eight_bit = img.mode in ("L", "LA", "P", "RGB", "RGBA")
-        pixels = np.asarray(img.convert("RGBA"), dtype=np.float64) / 255.0 if eight_bit else _float_image(img)
-    colour_space = _value(shader, "sourceColorSpace", "auto", time_code)
-    if colour_space == "sRGB" or (colour_space == "auto" and eight_bit):
-        rgb = pixels[..., :3]
-        pixels[..., :3] = np.where(rgb <= 0.04045, rgb / 12.92, ((rgb + 0.055) / 1.055) ** 2.4)
-    scale = np.asarray(_value(shader, "scale", (1, 1, 1, 1), time_code), dtype=np.float64)
-    bias = np.asarray(_value(shader, "bias", (0, 0, 0, 0), time_code), dtype=np.float64)
+    colour_space = str(_value(shader, "sourceColorSpace", "auto", time_code))
+    file_attr = shader.GetInput("file").GetAttr()
+    if colour_space == "auto" and file_attr.HasColorSpace():
+        colour_space = str(file_attr.GetColorSpace())
+    image_warnings = []
+    pixels = read_texture_image(path, colour_space, image_warnings, max_megapixels)
+    warnings.extend(f"{shader.GetPath()}: {w}" for w in image_warnings)
+    if pixels is None:
+        return None
+    if pixels.shape[2] == 3:
+        pixels = np.concatenate([pixels, np.ones(pixels.shape[:2] + (1,), dtype=np.float32)], axis=2)
+    scale = np.asarray(_value(shader, "scale", (1, 1, 1, 1), time_code), dtype=np.float32)
+    bias = np.asarray(_value(shader, "bias", (0, 0, 0, 0), time_code), dtype=np.float32)
     wrap = (str(_value(shader, "wrapS", "useMetadata", time_code)), str(_value(shader, "wrapT", "useMetadata", time_code)))
     return Texture(pixels * scale + bias, OUTPUT_CHANNELS.get(output_name, [0, 1, 2]), wrap, _uv_name(shader, time_code), path)
-
-
-def _float_image(img) -> np.ndarray:
-    data = np.asarray(img, dtype=np.float64)
-    data = data[..., None] if data.ndim == 2 else data
-    rgba = np.ones(data.shape[:2] + (4,))
-    rgba[..., : min(3, data.shape[2])] = data[..., :3]
-    if data.shape[2] == 1:
-        rgba[..., 1] = rgba[..., 2] = data[..., 0]
-    return rgba
 
 
 def _uv_name(shader, time_code) -> str:
