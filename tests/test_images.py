@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 import pytest
+from conftest import author_stage
 from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
 import warprad
-from conftest import author_stage
 from warprad import cli
 from warprad.images import read_texture_image
 from warprad.usd_in import DEFAULT_RHO
@@ -87,7 +87,7 @@ def test_sixteen_bit_png_bakes_as_its_eight_bit_rounding(tmp_path):
         pixels = np.round(encoded * scale).astype(np.uint16 if bits == 16 else np.uint8)
         write_image(tmp_path / f"floor{bits}.png", pixels, fmt)
         write_image(tmp_path / f"ceiling{bits}.png", pixels, fmt)
-    settings = dict(refine_threshold=None, rays_per_patch=256)
+    settings = {"refine_threshold": None, "rays_per_patch": 256}
     sixteen = warprad.bake(textured_box(tmp_path, "floor16.png", "ceiling16.png", "b16.usda"), **settings)
     eight = warprad.bake(textured_box(tmp_path, "floor8.png", "ceiling8.png", "b8.usda"), **settings)
     assert not sixteen.scene.warnings
