@@ -44,6 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-refine", action="store_true", help="no adaptive refinement (and no pilot bake)")
     q.add_argument("--link-threshold", type=float, default=None,
                    help="drop form-factor links below this F to save memory; the bound on the change of B is printed")
+    q.add_argument("--dome-rays", type=int, default=d.dome_rays_per_patch,
+                   help="rays per patch of each textured dome light's sky pass (half cosine, half drawn from the map)")
     q.add_argument("--tolerance", type=float, default=d.tolerance,
                    help="Gauss-Seidel stops when max|residual| / max|emission| is below this")
     q.add_argument("--max-iterations", type=int, default=d.max_iterations,
@@ -80,7 +82,7 @@ def _settings(args) -> BakeSettings:
         value = getattr(args, name)
         if value is not None and not value > 0:
             raise WarpradError(None, f"--{name.replace('_', '-')} must be > 0")
-    for name in ("rays_per_patch", "max_iterations", "resolution"):
+    for name in ("rays_per_patch", "max_iterations", "resolution", "dome_rays"):
         if getattr(args, name) < 1:
             raise WarpradError(None, f"--{name.replace('_', '-')} must be >= 1")
     if args.emitter_samples is not None and args.emitter_samples < 0:
@@ -94,7 +96,7 @@ def _settings(args) -> BakeSettings:
         tolerance=args.tolerance, max_iterations=args.max_iterations, seed=args.seed, time=args.time,
         crease_angle_deg=args.crease_angle, device=args.device, solver=args.solver, sor_omega=args.sor_omega,
         coarse_correction=not args.no_coarse_correction, solver_precision=args.solver_precision,
-        max_texture_megapixels=args.max_texture_megapixels,
+        max_texture_megapixels=args.max_texture_megapixels, dome_rays_per_patch=args.dome_rays,
     )
 
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import warp as wp
 
-from . import direct, formfactors, noise, preview, sky, solver
+from . import direct, dome, formfactors, noise, preview, sky, solver
 from .errors import WarpradError
 from .formfactors import FormFactors, RayScene, compute_form_factors, drop_small_links
 from .interpolate import face_values, source_point_values, vertex_radiosity
@@ -122,7 +122,7 @@ def load_kernels(device, analytic: bool = False):
 
     ``analytic`` adds warprad.viewfactors (otherwise compiled when first asked for).
     """
-    modules = [formfactors, solver, preview, sky, direct]
+    modules = [formfactors, solver, preview, sky, direct, dome]
     if analytic:
         from . import viewfactors
 
@@ -194,7 +194,7 @@ def _bake_patches(scene, settings, device, patch_size, refinement, timer, progre
             ff = drop_small_links(ff, settings.link_threshold)
     with timer.stage("external_light"):
         external, sun_variance = sky.external_incident(scene, patches, ff, ray_scene, settings.sun_rays_per_patch, settings.seed,
-                                                       settings.sampler)
+                                                       settings.sampler, settings.dome_rays_per_patch)
     with timer.stage("direct_light"):
         solved_emission, incident, incident_variance, small = _solver_sources(plan, ff, ray_scene, patch_emission, external,
                                                                               sun_variance, settings)

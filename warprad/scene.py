@@ -65,9 +65,11 @@ class Scene:
     triangle_normal: np.ndarray | None = None  # (T, 3, 3)
     # Textured inputs: (kind "rho" | "emission", global face indices, usd_textures.Texture).
     textures: list = field(default_factory=list)
-    # Light from outside the scene: a uniform DomeLight radiance (3,) and suns.
+    # Light from outside the scene: a uniform DomeLight radiance (3,), suns, and
+    # textured dome lights (dome.TexturedDome, each its own sky pass).
     dome_radiance: np.ndarray | None = None
     distant_lights: list = field(default_factory=list)
+    textured_domes: list = field(default_factory=list)
     meters_per_unit: float = 1.0
     up_axis: str = "Y"
     camera: Camera | None = None

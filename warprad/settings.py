@@ -59,6 +59,9 @@ class BakeSettings:
     link_threshold: float | None = None
     # Shadow rays per patch towards each UsdLux DistantLight (sun).
     sun_rays_per_patch: int = 64
+    # Rays per patch of each textured dome light's sky pass (warprad.dome), half
+    # cosine-distributed and half drawn from the map.
+    dome_rays_per_patch: int = 256
     # USD time code at which geometry, transforms and materials are read.
     time: float | None = None
     # Faces meeting at a dihedral angle above this are not smoothed together

@@ -1,10 +1,11 @@
-"""Light from outside the scene: a UsdLux DomeLight (sky) and DistantLights (suns).
+"""Light from outside the scene: UsdLux DomeLights (sky) and DistantLights (suns).
 
 Both become an incident radiance H_ext per patch and channel (radiance units,
 irradiance / pi) that the solver adds as ``rho * H_ext`` to the emission:
 
-- dome: H = L_dome x the fraction of the patch's cosine-weighted rays that
-  escape the scene, i.e. the same rays as its form factors (no extra cost);
+- uniform dome: H = L_dome x the fraction of the patch's cosine-weighted rays
+  that escape the scene, i.e. the same rays as its form factors (no extra cost);
+- textured dome: a sky pass of its own per dome (warprad.dome, ``dome_rays_per_patch``);
 - sun: H = E_sun / pi x mean over shadow rays of cos(theta) x visibility, the
   rays spread over the patch and the sun's disk (``sun_rays_per_patch``).
 
@@ -14,6 +15,7 @@ A scene with neither costs nothing here.
 import numpy as np
 import warp as wp
 
+from .dome import dome_incident
 from .formfactors import RAYS_PER_LAUNCH, PatchGeometry, RayScene
 from .noise import variance_of_mean
 from .sampling import SAMPLERS, point_on_triangle, rotated_sample, sequence_rotation
@@ -67,14 +69,19 @@ def sun_exposure(
     exposure_square[local] = square / float(rays)
 
 
-def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patch: int, seed: int, sampler: str = "sobol"):
-    """((n, 3) incident radiance from the dome and the suns, (n, 3) the variance of the suns' estimate),
-    both None when there are none. The dome's noise is the form-factor rays' own (warprad.noise)."""
-    if scene.dome_radiance is None and not scene.distant_lights:
+def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patch: int, seed: int, sampler: str = "sobol",
+                      dome_rays_per_patch: int = 256):
+    """((n, 3) incident radiance from the domes and the suns, (n, 3) the variance of the suns' and textured domes'
+    estimates), both None when there are none. The uniform dome's noise is the form-factor rays' own (warprad.noise)."""
+    if scene.dome_radiance is None and not scene.distant_lights and not scene.textured_domes:
         return None, None
     incident, variance = np.zeros((patches.count, 3)), np.zeros((patches.count, 3))
     if scene.dome_radiance is not None:
         incident += ff.escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]
+    for dome in scene.textured_domes:
+        light, light_variance = dome_incident(dome, ray_scene, ff.covered, dome_rays_per_patch, seed, sampler)
+        incident += light
+        variance += light_variance
     for sun in scene.distant_lights:
         exposure, square = _sun_exposure(ray_scene, sun, sun_rays_per_patch, seed, sampler)
         incident += exposure[:, None] * sun.irradiance[None, :] / np.pi

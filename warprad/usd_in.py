@@ -22,6 +22,7 @@ import numpy as np
 import trimesh
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade
 
+from . import dome as domes
 from . import usd_lights, usd_textures
 from .errors import WarpradError
 from .images import DEFAULT_MAX_MEGAPIXELS
@@ -60,6 +61,7 @@ def read_scene(stage_or_path, time: float | None = None, max_texture_megapixels:
     source = stage.GetRootLayer().realPath or stage.GetRootLayer().identifier
     time_code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
     reader = _MeshReader(source, time_code, max_texture_megapixels)
+    reader.up_axis = str(UsdGeom.GetStageUpAxis(stage))
     camera, dome, suns = None, None, []
     prototypes = _point_instancer_prototypes(stage)
     walk = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()))
@@ -85,8 +87,8 @@ def read_scene(stage_or_path, time: float | None = None, max_texture_megapixels:
     scene.up_axis = str(UsdGeom.GetStageUpAxis(stage))
     scene.camera = camera
     scene.source_path = source
-    scene.dome_radiance, scene.distant_lights = dome, suns
-    if not np.any(scene.face_emission > 0) and dome is None and not suns:
+    scene.dome_radiance, scene.distant_lights, scene.textured_domes = dome, suns, reader.textured_domes
+    if not np.any(scene.face_emission > 0) and dome is None and not suns and not reader.textured_domes:
         scene.warnings.append("the stage has no emissive surface or light: the bake is black")
     return scene
 
@@ -124,6 +126,8 @@ class _MeshReader:
         self.source = source
         self.time_code = time_code
         self.max_texture_megapixels = max_texture_megapixels
+        self.up_axis = "Y"
+        self.textured_domes: list[domes.TexturedDome] = []
         self.xform_cache = UsdGeom.XformCache(time_code)
         self.meshes: list[SourceMesh] = []
         self.points, self.triangles, self.triangle_face = [], [], []
@@ -215,11 +219,18 @@ class _MeshReader:
     def add_light(self, prim, dome, suns):
         """Area lights become emitter meshes; returns the dome radiance (None without a dome)."""
         path = prim.GetPath()
+        handled = domes.HANDLED_ATTRIBUTES if domes.is_dome(prim) else ()
         for name in usd_lights.ignored_attributes(prim):
-            self.warnings.append(f"{path}: '{name}' is not honoured by radiosity and is ignored")
+            if name not in handled:
+                self.warnings.append(f"{path}: '{name}' is not honoured by radiosity and is ignored")
         world = np.array(self.xform_cache.GetLocalToWorldTransform(prim), dtype=np.float64)
         radiance = usd_lights.light_radiance(prim, self.time_code)
-        if prim.IsA(UsdLux.DomeLight):
+        if domes.is_dome(prim):
+            textured = domes.read_textured_dome(prim, world, self.up_axis, radiance, self.time_code, self.warnings,
+                                                self.max_texture_megapixels)
+            if textured is not None:
+                self.textured_domes.append(textured)
+                return dome
             return radiance if dome is None else dome + radiance
         if prim.IsA(UsdLux.DistantLight):
             suns.append(usd_lights.distant_light(prim, world, self.time_code))

@@ -8,14 +8,16 @@ x blackbody(colorTemperature) when enableColorTemperature, x inputs:diffuse):
   ``CylinderLight`` (length along X, radius; its side) emit outwards. With
   ``normalize`` their radiance is divided by their world-space area. They
   become black (rho = 0), one-sided emitter patches: they block light behind them.
-- ``DomeLight``: a uniform sky of radiance L all around; patches see it
-  through the rays of theirs that escape the scene.
+- ``DomeLight`` and ``DomeLight_1``: untextured, a uniform sky of radiance L
+  all around, which patches see through the rays of theirs that escape the
+  scene; with a lat-long ``inputs:texture:file``, L x the texture, oriented
+  and sampled as warprad.dome says.
 - ``DistantLight``: a sun along its local -Z with angular diameter ``angle``;
   its irradiance on a surface facing it is L x the sun's solid angle, or
   intensity x 2^exposure x color directly when ``normalize`` is on. Patches see
   it through shadow rays.
 
-Ignored, with a warning when authored: textures (``inputs:texture:file``),
+Ignored, with a warning when authored: textures of lights other than domes,
 shaping (cone, focus, IES), ``treatAsPoint``/``treatAsLine``, shadow controls,
 light filters and ``inputs:specular`` (radiosity is diffuse only).
 """
@@ -42,7 +44,8 @@ class DistantLight:
 
 
 def is_light(prim: Usd.Prim) -> bool:
-    return prim.HasAPI(UsdLux.LightAPI) or any(prim.IsA(t) for t in AREA_LIGHTS + (UsdLux.DomeLight, UsdLux.DistantLight))
+    lights = AREA_LIGHTS + (UsdLux.DomeLight, UsdLux.DomeLight_1, UsdLux.DistantLight)
+    return prim.HasAPI(UsdLux.LightAPI) or any(prim.IsA(t) for t in lights)
 
 
 def light_radiance(prim: Usd.Prim, time_code) -> np.ndarray:

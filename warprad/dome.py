@@ -1,0 +1,307 @@
+"""Textured dome lights: a UsdLux DomeLight or DomeLight_1 with ``inputs:texture:file``.
+
+Radiance from direction w is L(w) = intensity x 2^exposure x color (x the other
+factors of usd_lights.light_radiance) x the texture at w, the texture read by
+warprad.images into the linear working colour space. An untextured dome is a
+uniform L and keeps the form-factor rays' escaped fraction (warprad.sky).
+
+Orientation (UsdLux): a ``latlong`` map follows the OpenEXR lat-long layout
+in the dome's frame: x is longitude, +pi at the image's left edge and -pi at its
+right, y is latitude, +pi/2 (the top pole, +Y) on the top row; longitude 0
+is +Z and +pi/2 is +X. The dome's frame is its prim's world transform (its
+rotation part: scale and shear of a light at infinity mean nothing), after,
+for a DomeLight_1, the ``poleAxis`` alignment: ``Y`` keeps the pole on +Y, ``Z``
+and ``scene`` on a Z-up stage turn it onto +Z by +90 degrees about X (+Y -> +Z,
++Z -> -Y), as UsdImaging does. A plain DomeLight's pole is +Y in its frame
+whatever the stage's up axis. ``automatic`` is read as ``latlong``; the other
+formats (angular, mirroredBall, cubeMapVerticalCross) are a warning and a
+uniform dome.
+
+Incident radiance per patch (irradiance / pi, radiance units):
+
+    H_i = 1/pi int_hemisphere L(w) cos(theta) V(w) dw
+
+estimated by a pass of its own, two strategies combined by the balance
+heuristic (Veach 1997): n_c cosine rays (pdf cos/pi) and n_m rays drawn from
+the map (a pixel with probability proportional to its summed RGB x
+sin(theta), then uniform within it: pdf p_pixel W H / (2 pi^2 sin theta) per
+steradian). Each sample, whichever strategy drew it, contributes
+L cos V / (n_c cos + pi n_m pdf_map) and H_i is their sum; the visibility V is an
+any-hit shadow ray against the bake's BVH. The map is read nearest-pixel, which
+is exactly the piecewise-constant radiance the sampling pdf describes, so the
+estimate is unbiased for that map; the map strategy keeps the noise of small
+bright areas (a sun in an HDRI) low, the cosine strategy that of broad ones
+near the horizon. Each strategy's estimate is a mean of independent samples
+(for random rays), so its variance is ``noise.variance_of_mean`` of them; the
+pass returns their sum, which warprad.noise adds to each patch's variance. As
+for the form factors, the estimate is per visible area (buried parts left out).
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+from pxr import UsdLux
+
+from .formfactors import RAYS_PER_LAUNCH, PatchGeometry, RayScene
+from .images import read_texture_image
+from .noise import variance_of_mean
+from .sampling import SAMPLERS, cosine_direction, point_on_triangle, rotated_sample, sequence_rotation
+from .warp_setup import FORWARD_ONLY, over_row_ranges
+
+wp.set_module_options(FORWARD_ONLY)
+
+HANDLED_ATTRIBUTES = ("inputs:texture:file", "inputs:texture:format")
+LATLONG_FORMATS = ("latlong", "automatic")
+# Row-vector rotation of +90 degrees about X: the dome's +Y pole onto +Z.
+POLE_Y_TO_Z = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+@dataclass
+class TexturedDome:
+    """A dome light's lat-long radiance map and its orientation."""
+
+    radiance: np.ndarray  # (H, W, 3) float32 radiance (working colour space), row 0 at the top pole
+    to_world: np.ndarray  # (3, 3) orthogonal: world direction (column) = to_world @ dome-frame direction
+    prim_path: str
+    texture_path: str
+
+
+@wp.struct
+class DomeMap:
+    """A lat-long radiance map as the sky kernel reads it, with its sampling distribution."""
+
+    radiance: wp.array(dtype=wp.vec3)  # (H W,) row-major, row 0 at the top pole
+    pixel_probability: wp.array(dtype=float)  # (H W,) probability of drawing each pixel
+    row_cdf: wp.array(dtype=float)  # (H,) cumulative probability of the rows
+    column_cdf: wp.array(dtype=float)  # (H W,) cumulative probability within each row
+    width: int
+    height: int
+    to_dome: wp.mat33  # dome-frame direction = to_dome @ world direction
+    to_world: wp.mat33
+
+
+@wp.func
+def search_cdf(cdf: wp.array(dtype=float), first: int, count: int, u: float) -> int:
+    """The first position k in cdf[first:first + count] whose value is >= u (binary search)."""
+    lo = int(0)
+    hi = count - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if cdf[first + mid] < u:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@wp.func
+def map_pdf(sky: DomeMap, pixel: int, sin_theta: float) -> float:
+    """Solid-angle pdf of the map strategy at a direction in ``pixel`` at polar angle theta (1/sr)."""
+    scale = float(sky.width * sky.height) / (2.0 * wp.pi * wp.pi)
+    return sky.pixel_probability[pixel] * scale / wp.max(sin_theta, 1.0e-7)
+
+
+@wp.func
+def pixel_towards(sky: DomeMap, d: wp.vec3) -> int:
+    """The map pixel a world direction ``d`` reads (OpenEXR lat-long in the dome's frame)."""
+    local = wp.normalize(sky.to_dome * d)
+    latitude = wp.asin(wp.clamp(local[1], -1.0, 1.0))
+    longitude = wp.atan2(local[0], local[2])
+    u = (wp.pi - longitude) / (2.0 * wp.pi)
+    v = (0.5 * wp.pi - latitude) / wp.pi
+    column = wp.clamp(int(u * float(sky.width)), 0, sky.width - 1)
+    row = wp.clamp(int(v * float(sky.height)), 0, sky.height - 1)
+    return row * sky.width + column
+
+
+@wp.kernel
+def dome_sky_light(
+    geo: PatchGeometry,
+    sky: DomeMap,
+    seed: int,
+    sampler: int,
+    cosine_rays: int,
+    map_rays: int,
+    first: int,
+    cosine_sum: wp.array(dtype=wp.vec3),
+    cosine_square: wp.array(dtype=wp.vec3),
+    map_sum: wp.array(dtype=wp.vec3),
+    map_square: wp.array(dtype=wp.vec3),
+):
+    """Per patch, each strategy's sum of sample contributions L cos V / (n_c cos + pi n_m pdf_map) and of their squares."""
+    local = wp.tid()
+    i = first + local
+    n = geo.normals[i]
+    zero = wp.vec3(0.0)
+    cosine_sum[local] = zero
+    cosine_square[local] = zero
+    map_sum[local] = zero
+    map_square[local] = zero
+    if wp.length_sq(n) == 0.0:
+        return
+    a = geo.corner0[i]
+    t = wp.normalize(geo.corner1[i] - a)
+    b = wp.cross(n, t)
+    n_c = float(cosine_rays)
+    n_m = float(map_rays)
+    total = zero
+    square = zero
+    stream = seed + 15485863  # the cosine rays' own sample stream
+    r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
+    for r in range(cosine_rays):
+        u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], r, cosine_rays)
+        p = point_on_triangle(a, geo.corner1[i], geo.corner2[i], u[0], u[1])
+        d = cosine_direction(u[2], u[3], n, t, b)
+        cos_t = wp.dot(n, d)
+        if cos_t > 0.0:
+            if not wp.mesh_query_ray_anyhit(geo.mesh, p + n * geo.ray_offset, d, geo.max_distance):
+                pixel = pixel_towards(sky, d)
+                local_d = wp.normalize(sky.to_dome * d)
+                sin_t = wp.sqrt(wp.max(0.0, 1.0 - local_d[1] * local_d[1]))
+                weight = cos_t / (n_c * cos_t + wp.pi * n_m * map_pdf(sky, pixel, sin_t))
+                sample = sky.radiance[pixel] * weight
+                total += sample
+                square += wp.cw_mul(sample, sample)
+    cosine_sum[local] = total
+    cosine_square[local] = square
+    if map_rays == 0:
+        return
+    total = zero
+    square = zero
+    stream = seed + 32452843  # the map rays' own sample stream
+    r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
+    for r in range(map_rays):
+        u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], r, map_rays)
+        p = point_on_triangle(a, geo.corner1[i], geo.corner2[i], u[0], u[1])
+        # a row by its probability, then a column within it; each draw's position in its CDF bin places
+        # the direction uniformly within the pixel
+        row = search_cdf(sky.row_cdf, 0, sky.height, u[2])
+        row_lo = float(0.0)
+        if row > 0:
+            row_lo = sky.row_cdf[row - 1]
+        in_row = wp.clamp((u[2] - row_lo) / wp.max(sky.row_cdf[row] - row_lo, 1.0e-12), 0.0, 1.0)
+        start = row * sky.width
+        column = search_cdf(sky.column_cdf, start, sky.width, u[3])
+        column_lo = float(0.0)
+        if column > 0:
+            column_lo = sky.column_cdf[start + column - 1]
+        in_column = wp.clamp((u[3] - column_lo) / wp.max(sky.column_cdf[start + column] - column_lo, 1.0e-12), 0.0, 1.0)
+        pixel = start + column
+        if sky.pixel_probability[pixel] <= 0.0:
+            continue
+        theta = wp.pi * (float(row) + in_row) / float(sky.height)
+        longitude = wp.pi - 2.0 * wp.pi * (float(column) + in_column) / float(sky.width)
+        sin_t = wp.sin(theta)
+        local_d = wp.vec3(sin_t * wp.sin(longitude), wp.cos(theta), sin_t * wp.cos(longitude))
+        d = wp.normalize(sky.to_world * local_d)
+        cos_t = wp.dot(n, d)
+        if cos_t > 0.0:
+            if not wp.mesh_query_ray_anyhit(geo.mesh, p + n * geo.ray_offset, d, geo.max_distance):
+                weight = cos_t / (n_c * cos_t + wp.pi * n_m * map_pdf(sky, pixel, sin_t))
+                sample = sky.radiance[pixel] * weight
+                total += sample
+                square += wp.cw_mul(sample, sample)
+    map_sum[local] = total
+    map_square[local] = square
+
+
+def dome_incident(dome: TexturedDome, ray_scene: RayScene, covered, rays_per_patch: int, seed: int, sampler: str = "sobol"):
+    """((n, 3) incident radiance H from the dome per patch, per visible area; (n, 3) its estimate's variance).
+
+    ``rays_per_patch`` is split evenly between the two strategies; ``covered``: each patch's buried fraction or None.
+    """
+    dev = ray_scene.device
+    sky = _kernel_map(dome, dev)
+    if sky is None:  # a black map: nothing arrives
+        return np.zeros((ray_scene.count, 3)), np.zeros((ray_scene.count, 3))
+    map_rays = rays_per_patch // 2
+    cosine_rays = max(1, rays_per_patch - map_rays)
+
+    def light(lo, hi):
+        outputs = [wp.zeros(hi - lo, dtype=wp.vec3, device=dev) for _ in range(4)]
+        inputs = [ray_scene.geometry, sky, int(seed), SAMPLERS.index(sampler), cosine_rays, map_rays, lo]
+        wp.launch(dome_sky_light, dim=hi - lo, inputs=inputs, outputs=outputs, device=dev)
+        return [o.numpy() for o in outputs]
+
+    rows = max(1, RAYS_PER_LAUNCH // max(1, rays_per_patch))
+    parts = over_row_ranges(dev, __name__, ray_scene.count, rows, light)
+    c_sum, c_square, m_sum, m_square = (np.concatenate([p[k] for p in parts]).astype(np.float64) for k in range(4))
+    # each strategy's estimate is the mean of its n samples X = n x contribution
+    variance = variance_of_mean(c_sum, cosine_rays * c_square, cosine_rays)
+    if map_rays:
+        variance += variance_of_mean(m_sum, map_rays * m_square, map_rays)
+    visible = np.ones(ray_scene.count) if covered is None else 1.0 - np.asarray(covered, dtype=np.float64)
+    seen, part = (visible > 0)[:, None], np.maximum(visible, 1e-12)[:, None]
+    return (c_sum + m_sum) / part * seen, variance / part**2 * seen
+
+
+def _kernel_map(dome: TexturedDome, device):
+    """The map and its sampling CDFs on ``device``; None when it is black everywhere."""
+    h, w = dome.radiance.shape[:2]
+    radiance = np.maximum(dome.radiance.astype(np.float64), 0.0)
+    sin_theta = np.sin(np.pi * (np.arange(h) + 0.5) / h)
+    weight = radiance.sum(axis=2) * sin_theta[:, None]
+    total = weight.sum()
+    if not total > 0:
+        return None
+    row_weight = weight.sum(axis=1)
+    row_cdf = np.cumsum(row_weight) / total
+    safe_rows = np.where(row_weight > 0, row_weight, 1.0)[:, None]
+    column_cdf = np.where(row_weight[:, None] > 0, np.cumsum(weight, axis=1) / safe_rows, (np.arange(w) + 1.0) / w)
+    sky = DomeMap()
+    sky.radiance = wp.array(radiance.reshape(-1, 3).astype(np.float32), dtype=wp.vec3, device=device)
+    sky.pixel_probability = wp.array((weight / total).reshape(-1).astype(np.float32), dtype=float, device=device)
+    sky.row_cdf = wp.array(row_cdf.astype(np.float32), dtype=float, device=device)
+    sky.column_cdf = wp.array(column_cdf.reshape(-1).astype(np.float32), dtype=float, device=device)
+    sky.width, sky.height = int(w), int(h)
+    sky.to_world = wp.mat33(*dome.to_world.astype(np.float32).reshape(-1))
+    sky.to_dome = wp.mat33(*dome.to_world.T.astype(np.float32).reshape(-1))
+    return sky
+
+
+def is_dome(prim) -> bool:
+    return prim.IsA(UsdLux.DomeLight) or prim.IsA(UsdLux.DomeLight_1)
+
+
+def read_textured_dome(prim, world, stage_up_axis: str, radiance, time_code, warnings, max_megapixels) -> TexturedDome | None:
+    """The dome's map x ``radiance`` (its light_radiance, (3,)), oriented; None when it has no readable texture
+    (then it is a uniform dome of ``radiance``: a warning says why, where a texture was authored)."""
+    light = UsdLux.DomeLight_1(prim) if prim.IsA(UsdLux.DomeLight_1) else UsdLux.DomeLight(prim)
+    asset = light.GetTextureFileAttr().Get(time_code)
+    if asset is None or not asset.path:
+        return None
+    path = prim.GetPath()
+    texture_format = str(light.GetTextureFormatAttr().Get(time_code) or "automatic")
+    if texture_format not in LATLONG_FORMATS:
+        warnings.append(f"{path}: texture:format '{texture_format}' is not supported (only latlong); the dome is uniform")
+        return None
+    if not asset.resolvedPath:
+        warnings.append(f"{path}: dome texture {asset.path} not found; the dome is uniform")
+        return None
+    image_warnings = []
+    pixels = read_texture_image(asset.resolvedPath, "auto", image_warnings, max_megapixels)
+    warnings.extend(f"{path}: {w}" for w in image_warnings)
+    if pixels is None:
+        return None
+    if texture_format == "automatic" and pixels.shape[1] != 2 * pixels.shape[0]:
+        warnings.append(f"{path}: texture {asset.path} is {pixels.shape[1]} x {pixels.shape[0]}, read as lat-long "
+                        "(texture:format automatic; a lat-long map is 2:1)")
+    to_world = dome_orientation(prim, world, stage_up_axis, time_code)
+    rgb = pixels[..., :3] * np.asarray(radiance, dtype=np.float32)[None, None, :]
+    return TexturedDome(rgb.astype(np.float32), to_world, str(path), asset.resolvedPath)
+
+
+def dome_orientation(prim, world, stage_up_axis: str, time_code) -> np.ndarray:
+    """(3, 3) orthogonal matrix taking a dome-frame direction (column) to world space."""
+    pole = np.eye(3)
+    if prim.IsA(UsdLux.DomeLight_1):
+        attr = UsdLux.DomeLight_1(prim).GetPoleAxisAttr()
+        axis = str(attr.Get(time_code)) if attr and attr.HasValue() else "scene"
+        if axis == "Z" or (axis == "scene" and stage_up_axis == "Z"):
+            pole = POLE_Y_TO_Z
+    linear = pole @ np.asarray(world, dtype=np.float64)[:3, :3]  # row vectors: dome frame -> world
+    u, _, vt = np.linalg.svd(linear)
+    rotation = u @ vt  # its orthogonal part (polar decomposition)
+    return rotation.T  # for column vectors
+
