@@ -2,7 +2,9 @@
 
 Radiance from direction w is L(w) = intensity x 2^exposure x color (x the other
 factors of usd_lights.light_radiance) x the texture at w, the texture read by
-warprad.images into the linear working colour space. An untextured dome is a
+warprad.images into the linear working colour space (from the encoding the
+file attribute's USD ``colorSpace`` metadata names, else ``auto``: sRGB for an
+8-bit image, linear for EXR and HDR). An untextured dome is a
 uniform L and keeps the form-factor rays' escaped fraction (warprad.sky).
 
 Orientation (UsdLux): a ``latlong`` map follows the OpenEXR lat-long layout
@@ -279,8 +281,10 @@ def read_textured_dome(prim, world, stage_up_axis: str, radiance, time_code, war
     if not asset.resolvedPath:
         warnings.append(f"{path}: dome texture {asset.path} not found; the dome is uniform")
         return None
+    file_attr = light.GetTextureFileAttr()
+    colour_space = str(file_attr.GetColorSpace()) if file_attr.HasColorSpace() else "auto"
     image_warnings = []
-    pixels = read_texture_image(asset.resolvedPath, "auto", image_warnings, max_megapixels)
+    pixels = read_texture_image(asset.resolvedPath, colour_space, image_warnings, max_megapixels)
     warnings.extend(f"{path}: {w}" for w in image_warnings)
     if pixels is None:
         return None

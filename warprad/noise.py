@@ -5,13 +5,14 @@ row i's gather G_i = sum_j F_ij B_j is the mean over the patch's N_i uncovered
 rays of X = the B of the patch a ray hits (the dome's radiance L if it escapes,
 0 if it is blocked); the small emitters' direct light D_i is a sum of MIS
 samples of two strategies (warprad.direct); a sun's light is a mean over
-shadow rays (warprad.sky). For independent samples the variance of each
+shadow rays (warprad.sky), a textured dome's the sum of two MIS strategies'
+means (warprad.dome). For independent samples the variance of each
 follows from the samples' second moment:
 
     Var G_i = (sum_j F_ij B_j^2 + esc_i L^2 - (G_i + esc_i L)^2) / (N_i - 1)
 
 and the noise a patch adds to its own radiosity is, to first order,
-sigma_i = rho_i sqrt(Var G_i + Var D_i + Var H_sun,i), in the units of B
+sigma_i = rho_i sqrt(Var G_i + Var D_i + Var H_ext,i) (H_ext: suns and textured domes), in the units of B
 (radiance), per channel. A face's patches draw their own rays, so a face
 value's is sqrt(sum_i (a_i sigma_i)^2) / A_face (a_i: the patch's visible area,
 as in the face value). Rows from --form-factors analytic have no noise.
