@@ -27,8 +27,10 @@ def write_image(path, pixels, format_name):
     pixels = np.ascontiguousarray(pixels)
     h, w = pixels.shape[:2]
     channels = 1 if pixels.ndim == 2 else pixels.shape[2]
+    spec = oiio.ImageSpec(w, h, channels, format_name)
+    spec.attribute("oiio:UnassociatedAlpha", 1)  # the values given are the file's: no unpremultiplying on write
     out = oiio.ImageOutput.create(str(path))
-    assert out.open(str(path), oiio.ImageSpec(w, h, channels, format_name)), oiio.geterror()
+    assert out.open(str(path), spec), oiio.geterror()
     assert out.write_image(pixels), out.geterror()
     out.close()
     return path
@@ -138,10 +140,13 @@ def test_srgb_raw_and_auto_on_eight_bit(tmp_path):
 
 def test_grey_png_expands_to_rgb_and_alpha_is_kept(tmp_path):
     grey_alpha = np.zeros((2, 2, 2), np.uint8)
-    grey_alpha[..., 0], grey_alpha[..., 1] = 255, 51  # white at 20 % alpha: not premultiplied on read
-    pixels = read_texture_image(write_image(tmp_path / "ga.png", grey_alpha, "uint8"), "raw", [])
+    grey_alpha[..., 0], grey_alpha[..., 1] = 128, 51  # grey at 20 % alpha: not premultiplied on read
+    path = write_image(tmp_path / "ga.png", grey_alpha, "uint8")
+    pixels = read_texture_image(path, "raw", [])
     assert pixels.shape == (2, 2, 4)
-    np.testing.assert_allclose(pixels[0, 0], [1.0, 1.0, 1.0, 0.2], rtol=1e-6)
+    np.testing.assert_allclose(pixels[0, 0], [128 / 255] * 3 + [0.2], rtol=1e-6)
+    # colour converted, alpha not
+    np.testing.assert_allclose(read_texture_image(path, "sRGB", [])[0, 0], [srgb_decode(128 / 255)] * 3 + [0.2], rtol=1e-4)
 
 
 def test_non_finite_pixels_read_as_zero_with_a_warning(tmp_path):

@@ -90,32 +90,40 @@ def _read(path: Path, color_space: str, max_megapixels: float):
     oiio.geterror()  # drop any message an earlier failure left behind
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)  # texture alpha is a separate channel, not premultiplied
+    notes = []
+    level, spec, source_space = _inspect_header(path, config, color_space, max_megapixels, notes)
+    channels = min(spec.nchannels, MAX_CHANNELS)
+    image = oiio.ImageBuf(str(path), 0, level, config)
+    with _decoder_messages_silenced():
+        read = image.read(0, level, 0, channels, True, oiio.FLOAT)
+    if not read or image.has_error:
+        message = _first_line(image.geterror())
+        oiio.geterror()  # the decoder's copy of the message, which OpenImageIO would print at exit
+        raise _ImageProblem(f"cannot decode: {message}")
+    if channels < 3:  # grey (and alpha) to R = G = B (and alpha)
+        image = oiio.ImageBufAlgo.channels(image, (0, 0, 0) if channels == 1 else (0, 0, 0, 1))
+    _to_working_space(image, source_space)
+    pixels = np.asarray(image.get_pixels(oiio.FLOAT), dtype=np.float32).reshape(spec.height, spec.width, -1)
+    if not np.all(np.isfinite(pixels)):
+        bad = int(np.count_nonzero(~np.isfinite(pixels)))
+        notes.append(f"{bad} non-finite sample(s) (NaN or Inf) read as 0")
+        pixels = np.where(np.isfinite(pixels), pixels, np.float32(0.0))
+    return pixels, notes
+
+
+def _inspect_header(path: Path, config, color_space: str, max_megapixels: float, notes):
+    """(MIP level to read, its spec, the colour config's name for the file's encoding) from the header alone."""
     with _decoder_messages_silenced():
         image = oiio.ImageInput.open(str(path), config)
     if image is None:
         raise _ImageProblem(f"cannot read: {_first_line(oiio.geterror())}")
     try:
-        notes = []
         level, spec = _level_within_budget(image, max_megapixels, notes)
         if spec.deep or spec.depth > 1:
             raise _ImageProblem("deep and volume images are not supported as textures")
-        channels = min(spec.nchannels, MAX_CHANNELS)
-        with _decoder_messages_silenced():
-            pixels = image.read_image(0, level, 0, channels, "float")
-        if pixels is None or image.has_error:
-            message = _first_line(image.geterror())
-            oiio.geterror()  # the decoder's copy of the message, which OpenImageIO would print at exit
-            raise _ImageProblem(f"cannot decode: {message}")
-        source_space = _source_space(color_space, spec, channels)
+        return level, spec, _source_space(color_space, spec, min(spec.nchannels, MAX_CHANNELS))
     finally:
         image.close()
-    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, channels)
-    pixels = _as_rgb(pixels, spec.channelnames[:channels])
-    if not np.all(np.isfinite(pixels)):
-        bad = int(np.count_nonzero(~np.isfinite(pixels)))
-        notes.append(f"{bad} non-finite sample(s) (NaN or Inf) read as 0")
-        pixels = np.where(np.isfinite(pixels), pixels, np.float32(0.0))
-    return _to_working_space(pixels, source_space), notes
 
 
 @contextmanager
@@ -162,27 +170,15 @@ def _source_space(color_space: str, spec, channels: int) -> str:
     return ""
 
 
-def _as_rgb(pixels: np.ndarray, names) -> np.ndarray:
-    """Grey (Y or Y + A) expanded to RGB(A); RGB and RGBA returned as they are."""
-    channels = pixels.shape[2]
-    if channels >= 3:
-        return pixels
-    grey = np.repeat(pixels[..., :1], 3, axis=2)
-    return np.concatenate([grey, pixels[..., 1:2]], axis=2) if channels == 2 else grey
-
-
-def _to_working_space(pixels: np.ndarray, source_space: str) -> np.ndarray:
+def _to_working_space(image, source_space: str):
+    """Convert the colour channels of ``image`` (an ImageBuf, 3 or 4 channels) in place; alpha is left as it is."""
     config = color_config()
     if source_space in RAW_NAMES:
-        return pixels
+        return
     resolved = config.resolve(source_space)
     if config.getColorSpaceIndex(resolved) < 0:
         raise _ImageProblem(f"unknown colour space '{source_space}'")
     if config.isData(resolved) or config.equivalent(resolved, WORKING_COLOR_SPACE):
-        return pixels
-    buffer = oiio.ImageBuf(np.ascontiguousarray(pixels[..., :3]))
-    converted = oiio.ImageBufAlgo.colorconvert(buffer, resolved, WORKING_COLOR_SPACE, unpremult=False)
-    if converted.has_error:
-        raise _ImageProblem(f"cannot convert from colour space '{source_space}': {_first_line(converted.geterror())}")
-    rgb = np.asarray(converted.get_pixels(oiio.FLOAT), dtype=np.float32).reshape(pixels.shape[:2] + (3,))
-    return np.concatenate([rgb, pixels[..., 3:]], axis=2) if pixels.shape[2] == 4 else rgb
+        return
+    if not oiio.ImageBufAlgo.colorconvert(image, image, resolved, WORKING_COLOR_SPACE, False):
+        raise _ImageProblem(f"cannot convert from colour space '{source_space}': {_first_line(image.geterror())}")
