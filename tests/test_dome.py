@@ -5,10 +5,10 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 import pytest
+from conftest import author_stage
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
 
 import warprad
-from conftest import author_stage
 from warprad import cli
 
 ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
@@ -178,9 +178,20 @@ def test_a_stage_lit_only_by_dome_light_1_is_not_black(tmp_path):
 
 @pytest.mark.skipif(not (ASSETS / "McUsd" / "McUsd.usda").is_file(), reason="shared assets absent")
 def test_mcusd_bakes_with_its_dome_texture(tmp_path, capsys):
+    source = ASSETS / "McUsd" / "McUsd.usda"
     out = tmp_path / "McUsd.radiosity.usda"
-    code = cli.main([str(ASSETS / "McUsd" / "McUsd.usda"), "-o", str(out), "--no-refine", "--rays-per-patch", "64",
-                     "--dome-rays", "64", "--resolution", "256", "-q"])
+    code = cli.main([str(source), "-o", str(out), "--no-refine", "--rays-per-patch", "64", "--dome-rays", "64",
+                     "--resolution", "256", "-q"])
     err = capsys.readouterr().err
-    assert code == 0 and "texture:file" not in err and "internal error" not in err
+    assert code == 0 and "texture:file" not in err and "internal error" not in err and "uniform" not in err
     assert out.is_file() and out.with_suffix(".png").is_file()
+    assert Sdf.Layer.FindOrOpen(str(out)).customLayerData["warprad"]["settings"]["dome_rays_per_patch"] == 64
+    (dome,) = warprad.usd_in.read_scene(source).textured_domes
+    assert dome.radiance.shape == (128, 128, 3) and dome.prim_path == "/McUsd/Lights/DomeLight"
+    # the 8-bit map decoded from sRGB (auto) x intensity 1: against Pillow's bytes and the sRGB curve
+    from PIL import Image
+
+    with Image.open(ASSETS / "McUsd" / "McUsd_materials" / "tex" / "_domelight.png") as image:
+        encoded = np.asarray(image.convert("RGB"), dtype=np.float64) / 255
+    linear = np.where(encoded <= 0.04045, encoded / 12.92, ((encoded + 0.055) / 1.055) ** 2.4)
+    np.testing.assert_allclose(dome.radiance, linear, rtol=1e-4, atol=1e-6)
