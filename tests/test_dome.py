@@ -5,10 +5,10 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 import pytest
-from conftest import author_stage
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
 
 import warprad
+from conftest import author_stage
 from warprad import cli
 
 ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"

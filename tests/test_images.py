@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 import pytest
-from conftest import author_stage
 from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
 import warprad
+from conftest import author_stage
 from warprad import cli
 from warprad.images import read_texture_image
 from warprad.usd_in import DEFAULT_RHO

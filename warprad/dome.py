@@ -48,13 +48,7 @@ from pxr import UsdLux
 from .formfactors import RAYS_PER_LAUNCH, PatchGeometry, RayScene
 from .images import read_texture_image
 from .noise import variance_of_mean
-from .sampling import (
-    SAMPLERS,
-    cosine_direction,
-    point_on_triangle,
-    rotated_sample,
-    sequence_rotation,
-)
+from .sampling import SAMPLERS, cosine_direction, point_on_triangle, rotated_sample, sequence_rotation
 from .warp_setup import FORWARD_ONLY, over_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
