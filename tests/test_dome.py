@@ -5,10 +5,10 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 import pytest
+from conftest import author_stage
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
 
 import warprad
-from conftest import author_stage
 from warprad import cli
 
 ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
@@ -28,7 +28,8 @@ def write_exr(path, pixels):
 
 def pixel_directions(height, width):
     """(H, W, 3) unit direction at each lat-long pixel centre in the dome's frame, as OpenEXR defines the layout:
-    the top row at latitude +pi/2 (+Y), longitude +pi at the left edge, -pi at the right, 0 towards +Z, pi/2 towards +X."""
+    the top row at latitude +pi/2 (+Y), longitude +pi at the left edge, -pi at the right, 0 towards +Z,
+    pi/2 towards +X."""
     latitude = np.pi / 2 - np.pi * (np.arange(height) + 0.5) / height
     longitude = np.pi - 2 * np.pi * (np.arange(width) + 0.5) / width
     lat, lon = np.meshgrid(latitude, longitude, indexing="ij")
@@ -52,7 +53,8 @@ def plate(center, normal):
 
 
 def plates_stage(path, normals, up_axis):
-    meshes = [{"name": f"Plate{k}", "faces": [plate((SPACING * k, 0, 0), n)], "diffuse": (RHO,) * 3} for k, n in enumerate(normals)]
+    meshes = [{"name": f"Plate{k}", "faces": [plate((SPACING * k, 0, 0), n)], "diffuse": (RHO,) * 3}
+              for k, n in enumerate(normals)]
     return author_stage(path, meshes, up_axis=up_axis)
 
 
@@ -89,11 +91,13 @@ def half_sky(tmp_path):
     ("Y", "DomeLight_1", "Y", None, (0, 1, 0)),
     ("Z", "DomeLight", None, 90.0, (0, 0, 1)),  # a plain DomeLight's pole is its +Y, turned onto +Z by its transform
 ])
-def test_half_bright_sky_on_plates_facing_up_down_and_sideways(tmp_path, half_sky, up_axis, light_type, pole_axis, rotate_x, up):
+def test_half_bright_sky_on_plates_facing_up_down_and_sideways(tmp_path, half_sky, up_axis, light_type, pole_axis,
+                                                               rotate_x, up):
     # H = 1/pi int L cos over the plate's hemisphere: all upper sky (2.0), all lower (0.5), half each (1.25)
     up = np.array(up, dtype=float)
     side = np.array([1.0, 0, 0]) if up[0] == 0 else np.array([0, 0, 1.0])
-    path = add_dome(plates_stage(tmp_path / "plates.usda", [up, -up, side, -side], up_axis), half_sky, light_type, pole_axis, rotate_x)
+    plates = plates_stage(tmp_path / "plates.usda", [up, -up, side, -side], up_axis)
+    path = add_dome(plates, half_sky, light_type, pole_axis, rotate_x)
     result = bake_plates(path)
     assert not [w for w in result.scene.warnings if "Sky" in w]
     np.testing.assert_allclose(result.face_radiosity[:, 0] / RHO, [2.0, 0.5, 1.25, 1.25], rtol=0.01)
@@ -180,8 +184,8 @@ def test_a_stage_lit_only_by_dome_light_1_is_not_black(tmp_path):
 def test_mcusd_bakes_with_its_dome_texture(tmp_path, capsys):
     source = ASSETS / "McUsd" / "McUsd.usda"
     out = tmp_path / "McUsd.radiosity.usda"
-    code = cli.main([str(source), "-o", str(out), "--no-refine", "--rays-per-patch", "64", "--dome-rays", "64",
-                     "--resolution", "256", "-q"])
+    code = cli.main([str(source), "-o", str(out), "--no-refine", "--rays-per-patch", "64",
+                     "--dome-rays-per-patch", "64", "--resolution", "256", "-q"])
     err = capsys.readouterr().err
     assert code == 0 and "texture:file" not in err and "internal error" not in err and "uniform" not in err
     assert out.is_file() and out.with_suffix(".png").is_file()

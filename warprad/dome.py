@@ -45,11 +45,19 @@ import numpy as np
 import warp as wp
 from pxr import UsdLux
 
-from .formfactors import RAYS_PER_LAUNCH, PatchGeometry, RayScene
 from .images import read_texture_image
 from .noise import variance_of_mean
-from .sampling import SAMPLERS, cosine_direction, point_on_triangle, rotated_sample, sequence_rotation
-from .warp_setup import FORWARD_ONLY, over_row_ranges
+from .raytrace import PatchGeometry, RayScene
+from .sampling import (
+    DOME_COSINE_STREAM,
+    DOME_MAP_STREAM,
+    SAMPLERS,
+    cosine_direction,
+    point_on_triangle,
+    rotated_sample,
+    sequence_rotation,
+)
+from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, concatenated_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -131,7 +139,8 @@ def dome_sky_light(
     map_sum: wp.array(dtype=wp.vec3),
     map_square: wp.array(dtype=wp.vec3),
 ):
-    """Per patch, each strategy's sum of sample contributions L cos V / (n_c cos + pi n_m pdf_map) and of their squares."""
+    """Per patch, each strategy's sum of sample contributions L cos V / (n_c cos + pi n_m pdf_map), and of
+    their squares."""
     local = wp.tid()
     i = first + local
     n = geo.normals[i]
@@ -149,7 +158,7 @@ def dome_sky_light(
     n_m = float(map_rays)
     total = zero
     square = zero
-    stream = seed + 15485863  # the cosine rays' own sample stream
+    stream = seed + DOME_COSINE_STREAM
     r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
     for r in range(cosine_rays):
         u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], r, cosine_rays)
@@ -171,7 +180,7 @@ def dome_sky_light(
         return
     total = zero
     square = zero
-    stream = seed + 32452843  # the map rays' own sample stream
+    stream = seed + DOME_MAP_STREAM
     r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
     for r in range(map_rays):
         u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], r, map_rays)
@@ -208,7 +217,8 @@ def dome_sky_light(
     map_square[local] = square
 
 
-def dome_incident(dome: TexturedDome, ray_scene: RayScene, covered, rays_per_patch: int, seed: int, sampler: str = "sobol"):
+def dome_incident(dome: TexturedDome, ray_scene: RayScene, covered, rays_per_patch: int, seed: int,
+                  sampler: str = "sobol"):
     """((n, 3) incident radiance H from the dome per patch, per visible area; (n, 3) its estimate's variance).
 
     ``rays_per_patch`` is split evenly between the two strategies; ``covered``: each patch's buried fraction or None.
@@ -224,11 +234,11 @@ def dome_incident(dome: TexturedDome, ray_scene: RayScene, covered, rays_per_pat
         outputs = [wp.zeros(hi - lo, dtype=wp.vec3, device=dev) for _ in range(4)]
         inputs = [ray_scene.geometry, sky, int(seed), SAMPLERS.index(sampler), cosine_rays, map_rays, lo]
         wp.launch(dome_sky_light, dim=hi - lo, inputs=inputs, outputs=outputs, device=dev)
-        return [o.numpy() for o in outputs]
+        return tuple(o.numpy() for o in outputs)
 
     rows = max(1, RAYS_PER_LAUNCH // max(1, rays_per_patch))
-    parts = over_row_ranges(dev, __name__, ray_scene.count, rows, light)
-    c_sum, c_square, m_sum, m_square = (np.concatenate([p[k] for p in parts]).astype(np.float64) for k in range(4))
+    parts = concatenated_row_ranges(dev, __name__, ray_scene.count, rows, light)
+    c_sum, c_square, m_sum, m_square = (part.astype(np.float64) for part in parts)
     # each strategy's estimate is the mean of its n samples X = n x contribution
     variance = variance_of_mean(c_sum, cosine_rays * c_square, cosine_rays)
     if map_rays:
@@ -266,7 +276,8 @@ def is_dome(prim) -> bool:
     return prim.IsA(UsdLux.DomeLight) or prim.IsA(UsdLux.DomeLight_1)
 
 
-def read_textured_dome(prim, world, stage_up_axis: str, radiance, time_code, warnings, max_megapixels) -> TexturedDome | None:
+def read_textured_dome(prim, world, stage_up_axis: str, radiance, time_code, warnings,
+                       max_megapixels) -> TexturedDome | None:
     """The dome's map x ``radiance`` (its light_radiance, (3,)), oriented; None when it has no readable texture
     (then it is a uniform dome of ``radiance``: a warning says why, where a texture was authored)."""
     light = UsdLux.DomeLight_1(prim) if prim.IsA(UsdLux.DomeLight_1) else UsdLux.DomeLight(prim)
@@ -276,7 +287,8 @@ def read_textured_dome(prim, world, stage_up_axis: str, radiance, time_code, war
     path = prim.GetPath()
     texture_format = str(light.GetTextureFormatAttr().Get(time_code) or "automatic")
     if texture_format not in LATLONG_FORMATS:
-        warnings.append(f"{path}: texture:format '{texture_format}' is not supported (only latlong); the dome is uniform")
+        warnings.append(f"{path}: texture:format '{texture_format}' is not supported (only latlong); "
+                        "the dome is uniform")
         return None
     if not asset.resolvedPath:
         warnings.append(f"{path}: dome texture {asset.path} not found; the dome is uniform")

@@ -55,7 +55,8 @@ def _first_line(exc: Exception) -> str:
     return text[:300]
 
 
-def read_scene(stage_or_path, time: float | None = None, max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> Scene:
+def read_scene(stage_or_path, time: float | None = None,
+               max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> Scene:
     """The stage at ``time``; texture images above ``max_texture_megapixels`` are not read (warprad.images)."""
     stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
     source = stage.GetRootLayer().realPath or stage.GetRootLayer().identifier
@@ -378,7 +379,8 @@ def _clamp_rho(rho, path, warnings):
     return np.minimum(rho, MAX_RHO)
 
 
-def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings, max_texture_megapixels=DEFAULT_MAX_MEGAPIXELS):
+def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings,
+                        max_texture_megapixels=DEFAULT_MAX_MEGAPIXELS):
     """Per-face (rho, emission), each (F, 3) float64, and the textures bound to faces.
 
     Textures are (kind "rho" or "emission", local face indices, Texture); the
@@ -414,9 +416,12 @@ def _apply_material(material, faces, rho, emission, textures, time_code, warning
     for kind, name, default, target in (("rho", "diffuseColor", DEFAULT_RHO, rho), ("emission", "emissiveColor", (0.0, 0.0, 0.0), emission)):
         target[faces] = _shader_color(shader, name, default, time_code)
         shader_input = shader.GetInput(name)
-        texture = usd_textures.connected_texture(shader_input, time_code, warnings, max_texture_megapixels) if shader_input else None
+        texture = None
+        if shader_input:
+            texture = usd_textures.connected_texture(shader_input, time_code, warnings, max_texture_megapixels)
         if texture is not None:
-            target[faces] = np.clip(texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0, dtype=np.float64), 0.0, None)
+            mean = texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0, dtype=np.float64)
+            target[faces] = np.clip(mean, 0.0, None)
             textures.append((kind, np.asarray(faces), texture))
 
 

@@ -41,7 +41,8 @@ def connected_texture(shader_input, time_code, warnings, max_megapixels=DEFAULT_
         if shader.GetIdAttr().Get() != "UsdUVTexture":
             warnings.append(f"{shader.GetPath()}: shader '{shader.GetIdAttr().Get()}' is not read; using the input's value")
             return None
-        return _read_texture(shader, UsdShade.Utils.GetBaseNameAndType(attr.GetName())[0], time_code, warnings, max_megapixels)
+        output_name = UsdShade.Utils.GetBaseNameAndType(attr.GetName())[0]
+        return _read_texture(shader, output_name, time_code, warnings, max_megapixels)
     return None
 
 
