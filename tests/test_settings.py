@@ -22,6 +22,8 @@ BAD = {
     "refine_factor": (1, "--refine-factor must be an integer >= 2"),
     "link_threshold": (-1.0, "--link-threshold must be > 0"),
     "sun_rays_per_patch": (0, "--sun-rays-per-patch must be an integer >= 1"),
+    "dome_rays_per_patch": (0, "--dome-rays-per-patch must be an integer >= 1"),
+    "max_texture_megapixels": (0.0, "--max-texture-megapixels must be > 0"),
     "seed": (1.5, "--seed must be an integer"),
     "time": (float("inf"), "--time must be a finite time code"),
     "crease_angle_deg": (200.0, "--crease-angle must be in [0, 180] degrees"),

@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-refine", action="store_true", help="no adaptive refinement (and no pilot bake)")
     q.add_argument("--link-threshold", type=float, default=None,
                    help="drop form-factor links below this F to save memory; the bound on the change of B is printed")
+    q.add_argument("--dome-rays-per-patch", type=int, default=d.dome_rays_per_patch,
+                   help="rays per patch of each textured dome light's sky pass (half cosine, half drawn from the map)")
     q.add_argument("--tolerance", type=float, default=d.tolerance,
                    help="Gauss-Seidel stops when max|residual| / max|emission| is below this")
     q.add_argument("--max-iterations", type=int, default=d.max_iterations,
@@ -59,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=d.seed, help="random rotation of the ray sequence; same seed, same result")
     q.add_argument("--crease-angle", type=float, default=d.crease_angle_deg,
                    help="degrees; faces meeting at a sharper angle are not smoothed together in displayColor")
+    p.add_argument("--max-texture-megapixels", type=float, default=d.max_texture_megapixels,
+                   help="texture images larger than this are not read (a warning; the input's value is used), "
+                   "unless they hold a MIP level within it")
     p.add_argument("--time", type=float, default=None, help="USD time code to read (default: the default time)")
     p.add_argument("--refined-mesh", action="store_true",
                    help="also write the patch mesh under /WarpradRefined and hide the source meshes in the layer")
@@ -91,6 +96,7 @@ def _settings(args) -> BakeSettings:
         crease_angle_deg=args.crease_angle, device=args.device, solver=args.solver, sor_omega=args.sor_omega,
         coarse_correction=not args.no_coarse_correction, solver_precision=args.solver_precision,
         max_memory_gb=args.max_memory, strict=args.strict,
+        max_texture_megapixels=args.max_texture_megapixels, dome_rays_per_patch=args.dome_rays_per_patch,
     )
 
 

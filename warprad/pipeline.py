@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import warp as wp
 
-from . import direct, formfactors, noise, preflight, preview, sky, solver, sparse
+from . import direct, dome, formfactors, noise, preflight, preview, sky, solver, sparse
 from .errors import WarpradError
 from .formfactors import compute_form_factors
 from .interpolate import face_values, source_point_values, vertex_radiosity
@@ -46,7 +46,7 @@ def load_kernels(device, analytic: bool = False):
 
     ``analytic`` adds warprad.viewfactors (otherwise compiled when first asked for).
     """
-    modules = [formfactors, sparse, solver, preview, sky, direct]
+    modules = [formfactors, sparse, solver, preview, sky, direct, dome]
     if analytic:
         from . import viewfactors
 
@@ -68,7 +68,7 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         preflight.check_stage_memory(source, triangles, settings.rays_per_patch, budget)
 
     with timer.stage("read_usd"):
-        scene = read_scene(stage_or_path, settings.time, settings.strict, memory_check)
+        scene = read_scene(stage_or_path, settings.time, settings.strict, memory_check, settings.max_texture_megapixels)
     patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
     if not patch_size > 0:
         raise WarpradError(scene.source_path, "the scene has no extent (all points coincide)")

@@ -17,7 +17,7 @@ its patch, (u3, u4) picks its direction (or emitter point, or sun-disk point).
 Scrambling seeds come from the bake's seed and the patch's key, so each patch's
 stream is deterministic and independent of mesh order. Used by
 warprad.formfactors (cosine rays), warprad.direct (emitter samples) and
-warprad.sky (sun rays).
+warprad.sky (sun rays) and warprad.dome (textured sky rays).
 """
 
 import warp as wp
@@ -30,6 +30,8 @@ SAMPLER_SOBOL, SAMPLER_KRONECKER, SAMPLER_RANDOM = (SAMPLERS.index(name) for nam
 # the emitter and sun samples of a patch are not correlated with its form-factor rays (offset 0).
 DIRECT_LIGHT_STREAM = 104729
 SUN_STREAM = 7919
+DOME_COSINE_STREAM = 15485863  # warprad.dome's cosine rays
+DOME_MAP_STREAM = 32452843  # and its rays drawn from the map
 
 # Generalised golden ratio for 4-D (root of x^5 = x + 1), as 32-bit fixed-point steps.
 _PHI4 = 1.1673039782614187

@@ -25,8 +25,10 @@ import numpy as np
 import trimesh
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade
 
+from . import dome as domes
 from . import preflight, usd_lights, usd_textures
 from .errors import WarpradError
+from .images import DEFAULT_MAX_MEGAPIXELS
 from .scene import Camera, Scene, SourceMesh
 
 DEFAULT_RHO = (0.18, 0.18, 0.18)
@@ -76,8 +78,10 @@ def composition_problems(stage: Usd.Stage) -> list[str]:
     return list(dict.fromkeys(problems))
 
 
-def read_scene(stage_or_path, time: float | None = None, strict: bool = False, memory_check=None) -> Scene:
-    """The stage's meshes and lights as a Scene.
+def read_scene(stage_or_path, time: float | None = None, strict: bool = False, memory_check=None,
+               max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> Scene:
+    """The stage's meshes and lights as a Scene; texture images above ``max_texture_megapixels`` are not read
+    (warprad.images).
 
     Composition problems are warnings, or with ``strict`` errors. ``memory_check(source,
     triangles)``, if given, is called with the triangles counted from faceVertexCounts alone,
@@ -94,7 +98,8 @@ def read_scene(stage_or_path, time: float | None = None, strict: bool = False, m
     prototypes = _point_instancer_prototypes(stage)
     if memory_check is not None:
         memory_check(source, preflight.triangle_count(_meshes_to_count(stage, prototypes, time_code)))
-    reader = _MeshReader(source, time_code)
+    reader = _MeshReader(source, time_code, max_texture_megapixels)
+    reader.up_axis = str(UsdGeom.GetStageUpAxis(stage))
     reader.warnings.extend(f"composition: {p} (the bake leaves out what it would bring in)" for p in problems)
     camera, dome, suns = None, None, []
     walk = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()))
@@ -124,8 +129,8 @@ def read_scene(stage_or_path, time: float | None = None, strict: bool = False, m
     scene.camera = camera
     scene.source_path = source
     scene.input_layers = sorted({layer.realPath for layer in stage.GetUsedLayers() if layer.realPath})
-    scene.dome_radiance, scene.distant_lights = dome, suns
-    if not np.any(scene.face_emission > 0) and dome is None and not suns:
+    scene.dome_radiance, scene.distant_lights, scene.textured_domes = dome, suns, reader.textured_domes
+    if not np.any(scene.face_emission > 0) and dome is None and not suns and not reader.textured_domes:
         scene.warnings.append("the stage has no emissive surface or light: the bake is black")
     return scene
 
@@ -179,9 +184,12 @@ def _is_baked(prim: Usd.Prim, time_code) -> bool:
 class _MeshReader:
     """Accumulates meshes into flat arrays, validating as it goes."""
 
-    def __init__(self, source: str, time_code):
+    def __init__(self, source: str, time_code, max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS):
         self.source = source
         self.time_code = time_code
+        self.max_texture_megapixels = max_texture_megapixels
+        self.up_axis = "Y"
+        self.textured_domes: list[domes.TexturedDome] = []
         self.xform_cache = UsdGeom.XformCache(time_code)
         self.meshes: list[SourceMesh] = []
         self.points, self.triangles, self.triangle_face = [], [], []
@@ -214,7 +222,8 @@ class _MeshReader:
             self.fail(path, f"faceVertexIndices out of range (mesh has {len(points)} points)")
         if world is None:
             world = np.array(self.xform_cache.GetLocalToWorldTransform(mesh.GetPrim()), dtype=np.float64)
-        rho, emission, textures = read_face_materials(mesh, counts, indices, self.time_code, self.warnings)
+        rho, emission, textures = read_face_materials(mesh, counts, indices, self.time_code, self.warnings,
+                                                      self.max_texture_megapixels)
         try:
             rho = _clamp_rho(rho, path, self.warnings)
         except WarpradError as exc:
@@ -278,15 +287,22 @@ class _MeshReader:
     def add_light(self, prim, dome, suns):
         """Area lights become emitter meshes; returns the dome radiance (None without a dome)."""
         path = prim.GetPath()
+        handled = domes.HANDLED_ATTRIBUTES if domes.is_dome(prim) else ()
         for name in usd_lights.ignored_attributes(prim):
-            self.warnings.append(f"{path}: '{name}' is not honoured by radiosity and is ignored")
+            if name not in handled:
+                self.warnings.append(f"{path}: '{name}' is not honoured by radiosity and is ignored")
         world = np.array(self.xform_cache.GetLocalToWorldTransform(prim), dtype=np.float64)
         try:
             usd_lights.check_light_inputs(prim, self.time_code)
         except ValueError as exc:
             self.fail(path, str(exc))
         radiance = self._check_radiance(usd_lights.light_radiance(prim, self.time_code), path)
-        if prim.IsA(UsdLux.DomeLight):
+        if domes.is_dome(prim):
+            textured = domes.read_textured_dome(prim, world, self.up_axis, radiance, self.time_code, self.warnings,
+                                                self.max_texture_megapixels)
+            if textured is not None:
+                self.textured_domes.append(textured)
+                return dome
             return radiance if dome is None else self._check_radiance(dome + radiance, path)
         if prim.IsA(UsdLux.DistantLight):
             sun = usd_lights.distant_light(prim, world, self.time_code)
@@ -456,7 +472,8 @@ def _clamp_rho(rho, path, warnings):
     return np.minimum(rho, MAX_RHO)
 
 
-def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings):
+def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings,
+                        max_texture_megapixels=DEFAULT_MAX_MEGAPIXELS):
     """Per-face (rho, emission), each (F, 3) float64, and the textures bound to faces.
 
     Textures are (kind "rho" or "emission", local face indices, Texture); the
@@ -471,17 +488,18 @@ def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings
     textures = []
     binding = UsdShade.MaterialBindingAPI(mesh.GetPrim())
     everything = np.arange(face_count)
-    _apply_material(binding.ComputeBoundMaterial()[0], everything, rho, emission, textures, time_code, warnings)
+    _apply_material(binding.ComputeBoundMaterial()[0], everything, rho, emission, textures, time_code, warnings,
+                    max_texture_megapixels)
     for subset in binding.GetMaterialBindSubsets():
         faces = np.asarray(subset.GetIndicesAttr().Get(time_code) or [], dtype=np.int64)
         faces = faces[(faces >= 0) & (faces < face_count)]
         material = UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()[0]
         textures = [(k, np.setdiff1d(f, faces), t) for k, f, t in textures]
-        _apply_material(material, faces, rho, emission, textures, time_code, warnings)
+        _apply_material(material, faces, rho, emission, textures, time_code, warnings, max_texture_megapixels)
     return rho, emission, [t for t in textures if len(t[1])]
 
 
-def _apply_material(material, faces, rho, emission, textures, time_code, warnings):
+def _apply_material(material, faces, rho, emission, textures, time_code, warnings, max_texture_megapixels):
     if not material:
         return
     shader = material.ComputeSurfaceSource()[0]
@@ -491,9 +509,12 @@ def _apply_material(material, faces, rho, emission, textures, time_code, warning
     for kind, name, default, target in (("rho", "diffuseColor", DEFAULT_RHO, rho), ("emission", "emissiveColor", (0.0, 0.0, 0.0), emission)):
         target[faces] = _shader_color(shader, name, default, time_code)
         shader_input = shader.GetInput(name)
-        texture = usd_textures.connected_texture(shader_input, time_code, warnings) if shader_input else None
+        texture = None
+        if shader_input:
+            texture = usd_textures.connected_texture(shader_input, time_code, warnings, max_texture_megapixels)
         if texture is not None:
-            target[faces] = np.clip(texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0), 0.0, None)
+            mean = texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0, dtype=np.float64)
+            target[faces] = np.clip(mean, 0.0, None)
             textures.append((kind, np.asarray(faces), texture))
 
 

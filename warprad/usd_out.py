@@ -33,6 +33,7 @@ from pxr import Sdf, Vt
 from . import __version__
 from .errors import WarpradError
 from .files import OutputTransaction, check_outputs
+from .images import WORKING_COLOR_SPACE
 from .patches import corner_attribute
 
 RADIOSITY_DOC = (
@@ -230,6 +231,7 @@ def _metadata(result, output_timings_s=None) -> dict:
         "timings_s": _plain({**result.timings_s, **(output_timings_s or {})}),
         "display_scale": float(result.display_scale),
         "radiosity_units": "outgoing radiance, units of emissiveColor",
+        "working_color_space": WORKING_COLOR_SPACE,
     }
 
 
