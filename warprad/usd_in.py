@@ -7,9 +7,11 @@ remembers its source face.
 Triangles wind counter-clockwise around the face's front normal: a
 ``leftHanded`` orientation or a mirroring transform flips the winding.
 
-Reflectance per face comes from the bound UsdPreviewSurface ``diffuseColor``,
-then ``primvars:displayColor``, then :data:`DEFAULT_RHO` (UsdPreviewSurface's own
-default). Reflectance outside [0, 1] is refused; above 0.999 it is clamped
+Reflectance per face comes from the bound material (``full`` purpose): its
+MaterialX surface (:mod:`warprad.usd_materialx`, inlined or in a ``.mtlx``
+document) or UsdPreviewSurface ``diffuseColor`` (a value, a UsdUVTexture, or a
+UsdPrimvarReader's primvar averaged per face), then ``primvars:displayColor``,
+then :data:`DEFAULT_RHO` (UsdPreviewSurface's own default). Reflectance outside [0, 1] is refused; above 0.999 it is clamped
 to 0.999 with a warning. Emission is ``emissiveColor`` (radiance), 0 when
 absent; negative or NaN emission is refused. ``doubleSided`` meshes reflect and
 receive on both sides.
@@ -22,7 +24,7 @@ import numpy as np
 import trimesh
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade
 
-from . import usd_lights, usd_textures
+from . import usd_lights, usd_materialx, usd_textures
 from .errors import WarpradError
 from .scene import Camera, Scene, SourceMesh
 
@@ -127,6 +129,7 @@ class _MeshReader:
         self.rho, self.emission, self.double_sided = [], [], []
         self.uvs, self.normals, self.textures = [], [], []
         self.warnings: list[str] = []
+        self.materials = usd_materialx.MaterialReader(self.warnings, time_code)
         self.point_total = 0
         self.face_total = 0
 
@@ -149,7 +152,7 @@ class _MeshReader:
             self.fail(path, f"faceVertexIndices out of range (mesh has {len(points)} points)")
         if world is None:
             world = np.array(self.xform_cache.GetLocalToWorldTransform(mesh.GetPrim()), dtype=np.float64)
-        rho, emission, textures = read_face_materials(mesh, counts, indices, self.time_code, self.warnings)
+        rho, emission, textures = read_face_materials(mesh, counts, indices, self.time_code, self.warnings, self.materials)
         try:
             rho = _clamp_rho(rho, path, self.warnings)
         except WarpradError as exc:
@@ -363,41 +366,78 @@ def _clamp_rho(rho, path, warnings):
     return np.minimum(rho, MAX_RHO)
 
 
-def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings):
+def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings, materials=None):
     """Per-face (rho, emission), each (F, 3) float64, and the textures bound to faces.
 
     Textures are (kind "rho" or "emission", local face indices, Texture); the
-    per-face arrays then hold the texture's mean as a fallback.
+    per-face arrays then hold the texture's mean as a fallback. Bindings are
+    resolved for the ``full`` purpose (falling back to all-purpose), as a final
+    render does; the material's ``mtlx`` surface wins over its universal one.
+    ``materials`` (a :class:`usd_materialx.MaterialReader`) carries what is read
+    once per stage; a fresh one when None.
     """
     face_count = len(counts)
+    materials = materials if materials is not None else usd_materialx.MaterialReader(warnings, time_code)
+    materials.stage = mesh.GetPrim().GetStage()
     rho = np.tile(np.asarray(DEFAULT_RHO, dtype=np.float64), (face_count, 1))
-    display = _display_color_per_face(mesh, counts, indices, time_code)
-    if display is not None:
+    display = _primvar_per_face(mesh, "displayColor", counts, indices, time_code)
+    if display is not None and display.shape[1] == 3:
         rho[:] = display
     emission = np.zeros((face_count, 3), dtype=np.float64)
     textures = []
+    per_face = lambda name: _primvar_per_face(mesh, name, counts, indices, time_code)  # noqa: E731
     binding = UsdShade.MaterialBindingAPI(mesh.GetPrim())
     everything = np.arange(face_count)
-    _apply_material(binding.ComputeBoundMaterial()[0], everything, rho, emission, textures, time_code, warnings)
+    bound = _bound_material(binding)
+    _apply_material(*bound, everything, rho, emission, textures, time_code, warnings, materials, per_face)
     for subset in binding.GetMaterialBindSubsets():
         faces = np.asarray(subset.GetIndicesAttr().Get(time_code) or [], dtype=np.int64)
         faces = faces[(faces >= 0) & (faces < face_count)]
-        material = UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()[0]
+        bound = _bound_material(UsdShade.MaterialBindingAPI(subset.GetPrim()))
         textures = [(k, np.setdiff1d(f, faces), t) for k, f, t in textures]
-        _apply_material(material, faces, rho, emission, textures, time_code, warnings)
+        _apply_material(*bound, faces, rho, emission, textures, time_code, warnings, materials, per_face)
     return rho, emission, [t for t in textures if len(t[1])]
 
 
-def _apply_material(material, faces, rho, emission, textures, time_code, warnings):
-    if not material:
+def _bound_material(binding):
+    """(material or an invalid one, the path the binding targets or None)."""
+    material, relationship = binding.ComputeBoundMaterial(UsdShade.Tokens.full)
+    targets = relationship.GetTargets() if relationship else []
+    return material, (targets[0] if targets else None)
+
+
+def _apply_material(material, target, faces, rho, emission, textures, time_code, warnings, materials, per_face):
+    if not material and target is None:
         return
-    shader = material.ComputeSurfaceSource()[0]
-    if not shader or shader.GetIdAttr().Get() != "UsdPreviewSurface":
-        warnings.append(f"{material.GetPath()}: no UsdPreviewSurface surface; using displayColor or default")
+    shader = material.ComputeSurfaceSource("mtlx")[0] if material else None
+    if shader and shader.GetIdAttr().Get() == "UsdPreviewSurface":
+        _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face)
         return
+    if material:
+        surface = materials.usd_surface(material, shader, per_face) if shader else None
+    else:
+        surface = materials.document_surface(materials.stage, target, per_face)
+    if surface is None:
+        what = f"binds {target}, which is not on the stage" if not material else "no UsdPreviewSurface or MaterialX surface"
+        materials.warn(str(target or material.GetPath()), f"{target or material.GetPath()}: {what}; using displayColor or default")
+        return
+    for kind, value, texture, out in (("rho", surface.rho, surface.rho_texture, rho),
+                                      ("emission", surface.emission, surface.emission_texture, emission)):
+        if value is None:
+            continue  # the material could not be read: displayColor or default stay
+        out[faces] = value[faces] if value.ndim == 2 else value
+        if texture is not None:
+            textures.append((kind, np.asarray(faces), texture))
+
+
+def _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face):
     for kind, name, default, target in (("rho", "diffuseColor", DEFAULT_RHO, rho), ("emission", "emissiveColor", (0.0, 0.0, 0.0), emission)):
         target[faces] = _shader_color(shader, name, default, time_code)
         shader_input = shader.GetInput(name)
+        primvar = usd_textures.connected_primvar(shader_input, per_face, time_code) if shader_input else None
+        if primvar is not None:
+            target[faces] = primvar[faces] if primvar.ndim == 2 else primvar
+            continue
         texture = usd_textures.connected_texture(shader_input, time_code, warnings) if shader_input else None
         if texture is not None:
             target[faces] = np.clip(texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0), 0.0, None)
@@ -449,14 +489,15 @@ def _to_world_normals(normals, world):
     return np.divide(n, length, out=np.full_like(n, np.nan), where=length > 0).reshape(normals.shape)
 
 
-def _display_color_per_face(mesh, counts, indices, time_code):
-    primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("displayColor")
+def _primvar_per_face(mesh, name, counts, indices, time_code):
+    """(F, k) per-face values of a primvar: corner values averaged over each face; None if absent or malformed."""
+    primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar(name)
     if not primvar or not primvar.HasValue():
         return None
     values = primvar.ComputeFlattened(time_code)
     if values is None or len(values) == 0:
         return None
-    values = np.asarray(values, dtype=np.float64).reshape(-1, 3)
+    values = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
     interp = primvar.GetInterpolation()
     face_of_corner = np.repeat(np.arange(len(counts)), counts)
     if interp == UsdGeom.Tokens.constant or len(values) == 1:
@@ -471,7 +512,7 @@ def _display_color_per_face(mesh, counts, indices, time_code):
 
 
 def _mean_per_face(corner_values, face_of_corner, face_count):
-    sums = np.zeros((face_count, 3))
+    sums = np.zeros((face_count, corner_values.shape[1]))
     np.add.at(sums, face_of_corner, corner_values)
     return sums / np.maximum(np.bincount(face_of_corner, minlength=face_count), 1)[:, None]
 

@@ -9,7 +9,7 @@ the UVs come from the primvar named by the ``UsdPrimvarReader_float2`` on
 Each patch takes the mean of bilinear lookups at a few points spread over it.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +28,10 @@ class Texture:
     wrap: tuple  # (wrapS, wrapT)
     uv_primvar: str
     path: str
+    # Lookups read the image at uv * uv_scale + uv_offset (MaterialX tiledimage; identity otherwise).
+    uv_scale: np.ndarray = field(default_factory=lambda: np.ones(2))
+    uv_offset: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    color_space: str = ""  # the colour space the file was decoded from, for reports
 
 
 def connected_texture(shader_input, time_code, warnings) -> Texture | None:
@@ -105,6 +109,7 @@ def _wrap(coord, mode, size):
 def sample(texture: Texture, uv) -> np.ndarray:
     """Bilinear lookup at (N, 2) st coordinates -> (N, 3) linear values."""
     h, w = texture.image.shape[:2]
+    uv = uv * np.asarray(texture.uv_scale) + np.asarray(texture.uv_offset)
     x = uv[:, 0] * w - 0.5
     y = (1.0 - uv[:, 1]) * h - 0.5
     x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
@@ -121,3 +126,30 @@ def patch_means(texture: Texture, patch_uv) -> np.ndarray:
     """(n, 3) mean texture value over patches whose corners have UVs ``patch_uv`` (n, 3, 2)."""
     points = np.einsum("sc,ncd->nsd", PATCH_SAMPLES, patch_uv).reshape(-1, 2)
     return sample(texture, points).reshape(len(patch_uv), len(PATCH_SAMPLES), 3).mean(axis=1)
+
+
+def connected_primvar(shader_input, primvar_per_face, time_code):
+    """(F, 3) per-face values of the primvar a UsdPrimvarReader on this input names, else None.
+
+    ``primvar_per_face(name)`` gives the mesh's (F, k) face means or None when the
+    mesh lacks it; then the reader's ``fallback`` input holds ((3,) values). A
+    float primvar is grey; a float2 is (x, y, 0), as a colour input receives it.
+    """
+    for attr in shader_input.GetValueProducingAttributes():
+        if UsdShade.Utils.GetType(attr.GetName()) != UsdShade.AttributeType.Output:
+            continue
+        reader = UsdShade.Shader(attr.GetPrim())
+        if not str(reader.GetIdAttr().Get()).startswith("UsdPrimvarReader_"):
+            return None
+        values = primvar_per_face(str(_value(reader, "varname", "", time_code)))
+        if values is None:
+            fallback = _value(reader, "fallback", None, time_code)
+            return _rgb(np.atleast_2d(np.asarray(fallback if fallback is not None else 0.0, dtype=np.float64)))[0]
+        return _rgb(values)
+    return None
+
+
+def _rgb(values) -> np.ndarray:
+    if values.shape[1] == 1:
+        return np.repeat(values, 3, axis=1)
+    return np.pad(values, ((0, 0), (0, max(0, 3 - values.shape[1]))))[:, :3]
