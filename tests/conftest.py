@@ -8,7 +8,7 @@ import pytest
 from pxr import Usd, UsdGeom
 
 ROOT = Path(__file__).resolve().parent.parent
-CORNELL = ROOT / "usd_scenes" / "cornell_box.usda"
+CORNELL = ROOT / "warprad" / "data" / "cornell_box.usda"
 sys.path.insert(0, str(ROOT))
 
 

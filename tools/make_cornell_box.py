@@ -1,6 +1,6 @@
-"""Write usd_scenes/cornell_box.usda from the measured Cornell box data.
+"""Write warprad/data/cornell_box.usda from the measured Cornell box data.
 
-Usage: python tools/make_cornell_box.py [../shared/data/cornell_box.json] [usd_scenes/cornell_box.usda]
+Usage: python tools/make_cornell_box.py [../shared/data/cornell_box.json] [warprad/data/cornell_box.usda]
 
 The data's light is coplanar with the ceiling; here the ceiling is cut: it is
 four quads around a hole that the light fills exactly, so nothing overlaps and
@@ -121,4 +121,4 @@ def main(data_path, out_path):
 
 if __name__ == "__main__":
     main(sys.argv[1] if len(sys.argv) > 1 else ROOT.parent / "shared" / "data" / "cornell_box.json",
-         sys.argv[2] if len(sys.argv) > 2 else ROOT / "usd_scenes" / "cornell_box.usda")
+         sys.argv[2] if len(sys.argv) > 2 else ROOT / "warprad" / "data" / "cornell_box.usda")

@@ -2,13 +2,15 @@
 
 import argparse
 import os
+from importlib import resources
 import sys
 from pathlib import Path
 
 from .errors import WarpradError
 from .settings import SAMPLERS, BakeSettings
 
-DEFAULT_STAGE = Path(__file__).resolve().parent.parent / "usd_scenes" / "cornell_box.usda"
+# The bundled Cornell box ships as package data, so an installed warprad bakes it with no argument.
+DEFAULT_STAGE = Path(str(resources.files("warprad") / "data" / "cornell_box.usda"))
 
 
 def build_parser() -> argparse.ArgumentParser:

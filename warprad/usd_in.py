@@ -80,6 +80,8 @@ def read_scene(stage_or_path, time: float | None = None) -> Scene:
             camera = read_camera(UsdGeom.Camera(prim), reader.xform_cache, time_code)
     if not any(m.output != "light" for m in reader.meshes):
         raise WarpradError(source, "the stage has no visible meshes to bake")
+    baked = [m.source_prim or m.prim_path for m in reader.meshes if m.output != "light"]
+    reader.warnings.extend(usd_lights.light_link_warnings(reader.lights, baked))
     scene = reader.finish()
     scene.meters_per_unit = float(UsdGeom.GetStageMetersPerUnit(stage))
     scene.up_axis = str(UsdGeom.GetStageUpAxis(stage))
@@ -130,6 +132,7 @@ class _MeshReader:
         self.uvs, self.normals, self.textures = [], [], []
         self.warnings: list[str] = []
         self.materials = usd_materialx.MaterialReader(self.warnings, time_code)
+        self.lights: list[Usd.Prim] = []
         self.point_total = 0
         self.face_total = 0
 
@@ -214,6 +217,7 @@ class _MeshReader:
     def add_light(self, prim, dome, suns):
         """Area lights become emitter meshes; returns the dome radiance (None without a dome)."""
         path = prim.GetPath()
+        self.lights.append(prim)
         for name in usd_lights.ignored_attributes(prim):
             self.warnings.append(f"{path}: '{name}' is not honoured by radiosity and is ignored")
         world = np.array(self.xform_cache.GetLocalToWorldTransform(prim), dtype=np.float64)

@@ -15,6 +15,11 @@ x blackbody(colorTemperature) when enableColorTemperature, x inputs:diffuse):
   intensity x 2^exposure x color directly when ``normalize`` is on. Patches see
   it through shadow rays.
 
+Light linking (``collection:lightLink``, ``collection:shadowLink``) is not
+honoured: radiosity carries every emitter's light to every surface (a patch lit
+by a light re-emits it to all). A light whose collections leave out any baked
+mesh gets one warning naming the light and what it excludes.
+
 Ignored, with a warning when authored: textures (``inputs:texture:file``),
 shaping (cone, focus, IES), ``treatAsPoint``/``treatAsLine``, shadow controls,
 light filters and ``inputs:specular`` (radiosity is diffuse only).
@@ -59,6 +64,22 @@ def light_radiance(prim: Usd.Prim, time_code) -> np.ndarray:
 def ignored_attributes(prim: Usd.Prim) -> list[str]:
     names = [a.GetName() for a in prim.GetAuthoredAttributes()] + [r.GetName() for r in prim.GetAuthoredRelationships()]
     return [n for n in names if n.startswith(IGNORED_PREFIXES) or n in IGNORED_NAMES]
+
+
+def light_link_warnings(lights, mesh_paths) -> list[str]:
+    """One warning per light whose lightLink or shadowLink collection excludes any of ``mesh_paths``."""
+    warnings = []
+    for prim in lights:
+        light = UsdLux.LightAPI(prim)
+        for what, collection in (("lightLink", light.GetLightLinkCollectionAPI()),
+                                 ("shadowLink", light.GetShadowLinkCollectionAPI())):
+            query = collection.ComputeMembershipQuery()
+            excluded = [p for p in mesh_paths if not query.IsPathIncluded(p)]
+            if excluded:
+                more = f" and {len(excluded) - 1} more" if len(excluded) > 1 else ""
+                warnings.append(f"{prim.GetPath()}: light linking is not honoured: collection:{what} excludes "
+                                f"{excluded[0]}{more}, which radiosity still lights")
+    return warnings
 
 
 def area_light_polygons(prim: Usd.Prim, time_code):
