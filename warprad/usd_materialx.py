@@ -350,12 +350,14 @@ class _UsdNode:
         return cls(shader, nodedef, time_code) if nodedef is not None else None
 
     def _attribute(self, name):
+        """(the attribute holding the input's value or None, the upstream output or None)."""
         shader_input = self.shader.GetInput(name)
         if not shader_input:
             return None, None
         for attr in shader_input.GetValueProducingAttributes():
             if UsdShade.Utils.GetType(attr.GetName()) == UsdShade.AttributeType.Output:
-                return None, attr
+                own = shader_input.GetAttr()
+                return (own if own.HasAuthoredValue() else None), attr
             if attr.HasValue():
                 return attr, None
         return None, None
@@ -474,7 +476,7 @@ def _read_pixels(path, colour_space):
     import OpenImageIO as oiio
 
     buf = oiio.ImageBuf(path)
-    if buf.has_error:
+    if buf.has_error or not buf.read(0, 0, True, oiio.FLOAT):  # float before conversion: no 8-bit rounding
         return None
     source = colour_space or buf.spec().get_string_attribute("oiio:ColorSpace") or "lin_rec709"
     if source not in ("raw", "lin_rec709"):
