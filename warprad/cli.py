@@ -46,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-refine", action="store_true", help="no adaptive refinement (and no pilot bake)")
     q.add_argument("--link-threshold", type=float, default=None,
                    help="drop form-factor links below this F to save memory; the bound on the change of B is printed")
+    q.add_argument("--dome-rays", type=int, default=d.dome_rays_per_patch,
+                   help="rays per patch of each textured dome light's sky pass (half cosine, half drawn from the map)")
     q.add_argument("--tolerance", type=float, default=d.tolerance,
                    help="Gauss-Seidel stops when max|residual| / max|emission| is below this")
     q.add_argument("--max-iterations", type=int, default=d.max_iterations,
@@ -60,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=d.seed, help="random rotation of the ray sequence; same seed, same result")
     q.add_argument("--crease-angle", type=float, default=d.crease_angle_deg,
                    help="degrees; faces meeting at a sharper angle are not smoothed together in displayColor")
+    p.add_argument("--max-texture-megapixels", type=float, default=d.max_texture_megapixels,
+                   help="texture images larger than this are not read (a warning; the input's value is used), "
+                   "unless they hold a MIP level within it")
     p.add_argument("--time", type=float, default=None, help="USD time code to read (default: the default time)")
     p.add_argument("--refined-mesh", action="store_true",
                    help="also write the patch mesh under /WarpradRefined and hide the source meshes in the layer")
@@ -75,11 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _settings(args) -> BakeSettings:
-    for name in ("patch_size", "patch_size_rel", "tolerance", "refine_threshold", "link_threshold"):
+    for name in ("patch_size", "patch_size_rel", "tolerance", "refine_threshold", "link_threshold", "max_texture_megapixels"):
         value = getattr(args, name)
         if value is not None and not value > 0:
             raise WarpradError(None, f"--{name.replace('_', '-')} must be > 0")
-    for name in ("rays_per_patch", "max_iterations", "resolution"):
+    for name in ("rays_per_patch", "max_iterations", "resolution", "dome_rays"):
         if getattr(args, name) < 1:
             raise WarpradError(None, f"--{name.replace('_', '-')} must be >= 1")
     if args.emitter_samples is not None and args.emitter_samples < 0:
@@ -93,6 +98,7 @@ def _settings(args) -> BakeSettings:
         tolerance=args.tolerance, max_iterations=args.max_iterations, seed=args.seed, time=args.time,
         crease_angle_deg=args.crease_angle, device=args.device, solver=args.solver, sor_omega=args.sor_omega,
         coarse_correction=not args.no_coarse_correction, solver_precision=args.solver_precision,
+        max_texture_megapixels=args.max_texture_megapixels, dome_rays_per_patch=args.dome_rays,
     )
 
 

@@ -24,8 +24,10 @@ import numpy as np
 import trimesh
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade
 
+from . import dome as domes
 from . import usd_lights, usd_materialx, usd_textures
 from .errors import WarpradError
+from .images import DEFAULT_MAX_MEGAPIXELS
 from .scene import Camera, Scene, SourceMesh
 
 DEFAULT_RHO = (0.18, 0.18, 0.18)
@@ -55,11 +57,13 @@ def _first_line(exc: Exception) -> str:
     return text[:300]
 
 
-def read_scene(stage_or_path, time: float | None = None) -> Scene:
+def read_scene(stage_or_path, time: float | None = None, max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> Scene:
+    """The stage at ``time``; texture images above ``max_texture_megapixels`` are not read (warprad.images)."""
     stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
     source = stage.GetRootLayer().realPath or stage.GetRootLayer().identifier
     time_code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
-    reader = _MeshReader(source, time_code)
+    reader = _MeshReader(source, time_code, max_texture_megapixels)
+    reader.up_axis = str(UsdGeom.GetStageUpAxis(stage))
     camera, dome, suns = None, None, []
     prototypes = _point_instancer_prototypes(stage)
     walk = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()))
@@ -87,8 +91,8 @@ def read_scene(stage_or_path, time: float | None = None) -> Scene:
     scene.up_axis = str(UsdGeom.GetStageUpAxis(stage))
     scene.camera = camera
     scene.source_path = source
-    scene.dome_radiance, scene.distant_lights = dome, suns
-    if not np.any(scene.face_emission > 0) and dome is None and not suns:
+    scene.dome_radiance, scene.distant_lights, scene.textured_domes = dome, suns, reader.textured_domes
+    if not np.any(scene.face_emission > 0) and dome is None and not suns and not reader.textured_domes:
         scene.warnings.append("the stage has no emissive surface or light: the bake is black")
     return scene
 
@@ -122,16 +126,19 @@ def _is_baked(prim: Usd.Prim, time_code) -> bool:
 class _MeshReader:
     """Accumulates meshes into flat arrays, validating as it goes."""
 
-    def __init__(self, source: str, time_code):
+    def __init__(self, source: str, time_code, max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS):
         self.source = source
         self.time_code = time_code
+        self.max_texture_megapixels = max_texture_megapixels
+        self.up_axis = "Y"
+        self.textured_domes: list[domes.TexturedDome] = []
         self.xform_cache = UsdGeom.XformCache(time_code)
         self.meshes: list[SourceMesh] = []
         self.points, self.triangles, self.triangle_face = [], [], []
         self.rho, self.emission, self.double_sided = [], [], []
         self.uvs, self.normals, self.textures = [], [], []
         self.warnings: list[str] = []
-        self.materials = usd_materialx.MaterialReader(self.warnings, time_code)
+        self.materials = usd_materialx.MaterialReader(self.warnings, time_code, max_megapixels=max_texture_megapixels)
         self.lights: list[Usd.Prim] = []
         self.point_total = 0
         self.face_total = 0
@@ -155,7 +162,8 @@ class _MeshReader:
             self.fail(path, f"faceVertexIndices out of range (mesh has {len(points)} points)")
         if world is None:
             world = np.array(self.xform_cache.GetLocalToWorldTransform(mesh.GetPrim()), dtype=np.float64)
-        rho, emission, textures = read_face_materials(mesh, counts, indices, self.time_code, self.warnings, self.materials)
+        rho, emission, textures = read_face_materials(mesh, counts, indices, self.time_code, self.warnings,
+                                                      self.max_texture_megapixels, self.materials)
         try:
             rho = _clamp_rho(rho, path, self.warnings)
         except WarpradError as exc:
@@ -218,11 +226,18 @@ class _MeshReader:
         """Area lights become emitter meshes; returns the dome radiance (None without a dome)."""
         path = prim.GetPath()
         self.lights.append(prim)
+        handled = domes.HANDLED_ATTRIBUTES if domes.is_dome(prim) else ()
         for name in usd_lights.ignored_attributes(prim):
-            self.warnings.append(f"{path}: '{name}' is not honoured by radiosity and is ignored")
+            if name not in handled:
+                self.warnings.append(f"{path}: '{name}' is not honoured by radiosity and is ignored")
         world = np.array(self.xform_cache.GetLocalToWorldTransform(prim), dtype=np.float64)
         radiance = usd_lights.light_radiance(prim, self.time_code)
-        if prim.IsA(UsdLux.DomeLight):
+        if domes.is_dome(prim):
+            textured = domes.read_textured_dome(prim, world, self.up_axis, radiance, self.time_code, self.warnings,
+                                                self.max_texture_megapixels)
+            if textured is not None:
+                self.textured_domes.append(textured)
+                return dome
             return radiance if dome is None else dome + radiance
         if prim.IsA(UsdLux.DistantLight):
             suns.append(usd_lights.distant_light(prim, world, self.time_code))
@@ -370,7 +385,8 @@ def _clamp_rho(rho, path, warnings):
     return np.minimum(rho, MAX_RHO)
 
 
-def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings, materials=None):
+def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings,
+                        max_texture_megapixels=DEFAULT_MAX_MEGAPIXELS, materials=None):
     """Per-face (rho, emission), each (F, 3) float64, and the textures bound to faces.
 
     Textures are (kind "rho" or "emission", local face indices, Texture); the
@@ -381,7 +397,8 @@ def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings
     once per stage; a fresh one when None.
     """
     face_count = len(counts)
-    materials = materials if materials is not None else usd_materialx.MaterialReader(warnings, time_code)
+    if materials is None:
+        materials = usd_materialx.MaterialReader(warnings, time_code, max_megapixels=max_texture_megapixels)
     materials.stage = mesh.GetPrim().GetStage()
     rho = np.tile(np.asarray(DEFAULT_RHO, dtype=np.float64), (face_count, 1))
     display = _primvar_per_face(mesh, "displayColor", counts, indices, time_code)
@@ -415,7 +432,8 @@ def _apply_material(material, target, faces, rho, emission, textures, time_code,
         return
     shader = material.ComputeSurfaceSource("mtlx")[0] if material else None
     if shader and shader.GetIdAttr().Get() == "UsdPreviewSurface":
-        _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face)
+        _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face,
+                               materials.max_megapixels)
         return
     if material:
         surface = materials.usd_surface(material, shader, per_face) if shader else None
@@ -434,7 +452,7 @@ def _apply_material(material, target, faces, rho, emission, textures, time_code,
             textures.append((kind, np.asarray(faces), texture))
 
 
-def _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face):
+def _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face, max_texture_megapixels):
     for kind, name, default, target in (("rho", "diffuseColor", DEFAULT_RHO, rho), ("emission", "emissiveColor", (0.0, 0.0, 0.0), emission)):
         target[faces] = _shader_color(shader, name, default, time_code)
         shader_input = shader.GetInput(name)
@@ -442,9 +460,10 @@ def _apply_preview_surface(shader, faces, rho, emission, textures, time_code, wa
         if primvar is not None:
             target[faces] = primvar[faces] if primvar.ndim == 2 else primvar
             continue
-        texture = usd_textures.connected_texture(shader_input, time_code, warnings) if shader_input else None
+        texture = (usd_textures.connected_texture(shader_input, time_code, warnings, max_texture_megapixels)
+                   if shader_input else None)
         if texture is not None:
-            target[faces] = np.clip(texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0), 0.0, None)
+            target[faces] = np.clip(texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0, dtype=np.float64), 0.0, None)
             textures.append((kind, np.asarray(faces), texture))
 
 

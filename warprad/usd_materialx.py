@@ -30,8 +30,13 @@ Radiosity reads two numbers per surface, both scene-linear Rec.709 RGB:
 Each colour or weight input is a value, or comes from an ``image`` or
 ``tiledimage`` node (directly or through a nodegraph) or a ``geompropvalue``
 node (a primvar, averaged per face). Images are read once per (file,
-colour space) in linear Rec.709 and averaged per patch as UsdUVTexture is
-(:mod:`warprad.usd_textures`); their UV set is the ``geompropvalue`` on
+colour space) by :func:`warprad.images.read_texture_image` into linear
+Rec.709 and averaged per patch as UsdUVTexture is (:mod:`warprad.usd_textures`).
+The file's colour space is the ``colorSpace`` metadata of the USD file input,
+or in a document the input's active colorspace (its own, else its ancestors',
+else the document's); when none is authored it is ``auto`` (the file's own
+tag, else sRGB for 8-bit RGB(A), else linear as stored), as Hydra reads
+untagged textures; their UV set is the ``geompropvalue`` on
 ``texcoord``, else ``st`` (MaterialX's ``UV0``, as usdMtlx maps it);
 ``tiledimage`` maps uv to (uv x uvtiling - uvoffset) x realworldtilesize /
 realworldimagesize. Address modes: periodic -> repeat, clamp, mirror, and
@@ -49,6 +54,7 @@ import MaterialX as mx
 import numpy as np
 from pxr import Sdf, Usd, UsdShade
 
+from .images import DEFAULT_MAX_MEGAPIXELS, read_texture_image
 from .usd_textures import Texture
 
 # Per surface model (MaterialX node category): the inputs read for rho and E.
@@ -105,6 +111,7 @@ class MaterialReader:
     images: dict = field(default_factory=dict)  # (path, colour space) -> (H, W, 4) pixels | None
     warned: set = field(default_factory=set)
     stage: Usd.Stage | None = None  # where bindings to uncomposed .mtlx materials are resolved
+    max_megapixels: float = DEFAULT_MAX_MEGAPIXELS  # images above it are not read (warprad.images)
 
     def warn(self, material_key, message):
         if material_key not in self.warned:
@@ -173,9 +180,14 @@ class MaterialReader:
         emission_texture, emission_value = emission.finish(context)
         return SurfaceRead(rho_value, emission_value, rho_texture, emission_texture)
 
-    def image(self, path, colour_space, key):
+    def image(self, path, colour_space):
+        """(H, W, 3 or 4) float32 pixels in the working space, read once per (file, colour space); or the reason not."""
         if (path, colour_space) not in self.images:
-            self.images[(path, colour_space)] = _read_pixels(path, colour_space)
+            problems = []
+            pixels = read_texture_image(path, colour_space, problems, self.max_megapixels)
+            if pixels is not None and pixels.shape[2] == 3:  # Texture lookups read four channels
+                pixels = np.concatenate([pixels, np.ones(pixels.shape[:2] + (1,), dtype=pixels.dtype)], axis=2)
+            self.images[(path, colour_space)] = (pixels, "; ".join(problems))
         return self.images[(path, colour_space)]
 
 
@@ -211,11 +223,13 @@ class _Affine:
             context.fail("a texture combined with a per-face primvar")
             return None, np.broadcast_to(value, (3,)) if value.ndim == 1 else value
         t = self.texture
-        pixels = np.ones(t.image.shape[:2] + (4,))
-        pixels[..., :3] = t.image[..., t.channels] * self.scale + value
+        rgb = t.image[..., t.channels]
+        if np.all(self.scale == 1) and np.all(value == 0):
+            return t, np.clip(rgb.reshape(-1, 3).mean(axis=0, dtype=np.float64), 0.0, None)
+        pixels = np.ones(t.image.shape[:2] + (4,), dtype=np.float32)
+        pixels[..., :3] = rgb * self.scale.astype(np.float32) + value.astype(np.float32)
         baked = Texture(pixels, [0, 1, 2], t.wrap, t.uv_primvar, t.path, t.uv_scale, t.uv_offset, t.color_space)
-        mean = np.clip(pixels[..., :3].reshape(-1, 3).mean(axis=0), 0.0, None)
-        return baked, mean
+        return baked, np.clip(pixels[..., :3].reshape(-1, 3).mean(axis=0, dtype=np.float64), 0.0, None)
 
 
 class _Evaluation:
@@ -292,9 +306,11 @@ class _Evaluation:
             raise Unreadable(f"{image.path}: no image file")
         if not Path(file_path).is_file():
             raise Unreadable(f"{image.path}: image file {file_path} not found")
-        pixels = self.reader.image(file_path, colour_space, self.key)
+        pixels, problem = self.reader.image(file_path, colour_space or "auto")
         if pixels is None:
-            raise Unreadable(f"{image.path}: cannot read image {file_path}")
+            raise Unreadable(f"{image.path}: {problem}")
+        if problem:
+            self.reader.warn((file_path, "read"), problem)
         uv_primvar = DEFAULT_UV_PRIMVAR
         coordinates = image.source("texcoord")
         if coordinates is not None:
@@ -467,24 +483,3 @@ def _material_in(document, mtlx_path: Sdf.Path):
     node = document.getNode(name) if name else None
     return node if node is not None and node.getType() == "material" else None
 
-
-def _read_pixels(path, colour_space):
-    """(H, W, 4) float64 linear Rec.709 pixels of an image file, or None when it cannot be read.
-
-    Stand-in until warprad.images (OpenImageIO reads and colour-space conversion) lands.
-    """
-    import OpenImageIO as oiio
-
-    buf = oiio.ImageBuf(path)
-    if buf.has_error or not buf.read(0, 0, True, oiio.FLOAT):  # float before conversion: no 8-bit rounding
-        return None
-    source = colour_space or buf.spec().get_string_attribute("oiio:ColorSpace") or "lin_rec709"
-    if source not in ("raw", "lin_rec709"):
-        buf = oiio.ImageBufAlgo.colorconvert(buf, source, "lin_rec709")
-    pixels = np.asarray(buf.get_pixels(oiio.FLOAT), dtype=np.float64)
-    pixels = pixels.reshape(buf.spec().height, buf.spec().width, -1)
-    rgba = np.ones(pixels.shape[:2] + (4,))
-    rgba[..., :3] = pixels[..., :3] if pixels.shape[2] >= 3 else pixels[..., :1]
-    if pixels.shape[2] in (2, 4):
-        rgba[..., 3] = pixels[..., -1]
-    return rgba
