@@ -289,3 +289,16 @@ def test_no_light_link_warning_by_default(tmp_path):
     stage = floor_stage(tmp_path, emitter=False)
     UsdLux.RectLight.Define(stage, "/World/Lamp").AddTranslateOp().Set(Gf.Vec3d(0.5, 0.5, 1))
     assert not [w for w in read_scene(stage).warnings if "light linking" in w]
+
+
+def test_geompropvalue_on_base_color_reads_the_primvar_per_face(tmp_path):
+    """base_color <- ND_geompropvalue_color3 'tint' (uniform): rho = base x the face's primvar."""
+    stage = primvar_reader_stage(tmp_path, "UsdPrimvarReader_float3", Sdf.ValueTypeNames.Color3fArray,
+                                 [(0.2, 0.4, 0.6), (0.8, 0.6, 0.4)], "uniform")
+    surface = inline_surface(stage, "ND_standard_surface_surfaceshader", {"base": (F1, 0.5)})
+    reader = UsdShade.Shader.Define(stage, "/World/Looks/Mtlx/Tint")
+    reader.CreateIdAttr("ND_geompropvalue_color3")
+    reader.CreateInput("geomprop", Sdf.ValueTypeNames.String).Set("tint")
+    surface.CreateInput("base_color", C3).ConnectToSource(reader.ConnectableAPI(), "out")
+    scene = read_scene(stage)
+    np.testing.assert_allclose(scene.face_rho[:2], [(0.1, 0.2, 0.3), (0.4, 0.3, 0.2)], rtol=1e-6)

@@ -110,6 +110,7 @@ class MaterialReader:
     documents: dict = field(default_factory=dict)  # .mtlx path -> mx.Document | None
     images: dict = field(default_factory=dict)  # (path, colour space) -> (H, W, 4) pixels | None
     warned: set = field(default_factory=set)
+    surfaces: dict = field(default_factory=dict)  # material key -> SurfaceRead free of per-mesh primvars
     stage: Usd.Stage | None = None  # where bindings to uncomposed .mtlx materials are resolved
     max_megapixels: float = DEFAULT_MAX_MEGAPIXELS  # images above it are not read (warprad.images)
 
@@ -120,17 +121,22 @@ class MaterialReader:
 
     def usd_surface(self, material: UsdShade.Material, shader: UsdShade.Shader, primvar_per_face):
         """The SurfaceRead of an inlined MaterialX (or ND_UsdPreviewSurface) shader; None if not one."""
+        key = str(material.GetPath())
+        if key in self.surfaces:
+            return self.surfaces[key]
         node = _UsdNode.wrap(shader, self.time_code)
         if node is None or node.category not in SURFACE_MODELS:
             return None
-        return self._surface(node, str(material.GetPath()), primvar_per_face)
+        return self._surface(node, key, primvar_per_face)
 
     def document_surface(self, stage: Usd.Stage, target: Sdf.Path, primvar_per_face):
         """The SurfaceRead of the .mtlx material a binding to ``target`` names; None without such an arc."""
+        key = str(target)
+        if key in self.surfaces:
+            return self.surfaces[key]
         found = _uncomposed_mtlx_arcs(stage, target)
         if not found:
             return None
-        key = str(target)
         for document_path, mtlx_path in found:
             document = self._document(document_path, key)
             material = _material_in(document, mtlx_path) if document is not None else None
@@ -143,12 +149,14 @@ class MaterialReader:
                 model = shader.getCategory() if shader is not None else "nothing"
                 self.warn(key, f"{target}: MaterialX material '{material.getName()}' in {document_path} has a "
                                f"'{model}' surface, which is not read; using displayColor or default")
-                return SurfaceRead(None, None)
+                self.surfaces[key] = SurfaceRead(None, None)
+                return self.surfaces[key]
             return self._surface(node, key, primvar_per_face)
         names = ", ".join(sorted({str(p) for p, _ in found}))
         self.warn(key, f"{target}: bound material is in no MaterialX document its arcs name ({names}); "
                        "using displayColor or default")
-        return SurfaceRead(None, None)
+        self.surfaces[key] = SurfaceRead(None, None)
+        return self.surfaces[key]
 
     def _document(self, path, key):
         if path not in self.documents:
@@ -178,7 +186,10 @@ class MaterialReader:
         emission = context.product(emit_w, emit_c)
         rho_texture, rho_value = rho.finish(context)
         emission_texture, emission_value = emission.finish(context)
-        return SurfaceRead(rho_value, emission_value, rho_texture, emission_texture)
+        surface = SurfaceRead(rho_value, emission_value, rho_texture, emission_texture)
+        if not context.read_primvars:  # the same on every mesh bound to it: evaluated (and its pixels baked) once
+            self.surfaces[key] = surface
+        return surface
 
     def image(self, path, colour_space):
         """(H, W, 3 or 4) float32 pixels in the working space, read once per (file, colour space); or the reason not."""
@@ -237,6 +248,7 @@ class _Evaluation:
 
     def __init__(self, reader, node, key, primvar_per_face):
         self.reader, self.node, self.key, self.primvar_per_face = reader, node, key, primvar_per_face
+        self.read_primvars = False  # True once an input came from a mesh's primvar
 
     def fail(self, reason):
         self.reader.warn(self.key, f"{self.key}: MaterialX {self.node.category}: {reason}; "
@@ -292,6 +304,7 @@ class _Evaluation:
             return _Affine(np.repeat(np.asarray(inner.value)[..., channel:channel + 1], 3, axis=-1), inner.texture, inner.scale)
         if upstream.category == "geompropvalue":
             primvar = str(upstream.value("geomprop") or "")
+            self.read_primvars = True
             values = self.primvar_per_face(primvar) if primvar else None
             if values is None:
                 return _Affine(_as_rgb(upstream.value("default")))
