@@ -10,7 +10,12 @@ from conftest import author_stage, parallel_rectangles_ff
 from warprad.usd_in import read_scene
 
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
-EMITTER = {"name": "Emitter", "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}
+EMITTER = {
+    "name": "Emitter",
+    "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]],
+    "diffuse": (0, 0, 0),
+    "emissive": (1, 1, 1),
+}
 
 
 def srgb_decode(encoded):
@@ -23,7 +28,9 @@ def floor_stage(tmp_path, name="floor.usda", emitter=True, uv=True):
     stage = Usd.Stage.Open(str(path))
     if uv:
         mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Floor"))
-        st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+        st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(
+            "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying
+        )
         st.Set(Vt.Vec2fArray([(0, 0), (1, 0), (1, 1), (0, 1)]))
     return stage
 
@@ -50,15 +57,29 @@ def write_png(path, pixels):
 C3, F1 = Sdf.ValueTypeNames.Color3f, Sdf.ValueTypeNames.Float
 
 
-@pytest.mark.parametrize("node_id, inputs, rho", [
-    ("ND_standard_surface_surfaceshader", {"base": (F1, 0.5), "base_color": (C3, Gf.Vec3f(0.8, 0.6, 0.4))}, (0.4, 0.3, 0.2)),
-    ("ND_open_pbr_surface_surfaceshader", {"base_weight": (F1, 0.25), "base_color": (C3, Gf.Vec3f(0.8, 0.6, 0.4))}, (0.2, 0.15, 0.1)),
-    ("ND_open_pbr_surface_surfaceshader", {}, (0.8, 0.8, 0.8)),  # the nodedef's defaults: 1.0 x 0.8
-    ("ND_standard_surface_surfaceshader", {"subsurface": (F1, 0.25), "subsurface_color": (C3, Gf.Vec3f(0.0, 1.0, 0.0))},
-     (0.6, 0.85, 0.6)),  # lerp(1 x 0.8, (0, 1, 0), 0.25)
-    ("ND_gltf_pbr_surfaceshader", {"base_color": (C3, Gf.Vec3f(0.1, 0.2, 0.3))}, (0.1, 0.2, 0.3)),
-    ("ND_UsdPreviewSurface_surfaceshader", {"diffuseColor": (C3, Gf.Vec3f(0.3, 0.2, 0.1))}, (0.3, 0.2, 0.1)),
-])
+@pytest.mark.parametrize(
+    "node_id, inputs, rho",
+    [
+        (
+            "ND_standard_surface_surfaceshader",
+            {"base": (F1, 0.5), "base_color": (C3, Gf.Vec3f(0.8, 0.6, 0.4))},
+            (0.4, 0.3, 0.2),
+        ),
+        (
+            "ND_open_pbr_surface_surfaceshader",
+            {"base_weight": (F1, 0.25), "base_color": (C3, Gf.Vec3f(0.8, 0.6, 0.4))},
+            (0.2, 0.15, 0.1),
+        ),
+        ("ND_open_pbr_surface_surfaceshader", {}, (0.8, 0.8, 0.8)),  # the nodedef's defaults: 1.0 x 0.8
+        (
+            "ND_standard_surface_surfaceshader",
+            {"subsurface": (F1, 0.25), "subsurface_color": (C3, Gf.Vec3f(0.0, 1.0, 0.0))},
+            (0.6, 0.85, 0.6),
+        ),  # lerp(1 x 0.8, (0, 1, 0), 0.25)
+        ("ND_gltf_pbr_surfaceshader", {"base_color": (C3, Gf.Vec3f(0.1, 0.2, 0.3))}, (0.1, 0.2, 0.3)),
+        ("ND_UsdPreviewSurface_surfaceshader", {"diffuseColor": (C3, Gf.Vec3f(0.3, 0.2, 0.1))}, (0.3, 0.2, 0.1)),
+    ],
+)
 def test_inlined_materialx_diffuse_albedo(tmp_path, node_id, inputs, rho):
     stage = floor_stage(tmp_path)
     inline_surface(stage, node_id, inputs)
@@ -76,9 +97,13 @@ def test_open_pbr_emission_luminance_lights_the_floor(tmp_path):
     grey.CreateInput("diffuseColor", C3).Set(Gf.Vec3f(0.5, 0.5, 0.5))
     floor.CreateSurfaceOutput().ConnectToSource(grey.ConnectableAPI(), "surface")
     UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath("/World/Floor")).Bind(floor)
-    inline_surface(stage, "ND_open_pbr_surface_surfaceshader", {
-        "base_weight": (F1, 0.0), "emission_luminance": (F1, 2.0), "emission_color": (C3, Gf.Vec3f(1.0, 0.5, 0.25))},
-        mesh="/World/Emitter", name="Glow")
+    inline_surface(
+        stage,
+        "ND_open_pbr_surface_surfaceshader",
+        {"base_weight": (F1, 0.0), "emission_luminance": (F1, 2.0), "emission_color": (C3, Gf.Vec3f(1.0, 0.5, 0.25))},
+        mesh="/World/Emitter",
+        name="Glow",
+    )
     stage.Save()
     result = warprad.bake(stage.GetRootLayer().realPath)
     np.testing.assert_allclose(result.scene.face_emission[1], (2.0, 1.0, 0.5))
@@ -88,13 +113,16 @@ def test_open_pbr_emission_luminance_lights_the_floor(tmp_path):
 
 def test_standard_surface_emission_is_weight_times_colour(tmp_path):
     stage = floor_stage(tmp_path)
-    inline_surface(stage, "ND_standard_surface_surfaceshader", {
-        "emission": (F1, 3.0), "emission_color": (C3, Gf.Vec3f(0.5, 0.25, 1.0))})
+    inline_surface(
+        stage,
+        "ND_standard_surface_surfaceshader",
+        {"emission": (F1, 3.0), "emission_color": (C3, Gf.Vec3f(0.5, 0.25, 1.0))},
+    )
     np.testing.assert_allclose(read_scene(stage).face_emission[0], (1.5, 0.75, 3.0))
 
 
 def test_image_node_through_a_nodegraph_is_averaged_per_patch(tmp_path):
-    """base_color <- nodegraph output <- ND_image_color3 (srgb_texture) <- ND_texcoord_vector2: left black, right 0.5."""
+    """base_color <- nodegraph output <- ND_image_color3 (srgb_texture) <- ND_texcoord_vector2: black, then 0.5."""
     encoded = 128
     pixels = np.zeros((4, 8, 3), dtype=np.uint8)
     pixels[:, 4:] = encoded
@@ -170,7 +198,8 @@ def mtlx_stage(tmp_path, arc="reference", document="looks.mtlx"):
         binding = UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath(mesh))
         binding.GetPrim().CreateRelationship("material:binding").SetTargets([f"/World/Looks/mtlx/{material}"])
     UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Floor")).CreatePrimvar(
-        "displayColor", Sdf.ValueTypeNames.Color3fArray, UsdGeom.Tokens.constant).Set([(0.1, 0.2, 0.3)])
+        "displayColor", Sdf.ValueTypeNames.Color3fArray, UsdGeom.Tokens.constant
+    ).Set([(0.1, 0.2, 0.3)])
     stage.Save()
     return stage.GetRootLayer().realPath
 
@@ -220,7 +249,9 @@ def test_unreadable_input_warns_once_per_material_and_uses_the_inputs_value(tmp_
     author.CreateFaceVertexCountsAttr([3])
     author.CreateFaceVertexIndicesAttr([0, 1, 2])
     surface = inline_surface(stage, "ND_standard_surface_surfaceshader", {"base": (F1, 1.0)})
-    UsdShade.MaterialBindingAPI.Apply(author.GetPrim()).Bind(UsdShade.Material(stage.GetPrimAtPath("/World/Looks/Mtlx")))
+    UsdShade.MaterialBindingAPI.Apply(author.GetPrim()).Bind(
+        UsdShade.Material(stage.GetPrimAtPath("/World/Looks/Mtlx"))
+    )
     noise = UsdShade.Shader.Define(stage, "/World/Looks/Mtlx/Noise")
     noise.CreateIdAttr("ND_noise2d_color3")
     colour = surface.CreateInput("base_color", C3)
@@ -253,15 +284,34 @@ def primvar_reader_stage(tmp_path, reader_id, primvar_type, values, interpolatio
     return stage
 
 
-@pytest.mark.parametrize("reader_id, primvar_type, values, interpolation, expected", [
-    ("UsdPrimvarReader_float3", Sdf.ValueTypeNames.Color3fArray, [(0.1, 0.2, 0.3), (0.4, 0.5, 0.6)], "uniform",
-     [(0.1, 0.2, 0.3), (0.4, 0.5, 0.6)]),
-    ("UsdPrimvarReader_float", Sdf.ValueTypeNames.FloatArray, [0.25], "constant", [(0.25,) * 3] * 2),
-    # vertex values: each face the mean of its four corners (the points are not shared between faces here)
-    ("UsdPrimvarReader_float", Sdf.ValueTypeNames.FloatArray, [0.1, 0.2, 0.3, 0.4, 0.5, 0.5, 0.5, 0.9], "vertex",
-     [(0.25,) * 3, (0.6,) * 3]),
-    ("UsdPrimvarReader_float2", Sdf.ValueTypeNames.Float2Array, [(0.2, 0.4)] * 8, "faceVarying", [(0.2, 0.4, 0.0)] * 2),
-])
+@pytest.mark.parametrize(
+    "reader_id, primvar_type, values, interpolation, expected",
+    [
+        (
+            "UsdPrimvarReader_float3",
+            Sdf.ValueTypeNames.Color3fArray,
+            [(0.1, 0.2, 0.3), (0.4, 0.5, 0.6)],
+            "uniform",
+            [(0.1, 0.2, 0.3), (0.4, 0.5, 0.6)],
+        ),
+        ("UsdPrimvarReader_float", Sdf.ValueTypeNames.FloatArray, [0.25], "constant", [(0.25,) * 3] * 2),
+        # vertex values: each face the mean of its four corners (the points are not shared between faces here)
+        (
+            "UsdPrimvarReader_float",
+            Sdf.ValueTypeNames.FloatArray,
+            [0.1, 0.2, 0.3, 0.4, 0.5, 0.5, 0.5, 0.9],
+            "vertex",
+            [(0.25,) * 3, (0.6,) * 3],
+        ),
+        (
+            "UsdPrimvarReader_float2",
+            Sdf.ValueTypeNames.Float2Array,
+            [(0.2, 0.4)] * 8,
+            "faceVarying",
+            [(0.2, 0.4, 0.0)] * 2,
+        ),
+    ],
+)
 def test_primvar_reader_on_diffuse_color(tmp_path, reader_id, primvar_type, values, interpolation, expected):
     scene = read_scene(primvar_reader_stage(tmp_path, reader_id, primvar_type, values, interpolation))
     np.testing.assert_allclose(scene.face_rho[:2], expected, rtol=1e-6)
@@ -269,8 +319,14 @@ def test_primvar_reader_on_diffuse_color(tmp_path, reader_id, primvar_type, valu
 
 
 def test_primvar_reader_fallback_when_the_primvar_is_absent(tmp_path):
-    stage = primvar_reader_stage(tmp_path, "UsdPrimvarReader_float3", None, None, None,
-                                 fallback=(Sdf.ValueTypeNames.Float3, Gf.Vec3f(0.7, 0.6, 0.5)))
+    stage = primvar_reader_stage(
+        tmp_path,
+        "UsdPrimvarReader_float3",
+        None,
+        None,
+        None,
+        fallback=(Sdf.ValueTypeNames.Float3, Gf.Vec3f(0.7, 0.6, 0.5)),
+    )
     np.testing.assert_allclose(read_scene(stage).face_rho[:2], [(0.7, 0.6, 0.5)] * 2, rtol=1e-6)
 
 
@@ -293,8 +349,13 @@ def test_no_light_link_warning_by_default(tmp_path):
 
 def test_geompropvalue_on_base_color_reads_the_primvar_per_face(tmp_path):
     """base_color <- ND_geompropvalue_color3 'tint' (uniform): rho = base x the face's primvar."""
-    stage = primvar_reader_stage(tmp_path, "UsdPrimvarReader_float3", Sdf.ValueTypeNames.Color3fArray,
-                                 [(0.2, 0.4, 0.6), (0.8, 0.6, 0.4)], "uniform")
+    stage = primvar_reader_stage(
+        tmp_path,
+        "UsdPrimvarReader_float3",
+        Sdf.ValueTypeNames.Color3fArray,
+        [(0.2, 0.4, 0.6), (0.8, 0.6, 0.4)],
+        "uniform",
+    )
     surface = inline_surface(stage, "ND_standard_surface_surfaceshader", {"base": (F1, 0.5)})
     reader = UsdShade.Shader.Define(stage, "/World/Looks/Mtlx/Tint")
     reader.CreateIdAttr("ND_geompropvalue_color3")

@@ -17,8 +17,9 @@ from pxr import Usd, UsdGeom
 
 ROOT = Path(__file__).resolve().parent.parent
 
-pytestmark = pytest.mark.skipif(os.environ.get("WARPRAD_TEST_WHEEL") != "1",
-                                reason="builds and installs a wheel (~1 min); set WARPRAD_TEST_WHEEL=1")
+pytestmark = pytest.mark.skipif(
+    os.environ.get("WARPRAD_TEST_WHEEL") != "1", reason="builds and installs a wheel (~1 min); set WARPRAD_TEST_WHEEL=1"
+)
 
 
 def run(args, cwd, timeout=600):
@@ -41,7 +42,9 @@ def test_installed_wheel_bakes_the_bundled_box_in_an_empty_folder(tmp_path):
     empty.mkdir()
     where = run([str(python), "-c", "import warprad; print(warprad.__file__)"], empty)
     assert str(venv) in where.stdout, where.stdout + where.stderr  # the installed copy, not this checkout
-    baked = run([str(python), "-m", "warprad", "-q", "--patch-size-rel", "0.25", "--rays-per-patch", "64", "--no-refine"], empty)
+    baked = run(
+        [str(python), "-m", "warprad", "-q", "--patch-size-rel", "0.25", "--rays-per-patch", "64", "--no-refine"], empty
+    )
     assert baked.returncode == 0, baked.stderr
     assert sorted(p.name for p in empty.iterdir()) == ["cornell_box.radiosity.png", "cornell_box.radiosity.usda"]
     layer = Usd.Stage.Open(str(empty / "cornell_box.radiosity.usda"))

@@ -20,7 +20,9 @@ TEAPOT = ASSETS / "Teapot" / "Teapot.usd"
 BOX = "/standard_shader_ball_scene/box"
 # ACEScg (AP1, D60) -> linear Rec.709 (D65, Bradford), as published with the ACES transforms: the reference
 # conversion, independent of the OpenColorIO config the reader uses.
-ACESCG_TO_REC709 = np.array([[1.70505, -0.62179, -0.08326], [-0.13026, 1.14080, -0.01055], [-0.02400, -0.12897, 1.15297]])
+ACESCG_TO_REC709 = np.array(
+    [[1.70505, -0.62179, -0.08326], [-0.13026, 1.14080, -0.01055], [-0.02400, -0.12897, 1.15297]]
+)
 
 
 def needs(path):
@@ -54,28 +56,37 @@ def test_shader_ball_walls_read_their_materialx_exr_images():
     assert {f"wall_{w}.ACEScg.exr" for w in ("back", "front", "left", "right", "top")} <= textured
     # the missing ground map is one warning, and the ground keeps base_color's default (OpenPBR: 1 x 0.8)
     assert len([w for w in scene.warnings if "ground.ACEScg.exr" in w]) == 1
-    np.testing.assert_allclose(scene.face_rho[mesh_faces(scene, "/standard_shader_ball_scene/ground/grid")], 0.8, rtol=1e-6)
+    np.testing.assert_allclose(
+        scene.face_rho[mesh_faces(scene, "/standard_shader_ball_scene/ground/grid")], 0.8, rtol=1e-6
+    )
 
 
 @needs(SHADER_BALL)
-@pytest.mark.parametrize("example, model, rho", [
-    ("mtlx_gold", "OpenPBRSurface", None),  # from the document, compared below
-    ("mtlx_bubblegum", "standard_surface", (0.999, 0.22, 0.493)),  # subsurface 1: subsurface_color, red clamped
-])
+@pytest.mark.parametrize(
+    "example, model, rho",
+    [
+        ("mtlx_gold", "OpenPBRSurface", None),  # from the document, compared below
+        ("mtlx_bubblegum", "standard_surface", (0.999, 0.22, 0.493)),  # subsurface 1: subsurface_color, red clamped
+    ],
+)
 def test_shader_ball_binds_materials_from_mtlx_documents(example, model, rho):
     """The example materials are .mtlx documents USD cannot compose; the ball binds them by path."""
     stage = Usd.Stage.Open(str(SHADER_BALL))
     stage.GetPrimAtPath("/standard_shader_ball_scene").GetVariantSet("example_material").SetVariantSelection(example)
     stage.GetPrimAtPath("/standard_shader_ball_scene/materials/examples").GetVariantSet(
-        "material_model").SetVariantSelection(model)
+        "material_model"
+    ).SetVariantSelection(model)
     scene = read_scene(stage)
     if rho is None:  # gold_openpbr.mtlx: base_weight x base_color, read back with MaterialX itself
         import MaterialX as mx
+
         document = mx.createDocument()
         mx.readFromXmlFile(document, str(SHADER_BALL.parent / "example_materials" / "gold_openpbr.mtlx"))
         shader = document.getNode("gold").getInput("surfaceshader").getConnectedNode()
         weight = shader.getInput("base_weight")
-        rho = (float(weight.getValue()) if weight is not None else 1.0) * np.asarray(list(shader.getInput("base_color").getValue()))
+        rho = (float(weight.getValue()) if weight is not None else 1.0) * np.asarray(
+            list(shader.getInput("base_color").getValue())
+        )
     surface = scene.face_rho[mesh_faces(scene, "/standard_shader_ball_scene/shader_ball/material_surface")]
     np.testing.assert_allclose(surface, np.broadcast_to(rho, surface.shape), rtol=1e-5)
     assert not [w for w in scene.warnings if "examples/mtlx" in w]

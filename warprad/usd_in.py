@@ -430,18 +430,22 @@ def _bound_material(binding):
 def _apply_material(material, target, faces, rho, emission, textures, time_code, warnings, materials, per_face):
     if not material and target is None:
         return
-    shader = material.ComputeSurfaceSource("mtlx")[0] if material else None
-    if shader and shader.GetIdAttr().Get() == "UsdPreviewSurface":
-        _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face,
-                               materials.max_megapixels)
-        return
-    if material:
+    surface = None
+    for render_context in ("mtlx", "") if material else ():  # MaterialX first, then the universal surface
+        shader = material.ComputeSurfaceSource(render_context)[0]
+        if shader and shader.GetIdAttr().Get() == "UsdPreviewSurface":
+            _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face,
+                                   materials.max_megapixels)
+            return
         surface = materials.usd_surface(material, shader, per_face) if shader else None
-    else:
+        if surface is not None:
+            break
+    if not material:
         surface = materials.document_surface(materials.stage, target, per_face)
     if surface is None:
-        what = f"binds {target}, which is not on the stage" if not material else "no UsdPreviewSurface or MaterialX surface"
-        materials.warn(str(target or material.GetPath()), f"{target or material.GetPath()}: {what}; using displayColor or default")
+        key = str(target or material.GetPath())
+        what = "no UsdPreviewSurface or MaterialX surface" if material else f"binds {target}, not on the stage"
+        materials.warn(key, f"{key}: {what}; using displayColor or default")
         return
     for kind, value, texture, out in (("rho", surface.rho, surface.rho_texture, rho),
                                       ("emission", surface.emission, surface.emission_texture, emission)):
@@ -452,7 +456,8 @@ def _apply_material(material, target, faces, rho, emission, textures, time_code,
             textures.append((kind, np.asarray(faces), texture))
 
 
-def _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face, max_texture_megapixels):
+def _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face,
+                           max_texture_megapixels):
     for kind, name, default, target in (("rho", "diffuseColor", DEFAULT_RHO, rho), ("emission", "emissiveColor", (0.0, 0.0, 0.0), emission)):
         target[faces] = _shader_color(shader, name, default, time_code)
         shader_input = shader.GetInput(name)

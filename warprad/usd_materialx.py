@@ -61,8 +61,11 @@ from .usd_textures import Texture
 # (weight, colour) of the base; (weight, colour) of subsurface or None; (weight, colour) of emission.
 SURFACE_MODELS = {
     "standard_surface": (("base", "base_color"), ("subsurface", "subsurface_color"), ("emission", "emission_color")),
-    "open_pbr_surface": (("base_weight", "base_color"), ("subsurface_weight", "subsurface_color"),
-                         ("emission_luminance", "emission_color")),
+    "open_pbr_surface": (
+        ("base_weight", "base_color"),
+        ("subsurface_weight", "subsurface_color"),
+        ("emission_luminance", "emission_color"),
+    ),
     "gltf_pbr": ((None, "base_color"), None, ("emissive_strength", "emissive")),
     "UsdPreviewSurface": ((None, "diffuseColor"), None, (None, "emissiveColor")),
 }
@@ -108,7 +111,7 @@ class MaterialReader:
     warnings: list
     time_code: Usd.TimeCode = field(default_factory=Usd.TimeCode.Default)
     documents: dict = field(default_factory=dict)  # .mtlx path -> mx.Document | None
-    images: dict = field(default_factory=dict)  # (path, colour space) -> (H, W, 4) pixels | None
+    images: dict = field(default_factory=dict)  # (path, colour space) -> ((H, W, 4) pixels or None, problems)
     warned: set = field(default_factory=set)
     surfaces: dict = field(default_factory=dict)  # material key -> SurfaceRead free of per-mesh primvars
     stage: Usd.Stage | None = None  # where bindings to uncomposed .mtlx materials are resolved
@@ -147,14 +150,20 @@ class MaterialReader:
             node = _MxNode(shader, document_path) if shader is not None else None
             if node is None or node.category not in SURFACE_MODELS:
                 model = shader.getCategory() if shader is not None else "nothing"
-                self.warn(key, f"{target}: MaterialX material '{material.getName()}' in {document_path} has a "
-                               f"'{model}' surface, which is not read; using displayColor or default")
+                self.warn(
+                    key,
+                    f"{target}: MaterialX material '{material.getName()}' in {document_path} has a "
+                    f"'{model}' surface, which is not read; using displayColor or default",
+                )
                 self.surfaces[key] = SurfaceRead(None, None)
                 return self.surfaces[key]
             return self._surface(node, key, primvar_per_face)
         names = ", ".join(sorted({str(p) for p, _ in found}))
-        self.warn(key, f"{target}: bound material is in no MaterialX document its arcs name ({names}); "
-                       "using displayColor or default")
+        self.warn(
+            key,
+            f"{target}: bound material is in no MaterialX document its arcs name ({names}); "
+            "using displayColor or default",
+        )
         self.surfaces[key] = SurfaceRead(None, None)
         return self.surfaces[key]
 
@@ -168,7 +177,9 @@ class MaterialReader:
                 try:
                     mx.readFromXmlFile(document, path)
                 except mx.Exception as exc:
-                    self.warn(key, f"{key}: cannot read MaterialX document {path}: {exc}; using displayColor or default")
+                    self.warn(
+                        key, f"{key}: cannot read MaterialX document {path}: {exc}; using displayColor or default"
+                    )
                     document = None
                 else:
                     document.setDataLibrary(standard_library())
@@ -251,8 +262,7 @@ class _Evaluation:
         self.read_primvars = False  # True once an input came from a mesh's primvar
 
     def fail(self, reason):
-        self.reader.warn(self.key, f"{self.key}: MaterialX {self.node.category}: {reason}; "
-                                   "using the input's own value")
+        self.reader.warn(self.key, f"{self.key}: MaterialX {self.node.category}: {reason}; using the input's own value")
 
     def product(self, weight_name, colour_name) -> _Affine:
         colour = self.colour(colour_name)
@@ -301,7 +311,9 @@ class _Evaluation:
             if inner.texture is not None:
                 inner.texture.channels = [inner.texture.channels[channel]] * 3
                 inner.scale = np.full(3, np.broadcast_to(inner.scale, (3,))[channel])
-            return _Affine(np.repeat(np.asarray(inner.value)[..., channel:channel + 1], 3, axis=-1), inner.texture, inner.scale)
+            return _Affine(
+                np.repeat(np.asarray(inner.value)[..., channel : channel + 1], 3, axis=-1), inner.texture, inner.scale
+            )
         if upstream.category == "geompropvalue":
             primvar = str(upstream.value("geomprop") or "")
             self.read_primvars = True
@@ -336,12 +348,16 @@ class _Evaluation:
                 raise Unreadable(f"{image.path}: texcoord index {upstream.value('index')} (only UV0 = 'st' is read)")
         scale, offset = np.ones(2), np.zeros(2)
         if image.category == "tiledimage":
-            size_ratio = np.asarray(image.value("realworldtilesize"), float) / np.asarray(image.value("realworldimagesize"), float)
+            size_ratio = np.asarray(image.value("realworldtilesize"), float) / np.asarray(
+                image.value("realworldimagesize"), float
+            )
             scale = np.asarray(image.value("uvtiling"), float) * size_ratio
             offset = -np.asarray(image.value("uvoffset"), float) * size_ratio
             wrap = ("repeat", "repeat")
         else:
-            wrap = tuple(ADDRESS_MODES.get(str(image.value(a) or "periodic"), "repeat") for a in ("uaddressmode", "vaddressmode"))
+            wrap = tuple(
+                ADDRESS_MODES.get(str(image.value(a) or "periodic"), "repeat") for a in ("uaddressmode", "vaddressmode")
+            )
         channels = [0, 1, 2] if image.output_type in ("color3", "color4", "vector3", "vector4") else [0, 0, 0]
         return Texture(pixels, channels, wrap, uv_primvar, file_path, scale, offset, colour_space or "")
 
@@ -484,7 +500,12 @@ def _uncomposed_mtlx_arcs(stage, target: Sdf.Path) -> list:
 
 
 def _items(list_op) -> list:
-    return list(list_op.explicitItems) + list(list_op.prependedItems) + list(list_op.appendedItems) + list(list_op.addedItems)
+    return (
+        list(list_op.explicitItems)
+        + list(list_op.prependedItems)
+        + list(list_op.appendedItems)
+        + list(list_op.addedItems)
+    )
 
 
 def _material_in(document, mtlx_path: Sdf.Path):
@@ -495,4 +516,3 @@ def _material_in(document, mtlx_path: Sdf.Path):
         name = mtlx_path.name
     node = document.getNode(name) if name else None
     return node if node is not None and node.getType() == "material" else None
-
