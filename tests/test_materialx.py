@@ -183,7 +183,13 @@ MTLX_DOC = """<?xml version="1.0"?>
 
 
 def mtlx_stage(tmp_path, arc="reference", document="looks.mtlx"):
-    """Floor bound to /World/Looks/mtlx/tiled, a prim that references the document's /MaterialX/Materials."""
+    """Floor bound to the document's material "tiled", the emitter to "lamp", through a USD arc to the document.
+
+    reference/payload: /World/Looks/mtlx brings the document's /MaterialX/Materials, bindings name
+    /World/Looks/mtlx/<material>; per-material: each /World/Looks/<material> references
+    </MaterialX/Materials/<material>>; sublayer: the root layer sublayers the document, bindings name
+    /MaterialX/Materials/<material> (usdMtlx's own paths).
+    """
     pixels = np.zeros((2, 16, 3), dtype=np.uint8)
     pixels[:, 8:] = 255  # right half white; bilinear lookups blend over half a pixel (u +- 1/64 tiled twice)
     write_png(tmp_path / "stripes.png", pixels)
@@ -192,11 +198,19 @@ def mtlx_stage(tmp_path, arc="reference", document="looks.mtlx"):
     scope = stage.DefinePrim("/World/Looks/mtlx")
     if arc == "reference":
         scope.GetReferences().AddReference(document, "/MaterialX/Materials")
-    else:
+    elif arc == "payload":
         scope.GetPayloads().AddPayload(document, "/MaterialX/Materials")
+    elif arc == "sublayer":
+        stage.GetRootLayer().subLayerPaths.append(document)
     for mesh, material in (("/World/Floor", "tiled"), ("/World/Emitter", "lamp")):
+        target = f"/World/Looks/mtlx/{material}"
+        if arc == "per-material":
+            target = f"/World/Looks/{material}"
+            stage.DefinePrim(target).GetReferences().AddReference(document, f"/MaterialX/Materials/{material}")
+        elif arc == "sublayer":
+            target = f"/MaterialX/Materials/{material}"
         binding = UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath(mesh))
-        binding.GetPrim().CreateRelationship("material:binding").SetTargets([f"/World/Looks/mtlx/{material}"])
+        binding.GetPrim().CreateRelationship("material:binding").SetTargets([target])
     UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Floor")).CreatePrimvar(
         "displayColor", Sdf.ValueTypeNames.Color3fArray, UsdGeom.Tokens.constant
     ).Set([(0.1, 0.2, 0.3)])
@@ -204,7 +218,7 @@ def mtlx_stage(tmp_path, arc="reference", document="looks.mtlx"):
     return stage.GetRootLayer().realPath
 
 
-@pytest.mark.parametrize("arc", ["reference", "payload"])
+@pytest.mark.parametrize("arc", ["reference", "payload", "per-material", "sublayer"])
 def test_material_of_an_uncomposed_mtlx_document(tmp_path, arc):
     """USD cannot compose the .mtlx; the binding resolves to the document's material by name."""
     result = warprad.bake(mtlx_stage(tmp_path, arc))
