@@ -27,8 +27,10 @@ def write_image(path, pixels, format_name):
     pixels = np.ascontiguousarray(pixels)
     h, w = pixels.shape[:2]
     channels = 1 if pixels.ndim == 2 else pixels.shape[2]
+    spec = oiio.ImageSpec(w, h, channels, format_name)
+    spec.attribute("oiio:UnassociatedAlpha", 1)  # the values given are the file's: no unpremultiplying on write
     out = oiio.ImageOutput.create(str(path))
-    assert out.open(str(path), oiio.ImageSpec(w, h, channels, format_name)), oiio.geterror()
+    assert out.open(str(path), spec), oiio.geterror()
     assert out.write_image(pixels), out.geterror()
     out.close()
     return path
@@ -70,7 +72,8 @@ def bind_texture(stage, mesh_path, input_name, file_name):
 
 def textured_box(tmp_path, floor_file, ceiling_file, name="box.usda"):
     """A textured floor (diffuse) facing a textured emitting ceiling, unit squares at distance 1."""
-    path = author_stage(tmp_path / name, [{"name": "Floor", "faces": [SQUARE]}, {"name": "Ceiling", "faces": [CEILING]}])
+    meshes = [{"name": "Floor", "faces": [SQUARE]}, {"name": "Ceiling", "faces": [CEILING]}]
+    path = author_stage(tmp_path / name, meshes)
     stage = Usd.Stage.Open(str(path))
     bind_texture(stage, "/World/Floor", "diffuseColor", floor_file)
     bind_texture(stage, "/World/Ceiling", "emissiveColor", ceiling_file)
@@ -124,7 +127,8 @@ def test_acescg_exr_converts_to_lin_rec709(tmp_path):
         pixels = read_texture_image(path, name, [])
         np.testing.assert_allclose(pixels[0, 0], expected, atol=2e-5)
     white = write_image(tmp_path / "white.exr", np.ones((1, 1, 3), np.float32), "float")
-    np.testing.assert_allclose(read_texture_image(white, "acescg", [])[0, 0], 1.0, atol=1e-4)  # same white after adaptation
+    # the same white after the adaptation D60 -> D65
+    np.testing.assert_allclose(read_texture_image(white, "acescg", [])[0, 0], 1.0, atol=1e-4)
 
 
 def test_srgb_raw_and_auto_on_eight_bit(tmp_path):
@@ -138,10 +142,14 @@ def test_srgb_raw_and_auto_on_eight_bit(tmp_path):
 
 def test_grey_png_expands_to_rgb_and_alpha_is_kept(tmp_path):
     grey_alpha = np.zeros((2, 2, 2), np.uint8)
-    grey_alpha[..., 0], grey_alpha[..., 1] = 255, 51  # white at 20 % alpha: not premultiplied on read
-    pixels = read_texture_image(write_image(tmp_path / "ga.png", grey_alpha, "uint8"), "raw", [])
+    grey_alpha[..., 0], grey_alpha[..., 1] = 128, 51  # grey at 20 % alpha: not premultiplied on read
+    path = write_image(tmp_path / "ga.png", grey_alpha, "uint8")
+    pixels = read_texture_image(path, "raw", [])
     assert pixels.shape == (2, 2, 4)
-    np.testing.assert_allclose(pixels[0, 0], [1.0, 1.0, 1.0, 0.2], rtol=1e-6)
+    np.testing.assert_allclose(pixels[0, 0], [128 / 255] * 3 + [0.2], rtol=1e-6)
+    # colour converted, alpha not
+    expected = [srgb_decode(128 / 255)] * 3 + [0.2]
+    np.testing.assert_allclose(read_texture_image(path, "sRGB", [])[0, 0], expected, rtol=1e-4)
 
 
 def test_non_finite_pixels_read_as_zero_with_a_warning(tmp_path):
@@ -162,7 +170,8 @@ def test_unreadable_image_is_one_warning(tmp_path, damage):
         path.write_bytes(b"not an image at all" * 20)
     elif damage == "unknown colour space":
         path.write_bytes(good)
-    assert read_texture_image(path, "no_such_space" if damage == "unknown colour space" else "auto", warnings := []) is None
+    space = "no_such_space" if damage == "unknown colour space" else "auto"
+    assert read_texture_image(path, space, warnings := []) is None
     assert len(warnings) == 1 and "bad.png" in warnings[0] and "fallback" in warnings[0]
 
 
@@ -193,7 +202,8 @@ def test_pixel_bomb_is_refused_from_its_header(tmp_path):
     assert read_texture_image(path, "auto", warnings := []) is None
     assert len(warnings) == 1 and "8192 x 8192" in warnings[0] and "64-megapixel" in warnings[0]
     # a header claiming 20000 x 20000 with a 12-byte stream
-    assert read_texture_image(crafted_png(tmp_path / "claim.png", 20000, 20000, zlib.compress(b"\0" * 64)), "auto", []) is None
+    claim = crafted_png(tmp_path / "claim.png", 20000, 20000, zlib.compress(b"\0" * 64))
+    assert read_texture_image(claim, "auto", []) is None
 
 
 def test_budget_is_a_setting(tmp_path, capsys):
@@ -221,7 +231,8 @@ def test_shader_ball_exrs_read():
     for path in maps:
         space = "acescg" if "ACEScg" in path.name else "lin_rec709"
         pixels = read_texture_image(path, space, warnings := [])
-        assert not warnings and pixels.ndim == 3 and pixels.shape[2] in (3, 4) and np.all(np.isfinite(pixels)), path.name
+        assert not warnings and pixels.ndim == 3 and pixels.shape[2] in (3, 4), path.name
+        assert np.all(np.isfinite(pixels)), path.name
     neutral = read_texture_image(ASSETS / "StandardShaderBall" / "maps" / "neutral.ACEScg.exr", "acescg", [])
     # a neutral grey stays grey through AP1 -> Rec.709 (the matrix's rows sum to 1)
     rgb = neutral.mean(axis=(0, 1))

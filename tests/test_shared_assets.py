@@ -11,7 +11,7 @@ import pytest
 from pxr import Sdf, Usd, UsdGeom, UsdLux
 
 import warprad
-from warprad.pipeline import energy_balance
+from warprad.report import energy_balance
 from warprad.usd_in import read_scene
 
 ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"

@@ -57,7 +57,8 @@ def _first_line(exc: Exception) -> str:
     return text[:300]
 
 
-def read_scene(stage_or_path, time: float | None = None, max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> Scene:
+def read_scene(stage_or_path, time: float | None = None,
+               max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> Scene:
     """The stage at ``time``; texture images above ``max_texture_megapixels`` are not read (warprad.images)."""
     stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
     source = stage.GetRootLayer().realPath or stage.GetRootLayer().identifier
@@ -465,10 +466,12 @@ def _apply_preview_surface(shader, faces, rho, emission, textures, time_code, wa
         if primvar is not None:
             target[faces] = primvar[faces] if primvar.ndim == 2 else primvar
             continue
-        texture = (usd_textures.connected_texture(shader_input, time_code, warnings, max_texture_megapixels)
-                   if shader_input else None)
+        texture = None
+        if shader_input:
+            texture = usd_textures.connected_texture(shader_input, time_code, warnings, max_texture_megapixels)
         if texture is not None:
-            target[faces] = np.clip(texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0, dtype=np.float64), 0.0, None)
+            mean = texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0, dtype=np.float64)
+            target[faces] = np.clip(mean, 0.0, None)
             textures.append((kind, np.asarray(faces), texture))
 
 
