@@ -8,6 +8,7 @@ it runs only with ``WARPRAD_TEST_WHEEL=1``; it skips when pip cannot install.
 """
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -28,8 +29,11 @@ def run(args, cwd, timeout=600):
 
 
 def test_installed_wheel_bakes_the_bundled_box_in_an_empty_folder(tmp_path):
+    # built from a copy: setuptools leaves build/ in the source tree, whose stale files a later wheel would carry
+    source = tmp_path / "source"
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(".git", "build", "*.egg-info", "__pycache__", ".venv"))
     wheels = tmp_path / "wheels"
-    built = run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(ROOT)], ROOT)
+    built = run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(source)], source)
     assert built.returncode == 0, built.stderr
     (wheel,) = wheels.glob("warprad-*.whl")
     venv = tmp_path / "venv"
