@@ -346,13 +346,20 @@ def test_primvar_reader_fallback_when_the_primvar_is_absent(tmp_path):
 
 def test_light_link_exclusion_warns_once_naming_the_light(tmp_path):
     stage = floor_stage(tmp_path, emitter=False)
-    UsdGeom.Mesh.Define(stage, "/World/Other")
+    other = UsdGeom.Mesh.Define(stage, "/World/Other")
+    other.CreatePointsAttr([(0, 0, 0.5), (1, 0, 0.5), (1, 1, 0.5)])
+    other.CreateFaceVertexCountsAttr([3])
+    other.CreateFaceVertexIndicesAttr([0, 1, 2])
     light = UsdLux.RectLight.Define(stage, "/World/Lamp")
     light.AddTranslateOp().Set(Gf.Vec3d(0.5, 0.5, 1))
     UsdLux.LightAPI(light).GetLightLinkCollectionAPI().GetExcludesRel().AddTarget("/World/Floor")
+    shadows = UsdLux.LightAPI(light).GetShadowLinkCollectionAPI()
+    shadows.CreateIncludeRootAttr(False)
+    shadows.GetIncludesRel().AddTarget("/World/Floor")  # shadows only the floor: /World/Other is left out
     scene = read_scene(stage)
     warned = [w for w in scene.warnings if "light linking" in w]
-    assert len(warned) == 1 and warned[0].startswith("/World/Lamp:") and "/World/Floor" in warned[0]
+    assert len(warned) == 1 and warned[0].startswith("/World/Lamp:")
+    assert "lightLink excludes /World/Floor" in warned[0] and "shadowLink excludes /World/Other" in warned[0]
 
 
 def test_no_light_link_warning_by_default(tmp_path):

@@ -74,14 +74,17 @@ def light_link_warnings(lights, mesh_paths) -> list[str]:
     warnings = []
     for prim in lights:
         light = UsdLux.LightAPI(prim)
+        excluding = []
         for what, collection in (("lightLink", light.GetLightLinkCollectionAPI()),
                                  ("shadowLink", light.GetShadowLinkCollectionAPI())):
             query = collection.ComputeMembershipQuery()
             excluded = [p for p in mesh_paths if not query.IsPathIncluded(p)]
             if excluded:
                 more = f" and {len(excluded) - 1} more" if len(excluded) > 1 else ""
-                warnings.append(f"{prim.GetPath()}: light linking is not honoured: collection:{what} excludes "
-                                f"{excluded[0]}{more}, which radiosity still lights")
+                excluding.append(f"collection:{what} excludes {excluded[0]}{more}")
+        if excluding:
+            warnings.append(f"{prim.GetPath()}: light linking is not honoured: {'; '.join(excluding)}; "
+                            "radiosity lights and shadows them all")
     return warnings
 
 
