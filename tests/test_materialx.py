@@ -3,10 +3,10 @@
 import numpy as np
 import OpenImageIO as oiio
 import pytest
+from conftest import author_stage, parallel_rectangles_ff
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
 
 import warprad
-from conftest import author_stage, parallel_rectangles_ff
 from warprad.usd_in import read_scene
 
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]

@@ -2,8 +2,8 @@
 
 import argparse
 import os
-from importlib import resources
 import sys
+from importlib import resources
 from pathlib import Path
 
 from .errors import WarpradError
