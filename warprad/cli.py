@@ -4,12 +4,14 @@ import argparse
 import os
 import signal
 import sys
+from importlib import resources
 from pathlib import Path
 
 from .errors import WarpradError
 from .settings import FORM_FACTOR_METHODS, SAMPLERS, SOLVER_METHODS, SOLVER_PRECISIONS, BakeSettings
 
-DEFAULT_STAGE = Path(__file__).resolve().parent.parent / "usd_scenes" / "cornell_box.usda"
+# The bundled Cornell box ships as package data, so an installed warprad bakes it with no argument.
+DEFAULT_STAGE = Path(str(resources.files("warprad") / "data" / "cornell_box.usda"))
 
 
 def build_parser() -> argparse.ArgumentParser:

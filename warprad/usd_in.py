@@ -7,11 +7,14 @@ remembers its source face.
 Triangles wind counter-clockwise around the face's front normal: a
 ``leftHanded`` orientation or a mirroring transform flips the winding.
 
-Reflectance per face comes from the bound UsdPreviewSurface ``diffuseColor``,
-then ``primvars:displayColor``, then :data:`DEFAULT_RHO` (UsdPreviewSurface's own
-default). Reflectance outside [0, 1] is refused; above 0.999 it is clamped
-to 0.999 with a warning. Emission is ``emissiveColor`` (radiance), 0 when
-absent; negative or NaN emission, and emission above :data:`MAX_RADIANCE`, is refused.
+Reflectance per face comes from the bound material (``full`` purpose): its
+MaterialX surface (:mod:`warprad.usd_materialx`, inlined or in a ``.mtlx``
+document) or UsdPreviewSurface ``diffuseColor`` (a value, a UsdUVTexture, or a
+UsdPrimvarReader's primvar averaged per face), then ``primvars:displayColor``,
+then :data:`DEFAULT_RHO` (UsdPreviewSurface's own default). Reflectance outside
+[0, 1] is refused; above 0.999 it is clamped to 0.999 with a warning. Emission is
+``emissiveColor`` (radiance), 0 when absent; negative or NaN emission, and
+emission above :data:`MAX_RADIANCE`, is refused.
 ``doubleSided`` meshes reflect and receive on both sides.
 
 USD's composition errors (a sublayer, reference or payload that cannot be opened)
@@ -26,7 +29,7 @@ import trimesh
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade
 
 from . import dome as domes
-from . import preflight, usd_lights, usd_textures
+from . import preflight, usd_lights, usd_materialx, usd_textures
 from .errors import WarpradError
 from .images import DEFAULT_MAX_MEGAPIXELS
 from .scene import Camera, Scene, SourceMesh
@@ -123,6 +126,8 @@ def read_scene(stage_or_path, time: float | None = None, strict: bool = False, m
     if reader.baked_triangles == 0:
         raise WarpradError(source, "the stage's meshes have no polygon of three or more vertices that is not a hole: "
                                    "nothing to bake")
+    baked = [m.source_prim or m.prim_path for m in reader.meshes if m.output != "light"]
+    reader.warnings.extend(usd_lights.light_link_warnings(reader.lights, baked))
     scene = reader.finish()
     scene.meters_per_unit = float(UsdGeom.GetStageMetersPerUnit(stage))
     scene.up_axis = str(UsdGeom.GetStageUpAxis(stage))
@@ -196,6 +201,8 @@ class _MeshReader:
         self.rho, self.emission, self.double_sided = [], [], []
         self.uvs, self.normals, self.textures = [], [], []
         self.warnings: list[str] = []
+        self.materials = usd_materialx.MaterialReader(self.warnings, time_code, max_megapixels=max_texture_megapixels)
+        self.lights: list[Usd.Prim] = []
         self.point_total = 0
         self.face_total = 0
         self.baked_triangles = 0  # of meshes, lights not counted
@@ -223,7 +230,7 @@ class _MeshReader:
         if world is None:
             world = np.array(self.xform_cache.GetLocalToWorldTransform(mesh.GetPrim()), dtype=np.float64)
         rho, emission, textures = read_face_materials(mesh, counts, indices, self.time_code, self.warnings,
-                                                      self.max_texture_megapixels)
+                                                      self.max_texture_megapixels, self.materials)
         try:
             rho = _clamp_rho(rho, path, self.warnings)
         except WarpradError as exc:
@@ -287,6 +294,7 @@ class _MeshReader:
     def add_light(self, prim, dome, suns):
         """Area lights become emitter meshes; returns the dome radiance (None without a dome)."""
         path = prim.GetPath()
+        self.lights.append(prim)
         handled = domes.HANDLED_ATTRIBUTES if domes.is_dome(prim) else ()
         for name in usd_lights.ignored_attributes(prim):
             if name not in handled:
@@ -473,42 +481,85 @@ def _clamp_rho(rho, path, warnings):
 
 
 def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings,
-                        max_texture_megapixels=DEFAULT_MAX_MEGAPIXELS):
+                        max_texture_megapixels=DEFAULT_MAX_MEGAPIXELS, materials=None):
     """Per-face (rho, emission), each (F, 3) float64, and the textures bound to faces.
 
     Textures are (kind "rho" or "emission", local face indices, Texture); the
-    per-face arrays then hold the texture's mean as a fallback.
+    per-face arrays then hold the texture's mean as a fallback. Bindings are
+    resolved for the ``full`` purpose (falling back to all-purpose), as a final
+    render does; the material's ``mtlx`` surface wins over its universal one.
+    ``materials`` (a :class:`usd_materialx.MaterialReader`) carries what is read
+    once per stage; a fresh one when None.
     """
     face_count = len(counts)
+    if materials is None:
+        materials = usd_materialx.MaterialReader(warnings, time_code, max_megapixels=max_texture_megapixels)
+    materials.stage = mesh.GetPrim().GetStage()
     rho = np.tile(np.asarray(DEFAULT_RHO, dtype=np.float64), (face_count, 1))
-    display = _display_color_per_face(mesh, counts, indices, time_code)
-    if display is not None:
+    display = _primvar_per_face(mesh, "displayColor", counts, indices, time_code)
+    if display is not None and display.shape[1] == 3:
         rho[:] = display
     emission = np.zeros((face_count, 3), dtype=np.float64)
     textures = []
+    per_face = lambda name: _primvar_per_face(mesh, name, counts, indices, time_code)  # noqa: E731
     binding = UsdShade.MaterialBindingAPI(mesh.GetPrim())
     everything = np.arange(face_count)
-    _apply_material(binding.ComputeBoundMaterial()[0], everything, rho, emission, textures, time_code, warnings,
-                    max_texture_megapixels)
+    bound = _bound_material(binding)
+    _apply_material(*bound, everything, rho, emission, textures, time_code, warnings, materials, per_face)
     for subset in binding.GetMaterialBindSubsets():
         faces = np.asarray(subset.GetIndicesAttr().Get(time_code) or [], dtype=np.int64)
         faces = faces[(faces >= 0) & (faces < face_count)]
-        material = UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()[0]
+        bound = _bound_material(UsdShade.MaterialBindingAPI(subset.GetPrim()))
         textures = [(k, np.setdiff1d(f, faces), t) for k, f, t in textures]
-        _apply_material(material, faces, rho, emission, textures, time_code, warnings, max_texture_megapixels)
+        _apply_material(*bound, faces, rho, emission, textures, time_code, warnings, materials, per_face)
     return rho, emission, [t for t in textures if len(t[1])]
 
 
-def _apply_material(material, faces, rho, emission, textures, time_code, warnings, max_texture_megapixels):
+def _bound_material(binding):
+    """(material or an invalid one, the path the binding targets or None)."""
+    material, relationship = binding.ComputeBoundMaterial(UsdShade.Tokens.full)
+    targets = relationship.GetTargets() if relationship else []
+    return material, (targets[0] if targets else None)
+
+
+def _apply_material(material, target, faces, rho, emission, textures, time_code, warnings, materials, per_face):
+    if not material and target is None:
+        return
+    surface = None
+    for render_context in ("mtlx", "") if material else ():  # MaterialX first, then the universal surface
+        shader = material.ComputeSurfaceSource(render_context)[0]
+        if shader and shader.GetIdAttr().Get() == "UsdPreviewSurface":
+            _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face,
+                                   materials.max_megapixels)
+            return
+        surface = materials.usd_surface(material, shader, per_face) if shader else None
+        if surface is not None:
+            break
     if not material:
+        surface = materials.document_surface(materials.stage, target, per_face)
+    if surface is None:
+        key = str(target or material.GetPath())
+        what = "no UsdPreviewSurface or MaterialX surface" if material else f"binds {target}, not on the stage"
+        materials.warn(key, f"{key}: {what}; using displayColor or default")
         return
-    shader = material.ComputeSurfaceSource()[0]
-    if not shader or shader.GetIdAttr().Get() != "UsdPreviewSurface":
-        warnings.append(f"{material.GetPath()}: no UsdPreviewSurface surface; using displayColor or default")
-        return
+    for kind, value, texture, out in (("rho", surface.rho, surface.rho_texture, rho),
+                                      ("emission", surface.emission, surface.emission_texture, emission)):
+        if value is None:
+            continue  # the material could not be read: displayColor or default stay
+        out[faces] = value[faces] if value.ndim == 2 else value
+        if texture is not None:
+            textures.append((kind, np.asarray(faces), texture))
+
+
+def _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face,
+                           max_texture_megapixels):
     for kind, name, default, target in (("rho", "diffuseColor", DEFAULT_RHO, rho), ("emission", "emissiveColor", (0.0, 0.0, 0.0), emission)):
         target[faces] = _shader_color(shader, name, default, time_code)
         shader_input = shader.GetInput(name)
+        primvar = usd_textures.connected_primvar(shader_input, per_face, time_code) if shader_input else None
+        if primvar is not None:
+            target[faces] = primvar[faces] if primvar.ndim == 2 else primvar
+            continue
         texture = None
         if shader_input:
             texture = usd_textures.connected_texture(shader_input, time_code, warnings, max_texture_megapixels)
@@ -563,14 +614,15 @@ def _to_world_normals(normals, world):
     return np.divide(n, length, out=np.full_like(n, np.nan), where=length > 0).reshape(normals.shape)
 
 
-def _display_color_per_face(mesh, counts, indices, time_code):
-    primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("displayColor")
+def _primvar_per_face(mesh, name, counts, indices, time_code):
+    """(F, k) per-face values of a primvar: corner values averaged over each face; None if absent or malformed."""
+    primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar(name)
     if not primvar or not primvar.HasValue():
         return None
     values = primvar.ComputeFlattened(time_code)
     if values is None or len(values) == 0:
         return None
-    values = np.asarray(values, dtype=np.float64).reshape(-1, 3)
+    values = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
     interp = primvar.GetInterpolation()
     face_of_corner = np.repeat(np.arange(len(counts)), counts)
     if interp == UsdGeom.Tokens.constant or len(values) == 1:
@@ -585,7 +637,7 @@ def _display_color_per_face(mesh, counts, indices, time_code):
 
 
 def _mean_per_face(corner_values, face_of_corner, face_count):
-    sums = np.zeros((face_count, 3))
+    sums = np.zeros((face_count, corner_values.shape[1]))
     np.add.at(sums, face_of_corner, corner_values)
     return sums / np.maximum(np.bincount(face_of_corner, minlength=face_count), 1)[:, None]
 
