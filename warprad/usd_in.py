@@ -21,6 +21,7 @@ USD's composition errors (a sublayer, reference or payload that cannot be opened
 become warnings naming the asset and the prim, or errors with ``strict``.
 """
 
+import re
 from pathlib import Path
 
 import mapbox_earcut
@@ -70,11 +71,23 @@ def usd_error_reason(exc: Exception) -> str:
     return text[:300]
 
 
+# An asset named in a composition error: @path@, or @path:SDF_FORMAT_ARGS:...@.
+_ERROR_ASSET = re.compile(r"@([^@:]+)(?::SDF_FORMAT_ARGS[^@]*)?@")
+
+
 def composition_problems(stage: Usd.Stage) -> list[str]:
-    """USD's composition errors (missing or unreadable sublayers, references, payloads), one line each."""
+    """USD's composition errors (missing or unreadable sublayers, references, payloads), one line each.
+
+    A ``.mtlx`` document is left to warprad.usd_materialx: USD cannot compose one
+    (usd-core has no usdMtlx plugin), so it reads the materials bound from there
+    itself, and warns there, once per material, when the document is missing.
+    """
     problems = []
     for error in stage.GetCompositionErrors():
         text = " ".join(str(error).split()).removesuffix(".").removesuffix("; skipping")
+        asset = _ERROR_ASSET.search(text)
+        if asset and asset.group(1).lower().endswith(".mtlx"):
+            continue
         site = getattr(error, "rootSite", None)
         prim = str(site.path) if site is not None else ""
         problems.append(text if prim in ("", "/") else f"{prim}: {text}")
