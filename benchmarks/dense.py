@@ -19,7 +19,6 @@ few minutes on a 2-core machine; ``--big`` runs the larger rows.
 
 import argparse
 import json
-import math
 import subprocess
 import sys
 import tempfile

@@ -10,7 +10,7 @@ from benchmarks.analytic import coaxial_disks_ff, parallel_rectangles_ff, perpen
 from warprad.authoring import author_stage, box_faces, grid_quads  # noqa: F401
 
 ROOT = Path(__file__).resolve().parent.parent
-CORNELL = ROOT / "usd_scenes" / "cornell_box.usda"
+CORNELL = ROOT / "warprad" / "data" / "cornell_box.usda"
 
 
 def read_primvar(layer_path, prim_path, name="radiosity"):

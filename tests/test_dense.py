@@ -144,11 +144,12 @@ def test_the_triangle_to_patch_table(sheets):
 
 def test_faces_larger_than_the_patch_size_keep_todays_patches():
     """The bundled scenes have no neighbouring small faces: no cluster, so their patches (and bakes) are today's."""
+    from warprad.cli import DEFAULT_STAGE
+    from warprad.materials import patch_materials
     from warprad.patches import make_patches
-    from warprad.pipeline import patch_materials
 
-    for name in ("cornell_box.usda", "cornell_grid.usda"):
-        scene = read_scene(ROOT / "usd_scenes" / name)
+    for path in (DEFAULT_STAGE, ROOT / "usd_scenes" / "cornell_grid.usda"):
+        scene = read_scene(path)
         ps = scene.diagonal() / 24
         cluster, _ = cluster_faces(scene, ps)
         assert not (cluster >= 0).any()

@@ -47,6 +47,7 @@ import warp as wp
 from scipy.sparse.csgraph import connected_components
 
 from .patches import Patches, _seed_keys, _subdivisions
+from .raytrace import RAY_OFFSET_REL
 from .scene import Scene
 from .warp_setup import FORWARD_ONLY, init_warp
 
@@ -190,7 +191,7 @@ def _buried(scene: Scene, centroid, normal, device) -> np.ndarray:
     out = wp.zeros(len(centroid), dtype=wp.int32, device=device)
     # The ray offset of raytrace.RayScene: well above float32 rounding of centred coordinates.
     wp.launch(buried_faces, dim=len(centroid), inputs=[mesh.id, wp.array((centroid - centre).astype(np.float32), dtype=wp.vec3,
-              device=device), wp.array(normal.astype(np.float32), dtype=wp.vec3, device=device), 1e-5 * diagonal,
+              device=device), wp.array(normal.astype(np.float32), dtype=wp.vec3, device=device), RAY_OFFSET_REL * diagonal,
               4.0 * diagonal], outputs=[out], device=device)
     return out.numpy().astype(np.int64)
 
@@ -334,19 +335,25 @@ def _split(labels, faces, g: _FaceGeometry, limit, cos_half):
 def make_clustered_patches(scene: Scene, patch_size: float, cone_deg: float, crease_angle_deg: float, face_refinement=None,
                            device="cpu"):
     """(Patches, rho (n, 3), emission (n, 3)): neighbouring small faces clustered, the other faces patched by
-    warprad.patches as before (in the same order); None where no cluster forms, for the caller to patch as before.
+    warprad.patches as before (in the same order); None where no cluster forms, for the caller to patch as before."""
+    face_cluster, pairs, face_refinement = final_face_clusters(scene, patch_size, cone_deg, face_refinement, device)
+    if not (face_cluster >= 0).any():
+        return None
+    return build_patches(scene, patch_size, crease_angle_deg, face_refinement, face_cluster, pairs)
+
+
+def final_face_clusters(scene: Scene, patch_size: float, cone_deg: float, face_refinement=None, device="cpu"):
+    """(face clusters (F,), face pairs (E, 2), the refinement left for warprad.patches) of a bake at ``face_refinement``.
 
     Refinement of a face that clusters unrefined divides its cluster size limits instead of cutting its
     triangles (a refined small face becomes a smaller cluster, down to a single face).
     """
     face_cluster, pairs = _cached_clusters(scene, patch_size, cone_deg, None, device)
-    if not (face_cluster >= 0).any():
-        return None
-    if face_refinement is not None:
-        clustered = face_cluster >= 0
-        face_cluster, pairs = _cached_clusters(scene, patch_size, cone_deg, np.where(clustered, face_refinement, 1), device)
-        face_refinement = np.where(clustered, 1, face_refinement)
-    return build_patches(scene, patch_size, crease_angle_deg, face_refinement, face_cluster, pairs)
+    if face_refinement is None or not (face_cluster >= 0).any():
+        return face_cluster, pairs, face_refinement
+    clustered = face_cluster >= 0
+    face_cluster, pairs = _cached_clusters(scene, patch_size, cone_deg, np.where(clustered, face_refinement, 1), device)
+    return face_cluster, pairs, np.where(clustered, 1, face_refinement)
 
 
 _last_clusters: dict = {}  # the last clustering per (patch size, cone, refinement): the pilot's is the bake's

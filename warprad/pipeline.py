@@ -12,13 +12,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 import warp as wp
 
-from . import clusters, direct, formfactors, noise, preview, sky, solver, sparse
+from . import clusters, direct, dome, formfactors, noise, preflight, preview, sky, solver, sparse
 from .errors import WarpradError
 from .formfactors import compute_form_factors
 from .interpolate import face_values, source_point_values, vertex_radiosity
 from .materials import patch_materials
 from .patches import Patches, make_patches
-from .raytrace import RayScene
+from .raytrace import RAY_OFFSET_REL, RayScene
 from .refine import faces_to_refine
 from .report import display_scale, summarize
 from .result import BakeResult, visible_area
@@ -46,7 +46,7 @@ def load_kernels(device, analytic: bool = False):
 
     ``analytic`` adds warprad.viewfactors (otherwise compiled when first asked for).
     """
-    modules = [formfactors, sparse, solver, preview, sky, direct, clusters]
+    modules = [formfactors, sparse, solver, preview, sky, direct, dome, clusters]
     if analytic:
         from . import viewfactors
 
@@ -62,13 +62,21 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     """
     settings = replace(settings or BakeSettings(), **overrides)
     timer = _Timer()
+    budget = preflight.memory_budget_bytes(settings.max_memory_gb)
+
+    def memory_check(source, triangles):
+        preflight.check_stage_memory(source, triangles, settings.rays_per_patch, budget,
+                                     clustered=settings.cluster_cone_deg is not None and settings.form_factors != "analytic")
+
     with timer.stage("read_usd"):
-        scene = read_scene(stage_or_path, settings.time)
+        scene = read_scene(stage_or_path, settings.time, settings.strict, memory_check, settings.max_texture_megapixels)
     patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
     if not patch_size > 0:
         raise WarpradError(scene.source_path, "the scene has no extent (all points coincide)")
+    preflight.check_float32_range(scene, RAY_OFFSET_REL)
     if not emits_light(scene):
         return _dark_result(scene, settings, patch_size, timer)
+    preflight.check_bake_memory(scene, settings, patch_size, budget, face_cluster=_face_clusters(scene, settings, patch_size))
     with timer.stage("kernel_load"):
         device = init_warp(settings.device)
         load_kernels(device)
@@ -76,6 +84,9 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     if settings.refine_threshold:
         with timer.stage("refine_pilot"):
             refinement = _pilot_refinement(scene, settings, device, patch_size)
+        if refinement is not None:
+            preflight.check_bake_memory(scene, settings, patch_size, budget, refinement,
+                                        _face_clusters(scene, settings, patch_size, refinement))
     solved = _solve(scene, settings, device, patch_size, refinement, timer, progress)
     result = _finish(solved, timer)
     result.summary["refined_faces"] = 0 if refinement is None else int((refinement > 1).sum())
@@ -84,10 +95,11 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
 
 def emits_light(scene: Scene) -> bool:
     """Whether anything can light the stage: an emitting face (UsdLux area lights are emitting faces),
-    a dome or a sun with radiance above zero."""
+    a dome (uniform or textured) or a sun with radiance above zero."""
     dome = scene.dome_radiance is not None and np.any(np.asarray(scene.dome_radiance) > 0)
     suns = any(np.any(np.asarray(sun.irradiance) > 0) for sun in scene.distant_lights)
-    return bool(np.any(scene.face_emission > 0) or dome or suns)
+    textured = any(np.any(np.asarray(d.radiance) > 0) for d in scene.textured_domes)
+    return bool(np.any(scene.face_emission > 0) or dome or suns or textured)
 
 
 def _dark_result(scene: Scene, settings: BakeSettings, patch_size: float, timer) -> BakeResult:
@@ -210,6 +222,14 @@ def _finish(s: _Solved, timer) -> BakeResult:
     )
     result.summary = summarize(result, s.channels)
     return result
+
+
+def _face_clusters(scene, settings, patch_size, refinement=None):
+    """(F,) cluster of each face for the bake at ``refinement`` (clusters.final_face_clusters), or None without clusters."""
+    if settings.cluster_cone_deg is None or settings.form_factors == "analytic":
+        return None
+    face_cluster, _, _ = clusters.final_face_clusters(scene, patch_size, settings.cluster_cone_deg, refinement, settings.device)
+    return face_cluster if (face_cluster >= 0).any() else None
 
 
 def _make_patches(scene, settings, patch_size, refinement):

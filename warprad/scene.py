@@ -34,6 +34,9 @@ class SourceMesh:
     face_vertex_indices: np.ndarray | None = None
     source_prim: str | None = None
     instancer: str | None = None
+    # Largest |coordinate| of the authored (float32) points, in the mesh's own space:
+    # their rounding step is this x float32 epsilon (warprad.preflight).
+    authored_coordinate_max: float = 0.0
 
 
 @dataclass
@@ -65,13 +68,17 @@ class Scene:
     triangle_normal: np.ndarray | None = None  # (T, 3, 3)
     # Textured inputs: (kind "rho" | "emission", global face indices, usd_textures.Texture).
     textures: list = field(default_factory=list)
-    # Light from outside the scene: a uniform DomeLight radiance (3,) and suns.
+    # Light from outside the scene: a uniform DomeLight radiance (3,), suns, and
+    # textured dome lights (dome.TexturedDome, each its own sky pass).
     dome_radiance: np.ndarray | None = None
     distant_lights: list = field(default_factory=list)
+    textured_domes: list = field(default_factory=list)
     meters_per_unit: float = 1.0
     up_axis: str = "Y"
     camera: Camera | None = None
     source_path: str | None = None
+    # Files of the layers the stage is composed of (sublayers, references, payloads): no output may replace them.
+    input_layers: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
     @property

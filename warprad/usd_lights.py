@@ -8,14 +8,28 @@ x blackbody(colorTemperature) when enableColorTemperature, x inputs:diffuse):
   ``CylinderLight`` (length along X, radius; its side) emit outwards. With
   ``normalize`` their radiance is divided by their world-space area. They
   become black (rho = 0), one-sided emitter patches: they block light behind them.
-- ``DomeLight``: a uniform sky of radiance L all around; patches see it
-  through the rays of theirs that escape the scene.
+- ``DomeLight`` and ``DomeLight_1``: untextured, a uniform sky of radiance L
+  all around, which patches see through the rays of theirs that escape the
+  scene; with a lat-long ``inputs:texture:file``, L x the texture, oriented
+  and sampled as warprad.dome says.
 - ``DistantLight``: a sun along its local -Z with angular diameter ``angle``;
   its irradiance on a surface facing it is L x the sun's solid angle, or
   intensity x 2^exposure x color directly when ``normalize`` is on. Patches see
   it through shadow rays.
 
-Ignored, with a warning when authored: textures (``inputs:texture:file``),
+Refused (warprad.usd_in turns the ValueError of :func:`check_light_inputs` into an error
+naming the stage and the prim): a NaN or infinite ``intensity``, ``exposure``, ``diffuse``,
+``color``, ``colorTemperature``, ``angle`` or size; a negative intensity, diffuse, colour
+channel or size; a colour temperature <= 0; an ``angle`` outside [0, 180] degrees.
+A negative ``exposure`` is a dimmer light (2^exposure), not an error. The reader also
+refuses a resulting radiance that is not finite or exceeds what float32 outputs can hold.
+
+Light linking (``collection:lightLink``, ``collection:shadowLink``) is not
+honoured: radiosity carries every emitter's light to every surface (a patch lit
+by a light re-emits it to all). A light whose collections leave out any baked
+mesh gets one warning naming the light and what it excludes.
+
+Ignored, with a warning when authored: textures of lights other than domes,
 shaping (cone, focus, IES), ``treatAsPoint``/``treatAsLine``, shadow controls,
 light filters and ``inputs:specular`` (radiosity is diffuse only).
 """
@@ -42,15 +56,55 @@ class DistantLight:
 
 
 def is_light(prim: Usd.Prim) -> bool:
-    return prim.HasAPI(UsdLux.LightAPI) or any(prim.IsA(t) for t in AREA_LIGHTS + (UsdLux.DomeLight, UsdLux.DistantLight))
+    lights = AREA_LIGHTS + (UsdLux.DomeLight, UsdLux.DomeLight_1, UsdLux.DistantLight)
+    return prim.HasAPI(UsdLux.LightAPI) or any(prim.IsA(t) for t in lights)
+
+
+def check_light_inputs(prim: Usd.Prim, time_code):
+    """Raise ValueError naming the first authored input no light can have (see the module docstring)."""
+    light = UsdLux.LightAPI(prim)
+    checks = [(light.GetIntensityAttr(), 0.0, math.inf), (light.GetExposureAttr(), -math.inf, math.inf),
+              (light.GetDiffuseAttr(), 0.0, math.inf), (light.GetColorAttr(), 0.0, math.inf)]
+    if _get(light.GetEnableColorTemperatureAttr(), time_code, False):
+        checks.append((light.GetColorTemperatureAttr(), math.ulp(0.0), math.inf))
+    if prim.IsA(UsdLux.DistantLight):
+        checks.append((UsdLux.DistantLight(prim).GetAngleAttr(), 0.0, 180.0))
+    for schema, names in ((UsdLux.RectLight, ("Width", "Height")), (UsdLux.DiskLight, ("Radius",)),
+                          (UsdLux.SphereLight, ("Radius",)), (UsdLux.CylinderLight, ("Radius", "Length"))):
+        if prim.IsA(schema):
+            checks += [(getattr(schema(prim), f"Get{name}Attr")(), 0.0, math.inf) for name in names]
+    for attr, lowest, highest in checks:
+        value = _get(attr, time_code, None)
+        if value is None:
+            continue
+        values = np.asarray(value, dtype=np.float64).reshape(-1)
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"{attr.GetName()} must be finite (it is {_show(value)})")
+        if np.any(values < lowest) or np.any(values > highest):
+            if math.isfinite(highest):
+                bound = f"within [{lowest:g}, {highest:g}]"
+            else:
+                bound = ">= 0" if lowest == 0 else "> 0"
+            raise ValueError(f"{attr.GetName()} must be {bound} (it is {_show(value)})")
+
+
+def _get(attr, time_code, default):
+    return attr.Get(time_code) if attr and attr.HasValue() else default
+
+
+def _show(value) -> str:
+    return f"{value:g}" if isinstance(value, (int, float)) else "(" + ", ".join(f"{v:g}" for v in value) + ")"
 
 
 def light_radiance(prim: Usd.Prim, time_code) -> np.ndarray:
+    """RGB radiance of the light's inputs (float64; inf or NaN where exposure overflows, for the caller to refuse)."""
     light = UsdLux.LightAPI(prim)
     get = lambda attr, default: attr.Get(time_code) if attr and attr.HasValue() else default  # noqa: E731
-    radiance = get(light.GetIntensityAttr(), 1.0) * 2.0 ** get(light.GetExposureAttr(), 0.0)
+    exposure = get(light.GetExposureAttr(), 0.0)
+    radiance = get(light.GetIntensityAttr(), 1.0) * (2.0 ** exposure if exposure < 1024 else math.inf)
     radiance *= get(light.GetDiffuseAttr(), 1.0)
-    rgb = np.asarray(get(light.GetColorAttr(), (1.0, 1.0, 1.0)), dtype=np.float64) * radiance
+    with np.errstate(over="ignore", invalid="ignore"):
+        rgb = np.asarray(get(light.GetColorAttr(), (1.0, 1.0, 1.0)), dtype=np.float64) * radiance
     if get(light.GetEnableColorTemperatureAttr(), False):
         rgb = rgb * np.asarray(UsdLux.BlackbodyTemperatureAsRgb(get(light.GetColorTemperatureAttr(), 6500.0)))
     return rgb
@@ -59,6 +113,25 @@ def light_radiance(prim: Usd.Prim, time_code) -> np.ndarray:
 def ignored_attributes(prim: Usd.Prim) -> list[str]:
     names = [a.GetName() for a in prim.GetAuthoredAttributes()] + [r.GetName() for r in prim.GetAuthoredRelationships()]
     return [n for n in names if n.startswith(IGNORED_PREFIXES) or n in IGNORED_NAMES]
+
+
+def light_link_warnings(lights, mesh_paths) -> list[str]:
+    """One warning per light whose lightLink or shadowLink collection excludes any of ``mesh_paths``."""
+    warnings = []
+    for prim in lights:
+        light = UsdLux.LightAPI(prim)
+        excluding = []
+        for what, collection in (("lightLink", light.GetLightLinkCollectionAPI()),
+                                 ("shadowLink", light.GetShadowLinkCollectionAPI())):
+            query = collection.ComputeMembershipQuery()
+            excluded = [p for p in mesh_paths if not query.IsPathIncluded(p)]
+            if excluded:
+                more = f" and {len(excluded) - 1} more" if len(excluded) > 1 else ""
+                excluding.append(f"collection:{what} excludes {excluded[0]}{more}")
+        if excluding:
+            warnings.append(f"{prim.GetPath()}: light linking is not honoured: {'; '.join(excluding)}; "
+                            "radiosity lights and shadows them all")
+    return warnings
 
 
 def area_light_polygons(prim: Usd.Prim, time_code):
