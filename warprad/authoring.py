@@ -90,6 +90,31 @@ def glowing_wall_stage(path, rho: float, n: int = 1):
     ])
 
 
+def near_small_emitter_cases(size: float = 0.2) -> dict:
+    """name -> (receiver, emitter, (a, b, c) of the analytic factor): a ``size`` square receiver (z = 0, facing +z)
+    with a ``size`` square emitter close by, for small_emitter_stage.
+
+    "quarter-size gap": the emitter parallel above it at a quarter of its size, F = parallel_rectangles_ff(a, b, c);
+    "touching": the emitter standing on its edge x = 0, facing +x, F = perpendicular_rectangles_ff(a, b, c).
+    """
+    s, h = float(size), 0.25 * float(size)
+    receiver = [(0, 0, 0), (s, 0, 0), (s, s, 0), (0, s, 0)]
+    return {"quarter-size gap": (receiver, [(0, 0, h), (0, s, h), (s, s, h), (s, 0, h)], (s, s, h)),
+            "touching": (receiver, [(0, 0, 0), (0, s, 0), (0, s, s), (0, 0, s)], (s, s, s))}
+
+
+def small_emitter_stage(path, receiver, emitter, floor_half_width: float = 0.6):
+    """Receiver (rho = 0.5) and emitter (E = 1, rho = 0) polygons over a black floor (rho = 0, just below z = 0,
+    facing +z) that makes the emitter small next to the scene (warprad.direct samples it): B_receiver = 0.5 F."""
+    w = float(floor_half_width)
+    floor = [(-w, -w, -0.001), (w, -w, -0.001), (w, w, -0.001), (-w, w, -0.001)]
+    return author_stage(path, [
+        {"name": "Receiver", "faces": [receiver], "diffuse": (0.5,) * 3},
+        {"name": "Light", "faces": [emitter], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+        {"name": "Floor", "faces": [floor], "diffuse": (0.0,) * 3},
+    ])
+
+
 def author_stage(path, meshes, meters_per_unit=1.0, up_axis="Y"):
     """Write a stage of meshes: dicts with name, faces, and optional diffuse,
     emissive, display_color, orientation, translate, scale."""

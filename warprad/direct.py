@@ -88,8 +88,13 @@ def sample_emitters(
         cos_j = -wp.dot(geo.normals[j], d)
         if cos_i <= 0.0 or cos_j <= 0.0:
             continue
+        # The shadow ray leaves the offset origin aimed at y itself and stops short of it: aimed along
+        # d instead, parallel to x -> y, it meets the emitter's plane ray_offset / cos_i early, before
+        # y, and near the emitter (or at grazing cos_i) it read the emitter as its own occluder.
         start = x + n * geo.ray_offset
-        if wp.mesh_query_ray_anyhit(geo.mesh, start, d, dist * (1.0 - 1.0e-4) - geo.ray_offset):
+        to_y = y - start
+        reach = wp.length(to_y)
+        if wp.mesh_query_ray_anyhit(geo.mesh, start, to_y / reach, reach * (1.0 - 1.0e-4)):
             continue
         sample = mis_direct(em, j, cos_i, cos_j, r2_len, True)
         total += sample

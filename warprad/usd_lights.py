@@ -5,7 +5,8 @@ x blackbody(colorTemperature) when enableColorTemperature, x inputs:diffuse):
 
 - ``RectLight`` (width x height) and ``DiskLight`` (radius, a 32-gon) emit from
   their local -Z side; ``SphereLight`` (radius, an icosphere) and
-  ``CylinderLight`` (length along X, radius; its side) emit outwards. With
+  ``CylinderLight`` (length along X, radius; its side) emit outwards; the
+  icosphere is scaled to the sphere's area (4 pi r^2). With
   ``normalize`` their radiance is divided by their world-space area. They
   become black (rho = 0), one-sided emitter patches: they block light behind them.
 - ``DomeLight``: a uniform sky of radiance L all around; patches see it
@@ -74,7 +75,11 @@ def area_light_polygons(prim: Usd.Prim, time_code):
         a = -np.linspace(0.0, 2.0 * math.pi, DISK_SIDES, endpoint=False)  # clockwise seen from +Z: normal -Z
         return np.stack([r * np.cos(a), r * np.sin(a), np.zeros_like(a)], axis=1), np.array([DISK_SIDES]), np.arange(DISK_SIDES)
     if prim.IsA(UsdLux.SphereLight):
-        sphere = trimesh.creation.icosphere(subdivisions=2, radius=get(UsdLux.SphereLight(prim).GetRadiusAttr(), 0.5))
+        radius = get(UsdLux.SphereLight(prim).GetRadiusAttr(), 0.5)
+        sphere = trimesh.creation.icosphere(subdivisions=2, radius=radius)
+        # Scaled to the sphere's area: the inscribed icosphere's falls short of it (by 1.9 %),
+        # and with it the power an unnormalized light emits and its mean projected area (Cauchy).
+        sphere.apply_scale(math.sqrt(4.0 * math.pi * radius * radius / sphere.area))
         return sphere.vertices, np.full(len(sphere.faces), 3), sphere.faces.reshape(-1)
     cyl = UsdLux.CylinderLight(prim)
     r, length = get(cyl.GetRadiusAttr(), 0.5), get(cyl.GetLengthAttr(), 1.0)
