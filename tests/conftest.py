@@ -44,3 +44,14 @@ def power_received(tmp_path, variants: dict, light: dict) -> list:
         receiver = r.patches.face < len(faces)
         received.append(float((r.patches.area * r.patch_radiosity[:, 0])[receiver].sum()))
     return received
+
+
+def point_polygon_ff(x, normal, polygon) -> float:
+    """Lambert's contour integral: the factor from a differential area at ``x`` (unit ``normal``) to a planar
+    polygon (k, 3) wholly in front of it and unoccluded, 1/(2 pi) |sum_k gamma_k n . (v_k x v_k+1) / |v_k x v_k+1||."""
+    v = np.asarray(polygon, dtype=np.float64) - np.asarray(x, dtype=np.float64)
+    w = np.roll(v, -1, axis=0)
+    cross = np.cross(v, w)
+    length = np.linalg.norm(cross, axis=1)
+    gamma = np.arctan2(length, np.einsum("ij,ij->i", v, w))
+    return abs(float(np.sum(gamma * (cross @ np.asarray(normal, dtype=np.float64)) / np.maximum(length, 1e-300)))) / (2 * np.pi)

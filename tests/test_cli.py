@@ -64,12 +64,16 @@ def bad_inputs(tmp_path):
     (tmp_path / "empty.usda").write_text('#usda 1.0\ndef Xform "World" {}\n')
     (tmp_path / "text.txt").write_text("hello")
     (tmp_path / "nan.usda").write_text(good.read_text().replace("(1, 0, 0)", "(nan, 0, 0)", 1))
+    (tmp_path / "inf.usda").write_text(good.read_text().replace("(1, 0, 0)", "(inf, 0, 0)", 1))
     (tmp_path / "range.usda").write_text(good.read_text().replace("[0, 1, 2, 3]", "[0, 1, 2, 9]"))
-    for name, material in {"rho_over_one": {"diffuse": (1.2, 0.5, 0.5)}, "negative_e": {"emissive": (-1, 0, 0)},
+    for name, material in {"rho_over_one": {"diffuse": (1.2, 0.5, 0.5)}, "negative_rho": {"diffuse": (0.5, -0.1, 0.5)},
+                           "nan_rho": {"diffuse": (0.5, 0.5, float("nan"))}, "negative_e": {"emissive": (-1, 0, 0)},
                            "nan_e": {"emissive": (float("nan"), 0, 0)}}.items():
         author_stage(tmp_path / f"{name}.usda", [{"name": "L", "faces": [SQUARE], **material}])
     return {
-        "rho > 1": ([str(tmp_path / "rho_over_one.usda")], "reflectance"),
+        "rho > 1": ([str(tmp_path / "rho_over_one.usda")], "reflectance (diffuseColor or displayColor) must be within [0, 1]"),
+        "rho < 0": ([str(tmp_path / "negative_rho.usda")], "reflectance (diffuseColor or displayColor) must be within [0, 1]"),
+        "nan rho": ([str(tmp_path / "nan_rho.usda")], "reflectance (diffuseColor or displayColor) must be within [0, 1]"),
         "negative emission": ([str(tmp_path / "negative_e.usda")], "emissiveColor must be finite and >= 0"),
         "nan emission": ([str(tmp_path / "nan_e.usda")], "emissiveColor must be finite and >= 0"),
         "unwritable": ([str(good), "-o", "/proc/warprad.usda", "--no-preview"], "cannot write"),
@@ -78,7 +82,8 @@ def bad_inputs(tmp_path):
         "truncated": ([str(tmp_path / "broken.usda")], "cannot read USD"),
         "no meshes": ([str(tmp_path / "empty.usda")], "no visible meshes"),
         "extension": ([str(tmp_path / "text.txt")], "not a USD file"),
-        "nan points": ([str(tmp_path / "nan.usda")], "NaN"),
+        "nan points": ([str(tmp_path / "nan.usda")], "points contain NaN or Inf"),
+        "inf points": ([str(tmp_path / "inf.usda")], "points contain NaN or Inf"),
         "index range": ([str(tmp_path / "range.usda")], "out of range"),
         "output is input": ([str(good), "-o", str(good)], "output path is the input"),
         "missing folder": ([str(good), "-o", str(tmp_path / "no" / "o.usda")], "output folder does not exist"),
@@ -88,14 +93,18 @@ def bad_inputs(tmp_path):
 
 
 def test_bad_input_gets_one_line_and_no_output(tmp_path):
+    """Every bad-input row of the README: exit status 2, one line ``warprad: error: [FILE: ]problem``, nothing written."""
     cases = bad_inputs(tmp_path)
     snapshot = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.iterdir()}
     for name, (args, message) in cases.items():
         proc = run_cli(*args, cwd=tmp_path)
-        assert proc.returncode != 0, name
+        assert proc.returncode == 2, (name, proc.returncode, proc.stderr)
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and "Traceback" not in proc.stderr, (name, proc.stderr)
         assert message in lines[0] and lines[0].startswith("warprad: error: "), (name, lines[0])
+        if not name.endswith("threshold"):  # the flags' own errors name no file; the others the file at fault
+            at_fault = args[args.index("-o") + 1] if "-o" in args else args[0]
+            assert lines[0].startswith(f"warprad: error: {at_fault}: "), (name, lines[0])
     after = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.iterdir()}
     assert after == snapshot  # inputs untouched, no output written
 

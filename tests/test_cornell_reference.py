@@ -10,7 +10,7 @@ by tools/mitsuba_reference.py; these tests need no Mitsuba. Regenerate both with
 The error per face and channel is defined in warprad.validation (a 10 %
 floor on the denominator touches only the blue of the red wall and of the tall
 block's side facing it; emitting faces are left out).
-Targets: RMS over faces and channels <= 1 %, max <= 3 %.
+Targets: RMS over faces and channels <= 0.5 %, max <= 2.5 % (issue 3 asked for 1 % and 3 %).
 """
 
 import hashlib
@@ -26,9 +26,10 @@ from warprad.validation import per_face, relative_errors, rms_and_max
 ROOT = Path(__file__).resolve().parent.parent
 SCENE = ROOT / "usd_scenes" / "cornell_grid.usda"
 REFERENCE = ROOT / "tests" / "data" / "cornell_grid_mitsuba.json"
-RMS_TARGET, MAX_TARGET = 0.01, 0.03  # issue 3's targets at default settings
+RMS_TARGET, MAX_TARGET = 0.005, 0.025  # within issue 3's 1 % and 3 %: below twice the spread over seeds
 # Measured at defaults (Sobol samples, MIS for the light, adaptive refinement of 10 faces),
-# seeds 0-2: RMS 0.23-0.30 %, max 0.77-1.24 %. Without refinement the short block's face
+# seeds 0-4: RMS 0.23-0.30 %, max 0.77-1.35 % (tools/measure_spreads.py). A cosine-sampling bias of
+# 1 % reads 0.54 % / 2.08 %: the RMS target fails it. Without refinement the short block's face
 # ShortBlock[2] reads up to +2.4 % at seed 0 (+2.5 to +4.1 % with the earlier Kronecker
 # sampler): constant patches across its contact shadow.
 

@@ -7,7 +7,7 @@ import warp as wp
 import warprad
 from conftest import author_stage, box_faces, parallel_rectangles_ff, perpendicular_rectangles_ff
 
-from warprad.authoring import glowing_wall_stage
+from warprad.authoring import furnace_stage, glowing_wall_stage
 from warprad.formfactors import PatchGeometry, RayScene, front_hit_distance
 
 
@@ -36,6 +36,7 @@ def test_closed_cube_rows_sum_to_one(cube_result):
 
 
 def test_cube_face_factors_match_analytic(cube_result):
+    """The worst of the 30 face-to-face factors read 0.13-0.18 % over seeds 0-4 (tools/measure_spreads.py)."""
     F, _ = face_form_factors(cube_result)
     assert np.allclose(np.diag(F), 0.0)
     opposite = {0: 1, 1: 0, 2: 3, 3: 2, 4: 5, 5: 4}
@@ -44,7 +45,7 @@ def test_cube_face_factors_match_analytic(cube_result):
             if i == j:
                 continue
             exact = parallel_rectangles_ff(1, 1, 1) if opposite[i] == j else perpendicular_rectangles_ff(1, 1, 1)
-            assert F[i, j] == pytest.approx(exact, rel=0.01), (i, j)
+            assert F[i, j] == pytest.approx(exact, rel=0.0036), (i, j)
 
 
 def test_reciprocity_within_estimator_error(tmp_path):
@@ -99,10 +100,23 @@ def test_link_threshold_change_of_b_stays_within_the_reported_bound(tmp_path):
     print(f"links {full.form_factors.nnz} -> {cut.form_factors.nnz}, max dropped row mass {dropped.max():.3f}, "
           f"change {change:.4f} <= bound {bound:.4f}")
     assert cut.form_factors.nnz < 0.8 * full.form_factors.nnz and dropped.max() > 0
-    assert 0 < change <= bound
+    assert 0 < change <= bound <= 12 * change  # tight to a factor: 8.7-8.9 over seeds 0-4 (tools/measure_spreads.py)
     np.testing.assert_allclose(cut.form_factors.row_sums() + dropped, full.form_factors.row_sums(), atol=1e-5)
     assert cut.summary["energy"]["dropped"] > 0  # booked apart (it also breaks reciprocity: the imbalance grows)
     assert full.summary["link_threshold_error_bound"] == 0.0
+
+
+def test_link_threshold_bound_is_nearly_reached_in_a_furnace(tmp_path):
+    """A furnace (rho = 0.9, E = 1 everywhere) loses about the same row mass d everywhere, and there the bound
+    rho d_max / (1 - q) is nearly what B loses, rho d / (1 - rho (1 - d)): it read 2.5-2.7x the change over seeds
+    0-4, so a bound a third of the right one fails."""
+    path = furnace_stage(tmp_path / "furnace.usda", 0.9)
+    full = warprad.bake(path, rays_per_patch=256, refine_threshold=None)
+    cut = warprad.bake(path, rays_per_patch=256, refine_threshold=None, link_threshold=1.5 / 256)
+    change = np.abs(cut.patch_radiosity - full.patch_radiosity).max() / np.abs(full.patch_radiosity).max()
+    bound = cut.summary["link_threshold_error_bound"]
+    print(f"change {change:.4f} <= bound {bound:.4f} ({bound / change:.2f}x)")
+    assert 0 < change <= bound <= 4 * change
 
 
 @pytest.mark.parametrize("block_links", [1, 5, 7, 1 << 20])

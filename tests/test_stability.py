@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 
 import warprad
-from conftest import author_stage, box_faces, grid_quads, parallel_rectangles_ff, perpendicular_rectangles_ff
+from conftest import author_stage, box_faces, grid_quads, parallel_rectangles_ff, perpendicular_rectangles_ff, point_polygon_ff
 
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]  # faces +z
 EMITTER_ABOVE = [(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]  # faces -z
+TOL_TINY = 0.0012  # seeds 0-4 at TINY_SETTINGS: -0.057 to +0.047 % (tools/measure_spreads.py)
 
 
 def furnace(tmp_path, rho):
@@ -17,10 +18,16 @@ def furnace(tmp_path, rho):
 
 @pytest.mark.parametrize("rho", [0.99, 0.999])
 def test_furnace_converges_as_rho_approaches_one(tmp_path, rho):
-    result = warprad.bake(furnace(tmp_path, rho), tolerance=1e-7)
-    np.testing.assert_allclose(result.face_radiosity, 1.0 / (1.0 - rho), rtol=0.01)
+    """At default settings: B = E / (1 - rho) while rows sum to 1, so the error left is the solver's, within its
+    reported bound (6.2-6.7e-6 at 0.99, 7.5-8.2e-6 at 0.999 over seeds 0-4), once rho is what the bake reads: USD's
+    float32 (0.99 is stored as 0.99000001: 1e-6 of B, all of the 9.6e-7 error seen at 0.99), clamped to MAX_RHO."""
+    from warprad.usd_in import MAX_RHO
+
+    result = warprad.bake(furnace(tmp_path, rho))
+    exact = 1.0 / (1.0 - min(float(np.float32(rho)), MAX_RHO))
+    assert np.abs(result.face_radiosity / exact - 1).max() <= result.solve.relative_error_bound
     assert result.solve.iterations < 100  # the coarse correction, not thousands of sweeps
-    assert result.solve.relative_error_bound < 0.01
+    assert result.solve.relative_error_bound < 1e-5
 
 
 def test_plain_gauss_seidel_needs_thousands_of_sweeps_at_rho_0_999(tmp_path):
@@ -32,9 +39,14 @@ def test_plain_gauss_seidel_needs_thousands_of_sweeps_at_rho_0_999(tmp_path):
     np.testing.assert_allclose(fast.face_radiosity, slow.face_radiosity, rtol=1e-3)
 
 
+# About twice the largest error over seeds 0-4 at each patch size: 0.36, 0.17, 0.040, 0.020 % (tools/measure_spreads.py).
+TOL_CORNER = {4: 0.0072, 8: 0.0035, 16: 0.00081, 32: 0.00041}
+
+
 @pytest.mark.parametrize("patch_size_rel", [1 / 4, 1 / 8, 1 / 16, 1 / 32])
 def test_room_corner_converges_under_refinement(tmp_path, patch_size_rel):
-    """Patches touching along the shared edge stay finite; every refinement is within 1 %."""
+    """Patches touching along the shared edge stay finite; every refinement is within TOL_CORNER, which shrinks with
+    the patches (the default, 1/24, sits between the last two)."""
     emitter = [(0, 0, 0), (0, 1, 0), (0, 1, 1), (0, 0, 1)]  # x = 0, faces +x, shares the edge x = z = 0
     path = author_stage(tmp_path / "corner.usda", [
         {"name": "Floor", "faces": [SQUARE], "diffuse": (0.5,) * 3},
@@ -42,7 +54,8 @@ def test_room_corner_converges_under_refinement(tmp_path, patch_size_rel):
     ])
     result = warprad.bake(path, patch_size_rel=patch_size_rel)
     assert np.all(np.isfinite(result.form_factors.values))
-    np.testing.assert_allclose(result.face_radiosity[0, 0], 0.5 * perpendicular_rectangles_ff(1, 1, 1), rtol=0.01)
+    np.testing.assert_allclose(result.face_radiosity[0, 0], 0.5 * perpendicular_rectangles_ff(1, 1, 1),
+                               rtol=TOL_CORNER[round(1 / patch_size_rel)])
 
 
 def two_squares(tmp_path, name, scale=1.0, offset=(0, 0, 0), meters_per_unit=1.0):
@@ -59,18 +72,31 @@ def test_far_from_origin_and_in_millimetres_give_the_same_answer(tmp_path):
     millimetres = warprad.bake(two_squares(tmp_path, "mm.usda", scale=1000.0, meters_per_unit=0.001)).face_radiosity[0, 0]
     assert far == pytest.approx(metres, rel=2e-3)
     assert millimetres == pytest.approx(metres, rel=2e-3)
-    assert metres == pytest.approx(0.5 * parallel_rectangles_ff(1, 1, 1), rel=0.01)
+    assert metres == pytest.approx(0.5 * parallel_rectangles_ff(1, 1, 1), rel=0.0012)  # test_accuracy.TOL_PARALLEL
+
+
+# One patch per triangle (patch area 5e-7 m^2 under 0.5 m^2), so that the few receiver rows can take many rays.
+TINY_SETTINGS = {"patch_size_rel": 1.0, "rays_per_patch": 1 << 16}
+
+
+def tiny_square_factor(e, n=16):
+    """The factor from the square [0, e]^2 (z = 0, facing +z) to the unit square at height 1 above it, by Lambert's
+    contour integral at n x n points: the corner's differential factor 0.138532 at e -> 0 (0.138675 at e = 1 mm)."""
+    grid = (np.arange(n) + 0.5) / n * e
+    return float(np.mean([point_polygon_ff((x, y, 0), (0, 0, 1), EMITTER_ABOVE) for x in grid for y in grid]))
 
 
 def test_areas_a_million_apart(tmp_path):
-    """A 1 mm square under the corner of a 1 m emitter: the differential-area factor 0.138532."""
+    """A 1 mm square under the corner of a 1 m emitter, patch areas 1e6 apart, against the square's own
+    factor (at 4096 rays and the default patches it read -0.09 to +0.53 % over seeds 0-4)."""
     e = 1e-3
     path = author_stage(tmp_path / "tiny.usda", [
         {"name": "Receiver", "faces": [[(0, 0, 0), (e, 0, 0), (e, e, 0), (0, e, 0)]], "diffuse": (0.5,) * 3},
         {"name": "Emitter", "faces": [EMITTER_ABOVE], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
     ])
-    result = warprad.bake(path, rays_per_patch=4096)
-    assert result.face_radiosity[0, 0] == pytest.approx(0.5 * 0.138532, rel=0.005)
+    result = warprad.bake(path, **TINY_SETTINGS)
+    assert result.patches.area.max() / result.patches.area.min() > 0.99e6
+    assert result.face_radiosity[0, 0] == pytest.approx(0.5 * tiny_square_factor(e), rel=TOL_TINY)
 
 
 def test_no_light_leaks_through_closed_seams(tmp_path):

@@ -7,8 +7,16 @@ import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdValidation
 
 import warprad
-from conftest import author_stage, parallel_rectangles_ff, read_primvar
+from conftest import author_stage, parallel_rectangles_ff, point_polygon_ff, read_primvar
 
+# Tolerances: about twice the largest error over seeds 0-4 at the test's settings (tools/measure_spreads.py,
+# docs/testing.md); the geometric ones (polygons against circles) are deterministic.
+TOL_RECT_LIGHT = 0.001  # seeds 0-4: -0.031 to +0.049 %
+TOL_DISK_POLYGONS = 0.005  # the 32-gon light over the 64-gon floor: -0.41 % from the circles' factor
+TOL_DISK_LIGHT = 0.0005  # -0.024 to +0.006 % from the polygons' own factor
+TOL_ICOSPHERE = 0.003  # the area-scaled icosphere from straight below: +0.21 % from the sphere's factor
+TOL_SPHERE_LIGHT = 0.002  # 8192 rays: -0.098 to +0.042 % from the icosphere's factor (+0.11 to +0.25 % from the sphere's)
+TOL_PARTIAL_SKY = 0.0008  # -0.035 to +0.001 %
 FLOOR = {"name": "Floor", "faces": [[(-0.5, -0.5, 0), (0.5, -0.5, 0), (0.5, 0.5, 0), (-0.5, 0.5, 0)]], "diffuse": (0.5,) * 3}
 
 
@@ -37,7 +45,7 @@ def test_rect_light_radiance_is_intensity_exposure_colour(tmp_path):
     path = floor_under(tmp_path, "RectLight", intensity=2.0, exposure=1.0, color=Gf.Vec3f(1, 0.5, 0.25))
     result = warprad.bake(path)
     expected = 0.5 * parallel_rectangles_ff(1, 1, 1) * np.array([4.0, 2.0, 1.0])
-    np.testing.assert_allclose(result.face_radiosity[0], expected, rtol=0.01)
+    np.testing.assert_allclose(result.face_radiosity[0], expected, rtol=TOL_RECT_LIGHT)
     out = tmp_path / "o.usda"
     result.write(out)
     stage = Usd.Stage.Open(str(out))
@@ -51,22 +59,56 @@ def test_rect_light_normalize_divides_by_area(tmp_path):
 
 
 def test_disk_light_matches_the_coaxial_disk_factor(tmp_path):
+    """The 32-gon light over a 64-gon floor, against the polygons' own factor (analytic mode, Howell's values to 1e-5 in
+    test_viewfactors); that factor is TOL_DISK_POLYGONS below the circles'."""
     sides = 64
     disk = [(math.cos(a), math.sin(a), 0.0) for a in np.linspace(0, 2 * math.pi, sides, endpoint=False)]
     path = author_stage(tmp_path / "disk.usda", [{"name": "Floor", "faces": [disk], "diffuse": (0.5,) * 3}], up_axis="Z")
     add_light(path, "DiskLight", radius=1.0)
-    result = warprad.bake(path)
-    assert result.face_radiosity[0, 0] == pytest.approx(0.5 * (3 - math.sqrt(5)) / 2, rel=0.02)  # n-gons vs circles
+    polygons = warprad.bake(path, form_factors="analytic").face_radiosity[0, 0]
+    assert polygons == pytest.approx(0.5 * (3 - math.sqrt(5)) / 2, rel=TOL_DISK_POLYGONS)  # n-gons vs circles
+    assert warprad.bake(path).face_radiosity[0, 0] == pytest.approx(polygons, rel=TOL_DISK_LIGHT)
 
 
-def test_sphere_light_irradiance_falls_as_inverse_square(tmp_path):
+def sphere_light_floor(folder):
+    """A 0.04 m square floor (z = 0, facing +z) under a SphereLight of radius 0.5 and intensity 8 at height 2."""
     e = 0.02
     tiny = {"name": "Floor", "faces": [[(-e, -e, 0), (e, -e, 0), (e, e, 0), (-e, e, 0)]], "diffuse": (0.5,) * 3}
-    path = author_stage(tmp_path / "sphere.usda", [tiny], up_axis="Z")
+    path = author_stage(folder / "sphere.usda", [tiny], up_axis="Z")
     add_light(path, "SphereLight", translate=(0, 0, 2), radius=0.5, intensity=8.0)
-    result = warprad.bake(path, rays_per_patch=8192)  # the emitter samples follow: 2048
-    # A Lambertian sphere of radiance L seen from d: irradiance pi L (r / d)^2.
-    assert result.face_radiosity[0, 0] == pytest.approx(0.5 * 8.0 * (0.5 / 2) ** 2, rel=0.03)
+    return path
+
+
+def tessellated_factor(result, prim_path, half_width, n=8):
+    """The factor from the floor square [-w, w]^2 (z = 0, facing +z) to the triangles a light became (those facing it:
+    a convex light hides the rest), by Lambert's contour integral at n x n points of the floor."""
+    mesh = next(m for m in result.scene.meshes if m.prim_path == prim_path)
+    scene = result.scene
+    mine = (scene.triangle_face >= mesh.first_face) & (scene.triangle_face < mesh.first_face + mesh.face_count)
+    corners = scene.points[scene.triangles[mine]]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    grid = (np.arange(n) + 0.5) / n * 2 * half_width - half_width
+    total = 0.0
+    for x in grid:
+        for y in grid:
+            point = np.array([x, y, 0.0])
+            facing = np.einsum("ij,ij->i", normals, point - corners.mean(axis=1)) > 0
+            total += sum(point_polygon_ff(point, (0, 0, 1), tri) for tri in corners[facing])
+    return total / n**2
+
+
+def test_sphere_light_matches_the_factor_of_its_icosphere(tmp_path):
+    """The light is an icosphere scaled to the sphere's area (4 pi r^2; inscribed, it was 1.9 % short and a bake read
+    -1.8 to -1.9 % against the sphere). The bake is held to that icosphere's own factor, and the icosphere's factor
+    from straight below to the sphere's (r / d)^2 (a Lambertian sphere: irradiance pi L (r / d)^2)."""
+    path = sphere_light_floor(tmp_path)
+    result = warprad.bake(path, rays_per_patch=8192)  # the emitter samples follow: 4096
+    light = next(m for m in result.scene.meshes if m.prim_path == "/World/SphereLight")
+    light_faces = (result.patches.face >= light.first_face) & (result.patches.face < light.first_face + light.face_count)
+    assert result.patches.area[light_faces].sum() == pytest.approx(4 * math.pi * 0.5**2, rel=1e-6)
+    factor = tessellated_factor(result, "/World/SphereLight", 0.02)
+    assert factor == pytest.approx((0.5 / 2) ** 2, rel=TOL_ICOSPHERE)
+    assert result.face_radiosity[0, 0] == pytest.approx(0.5 * 8.0 * factor, rel=TOL_SPHERE_LIGHT)
 
 
 def test_colour_temperature_tints_the_light(tmp_path):
@@ -83,6 +125,21 @@ def test_dome_light_lights_an_open_plane_from_the_whole_sky(tmp_path):
     assert result.summary["energy"]["external"] > 0
 
 
+def partial_sky_stage(folder):
+    """The unit floor under a black unit square at height 1, lit by a DomeLight of intensity 2: the floor sees the sky
+    through its rays that escape, B = 0.5 x 2 x (1 - F(parallel unit squares))."""
+    roof = {"name": "Roof", "faces": [[(-0.5, -0.5, 1), (-0.5, 0.5, 1), (0.5, 0.5, 1), (0.5, -0.5, 1)]], "diffuse": (0.0,) * 3}
+    path = author_stage(folder / "partial_sky.usda", [FLOOR, roof], up_axis="Z")
+    add_light(path, "DomeLight", translate=None, intensity=2.0)
+    return path
+
+
+def test_dome_light_is_seen_through_the_rays_that_escape(tmp_path):
+    result = warprad.bake(partial_sky_stage(tmp_path))
+    expected = 0.5 * 2.0 * (1 - parallel_rectangles_ff(1, 1, 1))
+    assert result.face_radiosity[0, 0] == pytest.approx(expected, rel=TOL_PARTIAL_SKY)
+
+
 def test_no_external_light_costs_nothing(two_squares):
     result = warprad.bake(two_squares)
     assert result.external_incident is None and result.timings_s["external_light"] < 0.01
@@ -96,6 +153,21 @@ def test_distant_light_is_a_sun(tmp_path, normalize):
     irradiance = 3.0 if normalize else 3.0 * 2 * math.pi * (1 - math.cos(half))
     # The sun points down -Z onto a floor facing +Z: B = rho E / pi.
     assert result.face_radiosity[0, 0] == pytest.approx(0.5 * irradiance / math.pi, rel=1e-4)
+
+
+def tilted_sun_stage(folder):
+    """The unit floor under a normalized DistantLight of intensity 3 tilted 60 degrees from the zenith: B = 0.5 x 3 cos 60 / pi."""
+    path = floor_under(folder, "DistantLight", translate=None, intensity=3.0, normalize=True)
+    stage = Usd.Stage.Open(str(path))
+    UsdGeom.Xformable(stage.GetPrimAtPath("/World/DistantLight")).AddRotateXOp().Set(60.0)
+    stage.Save()
+    return path
+
+
+def test_tilted_sun_irradiance_follows_the_cosine(tmp_path):
+    # Over the sun's 0.53-degree disk cos(theta) averages 5e-6 below cos 60.
+    result = warprad.bake(tilted_sun_stage(tmp_path))
+    assert result.face_radiosity[0, 0] == pytest.approx(0.5 * 3.0 * 0.5 / math.pi, rel=1.5e-5)  # seeds 0-4: -4.9e-6 to -6.3e-6
 
 
 def test_distant_light_casts_shadows(tmp_path):
