@@ -4,10 +4,10 @@ import math
 
 import numpy as np
 import pytest
+from conftest import author_stage, parallel_rectangles_ff, point_polygon_ff, read_primvar
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdValidation
 
 import warprad
-from conftest import author_stage, parallel_rectangles_ff, point_polygon_ff, read_primvar
 
 # Tolerances: about twice the largest error over seeds 0-4 at the test's settings (tools/measure_spreads.py,
 # docs/testing.md); the geometric ones (polygons against circles) are deterministic.

@@ -44,7 +44,7 @@ def rel(value, expected):
 
 @family
 def pairs(folder, seeds):
-    from warprad.bench_peers import emitter_receiver_stage, pair_cases
+    from benchmarks.peers import emitter_receiver_stage, pair_cases
 
     out = {}
     for name, (receiver, emitter, reference) in pair_cases().items():
@@ -174,9 +174,9 @@ def sphere(folder, seeds):
 
 @family
 def cornell(folder, seeds):
-    from warprad.validation import load_reference, relative_errors, rms_and_max
+    from benchmarks.validation import load_reference, relative_errors, rms_and_max
 
-    reference = load_reference(ROOT / "tests" / "data" / "cornell_grid_mitsuba.json")
+    reference = load_reference(ROOT / "benchmarks" / "data" / "cornell_grid_mitsuba.json")
     out = {"Cornell grid: RMS": [], "Cornell grid: max": []}
     for s in seeds:
         rms, peak = rms_and_max(relative_errors(warprad.bake(ROOT / "usd_scenes" / "cornell_grid.usda", seed=s), reference)[1])
@@ -228,7 +228,7 @@ def bounds(folder, seeds):
             cut = warprad.bake(path, rays_per_patch=256, refine_threshold=None, link_threshold=1.5 / 256, seed=s)
             change = np.abs(cut.patch_radiosity - full.patch_radiosity).max() / np.abs(full.patch_radiosity).max()
             out[f"link threshold, {key}: bound / change"].append(float(cut.summary["link_threshold_error_bound"] / change))
-    from warprad.bench_links import cluster_tree, clustered_bake
+    from benchmarks.links import cluster_tree, clustered_bake
 
     for order in (0, 1):
         out[f"cluster order {order}: elementwise bound / change"] = []
