@@ -113,3 +113,13 @@ def test_progressive_refinement_solves_the_shooting_system():
     shot = solve_progressive(ff, rho, emission, area, tolerance=1e-10)
     gathered = solve_gauss_seidel(ff, rho, emission, tolerance=1e-12)
     np.testing.assert_allclose(shot.radiosity, gathered.radiosity, rtol=1e-5, atol=1e-9)
+
+
+def test_gauss_seidel_sweeps_use_the_rows_already_updated():
+    """Each Gauss-Seidel row reads the rows above it from this sweep: for a nonnegative iteration matrix that
+    converges faster than Jacobi (Stein-Rosenberg), here in well under two thirds of its sweeps."""
+    ff, _, rho, emission = random_system(seed=3)
+    gs = solve_radiosity(ff, rho, emission, BakeSettings(tolerance=1e-10, coarse_correction=False))
+    jacobi = solve_radiosity(ff, rho, emission, BakeSettings(tolerance=1e-10, coarse_correction=False, solver="jacobi"))
+    print(f"sweeps: gauss-seidel {gs.iterations}, jacobi {jacobi.iterations}")
+    assert gs.method == "gauss-seidel" and gs.iterations < 0.67 * jacobi.iterations

@@ -1,0 +1,211 @@
+"""Mutation testing: small, deliberate errors in the estimators, the solver and the input checks, each of which
+the test suite has to catch.
+
+    python tools/mutate.py [--list] [--only NAME ...] [--jobs N] [--timeout S] [--keep] [--markdown OUT.md]
+
+Each mutation replaces one exact snippet of one file. It is applied to a fresh copy of the working tree in its own
+temporary folder (the tree itself is never touched, so runs in parallel are safe), then
+``python -m pytest -x -q <tests>`` runs there; the copy is deleted afterwards (``--keep`` keeps it). A mutation is
+KILLED when a test fails, SURVIVED when every test passes, STALE when its snippet is no longer in its file exactly
+once (the code moved or changed: retarget the snippet), ERROR when pytest could not run the tests (exit status
+other than 0 and 1), TIMEOUT past ``--timeout``. The exit status is 1 if any mutation survived or went stale.
+
+Warp's kernel cache (WARP_CACHE_PATH) is shared by the copies: a mutated kernel module compiles once under its own
+hash, and the others are reused.
+"""
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+IGNORED = shutil.ignore_patterns(".git", "__pycache__", ".venv", ".pytest_cache", ".hypothesis", "bench_out", "*.radiosity.*")
+
+ESTIMATES = ["tests/test_accuracy.py", "tests/test_formfactors.py", "tests/test_cornell_reference.py",
+             "tests/test_stability.py", "tests/test_usd_pipeline.py"]
+BAD_INPUT = ["tests/test_cli.py", "-k", "bad_input"]
+
+
+@dataclass(frozen=True)
+class Mutation:
+    name: str
+    path: str  # relative to the repository root
+    original: str  # must occur exactly once in the file
+    mutated: str
+    tests: tuple  # pytest arguments: files, node ids, -k expressions
+    why: str = ""
+
+
+MUTATIONS = [
+    Mutation("cosine-bias-0.995", "warprad/sampling.py",
+             "    x = r * wp.cos(phi)\n    y = r * wp.sin(phi)", "    x = 0.995 * r * wp.cos(phi)\n    y = 0.995 * r * wp.sin(phi)",
+             tuple(ESTIMATES), "cosine rays leaning 0.5 % towards the normal (pair factors +0.25 %)"),
+    Mutation("cosine-bias-0.99", "warprad/sampling.py",
+             "    x = r * wp.cos(phi)\n    y = r * wp.sin(phi)", "    x = 0.99 * r * wp.cos(phi)\n    y = 0.99 * r * wp.sin(phi)",
+             tuple(ESTIMATES), "the same, 1 %"),
+    Mutation("ray-origins-not-uniform", "warprad/sampling.py", "    s = wp.sqrt(u)", "    s = u",
+             ("tests/test_formfactors.py", *ESTIMATES[:1]), "origins crowd a corner of each patch: rows no longer reciprocal"),
+    Mutation("sobol-origins-unshuffled", "warprad/sampling.py",
+             "    origin = sobol_pair(shuffled_index(i, wp.uint32(count), r1), r2, r3)", "    origin = sobol_pair(i, r2, r3)",
+             ("tests/test_sampling.py",), "origin and direction pairs correlated"),
+    Mutation("mis-hemisphere-share-dropped", "warprad/formfactors.py",
+             "            wp.atomic_add(emitter_share, local, share)", "            wp.atomic_add(emitter_share, local, 0.0 * share)",
+             ("tests/test_accuracy.py",), "the cosine rays' MIS share of small-emitter light lost (the near field's)"),
+    Mutation("mis-emitter-samples-dropped", "warprad/direct.py", "        total += sample\n", "        total += 0.0 * sample\n",
+             ("tests/test_accuracy.py",), "the emitter samples' MIS share lost (the far field's)"),
+    Mutation("emitter-pdf-2-percent-high", "warprad/direct.py", "    area_pdf[emitters] = probability / patches.area[emitters]",
+             "    area_pdf[emitters] = 1.02 * probability / patches.area[emitters]", ("tests/test_accuracy.py",),
+             "the MIS weights use a pdf 2 % off the one sampled"),
+    Mutation("shadow-ray-parallel-to-x-y", "warprad/direct.py",
+             "start, to_y / reach, reach * (1.0 - 1.0e-4)", "start, d, dist * (1.0 - 1.0e-4) - geo.ray_offset",
+             ("tests/test_accuracy.py",), "the emitter samples' shadow rays as they were before issue 18: they met the emitter"),
+    Mutation("reflectance-x0.995", "warprad/usd_in.py", "    return np.minimum(rho, MAX_RHO)", "    return 0.995 * np.minimum(rho, MAX_RHO)",
+             tuple(ESTIMATES), "every reflectance 0.5 % low"),
+    Mutation("blocked-rays-count-as-self", "warprad/formfactors.py",
+             "    hits = hits.numpy().reshape(hi - lo, rays_per_patch)\n",
+             "    hits = hits.numpy().reshape(hi - lo, rays_per_patch)\n"
+             "    hits = np.where(hits == RAY_BLOCKED, np.arange(lo, hi, dtype=hits.dtype)[:, None], hits)\n",
+             ("tests/test_properties.py", "tests/test_formfactors.py", "tests/test_stability.py"), "F_ii not zero"),
+    Mutation("buried-origins-not-left-out", "warprad/formfactors.py", "        hit = RAY_COVERED", "        hit = RAY_BLOCKED",
+             ("tests/test_stability.py",), "rays from under a block count as blocked: a covered floor passes on diluted light"),
+    Mutation("link-bound-5x-small", "warprad/report.py", "    return worst / max(1.0 - result.solve.contraction, 1e-300)",
+             "    return worst / 5 / max(1.0 - result.solve.contraction, 1e-300)", ("tests/test_formfactors.py", "-k", "link")),
+    Mutation("link-bound-3x-large", "warprad/report.py", "    return worst / max(1.0 - result.solve.contraction, 1e-300)",
+             "    return 3 * worst / max(1.0 - result.solve.contraction, 1e-300)", ("tests/test_formfactors.py", "-k", "link")),
+    Mutation("cluster-bound-3x-large", "benchmarks/links.py", "    bound = solve_system(lambda x: matrix @ x, rho, delta)",
+             "    bound = solve_system(lambda x: matrix @ x, rho, 3 * delta)", ("benchmarks/tests/test_links.py",)),
+    Mutation("solver-error-bound-10x-small", "warprad/solver.py",
+             "            bound = relative * scale / max(1.0 - contraction, 1e-300)",
+             "            bound = 0.1 * relative * scale / max(1.0 - contraction, 1e-300)",
+             ("tests/test_solver.py", "tests/test_stability.py", "-k", "bound or furnace")),
+    Mutation("gauss-seidel-runs-jacobi", "warprad/solver.py", '        if method == "jacobi":', '        if method != "sor":',
+             ("tests/test_solver.py",), "the default method reads last sweep's values: same answer, more sweeps"),
+    Mutation("coarse-correction-off", "warprad/solver.py", "        if settings.coarse_correction:", "        if False:",
+             ("tests/test_stability.py", "-k", "furnace")),
+    Mutation("vertex-extrapolation-sign", "warprad/interpolate.py",
+             "mean[b] + np.clip(t, 0.0, 2.0)[:, None] * (mean[b] - mean[e])", "mean[b] - np.clip(t, 0.0, 2.0)[:, None] * (mean[b] - mean[e])",
+             ("tests/test_interpolate.py",)),
+    Mutation("face-value-unweighted", "warprad/interpolate.py", "weights=patch_area * patch_values[:, c]", "weights=patch_values[:, c]",
+             ("tests/test_interpolate.py",)),
+    Mutation("dome-ignores-escape-fraction", "warprad/sky.py",
+             "        incident += ff.escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]",
+             "        incident += np.ones_like(ff.escaped)[:, None] * scene.dome_radiance[None, :]",
+             ("tests/test_usd_pipeline.py", "-k", "dome")),
+    Mutation("sun-without-cosine", "warprad/sky.py", "                total += facing\n", "                total += 1.0\n",
+             ("tests/test_usd_pipeline.py", "-k", "sun")),
+    Mutation("analytic-mirror-areas-swapped", "warprad/viewfactors.py", "area[lower.indices[k]] / area[i]", "area[i] / area[lower.indices[k]]",
+             ("tests/test_viewfactors.py",), "reciprocity A_i F_ij = A_j F_ji applied the wrong way round"),
+    Mutation("sphere-light-not-scaled", "warprad/usd_lights.py", "        sphere.apply_scale(", "        0 and sphere.apply_scale(",
+             ("tests/test_usd_pipeline.py", "-k", "sphere_light"), "the inscribed icosphere, 1.9 % short of the sphere's area"),
+    Mutation("exit-status-1", "warprad/cli.py", "        return 2\n", "        return 1\n", BAD_INPUT),
+    Mutation("negative-reflectance-accepted", "warprad/usd_in.py", " or np.any(rho < 0) or ", " or ", BAD_INPUT),
+    Mutation("inf-points-accepted", "warprad/usd_in.py", "        if not np.all(np.isfinite(points)):",
+             "        if np.any(np.isnan(points)):", BAD_INPUT),
+    Mutation("negative-emission-accepted", "warprad/usd_in.py", "or np.any(emission < 0):", ":", BAD_INPUT),
+]
+
+
+def apply(tree: Path, m: Mutation) -> bool:
+    path = tree / m.path
+    text = path.read_text() if path.exists() else ""
+    if text.count(m.original) != 1:
+        return False
+    path.write_text(text.replace(m.original, m.mutated))
+    return True
+
+
+def first_failure(output: str) -> str:
+    found = re.search(r"^(?:FAILED|ERROR) (\S+)", output, re.M)
+    return found.group(1) if found else ""
+
+
+def run(m: Mutation, timeout: float, keep: bool) -> dict:
+    start = time.perf_counter()
+    folder = Path(tempfile.mkdtemp(prefix=f"warprad-mutant-{m.name}-"))
+    tree = folder / "repo"
+    try:
+        shutil.copytree(ROOT, tree, ignore=IGNORED)
+        if not apply(tree, m):
+            return {"status": "STALE", "detail": f"snippet not found exactly once in {m.path}", "seconds": 0.0}
+        env = dict(os.environ, PYTHONPATH=str(tree), PYTHONDONTWRITEBYTECODE="1")
+        command = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *m.tests]
+        try:
+            proc = subprocess.run(command, cwd=tree, env=env, capture_output=True, text=True, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return {"status": "TIMEOUT", "detail": f"over {timeout:.0f} s", "seconds": time.perf_counter() - start}
+        output = proc.stdout + proc.stderr
+        status = {0: "SURVIVED", 1: "KILLED"}.get(proc.returncode, "ERROR")
+        detail = first_failure(output) if status == "KILLED" else (output.strip().splitlines() or [""])[-1]
+        return {"status": status, "detail": detail, "seconds": time.perf_counter() - start}
+    finally:
+        if keep:
+            print(f"kept {tree}", file=sys.stderr)
+        else:
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def table(rows) -> str:
+    lines = ["| mutation | file | what it breaks | tests run | result | first failing test | s |", "|---|---|---|---|---|---|---|"]
+    for m, r in rows:
+        lines.append(f"| {m.name} | {m.path} | {m.why or '-'} | {' '.join(m.tests)} | {r['status']} | {r['detail'] or '-'} | "
+                     f"{r['seconds']:.0f} |")
+    return "\n".join(lines)
+
+
+def check_imports_from_copy():
+    """The copies must import their own warprad, not an installed one."""
+    with tempfile.TemporaryDirectory() as folder:
+        tree = Path(folder) / "repo"
+        shutil.copytree(ROOT, tree, ignore=IGNORED)
+        env = dict(os.environ, PYTHONPATH=str(tree))
+        found = subprocess.run([sys.executable, "-c", "import warprad; print(warprad.__file__)"], cwd=tree, env=env,
+                               capture_output=True, text=True).stdout.strip()
+        if not found.startswith(str(tree)):
+            sys.exit(f"mutate: the copy imports warprad from {found!r}, not from the copy")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--list", action="store_true", help="list the mutations and exit")
+    parser.add_argument("--only", action="append", metavar="NAME", help="run only this mutation (repeatable)")
+    parser.add_argument("--jobs", type=int, default=1, help="mutations run at once, each in its own copy (default 1)")
+    parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per mutation (default 1800)")
+    parser.add_argument("--keep", action="store_true", help="keep the mutated copies")
+    parser.add_argument("--markdown", type=Path, help="also write the result table here")
+    args = parser.parse_args(argv)
+    names = [m.name for m in MUTATIONS]
+    assert len(set(names)) == len(names), "mutation names must be unique"
+    if args.list:
+        for m in MUTATIONS:
+            print(f"{m.name:32s} {m.path:26s} {' '.join(m.tests)}")
+        return 0
+    unknown = sorted(set(args.only or []) - set(names))
+    if unknown:
+        parser.error(f"unknown mutation(s): {', '.join(unknown)} (see --list)")
+    chosen = [m for m in MUTATIONS if not args.only or m.name in args.only]
+    check_imports_from_copy()
+
+    def one(m):
+        result = run(m, args.timeout, args.keep)
+        print(f"{m.name:32s} {result['status']:8s} {result['seconds']:6.0f} s  {result['detail']}", flush=True)
+        return m, result
+
+    with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        rows = list(pool.map(one, chosen))
+    text = table(rows)
+    print(text)
+    if args.markdown:
+        args.markdown.write_text(text + "\n")
+    return int(any(r["status"] in ("SURVIVED", "STALE") for _, r in rows))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
