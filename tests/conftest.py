@@ -51,4 +51,5 @@ def point_polygon_ff(x, normal, polygon) -> float:
     cross = np.cross(v, w)
     length = np.linalg.norm(cross, axis=1)
     gamma = np.arctan2(length, np.einsum("ij,ij->i", v, w))
-    return abs(float(np.sum(gamma * (cross @ np.asarray(normal, dtype=np.float64)) / np.maximum(length, 1e-300)))) / (2 * np.pi)
+    along_normal = cross @ np.asarray(normal, dtype=np.float64) / np.maximum(length, 1e-300)
+    return abs(float(np.sum(gamma * along_normal))) / (2 * np.pi)

@@ -70,7 +70,8 @@ def test_one_glowing_face_power_balance_within_half_a_percent(tmp_path):
 
 def test_white_furnace_closed_box_rho_0_9_within_half_a_percent(tmp_path):
     """B = E / (1 - rho) whatever F is, while each row sums to 1: what is left is the solver's error, within its
-    reported bound (3.3-3.6e-6 over seeds 0-4, errors 2.5e-7), once rho is the float32 USD stores (0.9 -> 0.89999998)."""
+    reported bound (3.3-3.6e-6 over seeds 0-4, errors 2.5e-7), once rho is the float32 USD stores
+    (0.9 -> 0.89999998)."""
     values, result = bake_and_read(furnace_stage(tmp_path / "furnace.usda", 0.9), "/World/Box")
     assert values.shape == (6, 3)
     exact = 1.0 / (1.0 - float(np.float32(0.9)))
@@ -169,8 +170,7 @@ def test_receiver_next_to_a_small_emitter_needs_both_strategies(tmp_path, case):
 
     Close to the emitter the emitter samples' weight fades (their pdf per solid angle grows as r^2) and the hemisphere
     rays' share carries the light; farther off the samples do. Each strategy brings more than 10 % of the receiver's
-    direct light here, so leaving either out fails. (Before the shadow rays aimed from their offset origin, the gap case
-    read -20 %: the samples' rays met the emitter's own plane first.)
+    direct light here (the hemisphere rays 0.80 and 0.46 of it over seeds 0-4), so leaving either out fails.
     """
     from warprad.authoring import near_small_emitter_cases, small_emitter_stage
 
@@ -180,6 +180,7 @@ def test_receiver_next_to_a_small_emitter_needs_both_strategies(tmp_path, case):
     on = result.patches.face == 0
     hemisphere = (result.patches.area[on] * result.form_factors.emitter_share[on, 0]).sum()
     direct = (result.patches.area[on] * result.patch_radiosity[on, 0] / 0.5).sum()
-    print(f"{case}: {100 * (values[0, 0] / (0.5 * factor) - 1):+.3f} %, hemisphere rays' share {hemisphere / direct:.2f}")
+    error = values[0, 0] / (0.5 * factor) - 1
+    print(f"{case}: {100 * error:+.3f} %, hemisphere rays' share {hemisphere / direct:.2f}")
     assert 0.1 < hemisphere / direct < 0.9
     np.testing.assert_allclose(values[0], 0.5 * factor, rtol=TOL_NEAR_FIELD[case])

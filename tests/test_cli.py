@@ -10,6 +10,7 @@ from conftest import ROOT, author_stage
 from PIL import Image
 
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
+RHO_RANGE = "reflectance (diffuseColor or displayColor) must be within [0, 1]"
 
 
 def run_cli(*args, cwd, **env_vars):
@@ -70,9 +71,9 @@ def bad_inputs(tmp_path):
                            "nan_e": {"emissive": (float("nan"), 0, 0)}}.items():
         author_stage(tmp_path / f"{name}.usda", [{"name": "L", "faces": [SQUARE], **material}])
     return {
-        "rho > 1": ([str(tmp_path / "rho_over_one.usda")], "reflectance (diffuseColor or displayColor) must be within [0, 1]"),
-        "rho < 0": ([str(tmp_path / "negative_rho.usda")], "reflectance (diffuseColor or displayColor) must be within [0, 1]"),
-        "nan rho": ([str(tmp_path / "nan_rho.usda")], "reflectance (diffuseColor or displayColor) must be within [0, 1]"),
+        "rho > 1": ([str(tmp_path / "rho_over_one.usda")], RHO_RANGE),
+        "rho < 0": ([str(tmp_path / "negative_rho.usda")], RHO_RANGE),
+        "nan rho": ([str(tmp_path / "nan_rho.usda")], RHO_RANGE),
         "negative emission": ([str(tmp_path / "negative_e.usda")], "emissiveColor must be finite and >= 0"),
         "nan emission": ([str(tmp_path / "nan_e.usda")], "emissiveColor must be finite and >= 0"),
         "unwritable": ([str(good), "-o", "/proc/warprad.usda", "--no-preview"], "cannot write"),
@@ -92,7 +93,8 @@ def bad_inputs(tmp_path):
 
 
 def test_bad_input_gets_one_line_and_no_output(tmp_path):
-    """Every bad-input row of the README: exit status 2, one line ``warprad: error: [FILE: ]problem``, nothing written."""
+    """Every bad-input row of the README: exit status 2, one line ``warprad: error: [FILE: ]problem``, nothing
+    written."""
     cases = bad_inputs(tmp_path)
     snapshot = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.iterdir()}
     for name, (args, message) in cases.items():

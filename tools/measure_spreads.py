@@ -22,12 +22,21 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-import warprad  # noqa: E402
 from conftest import (  # noqa: E402
-    CORNELL, author_stage, coaxial_disks_ff, parallel_rectangles_ff, perpendicular_rectangles_ff, point_polygon_ff,
+    CORNELL,
+    author_stage,
+    coaxial_disks_ff,
+    parallel_rectangles_ff,
+    perpendicular_rectangles_ff,
 )
+
+import warprad  # noqa: E402
 from warprad.authoring import (  # noqa: E402
-    furnace_stage, glowing_wall_stage, near_small_emitter_cases, small_emitter_stage, sphere_light_stage,
+    furnace_stage,
+    glowing_wall_stage,
+    near_small_emitter_cases,
+    small_emitter_stage,
+    sphere_light_stage,
 )
 
 FAMILIES = {}
@@ -78,14 +87,24 @@ def cube(folder, seeds):
     from conftest import box_faces
     from test_formfactors import face_form_factors
 
-    path = author_stage(folder / "cube.usda", [{"name": "Cube", "faces": [q for w in box_faces() for q in w],
-                                                "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)}])
+    path = author_stage(
+        folder / "cube.usda",
+        [{"name": "Cube", "faces": [q for w in box_faces() for q in w], "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)}],
+    )
     opposite = {0: 1, 1: 0, 2: 3, 3: 2, 4: 5, 5: 4}
     worst = []
     for s in seeds:
         F, _ = face_form_factors(warprad.bake(path, seed=s))
-        errs = [abs(F[i, j] / (parallel_rectangles_ff(1, 1, 1) if opposite[i] == j else perpendicular_rectangles_ff(1, 1, 1)) - 1)
-                for i in range(6) for j in range(6) if i != j]
+        errs = [
+            abs(
+                F[i, j]
+                / (parallel_rectangles_ff(1, 1, 1) if opposite[i] == j else perpendicular_rectangles_ff(1, 1, 1))
+                - 1
+            )
+            for i in range(6)
+            for j in range(6)
+            if i != j
+        ]
         worst.append(float(max(errs)))
     return {"cube face factors: worst of 30": worst}
 
@@ -94,43 +113,77 @@ def cube(folder, seeds):
 def corner(folder, seeds):
     square = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
     emitter = [(0, 0, 0), (0, 1, 0), (0, 1, 1), (0, 0, 1)]
-    path = author_stage(folder / "corner.usda", [
-        {"name": "Floor", "faces": [square], "diffuse": (0.5,) * 3},
-        {"name": "Wall", "faces": [emitter], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}])
+    path = author_stage(
+        folder / "corner.usda",
+        [
+            {"name": "Floor", "faces": [square], "diffuse": (0.5,) * 3},
+            {"name": "Wall", "faces": [emitter], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+        ],
+    )
     out = {}
     for k in (4, 8, 16, 32):
-        out[f"room corner 1/{k}"] = [rel(warprad.bake(path, patch_size_rel=1 / k, seed=s).face_radiosity[0, 0],
-                                         0.5 * perpendicular_rectangles_ff(1, 1, 1)) for s in seeds]
+        out[f"room corner 1/{k}"] = [
+            rel(
+                warprad.bake(path, patch_size_rel=1 / k, seed=s).face_radiosity[0, 0],
+                0.5 * perpendicular_rectangles_ff(1, 1, 1),
+            )
+            for s in seeds
+        ]
     return out
 
 
 @family
 def tiny(folder, seeds):
     e = 1e-3
-    path = author_stage(folder / "tiny.usda", [
-        {"name": "Receiver", "faces": [[(0, 0, 0), (e, 0, 0), (e, e, 0), (0, e, 0)]], "diffuse": (0.5,) * 3},
-        {"name": "Emitter", "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}])
+    path = author_stage(
+        folder / "tiny.usda",
+        [
+            {"name": "Receiver", "faces": [[(0, 0, 0), (e, 0, 0), (e, e, 0), (0, e, 0)]], "diffuse": (0.5,) * 3},
+            {
+                "name": "Emitter",
+                "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]],
+                "diffuse": (0, 0, 0),
+                "emissive": (1, 1, 1),
+            },
+        ],
+    )
     from test_stability import TINY_SETTINGS, tiny_square_factor
 
     exact = tiny_square_factor(e)
-    return {"1 mm square, 4096 rays, against the corner's 0.138532": [
-                rel(warprad.bake(path, rays_per_patch=4096, seed=s).face_radiosity[0, 0], 0.5 * 0.138532) for s in seeds],
-            "1 mm square, the test's settings, against the square's factor": [
-                rel(warprad.bake(path, seed=s, **TINY_SETTINGS).face_radiosity[0, 0], 0.5 * exact) for s in seeds]}
+    return {
+        "1 mm square, 4096 rays, against the corner's 0.138532": [
+            rel(warprad.bake(path, rays_per_patch=4096, seed=s).face_radiosity[0, 0], 0.5 * 0.138532) for s in seeds
+        ],
+        "1 mm square, the test's settings, against the square's factor": [
+            rel(warprad.bake(path, seed=s, **TINY_SETTINGS).face_radiosity[0, 0], 0.5 * exact) for s in seeds
+        ],
+    }
 
 
 @family
 def small_light(folder, seeds):
     s_ = 0.2
     floor = [[(-2, -2, -0.001), (2, -2, -0.001), (2, 2, -0.001), (-2, 2, -0.001)]]
-    path = author_stage(folder / "small_light.usda", [
-        {"name": "Receiver", "faces": [[(0, 0, 0), (s_, 0, 0), (s_, s_, 0), (0, s_, 0)]], "diffuse": (0.5,) * 3},
-        {"name": "Light", "faces": [[(0, 0, 1), (0, s_, 1), (s_, s_, 1), (s_, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-        {"name": "Floor", "faces": floor, "diffuse": (0.0,) * 3}])
+    path = author_stage(
+        folder / "small_light.usda",
+        [
+            {"name": "Receiver", "faces": [[(0, 0, 0), (s_, 0, 0), (s_, s_, 0), (0, s_, 0)]], "diffuse": (0.5,) * 3},
+            {
+                "name": "Light",
+                "faces": [[(0, 0, 1), (0, s_, 1), (s_, s_, 1), (s_, 0, 1)]],
+                "diffuse": (0, 0, 0),
+                "emissive": (1, 1, 1),
+            },
+            {"name": "Floor", "faces": floor, "diffuse": (0.0,) * 3},
+        ],
+    )
     expected = 0.5 * parallel_rectangles_ff(s_, s_, 1)
-    return {"0.2 m light at 1 m, MIS": [rel(warprad.bake(path, seed=s).face_radiosity[0, 0], expected) for s in seeds],
-            "0.2 m light at 1 m, hemisphere only": [rel(warprad.bake(path, seed=s, emitter_samples_per_patch=0).face_radiosity[0, 0], expected)
-                                                   for s in seeds]}
+    return {
+        "0.2 m light at 1 m, MIS": [rel(warprad.bake(path, seed=s).face_radiosity[0, 0], expected) for s in seeds],
+        "0.2 m light at 1 m, hemisphere only": [
+            rel(warprad.bake(path, seed=s, emitter_samples_per_patch=0).face_radiosity[0, 0], expected) for s in seeds
+        ],
+    }
 
 
 @family
@@ -144,8 +197,12 @@ def near(folder, seeds):
             r = warprad.bake(path, seed=s)
             errors.append(rel(r.face_radiosity[0, 0], 0.5 * factor))
             on = r.patches.face == 0
-            hemisphere.append(float((r.patches.area[on] * r.form_factors.emitter_share[on, 0]).sum()
-                                    / (r.patches.area[on] * r.patch_radiosity[on, 0] / 0.5).sum()))
+            hemisphere.append(
+                float(
+                    (r.patches.area[on] * r.form_factors.emitter_share[on, 0]).sum()
+                    / (r.patches.area[on] * r.patch_radiosity[on, 0] / 0.5).sum()
+                )
+            )
         out[f"near field, {name}"] = errors
         out[f"near field, {name}: hemisphere rays' share of D"] = hemisphere
     return out
@@ -164,9 +221,9 @@ def sphere(folder, seeds):
         out["sphere half: mean"].append(float(err.mean()))
         r = warprad.bake(cap, seed=s)
         rest = [m for m in r.scene.meshes if m.prim_path == "/World/Rest"][0]
-        err = r.face_radiosity[rest.first_face:rest.first_face + rest.face_count, 0] / cap_expected - 1
+        err = r.face_radiosity[rest.first_face : rest.first_face + rest.face_count, 0] / cap_expected - 1
         ring = np.arange(err.size) // 64
-        out["sphere cap: rms"].append(float(np.sqrt(np.mean(err ** 2))))
+        out["sphere cap: rms"].append(float(np.sqrt(np.mean(err**2))))
         out["sphere cap: max from 4 rings"].append(float(np.abs(err[ring >= 4]).max()))
         out["sphere cap: max next to it"].append(float(np.abs(err[ring == 0]).max()))
     return out
@@ -179,7 +236,9 @@ def cornell(folder, seeds):
     reference = load_reference(ROOT / "benchmarks" / "data" / "cornell_grid_mitsuba.json")
     out = {"Cornell grid: RMS": [], "Cornell grid: max": []}
     for s in seeds:
-        rms, peak = rms_and_max(relative_errors(warprad.bake(ROOT / "usd_scenes" / "cornell_grid.usda", seed=s), reference)[1])
+        rms, peak = rms_and_max(
+            relative_errors(warprad.bake(ROOT / "usd_scenes" / "cornell_grid.usda", seed=s), reference)[1]
+        )
         out["Cornell grid: RMS"].append(rms)
         out["Cornell grid: max"].append(peak)
     return out
@@ -188,18 +247,31 @@ def cornell(folder, seeds):
 @family
 def lights(folder, seeds):
     from pxr import Gf
-    from test_usd_pipeline import add_light, floor_under, partial_sky_stage, sphere_light_floor, tessellated_factor, tilted_sun_stage
+    from test_usd_pipeline import (
+        add_light,
+        floor_under,
+        partial_sky_stage,
+        sphere_light_floor,
+        tessellated_factor,
+        tilted_sun_stage,
+    )
 
     out = {}
     rect = floor_under(folder, "RectLight", intensity=2.0, exposure=1.0, color=Gf.Vec3f(1, 0.5, 0.25))
-    out["RectLight"] = [rel(warprad.bake(rect, seed=s).face_radiosity[0, 0], 0.5 * parallel_rectangles_ff(1, 1, 1) * 4.0) for s in seeds]
+    out["RectLight"] = [
+        rel(warprad.bake(rect, seed=s).face_radiosity[0, 0], 0.5 * parallel_rectangles_ff(1, 1, 1) * 4.0) for s in seeds
+    ]
     sides = 64
     disk = [(math.cos(a), math.sin(a), 0.0) for a in np.linspace(0, 2 * math.pi, sides, endpoint=False)]
-    disk_path = author_stage(folder / "disk.usda", [{"name": "Floor", "faces": [disk], "diffuse": (0.5,) * 3}], up_axis="Z")
+    disk_path = author_stage(
+        folder / "disk.usda", [{"name": "Floor", "faces": [disk], "diffuse": (0.5,) * 3}], up_axis="Z"
+    )
     add_light(disk_path, "DiskLight", radius=1.0)
     exact = warprad.bake(disk_path, form_factors="analytic").face_radiosity[0, 0]
     out["DiskLight: analytic mode vs circles"] = [rel(exact, 0.5 * coaxial_disks_ff(1, 1, 1))]
-    out["DiskLight vs its polygons' analytic factor"] = [rel(warprad.bake(disk_path, seed=s).face_radiosity[0, 0], exact) for s in seeds]
+    out["DiskLight vs its polygons' analytic factor"] = [
+        rel(warprad.bake(disk_path, seed=s).face_radiosity[0, 0], exact) for s in seeds
+    ]
     sphere_path = sphere_light_floor(folder)
     ray, vs_sphere = [], []
     for s in seeds:
@@ -210,10 +282,14 @@ def lights(folder, seeds):
     out["SphereLight vs the sphere's (r/d)^2"] = vs_sphere
     out["icosphere factor vs the sphere's"] = [rel(tessellated_factor(r, "/World/SphereLight", 0.02), (0.5 / 2) ** 2)]
     sky = partial_sky_stage(folder)
-    out["DomeLight under a unit square"] = [rel(warprad.bake(sky, seed=s).face_radiosity[0, 0], 0.5 * 2.0 * (1 - parallel_rectangles_ff(1, 1, 1)))
-                                            for s in seeds]
+    out["DomeLight under a unit square"] = [
+        rel(warprad.bake(sky, seed=s).face_radiosity[0, 0], 0.5 * 2.0 * (1 - parallel_rectangles_ff(1, 1, 1)))
+        for s in seeds
+    ]
     sun = tilted_sun_stage(folder)
-    out["DistantLight at 60 degrees"] = [rel(warprad.bake(sun, seed=s).face_radiosity[0, 0], 0.5 * 3.0 * 0.5 / math.pi) for s in seeds]
+    out["DistantLight at 60 degrees"] = [
+        rel(warprad.bake(sun, seed=s).face_radiosity[0, 0], 0.5 * 3.0 * 0.5 / math.pi) for s in seeds
+    ]
     return out
 
 
@@ -227,7 +303,9 @@ def bounds(folder, seeds):
             full = warprad.bake(path, rays_per_patch=256, refine_threshold=None, seed=s)
             cut = warprad.bake(path, rays_per_patch=256, refine_threshold=None, link_threshold=1.5 / 256, seed=s)
             change = np.abs(cut.patch_radiosity - full.patch_radiosity).max() / np.abs(full.patch_radiosity).max()
-            out[f"link threshold, {key}: bound / change"].append(float(cut.summary["link_threshold_error_bound"] / change))
+            out[f"link threshold, {key}: bound / change"].append(
+                float(cut.summary["link_threshold_error_bound"] / change)
+            )
     from benchmarks.links import cluster_tree, clustered_bake
 
     for order in (0, 1):
@@ -238,7 +316,9 @@ def bounds(folder, seeds):
         tree = cluster_tree(result.patches, result.scene)
         for order in (0, 1):
             change = clustered_bake(result, 1.0, order, tree)[2]
-            out[f"cluster order {order}: elementwise bound / change"].append(change["elementwise_bound"] / change["max_change"])
+            out[f"cluster order {order}: elementwise bound / change"].append(
+                change["elementwise_bound"] / change["max_change"]
+            )
             out[f"cluster order {order}: global bound / change"].append(change["global_bound"] / change["max_change"])
     return out
 
@@ -260,8 +340,8 @@ def main(argv=None):
             results.update(figures)
             for key, values in figures.items():
                 v = np.asarray(values, dtype=float)
-                print(f"{key:58s} max|.| {np.abs(v).max():.3e}  values {np.array2string(v, precision=5, max_line_width=200)}",
-                      flush=True)
+                shown = np.array2string(v, precision=5, max_line_width=200)
+                print(f"{key:58s} max|.| {np.abs(v).max():.3e}  values {shown}", flush=True)
             print(f"-- {name}: {time.perf_counter() - start:.0f} s", flush=True)
             if args.json:
                 args.json.write_text(json.dumps(results, indent=1) + "\n")

@@ -27,10 +27,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-IGNORED = shutil.ignore_patterns(".git", "__pycache__", ".venv", ".pytest_cache", ".hypothesis", "bench_out", "*.radiosity.*")
+IGNORED = shutil.ignore_patterns(
+    ".git", "__pycache__", ".venv", ".pytest_cache", ".hypothesis", "bench_out", "*.radiosity.*"
+)
 
-ESTIMATES = ["tests/test_accuracy.py", "tests/test_formfactors.py", "tests/test_cornell_reference.py",
-             "tests/test_stability.py", "tests/test_usd_pipeline.py"]
+ESTIMATES = [
+    "tests/test_accuracy.py",
+    "tests/test_formfactors.py",
+    "tests/test_cornell_reference.py",
+    "tests/test_stability.py",
+    "tests/test_usd_pipeline.py",
+]
 BAD_INPUT = ["tests/test_cli.py", "-k", "bad_input"]
 
 
@@ -45,70 +52,207 @@ class Mutation:
 
 
 MUTATIONS = [
-    Mutation("cosine-bias-0.995", "warprad/sampling.py",
-             "    x = r * wp.cos(phi)\n    y = r * wp.sin(phi)", "    x = 0.995 * r * wp.cos(phi)\n    y = 0.995 * r * wp.sin(phi)",
-             tuple(ESTIMATES), "cosine rays leaning 0.5 % towards the normal (pair factors +0.25 %)"),
-    Mutation("cosine-bias-0.99", "warprad/sampling.py",
-             "    x = r * wp.cos(phi)\n    y = r * wp.sin(phi)", "    x = 0.99 * r * wp.cos(phi)\n    y = 0.99 * r * wp.sin(phi)",
-             tuple(ESTIMATES), "the same, 1 %"),
-    Mutation("ray-origins-not-uniform", "warprad/sampling.py", "    s = wp.sqrt(u)", "    s = u",
-             ("tests/test_formfactors.py", *ESTIMATES[:1]), "origins crowd a corner of each patch: rows no longer reciprocal"),
-    Mutation("sobol-origins-unshuffled", "warprad/sampling.py",
-             "    origin = sobol_pair(shuffled_index(i, wp.uint32(count), r1), r2, r3)", "    origin = sobol_pair(i, r2, r3)",
-             ("tests/test_sampling.py",), "origin and direction pairs correlated"),
-    Mutation("mis-hemisphere-share-dropped", "warprad/formfactors.py",
-             "            wp.atomic_add(emitter_share, local, share)", "            wp.atomic_add(emitter_share, local, 0.0 * share)",
-             ("tests/test_accuracy.py",), "the cosine rays' MIS share of small-emitter light lost (the near field's)"),
-    Mutation("mis-emitter-samples-dropped", "warprad/direct.py", "        total += sample\n", "        total += 0.0 * sample\n",
-             ("tests/test_accuracy.py",), "the emitter samples' MIS share lost (the far field's)"),
-    Mutation("emitter-pdf-2-percent-high", "warprad/direct.py", "    area_pdf[emitters] = probability / patches.area[emitters]",
-             "    area_pdf[emitters] = 1.02 * probability / patches.area[emitters]", ("tests/test_accuracy.py",),
-             "the MIS weights use a pdf 2 % off the one sampled"),
-    Mutation("shadow-ray-parallel-to-x-y", "warprad/direct.py",
-             "start, to_y / reach, reach * (1.0 - 1.0e-4)", "start, d, dist * (1.0 - 1.0e-4) - geo.ray_offset",
-             ("tests/test_accuracy.py",), "the emitter samples' shadow rays as they were before issue 18: they met the emitter"),
-    Mutation("reflectance-x0.995", "warprad/usd_in.py", "    return np.minimum(rho, MAX_RHO)", "    return 0.995 * np.minimum(rho, MAX_RHO)",
-             tuple(ESTIMATES), "every reflectance 0.5 % low"),
-    Mutation("blocked-rays-count-as-self", "warprad/formfactors.py",
-             "    hits = hits.numpy().reshape(hi - lo, rays_per_patch)\n",
-             "    hits = hits.numpy().reshape(hi - lo, rays_per_patch)\n"
-             "    hits = np.where(hits == RAY_BLOCKED, np.arange(lo, hi, dtype=hits.dtype)[:, None], hits)\n",
-             ("tests/test_properties.py", "tests/test_formfactors.py", "tests/test_stability.py"), "F_ii not zero"),
-    Mutation("buried-origins-not-left-out", "warprad/formfactors.py", "        hit = RAY_COVERED", "        hit = RAY_BLOCKED",
-             ("tests/test_stability.py",), "rays from under a block count as blocked: a covered floor passes on diluted light"),
-    Mutation("link-bound-5x-small", "warprad/report.py", "    return worst / max(1.0 - result.solve.contraction, 1e-300)",
-             "    return worst / 5 / max(1.0 - result.solve.contraction, 1e-300)", ("tests/test_formfactors.py", "-k", "link")),
-    Mutation("link-bound-3x-large", "warprad/report.py", "    return worst / max(1.0 - result.solve.contraction, 1e-300)",
-             "    return 3 * worst / max(1.0 - result.solve.contraction, 1e-300)", ("tests/test_formfactors.py", "-k", "link")),
-    Mutation("cluster-bound-3x-large", "benchmarks/links.py", "    bound = solve_system(lambda x: matrix @ x, rho, delta)",
-             "    bound = solve_system(lambda x: matrix @ x, rho, 3 * delta)", ("benchmarks/tests/test_links.py",)),
-    Mutation("solver-error-bound-10x-small", "warprad/solver.py",
-             "            bound = relative * scale / max(1.0 - contraction, 1e-300)",
-             "            bound = 0.1 * relative * scale / max(1.0 - contraction, 1e-300)",
-             ("tests/test_solver.py", "tests/test_stability.py", "-k", "bound or furnace")),
-    Mutation("gauss-seidel-runs-jacobi", "warprad/solver.py", '        if method == "jacobi":', '        if method != "sor":',
-             ("tests/test_solver.py",), "the default method reads last sweep's values: same answer, more sweeps"),
-    Mutation("coarse-correction-off", "warprad/solver.py", "        if settings.coarse_correction:", "        if False:",
-             ("tests/test_stability.py", "-k", "furnace")),
-    Mutation("vertex-extrapolation-sign", "warprad/interpolate.py",
-             "mean[b] + np.clip(t, 0.0, 2.0)[:, None] * (mean[b] - mean[e])", "mean[b] - np.clip(t, 0.0, 2.0)[:, None] * (mean[b] - mean[e])",
-             ("tests/test_interpolate.py",)),
-    Mutation("face-value-unweighted", "warprad/interpolate.py", "weights=patch_area * patch_values[:, c]", "weights=patch_values[:, c]",
-             ("tests/test_interpolate.py",)),
-    Mutation("dome-ignores-escape-fraction", "warprad/sky.py",
-             "        incident += ff.escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]",
-             "        incident += np.ones_like(ff.escaped)[:, None] * scene.dome_radiance[None, :]",
-             ("tests/test_usd_pipeline.py", "-k", "dome")),
-    Mutation("sun-without-cosine", "warprad/sky.py", "                total += facing\n", "                total += 1.0\n",
-             ("tests/test_usd_pipeline.py", "-k", "sun")),
-    Mutation("analytic-mirror-areas-swapped", "warprad/viewfactors.py", "area[lower.indices[k]] / area[i]", "area[i] / area[lower.indices[k]]",
-             ("tests/test_viewfactors.py",), "reciprocity A_i F_ij = A_j F_ji applied the wrong way round"),
-    Mutation("sphere-light-not-scaled", "warprad/usd_lights.py", "        sphere.apply_scale(", "        0 and sphere.apply_scale(",
-             ("tests/test_usd_pipeline.py", "-k", "sphere_light"), "the inscribed icosphere, 1.9 % short of the sphere's area"),
+    Mutation(
+        "cosine-bias-0.995",
+        "warprad/sampling.py",
+        "    x = r * wp.cos(phi)\n    y = r * wp.sin(phi)",
+        "    x = 0.995 * r * wp.cos(phi)\n    y = 0.995 * r * wp.sin(phi)",
+        tuple(ESTIMATES),
+        "cosine rays leaning 0.5 % towards the normal (pair factors +0.25 %)",
+    ),
+    Mutation(
+        "cosine-bias-0.99",
+        "warprad/sampling.py",
+        "    x = r * wp.cos(phi)\n    y = r * wp.sin(phi)",
+        "    x = 0.99 * r * wp.cos(phi)\n    y = 0.99 * r * wp.sin(phi)",
+        tuple(ESTIMATES),
+        "the same, 1 %",
+    ),
+    Mutation(
+        "ray-origins-not-uniform",
+        "warprad/sampling.py",
+        "    s = wp.sqrt(u)",
+        "    s = u",
+        ("tests/test_formfactors.py", *ESTIMATES[:1]),
+        "origins crowd a corner of each patch: rows no longer reciprocal",
+    ),
+    Mutation(
+        "sobol-origins-unshuffled",
+        "warprad/sampling.py",
+        "    origin = sobol_pair(shuffled_index(i, wp.uint32(count), r1), r2, r3)",
+        "    origin = sobol_pair(i, r2, r3)",
+        ("tests/test_sampling.py",),
+        "origin and direction pairs correlated",
+    ),
+    Mutation(
+        "mis-hemisphere-share-dropped",
+        "warprad/formfactors.py",
+        "            wp.atomic_add(emitter_share, local, share)",
+        "            wp.atomic_add(emitter_share, local, 0.0 * share)",
+        ("tests/test_accuracy.py",),
+        "the cosine rays' MIS share of small-emitter light lost (the near field's)",
+    ),
+    Mutation(
+        "direct-drops-hemisphere-share",
+        "warprad/direct.py",
+        "    return (light + ff.emitter_share) / part * seen",
+        "    return light / part * seen",
+        ("tests/test_accuracy.py", "-k", "next_to_a_small_emitter"),
+        "the near-field test alone: D without the cosine rays' share",
+    ),
+    Mutation(
+        "mis-emitter-samples-dropped-near-field",
+        "warprad/direct.py",
+        "        total += sample\n",
+        "        total += 0.0 * sample\n",
+        ("tests/test_accuracy.py", "-k", "next_to_a_small_emitter"),
+        "the near-field test alone: D without the emitter samples",
+    ),
+    Mutation(
+        "mis-emitter-samples-dropped",
+        "warprad/direct.py",
+        "        total += sample\n",
+        "        total += 0.0 * sample\n",
+        ("tests/test_accuracy.py",),
+        "the emitter samples' MIS share lost (the far field's)",
+    ),
+    Mutation(
+        "emitter-pdf-2-percent-high",
+        "warprad/direct.py",
+        "    area_pdf[emitters] = probability / patches.area[emitters]",
+        "    area_pdf[emitters] = 1.02 * probability / patches.area[emitters]",
+        ("tests/test_accuracy.py",),
+        "the MIS weights use a pdf 2 % off the one sampled",
+    ),
+    Mutation(
+        "shadow-ray-parallel-to-x-y",
+        "warprad/direct.py",
+        "start, to_y / reach, reach * (1.0 - 1.0e-4)",
+        "start, d, dist * (1.0 - 1.0e-4) - geo.ray_offset",
+        ("tests/test_accuracy.py",),
+        "the emitter samples' shadow rays as they were before issue 18: they met the emitter",
+    ),
+    Mutation(
+        "reflectance-x0.995",
+        "warprad/usd_in.py",
+        "    return np.minimum(rho, MAX_RHO)",
+        "    return 0.995 * np.minimum(rho, MAX_RHO)",
+        tuple(ESTIMATES),
+        "every reflectance 0.5 % low",
+    ),
+    Mutation(
+        "blocked-rays-count-as-self",
+        "warprad/formfactors.py",
+        "    hits = hits.numpy().reshape(hi - lo, rays_per_patch)\n",
+        "    hits = hits.numpy().reshape(hi - lo, rays_per_patch)\n"
+        "    hits = np.where(hits == RAY_BLOCKED, np.arange(lo, hi, dtype=hits.dtype)[:, None], hits)\n",
+        ("tests/test_properties.py", "tests/test_formfactors.py", "tests/test_stability.py"),
+        "F_ii not zero",
+    ),
+    Mutation(
+        "buried-origins-not-left-out",
+        "warprad/formfactors.py",
+        "        hit = RAY_COVERED",
+        "        hit = RAY_BLOCKED",
+        ("tests/test_stability.py",),
+        "rays from under a block count as blocked: a covered floor passes on diluted light",
+    ),
+    Mutation(
+        "link-bound-5x-small",
+        "warprad/report.py",
+        "    return worst / max(1.0 - result.solve.contraction, 1e-300)",
+        "    return worst / 5 / max(1.0 - result.solve.contraction, 1e-300)",
+        ("tests/test_formfactors.py", "-k", "link"),
+    ),
+    Mutation(
+        "link-bound-3x-large",
+        "warprad/report.py",
+        "    return worst / max(1.0 - result.solve.contraction, 1e-300)",
+        "    return 3 * worst / max(1.0 - result.solve.contraction, 1e-300)",
+        ("tests/test_formfactors.py", "-k", "link"),
+    ),
+    Mutation(
+        "cluster-bound-3x-large",
+        "benchmarks/links.py",
+        "    bound = solve_system(lambda x: matrix @ x, rho, delta)",
+        "    bound = solve_system(lambda x: matrix @ x, rho, 3 * delta)",
+        ("benchmarks/tests/test_links.py",),
+    ),
+    Mutation(
+        "solver-error-bound-10x-small",
+        "warprad/solver.py",
+        "            bound = relative * scale / max(1.0 - contraction, 1e-300)",
+        "            bound = 0.1 * relative * scale / max(1.0 - contraction, 1e-300)",
+        ("tests/test_solver.py", "tests/test_stability.py", "-k", "bound or furnace"),
+    ),
+    Mutation(
+        "gauss-seidel-runs-jacobi",
+        "warprad/solver.py",
+        '        if method == "jacobi":',
+        '        if method != "sor":',
+        ("tests/test_solver.py",),
+        "the default method reads last sweep's values: same answer, more sweeps",
+    ),
+    Mutation(
+        "coarse-correction-off",
+        "warprad/solver.py",
+        "        if settings.coarse_correction:",
+        "        if False:",
+        ("tests/test_stability.py", "-k", "furnace"),
+    ),
+    Mutation(
+        "vertex-extrapolation-sign",
+        "warprad/interpolate.py",
+        "mean[b] + np.clip(t, 0.0, 2.0)[:, None] * (mean[b] - mean[e])",
+        "mean[b] - np.clip(t, 0.0, 2.0)[:, None] * (mean[b] - mean[e])",
+        ("tests/test_interpolate.py",),
+    ),
+    Mutation(
+        "face-value-unweighted",
+        "warprad/interpolate.py",
+        "weights=patch_area * patch_values[:, c]",
+        "weights=patch_values[:, c]",
+        ("tests/test_interpolate.py",),
+    ),
+    Mutation(
+        "dome-ignores-escape-fraction",
+        "warprad/sky.py",
+        "        incident += ff.escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]",
+        "        incident += np.ones_like(ff.escaped)[:, None] * scene.dome_radiance[None, :]",
+        ("tests/test_usd_pipeline.py", "-k", "dome"),
+    ),
+    Mutation(
+        "sun-without-cosine",
+        "warprad/sky.py",
+        "                total += facing\n",
+        "                total += 1.0\n",
+        ("tests/test_usd_pipeline.py", "-k", "sun"),
+    ),
+    Mutation(
+        "analytic-mirror-areas-swapped",
+        "warprad/viewfactors.py",
+        "area[lower.indices[k]] / area[i]",
+        "area[i] / area[lower.indices[k]]",
+        ("tests/test_viewfactors.py",),
+        "reciprocity A_i F_ij = A_j F_ji applied the wrong way round",
+    ),
+    Mutation(
+        "sphere-light-not-scaled",
+        "warprad/usd_lights.py",
+        "        sphere.apply_scale(",
+        "        0 and sphere.apply_scale(",
+        ("tests/test_usd_pipeline.py", "-k", "sphere_light"),
+        "the inscribed icosphere, 1.9 % short of the sphere's area",
+    ),
     Mutation("exit-status-1", "warprad/cli.py", "        return 2\n", "        return 1\n", BAD_INPUT),
     Mutation("negative-reflectance-accepted", "warprad/usd_in.py", " or np.any(rho < 0) or ", " or ", BAD_INPUT),
-    Mutation("inf-points-accepted", "warprad/usd_in.py", "        if not np.all(np.isfinite(points)):",
-             "        if np.any(np.isnan(points)):", BAD_INPUT),
+    Mutation(
+        "inf-points-accepted",
+        "warprad/usd_in.py",
+        "        if not np.all(np.isfinite(points)):",
+        "        if np.any(np.isnan(points)):",
+        BAD_INPUT,
+    ),
     Mutation("negative-emission-accepted", "warprad/usd_in.py", "or np.any(emission < 0):", ":", BAD_INPUT),
 ]
 
@@ -153,10 +297,15 @@ def run(m: Mutation, timeout: float, keep: bool) -> dict:
 
 
 def table(rows) -> str:
-    lines = ["| mutation | file | what it breaks | tests run | result | first failing test | s |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| mutation | file | what it breaks | tests run | result | first failing test | s |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for m, r in rows:
-        lines.append(f"| {m.name} | {m.path} | {m.why or '-'} | {' '.join(m.tests)} | {r['status']} | {r['detail'] or '-'} | "
-                     f"{r['seconds']:.0f} |")
+        lines.append(
+            f"| {m.name} | {m.path} | {m.why or '-'} | {' '.join(m.tests)} | {r['status']} | {r['detail'] or '-'} | "
+            f"{r['seconds']:.0f} |"
+        )
     return "\n".join(lines)
 
 
@@ -166,8 +315,13 @@ def check_imports_from_copy():
         tree = Path(folder) / "repo"
         shutil.copytree(ROOT, tree, ignore=IGNORED)
         env = dict(os.environ, PYTHONPATH=str(tree))
-        found = subprocess.run([sys.executable, "-c", "import warprad; print(warprad.__file__)"], cwd=tree, env=env,
-                               capture_output=True, text=True).stdout.strip()
+        found = subprocess.run(
+            [sys.executable, "-c", "import warprad; print(warprad.__file__)"],
+            cwd=tree,
+            env=env,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
         if not found.startswith(str(tree)):
             sys.exit(f"mutate: the copy imports warprad from {found!r}, not from the copy")
 

@@ -77,8 +77,8 @@ def area_light_polygons(prim: Usd.Prim, time_code):
     if prim.IsA(UsdLux.SphereLight):
         radius = get(UsdLux.SphereLight(prim).GetRadiusAttr(), 0.5)
         sphere = trimesh.creation.icosphere(subdivisions=2, radius=radius)
-        # Scaled to the sphere's area: the inscribed icosphere's falls short of it (by 1.9 %),
-        # and with it the power an unnormalized light emits and its mean projected area (Cauchy).
+        # Scaled to the sphere's area: the inscribed icosphere's falls short of it, and with it
+        # the power an unnormalized light emits and its mean projected area (Cauchy).
         sphere.apply_scale(math.sqrt(4.0 * math.pi * radius * radius / sphere.area))
         return sphere.vertices, np.full(len(sphere.faces), 3), sphere.faces.reshape(-1)
     cyl = UsdLux.CylinderLight(prim)

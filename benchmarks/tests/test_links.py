@@ -66,4 +66,5 @@ def test_the_reported_bound_holds_patch_by_patch(coarse_box, order):
     assert change["max_change"] <= change["elementwise_bound"] <= change["global_bound"] * (1 + 1e-9)
     # ... and not by much less: over seeds 0-4 the elementwise bound read 3.0-5.7x (order 0) and 4.4-7.8x (order 1)
     # the change, the global one 7.3-15x and 12-21x (tools/measure_spreads.py).
-    assert change["elementwise_bound"] <= 10 * change["max_change"] and change["global_bound"] <= 30 * change["max_change"]
+    assert change["elementwise_bound"] <= 10 * change["max_change"]
+    assert change["global_bound"] <= 30 * change["max_change"]
