@@ -51,12 +51,12 @@ def test_coaxial_unit_disks_as_128_gons_within_half_a_percent(tmp_path):
 
 
 def test_coaxial_128_gons_analytic_view_factor_within_a_tenth_of_a_percent(tmp_path):
-    """Analytic mode on the remeshed n-gons (warprad.polygons): measured -0.02 % from the disks' value."""
+    """Analytic mode on the remeshed n-gons (warprad.polygons): -0.022 % from the disks' value (deterministic)."""
     receiver, emitter, _ = pair_cases()["coaxial disks"]
     path = emitter_receiver_stage(tmp_path / "disks.usda", receiver, emitter)
     result = warprad.bake(path, form_factors="analytic", rays_per_patch=64, refine_threshold=None)
     assert result.form_factors.analytic.all()
-    assert result.face_form_factors()[1, 0] == pytest.approx(coaxial_disks_ff(1, 1, 1), rel=0.001)
+    assert result.face_form_factors()[1, 0] == pytest.approx(coaxial_disks_ff(1, 1, 1), rel=0.0005)
 
 
 def test_one_glowing_face_power_balance_within_half_a_percent(tmp_path):

@@ -267,7 +267,7 @@ def apply(tree: Path, m: Mutation) -> bool:
 
 
 def first_failure(output: str) -> str:
-    found = re.search(r"^(?:FAILED|ERROR) (\S+)", output, re.M)
+    found = re.search(r"^(?:FAILED|ERROR) (.+?)(?: - |$)", output, re.M)
     return found.group(1) if found else ""
 
 
