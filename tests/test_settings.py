@@ -22,11 +22,15 @@ BAD = {
     "refine_factor": (1, "--refine-factor must be an integer >= 2"),
     "link_threshold": (-1.0, "--link-threshold must be > 0"),
     "sun_rays_per_patch": (0, "--sun-rays-per-patch must be an integer >= 1"),
+    "dome_rays_per_patch": (0, "--dome-rays-per-patch must be an integer >= 1"),
+    "max_texture_megapixels": (0.0, "--max-texture-megapixels must be > 0"),
     "seed": (1.5, "--seed must be an integer"),
     "time": (float("inf"), "--time must be a finite time code"),
     "crease_angle_deg": (200.0, "--crease-angle must be in [0, 180] degrees"),
     "coarse_correction": ("yes", "--no-coarse-correction must be True or False"),
     "device": ("", "--device must name a Warp device"),
+    "max_memory_gb": (0.0, "--max-memory must be > 0"),
+    "strict": ("no", "--strict must be True or False"),
 }
 
 
@@ -48,11 +52,20 @@ def test_the_api_refuses_before_reading_the_stage(tmp_path):
 
 def test_defaults_and_every_allowed_value_are_accepted():
     BakeSettings()
-    for field, allowed in (("form_factors", FORM_FACTOR_METHODS), ("sampler", SAMPLERS), ("solver", SOLVER_METHODS),
-                           ("solver_precision", SOLVER_PRECISIONS)):
+    for field, allowed in (
+        ("form_factors", FORM_FACTOR_METHODS),
+        ("sampler", SAMPLERS),
+        ("solver", SOLVER_METHODS),
+        ("solver_precision", SOLVER_PRECISIONS),
+    ):
         for value in allowed:
             assert getattr(BakeSettings(**{field: value}), field) == value
-    assert BakeSettings(patch_size=None, refine_threshold=None, link_threshold=None, emitter_samples_per_patch=0).refine_threshold is None
+    assert (
+        BakeSettings(
+            patch_size=None, refine_threshold=None, link_threshold=None, emitter_samples_per_patch=0
+        ).refine_threshold
+        is None
+    )
 
 
 def test_the_cli_offers_the_allowed_values_settings_define():

@@ -12,13 +12,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 import warp as wp
 
-from . import direct, formfactors, noise, preview, sky, solver, sparse
+from . import direct, dome, formfactors, noise, preflight, preview, sky, solver, sparse
 from .errors import WarpradError
 from .formfactors import compute_form_factors
 from .interpolate import face_values, source_point_values, vertex_radiosity
 from .materials import patch_materials
 from .patches import Patches, make_patches
-from .raytrace import RayScene
+from .raytrace import RAY_OFFSET_REL, RayScene
 from .refine import faces_to_refine
 from .report import display_scale, summarize
 from .result import BakeResult, visible_area
@@ -46,7 +46,7 @@ def load_kernels(device, analytic: bool = False):
 
     ``analytic`` adds warprad.viewfactors (otherwise compiled when first asked for).
     """
-    modules = [formfactors, sparse, solver, preview, sky, direct]
+    modules = [formfactors, sparse, solver, preview, sky, direct, dome]
     if analytic:
         from . import viewfactors
 
@@ -62,18 +62,27 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     """
     settings = replace(settings or BakeSettings(), **overrides)
     timer = _Timer()
+    budget = preflight.memory_budget_bytes(settings.max_memory_gb)
+
+    def memory_check(source, triangles):
+        preflight.check_stage_memory(source, triangles, settings.rays_per_patch, budget)
+
     with timer.stage("read_usd"):
-        scene = read_scene(stage_or_path, settings.time)
-    with timer.stage("kernel_load"):
-        device = init_warp(settings.device)
-        load_kernels(device)
+        scene = read_scene(stage_or_path, settings.time, settings.strict, memory_check, settings.max_texture_megapixels)
     patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
     if not patch_size > 0:
         raise WarpradError(scene.source_path, "the scene has no extent (all points coincide)")
+    preflight.check_float32_range(scene, RAY_OFFSET_REL)
+    preflight.check_bake_memory(scene, settings, patch_size, budget)
+    with timer.stage("kernel_load"):
+        device = init_warp(settings.device)
+        load_kernels(device)
     refinement = None
     if settings.refine_threshold:
         with timer.stage("refine_pilot"):
             refinement = _pilot_refinement(scene, settings, device, patch_size)
+        if refinement is not None:
+            preflight.check_bake_memory(scene, settings, patch_size, budget, refinement)
     solved = _solve(scene, settings, device, patch_size, refinement, timer, progress)
     result = _finish(solved, timer)
     result.summary["refined_faces"] = 0 if refinement is None else int((refinement > 1).sum())

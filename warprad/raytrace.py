@@ -22,6 +22,9 @@ RAY_BLOCKED = -2  # the ray met a back face (absorbed behind the surface)
 # Triangles per BVH leaf: Warp's default. Smaller leaves trace a little faster but change
 # which of two coplanar overlapping faces a ray meets first (docs/benchmarks.md).
 BVH_LEAF_SIZE = 4
+# Rays start this fraction of the scene diagonal off their patch: scene-relative, well above the
+# float32 rounding of centred coordinates (~6e-8 x diagonal).
+RAY_OFFSET_REL = 1e-5
 
 
 @wp.struct
@@ -87,12 +90,16 @@ class RayScene:
         self.diagonal = float(np.linalg.norm(hi - lo)) or 1.0
         local = (patches.vertices - self.centre).astype(np.float32)
         ray_triangles, ray_first_patch, ray_subdivisions = ray_surface(patches)
-        self.points = wp.array((ray_triangles.reshape(-1, 3) - self.centre).astype(np.float32), dtype=wp.vec3, device=self.device)
-        self.mesh = wp.Mesh(points=self.points, indices=wp.array(np.arange(3 * len(ray_triangles), dtype=np.int32), device=self.device),
-                            bvh_leaf_size=BVH_LEAF_SIZE)
+        self.points = wp.array(
+            (ray_triangles.reshape(-1, 3) - self.centre).astype(np.float32), dtype=wp.vec3, device=self.device
+        )
+        self.mesh = wp.Mesh(
+            points=self.points,
+            indices=wp.array(np.arange(3 * len(ray_triangles), dtype=np.int32), device=self.device),
+            bvh_leaf_size=BVH_LEAF_SIZE,
+        )
         self.count = patches.count
-        # Scene-relative, well above float32 rounding of centred coordinates (~6e-8 * diagonal).
-        self.ray_offset = 1e-5 * self.diagonal
+        self.ray_offset = RAY_OFFSET_REL * self.diagonal
         self.max_distance = 4.0 * self.diagonal
         corners = local[patches.corners]
         twin = patches.twin if patches.twin is not None else np.full(patches.count, -1)

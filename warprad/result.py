@@ -41,12 +41,13 @@ class BakeResult:
     timings_s: dict = field(default_factory=dict)
     summary: dict = field(default_factory=dict)
 
-    def write(self, output_path, preview_path=None, refined_mesh=False, resolution=512) -> dict:
-        """Write the USD layer (and the PNG preview), each whole or not at all; returns the
-        seconds spent rendering the preview and writing (``preview``, ``write``)."""
+    def write(self, output_path, preview_path=None, refined_mesh=False, resolution=512, form_factors_path=None) -> dict:
+        """Write the USD layer (and the PNG preview, and the form factors as by :meth:`export_form_factors`):
+        all of them, each whole, or none (warprad.files). Returns the seconds spent rendering the
+        preview and writing (``preview``, ``write``)."""
         from .usd_out import write_outputs
 
-        return write_outputs(self, output_path, preview_path, refined_mesh, resolution)
+        return write_outputs(self, output_path, preview_path, refined_mesh, resolution, form_factors_path)
 
     def face_form_factors(self):
         """Face-to-face view factors F_IJ = sum_{i in I} A_i F_ij / A_I as a scipy CSR matrix.
@@ -61,7 +62,9 @@ class BakeResult:
         rows = ff.row_index()
         n = self.scene.face_count
         visible = visible_area(p, ff)
-        flow = scipy.sparse.coo_matrix((visible[rows] * ff.values, (p.face[rows], p.face[ff.indices])), shape=(n, n)).tocsr()
+        flow = scipy.sparse.coo_matrix(
+            (visible[rows] * ff.values, (p.face[rows], p.face[ff.indices])), shape=(n, n)
+        ).tocsr()
         area = np.bincount(p.face, weights=visible, minlength=n)
         return scipy.sparse.diags(np.divide(1.0, area, out=np.zeros(n), where=area > 0)) @ flow
 
@@ -75,19 +78,30 @@ class BakeResult:
         ``covered`` (buried fraction; rows are per visible area) per patch, and
         ``meters_per_unit``. Written whole or not at all.
         """
+        npz = self.form_factors_npz()
+        write_atomic(path, lambda f: f.write(npz), "form factors")
+
+    def form_factors_npz(self) -> bytes:
+        """The bytes :meth:`export_form_factors` writes."""
         import io
 
         ff, p = self.form_factors, self.patches
         arrays = {
-            "indptr": ff.indptr, "indices": ff.indices, "values": ff.values, "patch_area": p.area, "patch_face": p.face,
+            "indptr": ff.indptr,
+            "indices": ff.indices,
+            "values": ff.values,
+            "patch_area": p.area,
+            "patch_face": p.face,
             "mesh_paths": np.array([m.prim_path for m in self.scene.meshes]),
             "mesh_first_face": np.array([m.first_face for m in self.scene.meshes]),
-            "escaped": ff.escaped, "blocked": ff.blocked, "covered": ff.covered,
+            "escaped": ff.escaped,
+            "blocked": ff.blocked,
+            "covered": ff.covered,
             "meters_per_unit": np.float64(self.scene.meters_per_unit),
         }
         buffer = io.BytesIO()
         np.savez_compressed(buffer, **arrays)
-        write_atomic(path, lambda f: f.write(buffer.getvalue()))
+        return buffer.getvalue()
 
 
 def visible_area(patches: Patches, ff: FormFactors) -> np.ndarray:

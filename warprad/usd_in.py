@@ -7,14 +7,21 @@ remembers its source face.
 Triangles wind counter-clockwise around the face's front normal: a
 ``leftHanded`` orientation or a mirroring transform flips the winding.
 
-Reflectance per face comes from the bound UsdPreviewSurface ``diffuseColor``,
-then ``primvars:displayColor``, then :data:`DEFAULT_RHO` (UsdPreviewSurface's own
-default). Reflectance outside [0, 1] is refused; above 0.999 it is clamped
-to 0.999 with a warning. Emission is ``emissiveColor`` (radiance), 0 when
-absent; negative or NaN emission is refused. ``doubleSided`` meshes reflect and
-receive on both sides.
+Reflectance per face comes from the bound material (``full`` purpose): its
+MaterialX surface (:mod:`warprad.usd_materialx`, inlined or in a ``.mtlx``
+document) or UsdPreviewSurface ``diffuseColor`` (a value, a UsdUVTexture, or a
+UsdPrimvarReader's primvar averaged per face), then ``primvars:displayColor``,
+then :data:`DEFAULT_RHO` (UsdPreviewSurface's own default). Reflectance outside
+[0, 1] is refused; above 0.999 it is clamped to 0.999 with a warning. Emission is
+``emissiveColor`` (radiance), 0 when absent; negative or NaN emission, and
+emission above :data:`MAX_RADIANCE`, is refused.
+``doubleSided`` meshes reflect and receive on both sides.
+
+USD's composition errors (a sublayer, reference or payload that cannot be opened)
+become warnings naming the asset and the prim, or errors with ``strict``.
 """
 
+import re
 from pathlib import Path
 
 import mapbox_earcut
@@ -22,12 +29,17 @@ import numpy as np
 import trimesh
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade
 
-from . import usd_lights, usd_textures
+from . import dome as domes
+from . import preflight, usd_lights, usd_materialx, usd_textures
 from .errors import WarpradError
+from .images import DEFAULT_MAX_MEGAPIXELS
 from .scene import Camera, Scene, SourceMesh
 
 DEFAULT_RHO = (0.18, 0.18, 0.18)
 MAX_RHO = 0.999  # rho = 1 makes (I - rho F) singular in a closed scene
+# Radiosity is at most emission / (1 - max rho) (F's rows sum to <= 1), so emission up to
+# this keeps every output radiance within float32 (the layer's color3f).
+MAX_RADIANCE = float(np.finfo(np.float32).max) * (1.0 - MAX_RHO)
 BAKED_PURPOSES = (UsdGeom.Tokens.default_, UsdGeom.Tokens.render)
 
 
@@ -39,27 +51,73 @@ def open_stage(path) -> Usd.Stage:
         raise WarpradError(path, "not a file")
     if not Sdf.FileFormat.FindByExtension(path.suffix.lstrip(".") or "none"):
         raise WarpradError(path, f"not a USD file (unknown extension '{path.suffix}')")
-    try:
-        stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
-    except Tf.ErrorException as exc:
-        raise WarpradError(path, f"cannot read USD: {_first_line(exc)}") from None
+    with Tf.DiagnosticTrap() as trap:  # USD's own warnings become the reader's (see composition_warnings)
+        try:
+            stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
+        except Tf.ErrorException as exc:
+            trap.Clear()
+            raise WarpradError(path, f"cannot read USD: {usd_error_reason(exc)}") from None
+        trap.Clear()
     if stage is None:
         raise WarpradError(path, "cannot read USD")
     return stage
 
 
-def _first_line(exc: Exception) -> str:
-    text = " ".join(str(exc).split())
+def usd_error_reason(exc: Exception) -> str:
+    """The first error's own text from a Tf.ErrorException, not the C++ function that raised it."""
+    reasons = [" ".join(str(getattr(e, "commentary", "")).split()) for e in exc.args]
+    reasons = [r for r in reasons if r]
+    text = reasons[0] if reasons else " ".join(str(exc).split())
     return text[:300]
 
 
-def read_scene(stage_or_path, time: float | None = None) -> Scene:
+# An asset named in a composition error: @path@, or @path:SDF_FORMAT_ARGS:...@.
+_ERROR_ASSET = re.compile(r"@([^@:]+)(?::SDF_FORMAT_ARGS[^@]*)?@")
+
+
+def composition_problems(stage: Usd.Stage) -> list[str]:
+    """USD's composition errors (missing or unreadable sublayers, references, payloads), one line each.
+
+    A ``.mtlx`` document is left to warprad.usd_materialx: USD cannot compose one
+    (usd-core has no usdMtlx plugin), so it reads the materials bound from there
+    itself, and warns there, once per material, when the document is missing.
+    """
+    problems = []
+    for error in stage.GetCompositionErrors():
+        text = " ".join(str(error).split()).removesuffix(".").removesuffix("; skipping")
+        asset = _ERROR_ASSET.search(text)
+        if asset and asset.group(1).lower().endswith(".mtlx"):
+            continue
+        site = getattr(error, "rootSite", None)
+        prim = str(site.path) if site is not None else ""
+        problems.append(text if prim in ("", "/") else f"{prim}: {text}")
+    return list(dict.fromkeys(problems))
+
+
+def read_scene(stage_or_path, time: float | None = None, strict: bool = False, memory_check=None,
+               max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> Scene:
+    """The stage's meshes and lights as a Scene; texture images above ``max_texture_megapixels`` are not read
+    (warprad.images).
+
+    Composition problems are warnings, or with ``strict`` errors. ``memory_check(source,
+    triangles)``, if given, is called with the triangles counted from faceVertexCounts alone,
+    before any points or indices are read, to refuse a stage that would not fit
+    (warprad.preflight.check_stage_memory).
+    """
     stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
     source = stage.GetRootLayer().realPath or stage.GetRootLayer().identifier
     time_code = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
-    reader = _MeshReader(source, time_code)
-    camera, dome, suns = None, None, []
+    problems = composition_problems(stage)
+    if strict and problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise WarpradError(source, f"composition error: {problems[0]}{more}")
     prototypes = _point_instancer_prototypes(stage)
+    if memory_check is not None:
+        memory_check(source, preflight.triangle_count(_meshes_to_count(stage, prototypes, time_code)))
+    reader = _MeshReader(source, time_code, max_texture_megapixels)
+    reader.up_axis = str(UsdGeom.GetStageUpAxis(stage))
+    reader.warnings.extend(f"composition: {p} (the bake leaves out what it would bring in)" for p in problems)
+    camera, dome, suns = None, None, []
     walk = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()))
     for prim in walk:
         if prim.GetPath() in prototypes:
@@ -78,15 +136,41 @@ def read_scene(stage_or_path, time: float | None = None) -> Scene:
             camera = read_camera(UsdGeom.Camera(prim), reader.xform_cache, time_code)
     if not any(m.output != "light" for m in reader.meshes):
         raise WarpradError(source, "the stage has no visible meshes to bake")
+    if reader.baked_triangles == 0:
+        raise WarpradError(source, "the stage's meshes have no polygon of three or more vertices that is not a hole: "
+                                   "nothing to bake")
+    baked = [m.source_prim or m.prim_path for m in reader.meshes if m.output != "light"]
+    reader.warnings.extend(usd_lights.light_link_warnings(reader.lights, baked))
     scene = reader.finish()
     scene.meters_per_unit = float(UsdGeom.GetStageMetersPerUnit(stage))
     scene.up_axis = str(UsdGeom.GetStageUpAxis(stage))
     scene.camera = camera
     scene.source_path = source
-    scene.dome_radiance, scene.distant_lights = dome, suns
-    if not np.any(scene.face_emission > 0) and dome is None and not suns:
+    scene.input_layers = sorted({layer.realPath for layer in stage.GetUsedLayers() if layer.realPath})
+    scene.dome_radiance, scene.distant_lights, scene.textured_domes = dome, suns, reader.textured_domes
+    if not np.any(scene.face_emission > 0) and dome is None and not suns and not reader.textured_domes:
         scene.warnings.append("the stage has no emissive surface or light: the bake is black")
     return scene
+
+
+def _meshes_to_count(stage, prototypes, time_code):
+    """(UsdGeom.Mesh, time code, copies) for the memory estimate: every mesh as drawn, visible or not."""
+    walk = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()))
+    for prim in walk:
+        if prim.GetPath() in prototypes:
+            walk.PruneChildren()
+        elif prim.IsA(UsdGeom.Mesh):
+            yield UsdGeom.Mesh(prim), time_code, 1
+        elif prim.IsA(UsdGeom.PointInstancer):
+            instancer = UsdGeom.PointInstancer(prim)
+            targets = instancer.GetPrototypesRel().GetForwardedTargets()
+            indices = np.asarray(instancer.GetProtoIndicesAttr().Get(time_code) or [], dtype=np.int64)
+            uses = np.bincount(indices[(indices >= 0) & (indices < len(targets))], minlength=len(targets))
+            for target, copies in zip(targets, uses):
+                for inner in Usd.PrimRange(stage.GetPrimAtPath(target), Usd.TraverseInstanceProxies()):
+                    if copies and inner.IsA(UsdGeom.Mesh):
+                        yield UsdGeom.Mesh(inner), time_code, int(copies)
+            walk.PruneChildren()
 
 
 def _point_instancer_prototypes(stage) -> set:
@@ -118,17 +202,23 @@ def _is_baked(prim: Usd.Prim, time_code) -> bool:
 class _MeshReader:
     """Accumulates meshes into flat arrays, validating as it goes."""
 
-    def __init__(self, source: str, time_code):
+    def __init__(self, source: str, time_code, max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS):
         self.source = source
         self.time_code = time_code
+        self.max_texture_megapixels = max_texture_megapixels
+        self.up_axis = "Y"
+        self.textured_domes: list[domes.TexturedDome] = []
         self.xform_cache = UsdGeom.XformCache(time_code)
         self.meshes: list[SourceMesh] = []
         self.points, self.triangles, self.triangle_face = [], [], []
         self.rho, self.emission, self.double_sided = [], [], []
         self.uvs, self.normals, self.textures = [], [], []
         self.warnings: list[str] = []
+        self.materials = usd_materialx.MaterialReader(self.warnings, time_code, max_megapixels=max_texture_megapixels)
+        self.lights: list[Usd.Prim] = []
         self.point_total = 0
         self.face_total = 0
+        self.baked_triangles = 0  # of meshes, lights not counted
 
     def fail(self, prim_path, message):
         raise WarpradError(self.source, f"{prim_path}: {message}")
@@ -143,13 +233,17 @@ class _MeshReader:
             return
         if not np.all(np.isfinite(points)):
             self.fail(path, "points contain NaN or Inf")
-        if counts.sum() != indices.size or np.any(counts < 0):
+        if np.any(counts < 0):
+            first = int(np.argmax(counts < 0))
+            self.fail(path, f"faceVertexCounts has a negative count ({int(counts[first])}) at face {first}")
+        if counts.sum() != indices.size:
             self.fail(path, f"faceVertexCounts sum to {counts.sum()} but there are {indices.size} faceVertexIndices")
         if indices.size and (indices.min() < 0 or indices.max() >= len(points)):
             self.fail(path, f"faceVertexIndices out of range (mesh has {len(points)} points)")
         if world is None:
             world = np.array(self.xform_cache.GetLocalToWorldTransform(mesh.GetPrim()), dtype=np.float64)
-        rho, emission, textures = read_face_materials(mesh, counts, indices, self.time_code, self.warnings)
+        rho, emission, textures = read_face_materials(mesh, counts, indices, self.time_code, self.warnings,
+                                                      self.max_texture_megapixels, self.materials)
         try:
             rho = _clamp_rho(rho, path, self.warnings)
         except WarpradError as exc:
@@ -159,6 +253,7 @@ class _MeshReader:
             label or str(path), self.face_total, len(counts), self.point_total, len(points),
             UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("displayColor").IsIndexed(), output, tuple(instance_roots),
         )
+        info.authored_coordinate_max = float(np.abs(points).max()) if points.size else 0.0
         if output == "instance":
             info.face_vertex_counts, info.face_vertex_indices, info.source_prim = counts, indices, str(path)
         self._append(info, points, world, counts, indices, left_handed, _hole_mask(mesh, counts, self.time_code),
@@ -182,6 +277,7 @@ class _MeshReader:
         self.emission.append(emission)
         self.double_sided.append(np.full(len(counts), double_sided))
         if info.output != "light":
+            self.baked_triangles += len(tris)
             self._warn_degenerate(info.prim_path, points_world, tris, tri_face, len(counts))
         self.point_total += len(points)
         self.face_total += len(counts)
@@ -211,14 +307,28 @@ class _MeshReader:
     def add_light(self, prim, dome, suns):
         """Area lights become emitter meshes; returns the dome radiance (None without a dome)."""
         path = prim.GetPath()
+        self.lights.append(prim)
+        handled = domes.HANDLED_ATTRIBUTES if domes.is_dome(prim) else ()
         for name in usd_lights.ignored_attributes(prim):
-            self.warnings.append(f"{path}: '{name}' is not honoured by radiosity and is ignored")
+            if name not in handled:
+                self.warnings.append(f"{path}: '{name}' is not honoured by radiosity and is ignored")
         world = np.array(self.xform_cache.GetLocalToWorldTransform(prim), dtype=np.float64)
-        radiance = usd_lights.light_radiance(prim, self.time_code)
-        if prim.IsA(UsdLux.DomeLight):
-            return radiance if dome is None else dome + radiance
+        try:
+            usd_lights.check_light_inputs(prim, self.time_code)
+        except ValueError as exc:
+            self.fail(path, str(exc))
+        radiance = self._check_radiance(usd_lights.light_radiance(prim, self.time_code), path)
+        if domes.is_dome(prim):
+            textured = domes.read_textured_dome(prim, world, self.up_axis, radiance, self.time_code, self.warnings,
+                                                self.max_texture_megapixels)
+            if textured is not None:
+                self.textured_domes.append(textured)
+                return dome
+            return radiance if dome is None else self._check_radiance(dome + radiance, path)
         if prim.IsA(UsdLux.DistantLight):
-            suns.append(usd_lights.distant_light(prim, world, self.time_code))
+            sun = usd_lights.distant_light(prim, world, self.time_code)
+            self._check_radiance(sun.irradiance, path)
+            suns.append(sun)
             return dome
         if not any(prim.IsA(t) for t in usd_lights.AREA_LIGHTS):
             self.warnings.append(f"{path}: light type {prim.GetTypeName()} is not supported and is ignored")
@@ -226,6 +336,7 @@ class _MeshReader:
         points, counts, indices = usd_lights.area_light_polygons(prim, self.time_code)
         if usd_lights.normalize_enabled(prim, self.time_code):
             radiance = radiance / max(usd_lights.polygon_area(points @ world[:3, :3], counts, indices), 1e-300)
+            self._check_radiance(radiance, path)
         info = SourceMesh(str(path), self.face_total, len(counts), self.point_total, len(points), output="light")
         self._append(info, points, world, counts, indices, False, None, np.zeros((len(counts), 3)),
                      self._check_emission(np.tile(radiance, (len(counts), 1)), path), False)
@@ -240,7 +351,8 @@ class _MeshReader:
         if flat:
             self.warnings.append(f"{path}: {flat} face(s) have zero area; they get values but exchange no light")
         welded = trimesh.Trimesh(points, tris, process=False, validate=False)
-        welded.merge_vertices()
+        with np.errstate(invalid="ignore"):  # trimesh rounds coordinates to int64, which huge scenes overflow
+            welded.merge_vertices()
         if not welded.is_winding_consistent:
             self.warnings.append(f"{path}: neighbouring faces wind in opposite directions (flipped normals?); "
                                  "each face is lit on its front side only")
@@ -248,7 +360,21 @@ class _MeshReader:
     def _check_emission(self, emission, path):
         if not np.all(np.isfinite(emission)) or np.any(emission < 0):
             self.fail(path, "emissiveColor must be finite and >= 0")
+        if np.any(emission > MAX_RADIANCE):
+            self.fail(path, f"emission {emission.max():.3g} is above {MAX_RADIANCE:.3g}, where the radiosity "
+                            "(up to emission / (1 - 0.999)) would overflow the float32 outputs")
         return emission
+
+    def _check_radiance(self, radiance, path):
+        """A light's radiance (or a sun's irradiance) must be finite, >= 0 and within MAX_RADIANCE."""
+        with np.errstate(invalid="ignore"):
+            if not np.all(np.isfinite(radiance)) or np.any(radiance > MAX_RADIANCE):
+                self.fail(path, f"the light's radiance (intensity x 2^exposure x color) is {_show_rgb(radiance)}, "
+                                f"not finite or above {MAX_RADIANCE:.3g}, where the radiosity would overflow the "
+                                "float32 outputs")
+            if np.any(radiance < 0):
+                self.fail(path, f"the light's radiance is negative ({_show_rgb(radiance)})")
+        return radiance
 
     def finish(self) -> Scene:
         return Scene(
@@ -264,6 +390,10 @@ class _MeshReader:
             textures=self.textures,
             warnings=self.warnings,
         )
+
+
+def _show_rgb(values) -> str:
+    return "(" + ", ".join(f"{v:.3g}" for v in np.asarray(values, dtype=np.float64).reshape(-1)) + ")"
 
 
 def _hole_mask(mesh, counts, time_code) -> np.ndarray:
@@ -363,44 +493,92 @@ def _clamp_rho(rho, path, warnings):
     return np.minimum(rho, MAX_RHO)
 
 
-def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings):
+def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings,
+                        max_texture_megapixels=DEFAULT_MAX_MEGAPIXELS, materials=None):
     """Per-face (rho, emission), each (F, 3) float64, and the textures bound to faces.
 
     Textures are (kind "rho" or "emission", local face indices, Texture); the
-    per-face arrays then hold the texture's mean as a fallback.
+    per-face arrays then hold the texture's mean as a fallback. Bindings are
+    resolved for the ``full`` purpose (falling back to all-purpose), as a final
+    render does; the material's ``mtlx`` surface wins over its universal one.
+    ``materials`` (a :class:`usd_materialx.MaterialReader`) carries what is read
+    once per stage; a fresh one when None.
     """
     face_count = len(counts)
+    if materials is None:
+        materials = usd_materialx.MaterialReader(warnings, time_code, max_megapixels=max_texture_megapixels)
+    materials.stage = mesh.GetPrim().GetStage()
     rho = np.tile(np.asarray(DEFAULT_RHO, dtype=np.float64), (face_count, 1))
-    display = _display_color_per_face(mesh, counts, indices, time_code)
-    if display is not None:
+    display = _primvar_per_face(mesh, "displayColor", counts, indices, time_code)
+    if display is not None and display.shape[1] == 3:
         rho[:] = display
     emission = np.zeros((face_count, 3), dtype=np.float64)
     textures = []
+    per_face = lambda name: _primvar_per_face(mesh, name, counts, indices, time_code)  # noqa: E731
     binding = UsdShade.MaterialBindingAPI(mesh.GetPrim())
     everything = np.arange(face_count)
-    _apply_material(binding.ComputeBoundMaterial()[0], everything, rho, emission, textures, time_code, warnings)
+    bound = _bound_material(binding)
+    _apply_material(*bound, everything, rho, emission, textures, time_code, warnings, materials, per_face)
     for subset in binding.GetMaterialBindSubsets():
         faces = np.asarray(subset.GetIndicesAttr().Get(time_code) or [], dtype=np.int64)
         faces = faces[(faces >= 0) & (faces < face_count)]
-        material = UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()[0]
+        bound = _bound_material(UsdShade.MaterialBindingAPI(subset.GetPrim()))
         textures = [(k, np.setdiff1d(f, faces), t) for k, f, t in textures]
-        _apply_material(material, faces, rho, emission, textures, time_code, warnings)
+        _apply_material(*bound, faces, rho, emission, textures, time_code, warnings, materials, per_face)
     return rho, emission, [t for t in textures if len(t[1])]
 
 
-def _apply_material(material, faces, rho, emission, textures, time_code, warnings):
+def _bound_material(binding):
+    """(material or an invalid one, the path the binding targets or None)."""
+    material, relationship = binding.ComputeBoundMaterial(UsdShade.Tokens.full)
+    targets = relationship.GetTargets() if relationship else []
+    return material, (targets[0] if targets else None)
+
+
+def _apply_material(material, target, faces, rho, emission, textures, time_code, warnings, materials, per_face):
+    if not material and target is None:
+        return
+    surface = None
+    for render_context in ("mtlx", "") if material else ():  # MaterialX first, then the universal surface
+        shader = material.ComputeSurfaceSource(render_context)[0]
+        if shader and shader.GetIdAttr().Get() == "UsdPreviewSurface":
+            _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face,
+                                   materials.max_megapixels)
+            return
+        surface = materials.usd_surface(material, shader, per_face) if shader else None
+        if surface is not None:
+            break
     if not material:
+        surface = materials.document_surface(materials.stage, target, per_face)
+    if surface is None:
+        key = str(target or material.GetPath())
+        what = "no UsdPreviewSurface or MaterialX surface" if material else f"binds {target}, not on the stage"
+        materials.warn(key, f"{key}: {what}; using displayColor or default")
         return
-    shader = material.ComputeSurfaceSource()[0]
-    if not shader or shader.GetIdAttr().Get() != "UsdPreviewSurface":
-        warnings.append(f"{material.GetPath()}: no UsdPreviewSurface surface; using displayColor or default")
-        return
+    for kind, value, texture, out in (("rho", surface.rho, surface.rho_texture, rho),
+                                      ("emission", surface.emission, surface.emission_texture, emission)):
+        if value is None:
+            continue  # the material could not be read: displayColor or default stay
+        out[faces] = value[faces] if value.ndim == 2 else value
+        if texture is not None:
+            textures.append((kind, np.asarray(faces), texture))
+
+
+def _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face,
+                           max_texture_megapixels):
     for kind, name, default, target in (("rho", "diffuseColor", DEFAULT_RHO, rho), ("emission", "emissiveColor", (0.0, 0.0, 0.0), emission)):
         target[faces] = _shader_color(shader, name, default, time_code)
         shader_input = shader.GetInput(name)
-        texture = usd_textures.connected_texture(shader_input, time_code, warnings) if shader_input else None
+        primvar = usd_textures.connected_primvar(shader_input, per_face, time_code) if shader_input else None
+        if primvar is not None:
+            target[faces] = primvar[faces] if primvar.ndim == 2 else primvar
+            continue
+        texture = None
+        if shader_input:
+            texture = usd_textures.connected_texture(shader_input, time_code, warnings, max_texture_megapixels)
         if texture is not None:
-            target[faces] = np.clip(texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0), 0.0, None)
+            mean = texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0, dtype=np.float64)
+            target[faces] = np.clip(mean, 0.0, None)
             textures.append((kind, np.asarray(faces), texture))
 
 
@@ -449,14 +627,15 @@ def _to_world_normals(normals, world):
     return np.divide(n, length, out=np.full_like(n, np.nan), where=length > 0).reshape(normals.shape)
 
 
-def _display_color_per_face(mesh, counts, indices, time_code):
-    primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("displayColor")
+def _primvar_per_face(mesh, name, counts, indices, time_code):
+    """(F, k) per-face values of a primvar: corner values averaged over each face; None if absent or malformed."""
+    primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar(name)
     if not primvar or not primvar.HasValue():
         return None
     values = primvar.ComputeFlattened(time_code)
     if values is None or len(values) == 0:
         return None
-    values = np.asarray(values, dtype=np.float64).reshape(-1, 3)
+    values = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
     interp = primvar.GetInterpolation()
     face_of_corner = np.repeat(np.arange(len(counts)), counts)
     if interp == UsdGeom.Tokens.constant or len(values) == 1:
@@ -471,7 +650,7 @@ def _display_color_per_face(mesh, counts, indices, time_code):
 
 
 def _mean_per_face(corner_values, face_of_corner, face_count):
-    sums = np.zeros((face_count, 3))
+    sums = np.zeros((face_count, corner_values.shape[1]))
     np.add.at(sums, face_of_corner, corner_values)
     return sums / np.maximum(np.bincount(face_of_corner, minlength=face_count), 1)[:, None]
 

@@ -1,20 +1,22 @@
 """UsdUVTexture inputs of UsdPreviewSurface, averaged over each patch through its UVs.
 
 A ``diffuseColor`` or ``emissiveColor`` connected to a ``UsdUVTexture`` output
-is read from its ``inputs:file`` (Pillow), decoded from sRGB when
-``sourceColorSpace`` is ``sRGB`` (or ``auto`` and the image is 8-bit), then
-``value * scale + bias``; ``wrapS``/``wrapT`` repeat, mirror, clamp or black;
+is read from its ``inputs:file`` by warprad.images (OpenImageIO) into the linear
+working colour space, from the encoding ``sourceColorSpace`` names (``auto``,
+``sRGB``, ``raw``; when it is ``auto`` and the file input carries USD
+``colorSpace`` metadata, that name), then ``value * scale + bias``; ``wrapS``/``wrapT`` repeat, mirror, clamp or black;
 the UVs come from the primvar named by the ``UsdPrimvarReader_float2`` on
 ``inputs:st`` (``st`` if none). USD's st (0, 0) is the image's bottom-left.
 Each patch takes the mean of bilinear lookups at a few points spread over it.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 from pxr import Sdf, UsdShade
+
+from .images import DEFAULT_MAX_MEGAPIXELS, read_texture_image
 
 # Barycentric sample points per patch: the centroid and three inner points.
 PATCH_SAMPLES = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
@@ -23,15 +25,19 @@ OUTPUT_CHANNELS = {"rgb": [0, 1, 2], "r": [0, 0, 0], "g": [1, 1, 1], "b": [2, 2,
 
 @dataclass
 class Texture:
-    image: np.ndarray  # (H, W, 4) float64, linear, scale and bias applied
+    image: np.ndarray  # (H, W, 4) float32, linear (images.WORKING_COLOR_SPACE), scale and bias applied
     channels: list
     wrap: tuple  # (wrapS, wrapT)
     uv_primvar: str
     path: str
+    # Lookups read the image at uv * uv_scale + uv_offset (MaterialX tiledimage; identity otherwise).
+    uv_scale: np.ndarray = field(default_factory=lambda: np.ones(2))
+    uv_offset: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    color_space: str = ""  # the colour space the file was decoded from, for reports
 
 
-def connected_texture(shader_input, time_code, warnings) -> Texture | None:
-    """The UsdUVTexture driving this input, or None when it is a plain value."""
+def connected_texture(shader_input, time_code, warnings, max_megapixels=DEFAULT_MAX_MEGAPIXELS) -> Texture | None:
+    """The UsdUVTexture driving this input, or None when it is a plain value or its image cannot be read."""
     for attr in shader_input.GetValueProducingAttributes():
         if UsdShade.Utils.GetType(attr.GetName()) != UsdShade.AttributeType.Output:
             continue
@@ -39,7 +45,8 @@ def connected_texture(shader_input, time_code, warnings) -> Texture | None:
         if shader.GetIdAttr().Get() != "UsdUVTexture":
             warnings.append(f"{shader.GetPath()}: shader '{shader.GetIdAttr().Get()}' is not read; using the input's value")
             return None
-        return _read_texture(shader, UsdShade.Utils.GetBaseNameAndType(attr.GetName())[0], time_code, warnings)
+        output_name = UsdShade.Utils.GetBaseNameAndType(attr.GetName())[0]
+        return _read_texture(shader, output_name, time_code, warnings, max_megapixels)
     return None
 
 
@@ -53,33 +60,27 @@ def _value(shader, name, default, time_code):
     return default
 
 
-def _read_texture(shader, output_name, time_code, warnings) -> Texture | None:
+def _read_texture(shader, output_name, time_code, warnings, max_megapixels) -> Texture | None:
     asset = _value(shader, "file", None, time_code)
     path = asset.resolvedPath if isinstance(asset, Sdf.AssetPath) else None
     if not path or not Path(path).is_file():
         warnings.append(f"{shader.GetPath()}: texture file {asset} not found; using the fallback")
         return None
-    with Image.open(path) as img:
-        eight_bit = img.mode in ("L", "LA", "P", "RGB", "RGBA")
-        pixels = np.asarray(img.convert("RGBA"), dtype=np.float64) / 255.0 if eight_bit else _float_image(img)
-    colour_space = _value(shader, "sourceColorSpace", "auto", time_code)
-    if colour_space == "sRGB" or (colour_space == "auto" and eight_bit):
-        rgb = pixels[..., :3]
-        pixels[..., :3] = np.where(rgb <= 0.04045, rgb / 12.92, ((rgb + 0.055) / 1.055) ** 2.4)
-    scale = np.asarray(_value(shader, "scale", (1, 1, 1, 1), time_code), dtype=np.float64)
-    bias = np.asarray(_value(shader, "bias", (0, 0, 0, 0), time_code), dtype=np.float64)
+    colour_space = str(_value(shader, "sourceColorSpace", "auto", time_code))
+    file_attr = shader.GetInput("file").GetAttr()
+    if colour_space == "auto" and file_attr.HasColorSpace():
+        colour_space = str(file_attr.GetColorSpace())
+    image_warnings = []
+    pixels = read_texture_image(path, colour_space, image_warnings, max_megapixels)
+    warnings.extend(f"{shader.GetPath()}: {w}" for w in image_warnings)
+    if pixels is None:
+        return None
+    if pixels.shape[2] == 3:
+        pixels = np.concatenate([pixels, np.ones(pixels.shape[:2] + (1,), dtype=np.float32)], axis=2)
+    scale = np.asarray(_value(shader, "scale", (1, 1, 1, 1), time_code), dtype=np.float32)
+    bias = np.asarray(_value(shader, "bias", (0, 0, 0, 0), time_code), dtype=np.float32)
     wrap = (str(_value(shader, "wrapS", "useMetadata", time_code)), str(_value(shader, "wrapT", "useMetadata", time_code)))
     return Texture(pixels * scale + bias, OUTPUT_CHANNELS.get(output_name, [0, 1, 2]), wrap, _uv_name(shader, time_code), path)
-
-
-def _float_image(img) -> np.ndarray:
-    data = np.asarray(img, dtype=np.float64)
-    data = data[..., None] if data.ndim == 2 else data
-    rgba = np.ones(data.shape[:2] + (4,))
-    rgba[..., : min(3, data.shape[2])] = data[..., :3]
-    if data.shape[2] == 1:
-        rgba[..., 1] = rgba[..., 2] = data[..., 0]
-    return rgba
 
 
 def _uv_name(shader, time_code) -> str:
@@ -105,6 +106,7 @@ def _wrap(coord, mode, size):
 def sample(texture: Texture, uv) -> np.ndarray:
     """Bilinear lookup at (N, 2) st coordinates -> (N, 3) linear values."""
     h, w = texture.image.shape[:2]
+    uv = uv * np.asarray(texture.uv_scale) + np.asarray(texture.uv_offset)
     x = uv[:, 0] * w - 0.5
     y = (1.0 - uv[:, 1]) * h - 0.5
     x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
@@ -121,3 +123,30 @@ def patch_means(texture: Texture, patch_uv) -> np.ndarray:
     """(n, 3) mean texture value over patches whose corners have UVs ``patch_uv`` (n, 3, 2)."""
     points = np.einsum("sc,ncd->nsd", PATCH_SAMPLES, patch_uv).reshape(-1, 2)
     return sample(texture, points).reshape(len(patch_uv), len(PATCH_SAMPLES), 3).mean(axis=1)
+
+
+def connected_primvar(shader_input, primvar_per_face, time_code):
+    """(F, 3) per-face values of the primvar a UsdPrimvarReader on this input names, else None.
+
+    ``primvar_per_face(name)`` gives the mesh's (F, k) face means or None when the
+    mesh lacks it; then the reader's ``fallback`` input holds ((3,) values). A
+    float primvar is grey; a float2 is (x, y, 0), as a colour input receives it.
+    """
+    for attr in shader_input.GetValueProducingAttributes():
+        if UsdShade.Utils.GetType(attr.GetName()) != UsdShade.AttributeType.Output:
+            continue
+        reader = UsdShade.Shader(attr.GetPrim())
+        if not str(reader.GetIdAttr().Get()).startswith("UsdPrimvarReader_"):
+            return None
+        values = primvar_per_face(str(_value(reader, "varname", "", time_code)))
+        if values is None:
+            fallback = _value(reader, "fallback", None, time_code)
+            return _rgb(np.atleast_2d(np.asarray(fallback if fallback is not None else 0.0, dtype=np.float64)))[0]
+        return _rgb(values)
+    return None
+
+
+def _rgb(values) -> np.ndarray:
+    if values.shape[1] == 1:
+        return np.repeat(values, 3, axis=1)
+    return np.pad(values, ((0, 0), (0, max(0, 3 - values.shape[1]))))[:, :3]
