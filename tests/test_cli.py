@@ -70,6 +70,10 @@ def bad_inputs(tmp_path):
                            "nan_rho": {"diffuse": (0.5, 0.5, float("nan"))}, "negative_e": {"emissive": (-1, 0, 0)},
                            "nan_e": {"emissive": (float("nan"), 0, 0)}}.items():
         author_stage(tmp_path / f"{name}.usda", [{"name": "L", "faces": [SQUARE], **material}])
+    facing = [(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]  # two glowing grey squares face to face: one sweep is too few
+    glowing = {"diffuse": (0.5,) * 3, "emissive": (1, 1, 1)}
+    author_stage(tmp_path / "slow.usda", [{"name": "A", "faces": [SQUARE], **glowing},
+                                          {"name": "B", "faces": [facing], **glowing}])
     return {
         "rho > 1": ([str(tmp_path / "rho_over_one.usda")], RHO_RANGE),
         "rho < 0": ([str(tmp_path / "negative_rho.usda")], RHO_RANGE),
@@ -87,14 +91,15 @@ def bad_inputs(tmp_path):
         "index range": ([str(tmp_path / "range.usda")], "out of range"),
         "output is input": ([str(good), "-o", str(good)], "output path is the input"),
         "missing folder": ([str(good), "-o", str(tmp_path / "no" / "o.usda")], "output folder does not exist"),
+        "no convergence": ([str(tmp_path / "slow.usda"), "--max-iterations", "1", "--no-preview"], "did not converge"),
         "refine threshold": ([str(good), "--refine-threshold", "0"], "--refine-threshold must be > 0"),
         "link threshold": ([str(good), "--link-threshold", "-1"], "--link-threshold must be > 0"),
     }
 
 
 def test_bad_input_gets_one_line_and_no_output(tmp_path):
-    """Every bad-input row of the README: exit status 2, one line ``warprad: error: [FILE: ]problem``, nothing
-    written."""
+    """Every row of the bad-input table (docs/method.md): exit status 2, one line ``warprad: error: [FILE: ]problem``
+    naming the file at fault, nothing written."""
     cases = bad_inputs(tmp_path)
     snapshot = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.iterdir()}
     for name, (args, message) in cases.items():
