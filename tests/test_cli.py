@@ -10,6 +10,7 @@ from conftest import ROOT, author_stage
 from PIL import Image
 
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
+RHO_RANGE = "reflectance (diffuseColor or displayColor) must be within [0, 1]"
 
 
 def run_cli(*args, cwd, **env_vars):
@@ -63,12 +64,20 @@ def bad_inputs(tmp_path):
     (tmp_path / "empty.usda").write_text('#usda 1.0\ndef Xform "World" {}\n')
     (tmp_path / "text.txt").write_text("hello")
     (tmp_path / "nan.usda").write_text(good.read_text().replace("(1, 0, 0)", "(nan, 0, 0)", 1))
+    (tmp_path / "inf.usda").write_text(good.read_text().replace("(1, 0, 0)", "(inf, 0, 0)", 1))
     (tmp_path / "range.usda").write_text(good.read_text().replace("[0, 1, 2, 3]", "[0, 1, 2, 9]"))
-    for name, material in {"rho_over_one": {"diffuse": (1.2, 0.5, 0.5)}, "negative_e": {"emissive": (-1, 0, 0)},
+    for name, material in {"rho_over_one": {"diffuse": (1.2, 0.5, 0.5)}, "negative_rho": {"diffuse": (0.5, -0.1, 0.5)},
+                           "nan_rho": {"diffuse": (0.5, 0.5, float("nan"))}, "negative_e": {"emissive": (-1, 0, 0)},
                            "nan_e": {"emissive": (float("nan"), 0, 0)}}.items():
         author_stage(tmp_path / f"{name}.usda", [{"name": "L", "faces": [SQUARE], **material}])
+    facing = [(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]  # two glowing grey squares face to face: one sweep is too few
+    glowing = {"diffuse": (0.5,) * 3, "emissive": (1, 1, 1)}
+    author_stage(tmp_path / "slow.usda", [{"name": "A", "faces": [SQUARE], **glowing},
+                                          {"name": "B", "faces": [facing], **glowing}])
     return {
-        "rho > 1": ([str(tmp_path / "rho_over_one.usda")], "reflectance"),
+        "rho > 1": ([str(tmp_path / "rho_over_one.usda")], RHO_RANGE),
+        "rho < 0": ([str(tmp_path / "negative_rho.usda")], RHO_RANGE),
+        "nan rho": ([str(tmp_path / "nan_rho.usda")], RHO_RANGE),
         "negative emission": ([str(tmp_path / "negative_e.usda")], "emissiveColor must be finite and >= 0"),
         "nan emission": ([str(tmp_path / "nan_e.usda")], "emissiveColor must be finite and >= 0"),
         "unwritable": ([str(good), "-o", "/proc/warprad.usda", "--no-preview"], "cannot write"),
@@ -77,24 +86,31 @@ def bad_inputs(tmp_path):
         "truncated": ([str(tmp_path / "broken.usda")], "cannot read USD"),
         "no meshes": ([str(tmp_path / "empty.usda")], "no visible meshes"),
         "extension": ([str(tmp_path / "text.txt")], "not a USD file"),
-        "nan points": ([str(tmp_path / "nan.usda")], "NaN"),
+        "nan points": ([str(tmp_path / "nan.usda")], "points contain NaN or Inf"),
+        "inf points": ([str(tmp_path / "inf.usda")], "points contain NaN or Inf"),
         "index range": ([str(tmp_path / "range.usda")], "out of range"),
         "output is input": ([str(good), "-o", str(good)], "output path is the input"),
         "missing folder": ([str(good), "-o", str(tmp_path / "no" / "o.usda")], "output folder does not exist"),
+        "no convergence": ([str(tmp_path / "slow.usda"), "--max-iterations", "1", "--no-preview"], "did not converge"),
         "refine threshold": ([str(good), "--refine-threshold", "0"], "--refine-threshold must be > 0"),
         "link threshold": ([str(good), "--link-threshold", "-1"], "--link-threshold must be > 0"),
     }
 
 
 def test_bad_input_gets_one_line_and_no_output(tmp_path):
+    """Every row of the bad-input table (docs/method.md): exit status 2, one line ``warprad: error: [FILE: ]problem``
+    naming the file at fault, nothing written."""
     cases = bad_inputs(tmp_path)
     snapshot = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.iterdir()}
     for name, (args, message) in cases.items():
         proc = run_cli(*args, cwd=tmp_path)
-        assert proc.returncode != 0, name
+        assert proc.returncode == 2, (name, proc.returncode, proc.stderr)
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and "Traceback" not in proc.stderr, (name, proc.stderr)
         assert message in lines[0] and lines[0].startswith("warprad: error: "), (name, lines[0])
+        if not name.endswith("threshold"):  # the flags' own errors name no file; the others the file at fault
+            at_fault = args[args.index("-o") + 1] if "-o" in args else args[0]
+            assert lines[0].startswith(f"warprad: error: {at_fault}: "), (name, lines[0])
     after = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.iterdir()}
     assert after == snapshot  # inputs untouched, no output written
 
