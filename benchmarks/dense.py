@@ -48,8 +48,12 @@ print(json.dumps({"faces": r.scene.face_count, "triangles": len(r.scene.triangle
 
 
 def bake_in_process(path, settings, faces_out):
-    proc = subprocess.run([sys.executable, "-c", BAKE, str(path), json.dumps(settings), str(faces_out)],
-                          capture_output=True, text=True, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "-c", BAKE, str(path), json.dumps(settings), str(faces_out)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     if proc.returncode != 0:
         raise RuntimeError(proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "bake failed")
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -63,7 +67,9 @@ def cornell_rows(folder: Path, big: bool):
     from warprad.usd_in import read_scene
 
     reference = json.loads(MITSUBA_REFERENCE.read_text())
-    cases = [("8x8 grid", {"walls_split": 2}), ("3 mm quads", {"size_mm": 3.0})] + ([("1 mm quads", {"size_mm": 1.0})] if big else [])
+    cases = [("8x8 grid", {"walls_split": 2}), ("3 mm quads", {"size_mm": 3.0})] + (
+        [("1 mm quads", {"size_mm": 1.0})] if big else []
+    )
     rows = []
     for name, kw in cases:
         path = folder / f"cornell_{name.replace(' ', '_')}.usda"
@@ -86,7 +92,9 @@ def _region_errors(scene, face_radiosity, regions, reference, floor):
         mesh, region = meshes[prim_path], regions[prim_path]
         span = slice(mesh.first_face, mesh.first_face + mesh.face_count)
         ours.append(_region_means(region, area[span], face_radiosity[span], len(faces)))
-        emitting.append(np.bincount(region, weights=np.any(scene.face_emission[span] > 0, axis=1), minlength=len(faces)) > 0)
+        emitting.append(
+            np.bincount(region, weights=np.any(scene.face_emission[span] > 0, axis=1), minlength=len(faces)) > 0
+        )
         mean += [f[0] for f in faces]
     ours, mean, emitting = np.concatenate(ours), np.array(mean), np.concatenate(emitting)
     return ((ours - mean) / np.maximum(mean, floor * mean.mean(axis=1, keepdims=True)))[~emitting]
@@ -100,8 +108,12 @@ def _face_areas(scene):
 
 def _region_means(region, area, values, count):
     total = np.bincount(region, weights=area, minlength=count)
-    return np.stack([np.bincount(region, weights=area * values[:, c], minlength=count) for c in range(values.shape[1])],
-                    axis=1) / np.maximum(total, 1e-300)[:, None]
+    return (
+        np.stack(
+            [np.bincount(region, weights=area * values[:, c], minlength=count) for c in range(values.shape[1])], axis=1
+        )
+        / np.maximum(total, 1e-300)[:, None]
+    )
 
 
 def torus_quads(centre, major, minor, n_around, n_tube):
@@ -114,8 +126,12 @@ def torus_quads(centre, major, minor, n_around, n_tube):
     i, j = np.meshgrid(np.arange(n_around), np.arange(n_tube), indexing="ij")
     i, j = i.reshape(-1), j.reshape(-1)
     quads = np.stack([p[i, j], p[i, j + 1], p[i + 1, j + 1], p[i + 1, j]], axis=1)
-    outward = quads.mean(axis=1) - (np.asarray(centre) + np.stack([major * np.cos(u[i] + np.pi / n_around), np.zeros(len(i)),
-                                                                  major * np.sin(u[i] + np.pi / n_around)], axis=1))
+    outward = quads.mean(axis=1) - (
+        np.asarray(centre)
+        + np.stack(
+            [major * np.cos(u[i] + np.pi / n_around), np.zeros(len(i)), major * np.sin(u[i] + np.pi / n_around)], axis=1
+        )
+    )
     normal = np.cross(quads[:, 1] - quads[:, 0], quads[:, 2] - quads[:, 0])
     flip = (normal * outward).sum(axis=1) < 0
     quads[flip] = quads[flip][:, ::-1]
@@ -148,7 +164,9 @@ def tori_stage(path, n_around, n_tube):
     floor = np.array([[[-1.5, 0, 1.5], [1.5, 0, 1.5], [1.5, 0, -1.5], [-1.5, 0, -1.5]]])
     mesh("Floor", floor, (0.5, 0.5, 0.5))
     regions["/World/Floor"] = ("cells", None)
-    for k, (x, z, colour) in enumerate([(-0.75, 0.3, (0.7, 0.3, 0.2)), (0.0, -0.4, (0.3, 0.6, 0.3)), (0.75, 0.3, (0.6, 0.6, 0.7))]):
+    for k, (x, z, colour) in enumerate(
+        [(-0.75, 0.3, (0.7, 0.3, 0.2)), (0.0, -0.4, (0.3, 0.6, 0.3)), (0.75, 0.3, (0.6, 0.6, 0.7))]
+    ):
         centre = np.array([x, 0.1, z])
         quads = torus_quads(centre, 0.3, 0.1, n_around, n_tube)
         mesh(f"Torus{k}", quads, colour)
@@ -196,15 +214,24 @@ def tori_rows(folder: Path, big: bool):
     rows[0]["rms_change"], rows[0]["max_change"] = float(np.sqrt(np.mean(change**2))), float(np.abs(change).max())
     rows[0]["speedup"] = rows[1]["bake_s"] / rows[0]["bake_s"]
     for row in rows:
-        extra = (f"region means {100 * row['rms_change']:.2f} % RMS, {100 * row['max_change']:.2f} % max from one patch "
-                 f"per triangle; {row['speedup']:.1f}x faster") if "speedup" in row else ""
+        extra = (
+            (
+                f"region means {100 * row['rms_change']:.2f} % RMS, {100 * row['max_change']:.2f} % max from one patch "
+                f"per triangle; {row['speedup']:.1f}x faster"
+            )
+            if "speedup" in row
+            else ""
+        )
         _print_row(row, extra)
     return rows
 
 
 def _print_row(row, extra):
-    print(f"  {row['case']:40s} {row['faces']:9d} faces {row['patches']:8d} patches {row['bake_s']:8.1f} s "
-          f"{row['peak_mb']:7.0f} MB  {extra}", flush=True)
+    print(
+        f"  {row['case']:40s} {row['faces']:9d} faces {row['patches']:8d} patches {row['bake_s']:8.1f} s "
+        f"{row['peak_mb']:7.0f} MB  {extra}",
+        flush=True,
+    )
 
 
 def plot(rows, out: Path):
@@ -220,7 +247,9 @@ def plot(rows, out: Path):
     box = [r for r in rows if "rms" in r]
     for r in box:
         left.scatter(r["bake_s"], 100 * r["rms"], s=40)
-        left.annotate(f"{r['case']} ({r['patches']} patches, {r['peak_mb']:.0f} MB)", (r["bake_s"], 100 * r["rms"]), fontsize=8)
+        left.annotate(
+            f"{r['case']} ({r['patches']} patches, {r['peak_mb']:.0f} MB)", (r["bake_s"], 100 * r["rms"]), fontsize=8
+        )
     left.set_xlabel("bake time (s)")
     left.set_ylabel("RMS of region means vs Mitsuba (%)")
     left.set_title("Cornell box: 8 x 8 grid vs dense quads")
@@ -254,8 +283,10 @@ def main(argv=None):
                 rows += cornell_rows(Path(tmp), args.big)
                 base = rows[0]
                 for r in rows[1:]:
-                    print(f"  {r['case']}: {r['bake_s'] / base['bake_s']:.2f}x the 8x8 box's time (target <= 2), "
-                          f"{r['peak_mb'] / base['peak_mb']:.2f}x its memory")
+                    print(
+                        f"  {r['case']}: {r['bake_s'] / base['bake_s']:.2f}x the 8x8 box's time (target <= 2), "
+                        f"{r['peak_mb'] / base['peak_mb']:.2f}x its memory"
+                    )
         if not args.skip_tori:
             print("Tori under a dome and a sun:")
             rows += tori_rows(Path(tmp), args.big)

@@ -42,13 +42,14 @@ def test_a_stage_where_nothing_emits_bakes_black_without_a_ray(tmp_path):
 # --- clusters: the triangle -> patch table, the rules a cluster keeps ---------------------------------------
 
 
-
 def folded_sheet(n, crease_deg):
     """A 2 x 1 sheet of 2n x n quads folded by crease_deg along x = 1 (the right half tilts up)."""
     tilt = math.radians(crease_deg)
+
     def lift(p):
         x, y, z = p
         return (x, y, z) if x <= 1 else (1 + (x - 1) * math.cos(tilt), y, (x - 1) * math.sin(tilt))
+
     return [[lift(p) for p in q] for q in grid_quads((0, 0, 0), (2, 0, 0), (0, 1, 0), 2 * n, n)]
 
 
@@ -59,20 +60,30 @@ def sheets(tmp_path_factory):
     flat = grid_quads((0, 0, 0), (2, 0, 0), (0, 1, 0), 40, 20)
     left = [q for q in flat if np.mean(q, axis=0)[0] < 1]
     right = [q for q in flat if np.mean(q, axis=0)[0] > 1]
-    path = author_stage(folder / "sheets.usda", [
-        {"name": "Folded", "faces": folded_sheet(20, 20.0), "diffuse": (0.5,) * 3},
-        {"name": "Left", "faces": [[(x, y + 2, z) for x, y, z in q] for q in left], "diffuse": (0.5,) * 3},
-        {"name": "Right", "faces": [[(x, y + 2, z) for x, y, z in q] for q in right], "diffuse": (0.2,) * 3},
-        {"name": "Lamp", "faces": [[(x, y + 4, z) for x, y, z in q] for q in left], "diffuse": (0.5,) * 3, "emissive": (1,) * 3},
-        {"name": "Unlit", "faces": [[(x, y + 4, z) for x, y, z in q] for q in right], "diffuse": (0.5,) * 3},
-    ])
+    path = author_stage(
+        folder / "sheets.usda",
+        [
+            {"name": "Folded", "faces": folded_sheet(20, 20.0), "diffuse": (0.5,) * 3},
+            {"name": "Left", "faces": [[(x, y + 2, z) for x, y, z in q] for q in left], "diffuse": (0.5,) * 3},
+            {"name": "Right", "faces": [[(x, y + 2, z) for x, y, z in q] for q in right], "diffuse": (0.2,) * 3},
+            {
+                "name": "Lamp",
+                "faces": [[(x, y + 4, z) for x, y, z in q] for q in left],
+                "diffuse": (0.5,) * 3,
+                "emissive": (1,) * 3,
+            },
+            {"name": "Unlit", "faces": [[(x, y + 4, z) for x, y, z in q] for q in right], "diffuse": (0.5,) * 3},
+        ],
+    )
     return read_scene(path)
 
 
 def face_normals(scene):
     p = scene.points[scene.triangles]
     cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    summed = np.stack([np.bincount(scene.triangle_face, weights=cross[:, c], minlength=scene.face_count) for c in range(3)], axis=1)
+    summed = np.stack(
+        [np.bincount(scene.triangle_face, weights=cross[:, c], minlength=scene.face_count) for c in range(3)], axis=1
+    )
     return summed / np.linalg.norm(summed, axis=1, keepdims=True)
 
 
@@ -91,7 +102,11 @@ def test_clusters_keep_to_the_cone_the_material_and_the_emission(sheets):
         assert (normal[faces] @ normal[faces].T).min() >= cos_cone - 1e-12  # any two members within the cone
     folded = scene.meshes[0]
     centre_x = scene.points[scene.triangles].mean(axis=1)[:, 0]
-    side = np.bincount(scene.triangle_face, weights=centre_x, minlength=scene.face_count) / np.bincount(scene.triangle_face) > 1
+    side = (
+        np.bincount(scene.triangle_face, weights=centre_x, minlength=scene.face_count)
+        / np.bincount(scene.triangle_face)
+        > 1
+    )
     span = slice(folded.first_face, folded.first_face + folded.face_count)
     for k in np.unique(cluster[span]):
         assert len(np.unique(side[span][cluster[span] == k])) == 1, "a cluster crosses the 20-degree crease"
@@ -101,7 +116,9 @@ def test_a_crease_inside_the_cone_is_clustered_across(tmp_path):
     """The same fold at 8 degrees (inside the 12-degree cone): clusters do span it, so the cone is what stops them."""
     scene = read_scene(author_stage(tmp_path / "fold.usda", [{"name": "Folded", "faces": folded_sheet(20, 8.0)}]))
     cluster, _ = cluster_faces(scene, 0.3)
-    centre_x = np.bincount(scene.triangle_face, weights=scene.points[scene.triangles].mean(axis=1)[:, 0]) / np.bincount(scene.triangle_face)
+    centre_x = np.bincount(scene.triangle_face, weights=scene.points[scene.triangles].mean(axis=1)[:, 0]) / np.bincount(
+        scene.triangle_face
+    )
     across = [k for k in np.unique(cluster[cluster >= 0]) if len(np.unique(centre_x[cluster == k] > 1)) == 2]
     assert across
 
@@ -167,12 +184,21 @@ def test_faces_larger_than_the_patch_size_keep_todays_patches():
 def contact_stage(path, n=80):
     """A 2 m floor of n x n quads, a 0.2 m block standing on it (no bottom face), a small lamp 1 m above."""
     floor = grid_quads((0, 0, 0), (2, 0, 0), (0, 0, -2), n, n)
-    block = [[(0.9 + 0.2 * x, 0.2 * y, -1.1 + 0.2 * z) for x, y, z in q] for wall in box_faces(1.0, inward=False) for q in wall]
+    block = [
+        [(0.9 + 0.2 * x, 0.2 * y, -1.1 + 0.2 * z) for x, y, z in q]
+        for wall in box_faces(1.0, inward=False)
+        for q in wall
+    ]
     block = [f for f in block if not all(abs(p[1]) < 1e-12 for p in f)]
     lamp = [[(0.85, 1.0, -0.85), (0.85, 1.0, -0.95), (0.95, 1.0, -0.95), (0.95, 1.0, -0.85)]]
-    return author_stage(path, [{"name": "Floor", "faces": floor, "diffuse": (0.5,) * 3},
-                               {"name": "Block", "faces": block, "diffuse": (0.5,) * 3},
-                               {"name": "Lamp", "faces": lamp, "emissive": (100,) * 3, "diffuse": (0,) * 3}])
+    return author_stage(
+        path,
+        [
+            {"name": "Floor", "faces": floor, "diffuse": (0.5,) * 3},
+            {"name": "Block", "faces": block, "diffuse": (0.5,) * 3},
+            {"name": "Lamp", "faces": lamp, "emissive": (100,) * 3, "diffuse": (0,) * 3},
+        ],
+    )
 
 
 def ring_means(result, n=80):
@@ -182,9 +208,14 @@ def ring_means(result, n=80):
     count = np.bincount(s.triangle_face)
     x = np.bincount(s.triangle_face, weights=centre[:, 0]) / count
     z = np.bincount(s.triangle_face, weights=centre[:, 2]) / count
-    outside = (np.maximum(np.abs(x - 1.0), np.abs(z + 1.0)) - 0.1)[:n * n]
+    outside = (np.maximum(np.abs(x - 1.0), np.abs(z + 1.0)) - 0.1)[: n * n]
     width = 2.0 / n
-    return np.array([result.face_radiosity[:n * n][(outside > r * width) & (outside < (r + 1) * width), 0].mean() for r in range(6)])
+    return np.array(
+        [
+            result.face_radiosity[: n * n][(outside > r * width) & (outside < (r + 1) * width), 0].mean()
+            for r in range(6)
+        ]
+    )
 
 
 def test_a_contact_shadow_on_a_dense_floor_stays_as_sharp_as_one_patch_per_triangle(tmp_path):
@@ -213,8 +244,10 @@ def dense_boxes(tmp_path_factory):
     from make_cornell_dense import write
 
     folder = tmp_path_factory.mktemp("dense")
-    return {name: (folder / f"{name}.usda", write(folder / f"{name}.usda", data_path=CORNELL_DATA, **kw))
-            for name, kw in (("grid8", {"walls_split": 2}), ("quads10mm", {"size_mm": 10.0}))}
+    return {
+        name: (folder / f"{name}.usda", write(folder / f"{name}.usda", data_path=CORNELL_DATA, **kw))
+        for name, kw in (("grid8", {"walls_split": 2}), ("quads10mm", {"size_mm": 10.0}))
+    }
 
 
 def test_a_dense_cornell_box_bakes_like_the_8x8_box(dense_boxes):
@@ -231,8 +264,10 @@ def test_a_dense_cornell_box_bakes_like_the_8x8_box(dense_boxes):
         results[name] = warprad.bake(path)
         errors[name] = region_errors(results[name], regions, reference)[1]
         rms, peak = rms_and_max(errors[name])
-        print(f"{name}: {results[name].scene.face_count} faces, {results[name].patches.count} patches, "
-              f"RMS {100 * rms:.2f} %, max {100 * peak:.2f} %")
+        print(
+            f"{name}: {results[name].scene.face_count} faces, {results[name].patches.count} patches, "
+            f"RMS {100 * rms:.2f} %, max {100 * peak:.2f} %"
+        )
         assert rms <= 0.01 and peak <= 0.03, name
     assert results["quads10mm"].patches.clusters is not None
     assert results["quads10mm"].patches.count <= results["grid8"].patches.count
@@ -247,8 +282,13 @@ def test_face_form_factors_spread_a_cluster_over_its_faces(tmp_path):
 
     lower = grid_quads((0, 0, 0), (1, 0, 0), (0, 1, 0), 20, 20)
     upper = [q[::-1] for q in grid_quads((0, 0, 1), (1, 0, 0), (0, 1, 0), 20, 20)]
-    path = author_stage(tmp_path / "squares.usda", [{"name": "Lower", "faces": lower, "diffuse": (0.5,) * 3},
-                                                    {"name": "Upper", "faces": upper, "diffuse": (0.5,) * 3, "emissive": (1,) * 3}])
+    path = author_stage(
+        tmp_path / "squares.usda",
+        [
+            {"name": "Lower", "faces": lower, "diffuse": (0.5,) * 3},
+            {"name": "Upper", "faces": upper, "diffuse": (0.5,) * 3, "emissive": (1,) * 3},
+        ],
+    )
     r = warprad.bake(path, patch_size=0.2, refine_threshold=None)
     assert r.patches.clusters is not None and r.patches.count <= 200  # 2 x 2 quads a cluster
     ff = r.face_form_factors()

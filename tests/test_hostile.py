@@ -464,7 +464,9 @@ def test_a_stage_too_big_to_read_fails_before_its_points_are_read(tmp_path, capf
     needed = triangles * (preflight.READ_BYTES_PER_TRIANGLE + preflight.BYTES_PER_PATCH + 64 * preflight.BYTES_PER_LINK)
     assert f"would need about {needed / 1e9:.3g} GB" in line and "over the 0.1 GB budget (--max-memory)" in line
     # With clusters (the default) small faces may share patches: before reading, only reading them counts.
-    line = assert_refused(capfd, [tmp_path / "big.usdc", "--max-memory", "0.05"], f"{triangles} triangles would need", tmp_path)
+    line = assert_refused(
+        capfd, [tmp_path / "big.usdc", "--max-memory", "0.05"], f"{triangles} triangles would need", tmp_path
+    )
     assert f"would need about {triangles * preflight.READ_BYTES_PER_TRIANGLE / 1e9:.3g} GB" in line
 
 

@@ -29,8 +29,12 @@ DATA = ROOT.parent / "shared" / "data" / "cornell_box.json"
 def reference_faces(data):
     """Per mesh prim name, the faces of usd_scenes/cornell_grid.usda (4 x 4 walls, single block faces)."""
     steps = np.linspace(0.0, 1.0, 5)
-    faces = {prim: ceiling_grid(data["ceiling"], data["light"], 4) if prim == "Ceiling" else grid(data[WALLS[prim]], steps, steps)
-             for prim in WALLS}
+    faces = {
+        prim: ceiling_grid(data["ceiling"], data["light"], 4)
+        if prim == "Ceiling"
+        else grid(data[WALLS[prim]], steps, steps)
+        for prim in WALLS
+    }
     faces["Light"] = [data["light"]]
     faces["ShortBlock"], faces["TallBlock"] = data["short_block"], data["tall_block"]
     return faces
@@ -42,7 +46,12 @@ def cut(quad, size_mm):
     m = max(1, math.ceil(max(np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[2] - q[3])) / size_mm - 1e-9))
     n = max(1, math.ceil(max(np.linalg.norm(q[3] - q[0]), np.linalg.norm(q[2] - q[1])) / size_mm - 1e-9))
     u, v = np.meshgrid(np.linspace(0, 1, m + 1), np.linspace(0, 1, n + 1), indexing="xy")
-    p = ((1 - u) * (1 - v))[..., None] * q[0] + (u * (1 - v))[..., None] * q[1] + (u * v)[..., None] * q[2] + ((1 - u) * v)[..., None] * q[3]
+    p = (
+        ((1 - u) * (1 - v))[..., None] * q[0]
+        + (u * (1 - v))[..., None] * q[1]
+        + (u * v)[..., None] * q[2]
+        + ((1 - u) * v)[..., None] * q[3]
+    )
     i, j = np.meshgrid(np.arange(m), np.arange(n), indexing="xy")
     i, j = i.reshape(-1), j.reshape(-1)
     return np.stack([p[j, i], p[j, i + 1], p[j + 1, i + 1], p[j + 1, i]], axis=1)  # (m n, 4, 3), wound like quad
@@ -51,8 +60,21 @@ def cut(quad, size_mm):
 def split(quad, n):
     """The quad cut bilinearly into n x n quads."""
     q = np.asarray(quad, dtype=float)
-    return cut(q, max(np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[2] - q[3]), np.linalg.norm(q[3] - q[0]),
-                      np.linalg.norm(q[2] - q[1])) / n * (1 + 1e-9)) if n > 1 else q[None]
+    return (
+        cut(
+            q,
+            max(
+                np.linalg.norm(q[1] - q[0]),
+                np.linalg.norm(q[2] - q[3]),
+                np.linalg.norm(q[3] - q[0]),
+                np.linalg.norm(q[2] - q[1]),
+            )
+            / n
+            * (1 + 1e-9),
+        )
+        if n > 1
+        else q[None]
+    )
 
 
 def dense_faces(data, size_mm=None, walls_split=None):
@@ -90,9 +112,15 @@ def write(out_path, size_mm=None, data_path=DATA, walls_split=None):
     UsdGeom.SetStageMetersPerUnit(stage, 0.001)
     root = UsdGeom.Xform.Define(stage, "/CornellBox")
     stage.SetDefaultPrim(root.GetPrim())
-    how = f"walls cut into {4 * walls_split} x {4 * walls_split} grids" if walls_split else f"every face but the light cut into ~{size_mm} mm quads"
-    stage.GetRootLayer().documentation = (f"Cornell box (measured data, mm, Y up), {how} inside the faces of usd_scenes/cornell_grid.usda, "
-                                          "written by tools/make_cornell_dense.py")
+    how = (
+        f"walls cut into {4 * walls_split} x {4 * walls_split} grids"
+        if walls_split
+        else f"every face but the light cut into ~{size_mm} mm quads"
+    )
+    stage.GetRootLayer().documentation = (
+        f"Cornell box (measured data, mm, Y up), {how} inside the faces of usd_scenes/cornell_grid.usda, "
+        "written by tools/make_cornell_dense.py"
+    )
     UsdGeom.Scope.Define(stage, "/CornellBox/Materials")
     mats = {name: add_material(stage, name.capitalize(), rgb) for name, rgb in COLOURS.items()}
     mats["light"] = add_material(stage, "Light", COLOURS["white"], LIGHT_RADIANCE)
@@ -122,9 +150,19 @@ def region_errors(result, regions, reference):
         span = slice(mesh.first_face, mesh.first_face + mesh.face_count)
         area = face_area[span]
         total = np.bincount(region, weights=area, minlength=len(faces))
-        ours.append(np.stack([np.bincount(region, weights=area * result.face_radiosity[span, c], minlength=len(faces))
-                              for c in range(3)], axis=1) / total[:, None])
-        emitting.append(np.bincount(region, weights=np.any(scene.face_emission[span] > 0, axis=1), minlength=len(faces)) > 0)
+        ours.append(
+            np.stack(
+                [
+                    np.bincount(region, weights=area * result.face_radiosity[span, c], minlength=len(faces))
+                    for c in range(3)
+                ],
+                axis=1,
+            )
+            / total[:, None]
+        )
+        emitting.append(
+            np.bincount(region, weights=np.any(scene.face_emission[span] > 0, axis=1), minlength=len(faces)) > 0
+        )
         names += [f"{prim_path}[{i}]" for i in range(len(faces))]
         mean += [f[0] for f in faces]
     ours, mean, emitting = np.concatenate(ours), np.array(mean), np.concatenate(emitting)

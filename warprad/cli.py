@@ -63,29 +63,53 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=d.seed, help="random rotation of the ray sequence; same seed, same result")
     q.add_argument("--crease-angle", type=float, default=d.crease_angle_deg,
                    help="degrees; faces meeting at a sharper angle are not smoothed together in displayColor")
-    q.add_argument("--cluster-cone", type=float, default=d.cluster_cone_deg,
-                   help="degrees; neighbouring faces smaller than the patch size, normals within this cone, share a patch")
+    q.add_argument(
+        "--cluster-cone",
+        type=float,
+        default=d.cluster_cone_deg,
+        help="degrees; neighbouring faces smaller than the patch size, normals within this cone, share a patch",
+    )
     q.add_argument("--no-clusters", action="store_true", help="one patch per source triangle where faces are small")
-    p.add_argument("--max-texture-megapixels", type=float, default=d.max_texture_megapixels,
-                   help="texture images larger than this are not read (a warning; the input's value is used), "
-                   "unless they hold a MIP level within it")
+    p.add_argument(
+        "--max-texture-megapixels",
+        type=float,
+        default=d.max_texture_megapixels,
+        help="texture images larger than this are not read (a warning; the input's value is used), "
+        "unless they hold a MIP level within it",
+    )
     p.add_argument("--time", type=float, default=None, help="USD time code to read (default: the default time)")
-    p.add_argument("--refined-mesh", action="store_true",
-                   help="also write the patch mesh under /WarpradRefined and hide the source meshes in the layer")
-    p.add_argument("--export-form-factors", metavar="FILE.npz",
-                   help="also write the sparse patch form factors, patch areas and patch -> face map (numpy .npz)")
+    p.add_argument(
+        "--refined-mesh",
+        action="store_true",
+        help="also write the patch mesh under /WarpradRefined and hide the source meshes in the layer",
+    )
+    p.add_argument(
+        "--export-form-factors",
+        metavar="FILE.npz",
+        help="also write the sparse patch form factors, patch areas and patch -> face map (numpy .npz)",
+    )
     p.add_argument("--resolution", type=int, default=512, help="preview width in pixels")
     p.add_argument("--device", default=d.device, help="Warp device for the kernels, e.g. cpu or cuda:0")
-    p.add_argument("--max-memory", type=float, default=None, metavar="GB",
-                   help="refuse, before allocating, a bake estimated to need more memory than this (GB, 1e9 bytes); "
-                   "default: 80 %% of the memory available when the bake starts")
-    p.add_argument("--strict", action="store_true",
-                   help="make USD composition problems (missing references, payloads, sublayers, assets) errors, "
-                   "not warnings")
+    p.add_argument(
+        "--max-memory",
+        type=float,
+        default=None,
+        metavar="GB",
+        help="refuse, before allocating, a bake estimated to need more memory than this (GB, 1e9 bytes); "
+        "default: 80 %% of the memory available when the bake starts",
+    )
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="make USD composition problems (missing references, payloads, sublayers, assets) errors, not warnings",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress or summary")
-    p.add_argument("--precompile", action="store_true",
-                   help="compile every kernel into Warp's kernel cache (WARP_CACHE_PATH) and exit, e.g. when building a "
-                        "container image, so that the first bake does not wait for the compiler")
+    p.add_argument(
+        "--precompile",
+        action="store_true",
+        help="compile every kernel into Warp's kernel cache (WARP_CACHE_PATH) and exit, e.g. when building a "
+        "container image, so that the first bake does not wait for the compiler",
+    )
     return p
 
 
@@ -94,14 +118,29 @@ def _settings(args) -> BakeSettings:
     if args.resolution < 1:
         raise WarpradError(None, "--resolution must be >= 1")
     return BakeSettings(
-        patch_size_rel=args.patch_size_rel, patch_size=args.patch_size, rays_per_patch=args.rays_per_patch, sampler=args.sampler, form_factors=args.form_factors,
-        emitter_samples_per_patch=args.emitter_samples, link_threshold=args.link_threshold,
+        patch_size_rel=args.patch_size_rel,
+        patch_size=args.patch_size,
+        rays_per_patch=args.rays_per_patch,
+        sampler=args.sampler,
+        form_factors=args.form_factors,
+        emitter_samples_per_patch=args.emitter_samples,
+        link_threshold=args.link_threshold,
         refine_threshold=None if args.no_refine else args.refine_threshold,
-        tolerance=args.tolerance, max_iterations=args.max_iterations, seed=args.seed, time=args.time,
-        crease_angle_deg=args.crease_angle, cluster_cone_deg=None if args.no_clusters else args.cluster_cone, device=args.device, solver=args.solver, sor_omega=args.sor_omega,
-        coarse_correction=not args.no_coarse_correction, solver_precision=args.solver_precision,
-        max_memory_gb=args.max_memory, strict=args.strict,
-        max_texture_megapixels=args.max_texture_megapixels, dome_rays_per_patch=args.dome_rays_per_patch,
+        tolerance=args.tolerance,
+        max_iterations=args.max_iterations,
+        seed=args.seed,
+        time=args.time,
+        crease_angle_deg=args.crease_angle,
+        cluster_cone_deg=None if args.no_clusters else args.cluster_cone,
+        device=args.device,
+        solver=args.solver,
+        sor_omega=args.sor_omega,
+        coarse_correction=not args.no_coarse_correction,
+        solver_precision=args.solver_precision,
+        max_memory_gb=args.max_memory,
+        strict=args.strict,
+        max_texture_megapixels=args.max_texture_megapixels,
+        dome_rays_per_patch=args.dome_rays_per_patch,
     )
 
 
@@ -127,7 +166,9 @@ def _precompile(device: str, quiet: bool) -> int:
     start = time.perf_counter()
     load_kernels(init_warp(device), analytic=True)
     if not quiet:
-        print(f"warprad: kernels for {device} ready in {wp.config.kernel_cache_dir} ({time.perf_counter() - start:.1f} s)")
+        print(
+            f"warprad: kernels for {device} ready in {wp.config.kernel_cache_dir} ({time.perf_counter() - start:.1f} s)"
+        )
     return 0
 
 
@@ -184,7 +225,10 @@ def main(argv=None) -> int:
     except Exception as exc:  # an unforeseen failure still gets one line, unless debugging
         if os.environ.get("WARPRAD_DEBUG"):
             raise
-        print(f"warprad: internal error: {type(exc).__name__}: {exc} (set WARPRAD_DEBUG=1 for a traceback)", file=sys.stderr)
+        print(
+            f"warprad: internal error: {type(exc).__name__}: {exc} (set WARPRAD_DEBUG=1 for a traceback)",
+            file=sys.stderr,
+        )
         return 1
     finally:
         for signum, handler in previous.items():
@@ -205,8 +249,13 @@ def _run(args) -> int:
     result = bake(stage, settings, progress=progress)
     for warning in result.scene.warnings:
         print(f"warprad: warning: {stage}: {warning}", file=sys.stderr)
-    output_timings_s = result.write(output, preview, refined_mesh=args.refined_mesh, resolution=args.resolution,
-                                    form_factors_path=args.export_form_factors)
+    output_timings_s = result.write(
+        output,
+        preview,
+        refined_mesh=args.refined_mesh,
+        resolution=args.resolution,
+        form_factors_path=args.export_form_factors,
+    )
     if not args.quiet:
         print_summary(result, output_timings_s=output_timings_s)
         written = [str(p) for p in (output, preview, args.export_form_factors) if p]

@@ -60,8 +60,14 @@ BURIED_PROBE_TILT = 0.5  # cos of the tilted probes' angle from the normal, as f
 
 
 @wp.kernel
-def buried_faces(mesh: wp.uint64, centroid: wp.array(dtype=wp.vec3), normal: wp.array(dtype=wp.vec3), offset: float,
-                 max_distance: float, buried: wp.array(dtype=wp.int32)):
+def buried_faces(
+    mesh: wp.uint64,
+    centroid: wp.array(dtype=wp.vec3),
+    normal: wp.array(dtype=wp.vec3),
+    offset: float,
+    max_distance: float,
+    buried: wp.array(dtype=wp.int32),
+):
     """1 where the face's centroid is buried: its normal and four 60-degree probes all meet back faces first."""
     i = wp.tid()
     n = normal[i]
@@ -106,14 +112,16 @@ def eligible_faces(scene: Scene, patch_size: float) -> np.ndarray:
     """(F,) bool: faces the grid gives k = 1 at ``patch_size``, single-sided, with area, not a UsdLux light."""
     tri_pos = scene.points[scene.triangles]
     k_face = np.zeros(scene.face_count, dtype=np.int64)
-    np.maximum.at(k_face, scene.triangle_face, _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size))
+    np.maximum.at(
+        k_face, scene.triangle_face, _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size)
+    )
     area = _bincount(scene.triangle_face, weights=_triangle_areas(tri_pos), minlength=scene.face_count)
     ok = (k_face == 1) & (area > 0)
     if scene.face_double_sided is not None:
         ok &= ~scene.face_double_sided
     for mesh in scene.meshes:
         if mesh.output == "light":
-            ok[mesh.first_face:mesh.first_face + mesh.face_count] = False
+            ok[mesh.first_face : mesh.first_face + mesh.face_count] = False
     return ok
 
 
@@ -180,7 +188,7 @@ def _face_data(scene: Scene, patch_size, device):
 
 
 def _buried(scene: Scene, centroid, normal, device) -> np.ndarray:
-    """(len(centroid),) int64 1 where a face centroid is buried (kernel buried_faces), against all the scene's triangles."""
+    """(len(centroid),) int64: 1 where a face centroid is buried (kernel buried_faces) among all the scene's triangles."""
     if len(centroid) == 0:
         return np.zeros(0, dtype=np.int64)
     device = init_warp(device)
@@ -190,9 +198,19 @@ def _buried(scene: Scene, centroid, normal, device) -> np.ndarray:
     mesh = wp.Mesh(points=points, indices=wp.array(scene.triangles.astype(np.int32).reshape(-1), device=device))
     out = wp.zeros(len(centroid), dtype=wp.int32, device=device)
     # The ray offset of raytrace.RayScene: well above float32 rounding of centred coordinates.
-    wp.launch(buried_faces, dim=len(centroid), inputs=[mesh.id, wp.array((centroid - centre).astype(np.float32), dtype=wp.vec3,
-              device=device), wp.array(normal.astype(np.float32), dtype=wp.vec3, device=device), RAY_OFFSET_REL * diagonal,
-              4.0 * diagonal], outputs=[out], device=device)
+    wp.launch(
+        buried_faces,
+        dim=len(centroid),
+        inputs=[
+            mesh.id,
+            wp.array((centroid - centre).astype(np.float32), dtype=wp.vec3, device=device),
+            wp.array(normal.astype(np.float32), dtype=wp.vec3, device=device),
+            RAY_OFFSET_REL * diagonal,
+            4.0 * diagonal,
+        ],
+        outputs=[out],
+        device=device,
+    )
     return out.numpy().astype(np.int64)
 
 
@@ -296,7 +314,9 @@ def _split(labels, faces, g: _FaceGeometry, limit, cos_half):
     count = _bincount(lab)
     n_labels = len(count)
     area = g.area[faces]
-    normal_sum = np.stack([_bincount(lab, weights=area * g.normal[faces, c], minlength=n_labels) for c in range(3)], axis=1)
+    normal_sum = np.stack(
+        [_bincount(lab, weights=area * g.normal[faces, c], minlength=n_labels) for c in range(3)], axis=1
+    )
     mean = normal_sum / np.maximum(np.linalg.norm(normal_sum, axis=1), 1e-300)[:, None]
     dot = (g.normal[faces] * mean[lab]).sum(axis=1)
     worst = np.full(n_labels, np.inf)
@@ -324,7 +344,9 @@ def _split(labels, faces, g: _FaceGeometry, limit, cos_half):
     np.minimum.at(c_lo, lab, g.centroid[faces])
     np.maximum.at(c_hi, lab, g.centroid[faces])
     axis = np.argmax(c_hi - c_lo, axis=1)
-    centre = np.stack([_bincount(lab, weights=area * g.centroid[faces, c], minlength=n_labels) for c in range(3)], axis=1)
+    centre = np.stack(
+        [_bincount(lab, weights=area * g.centroid[faces, c], minlength=n_labels) for c in range(3)], axis=1
+    )
     centre /= total[:, None]
     by_place = g.centroid[faces, axis[lab]] > centre[lab, axis[lab]]
     side[:] = np.where(spread[lab], by_normal, by_place)
@@ -332,8 +354,9 @@ def _split(labels, faces, g: _FaceGeometry, limit, cos_half):
     return side, bad
 
 
-def make_clustered_patches(scene: Scene, patch_size: float, cone_deg: float, crease_angle_deg: float, face_refinement=None,
-                           device="cpu"):
+def make_clustered_patches(
+    scene: Scene, patch_size: float, cone_deg: float, crease_angle_deg: float, face_refinement=None, device="cpu"
+):
     """(Patches, rho (n, 3), emission (n, 3)): neighbouring small faces clustered, the other faces patched by
     warprad.patches as before (in the same order); None where no cluster forms, for the caller to patch as before."""
     face_cluster, pairs, face_refinement = final_face_clusters(scene, patch_size, cone_deg, face_refinement, device)
@@ -343,7 +366,7 @@ def make_clustered_patches(scene: Scene, patch_size: float, cone_deg: float, cre
 
 
 def final_face_clusters(scene: Scene, patch_size: float, cone_deg: float, face_refinement=None, device="cpu"):
-    """(face clusters (F,), face pairs (E, 2), the refinement left for warprad.patches) of a bake at ``face_refinement``.
+    """(face clusters (F,), face pairs (E, 2), refinement left for warprad.patches) of a bake at ``face_refinement``.
 
     Refinement of a face that clusters unrefined divides its cluster size limits instead of cutting its
     triangles (a refined small face becomes a smaller cluster, down to a single face).
@@ -360,7 +383,11 @@ _last_clusters: dict = {}  # the last clustering per (patch size, cone, refineme
 
 
 def _cached_clusters(scene, patch_size, cone_deg, face_refinement, device):
-    key = (float(patch_size), float(cone_deg), None if face_refinement is None else np.asarray(face_refinement).tobytes())
+    key = (
+        float(patch_size),
+        float(cone_deg),
+        None if face_refinement is None else np.asarray(face_refinement).tobytes(),
+    )
     cached = _last_clusters.get(key)
     if cached is not None and cached[0]() is scene:
         return cached[1]
@@ -383,9 +410,13 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     in_cluster = face_cluster[scene.triangle_face] >= 0
     outside = np.flatnonzero(~in_cluster)
     if outside.size:
-        rest = replace(scene, triangles=scene.triangles[outside], triangle_face=scene.triangle_face[outside],
-                       triangle_uv=None if scene.triangle_uv is None else scene.triangle_uv[outside],
-                       triangle_normal=None if scene.triangle_normal is None else scene.triangle_normal[outside])
+        rest = replace(
+            scene,
+            triangles=scene.triangles[outside],
+            triangle_face=scene.triangle_face[outside],
+            triangle_uv=None if scene.triangle_uv is None else scene.triangle_uv[outside],
+            triangle_normal=None if scene.triangle_normal is None else scene.triangle_normal[outside],
+        )
         plain = make_patches(rest, patch_size, crease_angle_deg, face_refinement)
         plain.triangle = outside[plain.triangle]  # scene triangles, for UVs, normals and textures
         rho, emission = patch_materials(scene, plain)
@@ -407,22 +438,38 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     largest = tris[np.lexsort((-area, cluster))[starts]]  # stands in where a triangle is asked for
     seed_key = _seed_keys(scene, np.minimum.reduceat(tris, starts), np.zeros(n_clusters, dtype=np.int64))
     corners = len(plain.vertices) + np.arange(3 * n_clusters).reshape(-1, 3)
-    patches = Patches(np.concatenate([plain.vertices, scene.points[scene.triangles[largest]].reshape(-1, 3)]),
-                      np.concatenate([plain.corners, corners]), np.concatenate([plain.face, scene.triangle_face[largest]]),
-                      np.concatenate([plain.area, cluster_area]), np.concatenate([plain.normal, normal]),
-                      np.concatenate([plain.vertex_source_point, scene.triangles[largest].reshape(-1)]), patch_size,
-                      np.concatenate([plain.seed_key, seed_key]), twin=np.concatenate([plain.twin, np.full(n_clusters, -1)]),
-                      triangle=np.concatenate([plain.triangle, largest]),
-                      bary=np.concatenate([plain.bary, np.tile(np.eye(3), (n_clusters, 1, 1))]))
+    patches = Patches(
+        np.concatenate([plain.vertices, scene.points[scene.triangles[largest]].reshape(-1, 3)]),
+        np.concatenate([plain.corners, corners]),
+        np.concatenate([plain.face, scene.triangle_face[largest]]),
+        np.concatenate([plain.area, cluster_area]),
+        np.concatenate([plain.normal, normal]),
+        np.concatenate([plain.vertex_source_point, scene.triangles[largest].reshape(-1)]),
+        patch_size,
+        np.concatenate([plain.seed_key, seed_key]),
+        twin=np.concatenate([plain.twin, np.full(n_clusters, -1)]),
+        triangle=np.concatenate([plain.triangle, largest]),
+        bary=np.concatenate([plain.bary, np.tile(np.eye(3), (n_clusters, 1, 1))]),
+    )
     first_ray = len(plain.ray_triangles)
     patches.ray_triangles = np.concatenate([plain.ray_triangles, pos])
     patches.ray_first_patch = np.concatenate([plain.ray_first_patch, n_plain + cluster]).astype(np.int64)
-    patches.ray_subdivisions = np.concatenate([plain.ray_subdivisions, np.ones(len(tris), dtype=np.int64)]).astype(np.int64)
-    member_start = np.concatenate([np.zeros(n_plain + 1, dtype=np.int64), np.cumsum(np.bincount(cluster, minlength=n_clusters))])
+    patches.ray_subdivisions = np.concatenate([plain.ray_subdivisions, np.ones(len(tris), dtype=np.int64)]).astype(
+        np.int64
+    )
+    member_start = np.concatenate(
+        [np.zeros(n_plain + 1, dtype=np.int64), np.cumsum(np.bincount(cluster, minlength=n_clusters))]
+    )
     pairs = face_pairs[(face_cluster[face_pairs[:, 0]] >= 0) & (face_cluster[face_pairs[:, 1]] >= 0)]
     pairs = pairs[face_cluster[pairs[:, 0]] != face_cluster[pairs[:, 1]]]
-    patches.clusters = FaceClusters(np.where(face_cluster >= 0, n_plain + face_cluster, -1), member_start,
-                                    first_ray + np.arange(len(tris)), tris, pairs, n_plain)
+    patches.clusters = FaceClusters(
+        np.where(face_cluster >= 0, n_plain + face_cluster, -1),
+        member_start,
+        first_ray + np.arange(len(tris)),
+        tris,
+        pairs,
+        n_plain,
+    )
     cluster_rho, cluster_emission = _cluster_materials(scene, tris, cluster, area, cluster_area, largest)
     return patches, np.concatenate([rho, cluster_rho]), np.concatenate([emission, cluster_emission])
 
@@ -436,23 +483,48 @@ def _cluster_materials(scene, tris, cluster, area, cluster_area, largest):
     from .materials import patch_materials
 
     textured = np.isin(scene.triangle_face[tris], np.concatenate([faces for _, faces, _ in scene.textures]))
-    members = Patches(np.zeros((0, 3)), np.zeros((0, 3), np.int64), scene.triangle_face[tris[textured]], area[textured],
-                      np.zeros((0, 3)), np.zeros(0, np.int64), 0.0, np.zeros(0, np.uint32), triangle=tris[textured],
-                      bary=np.tile(np.eye(3), (int(textured.sum()), 1, 1)))
+    members = Patches(
+        np.zeros((0, 3)),
+        np.zeros((0, 3), np.int64),
+        scene.triangle_face[tris[textured]],
+        area[textured],
+        np.zeros((0, 3)),
+        np.zeros(0, np.int64),
+        0.0,
+        np.zeros(0, np.uint32),
+        triangle=tris[textured],
+        bary=np.tile(np.eye(3), (int(textured.sum()), 1, 1)),
+    )
     member_rho, member_emission = patch_materials(scene, members)
     k = cluster[textured]
     for target, values in ((rho, member_rho), (emission, member_emission)):
-        mean = np.stack([_bincount(k, weights=area[textured] * values[:, c], minlength=len(rho)) for c in range(3)], axis=1)
+        mean = np.stack(
+            [_bincount(k, weights=area[textured] * values[:, c], minlength=len(rho)) for c in range(3)], axis=1
+        )
         has = np.unique(k)
         target[has] = mean[has] / cluster_area[has, None]
     return rho, emission
 
 
 def _no_patches(patch_size) -> Patches:
-    p = Patches(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)),
-                np.zeros(0, np.int64), patch_size, np.zeros(0, np.uint32), twin=np.zeros(0, np.int64),
-                triangle=np.zeros(0, np.int64), bary=np.zeros((0, 3, 3)))
-    p.ray_triangles, p.ray_first_patch, p.ray_subdivisions = np.zeros((0, 3, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    p = Patches(
+        np.zeros((0, 3)),
+        np.zeros((0, 3), np.int64),
+        np.zeros(0, np.int64),
+        np.zeros(0),
+        np.zeros((0, 3)),
+        np.zeros(0, np.int64),
+        patch_size,
+        np.zeros(0, np.uint32),
+        twin=np.zeros(0, np.int64),
+        triangle=np.zeros(0, np.int64),
+        bary=np.zeros((0, 3, 3)),
+    )
+    p.ray_triangles, p.ray_first_patch, p.ray_subdivisions = (
+        np.zeros((0, 3, 3)),
+        np.zeros(0, np.int64),
+        np.zeros(0, np.int64),
+    )
     return p
 
 
@@ -479,16 +551,20 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
     k_face = cluster_of_face[faces]
     area = g.area[faces]
     cluster_area = _bincount(k_face, weights=area, minlength=n_clusters)
-    centre = np.stack([_bincount(k_face, weights=area * g.centroid[faces, c], minlength=n_clusters) for c in range(3)], axis=1)
+    centre = np.stack(
+        [_bincount(k_face, weights=area * g.centroid[faces, c], minlength=n_clusters) for c in range(3)], axis=1
+    )
     centre /= np.maximum(cluster_area, 1e-300)[:, None]
     b = np.asarray(values, dtype=np.float64)[first:]
     normal = patches.normal[first:]
     # Neighbouring clusters of one material, normals within the cone: both directions.
     ka, kb = cluster_of_face[fc.face_pairs[:, 0]], cluster_of_face[fc.face_pairs[:, 1]]
     a_face, b_face = fc.face_pairs[:, 0], fc.face_pairs[:, 1]
-    same = (np.all(scene.face_rho[a_face] == scene.face_rho[b_face], axis=1)
-            & np.all(scene.face_emission[a_face] == scene.face_emission[b_face], axis=1)
-            & ((normal[ka] * normal[kb]).sum(axis=1) >= math.cos(math.radians(cone_deg))))
+    same = (
+        np.all(scene.face_rho[a_face] == scene.face_rho[b_face], axis=1)
+        & np.all(scene.face_emission[a_face] == scene.face_emission[b_face], axis=1)
+        & ((normal[ka] * normal[kb]).sum(axis=1) >= math.cos(math.radians(cone_deg)))
+    )
     key = np.unique(np.concatenate([ka[same] * n_clusters + kb[same], kb[same] * n_clusters + ka[same]]))
     links = np.stack([key // n_clusters, key % n_clusters], axis=1)
     gradient = _gradients(links, centre, normal, b, n_clusters)
@@ -552,7 +628,9 @@ def _gradients(links, centre, normal, b, n_clusters):
     return np.linalg.solve(moment, rhs)
 
 
-def faces_to_refine(scene: Scene, patches: Patches, patch_b, patch_emission, level: float, threshold: float) -> np.ndarray:
+def faces_to_refine(
+    scene: Scene, patches: Patches, patch_b, patch_emission, level: float, threshold: float
+) -> np.ndarray:
     """(F,) bool: warprad.refine's rule on a clustered bake. A cluster is steep where its value differs
     by more than threshold x level from a neighbouring cluster's (sharing an edge) or from a patch
     with a vertex on one of its source points; the plain patches keep refine.faces_to_refine."""
@@ -564,7 +642,9 @@ def faces_to_refine(scene: Scene, patches: Patches, patch_b, patch_emission, lev
     subset = replace(patches, corners=patches.corners[plain], face=patches.face[plain], clusters=None)
     refine = plain_faces_to_refine(subset, patch_b[plain], patch_emission[plain], level, threshold, scene.face_count)
     fc = patches.clusters
-    value = np.where(np.any(patch_emission > 0, axis=1), np.nan, np.asarray(patch_b).max(axis=1))  # emitters: no gradient
+    value = np.where(
+        np.any(patch_emission > 0, axis=1), np.nan, np.asarray(patch_b).max(axis=1)
+    )  # emitters: no gradient
     steep = np.zeros(patches.count, dtype=bool)
     a, b = fc.face_patch[fc.face_pairs[:, 0]], fc.face_patch[fc.face_pairs[:, 1]]
     jump = np.abs(value[a] - value[b]) > threshold * level  # NaN (an emitter) compares False
@@ -579,8 +659,9 @@ def faces_to_refine(scene: Scene, patches: Patches, patch_b, patch_emission, lev
     owner = np.repeat(np.arange(patches.count), np.diff(fc.member_start))
     member_points = scene.triangles[fc.member_source_triangle]  # (M, 3)
     member_value = value[owner][:, None]
-    far = np.isfinite(member_value) & (np.maximum(highest[member_points] - member_value, member_value - lowest[member_points])
-                                       > threshold * level)
+    far = np.isfinite(member_value) & (
+        np.maximum(highest[member_points] - member_value, member_value - lowest[member_points]) > threshold * level
+    )
     steep[owner[far.any(axis=1)]] = True
     clustered = np.flatnonzero(fc.face_patch >= 0)
     refine[clustered] |= steep[fc.face_patch[clustered]]
@@ -594,8 +675,11 @@ def patch_face_shares(scene: Scene, patches: Patches):
     plain = plain_patches(patches)
     faces = np.flatnonzero(fc.face_patch >= 0)
     tri = np.flatnonzero(fc.face_patch[scene.triangle_face] >= 0)
-    face_area = _bincount(scene.triangle_face[tri], weights=_triangle_areas(scene.points[scene.triangles[tri]]),
-                          minlength=scene.face_count)
+    face_area = _bincount(
+        scene.triangle_face[tri],
+        weights=_triangle_areas(scene.points[scene.triangles[tri]]),
+        minlength=scene.face_count,
+    )
     owner = fc.face_patch[faces]
     rows = np.concatenate([plain, owner])
     cols = np.concatenate([patches.face[plain], faces])
@@ -625,10 +709,16 @@ def refined_elements(result) -> RefinedElements:
     tri = fc.member_source_triangle
     owner = np.repeat(np.arange(p.count), np.diff(fc.member_start))
     member_face = scene.triangle_face[tri]
-    noise = None if result.patch_noise is None else np.concatenate([result.patch_noise[plain], result.patch_noise[owner]])
+    noise = (
+        None if result.patch_noise is None else np.concatenate([result.patch_noise[plain], result.patch_noise[owner]])
+    )
     return RefinedElements(
-        np.concatenate([p.vertices, scene.points]), np.concatenate([p.corners[plain], len(p.vertices) + scene.triangles[tri]]),
+        np.concatenate([p.vertices, scene.points]),
+        np.concatenate([p.corners[plain], len(p.vertices) + scene.triangles[tri]]),
         np.concatenate([p.face[plain], member_face]),
-        np.concatenate([result.patch_radiosity[plain], result.face_radiosity[member_face]]), noise,
-        np.concatenate([result.vertex_radiosity, result.point_radiosity]), np.concatenate([p.triangle[plain], tri]),
-        np.concatenate([p.bary[plain], np.tile(np.eye(3), (len(tri), 1, 1))]))
+        np.concatenate([result.patch_radiosity[plain], result.face_radiosity[member_face]]),
+        noise,
+        np.concatenate([result.vertex_radiosity, result.point_radiosity]),
+        np.concatenate([p.triangle[plain], tri]),
+        np.concatenate([p.bary[plain], np.tile(np.eye(3), (len(tri), 1, 1))]),
+    )

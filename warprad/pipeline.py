@@ -65,8 +65,13 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     budget = preflight.memory_budget_bytes(settings.max_memory_gb)
 
     def memory_check(source, triangles):
-        preflight.check_stage_memory(source, triangles, settings.rays_per_patch, budget,
-                                     clustered=settings.cluster_cone_deg is not None and settings.form_factors != "analytic")
+        preflight.check_stage_memory(
+            source,
+            triangles,
+            settings.rays_per_patch,
+            budget,
+            clustered=settings.cluster_cone_deg is not None and settings.form_factors != "analytic",
+        )
 
     with timer.stage("read_usd"):
         scene = read_scene(stage_or_path, settings.time, settings.strict, memory_check, settings.max_texture_megapixels)
@@ -76,7 +81,9 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     preflight.check_float32_range(scene, RAY_OFFSET_REL)
     if not emits_light(scene):
         return _dark_result(scene, settings, patch_size, timer)
-    preflight.check_bake_memory(scene, settings, patch_size, budget, face_cluster=_face_clusters(scene, settings, patch_size))
+    preflight.check_bake_memory(
+        scene, settings, patch_size, budget, face_cluster=_face_clusters(scene, settings, patch_size)
+    )
     with timer.stage("kernel_load"):
         device = init_warp(settings.device)
         load_kernels(device)
@@ -85,8 +92,9 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         with timer.stage("refine_pilot"):
             refinement = _pilot_refinement(scene, settings, device, patch_size)
         if refinement is not None:
-            preflight.check_bake_memory(scene, settings, patch_size, budget, refinement,
-                                        _face_clusters(scene, settings, patch_size, refinement))
+            preflight.check_bake_memory(
+                scene, settings, patch_size, budget, refinement, _face_clusters(scene, settings, patch_size, refinement)
+            )
     solved = _solve(scene, settings, device, patch_size, refinement, timer, progress)
     result = _finish(solved, timer)
     result.summary["refined_faces"] = 0 if refinement is None else int((refinement > 1).sum())
@@ -109,23 +117,72 @@ def _dark_result(scene: Scene, settings: BakeSettings, patch_size: float, timer)
     the result holds no patches and no form factors, and the preview is black.
     """
     with timer.stage("dark"):
-        patches = Patches(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)),
-                          np.zeros(0, np.int64), patch_size, np.zeros(0, np.uint32), twin=np.zeros(0, np.int64),
-                          triangle=np.zeros(0, np.int64), bary=np.zeros((0, 3, 3)))
-        ff = FormFactors(np.zeros(1, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, np.float32),
-                         np.zeros(0, np.float32), settings.rays_per_patch, 0, covered=np.zeros(0, np.float32))
+        patches = Patches(
+            np.zeros((0, 3)),
+            np.zeros((0, 3), np.int64),
+            np.zeros(0, np.int64),
+            np.zeros(0),
+            np.zeros((0, 3)),
+            np.zeros(0, np.int64),
+            patch_size,
+            np.zeros(0, np.uint32),
+            twin=np.zeros(0, np.int64),
+            triangle=np.zeros(0, np.int64),
+            bary=np.zeros((0, 3, 3)),
+        )
+        ff = FormFactors(
+            np.zeros(1, np.int64),
+            np.zeros(0, np.int32),
+            np.zeros(0, np.float32),
+            np.zeros(0, np.float32),
+            np.zeros(0, np.float32),
+            settings.rays_per_patch,
+            0,
+            covered=np.zeros(0, np.float32),
+        )
         solution = SolveResult(np.zeros((0, 1)), 0, 0.0, 0.0, 0.0, settings.solver)
         faces, points = np.zeros((scene.face_count, 3)), np.zeros((len(scene.points), 3))
-        result = BakeResult(scene, patches, ff, solution, settings, np.zeros((0, 3)), faces, np.zeros((0, 3)), points, 1.0, None,
-                            patch_rho=np.zeros((0, 3)), patch_emission=np.zeros((0, 3)), patch_noise=np.zeros((0, 3)),
-                            face_noise=np.zeros((scene.face_count, 3)), timings_s=timer.timings_s)
-    energy = dict.fromkeys(("emitted", "external", "absorbed", "escaped", "blocked", "dropped", "relative_imbalance"), 0.0)
+        result = BakeResult(
+            scene,
+            patches,
+            ff,
+            solution,
+            settings,
+            np.zeros((0, 3)),
+            faces,
+            np.zeros((0, 3)),
+            points,
+            1.0,
+            None,
+            patch_rho=np.zeros((0, 3)),
+            patch_emission=np.zeros((0, 3)),
+            patch_noise=np.zeros((0, 3)),
+            face_noise=np.zeros((scene.face_count, 3)),
+            timings_s=timer.timings_s,
+        )
+    energy = dict.fromkeys(
+        ("emitted", "external", "absorbed", "escaped", "blocked", "dropped", "relative_imbalance"), 0.0
+    )
     result.summary = {
-        "meshes": len(scene.meshes), "faces": scene.face_count, "patches": 0, "patch_size": patch_size, "channels": 1,
-        "form_factor_links": 0, "rays_cast": 0, "solver": settings.solver, "solver_iterations": 0, "solver_relative_residual": 0.0,
-        "solver_relative_error_bound": 0.0, "face_noise_relative_median": 0.0, "face_noise_relative_max": 0.0,
-        "link_threshold_error_bound": 0.0, "analytic_rows": 0, "energy": energy, "display_scale": 1.0,
-        "warnings": len(scene.warnings), "refined_faces": 0,
+        "meshes": len(scene.meshes),
+        "faces": scene.face_count,
+        "patches": 0,
+        "patch_size": patch_size,
+        "channels": 1,
+        "form_factor_links": 0,
+        "rays_cast": 0,
+        "solver": settings.solver,
+        "solver_iterations": 0,
+        "solver_relative_residual": 0.0,
+        "solver_relative_error_bound": 0.0,
+        "face_noise_relative_median": 0.0,
+        "face_noise_relative_max": 0.0,
+        "link_threshold_error_bound": 0.0,
+        "analytic_rows": 0,
+        "energy": energy,
+        "display_scale": 1.0,
+        "warnings": len(scene.warnings),
+        "refined_faces": 0,
     }
     return result
 
@@ -137,17 +194,31 @@ def _pilot_refinement(scene, settings, device, patch_size):
     default), well above its noise, so it also stops at a 1e-3 residual, and
     it ends with its solve: no noise estimate, interpolation or summary.
     """
-    pilot_rays = max(settings.rays_per_patch // 8, min(settings.rays_per_patch, 32))  # fewer are too noisy to judge steps
-    pilot_settings = replace(settings, rays_per_patch=pilot_rays, tolerance=max(settings.tolerance, 1e-3), form_factors="rays",
-                             link_threshold=None)
+    pilot_rays = max(
+        settings.rays_per_patch // 8, min(settings.rays_per_patch, 32)
+    )  # fewer are too noisy to judge steps
+    pilot_settings = replace(
+        settings,
+        rays_per_patch=pilot_rays,
+        tolerance=max(settings.tolerance, 1e-3),
+        form_factors="rays",
+        link_threshold=None,
+    )
     pilot = _solve(scene, pilot_settings, device, patch_size, None, _Timer(), None)
     level = 1.0 / display_scale(pilot.patch_radiosity, pilot.patch_emission, pilot.patches.area)
     if pilot.patches.clusters is None:
-        refine = faces_to_refine(pilot.patches, pilot.patch_radiosity, pilot.patch_emission, level, settings.refine_threshold,
-                                 scene.face_count)
+        refine = faces_to_refine(
+            pilot.patches,
+            pilot.patch_radiosity,
+            pilot.patch_emission,
+            level,
+            settings.refine_threshold,
+            scene.face_count,
+        )
     else:
-        refine = clusters.faces_to_refine(scene, pilot.patches, pilot.patch_radiosity, pilot.patch_emission, level,
-                                          settings.refine_threshold)
+        refine = clusters.faces_to_refine(
+            scene, pilot.patches, pilot.patch_radiosity, pilot.patch_emission, level, settings.refine_threshold
+        )
     return np.where(refine, settings.refine_factor, 1) if refine.any() else None
 
 
@@ -178,7 +249,9 @@ def _solve(scene, settings, device, patch_size, refinement, timer, progress) -> 
         ray_scene = RayScene(patches, device)
     with timer.stage("form_factors"):
         report = (lambda f: progress("form factors", f)) if progress else None
-        plan = direct.plan_emitter_sampling(scene, patches, patch_emission, _light_samples(settings), settings.rays_per_patch, device)
+        plan = direct.plan_emitter_sampling(
+            scene, patches, patch_emission, _light_samples(settings), settings.rays_per_patch, device
+        )
         ff = compute_form_factors(ray_scene, patches, settings, plan.kernel_view if plan else None, report)
         if settings.form_factors == "analytic":
             from .viewfactors import analytic_rows  # compiled only when asked for
@@ -189,54 +262,100 @@ def _solve(scene, settings, device, patch_size, refinement, timer, progress) -> 
     with timer.stage("external_light"):
         external, sun_variance = sky.external_incident(scene, patches, ff, ray_scene, settings)
     with timer.stage("direct_light"):
-        solved_emission, incident, incident_variance, small = _solver_sources(plan, ff, ray_scene, patch_emission, external,
-                                                                              sun_variance, settings)
+        solved_emission, incident, incident_variance, small = _solver_sources(
+            plan, ff, ray_scene, patch_emission, external, sun_variance, settings
+        )
     with timer.stage("solve"):
         rho, emission, channels = _patch_channels(patch_rho, solved_emission, incident)
         solution = solve_radiosity(ff, rho, emission, settings, visible_area(patches, ff), scene.source_path)
         patch_b = np.broadcast_to(solution.radiosity, (patches.count, 3)).copy()
         if small is not None:
             patch_b += np.where(small[:, None], patch_emission, 0.0)
-    return _Solved(scene, settings, patches, ray_scene, ff, solution, patch_rho, patch_emission, patch_b, rho, channels,
-                   external, incident_variance)
+    return _Solved(
+        scene,
+        settings,
+        patches,
+        ray_scene,
+        ff,
+        solution,
+        patch_rho,
+        patch_emission,
+        patch_b,
+        rho,
+        channels,
+        external,
+        incident_variance,
+    )
 
 
 def _finish(s: _Solved, timer) -> BakeResult:
     """Sampling noise -> interpolation -> the result and its summary."""
     with timer.stage("noise"):
-        sigma = noise.patch_noise(s.form_factors, s.solution.radiosity, s.solver_rho, s.scene.dome_radiance, s.incident_variance,
-                                  s.ray_scene.device)
+        sigma = noise.patch_noise(
+            s.form_factors,
+            s.solution.radiosity,
+            s.solver_rho,
+            s.scene.dome_radiance,
+            s.incident_variance,
+            s.ray_scene.device,
+        )
         sigma = np.broadcast_to(sigma, (s.patches.count, 3)).copy()
         plain = clusters.plain_patches(s.patches)
-        face_sigma = noise.face_noise(s.patches.face[plain], s.patches.area[plain], s.form_factors.covered[plain], sigma[plain],
-                                      s.scene.face_count)
-        if s.patches.clusters is not None:  # a clustered face reads its cluster (a linear function of it and its neighbours)
+        face_sigma = noise.face_noise(
+            s.patches.face[plain],
+            s.patches.area[plain],
+            s.form_factors.covered[plain],
+            sigma[plain],
+            s.scene.face_count,
+        )
+        if (
+            s.patches.clusters is not None
+        ):  # a clustered face reads its cluster (a linear function of it and its neighbours)
             clustered_faces = np.flatnonzero(s.patches.clusters.face_patch >= 0)
             face_sigma[clustered_faces] = sigma[s.patches.clusters.face_patch[clustered_faces]]
     with timer.stage("interpolate"):
-        faces, vertices, points = _smooth_values(s.scene, s.patches, s.form_factors, s.patch_radiosity, s.patch_emission)
+        faces, vertices, points = _smooth_values(
+            s.scene, s.patches, s.form_factors, s.patch_radiosity, s.patch_emission
+        )
     result = BakeResult(
-        s.scene, s.patches, s.form_factors, s.solution, s.settings, s.patch_radiosity, faces, vertices, points,
-        display_scale(s.patch_radiosity, s.patch_emission, s.patches.area), s.ray_scene, external_incident=s.external_incident,
-        patch_rho=s.patch_rho, patch_emission=s.patch_emission, patch_noise=sigma, face_noise=face_sigma, timings_s=timer.timings_s,
+        s.scene,
+        s.patches,
+        s.form_factors,
+        s.solution,
+        s.settings,
+        s.patch_radiosity,
+        faces,
+        vertices,
+        points,
+        display_scale(s.patch_radiosity, s.patch_emission, s.patches.area),
+        s.ray_scene,
+        external_incident=s.external_incident,
+        patch_rho=s.patch_rho,
+        patch_emission=s.patch_emission,
+        patch_noise=sigma,
+        face_noise=face_sigma,
+        timings_s=timer.timings_s,
     )
     result.summary = summarize(result, s.channels)
     return result
 
 
 def _face_clusters(scene, settings, patch_size, refinement=None):
-    """(F,) cluster of each face for the bake at ``refinement`` (clusters.final_face_clusters), or None without clusters."""
+    """(F,) cluster of each face for the bake at ``refinement`` (clusters.final_face_clusters), or None."""
     if settings.cluster_cone_deg is None or settings.form_factors == "analytic":
         return None
-    face_cluster, _, _ = clusters.final_face_clusters(scene, patch_size, settings.cluster_cone_deg, refinement, settings.device)
+    face_cluster, _, _ = clusters.final_face_clusters(
+        scene, patch_size, settings.cluster_cone_deg, refinement, settings.device
+    )
     return face_cluster if (face_cluster >= 0).any() else None
 
 
 def _make_patches(scene, settings, patch_size, refinement):
     """(Patches, rho, emission): neighbouring small faces clustered (warprad.clusters), the rest by warprad.patches."""
     if settings.cluster_cone_deg is not None and settings.form_factors != "analytic":
-        made = clusters.make_clustered_patches(scene, patch_size, settings.cluster_cone_deg, settings.crease_angle_deg,
-                                               refinement, settings.device)
+        made = clusters.make_clustered_patches(
+            scene, patch_size, settings.cluster_cone_deg, settings.crease_angle_deg, refinement, settings.device
+        )
         if made is not None:
             return made
     patches = make_patches(scene, patch_size, settings.crease_angle_deg, refinement)
@@ -283,14 +402,20 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b):
     used = np.zeros(len(patches.vertices), dtype=bool)
     used[patches.corners[plain]] = True
     plain_points = source_point_values(np.where(used, patches.vertex_source_point, -1), vertices, len(scene.points))
-    plain_count = np.bincount(patches.vertex_source_point[used & (patches.vertex_source_point >= 0)], minlength=len(scene.points))
-    cluster_faces, cluster_points, weight = clusters.source_values(scene, patches, np.concatenate([mixed, patch_b], axis=1))
+    plain_count = np.bincount(
+        patches.vertex_source_point[used & (patches.vertex_source_point >= 0)], minlength=len(scene.points)
+    )
+    cluster_faces, cluster_points, weight = clusters.source_values(
+        scene, patches, np.concatenate([mixed, patch_b], axis=1)
+    )
     clustered = patches.clusters.face_patch >= 0
     faces[clustered] = cluster_faces[clustered, :3]
     # A point on both takes the mean of the plain vertices on it and the clusters' value, one vote each.
     near = weight > 0
     points = plain_points.copy()
-    points[near] = (plain_points[near] * plain_count[near, None] + cluster_points[near, 3:]) / (plain_count[near, None] + 1)
+    points[near] = (plain_points[near] * plain_count[near, None] + cluster_points[near, 3:]) / (
+        plain_count[near, None] + 1
+    )
     on_point = patches.vertex_source_point >= 0
     vertices[~used & on_point] = points[patches.vertex_source_point[~used & on_point]]
     return faces, vertices, points

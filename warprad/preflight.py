@@ -113,15 +113,17 @@ def check_stage_memory(source, triangles: int, rays_per_patch: int, budget_bytes
     needed = read_bytes(triangles) + (0.0 if clustered else bake_bytes(float(triangles), rays_per_patch))
     check_memory(
         source,
-        f"{triangles} triangles" + ("" if clustered else f" (one patch each at least, {rays_per_patch} rays per patch)"),
+        f"{triangles} triangles"
+        + ("" if clustered else f" (one patch each at least, {rays_per_patch} rays per patch)"),
         needed,
         budget_bytes,
         "bake a part of the stage (a smaller asset, a variant, a purpose) or use fewer --rays-per-patch",
     )
 
 
-def check_bake_memory(scene, settings, patch_size: float, budget_bytes: float | None, refinement=None,
-                      face_cluster=None) -> float:
+def check_bake_memory(
+    scene, settings, patch_size: float, budget_bytes: float | None, refinement=None, face_cluster=None
+) -> float:
     """Refuse a bake whose patches and links would not fit; returns the estimated patch count."""
     patches = patch_count(scene, patch_size, refinement, face_cluster)
     needed = bake_bytes(patches, settings.rays_per_patch)

@@ -136,7 +136,7 @@ def render_preview(result, resolution=512) -> np.ndarray:
 
 
 def _member_corner_values(result):
-    """Per ray triangle, for clusters' members: the point values at its corners, (3, m, 3) float32 (one dummy if none)."""
+    """Per ray triangle of a cluster: the point values at its corners, (3, m, 3) float32 (one dummy without clusters)."""
     c = result.patches.clusters
     if c is None:
         return np.zeros((3, 1, 3), np.float32)

@@ -117,8 +117,14 @@ class BakeSettings:
             _refuse("time", "must be a finite time code", self.time)
         if not (_is_real(self.crease_angle_deg) and 0 <= self.crease_angle_deg <= 180):
             _refuse("crease_angle_deg", "must be in [0, 180] degrees", self.crease_angle_deg)
-        if self.cluster_cone_deg is not None and not (_is_real(self.cluster_cone_deg) and 0 < self.cluster_cone_deg < 180):
-            _refuse("cluster_cone_deg", "must be in (0, 180) degrees, or None for one patch per source triangle", self.cluster_cone_deg)
+        if self.cluster_cone_deg is not None and not (
+            _is_real(self.cluster_cone_deg) and 0 < self.cluster_cone_deg < 180
+        ):
+            _refuse(
+                "cluster_cone_deg",
+                "must be in (0, 180) degrees, or None for one patch per source triangle",
+                self.cluster_cone_deg,
+            )
         if not isinstance(self.device, str) or not self.device:
             _refuse("device", "must name a Warp device, e.g. cpu or cuda:0", self.device)
         _positive(self, "max_memory_gb", optional=True)
@@ -130,9 +136,13 @@ class BakeSettings:
 
 
 # The command-line flag of each field whose flag is not the field's name.
-CLI_FLAGS = {"emitter_samples_per_patch": "--emitter-samples", "crease_angle_deg": "--crease-angle",
-             "coarse_correction": "--no-coarse-correction", "max_memory_gb": "--max-memory",
-             "cluster_cone_deg": "--cluster-cone"}
+CLI_FLAGS = {
+    "emitter_samples_per_patch": "--emitter-samples",
+    "crease_angle_deg": "--crease-angle",
+    "coarse_correction": "--no-coarse-correction",
+    "max_memory_gb": "--max-memory",
+    "cluster_cone_deg": "--cluster-cone",
+}
 
 
 def cli_flag(name: str) -> str:
@@ -171,4 +181,3 @@ def _one_of(settings, name, allowed):
     value = getattr(settings, name)
     if value not in allowed:
         _refuse(name, f"must be one of {', '.join(allowed)}", value)
-

@@ -197,21 +197,31 @@ def _write_refined_meshes(layer, result, display_scale):
 
 
 def _refined_elements(result):
-    """The triangles --refined-mesh writes: the patches, or with clusters their member triangles (clusters.refined_elements)."""
+    """The triangles --refined-mesh writes: the patches, clusters as their members (clusters.refined_elements)."""
     p = result.patches
     if p.clusters is not None:
         from .clusters import refined_elements
 
         return refined_elements(result)
-    return SimpleNamespace(vertices=p.vertices, corners=p.corners, face=p.face, radiosity=result.patch_radiosity,
-                           noise=result.patch_noise, vertex_values=result.vertex_radiosity, triangle=p.triangle, bary=p.bary)
+    return SimpleNamespace(
+        vertices=p.vertices,
+        corners=p.corners,
+        face=p.face,
+        radiosity=result.patch_radiosity,
+        noise=result.patch_noise,
+        vertex_values=result.vertex_radiosity,
+        triangle=p.triangle,
+        bary=p.bary,
+    )
 
 
 def _carry_corner_attributes(spec, result, elements, sel):
     """UVs and authored normals of the source, interpolated to the patch corners (faceVarying)."""
     scene = result.scene
-    for values, name, type_name in ((scene.triangle_uv, "primvars:st", Sdf.ValueTypeNames.TexCoord2fArray),
-                                    (scene.triangle_normal, "normals", Sdf.ValueTypeNames.Normal3fArray)):
+    for values, name, type_name in (
+        (scene.triangle_uv, "primvars:st", Sdf.ValueTypeNames.TexCoord2fArray),
+        (scene.triangle_normal, "normals", Sdf.ValueTypeNames.Normal3fArray),
+    ):
         if values is None:
             continue
         corners = corner_attribute(elements, values)[sel]
