@@ -183,7 +183,7 @@ def _face_data(scene: Scene, patch_size, device):
     buried = _buried(scene, geometry.centroid[faces], geometry.normal[faces], device)
     kind = np.unique(np.column_stack([_material_key(scene)[faces], buried]), axis=0, return_inverse=True)[1].reshape(-1)
     value = (faces, geometry, pairs, kind)
-    _last_face_data["value"] = (weakref.ref(scene), key, value)
+    _last_face_data["value"] = (weakref.ref(scene, _forget), key, value)
     return value
 
 
@@ -394,8 +394,15 @@ def _cached_clusters(scene, patch_size, cone_deg, face_refinement, device):
     result = cluster_faces(scene, patch_size, cone_deg, face_refinement, device)
     if len(_last_clusters) > 4:
         _last_clusters.clear()
-    _last_clusters[key] = (weakref.ref(scene), result)
+    _last_clusters[key] = (weakref.ref(scene, _forget), result)
     return result
+
+
+def _forget(scene_ref):
+    """Drop the caches' entries of a scene that is gone (their arrays are the size of its faces)."""
+    for cache in (_last_clusters, _last_face_data):
+        for key in [k for k, v in cache.items() if v[0] is scene_ref]:
+            del cache[key]
 
 
 def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, face_cluster, face_pairs):
