@@ -188,7 +188,7 @@ def _face_data(scene: Scene, patch_size, device):
 
 
 def _buried(scene: Scene, centroid, normal, device) -> np.ndarray:
-    """(len(centroid),) int64: 1 where a face centroid is buried (kernel buried_faces) among all the scene's triangles."""
+    """(len(centroid),) int64: 1 where a face centroid is buried (kernel buried_faces) among the scene's triangles."""
     if len(centroid) == 0:
         return np.zeros(0, dtype=np.int64)
     device = init_warp(device)
