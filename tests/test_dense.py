@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import author_stage, box_faces, grid_quads, read_primvar
+from pxr import UsdGeom
 
 import warprad
 from benchmarks.validation import MITSUBA_REFERENCE, rms_and_max
@@ -308,3 +309,49 @@ def test_face_form_factors_spread_a_cluster_over_its_faces(tmp_path):
     values, interpolation = read_primvar(tmp_path / "squares.radiosity.usda", "/WarpradRefined/World_Lower")
     assert interpolation == "uniform" and len(values) == 800  # 400 quads, 2 triangles each
     np.testing.assert_allclose(values.mean(axis=0), r.face_radiosity[:400].mean(axis=0), rtol=1e-6)
+
+
+def test_a_textured_cluster_reads_its_texture_averaged_over_its_members(tmp_path):
+    """A 20 x 20-quad floor textured black | white (u = x): each cluster's rho is the area mean of its
+    member triangles' texture means, the same numbers one patch per triangle gives, merged by area."""
+    from PIL import Image
+    from pxr import Sdf, Usd, UsdShade, Vt
+
+    pixels = np.zeros((4, 8, 3), dtype=np.uint8)
+    pixels[:, 4:] = 255
+    Image.fromarray(pixels).save(tmp_path / "albedo.png")
+    quads = grid_quads((0, 0, 0), (1, 0, 0), (0, 1, 0), 20, 20)
+    path = author_stage(tmp_path / "floor.usda", [{"name": "Floor", "faces": quads}])
+    stage = Usd.Stage.Open(str(path))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Floor"))
+    st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+    st.Set(Vt.Vec2fArray([(float(x), float(y)) for q in quads for x, y, _ in q]))
+    material = UsdShade.Material.Define(stage, "/World/Looks/Albedo")
+    surface = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Surface")
+    surface.CreateIdAttr("UsdPreviewSurface")
+    texture = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Texture")
+    texture.CreateIdAttr("UsdUVTexture")
+    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set("albedo.png")
+    reader = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/UV")
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
+    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(texture.ConnectableAPI(), "rgb")
+    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+    stage.Save()
+    scene = read_scene(path)
+    assert scene.textures
+    patches, rho, _ = _make_patches(scene, BakeSettings(), 0.3, None)
+    per_triangle = _make_patches(scene, BakeSettings(cluster_cone_deg=None), 0.3, None)
+    c = patches.clusters
+    assert c is not None and patches.count < 100
+    triangle_rho = per_triangle[1][np.argsort(per_triangle[0].triangle)]  # one patch per triangle, in scene order
+    area = per_triangle[0].area[np.argsort(per_triangle[0].triangle)]
+    owner = np.repeat(np.arange(patches.count), np.diff(c.member_start))
+    k = owner - c.first_cluster
+    member_area, member_rho = area[c.member_source_triangle], triangle_rho[c.member_source_triangle]
+    expected = np.stack([np.bincount(k, weights=member_area * member_rho[:, ch]) for ch in range(3)], axis=1)
+    expected /= np.bincount(k, weights=member_area)[:, None]
+    np.testing.assert_allclose(rho[c.first_cluster :], expected, rtol=1e-9, atol=1e-12)
+    assert rho[c.first_cluster :, 0].min() < 0.05 and rho[c.first_cluster :, 0].max() > 0.95  # the detail survives
