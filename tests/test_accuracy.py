@@ -141,7 +141,7 @@ def test_sphere_interior_small_light_by_multiple_importance_sampling(tmp_path):
     """
     stage, expected = _sphere_stage(tmp_path, 64, 32, 2)
     err, result = _face_errors(stage, expected)
-    assert result.form_factors.emitter_share is not None  # the cap is a small light: sampled
+    assert result.form_factors.emitter_hits is not None  # the cap is a small light: sampled
     ring = np.arange(err.size) // 64  # 0: the ring touching the cap
     rms, touching, far = np.sqrt(np.mean(err ** 2)), np.abs(err[ring == 0]).max(), np.abs(err[ring >= 4]).max()
     print(f"sphere, cap light: RMS {100 * rms:.3f} %, max {100 * touching:.3f} % next to it, {100 * far:.3f} % from 4 rings on")

@@ -64,6 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--export-form-factors", metavar="FILE.npz",
                    help="also write the sparse patch form factors, patch areas and patch -> face map (numpy .npz)")
     p.add_argument("--resolution", type=int, default=512, help="preview width in pixels")
+    p.add_argument("--cache", metavar="DIR",
+                   help="transport cache folder: a bake of the same geometry and ray settings only re-solves with the stage's "
+                   "current light and colour; otherwise it traces and stores what the rays found (docs/relight-cache.md)")
+    p.add_argument("--cache-max-gb", type=float, default=None,
+                   help="with --cache: remove the least recently used entries beyond this many GB (default: keep all)")
     p.add_argument("--device", default=d.device, help="Warp device for the kernels, e.g. cpu or cuda:0")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress or summary")
     p.add_argument("--precompile", action="store_true",
@@ -82,6 +87,8 @@ def _settings(args) -> BakeSettings:
             raise WarpradError(None, f"--{name.replace('_', '-')} must be >= 1")
     if args.emitter_samples is not None and args.emitter_samples < 0:
         raise WarpradError(None, "--emitter-samples must be >= 0")
+    if args.cache_max_gb is not None and not args.cache_max_gb > 0:
+        raise WarpradError(None, "--cache-max-gb must be > 0")
     if not 0 < args.sor_omega < 2:
         raise WarpradError(None, "--sor-omega must be in (0, 2)")
     return BakeSettings(
@@ -165,7 +172,7 @@ def _run(args) -> int:
     if args.export_form_factors:
         check_output_path(args.export_form_factors, stage if stage.exists() else None)
     progress = None if args.quiet else _Progress(sys.stderr)
-    result = bake(stage, settings, progress=progress)
+    result = bake(stage, settings, progress=progress, cache=args.cache, cache_max_gb=args.cache_max_gb)
     for warning in result.scene.warnings:
         print(f"warprad: warning: {stage}: {warning}", file=sys.stderr)
     result.write(output, preview, refined_mesh=args.refined_mesh, resolution=args.resolution)

@@ -19,6 +19,14 @@ would still mix in the hemisphere rays' noise there. The solve is then only for 
 rest: B = E_small + B', B' = E_other + rho (D + H_ext + F B'). Large emitters
 (a glowing wall, the furnace) are sampled well by the hemisphere rays and
 keep them.
+
+The estimate is kept linear in the emitters' radiance: every sample's weight
+per unit radiance (``sampling.mis_coefficient``) is summed per receiving patch
+and *emitter group* (patches whose radiance is always equal: a UsdLux light, one
+untextured face, else one patch), so D_i = sum_g C_ig E_g, and so is its
+variance from sums of squared weights. The sampling itself (which emitter a
+sample picks, the MIS weights) depends on the emitters' relative power
+(area x brightest channel), fixed by ``plan_emitter_sampling``.
 """
 
 from dataclasses import dataclass
@@ -26,9 +34,9 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .formfactors import RAYS_PER_LAUNCH, FormFactors, PatchGeometry, RayScene
+from .formfactors import RAYS_PER_LAUNCH, EmitterHits, FormFactors, PatchGeometry, RayScene
 from .noise import variance_of_mean
-from .sampling import SAMPLERS, SampledEmitters, mis_direct, point_on_triangle, rotated_sample, sequence_rotation
+from .sampling import SAMPLERS, SampledEmitters, mis_coefficient, point_on_triangle, rotated_sample, sequence_rotation
 from .warp_setup import FORWARD_ONLY, over_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
@@ -45,23 +53,24 @@ def sample_emitters(
     seed: int,
     sampler: int,
     first: int,
-    direct: wp.array(dtype=wp.vec3),
-    direct_square: wp.array(dtype=wp.vec3),
+    sample_patch: wp.array(dtype=wp.int32),
+    sample_coefficient: wp.array(dtype=float),
 ):
+    """Per shadow sample (row-major, light_samples per patch): the emitter patch met (-1: none)
+    and its MIS weight per unit radiance (sampling.mis_coefficient)."""
     local = wp.tid()
     i = first + local
     n = geo.normals[i]
-    total = wp.vec3(0.0)
-    square = wp.vec3(0.0)
+    samples = int(em.light_samples)
+    for s_index in range(samples):
+        sample_patch[local * samples + s_index] = -1
     if wp.length_sq(n) == 0.0:
-        direct[local] = total
-        direct_square[local] = square
         return
     count = emitters.shape[0]
     stream = seed + 104729  # this kernel's own sample stream
     r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
-    for s_index in range(int(em.light_samples)):
-        u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], s_index, int(em.light_samples))
+    for s_index in range(samples):
+        u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], s_index, samples)
         x = point_on_triangle(geo.corner0[i], geo.corner1[i], geo.corner2[i], u[0], u[1])
         # pick an emitter patch by power (binary search in the CDF)
         u3 = u[2]
@@ -91,21 +100,41 @@ def sample_emitters(
         start = x + n * geo.ray_offset
         if wp.mesh_query_ray_anyhit(geo.mesh, start, d, dist * (1.0 - 1.0e-4) - geo.ray_offset):
             continue
-        sample = mis_direct(em, j, cos_i, cos_j, r2_len, True)
-        total += sample
-        square += wp.cw_mul(sample, sample)
-    direct[local] = total
-    direct_square[local] = square
+        sample_patch[local * samples + s_index] = j
+        sample_coefficient[local * samples + s_index] = mis_coefficient(em, j, cos_i, cos_j, r2_len, True)
 
 
 @dataclass
 class EmitterSampling:
-    """The small emitters and the probability of each being sampled."""
+    """The small emitters, the probability of each being sampled and the groups their radiance comes in."""
 
     small: np.ndarray  # (n,) bool: patches whose emission is sampled
     emitters: np.ndarray  # (m,) int32 their indices
     probability: np.ndarray  # (m,) float64, by power
     kernel_view: SampledEmitters
+    group: np.ndarray  # (n,) int32 the emitter group of each sampled patch, -1 elsewhere
+    group_count: int
+    area_pdf: np.ndarray  # (n,) float32 what kernel_view.area_pdf holds
+    cdf: np.ndarray  # (m,) float32 the emitters' cumulative probability, as the kernel searches it
+
+
+@dataclass
+class DirectCoefficients:
+    """D_i = sum_g C_ig E_g in CSR over receiving patches i and emitter groups g (C dimensionless).
+
+    Per (i, g), the sums over the MIS samples of each strategy of their weight
+    per unit radiance and of its square: what the direct light and its
+    variance are made of whatever the groups' radiance.
+    """
+
+    indptr: np.ndarray  # (n + 1,) int64
+    group: np.ndarray  # (k,) int32
+    light: np.ndarray  # (k,) float64 emitter samples: sum of weights
+    light_square: np.ndarray  # (k,) float64 sum of squared weights
+    hemisphere: np.ndarray  # (k,) float64 hemisphere rays: sum of weights
+    hemisphere_square: np.ndarray  # (k,) float64
+    light_samples: int
+    hemisphere_rays: int
 
 
 def small_emitter_patches(scene, patches, patch_emission) -> np.ndarray:
@@ -113,6 +142,29 @@ def small_emitter_patches(scene, patches, patch_emission) -> np.ndarray:
     face_area = np.bincount(patches.face, weights=patches.area, minlength=scene.face_count)
     small_face = face_area < SMALL_EMITTER_FRACTION * patches.area.sum()
     return np.any(patch_emission > 0, axis=1) & small_face[patches.face] & (patches.area > 0)
+
+
+def emitter_groups(scene, patches, small) -> tuple[np.ndarray, int]:
+    """((n,) group per sampled patch, -1 elsewhere; group count): patches whose radiance is always equal.
+
+    A UsdLux light's faces share one radiance, an untextured face has one; a
+    patch of a face with an emission texture is a group of its own.
+    """
+    owner = np.full(scene.face_count, -1, dtype=np.int64)  # a light's faces: the light's first face
+    for mesh in scene.meshes:
+        if mesh.output == "light":
+            owner[mesh.first_face:mesh.first_face + mesh.face_count] = mesh.first_face
+    textured = np.zeros(scene.face_count, dtype=bool)
+    for kind, faces, _ in scene.textures:
+        if kind == "emission":
+            textured[faces] = True
+    sampled = np.flatnonzero(small)
+    face = patches.face[sampled]
+    identity = np.where(textured[face], scene.face_count + sampled, np.where(owner[face] >= 0, owner[face], face))
+    _, group = np.unique(identity, return_inverse=True)
+    groups = np.full(patches.count, -1, dtype=np.int32)
+    groups[sampled] = group
+    return groups, int(group.max()) + 1 if group.size else 0
 
 
 def plan_emitter_sampling(scene, patches, patch_emission, light_samples: int, rays_per_patch: int, device) -> EmitterSampling | None:
@@ -126,38 +178,83 @@ def plan_emitter_sampling(scene, patches, patch_emission, light_samples: int, ra
     area_pdf = np.zeros(patches.count)
     area_pdf[emitters] = probability / patches.area[emitters]
     em = SampledEmitters()
-    em.area_pdf = wp.array(area_pdf.astype(np.float32), dtype=float, device=device)
-    em.emission = wp.array(np.where(small[:, None], patch_emission, 0).astype(np.float32), dtype=wp.vec3, device=device)
+    area_pdf = area_pdf.astype(np.float32)
+    em.area_pdf = wp.array(area_pdf, dtype=float, device=device)
     em.light_samples, em.hemisphere_rays = float(light_samples), float(rays_per_patch)
-    return EmitterSampling(small, emitters.astype(np.int32), probability, em)
+    group, group_count = emitter_groups(scene, patches, small)
+    return EmitterSampling(small, emitters.astype(np.int32), probability, em, group, group_count, area_pdf,
+                           np.cumsum(probability).astype(np.float32))
 
 
-def direct_incident(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, seed: int, sampler: str = "sobol"):
+def group_radiance(plan_group, group_count: int, patch_emission) -> np.ndarray:
+    """(G, 3) each emitter group's radiance (its patches all have the same)."""
+    radiance = np.zeros((group_count, 3))
+    sampled = np.flatnonzero(plan_group >= 0)
+    radiance[plan_group[sampled]] = patch_emission[sampled]
+    return radiance
+
+
+def direct_coefficients(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, seed: int,
+                        sampler: str = "sobol") -> DirectCoefficients:
+    """The MIS samples of both strategies summed per receiving patch and emitter group: shadow rays to
+    points sampled on the emitters (cast here), and the form-factor pass's hemisphere rays that met them."""
+    dev = ray_scene.device
+    emitters = wp.array(plan.emitters, device=dev)
+    cdf = wp.array(plan.cdf, device=dev)
+    samples = int(plan.kernel_view.light_samples)
+    groups = plan.group_count
+
+    def sample(lo, hi):
+        patch = wp.empty((hi - lo) * samples, dtype=wp.int32, device=dev)
+        coefficient = wp.zeros((hi - lo) * samples, dtype=float, device=dev)
+        inputs = [ray_scene.geometry, plan.kernel_view, emitters, cdf, int(seed), SAMPLERS.index(sampler), lo]
+        wp.launch(sample_emitters, dim=hi - lo, inputs=inputs, outputs=[patch, coefficient], device=dev)
+        patch, coefficient = patch.numpy(), coefficient.numpy()
+        met = np.flatnonzero(patch >= 0)
+        return _per_group(lo + met // samples, plan.group[patch[met]], coefficient[met].astype(np.float64), groups)
+
+    rows = max(1, RAYS_PER_LAUNCH // max(1, samples))
+    parts = over_row_ranges(dev, __name__, ff.count, rows, sample)
+    light = [np.concatenate([p[k] for p in parts]) for k in range(4)]
+    hits = ff.emitter_hits if ff.emitter_hits is not None else EmitterHits(np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32))
+    hemisphere = _per_group(hits.row, plan.group[hits.patch], hits.coefficient.astype(np.float64), groups)
+    key = np.concatenate([light[0], hemisphere[0]])
+    unique, slot = np.unique(key, return_inverse=True)
+    sums = np.zeros((4, unique.size))
+    sums[0, slot[:light[0].size]], sums[1, slot[:light[0].size]] = light[2], light[3]
+    sums[2, slot[light[0].size:]], sums[3, slot[light[0].size:]] = hemisphere[2], hemisphere[3]
+    row = unique // max(groups, 1)
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=ff.count))]).astype(np.int64)
+    return DirectCoefficients(indptr, (unique % max(groups, 1)).astype(np.int32), *sums, samples, int(plan.kernel_view.hemisphere_rays))
+
+
+def _per_group(row, group, coefficient, groups: int):
+    """(key = row x groups + group, sorted and unique; row; sum of coefficients; sum of squares) of the samples."""
+    key = row.astype(np.int64) * max(groups, 1) + group
+    unique, slot = np.unique(key, return_inverse=True)
+    return (unique, unique // max(groups, 1), np.bincount(slot, weights=coefficient, minlength=unique.size),
+            np.bincount(slot, weights=coefficient * coefficient, minlength=unique.size))
+
+
+def direct_incident(coefficients: DirectCoefficients, radiance, covered):
     """((n, 3) direct incident radiance D from the small emitters, both MIS strategies, per visible area;
-    (n, 3) the variance of its estimate, radiance^2).
+    (n, 3) the variance of its estimate, radiance^2), for the emitter groups' (G, 3) ``radiance``.
 
     Each strategy's estimate is a sum of n independent samples Y: n^2 times the
     variance of their mean (noise.variance_of_mean).
     """
-    dev = ray_scene.device
-    emitters = wp.array(plan.emitters, device=dev)
-    cdf = wp.array(np.cumsum(plan.probability).astype(np.float32), device=dev)
-
-    def sample(lo, hi):
-        direct, square = wp.zeros(hi - lo, dtype=wp.vec3, device=dev), wp.zeros(hi - lo, dtype=wp.vec3, device=dev)
-        inputs = [ray_scene.geometry, plan.kernel_view, emitters, cdf, int(seed), SAMPLERS.index(sampler), lo]
-        wp.launch(sample_emitters, dim=hi - lo, inputs=inputs, outputs=[direct, square], device=dev)
-        return direct.numpy(), square.numpy()
-
-    rows = max(1, RAYS_PER_LAUNCH // max(1, int(plan.kernel_view.light_samples)))
-    parts = over_row_ranges(dev, __name__, ff.count, rows, sample)
-    light, light_square = (np.concatenate([p[k] for p in parts]).astype(np.float64) for k in range(2))
-    variance = (_sum_variance(light, light_square, plan.kernel_view.light_samples)
-                + _sum_variance(ff.emitter_share, ff.emitter_share_square, plan.kernel_view.hemisphere_rays))
+    c = coefficients
+    n = len(c.indptr) - 1
+    row = np.repeat(np.arange(n), np.diff(c.indptr))
+    e = np.asarray(radiance, dtype=np.float64)[c.group]
+    per_row = lambda weights: np.stack([np.bincount(row, weights=weights[:, k], minlength=n) for k in range(3)], axis=1)  # noqa: E731
+    light, light_square = per_row(c.light[:, None] * e), per_row(c.light_square[:, None] * e * e)
+    share, share_square = per_row(c.hemisphere[:, None] * e), per_row(c.hemisphere_square[:, None] * e * e)
+    variance = _sum_variance(light, light_square, c.light_samples) + _sum_variance(share, share_square, c.hemisphere_rays)
     # Buried points' rays all meet back faces: rescale to the visible part, as F is.
-    visible = 1.0 - ff.covered.astype(np.float64) if ff.covered is not None else np.ones(ff.count)
+    visible = 1.0 - covered.astype(np.float64) if covered is not None else np.ones(n)
     seen, part = (visible > 0)[:, None], np.maximum(visible, 1e-12)[:, None]
-    return (light + ff.emitter_share) / part * seen, variance / part**2 * seen
+    return (light + share) / part * seen, variance / part**2 * seen
 
 
 def _sum_variance(total, square, samples):

@@ -23,7 +23,9 @@ escaped; neither is stored. Storage is CSR: only pairs that exchanged a ray.
 
 When warprad.direct samples small emitters, the same hemisphere rays also
 give their multiple-importance-sampling share of the direct light (see
-``sampling.mis_direct``), so the hemisphere half of that estimate costs no extra rays.
+``sampling.mis_coefficient``), so the hemisphere half of that estimate costs no
+extra rays. Each such ray's coefficient is kept (``EmitterHits``) without the
+emitter's radiance, so the estimate stays linear in it.
 """
 
 from dataclasses import dataclass, replace
@@ -33,7 +35,7 @@ import numpy as np
 import warp as wp
 
 from .patches import Patches, ray_surface
-from .sampling import SAMPLERS, SampledEmitters, cosine_direction, mis_direct, no_sampled_emitters, patch_sample, point_on_triangle
+from .sampling import SAMPLERS, SampledEmitters, cosine_direction, mis_coefficient, no_sampled_emitters, patch_sample, point_on_triangle
 from .warp_setup import FORWARD_ONLY, init_warp, iter_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
@@ -54,6 +56,14 @@ BVH_LEAF_SIZE = 4
 ROW_SUM_BLOCK_LINKS = 1 << 20  # links per block of FormFactors.row_sums: an 8 MB float64 temporary
 
 
+class EmitterHits(NamedTuple):
+    """The hemisphere rays that met a sampled emitter patch: one entry per ray, in row order."""
+
+    row: np.ndarray  # (h,) int64 the patch that cast the ray
+    patch: np.ndarray  # (h,) int32 the emitter patch it met
+    coefficient: np.ndarray  # (h,) float32 its MIS share of direct light per unit emitter radiance (mis_coefficient)
+
+
 @dataclass
 class FormFactors:
     """Sparse F in CSR: row i holds F_ij for the patches j that patch i sees."""
@@ -69,11 +79,9 @@ class FormFactors:
     # back faces, as do normal and tilted probes): F, escaped and blocked are per
     # ray from the visible part, which is what other patches see.
     covered: np.ndarray | None = None  # (n,) float32
-    # Sum over each patch's hemisphere rays of their MIS-weighted direct radiance
-    # from sampled emitters (see mis_direct), and of its square (for the sampling
-    # noise, warprad.noise); None when no emitter is sampled.
-    emitter_share: np.ndarray | None = None  # (n, 3) float64, in the units of E (radiance)
-    emitter_share_square: np.ndarray | None = None  # (n, 3) float64, radiance^2
+    # The hemisphere rays' MIS shares of direct light from sampled emitters
+    # (warprad.direct sums them per emitter); None when no emitter is sampled.
+    emitter_hits: EmitterHits | None = None
     # Row mass of the links dropped below a link threshold (drop_small_links); None if none.
     dropped: np.ndarray | None = None  # (n,) float64
     # Rows given their analytic (contour-integral) values by warprad.viewfactors; None if none.
@@ -175,8 +183,7 @@ def cast_patch_rays(
     sampler: int,
     emitters: SampledEmitters,
     hit_patch: wp.array(dtype=wp.int32),
-    emitter_share: wp.array(dtype=wp.vec3),
-    emitter_share_square: wp.array(dtype=wp.vec3),
+    emitter_coefficient: wp.array(dtype=float),
 ):
     """``sampler``: the position of a name in sampling.SAMPLERS."""
     tid = wp.tid()
@@ -211,9 +218,8 @@ def cast_patch_rays(
         hit = RAY_COVERED
     if hit >= 0 and emitters.light_samples > 0.0:
         if emitters.area_pdf[hit] > 0.0:
-            share = mis_direct(emitters, hit, wp.dot(d, n), -wp.dot(d, geo.normals[hit]), distance * distance, False)
-            wp.atomic_add(emitter_share, local, share)  # one launch per output array: safe on CPU threads
-            wp.atomic_add(emitter_share_square, local, wp.cw_mul(share, share))
+            emitter_coefficient[tid] = mis_coefficient(emitters, hit, wp.dot(d, n), -wp.dot(d, geo.normals[hit]), distance * distance,
+                                                       False)
     hit_patch[tid] = hit
 
 
@@ -322,9 +328,9 @@ def compute_form_factors(patches: Patches, rays_per_patch: int, seed: int = 0, d
             progress(done[0] / n)
         return result
 
-    ff, share, square = _assemble(iter_row_ranges(scene.device, __name__, n, max(1, RAYS_PER_LAUNCH // rays_per_patch), run), n, rays_per_patch)
-    if emitters.light_samples > 0:
-        ff.emitter_share, ff.emitter_share_square = share.astype(np.float64), square.astype(np.float64)
+    ff = _assemble(iter_row_ranges(scene.device, __name__, n, max(1, RAYS_PER_LAUNCH // rays_per_patch), run), n, rays_per_patch)
+    if emitters.light_samples <= 0:
+        ff.emitter_hits = None
     return ff
 
 
@@ -337,23 +343,25 @@ class RangeRays(NamedTuple):
     escaped: np.ndarray
     blocked: np.ndarray
     covered: np.ndarray
-    emitter_share: np.ndarray
-    emitter_share_square: np.ndarray
+    emitter_row: np.ndarray  # rays that met a sampled emitter: their row (global), the emitter patch, the MIS coefficient
+    emitter_patch: np.ndarray
+    emitter_coefficient: np.ndarray
 
 
 def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emitters) -> RangeRays:
     lo, hi = bounds
     hits = wp.empty((hi - lo) * rays_per_patch, dtype=wp.int32, device=scene.device)
-    share = wp.zeros(hi - lo, dtype=wp.vec3, device=scene.device)
-    square = wp.zeros(hi - lo, dtype=wp.vec3, device=scene.device)
+    coefficient = wp.zeros(hits.shape[0], dtype=float, device=scene.device)
     wp.launch(
         cast_patch_rays,
         dim=hits.shape[0],
         inputs=[scene.geometry, lo, rays_per_patch, seed, sampler, emitters],
-        outputs=[hits, share, square],
+        outputs=[hits, coefficient],
         device=scene.device,
     )
     hits = hits.numpy().reshape(hi - lo, rays_per_patch)
+    coefficient = coefficient.numpy()
+    met = np.flatnonzero(coefficient > 0)
     covered = (hits == RAY_COVERED).sum(axis=1)
     uncovered = np.maximum(rays_per_patch - covered, 1)  # rays from the patch's visible part
     escaped = (hits == RAY_ESCAPED).sum(axis=1) / uncovered
@@ -370,11 +378,12 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emi
     cols = ordered.reshape(-1)[flat]
     values = (counts / uncovered[row]).astype(np.float32)
     links_per_row = np.bincount(row, minlength=hi - lo)
-    return RangeRays(links_per_row, cols, values, escaped, blocked, covered / rays_per_patch, share.numpy(), square.numpy())
+    return RangeRays(links_per_row, cols, values, escaped, blocked, covered / rays_per_patch, lo + met // rays_per_patch,
+                     hits.reshape(-1)[met], coefficient[met])
 
 
-def _assemble(parts, n, rays_per_patch):
-    """(FormFactors, emitter share (n, 3), its square (n, 3)) from the ranges' outputs, each range's links
+def _assemble(parts, n, rays_per_patch) -> FormFactors:
+    """FormFactors (with the rays' emitter hits) from the ranges' outputs, each range's links
     copied into place as it arrives and then freed.
 
     The link arrays are reserved at one link per ray, the most there can be, and
@@ -383,7 +392,7 @@ def _assemble(parts, n, rays_per_patch):
     concatenation's 240 MB at 30 M links took 2.3 s, with the cores idle.
     """
     indices, values = np.empty(n * rays_per_patch, dtype=np.int32), np.empty(n * rays_per_patch, dtype=np.float32)
-    per_row = {field: [] for field in ("links_per_row", "escaped", "blocked", "covered", "emitter_share", "emitter_share_square")}
+    per_row = {field: [] for field in ("links_per_row", "escaped", "blocked", "covered", "emitter_row", "emitter_patch", "emitter_coefficient")}
     nnz = 0
     for part in parts:
         links = len(part.columns)
@@ -401,5 +410,6 @@ def _assemble(parts, n, rays_per_patch):
         rays_per_patch=rays_per_patch,
         rays_cast=n * rays_per_patch,
         covered=join("covered", np.float32),
+        emitter_hits=EmitterHits(join("emitter_row", np.int64), join("emitter_patch", np.int32), join("emitter_coefficient", np.float32)),
     )
-    return ff, join("emitter_share", np.float32).reshape(-1, 3), join("emitter_share_square", np.float32).reshape(-1, 3)
+    return ff

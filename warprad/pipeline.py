@@ -22,6 +22,7 @@ from .refine import faces_to_refine
 from .scene import Scene
 from .settings import SAMPLERS, BakeSettings
 from .solver import SolveResult, solve_radiosity
+from .transport_cache import Transport
 from .usd_in import MAX_RHO, read_scene
 from .usd_textures import patch_means
 from .warp_setup import init_warp
@@ -130,11 +131,16 @@ def load_kernels(device, analytic: bool = False):
     wp.force_load(device=device, modules=[wp.get_module(m.__name__) for m in modules], max_workers=os.cpu_count() or 1)
 
 
-def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **overrides) -> BakeResult:
+def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, cache=None, cache_max_gb: float | None = None,
+         **overrides) -> BakeResult:
     """Bake radiosity for a USD stage (a ``Usd.Stage`` or a file path).
 
     ``settings`` (or keyword overrides of :class:`BakeSettings` fields) sets the
     quality knobs; ``progress(stage_name, fraction)`` is called on long stages.
+    ``cache``: a folder of traced transport (warprad.transport_cache): when it holds
+    this geometry and these ray settings, the bake only re-solves with the stage's
+    current light and colour; otherwise it traces and stores what the rays found
+    (``cache_max_gb``: prune the folder's oldest entries beyond this size).
     """
     settings = replace(settings or BakeSettings(), **overrides)
     timer = _Timer()
@@ -150,12 +156,26 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
         raise WarpradError(scene.source_path, f"unknown form-factor method '{settings.form_factors}' (choose from rays, analytic)")
     if settings.sampler not in SAMPLERS:
         raise WarpradError(scene.source_path, f"unknown sampler '{settings.sampler}' (choose from {', '.join(SAMPLERS)})")
+    # --- transport cache hook (warprad.transport_cache) ---
+    store = None
+    if cache is not None:
+        from .transport_cache import TransportCache
+
+        store = TransportCache(cache, cache_max_gb)
+        with timer.stage("cache_lookup"):
+            hit = store.lookup(scene, settings, patch_size)
+        if hit is not None:
+            return store.relight(hit, scene, settings, device, timer)
+    # --- end of the hook ---
     refinement = None
     if settings.refine_threshold:
         with timer.stage("refine_pilot"):
             refinement = _pilot_refinement(scene, settings, device, patch_size)
-    result = _bake_patches(scene, settings, device, patch_size, refinement, timer, progress)
+    result, transport = _bake_patches(scene, settings, device, patch_size, refinement, timer, progress)
     result.summary["refined_faces"] = 0 if refinement is None else int((refinement > 1).sum())
+    if store is not None:  # the cache hook again: keep what the rays found
+        with timer.stage("cache_store"):
+            store.store(transport, scene, settings, patch_size, result)
     return result
 
 
@@ -168,13 +188,13 @@ def _pilot_refinement(scene, settings, device, patch_size):
     pilot_rays = max(settings.rays_per_patch // 8, min(settings.rays_per_patch, 32))  # fewer are too noisy to judge steps
     pilot_settings = replace(settings, rays_per_patch=pilot_rays, tolerance=max(settings.tolerance, 1e-3), form_factors="rays",
                              link_threshold=None)
-    pilot = _bake_patches(scene, pilot_settings, device, patch_size, None, _Timer(), None)
+    pilot, _ = _bake_patches(scene, pilot_settings, device, patch_size, None, _Timer(), None)
     refine = faces_to_refine(pilot.patches, pilot.patch_radiosity, pilot.patch_emission, 1.0 / pilot.display_scale,
                              settings.refine_threshold, scene.face_count)
     return np.where(refine, settings.refine_factor, 1) if refine.any() else None
 
 
-def _bake_patches(scene, settings, device, patch_size, refinement, timer, progress) -> BakeResult:
+def _bake_patches(scene, settings, device, patch_size, refinement, timer, progress) -> tuple[BakeResult, Transport]:
     """Patches -> form factors -> light -> solve -> interpolation, timed stage by stage."""
     with timer.stage("patches"):
         patches = make_patches(scene, patch_size, settings.crease_angle_deg, refinement)
@@ -193,19 +213,31 @@ def _bake_patches(scene, settings, device, patch_size, refinement, timer, progre
         if settings.link_threshold:
             ff = drop_small_links(ff, settings.link_threshold)
     with timer.stage("external_light"):
-        external, sun_variance = sky.external_incident(scene, patches, ff, ray_scene, settings.sun_rays_per_patch, settings.seed,
-                                                       settings.sampler)
+        exposures = sky.sun_exposures(scene, ray_scene, settings.sun_rays_per_patch, settings.seed, settings.sampler)
     with timer.stage("direct_light"):
-        solved_emission, incident, incident_variance, small = _solver_sources(plan, ff, ray_scene, patch_emission, external,
-                                                                              sun_variance, settings)
+        coefficients = direct.direct_coefficients(plan, ff, ray_scene, settings.seed, settings.sampler) if plan else None
+    transport = Transport(patches, ff, plan, coefficients, exposures, refinement)
+    return shade(scene, settings, transport, ray_scene, patch_rho, patch_emission, timer), transport
+
+
+def shade(scene, settings, transport: Transport, ray_scene, patch_rho, patch_emission, timer) -> BakeResult:
+    """What the rays found (``transport``) lit and coloured: light from outside and from small emitters,
+    the solve, its noise and the interpolated values. A full bake and a cache hit both end here."""
+    patches, ff, plan = transport.patches, transport.form_factors, transport.plan
+    with timer.stage("external_light"):
+        external, sun_variance = sky.incident_from_exposures(scene, patches.count, ff.escaped, transport.sun_exposures,
+                                                             settings.sun_rays_per_patch)
+    with timer.stage("direct_light"):
+        solved_emission, incident, incident_variance, small = _solver_sources(plan, transport.direct, ff, patch_emission, external,
+                                                                              sun_variance)
     with timer.stage("solve"):
         rho, emission, channels = _patch_channels(patch_rho, solved_emission, incident)
         solution = solve_radiosity(
-            ff, rho, emission, settings.tolerance, settings.max_iterations, device, scene.source_path,
+            ff, rho, emission, settings.tolerance, settings.max_iterations, ray_scene.device, scene.source_path,
             settings.solver, settings.sor_omega, settings.coarse_correction, visible_area(patches, ff), settings.solver_precision,
         )
     with timer.stage("noise"):
-        sigma = noise.patch_noise(ff, solution.radiosity, rho, scene.dome_radiance, incident_variance, device)
+        sigma = noise.patch_noise(ff, solution.radiosity, rho, scene.dome_radiance, incident_variance, ray_scene.device)
         sigma = np.broadcast_to(sigma, (patches.count, 3)).copy()
         face_sigma = noise.face_noise(patches.face, patches.area, ff.covered, sigma, scene.face_count)
     with timer.stage("interpolate"):
@@ -227,7 +259,7 @@ def _light_samples(settings: BakeSettings) -> int:
     return max(1, settings.rays_per_patch // 2) if samples is None else samples
 
 
-def _solver_sources(plan, ff, ray_scene, patch_emission, external, external_variance, settings):
+def _solver_sources(plan, coefficients, ff, patch_emission, external, external_variance):
     """(emission to solve for, incident light, its estimate's variance, small-emitter mask or None).
 
     Small emitters' direct light is estimated by MIS (warprad.direct) rather
@@ -235,7 +267,8 @@ def _solver_sources(plan, ff, ray_scene, patch_emission, external, external_vari
     """
     if plan is None:
         return patch_emission, external, external_variance, None
-    direct_light, direct_variance = direct.direct_incident(plan, ff, ray_scene, settings.seed, settings.sampler)
+    radiance = direct.group_radiance(plan.group, plan.group_count, patch_emission)
+    direct_light, direct_variance = direct.direct_incident(coefficients, radiance, ff.covered)
     incident = direct_light if external is None else external + direct_light
     variance = direct_variance if external_variance is None else external_variance + direct_variance
     return np.where(plan.small[:, None], 0.0, patch_emission), incident, variance, plan.small
@@ -358,6 +391,18 @@ def summarize(result: BakeResult, channels: int) -> dict:
     }
 
 
+def cache_line(status: dict) -> str:
+    """The transport cache's outcome in one line: a relight, or a miss and why."""
+    if not status.get("hit"):
+        return f"miss ({status.get('reason')}): traced" + (" and stored" if status.get("stored") else "")
+    line = "hit: re-solved with the stage's light and colour, no rays cast"
+    if status.get("refinement_reused"):
+        changed = status.get("refine_test_changed_faces")
+        line += ", the cached refinement reused" + (f" ({changed} faces would be judged differently under this light)"
+                                                     if changed else "")
+    return line
+
+
 def print_summary(result: BakeResult, stream=sys.stdout):
     s, e = result.summary, result.summary["energy"]
     lines = [
@@ -376,4 +421,6 @@ def print_summary(result: BakeResult, stream=sys.stdout):
         f"+ blocked {e['blocked']:.4g}" + (f" + dropped links {e['dropped']:.4g}" if e["dropped"] else "") + f" (imbalance {100 * e['relative_imbalance']:+.3f} %)",
         "time per stage     " + ", ".join(f"{k} {v:.2f}s" for k, v in result.timings_s.items()),
     ]
+    if "transport_cache" in s:  # warprad.transport_cache
+        lines.insert(-1, "transport cache    " + cache_line(s["transport_cache"]))
     print("\n".join(lines), file=stream)

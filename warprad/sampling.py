@@ -106,32 +106,32 @@ class SampledEmitters:
     """How warprad.direct samples small emitters, for the MIS weights of both strategies."""
 
     area_pdf: wp.array(dtype=float)  # per patch: P(pick patch) / area (1/stage unit^2); 0 if not sampled
-    emission: wp.array(dtype=wp.vec3)  # per patch E (radiance, linear RGB)
     light_samples: float  # emitter samples per patch (n_l); 0 when nothing is sampled
     hemisphere_rays: float  # cosine rays per patch (n_h)
 
 
 @wp.func
-def mis_direct(em: SampledEmitters, j: int, cos_i: float, cos_j: float, r2: float, from_emitter: bool) -> wp.vec3:
-    """One sample's power-heuristic (beta = 2) contribution to D_i = sum_j F_ij E_j.
+def mis_coefficient(em: SampledEmitters, j: int, cos_i: float, cos_j: float, r2: float, from_emitter: bool) -> float:
+    """One sample's power-heuristic (beta = 2) contribution to D_i = sum_j F_ij E_j, per unit E_j.
 
     With a = n_h cos_i/pi (cosine rays, pdf per solid angle) and b = n_l area_pdf_j
     r^2 / cos_j (emitter samples), a sample contributes E_j (cos_i/pi) own / (a^2 + b^2),
     own being a or b for the strategy that drew it. Both are bounded by E_j / n_h,
     so near pairs (1/r^2) need no near/far split; scaled here by (pi cos_j)^2.
+    Returned without E_j, so the estimate is linear in the emitters' radiance
+    (warprad.direct multiplies it in; a relight re-weights it, warprad.transport_cache).
     """
     a = em.hemisphere_rays * cos_i * cos_j
     b = em.light_samples * wp.pi * em.area_pdf[j] * r2
     own = a
     if from_emitter:
         own = b
-    return em.emission[j] * (cos_i * cos_j * own / (a * a + b * b))
+    return cos_i * cos_j * own / (a * a + b * b)
 
 
 def no_sampled_emitters(device) -> SampledEmitters:
     em = SampledEmitters()
     em.area_pdf = wp.zeros(1, dtype=float, device=device)
-    em.emission = wp.zeros(1, dtype=wp.vec3, device=device)
     em.light_samples, em.hemisphere_rays = 0.0, 1.0
     return em
 

@@ -70,13 +70,27 @@ def sun_exposure(
 def external_incident(scene, patches, ff, ray_scene: RayScene, sun_rays_per_patch: int, seed: int, sampler: str = "sobol"):
     """((n, 3) incident radiance from the dome and the suns, (n, 3) the variance of the suns' estimate),
     both None when there are none. The dome's noise is the form-factor rays' own (warprad.noise)."""
+    exposures = sun_exposures(scene, ray_scene, sun_rays_per_patch, seed, sampler)
+    return incident_from_exposures(scene, patches.count, ff.escaped, exposures, sun_rays_per_patch)
+
+
+def sun_exposures(scene, ray_scene: RayScene, sun_rays_per_patch: int, seed: int, sampler: str = "sobol") -> list:
+    """Per sun of ``scene.distant_lights``: ((n,) mean cos(theta) x visibility, (n,) mean of its square).
+
+    Geometry only: what the sun's colour and intensity multiply (incident_from_exposures).
+    """
+    return [_sun_exposure(ray_scene, sun, sun_rays_per_patch, seed, sampler) for sun in scene.distant_lights]
+
+
+def incident_from_exposures(scene, count: int, escaped, exposures, sun_rays_per_patch: int):
+    """``external_incident`` from the rays' escaped fraction (n,) and the suns' ``exposures``: linear in
+    the dome's radiance and the suns' irradiance."""
     if scene.dome_radiance is None and not scene.distant_lights:
         return None, None
-    incident, variance = np.zeros((patches.count, 3)), np.zeros((patches.count, 3))
+    incident, variance = np.zeros((count, 3)), np.zeros((count, 3))
     if scene.dome_radiance is not None:
-        incident += ff.escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]
-    for sun in scene.distant_lights:
-        exposure, square = _sun_exposure(ray_scene, sun, sun_rays_per_patch, seed, sampler)
+        incident += escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]
+    for sun, (exposure, square) in zip(scene.distant_lights, exposures):
         incident += exposure[:, None] * sun.irradiance[None, :] / np.pi
         # the mean of sun_rays_per_patch independent rays' cos x visibility
         variance += variance_of_mean(exposure, square, sun_rays_per_patch)[:, None] * (sun.irradiance[None, :] / np.pi) ** 2

@@ -1,0 +1,468 @@
+"""Transport cache: keep what the rays found, re-solve when only light and colour change.
+
+B = E + rho (D + H_ext + F B) is linear in the emitters, and what the rays find
+is geometry alone: the patch form factors F, the small emitters' direct-light
+coefficients per emitter group (warprad.direct: D_i = sum_g C_ig E_g), each
+sun's exposure per patch and the sky's escape fraction per patch (warprad.sky:
+H_ext is linear in their colour), with the patches (and the refinement) they
+were traced on. A cache folder holds one entry per key: a hash of everything
+those rays depend on (``key_components``). A bake whose key matches an entry
+skips patching, the pilot and every ray, reads the stage's current emission,
+lights and reflectance, and runs the same shading (pipeline.shade) a full bake
+runs, so it writes the same layer a full bake with the same patches writes.
+
+Two things a relight keeps from the bake that made the entry, because they
+follow the light rather than the geometry:
+
+- the refinement (the pilot bake's choice of faces to cut finer). The summary
+  says it was reused and how many faces the same test (warprad.refine) flags
+  differently on the new solution than on the old one;
+- the small emitters' sampling (each is picked in proportion to its power, area
+  x brightest channel, and the MIS weights follow). When the new light changes
+  that balance, a full bake would draw other samples, so it is a miss ("the
+  small emitters' power balance changed"), not a relight.
+
+Entry file (``<key>.wrtc``): MAGIC, an 8-byte little-endian header length, a
+JSON header (format version, warprad version, key, the per-component hashes,
+each array's dtype, shape, offset and CRC-32, scalars), then the raw arrays,
+64-byte aligned, read back through a memory map. Written to a temporary file in
+the folder and renamed: whole or not at all, and two bakes writing one key at
+once leave one of their entries. A bad entry (corrupt, truncated, another format
+version or key) is a warning and a full bake that replaces it.
+"""
+
+import hashlib
+import json
+import os
+import tempfile
+import time
+import zlib
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import WarpradError
+
+FORMAT_VERSION = 1
+MAGIC = b"WARPRAD-TRANSPORT\n"
+SUFFIX = ".wrtc"
+ALIGN = 64
+STALE_TEMP_S = 3600.0  # a temporary file this old is a dead writer's: removed when pruning
+
+
+@dataclass
+class Transport:
+    """What the rays found on one set of patches; nothing here depends on emission values or reflectance.
+
+    ``plan`` is a direct.EmitterSampling (its kernel_view is None when read back
+    from a cache entry), ``direct`` its direct.DirectCoefficients, ``sun_exposures``
+    per sun of the scene ((n,) mean cos x visibility, (n,) its mean square),
+    ``refinement`` the (F,) subdivision factor per face the patches were made with, or None.
+    """
+
+    patches: object
+    form_factors: object
+    plan: object | None
+    direct: object | None
+    sun_exposures: list
+    refinement: np.ndarray | None
+
+
+# ---------------------------------------------------------------- the key
+
+RAY_SETTINGS = ("patch_size", "crease_angle_deg", "rays_per_patch", "form_factors", "sampler", "seed",
+                "emitter_samples_per_patch", "sun_rays_per_patch", "link_threshold", "refine_threshold", "refine_factor",
+                "device")
+
+
+def _digest(*parts) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    for part in parts:
+        if isinstance(part, np.ndarray):
+            a = np.ascontiguousarray(part)
+            h.update(f"{a.dtype.str}{a.shape}".encode())
+            h.update(a.tobytes())
+        else:
+            h.update(repr(part).encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def key_components(scene, settings, patch_size: float) -> dict:
+    """Per-part hashes of everything the rays depend on, named for the one-line miss reason.
+
+    Names: ``settings:<field>``, ``meshes`` (which prims, in order), ``points:`` /
+    ``topology:`` / ``doubleSided:`` / ``emitting:`` ``<mesh path>`` (world-space
+    points, so transforms count; which faces emit, and the emission textures'
+    texels, which decide where a textured face emits), ``light:<path>`` (a UsdLux
+    light's shape and placement), ``sun:<path>`` (a DistantLight's direction
+    and angle). Visibility and purpose decide which prims are read: ``meshes``.
+    """
+    from .pipeline import _light_samples
+
+    values = {name: getattr(settings, name) for name in RAY_SETTINGS}
+    values["patch_size"] = float(patch_size)
+    values["emitter_samples_per_patch"] = _light_samples(settings)
+    components = {f"settings:{name}": _digest(value) for name, value in values.items()}
+    components["meshes"] = _digest([(m.prim_path, m.output) for m in scene.meshes])
+    emitting = np.any(scene.face_emission > 0, axis=1)
+    emission_textures = {}
+    for kind, faces, texture in scene.textures:
+        if kind == "emission":
+            emitting = emitting.copy()
+            emitting[faces] = True
+            for face in (int(faces.min()),) if len(faces) else ():
+                emission_textures.setdefault(face, []).append(texture.image)
+    double_sided = scene.face_double_sided if scene.face_double_sided is not None else np.zeros(scene.face_count, bool)
+    tri_mesh = np.searchsorted([m.first_face for m in scene.meshes], scene.triangle_face, side="right") - 1
+    order = np.argsort(tri_mesh, kind="stable")
+    starts = np.searchsorted(tri_mesh[order], np.arange(len(scene.meshes) + 1))
+    for index, m in enumerate(scene.meshes):
+        tris = order[starts[index]:starts[index + 1]]
+        faces = slice(m.first_face, m.first_face + m.face_count)
+        points = scene.points[m.first_point:m.first_point + m.point_count]
+        topology = (scene.triangles[tris] - m.first_point, scene.triangle_face[tris] - m.first_face, m.face_count)
+        textures = [image for face in range(m.first_face, m.first_face + m.face_count) for image in emission_textures.get(face, [])]
+        if m.output == "light":
+            components[f"light:{m.prim_path}"] = _digest(points, *topology, emitting[faces])
+            continue
+        components[f"points:{m.prim_path}"] = _digest(points)
+        components[f"topology:{m.prim_path}"] = _digest(*topology)
+        components[f"doubleSided:{m.prim_path}"] = _digest(double_sided[faces])
+        components[f"emitting:{m.prim_path}"] = _digest(emitting[faces], *textures)
+    for sun in scene.distant_lights:
+        components[f"sun:{sun.prim_path}"] = _digest(np.asarray(sun.to_light, dtype=np.float64), float(sun.cos_half_angle))
+    return components
+
+
+def entry_key(components: dict) -> str:
+    return _digest(sorted(components.items()))
+
+
+def miss_reason(components: dict, previous: dict | None) -> str:
+    """One line: what differs between this bake's components and the nearest entry's."""
+    if previous is None:
+        return "no entry for this stage and these settings yet"
+    changed = [name for name in components if previous.get(name) != components[name]]
+    gone = [name for name in previous if name not in components]
+    for name in changed:
+        if name.startswith("settings:"):
+            return f"settings changed: {name.split(':', 1)[1]}"
+    if "meshes" in changed or gone:
+        added = sorted(n.split(":", 1)[1] for n in changed if n.split(":", 1)[0] in ("points", "light", "sun") and n not in previous)
+        removed = sorted(n.split(":", 1)[1] for n in gone if n.split(":", 1)[0] in ("points", "light", "sun"))
+        what = ", ".join([f"+{p}" for p in added] + [f"-{p}" for p in removed]) or "the prims read changed order or kind"
+        return f"geometry changed: prims added or removed ({what})"
+    for name in changed:
+        kind, path = name.split(":", 1)
+        if kind in ("light", "sun"):
+            return f"a light moved: {path}"
+        if kind == "emitting":
+            return f"emitters changed: {path} (which faces emit)"
+        return f"geometry changed: {path} {kind}"
+    return "the entry's key differs"
+
+
+# ---------------------------------------------------------------- the entry file
+
+
+def _arrays_of(transport: Transport, refine_flags) -> tuple[dict, dict]:
+    """(name -> array, scalars) of a Transport, for the entry."""
+    p, ff = transport.patches, transport.form_factors
+    arrays, scalars = {}, {}
+    for f in fields(p):
+        value = getattr(p, f.name)
+        if isinstance(value, np.ndarray):
+            arrays[f"patches.{f.name}"] = value
+    scalars["patches.patch_size"] = float(p.patch_size)
+    for name in ("indptr", "indices", "values", "escaped", "blocked", "covered", "dropped", "analytic"):
+        if getattr(ff, name) is not None:
+            arrays[f"ff.{name}"] = getattr(ff, name)
+    scalars["ff.rays_per_patch"], scalars["ff.rays_cast"] = int(ff.rays_per_patch), int(ff.rays_cast)
+    if ff.emitter_hits is not None:
+        for name, value in ff.emitter_hits._asdict().items():
+            arrays[f"hits.{name}"] = value
+    if transport.plan is not None:
+        plan = transport.plan
+        for name in ("small", "emitters", "probability", "group", "area_pdf", "cdf"):
+            arrays[f"plan.{name}"] = getattr(plan, name)
+        scalars["plan.group_count"] = int(plan.group_count)
+        c = transport.direct
+        for name in ("indptr", "group", "light", "light_square", "hemisphere", "hemisphere_square"):
+            arrays[f"direct.{name}"] = getattr(c, name)
+        scalars["direct.light_samples"], scalars["direct.hemisphere_rays"] = int(c.light_samples), int(c.hemisphere_rays)
+    scalars["suns"] = len(transport.sun_exposures)
+    for index, (exposure, square) in enumerate(transport.sun_exposures):
+        arrays[f"sun{index}.exposure"], arrays[f"sun{index}.square"] = exposure, square
+    if transport.refinement is not None:
+        arrays["refinement"] = np.asarray(transport.refinement)
+    if refine_flags is not None:
+        arrays["refine_flags"] = refine_flags
+    return arrays, scalars
+
+
+def write_entry(path: Path, key: str, components: dict, arrays: dict, scalars: dict):
+    """Write the entry whole or not at all (a temporary file in the folder, renamed)."""
+    table, offset = {}, 0
+    contiguous = {name: np.ascontiguousarray(a) for name, a in arrays.items()}
+    for name, a in contiguous.items():
+        table[name] = [a.dtype.str, list(a.shape), offset, a.nbytes, zlib.crc32(memoryview(a).cast("B"))]
+        offset += -(-a.nbytes // ALIGN) * ALIGN
+    header = json.dumps({"format": FORMAT_VERSION, "warprad": __version__, "key": key, "components": components,
+                         "arrays": table, "scalars": scalars}).encode()
+    start = -(-(len(MAGIC) + 8 + len(header) + 4) // ALIGN) * ALIGN
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=SUFFIX, dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(MAGIC + len(header).to_bytes(8, "little") + header + zlib.crc32(header).to_bytes(4, "little"))
+            for name, a in contiguous.items():
+                f.seek(start + table[name][2])
+                f.write(memoryview(a).cast("B"))
+            f.truncate(start + offset)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+class BadEntry(Exception):
+    """An entry that cannot be trusted; the message says why."""
+
+
+def read_header(path: Path) -> tuple[dict, int]:
+    """(header, offset of the arrays); raises BadEntry."""
+    try:
+        with open(path, "rb") as f:
+            lead = f.read(len(MAGIC) + 8)
+            if len(lead) < len(MAGIC) + 8 or lead[:len(MAGIC)] != MAGIC:
+                raise BadEntry("not a warprad transport-cache entry")
+            length = int.from_bytes(lead[len(MAGIC):], "little")
+            if length > 1 << 30:
+                raise BadEntry("corrupt header")
+            raw = f.read(length + 4)
+    except OSError as exc:
+        raise BadEntry(f"cannot read: {exc.strerror}") from None
+    if len(raw) < length + 4:
+        raise BadEntry("truncated")
+    if zlib.crc32(raw[:length]) != int.from_bytes(raw[length:], "little"):
+        raise BadEntry("corrupt header (checksum mismatch)")
+    header = json.loads(raw[:length])
+    return header, -(-(len(MAGIC) + 8 + length + 4) // ALIGN) * ALIGN
+
+
+def read_arrays(path: Path, header: dict, start: int) -> dict:
+    """The entry's arrays, memory-mapped copy-on-write, each checked against its CRC-32; raises BadEntry."""
+    size = path.stat().st_size
+    table = header["arrays"]
+    end = max((start + offset + nbytes for _, _, offset, nbytes, _ in table.values()), default=start)
+    if size < end:
+        raise BadEntry("truncated")
+    mapped = np.memmap(path, dtype=np.uint8, mode="c") if size else np.zeros(0, np.uint8)
+    arrays = {}
+    for name, (dtype, shape, offset, nbytes, crc) in table.items():
+        raw = mapped[start + offset:start + offset + nbytes]
+        if zlib.crc32(raw) != crc:
+            raise BadEntry(f"corrupt ({name}: checksum mismatch)")
+        arrays[name] = raw.view(np.dtype(dtype)).reshape(shape)
+    return arrays
+
+
+def transport_from(arrays: dict, scalars: dict) -> Transport:
+    from .direct import DirectCoefficients, EmitterSampling
+    from .formfactors import EmitterHits, FormFactors
+    from .patches import Patches
+
+    def group(prefix):
+        return {name.split(".", 1)[1]: a for name, a in arrays.items() if name.startswith(prefix + ".")}
+
+    patches = Patches(patch_size=scalars["patches.patch_size"], **group("patches"))
+    hits = group("hits")
+    ff = FormFactors(rays_per_patch=scalars["ff.rays_per_patch"], rays_cast=scalars["ff.rays_cast"], **group("ff"),
+                     emitter_hits=EmitterHits(**hits) if hits else None)
+    plan = direct = None
+    if "plan.small" in arrays:
+        plan = EmitterSampling(kernel_view=None, group_count=scalars["plan.group_count"], **group("plan"))
+        direct = DirectCoefficients(light_samples=scalars["direct.light_samples"], hemisphere_rays=scalars["direct.hemisphere_rays"],
+                                    **group("direct"))
+    suns = [(arrays[f"sun{i}.exposure"], arrays[f"sun{i}.square"]) for i in range(scalars["suns"])]
+    return Transport(patches, ff, plan, direct, suns, arrays.get("refinement"))
+
+
+# ---------------------------------------------------------------- the cache
+
+
+@dataclass
+class Hit:
+    path: Path
+    transport: Transport
+    patch_rho: np.ndarray
+    patch_emission: np.ndarray
+    refine_flags: np.ndarray | None
+
+
+class TransportCache:
+    """A folder of entries, one per key; ``max_gb`` prunes the least recently used beyond that size."""
+
+    def __init__(self, folder, max_gb: float | None = None):
+        self.folder = Path(folder)
+        self.max_gb = max_gb
+        self.status = {}  # goes to the bake's summary["transport_cache"]
+        if self.folder.exists() and not self.folder.is_dir():
+            raise WarpradError(self.folder, "the transport cache is not a folder")
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise WarpradError(self.folder, f"cannot create the transport cache folder: {exc.strerror}") from None
+        if max_gb is not None and not max_gb > 0:
+            raise WarpradError(self.folder, "the cache size limit must be > 0 GB")
+
+    def lookup(self, scene, settings, patch_size: float) -> Hit | None:
+        """The entry for this scene and these settings, checked and read back, or None (status says why)."""
+        from .pipeline import patch_materials
+
+        self.components = key_components(scene, settings, patch_size)
+        self.key = entry_key(self.components)
+        path = self.folder / f"{self.key}{SUFFIX}"
+        if not path.exists():
+            self.status = {"hit": False, "reason": miss_reason(self.components, self._nearest())}
+            return None
+        try:
+            header, start = read_header(path)
+            if header.get("format") != FORMAT_VERSION or header.get("warprad") != __version__:
+                raise BadEntry(f"written by another version (format {header.get('format')}, warprad {header.get('warprad')})")
+            if header.get("key") != self.key or header.get("components") != self.components:
+                raise BadEntry("holds another key")
+            arrays = read_arrays(path, header, start)
+            transport = transport_from(arrays, header["scalars"])
+        except (BadEntry, ValueError, KeyError, TypeError) as exc:
+            scene.warnings.append(f"transport cache {path}: {exc}; traced anew")
+            self.status = {"hit": False, "reason": f"bad entry: {exc}"}
+            return None
+        patch_rho, patch_emission = patch_materials(scene, transport.patches)
+        changed = self._power_balance_changed(scene, transport, patch_emission)
+        if changed:
+            self.status = {"hit": False, "reason": f"the small emitters' power balance changed: {changed} "
+                                                   "(their sampling follows it)"}
+            return None
+        _touch(path)
+        return Hit(path, transport, patch_rho, patch_emission, arrays.get("refine_flags"))
+
+    def _power_balance_changed(self, scene, transport, patch_emission) -> str:
+        """'' when the small emitters would be sampled exactly as in the entry, else the lights that changed."""
+        from .direct import small_emitter_patches
+
+        plan, p = transport.plan, transport.patches
+        small = small_emitter_patches(scene, p, patch_emission)
+        if plan is None:
+            return "" if not small.any() else "small emitters appeared"
+        if not np.array_equal(small, plan.small):
+            return "which patches emit"
+        emitters = np.flatnonzero(small)
+        power = p.area[emitters] * patch_emission[emitters].max(axis=1)
+        probability = power / power.sum()
+        area_pdf = np.zeros(p.count)
+        area_pdf[emitters] = probability / p.area[emitters]
+        differs = area_pdf.astype(np.float32) != plan.area_pdf
+        if not differs.any():
+            return ""
+        faces = np.unique(p.face[differs])
+        names = sorted({m.prim_path for m in scene.meshes for f in faces if m.first_face <= f < m.first_face + m.face_count})
+        return ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+
+    def relight(self, hit: Hit, scene, settings, device, timer):
+        """The bake of ``scene`` from the entry's transport: the same shading a full bake runs."""
+        from .formfactors import RayScene
+        from .pipeline import shade
+        from .refine import faces_to_refine
+
+        with timer.stage("bvh_build"):
+            ray_scene = RayScene(hit.transport.patches, device)
+        result = shade(scene, settings, hit.transport, ray_scene, hit.patch_rho, hit.patch_emission, timer)
+        refinement = hit.transport.refinement
+        result.summary["refined_faces"] = 0 if refinement is None else int((np.asarray(refinement) > 1).sum())
+        status = {"hit": True, "entry": hit.path.name, "refinement_reused": refinement is not None}
+        if settings.refine_threshold and hit.refine_flags is not None:
+            flags = self._refine_flags(result, settings, faces_to_refine)
+            status["refine_test_changed_faces"] = int((flags != hit.refine_flags).sum())
+        self.status = status
+        result.summary["transport_cache"] = status
+        return result
+
+    @staticmethod
+    def _refine_flags(result, settings, faces_to_refine):
+        """The refinement test (warprad.refine) on the bake's own solution: which faces show steep steps."""
+        return faces_to_refine(result.patches, result.patch_radiosity, result.patch_emission, 1.0 / result.display_scale,
+                               settings.refine_threshold, result.scene.face_count)
+
+    def store(self, transport: Transport, scene, settings, patch_size: float, result):
+        """Keep ``transport`` under this bake's key (the key lookup computed); then prune."""
+        from .refine import faces_to_refine
+
+        flags = self._refine_flags(result, settings, faces_to_refine) if settings.refine_threshold else None
+        arrays, scalars = _arrays_of(transport, flags)
+        path = self.folder / f"{self.key}{SUFFIX}"
+        try:
+            write_entry(path, self.key, self.components, arrays, scalars)
+        except OSError as exc:
+            scene.warnings.append(f"transport cache {self.folder}: cannot write an entry ({exc.strerror}); the bake is not cached")
+        self.prune()
+        result.summary["transport_cache"] = dict(self.status, stored=path.name)
+
+    def _nearest(self) -> dict | None:
+        """The components of the entry sharing the most with this bake's (newest first on ties), or None."""
+        best, best_score = None, -1
+        for path in sorted(self.folder.glob(f"*{SUFFIX}"), key=_mtime, reverse=True):
+            if path.name.startswith("."):
+                continue
+            try:
+                components = read_header(path)[0].get("components") or {}
+            except (BadEntry, ValueError):
+                continue
+            score = sum(components.get(name) == value for name, value in self.components.items())
+            if score > best_score:
+                best, best_score = components, score
+        return best
+
+    def prune(self):
+        """Remove the least recently used entries (by mtime; a hit touches its entry) beyond max_gb,
+        and temporary files a dead writer left."""
+        now = time.time()
+        for tmp in self.folder.glob(f".tmp-*{SUFFIX}"):
+            if now - _mtime(tmp) > STALE_TEMP_S:
+                _unlink(tmp)
+        if self.max_gb is None:
+            return
+        entries = sorted((p for p in self.folder.glob(f"*{SUFFIX}") if not p.name.startswith(".")), key=_mtime, reverse=True)
+        total, limit = 0, self.max_gb * 1e9
+        for index, path in enumerate(entries):
+            try:
+                total += path.stat().st_size
+            except OSError:
+                continue
+            if total > limit and index > 0:  # the newest entry stays, whatever its size
+                _unlink(path)
+
+
+def _mtime(path) -> float:
+    try:
+        return path.stat().st_mtime
+    except OSError:
+        return 0.0
+
+
+def _touch(path):
+    try:
+        os.utime(path)
+    except OSError:
+        pass
+
+
+def _unlink(path):
+    try:
+        path.unlink()
+    except OSError:
+        pass
