@@ -24,15 +24,26 @@ def face_values(patch_face, patch_area, patch_values, face_count) -> np.ndarray:
     return out
 
 
-def vertex_radiosity(corners, vertices, patch_values) -> np.ndarray:
-    """Cohen-Greenberg vertex values for polygonal patches ``corners`` (n, k)."""
+def vertex_radiosity(corners, vertices, patch_values, stencil=None) -> np.ndarray:
+    """Cohen-Greenberg vertex values for polygonal patches ``corners`` (n, k); ``stencil``: theirs from
+    ``vertex_stencil`` when the caller keeps it (it is geometry alone)."""
+    flat, counts, b, e, t = stencil if stencil is not None else vertex_stencil(corners, vertices)
+    owner = np.repeat(np.arange(corners.shape[0]), corners.shape[1])
+    mean = np.stack([np.bincount(flat, weights=patch_values[owner, c], minlength=len(vertices)) for c in range(patch_values.shape[1])],
+                    axis=1)
+    mean /= np.maximum(counts, 1)[:, None]
+    values = mean.copy()
+    values[b] = mean[b] + t[:, None] * (mean[b] - mean[e])
+    return np.maximum(values, 0.0)
+
+
+def vertex_stencil(corners, vertices):
+    """(corner vertices flat, patches per vertex, boundary vertices b, their interior neighbours e, the
+    clipped extrapolation t of each b): the geometric part of ``vertex_radiosity``."""
     n, k = corners.shape
     flat = corners.reshape(-1)
     owner = np.repeat(np.arange(n), k)
     counts = np.bincount(flat, minlength=len(vertices))
-    mean = np.zeros((len(vertices), patch_values.shape[1]))
-    np.add.at(mean, flat, patch_values[owner])
-    mean /= np.maximum(counts, 1)[:, None]
     centroid_sum = np.zeros_like(vertices)
     np.add.at(centroid_sum, flat, vertices[corners].mean(axis=1)[owner])
     centroid = centroid_sum / np.maximum(counts, 1)[:, None]
@@ -42,11 +53,9 @@ def vertex_radiosity(corners, vertices, patch_values) -> np.ndarray:
     boundary = np.zeros(len(vertices), dtype=bool)
     boundary[unique_edges[uses == 1].reshape(-1)] = True
     b, e = _nearest_interior_neighbour(corners, boundary, vertices)
-    values = mean.copy()
     toward = centroid[b] - vertices[e]
     t = np.einsum("ij,ij->i", vertices[b] - centroid[b], toward) / np.maximum(np.einsum("ij,ij->i", toward, toward), 1e-300)
-    values[b] = mean[b] + np.clip(t, 0.0, 2.0)[:, None] * (mean[b] - mean[e])
-    return np.maximum(values, 0.0)
+    return flat, counts, b, e, np.clip(t, 0.0, 2.0)
 
 
 def _nearest_interior_neighbour(corners, boundary, vertices):

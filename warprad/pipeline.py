@@ -16,7 +16,7 @@ import warp as wp
 from . import direct, formfactors, noise, preview, sky, solver
 from .errors import WarpradError
 from .formfactors import FormFactors, RayScene, compute_form_factors, drop_small_links
-from .interpolate import face_values, source_point_values, vertex_radiosity
+from .interpolate import face_values, source_point_values, vertex_radiosity, vertex_stencil
 from .patches import Patches, corner_attribute, make_patches
 from .refine import faces_to_refine
 from .scene import Scene
@@ -220,9 +220,13 @@ def _bake_patches(scene, settings, device, patch_size, refinement, timer, progre
     return shade(scene, settings, transport, ray_scene, patch_rho, patch_emission, timer), transport
 
 
-def shade(scene, settings, transport: Transport, ray_scene, patch_rho, patch_emission, timer) -> BakeResult:
+def shade(scene, settings, transport: Transport, ray_scene, patch_rho, patch_emission, timer, relit_solve=None) -> BakeResult:
     """What the rays found (``transport``) lit and coloured: light from outside and from small emitters,
-    the solve, its noise and the interpolated values. A full bake and a cache hit both end here."""
+    the solve, its noise and the interpolated values. A full bake and a cache hit both end here.
+
+    ``relit_solve(rho, emission)``: a cache hit's solve from stored iterates (warprad.transport_cache),
+    giving (SolveResult, (F B, F B^2)), or None where it cannot; then the solve runs here.
+    """
     patches, ff, plan = transport.patches, transport.form_factors, transport.plan
     with timer.stage("external_light"):
         external, sun_variance = sky.incident_from_exposures(scene, patches.count, ff.escaped, transport.sun_exposures,
@@ -232,19 +236,22 @@ def shade(scene, settings, transport: Transport, ray_scene, patch_rho, patch_emi
                                                                               sun_variance)
     with timer.stage("solve"):
         rho, emission, channels = _patch_channels(patch_rho, solved_emission, incident)
-        solution = solve_radiosity(
+        relit = relit_solve(rho, emission) if relit_solve is not None else None
+        solution, moments = relit if relit is not None else (solve_radiosity(
             ff, rho, emission, settings.tolerance, settings.max_iterations, ray_scene.device, scene.source_path,
             settings.solver, settings.sor_omega, settings.coarse_correction, visible_area(patches, ff), settings.solver_precision,
-        )
+        ), None)
     with timer.stage("noise"):
-        sigma = noise.patch_noise(ff, solution.radiosity, rho, scene.dome_radiance, incident_variance, ray_scene.device)
+        sigma = noise.patch_noise(ff, solution.radiosity, rho, scene.dome_radiance, incident_variance, ray_scene.device, moments)
         sigma = np.broadcast_to(sigma, (patches.count, 3)).copy()
         face_sigma = noise.face_noise(patches.face, patches.area, ff.covered, sigma, scene.face_count)
     with timer.stage("interpolate"):
         patch_b = np.broadcast_to(solution.radiosity, (patches.count, 3)).copy()
         if small is not None:
             patch_b += np.where(small[:, None], patch_emission, 0.0)
-        faces, vertices, points = _smooth_values(scene, patches, ff, patch_b, patch_emission)
+        if transport.vertex_stencil is None:
+            transport.vertex_stencil = vertex_stencil(patches.corners, patches.vertices)
+        faces, vertices, points = _smooth_values(scene, patches, ff, patch_b, patch_emission, transport.vertex_stencil)
     result = BakeResult(
         scene, patches, ff, solution, settings, patch_b, faces, vertices, points,
         display_scale(patch_b, patch_emission, patches.area), ray_scene, external_incident=external,
@@ -274,11 +281,11 @@ def _solver_sources(plan, coefficients, ff, patch_emission, external, external_v
     return np.where(plan.small[:, None], 0.0, patch_emission), incident, variance, plan.small
 
 
-def _smooth_values(scene, patches, ff, patch_b, patch_emission):
+def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None):
     """Face values (buried parts keep B = E: they receive nothing), patch-vertex and scene-point values."""
     covered = ff.covered[:, None]
     faces = face_values(patches.face, patches.area, (1 - covered) * patch_b + covered * patch_emission, scene.face_count)
-    vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b)
+    vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b, stencil)
     return faces, vertices, source_point_values(patches.vertex_source_point, vertices, len(scene.points))
 
 

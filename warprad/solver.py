@@ -247,31 +247,57 @@ def solve_radiosity(ff: FormFactors, rho, emission, tolerance=1e-5, max_iteratio
     if ff.nnz >= 2**31:
         raise WarpradError(source, f"{ff.nnz} form-factor links exceed the solver's int32 indexing")
     system = _System(ff, row_sums, rho, emission, area, device, precision)
+    relative = np.inf
+    for sweep, b, residual in _sweeps(system, emission, method, omega, coarse_correction, max_iterations):
+        relative = float(np.abs(residual).max()) / scale
+        if relative <= tolerance:
+            values = b.numpy().astype(np.float64)
+            return SolveResult(values, sweep, relative, error_bound(relative, scale, contraction, values), contraction, method)
+    raise WarpradError(
+        source,
+        f"{method} did not converge: relative residual {relative:.3g} after {max_iterations} sweeps "
+        f"(tolerance {tolerance:g}, contraction {contraction:.6f}); raise --max-iterations or --tolerance",
+    )
+
+
+def error_bound(relative_residual: float, scale: float, contraction: float, radiosity) -> float:
+    """Bound on max|B - B*| / max|B| from the relative residual (see the module docstring)."""
+    return relative_residual * scale / max(1.0 - contraction, 1e-300) / max(float(np.abs(radiosity).max()), 1e-300)
+
+
+def _sweeps(system, emission, method, omega, coarse_correction, sweeps):
+    """(sweep, B, residual) after each sweep, from B = E; the coarse correction is applied when the
+    caller asks for the next. One loop for the solve and for ``sweep_history``: the same arithmetic."""
     b = wp.array(emission.astype(system.np_type), device=system.device)  # start from the emission: B >= E throughout
     spare, r_wp = wp.zeros_like(b), wp.zeros_like(b)
     relax = system.wp_type(omega if method == "sor" else 1.0)
-    relative = np.inf
-    for sweep in range(1, max_iterations + 1):
+    for sweep in range(1, sweeps + 1):
         if method == "jacobi":
             wp.launch(jacobi_sweep, dim=system.shape[0], inputs=[system.csr, system.rho, system.emission, b], outputs=[spare], device=system.device)
             b, spare = spare, b
         else:
             wp.launch(gauss_seidel_sweep, dim=1, inputs=[system.csr, system.rho, system.emission, relax], outputs=[b], device=system.device)
         residual = system.residual(b, r_wp)
-        relative = float(np.abs(residual).max()) / scale
-        if relative <= tolerance:
-            values = b.numpy().astype(np.float64)
-            bound = relative * scale / max(1.0 - contraction, 1e-300) / max(float(np.abs(values).max()), 1e-300)
-            return SolveResult(values, sweep, relative, bound, contraction, method)
+        yield sweep, b, residual
         if coarse_correction:
             # Correct only between sweeps: the answer always comes from a sweep, so
             # a patch that sees nothing keeps exactly B = E.
             system.correct(residual, b)
-    raise WarpradError(
-        source,
-        f"{method} did not converge: relative residual {relative:.3g} after {max_iterations} sweeps "
-        f"(tolerance {tolerance:g}, contraction {contraction:.6f}); raise --max-iterations or --tolerance",
-    )
+
+
+def sweep_history(ff: FormFactors, rho, emission, sweeps: int, device="cpu", method="gauss-seidel", omega=1.0,
+                  coarse_correction=True, area=None):
+    """((sweeps, n, 3) B after each sweep, (sweeps, n, 3) its residual) of ``solve_radiosity``'s float64
+    iteration, run for exactly ``sweeps`` sweeps. Every sweep, the correction and the residual are linear
+    in E, so for E = sum_m a_m E_m the iterates are sum_m a_m (those of E_m): warprad.transport_cache
+    re-solves for new light from these."""
+    rho = np.ascontiguousarray(rho, dtype=np.float64)
+    emission = np.ascontiguousarray(emission, dtype=np.float64)
+    system = _System(ff, ff.row_sums(), rho, emission, area, device, "float64")
+    values, residuals = np.zeros((sweeps,) + emission.shape), np.zeros((sweeps,) + emission.shape)
+    for sweep, b, residual in _sweeps(system, emission, method, omega, coarse_correction, sweeps):
+        values[sweep - 1], residuals[sweep - 1] = b.numpy(), residual
+    return values, residuals
 
 
 def solve_gauss_seidel(ff, rho, emission, tolerance=1e-5, max_iterations=10000, device="cpu", source=None, **options):

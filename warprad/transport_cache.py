@@ -24,7 +24,7 @@ follow the light rather than the geometry:
 
 Entry file (``<key>.wrtc``): MAGIC, an 8-byte little-endian header length, a
 JSON header (format version, warprad version, key, the per-component hashes,
-each array's dtype, shape, offset and CRC-32, scalars), then the raw arrays,
+each array's dtype, shape, offset and checksum, scalars), then the raw arrays,
 64-byte aligned, read back through a memory map. Written to a temporary file in
 the folder and renamed: whole or not at all, and two bakes writing one key at
 once leave one of their entries. A bad entry (corrupt, truncated, another format
@@ -68,6 +68,7 @@ class Transport:
     direct: object | None
     sun_exposures: list
     refinement: np.ndarray | None
+    vertex_stencil: tuple | None = None  # interpolate.vertex_stencil of the patches, once computed
 
 
 # ---------------------------------------------------------------- the key
@@ -165,7 +166,132 @@ def miss_reason(components: dict, previous: dict | None) -> str:
     return "the entry's key differs"
 
 
+# ---------------------------------------------------------------- the light basis
+
+MAX_BASIS_TERMS = 4  # light terms whose iterates an entry keeps (their pairs' F B^2 grow as terms^2)
+EXTRA_SWEEPS = 3  # iterates kept beyond the sweeps the storing bake's own solve took
+
+
+def source_terms(scene, transport: Transport, patch_rho, patch_emission):
+    """The solver's source E_solve + rho (H_ext + D) as sum_m a_m (x) v_m: ((M, n, 3) v_m, (M, 3) a_m, signature),
+    or None beyond MAX_BASIS_TERMS.
+
+    Terms: each group of large emitters (v = 1 on its patches, a = its radiance),
+    each small-emitter group (v = rho x its direct-light coefficients per visible
+    area, a = its radiance), the dome (v = rho x escaped fraction, a = its
+    radiance) and each sun (v = rho x exposure / pi, a = its irradiance).
+    """
+    from .direct import emitter_groups, group_radiance
+
+    p, ff, plan = transport.patches, transport.form_factors, transport.plan
+    small = plan.small if plan is not None else np.zeros(p.count, dtype=bool)
+    large, large_count = emitter_groups(scene, p, np.any(patch_emission > 0, axis=1) & ~small)
+    count = large_count + (plan.group_count if plan is not None else 0) + (scene.dome_radiance is not None) + len(scene.distant_lights)
+    if count > MAX_BASIS_TERMS:
+        return None
+    rho = np.asarray(patch_rho, dtype=np.float64)
+    vectors, coefficients = [], []
+    if large_count:
+        radiance = group_radiance(large, large_count, patch_emission)
+        for g in range(large_count):
+            vectors.append(np.repeat((large == g).astype(np.float64)[:, None], 3, axis=1))
+            coefficients.append(radiance[g])
+    if plan is not None:
+        c = transport.direct
+        n = len(c.indptr) - 1
+        row = np.repeat(np.arange(n), np.diff(c.indptr))
+        visible = 1.0 - ff.covered.astype(np.float64) if ff.covered is not None else np.ones(n)
+        per_visible = (visible > 0) / np.maximum(visible, 1e-12)
+        radiance = group_radiance(plan.group, plan.group_count, patch_emission)
+        for g in range(plan.group_count):
+            mine = c.group == g
+            weights = np.bincount(row[mine], weights=c.light[mine] + c.hemisphere[mine], minlength=n)
+            vectors.append(rho * (weights * per_visible)[:, None])
+            coefficients.append(radiance[g])
+    if scene.dome_radiance is not None:
+        vectors.append(rho * ff.escaped.astype(np.float64)[:, None])
+        coefficients.append(np.asarray(scene.dome_radiance, dtype=np.float64))
+    for sun, (exposure, _) in zip(scene.distant_lights, transport.sun_exposures):
+        vectors.append(rho * (exposure / np.pi)[:, None])
+        coefficients.append(np.asarray(sun.irradiance, dtype=np.float64))
+    signature = _digest(large, large_count, scene.dome_radiance is not None, [s.prim_path for s in scene.distant_lights])
+    return np.array(vectors).reshape(-1, p.count, 3), np.array(coefficients).reshape(-1, 3), signature
+
+
+def solver_identity(settings) -> str:
+    return _digest(settings.solver, float(settings.sor_omega), bool(settings.coarse_correction))
+
+
+def build_basis(scene, transport: Transport, result, settings) -> dict | None:
+    """The arrays a relight re-solves from: per light term, B and the residual after each sweep of the
+    solve (warprad.solver.sweep_history) with F B and F (B_m B_m') for the noise; None where not kept."""
+    from .pipeline import visible_area
+    from .solver import form_factor_product, sweep_history
+
+    if settings.solver_precision != "float64" or result.solve.iterations == 0:
+        return None
+    terms = source_terms(scene, transport, result.patch_rho, result.patch_emission)
+    if terms is None:
+        return None
+    vectors, _, signature = terms
+    ff, device = transport.form_factors, result.ray_scene.device
+    sweeps = result.solve.iterations + EXTRA_SWEEPS
+    area = visible_area(transport.patches, ff)
+    histories = [sweep_history(ff, result.patch_rho, v, sweeps, device, settings.solver, settings.sor_omega,
+                               settings.coarse_correction, area) for v in vectors]
+    values = np.array([h[0] for h in histories])  # (M, K, n, 3)
+    pairs = [(m, k) for m in range(len(vectors)) for k in range(m, len(vectors))]
+    gather = np.array([[form_factor_product(ff, values[m, k], device) for k in range(sweeps)] for m in range(len(vectors))])
+    gather_square = np.array([[form_factor_product(ff, values[m, k] * values[q, k], device) for k in range(sweeps)] for m, q in pairs])
+    return {"basis.values": values, "basis.residuals": np.array([h[1] for h in histories]), "basis.gather": gather,
+            "basis.gather_square": gather_square, "basis.rho": np.asarray(result.patch_rho, dtype=np.float64),
+            "basis.signature": np.frombuffer(bytes.fromhex(signature + solver_identity(settings)), dtype=np.uint8)}
+
+
+def relit_solver(basis: dict, scene, transport: Transport, patch_rho, patch_emission, settings):
+    """shade()'s ``relit_solve``: the new source's iterates as sums of the stored ones, stopped where the
+    solve would stop; None (a full solve) when the reflectance, the light terms or the solver differ."""
+    from .solver import SolveResult, error_bound
+
+    if not basis or not np.array_equal(np.asarray(patch_rho, dtype=np.float64), basis["basis.rho"]):
+        return None
+    terms = source_terms(scene, transport, patch_rho, patch_emission)
+    if terms is None or bytes(basis["basis.signature"]).hex() != terms[2] + solver_identity(settings):
+        return None
+    coefficients = terms[1]
+    values, residuals = basis["basis.values"], basis["basis.residuals"]
+    count = len(coefficients)
+    pairs = [(m, k) for m in range(count) for k in range(m, count)]
+    row_sums = transport.form_factors.row_sums
+    if values.shape[0] != count:
+        return None
+
+    def solve(rho, emission):
+        channels = emission.shape[1]
+        scale = float(np.abs(emission).max(initial=0.0))
+        contraction = float(np.max(rho.max(axis=1) * row_sums(), initial=0.0))
+        if scale == 0.0:
+            return None  # the full solve's zero answer is immediate
+        combine = lambda stored, k: np.einsum("mc,mnc->nc", coefficients, stored[:, k])  # noqa: E731
+        for k in range(values.shape[1]):
+            relative = float(np.abs(combine(residuals, k)).max()) / scale
+            if relative <= settings.tolerance:
+                b = combine(values, k)
+                first = combine(basis["basis.gather"], k)
+                second = sum((1.0 if m == q else 2.0) * coefficients[m] * coefficients[q] * basis["basis.gather_square"][p, k]
+                             for p, (m, q) in enumerate(pairs))
+                b, first, second = b[:, :channels], first[:, :channels], second[:, :channels]
+                return (SolveResult(b, k + 1, relative, error_bound(relative, scale, contraction, b), contraction, settings.solver),
+                        (first, second))
+        return None
+
+    return solve
+
+
 # ---------------------------------------------------------------- the entry file
+
+
+STENCIL_NAMES = ("flat", "counts", "boundary", "neighbour", "extrapolation")
 
 
 def _arrays_of(transport: Transport, refine_flags) -> tuple[dict, dict]:
@@ -200,7 +326,30 @@ def _arrays_of(transport: Transport, refine_flags) -> tuple[dict, dict]:
         arrays["refinement"] = np.asarray(transport.refinement)
     if refine_flags is not None:
         arrays["refine_flags"] = refine_flags
+    if transport.vertex_stencil is not None:
+        for name, value in zip(STENCIL_NAMES, transport.vertex_stencil):
+            arrays[f"stencil.{name}"] = value
     return arrays, scalars
+
+
+CHECKSUM_BLOCK = 1 << 16  # 64-bit words per block of the position-weighted sum
+
+
+def checksum(raw: np.ndarray) -> str:
+    """A 128-bit checksum of bytes at memory speed: the wrapping sum of their 64-bit words, and the sum of
+    each 512 KiB block's word sum times its position (so moved or swapped blocks show). Not a
+    cryptographic hash: it finds corruption and truncation, not tampering."""
+    whole = raw.size // 8 * 8
+    words = np.asarray(raw[:whole]).view(np.uint64)
+    tail = int.from_bytes(bytes(raw[whole:]), "little")
+    if words.size == 0:
+        return f"0-0-{tail:x}"
+    starts = np.arange(0, words.size, CHECKSUM_BLOCK)
+    with np.errstate(over="ignore"):
+        blocks = np.add.reduceat(words, starts)
+        total = int(blocks.sum(dtype=np.uint64))
+        weighted = int((blocks * np.arange(1, blocks.size + 1, dtype=np.uint64)).sum(dtype=np.uint64))
+    return f"{total:x}-{weighted:x}-{tail:x}"
 
 
 def write_entry(path: Path, key: str, components: dict, arrays: dict, scalars: dict):
@@ -208,7 +357,7 @@ def write_entry(path: Path, key: str, components: dict, arrays: dict, scalars: d
     table, offset = {}, 0
     contiguous = {name: np.ascontiguousarray(a) for name, a in arrays.items()}
     for name, a in contiguous.items():
-        table[name] = [a.dtype.str, list(a.shape), offset, a.nbytes, zlib.crc32(memoryview(a).cast("B"))]
+        table[name] = [a.dtype.str, list(a.shape), offset, a.nbytes, checksum(a.reshape(-1).view(np.uint8))]
         offset += -(-a.nbytes // ALIGN) * ALIGN
     header = json.dumps({"format": FORMAT_VERSION, "warprad": __version__, "key": key, "components": components,
                          "arrays": table, "scalars": scalars}).encode()
@@ -255,7 +404,7 @@ def read_header(path: Path) -> tuple[dict, int]:
 
 
 def read_arrays(path: Path, header: dict, start: int) -> dict:
-    """The entry's arrays, memory-mapped copy-on-write, each checked against its CRC-32; raises BadEntry."""
+    """The entry's arrays, memory-mapped copy-on-write, each checked against its checksum; raises BadEntry."""
     size = path.stat().st_size
     table = header["arrays"]
     end = max((start + offset + nbytes for _, _, offset, nbytes, _ in table.values()), default=start)
@@ -265,7 +414,7 @@ def read_arrays(path: Path, header: dict, start: int) -> dict:
     arrays = {}
     for name, (dtype, shape, offset, nbytes, crc) in table.items():
         raw = mapped[start + offset:start + offset + nbytes]
-        if zlib.crc32(raw) != crc:
+        if checksum(raw) != crc:
             raise BadEntry(f"corrupt ({name}: checksum mismatch)")
         arrays[name] = raw.view(np.dtype(dtype)).reshape(shape)
     return arrays
@@ -289,7 +438,8 @@ def transport_from(arrays: dict, scalars: dict) -> Transport:
         direct = DirectCoefficients(light_samples=scalars["direct.light_samples"], hemisphere_rays=scalars["direct.hemisphere_rays"],
                                     **group("direct"))
     suns = [(arrays[f"sun{i}.exposure"], arrays[f"sun{i}.square"]) for i in range(scalars["suns"])]
-    return Transport(patches, ff, plan, direct, suns, arrays.get("refinement"))
+    stencil = tuple(arrays[f"stencil.{name}"] for name in STENCIL_NAMES) if "stencil.flat" in arrays else None
+    return Transport(patches, ff, plan, direct, suns, arrays.get("refinement"), stencil)
 
 
 # ---------------------------------------------------------------- the cache
@@ -302,6 +452,7 @@ class Hit:
     patch_rho: np.ndarray
     patch_emission: np.ndarray
     refine_flags: np.ndarray | None
+    basis: dict
 
 
 class TransportCache:
@@ -349,7 +500,8 @@ class TransportCache:
                                                    "(their sampling follows it)"}
             return None
         _touch(path)
-        return Hit(path, transport, patch_rho, patch_emission, arrays.get("refine_flags"))
+        basis = {name: a for name, a in arrays.items() if name.startswith("basis.")}
+        return Hit(path, transport, patch_rho, patch_emission, arrays.get("refine_flags"), basis)
 
     def _power_balance_changed(self, scene, transport, patch_emission) -> str:
         """'' when the small emitters would be sampled exactly as in the entry, else the lights that changed."""
@@ -381,10 +533,14 @@ class TransportCache:
 
         with timer.stage("bvh_build"):
             ray_scene = RayScene(hit.transport.patches, device)
-        result = shade(scene, settings, hit.transport, ray_scene, hit.patch_rho, hit.patch_emission, timer)
+        solver = relit_solver(hit.basis, scene, hit.transport, hit.patch_rho, hit.patch_emission, settings)
+        used = []
+        relit = None if solver is None else (lambda rho, emission: used.append(solver(rho, emission)) or used[-1])
+        result = shade(scene, settings, hit.transport, ray_scene, hit.patch_rho, hit.patch_emission, timer, relit)
         refinement = hit.transport.refinement
         result.summary["refined_faces"] = 0 if refinement is None else int((np.asarray(refinement) > 1).sum())
-        status = {"hit": True, "entry": hit.path.name, "refinement_reused": refinement is not None}
+        status = {"hit": True, "entry": hit.path.name, "refinement_reused": refinement is not None,
+                  "solve": "from stored iterates" if used and used[-1] is not None else "full"}
         if settings.refine_threshold and hit.refine_flags is not None:
             flags = self._refine_flags(result, settings, faces_to_refine)
             status["refine_test_changed_faces"] = int((flags != hit.refine_flags).sum())
@@ -404,6 +560,7 @@ class TransportCache:
 
         flags = self._refine_flags(result, settings, faces_to_refine) if settings.refine_threshold else None
         arrays, scalars = _arrays_of(transport, flags)
+        arrays.update(build_basis(scene, transport, result, settings) or {})
         path = self.folder / f"{self.key}{SUFFIX}"
         try:
             write_entry(path, self.key, self.components, arrays, scalars)
