@@ -1,0 +1,244 @@
+"""The transport cache (warprad.transport_cache): a relight must write what a full bake writes.
+
+Every relight here is compared with a full bake of the same changed stage made
+without a cache: primvars:radiosity (and its noise) within 1e-6 relative, the
+bound issue 16 sets (the relight sums stored iterates where the bake sweeps, so
+they agree to float64 rounding, ~1e-15, not bit for bit). Changes the rays
+depend on must miss, with the reason naming what changed; a damaged entry must
+be a warning and a correct bake.
+"""
+
+import json
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pxr import Usd, UsdGeom
+
+from warprad import transport_cache as tc
+from warprad.pipeline import bake
+
+BOX = Path(__file__).resolve().parents[1] / "usd_scenes" / "cornell_box.usda"
+FAST = {"patch_size_rel": 1.0 / 10.0, "rays_per_patch": 64, "refine_threshold": None}
+RTOL = 1e-6
+
+BASE = """#usda 1.0
+(
+    subLayers = [@{box}@]
+)
+
+over "CornellBox"
+{{
+    def RectLight "Key"
+    {{
+        float inputs:width = 100
+        float inputs:height = 80
+        float inputs:intensity = 20
+        double3 xformOp:translate = (278, 450, 250)
+        float xformOp:rotateX = -90
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateX"]
+    }}
+
+    def DomeLight "Sky"
+    {{
+        float inputs:intensity = 0.5
+        color3f inputs:color = (0.6, 0.7, 1.0)
+    }}
+
+    def DistantLight "Sun"
+    {{
+        float inputs:intensity = 0.5
+        bool inputs:normalize = 1
+        float inputs:angle = 1
+        float xformOp:rotateY = 180
+        float xformOp:rotateX = -25
+        uniform token[] xformOpOrder = ["xformOp:rotateY", "xformOp:rotateX"]
+    }}
+}}
+"""
+
+
+def _variant(folder: Path, name: str, body: str) -> Path:
+    """A stage that sublayers the base stage and changes ``body`` (overs on /CornellBox)."""
+    path = folder / f"{name}.usda"
+    body = body.replace("{ ", "{\n").replace(" }", "\n}")  # .usda wants a block's lines on their own
+    path.write_text(f'#usda 1.0\n(\n    subLayers = [@./base.usda@]\n)\n\nover "CornellBox"\n{{\n{body}\n}}\n')
+    return path
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("relight")
+    (folder / "base.usda").write_text(BASE.format(box=BOX.as_posix()))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def cache(scene_dir):
+    """A cache folder holding the base stage's entry."""
+    folder = scene_dir / "cache"
+    first = bake(scene_dir / "base.usda", cache=folder, **FAST)
+    assert first.summary["transport_cache"]["hit"] is False
+    return folder
+
+
+def _copy_cache(cache, tmp_path) -> Path:
+    copy = tmp_path / "cache"
+    copy.mkdir()
+    for entry in cache.glob("*.wrtc"):
+        (copy / entry.name).write_bytes(entry.read_bytes())
+    return copy
+
+
+def _assert_same_bake(relit, full):
+    assert relit.patches.count == full.patches.count
+    scale = np.abs(full.face_radiosity).max()
+    np.testing.assert_allclose(relit.face_radiosity, full.face_radiosity, rtol=RTOL, atol=1e-12 * scale)
+    np.testing.assert_allclose(relit.face_noise, full.face_noise, rtol=RTOL, atol=1e-12 * scale)
+    np.testing.assert_allclose(relit.point_radiosity, full.point_radiosity, rtol=RTOL, atol=1e-12 * scale)
+    assert relit.display_scale == pytest.approx(full.display_scale, rel=RTOL)
+    assert relit.solve.iterations == full.solve.iterations
+
+
+def _layer_radiosity(result, path) -> dict:
+    result.write(path)
+    stage = Usd.Stage.Open(str(path))
+    return {str(p.GetPath()): np.array(UsdGeom.PrimvarsAPI(p).GetPrimvar("radiosity").Get())
+            for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)}
+
+
+CHANGES = {
+    # the brightest channel kept: the small emitters' power balance, and so their sampling, stays
+    "light colour": '    over "Key" { color3f inputs:color = (1, 0.45, 0.2) }',
+    "emissive face": '    over "Materials" { over "Light" { over "PreviewSurface" { color3f inputs:emissiveColor = (17, 3, 9) } } }',
+    "wall albedo": '    over "Materials" { over "Red" { over "PreviewSurface" { color3f inputs:diffuseColor = (0.2, 0.6, 0.7) } } }',
+    "dome intensity": '    over "Sky" { float inputs:intensity = 2.5 }',
+    "sun intensity": '    over "Sun" { float inputs:intensity = 2 }',
+}
+
+
+@pytest.mark.parametrize("change", list(CHANGES))
+def test_a_relight_writes_what_a_full_bake_writes(change, scene_dir, cache, tmp_path):
+    stage = _variant(scene_dir, change.replace(" ", "_"), CHANGES[change])
+    relit = bake(stage, cache=cache, **FAST)
+    status = relit.summary["transport_cache"]
+    assert status["hit"] is True, status
+    # reflectance changes need the solve itself; light changes re-solve from the stored iterates
+    assert status["solve"] == ("full" if change == "wall albedo" else "from stored iterates")
+    assert relit.form_factors.rays_cast == 0 or "rays_cast" in relit.summary
+    full = bake(stage, **FAST)
+    _assert_same_bake(relit, full)
+    base = bake(scene_dir / "base.usda", cache=cache, **FAST)
+    lit = ~np.any(full.scene.face_emission > 0, axis=1)
+    assert np.abs(base.face_radiosity - relit.face_radiosity)[lit].max() > 0.01 * base.face_radiosity[lit].max()  # it changed
+    written, expected = _layer_radiosity(relit, tmp_path / "relit.usda"), _layer_radiosity(full, tmp_path / "full.usda")
+    assert written.keys() == expected.keys()
+    for path in written:
+        np.testing.assert_allclose(written[path], expected[path], rtol=RTOL, atol=1e-7 * np.abs(full.face_radiosity).max())
+
+
+@pytest.mark.parametrize("change, body, reason", [
+    ("move mesh", '    over "ShortBlock" { double3 xformOp:translate = (0, 0, 20)\n'
+                  '        uniform token[] xformOpOrder = ["xformOp:translate"] }', "geometry changed: /CornellBox/ShortBlock points"),
+    ("move light", '    over "Key" { double3 xformOp:translate = (300, 450, 250) }', "a light moved: /CornellBox/Key"),
+    ("turn sun", '    over "Sun" { float xformOp:rotateX = -35 }', "a light moved: /CornellBox/Sun"),
+    ("key brighter", '    over "Key" { float inputs:intensity = 60 }', "the small emitters' power balance changed: /CornellBox/Key"),
+])
+def test_a_change_the_rays_depend_on_misses_and_says_why(change, body, reason, scene_dir, cache, tmp_path):
+    folder = _copy_cache(cache, tmp_path)
+    stage = _variant(scene_dir, change.replace(" ", "_"), body)
+    result = bake(stage, cache=folder, **FAST)
+    status = result.summary["transport_cache"]
+    assert status["hit"] is False and status["reason"].startswith(reason), status
+    again = bake(stage, cache=folder, **FAST)  # the miss stored the new geometry
+    assert again.summary["transport_cache"]["hit"] is True
+    _assert_same_bake(again, result)
+
+
+def test_changed_ray_settings_miss(scene_dir, cache, tmp_path):
+    folder = _copy_cache(cache, tmp_path)
+    result = bake(scene_dir / "base.usda", cache=folder, **dict(FAST, rays_per_patch=32))
+    assert result.summary["transport_cache"]["reason"] == "settings changed: rays_per_patch"
+    assert len(list(folder.glob("*.wrtc"))) == 2  # one entry per key: both stay
+
+
+@pytest.mark.parametrize("damage, words", [("corrupt", "checksum mismatch"), ("truncate", "truncated"),
+                                           ("version", "another version"), ("garbage", "not a warprad")])
+def test_a_damaged_entry_is_a_warning_and_a_correct_bake(damage, words, scene_dir, cache, tmp_path):
+    folder = _copy_cache(cache, tmp_path)
+    entry = next(folder.glob("*.wrtc"))
+    data = bytearray(entry.read_bytes())
+    if damage == "corrupt":
+        data[len(data) // 2] ^= 0x40
+    elif damage == "truncate":
+        data = data[:len(data) - 1000]
+    elif damage == "garbage":
+        data[:8] = b"GARBAGE!"
+    else:
+        header, start = tc.read_header(entry)
+        header["format"] = tc.FORMAT_VERSION + 1
+        raw = json.dumps(header).encode()
+        lead = tc.MAGIC + len(raw).to_bytes(8, "little") + raw + tc.zlib.crc32(raw).to_bytes(4, "little")
+        arrays = bytes(data[start:])
+        start = -(-len(lead) // tc.ALIGN) * tc.ALIGN
+        data = bytearray(lead + bytes(start - len(lead)) + arrays)
+    entry.write_bytes(bytes(data))
+    result = bake(scene_dir / "base.usda", cache=folder, **FAST)
+    warnings = [w for w in result.scene.warnings if "transport cache" in w]
+    assert len(warnings) == 1 and words in warnings[0], result.scene.warnings
+    assert result.summary["transport_cache"]["hit"] is False
+    _assert_same_bake(result, bake(scene_dir / "base.usda", **FAST))
+    assert bake(scene_dir / "base.usda", cache=folder, **FAST).summary["transport_cache"]["hit"] is True  # replaced
+
+
+def test_refinement_is_reused_and_the_test_on_the_new_light_reported(scene_dir, tmp_path):
+    """Every light twice as bright: the pilot (relative to the display level) refines the same faces."""
+    settings = dict(FAST, refine_threshold=0.2)
+    folder = tmp_path / "cache"
+    made = bake(scene_dir / "base.usda", cache=folder, **settings)
+    assert made.summary["refined_faces"] > 0
+    stage = _variant(scene_dir, "twice", '    over "Key" { float inputs:intensity = 40 }\n    over "Sky" { float inputs:intensity = 1 }\n'
+                     '    over "Sun" { float inputs:intensity = 1 }\n'
+                     '    over "Materials" { over "Light" { over "PreviewSurface" { color3f inputs:emissiveColor = (34, 24, 8) } } }')
+    relit = bake(stage, cache=folder, **settings)
+    status = relit.summary["transport_cache"]
+    assert status["hit"] and status["refinement_reused"] and status["refine_test_changed_faces"] == 0, status
+    full = bake(stage, **settings)
+    assert full.summary["refined_faces"] == relit.summary["refined_faces"]
+    _assert_same_bake(relit, full)
+
+
+def test_two_writers_at_once_leave_one_whole_entry(tmp_path):
+    path = tmp_path / "entry.wrtc"
+    arrays = [{"a": np.full(1 << 20, k, dtype=np.float64)} for k in range(4)]
+    threads = [threading.Thread(target=tc.write_entry, args=(path, "key", {}, a, {})) for a in arrays]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    header, start = tc.read_header(path)
+    values = tc.read_arrays(path, header, start)["a"]
+    assert values.size == 1 << 20 and np.all(values == values[0]) and values[0] in range(4)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["entry.wrtc"]  # no temporary left
+
+
+def test_pruning_keeps_the_newest_within_the_size(tmp_path):
+    import os
+    import time
+
+    for k in range(3):
+        tc.write_entry(tmp_path / f"{k}.wrtc", str(k), {}, {"a": np.zeros(1 << 17)}, {})  # 1 MB each
+        os.utime(tmp_path / f"{k}.wrtc", (time.time() + k, time.time() + k))
+    tc.TransportCache(tmp_path, max_gb=2.5e-3).prune()
+    assert sorted(p.name for p in tmp_path.glob("*.wrtc")) == ["1.wrtc", "2.wrtc"]
+
+
+def test_checksum_sees_a_flipped_bit_and_moved_blocks():
+    data = np.random.default_rng(0).integers(0, 255, 3 * 8 * tc.CHECKSUM_BLOCK + 5, dtype=np.uint8)
+    reference = tc.checksum(data)
+    flipped = data.copy()
+    flipped[-3] ^= 1
+    block = 8 * tc.CHECKSUM_BLOCK
+    swapped = np.concatenate([data[block:2 * block], data[:block], data[2 * block:]])
+    assert tc.checksum(flipped) != reference and tc.checksum(swapped) != reference and tc.checksum(data.copy()) == reference
