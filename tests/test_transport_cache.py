@@ -126,7 +126,7 @@ def test_a_relight_writes_what_a_full_bake_writes(change, scene_dir, cache, tmp_
     assert status["hit"] is True, status
     # reflectance changes need the solve itself; light changes re-solve from the stored iterates
     assert status["solve"] == ("full" if change == "wall albedo" else "from stored iterates")
-    assert relit.form_factors.rays_cast == 0 or "rays_cast" in relit.summary
+    assert relit.summary["rays_cast"] == 0 and relit.timings_s.get("form_factors") is None  # no ray was cast
     full = bake(stage, **FAST)
     _assert_same_bake(relit, full)
     base = bake(scene_dir / "base.usda", cache=cache, **FAST)
@@ -242,3 +242,19 @@ def test_checksum_sees_a_flipped_bit_and_moved_blocks():
     block = 8 * tc.CHECKSUM_BLOCK
     swapped = np.concatenate([data[block:2 * block], data[:block], data[2 * block:]])
     assert tc.checksum(flipped) != reference and tc.checksum(swapped) != reference and tc.checksum(data.copy()) == reference
+
+
+def test_the_command_line_says_hit_or_miss_and_why(scene_dir, tmp_path):
+    from test_cli import run_cli
+
+    args = [str(scene_dir / "base.usda"), "-o", str(tmp_path / "out.usda"), "--no-preview", "--patch-size-rel", "0.1",
+            "--rays-per-patch", "32", "--no-refine", "--cache", str(tmp_path / "cache"), "--cache-max-gb", "1"]
+    first = run_cli(*args, cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    assert "transport cache    miss (no entry for this stage and these settings yet): traced and stored" in first.stdout
+    second = run_cli(*args, cwd=tmp_path)
+    assert "transport cache    hit: re-solved with the stage's light and colour, no rays cast" in second.stdout, second.stdout
+    third = run_cli(*args[:-4], "--rays-per-patch", "16", *args[-4:], cwd=tmp_path)
+    assert "miss (settings changed: rays_per_patch)" in third.stdout, third.stdout
+    bad = run_cli(*args[:-1], "0", cwd=tmp_path)
+    assert bad.returncode == 2 and bad.stderr.strip() == "warprad: error: --cache-max-gb must be > 0"

@@ -539,6 +539,7 @@ class TransportCache:
         result = shade(scene, settings, hit.transport, ray_scene, hit.patch_rho, hit.patch_emission, timer, relit)
         refinement = hit.transport.refinement
         result.summary["refined_faces"] = 0 if refinement is None else int((np.asarray(refinement) > 1).sum())
+        result.summary["rays_cast"] = 0  # the entry's form factors were traced by the bake that stored them
         status = {"hit": True, "entry": hit.path.name, "refinement_reused": refinement is not None,
                   "solve": "from stored iterates" if used and used[-1] is not None else "full"}
         if settings.refine_threshold and hit.refine_flags is not None:
