@@ -231,6 +231,12 @@ def direct_coefficients(plan: EmitterSampling, ff: FormFactors, ray_scene: RaySc
 def _per_group(row, group, coefficient, groups: int):
     """(key = row x groups + group, sorted and unique; row; sum of coefficients; sum of squares) of the samples."""
     key = row.astype(np.int64) * max(groups, 1) + group
+    if np.all(key[1:] >= key[:-1]):  # one group, or rows of one group each: runs already in order
+        starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]])) if key.size else np.zeros(0, np.int64)
+        unique = key[starts]
+        sums = np.add.reduceat(coefficient, starts) if key.size else np.zeros(0)
+        squares = np.add.reduceat(coefficient * coefficient, starts) if key.size else np.zeros(0)
+        return unique, unique // max(groups, 1), sums, squares
     unique, slot = np.unique(key, return_inverse=True)
     return (unique, unique // max(groups, 1), np.bincount(slot, weights=coefficient, minlength=unique.size),
             np.bincount(slot, weights=coefficient * coefficient, minlength=unique.size))

@@ -225,7 +225,7 @@ def shade(scene, settings, transport: Transport, ray_scene, patch_rho, patch_emi
     the solve, its noise and the interpolated values. A full bake and a cache hit both end here.
 
     ``relit_solve(rho, emission)``: a cache hit's solve from stored iterates (warprad.transport_cache),
-    giving (SolveResult, (F B, F B^2)), or None where it cannot; then the solve runs here.
+    giving (SolveResult, (F B, F B^2), F (1 - rho)), or None where it cannot; then the solve runs here.
     """
     patches, ff, plan = transport.patches, transport.form_factors, transport.plan
     with timer.stage("external_light"):
@@ -237,10 +237,10 @@ def shade(scene, settings, transport: Transport, ray_scene, patch_rho, patch_emi
     with timer.stage("solve"):
         rho, emission, channels = _patch_channels(patch_rho, solved_emission, incident)
         relit = relit_solve(rho, emission) if relit_solve is not None else None
-        solution, moments = relit if relit is not None else (solve_radiosity(
+        solution, moments, absorption = relit if relit is not None else (solve_radiosity(
             ff, rho, emission, settings.tolerance, settings.max_iterations, ray_scene.device, scene.source_path,
             settings.solver, settings.sor_omega, settings.coarse_correction, visible_area(patches, ff), settings.solver_precision,
-        ), None)
+        ), None, None)
     with timer.stage("noise"):
         sigma = noise.patch_noise(ff, solution.radiosity, rho, scene.dome_radiance, incident_variance, ray_scene.device, moments)
         sigma = np.broadcast_to(sigma, (patches.count, 3)).copy()
@@ -257,7 +257,7 @@ def shade(scene, settings, transport: Transport, ray_scene, patch_rho, patch_emi
         display_scale(patch_b, patch_emission, patches.area), ray_scene, external_incident=external,
         patch_rho=patch_rho, patch_emission=patch_emission, patch_noise=sigma, face_noise=face_sigma, timings_s=timer.timings_s,
     )
-    result.summary = summarize(result, channels)
+    result.summary = summarize(result, channels, absorption)
     return result
 
 
@@ -331,7 +331,7 @@ def display_scale(patch_b, patch_emission, area) -> float:
     return float(1.0 / level) if level > 0 else float(1.0 / values.max())
 
 
-def energy_balance(result: BakeResult) -> dict:
+def energy_balance(result: BakeResult, absorption=None) -> dict:
     """Power bookkeeping in units of radiance x area x pi (watts if radiance is W/(sr m^2)).
 
     Power leaving patch i is pi A_i B_i; its rays split it into what reaches
@@ -340,6 +340,7 @@ def energy_balance(result: BakeResult) -> dict:
     emitted = absorbed + escaped + blocked up to ``relative_imbalance`` =
     sum_j rho_j (power reaching j - pi A_j sum_k F_jk B_k) / emitted: the
     estimator's reciprocity error (plus the solver's residual), summed over channels.
+    ``absorption``: F (1 - rho) (n, 3) when the caller has it (a transport-cache hit).
     """
     ff, p = result.form_factors, result.patches
     b = result.patch_radiosity
@@ -348,7 +349,9 @@ def energy_balance(result: BakeResult) -> dict:
     rho = result.patch_rho
     emitted = float(np.pi * (p.area[:, None] * result.patch_emission).sum())
     # sum_j (1 - rho_j) sum_i F_ij leaving_i, gathered row by row as sum_i leaving_i (F (1 - rho))_i.
-    absorbed = float((leaving * solver.form_factor_product(ff, 1.0 - rho, result.ray_scene.device)).sum())
+    if absorption is None:
+        absorption = solver.form_factor_product(ff, 1.0 - rho, result.ray_scene.device)
+    absorbed = float((leaving * absorption).sum())
     escaped = float((leaving * ff.escaped[:, None]).sum())
     buried = np.pi * (p.area[:, None] - visible) * result.patch_emission  # emitted where nothing can see it
     blocked = float((leaving * ff.blocked[:, None]).sum() + buried.sum())
@@ -372,7 +375,7 @@ def link_threshold_error_bound(result: BakeResult) -> float:
     return worst / max(1.0 - result.solve.contraction, 1e-300)
 
 
-def summarize(result: BakeResult, channels: int) -> dict:
+def summarize(result: BakeResult, channels: int, absorption=None) -> dict:
     s = result.solve
     emitting = np.any(result.scene.face_emission > 0, axis=1)
     noise_median, noise_max = noise.relative_face_noise(result.face_noise, result.face_radiosity, emitting)
@@ -392,7 +395,7 @@ def summarize(result: BakeResult, channels: int) -> dict:
         "face_noise_relative_max": noise_max,
         "link_threshold_error_bound": link_threshold_error_bound(result),
         "analytic_rows": int(result.form_factors.analytic.sum()) if result.form_factors.analytic is not None else 0,
-        "energy": energy_balance(result),
+        "energy": energy_balance(result, absorption),
         "display_scale": result.display_scale,
         "warnings": len(result.scene.warnings),
     }

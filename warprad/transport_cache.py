@@ -109,15 +109,15 @@ def key_components(scene, settings, patch_size: float) -> dict:
     components = {f"settings:{name}": _digest(value) for name, value in values.items()}
     components["meshes"] = _digest([(m.prim_path, m.output) for m in scene.meshes])
     emitting = np.any(scene.face_emission > 0, axis=1)
-    emission_textures = {}
+    first_faces = np.array([m.first_face for m in scene.meshes])
+    emission_textures = {}  # mesh index -> its emission textures' texels
     for kind, faces, texture in scene.textures:
-        if kind == "emission":
-            emitting = emitting.copy()
+        if kind == "emission" and len(faces):
             emitting[faces] = True
-            for face in (int(faces.min()),) if len(faces) else ():
-                emission_textures.setdefault(face, []).append(texture.image)
+            owner = int(np.searchsorted(first_faces, faces.min(), side="right") - 1)
+            emission_textures.setdefault(owner, []).append(texture.image)
     double_sided = scene.face_double_sided if scene.face_double_sided is not None else np.zeros(scene.face_count, bool)
-    tri_mesh = np.searchsorted([m.first_face for m in scene.meshes], scene.triangle_face, side="right") - 1
+    tri_mesh = np.searchsorted(first_faces, scene.triangle_face, side="right") - 1
     order = np.argsort(tri_mesh, kind="stable")
     starts = np.searchsorted(tri_mesh[order], np.arange(len(scene.meshes) + 1))
     for index, m in enumerate(scene.meshes):
@@ -125,7 +125,7 @@ def key_components(scene, settings, patch_size: float) -> dict:
         faces = slice(m.first_face, m.first_face + m.face_count)
         points = scene.points[m.first_point:m.first_point + m.point_count]
         topology = (scene.triangles[tris] - m.first_point, scene.triangle_face[tris] - m.first_face, m.face_count)
-        textures = [image for face in range(m.first_face, m.first_face + m.face_count) for image in emission_textures.get(face, [])]
+        textures = emission_textures.get(index, [])
         if m.output == "light":
             components[f"light:{m.prim_path}"] = _digest(points, *topology, emitting[faces])
             continue
@@ -245,15 +245,21 @@ def build_basis(scene, transport: Transport, result, settings) -> dict | None:
     gather_square = np.array([[form_factor_product(ff, values[m, k] * values[q, k], device) for k in range(sweeps)] for m, q in pairs])
     return {"basis.values": values, "basis.residuals": np.array([h[1] for h in histories]), "basis.gather": gather,
             "basis.gather_square": gather_square, "basis.rho": np.asarray(result.patch_rho, dtype=np.float64),
+            "basis.row_sums": ff.row_sums(), "basis.absorption": form_factor_product(ff, 1.0 - result.patch_rho, device),
             "basis.signature": np.frombuffer(bytes.fromhex(signature + solver_identity(settings)), dtype=np.uint8)}
+
+
+BASIS_ARRAYS = {f"basis.{name}" for name in ("values", "residuals", "gather", "gather_square", "rho", "row_sums", "absorption",
+                                              "signature")}
 
 
 def relit_solver(basis: dict, scene, transport: Transport, patch_rho, patch_emission, settings):
     """shade()'s ``relit_solve``: the new source's iterates as sums of the stored ones, stopped where the
-    solve would stop; None (a full solve) when the reflectance, the light terms or the solver differ."""
+    solve would stop, with the noise's moments and F (1 - rho) from the same store; None (a full solve)
+    when the reflectance, the light terms or the solver differ."""
     from .solver import SolveResult, error_bound
 
-    if not basis or not np.array_equal(np.asarray(patch_rho, dtype=np.float64), basis["basis.rho"]):
+    if not BASIS_ARRAYS <= basis.keys() or not np.array_equal(np.asarray(patch_rho, dtype=np.float64), basis["basis.rho"]):
         return None
     terms = source_terms(scene, transport, patch_rho, patch_emission)
     if terms is None or bytes(basis["basis.signature"]).hex() != terms[2] + solver_identity(settings):
@@ -262,14 +268,14 @@ def relit_solver(basis: dict, scene, transport: Transport, patch_rho, patch_emis
     values, residuals = basis["basis.values"], basis["basis.residuals"]
     count = len(coefficients)
     pairs = [(m, k) for m in range(count) for k in range(m, count)]
-    row_sums = transport.form_factors.row_sums
+    row_sums = basis["basis.row_sums"]
     if values.shape[0] != count:
         return None
 
     def solve(rho, emission):
         channels = emission.shape[1]
         scale = float(np.abs(emission).max(initial=0.0))
-        contraction = float(np.max(rho.max(axis=1) * row_sums(), initial=0.0))
+        contraction = float(np.max(rho.max(axis=1) * row_sums, initial=0.0))
         if scale == 0.0:
             return None  # the full solve's zero answer is immediate
         combine = lambda stored, k: np.einsum("mc,mnc->nc", coefficients, stored[:, k])  # noqa: E731
@@ -282,7 +288,7 @@ def relit_solver(basis: dict, scene, transport: Transport, patch_rho, patch_emis
                              for p, (m, q) in enumerate(pairs))
                 b, first, second = b[:, :channels], first[:, :channels], second[:, :channels]
                 return (SolveResult(b, k + 1, relative, error_bound(relative, scale, contraction, b), contraction, settings.solver),
-                        (first, second))
+                        (first, second), basis["basis.absorption"])
         return None
 
     return solve
