@@ -10,7 +10,7 @@ scene's area), warprad instead estimates the direct incident radiance
 with two strategies combined by the power heuristic (Veach 1997): the
 form-factor pass's cosine rays that hit those emitters (no extra rays), and
 shadow rays to points sampled on the emitters in proportion to their power
-(area x brightest channel); see ``sampling.mis_direct`` for the weights.
+(area x brightest channel); see ``sampling.mis_coefficient`` for the weights.
 Far pairs get the low-noise emitter estimate, near pairs (where 1/r^2 blows
 up) the bounded hemisphere one, with no distance threshold. The power
 heuristic rather than the balance one, because the emitter estimate is nearly
@@ -34,10 +34,20 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .formfactors import RAYS_PER_LAUNCH, EmitterHits, FormFactors, PatchGeometry, RayScene
 from .noise import variance_of_mean
-from .sampling import SAMPLERS, SampledEmitters, mis_coefficient, point_on_triangle, rotated_sample, sequence_rotation
-from .warp_setup import FORWARD_ONLY, over_row_ranges
+from .raytrace import PatchGeometry, RayScene
+from .sampling import (
+    DIRECT_LIGHT_STREAM,
+    SAMPLERS,
+    SampledEmitters,
+    mis_coefficient,
+    point_on_triangle,
+    rotated_sample,
+    sequence_rotation,
+)
+from .settings import BakeSettings
+from .sparse import EmitterHits, FormFactors
+from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, over_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -67,7 +77,7 @@ def sample_emitters(
     if wp.length_sq(n) == 0.0:
         return
     count = emitters.shape[0]
-    stream = seed + 104729  # this kernel's own sample stream
+    stream = seed + DIRECT_LIGHT_STREAM
     r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
     for s_index in range(samples):
         u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], s_index, samples)
@@ -194,11 +204,10 @@ def group_radiance(plan_group, group_count: int, patch_emission) -> np.ndarray:
     return radiance
 
 
-def direct_coefficients(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, seed: int,
-                        sampler: str = "sobol") -> DirectCoefficients:
+def direct_coefficients(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, settings: BakeSettings) -> DirectCoefficients:
     """The MIS samples of both strategies summed per receiving patch and emitter group: shadow rays to
     points sampled on the emitters (cast here), and the form-factor pass's hemisphere rays that met them."""
-    dev = ray_scene.device
+    dev, seed, sampler = ray_scene.device, settings.seed, settings.sampler
     emitters = wp.array(plan.emitters, device=dev)
     cdf = wp.array(plan.cdf, device=dev)
     samples = int(plan.kernel_view.light_samples)
@@ -216,7 +225,8 @@ def direct_coefficients(plan: EmitterSampling, ff: FormFactors, ray_scene: RaySc
     rows = max(1, RAYS_PER_LAUNCH // max(1, samples))
     parts = over_row_ranges(dev, __name__, ff.count, rows, sample)
     light = [np.concatenate([p[k] for p in parts]) for k in range(4)]
-    hits = ff.emitter_hits if ff.emitter_hits is not None else EmitterHits(np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32))
+    none = EmitterHits(np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32))
+    hits = ff.emitter_hits if ff.emitter_hits is not None else none
     hemisphere = _per_group(hits.row, plan.group[hits.patch], hits.coefficient.astype(np.float64), groups)
     key = np.concatenate([light[0], hemisphere[0]])
     unique, slot = np.unique(key, return_inverse=True)
@@ -225,7 +235,8 @@ def direct_coefficients(plan: EmitterSampling, ff: FormFactors, ray_scene: RaySc
     sums[2, slot[light[0].size:]], sums[3, slot[light[0].size:]] = hemisphere[2], hemisphere[3]
     row = unique // max(groups, 1)
     indptr = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=ff.count))]).astype(np.int64)
-    return DirectCoefficients(indptr, (unique % max(groups, 1)).astype(np.int32), *sums, samples, int(plan.kernel_view.hemisphere_rays))
+    group = (unique % max(groups, 1)).astype(np.int32)
+    return DirectCoefficients(indptr, group, *sums, samples, int(plan.kernel_view.hemisphere_rays))
 
 
 def _per_group(row, group, coefficient, groups: int):

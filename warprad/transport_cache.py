@@ -8,7 +8,7 @@ H_ext is linear in their colour), with the patches (and the refinement) they
 were traced on. A cache folder holds one entry per key: a hash of everything
 those rays depend on (``key_components``). A bake whose key matches an entry
 skips patching, the pilot and every ray, reads the stage's current emission,
-lights and reflectance, and runs the same shading (pipeline.shade) a full bake
+lights and reflectance, and runs the same shading (pipeline.shade_solve, _finish) a full bake
 runs, so it writes the same layer a full bake with the same patches writes.
 
 Two things a relight keeps from the bake that made the entry, because they
@@ -225,8 +225,9 @@ def solver_identity(settings) -> str:
 def build_basis(scene, transport: Transport, result, settings) -> dict | None:
     """The arrays a relight re-solves from: per light term, B and the residual after each sweep of the
     solve (warprad.solver.sweep_history) with F B and F (B_m B_m') for the noise; None where not kept."""
-    from .pipeline import visible_area
-    from .solver import form_factor_product, sweep_history
+    from .result import visible_area
+    from .solver import sweep_history
+    from .sparse import form_factor_product
 
     if settings.solver_precision != "float64" or result.solve.iterations == 0:
         return None
@@ -237,8 +238,7 @@ def build_basis(scene, transport: Transport, result, settings) -> dict | None:
     ff, device = transport.form_factors, result.ray_scene.device
     sweeps = result.solve.iterations + EXTRA_SWEEPS
     area = visible_area(transport.patches, ff)
-    histories = [sweep_history(ff, result.patch_rho, v, sweeps, device, settings.solver, settings.sor_omega,
-                               settings.coarse_correction, area) for v in vectors]
+    histories = [sweep_history(ff, result.patch_rho, v, sweeps, settings, area) for v in vectors]
     values = np.array([h[0] for h in histories])  # (M, K, n, 3)
     pairs = [(m, k) for m in range(len(vectors)) for k in range(m, len(vectors))]
     gather = np.array([[form_factor_product(ff, values[m, k], device) for k in range(sweeps)] for m in range(len(vectors))])
@@ -254,7 +254,7 @@ BASIS_ARRAYS = {f"basis.{name}" for name in ("values", "residuals", "gather", "g
 
 
 def relit_solver(basis: dict, scene, transport: Transport, patch_rho, patch_emission, settings):
-    """shade()'s ``relit_solve``: the new source's iterates as sums of the stored ones, stopped where the
+    """shade_solve()'s ``relit_solve``: the new source's iterates as sums of the stored ones, stopped where the
     solve would stop, with the noise's moments and F (1 - rho) from the same store; None (a full solve)
     when the reflectance, the light terms or the solver differ."""
     from .solver import SolveResult, error_bound
@@ -428,8 +428,8 @@ def read_arrays(path: Path, header: dict, start: int) -> dict:
 
 def transport_from(arrays: dict, scalars: dict) -> Transport:
     from .direct import DirectCoefficients, EmitterSampling
-    from .formfactors import EmitterHits, FormFactors
     from .patches import Patches
+    from .sparse import EmitterHits, FormFactors
 
     def group(prefix):
         return {name.split(".", 1)[1]: a for name, a in arrays.items() if name.startswith(prefix + ".")}
@@ -479,7 +479,7 @@ class TransportCache:
 
     def lookup(self, scene, settings, patch_size: float) -> Hit | None:
         """The entry for this scene and these settings, checked and read back, or None (status says why)."""
-        from .pipeline import patch_materials
+        from .materials import patch_materials
 
         self.components = key_components(scene, settings, patch_size)
         self.key = entry_key(self.components)
@@ -533,8 +533,8 @@ class TransportCache:
 
     def relight(self, hit: Hit, scene, settings, device, timer):
         """The bake of ``scene`` from the entry's transport: the same shading a full bake runs."""
-        from .formfactors import RayScene
-        from .pipeline import shade
+        from .pipeline import _finish, shade_solve
+        from .raytrace import RayScene
         from .refine import faces_to_refine
 
         with timer.stage("bvh_build"):
@@ -542,7 +542,8 @@ class TransportCache:
         solver = relit_solver(hit.basis, scene, hit.transport, hit.patch_rho, hit.patch_emission, settings)
         used = []
         relit = None if solver is None else (lambda rho, emission: used.append(solver(rho, emission)) or used[-1])
-        result = shade(scene, settings, hit.transport, ray_scene, hit.patch_rho, hit.patch_emission, timer, relit)
+        solved = shade_solve(scene, settings, hit.transport, ray_scene, hit.patch_rho, hit.patch_emission, timer, relit)
+        result = _finish(solved, timer)
         refinement = hit.transport.refinement
         result.summary["refined_faces"] = 0 if refinement is None else int((np.asarray(refinement) > 1).sum())
         result.summary["rays_cast"] = 0  # the entry's form factors were traced by the bake that stored them

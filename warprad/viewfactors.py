@@ -32,8 +32,9 @@ import scipy.sparse as sp
 import warp as wp
 
 from .errors import WarpradError
-from .formfactors import FormFactors, PatchGeometry, RayScene, SparseRows, sparse_rows
-from .warp_setup import FORWARD_ONLY, over_row_ranges
+from .raytrace import PatchGeometry, RayScene
+from .sparse import FormFactors, SparseRows, sparse_rows
+from .warp_setup import FORWARD_ONLY, concatenated_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -63,7 +64,9 @@ def edge_term(x: wp.vec3, n: wp.vec3, p: wp.vec3, q: wp.vec3) -> float:
 
 
 @wp.func
-def clipped_point_factor(x: wp.vec3, n: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, da: float, db: float, dc: float) -> float:
+def clipped_point_factor(
+    x: wp.vec3, n: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, da: float, db: float, dc: float
+) -> float:
     """F from the point (x, n) to the part of triangle abc with plane distance d > 0 (Sutherland-Hodgman)."""
     if da > 0.0 and db > 0.0 and dc > 0.0:  # wholly in front: the common case
         return (edge_term(x, n, a, b) + edge_term(x, n, b, c) + edge_term(x, n, c, a)) / (2.0 * wp.pi)
@@ -183,8 +186,16 @@ def patch_pair_factor(geo: PatchGeometry, i: int, j: int, plane_eps: float, far_
 
 
 @wp.kernel
-def fill_pairs(geo: PatchGeometry, first: int, n: int, plane_eps: float, far_ratio: float,
-               counts: wp.array(dtype=wp.int32), indices: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.float32)):
+def fill_pairs(
+    geo: PatchGeometry,
+    first: int,
+    n: int,
+    plane_eps: float,
+    far_ratio: float,
+    counts: wp.array(dtype=wp.int32),
+    indices: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=wp.float32),
+):
     """Row first + tid's factors to j > i, packed from the row's slot tid * n."""
     local = wp.tid()
     i = first + local
@@ -205,7 +216,13 @@ def _rows(scene: RayScene, lo: int, hi: int, plane_eps: float):
     counts = wp.zeros(hi - lo, dtype=wp.int32, device=dev)
     indices = wp.empty((hi - lo) * n, dtype=wp.int32, device=dev)
     values = wp.empty((hi - lo) * n, dtype=wp.float32, device=dev)
-    wp.launch(fill_pairs, dim=hi - lo, inputs=[scene.geometry, lo, n, plane_eps, FAR_RATIO], outputs=[counts, indices, values], device=dev)
+    wp.launch(
+        fill_pairs,
+        dim=hi - lo,
+        inputs=[scene.geometry, lo, n, plane_eps, FAR_RATIO],
+        outputs=[counts, indices, values],
+        device=dev,
+    )
     count = counts.numpy()
     used = (np.arange(n)[None, :] < count[:, None]).reshape(-1)
     return count, indices.numpy()[used], values.numpy()[used]
@@ -218,7 +235,9 @@ def mirrored(lower: SparseRows, area: wp.array(dtype=wp.float64), i: int, k: int
 
 
 @wp.kernel
-def analytic_row_sums(upper: SparseRows, lower: SparseRows, area: wp.array(dtype=wp.float64), sums: wp.array(dtype=wp.float64)):
+def analytic_row_sums(
+    upper: SparseRows, lower: SparseRows, area: wp.array(dtype=wp.float64), sums: wp.array(dtype=wp.float64)
+):
     i = wp.tid()
     total = wp.float64(0.0)
     for k in range(lower.indptr[i], lower.indptr[i + 1]):
@@ -229,8 +248,14 @@ def analytic_row_sums(upper: SparseRows, lower: SparseRows, area: wp.array(dtype
 
 
 @wp.kernel
-def merge_rows(upper: SparseRows, lower: SparseRows, area: wp.array(dtype=wp.float64), rays: SparseRows,
-               use_analytic: wp.array(dtype=wp.int32), out: SparseRows):
+def merge_rows(
+    upper: SparseRows,
+    lower: SparseRows,
+    area: wp.array(dtype=wp.float64),
+    rays: SparseRows,
+    use_analytic: wp.array(dtype=wp.int32),
+    out: SparseRows,
+):
     """Row i from the analytic halves (columns < i, then > i: already in order) or from the rays."""
     i = wp.tid()
     o = out.indptr[i]
@@ -260,11 +285,12 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, 
     n, dev = scene.count, scene.device
     step = max(1, min(256, n // (4 * (os.cpu_count() or 1)), (1 << 22) // max(n, 1)))  # a chunk holds step x n slots
     plane_eps = PLANE_EPS * scene.diagonal
-    parts = over_row_ranges(dev, __name__, n, step, lambda lo, hi: _rows(scene, lo, hi, plane_eps))
-    counts, cols, vals = (np.concatenate([p[k] for p in parts]) for k in range(3))
+    counts, cols, vals = concatenated_row_ranges(dev, __name__, n, step, lambda lo, hi: _rows(scene, lo, hi, plane_eps))
     indptr = np.concatenate([[0], np.cumsum(counts)])
     if 2 * indptr[-1] >= 2**31:
-        raise WarpradError(None, f"{2 * indptr[-1]} analytic view-factor links exceed int32 indexing: use fewer patches")
+        raise WarpradError(
+            None, f"{2 * indptr[-1]} analytic view-factor links exceed int32 indexing: use fewer patches"
+        )
     # Row j's factors to i > j, read as CSC, are column i: the other half's sources, in order.
     transposed = sp.csr_matrix((vals, cols, indptr), shape=(n, n)).tocsc()
     upper = sparse_rows(indptr, cols, vals, dev)
@@ -278,9 +304,18 @@ def analytic_rows(ray_ff: FormFactors, scene: RayScene, patch_area: np.ndarray, 
     unoccluded = np.abs(sums.numpy() - ray_sum) <= tolerance + 3 * standard_error
     if ray_ff.covered is not None:
         unoccluded &= ray_ff.covered == 0
-    out_indptr = np.concatenate([[0], np.cumsum(np.where(unoccluded, analytic_count, np.diff(ray_ff.indptr)))]).astype(np.int64)
+    out_indptr = np.concatenate([[0], np.cumsum(np.where(unoccluded, analytic_count, np.diff(ray_ff.indptr)))]).astype(
+        np.int64
+    )
     out = sparse_rows(out_indptr, np.empty(out_indptr[-1], np.int32), np.empty(out_indptr[-1], np.float32), dev)
     rays = sparse_rows(ray_ff.indptr, ray_ff.indices, ray_ff.values, dev)
-    wp.launch(merge_rows, dim=n, inputs=[upper, lower, area, rays, wp.array(unoccluded.astype(np.int32), device=dev)], outputs=[out],
-              device=dev)
-    return replace(ray_ff, indptr=out_indptr, indices=out.indices.numpy(), values=out.values.numpy(), analytic=unoccluded)
+    wp.launch(
+        merge_rows,
+        dim=n,
+        inputs=[upper, lower, area, rays, wp.array(unoccluded.astype(np.int32), device=dev)],
+        outputs=[out],
+        device=dev,
+    )
+    return replace(
+        ray_ff, indptr=out_indptr, indices=out.indices.numpy(), values=out.values.numpy(), analytic=unoccluded
+    )
