@@ -170,6 +170,7 @@ def miss_reason(components: dict, previous: dict | None) -> str:
 
 MAX_BASIS_TERMS = 4  # light terms whose iterates an entry keeps (their pairs' F B^2 grow as terms^2)
 EXTRA_SWEEPS = 3  # iterates kept beyond the sweeps the storing bake's own solve took
+MOMENT_SWEEPS_BEFORE = 3  # the noise's F products are kept from this many sweeps before the bake's last on
 
 
 def source_terms(scene, transport: Transport, patch_rho, patch_emission):
@@ -241,16 +242,19 @@ def build_basis(scene, transport: Transport, result, settings) -> dict | None:
     histories = [sweep_history(ff, result.patch_rho, v, sweeps, settings, area) for v in vectors]
     values = np.array([h[0] for h in histories])  # (M, K, n, 3)
     pairs = [(m, k) for m in range(len(vectors)) for k in range(m, len(vectors))]
-    gather = np.array([[form_factor_product(ff, values[m, k], device) for k in range(sweeps)] for m in range(len(vectors))])
-    gather_square = np.array([[form_factor_product(ff, values[m, k] * values[q, k], device) for k in range(sweeps)] for m, q in pairs])
+    first = max(0, result.solve.iterations - 1 - MOMENT_SWEEPS_BEFORE)  # a relight stops near where the bake did
+    window = range(first, sweeps)
+    gather = np.array([[form_factor_product(ff, values[m, k], device) for k in window] for m in range(len(vectors))])
+    gather_square = np.array([[form_factor_product(ff, values[m, k] * values[q, k], device) for k in window] for m, q in pairs])
     return {"basis.values": values, "basis.residuals": np.array([h[1] for h in histories]), "basis.gather": gather,
+            "basis.first_moment": np.array([first], dtype=np.int64),
             "basis.gather_square": gather_square, "basis.rho": np.asarray(result.patch_rho, dtype=np.float64),
             "basis.row_sums": ff.row_sums(), "basis.absorption": form_factor_product(ff, 1.0 - result.patch_rho, device),
             "basis.signature": np.frombuffer(bytes.fromhex(signature + solver_identity(settings)), dtype=np.uint8)}
 
 
 BASIS_ARRAYS = {f"basis.{name}" for name in ("values", "residuals", "gather", "gather_square", "rho", "row_sums", "absorption",
-                                              "signature")}
+                                              "signature", "first_moment")}
 
 
 def relit_solver(basis: dict, scene, transport: Transport, patch_rho, patch_emission, settings):
@@ -282,9 +286,12 @@ def relit_solver(basis: dict, scene, transport: Transport, patch_rho, patch_emis
         for k in range(values.shape[1]):
             relative = float(np.abs(combine(residuals, k)).max()) / scale
             if relative <= settings.tolerance:
+                moment = k - int(basis["basis.first_moment"][0])
+                if not 0 <= moment < basis["basis.gather"].shape[1]:
+                    return None  # the noise's products were not kept for this sweep
                 b = combine(values, k)
-                first = combine(basis["basis.gather"], k)
-                second = sum((1.0 if m == q else 2.0) * coefficients[m] * coefficients[q] * basis["basis.gather_square"][p, k]
+                first = combine(basis["basis.gather"], moment)
+                second = sum((1.0 if m == q else 2.0) * coefficients[m] * coefficients[q] * basis["basis.gather_square"][p, moment]
                              for p, (m, q) in enumerate(pairs))
                 b, first, second = b[:, :channels], first[:, :channels], second[:, :channels]
                 return (SolveResult(b, k + 1, relative, error_bound(relative, scale, contraction, b), contraction, settings.solver),
