@@ -20,10 +20,14 @@ from pathlib import Path
 from warprad.pipeline import bake
 
 BOX = Path(__file__).resolve().parents[1] / "usd_scenes" / "cornell_box.usda"
-LIGHT = ('over "CornellBox" {{\n over "Materials" {{\n over "Light" {{\n over "PreviewSurface" {{\n'
-         ' color3f inputs:emissiveColor = ({r}, {g}, {b})\n}}\n}}\n}}\n}}\n')
-ALBEDO = ('over "CornellBox" {{\n over "Materials" {{\n over "Red" {{\n over "PreviewSurface" {{\n'
-          ' color3f inputs:diffuseColor = ({r}, 0.1, 0.1)\n}}\n}}\n}}\n}}\n')
+LIGHT = (
+    'over "CornellBox" {{\n over "Materials" {{\n over "Light" {{\n over "PreviewSurface" {{\n'
+    " color3f inputs:emissiveColor = ({r}, {g}, {b})\n}}\n}}\n}}\n}}\n"
+)
+ALBEDO = (
+    'over "CornellBox" {{\n over "Materials" {{\n over "Red" {{\n over "PreviewSurface" {{\n'
+    " color3f inputs:diffuseColor = ({r}, 0.1, 0.1)\n}}\n}}\n}}\n}}\n"
+)
 
 
 def _variant(folder: Path, name: str, body: str) -> Path:
@@ -53,9 +57,17 @@ def run_scene(label, settings, repeats, folder: Path):
     light_s = statistics.median(t for t, _ in relights)
     albedo_s = statistics.median(t for t, _ in recolours)
     last = relights[-1][1]
-    return {"scene": label, "patches": patches, "links": last.form_factors.nnz, "bake_s": bake_s, "store_s": store_s,
-            "relight_s": light_s, "albedo_s": albedo_s, "stages": last.timings_s,
-            "entry_mb": sum(p.stat().st_size for p in cache.glob("*.wrtc")) / 1e6}
+    return {
+        "scene": label,
+        "patches": patches,
+        "links": last.form_factors.nnz,
+        "bake_s": bake_s,
+        "store_s": store_s,
+        "relight_s": light_s,
+        "albedo_s": albedo_s,
+        "stages": last.timings_s,
+        "entry_mb": sum(p.stat().st_size for p in cache.glob("*.wrtc")) / 1e6,
+    }
 
 
 def main(argv=None):
@@ -74,13 +86,21 @@ def main(argv=None):
         for label, settings in scenes:
             rows.append(run_scene(label, settings, args.repeats, Path(folder)))
     print(f"device {args.device}; medians of {args.repeats}; seconds of warprad.bake")
-    print(f"{'scene':<28} {'patches':>8} {'links':>10} {'warm bake':>10} {'cache miss':>11} {'relight light':>14} "
-          f"{'speed-up':>9} {'relight albedo':>15} {'speed-up':>9} {'entry MB':>9}")
+    print(
+        f"{'scene':<28} {'patches':>8} {'links':>10} {'warm bake':>10} {'cache miss':>11} {'relight light':>14} "
+        f"{'speed-up':>9} {'relight albedo':>15} {'speed-up':>9} {'entry MB':>9}"
+    )
     for r in rows:
-        print(f"{r['scene']:<28} {r['patches']:>8} {r['links']:>10} {r['bake_s']:>10.3f} {r['store_s']:>11.3f} {r['relight_s']:>14.4f} "
-              f"{r['bake_s'] / r['relight_s']:>8.1f}x {r['albedo_s']:>15.4f} {r['bake_s'] / r['albedo_s']:>8.1f}x {r['entry_mb']:>9.1f}")
+        print(
+            f"{r['scene']:<28} {r['patches']:>8} {r['links']:>10} {r['bake_s']:>10.3f} {r['store_s']:>11.3f} "
+            f"{r['relight_s']:>14.4f} {r['bake_s'] / r['relight_s']:>8.1f}x {r['albedo_s']:>15.4f} "
+            f"{r['bake_s'] / r['albedo_s']:>8.1f}x {r['entry_mb']:>9.1f}"
+        )
     for r in rows:
-        print(f"{r['scene']}: last light relight by stage: " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in r["stages"].items()))
+        print(
+            f"{r['scene']}: last light relight by stage: "
+            + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in r["stages"].items())
+        )
 
 
 if __name__ == "__main__":

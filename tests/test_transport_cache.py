@@ -104,15 +104,20 @@ def _assert_same_bake(relit, full):
 def _layer_radiosity(result, path) -> dict:
     result.write(path)
     stage = Usd.Stage.Open(str(path))
-    return {str(p.GetPath()): np.array(UsdGeom.PrimvarsAPI(p).GetPrimvar("radiosity").Get())
-            for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)}
+    return {
+        str(p.GetPath()): np.array(UsdGeom.PrimvarsAPI(p).GetPrimvar("radiosity").Get())
+        for p in stage.Traverse()
+        if p.IsA(UsdGeom.Mesh)
+    }
 
 
 CHANGES = {
     # the brightest channel kept: the small emitters' power balance, and so their sampling, stays
     "light colour": '    over "Key" { color3f inputs:color = (1, 0.45, 0.2) }',
-    "emissive face": '    over "Materials" { over "Light" { over "PreviewSurface" { color3f inputs:emissiveColor = (17, 3, 9) } } }',
-    "wall albedo": '    over "Materials" { over "Red" { over "PreviewSurface" { color3f inputs:diffuseColor = (0.2, 0.6, 0.7) } } }',
+    "emissive face": '    over "Materials" { over "Light" { over "PreviewSurface" {\n'
+    "        color3f inputs:emissiveColor = (17, 3, 9) } } }",
+    "wall albedo": '    over "Materials" { over "Red" { over "PreviewSurface" {\n'
+    "        color3f inputs:diffuseColor = (0.2, 0.6, 0.7) } } }",
     "dome intensity": '    over "Sky" { float inputs:intensity = 2.5 }',
     "sun intensity": '    over "Sun" { float inputs:intensity = 2 }',
 }
@@ -131,20 +136,39 @@ def test_a_relight_writes_what_a_full_bake_writes(change, scene_dir, cache, tmp_
     _assert_same_bake(relit, full)
     base = bake(scene_dir / "base.usda", cache=cache, **FAST)
     lit = ~np.any(full.scene.face_emission > 0, axis=1)
-    assert np.abs(base.face_radiosity - relit.face_radiosity)[lit].max() > 0.01 * base.face_radiosity[lit].max()  # it changed
+    assert (
+        np.abs(base.face_radiosity - relit.face_radiosity)[lit].max() > 0.01 * base.face_radiosity[lit].max()
+    )  # it changed
     written, expected = _layer_radiosity(relit, tmp_path / "relit.usda"), _layer_radiosity(full, tmp_path / "full.usda")
     assert written.keys() == expected.keys()
     for path in written:
-        np.testing.assert_allclose(written[path], expected[path], rtol=RTOL, atol=1e-7 * np.abs(full.face_radiosity).max())
+        np.testing.assert_allclose(
+            written[path], expected[path], rtol=RTOL, atol=1e-7 * np.abs(full.face_radiosity).max()
+        )
 
 
-@pytest.mark.parametrize("change, body, reason", [
-    ("move mesh", '    over "ShortBlock" { double3 xformOp:translate = (0, 0, 20)\n'
-                  '        uniform token[] xformOpOrder = ["xformOp:translate"] }', "geometry changed: /CornellBox/ShortBlock points"),
-    ("move light", '    over "Key" { double3 xformOp:translate = (300, 450, 250) }', "a light moved: /CornellBox/Key"),
-    ("turn sun", '    over "Sun" { float xformOp:rotateX = -35 }', "a light moved: /CornellBox/Sun"),
-    ("key brighter", '    over "Key" { float inputs:intensity = 60 }', "the small emitters' power balance changed: /CornellBox/Key"),
-])
+@pytest.mark.parametrize(
+    "change, body, reason",
+    [
+        (
+            "move mesh",
+            '    over "ShortBlock" { double3 xformOp:translate = (0, 0, 20)\n'
+            '        uniform token[] xformOpOrder = ["xformOp:translate"] }',
+            "geometry changed: /CornellBox/ShortBlock points",
+        ),
+        (
+            "move light",
+            '    over "Key" { double3 xformOp:translate = (300, 450, 250) }',
+            "a light moved: /CornellBox/Key",
+        ),
+        ("turn sun", '    over "Sun" { float xformOp:rotateX = -35 }', "a light moved: /CornellBox/Sun"),
+        (
+            "key brighter",
+            '    over "Key" { float inputs:intensity = 60 }',
+            "the small emitters' power balance changed: /CornellBox/Key",
+        ),
+    ],
+)
 def test_a_change_the_rays_depend_on_misses_and_says_why(change, body, reason, scene_dir, cache, tmp_path):
     folder = _copy_cache(cache, tmp_path)
     stage = _variant(scene_dir, change.replace(" ", "_"), body)
@@ -163,8 +187,15 @@ def test_changed_ray_settings_miss(scene_dir, cache, tmp_path):
     assert len(list(folder.glob("*.wrtc"))) == 2  # one entry per key: both stay
 
 
-@pytest.mark.parametrize("damage, words", [("corrupt", "checksum mismatch"), ("truncate", "truncated"),
-                                           ("version", "another version"), ("garbage", "not a warprad")])
+@pytest.mark.parametrize(
+    "damage, words",
+    [
+        ("corrupt", "checksum mismatch"),
+        ("truncate", "truncated"),
+        ("version", "another version"),
+        ("garbage", "not a warprad"),
+    ],
+)
 def test_a_damaged_entry_is_a_warning_and_a_correct_bake(damage, words, scene_dir, cache, tmp_path):
     folder = _copy_cache(cache, tmp_path)
     entry = next(folder.glob("*.wrtc"))
@@ -172,7 +203,7 @@ def test_a_damaged_entry_is_a_warning_and_a_correct_bake(damage, words, scene_di
     if damage == "corrupt":
         data[len(data) // 2] ^= 0x40
     elif damage == "truncate":
-        data = data[:len(data) - 1000]
+        data = data[: len(data) - 1000]
     elif damage == "garbage":
         data[:8] = b"GARBAGE!"
     else:
@@ -198,9 +229,14 @@ def test_refinement_is_reused_and_the_test_on_the_new_light_reported(scene_dir, 
     folder = tmp_path / "cache"
     made = bake(scene_dir / "base.usda", cache=folder, **settings)
     assert made.summary["refined_faces"] > 0
-    stage = _variant(scene_dir, "twice", '    over "Key" { float inputs:intensity = 40 }\n    over "Sky" { float inputs:intensity = 1 }\n'
-                     '    over "Sun" { float inputs:intensity = 1 }\n'
-                     '    over "Materials" { over "Light" { over "PreviewSurface" { color3f inputs:emissiveColor = (34, 24, 8) } } }')
+    stage = _variant(
+        scene_dir,
+        "twice",
+        '    over "Key" { float inputs:intensity = 40 }\n    over "Sky" { float inputs:intensity = 1 }\n'
+        '    over "Sun" { float inputs:intensity = 1 }\n'
+        '    over "Materials" { over "Light" { over "PreviewSurface" {\n'
+        "        color3f inputs:emissiveColor = (34, 24, 8) } } }",
+    )
     relit = bake(stage, cache=folder, **settings)
     status = relit.summary["transport_cache"]
     assert status["hit"] and status["refinement_reused"] and status["refine_test_changed_faces"] == 0, status
@@ -240,20 +276,39 @@ def test_checksum_sees_a_flipped_bit_and_moved_blocks():
     flipped = data.copy()
     flipped[-3] ^= 1
     block = 8 * tc.CHECKSUM_BLOCK
-    swapped = np.concatenate([data[block:2 * block], data[:block], data[2 * block:]])
-    assert tc.checksum(flipped) != reference and tc.checksum(swapped) != reference and tc.checksum(data.copy()) == reference
+    swapped = np.concatenate([data[block : 2 * block], data[:block], data[2 * block :]])
+    assert (
+        tc.checksum(flipped) != reference
+        and tc.checksum(swapped) != reference
+        and tc.checksum(data.copy()) == reference
+    )
 
 
 def test_the_command_line_says_hit_or_miss_and_why(scene_dir, tmp_path):
     from test_cli import run_cli
 
-    args = [str(scene_dir / "base.usda"), "-o", str(tmp_path / "out.usda"), "--no-preview", "--patch-size-rel", "0.1",
-            "--rays-per-patch", "32", "--no-refine", "--cache", str(tmp_path / "cache"), "--cache-max-gb", "1"]
+    args = [
+        str(scene_dir / "base.usda"),
+        "-o",
+        str(tmp_path / "out.usda"),
+        "--no-preview",
+        "--patch-size-rel",
+        "0.1",
+        "--rays-per-patch",
+        "32",
+        "--no-refine",
+        "--cache",
+        str(tmp_path / "cache"),
+        "--cache-max-gb",
+        "1",
+    ]
     first = run_cli(*args, cwd=tmp_path)
     assert first.returncode == 0, first.stderr
     assert "transport cache    miss (no entry for this stage and these settings yet): traced and stored" in first.stdout
     second = run_cli(*args, cwd=tmp_path)
-    assert "transport cache    hit: re-solved with the stage's light and colour, no rays cast" in second.stdout, second.stdout
+    assert "transport cache    hit: re-solved with the stage's light and colour, no rays cast" in second.stdout, (
+        second.stdout
+    )
     third = run_cli(*args[:-4], "--rays-per-patch", "16", *args[-4:], cwd=tmp_path)
     assert "miss (settings changed: rays_per_patch)" in third.stdout, third.stdout
     bad = run_cli(*args[:-1], "0", cwd=tmp_path)

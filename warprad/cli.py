@@ -65,8 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the sparse patch form factors, patch areas and patch -> face map (numpy .npz)")
     p.add_argument("--resolution", type=int, default=512, help="preview width in pixels")
     p.add_argument("--cache", metavar="DIR",
-                   help="transport cache folder: a bake of the same geometry and ray settings only re-solves with the stage's "
-                   "current light and colour; otherwise it traces and stores what the rays found (docs/relight-cache.md)")
+                   help="transport cache folder: a bake of the same geometry and ray settings only re-solves with the "
+                   "stage's current light and colour; otherwise it traces and stores what the rays found "
+                   "(docs/relight-cache.md)")
     p.add_argument("--cache-max-gb", type=float, default=None,
                    help="with --cache: remove the least recently used entries beyond this many GB (default: keep all)")
     p.add_argument("--device", default=d.device, help="Warp device for the kernels, e.g. cpu or cuda:0")

@@ -204,7 +204,8 @@ def group_radiance(plan_group, group_count: int, patch_emission) -> np.ndarray:
     return radiance
 
 
-def direct_coefficients(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, settings: BakeSettings) -> DirectCoefficients:
+def direct_coefficients(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene,
+                        settings: BakeSettings) -> DirectCoefficients:
     """The MIS samples of both strategies summed per receiving patch and emitter group: shadow rays to
     points sampled on the emitters (cast here), and the form-factor pass's hemisphere rays that met them."""
     dev, seed, sampler = ray_scene.device, settings.seed, settings.sampler
@@ -264,10 +265,13 @@ def direct_incident(coefficients: DirectCoefficients, radiance, covered):
     n = len(c.indptr) - 1
     row = np.repeat(np.arange(n), np.diff(c.indptr))
     e = np.asarray(radiance, dtype=np.float64)[c.group]
-    per_row = lambda weights: np.stack([np.bincount(row, weights=weights[:, k], minlength=n) for k in range(3)], axis=1)  # noqa: E731
+    def per_row(weights):
+        return np.stack([np.bincount(row, weights=weights[:, k], minlength=n) for k in range(3)], axis=1)
+
     light, light_square = per_row(c.light[:, None] * e), per_row(c.light_square[:, None] * e * e)
     share, share_square = per_row(c.hemisphere[:, None] * e), per_row(c.hemisphere_square[:, None] * e * e)
-    variance = _sum_variance(light, light_square, c.light_samples) + _sum_variance(share, share_square, c.hemisphere_rays)
+    variance = (_sum_variance(light, light_square, c.light_samples)
+                + _sum_variance(share, share_square, c.hemisphere_rays))
     # Buried points' rays all meet back faces: rescale to the visible part, as F is.
     visible = 1.0 - covered.astype(np.float64) if covered is not None else np.ones(n)
     seen, part = (visible > 0)[:, None], np.maximum(visible, 1e-12)[:, None]

@@ -98,8 +98,8 @@ def cast_patch_rays(
         hit = RAY_COVERED
     if hit >= 0 and emitters.light_samples > 0.0:
         if emitters.area_pdf[hit] > 0.0:
-            emitter_coefficient[tid] = mis_coefficient(emitters, hit, wp.dot(d, n), -wp.dot(d, geo.normals[hit]), distance * distance,
-                                                       False)
+            cos_hit = -wp.dot(d, geo.normals[hit])
+            emitter_coefficient[tid] = mis_coefficient(emitters, hit, wp.dot(d, n), cos_hit, distance * distance, False)
     hit_patch[tid] = hit
 
 
@@ -138,7 +138,8 @@ def compute_form_factors(scene: RayScene, patches: Patches, settings: BakeSettin
             progress(done[0] / n)
         return result
 
-    ff = _assemble(iter_row_ranges(scene.device, __name__, n, max(1, RAYS_PER_LAUNCH // rays_per_patch), run), n, rays_per_patch)
+    rows = max(1, RAYS_PER_LAUNCH // rays_per_patch)
+    ff = _assemble(iter_row_ranges(scene.device, __name__, n, rows, run), n, rays_per_patch)
     if emitters.light_samples <= 0:
         ff.emitter_hits = None
     return ff
@@ -153,7 +154,8 @@ class RangeRays(NamedTuple):
     escaped: np.ndarray
     blocked: np.ndarray
     covered: np.ndarray
-    emitter_row: np.ndarray  # rays that met a sampled emitter: their row (global), the emitter patch, the MIS coefficient
+    # The rays that met a sampled emitter: their row (global), the emitter patch, the MIS coefficient.
+    emitter_row: np.ndarray
     emitter_patch: np.ndarray
     emitter_coefficient: np.ndarray
 
@@ -188,8 +190,8 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emi
     links_per_row = np.bincount(row, minlength=hi - lo)
     coefficient = coefficient.numpy()
     met = np.flatnonzero(coefficient > 0)
-    return RangeRays(links_per_row, cols, values, escaped, blocked, covered / rays_per_patch, lo + met // rays_per_patch,
-                     hits.reshape(-1)[met], coefficient[met])
+    return RangeRays(links_per_row, cols, values, escaped, blocked, covered / rays_per_patch,
+                     lo + met // rays_per_patch, hits.reshape(-1)[met], coefficient[met])
 
 
 def _assemble(parts, n, rays_per_patch) -> FormFactors:
@@ -220,6 +222,7 @@ def _assemble(parts, n, rays_per_patch) -> FormFactors:
         rays_per_patch=rays_per_patch,
         rays_cast=n * rays_per_patch,
         covered=join("covered", np.float32),
-        emitter_hits=EmitterHits(join("emitter_row", np.int64), join("emitter_patch", np.int32), join("emitter_coefficient", np.float32)),
+        emitter_hits=EmitterHits(join("emitter_row", np.int64), join("emitter_patch", np.int32),
+                                 join("emitter_coefficient", np.float32)),
     )
     return ff

@@ -29,8 +29,8 @@ def vertex_radiosity(corners, vertices, patch_values, stencil=None) -> np.ndarra
     ``vertex_stencil`` when the caller keeps it (it is geometry alone)."""
     flat, counts, b, e, t = stencil if stencil is not None else vertex_stencil(corners, vertices)
     owner = np.repeat(np.arange(corners.shape[0]), corners.shape[1])
-    mean = np.stack([np.bincount(flat, weights=patch_values[owner, c], minlength=len(vertices)) for c in range(patch_values.shape[1])],
-                    axis=1)
+    mean = np.stack([np.bincount(flat, weights=patch_values[owner, c], minlength=len(vertices))
+                     for c in range(patch_values.shape[1])], axis=1)
     mean /= np.maximum(counts, 1)[:, None]
     values = mean.copy()
     values[b] = mean[b] + t[:, None] * (mean[b] - mean[e])

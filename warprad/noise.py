@@ -40,7 +40,8 @@ def variance_of_mean(mean, mean_square, samples):
     return np.maximum(mean_square - mean**2, 0.0) / (n - 1.0)
 
 
-def patch_noise(ff: FormFactors, radiosity, rho, dome_radiance=None, incident_variance=None, device="cpu", moments=None) -> np.ndarray:
+def patch_noise(ff: FormFactors, radiosity, rho, dome_radiance=None, incident_variance=None, device="cpu",
+                moments=None) -> np.ndarray:
     """(n, channels) standard error of each patch's B from its own samples (radiance).
 
     ``radiosity``, ``rho``: the solve's (n, channels), 1 or 3 channels;
@@ -50,7 +51,9 @@ def patch_noise(ff: FormFactors, radiosity, rho, dome_radiance=None, incident_va
     """
     b = np.asarray(radiosity, dtype=np.float64)
     channels = b.shape[1]
-    first, second = moments if moments is not None else (form_factor_product(ff, b, device), form_factor_product(ff, b * b, device))
+    if moments is None:
+        moments = form_factor_product(ff, b, device), form_factor_product(ff, b * b, device)
+    first, second = moments
     if dome_radiance is not None:
         escaped, sky = ff.escaped.astype(np.float64)[:, None], np.asarray(dome_radiance, dtype=np.float64)[None, :channels]
         first, second = first + escaped * sky, second + escaped * sky**2

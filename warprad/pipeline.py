@@ -55,8 +55,8 @@ def load_kernels(device, analytic: bool = False):
     wp.force_load(device=device, modules=[wp.get_module(m.__name__) for m in modules], max_workers=os.cpu_count() or 1)
 
 
-def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, cache=None, cache_max_gb: float | None = None,
-         **overrides) -> BakeResult:
+def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, cache=None,
+         cache_max_gb: float | None = None, **overrides) -> BakeResult:
     """Bake radiosity for a USD stage (a ``Usd.Stage`` or a file path).
 
     ``settings`` (or keyword overrides of :class:`BakeSettings` fields) sets the
@@ -142,7 +142,8 @@ class _Solved:
 
 def _solve(scene, settings, device, patch_size, refinement, timer, progress) -> _Solved:
     """Patches -> form factors -> light -> solve, timed stage by stage."""
-    transport, ray_scene, patch_rho, patch_emission = _trace(scene, settings, device, patch_size, refinement, timer, progress)
+    traced = _trace(scene, settings, device, patch_size, refinement, timer, progress)
+    transport, ray_scene, patch_rho, patch_emission = traced
     return shade_solve(scene, settings, transport, ray_scene, patch_rho, patch_emission, timer)
 
 
@@ -170,7 +171,8 @@ def _trace(scene, settings, device, patch_size, refinement, timer, progress):
     return Transport(patches, ff, plan, coefficients, exposures, refinement), ray_scene, patch_rho, patch_emission
 
 
-def shade_solve(scene, settings, transport: Transport, ray_scene, patch_rho, patch_emission, timer, relit_solve=None) -> _Solved:
+def shade_solve(scene, settings, transport: Transport, ray_scene, patch_rho, patch_emission, timer,
+                relit_solve=None) -> _Solved:
     """What the rays found lit and coloured, up to the solve: light from outside and from small emitters
     (linear in their colour and intensity), then the solve. A full bake and a cache hit both run this.
 
@@ -182,8 +184,8 @@ def shade_solve(scene, settings, transport: Transport, ray_scene, patch_rho, pat
         external, sun_variance = sky.incident_from_exposures(scene, patches.count, ff.escaped, transport.sun_exposures,
                                                              settings.sun_rays_per_patch)
     with timer.stage("direct_light"):
-        solved_emission, incident, incident_variance, small = _solver_sources(plan, transport.direct, ff, patch_emission, external,
-                                                                              sun_variance)
+        sources = _solver_sources(plan, transport.direct, ff, patch_emission, external, sun_variance)
+        solved_emission, incident, incident_variance, small = sources
     with timer.stage("solve"):
         rho, emission, channels = _patch_channels(patch_rho, solved_emission, incident)
         relit = relit_solve(rho, emission) if relit_solve is not None else None
@@ -206,8 +208,8 @@ def _finish(s: _Solved, timer) -> BakeResult:
     with timer.stage("interpolate"):
         if s.transport.vertex_stencil is None:
             s.transport.vertex_stencil = vertex_stencil(s.patches.corners, s.patches.vertices)
-        faces, vertices, points = _smooth_values(s.scene, s.patches, s.form_factors, s.patch_radiosity, s.patch_emission,
-                                                 s.transport.vertex_stencil)
+        faces, vertices, points = _smooth_values(s.scene, s.patches, s.form_factors, s.patch_radiosity,
+                                                 s.patch_emission, s.transport.vertex_stencil)
     result = BakeResult(
         s.scene, s.patches, s.form_factors, s.solution, s.settings, s.patch_radiosity, faces, vertices, points,
         display_scale(s.patch_radiosity, s.patch_emission, s.patches.area), s.ray_scene, external_incident=s.external_incident,

@@ -179,7 +179,8 @@ def solve_radiosity(ff: FormFactors, rho, emission, settings: BakeSettings | Non
         relative = float(np.abs(residual).max()) / scale
         if relative <= tolerance:
             values = b.numpy().astype(np.float64)
-            return SolveResult(values, sweep, relative, error_bound(relative, scale, contraction, values), contraction, method)
+            bound = error_bound(relative, scale, contraction, values)
+            return SolveResult(values, sweep, relative, bound, contraction, method)
     raise WarpradError(
         source,
         f"{method} did not converge: relative residual {relative:.3g} after {max_iterations} sweeps "
@@ -221,7 +222,8 @@ def sweep_history(ff: FormFactors, rho, emission, sweeps: int, settings: BakeSet
     emission = np.ascontiguousarray(emission, dtype=np.float64)
     system = _System(ff, ff.row_sums(), rho, emission, area, settings.device, "float64")
     values, residuals = np.zeros((sweeps,) + emission.shape), np.zeros((sweeps,) + emission.shape)
-    for sweep, b, residual in _sweeps(system, emission, settings.solver, settings.sor_omega, settings.coarse_correction, sweeps):
+    method, omega, coarse = settings.solver, settings.sor_omega, settings.coarse_correction
+    for sweep, b, residual in _sweeps(system, emission, method, omega, coarse, sweeps):
         values[sweep - 1], residuals[sweep - 1] = b.numpy(), residual
     return values, residuals
 

@@ -33,7 +33,7 @@ class EmitterHits(NamedTuple):
 
     row: np.ndarray  # (h,) int64 the patch that cast the ray
     patch: np.ndarray  # (h,) int32 the emitter patch it met
-    coefficient: np.ndarray  # (h,) float32 its MIS share of direct light per unit emitter radiance (sampling.mis_coefficient)
+    coefficient: np.ndarray  # (h,) float32 its MIS share of direct light per unit radiance (sampling.mis_coefficient)
 
 
 @dataclass

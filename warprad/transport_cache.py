@@ -73,9 +73,20 @@ class Transport:
 
 # ---------------------------------------------------------------- the key
 
-RAY_SETTINGS = ("patch_size", "crease_angle_deg", "rays_per_patch", "form_factors", "sampler", "seed",
-                "emitter_samples_per_patch", "sun_rays_per_patch", "link_threshold", "refine_threshold", "refine_factor",
-                "device")
+RAY_SETTINGS = (
+    "patch_size",
+    "crease_angle_deg",
+    "rays_per_patch",
+    "form_factors",
+    "sampler",
+    "seed",
+    "emitter_samples_per_patch",
+    "sun_rays_per_patch",
+    "link_threshold",
+    "refine_threshold",
+    "refine_factor",
+    "device",
+)
 
 
 def _digest(*parts) -> str:
@@ -121,9 +132,9 @@ def key_components(scene, settings, patch_size: float) -> dict:
     order = np.argsort(tri_mesh, kind="stable")
     starts = np.searchsorted(tri_mesh[order], np.arange(len(scene.meshes) + 1))
     for index, m in enumerate(scene.meshes):
-        tris = order[starts[index]:starts[index + 1]]
+        tris = order[starts[index] : starts[index + 1]]
         faces = slice(m.first_face, m.first_face + m.face_count)
-        points = scene.points[m.first_point:m.first_point + m.point_count]
+        points = scene.points[m.first_point : m.first_point + m.point_count]
         topology = (scene.triangles[tris] - m.first_point, scene.triangle_face[tris] - m.first_face, m.face_count)
         textures = emission_textures.get(index, [])
         if m.output == "light":
@@ -134,7 +145,9 @@ def key_components(scene, settings, patch_size: float) -> dict:
         components[f"doubleSided:{m.prim_path}"] = _digest(double_sided[faces])
         components[f"emitting:{m.prim_path}"] = _digest(emitting[faces], *textures)
     for sun in scene.distant_lights:
-        components[f"sun:{sun.prim_path}"] = _digest(np.asarray(sun.to_light, dtype=np.float64), float(sun.cos_half_angle))
+        components[f"sun:{sun.prim_path}"] = _digest(
+            np.asarray(sun.to_light, dtype=np.float64), float(sun.cos_half_angle)
+        )
     return components
 
 
@@ -152,9 +165,15 @@ def miss_reason(components: dict, previous: dict | None) -> str:
         if name.startswith("settings:"):
             return f"settings changed: {name.split(':', 1)[1]}"
     if "meshes" in changed or gone:
-        added = sorted(n.split(":", 1)[1] for n in changed if n.split(":", 1)[0] in ("points", "light", "sun") and n not in previous)
+        added = sorted(
+            n.split(":", 1)[1]
+            for n in changed
+            if n.split(":", 1)[0] in ("points", "light", "sun") and n not in previous
+        )
         removed = sorted(n.split(":", 1)[1] for n in gone if n.split(":", 1)[0] in ("points", "light", "sun"))
-        what = ", ".join([f"+{p}" for p in added] + [f"-{p}" for p in removed]) or "the prims read changed order or kind"
+        what = (
+            ", ".join([f"+{p}" for p in added] + [f"-{p}" for p in removed]) or "the prims read changed order or kind"
+        )
         return f"geometry changed: prims added or removed ({what})"
     for name in changed:
         kind, path = name.split(":", 1)
@@ -170,7 +189,9 @@ def miss_reason(components: dict, previous: dict | None) -> str:
 
 MAX_BASIS_TERMS = 4  # light terms whose iterates an entry keeps (their pairs' F B^2 grow as terms^2)
 EXTRA_SWEEPS = 3  # iterates kept beyond the sweeps the storing bake's own solve took
-MOMENT_SWEEPS_BEFORE = 3  # the noise's F products are kept from this many sweeps before the bake's last on
+MOMENT_SWEEPS_BEFORE = (
+    3  # the noise's F products are kept from this many sweeps before the bake's last to EXTRA_SWEEPS after
+)
 
 
 def source_terms(scene, transport: Transport, patch_rho, patch_emission):
@@ -187,7 +208,12 @@ def source_terms(scene, transport: Transport, patch_rho, patch_emission):
     p, ff, plan = transport.patches, transport.form_factors, transport.plan
     small = plan.small if plan is not None else np.zeros(p.count, dtype=bool)
     large, large_count = emitter_groups(scene, p, np.any(patch_emission > 0, axis=1) & ~small)
-    count = large_count + (plan.group_count if plan is not None else 0) + (scene.dome_radiance is not None) + len(scene.distant_lights)
+    count = (
+        large_count
+        + (plan.group_count if plan is not None else 0)
+        + (scene.dome_radiance is not None)
+        + len(scene.distant_lights)
+    )
     if count > MAX_BASIS_TERMS:
         return None
     rho = np.asarray(patch_rho, dtype=np.float64)
@@ -215,7 +241,9 @@ def source_terms(scene, transport: Transport, patch_rho, patch_emission):
     for sun, (exposure, _) in zip(scene.distant_lights, transport.sun_exposures):
         vectors.append(rho * (exposure / np.pi)[:, None])
         coefficients.append(np.asarray(sun.irradiance, dtype=np.float64))
-    signature = _digest(large, large_count, scene.dome_radiance is not None, [s.prim_path for s in scene.distant_lights])
+    signature = _digest(
+        large, large_count, scene.dome_radiance is not None, [s.prim_path for s in scene.distant_lights]
+    )
     return np.array(vectors).reshape(-1, p.count, 3), np.array(coefficients).reshape(-1, 3), signature
 
 
@@ -245,16 +273,36 @@ def build_basis(scene, transport: Transport, result, settings) -> dict | None:
     first = max(0, result.solve.iterations - 1 - MOMENT_SWEEPS_BEFORE)  # a relight stops near where the bake did
     window = range(first, sweeps)
     gather = np.array([[form_factor_product(ff, values[m, k], device) for k in window] for m in range(len(vectors))])
-    gather_square = np.array([[form_factor_product(ff, values[m, k] * values[q, k], device) for k in window] for m, q in pairs])
-    return {"basis.values": values, "basis.residuals": np.array([h[1] for h in histories]), "basis.gather": gather,
-            "basis.first_moment": np.array([first], dtype=np.int64),
-            "basis.gather_square": gather_square, "basis.rho": np.asarray(result.patch_rho, dtype=np.float64),
-            "basis.row_sums": ff.row_sums(), "basis.absorption": form_factor_product(ff, 1.0 - result.patch_rho, device),
-            "basis.signature": np.frombuffer(bytes.fromhex(signature + solver_identity(settings)), dtype=np.uint8)}
+    gather_square = np.array(
+        [[form_factor_product(ff, values[m, k] * values[q, k], device) for k in window] for m, q in pairs]
+    )
+    return {
+        "basis.values": values,
+        "basis.residuals": np.array([h[1] for h in histories]),
+        "basis.gather": gather,
+        "basis.first_moment": np.array([first], dtype=np.int64),
+        "basis.gather_square": gather_square,
+        "basis.rho": np.asarray(result.patch_rho, dtype=np.float64),
+        "basis.row_sums": ff.row_sums(),
+        "basis.absorption": form_factor_product(ff, 1.0 - result.patch_rho, device),
+        "basis.signature": np.frombuffer(bytes.fromhex(signature + solver_identity(settings)), dtype=np.uint8),
+    }
 
 
-BASIS_ARRAYS = {f"basis.{name}" for name in ("values", "residuals", "gather", "gather_square", "rho", "row_sums", "absorption",
-                                              "signature", "first_moment")}
+BASIS_ARRAYS = {
+    f"basis.{name}"
+    for name in (
+        "values",
+        "residuals",
+        "gather",
+        "gather_square",
+        "rho",
+        "row_sums",
+        "absorption",
+        "signature",
+        "first_moment",
+    )
+}
 
 
 def relit_solver(basis: dict, scene, transport: Transport, patch_rho, patch_emission, settings):
@@ -263,7 +311,9 @@ def relit_solver(basis: dict, scene, transport: Transport, patch_rho, patch_emis
     when the reflectance, the light terms or the solver differ."""
     from .solver import SolveResult, error_bound
 
-    if not BASIS_ARRAYS <= basis.keys() or not np.array_equal(np.asarray(patch_rho, dtype=np.float64), basis["basis.rho"]):
+    if not BASIS_ARRAYS <= basis.keys() or not np.array_equal(
+        np.asarray(patch_rho, dtype=np.float64), basis["basis.rho"]
+    ):
         return None
     terms = source_terms(scene, transport, patch_rho, patch_emission)
     if terms is None or bytes(basis["basis.signature"]).hex() != terms[2] + solver_identity(settings):
@@ -291,11 +341,21 @@ def relit_solver(basis: dict, scene, transport: Transport, patch_rho, patch_emis
                     return None  # the noise's products were not kept for this sweep
                 b = combine(values, k)
                 first = combine(basis["basis.gather"], moment)
-                second = sum((1.0 if m == q else 2.0) * coefficients[m] * coefficients[q] * basis["basis.gather_square"][p, moment]
-                             for p, (m, q) in enumerate(pairs))
+                second = sum(
+                    (1.0 if m == q else 2.0)
+                    * coefficients[m]
+                    * coefficients[q]
+                    * basis["basis.gather_square"][p, moment]
+                    for p, (m, q) in enumerate(pairs)
+                )
                 b, first, second = b[:, :channels], first[:, :channels], second[:, :channels]
-                return (SolveResult(b, k + 1, relative, error_bound(relative, scale, contraction, b), contraction, settings.solver),
-                        (first, second), basis["basis.absorption"])
+                return (
+                    SolveResult(
+                        b, k + 1, relative, error_bound(relative, scale, contraction, b), contraction, settings.solver
+                    ),
+                    (first, second),
+                    basis["basis.absorption"],
+                )
         return None
 
     return solve
@@ -331,7 +391,10 @@ def _arrays_of(transport: Transport, refine_flags) -> tuple[dict, dict]:
         c = transport.direct
         for name in ("indptr", "group", "light", "light_square", "hemisphere", "hemisphere_square"):
             arrays[f"direct.{name}"] = getattr(c, name)
-        scalars["direct.light_samples"], scalars["direct.hemisphere_rays"] = int(c.light_samples), int(c.hemisphere_rays)
+        scalars["direct.light_samples"], scalars["direct.hemisphere_rays"] = (
+            int(c.light_samples),
+            int(c.hemisphere_rays),
+        )
     scalars["suns"] = len(transport.sun_exposures)
     for index, (exposure, square) in enumerate(transport.sun_exposures):
         arrays[f"sun{index}.exposure"], arrays[f"sun{index}.square"] = exposure, square
@@ -372,8 +435,16 @@ def write_entry(path: Path, key: str, components: dict, arrays: dict, scalars: d
     for name, a in contiguous.items():
         table[name] = [a.dtype.str, list(a.shape), offset, a.nbytes, checksum(a.reshape(-1).view(np.uint8))]
         offset += -(-a.nbytes // ALIGN) * ALIGN
-    header = json.dumps({"format": FORMAT_VERSION, "warprad": __version__, "key": key, "components": components,
-                         "arrays": table, "scalars": scalars}).encode()
+    header = json.dumps(
+        {
+            "format": FORMAT_VERSION,
+            "warprad": __version__,
+            "key": key,
+            "components": components,
+            "arrays": table,
+            "scalars": scalars,
+        }
+    ).encode()
     start = -(-(len(MAGIC) + 8 + len(header) + 4) // ALIGN) * ALIGN
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=SUFFIX, dir=path.parent)
     try:
@@ -400,9 +471,9 @@ def read_header(path: Path) -> tuple[dict, int]:
     try:
         with open(path, "rb") as f:
             lead = f.read(len(MAGIC) + 8)
-            if len(lead) < len(MAGIC) + 8 or lead[:len(MAGIC)] != MAGIC:
+            if len(lead) < len(MAGIC) + 8 or lead[: len(MAGIC)] != MAGIC:
                 raise BadEntry("not a warprad transport-cache entry")
-            length = int.from_bytes(lead[len(MAGIC):], "little")
+            length = int.from_bytes(lead[len(MAGIC) :], "little")
             if length > 1 << 30:
                 raise BadEntry("corrupt header")
             raw = f.read(length + 4)
@@ -426,7 +497,7 @@ def read_arrays(path: Path, header: dict, start: int) -> dict:
     mapped = np.memmap(path, dtype=np.uint8, mode="c") if size else np.zeros(0, np.uint8)
     arrays = {}
     for name, (dtype, shape, offset, nbytes, crc) in table.items():
-        raw = mapped[start + offset:start + offset + nbytes]
+        raw = mapped[start + offset : start + offset + nbytes]
         if checksum(raw) != crc:
             raise BadEntry(f"corrupt ({name}: checksum mismatch)")
         arrays[name] = raw.view(np.dtype(dtype)).reshape(shape)
@@ -443,13 +514,20 @@ def transport_from(arrays: dict, scalars: dict) -> Transport:
 
     patches = Patches(patch_size=scalars["patches.patch_size"], **group("patches"))
     hits = group("hits")
-    ff = FormFactors(rays_per_patch=scalars["ff.rays_per_patch"], rays_cast=scalars["ff.rays_cast"], **group("ff"),
-                     emitter_hits=EmitterHits(**hits) if hits else None)
+    ff = FormFactors(
+        rays_per_patch=scalars["ff.rays_per_patch"],
+        rays_cast=scalars["ff.rays_cast"],
+        **group("ff"),
+        emitter_hits=EmitterHits(**hits) if hits else None,
+    )
     plan = direct = None
     if "plan.small" in arrays:
         plan = EmitterSampling(kernel_view=None, group_count=scalars["plan.group_count"], **group("plan"))
-        direct = DirectCoefficients(light_samples=scalars["direct.light_samples"], hemisphere_rays=scalars["direct.hemisphere_rays"],
-                                    **group("direct"))
+        direct = DirectCoefficients(
+            light_samples=scalars["direct.light_samples"],
+            hemisphere_rays=scalars["direct.hemisphere_rays"],
+            **group("direct"),
+        )
     suns = [(arrays[f"sun{i}.exposure"], arrays[f"sun{i}.square"]) for i in range(scalars["suns"])]
     stencil = tuple(arrays[f"stencil.{name}"] for name in STENCIL_NAMES) if "stencil.flat" in arrays else None
     return Transport(patches, ff, plan, direct, suns, arrays.get("refinement"), stencil)
@@ -497,7 +575,9 @@ class TransportCache:
         try:
             header, start = read_header(path)
             if header.get("format") != FORMAT_VERSION or header.get("warprad") != __version__:
-                raise BadEntry(f"written by another version (format {header.get('format')}, warprad {header.get('warprad')})")
+                raise BadEntry(
+                    f"written by another version (format {header.get('format')}, warprad {header.get('warprad')})"
+                )
             if header.get("key") != self.key or header.get("components") != self.components:
                 raise BadEntry("holds another key")
             arrays = read_arrays(path, header, start)
@@ -509,8 +589,10 @@ class TransportCache:
         patch_rho, patch_emission = patch_materials(scene, transport.patches)
         changed = self._power_balance_changed(scene, transport, patch_emission)
         if changed:
-            self.status = {"hit": False, "reason": f"the small emitters' power balance changed: {changed} "
-                                                   "(their sampling follows it)"}
+            self.status = {
+                "hit": False,
+                "reason": f"the small emitters' power balance changed: {changed} (their sampling follows it)",
+            }
             return None
         _touch(path)
         basis = {name: a for name, a in arrays.items() if name.startswith("basis.")}
@@ -535,7 +617,9 @@ class TransportCache:
         if not differs.any():
             return ""
         faces = np.unique(p.face[differs])
-        names = sorted({m.prim_path for m in scene.meshes for f in faces if m.first_face <= f < m.first_face + m.face_count})
+        names = sorted(
+            {m.prim_path for m in scene.meshes for f in faces if m.first_face <= f < m.first_face + m.face_count}
+        )
         return ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
 
     def relight(self, hit: Hit, scene, settings, device, timer):
@@ -554,8 +638,12 @@ class TransportCache:
         refinement = hit.transport.refinement
         result.summary["refined_faces"] = 0 if refinement is None else int((np.asarray(refinement) > 1).sum())
         result.summary["rays_cast"] = 0  # the entry's form factors were traced by the bake that stored them
-        status = {"hit": True, "entry": hit.path.name, "refinement_reused": refinement is not None,
-                  "solve": "from stored iterates" if used and used[-1] is not None else "full"}
+        status = {
+            "hit": True,
+            "entry": hit.path.name,
+            "refinement_reused": refinement is not None,
+            "solve": "from stored iterates" if used and used[-1] is not None else "full",
+        }
         if settings.refine_threshold and hit.refine_flags is not None:
             flags = self._refine_flags(result, settings, faces_to_refine)
             status["refine_test_changed_faces"] = int((flags != hit.refine_flags).sum())
@@ -566,8 +654,14 @@ class TransportCache:
     @staticmethod
     def _refine_flags(result, settings, faces_to_refine):
         """The refinement test (warprad.refine) on the bake's own solution: which faces show steep steps."""
-        return faces_to_refine(result.patches, result.patch_radiosity, result.patch_emission, 1.0 / result.display_scale,
-                               settings.refine_threshold, result.scene.face_count)
+        return faces_to_refine(
+            result.patches,
+            result.patch_radiosity,
+            result.patch_emission,
+            1.0 / result.display_scale,
+            settings.refine_threshold,
+            result.scene.face_count,
+        )
 
     def store(self, transport: Transport, scene, settings, patch_size: float, result):
         """Keep ``transport`` under this bake's key (the key lookup computed); then prune."""
@@ -580,7 +674,9 @@ class TransportCache:
         try:
             write_entry(path, self.key, self.components, arrays, scalars)
         except OSError as exc:
-            scene.warnings.append(f"transport cache {self.folder}: cannot write an entry ({exc.strerror}); the bake is not cached")
+            scene.warnings.append(
+                f"transport cache {self.folder}: cannot write an entry ({exc.strerror}); the bake is not cached"
+            )
         self.prune()
         result.summary["transport_cache"] = dict(self.status, stored=path.name)
 
@@ -608,7 +704,9 @@ class TransportCache:
                 _unlink(tmp)
         if self.max_gb is None:
             return
-        entries = sorted((p for p in self.folder.glob(f"*{SUFFIX}") if not p.name.startswith(".")), key=_mtime, reverse=True)
+        entries = sorted(
+            (p for p in self.folder.glob(f"*{SUFFIX}") if not p.name.startswith(".")), key=_mtime, reverse=True
+        )
         total, limit = 0, self.max_gb * 1e9
         for index, path in enumerate(entries):
             try:
