@@ -180,6 +180,28 @@ def test_a_change_the_rays_depend_on_misses_and_says_why(change, body, reason, s
     _assert_same_bake(again, result)
 
 
+@pytest.mark.parametrize(
+    "change, body, reason",
+    [
+        ("hide block", '    over "ShortBlock" { token visibility = "invisible" }',
+         "geometry changed: prims added or removed (-/CornellBox/ShortBlock)"),
+        ("double sided", '    over "TallBlock" { uniform bool doubleSided = 1 }', "geometry changed: /CornellBox/TallBlock doubleSided"),
+    ],
+)
+def test_visibility_and_sidedness_are_part_of_the_key(change, body, reason, scene_dir, cache, tmp_path):
+    stage = _variant(scene_dir, change.replace(" ", "_"), body)
+    result = bake(stage, cache=_copy_cache(cache, tmp_path), **FAST)
+    assert result.summary["transport_cache"]["reason"] == reason
+
+
+def test_solver_settings_are_not_part_of_the_key(scene_dir, cache):
+    """A tighter tolerance needs sweeps the entry did not keep: still a hit, solved in full, as a bake solves."""
+    stage = _variant(scene_dir, "tight", '    over "Sky" { float inputs:intensity = 1.5 }')
+    relit = bake(stage, cache=cache, **dict(FAST, tolerance=1e-9))
+    assert relit.summary["transport_cache"]["hit"] and relit.summary["transport_cache"]["solve"] == "full"
+    _assert_same_bake(relit, bake(stage, **dict(FAST, tolerance=1e-9)))
+
+
 def test_changed_ray_settings_miss(scene_dir, cache, tmp_path):
     folder = _copy_cache(cache, tmp_path)
     result = bake(scene_dir / "base.usda", cache=folder, **dict(FAST, rays_per_patch=32))
