@@ -1,6 +1,6 @@
 """Warm bake vs transport-cache relight, side by side (issue 16).
 
-    python -m benchmarks.relight [--repeats N] [--big-patch-size 11] [--device cpu]
+    python -m benchmarks.relight [--repeats N] [--big-patch-size 11] [--big-repeats N] [--device cpu]
 
 For each scene (the bundled Cornell box at its default patches, and the same box
 at a small patch size, ~100 k patches): the median of N warm bakes without a
@@ -74,18 +74,22 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=3, help="bakes and relights per scene (medians)")
     parser.add_argument("--big-patch-size", type=float, default=11.0, help="patch size of the big box (mm); 0 skips it")
+    parser.add_argument("--big-repeats", type=int, default=None, help="bakes of the big box (default --repeats)")
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args(argv)
     base = {"device": args.device}
     bake(BOX, **base)  # kernels compiled or loaded: every bake below is warm
-    scenes = [("bundled box", base)]
+    scenes = [("bundled box", base, args.repeats)]
     if args.big_patch_size:
-        scenes.append((f"box at patch size {args.big_patch_size:g}", dict(base, patch_size=args.big_patch_size)))
+        big = dict(base, patch_size=args.big_patch_size)
+        scenes.append((f"box at patch size {args.big_patch_size:g}", big, args.big_repeats or args.repeats))
     rows = []
     with tempfile.TemporaryDirectory() as folder:
-        for label, settings in scenes:
-            rows.append(run_scene(label, settings, args.repeats, Path(folder)))
-    print(f"device {args.device}; medians of {args.repeats}; seconds of warprad.bake")
+        for label, settings, repeats in scenes:
+            rows.append(run_scene(label, settings, repeats, Path(folder)))
+    print(
+        f"device {args.device}; medians of {args.repeats} (big box: {args.big_repeats or args.repeats}); seconds of warprad.bake"
+    )
     print(
         f"{'scene':<28} {'patches':>8} {'links':>10} {'warm bake':>10} {'cache miss':>11} {'relight light':>14} "
         f"{'speed-up':>9} {'relight albedo':>15} {'speed-up':>9} {'entry MB':>9}"

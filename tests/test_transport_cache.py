@@ -183,9 +183,16 @@ def test_a_change_the_rays_depend_on_misses_and_says_why(change, body, reason, s
 @pytest.mark.parametrize(
     "change, body, reason",
     [
-        ("hide block", '    over "ShortBlock" { token visibility = "invisible" }',
-         "geometry changed: prims added or removed (-/CornellBox/ShortBlock)"),
-        ("double sided", '    over "TallBlock" { uniform bool doubleSided = 1 }', "geometry changed: /CornellBox/TallBlock doubleSided"),
+        (
+            "hide block",
+            '    over "ShortBlock" { token visibility = "invisible" }',
+            "geometry changed: prims added or removed (-/CornellBox/ShortBlock)",
+        ),
+        (
+            "double sided",
+            '    over "TallBlock" { uniform bool doubleSided = 1 }',
+            "geometry changed: /CornellBox/TallBlock doubleSided",
+        ),
     ],
 )
 def test_visibility_and_sidedness_are_part_of_the_key(change, body, reason, scene_dir, cache, tmp_path):
