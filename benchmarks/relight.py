@@ -88,7 +88,8 @@ def main(argv=None):
         for label, settings, repeats in scenes:
             rows.append(run_scene(label, settings, repeats, Path(folder)))
     print(
-        f"device {args.device}; medians of {args.repeats} (big box: {args.big_repeats or args.repeats}); seconds of warprad.bake"
+        f"device {args.device}; medians of {args.repeats} (big box: {args.big_repeats or args.repeats}); "
+        "seconds of warprad.bake"
     )
     print(
         f"{'scene':<28} {'patches':>8} {'links':>10} {'warm bake':>10} {'cache miss':>11} {'relight light':>14} "
