@@ -342,3 +342,21 @@ def test_the_command_line_says_hit_or_miss_and_why(scene_dir, tmp_path):
     assert "miss (settings changed: rays_per_patch)" in third.stdout, third.stdout
     bad = run_cli(*args[:-1], "0", cwd=tmp_path)
     assert bad.returncode == 2 and bad.stderr.strip() == "warprad: error: --cache-max-gb must be > 0"
+
+
+def test_a_cache_path_that_is_a_file_is_a_clear_error(scene_dir, tmp_path):
+    from warprad.errors import WarpradError
+
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("")
+    with pytest.raises(WarpradError, match="the transport cache is not a folder"):
+        bake(scene_dir / "base.usda", cache=blocker, **FAST)
+    assert blocker.read_text() == ""
+
+
+def test_an_emitting_face_that_stops_emitting_misses(scene_dir, cache, tmp_path):
+    body = '    over "Materials" { over "Light" { over "PreviewSurface" {\n        color3f inputs:emissiveColor = (0, 0, 0) } } }'
+    result = bake(_variant(scene_dir, "dark", body), cache=_copy_cache(cache, tmp_path), **FAST)
+    assert result.summary["transport_cache"]["reason"] == (
+        "emitters changed: /CornellBox/Light (which faces emit, or an emission texture)"
+    )

@@ -180,7 +180,7 @@ def miss_reason(components: dict, previous: dict | None) -> str:
         if kind in ("light", "sun"):
             return f"a light moved: {path}"
         if kind == "emitting":
-            return f"emitters changed: {path} (which faces emit)"
+            return f"emitters changed: {path} (which faces emit, or an emission texture)"
         return f"geometry changed: {path} {kind}"
     return "the entry's key differs"
 
