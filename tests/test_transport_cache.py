@@ -355,7 +355,10 @@ def test_a_cache_path_that_is_a_file_is_a_clear_error(scene_dir, tmp_path):
 
 
 def test_an_emitting_face_that_stops_emitting_misses(scene_dir, cache, tmp_path):
-    body = '    over "Materials" { over "Light" { over "PreviewSurface" {\n        color3f inputs:emissiveColor = (0, 0, 0) } } }'
+    body = (
+        '    over "Materials" { over "Light" { over "PreviewSurface" {\n'
+        "        color3f inputs:emissiveColor = (0, 0, 0) } } }"
+    )
     result = bake(_variant(scene_dir, "dark", body), cache=_copy_cache(cache, tmp_path), **FAST)
     assert result.summary["transport_cache"]["reason"] == (
         "emitters changed: /CornellBox/Light (which faces emit, or an emission texture)"
