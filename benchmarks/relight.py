@@ -19,7 +19,7 @@ from pathlib import Path
 
 from warprad.pipeline import bake
 
-BOX = Path(__file__).resolve().parents[1] / "usd_scenes" / "cornell_box.usda"
+BOX = Path(__file__).resolve().parents[1] / "warprad" / "data" / "cornell_box.usda"
 LIGHT = (
     'over "CornellBox" {{\n over "Materials" {{\n over "Light" {{\n over "PreviewSurface" {{\n'
     " color3f inputs:emissiveColor = ({r}, {g}, {b})\n}}\n}}\n}}\n}}\n"

@@ -19,7 +19,7 @@ from pxr import Usd, UsdGeom
 from warprad import transport_cache as tc
 from warprad.pipeline import bake
 
-BOX = Path(__file__).resolve().parents[1] / "usd_scenes" / "cornell_box.usda"
+BOX = Path(__file__).resolve().parents[1] / "warprad" / "data" / "cornell_box.usda"
 FAST = {"patch_size_rel": 1.0 / 10.0, "rays_per_patch": 64, "refine_threshold": None}
 RTOL = 1e-6
 
@@ -363,3 +363,36 @@ def test_an_emitting_face_that_stops_emitting_misses(scene_dir, cache, tmp_path)
     assert result.summary["transport_cache"]["reason"] == (
         "emitters changed: /CornellBox/Light (which faces emit, or an emission texture)"
     )
+
+
+def test_a_textured_dome_is_traced_once_and_its_map_is_in_the_key(scene_dir, tmp_path):
+    """Its light goes through its map (warprad.dome): other lights relight, the dome's own change misses."""
+    import OpenImageIO as oiio
+
+    sky = np.full((16, 32, 3), 0.3, np.float32)
+    sky[:8] = 1.5
+    out = oiio.ImageOutput.create(str(tmp_path / "sky.exr"))
+    assert out.open(str(tmp_path / "sky.exr"), oiio.ImageSpec(32, 16, 3, "float")) and out.write_image(sky)
+    out.close()
+    textured = tmp_path / "textured.usda"
+    textured.write_text(
+        f'#usda 1.0\n(\n    subLayers = [@{(scene_dir / "base.usda").as_posix()}@]\n)\n\nover "CornellBox"\n{{\n'
+        f'    over "Sky"\n    {{\n        asset inputs:texture:file = @{(tmp_path / "sky.exr").as_posix()}@\n'
+        '        token inputs:texture:format = "latlong"\n    }\n}\n'
+    )
+    folder = tmp_path / "cache"
+    made = bake(textured, cache=folder, **FAST)
+    assert made.scene.textured_domes and made.summary["transport_cache"]["hit"] is False
+
+    def over(name, body):
+        path = tmp_path / f"{name}.usda"
+        path.write_text(f'#usda 1.0\n(\n    subLayers = [@./textured.usda@]\n)\n\nover "CornellBox"\n{{\n{body}\n}}\n')
+        return path
+
+    key_colour = over("key", '    over "Key"\n    {\n        color3f inputs:color = (1, 0.3, 0.6)\n    }')
+    relit = bake(key_colour, cache=folder, **FAST)
+    assert relit.summary["transport_cache"]["hit"] is True
+    _assert_same_bake(relit, bake(key_colour, **FAST))
+    brighter = over("sky", '    over "Sky"\n    {\n        float inputs:intensity = 2\n    }')
+    missed = bake(brighter, cache=folder, **FAST)
+    assert missed.summary["transport_cache"]["reason"] == "a textured dome changed: /CornellBox/Sky"

@@ -12,13 +12,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 import warp as wp
 
-from . import direct, formfactors, noise, preview, sky, solver, sparse
+from . import direct, dome, formfactors, noise, preflight, preview, sky, solver, sparse
 from .errors import WarpradError
 from .formfactors import compute_form_factors
 from .interpolate import face_values, source_point_values, vertex_radiosity, vertex_stencil
 from .materials import patch_materials
 from .patches import Patches, make_patches
-from .raytrace import RayScene
+from .raytrace import RAY_OFFSET_REL, RayScene
 from .refine import faces_to_refine
 from .report import display_scale, summarize
 from .result import BakeResult, visible_area
@@ -47,7 +47,7 @@ def load_kernels(device, analytic: bool = False):
 
     ``analytic`` adds warprad.viewfactors (otherwise compiled when first asked for).
     """
-    modules = [formfactors, sparse, solver, preview, sky, direct]
+    modules = [formfactors, sparse, solver, preview, sky, direct, dome]
     if analytic:
         from . import viewfactors
 
@@ -68,14 +68,21 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, cac
     """
     settings = replace(settings or BakeSettings(), **overrides)
     timer = _Timer()
+    budget = preflight.memory_budget_bytes(settings.max_memory_gb)
+
+    def memory_check(source, triangles):
+        preflight.check_stage_memory(source, triangles, settings.rays_per_patch, budget)
+
     with timer.stage("read_usd"):
-        scene = read_scene(stage_or_path, settings.time)
-    with timer.stage("kernel_load"):
-        device = init_warp(settings.device)
-        load_kernels(device)
+        scene = read_scene(stage_or_path, settings.time, settings.strict, memory_check, settings.max_texture_megapixels)
     patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
     if not patch_size > 0:
         raise WarpradError(scene.source_path, "the scene has no extent (all points coincide)")
+    preflight.check_float32_range(scene, RAY_OFFSET_REL)
+    preflight.check_bake_memory(scene, settings, patch_size, budget)
+    with timer.stage("kernel_load"):
+        device = init_warp(settings.device)
+        load_kernels(device)
     # --- transport cache hook (warprad.transport_cache) ---
     store = None
     if cache is not None:
@@ -91,6 +98,8 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, cac
     if settings.refine_threshold:
         with timer.stage("refine_pilot"):
             refinement = _pilot_refinement(scene, settings, device, patch_size)
+        if refinement is not None:
+            preflight.check_bake_memory(scene, settings, patch_size, budget, refinement)
     solved = _solve(scene, settings, device, patch_size, refinement, timer, progress)
     result = _finish(solved, timer)
     result.summary["refined_faces"] = 0 if refinement is None else int((refinement > 1).sum())
@@ -166,9 +175,11 @@ def _trace(scene, settings, device, patch_size, refinement, timer, progress):
             ff = drop_small_links(ff, settings.link_threshold)
     with timer.stage("external_light"):
         exposures = sky.sun_exposures(scene, ray_scene, settings)
+        domes = sky.textured_dome_light(scene, ff, ray_scene, settings)
     with timer.stage("direct_light"):
         coefficients = direct.direct_coefficients(plan, ff, ray_scene, settings) if plan else None
-    return Transport(patches, ff, plan, coefficients, exposures, refinement), ray_scene, patch_rho, patch_emission
+    transport = Transport(patches, ff, plan, coefficients, exposures, refinement, dome_light=domes)
+    return transport, ray_scene, patch_rho, patch_emission
 
 
 def shade_solve(scene, settings, transport: Transport, ray_scene, patch_rho, patch_emission, timer,
@@ -182,7 +193,7 @@ def shade_solve(scene, settings, transport: Transport, ray_scene, patch_rho, pat
     patches, ff, plan = transport.patches, transport.form_factors, transport.plan
     with timer.stage("external_light"):
         external, sun_variance = sky.incident_from_exposures(scene, patches.count, ff.escaped, transport.sun_exposures,
-                                                             settings.sun_rays_per_patch)
+                                                             settings.sun_rays_per_patch, transport.dome_light)
     with timer.stage("direct_light"):
         sources = _solver_sources(plan, transport.direct, ff, patch_emission, external, sun_variance)
         solved_emission, incident, incident_variance, small = sources

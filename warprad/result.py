@@ -41,12 +41,13 @@ class BakeResult:
     timings_s: dict = field(default_factory=dict)
     summary: dict = field(default_factory=dict)
 
-    def write(self, output_path, preview_path=None, refined_mesh=False, resolution=512) -> dict:
-        """Write the USD layer (and the PNG preview), each whole or not at all; returns the
-        seconds spent rendering the preview and writing (``preview``, ``write``)."""
+    def write(self, output_path, preview_path=None, refined_mesh=False, resolution=512, form_factors_path=None) -> dict:
+        """Write the USD layer (and the PNG preview, and the form factors as by :meth:`export_form_factors`):
+        all of them, each whole, or none (warprad.files). Returns the seconds spent rendering the
+        preview and writing (``preview``, ``write``)."""
         from .usd_out import write_outputs
 
-        return write_outputs(self, output_path, preview_path, refined_mesh, resolution)
+        return write_outputs(self, output_path, preview_path, refined_mesh, resolution, form_factors_path)
 
     def face_form_factors(self):
         """Face-to-face view factors F_IJ = sum_{i in I} A_i F_ij / A_I as a scipy CSR matrix.
@@ -77,6 +78,11 @@ class BakeResult:
         ``covered`` (buried fraction; rows are per visible area) per patch, and
         ``meters_per_unit``. Written whole or not at all.
         """
+        npz = self.form_factors_npz()
+        write_atomic(path, lambda f: f.write(npz), "form factors")
+
+    def form_factors_npz(self) -> bytes:
+        """The bytes :meth:`export_form_factors` writes."""
         import io
 
         ff, p = self.form_factors, self.patches
@@ -95,7 +101,7 @@ class BakeResult:
         }
         buffer = io.BytesIO()
         np.savez_compressed(buffer, **arrays)
-        write_atomic(path, lambda f: f.write(buffer.getvalue()))
+        return buffer.getvalue()
 
 
 def visible_area(patches: Patches, ff: FormFactors) -> np.ndarray:

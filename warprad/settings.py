@@ -65,13 +65,26 @@ class BakeSettings:
     link_threshold: float | None = None
     # Shadow rays per patch towards each UsdLux DistantLight (sun).
     sun_rays_per_patch: int = 64
+    # Rays per patch of each textured dome light's sky pass (warprad.dome), half
+    # cosine-distributed and half drawn from the map.
+    dome_rays_per_patch: int = 256
     # USD time code at which geometry, transforms and materials are read.
     time: float | None = None
     # Faces meeting at a dihedral angle above this are not smoothed together
     # in the vertex radiosity (the displayColor and the preview).
     crease_angle_deg: float = 30.0
+    # Texture images (warprad.images) larger than this many megapixels (10^6 pixels) are
+    # refused from their header (or read at their largest MIP level within it): a
+    # 64-Mpx RGBA image is 1 GB as float32, and a PNG of a few hundred KB can claim gigapixels.
+    max_texture_megapixels: float = 64.0
     # Warp device for the kernels ("cpu", "cuda:0", ...).
     device: str = "cpu"
+    # Memory budget in GB (1e9 bytes): a bake whose estimate (warprad.preflight) exceeds it
+    # fails before allocating. None: 80 % of the memory available when the bake starts.
+    max_memory_gb: float | None = None
+    # USD composition problems (unresolved references, payloads, sublayers, assets) are
+    # warnings; strict makes them errors.
+    strict: bool = False
 
     def __post_init__(self):
         _positive(self, "patch_size_rel")
@@ -94,12 +107,17 @@ class BakeSettings:
         _at_least(self, "refine_factor", 2)
         _positive(self, "link_threshold", optional=True)
         _at_least(self, "sun_rays_per_patch", 1)
+        _at_least(self, "dome_rays_per_patch", 1)
+        _positive(self, "max_texture_megapixels")
         if self.time is not None and not (_is_real(self.time) and math.isfinite(self.time)):
             _refuse("time", "must be a finite time code", self.time)
         if not (_is_real(self.crease_angle_deg) and 0 <= self.crease_angle_deg <= 180):
             _refuse("crease_angle_deg", "must be in [0, 180] degrees", self.crease_angle_deg)
         if not isinstance(self.device, str) or not self.device:
             _refuse("device", "must name a Warp device, e.g. cpu or cuda:0", self.device)
+        _positive(self, "max_memory_gb", optional=True)
+        if not isinstance(self.strict, bool):
+            _refuse("strict", "must be True or False", self.strict)
 
     def as_dict(self) -> dict:
         return {k: v for k, v in asdict(self).items() if v is not None}
@@ -107,7 +125,7 @@ class BakeSettings:
 
 # The command-line flag of each field whose flag is not the field's name.
 CLI_FLAGS = {"emitter_samples_per_patch": "--emitter-samples", "crease_angle_deg": "--crease-angle",
-             "coarse_correction": "--no-coarse-correction"}
+             "coarse_correction": "--no-coarse-correction", "max_memory_gb": "--max-memory"}
 
 
 def cli_flag(name: str) -> str:

@@ -1,10 +1,11 @@
-"""Light from outside the scene: a UsdLux DomeLight (sky) and DistantLights (suns).
+"""Light from outside the scene: UsdLux DomeLights (sky) and DistantLights (suns).
 
 Both become an incident radiance H_ext per patch and channel (radiance units,
 irradiance / pi) that the solver adds as ``rho * H_ext`` to the emission:
 
-- dome: H = L_dome x the fraction of the patch's cosine-weighted rays that
-  escape the scene, i.e. the same rays as its form factors (no extra cost);
+- uniform dome: H = L_dome x the fraction of the patch's cosine-weighted rays
+  that escape the scene, i.e. the same rays as its form factors (no extra cost);
+- textured dome: a sky pass of its own per dome (warprad.dome, ``dome_rays_per_patch``);
 - sun: H = E_sun / pi x mean over shadow rays of cos(theta) x visibility, the
   rays spread over the patch and the sun's disk (``sun_rays_per_patch``).
 
@@ -14,6 +15,7 @@ A scene with neither costs nothing here.
 import numpy as np
 import warp as wp
 
+from .dome import dome_incident
 from .noise import variance_of_mean
 from .raytrace import PatchGeometry, RayScene
 from .sampling import SAMPLERS, SUN_STREAM, point_on_triangle, rotated_sample, sequence_rotation
@@ -69,12 +71,13 @@ def sun_exposure(
 
 
 def external_incident(scene, patches, ff, ray_scene: RayScene, settings: BakeSettings):
-    """((n, 3) incident radiance from the dome and the suns, (n, 3) the variance of the suns' estimate),
-    both None when there are none. The dome's noise is the form-factor rays' own (warprad.noise).
+    """((n, 3) incident radiance from the domes and the suns, (n, 3) the variance of the suns' and textured domes'
+    estimates), both None when there are none. The uniform dome's noise is the form-factor rays' own (warprad.noise).
 
-    Each sun casts ``settings.sun_rays_per_patch`` shadow rays a patch, drawn by ``settings.sampler``."""
-    exposures = sun_exposures(scene, ray_scene, settings)
-    return incident_from_exposures(scene, patches.count, ff.escaped, exposures, settings.sun_rays_per_patch)
+    Each sun casts ``settings.sun_rays_per_patch`` shadow rays a patch, each textured dome
+    ``settings.dome_rays_per_patch`` rays, drawn by ``settings.sampler``."""
+    exposures, domes = sun_exposures(scene, ray_scene, settings), textured_dome_light(scene, ff, ray_scene, settings)
+    return incident_from_exposures(scene, patches.count, ff.escaped, exposures, settings.sun_rays_per_patch, domes)
 
 
 def sun_exposures(scene, ray_scene: RayScene, settings: BakeSettings) -> list:
@@ -86,14 +89,24 @@ def sun_exposures(scene, ray_scene: RayScene, settings: BakeSettings) -> list:
     return [_sun_exposure(ray_scene, sun, rays, seed, sampler) for sun in scene.distant_lights]
 
 
-def incident_from_exposures(scene, count: int, escaped, exposures, sun_rays_per_patch: int):
-    """``external_incident`` from the rays' escaped fraction (n,) and the suns' ``exposures``: linear in
-    the dome's radiance and the suns' irradiance."""
-    if scene.dome_radiance is None and not scene.distant_lights:
+def textured_dome_light(scene, ff, ray_scene: RayScene, settings: BakeSettings) -> list:
+    """Per textured dome of ``scene.textured_domes``: ((n, 3) its incident radiance, (n, 3) that estimate's
+    variance)."""
+    rays, seed, sampler = settings.dome_rays_per_patch, settings.seed, settings.sampler
+    return [dome_incident(dome, ray_scene, ff.covered, rays, seed, sampler) for dome in scene.textured_domes]
+
+
+def incident_from_exposures(scene, count: int, escaped, exposures, sun_rays_per_patch: int, domes=()):
+    """``external_incident`` from the rays' escaped fraction (n,), the suns' ``exposures`` and the textured
+    ``domes``' light: linear in the uniform dome's radiance and the suns' irradiance."""
+    if scene.dome_radiance is None and not scene.distant_lights and not scene.textured_domes:
         return None, None
     incident, variance = np.zeros((count, 3)), np.zeros((count, 3))
     if scene.dome_radiance is not None:
         incident += escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]
+    for light, light_variance in domes:
+        incident += light
+        variance += light_variance
     for sun, (exposure, square) in zip(scene.distant_lights, exposures):
         incident += exposure[:, None] * sun.irradiance[None, :] / np.pi
         # the mean of sun_rays_per_patch independent rays' cos x visibility

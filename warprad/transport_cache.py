@@ -37,7 +37,7 @@ import os
 import tempfile
 import time
 import zlib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +69,8 @@ class Transport:
     sun_exposures: list
     refinement: np.ndarray | None
     vertex_stencil: tuple | None = None  # interpolate.vertex_stencil of the patches, once computed
+    # Per textured dome (warprad.dome): ((n, 3) its incident radiance, (n, 3) the variance); the key holds its map.
+    dome_light: list = field(default_factory=list)
 
 
 # ---------------------------------------------------------------- the key
@@ -82,6 +84,7 @@ RAY_SETTINGS = (
     "seed",
     "emitter_samples_per_patch",
     "sun_rays_per_patch",
+    "dome_rays_per_patch",
     "link_threshold",
     "refine_threshold",
     "refine_factor",
@@ -148,6 +151,8 @@ def key_components(scene, settings, patch_size: float) -> dict:
         components[f"sun:{sun.prim_path}"] = _digest(
             np.asarray(sun.to_light, dtype=np.float64), float(sun.cos_half_angle)
         )
+    for dome in scene.textured_domes:  # traced through its map: its colour and intensity are in the key too
+        components[f"dome:{dome.prim_path}"] = _digest(np.asarray(dome.radiance), np.asarray(dome.to_world))
     return components
 
 
@@ -164,13 +169,13 @@ def miss_reason(components: dict, previous: dict | None) -> str:
     for name in changed:
         if name.startswith("settings:"):
             return f"settings changed: {name.split(':', 1)[1]}"
-    if "meshes" in changed or gone:
+    if "meshes" in changed or gone or any(n not in previous for n in changed):
         added = sorted(
             n.split(":", 1)[1]
             for n in changed
-            if n.split(":", 1)[0] in ("points", "light", "sun") and n not in previous
+            if n.split(":", 1)[0] in ("points", "light", "sun", "dome") and n not in previous
         )
-        removed = sorted(n.split(":", 1)[1] for n in gone if n.split(":", 1)[0] in ("points", "light", "sun"))
+        removed = sorted(n.split(":", 1)[1] for n in gone if n.split(":", 1)[0] in ("points", "light", "sun", "dome"))
         what = (
             ", ".join([f"+{p}" for p in added] + [f"-{p}" for p in removed]) or "the prims read changed order or kind"
         )
@@ -179,6 +184,8 @@ def miss_reason(components: dict, previous: dict | None) -> str:
         kind, path = name.split(":", 1)
         if kind in ("light", "sun"):
             return f"a light moved: {path}"
+        if kind == "dome":
+            return f"a textured dome changed: {path}"
         if kind == "emitting":
             return f"emitters changed: {path} (which faces emit, or an emission texture)"
         return f"geometry changed: {path} {kind}"
@@ -189,9 +196,8 @@ def miss_reason(components: dict, previous: dict | None) -> str:
 
 MAX_BASIS_TERMS = 4  # light terms whose iterates an entry keeps (their pairs' F B^2 grow as terms^2)
 EXTRA_SWEEPS = 3  # iterates kept beyond the sweeps the storing bake's own solve took
-MOMENT_SWEEPS_BEFORE = (
-    3  # the noise's F products are kept from this many sweeps before the bake's last to EXTRA_SWEEPS after
-)
+# The noise's F products are kept from this many sweeps before the storing bake's last to EXTRA_SWEEPS after.
+MOMENT_SWEEPS_BEFORE = 3
 
 
 def source_terms(scene, transport: Transport, patch_rho, patch_emission):
@@ -201,7 +207,8 @@ def source_terms(scene, transport: Transport, patch_rho, patch_emission):
     Terms: each group of large emitters (v = 1 on its patches, a = its radiance),
     each small-emitter group (v = rho x its direct-light coefficients per visible
     area, a = its radiance), the dome (v = rho x escaped fraction, a = its
-    radiance) and each sun (v = rho x exposure / pi, a = its irradiance).
+    radiance), each textured dome (v = rho x its traced light, a = 1) and each sun (v = rho x exposure / pi,
+    a = its irradiance).
     """
     from .direct import emitter_groups, group_radiance
 
@@ -213,6 +220,7 @@ def source_terms(scene, transport: Transport, patch_rho, patch_emission):
         + (plan.group_count if plan is not None else 0)
         + (scene.dome_radiance is not None)
         + len(scene.distant_lights)
+        + len(transport.dome_light)
     )
     if count > MAX_BASIS_TERMS:
         return None
@@ -238,11 +246,18 @@ def source_terms(scene, transport: Transport, patch_rho, patch_emission):
     if scene.dome_radiance is not None:
         vectors.append(rho * ff.escaped.astype(np.float64)[:, None])
         coefficients.append(np.asarray(scene.dome_radiance, dtype=np.float64))
+    for light, _ in transport.dome_light:  # a textured dome's light is fixed by the key
+        vectors.append(rho * light)
+        coefficients.append(np.ones(3))
     for sun, (exposure, _) in zip(scene.distant_lights, transport.sun_exposures):
         vectors.append(rho * (exposure / np.pi)[:, None])
         coefficients.append(np.asarray(sun.irradiance, dtype=np.float64))
     signature = _digest(
-        large, large_count, scene.dome_radiance is not None, [s.prim_path for s in scene.distant_lights]
+        large,
+        large_count,
+        scene.dome_radiance is not None,
+        [s.prim_path for s in scene.distant_lights],
+        [d.prim_path for d in scene.textured_domes],
     )
     return np.array(vectors).reshape(-1, p.count, 3), np.array(coefficients).reshape(-1, 3), signature
 
@@ -396,6 +411,9 @@ def _arrays_of(transport: Transport, refine_flags) -> tuple[dict, dict]:
             int(c.hemisphere_rays),
         )
     scalars["suns"] = len(transport.sun_exposures)
+    scalars["domes"] = len(transport.dome_light)
+    for index, (light, variance) in enumerate(transport.dome_light):
+        arrays[f"dome{index}.light"], arrays[f"dome{index}.variance"] = light, variance
     for index, (exposure, square) in enumerate(transport.sun_exposures):
         arrays[f"sun{index}.exposure"], arrays[f"sun{index}.square"] = exposure, square
     if transport.refinement is not None:
@@ -530,7 +548,8 @@ def transport_from(arrays: dict, scalars: dict) -> Transport:
         )
     suns = [(arrays[f"sun{i}.exposure"], arrays[f"sun{i}.square"]) for i in range(scalars["suns"])]
     stencil = tuple(arrays[f"stencil.{name}"] for name in STENCIL_NAMES) if "stencil.flat" in arrays else None
-    return Transport(patches, ff, plan, direct, suns, arrays.get("refinement"), stencil)
+    domes = [(arrays[f"dome{i}.light"], arrays[f"dome{i}.variance"]) for i in range(scalars.get("domes", 0))]
+    return Transport(patches, ff, plan, direct, suns, arrays.get("refinement"), stencil, domes)
 
 
 # ---------------------------------------------------------------- the cache

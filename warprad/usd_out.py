@@ -17,8 +17,9 @@ baked proxy gets ``instanceable = false`` in this layer and the overs land on
 the now-real prims. Each PointInstancer instance is written as its own
 world-space Mesh under ``/WarpradInstances`` (customData names the prototype
 mesh and the instancer) and the PointInstancer is made invisible. UsdLux
-lights get no primvars. Each file is written
-to a temporary file beside its target and renamed: whole or not at all.
+lights get no primvars. The layer, the preview and the form factors of a bake are
+written as one transaction (warprad.files): each to a temporary beside its target,
+all renamed into place once all are written, or none.
 """
 
 import os
@@ -31,7 +32,8 @@ from pxr import Sdf, Vt
 
 from . import __version__
 from .errors import WarpradError
-from .files import check_output_path, write_atomic
+from .files import OutputTransaction, check_outputs
+from .images import WORKING_COLOR_SPACE
 from .patches import corner_attribute
 
 RADIOSITY_DOC = (
@@ -50,25 +52,36 @@ REFINED_ROOT = "/WarpradRefined"
 INSTANCES_ROOT = "/WarpradInstances"
 
 
-def write_outputs(result, output_path, preview_path=None, refined_mesh=False, resolution=512) -> dict:
-    """Render the preview and write the layer (and the PNG); returns their times in seconds
-    (``preview``, ``write``). The layer's metadata holds the bake's times and the preview's."""
+def output_targets(output_path, preview_path=None, form_factors_path=None, source_path=None, input_layers=()) -> dict:
+    """Check a bake's outputs (warprad.files): ``{label: OutputTarget}``."""
+    paths = {"output": output_path, "preview": preview_path, "form factors": form_factors_path}
+    return check_outputs(paths, source_path, input_layers)
+
+
+def write_outputs(result, output_path, preview_path=None, refined_mesh=False, resolution=512,
+                  form_factors_path=None) -> dict:
+    """Render the preview and write the layer, the PNG and the form factors as one transaction: all of
+    them or none (warprad.files). Returns their times in seconds (``preview``, ``write``); the layer's
+    metadata holds the bake's times and the preview's."""
     import time
 
     from .preview import render_preview
 
-    source = result.scene.source_path
-    check_output_path(output_path, source)
-    if preview_path is not None:
-        check_output_path(preview_path, source)
+    scene = result.scene
+    targets = output_targets(output_path, preview_path, form_factors_path, scene.source_path, scene.input_layers)
     start = time.perf_counter()
     image = render_preview(result, resolution) if preview_path is not None else None
     timings_s = {"preview": time.perf_counter() - start}
     start = time.perf_counter()
     text = build_layer(result, output_path, refined_mesh, timings_s).ExportToString()
-    write_atomic(output_path, lambda f: f.write(text.encode()))
-    if image is not None:
-        write_atomic(preview_path, lambda f: Image.fromarray(image).save(f, format="PNG"))
+    with OutputTransaction() as transaction:
+        transaction.add(targets["output"], lambda f: f.write(text.encode()))
+        if image is not None:
+            transaction.add(targets["preview"], lambda f: Image.fromarray(image).save(f, format="PNG"))
+        if form_factors_path is not None:
+            npz = result.form_factors_npz()
+            transaction.add(targets["form factors"], lambda f: f.write(npz))
+        transaction.commit()
     timings_s["write"] = time.perf_counter() - start
     return timings_s
 
@@ -218,6 +231,7 @@ def _metadata(result, output_timings_s=None) -> dict:
         "timings_s": _plain({**result.timings_s, **(output_timings_s or {})}),
         "display_scale": float(result.display_scale),
         "radiosity_units": "outgoing radiance, units of emissiveColor",
+        "working_color_space": WORKING_COLOR_SPACE,
     }
 
 
