@@ -123,6 +123,21 @@ CHANGES = {
 }
 
 
+def test_a_new_power_balance_casts_the_shadow_rays_anew(scene_dir, cache, tmp_path):
+    """The key 3x brighter next to the ceiling light: the small emitters' sampling follows their power, so the
+    relight samples them as a full bake would (shadow rays only; the hemisphere rays' weights from their geometry)."""
+    stage = _variant(scene_dir, "key_brighter", '    over "Key" { float inputs:intensity = 60 }')
+    relit = bake(stage, cache=_copy_cache(cache, tmp_path), **FAST)
+    status = relit.summary["transport_cache"]
+    assert (
+        status["hit"]
+        and status["emitters_resampled"] == "/CornellBox/Key, /CornellBox/Light"
+        and status["solve"] == "full"
+    ), status
+    assert relit.summary["rays_cast"] == relit.patches.count * 32  # emitter samples: rays_per_patch / 2
+    _assert_same_bake(relit, bake(stage, **FAST))
+
+
 @pytest.mark.parametrize("change", list(CHANGES))
 def test_a_relight_writes_what_a_full_bake_writes(change, scene_dir, cache, tmp_path):
     stage = _variant(scene_dir, change.replace(" ", "_"), CHANGES[change])
@@ -162,11 +177,6 @@ def test_a_relight_writes_what_a_full_bake_writes(change, scene_dir, cache, tmp_
             "a light moved: /CornellBox/Key",
         ),
         ("turn sun", '    over "Sun" { float xformOp:rotateX = -35 }', "a light moved: /CornellBox/Sun"),
-        (
-            "key brighter",
-            '    over "Key" { float inputs:intensity = 60 }',
-            "the small emitters' power balance changed: /CornellBox/Key",
-        ),
     ],
 )
 def test_a_change_the_rays_depend_on_misses_and_says_why(change, body, reason, scene_dir, cache, tmp_path):

@@ -226,7 +226,8 @@ def direct_coefficients(plan: EmitterSampling, ff: FormFactors, ray_scene: RaySc
     rows = max(1, RAYS_PER_LAUNCH // max(1, samples))
     parts = over_row_ranges(dev, __name__, ff.count, rows, sample)
     light = [np.concatenate([p[k] for p in parts]) for k in range(4)]
-    none = EmitterHits(np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32))
+    none = EmitterHits(np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32),
+                       np.zeros((0, 2), np.float32))
     hits = ff.emitter_hits if ff.emitter_hits is not None else none
     hemisphere = _per_group(hits.row, plan.group[hits.patch], hits.coefficient.astype(np.float64), groups)
     key = np.concatenate([light[0], hemisphere[0]])
@@ -238,6 +239,16 @@ def direct_coefficients(plan: EmitterSampling, ff: FormFactors, ray_scene: RaySc
     indptr = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=ff.count))]).astype(np.int64)
     group = (unique % max(groups, 1)).astype(np.int32)
     return DirectCoefficients(indptr, group, *sums, samples, int(plan.kernel_view.hemisphere_rays))
+
+
+def reweighted_hits(plan: EmitterSampling, hits: EmitterHits) -> EmitterHits:
+    """``hits`` with their MIS coefficients for ``plan``'s sampling probabilities: sampling.mis_coefficient
+    from each ray's stored cos_i cos_j and r^2 (in float64, rounded to float32 as the kernel stores it)."""
+    em = plan.kernel_view
+    cosines, r2 = hits.geometry[:, 0].astype(np.float64), hits.geometry[:, 1].astype(np.float64)
+    a = em.hemisphere_rays * cosines
+    b = em.light_samples * np.pi * plan.area_pdf[hits.patch].astype(np.float64) * r2
+    return hits._replace(coefficient=(cosines * a / (a * a + b * b)).astype(np.float32))
 
 
 def _per_group(row, group, coefficient, groups: int):

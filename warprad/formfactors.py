@@ -65,6 +65,7 @@ def cast_patch_rays(
     emitters: SampledEmitters,
     hit_patch: wp.array(dtype=wp.int32),
     emitter_coefficient: wp.array(dtype=float),
+    emitter_geometry: wp.array(dtype=wp.vec2),
 ):
     """``sampler``: the position of a name in sampling.SAMPLERS."""
     tid = wp.tid()
@@ -100,6 +101,7 @@ def cast_patch_rays(
         if emitters.area_pdf[hit] > 0.0:
             cos_hit = -wp.dot(d, geo.normals[hit])
             emitter_coefficient[tid] = mis_coefficient(emitters, hit, wp.dot(d, n), cos_hit, distance * distance, False)
+            emitter_geometry[tid] = wp.vec2(wp.dot(d, n) * cos_hit, distance * distance)
     hit_patch[tid] = hit
 
 
@@ -154,21 +156,24 @@ class RangeRays(NamedTuple):
     escaped: np.ndarray
     blocked: np.ndarray
     covered: np.ndarray
-    # The rays that met a sampled emitter: their row (global), the emitter patch, the MIS coefficient.
+    # The rays that met a sampled emitter: their row (global), the emitter patch, the MIS coefficient,
+    # cos_i cos_j and the squared distance.
     emitter_row: np.ndarray
     emitter_patch: np.ndarray
     emitter_coefficient: np.ndarray
+    emitter_geometry: np.ndarray
 
 
 def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emitters) -> RangeRays:
     lo, hi = bounds
     hits = wp.empty((hi - lo) * rays_per_patch, dtype=wp.int32, device=scene.device)
     coefficient = wp.zeros(hits.shape[0], dtype=float, device=scene.device)
+    geometry = wp.zeros(hits.shape[0], dtype=wp.vec2, device=scene.device)
     wp.launch(
         cast_patch_rays,
         dim=hits.shape[0],
         inputs=[scene.geometry, lo, rays_per_patch, seed, sampler, emitters],
-        outputs=[hits, coefficient],
+        outputs=[hits, coefficient, geometry],
         device=scene.device,
     )
     hits = hits.numpy().reshape(hi - lo, rays_per_patch)
@@ -191,7 +196,7 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emi
     coefficient = coefficient.numpy()
     met = np.flatnonzero(coefficient > 0)
     return RangeRays(links_per_row, cols, values, escaped, blocked, covered / rays_per_patch,
-                     lo + met // rays_per_patch, hits.reshape(-1)[met], coefficient[met])
+                     lo + met // rays_per_patch, hits.reshape(-1)[met], coefficient[met], geometry.numpy()[met])
 
 
 def _assemble(parts, n, rays_per_patch) -> FormFactors:
@@ -204,7 +209,7 @@ def _assemble(parts, n, rays_per_patch) -> FormFactors:
     """
     indices, values = np.empty(n * rays_per_patch, dtype=np.int32), np.empty(n * rays_per_patch, dtype=np.float32)
     per_row = {field: [] for field in ("links_per_row", "escaped", "blocked", "covered", "emitter_row", "emitter_patch",
-                                       "emitter_coefficient")}
+                                       "emitter_coefficient", "emitter_geometry")}
     nnz = 0
     for part in parts:
         links = len(part.columns)
@@ -223,6 +228,7 @@ def _assemble(parts, n, rays_per_patch) -> FormFactors:
         rays_cast=n * rays_per_patch,
         covered=join("covered", np.float32),
         emitter_hits=EmitterHits(join("emitter_row", np.int64), join("emitter_patch", np.int32),
-                                 join("emitter_coefficient", np.float32)),
+                                 join("emitter_coefficient", np.float32),
+                                 join("emitter_geometry", np.float32).reshape(-1, 2)),
     )
     return ff

@@ -34,6 +34,9 @@ class EmitterHits(NamedTuple):
     row: np.ndarray  # (h,) int64 the patch that cast the ray
     patch: np.ndarray  # (h,) int32 the emitter patch it met
     coefficient: np.ndarray  # (h,) float32 its MIS share of direct light per unit radiance (sampling.mis_coefficient)
+    # (h, 2) float32 (cos_i cos_j, r^2): what the share is made of with the emitters' sampling
+    # probabilities, for a relight that samples them anew (direct.reweighted_hits).
+    geometry: np.ndarray
 
 
 @dataclass

@@ -45,7 +45,7 @@ import numpy as np
 from . import __version__
 from .errors import WarpradError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 MAGIC = b"WARPRAD-TRANSPORT\n"
 SUFFIX = ".wrtc"
 ALIGN = 64
@@ -376,6 +376,25 @@ def relit_solver(basis: dict, scene, transport: Transport, patch_rho, patch_emis
     return solve
 
 
+def resampled(transport: Transport, ray_scene, patch_emission, scene, settings) -> Transport:
+    """``transport`` with the small emitters sampled for their new power balance: a new plan, the
+    hemisphere rays' MIS weights recomputed from their stored geometry, the shadow rays cast anew:
+    what a full bake with this light draws."""
+    from dataclasses import replace
+
+    from . import direct
+    from .pipeline import _light_samples
+
+    p, ff = transport.patches, transport.form_factors
+    plan = direct.plan_emitter_sampling(
+        scene, p, patch_emission, _light_samples(settings), settings.rays_per_patch, ray_scene.device
+    )
+    ff = replace(ff, emitter_hits=direct.reweighted_hits(plan, ff.emitter_hits))
+    return replace(
+        transport, form_factors=ff, plan=plan, direct=direct.direct_coefficients(plan, ff, ray_scene, settings)
+    )
+
+
 # ---------------------------------------------------------------- the entry file
 
 
@@ -563,6 +582,7 @@ class Hit:
     patch_emission: np.ndarray
     refine_flags: np.ndarray | None
     basis: dict
+    resample: str = ""  # the small emitters whose share of power changed: their shadow rays are cast anew
 
 
 class TransportCache:
@@ -606,27 +626,25 @@ class TransportCache:
             self.status = {"hit": False, "reason": f"bad entry: {exc}"}
             return None
         patch_rho, patch_emission = patch_materials(scene, transport.patches)
-        changed = self._power_balance_changed(scene, transport, patch_emission)
+        changed, balance = self._emitters_changed(scene, transport, patch_emission)
         if changed:
-            self.status = {
-                "hit": False,
-                "reason": f"the small emitters' power balance changed: {changed} (their sampling follows it)",
-            }
+            self.status = {"hit": False, "reason": f"the small emitters changed: {changed}"}
             return None
         _touch(path)
         basis = {name: a for name, a in arrays.items() if name.startswith("basis.")}
-        return Hit(path, transport, patch_rho, patch_emission, arrays.get("refine_flags"), basis)
+        return Hit(path, transport, patch_rho, patch_emission, arrays.get("refine_flags"), basis, balance)
 
-    def _power_balance_changed(self, scene, transport, patch_emission) -> str:
-        """'' when the small emitters would be sampled exactly as in the entry, else the lights that changed."""
+    def _emitters_changed(self, scene, transport, patch_emission) -> tuple[str, str]:
+        """(why the small emitters cannot be relit, or ''; the lights whose share of their power changed, or ''):
+        with the same shares they are sampled exactly as in the entry, else their shadow rays are cast anew."""
         from .direct import small_emitter_patches
 
         plan, p = transport.plan, transport.patches
         small = small_emitter_patches(scene, p, patch_emission)
         if plan is None:
-            return "" if not small.any() else "small emitters appeared"
+            return ("" if not small.any() else "small emitters appeared"), ""
         if not np.array_equal(small, plan.small):
-            return "which patches emit"
+            return "which patches emit", ""
         emitters = np.flatnonzero(small)
         power = p.area[emitters] * patch_emission[emitters].max(axis=1)
         probability = power / power.sum()
@@ -634,12 +652,12 @@ class TransportCache:
         area_pdf[emitters] = probability / p.area[emitters]
         differs = area_pdf.astype(np.float32) != plan.area_pdf
         if not differs.any():
-            return ""
+            return "", ""
         faces = np.unique(p.face[differs])
         names = sorted(
             {m.prim_path for m in scene.meshes for f in faces if m.first_face <= f < m.first_face + m.face_count}
         )
-        return ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+        return "", ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
 
     def relight(self, hit: Hit, scene, settings, device, timer):
         """The bake of ``scene`` from the entry's transport: the same shading a full bake runs."""
@@ -649,20 +667,27 @@ class TransportCache:
 
         with timer.stage("bvh_build"):
             ray_scene = RayScene(hit.transport.patches, device)
-        solver = relit_solver(hit.basis, scene, hit.transport, hit.patch_rho, hit.patch_emission, settings)
+        transport, basis, rays = hit.transport, hit.basis, 0
+        if hit.resample:
+            with timer.stage("direct_light"):
+                transport = resampled(transport, ray_scene, hit.patch_emission, scene, settings)
+            basis, rays = {}, transport.patches.count * transport.direct.light_samples  # the iterates used the old D
+        solver = relit_solver(basis, scene, transport, hit.patch_rho, hit.patch_emission, settings)
         used = []
         relit = None if solver is None else (lambda rho, emission: used.append(solver(rho, emission)) or used[-1])
-        solved = shade_solve(scene, settings, hit.transport, ray_scene, hit.patch_rho, hit.patch_emission, timer, relit)
+        solved = shade_solve(scene, settings, transport, ray_scene, hit.patch_rho, hit.patch_emission, timer, relit)
         result = _finish(solved, timer)
         refinement = hit.transport.refinement
         result.summary["refined_faces"] = 0 if refinement is None else int((np.asarray(refinement) > 1).sum())
-        result.summary["rays_cast"] = 0  # the entry's form factors were traced by the bake that stored them
+        result.summary["rays_cast"] = rays  # the entry's form factors were traced by the bake that stored them
         status = {
             "hit": True,
             "entry": hit.path.name,
             "refinement_reused": refinement is not None,
             "solve": "from stored iterates" if used and used[-1] is not None else "full",
         }
+        if hit.resample:
+            status["emitters_resampled"] = hit.resample
         if settings.refine_threshold and hit.refine_flags is not None:
             flags = self._refine_flags(result, settings, faces_to_refine)
             status["refine_test_changed_faces"] = int((flags != hit.refine_flags).sum())
