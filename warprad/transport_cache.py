@@ -8,19 +8,22 @@ H_ext is linear in their colour), with the patches (and the refinement) they
 were traced on. A cache folder holds one entry per key: a hash of everything
 those rays depend on (``key_components``). A bake whose key matches an entry
 skips patching, the pilot and every ray, reads the stage's current emission,
-lights and reflectance, and runs the same shading (pipeline.shade_solve, _finish) a full bake
-runs, so it writes the same layer a full bake with the same patches writes.
+lights and reflectance, and runs the same shading a full bake runs
+(pipeline.shade_solve, _finish), so it writes the layer a full bake with the
+same patches writes.
 
-Two things a relight keeps from the bake that made the entry, because they
-follow the light rather than the geometry:
+Two things follow the light rather than the geometry:
 
-- the refinement (the pilot bake's choice of faces to cut finer). The summary
-  says it was reused and how many faces the same test (warprad.refine) flags
-  differently on the new solution than on the old one;
+- the refinement (the pilot bake's choice of faces to cut finer): a relight
+  keeps the entry's. The summary says it was reused and how many faces the same
+  test (warprad.refine) flags differently on the new solution than on the old one;
 - the small emitters' sampling (each is picked in proportion to its power, area
-  x brightest channel, and the MIS weights follow). When the new light changes
-  that balance, a full bake would draw other samples, so it is a miss ("the
-  small emitters' power balance changed"), not a relight.
+  x brightest channel, and the MIS weights follow). While each keeps its share,
+  the stored samples hold; when the shares move, a full bake would draw other
+  samples, so the relight draws them too (``resampled``): the hemisphere rays'
+  weights from their stored geometry, the shadow rays cast anew.
+
+A textured dome's light is traced through its map, so the map is in the key.
 
 Entry file (``<key>.wrtc``): MAGIC, an 8-byte little-endian header length, a
 JSON header (format version, warprad version, key, the per-component hashes,
