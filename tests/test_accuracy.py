@@ -173,12 +173,14 @@ def test_receiver_next_to_a_small_emitter_needs_both_strategies(tmp_path, case):
     direct light here (the hemisphere rays 0.80 and 0.46 of it over seeds 0-4), so leaving either out fails.
     """
     from warprad.authoring import near_small_emitter_cases, small_emitter_stage
+    from warprad.direct import hemisphere_share
 
     receiver, emitter, abc = near_small_emitter_cases()[case]
     factor = parallel_rectangles_ff(*abc) if case != "touching" else perpendicular_rectangles_ff(*abc)
     values, result = bake_and_read(small_emitter_stage(tmp_path / "near.usda", receiver, emitter), "/World/Receiver")
     on = result.patches.face == 0
-    hemisphere = (result.patches.area[on] * result.form_factors.emitter_share[on, 0]).sum()
+    share = hemisphere_share(result.form_factors, result.patch_emission)
+    hemisphere = (result.patches.area[on] * share[on, 0]).sum()
     direct = (result.patches.area[on] * result.patch_radiosity[on, 0] / 0.5).sum()
     error = values[0, 0] / (0.5 * factor) - 1
     print(f"{case}: {100 * error:+.3f} %, hemisphere rays' share {hemisphere / direct:.2f}")

@@ -38,6 +38,7 @@ from warprad.authoring import (  # noqa: E402
     small_emitter_stage,
     sphere_light_stage,
 )
+from warprad.direct import hemisphere_share  # noqa: E402
 
 FAMILIES = {}
 
@@ -199,7 +200,7 @@ def near(folder, seeds):
             on = r.patches.face == 0
             hemisphere.append(
                 float(
-                    (r.patches.area[on] * r.form_factors.emitter_share[on, 0]).sum()
+                    (r.patches.area[on] * hemisphere_share(r.form_factors, r.patch_emission)[on, 0]).sum()
                     / (r.patches.area[on] * r.patch_radiosity[on, 0] / 0.5).sum()
                 )
             )

@@ -87,32 +87,36 @@ MUTATIONS = [
     Mutation(
         "mis-hemisphere-share-dropped",
         "warprad/formfactors.py",
-        "            wp.atomic_add(emitter_share, local, share)",
-        "            wp.atomic_add(emitter_share, local, 0.0 * share)",
+        "            emitter_coefficient[tid] = mis_coefficient(emitters, hit, wp.dot(d, n), cos_hit,"
+        " distance * distance, False)",
+        "            emitter_coefficient[tid] = 0.0 * mis_coefficient(emitters, hit, wp.dot(d, n), cos_hit,"
+        " distance * distance, False)",
         ("tests/test_accuracy.py",),
         "the cosine rays' MIS share of small-emitter light lost (the near field's)",
     ),
     Mutation(
         "direct-drops-hemisphere-share",
         "warprad/direct.py",
-        "    return (light + ff.emitter_share) / part * seen",
-        "    return light / part * seen",
+        "    return (light + share) / part * seen, variance / part**2 * seen",
+        "    return light / part * seen, variance / part**2 * seen",
         ("tests/test_accuracy.py", "-k", "next_to_a_small_emitter"),
         "the near-field test alone: D without the cosine rays' share",
     ),
     Mutation(
         "mis-emitter-samples-dropped-near-field",
         "warprad/direct.py",
-        "        total += sample\n",
-        "        total += 0.0 * sample\n",
+        "        sample_coefficient[local * samples + s_index] = mis_coefficient(em, j, cos_i, cos_j, r2_len, True)",
+        "        sample_coefficient[local * samples + s_index] = 0.0 * mis_coefficient(em, j, cos_i, cos_j, r2_len,"
+        " True)",
         ("tests/test_accuracy.py", "-k", "next_to_a_small_emitter"),
         "the near-field test alone: D without the emitter samples",
     ),
     Mutation(
         "mis-emitter-samples-dropped",
         "warprad/direct.py",
-        "        total += sample\n",
-        "        total += 0.0 * sample\n",
+        "        sample_coefficient[local * samples + s_index] = mis_coefficient(em, j, cos_i, cos_j, r2_len, True)",
+        "        sample_coefficient[local * samples + s_index] = 0.0 * mis_coefficient(em, j, cos_i, cos_j, r2_len,"
+        " True)",
         ("tests/test_accuracy.py",),
         "the emitter samples' MIS share lost (the far field's)",
     ),
@@ -181,8 +185,8 @@ MUTATIONS = [
     Mutation(
         "solver-error-bound-10x-small",
         "warprad/solver.py",
-        "            bound = relative * scale / max(1.0 - contraction, 1e-300)",
-        "            bound = 0.1 * relative * scale / max(1.0 - contraction, 1e-300)",
+        "    return relative_residual * scale / max(1.0 - contraction, 1e-300)",
+        "    return 0.1 * relative_residual * scale / max(1.0 - contraction, 1e-300)",
         ("tests/test_solver.py", "tests/test_stability.py", "-k", "bound or furnace"),
     ),
     Mutation(
@@ -196,15 +200,15 @@ MUTATIONS = [
     Mutation(
         "coarse-correction-off",
         "warprad/solver.py",
-        "        if settings.coarse_correction:",
+        "        if coarse_correction:",
         "        if False:",
         ("tests/test_stability.py", "-k", "furnace"),
     ),
     Mutation(
         "vertex-extrapolation-sign",
         "warprad/interpolate.py",
-        "mean[b] + np.clip(t, 0.0, 2.0)[:, None] * (mean[b] - mean[e])",
-        "mean[b] - np.clip(t, 0.0, 2.0)[:, None] * (mean[b] - mean[e])",
+        "mean[b] + t[:, None] * (mean[b] - mean[e])",
+        "mean[b] - t[:, None] * (mean[b] - mean[e])",
         ("tests/test_interpolate.py",),
     ),
     Mutation(
@@ -217,8 +221,8 @@ MUTATIONS = [
     Mutation(
         "dome-ignores-escape-fraction",
         "warprad/sky.py",
-        "        incident += ff.escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]",
-        "        incident += np.ones_like(ff.escaped)[:, None] * scene.dome_radiance[None, :]",
+        "        incident += escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]",
+        "        incident += np.ones_like(escaped)[:, None] * scene.dome_radiance[None, :]",
         ("tests/test_usd_pipeline.py", "-k", "dome"),
     ),
     Mutation(

@@ -246,6 +246,16 @@ def direct_coefficients(plan: EmitterSampling, ff: FormFactors, ray_scene: RaySc
     return DirectCoefficients(indptr, group, *sums, samples, int(plan.kernel_view.hemisphere_rays))
 
 
+def hemisphere_share(ff: FormFactors, patch_emission) -> np.ndarray:
+    """(n, 3) the sum over each patch's hemisphere rays of their MIS share of the small emitters' direct light
+    (radiance; before the rescaling to the patch's visible part), for the emission ``patch_emission``."""
+    hits = ff.emitter_hits
+    if hits is None:
+        return np.zeros((ff.count, 3))
+    weights = hits.coefficient.astype(np.float64)[:, None] * np.asarray(patch_emission, dtype=np.float64)[hits.patch]
+    return np.stack([np.bincount(hits.row, weights=weights[:, c], minlength=ff.count) for c in range(3)], axis=1)
+
+
 def reweighted_hits(plan: EmitterSampling, hits: EmitterHits) -> EmitterHits:
     """``hits`` with their MIS coefficients for ``plan``'s sampling probabilities: sampling.mis_coefficient
     from each ray's stored cos_i cos_j and r^2 (in float64, rounded to float32 as the kernel stores it)."""
