@@ -154,7 +154,7 @@ def test_sphere_interior_small_light_by_multiple_importance_sampling(tmp_path):
     """
     stage, expected = _sphere_stage(tmp_path, 64, 32, 2)
     err, result = _face_errors(stage, expected)
-    assert result.form_factors.emitter_share is not None  # the cap is a small light: sampled
+    assert result.form_factors.emitter_hits is not None  # the cap is a small light: sampled
     ring = np.arange(err.size) // 64  # 0: the ring touching the cap
     rms, touching, far = np.sqrt(np.mean(err ** 2)), np.abs(err[ring == 0]).max(), np.abs(err[ring >= 4]).max()
     print(f"sphere, cap light: RMS {100 * rms:.3f} %, max {100 * touching:.3f} % next to it, {100 * far:.3f} % from 4 rings on")
@@ -173,12 +173,14 @@ def test_receiver_next_to_a_small_emitter_needs_both_strategies(tmp_path, case):
     direct light here (the hemisphere rays 0.80 and 0.46 of it over seeds 0-4), so leaving either out fails.
     """
     from warprad.authoring import near_small_emitter_cases, small_emitter_stage
+    from warprad.direct import hemisphere_share
 
     receiver, emitter, abc = near_small_emitter_cases()[case]
     factor = parallel_rectangles_ff(*abc) if case != "touching" else perpendicular_rectangles_ff(*abc)
     values, result = bake_and_read(small_emitter_stage(tmp_path / "near.usda", receiver, emitter), "/World/Receiver")
     on = result.patches.face == 0
-    hemisphere = (result.patches.area[on] * result.form_factors.emitter_share[on, 0]).sum()
+    share = hemisphere_share(result.form_factors, result.patch_emission)
+    hemisphere = (result.patches.area[on] * share[on, 0]).sum()
     direct = (result.patches.area[on] * result.patch_radiosity[on, 0] / 0.5).sum()
     error = values[0, 0] / (0.5 * factor) - 1
     print(f"{case}: {100 * error:+.3f} %, hemisphere rays' share {hemisphere / direct:.2f}")

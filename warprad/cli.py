@@ -89,6 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write the sparse patch form factors, patch areas and patch -> face map (numpy .npz)",
     )
     p.add_argument("--resolution", type=int, default=512, help="preview width in pixels")
+    p.add_argument("--cache", metavar="DIR",
+                   help="transport cache folder: a bake of the same geometry and ray settings only re-solves with the "
+                   "stage's current light and colour; otherwise it traces and stores what the rays found "
+                   "(docs/relight-cache.md)")
+    p.add_argument("--cache-max-gb", type=float, default=None,
+                   help="with --cache: remove the least recently used entries beyond this many GB (default: keep all)")
     p.add_argument("--device", default=d.device, help="Warp device for the kernels, e.g. cpu or cuda:0")
     p.add_argument(
         "--max-memory",
@@ -117,6 +123,8 @@ def _settings(args) -> BakeSettings:
     """The bake's settings from the flags (BakeSettings checks them) after the CLI's own (--resolution)."""
     if args.resolution < 1:
         raise WarpradError(None, "--resolution must be >= 1")
+    if args.cache_max_gb is not None and not args.cache_max_gb > 0:
+        raise WarpradError(None, "--cache-max-gb must be > 0")
     return BakeSettings(
         patch_size_rel=args.patch_size_rel,
         patch_size=args.patch_size,
@@ -246,7 +254,7 @@ def _run(args) -> int:
     stage, output, preview = _paths(args)
     output_targets(output, preview, args.export_form_factors, stage)  # refused now, not after the bake
     progress = None if args.quiet else _Progress(sys.stderr)
-    result = bake(stage, settings, progress=progress)
+    result = bake(stage, settings, progress=progress, cache=args.cache, cache_max_gb=args.cache_max_gb)
     for warning in result.scene.warnings:
         print(f"warprad: warning: {stage}: {warning}", file=sys.stderr)
     output_timings_s = result.write(

@@ -47,13 +47,12 @@ from pxr import UsdLux
 
 from .images import read_texture_image
 from .noise import variance_of_mean
-from .raytrace import PatchGeometry, RayScene
+from .raytrace import PatchGeometry, RayScene, patch_point
 from .sampling import (
     DOME_COSINE_STREAM,
     DOME_MAP_STREAM,
     SAMPLERS,
     cosine_direction,
-    point_on_triangle,
     rotated_sample,
     sequence_rotation,
 )
@@ -162,7 +161,8 @@ def dome_sky_light(
     r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
     for r in range(cosine_rays):
         u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], r, cosine_rays)
-        p = point_on_triangle(a, geo.corner1[i], geo.corner2[i], u[0], u[1])
+        p, n, t = patch_point(geo, i, u[0], u[1])  # a cluster's member and its own frame (warprad.clusters)
+        b = wp.cross(n, t)
         d = cosine_direction(u[2], u[3], n, t, b)
         cos_t = wp.dot(n, d)
         if cos_t > 0.0:
@@ -184,7 +184,7 @@ def dome_sky_light(
     r1, r2, r3, r4 = sequence_rotation(stream, geo.seed_keys[i])
     for r in range(map_rays):
         u = rotated_sample(sampler, r1, r2, r3, r4, stream ^ geo.seed_keys[i], r, map_rays)
-        p = point_on_triangle(a, geo.corner1[i], geo.corner2[i], u[0], u[1])
+        p, n, t = patch_point(geo, i, u[0], u[1])
         # a row by its probability, then a column within it; each draw's position in its CDF bin places
         # the direction uniformly within the pixel
         row = search_cdf(sky.row_cdf, 0, sky.height, u[2])

@@ -23,7 +23,9 @@ escaped; neither is stored. Storage is CSR: only pairs that exchanged a ray.
 
 When warprad.direct samples small emitters, the same hemisphere rays also
 give their multiple-importance-sampling share of the direct light (see
-``sampling.mis_direct``), so the hemisphere half of that estimate costs no extra rays.
+``sampling.mis_coefficient``), so the hemisphere half of that estimate costs no
+extra rays. Each such ray's coefficient is kept (``sparse.EmitterHits``) without the
+emitter's radiance, so the estimate stays linear in it.
 """
 
 from typing import NamedTuple
@@ -37,12 +39,12 @@ from .sampling import (
     SAMPLERS,
     SampledEmitters,
     cosine_direction,
-    mis_direct,
+    mis_coefficient,
     no_sampled_emitters,
     patch_sample,
 )
 from .settings import BakeSettings
-from .sparse import FormFactors
+from .sparse import EmitterHits, FormFactors
 from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, iter_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
@@ -61,8 +63,8 @@ def cast_patch_rays(
     sampler: int,
     emitters: SampledEmitters,
     hit_patch: wp.array(dtype=wp.int32),
-    emitter_share: wp.array(dtype=wp.vec3),
-    emitter_share_square: wp.array(dtype=wp.vec3),
+    emitter_coefficient: wp.array(dtype=float),
+    emitter_geometry: wp.array(dtype=wp.vec2),
 ):
     """``sampler``: the position of a name in sampling.SAMPLERS."""
     tid = wp.tid()
@@ -96,9 +98,9 @@ def cast_patch_rays(
         hit = RAY_COVERED
     if hit >= 0 and emitters.light_samples > 0.0:
         if emitters.area_pdf[hit] > 0.0:
-            share = mis_direct(emitters, hit, wp.dot(d, n), -wp.dot(d, hit_normal), distance * distance, False)
-            wp.atomic_add(emitter_share, local, share)  # one launch per output array: safe on CPU threads
-            wp.atomic_add(emitter_share_square, local, wp.cw_mul(share, share))
+            cos_hit = -wp.dot(d, hit_normal)
+            emitter_coefficient[tid] = mis_coefficient(emitters, hit, wp.dot(d, n), cos_hit, distance * distance, False)
+            emitter_geometry[tid] = wp.vec2(wp.dot(d, n) * cos_hit, distance * distance)
     hit_patch[tid] = hit
 
 
@@ -137,9 +139,10 @@ def compute_form_factors(scene: RayScene, patches: Patches, settings: BakeSettin
             progress(done[0] / n)
         return result
 
-    ff, share, square = _assemble(iter_row_ranges(scene.device, __name__, n, max(1, RAYS_PER_LAUNCH // rays_per_patch), run), n, rays_per_patch)
-    if emitters.light_samples > 0:
-        ff.emitter_share, ff.emitter_share_square = share.astype(np.float64), square.astype(np.float64)
+    rows = max(1, RAYS_PER_LAUNCH // rays_per_patch)
+    ff = _assemble(iter_row_ranges(scene.device, __name__, n, rows, run), n, rays_per_patch)
+    if emitters.light_samples <= 0:
+        ff.emitter_hits = None
     return ff
 
 
@@ -152,20 +155,24 @@ class RangeRays(NamedTuple):
     escaped: np.ndarray
     blocked: np.ndarray
     covered: np.ndarray
-    emitter_share: np.ndarray
-    emitter_share_square: np.ndarray
+    # The rays that met a sampled emitter: their row (global), the emitter patch, the MIS coefficient,
+    # cos_i cos_j and the squared distance.
+    emitter_row: np.ndarray
+    emitter_patch: np.ndarray
+    emitter_coefficient: np.ndarray
+    emitter_geometry: np.ndarray
 
 
 def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emitters) -> RangeRays:
     lo, hi = bounds
     hits = wp.empty((hi - lo) * rays_per_patch, dtype=wp.int32, device=scene.device)
-    share = wp.zeros(hi - lo, dtype=wp.vec3, device=scene.device)
-    square = wp.zeros(hi - lo, dtype=wp.vec3, device=scene.device)
+    coefficient = wp.zeros(hits.shape[0], dtype=float, device=scene.device)
+    geometry = wp.zeros(hits.shape[0], dtype=wp.vec2, device=scene.device)
     wp.launch(
         cast_patch_rays,
         dim=hits.shape[0],
         inputs=[scene.geometry, lo, rays_per_patch, seed, sampler, emitters],
-        outputs=[hits, share, square],
+        outputs=[hits, coefficient, geometry],
         device=scene.device,
     )
     hits = hits.numpy().reshape(hi - lo, rays_per_patch)
@@ -185,11 +192,14 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emi
     cols = ordered.reshape(-1)[flat]
     values = (counts / uncovered[row]).astype(np.float32)
     links_per_row = np.bincount(row, minlength=hi - lo)
-    return RangeRays(links_per_row, cols, values, escaped, blocked, covered / rays_per_patch, share.numpy(), square.numpy())
+    coefficient = coefficient.numpy()
+    met = np.flatnonzero(coefficient > 0)
+    return RangeRays(links_per_row, cols, values, escaped, blocked, covered / rays_per_patch,
+                     lo + met // rays_per_patch, hits.reshape(-1)[met], coefficient[met], geometry.numpy()[met])
 
 
-def _assemble(parts, n, rays_per_patch):
-    """(FormFactors, emitter share (n, 3), its square (n, 3)) from the ranges' outputs, each range's links
+def _assemble(parts, n, rays_per_patch) -> FormFactors:
+    """FormFactors (with the rays' emitter hits) from the ranges' outputs, each range's links
     copied into place as it arrives and then freed.
 
     The link arrays are reserved at one link per ray, the most there can be, and
@@ -197,7 +207,8 @@ def _assemble(parts, n, rays_per_patch):
     concatenation at the end would hold them twice, and touch a second copy).
     """
     indices, values = np.empty(n * rays_per_patch, dtype=np.int32), np.empty(n * rays_per_patch, dtype=np.float32)
-    per_row = {field: [] for field in ("links_per_row", "escaped", "blocked", "covered", "emitter_share", "emitter_share_square")}
+    per_row = {field: [] for field in ("links_per_row", "escaped", "blocked", "covered", "emitter_row", "emitter_patch",
+                                       "emitter_coefficient", "emitter_geometry")}
     nnz = 0
     for part in parts:
         links = len(part.columns)
@@ -215,5 +226,8 @@ def _assemble(parts, n, rays_per_patch):
         rays_per_patch=rays_per_patch,
         rays_cast=n * rays_per_patch,
         covered=join("covered", np.float32),
+        emitter_hits=EmitterHits(join("emitter_row", np.int64), join("emitter_patch", np.int32),
+                                 join("emitter_coefficient", np.float32),
+                                 join("emitter_geometry", np.float32).reshape(-1, 2)),
     )
-    return ff, join("emitter_share", np.float32).reshape(-1, 3), join("emitter_share_square", np.float32).reshape(-1, 3)
+    return ff

@@ -15,7 +15,7 @@ import warp as wp
 from . import clusters, direct, dome, formfactors, noise, preflight, preview, sky, solver, sparse
 from .errors import WarpradError
 from .formfactors import compute_form_factors
-from .interpolate import face_values, source_point_values, vertex_radiosity
+from .interpolate import face_values, source_point_values, vertex_radiosity, vertex_stencil
 from .materials import patch_materials
 from .patches import Patches, make_patches
 from .raytrace import RAY_OFFSET_REL, RayScene
@@ -26,6 +26,7 @@ from .scene import Scene
 from .settings import BakeSettings
 from .solver import SolveResult, solve_radiosity
 from .sparse import FormFactors, drop_small_links
+from .transport_cache import Transport
 from .usd_in import read_scene
 from .warp_setup import init_warp
 
@@ -54,11 +55,16 @@ def load_kernels(device, analytic: bool = False):
     wp.force_load(device=device, modules=[wp.get_module(m.__name__) for m in modules], max_workers=os.cpu_count() or 1)
 
 
-def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **overrides) -> BakeResult:
+def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, cache=None,
+         cache_max_gb: float | None = None, **overrides) -> BakeResult:
     """Bake radiosity for a USD stage (a ``Usd.Stage`` or a file path).
 
     ``settings`` (or keyword overrides of :class:`BakeSettings` fields) sets the
     quality knobs; ``progress(stage_name, fraction)`` is called on long stages.
+    ``cache``: a folder of traced transport (warprad.transport_cache): when it holds
+    this geometry and these ray settings, the bake only re-solves with the stage's
+    current light and colour; otherwise it traces and stores what the rays found
+    (``cache_max_gb``: prune the folder's least recently used entries beyond this size).
     """
     settings = replace(settings or BakeSettings(), **overrides)
     timer = _Timer()
@@ -73,6 +79,7 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
             clustered=settings.cluster_cone_deg is not None and settings.form_factors != "analytic",
         )
 
+
     with timer.stage("read_usd"):
         scene = read_scene(stage_or_path, settings.time, settings.strict, memory_check, settings.max_texture_megapixels)
     patch_size = settings.patch_size or settings.patch_size_rel * scene.diagonal()
@@ -81,12 +88,22 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     preflight.check_float32_range(scene, RAY_OFFSET_REL)
     if not emits_light(scene):
         return _dark_result(scene, settings, patch_size, timer)
-    preflight.check_bake_memory(
-        scene, settings, patch_size, budget, face_cluster=_face_clusters(scene, settings, patch_size)
-    )
+    face_cluster = _face_clusters(scene, settings, patch_size)
+    preflight.check_bake_memory(scene, settings, patch_size, budget, face_cluster=face_cluster)
     with timer.stage("kernel_load"):
         device = init_warp(settings.device)
         load_kernels(device)
+    # --- transport cache hook (warprad.transport_cache) ---
+    store = None
+    if cache is not None and face_cluster is None:  # the cache does not keep clusters (Patches.clusters) yet
+        from .transport_cache import TransportCache
+
+        store = TransportCache(cache, cache_max_gb)
+        with timer.stage("cache_lookup"):
+            hit = store.lookup(scene, settings, patch_size)
+        if hit is not None:
+            return store.relight(hit, scene, settings, device, timer)
+    # --- end of the hook ---
     refinement = None
     if settings.refine_threshold:
         with timer.stage("refine_pilot"):
@@ -98,6 +115,9 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, **o
     solved = _solve(scene, settings, device, patch_size, refinement, timer, progress)
     result = _finish(solved, timer)
     result.summary["refined_faces"] = 0 if refinement is None else int((refinement > 1).sum())
+    if store is not None:  # the cache hook again: keep what the rays found
+        with timer.stage("cache_store"):
+            store.store(solved.transport, scene, settings, patch_size, result)
     return result
 
 
@@ -194,25 +214,14 @@ def _pilot_refinement(scene, settings, device, patch_size):
     default), well above its noise, so it also stops at a 1e-3 residual, and
     it ends with its solve: no noise estimate, interpolation or summary.
     """
-    pilot_rays = max(
-        settings.rays_per_patch // 8, min(settings.rays_per_patch, 32)
-    )  # fewer are too noisy to judge steps
-    pilot_settings = replace(
-        settings,
-        rays_per_patch=pilot_rays,
-        tolerance=max(settings.tolerance, 1e-3),
-        form_factors="rays",
-        link_threshold=None,
-    )
+    pilot_rays = max(settings.rays_per_patch // 8, min(settings.rays_per_patch, 32))  # fewer are too noisy to judge steps
+    pilot_settings = replace(settings, rays_per_patch=pilot_rays, tolerance=max(settings.tolerance, 1e-3), form_factors="rays",
+                             link_threshold=None)
     pilot = _solve(scene, pilot_settings, device, patch_size, None, _Timer(), None)
     level = 1.0 / display_scale(pilot.patch_radiosity, pilot.patch_emission, pilot.patches.area)
     if pilot.patches.clusters is None:
         refine = faces_to_refine(
-            pilot.patches,
-            pilot.patch_radiosity,
-            pilot.patch_emission,
-            level,
-            settings.refine_threshold,
+            pilot.patches, pilot.patch_radiosity, pilot.patch_emission, level, settings.refine_threshold,
             scene.face_count,
         )
     else:
@@ -239,19 +248,28 @@ class _Solved:
     channels: int
     external_incident: np.ndarray | None  # (n, 3) radiance arriving from the dome and suns
     incident_variance: np.ndarray | None  # (n, 3) variance of the sampled incident light's estimate
+    transport: Transport  # what the rays found (warprad.transport_cache keeps it)
+    # From a cache hit's stored iterates: (F B, F B^2) for the noise and F (1 - rho) for the energy balance.
+    moments: tuple | None = None
+    absorption: np.ndarray | None = None
 
 
 def _solve(scene, settings, device, patch_size, refinement, timer, progress) -> _Solved:
     """Patches -> form factors -> light -> solve, timed stage by stage."""
+    traced = _trace(scene, settings, device, patch_size, refinement, timer, progress)
+    transport, ray_scene, patch_rho, patch_emission = traced
+    return shade_solve(scene, settings, transport, ray_scene, patch_rho, patch_emission, timer)
+
+
+def _trace(scene, settings, device, patch_size, refinement, timer, progress):
+    """(Transport: what the rays find, the RayScene, patch rho, patch emission): every ray of a bake."""
     with timer.stage("patches"):
         patches, patch_rho, patch_emission = _make_patches(scene, settings, patch_size, refinement)
     with timer.stage("bvh_build"):
         ray_scene = RayScene(patches, device)
     with timer.stage("form_factors"):
         report = (lambda f: progress("form factors", f)) if progress else None
-        plan = direct.plan_emitter_sampling(
-            scene, patches, patch_emission, _light_samples(settings), settings.rays_per_patch, device
-        )
+        plan = direct.plan_emitter_sampling(scene, patches, patch_emission, _light_samples(settings), settings.rays_per_patch, device)
         ff = compute_form_factors(ray_scene, patches, settings, plan.kernel_view if plan else None, report)
         if settings.form_factors == "analytic":
             from .viewfactors import analytic_rows  # compiled only when asked for
@@ -260,45 +278,46 @@ def _solve(scene, settings, device, patch_size, refinement, timer, progress) -> 
         if settings.link_threshold:
             ff = drop_small_links(ff, settings.link_threshold)
     with timer.stage("external_light"):
-        external, sun_variance = sky.external_incident(scene, patches, ff, ray_scene, settings)
+        exposures = sky.sun_exposures(scene, ray_scene, settings)
+        domes = sky.textured_dome_light(scene, ff, ray_scene, settings)
     with timer.stage("direct_light"):
-        solved_emission, incident, incident_variance, small = _solver_sources(
-            plan, ff, ray_scene, patch_emission, external, sun_variance, settings
-        )
+        coefficients = direct.direct_coefficients(plan, ff, ray_scene, settings) if plan else None
+    transport = Transport(patches, ff, plan, coefficients, exposures, refinement, dome_light=domes)
+    return transport, ray_scene, patch_rho, patch_emission
+
+
+def shade_solve(scene, settings, transport: Transport, ray_scene, patch_rho, patch_emission, timer,
+                relit_solve=None) -> _Solved:
+    """What the rays found lit and coloured, up to the solve: light from outside and from small emitters
+    (linear in their colour and intensity), then the solve. A full bake and a cache hit both run this.
+
+    ``relit_solve(rho, emission)``: a cache hit's solve from stored iterates (warprad.transport_cache),
+    giving (SolveResult, (F B, F B^2), F (1 - rho)), or None where it cannot; then the solve runs here.
+    """
+    patches, ff, plan = transport.patches, transport.form_factors, transport.plan
+    with timer.stage("external_light"):
+        external, sun_variance = sky.incident_from_exposures(scene, patches.count, ff.escaped, transport.sun_exposures,
+                                                             settings.sun_rays_per_patch, transport.dome_light)
+    with timer.stage("direct_light"):
+        sources = _solver_sources(plan, transport.direct, ff, patch_emission, external, sun_variance)
+        solved_emission, incident, incident_variance, small = sources
     with timer.stage("solve"):
         rho, emission, channels = _patch_channels(patch_rho, solved_emission, incident)
-        solution = solve_radiosity(ff, rho, emission, settings, visible_area(patches, ff), scene.source_path)
+        relit = relit_solve(rho, emission) if relit_solve is not None else None
+        solution, moments, absorption = relit if relit is not None else (
+            solve_radiosity(ff, rho, emission, settings, visible_area(patches, ff), scene.source_path), None, None)
         patch_b = np.broadcast_to(solution.radiosity, (patches.count, 3)).copy()
         if small is not None:
             patch_b += np.where(small[:, None], patch_emission, 0.0)
-    return _Solved(
-        scene,
-        settings,
-        patches,
-        ray_scene,
-        ff,
-        solution,
-        patch_rho,
-        patch_emission,
-        patch_b,
-        rho,
-        channels,
-        external,
-        incident_variance,
-    )
+    return _Solved(scene, settings, patches, ray_scene, ff, solution, patch_rho, patch_emission, patch_b, rho, channels,
+                   external, incident_variance, transport, moments, absorption)
 
 
 def _finish(s: _Solved, timer) -> BakeResult:
     """Sampling noise -> interpolation -> the result and its summary."""
     with timer.stage("noise"):
-        sigma = noise.patch_noise(
-            s.form_factors,
-            s.solution.radiosity,
-            s.solver_rho,
-            s.scene.dome_radiance,
-            s.incident_variance,
-            s.ray_scene.device,
-        )
+        sigma = noise.patch_noise(s.form_factors, s.solution.radiosity, s.solver_rho, s.scene.dome_radiance, s.incident_variance,
+                                  s.ray_scene.device, s.moments)
         sigma = np.broadcast_to(sigma, (s.patches.count, 3)).copy()
         plain = clusters.plain_patches(s.patches)
         face_sigma = noise.face_noise(
@@ -314,29 +333,16 @@ def _finish(s: _Solved, timer) -> BakeResult:
             clustered_faces = np.flatnonzero(s.patches.clusters.face_patch >= 0)
             face_sigma[clustered_faces] = sigma[s.patches.clusters.face_patch[clustered_faces]]
     with timer.stage("interpolate"):
-        faces, vertices, points = _smooth_values(
-            s.scene, s.patches, s.form_factors, s.patch_radiosity, s.patch_emission
-        )
+        if s.transport.vertex_stencil is None and s.patches.clusters is None:
+            s.transport.vertex_stencil = vertex_stencil(s.patches.corners, s.patches.vertices)
+        faces, vertices, points = _smooth_values(s.scene, s.patches, s.form_factors, s.patch_radiosity,
+                                                 s.patch_emission, s.transport.vertex_stencil)
     result = BakeResult(
-        s.scene,
-        s.patches,
-        s.form_factors,
-        s.solution,
-        s.settings,
-        s.patch_radiosity,
-        faces,
-        vertices,
-        points,
-        display_scale(s.patch_radiosity, s.patch_emission, s.patches.area),
-        s.ray_scene,
-        external_incident=s.external_incident,
-        patch_rho=s.patch_rho,
-        patch_emission=s.patch_emission,
-        patch_noise=sigma,
-        face_noise=face_sigma,
-        timings_s=timer.timings_s,
+        s.scene, s.patches, s.form_factors, s.solution, s.settings, s.patch_radiosity, faces, vertices, points,
+        display_scale(s.patch_radiosity, s.patch_emission, s.patches.area), s.ray_scene, external_incident=s.external_incident,
+        patch_rho=s.patch_rho, patch_emission=s.patch_emission, patch_noise=sigma, face_noise=face_sigma, timings_s=timer.timings_s,
     )
-    result.summary = summarize(result, s.channels)
+    result.summary = summarize(result, s.channels, s.absorption)
     return result
 
 
@@ -367,7 +373,7 @@ def _light_samples(settings: BakeSettings) -> int:
     return max(1, settings.rays_per_patch // 2) if samples is None else samples
 
 
-def _solver_sources(plan, ff, ray_scene, patch_emission, external, external_variance, settings):
+def _solver_sources(plan, coefficients, ff, patch_emission, external, external_variance):
     """(emission to solve for, incident light, its estimate's variance, small-emitter mask or None).
 
     Small emitters' direct light is estimated by MIS (warprad.direct) rather
@@ -375,24 +381,24 @@ def _solver_sources(plan, ff, ray_scene, patch_emission, external, external_vari
     """
     if plan is None:
         return patch_emission, external, external_variance, None
-    direct_light, direct_variance = direct.direct_incident(plan, ff, ray_scene, settings)
+    radiance = direct.group_radiance(plan.group, plan.group_count, patch_emission)
+    direct_light, direct_variance = direct.direct_incident(coefficients, radiance, ff.covered)
     incident = direct_light if external is None else external + direct_light
     variance = direct_variance if external_variance is None else external_variance + direct_variance
     return np.where(plan.small[:, None], 0.0, patch_emission), incident, variance, plan.small
 
 
-def _smooth_values(scene, patches, ff, patch_b, patch_emission):
+def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None):
     """Face values (buried parts keep B = E: they receive nothing), patch-vertex and scene-point values.
 
     Clustered faces and their points take the clusters' linear reconstruction (clusters.source_values).
     """
     covered = ff.covered[:, None]
-    mixed = (1 - covered) * patch_b + covered * patch_emission
-    if patches.clusters is None:
-        faces = face_values(patches.face, patches.area, mixed, scene.face_count)
-        vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b)
-        return faces, vertices, source_point_values(patches.vertex_source_point, vertices, len(scene.points))
-    return _clustered_smooth_values(scene, patches, mixed, patch_b)
+    if patches.clusters is not None:
+        return _clustered_smooth_values(scene, patches, (1 - covered) * patch_b + covered * patch_emission, patch_b)
+    faces = face_values(patches.face, patches.area, (1 - covered) * patch_b + covered * patch_emission, scene.face_count)
+    vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b, stencil)
+    return faces, vertices, source_point_values(patches.vertex_source_point, vertices, len(scene.points))
 
 
 def _clustered_smooth_values(scene, patches, mixed, patch_b):
@@ -419,6 +425,8 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b):
     on_point = patches.vertex_source_point >= 0
     vertices[~used & on_point] = points[patches.vertex_source_point[~used & on_point]]
     return faces, vertices, points
+
+
 
 
 def _patch_channels(rho, emission, external=None):

@@ -22,7 +22,7 @@ def display_scale(patch_b, patch_emission, area) -> float:
     return float(1.0 / level) if level > 0 else float(1.0 / values.max())
 
 
-def energy_balance(result: BakeResult) -> dict:
+def energy_balance(result: BakeResult, absorption=None) -> dict:
     """Power bookkeeping in units of radiance x area x pi (watts if radiance is W/(sr m^2)).
 
     Power leaving patch i is pi A_i B_i; its rays split it into what reaches
@@ -31,6 +31,7 @@ def energy_balance(result: BakeResult) -> dict:
     emitted = absorbed + escaped + blocked up to ``relative_imbalance`` =
     sum_j rho_j (power reaching j - pi A_j sum_k F_jk B_k) / emitted: the
     estimator's reciprocity error (plus the solver's residual), summed over channels.
+    ``absorption``: F (1 - rho) (n, 3) when the caller has it (a transport-cache hit).
     """
     ff, p = result.form_factors, result.patches
     b = result.patch_radiosity
@@ -39,7 +40,9 @@ def energy_balance(result: BakeResult) -> dict:
     rho = result.patch_rho
     emitted = float(np.pi * (p.area[:, None] * result.patch_emission).sum())
     # sum_j (1 - rho_j) sum_i F_ij leaving_i, gathered row by row as sum_i leaving_i (F (1 - rho))_i.
-    absorbed = float((leaving * form_factor_product(ff, 1.0 - rho, result.ray_scene.device)).sum())
+    if absorption is None:
+        absorption = form_factor_product(ff, 1.0 - rho, result.ray_scene.device)
+    absorbed = float((leaving * absorption).sum())
     escaped = float((leaving * ff.escaped[:, None]).sum())
     buried = np.pi * (p.area[:, None] - visible) * result.patch_emission  # emitted where nothing can see it
     blocked = float((leaving * ff.blocked[:, None]).sum() + buried.sum())
@@ -72,7 +75,7 @@ def link_threshold_error_bound(result: BakeResult) -> float:
     return worst / max(1.0 - result.solve.contraction, 1e-300)
 
 
-def summarize(result: BakeResult, channels: int) -> dict:
+def summarize(result: BakeResult, channels: int, absorption=None) -> dict:
     s = result.solve
     emitting = np.any(result.scene.face_emission > 0, axis=1)
     noise_median, noise_max = noise.relative_face_noise(result.face_noise, result.face_radiosity, emitting)
@@ -92,10 +95,23 @@ def summarize(result: BakeResult, channels: int) -> dict:
         "face_noise_relative_max": noise_max,
         "link_threshold_error_bound": link_threshold_error_bound(result),
         "analytic_rows": int(result.form_factors.analytic.sum()) if result.form_factors.analytic is not None else 0,
-        "energy": energy_balance(result),
+        "energy": energy_balance(result, absorption),
         "display_scale": result.display_scale,
         "warnings": len(result.scene.warnings),
     }
+
+
+def cache_line(status: dict) -> str:
+    """The transport cache's outcome in one line: a relight, or a miss and why."""
+    if not status.get("hit"):
+        return f"miss ({status.get('reason')}): traced" + (" and stored" if status.get("stored") else "")
+    line = "hit: re-solved with the stage's light and colour, no rays cast"
+    if status.get("refinement_reused"):
+        changed = status.get("refine_test_changed_faces")
+        line += ", the cached refinement reused" + (
+            f" ({changed} faces would be judged differently under this light)" if changed else ""
+        )
+    return line
 
 
 def print_summary(result: BakeResult, stream=sys.stdout, output_timings_s=None):
@@ -129,4 +145,6 @@ def print_summary(result: BakeResult, stream=sys.stdout, output_timings_s=None):
         + f" (imbalance {100 * e['relative_imbalance']:+.3f} %)",
         "time per stage     " + ", ".join(f"{k} {v:.2f}s" for k, v in timings_s.items()),
     ]
+    if "transport_cache" in s:  # warprad.transport_cache
+        lines.insert(-1, "transport cache    " + cache_line(s["transport_cache"]))
     print("\n".join(lines), file=stream)

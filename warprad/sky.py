@@ -76,18 +76,38 @@ def external_incident(scene, patches, ff, ray_scene: RayScene, settings: BakeSet
 
     Each sun casts ``settings.sun_rays_per_patch`` shadow rays a patch, each textured dome
     ``settings.dome_rays_per_patch`` rays, drawn by ``settings.sampler``."""
-    sun_rays_per_patch, seed, sampler = settings.sun_rays_per_patch, settings.seed, settings.sampler
+    exposures, domes = sun_exposures(scene, ray_scene, settings), textured_dome_light(scene, ff, ray_scene, settings)
+    return incident_from_exposures(scene, patches.count, ff.escaped, exposures, settings.sun_rays_per_patch, domes)
+
+
+def sun_exposures(scene, ray_scene: RayScene, settings: BakeSettings) -> list:
+    """Per sun of ``scene.distant_lights``: ((n,) mean cos(theta) x visibility, (n,) mean of its square).
+
+    Geometry only: what the sun's colour and intensity multiply (incident_from_exposures).
+    """
+    rays, seed, sampler = settings.sun_rays_per_patch, settings.seed, settings.sampler
+    return [_sun_exposure(ray_scene, sun, rays, seed, sampler) for sun in scene.distant_lights]
+
+
+def textured_dome_light(scene, ff, ray_scene: RayScene, settings: BakeSettings) -> list:
+    """Per textured dome of ``scene.textured_domes``: ((n, 3) its incident radiance, (n, 3) that estimate's
+    variance)."""
+    rays, seed, sampler = settings.dome_rays_per_patch, settings.seed, settings.sampler
+    return [dome_incident(dome, ray_scene, ff.covered, rays, seed, sampler) for dome in scene.textured_domes]
+
+
+def incident_from_exposures(scene, count: int, escaped, exposures, sun_rays_per_patch: int, domes=()):
+    """``external_incident`` from the rays' escaped fraction (n,), the suns' ``exposures`` and the textured
+    ``domes``' light: linear in the uniform dome's radiance and the suns' irradiance."""
     if scene.dome_radiance is None and not scene.distant_lights and not scene.textured_domes:
         return None, None
-    incident, variance = np.zeros((patches.count, 3)), np.zeros((patches.count, 3))
+    incident, variance = np.zeros((count, 3)), np.zeros((count, 3))
     if scene.dome_radiance is not None:
-        incident += ff.escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]
-    for dome in scene.textured_domes:
-        light, light_variance = dome_incident(dome, ray_scene, ff.covered, settings.dome_rays_per_patch, seed, sampler)
+        incident += escaped[:, None].astype(np.float64) * scene.dome_radiance[None, :]
+    for light, light_variance in domes:
         incident += light
         variance += light_variance
-    for sun in scene.distant_lights:
-        exposure, square = _sun_exposure(ray_scene, sun, sun_rays_per_patch, seed, sampler)
+    for sun, (exposure, square) in zip(scene.distant_lights, exposures):
         incident += exposure[:, None] * sun.irradiance[None, :] / np.pi
         # the mean of sun_rays_per_patch independent rays' cos x visibility
         variance += variance_of_mean(exposure, square, sun_rays_per_patch)[:, None] * (sun.irradiance[None, :] / np.pi) ** 2

@@ -8,7 +8,7 @@ exact for ray counts (dyadic at a power-of-two ray count); sums are float64.
 
 import os
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import warp as wp
@@ -28,6 +28,17 @@ def csr_row_index(indptr: np.ndarray) -> np.ndarray:
     return np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
 
 
+class EmitterHits(NamedTuple):
+    """The hemisphere rays that met a sampled emitter patch: one entry per ray, in row order."""
+
+    row: np.ndarray  # (h,) int64 the patch that cast the ray
+    patch: np.ndarray  # (h,) int32 the emitter patch it met
+    coefficient: np.ndarray  # (h,) float32 its MIS share of direct light per unit radiance (sampling.mis_coefficient)
+    # (h, 2) float32 (cos_i cos_j, r^2): what the share is made of with the emitters' sampling
+    # probabilities, for a relight that samples them anew (direct.reweighted_hits).
+    geometry: np.ndarray
+
+
 @dataclass
 class FormFactors:
     """Sparse F in CSR: row i holds F_ij for the patches j that patch i sees."""
@@ -43,11 +54,9 @@ class FormFactors:
     # back faces, as do normal and tilted probes): F, escaped and blocked are per
     # ray from the visible part, which is what other patches see.
     covered: np.ndarray | None = None  # (n,) float32
-    # Sum over each patch's hemisphere rays of their MIS-weighted direct radiance
-    # from sampled emitters (see mis_direct), and of its square (for the sampling
-    # noise, warprad.noise); None when no emitter is sampled.
-    emitter_share: np.ndarray | None = None  # (n, 3) float64, in the units of E (radiance)
-    emitter_share_square: np.ndarray | None = None  # (n, 3) float64, radiance^2
+    # The hemisphere rays' MIS shares of direct light from sampled emitters
+    # (warprad.direct sums them per emitter group); None when no emitter is sampled.
+    emitter_hits: EmitterHits | None = None
     # Row mass of the links dropped below a link threshold (drop_small_links); None if none.
     dropped: np.ndarray | None = None  # (n,) float64
     # Rows given their analytic (contour-integral) values by warprad.viewfactors; None if none.
