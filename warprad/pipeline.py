@@ -404,7 +404,10 @@ def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None):
 def _clustered_smooth_values(scene, patches, mixed, patch_b):
     plain = clusters.plain_patches(patches)
     faces = face_values(patches.face[plain], patches.area[plain], mixed[plain], scene.face_count)
-    vertices = vertex_radiosity(patches.corners[plain], patches.vertices, patch_b[plain])
+    if len(plain):
+        vertices = vertex_radiosity(patches.corners[plain], patches.vertices, patch_b[plain])
+    else:  # every patch a cluster
+        vertices = np.zeros((len(patches.vertices), patch_b.shape[1]))
     used = np.zeros(len(patches.vertices), dtype=bool)
     used[patches.corners[plain]] = True
     plain_points = source_point_values(np.where(used, patches.vertex_source_point, -1), vertices, len(scene.points))
