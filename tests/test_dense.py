@@ -355,3 +355,16 @@ def test_a_textured_cluster_reads_its_texture_averaged_over_its_members(tmp_path
     expected /= np.bincount(k, weights=member_area)[:, None]
     np.testing.assert_allclose(rho[c.first_cluster :], expected, rtol=1e-9, atol=1e-12)
     assert rho[c.first_cluster :, 0].min() < 0.05 and rho[c.first_cluster :, 0].max() > 0.95  # the detail survives
+
+
+def test_the_transport_cache_is_bypassed_where_clusters_form(tmp_path):
+    """The cache does not store Patches.clusters yet: a clustered bake traces as without it and writes no entry."""
+    from warprad.transport_cache import SUFFIX
+
+    path = contact_stage(tmp_path / "contact.usda", n=20)
+    cached = warprad.bake(path, patch_size=0.25, refine_threshold=None, rays_per_patch=64, cache=tmp_path / "cache")
+    plain = warprad.bake(path, patch_size=0.25, refine_threshold=None, rays_per_patch=64)
+    assert cached.patches.clusters is not None and "transport_cache" not in cached.summary
+    entries = list((tmp_path / "cache").glob(f"*{SUFFIX}")) if (tmp_path / "cache").exists() else []
+    assert not entries
+    np.testing.assert_array_equal(cached.face_radiosity, plain.face_radiosity)
