@@ -24,10 +24,13 @@ def two_squares(tmp_path):
     """Emitter (E = 1, rho = 0) above a receiver (rho = 0.5), unit squares at distance 1."""
     receiver = [[(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]]
     emitter = [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]]
-    return author_stage(tmp_path / "squares.usda", [
-        {"name": "Receiver", "faces": receiver, "diffuse": (0.5, 0.5, 0.5)},
-        {"name": "Emitter", "faces": emitter, "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-    ])
+    return author_stage(
+        tmp_path / "squares.usda",
+        [
+            {"name": "Receiver", "faces": receiver, "diffuse": (0.5, 0.5, 0.5)},
+            {"name": "Emitter", "faces": emitter, "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+        ],
+    )
 
 
 def power_received(tmp_path, variants: dict, light: dict) -> list:
@@ -36,7 +39,9 @@ def power_received(tmp_path, variants: dict, light: dict) -> list:
 
     received = []
     for name, faces in variants.items():
-        path = author_stage(tmp_path / f"{name}.usda", [{"name": "Receiver", "faces": faces, "diffuse": (0.5,) * 3}, light])
+        path = author_stage(
+            tmp_path / f"{name}.usda", [{"name": "Receiver", "faces": faces, "diffuse": (0.5,) * 3}, light]
+        )
         r = warprad.bake(path, form_factors="analytic", refine_threshold=None)
         receiver = r.patches.face < len(faces)
         received.append(float((r.patches.area * r.patch_radiosity[:, 0])[receiver].sum()))

@@ -106,11 +106,19 @@ def test_small_light_is_sampled_directly_and_matches_the_analytic_factor(tmp_pat
 
     s = 0.2
     floor = [[(-2, -2, -0.001), (2, -2, -0.001), (2, 2, -0.001), (-2, 2, -0.001)]]
-    stage = author_stage(tmp_path / "small_light.usda", [
-        {"name": "Receiver", "faces": [[(0, 0, 0), (s, 0, 0), (s, s, 0), (0, s, 0)]], "diffuse": (0.5,) * 3},
-        {"name": "Light", "faces": [[(0, 0, 1), (0, s, 1), (s, s, 1), (s, 0, 1)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-        {"name": "Floor", "faces": floor, "diffuse": (0.0,) * 3},
-    ])
+    stage = author_stage(
+        tmp_path / "small_light.usda",
+        [
+            {"name": "Receiver", "faces": [[(0, 0, 0), (s, 0, 0), (s, s, 0), (0, s, 0)]], "diffuse": (0.5,) * 3},
+            {
+                "name": "Light",
+                "faces": [[(0, 0, 1), (0, s, 1), (s, s, 1), (s, 0, 1)]],
+                "diffuse": (0, 0, 0),
+                "emissive": (1, 1, 1),
+            },
+            {"name": "Floor", "faces": floor, "diffuse": (0.0,) * 3},
+        ],
+    )
     expected = 0.5 * parallel_rectangles_ff(s, s, 1)
     sampled = bake_and_read(stage, "/World/Receiver")[0][0]
     hemisphere_only = bake_and_read(stage, "/World/Receiver", emitter_samples_per_patch=0)[0][0]
@@ -138,8 +146,11 @@ def test_sphere_interior_every_face_gets_the_area_fraction_of_a_large_light(tmp_
     within 0.06 %: a bias of a tenth of a percent fails it."""
     stage, expected = _sphere_stage(tmp_path, 64, 32, 16)
     err, _ = _face_errors(stage, expected)
-    rms = np.sqrt(np.mean(err ** 2))
-    print(f"sphere, half emitting: RMS {100 * rms:.3f} %, max {100 * np.abs(err).max():.3f} %, mean {100 * err.mean():+.3f} %")
+    rms = np.sqrt(np.mean(err**2))
+    print(
+        f"sphere, half emitting: RMS {100 * rms:.3f} %, max {100 * np.abs(err).max():.3f} %, mean "
+        f"{100 * err.mean():+.3f} %"
+    )
     assert np.abs(err).max() <= 0.005 and abs(err.mean()) <= 0.0006
 
 
@@ -156,11 +167,14 @@ def test_sphere_interior_small_light_by_multiple_importance_sampling(tmp_path):
     err, result = _face_errors(stage, expected)
     assert result.form_factors.emitter_hits is not None  # the cap is a small light: sampled
     ring = np.arange(err.size) // 64  # 0: the ring touching the cap
-    rms, touching, far = np.sqrt(np.mean(err ** 2)), np.abs(err[ring == 0]).max(), np.abs(err[ring >= 4]).max()
-    print(f"sphere, cap light: RMS {100 * rms:.3f} %, max {100 * touching:.3f} % next to it, {100 * far:.3f} % from 4 rings on")
+    rms, touching, far = np.sqrt(np.mean(err**2)), np.abs(err[ring == 0]).max(), np.abs(err[ring >= 4]).max()
+    print(
+        f"sphere, cap light: RMS {100 * rms:.3f} %, max {100 * touching:.3f} % next to it, {100 * far:.3f} % from 4 "
+        "rings on"
+    )
     assert rms <= 0.005 and far <= 0.01 and touching <= 0.09
     hemisphere_only, _ = _face_errors(stage, expected, emitter_samples_per_patch=0)
-    assert np.sqrt(np.mean(hemisphere_only ** 2)) > 10 * rms
+    assert np.sqrt(np.mean(hemisphere_only**2)) > 10 * rms
 
 
 @pytest.mark.parametrize("case", ["quarter-size gap", "touching"])

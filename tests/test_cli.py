@@ -15,13 +15,22 @@ RHO_RANGE = "reflectance (diffuseColor or displayColor) must be within [0, 1]"
 
 def run_cli(*args, cwd, **env_vars):
     env = dict(os.environ, PYTHONPATH=str(ROOT), **env_vars)
-    return subprocess.run([sys.executable, "-m", "warprad", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "warprad", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600
+    )
 
 
 def test_default_bakes_the_bundled_cornell_box(tmp_path):
     proc = run_cli(cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    for word in ("patches", "form-factor links", "rays cast", "gauss-seidel sweeps", "energy balance", "time per stage"):
+    for word in (
+        "patches",
+        "form-factor links",
+        "rays cast",
+        "gauss-seidel sweeps",
+        "energy balance",
+        "time per stage",
+    ):
         assert word in proc.stdout
     assert "{" not in proc.stdout  # every summary field is filled in
     imbalance = float(proc.stdout.split("(imbalance ")[1].split(" %")[0])
@@ -52,8 +61,20 @@ def test_output_goes_beside_the_input_by_default(tmp_path):
 
 def test_help_explains_every_knob(tmp_path):
     out = run_cli("--help", cwd=tmp_path).stdout
-    for flag in ("--patch-size", "--patch-size-rel", "--rays-per-patch", "--tolerance", "--max-iterations", "--seed", "--refined-mesh",
-                 "--form-factors", "--refine-threshold", "--no-refine", "--link-threshold", "--emitter-samples"):
+    for flag in (
+        "--patch-size",
+        "--patch-size-rel",
+        "--rays-per-patch",
+        "--tolerance",
+        "--max-iterations",
+        "--seed",
+        "--refined-mesh",
+        "--form-factors",
+        "--refine-threshold",
+        "--no-refine",
+        "--link-threshold",
+        "--emitter-samples",
+    ):
         assert flag in out
 
 
@@ -66,14 +87,20 @@ def bad_inputs(tmp_path):
     (tmp_path / "nan.usda").write_text(good.read_text().replace("(1, 0, 0)", "(nan, 0, 0)", 1))
     (tmp_path / "inf.usda").write_text(good.read_text().replace("(1, 0, 0)", "(inf, 0, 0)", 1))
     (tmp_path / "range.usda").write_text(good.read_text().replace("[0, 1, 2, 3]", "[0, 1, 2, 9]"))
-    for name, material in {"rho_over_one": {"diffuse": (1.2, 0.5, 0.5)}, "negative_rho": {"diffuse": (0.5, -0.1, 0.5)},
-                           "nan_rho": {"diffuse": (0.5, 0.5, float("nan"))}, "negative_e": {"emissive": (-1, 0, 0)},
-                           "nan_e": {"emissive": (float("nan"), 0, 0)}}.items():
+    for name, material in {
+        "rho_over_one": {"diffuse": (1.2, 0.5, 0.5)},
+        "negative_rho": {"diffuse": (0.5, -0.1, 0.5)},
+        "nan_rho": {"diffuse": (0.5, 0.5, float("nan"))},
+        "negative_e": {"emissive": (-1, 0, 0)},
+        "nan_e": {"emissive": (float("nan"), 0, 0)},
+    }.items():
         author_stage(tmp_path / f"{name}.usda", [{"name": "L", "faces": [SQUARE], **material}])
     facing = [(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]  # two glowing grey squares face to face: one sweep is too few
     glowing = {"diffuse": (0.5,) * 3, "emissive": (1, 1, 1)}
-    author_stage(tmp_path / "slow.usda", [{"name": "A", "faces": [SQUARE], **glowing},
-                                          {"name": "B", "faces": [facing], **glowing}])
+    author_stage(
+        tmp_path / "slow.usda",
+        [{"name": "A", "faces": [SQUARE], **glowing}, {"name": "B", "faces": [facing], **glowing}],
+    )
     return {
         "rho > 1": ([str(tmp_path / "rho_over_one.usda")], RHO_RANGE),
         "rho < 0": ([str(tmp_path / "negative_rho.usda")], RHO_RANGE),
@@ -126,6 +153,8 @@ def test_a_stage_without_light_bakes_black_with_a_warning(tmp_path):
 
 
 def test_white_reflectance_is_clamped_with_a_warning(tmp_path):
-    stage = author_stage(tmp_path / "white.usda", [{"name": "L", "faces": [SQUARE], "diffuse": (1, 1, 1), "emissive": (1, 1, 1)}])
+    stage = author_stage(
+        tmp_path / "white.usda", [{"name": "L", "faces": [SQUARE], "diffuse": (1, 1, 1), "emissive": (1, 1, 1)}]
+    )
     proc = run_cli(str(stage), "--no-preview", "-q", cwd=tmp_path)
     assert proc.returncode == 0 and "clamped to 0.999" in proc.stderr

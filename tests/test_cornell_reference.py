@@ -56,7 +56,8 @@ def report(names, rel, worst=8):
 
 def test_reference_matches_the_scene_and_is_precise(reference, baked):
     assert reference["metadata"]["usd_sha256"] == hashlib.sha256(SCENE.read_bytes()).hexdigest(), (
-        "usd_scenes/cornell_grid.usda changed since the reference was made: rerun tools/mitsuba_reference.py")
+        "usd_scenes/cornell_grid.usda changed since the reference was made: rerun tools/mitsuba_reference.py"
+    )
     names, _, mean, se, _ = per_face(baked, reference)
     assert len(names) == baked.scene.face_count
     assert np.all(mean > 0)

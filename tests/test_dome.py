@@ -53,8 +53,10 @@ def plate(center, normal):
 
 
 def plates_stage(path, normals, up_axis):
-    meshes = [{"name": f"Plate{k}", "faces": [plate((SPACING * k, 0, 0), n)], "diffuse": (RHO,) * 3}
-              for k, n in enumerate(normals)]
+    meshes = [
+        {"name": f"Plate{k}", "faces": [plate((SPACING * k, 0, 0), n)], "diffuse": (RHO,) * 3}
+        for k, n in enumerate(normals)
+    ]
     return author_stage(path, meshes, up_axis=up_axis)
 
 
@@ -84,15 +86,25 @@ def half_sky(tmp_path):
     return write_exr(tmp_path / "half.exr", sky)
 
 
-@pytest.mark.parametrize("up_axis, light_type, pole_axis, rotate_x, up", [
-    ("Y", "DomeLight", None, None, (0, 1, 0)),
-    ("Z", "DomeLight_1", None, None, (0, 0, 1)),  # poleAxis "scene" on a Z-up stage
-    ("Y", "DomeLight_1", "Z", None, (0, 0, 1)),
-    ("Y", "DomeLight_1", "Y", None, (0, 1, 0)),
-    ("Z", "DomeLight", None, 90.0, (0, 0, 1)),  # a plain DomeLight's pole is its +Y, turned onto +Z by its transform
-])
-def test_half_bright_sky_on_plates_facing_up_down_and_sideways(tmp_path, half_sky, up_axis, light_type, pole_axis,
-                                                               rotate_x, up):
+@pytest.mark.parametrize(
+    "up_axis, light_type, pole_axis, rotate_x, up",
+    [
+        ("Y", "DomeLight", None, None, (0, 1, 0)),
+        ("Z", "DomeLight_1", None, None, (0, 0, 1)),  # poleAxis "scene" on a Z-up stage
+        ("Y", "DomeLight_1", "Z", None, (0, 0, 1)),
+        ("Y", "DomeLight_1", "Y", None, (0, 1, 0)),
+        (
+            "Z",
+            "DomeLight",
+            None,
+            90.0,
+            (0, 0, 1),
+        ),  # a plain DomeLight's pole is its +Y, turned onto +Z by its transform
+    ],
+)
+def test_half_bright_sky_on_plates_facing_up_down_and_sideways(
+    tmp_path, half_sky, up_axis, light_type, pole_axis, rotate_x, up
+):
     # H = 1/pi int L cos over the plate's hemisphere: all upper sky (2.0), all lower (0.5), half each (1.25)
     up = np.array(up, dtype=float)
     side = np.array([1.0, 0, 0]) if up[0] == 0 else np.array([0, 0, 1.0])
@@ -119,8 +131,13 @@ def test_bright_disc_in_the_map_matches_a_distant_light(tmp_path):
     # A 5-degree disc of radiance 2000 at latitude 50, longitude 30 (towards +X and +Z) on a black sky.
     height, width = 128, 256
     directions = pixel_directions(height, width)
-    sun = np.array([np.cos(np.radians(50)) * np.sin(np.radians(30)), np.sin(np.radians(50)),
-                    np.cos(np.radians(50)) * np.cos(np.radians(30))])
+    sun = np.array(
+        [
+            np.cos(np.radians(50)) * np.sin(np.radians(30)),
+            np.sin(np.radians(50)),
+            np.cos(np.radians(50)) * np.cos(np.radians(30)),
+        ]
+    )
     disc = directions @ sun > np.cos(np.radians(5))
     sky = np.zeros((height, width, 3), np.float32)
     sky[disc] = 2000.0
@@ -129,8 +146,10 @@ def test_bright_disc_in_the_map_matches_a_distant_light(tmp_path):
     dome_result = bake_plates(add_dome(plates_stage(tmp_path / "dome.usda", normals, "Y"), texture))
     # the map's own irradiance on each plate, pixel by pixel: the independent reference
     solid_angle = pixel_solid_angles(height, width)
-    reference = [RHO * float((sky[..., 0] * solid_angle * np.maximum(directions @ np.array(n, float), 0)).sum()) / np.pi
-                 for n in normals]
+    reference = [
+        RHO * float((sky[..., 0] * solid_angle * np.maximum(directions @ np.array(n, float), 0)).sum()) / np.pi
+        for n in normals
+    ]
     np.testing.assert_allclose(dome_result.face_radiosity[:3, 0], reference[:3], rtol=0.02)
     assert dome_result.face_radiosity[3, 0] == 0.0  # the disc is behind the -X plate
     # a DistantLight of the same irradiance (normalize: intensity is the irradiance facing it) along the same direction
@@ -184,8 +203,21 @@ def test_a_stage_lit_only_by_dome_light_1_is_not_black(tmp_path):
 def test_mcusd_bakes_with_its_dome_texture(tmp_path, capsys):
     source = ASSETS / "McUsd" / "McUsd.usda"
     out = tmp_path / "McUsd.radiosity.usda"
-    code = cli.main([str(source), "-o", str(out), "--no-refine", "--rays-per-patch", "64",
-                     "--dome-rays-per-patch", "64", "--resolution", "256", "-q"])
+    code = cli.main(
+        [
+            str(source),
+            "-o",
+            str(out),
+            "--no-refine",
+            "--rays-per-patch",
+            "64",
+            "--dome-rays-per-patch",
+            "64",
+            "--resolution",
+            "256",
+            "-q",
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 0 and "texture:file" not in err and "internal error" not in err and "uniform" not in err
     assert out.is_file() and out.with_suffix(".png").is_file()

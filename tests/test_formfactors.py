@@ -51,7 +51,9 @@ def test_reciprocity_within_estimator_error(tmp_path):
     # Faces of very different sizes: a 4 x 4 grid floor under a unit box's other walls.
     walls = box_faces(n=1)
     walls[2] = box_faces(n=4)[2]
-    path = author_stage(tmp_path / "mixed.usda", [{"name": "Box", "faces": [q for w in walls for q in w], "diffuse": (0.5,) * 3}])
+    path = author_stage(
+        tmp_path / "mixed.usda", [{"name": "Box", "faces": [q for w in walls for q in w], "diffuse": (0.5,) * 3}]
+    )
     result = warprad.bake(path)
     F, area = face_form_factors(result)
     flow = area[:, None] * F
@@ -96,8 +98,10 @@ def test_link_threshold_change_of_b_stays_within_the_reported_bound(tmp_path):
     change = np.abs(cut.patch_radiosity - full.patch_radiosity).max() / np.abs(full.patch_radiosity).max()
     bound = cut.summary["link_threshold_error_bound"]
     dropped = cut.form_factors.dropped
-    print(f"links {full.form_factors.nnz} -> {cut.form_factors.nnz}, max dropped row mass {dropped.max():.3f}, "
-          f"change {change:.4f} <= bound {bound:.4f}")
+    print(
+        f"links {full.form_factors.nnz} -> {cut.form_factors.nnz}, max dropped row mass {dropped.max():.3f}, "
+        f"change {change:.4f} <= bound {bound:.4f}"
+    )
     assert cut.form_factors.nnz < 0.8 * full.form_factors.nnz and dropped.max() > 0
     assert 0 < change <= bound <= 12 * change  # tight to a factor: 8.7-8.9 over seeds 0-4 (tools/measure_spreads.py)
     np.testing.assert_allclose(cut.form_factors.row_sums() + dropped, full.form_factors.row_sums(), atol=1e-5)
@@ -137,7 +141,12 @@ def test_row_sums_with_empty_rows_match_float64_sums(monkeypatch, block_links):
 
 
 @wp.kernel
-def _front_hits(geo: PatchGeometry, origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3), hits: wp.array(dtype=wp.int32)):
+def _front_hits(
+    geo: PatchGeometry,
+    origins: wp.array(dtype=wp.vec3),
+    directions: wp.array(dtype=wp.vec3),
+    hits: wp.array(dtype=wp.int32),
+):
     i = wp.tid()
     hit, distance = front_hit_distance(geo, origins[i], directions[i])
     hits[i] = hit
@@ -177,12 +186,17 @@ def test_ray_surface_gives_double_sided_backs_their_twins(tmp_path):
 
     ring = [(np.cos(2 * np.pi * k / 64), np.sin(2 * np.pi * k / 64), 0.0) for k in range(64)]  # remeshed by the lattice
     quad = [(-1, -1, 2), (1, -1, 2), (1, 1, 2), (-1, 1, 2)]  # gridded
-    path = author_stage(tmp_path / "sheets.usda", [{"name": "Disk", "faces": [ring]}, {"name": "Sheet", "faces": [quad]}])
+    path = author_stage(
+        tmp_path / "sheets.usda", [{"name": "Disk", "faces": [ring]}, {"name": "Sheet", "faces": [quad]}]
+    )
     stage = Usd.Stage.Open(str(path))
     for name in ("Disk", "Sheet"):
         UsdGeom.Mesh(stage.GetPrimAtPath(f"/World/{name}")).CreateDoubleSidedAttr(True)
     stage.Save()
     patches = make_patches(read_scene(path), 0.2)
-    assert (patches.twin >= 0).all() and set(patches.ray_subdivisions) == {1, 15}  # the disk's lattice, the sheet's grid
+    assert (patches.twin >= 0).all() and set(patches.ray_subdivisions) == {
+        1,
+        15,
+    }  # the disk's lattice, the sheet's grid
     hits, _ = _aimed_hits(patches, 1e-4)
     np.testing.assert_array_equal(hits, np.arange(patches.count))  # backs (the second half) included

@@ -161,8 +161,10 @@ def test_outputs_that_collide_with_each_other_or_the_input_are_refused(tmp_path,
 def test_an_output_onto_a_layer_the_stage_is_made_of_is_refused(tmp_path, capfd):
     base = squares(tmp_path / "base.usda")
     shot = tmp_path / "shot.usda"
-    shot.write_text('#usda 1.0\n(\n    subLayers = [@./base.usda@]\n)\n')
-    line = assert_refused(capfd, [shot, "-o", base, *FAST], "output path is a layer the input stage is composed of", tmp_path)
+    shot.write_text("#usda 1.0\n(\n    subLayers = [@./base.usda@]\n)\n")
+    line = assert_refused(
+        capfd, [shot, "-o", base, *FAST], "output path is a layer the input stage is composed of", tmp_path
+    )
     assert str(base) in line
 
 

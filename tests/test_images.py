@@ -42,6 +42,7 @@ def srgb_decode(encoded):
 
 def crafted_png(path, width, height, idat: bytes):
     """A greyscale 8-bit PNG with the given header size and IDAT bytes."""
+
     def chunk(kind, data):
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 

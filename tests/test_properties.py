@@ -91,7 +91,9 @@ def test_rows_reciprocity_energy_and_b_at_least_e(scene):
     ff = r.form_factors
     sums = ff.row_sums()
     assert np.all(sums <= 1 + 1e-6)
-    assert not np.any(ff.indices == np.repeat(np.arange(ff.count), np.diff(ff.indptr)))  # a flat patch never sees itself
+    assert not np.any(
+        ff.indices == np.repeat(np.arange(ff.count), np.diff(ff.indptr))
+    )  # a flat patch never sees itself
     seen = (r.patches.area > 0) & (ff.covered < 1)  # patches with a visible part account for every ray from it
     np.testing.assert_allclose((sums + ff.escaped + ff.blocked)[seen], 1.0, atol=1e-6)
     if closed:  # only the bottoms of blocks resting on the floor see out, and they carry no light

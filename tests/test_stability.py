@@ -2,7 +2,14 @@
 
 import numpy as np
 import pytest
-from conftest import author_stage, box_faces, grid_quads, parallel_rectangles_ff, perpendicular_rectangles_ff, point_polygon_ff
+from conftest import (
+    author_stage,
+    box_faces,
+    grid_quads,
+    parallel_rectangles_ff,
+    perpendicular_rectangles_ff,
+    point_polygon_ff,
+)
 
 import warprad
 
@@ -13,7 +20,10 @@ TOL_TINY = 0.0012  # seeds 0-4 at TINY_SETTINGS: -0.057 to +0.047 % (tools/measu
 
 def furnace(tmp_path, rho):
     faces = [q for wall in box_faces() for q in wall]
-    return author_stage(tmp_path / f"furnace_{rho}.usda", [{"name": "Box", "faces": faces, "diffuse": (rho,) * 3, "emissive": (1, 1, 1)}])
+    return author_stage(
+        tmp_path / f"furnace_{rho}.usda",
+        [{"name": "Box", "faces": faces, "diffuse": (rho,) * 3, "emissive": (1, 1, 1)}],
+    )
 
 
 @pytest.mark.parametrize("rho", [0.99, 0.999])
@@ -39,7 +49,8 @@ def test_plain_gauss_seidel_needs_thousands_of_sweeps_at_rho_0_999(tmp_path):
     np.testing.assert_allclose(fast.face_radiosity, slow.face_radiosity, rtol=1e-3)
 
 
-# About twice the largest error over seeds 0-4 at each patch size: 0.36, 0.17, 0.040, 0.020 % (tools/measure_spreads.py).
+# About twice the largest error over seeds 0-4 at each patch size: 0.36, 0.17, 0.040, 0.020 %
+# (tools/measure_spreads.py).
 TOL_CORNER = {4: 0.0072, 8: 0.0035, 16: 0.00081, 32: 0.00041}
 
 
@@ -48,28 +59,40 @@ def test_room_corner_converges_under_refinement(tmp_path, patch_size_rel):
     """Patches touching along the shared edge stay finite; every refinement is within TOL_CORNER, which shrinks with
     the patches (the default, 1/24, sits between the last two)."""
     emitter = [(0, 0, 0), (0, 1, 0), (0, 1, 1), (0, 0, 1)]  # x = 0, faces +x, shares the edge x = z = 0
-    path = author_stage(tmp_path / "corner.usda", [
-        {"name": "Floor", "faces": [SQUARE], "diffuse": (0.5,) * 3},
-        {"name": "Wall", "faces": [emitter], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-    ])
+    path = author_stage(
+        tmp_path / "corner.usda",
+        [
+            {"name": "Floor", "faces": [SQUARE], "diffuse": (0.5,) * 3},
+            {"name": "Wall", "faces": [emitter], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+        ],
+    )
     result = warprad.bake(path, patch_size_rel=patch_size_rel)
     assert np.all(np.isfinite(result.form_factors.values))
-    np.testing.assert_allclose(result.face_radiosity[0, 0], 0.5 * perpendicular_rectangles_ff(1, 1, 1),
-                               rtol=TOL_CORNER[round(1 / patch_size_rel)])
+    np.testing.assert_allclose(
+        result.face_radiosity[0, 0],
+        0.5 * perpendicular_rectangles_ff(1, 1, 1),
+        rtol=TOL_CORNER[round(1 / patch_size_rel)],
+    )
 
 
 def two_squares(tmp_path, name, scale=1.0, offset=(0, 0, 0), meters_per_unit=1.0):
     place = lambda face: [tuple(scale * np.asarray(p, float) + offset) for p in face]  # noqa: E731
-    return author_stage(tmp_path / name, [
-        {"name": "Receiver", "faces": [place(SQUARE)], "diffuse": (0.5,) * 3},
-        {"name": "Emitter", "faces": [place(EMITTER_ABOVE)], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-    ], meters_per_unit=meters_per_unit)
+    return author_stage(
+        tmp_path / name,
+        [
+            {"name": "Receiver", "faces": [place(SQUARE)], "diffuse": (0.5,) * 3},
+            {"name": "Emitter", "faces": [place(EMITTER_ABOVE)], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+        ],
+        meters_per_unit=meters_per_unit,
+    )
 
 
 def test_far_from_origin_and_in_millimetres_give_the_same_answer(tmp_path):
     metres = warprad.bake(two_squares(tmp_path, "m.usda")).face_radiosity[0, 0]
     far = warprad.bake(two_squares(tmp_path, "far.usda", offset=(1e5, -1e5, 1e5))).face_radiosity[0, 0]
-    millimetres = warprad.bake(two_squares(tmp_path, "mm.usda", scale=1000.0, meters_per_unit=0.001)).face_radiosity[0, 0]
+    millimetres = warprad.bake(two_squares(tmp_path, "mm.usda", scale=1000.0, meters_per_unit=0.001)).face_radiosity[
+        0, 0
+    ]
     assert far == pytest.approx(metres, rel=2e-3)
     assert millimetres == pytest.approx(metres, rel=2e-3)
     assert metres == pytest.approx(0.5 * parallel_rectangles_ff(1, 1, 1), rel=0.0012)  # test_accuracy.TOL_PARALLEL
@@ -90,10 +113,13 @@ def test_areas_a_million_apart(tmp_path):
     """A 1 mm square under the corner of a 1 m emitter, patch areas 1e6 apart, against the square's own
     factor (at 4096 rays and the default patches it read -0.09 to +0.53 % over seeds 0-4)."""
     e = 1e-3
-    path = author_stage(tmp_path / "tiny.usda", [
-        {"name": "Receiver", "faces": [[(0, 0, 0), (e, 0, 0), (e, e, 0), (0, e, 0)]], "diffuse": (0.5,) * 3},
-        {"name": "Emitter", "faces": [EMITTER_ABOVE], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-    ])
+    path = author_stage(
+        tmp_path / "tiny.usda",
+        [
+            {"name": "Receiver", "faces": [[(0, 0, 0), (e, 0, 0), (e, e, 0), (0, e, 0)]], "diffuse": (0.5,) * 3},
+            {"name": "Emitter", "faces": [EMITTER_ABOVE], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+        ],
+    )
     result = warprad.bake(path, **TINY_SETTINGS)
     assert result.patches.area.max() / result.patches.area.min() > 0.99e6
     assert result.face_radiosity[0, 0] == pytest.approx(0.5 * tiny_square_factor(e), rel=TOL_TINY)
@@ -102,29 +128,46 @@ def test_areas_a_million_apart(tmp_path):
 def test_no_light_leaks_through_closed_seams(tmp_path):
     """A lit closed room standing on the ground: nothing gets out through its seams."""
     room = [q for wall in box_faces() for q in wall]
-    light = [(0.4, 0.4, 0.999), (0.4, 0.6, 0.999), (0.6, 0.6, 0.999), (0.6, 0.4, 0.999)]  # faces -z, just under the roof
+    light = [
+        (0.4, 0.4, 0.999),
+        (0.4, 0.6, 0.999),
+        (0.6, 0.6, 0.999),
+        (0.6, 0.4, 0.999),
+    ]  # faces -z, just under the roof
     ground = grid_quads((-1, -1, 0), (3, 0, 0), (0, 3, 0), 3, 3)  # z = 0, faces +z, around the room
     del ground[4]  # the room's own floor is there
-    path = author_stage(tmp_path / "room.usda", [
-        {"name": "Room", "faces": room, "diffuse": (0.8,) * 3},
-        {"name": "Light", "faces": [light], "diffuse": (0, 0, 0), "emissive": (10, 10, 10)},
-        {"name": "Ground", "faces": ground, "diffuse": (0.8,) * 3},
-    ])
+    path = author_stage(
+        tmp_path / "room.usda",
+        [
+            {"name": "Room", "faces": room, "diffuse": (0.8,) * 3},
+            {"name": "Light", "faces": [light], "diffuse": (0, 0, 0), "emissive": (10, 10, 10)},
+            {"name": "Ground", "faces": ground, "diffuse": (0.8,) * 3},
+        ],
+    )
     result = warprad.bake(path)
-    assert np.all(result.face_radiosity[result.scene.meshes[2].first_face:] == 0.0)
+    assert np.all(result.face_radiosity[result.scene.meshes[2].first_face :] == 0.0)
     assert result.face_radiosity[:6].min() > 0.1
     assert abs(result.summary["energy"]["relative_imbalance"]) < 0.01
 
 
 def test_block_resting_on_the_floor_shadows_what_it_covers(tmp_path):
-    block = [[tuple(np.asarray(p) * 0.5 + (0.25, 0.25, 0)) for p in q]
-             for wall in box_faces(inward=False) for q in wall]
+    block = [
+        [tuple(np.asarray(p) * 0.5 + (0.25, 0.25, 0)) for p in q] for wall in box_faces(inward=False) for q in wall
+    ]
     floor = grid_quads((0, 0, 0), (1, 0, 0), (0, 1, 0), 4, 4)
-    path = author_stage(tmp_path / "block.usda", [
-        {"name": "Floor", "faces": floor, "diffuse": (0.5,) * 3},
-        {"name": "Block", "faces": block, "diffuse": (0.5,) * 3},
-        {"name": "Emitter", "faces": [[(x, y, 2) for x, y, _ in EMITTER_ABOVE]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-    ])
+    path = author_stage(
+        tmp_path / "block.usda",
+        [
+            {"name": "Floor", "faces": floor, "diffuse": (0.5,) * 3},
+            {"name": "Block", "faces": block, "diffuse": (0.5,) * 3},
+            {
+                "name": "Emitter",
+                "faces": [[(x, y, 2) for x, y, _ in EMITTER_ABOVE]],
+                "diffuse": (0, 0, 0),
+                "emissive": (1, 1, 1),
+            },
+        ],
+    )
     result = warprad.bake(path)
     covered = [5, 6, 9, 10]  # the floor faces under [0.25, 0.75]^2
     assert np.all(result.face_radiosity[covered] == 0.0)
@@ -135,11 +178,18 @@ def test_block_resting_on_the_floor_shadows_what_it_covers(tmp_path):
 def test_coplanar_overlapping_faces_keep_the_energy_balance(tmp_path):
     faces = [q for wall in box_faces() for q in wall]
     overlap = [(0.2, 0.2, 0.0), (0.7, 0.2, 0.0), (0.7, 0.7, 0.0), (0.2, 0.7, 0.0)]
-    overlap = overlap if np.cross(np.subtract(overlap[1], overlap[0]), np.subtract(overlap[2], overlap[0]))[2] > 0 else overlap[::-1]
-    path = author_stage(tmp_path / "overlap.usda", [
-        {"name": "Box", "faces": faces, "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)},
-        {"name": "Decal", "faces": [overlap], "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)},
-    ])
+    overlap = (
+        overlap
+        if np.cross(np.subtract(overlap[1], overlap[0]), np.subtract(overlap[2], overlap[0]))[2] > 0
+        else overlap[::-1]
+    )
+    path = author_stage(
+        tmp_path / "overlap.usda",
+        [
+            {"name": "Box", "faces": faces, "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)},
+            {"name": "Decal", "faces": [overlap], "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)},
+        ],
+    )
     result = warprad.bake(path)
     assert np.all(np.isfinite(result.face_radiosity))
     assert abs(result.summary["energy"]["relative_imbalance"]) < 0.01
@@ -155,10 +205,13 @@ def test_degenerate_geometry_gets_values_and_warnings(tmp_path):
         [(1, 0, 0), (1, 1, 0), (1, 1, -1)],  # non-manifold: a third face on the square's edge
         [(0, 1, 0.1), (1, 1, 0.1), (1, 0, 0.1), (0, 0, 0.1)],  # flipped: faces down
     ]
-    path = author_stage(tmp_path / "degenerate.usda", [
-        {"name": "Mess", "faces": faces, "diffuse": (0.5,) * 3},
-        {"name": "Emitter", "faces": [EMITTER_ABOVE], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-    ])
+    path = author_stage(
+        tmp_path / "degenerate.usda",
+        [
+            {"name": "Mess", "faces": faces, "diffuse": (0.5,) * 3},
+            {"name": "Emitter", "faces": [EMITTER_ABOVE], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+        ],
+    )
     result = warprad.bake(path)
     out = tmp_path / "o.usda"
     result.write(out, tmp_path / "o.png")
@@ -172,11 +225,14 @@ def test_degenerate_geometry_gets_values_and_warnings(tmp_path):
 
 def test_double_sided_surfaces_receive_on_both_sides(tmp_path):
     below = [(0, 0, -1), (1, 0, -1), (1, 1, -1), (0, 1, -1)]  # faces +z, up at the square
-    single = author_stage(tmp_path / "single.usda", [
-        {"name": "Sheet", "faces": [SQUARE[::-1]], "diffuse": (0.5,) * 3},  # faces down, away from the emitter
-        {"name": "Emitter", "faces": [EMITTER_ABOVE], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-        {"name": "Under", "faces": [below], "diffuse": (0.5,) * 3},
-    ])
+    single = author_stage(
+        tmp_path / "single.usda",
+        [
+            {"name": "Sheet", "faces": [SQUARE[::-1]], "diffuse": (0.5,) * 3},  # faces down, away from the emitter
+            {"name": "Emitter", "faces": [EMITTER_ABOVE], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+            {"name": "Under", "faces": [below], "diffuse": (0.5,) * 3},
+        ],
+    )
     assert warprad.bake(single).face_radiosity[0, 0] < 1e-3
     from pxr import Usd, UsdGeom
 
@@ -223,27 +279,42 @@ def test_float64_accumulation_is_what_reaches_tolerance_at_rho_0_999(tmp_path):
 def test_flipped_faces_in_a_closed_mesh_are_warned_about(tmp_path):
     walls = [q for wall in box_faces() for q in wall]
     walls[3] = walls[3][::-1]
-    path = author_stage(tmp_path / "flipped.usda", [{"name": "Box", "faces": walls, "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)}])
+    path = author_stage(
+        tmp_path / "flipped.usda", [{"name": "Box", "faces": walls, "diffuse": (0.5,) * 3, "emissive": (1, 1, 1)}]
+    )
     result = warprad.bake(path)
     assert any("flipped normals" in w for w in result.scene.warnings)
     assert np.all(np.isfinite(result.face_radiosity))
-    consistent = author_stage(tmp_path / "ok.usda", [{"name": "Box", "faces": [q for w in box_faces() for q in w], "emissive": (1, 1, 1)}])
+    consistent = author_stage(
+        tmp_path / "ok.usda", [{"name": "Box", "faces": [q for w in box_faces() for q in w], "emissive": (1, 1, 1)}]
+    )
     assert not any("flipped" in w for w in warprad.bake(consistent).scene.warnings)
 
 
 def test_a_floor_running_under_a_block_equals_one_cut_around_it(tmp_path):
     """Buried floor must not dilute the light the visible floor passes on (covered rays)."""
     block = [[tuple(np.asarray(p) * 0.5 + (0.5, 0.5, 0)) for p in q] for wall in box_faces(inward=False) for q in wall]
-    emitter = {"name": "E", "faces": [[(-1, -1, 2), (-1, 2, 2), (2, 2, 2), (2, -1, 2)]], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}
+    emitter = {
+        "name": "E",
+        "faces": [[(-1, -1, 2), (-1, 2, 2), (2, 2, 2), (2, -1, 2)]],
+        "diffuse": (0, 0, 0),
+        "emissive": (1, 1, 1),
+    }
     whole = [[(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]]
     cut = grid_quads((0, 0, 0), (1, 0, 0), (0, 1, 0), 2, 2)[:3]  # the quarter under the block left out
     values = {}
     for name, floor in (("whole", whole), ("cut", cut)):
-        path = author_stage(tmp_path / f"{name}.usda", [{"name": "Floor", "faces": floor, "diffuse": (0.8,) * 3},
-                                                        {"name": "Block", "faces": block, "diffuse": (0.8,) * 3}, emitter])
+        path = author_stage(
+            tmp_path / f"{name}.usda",
+            [
+                {"name": "Floor", "faces": floor, "diffuse": (0.8,) * 3},
+                {"name": "Block", "faces": block, "diffuse": (0.8,) * 3},
+                emitter,
+            ],
+        )
         result = warprad.bake(path)
         block_mesh = result.scene.meshes[1]
-        values[name] = result.face_radiosity[block_mesh.first_face:block_mesh.first_face + 6, 0]
+        values[name] = result.face_radiosity[block_mesh.first_face : block_mesh.first_face + 6, 0]
         if name == "whole":
             assert result.form_factors.covered[result.patches.face == 0].mean() == pytest.approx(0.25, abs=0.01)
     np.testing.assert_allclose(values["whole"], values["cut"], rtol=0.01)  # Monte Carlo noise: other patches

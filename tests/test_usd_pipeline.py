@@ -15,9 +15,15 @@ TOL_RECT_LIGHT = 0.001  # seeds 0-4: -0.031 to +0.049 %
 TOL_DISK_POLYGONS = 0.005  # the 32-gon light over the 64-gon floor: -0.41 % from the circles' factor
 TOL_DISK_LIGHT = 0.0005  # -0.024 to +0.006 % from the polygons' own factor
 TOL_ICOSPHERE = 0.003  # the area-scaled icosphere from straight below: +0.21 % from the sphere's factor
-TOL_SPHERE_LIGHT = 0.002  # 8192 rays: -0.098 to +0.042 % from the icosphere's factor (+0.11 to +0.25 % from the sphere's)
+TOL_SPHERE_LIGHT = (
+    0.002  # 8192 rays: -0.098 to +0.042 % from the icosphere's factor (+0.11 to +0.25 % from the sphere's)
+)
 TOL_PARTIAL_SKY = 0.0008  # -0.035 to +0.001 %
-FLOOR = {"name": "Floor", "faces": [[(-0.5, -0.5, 0), (0.5, -0.5, 0), (0.5, 0.5, 0), (-0.5, 0.5, 0)]], "diffuse": (0.5,) * 3}
+FLOOR = {
+    "name": "Floor",
+    "faces": [[(-0.5, -0.5, 0), (0.5, -0.5, 0), (0.5, 0.5, 0), (-0.5, 0.5, 0)]],
+    "diffuse": (0.5,) * 3,
+}
 
 
 def add_light(path, kind, translate=(0, 0, 1), **attrs):
@@ -63,7 +69,9 @@ def test_disk_light_matches_the_coaxial_disk_factor(tmp_path):
     test_viewfactors); that factor is TOL_DISK_POLYGONS below the circles'."""
     sides = 64
     disk = [(math.cos(a), math.sin(a), 0.0) for a in np.linspace(0, 2 * math.pi, sides, endpoint=False)]
-    path = author_stage(tmp_path / "disk.usda", [{"name": "Floor", "faces": [disk], "diffuse": (0.5,) * 3}], up_axis="Z")
+    path = author_stage(
+        tmp_path / "disk.usda", [{"name": "Floor", "faces": [disk], "diffuse": (0.5,) * 3}], up_axis="Z"
+    )
     add_light(path, "DiskLight", radius=1.0)
     polygons = warprad.bake(path, form_factors="analytic").face_radiosity[0, 0]
     assert polygons == pytest.approx(0.5 * (3 - math.sqrt(5)) / 2, rel=TOL_DISK_POLYGONS)  # n-gons vs circles
@@ -104,7 +112,9 @@ def test_sphere_light_matches_the_factor_of_its_icosphere(tmp_path):
     path = sphere_light_floor(tmp_path)
     result = warprad.bake(path, rays_per_patch=8192)  # the emitter samples follow: 4096
     light = next(m for m in result.scene.meshes if m.prim_path == "/World/SphereLight")
-    light_faces = (result.patches.face >= light.first_face) & (result.patches.face < light.first_face + light.face_count)
+    light_faces = (result.patches.face >= light.first_face) & (
+        result.patches.face < light.first_face + light.face_count
+    )
     assert result.patches.area[light_faces].sum() == pytest.approx(4 * math.pi * 0.5**2, rel=1e-6)
     factor = tessellated_factor(result, "/World/SphereLight", 0.02)
     assert factor == pytest.approx((0.5 / 2) ** 2, rel=TOL_ICOSPHERE)
@@ -128,7 +138,11 @@ def test_dome_light_lights_an_open_plane_from_the_whole_sky(tmp_path):
 def partial_sky_stage(folder):
     """The unit floor under a black unit square at height 1, lit by a DomeLight of intensity 2: the floor sees the sky
     through its rays that escape, B = 0.5 x 2 x (1 - F(parallel unit squares))."""
-    roof = {"name": "Roof", "faces": [[(-0.5, -0.5, 1), (-0.5, 0.5, 1), (0.5, 0.5, 1), (0.5, -0.5, 1)]], "diffuse": (0.0,) * 3}
+    roof = {
+        "name": "Roof",
+        "faces": [[(-0.5, -0.5, 1), (-0.5, 0.5, 1), (0.5, 0.5, 1), (0.5, -0.5, 1)]],
+        "diffuse": (0.0,) * 3,
+    }
     path = author_stage(folder / "partial_sky.usda", [FLOOR, roof], up_axis="Z")
     add_light(path, "DomeLight", translate=None, intensity=2.0)
     return path
@@ -156,7 +170,8 @@ def test_distant_light_is_a_sun(tmp_path, normalize):
 
 
 def tilted_sun_stage(folder):
-    """The unit floor under a normalized DistantLight of intensity 3 tilted 60 degrees from the zenith: B = 0.5 x 3 cos 60 / pi."""
+    """The unit floor under a normalized DistantLight of intensity 3 tilted 60 degrees from the zenith:
+    B = 0.5 x 3 cos 60 / pi."""
     path = floor_under(folder, "DistantLight", translate=None, intensity=3.0, normalize=True)
     stage = Usd.Stage.Open(str(path))
     UsdGeom.Xformable(stage.GetPrimAtPath("/World/DistantLight")).AddRotateXOp().Set(60.0)
@@ -167,11 +182,17 @@ def tilted_sun_stage(folder):
 def test_tilted_sun_irradiance_follows_the_cosine(tmp_path):
     # Over the sun's 0.53-degree disk cos(theta) averages 5e-6 below cos 60.
     result = warprad.bake(tilted_sun_stage(tmp_path))
-    assert result.face_radiosity[0, 0] == pytest.approx(0.5 * 3.0 * 0.5 / math.pi, rel=1.5e-5)  # seeds 0-4: -4.9e-6 to -6.3e-6
+    assert result.face_radiosity[0, 0] == pytest.approx(
+        0.5 * 3.0 * 0.5 / math.pi, rel=1.5e-5
+    )  # seeds 0-4: -4.9e-6 to -6.3e-6
 
 
 def test_distant_light_casts_shadows(tmp_path):
-    roof = {"name": "Roof", "faces": [[(-1, -1, 1), (-1, 1, 1), (1, 1, 1), (1, -1, 1)]], "diffuse": (0.5,) * 3}  # faces down
+    roof = {
+        "name": "Roof",
+        "faces": [[(-1, -1, 1), (-1, 1, 1), (1, 1, 1), (1, -1, 1)]],
+        "diffuse": (0.5,) * 3,
+    }  # faces down
     path = author_stage(tmp_path / "shade.usda", [FLOOR, roof], up_axis="Z")
     add_light(path, "DistantLight", translate=None, intensity=3.0, normalize=True)
     assert warprad.bake(path).face_radiosity[0, 0] == 0.0
@@ -186,8 +207,18 @@ def test_ignored_light_attributes_are_warned_about(tmp_path):
 
 
 def instanced_stage(tmp_path):
-    path = author_stage(tmp_path / "inst.usda", [{"name": "Emitter", "faces": [[(0, 0, 2), (0, 4, 2), (4, 4, 2), (4, 0, 2)]],
-                                                  "diffuse": (0, 0, 0), "emissive": (1, 1, 1)}], up_axis="Z")
+    path = author_stage(
+        tmp_path / "inst.usda",
+        [
+            {
+                "name": "Emitter",
+                "faces": [[(0, 0, 2), (0, 4, 2), (4, 4, 2), (4, 0, 2)]],
+                "diffuse": (0, 0, 0),
+                "emissive": (1, 1, 1),
+            }
+        ],
+        up_axis="Z",
+    )
     stage = Usd.Stage.Open(str(path))
     proto = UsdGeom.Mesh.Define(stage, "/Prototypes/Tile/Geom")
     proto.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)])
@@ -232,7 +263,11 @@ def test_instances_are_baked_apart_and_de_instanced(tmp_path):
 
 def validation_errors(stage):
     context = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators())
-    return [f"{e.GetName()}: {e.GetMessage()}" for e in context.Validate(stage) if e.GetType() == UsdValidation.ValidationErrorType.Error]
+    return [
+        f"{e.GetName()}: {e.GetMessage()}"
+        for e in context.Validate(stage)
+        if e.GetType() == UsdValidation.ValidationErrorType.Error
+    ]
 
 
 def test_output_layer_validates(tmp_path):
@@ -248,7 +283,11 @@ def test_output_layer_validates(tmp_path):
 
 def test_purpose_and_visibility_decide_what_is_baked(tmp_path):
     meshes = [dict(FLOOR, name=n) for n in ("Render", "Proxy", "Guide", "Hidden")]
-    path = author_stage(tmp_path / "purpose.usda", meshes + [{"name": "L", "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1)]], "emissive": (1, 1, 1)}], up_axis="Z")
+    path = author_stage(
+        tmp_path / "purpose.usda",
+        meshes + [{"name": "L", "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1)]], "emissive": (1, 1, 1)}],
+        up_axis="Z",
+    )
     stage = Usd.Stage.Open(str(path))
     for name, purpose in (("Render", "render"), ("Proxy", "proxy"), ("Guide", "guide")):
         UsdGeom.Imageable(stage.GetPrimAtPath(f"/World/{name}")).CreatePurposeAttr(purpose)
@@ -259,7 +298,11 @@ def test_purpose_and_visibility_decide_what_is_baked(tmp_path):
 
 
 def test_hole_faces_let_light_through(tmp_path):
-    cover = {"name": "Cover", "faces": [[(-1, -1, 0.5), (-1, 1, 0.5), (1, 1, 0.5), (1, -1, 0.5)]], "diffuse": (0.5,) * 3}
+    cover = {
+        "name": "Cover",
+        "faces": [[(-1, -1, 0.5), (-1, 1, 0.5), (1, 1, 0.5), (1, -1, 0.5)]],
+        "diffuse": (0.5,) * 3,
+    }
     path = author_stage(tmp_path / "hole.usda", [FLOOR, cover], up_axis="Z")
     add_light(path, "RectLight")
     assert warprad.bake(path).face_radiosity[0, 0] == 0.0
@@ -301,7 +344,10 @@ def test_form_factor_export_round_trips(two_squares, tmp_path):
 
 
 def test_display_color_fallback_honours_its_interpolation(tmp_path):
-    path = author_stage(tmp_path / "dc.usda", [{"name": "Two", "faces": [[(0, 0, 0), (1, 0, 0), (1, 1, 0)], [(0, 0, 0), (1, 1, 0), (0, 1, 0)]]}])
+    path = author_stage(
+        tmp_path / "dc.usda",
+        [{"name": "Two", "faces": [[(0, 0, 0), (1, 0, 0), (1, 1, 0)], [(0, 0, 0), (1, 1, 0), (0, 1, 0)]]}],
+    )
     stage = Usd.Stage.Open(str(path))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Two"))
     mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.uniform).Set([(0.1, 0.2, 0.3), (0.4, 0.5, 0.6)])
@@ -325,7 +371,7 @@ def test_cylinder_light_emits_from_its_side(tmp_path):
     result = warprad.bake(plain)
     assert result.face_radiosity[0, 0] > 0
     light = next(m for m in result.scene.meshes if m.output == "light")
-    assert light.face_count > 0 and np.all(result.scene.face_emission[light.first_face:] == 2.0)
+    assert light.face_count > 0 and np.all(result.scene.face_emission[light.first_face :] == 2.0)
     normalized = floor_under(tmp_path / "..", "CylinderLight", radius=0.1, length=1.0, intensity=2.0, normalize=True)
     side_area = sum(f for f in [warprad.bake(normalized).scene.face_emission[light.first_face, 0]])
     # normalize divides by the emitting (side) area of the 32-sided tube, about 2 pi r L

@@ -14,7 +14,12 @@ def grid_quads(origin, u, v, nu, nv):
     """nu x nv quads spanning origin + [0,1]u + [0,1]v, counter-clockwise around u x v."""
     o, u, v = (np.asarray(x, dtype=float) for x in (origin, u, v))
     return [
-        [o + u * i / nu + v * j / nv, o + u * (i + 1) / nu + v * j / nv, o + u * (i + 1) / nu + v * (j + 1) / nv, o + u * i / nu + v * (j + 1) / nv]
+        [
+            o + u * i / nu + v * j / nv,
+            o + u * (i + 1) / nu + v * j / nv,
+            o + u * (i + 1) / nu + v * (j + 1) / nv,
+            o + u * i / nu + v * (j + 1) / nv,
+        ]
         for j in range(nv)
         for i in range(nu)
     ]
@@ -24,9 +29,12 @@ def box_faces(size=1.0, inward=True, n=1):
     """The six walls of the cube [0, size]^3, each an n x n grid of quads facing in (or out)."""
     s = float(size)
     walls = [
-        ((0, 0, 0), (s, 0, 0), (0, s, 0)), ((0, 0, s), (s, 0, 0), (0, s, 0)),
-        ((0, 0, 0), (s, 0, 0), (0, 0, s)), ((0, s, 0), (s, 0, 0), (0, 0, s)),
-        ((0, 0, 0), (0, s, 0), (0, 0, s)), ((s, 0, 0), (0, s, 0), (0, 0, s)),
+        ((0, 0, 0), (s, 0, 0), (0, s, 0)),
+        ((0, 0, s), (s, 0, 0), (0, s, 0)),
+        ((0, 0, 0), (s, 0, 0), (0, 0, s)),
+        ((0, s, 0), (s, 0, 0), (0, 0, s)),
+        ((0, 0, 0), (0, s, 0), (0, 0, s)),
+        ((s, 0, 0), (0, s, 0), (0, 0, s)),
     ]
     centre = np.full(3, s / 2)
     faces = []
@@ -47,7 +55,12 @@ def uv_sphere(n_lon: int, n_lat: int, radius=1.0, inward=True):
     faces = []
     for j in range(n_lat):
         for i in range(n_lon):
-            quad = [point(i, j), point(i, j + 1), point(i + 1, j + 1), point(i + 1, j)]  # counter-clockwise seen from inside
+            quad = [
+                point(i, j),
+                point(i, j + 1),
+                point(i + 1, j + 1),
+                point(i + 1, j),
+            ]  # counter-clockwise seen from inside
             face = quad[1:] if j == 0 else quad[:2] + quad[3:] if j == n_lat - 1 else quad
             faces.append(face if inward else face[::-1])
     return faces
@@ -64,30 +77,42 @@ def sphere_light_stage(path, n_lon: int, n_lat: int, emitting_rings: int, rho=0.
     """
     faces = uv_sphere(n_lon, n_lat)
     split = n_lon * emitting_rings
-    area = np.array([0.5 * np.linalg.norm(sum(np.cross(f[k], f[(k + 1) % len(f)]) for k in range(len(f)))) for f in faces])
-    stage = author_stage(path, [
-        {"name": "Light", "faces": faces[:split], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-        {"name": "Rest", "faces": faces[split:], "diffuse": (rho,) * 3},
-    ])
+    area = np.array(
+        [0.5 * np.linalg.norm(sum(np.cross(f[k], f[(k + 1) % len(f)]) for k in range(len(f)))) for f in faces]
+    )
+    stage = author_stage(
+        path,
+        [
+            {"name": "Light", "faces": faces[:split], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+            {"name": "Rest", "faces": faces[split:], "diffuse": (rho,) * 3},
+        ],
+    )
     mean_rho = rho * area[split:].sum() / area.sum()
     return stage, rho * area[:split].sum() / (area.sum() * (1 - mean_rho))
 
 
 def furnace_stage(path, rho: float):
     """The closed unit box facing in, every wall emitting E = 1 with reflectance rho: B = E / (1 - rho) everywhere."""
-    return author_stage(path, [{"name": "Box", "faces": [q for w in box_faces() for q in w], "diffuse": (rho,) * 3, "emissive": (1, 1, 1)}])
+    return author_stage(
+        path,
+        [{"name": "Box", "faces": [q for w in box_faces() for q in w], "diffuse": (rho,) * 3, "emissive": (1, 1, 1)}],
+    )
 
 
 def glowing_wall_stage(path, rho: float, n: int = 1):
-    """The closed unit box facing in (n x n quads per wall), reflectance rho everywhere; wall 0 ("/World/Light") emits E = 1.
+    """The closed unit box facing in (n x n quads per wall), reflectance rho everywhere; wall 0 ("/World/Light")
+    emits E = 1.
 
     Power balance: sum A B = sum A E / (1 - rho) = 1 / (1 - rho).
     """
     walls = box_faces(n=n)
-    return author_stage(path, [
-        {"name": "Box", "faces": [q for w in walls[1:] for q in w], "diffuse": (rho,) * 3},
-        {"name": "Light", "faces": walls[0], "diffuse": (rho,) * 3, "emissive": (1, 1, 1)},
-    ])
+    return author_stage(
+        path,
+        [
+            {"name": "Box", "faces": [q for w in walls[1:] for q in w], "diffuse": (rho,) * 3},
+            {"name": "Light", "faces": walls[0], "diffuse": (rho,) * 3, "emissive": (1, 1, 1)},
+        ],
+    )
 
 
 def near_small_emitter_cases(size: float = 0.2) -> dict:
@@ -99,8 +124,10 @@ def near_small_emitter_cases(size: float = 0.2) -> dict:
     """
     s, h = float(size), 0.25 * float(size)
     receiver = [(0, 0, 0), (s, 0, 0), (s, s, 0), (0, s, 0)]
-    return {"quarter-size gap": (receiver, [(0, 0, h), (0, s, h), (s, s, h), (s, 0, h)], (s, s, h)),
-            "touching": (receiver, [(0, 0, 0), (0, s, 0), (0, s, s), (0, 0, s)], (s, s, s))}
+    return {
+        "quarter-size gap": (receiver, [(0, 0, h), (0, s, h), (s, s, h), (s, 0, h)], (s, s, h)),
+        "touching": (receiver, [(0, 0, 0), (0, s, 0), (0, s, s), (0, 0, s)], (s, s, s)),
+    }
 
 
 def small_emitter_stage(path, receiver, emitter, floor_half_width: float = 0.6):
@@ -108,11 +135,14 @@ def small_emitter_stage(path, receiver, emitter, floor_half_width: float = 0.6):
     facing +z) that makes the emitter small next to the scene (warprad.direct samples it): B_receiver = 0.5 F."""
     w = float(floor_half_width)
     floor = [(-w, -w, -0.001), (w, -w, -0.001), (w, w, -0.001), (-w, w, -0.001)]
-    return author_stage(path, [
-        {"name": "Receiver", "faces": [receiver], "diffuse": (0.5,) * 3},
-        {"name": "Light", "faces": [emitter], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
-        {"name": "Floor", "faces": [floor], "diffuse": (0.0,) * 3},
-    ])
+    return author_stage(
+        path,
+        [
+            {"name": "Receiver", "faces": [receiver], "diffuse": (0.5,) * 3},
+            {"name": "Light", "faces": [emitter], "diffuse": (0, 0, 0), "emissive": (1, 1, 1)},
+            {"name": "Floor", "faces": [floor], "diffuse": (0.0,) * 3},
+        ],
+    )
 
 
 def author_stage(path, meshes, meters_per_unit=1.0, up_axis="Y"):

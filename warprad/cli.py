@@ -21,48 +21,112 @@ def build_parser() -> argparse.ArgumentParser:
         description="Bake radiosity (diffuse global illumination) into a USD stage as primvars in a new layer.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("stage", nargs="?", help="input stage (.usd/.usda/.usdc); default: the bundled Cornell box, "
-                   "written to ./cornell_box.radiosity.usda and .png")
+    p.add_argument(
+        "stage",
+        nargs="?",
+        help="input stage (.usd/.usda/.usdc); default: the bundled Cornell box, "
+        "written to ./cornell_box.radiosity.usda and .png",
+    )
     p.add_argument("-o", "--output", help="output layer; default STEM.radiosity.usda beside the input")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--preview", help="PNG preview path; default: the output path with .png")
     g.add_argument("--no-preview", action="store_true", help="do not render the PNG preview")
     q = p.add_argument_group("quality (defaults meet the documented 1 %% accuracy)")
-    q.add_argument("--patch-size", type=float, default=None,
-                   help="longest patch edge in stage units (overrides --patch-size-rel)")
-    q.add_argument("--patch-size-rel", type=float, default=d.patch_size_rel,
-                   help="longest patch edge as a fraction of the scene's bounding-box diagonal")
-    q.add_argument("--rays-per-patch", type=int, default=d.rays_per_patch,
-                   help="cosine-distributed rays per patch for the form factors; error falls roughly as 1/rays")
-    q.add_argument("--form-factors", choices=FORM_FACTOR_METHODS, default=d.form_factors,
-                   help="analytic: exact contour-integral factors for the rows the rays show unoccluded (O(n^2); "
-                   "for view-factor matrices)")
-    q.add_argument("--sampler", choices=SAMPLERS, default=d.sampler,
-                   help="ray samples: scrambled Sobol pairs (default), a rotated Kronecker sequence, or independent random rays")
-    q.add_argument("--emitter-samples", type=int, default=None,
-                   help="shadow rays per patch to small emitters for direct light (default rays-per-patch / 2; 0: off)")
-    q.add_argument("--refine-threshold", type=float, default=d.refine_threshold,
-                   help="refine faces where neighbouring patches differ by more than this fraction of the display level "
-                   "(a pilot bake at an eighth of the rays finds them)")
+    q.add_argument(
+        "--patch-size", type=float, default=None, help="longest patch edge in stage units (overrides --patch-size-rel)"
+    )
+    q.add_argument(
+        "--patch-size-rel",
+        type=float,
+        default=d.patch_size_rel,
+        help="longest patch edge as a fraction of the scene's bounding-box diagonal",
+    )
+    q.add_argument(
+        "--rays-per-patch",
+        type=int,
+        default=d.rays_per_patch,
+        help="cosine-distributed rays per patch for the form factors; error falls roughly as 1/rays",
+    )
+    q.add_argument(
+        "--form-factors",
+        choices=FORM_FACTOR_METHODS,
+        default=d.form_factors,
+        help="analytic: exact contour-integral factors for the rows the rays show unoccluded (O(n^2); "
+        "for view-factor matrices)",
+    )
+    q.add_argument(
+        "--sampler",
+        choices=SAMPLERS,
+        default=d.sampler,
+        help="ray samples: scrambled Sobol pairs (default), a rotated Kronecker sequence, or independent random rays",
+    )
+    q.add_argument(
+        "--emitter-samples",
+        type=int,
+        default=None,
+        help="shadow rays per patch to small emitters for direct light (default rays-per-patch / 2; 0: off)",
+    )
+    q.add_argument(
+        "--refine-threshold",
+        type=float,
+        default=d.refine_threshold,
+        help="refine faces where neighbouring patches differ by more than this fraction of the display level "
+        "(a pilot bake at an eighth of the rays finds them)",
+    )
     q.add_argument("--no-refine", action="store_true", help="no adaptive refinement (and no pilot bake)")
-    q.add_argument("--link-threshold", type=float, default=None,
-                   help="drop form-factor links below this F to save memory; the bound on the change of B is printed")
-    q.add_argument("--dome-rays-per-patch", type=int, default=d.dome_rays_per_patch,
-                   help="rays per patch of each textured dome light's sky pass (half cosine, half drawn from the map)")
-    q.add_argument("--tolerance", type=float, default=d.tolerance,
-                   help="Gauss-Seidel stops when max|residual| / max|emission| is below this")
-    q.add_argument("--max-iterations", type=int, default=d.max_iterations,
-                   help="Gauss-Seidel sweeps before giving up with an error")
-    q.add_argument("--solver", choices=SOLVER_METHODS, default=d.solver,
-                   help="iteration: Gauss-Seidel (rows in order), SOR (Gauss-Seidel over-relaxed by --sor-omega) or Jacobi")
-    q.add_argument("--sor-omega", type=float, default=d.sor_omega, help="over-relaxation factor for --solver sor, in (0, 2)")
-    q.add_argument("--no-coarse-correction", action="store_true",
-                   help="disable the uniform-mode correction that keeps rho -> 1 scenes fast")
-    q.add_argument("--solver-precision", choices=SOLVER_PRECISIONS, default=d.solver_precision,
-                   help="solver arithmetic; float32 cannot reach tight tolerances as rho -> 1 (kept to show it)")
-    q.add_argument("--seed", type=int, default=d.seed, help="random rotation of the ray sequence; same seed, same result")
-    q.add_argument("--crease-angle", type=float, default=d.crease_angle_deg,
-                   help="degrees; faces meeting at a sharper angle are not smoothed together in displayColor")
+    q.add_argument(
+        "--link-threshold",
+        type=float,
+        default=None,
+        help="drop form-factor links below this F to save memory; the bound on the change of B is printed",
+    )
+    q.add_argument(
+        "--dome-rays-per-patch",
+        type=int,
+        default=d.dome_rays_per_patch,
+        help="rays per patch of each textured dome light's sky pass (half cosine, half drawn from the map)",
+    )
+    q.add_argument(
+        "--tolerance",
+        type=float,
+        default=d.tolerance,
+        help="Gauss-Seidel stops when max|residual| / max|emission| is below this",
+    )
+    q.add_argument(
+        "--max-iterations",
+        type=int,
+        default=d.max_iterations,
+        help="Gauss-Seidel sweeps before giving up with an error",
+    )
+    q.add_argument(
+        "--solver",
+        choices=SOLVER_METHODS,
+        default=d.solver,
+        help="iteration: Gauss-Seidel (rows in order), SOR (Gauss-Seidel over-relaxed by --sor-omega) or Jacobi",
+    )
+    q.add_argument(
+        "--sor-omega", type=float, default=d.sor_omega, help="over-relaxation factor for --solver sor, in (0, 2)"
+    )
+    q.add_argument(
+        "--no-coarse-correction",
+        action="store_true",
+        help="disable the uniform-mode correction that keeps rho -> 1 scenes fast",
+    )
+    q.add_argument(
+        "--solver-precision",
+        choices=SOLVER_PRECISIONS,
+        default=d.solver_precision,
+        help="solver arithmetic; float32 cannot reach tight tolerances as rho -> 1 (kept to show it)",
+    )
+    q.add_argument(
+        "--seed", type=int, default=d.seed, help="random rotation of the ray sequence; same seed, same result"
+    )
+    q.add_argument(
+        "--crease-angle",
+        type=float,
+        default=d.crease_angle_deg,
+        help="degrees; faces meeting at a sharper angle are not smoothed together in displayColor",
+    )
     q.add_argument(
         "--cluster-cone",
         type=float,
@@ -89,12 +153,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write the sparse patch form factors, patch areas and patch -> face map (numpy .npz)",
     )
     p.add_argument("--resolution", type=int, default=512, help="preview width in pixels")
-    p.add_argument("--cache", metavar="DIR",
-                   help="transport cache folder: a bake of the same geometry and ray settings only re-solves with the "
-                   "stage's current light and colour; otherwise it traces and stores what the rays found "
-                   "(docs/relight-cache.md)")
-    p.add_argument("--cache-max-gb", type=float, default=None,
-                   help="with --cache: remove the least recently used entries beyond this many GB (default: keep all)")
+    p.add_argument(
+        "--cache",
+        metavar="DIR",
+        help="transport cache folder: a bake of the same geometry and ray settings only re-solves with the "
+        "stage's current light and colour; otherwise it traces and stores what the rays found "
+        "(docs/relight-cache.md)",
+    )
+    p.add_argument(
+        "--cache-max-gb",
+        type=float,
+        default=None,
+        help="with --cache: remove the least recently used entries beyond this many GB (default: keep all)",
+    )
     p.add_argument("--device", default=d.device, help="Warp device for the kernels, e.g. cpu or cuda:0")
     p.add_argument(
         "--max-memory",

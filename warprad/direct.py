@@ -167,7 +167,7 @@ def emitter_groups(scene, patches, small) -> tuple[np.ndarray, int]:
     owner = np.full(scene.face_count, -1, dtype=np.int64)  # a light's faces: the light's first face
     for mesh in scene.meshes:
         if mesh.output == "light":
-            owner[mesh.first_face:mesh.first_face + mesh.face_count] = mesh.first_face
+            owner[mesh.first_face : mesh.first_face + mesh.face_count] = mesh.first_face
     textured = np.zeros(scene.face_count, dtype=bool)
     for kind, faces, _ in scene.textures:
         if kind == "emission":
@@ -181,7 +181,9 @@ def emitter_groups(scene, patches, small) -> tuple[np.ndarray, int]:
     return groups, int(group.max()) + 1 if group.size else 0
 
 
-def plan_emitter_sampling(scene, patches, patch_emission, light_samples: int, rays_per_patch: int, device) -> EmitterSampling | None:
+def plan_emitter_sampling(
+    scene, patches, patch_emission, light_samples: int, rays_per_patch: int, device
+) -> EmitterSampling | None:
     """What to sample, before the form-factor pass (its rays take their MIS share); None if nothing."""
     small = small_emitter_patches(scene, patches, patch_emission)
     if not small.any() or light_samples <= 0:
@@ -196,8 +198,16 @@ def plan_emitter_sampling(scene, patches, patch_emission, light_samples: int, ra
     em.area_pdf = wp.array(area_pdf, dtype=float, device=device)
     em.light_samples, em.hemisphere_rays = float(light_samples), float(rays_per_patch)
     group, group_count = emitter_groups(scene, patches, small)
-    return EmitterSampling(small, emitters.astype(np.int32), probability, em, group, group_count, area_pdf,
-                           np.cumsum(probability).astype(np.float32))
+    return EmitterSampling(
+        small,
+        emitters.astype(np.int32),
+        probability,
+        em,
+        group,
+        group_count,
+        area_pdf,
+        np.cumsum(probability).astype(np.float32),
+    )
 
 
 def group_radiance(plan_group, group_count: int, patch_emission) -> np.ndarray:
@@ -208,8 +218,9 @@ def group_radiance(plan_group, group_count: int, patch_emission) -> np.ndarray:
     return radiance
 
 
-def direct_coefficients(plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene,
-                        settings: BakeSettings) -> DirectCoefficients:
+def direct_coefficients(
+    plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, settings: BakeSettings
+) -> DirectCoefficients:
     """The MIS samples of both strategies summed per receiving patch and emitter group: shadow rays to
     points sampled on the emitters (cast here), and the form-factor pass's hemisphere rays that met them."""
     dev, seed, sampler = ray_scene.device, settings.seed, settings.sampler
@@ -230,15 +241,16 @@ def direct_coefficients(plan: EmitterSampling, ff: FormFactors, ray_scene: RaySc
     rows = max(1, RAYS_PER_LAUNCH // max(1, samples))
     parts = over_row_ranges(dev, __name__, ff.count, rows, sample)
     light = [np.concatenate([p[k] for p in parts]) for k in range(4)]
-    none = EmitterHits(np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32),
-                       np.zeros((0, 2), np.float32))
+    none = EmitterHits(
+        np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros((0, 2), np.float32)
+    )
     hits = ff.emitter_hits if ff.emitter_hits is not None else none
     hemisphere = _per_group(hits.row, plan.group[hits.patch], hits.coefficient.astype(np.float64), groups)
     key = np.concatenate([light[0], hemisphere[0]])
     unique, slot = np.unique(key, return_inverse=True)
     sums = np.zeros((4, unique.size))
-    sums[0, slot[:light[0].size]], sums[1, slot[:light[0].size]] = light[2], light[3]
-    sums[2, slot[light[0].size:]], sums[3, slot[light[0].size:]] = hemisphere[2], hemisphere[3]
+    sums[0, slot[: light[0].size]], sums[1, slot[: light[0].size]] = light[2], light[3]
+    sums[2, slot[light[0].size :]], sums[3, slot[light[0].size :]] = hemisphere[2], hemisphere[3]
     row = unique // max(groups, 1)
     indptr = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=ff.count))]).astype(np.int64)
     group = (unique % max(groups, 1)).astype(np.int32)
@@ -275,8 +287,12 @@ def _per_group(row, group, coefficient, groups: int):
         squares = np.add.reduceat(coefficient * coefficient, starts) if key.size else np.zeros(0)
         return unique, unique // max(groups, 1), sums, squares
     unique, slot = np.unique(key, return_inverse=True)
-    return (unique, unique // max(groups, 1), np.bincount(slot, weights=coefficient, minlength=unique.size),
-            np.bincount(slot, weights=coefficient * coefficient, minlength=unique.size))
+    return (
+        unique,
+        unique // max(groups, 1),
+        np.bincount(slot, weights=coefficient, minlength=unique.size),
+        np.bincount(slot, weights=coefficient * coefficient, minlength=unique.size),
+    )
 
 
 def direct_incident(coefficients: DirectCoefficients, radiance, covered):
@@ -290,13 +306,15 @@ def direct_incident(coefficients: DirectCoefficients, radiance, covered):
     n = len(c.indptr) - 1
     row = np.repeat(np.arange(n), np.diff(c.indptr))
     e = np.asarray(radiance, dtype=np.float64)[c.group]
+
     def per_row(weights):
         return np.stack([np.bincount(row, weights=weights[:, k], minlength=n) for k in range(3)], axis=1)
 
     light, light_square = per_row(c.light[:, None] * e), per_row(c.light_square[:, None] * e * e)
     share, share_square = per_row(c.hemisphere[:, None] * e), per_row(c.hemisphere_square[:, None] * e * e)
-    variance = (_sum_variance(light, light_square, c.light_samples)
-                + _sum_variance(share, share_square, c.hemisphere_rays))
+    variance = _sum_variance(light, light_square, c.light_samples) + _sum_variance(
+        share, share_square, c.hemisphere_rays
+    )
     # Buried points' rays all meet back faces: rescale to the visible part, as F is.
     visible = 1.0 - covered.astype(np.float64) if covered is not None else np.ones(n)
     seen, part = (visible > 0)[:, None], np.maximum(visible, 1e-12)[:, None]

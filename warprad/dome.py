@@ -217,8 +217,9 @@ def dome_sky_light(
     map_square[local] = square
 
 
-def dome_incident(dome: TexturedDome, ray_scene: RayScene, covered, rays_per_patch: int, seed: int,
-                  sampler: str = "sobol"):
+def dome_incident(
+    dome: TexturedDome, ray_scene: RayScene, covered, rays_per_patch: int, seed: int, sampler: str = "sobol"
+):
     """((n, 3) incident radiance H from the dome per patch, per visible area; (n, 3) its estimate's variance).
 
     ``rays_per_patch`` is split evenly between the two strategies; ``covered``: each patch's buried fraction or None.
@@ -276,8 +277,9 @@ def is_dome(prim) -> bool:
     return prim.IsA(UsdLux.DomeLight) or prim.IsA(UsdLux.DomeLight_1)
 
 
-def read_textured_dome(prim, world, stage_up_axis: str, radiance, time_code, warnings,
-                       max_megapixels) -> TexturedDome | None:
+def read_textured_dome(
+    prim, world, stage_up_axis: str, radiance, time_code, warnings, max_megapixels
+) -> TexturedDome | None:
     """The dome's map x ``radiance`` (its light_radiance, (3,)), oriented; None when it has no readable texture
     (then it is a uniform dome of ``radiance``: a warning says why, where a texture was authored)."""
     light = UsdLux.DomeLight_1(prim) if prim.IsA(UsdLux.DomeLight_1) else UsdLux.DomeLight(prim)
@@ -287,8 +289,9 @@ def read_textured_dome(prim, world, stage_up_axis: str, radiance, time_code, war
     path = prim.GetPath()
     texture_format = str(light.GetTextureFormatAttr().Get(time_code) or "automatic")
     if texture_format not in LATLONG_FORMATS:
-        warnings.append(f"{path}: texture:format '{texture_format}' is not supported (only latlong); "
-                        "the dome is uniform")
+        warnings.append(
+            f"{path}: texture:format '{texture_format}' is not supported (only latlong); the dome is uniform"
+        )
         return None
     if not asset.resolvedPath:
         warnings.append(f"{path}: dome texture {asset.path} not found; the dome is uniform")
@@ -301,8 +304,10 @@ def read_textured_dome(prim, world, stage_up_axis: str, radiance, time_code, war
     if pixels is None:
         return None
     if texture_format == "automatic" and pixels.shape[1] != 2 * pixels.shape[0]:
-        warnings.append(f"{path}: texture {asset.path} is {pixels.shape[1]} x {pixels.shape[0]}, read as lat-long "
-                        "(texture:format automatic; a lat-long map is 2:1)")
+        warnings.append(
+            f"{path}: texture {asset.path} is {pixels.shape[1]} x {pixels.shape[0]}, read as lat-long "
+            "(texture:format automatic; a lat-long map is 2:1)"
+        )
     to_world = dome_orientation(prim, world, stage_up_axis, time_code)
     rgb = pixels[..., :3] * np.asarray(radiance, dtype=np.float32)[None, None, :]
     return TexturedDome(rgb.astype(np.float32), to_world, str(path), asset.resolvedPath)
@@ -320,4 +325,3 @@ def dome_orientation(prim, world, stage_up_axis: str, time_code) -> np.ndarray:
     u, _, vt = np.linalg.svd(linear)
     rotation = u @ vt  # its orthogonal part (polar decomposition)
     return rotation.T  # for column vectors
-

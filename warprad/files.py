@@ -87,8 +87,9 @@ def check_outputs(outputs: dict, source=None, input_layers=()) -> dict:
                 if other_label == "input":
                     raise WarpradError(target.path, f"{label} path is the input file; choose another path")
                 if other_label == "layer":
-                    raise WarpradError(target.path, f"{label} path is a layer the input stage is composed of; "
-                                                    "choose another path")
+                    raise WarpradError(
+                        target.path, f"{label} path is a layer the input stage is composed of; choose another path"
+                    )
                 raise WarpradError(
                     target.path, f"{label} path is the same file as the {other_label} path; give them different paths"
                 )

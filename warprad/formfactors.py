@@ -121,8 +121,11 @@ def probe_direction(cast: int, ray: wp.vec3, n: wp.vec3, t: wp.vec3) -> wp.vec3:
     return COVER_PROBE_TILT * n + wp.sqrt(1.0 - COVER_PROBE_TILT * COVER_PROBE_TILT) * side
 
 
-def compute_form_factors(scene: RayScene, patches: Patches, settings: BakeSettings, emitters=None, progress=None) -> FormFactors:
-    """Estimate F by ``settings.rays_per_patch`` cosine rays a patch, drawn by ``settings.sampler`` from ``settings.seed``.
+def compute_form_factors(
+    scene: RayScene, patches: Patches, settings: BakeSettings, emitters=None, progress=None
+) -> FormFactors:
+    """Estimate F by ``settings.rays_per_patch`` cosine rays a patch, drawn by ``settings.sampler`` from
+    ``settings.seed``.
 
     ``emitters`` (a SampledEmitters from warprad.direct) also collects the rays' MIS share of direct light;
     ``progress(fraction)`` is called as ranges of rows finish.
@@ -187,15 +190,27 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emi
     first &= ordered >= 0
     row, start = np.nonzero(first)
     flat = row * rays_per_patch + start
-    ends = np.minimum(np.append(flat[1:], ordered.size), (row + 1) * rays_per_patch)  # a run ends at the next or at its row's end
+    ends = np.minimum(
+        np.append(flat[1:], ordered.size), (row + 1) * rays_per_patch
+    )  # a run ends at the next or at its row's end
     counts = ends - flat
     cols = ordered.reshape(-1)[flat]
     values = (counts / uncovered[row]).astype(np.float32)
     links_per_row = np.bincount(row, minlength=hi - lo)
     coefficient = coefficient.numpy()
     met = np.flatnonzero(coefficient > 0)
-    return RangeRays(links_per_row, cols, values, escaped, blocked, covered / rays_per_patch,
-                     lo + met // rays_per_patch, hits.reshape(-1)[met], coefficient[met], geometry.numpy()[met])
+    return RangeRays(
+        links_per_row,
+        cols,
+        values,
+        escaped,
+        blocked,
+        covered / rays_per_patch,
+        lo + met // rays_per_patch,
+        hits.reshape(-1)[met],
+        coefficient[met],
+        geometry.numpy()[met],
+    )
 
 
 def _assemble(parts, n, rays_per_patch) -> FormFactors:
@@ -207,16 +222,29 @@ def _assemble(parts, n, rays_per_patch) -> FormFactors:
     concatenation at the end would hold them twice, and touch a second copy).
     """
     indices, values = np.empty(n * rays_per_patch, dtype=np.int32), np.empty(n * rays_per_patch, dtype=np.float32)
-    per_row = {field: [] for field in ("links_per_row", "escaped", "blocked", "covered", "emitter_row", "emitter_patch",
-                                       "emitter_coefficient", "emitter_geometry")}
+    per_row = {
+        field: []
+        for field in (
+            "links_per_row",
+            "escaped",
+            "blocked",
+            "covered",
+            "emitter_row",
+            "emitter_patch",
+            "emitter_coefficient",
+            "emitter_geometry",
+        )
+    }
     nnz = 0
     for part in parts:
         links = len(part.columns)
-        indices[nnz:nnz + links], values[nnz:nnz + links] = part.columns, part.values
+        indices[nnz : nnz + links], values[nnz : nnz + links] = part.columns, part.values
         nnz += links
         for field, rows in per_row.items():
             rows.append(getattr(part, field))
-    join = lambda field, dtype: np.concatenate(per_row[field]).astype(dtype, copy=False) if per_row[field] else np.zeros(0, dtype)  # noqa: E731
+    join = lambda field, dtype: (
+        np.concatenate(per_row[field]).astype(dtype, copy=False) if per_row[field] else np.zeros(0, dtype)
+    )  # noqa: E731
     ff = FormFactors(
         indptr=np.concatenate([[0], np.cumsum(join("links_per_row", np.int64))]).astype(np.int64),
         indices=indices[:nnz],
@@ -226,8 +254,11 @@ def _assemble(parts, n, rays_per_patch) -> FormFactors:
         rays_per_patch=rays_per_patch,
         rays_cast=n * rays_per_patch,
         covered=join("covered", np.float32),
-        emitter_hits=EmitterHits(join("emitter_row", np.int64), join("emitter_patch", np.int32),
-                                 join("emitter_coefficient", np.float32),
-                                 join("emitter_geometry", np.float32).reshape(-1, 2)),
+        emitter_hits=EmitterHits(
+            join("emitter_row", np.int64),
+            join("emitter_patch", np.int32),
+            join("emitter_coefficient", np.float32),
+            join("emitter_geometry", np.float32).reshape(-1, 2),
+        ),
     )
     return ff

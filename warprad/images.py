@@ -150,12 +150,16 @@ def _level_within_budget(image, max_megapixels: float, notes):
     while image.seek_subimage(0, level):
         spec = image.spec()
         if spec.width * spec.height <= budget:
-            notes.append(f"{full.width} x {full.height} exceeds the {max_megapixels:g}-megapixel texture budget; "
-                         f"read its MIP level {level} ({spec.width} x {spec.height}) instead")
+            notes.append(
+                f"{full.width} x {full.height} exceeds the {max_megapixels:g}-megapixel texture budget; "
+                f"read its MIP level {level} ({spec.width} x {spec.height}) instead"
+            )
             return level, spec
         level += 1
-    raise _ImageProblem(f"{full.width} x {full.height} ({full.width * full.height / 1e6:.3g} megapixels) exceeds the "
-                        f"{max_megapixels:g}-megapixel texture budget (raise it with --max-texture-megapixels)")
+    raise _ImageProblem(
+        f"{full.width} x {full.height} ({full.width * full.height / 1e6:.3g} megapixels) exceeds the "
+        f"{max_megapixels:g}-megapixel texture budget (raise it with --max-texture-megapixels)"
+    )
 
 
 def _source_space(color_space: str, spec, channels: int) -> str:

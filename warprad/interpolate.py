@@ -29,8 +29,13 @@ def vertex_radiosity(corners, vertices, patch_values, stencil=None) -> np.ndarra
     ``vertex_stencil`` when the caller keeps it (it is geometry alone)."""
     flat, counts, b, e, t = stencil if stencil is not None else vertex_stencil(corners, vertices)
     owner = np.repeat(np.arange(corners.shape[0]), corners.shape[1])
-    mean = np.stack([np.bincount(flat, weights=patch_values[owner, c], minlength=len(vertices))
-                     for c in range(patch_values.shape[1])], axis=1)
+    mean = np.stack(
+        [
+            np.bincount(flat, weights=patch_values[owner, c], minlength=len(vertices))
+            for c in range(patch_values.shape[1])
+        ],
+        axis=1,
+    )
     mean /= np.maximum(counts, 1)[:, None]
     values = mean.copy()
     values[b] = mean[b] + t[:, None] * (mean[b] - mean[e])
@@ -54,7 +59,9 @@ def vertex_stencil(corners, vertices):
     boundary[unique_edges[uses == 1].reshape(-1)] = True
     b, e = _nearest_interior_neighbour(corners, boundary, vertices)
     toward = centroid[b] - vertices[e]
-    t = np.einsum("ij,ij->i", vertices[b] - centroid[b], toward) / np.maximum(np.einsum("ij,ij->i", toward, toward), 1e-300)
+    t = np.einsum("ij,ij->i", vertices[b] - centroid[b], toward) / np.maximum(
+        np.einsum("ij,ij->i", toward, toward), 1e-300
+    )
     return flat, counts, b, e, np.clip(t, 0.0, 2.0)
 
 

@@ -41,8 +41,9 @@ def variance_of_mean(mean, mean_square, samples):
     return np.maximum(mean_square - mean**2, 0.0) / (n - 1.0)
 
 
-def patch_noise(ff: FormFactors, radiosity, rho, dome_radiance=None, incident_variance=None, device="cpu",
-                moments=None) -> np.ndarray:
+def patch_noise(
+    ff: FormFactors, radiosity, rho, dome_radiance=None, incident_variance=None, device="cpu", moments=None
+) -> np.ndarray:
     """(n, channels) standard error of each patch's B from its own samples (radiance).
 
     ``radiosity``, ``rho``: the solve's (n, channels), 1 or 3 channels;
@@ -56,7 +57,10 @@ def patch_noise(ff: FormFactors, radiosity, rho, dome_radiance=None, incident_va
         moments = form_factor_product(ff, b, device), form_factor_product(ff, b * b, device)
     first, second = moments
     if dome_radiance is not None:
-        escaped, sky = ff.escaped.astype(np.float64)[:, None], np.asarray(dome_radiance, dtype=np.float64)[None, :channels]
+        escaped, sky = (
+            ff.escaped.astype(np.float64)[:, None],
+            np.asarray(dome_radiance, dtype=np.float64)[None, :channels],
+        )
         first, second = first + escaped * sky, second + escaped * sky**2
     covered = ff.covered.astype(np.float64) if ff.covered is not None else np.zeros(ff.count)
     variance = variance_of_mean(first, second, (ff.rays_per_patch * (1.0 - covered))[:, None])
@@ -76,7 +80,10 @@ def face_noise(face, area, covered, sigma, face_count: int) -> np.ndarray:
     buried = np.zeros(len(area)) if covered is None else np.asarray(covered, dtype=np.float64)
     weight = np.asarray(area, dtype=np.float64) * (1.0 - buried)
     total = np.bincount(face, weights=area, minlength=face_count)
-    spread = np.stack([np.bincount(face, weights=(weight * sigma[:, c]) ** 2, minlength=face_count) for c in range(sigma.shape[1])], axis=1)
+    spread = np.stack(
+        [np.bincount(face, weights=(weight * sigma[:, c]) ** 2, minlength=face_count) for c in range(sigma.shape[1])],
+        axis=1,
+    )
     return np.sqrt(spread) / np.maximum(total, 1e-300)[:, None]
 
 

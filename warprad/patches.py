@@ -58,8 +58,14 @@ class Patches:
 def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0, face_refinement=None) -> Patches:
     """``face_refinement``: optional (F,) integer factor on each face's subdivision count."""
     tri_pos = scene.points[scene.triangles]  # (T, 3, 3)
-    refinement = np.ones(scene.face_count, dtype=np.int64) if face_refinement is None else np.asarray(face_refinement, dtype=np.int64)
-    k_per_tri = _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size) * refinement[scene.triangle_face]
+    refinement = (
+        np.ones(scene.face_count, dtype=np.int64)
+        if face_refinement is None
+        else np.asarray(face_refinement, dtype=np.int64)
+    )
+    k_per_tri = (
+        _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size) * refinement[scene.triangle_face]
+    )
     grid_patches = np.bincount(scene.triangle_face, weights=k_per_tri**2, minlength=scene.face_count)
     remeshed, lattice_pieces = lattice_remesh(scene, patch_size / refinement, grid_patches)
     gridded = ~remeshed[scene.triangle_face]
@@ -71,14 +77,18 @@ def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0
     corners = np.concatenate([p.corners + offset for p, offset in zip(pieces, offsets)])
     join = lambda field: np.concatenate([getattr(p, field) for p in pieces])  # noqa: E731
     patch_tri, bary = join("patch_triangle"), join("bary")
-    vertices, remap, vertex_source = _weld(points, group[join("point_triangle")], join("source_point"), scene.diagonal())
+    vertices, remap, vertex_source = _weld(
+        points, group[join("point_triangle")], join("source_point"), scene.diagonal()
+    )
     corners = remap[corners]
     pos = vertices[corners]
     cross = np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
     length = np.linalg.norm(cross, axis=1)
     normal = np.divide(cross, length[:, None], out=np.zeros_like(cross), where=length[:, None] > 0)
     seed_key = _seed_keys(scene, patch_tri, join("sub_index"))
-    patches = Patches(vertices, corners, scene.triangle_face[patch_tri], 0.5 * length, normal, vertex_source, patch_size, seed_key)
+    patches = Patches(
+        vertices, corners, scene.triangle_face[patch_tri], 0.5 * length, normal, vertex_source, patch_size, seed_key
+    )
     patches.twin = np.full(patches.count, -1, dtype=np.int64)
     patches.triangle, patches.bary = patch_tri, bary
     _set_ray_surface(patches, tri_pos, grid_groups)
@@ -182,15 +192,24 @@ def _subdivide(tri_pos, tri_points, k, triangles) -> PatchPiece:
     src = np.full((m, g), -1, dtype=np.int64)
     for grid_index, corner in ((0, 0), (g - 1, 1), (k, 2)):
         src[:, grid_index] = tri_points[:, corner]
-    return PatchPiece(pts.reshape(-1, 3), corners.reshape(-1, 3), src.reshape(-1), np.repeat(triangles, g), np.repeat(triangles, len(sub)),
-                      np.tile(np.arange(len(sub)), m), np.tile(weights[sub], (m, 1, 1)))
+    return PatchPiece(
+        pts.reshape(-1, 3),
+        corners.reshape(-1, 3),
+        src.reshape(-1),
+        np.repeat(triangles, g),
+        np.repeat(triangles, len(sub)),
+        np.tile(np.arange(len(sub)), m),
+        np.tile(weights[sub], (m, 1, 1)),
+    )
 
 
 def _smoothing_groups(scene: Scene, crease_rad: float) -> np.ndarray:
     group = np.zeros(len(scene.triangles), dtype=np.int64)
     next_label = 0
     for mesh in scene.meshes:
-        sel = np.flatnonzero((scene.triangle_face >= mesh.first_face) & (scene.triangle_face < mesh.first_face + mesh.face_count))
+        sel = np.flatnonzero(
+            (scene.triangle_face >= mesh.first_face) & (scene.triangle_face < mesh.first_face + mesh.face_count)
+        )
         if sel.size == 0:
             continue
         tm = trimesh.Trimesh(scene.points, scene.triangles[sel], process=False, validate=False)

@@ -55,8 +55,14 @@ def load_kernels(device, analytic: bool = False):
     wp.force_load(device=device, modules=[wp.get_module(m.__name__) for m in modules], max_workers=os.cpu_count() or 1)
 
 
-def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, cache=None,
-         cache_max_gb: float | None = None, **overrides) -> BakeResult:
+def bake(
+    stage_or_path,
+    settings: BakeSettings | None = None,
+    progress=None,
+    cache=None,
+    cache_max_gb: float | None = None,
+    **overrides,
+) -> BakeResult:
     """Bake radiosity for a USD stage (a ``Usd.Stage`` or a file path).
 
     ``settings`` (or keyword overrides of :class:`BakeSettings` fields) sets the
@@ -78,7 +84,6 @@ def bake(stage_or_path, settings: BakeSettings | None = None, progress=None, cac
             budget,
             clustered=settings.cluster_cone_deg is not None and settings.form_factors != "analytic",
         )
-
 
     with timer.stage("read_usd"):
         scene = read_scene(stage_or_path, settings.time, settings.strict, memory_check, settings.max_texture_megapixels)
@@ -214,14 +219,25 @@ def _pilot_refinement(scene, settings, device, patch_size):
     default), well above its noise, so it also stops at a 1e-3 residual, and
     it ends with its solve: no noise estimate, interpolation or summary.
     """
-    pilot_rays = max(settings.rays_per_patch // 8, min(settings.rays_per_patch, 32))  # fewer are too noisy to judge steps
-    pilot_settings = replace(settings, rays_per_patch=pilot_rays, tolerance=max(settings.tolerance, 1e-3), form_factors="rays",
-                             link_threshold=None)
+    pilot_rays = max(
+        settings.rays_per_patch // 8, min(settings.rays_per_patch, 32)
+    )  # fewer are too noisy to judge steps
+    pilot_settings = replace(
+        settings,
+        rays_per_patch=pilot_rays,
+        tolerance=max(settings.tolerance, 1e-3),
+        form_factors="rays",
+        link_threshold=None,
+    )
     pilot = _solve(scene, pilot_settings, device, patch_size, None, _Timer(), None)
     level = 1.0 / display_scale(pilot.patch_radiosity, pilot.patch_emission, pilot.patches.area)
     if pilot.patches.clusters is None:
         refine = faces_to_refine(
-            pilot.patches, pilot.patch_radiosity, pilot.patch_emission, level, settings.refine_threshold,
+            pilot.patches,
+            pilot.patch_radiosity,
+            pilot.patch_emission,
+            level,
+            settings.refine_threshold,
             scene.face_count,
         )
     else:
@@ -269,7 +285,9 @@ def _trace(scene, settings, device, patch_size, refinement, timer, progress):
         ray_scene = RayScene(patches, device)
     with timer.stage("form_factors"):
         report = (lambda f: progress("form factors", f)) if progress else None
-        plan = direct.plan_emitter_sampling(scene, patches, patch_emission, _light_samples(settings), settings.rays_per_patch, device)
+        plan = direct.plan_emitter_sampling(
+            scene, patches, patch_emission, _light_samples(settings), settings.rays_per_patch, device
+        )
         ff = compute_form_factors(ray_scene, patches, settings, plan.kernel_view if plan else None, report)
         if settings.form_factors == "analytic":
             from .viewfactors import analytic_rows  # compiled only when asked for
@@ -286,8 +304,9 @@ def _trace(scene, settings, device, patch_size, refinement, timer, progress):
     return transport, ray_scene, patch_rho, patch_emission
 
 
-def shade_solve(scene, settings, transport: Transport, ray_scene, patch_rho, patch_emission, timer,
-                relit_solve=None) -> _Solved:
+def shade_solve(
+    scene, settings, transport: Transport, ray_scene, patch_rho, patch_emission, timer, relit_solve=None
+) -> _Solved:
     """What the rays found lit and coloured, up to the solve: light from outside and from small emitters
     (linear in their colour and intensity), then the solve. A full bake and a cache hit both run this.
 
@@ -296,28 +315,59 @@ def shade_solve(scene, settings, transport: Transport, ray_scene, patch_rho, pat
     """
     patches, ff, plan = transport.patches, transport.form_factors, transport.plan
     with timer.stage("external_light"):
-        external, sun_variance = sky.incident_from_exposures(scene, patches.count, ff.escaped, transport.sun_exposures,
-                                                             settings.sun_rays_per_patch, transport.dome_light)
+        external, sun_variance = sky.incident_from_exposures(
+            scene, patches.count, ff.escaped, transport.sun_exposures, settings.sun_rays_per_patch, transport.dome_light
+        )
     with timer.stage("direct_light"):
         sources = _solver_sources(plan, transport.direct, ff, patch_emission, external, sun_variance)
         solved_emission, incident, incident_variance, small = sources
     with timer.stage("solve"):
         rho, emission, channels = _patch_channels(patch_rho, solved_emission, incident)
         relit = relit_solve(rho, emission) if relit_solve is not None else None
-        solution, moments, absorption = relit if relit is not None else (
-            solve_radiosity(ff, rho, emission, settings, visible_area(patches, ff), scene.source_path), None, None)
+        solution, moments, absorption = (
+            relit
+            if relit is not None
+            else (
+                solve_radiosity(ff, rho, emission, settings, visible_area(patches, ff), scene.source_path),
+                None,
+                None,
+            )
+        )
         patch_b = np.broadcast_to(solution.radiosity, (patches.count, 3)).copy()
         if small is not None:
             patch_b += np.where(small[:, None], patch_emission, 0.0)
-    return _Solved(scene, settings, patches, ray_scene, ff, solution, patch_rho, patch_emission, patch_b, rho, channels,
-                   external, incident_variance, transport, moments, absorption)
+    return _Solved(
+        scene,
+        settings,
+        patches,
+        ray_scene,
+        ff,
+        solution,
+        patch_rho,
+        patch_emission,
+        patch_b,
+        rho,
+        channels,
+        external,
+        incident_variance,
+        transport,
+        moments,
+        absorption,
+    )
 
 
 def _finish(s: _Solved, timer) -> BakeResult:
     """Sampling noise -> interpolation -> the result and its summary."""
     with timer.stage("noise"):
-        sigma = noise.patch_noise(s.form_factors, s.solution.radiosity, s.solver_rho, s.scene.dome_radiance, s.incident_variance,
-                                  s.ray_scene.device, s.moments)
+        sigma = noise.patch_noise(
+            s.form_factors,
+            s.solution.radiosity,
+            s.solver_rho,
+            s.scene.dome_radiance,
+            s.incident_variance,
+            s.ray_scene.device,
+            s.moments,
+        )
         sigma = np.broadcast_to(sigma, (s.patches.count, 3)).copy()
         plain = clusters.plain_patches(s.patches)
         face_sigma = noise.face_noise(
@@ -335,12 +385,27 @@ def _finish(s: _Solved, timer) -> BakeResult:
     with timer.stage("interpolate"):
         if s.transport.vertex_stencil is None and s.patches.clusters is None:
             s.transport.vertex_stencil = vertex_stencil(s.patches.corners, s.patches.vertices)
-        faces, vertices, points = _smooth_values(s.scene, s.patches, s.form_factors, s.patch_radiosity,
-                                                 s.patch_emission, s.transport.vertex_stencil)
+        faces, vertices, points = _smooth_values(
+            s.scene, s.patches, s.form_factors, s.patch_radiosity, s.patch_emission, s.transport.vertex_stencil
+        )
     result = BakeResult(
-        s.scene, s.patches, s.form_factors, s.solution, s.settings, s.patch_radiosity, faces, vertices, points,
-        display_scale(s.patch_radiosity, s.patch_emission, s.patches.area), s.ray_scene, external_incident=s.external_incident,
-        patch_rho=s.patch_rho, patch_emission=s.patch_emission, patch_noise=sigma, face_noise=face_sigma, timings_s=timer.timings_s,
+        s.scene,
+        s.patches,
+        s.form_factors,
+        s.solution,
+        s.settings,
+        s.patch_radiosity,
+        faces,
+        vertices,
+        points,
+        display_scale(s.patch_radiosity, s.patch_emission, s.patches.area),
+        s.ray_scene,
+        external_incident=s.external_incident,
+        patch_rho=s.patch_rho,
+        patch_emission=s.patch_emission,
+        patch_noise=sigma,
+        face_noise=face_sigma,
+        timings_s=timer.timings_s,
     )
     result.summary = summarize(result, s.channels, s.absorption)
     return result
@@ -396,7 +461,9 @@ def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None):
     covered = ff.covered[:, None]
     if patches.clusters is not None:
         return _clustered_smooth_values(scene, patches, (1 - covered) * patch_b + covered * patch_emission, patch_b)
-    faces = face_values(patches.face, patches.area, (1 - covered) * patch_b + covered * patch_emission, scene.face_count)
+    faces = face_values(
+        patches.face, patches.area, (1 - covered) * patch_b + covered * patch_emission, scene.face_count
+    )
     vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b, stencil)
     return faces, vertices, source_point_values(patches.vertex_source_point, vertices, len(scene.points))
 
@@ -428,8 +495,6 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b):
     on_point = patches.vertex_source_point >= 0
     vertices[~used & on_point] = points[patches.vertex_source_point[~used & on_point]]
     return faces, vertices, points
-
-
 
 
 def _patch_channels(rho, emission, external=None):

@@ -99,7 +99,14 @@ def auto_camera(lo, hi, up_axis="Y") -> Camera:
     half_fov = math.radians(20.0)
     forward = -view
     right = _unit(np.cross(forward, up))
-    return Camera(centre + view * radius / math.sin(half_fov), forward, np.cross(right, forward), right, math.tan(half_fov), math.tan(half_fov))
+    return Camera(
+        centre + view * radius / math.sin(half_fov),
+        forward,
+        np.cross(right, forward),
+        right,
+        math.tan(half_fov),
+        math.tan(half_fov),
+    )
 
 
 def _unit(v):
@@ -125,9 +132,16 @@ def render_preview(result, resolution=512) -> np.ndarray:
         render_radiosity,
         dim=(height, width),
         inputs=[
-            rs.geometry, *values, wp.vec3(*(camera.position - rs.centre)), wp.vec3(*camera.forward),
-            wp.vec3(*camera.right), wp.vec3(*camera.up), camera.tan_half_width, camera.tan_half_height,
-            distance_to_scene + 2.0 * rs.diagonal, rs.ray_offset,
+            rs.geometry,
+            *values,
+            wp.vec3(*(camera.position - rs.centre)),
+            wp.vec3(*camera.forward),
+            wp.vec3(*camera.right),
+            wp.vec3(*camera.up),
+            camera.tan_half_width,
+            camera.tan_half_height,
+            distance_to_scene + 2.0 * rs.diagonal,
+            rs.ray_offset,
         ],
         outputs=[image],
         device=dev,
@@ -136,7 +150,8 @@ def render_preview(result, resolution=512) -> np.ndarray:
 
 
 def _member_corner_values(result):
-    """Per ray triangle of a cluster: the point values at its corners, (3, m, 3) float32 (one dummy without clusters)."""
+    """Per ray triangle of a cluster: the point values at its corners, (3, m, 3) float32 (one dummy without
+    clusters)."""
     c = result.patches.clusters
     if c is None:
         return np.zeros((3, 1, 3), np.float32)

@@ -39,7 +39,9 @@ KRONECKER_STEPS = tuple(int((1.0 / _PHI4 ** (d + 1)) % 1.0 * 2**32) for d in ran
 STEP_1, STEP_2, STEP_3, STEP_4 = (wp.constant(wp.uint32(step)) for step in KRONECKER_STEPS)
 # Multipliers of the hash-based Owen scrambling (Burley 2020) and of the index permutation (Kensler 2013).
 OWEN_1, OWEN_2, OWEN_3 = (wp.constant(wp.uint32(m)) for m in (0x3D20ADEA, 0x05526C56, 0x53A22864))
-SHUFFLE_1, SHUFFLE_2, SHUFFLE_3, SHUFFLE_4 = (wp.constant(wp.uint32(m)) for m in (0xE170893D, 0x0929EB3F, 0x6935FA69, 0x74DCB303))
+SHUFFLE_1, SHUFFLE_2, SHUFFLE_3, SHUFFLE_4 = (
+    wp.constant(wp.uint32(m)) for m in (0xE170893D, 0x0929EB3F, 0x6935FA69, 0x74DCB303)
+)
 TO_UNIT = wp.constant(1.0 / 16777216.0)  # 24 bits: the float32 mantissa
 
 
@@ -71,14 +73,19 @@ def patch_sample(sampler: int, seed: int, key: int, index: int, count: int) -> w
 
 
 @wp.func
-def rotated_sample(sampler: int, r1: wp.uint32, r2: wp.uint32, r3: wp.uint32, r4: wp.uint32, stream: int, index: int, count: int) -> wp.vec4:
-    """``patch_sample`` with the patch's scrambling seeds (sequence_rotation) drawn once, for kernels that loop over samples."""
+def rotated_sample(
+    sampler: int, r1: wp.uint32, r2: wp.uint32, r3: wp.uint32, r4: wp.uint32, stream: int, index: int, count: int
+) -> wp.vec4:
+    """``patch_sample`` with the patch's scrambling seeds (sequence_rotation) drawn once, for kernels that loop
+    over samples."""
     if sampler == SAMPLER_RANDOM:
         state = wp.rand_init(stream, index)
         return wp.vec4(wp.randf(state), wp.randf(state), wp.randf(state), wp.randf(state))
     i = wp.uint32(index)
     if sampler == SAMPLER_KRONECKER:
-        return wp.vec4(kronecker(r1, STEP_1, i), kronecker(r2, STEP_2, i), kronecker(r3, STEP_3, i), kronecker(r4, STEP_4, i))
+        return wp.vec4(
+            kronecker(r1, STEP_1, i), kronecker(r2, STEP_2, i), kronecker(r3, STEP_3, i), kronecker(r4, STEP_4, i)
+        )
     origin = sobol_pair(shuffled_index(i, wp.uint32(count), r1), r2, r3)
     direction = sobol_pair(i, r4, r1 ^ r3)
     return wp.vec4(origin[0], origin[1], direction[0], direction[1])

@@ -92,4 +92,3 @@ class Scene:
     def diagonal(self) -> float:
         lo, hi = self.bounds()
         return float(np.linalg.norm(hi - lo))
-

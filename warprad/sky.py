@@ -110,7 +110,9 @@ def incident_from_exposures(scene, count: int, escaped, exposures, sun_rays_per_
     for sun, (exposure, square) in zip(scene.distant_lights, exposures):
         incident += exposure[:, None] * sun.irradiance[None, :] / np.pi
         # the mean of sun_rays_per_patch independent rays' cos x visibility
-        variance += variance_of_mean(exposure, square, sun_rays_per_patch)[:, None] * (sun.irradiance[None, :] / np.pi) ** 2
+        variance += (
+            variance_of_mean(exposure, square, sun_rays_per_patch)[:, None] * (sun.irradiance[None, :] / np.pi) ** 2
+        )
     return incident, variance
 
 
@@ -121,9 +123,19 @@ def _sun_exposure(ray_scene: RayScene, sun, rays_per_patch: int, seed: int, samp
 
     def expose(lo, hi):
         exposure, square = wp.zeros(hi - lo, dtype=float, device=dev), wp.zeros(hi - lo, dtype=float, device=dev)
-        inputs = [ray_scene.geometry, seed, SAMPLERS.index(sampler), rays_per_patch, wp.vec3(*sun.to_light), sun.cos_half_angle, lo]
+        inputs = [
+            ray_scene.geometry,
+            seed,
+            SAMPLERS.index(sampler),
+            rays_per_patch,
+            wp.vec3(*sun.to_light),
+            sun.cos_half_angle,
+            lo,
+        ]
         wp.launch(sun_exposure, dim=hi - lo, inputs=inputs, outputs=[exposure, square], device=dev)
         return exposure.numpy(), square.numpy()
 
     rows = max(1, RAYS_PER_LAUNCH // max(1, rays_per_patch))
-    return tuple(part.astype(np.float64) for part in concatenated_row_ranges(dev, __name__, ray_scene.count, rows, expose))
+    return tuple(
+        part.astype(np.float64) for part in concatenated_row_ranges(dev, __name__, ray_scene.count, rows, expose)
+    )

@@ -39,7 +39,6 @@ from .warp_setup import FORWARD_ONLY, init_warp
 wp.set_module_options(FORWARD_ONLY)
 
 
-
 @dataclass
 class SolveResult:
     radiosity: np.ndarray  # (n, channels) float64 radiance
@@ -51,7 +50,9 @@ class SolveResult:
 
 
 @wp.func
-def solved(rho: wp.array2d(dtype=Any), emission: wp.array2d(dtype=Any), i: int, c: int, gathered: Any, self_factor: Any):
+def solved(
+    rho: wp.array2d(dtype=Any), emission: wp.array2d(dtype=Any), i: int, c: int, gathered: Any, self_factor: Any
+):
     """Row i solved for B_i with the other B_j held: (E_i + rho_i sum_j F_ij B_j) / (1 - rho_i F_ii)."""
     return (emission[i, c] + rho[i, c] * gathered) / (type(gathered)(1.0) - rho[i, c] * self_factor)
 
@@ -114,7 +115,10 @@ def _declare_overloads(scalar):
     matrix = wp.array2d(dtype=scalar)
     wp.overload(gauss_seidel_sweep, {"rho": matrix, "emission": matrix, "omega": scalar, "radiosity": matrix})
     wp.overload(jacobi_sweep, {"rho": matrix, "emission": matrix, "radiosity": matrix, "updated": matrix})
-    wp.overload(radiosity_residual, {"rho": matrix, "emission": matrix, "radiosity": matrix, "first_row": int, "residual": matrix})
+    wp.overload(
+        radiosity_residual,
+        {"rho": matrix, "emission": matrix, "radiosity": matrix, "first_row": int, "residual": matrix},
+    )
     wp.overload(add_per_channel, {"correction": wp.array(dtype=scalar), "radiosity": matrix})
 
 
@@ -149,10 +153,18 @@ class _System:
 
     def correct(self, residual, radiosity):
         shift = (self.weights @ residual) / np.maximum(self.coarse_diagonal, 1e-300)
-        wp.launch(add_per_channel, dim=self.shape, inputs=[wp.array(shift.astype(self.np_type), device=self.device)], outputs=[radiosity], device=self.device)
+        wp.launch(
+            add_per_channel,
+            dim=self.shape,
+            inputs=[wp.array(shift.astype(self.np_type), device=self.device)],
+            outputs=[radiosity],
+            device=self.device,
+        )
 
 
-def solve_radiosity(ff: FormFactors, rho, emission, settings: BakeSettings | None = None, area=None, source=None) -> SolveResult:
+def solve_radiosity(
+    ff: FormFactors, rho, emission, settings: BakeSettings | None = None, area=None, source=None
+) -> SolveResult:
     """Iterate until max|residual| <= tolerance * max|E|; raise if that never happens.
 
     ``settings`` gives the method (``solver``, ``sor_omega``, ``coarse_correction``,
@@ -161,11 +173,18 @@ def solve_radiosity(ff: FormFactors, rho, emission, settings: BakeSettings | Non
     ``source`` names the stage in errors.
     """
     settings = settings or BakeSettings()
-    method, omega, tolerance, max_iterations = settings.solver, settings.sor_omega, settings.tolerance, settings.max_iterations
+    method, omega, tolerance, max_iterations = (
+        settings.solver,
+        settings.sor_omega,
+        settings.tolerance,
+        settings.max_iterations,
+    )
     rho = np.ascontiguousarray(rho, dtype=np.float64)
     emission = np.ascontiguousarray(emission, dtype=np.float64)
     if emission.ndim != 2 or emission.shape[1] not in (1, 3):
-        raise WarpradError(source, f"radiosity needs 1 (grey) or 3 (RGB) channels per patch, not shape {emission.shape}")
+        raise WarpradError(
+            source, f"radiosity needs 1 (grey) or 3 (RGB) channels per patch, not shape {emission.shape}"
+        )
     row_sums = ff.row_sums()
     contraction = float(np.max(rho.max(axis=1) * row_sums, initial=0.0))
     scale = float(np.abs(emission).max(initial=0.0))
@@ -201,10 +220,22 @@ def _sweeps(system, emission, method, omega, coarse_correction, sweeps):
     relax = system.wp_type(omega if method == "sor" else 1.0)
     for sweep in range(1, sweeps + 1):
         if method == "jacobi":
-            wp.launch(jacobi_sweep, dim=system.shape[0], inputs=[system.csr, system.rho, system.emission, b], outputs=[spare], device=system.device)
+            wp.launch(
+                jacobi_sweep,
+                dim=system.shape[0],
+                inputs=[system.csr, system.rho, system.emission, b],
+                outputs=[spare],
+                device=system.device,
+            )
             b, spare = spare, b
         else:
-            wp.launch(gauss_seidel_sweep, dim=1, inputs=[system.csr, system.rho, system.emission, relax], outputs=[b], device=system.device)
+            wp.launch(
+                gauss_seidel_sweep,
+                dim=1,
+                inputs=[system.csr, system.rho, system.emission, relax],
+                outputs=[b],
+                device=system.device,
+            )
         residual = system.residual(b, r_wp)
         yield sweep, b, residual
         if coarse_correction:
@@ -259,4 +290,6 @@ def solve_progressive(ff: FormFactors, rho, emission, area, tolerance=1e-5, max_
         power[i] = 0.0
         shots += 1
     relative = float(power.max(initial=0.0)) / emitted if emitted > 0 else 0.0
-    return SolveResult(b, shots, relative, float("nan"), float(np.max(rho.max(axis=1) * ff.row_sums(), initial=0.0)), "progressive")
+    return SolveResult(
+        b, shots, relative, float("nan"), float(np.max(rho.max(axis=1) * ff.row_sums(), initial=0.0)), "progressive"
+    )

@@ -94,8 +94,13 @@ def composition_problems(stage: Usd.Stage) -> list[str]:
     return list(dict.fromkeys(problems))
 
 
-def read_scene(stage_or_path, time: float | None = None, strict: bool = False, memory_check=None,
-               max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> Scene:
+def read_scene(
+    stage_or_path,
+    time: float | None = None,
+    strict: bool = False,
+    memory_check=None,
+    max_texture_megapixels: float = DEFAULT_MAX_MEGAPIXELS,
+) -> Scene:
     """The stage's meshes and lights as a Scene; texture images above ``max_texture_megapixels`` are not read
     (warprad.images).
 
@@ -137,8 +142,9 @@ def read_scene(stage_or_path, time: float | None = None, strict: bool = False, m
     if not any(m.output != "light" for m in reader.meshes):
         raise WarpradError(source, "the stage has no visible meshes to bake")
     if reader.baked_triangles == 0:
-        raise WarpradError(source, "the stage's meshes have no polygon of three or more vertices that is not a hole: "
-                                   "nothing to bake")
+        raise WarpradError(
+            source, "the stage's meshes have no polygon of three or more vertices that is not a hole: nothing to bake"
+        )
     baked = [m.source_prim or m.prim_path for m in reader.meshes if m.output != "light"]
     reader.warnings.extend(usd_lights.light_link_warnings(reader.lights, baked))
     scene = reader.finish()
@@ -242,24 +248,57 @@ class _MeshReader:
             self.fail(path, f"faceVertexIndices out of range (mesh has {len(points)} points)")
         if world is None:
             world = np.array(self.xform_cache.GetLocalToWorldTransform(mesh.GetPrim()), dtype=np.float64)
-        rho, emission, textures = read_face_materials(mesh, counts, indices, self.time_code, self.warnings,
-                                                      self.max_texture_megapixels, self.materials)
+        rho, emission, textures = read_face_materials(
+            mesh, counts, indices, self.time_code, self.warnings, self.max_texture_megapixels, self.materials
+        )
         try:
             rho = _clamp_rho(rho, path, self.warnings)
         except WarpradError as exc:
             raise WarpradError(self.source, exc.message) from None
         left_handed = mesh.GetOrientationAttr().Get(self.time_code) == UsdGeom.Tokens.leftHanded
         info = SourceMesh(
-            label or str(path), self.face_total, len(counts), self.point_total, len(points),
-            UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("displayColor").IsIndexed(), output, tuple(instance_roots),
+            label or str(path),
+            self.face_total,
+            len(counts),
+            self.point_total,
+            len(points),
+            UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar("displayColor").IsIndexed(),
+            output,
+            tuple(instance_roots),
         )
         info.authored_coordinate_max = float(np.abs(points).max()) if points.size else 0.0
         if output == "instance":
             info.face_vertex_counts, info.face_vertex_indices, info.source_prim = counts, indices, str(path)
-        self._append(info, points, world, counts, indices, left_handed, _hole_mask(mesh, counts, self.time_code),
-                     rho, self._check_emission(emission, path), bool(mesh.GetDoubleSidedAttr().Get(self.time_code)), mesh, textures)
+        self._append(
+            info,
+            points,
+            world,
+            counts,
+            indices,
+            left_handed,
+            _hole_mask(mesh, counts, self.time_code),
+            rho,
+            self._check_emission(emission, path),
+            bool(mesh.GetDoubleSidedAttr().Get(self.time_code)),
+            mesh,
+            textures,
+        )
 
-    def _append(self, info, points, world, counts, indices, left_handed, holes, rho, emission, double_sided, mesh=None, textures=()):
+    def _append(
+        self,
+        info,
+        points,
+        world,
+        counts,
+        indices,
+        left_handed,
+        holes,
+        rho,
+        emission,
+        double_sided,
+        mesh=None,
+        textures=(),
+    ):
         points_world = points @ world[:3, :3] + world[3, :3]
         flip = left_handed != (np.linalg.det(world[:3, :3]) < 0)
         tris, tri_face, tri_fv = triangulate(points, counts, indices, flip, holes)
@@ -295,10 +334,14 @@ class _MeshReader:
         base = str(instancer.GetPath())
         for instance, transform in zip(ids, transforms):
             proto = stage.GetPrimAtPath(prototypes[int(proto_indices[instance])])
-            proto_world_inv = np.linalg.inv(np.array(self.xform_cache.GetLocalToWorldTransform(proto), dtype=np.float64))
+            proto_world_inv = np.linalg.inv(
+                np.array(self.xform_cache.GetLocalToWorldTransform(proto), dtype=np.float64)
+            )
             for prim in Usd.PrimRange(proto, Usd.TraverseInstanceProxies()):
                 if prim.IsA(UsdGeom.Mesh) and _is_baked(prim, self.time_code):
-                    local = np.array(self.xform_cache.GetLocalToWorldTransform(prim), dtype=np.float64) @ proto_world_inv
+                    local = (
+                        np.array(self.xform_cache.GetLocalToWorldTransform(prim), dtype=np.float64) @ proto_world_inv
+                    )
                     world = local @ np.array(transform, dtype=np.float64) @ instancer_world
                     relative = str(prim.GetPath().MakeRelativePath(proto.GetPath().GetParentPath()))
                     self.add(UsdGeom.Mesh(prim), world, f"{base}/instance_{instance}/{relative}", "instance")
@@ -319,8 +362,9 @@ class _MeshReader:
             self.fail(path, str(exc))
         radiance = self._check_radiance(usd_lights.light_radiance(prim, self.time_code), path)
         if domes.is_dome(prim):
-            textured = domes.read_textured_dome(prim, world, self.up_axis, radiance, self.time_code, self.warnings,
-                                                self.max_texture_megapixels)
+            textured = domes.read_textured_dome(
+                prim, world, self.up_axis, radiance, self.time_code, self.warnings, self.max_texture_megapixels
+            )
             if textured is not None:
                 self.textured_domes.append(textured)
                 return dome
@@ -338,8 +382,18 @@ class _MeshReader:
             radiance = radiance / max(usd_lights.polygon_area(points @ world[:3, :3], counts, indices), 1e-300)
             self._check_radiance(radiance, path)
         info = SourceMesh(str(path), self.face_total, len(counts), self.point_total, len(points), output="light")
-        self._append(info, points, world, counts, indices, False, None, np.zeros((len(counts), 3)),
-                     self._check_emission(np.tile(radiance, (len(counts), 1)), path), False)
+        self._append(
+            info,
+            points,
+            world,
+            counts,
+            indices,
+            False,
+            None,
+            np.zeros((len(counts), 3)),
+            self._check_emission(np.tile(radiance, (len(counts), 1)), path),
+            False,
+        )
         return dome
 
     def _warn_degenerate(self, path, points, tris, tri_face, face_count):
@@ -354,24 +408,32 @@ class _MeshReader:
         with np.errstate(invalid="ignore"):  # trimesh rounds coordinates to int64, which huge scenes overflow
             welded.merge_vertices()
         if not welded.is_winding_consistent:
-            self.warnings.append(f"{path}: neighbouring faces wind in opposite directions (flipped normals?); "
-                                 "each face is lit on its front side only")
+            self.warnings.append(
+                f"{path}: neighbouring faces wind in opposite directions (flipped normals?); "
+                "each face is lit on its front side only"
+            )
 
     def _check_emission(self, emission, path):
         if not np.all(np.isfinite(emission)) or np.any(emission < 0):
             self.fail(path, "emissiveColor must be finite and >= 0")
         if np.any(emission > MAX_RADIANCE):
-            self.fail(path, f"emission {emission.max():.3g} is above {MAX_RADIANCE:.3g}, where the radiosity "
-                            "(up to emission / (1 - 0.999)) would overflow the float32 outputs")
+            self.fail(
+                path,
+                f"emission {emission.max():.3g} is above {MAX_RADIANCE:.3g}, where the radiosity "
+                "(up to emission / (1 - 0.999)) would overflow the float32 outputs",
+            )
         return emission
 
     def _check_radiance(self, radiance, path):
         """A light's radiance (or a sun's irradiance) must be finite, >= 0 and within MAX_RADIANCE."""
         with np.errstate(invalid="ignore"):
             if not np.all(np.isfinite(radiance)) or np.any(radiance > MAX_RADIANCE):
-                self.fail(path, f"the light's radiance (intensity x 2^exposure x color) is {_show_rgb(radiance)}, "
-                                f"not finite or above {MAX_RADIANCE:.3g}, where the radiosity would overflow the "
-                                "float32 outputs")
+                self.fail(
+                    path,
+                    f"the light's radiance (intensity x 2^exposure x color) is {_show_rgb(radiance)}, "
+                    f"not finite or above {MAX_RADIANCE:.3g}, where the radiosity would overflow the "
+                    "float32 outputs",
+                )
             if np.any(radiance < 0):
                 self.fail(path, f"the light's radiance is negative ({_show_rgb(radiance)})")
         return radiance
@@ -416,7 +478,7 @@ def triangulate(points, counts, indices, flip: bool, hole_mask=None):
     if concave.size == 0:
         return tris, face, fv
     keep = ~np.isin(face, concave)
-    cut = [_ear_clip(points[indices[starts[f]:starts[f] + counts[f]]], flip) + starts[f] for f in concave]
+    cut = [_ear_clip(points[indices[starts[f] : starts[f] + counts[f]]], flip) + starts[f] for f in concave]
     fv = np.concatenate([fv[keep]] + cut)
     face = np.concatenate([face[keep]] + [np.full(len(c), f) for c, f in zip(cut, concave)])
     order = np.argsort(face, kind="stable")  # triangles stay grouped by face, in face order
@@ -424,7 +486,8 @@ def triangulate(points, counts, indices, flip: bool, hole_mask=None):
 
 
 def _concave_faces(points, counts, starts, indices, hole_mask=None) -> np.ndarray:
-    """(F,) True for polygons with a corner turning against their Newell normal (``starts``: each face's first face-vertex)."""
+    """(F,) True for polygons with a corner turning against their Newell normal (``starts``: each face's first
+    face-vertex)."""
     concave = np.zeros(len(counts), dtype=bool)
     polygons = np.flatnonzero(counts > 3)
     if hole_mask is not None:
@@ -458,7 +521,11 @@ def _ear_clip(polygon: np.ndarray, flip: bool) -> np.ndarray:
     normal /= np.linalg.norm(normal)
     e1 = np.linalg.svd(centred - np.outer(centred @ normal, normal))[2][0]
     flat = np.stack([centred @ e1, centred @ np.cross(normal, e1)], axis=1)
-    tri = mapbox_earcut.triangulate_float64(flat, np.array([len(polygon)], dtype=np.uint32)).reshape(-1, 3).astype(np.int64)
+    tri = (
+        mapbox_earcut.triangulate_float64(flat, np.array([len(polygon)], dtype=np.uint32))
+        .reshape(-1, 3)
+        .astype(np.int64)
+    )
     a, b, c = flat[tri[:, 0]], flat[tri[:, 1]], flat[tri[:, 2]]
     clockwise = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]) < 0
     tri[clockwise] = tri[clockwise][:, ::-1]  # counter-clockwise about the normal, as the listed order is
@@ -493,8 +560,15 @@ def _clamp_rho(rho, path, warnings):
     return np.minimum(rho, MAX_RHO)
 
 
-def read_face_materials(mesh: UsdGeom.Mesh, counts, indices, time_code, warnings,
-                        max_texture_megapixels=DEFAULT_MAX_MEGAPIXELS, materials=None):
+def read_face_materials(
+    mesh: UsdGeom.Mesh,
+    counts,
+    indices,
+    time_code,
+    warnings,
+    max_texture_megapixels=DEFAULT_MAX_MEGAPIXELS,
+    materials=None,
+):
     """Per-face (rho, emission), each (F, 3) float64, and the textures bound to faces.
 
     Textures are (kind "rho" or "emission", local face indices, Texture); the
@@ -542,8 +616,9 @@ def _apply_material(material, target, faces, rho, emission, textures, time_code,
     for render_context in ("mtlx", "") if material else ():  # MaterialX first, then the universal surface
         shader = material.ComputeSurfaceSource(render_context)[0]
         if shader and shader.GetIdAttr().Get() == "UsdPreviewSurface":
-            _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face,
-                                   materials.max_megapixels)
+            _apply_preview_surface(
+                shader, faces, rho, emission, textures, time_code, warnings, per_face, materials.max_megapixels
+            )
             return
         surface = materials.usd_surface(material, shader, per_face) if shader else None
         if surface is not None:
@@ -555,8 +630,10 @@ def _apply_material(material, target, faces, rho, emission, textures, time_code,
         what = "no UsdPreviewSurface or MaterialX surface" if material else f"binds {target}, not on the stage"
         materials.warn(key, f"{key}: {what}; using displayColor or default")
         return
-    for kind, value, texture, out in (("rho", surface.rho, surface.rho_texture, rho),
-                                      ("emission", surface.emission, surface.emission_texture, emission)):
+    for kind, value, texture, out in (
+        ("rho", surface.rho, surface.rho_texture, rho),
+        ("emission", surface.emission, surface.emission_texture, emission),
+    ):
         if value is None:
             continue  # the material could not be read: displayColor or default stay
         out[faces] = value[faces] if value.ndim == 2 else value
@@ -564,9 +641,13 @@ def _apply_material(material, target, faces, rho, emission, textures, time_code,
             textures.append((kind, np.asarray(faces), texture))
 
 
-def _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face,
-                           max_texture_megapixels):
-    for kind, name, default, target in (("rho", "diffuseColor", DEFAULT_RHO, rho), ("emission", "emissiveColor", (0.0, 0.0, 0.0), emission)):
+def _apply_preview_surface(
+    shader, faces, rho, emission, textures, time_code, warnings, per_face, max_texture_megapixels
+):
+    for kind, name, default, target in (
+        ("rho", "diffuseColor", DEFAULT_RHO, rho),
+        ("emission", "emissiveColor", (0.0, 0.0, 0.0), emission),
+    ):
         target[faces] = _shader_color(shader, name, default, time_code)
         shader_input = shader.GetInput(name)
         primvar = usd_textures.connected_primvar(shader_input, per_face, time_code) if shader_input else None

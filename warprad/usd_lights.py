@@ -64,14 +64,22 @@ def is_light(prim: Usd.Prim) -> bool:
 def check_light_inputs(prim: Usd.Prim, time_code):
     """Raise ValueError naming the first authored input no light can have (see the module docstring)."""
     light = UsdLux.LightAPI(prim)
-    checks = [(light.GetIntensityAttr(), 0.0, math.inf), (light.GetExposureAttr(), -math.inf, math.inf),
-              (light.GetDiffuseAttr(), 0.0, math.inf), (light.GetColorAttr(), 0.0, math.inf)]
+    checks = [
+        (light.GetIntensityAttr(), 0.0, math.inf),
+        (light.GetExposureAttr(), -math.inf, math.inf),
+        (light.GetDiffuseAttr(), 0.0, math.inf),
+        (light.GetColorAttr(), 0.0, math.inf),
+    ]
     if _get(light.GetEnableColorTemperatureAttr(), time_code, False):
         checks.append((light.GetColorTemperatureAttr(), math.ulp(0.0), math.inf))
     if prim.IsA(UsdLux.DistantLight):
         checks.append((UsdLux.DistantLight(prim).GetAngleAttr(), 0.0, 180.0))
-    for schema, names in ((UsdLux.RectLight, ("Width", "Height")), (UsdLux.DiskLight, ("Radius",)),
-                          (UsdLux.SphereLight, ("Radius",)), (UsdLux.CylinderLight, ("Radius", "Length"))):
+    for schema, names in (
+        (UsdLux.RectLight, ("Width", "Height")),
+        (UsdLux.DiskLight, ("Radius",)),
+        (UsdLux.SphereLight, ("Radius",)),
+        (UsdLux.CylinderLight, ("Radius", "Length")),
+    ):
         if prim.IsA(schema):
             checks += [(getattr(schema(prim), f"Get{name}Attr")(), 0.0, math.inf) for name in names]
     for attr, lowest, highest in checks:
@@ -102,7 +110,7 @@ def light_radiance(prim: Usd.Prim, time_code) -> np.ndarray:
     light = UsdLux.LightAPI(prim)
     get = lambda attr, default: attr.Get(time_code) if attr and attr.HasValue() else default  # noqa: E731
     exposure = get(light.GetExposureAttr(), 0.0)
-    radiance = get(light.GetIntensityAttr(), 1.0) * (2.0 ** exposure if exposure < 1024 else math.inf)
+    radiance = get(light.GetIntensityAttr(), 1.0) * (2.0**exposure if exposure < 1024 else math.inf)
     radiance *= get(light.GetDiffuseAttr(), 1.0)
     with np.errstate(over="ignore", invalid="ignore"):
         rgb = np.asarray(get(light.GetColorAttr(), (1.0, 1.0, 1.0)), dtype=np.float64) * radiance
@@ -122,16 +130,20 @@ def light_link_warnings(lights, mesh_paths) -> list[str]:
     for prim in lights:
         light = UsdLux.LightAPI(prim)
         excluding = []
-        for what, collection in (("lightLink", light.GetLightLinkCollectionAPI()),
-                                 ("shadowLink", light.GetShadowLinkCollectionAPI())):
+        for what, collection in (
+            ("lightLink", light.GetLightLinkCollectionAPI()),
+            ("shadowLink", light.GetShadowLinkCollectionAPI()),
+        ):
             query = collection.ComputeMembershipQuery()
             excluded = [p for p in mesh_paths if not query.IsPathIncluded(p)]
             if excluded:
                 more = f" and {len(excluded) - 1} more" if len(excluded) > 1 else ""
                 excluding.append(f"collection:{what} excludes {excluded[0]}{more}")
         if excluding:
-            warnings.append(f"{prim.GetPath()}: light linking is not honoured: {'; '.join(excluding)}; "
-                            "radiosity lights and shadows them all")
+            warnings.append(
+                f"{prim.GetPath()}: light linking is not honoured: {'; '.join(excluding)}; "
+                "radiosity lights and shadows them all"
+            )
     return warnings
 
 
@@ -146,7 +158,11 @@ def area_light_polygons(prim: Usd.Prim, time_code):
     if prim.IsA(UsdLux.DiskLight):
         r = get(UsdLux.DiskLight(prim).GetRadiusAttr(), 0.5)
         a = -np.linspace(0.0, 2.0 * math.pi, DISK_SIDES, endpoint=False)  # clockwise seen from +Z: normal -Z
-        return np.stack([r * np.cos(a), r * np.sin(a), np.zeros_like(a)], axis=1), np.array([DISK_SIDES]), np.arange(DISK_SIDES)
+        return (
+            np.stack([r * np.cos(a), r * np.sin(a), np.zeros_like(a)], axis=1),
+            np.array([DISK_SIDES]),
+            np.arange(DISK_SIDES),
+        )
     if prim.IsA(UsdLux.SphereLight):
         radius = get(UsdLux.SphereLight(prim).GetRadiusAttr(), 0.5)
         sphere = trimesh.creation.icosphere(subdivisions=2, radius=radius)
@@ -166,7 +182,7 @@ def polygon_area(points_world, counts, indices) -> float:
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     total = 0.0
     for start, count in zip(starts, counts):
-        p = points_world[indices[start:start + count]]
+        p = points_world[indices[start : start + count]]
         total += 0.5 * np.linalg.norm(np.cross(p[1:-1] - p[0], p[2:] - p[0]).sum(axis=0))
     return total
 

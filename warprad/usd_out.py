@@ -59,8 +59,9 @@ def output_targets(output_path, preview_path=None, form_factors_path=None, sourc
     return check_outputs(paths, source_path, input_layers)
 
 
-def write_outputs(result, output_path, preview_path=None, refined_mesh=False, resolution=512,
-                  form_factors_path=None) -> dict:
+def write_outputs(
+    result, output_path, preview_path=None, refined_mesh=False, resolution=512, form_factors_path=None
+) -> dict:
     """Render the preview and write the layer, the PNG and the form factors as one transaction: all of
     them or none (warprad.files). Returns their times in seconds (``preview``, ``write``); the layer's
     metadata holds the bake's times and the preview's."""
@@ -93,13 +94,19 @@ def build_layer(result, output_path, refined_mesh=False, output_timings_s=None) 
     if not source or not Path(source).is_file():
         raise WarpradError(source, "the stage is not saved to a file, so the output cannot sublayer it")
     layer = Sdf.Layer.CreateAnonymous(".usda")
-    layer.subLayerPaths.append(Path(os.path.relpath(Path(source).resolve(), Path(output_path).resolve().parent)).as_posix())
+    layer.subLayerPaths.append(
+        Path(os.path.relpath(Path(source).resolve(), Path(output_path).resolve().parent)).as_posix()
+    )
     _copy_stage_metadata(Sdf.Layer.FindOrOpen(source), layer)
     display = np.clip(result.point_radiosity * result.display_scale, 0.0, 1.0)
     for mesh in scene.meshes:
         if mesh.output == "light":
             continue
-        spec = _instance_spec(layer, mesh, scene) if mesh.output == "instance" else Sdf.CreatePrimInLayer(layer, mesh.prim_path)
+        spec = (
+            _instance_spec(layer, mesh, scene)
+            if mesh.output == "instance"
+            else Sdf.CreatePrimInLayer(layer, mesh.prim_path)
+        )
         faces = slice(mesh.first_face, mesh.first_face + mesh.face_count)
         _color_primvar(spec, "radiosity", result.face_radiosity[faces], "uniform", RADIOSITY_DOC)
         if result.face_noise is not None:
@@ -124,10 +131,20 @@ def _instance_spec(layer, mesh, scene):
     spec = Sdf.CreatePrimInLayer(layer, f"{INSTANCES_ROOT}/{_prim_name(mesh.prim_path)}")
     spec.specifier = Sdf.SpecifierDef
     spec.typeName = "Mesh"
-    points = scene.points[mesh.first_point:mesh.first_point + mesh.point_count]
+    points = scene.points[mesh.first_point : mesh.first_point + mesh.point_count]
     _array_attr(spec, "points", Sdf.ValueTypeNames.Point3fArray, Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
-    _array_attr(spec, "faceVertexCounts", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(mesh.face_vertex_counts.astype(np.int32)))
-    _array_attr(spec, "faceVertexIndices", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(mesh.face_vertex_indices.astype(np.int32)))
+    _array_attr(
+        spec,
+        "faceVertexCounts",
+        Sdf.ValueTypeNames.IntArray,
+        Vt.IntArray.FromNumpy(mesh.face_vertex_counts.astype(np.int32)),
+    )
+    _array_attr(
+        spec,
+        "faceVertexIndices",
+        Sdf.ValueTypeNames.IntArray,
+        Vt.IntArray.FromNumpy(mesh.face_vertex_indices.astype(np.int32)),
+    )
     _token_attr(spec, "subdivisionScheme", "none")
     spec.SetInfo("customData", {"warprad_source_prim": mesh.source_prim, "warprad_instancer": mesh.instancer})
     return spec
@@ -153,7 +170,15 @@ def _scope(layer, path):
 def _copy_stage_metadata(source_layer, layer):
     if source_layer is None:
         return
-    for key in ("defaultPrim", "metersPerUnit", "upAxis", "startTimeCode", "endTimeCode", "timeCodesPerSecond", "framesPerSecond"):
+    for key in (
+        "defaultPrim",
+        "metersPerUnit",
+        "upAxis",
+        "startTimeCode",
+        "endTimeCode",
+        "timeCodesPerSecond",
+        "framesPerSecond",
+    ):
         if source_layer.pseudoRoot.HasInfo(key):
             layer.pseudoRoot.SetInfo(key, source_layer.pseudoRoot.GetInfo(key))
 
@@ -184,9 +209,21 @@ def _write_refined_meshes(layer, result, display_scale):
         spec = Sdf.CreatePrimInLayer(layer, f"{REFINED_ROOT}/{_prim_name(mesh.prim_path)}")
         spec.specifier = Sdf.SpecifierDef
         spec.typeName = "Mesh"
-        _array_attr(spec, "points", Sdf.ValueTypeNames.Point3fArray, Vt.Vec3fArray.FromNumpy(p.vertices[used].astype(np.float32)))
-        _array_attr(spec, "faceVertexCounts", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(np.full(sel.size, 3, np.int32)))
-        _array_attr(spec, "faceVertexIndices", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(local.astype(np.int32).reshape(-1)))
+        _array_attr(
+            spec,
+            "points",
+            Sdf.ValueTypeNames.Point3fArray,
+            Vt.Vec3fArray.FromNumpy(p.vertices[used].astype(np.float32)),
+        )
+        _array_attr(
+            spec, "faceVertexCounts", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(np.full(sel.size, 3, np.int32))
+        )
+        _array_attr(
+            spec,
+            "faceVertexIndices",
+            Sdf.ValueTypeNames.IntArray,
+            Vt.IntArray.FromNumpy(local.astype(np.int32).reshape(-1)),
+        )
         _token_attr(spec, "subdivisionScheme", "none")
         _color_primvar(spec, "radiosity", p.radiosity[sel], "uniform", RADIOSITY_DOC.replace("per face", "per patch"))
         if p.noise is not None:

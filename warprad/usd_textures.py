@@ -43,7 +43,9 @@ def connected_texture(shader_input, time_code, warnings, max_megapixels=DEFAULT_
             continue
         shader = UsdShade.Shader(attr.GetPrim())
         if shader.GetIdAttr().Get() != "UsdUVTexture":
-            warnings.append(f"{shader.GetPath()}: shader '{shader.GetIdAttr().Get()}' is not read; using the input's value")
+            warnings.append(
+                f"{shader.GetPath()}: shader '{shader.GetIdAttr().Get()}' is not read; using the input's value"
+            )
             return None
         output_name = UsdShade.Utils.GetBaseNameAndType(attr.GetName())[0]
         return _read_texture(shader, output_name, time_code, warnings, max_megapixels)
@@ -79,8 +81,13 @@ def _read_texture(shader, output_name, time_code, warnings, max_megapixels) -> T
         pixels = np.concatenate([pixels, np.ones(pixels.shape[:2] + (1,), dtype=np.float32)], axis=2)
     scale = np.asarray(_value(shader, "scale", (1, 1, 1, 1), time_code), dtype=np.float32)
     bias = np.asarray(_value(shader, "bias", (0, 0, 0, 0), time_code), dtype=np.float32)
-    wrap = (str(_value(shader, "wrapS", "useMetadata", time_code)), str(_value(shader, "wrapT", "useMetadata", time_code)))
-    return Texture(pixels * scale + bias, OUTPUT_CHANNELS.get(output_name, [0, 1, 2]), wrap, _uv_name(shader, time_code), path)
+    wrap = (
+        str(_value(shader, "wrapS", "useMetadata", time_code)),
+        str(_value(shader, "wrapT", "useMetadata", time_code)),
+    )
+    return Texture(
+        pixels * scale + bias, OUTPUT_CHANNELS.get(output_name, [0, 1, 2]), wrap, _uv_name(shader, time_code), path
+    )
 
 
 def _uv_name(shader, time_code) -> str:
