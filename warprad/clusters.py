@@ -140,7 +140,7 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     cell = np.floor(geometry.centroid[faces] / (CELL_FRACTION * patch_size / factor[faces, None])).astype(np.int64)
     key = np.column_stack([kind, np.round(np.log2(factor[faces]) * 64).astype(np.int64), cell])
     labels = np.full(scene.face_count, -1, dtype=np.int64)
-    labels[faces] = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
+    labels[faces] = _row_ids(key)
     labels = _components(labels, pairs, scene.face_count)
     limit = patch_size / factor
     for _ in range(MAX_SPLITS):
@@ -181,7 +181,7 @@ def _face_data(scene: Scene, patch_size, device):
     geometry = _face_geometry(scene, tri, scene.face_count)
     pairs = _face_pairs(scene, tri)
     buried = _buried(scene, geometry.centroid[faces], geometry.normal[faces], device)
-    kind = np.unique(np.column_stack([_material_key(scene)[faces], buried]), axis=0, return_inverse=True)[1].reshape(-1)
+    kind = _row_ids(np.column_stack([_material_key(scene)[faces], buried]))
     value = (faces, geometry, pairs, kind)
     _last_face_data["value"] = (weakref.ref(scene, _forget), key, value)
     return value
@@ -258,7 +258,7 @@ def _welded_points(scene: Scene, used) -> np.ndarray:
     mesh = np.repeat(np.arange(len(scene.meshes)), [m.point_count for m in scene.meshes])
     ids = np.full(len(scene.points), -1, dtype=np.int64)
     key = np.column_stack([mesh[used], np.round(scene.points[used] / quantum).astype(np.int64)])
-    ids[used] = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
+    ids[used] = _row_ids(key)
     return ids
 
 
@@ -277,7 +277,10 @@ def _face_pairs(scene: Scene, tri) -> np.ndarray:
     same = (edge[1:] == edge[:-1]) & (face[1:] != face[:-1])
     pairs = np.stack([face[:-1][same], face[1:][same]], axis=1)
     pairs.sort(axis=1)
-    return np.unique(pairs, axis=0) if len(pairs) else pairs.reshape(0, 2)
+    if not len(pairs):
+        return pairs.reshape(0, 2)
+    key = np.unique(pairs[:, 0] * scene.face_count + pairs[:, 1])  # lexicographic order of (lower, upper)
+    return np.stack([key // scene.face_count, key % scene.face_count], axis=1)
 
 
 def _material_key(scene: Scene) -> np.ndarray:
@@ -288,7 +291,19 @@ def _material_key(scene: Scene) -> np.ndarray:
         texture[faces] = texture[faces] * (len(scene.textures) + 1) + index + 1
     bits = lambda a: np.ascontiguousarray(a, dtype=np.float64).view(np.int64)  # noqa: E731  (exact equality)
     rows = np.column_stack([mesh, bits(scene.face_rho), bits(scene.face_emission), texture])
-    return np.unique(rows, axis=0, return_inverse=True)[1].reshape(-1)
+    return _row_ids(rows)
+
+
+def _row_ids(rows) -> np.ndarray:
+    """(N,) int64 rank of each row of the (N, C) int64 ``rows`` among the distinct rows in lexicographic order:
+    ``np.unique(rows, axis=0, return_inverse=True)[1]``, by one 1-D np.unique per column (ranks so far x
+    the column's ranks stay below N^2, so the combined key never overflows)."""
+    rows = np.asarray(rows)
+    ids = np.zeros(len(rows), dtype=np.int64)
+    for column in rows.T:
+        values, rank = np.unique(column, return_inverse=True)
+        ids = np.unique(ids * len(values) + rank.reshape(-1), return_inverse=True)[1].reshape(-1)
+    return ids
 
 
 def _components(labels, pairs, face_count) -> np.ndarray:
@@ -580,29 +595,43 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
     np.minimum.at(low, links[:, 0], b[links[:, 1]])
     np.maximum.at(high, links[:, 0], b[links[:, 1]])
     tri = tri[np.argsort(cluster_of_face[scene.triangle_face[tri]], kind="stable")]  # corners grouped by cluster
+    # L depends on the corner only through its (cluster, point): evaluated once per distinct pair.
+    point_count = len(scene.points)
+    corner_point = scene.triangles[tri].reshape(-1)
+    pair, corner_pair = np.unique(
+        np.repeat(cluster_of_face[scene.triangle_face[tri]], 3) * point_count + corner_point, return_inverse=True
+    )
+    corner_pair = corner_pair.reshape(-1)
+    pair_k, pair_point = pair // point_count, pair % point_count
     limiter = np.ones_like(b)
-    for part in _chunks(len(tri)):
-        corner_k = np.repeat(cluster_of_face[scene.triangle_face[tri[part]]], 3)
-        step = _linear_step(scene.points[scene.triangles[tri[part]].reshape(-1)], centre, gradient, corner_k)
+    for part in _chunks(len(pair)):
+        k = pair_k[part]
+        step = _linear_step(scene.points[pair_point[part]], centre, gradient, k)
         room = np.full_like(step, np.inf)
-        np.divide(high[corner_k] - b[corner_k], step, out=room, where=step > 0)
-        np.divide(low[corner_k] - b[corner_k], step, out=room, where=step < 0)
-        starts = np.flatnonzero(np.r_[True, corner_k[1:] != corner_k[:-1]])
-        np.minimum.at(limiter, corner_k[starts], np.minimum.reduceat(np.clip(room, 0.0, 1.0), starts, axis=0))
+        np.divide(high[k] - b[k], step, out=room, where=step > 0)
+        np.divide(low[k] - b[k], step, out=room, where=step < 0)
+        starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+        np.minimum.at(limiter, k[starts], np.minimum.reduceat(np.clip(room, 0.0, 1.0), starts, axis=0))
     gradient *= limiter[:, None, :]
     face_out = np.zeros((scene.face_count, b.shape[1]))
     face_out[faces] = b[k_face] + _linear_step(g.centroid[faces], centre, gradient, k_face)
     # Points: area-weighted mean over the clustered triangles around each of their cluster's L.
-    weight = np.zeros(len(scene.points))
-    point_out = np.zeros((len(scene.points), b.shape[1]))
+    pair_value = np.zeros((len(pair), b.shape[1]))
+    for part in _chunks(len(pair)):
+        k = pair_k[part]
+        pair_value[part] = b[k] + _linear_step(scene.points[pair_point[part]], centre, gradient, k)
+    weight = np.zeros(point_count)
+    point_out = np.zeros((point_count, b.shape[1]))
+    tri_area = _triangle_areas(scene.points[scene.triangles[tri]])
     for part in _chunks(len(tri)):
-        corner_k = np.repeat(cluster_of_face[scene.triangle_face[tri[part]]], 3)
-        corner_point = scene.triangles[tri[part]].reshape(-1)
-        tri_area = np.repeat(_triangle_areas(scene.points[scene.triangles[tri[part]]]), 3)
-        at_point = b[corner_k] + _linear_step(scene.points[corner_point], centre, gradient, corner_k)
-        weight += _bincount(corner_point, weights=tri_area, minlength=len(scene.points))
+        corners = slice(3 * part.start, 3 * part.stop)
+        at_point = pair_value[corner_pair[corners]]
+        corner_area = np.repeat(tri_area[part], 3)
+        weight += _bincount(corner_point[corners], weights=corner_area, minlength=point_count)
         for c in range(b.shape[1]):
-            point_out[:, c] += _bincount(corner_point, weights=tri_area * at_point[:, c], minlength=len(scene.points))
+            point_out[:, c] += _bincount(
+                corner_point[corners], weights=corner_area * at_point[:, c], minlength=point_count
+            )
     point_out /= np.maximum(weight, 1e-300)[:, None]
     return np.maximum(face_out, 0.0), np.maximum(point_out, 0.0), weight
 
