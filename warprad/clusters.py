@@ -38,6 +38,7 @@ clustered triangles around it of their cluster's L at the point.
 """
 
 import math
+import os
 import weakref
 from dataclasses import dataclass, replace
 
@@ -49,7 +50,7 @@ from scipy.sparse.csgraph import connected_components
 from .patches import Patches, _seed_keys, _subdivisions
 from .raytrace import RAY_OFFSET_REL
 from .scene import Scene
-from .warp_setup import FORWARD_ONLY, init_warp
+from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -66,10 +67,12 @@ def buried_faces(
     normal: wp.array(dtype=wp.vec3),
     offset: float,
     max_distance: float,
+    first: int,
     buried: wp.array(dtype=wp.int32),
 ):
-    """1 where the face's centroid is buried: its normal and four 60-degree probes all meet back faces first."""
-    i = wp.tid()
+    """1 where the face's centroid is buried: its normal and four 60-degree probes all meet back faces first.
+    Row ``first + tid`` (a launch covers a range of rows)."""
+    i = first + wp.tid()
     n = normal[i]
     helper = wp.vec3(1.0, 0.0, 0.0)
     if wp.abs(n[0]) > 0.9:
@@ -197,20 +200,21 @@ def _buried(scene: Scene, centroid, normal, device) -> np.ndarray:
     points = wp.array((scene.points - centre).astype(np.float32), dtype=wp.vec3, device=device)
     mesh = wp.Mesh(points=points, indices=wp.array(scene.triangles.astype(np.int32).reshape(-1), device=device))
     out = wp.zeros(len(centroid), dtype=wp.int32, device=device)
-    # The ray offset of raytrace.RayScene: well above float32 rounding of centred coordinates.
-    wp.launch(
-        buried_faces,
-        dim=len(centroid),
-        inputs=[
-            mesh.id,
-            wp.array((centroid - centre).astype(np.float32), dtype=wp.vec3, device=device),
-            wp.array(normal.astype(np.float32), dtype=wp.vec3, device=device),
-            RAY_OFFSET_REL * diagonal,
-            4.0 * diagonal,
-        ],
-        outputs=[out],
-        device=device,
-    )
+    centroid_wp = wp.array((centroid - centre).astype(np.float32), dtype=wp.vec3, device=device)
+    normal_wp = wp.array(normal.astype(np.float32), dtype=wp.vec3, device=device)
+
+    def launch(start, stop):
+        # The ray offset of raytrace.RayScene: well above float32 rounding of centred coordinates.
+        wp.launch(
+            buried_faces,
+            dim=stop - start,
+            inputs=[mesh.id, centroid_wp, normal_wp, RAY_OFFSET_REL * diagonal, 4.0 * diagonal, start],
+            outputs=[out],
+            device=device,
+        )
+
+    threads = (os.cpu_count() or 1) if device.is_cpu else 1
+    over_row_ranges(device, __name__, len(centroid), -(-len(centroid) // threads), launch)
     return out.numpy().astype(np.int64)
 
 

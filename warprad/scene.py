@@ -86,8 +86,9 @@ class Scene:
         return int(self.face_rho.shape[0])
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        used = self.points[np.unique(self.triangles)]
-        return used.min(axis=0), used.max(axis=0)
+        used = np.zeros(len(self.points), dtype=bool)
+        used[self.triangles] = True
+        return self.points[used].min(axis=0), self.points[used].max(axis=0)
 
     def diagonal(self) -> float:
         lo, hi = self.bounds()
