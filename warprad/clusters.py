@@ -145,9 +145,10 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     labels = np.full(scene.face_count, -1, dtype=np.int64)
     labels[faces] = _row_ids(key)
     labels = _components(labels, pairs, scene.face_count)
-    limit = patch_size / factor
+    limit = (patch_size / factor)[faces]
+    member = _FaceGeometry(*(getattr(geometry, name)[faces] for name in ("area", "normal", "centroid", "lo", "hi")))
     for _ in range(MAX_SPLITS):
-        side, bad = _split(labels, faces, geometry, limit, cos_half)
+        side, bad = _split(labels[faces], member, limit, cos_half)
         if not bad.any():
             break
         lab = labels[faces]
@@ -158,7 +159,7 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
         labels[alone] = labels.max() + 1 + np.arange(len(alone))
         labels = _components(labels, pairs, scene.face_count)
     else:  # still breaking a rule: those faces stay alone
-        _, bad = _split(labels, faces, geometry, limit, cos_half)
+        _, bad = _split(labels[faces], member, limit, cos_half)
         alone = faces[bad[labels[faces]]]
         labels[alone] = labels.max() + 1 + np.arange(len(alone))
     size = _bincount(labels[faces], minlength=labels.max() + 1)
@@ -271,7 +272,9 @@ def _face_pairs(scene: Scene, tri) -> np.ndarray:
     if tri.size == 0:
         return np.zeros((0, 2), dtype=np.int64)
     corners = scene.triangles[tri]
-    welded = _welded_points(scene, np.unique(corners))[corners]
+    used = np.zeros(len(scene.points), dtype=bool)
+    used[corners] = True
+    welded = _welded_points(scene, np.flatnonzero(used))[corners]
     a, b = welded.reshape(-1), welded[:, [1, 2, 0]].reshape(-1)
     width = int(welded.max()) + 1
     edge = np.minimum(a, b) * width + np.maximum(a, b)
@@ -322,55 +325,57 @@ def _components(labels, pairs, face_count) -> np.ndarray:
     return out
 
 
-def _split(labels, faces, g: _FaceGeometry, limit, cos_half):
+def _split(lab, g: _FaceGeometry, limit, cos_half):
     """((faces,) side 0/1 of each face, (L,) bool labels breaking the cone or the extent rule).
 
+    ``lab``, ``g`` and ``limit``: the eligible faces' labels, geometry and size limits, row for row.
     A label whose normals spread too far splits at the area-weighted mean of its normals'
     components along the most deviating member's deviation from the mean normal; one too
     large splits at its area centroid across the axis along which its face centroids spread most.
     """
-    lab = labels[faces]
     count = _bincount(lab)
     n_labels = len(count)
-    area = g.area[faces]
-    normal_sum = np.stack(
-        [_bincount(lab, weights=area * g.normal[faces, c], minlength=n_labels) for c in range(3)], axis=1
-    )
+    area = g.area
+    normal_sum = np.stack([_bincount(lab, weights=area * g.normal[:, c], minlength=n_labels) for c in range(3)], axis=1)
     mean = normal_sum / np.maximum(np.linalg.norm(normal_sum, axis=1), 1e-300)[:, None]
-    dot = (g.normal[faces] * mean[lab]).sum(axis=1)
+    dot = (g.normal * mean[lab]).sum(axis=1)
     worst = np.full(n_labels, np.inf)
     np.minimum.at(worst, lab, dot)
-    lo, hi = np.full((n_labels, 3), np.inf), np.full((n_labels, 3), -np.inf)
-    np.minimum.at(lo, lab, g.lo[faces])
-    np.maximum.at(hi, lab, g.hi[faces])
+    lo, hi = _label_extremes(lab, g.lo, np.minimum, n_labels), _label_extremes(lab, g.hi, np.maximum, n_labels)
     label_limit = np.zeros(n_labels)
-    label_limit[lab] = limit[faces]
+    label_limit[lab] = limit
     wide = np.linalg.norm(hi - lo, axis=1) > label_limit
     spread = worst < cos_half
     bad = (count >= 2) & (wide | spread)
-    side = np.zeros(len(faces), dtype=np.int64)
+    side = np.zeros(len(lab), dtype=np.int64)
     if not bad.any():
         return side, bad
     # Spread: the most deviating member of each label, by the lowest dot product.
     order = np.lexsort((dot, lab))
     first = order[np.searchsorted(lab[order], np.arange(n_labels))]
-    deviation = g.normal[faces[first]] - mean
-    along = (g.normal[faces] * deviation[lab]).sum(axis=1)
+    deviation = g.normal[first] - mean
+    along = (g.normal * deviation[lab]).sum(axis=1)
     total = np.maximum(_bincount(lab, weights=area, minlength=n_labels), 1e-300)
     by_normal = along > (_bincount(lab, weights=area * along, minlength=n_labels) / total)[lab]
     # Extent: across the axis of the widest spread of face centroids, at the area centroid.
-    c_lo, c_hi = np.full((n_labels, 3), np.inf), np.full((n_labels, 3), -np.inf)
-    np.minimum.at(c_lo, lab, g.centroid[faces])
-    np.maximum.at(c_hi, lab, g.centroid[faces])
+    c_lo = _label_extremes(lab, g.centroid, np.minimum, n_labels)
+    c_hi = _label_extremes(lab, g.centroid, np.maximum, n_labels)
     axis = np.argmax(c_hi - c_lo, axis=1)
-    centre = np.stack(
-        [_bincount(lab, weights=area * g.centroid[faces, c], minlength=n_labels) for c in range(3)], axis=1
-    )
+    centre = np.stack([_bincount(lab, weights=area * g.centroid[:, c], minlength=n_labels) for c in range(3)], axis=1)
     centre /= total[:, None]
-    by_place = g.centroid[faces, axis[lab]] > centre[lab, axis[lab]]
+    by_place = g.centroid[np.arange(len(lab)), axis[lab]] > centre[lab, axis[lab]]
     side[:] = np.where(spread[lab], by_normal, by_place)
     side[~bad[lab]] = 0
     return side, bad
+
+
+def _label_extremes(lab, values, ufunc, n_labels):
+    """(n_labels, 3) ``ufunc`` (np.minimum or np.maximum) of the (N, 3) ``values`` per label, one column at a
+    time (1-D ufunc.at is the fast one); +-inf for a label without rows."""
+    out = np.full((3, n_labels), np.inf if ufunc is np.minimum else -np.inf)
+    for c in range(3):
+        ufunc.at(out[c], lab, np.ascontiguousarray(values[:, c]))
+    return out.T
 
 
 def make_clustered_patches(

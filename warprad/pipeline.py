@@ -93,7 +93,8 @@ def bake(
     preflight.check_float32_range(scene, RAY_OFFSET_REL)
     if not emits_light(scene):
         return _dark_result(scene, settings, patch_size, timer)
-    face_cluster = _face_clusters(scene, settings, patch_size)
+    with timer.stage("clusters"):
+        face_cluster = _face_clusters(scene, settings, patch_size)
     preflight.check_bake_memory(scene, settings, patch_size, budget, face_cluster=face_cluster)
     with timer.stage("kernel_load"):
         device = init_warp(settings.device)
