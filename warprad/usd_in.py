@@ -703,6 +703,8 @@ def _corner_values(mesh, name, counts, indices, tri_face, tri_fv, dim, time_code
 
 def _to_world_normals(normals, world):
     """Normals transform by the inverse transpose of the linear part (row vectors: n @ inv(M)^T)."""
+    if np.isnan(normals).all():  # no authored normals (_corner_values' NaN): nothing to transform
+        return normals
     n = normals.reshape(-1, 3) @ np.linalg.inv(world[:3, :3]).T
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, length, out=np.full_like(n, np.nan), where=length > 0).reshape(normals.shape)
