@@ -235,26 +235,34 @@ def _bincount(index, weights=None, minlength=0):
 
 
 def _triangle_areas(tri_pos):
-    return 0.5 * np.linalg.norm(np.cross(tri_pos[:, 1] - tri_pos[:, 0], tri_pos[:, 2] - tri_pos[:, 0]), axis=1)
+    return 0.5 * np.linalg.norm(_cross(tri_pos[:, 1] - tri_pos[:, 0], tri_pos[:, 2] - tri_pos[:, 0]), axis=1)
 
 
 def _face_geometry(scene: Scene, tri, face_count, bounds=True) -> _FaceGeometry:
     pos = scene.points[scene.triangles[tri]]
     face = scene.triangle_face[tri]
-    cross = 0.5 * np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
+    cross = 0.5 * _cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
     area = np.linalg.norm(cross, axis=1)
     face_area = _bincount(face, weights=area, minlength=face_count)
     summed = np.stack([_bincount(face, weights=cross[:, c], minlength=face_count) for c in range(3)], axis=1)
     length = np.linalg.norm(summed, axis=1)
     normal = np.divide(summed, length[:, None], out=np.zeros_like(summed), where=length[:, None] > 0)
-    centre = pos.mean(axis=1)
+    centre = (pos[:, 0] + pos[:, 1] + pos[:, 2]) / 3
     centroid = np.stack([_bincount(face, weights=area * centre[:, c], minlength=face_count) for c in range(3)], axis=1)
     centroid /= np.maximum(face_area, 1e-300)[:, None]
     lo, hi = np.full((face_count, 3), np.inf), np.full((face_count, 3), -np.inf)
     if bounds:
-        np.minimum.at(lo, face, pos.min(axis=1))
-        np.maximum.at(hi, face, pos.max(axis=1))
+        lo = _label_extremes(face, np.minimum(np.minimum(pos[:, 0], pos[:, 1]), pos[:, 2]), np.minimum, face_count)
+        hi = _label_extremes(face, np.maximum(np.maximum(pos[:, 0], pos[:, 1]), pos[:, 2]), np.maximum, face_count)
     return _FaceGeometry(face_area, normal, centroid, lo, hi)
+
+
+def _cross(a, b):
+    """Row-wise cross products of (N, 3) arrays: np.cross's arithmetic, without its temporaries."""
+    x = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    y = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    z = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return np.stack([x, y, z], axis=1)
 
 
 def _welded_points(scene: Scene, used) -> np.ndarray:
@@ -459,7 +467,7 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     tris, cluster = tris[order], cluster[order]
     n_clusters, n_plain = int(face_cluster.max()) + 1, plain.count
     pos = scene.points[scene.triangles[tris]]
-    cross = 0.5 * np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
+    cross = 0.5 * _cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
     area = np.linalg.norm(cross, axis=1)
     cluster_area = _bincount(cluster, weights=area, minlength=n_clusters)
     normal = np.stack([_bincount(cluster, weights=cross[:, c], minlength=n_clusters) for c in range(3)], axis=1)
