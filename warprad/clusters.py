@@ -83,6 +83,8 @@ def buried_faces(
     side = wp.sqrt(1.0 - BURIED_PROBE_TILT * BURIED_PROBE_TILT)
     result = int(1)
     for probe in range(5):
+        if result == 0:  # one probe not meeting a back face decides: the rest need not be traced
+            continue
         d = n
         if probe == 1:
             d = BURIED_PROBE_TILT * n + side * t
