@@ -313,14 +313,26 @@ def _material_key(scene: Scene) -> np.ndarray:
 
 def _row_ids(rows) -> np.ndarray:
     """(N,) int64 rank of each row of the (N, C) int64 ``rows`` among the distinct rows in lexicographic order:
-    ``np.unique(rows, axis=0, return_inverse=True)[1]``, by one 1-D np.unique per column (ranks so far x
-    the column's ranks stay below N^2, so the combined key never overflows)."""
+    ``np.unique(rows, axis=0, return_inverse=True)[1]``, by 1-D sorts. Each column becomes an order-keeping
+    code (its offset from its minimum where its span is at most N, else its rank among its values); the codes
+    are combined as mixed-radix digits while the key stays below 2^62, re-ranked where it would not."""
     rows = np.asarray(rows)
-    ids = np.zeros(len(rows), dtype=np.int64)
+    ids, size = np.zeros(len(rows), dtype=np.int64), 1
     for column in rows.T:
-        values, rank = np.unique(column, return_inverse=True)
-        ids = np.unique(ids * len(values) + rank.reshape(-1), return_inverse=True)[1].reshape(-1)
-    return ids
+        if not len(column):
+            break
+        low = int(column.min())
+        span = int(column.max()) - low + 1
+        if span <= len(column):
+            code = column - low
+        else:
+            values, code = np.unique(column, return_inverse=True)
+            code, span = code.reshape(-1), len(values)
+        if size * span >= 1 << 62:
+            values, ids = np.unique(ids, return_inverse=True)
+            ids, size = ids.reshape(-1), len(values)
+        ids, size = ids * span + code, size * span
+    return np.unique(ids, return_inverse=True)[1].reshape(-1)
 
 
 def _components(labels, pairs, face_count) -> np.ndarray:
