@@ -368,3 +368,19 @@ def test_the_transport_cache_is_bypassed_where_clusters_form(tmp_path):
     entries = list((tmp_path / "cache").glob(f"*{SUFFIX}")) if (tmp_path / "cache").exists() else []
     assert not entries
     np.testing.assert_array_equal(cached.face_radiosity, plain.face_radiosity)
+
+
+def test_row_ids_rank_rows_as_numpy_unique():
+    """clusters._row_ids (1-D sorts, mixed-radix keys) gives np.unique(axis=0)'s ranks, narrow and wide columns."""
+    from warprad.clusters import _row_ids
+
+    rng = np.random.default_rng(3)
+    for kind in range(4):
+        rows = [
+            rng.integers(-3, 3, (500, 5)),
+            rng.integers(-(2**62), 2**62, (500, 3)),
+            rng.normal(size=(500, 4)).view(np.int64),
+            np.column_stack([rng.integers(0, 3, 500), rng.integers(-(10**15), 10**15, 500), rng.integers(0, 9, 500)]),
+        ][kind]
+        rows = np.concatenate([rows, rows[:200]])
+        assert np.array_equal(_row_ids(rows), np.unique(rows, axis=0, return_inverse=True)[1].reshape(-1))
