@@ -228,6 +228,7 @@ class _FaceGeometry:
     centroid: np.ndarray  # (F, 3) area centroid
     lo: np.ndarray  # (F, 3) bounding box
     hi: np.ndarray
+    triangle_area: np.ndarray | None = None  # (T,) area of each triangle it was built from, in their order
 
 
 def _bincount(index, weights=None, minlength=0):
@@ -256,7 +257,7 @@ def _face_geometry(scene: Scene, tri, face_count, bounds=True) -> _FaceGeometry:
     if bounds:
         lo = _label_extremes(face, np.minimum(np.minimum(pos[:, 0], pos[:, 1]), pos[:, 2]), np.minimum, face_count)
         hi = _label_extremes(face, np.maximum(np.maximum(pos[:, 0], pos[:, 1]), pos[:, 2]), np.maximum, face_count)
-    return _FaceGeometry(face_area, normal, centroid, lo, hi)
+    return _FaceGeometry(face_area, normal, centroid, lo, hi, area)
 
 
 def _cross(a, b):
@@ -625,7 +626,8 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
     low, high = b.copy(), b.copy()
     np.minimum.at(low, links[:, 0], b[links[:, 1]])
     np.maximum.at(high, links[:, 0], b[links[:, 1]])
-    tri = tri[np.argsort(cluster_of_face[scene.triangle_face[tri]], kind="stable")]  # corners grouped by cluster
+    by_cluster = np.argsort(cluster_of_face[scene.triangle_face[tri]], kind="stable")  # corners grouped by cluster
+    tri, tri_area = tri[by_cluster], g.triangle_area[by_cluster]
     # L depends on the corner only through its (cluster, point): evaluated once per distinct pair.
     point_count = len(scene.points)
     corner_point = scene.triangles[tri].reshape(-1)
@@ -653,7 +655,6 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
         pair_value[part] = b[k] + _linear_step(scene.points[pair_point[part]], centre, gradient, k)
     weight = np.zeros(point_count)
     point_out = np.zeros((point_count, b.shape[1]))
-    tri_area = _triangle_areas(scene.points[scene.triangles[tri]])
     for part in _chunks(len(tri)):
         corners = slice(3 * part.start, 3 * part.stop)
         at_point = pair_value[corner_pair[corners]]
