@@ -167,7 +167,7 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     size = _bincount(labels[faces], minlength=labels.max() + 1)
     grouped = faces[size[labels[faces]] >= 2]
     cluster = np.full(scene.face_count, -1, dtype=np.int64)
-    cluster[grouped] = np.unique(labels[grouped], return_inverse=True)[1].reshape(-1)
+    cluster[grouped] = _unique(labels[grouped], inverse=True)[1]
     return cluster, pairs
 
 
@@ -297,7 +297,7 @@ def _face_pairs(scene: Scene, tri) -> np.ndarray:
     pairs.sort(axis=1)
     if not len(pairs):
         return pairs.reshape(0, 2)
-    key = np.unique(pairs[:, 0] * scene.face_count + pairs[:, 1])  # lexicographic order of (lower, upper)
+    key = _unique(pairs[:, 0] * scene.face_count + pairs[:, 1])  # lexicographic order of (lower, upper)
     return np.stack([key // scene.face_count, key % scene.face_count], axis=1)
 
 
@@ -310,6 +310,22 @@ def _material_key(scene: Scene) -> np.ndarray:
     bits = lambda a: np.ascontiguousarray(a, dtype=np.float64).view(np.int64)  # noqa: E731  (exact equality)
     rows = np.column_stack([mesh, bits(scene.face_rho), bits(scene.face_emission), texture])
     return _row_ids(rows)
+
+
+def _unique(values, inverse=False):
+    """np.unique of a 1-D integer array (sorted distinct values; with ``inverse``, also each value's index
+    among them) by one sort: NumPy 2's np.unique hashes integers, which is many times slower at a million."""
+    values = np.asarray(values).reshape(-1)
+    order = np.argsort(values) if inverse else None
+    ordered = values[order] if inverse else np.sort(values)
+    new = np.empty(len(ordered), dtype=bool)
+    new[:1] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=new[1:])
+    if not inverse:
+        return ordered[new]
+    rank = np.empty(len(values), dtype=np.int64)
+    rank[order] = np.cumsum(new) - 1
+    return ordered[new], rank
 
 
 def _row_ids(rows) -> np.ndarray:
@@ -327,13 +343,13 @@ def _row_ids(rows) -> np.ndarray:
         if span <= len(column):
             code = column - low
         else:
-            values, code = np.unique(column, return_inverse=True)
-            code, span = code.reshape(-1), len(values)
+            values, code = _unique(column, inverse=True)
+            span = len(values)
         if size * span >= 1 << 62:
-            values, ids = np.unique(ids, return_inverse=True)
-            ids, size = ids.reshape(-1), len(values)
+            values, ids = _unique(ids, inverse=True)
+            size = len(values)
         ids, size = ids * span + code, size * span
-    return np.unique(ids, return_inverse=True)[1].reshape(-1)
+    return _unique(ids, inverse=True)[1]
 
 
 def _components(labels, pairs, face_count) -> np.ndarray:
@@ -344,7 +360,7 @@ def _components(labels, pairs, face_count) -> np.ndarray:
     _, parts = connected_components(graph, directed=False)
     out = np.full(face_count, -1, dtype=np.int64)
     used = labels >= 0
-    out[used] = np.unique(parts[used], return_inverse=True)[1].reshape(-1)
+    out[used] = _unique(parts[used], inverse=True)[1]
     return out
 
 
@@ -555,7 +571,7 @@ def _cluster_materials(scene, tris, cluster, area, cluster_area, largest):
         mean = np.stack(
             [_bincount(k, weights=area[textured] * values[:, c], minlength=len(rho)) for c in range(3)], axis=1
         )
-        has = np.unique(k)
+        has = _unique(k)
         target[has] = mean[has] / cluster_area[has, None]
     return rho, emission
 
@@ -619,7 +635,7 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
         & np.all(scene.face_emission[a_face] == scene.face_emission[b_face], axis=1)
         & ((normal[ka] * normal[kb]).sum(axis=1) >= math.cos(math.radians(cone_deg)))
     )
-    key = np.unique(np.concatenate([ka[same] * n_clusters + kb[same], kb[same] * n_clusters + ka[same]]))
+    key = _unique(np.concatenate([ka[same] * n_clusters + kb[same], kb[same] * n_clusters + ka[same]]))
     links = np.stack([key // n_clusters, key % n_clusters], axis=1)
     gradient = _gradients(links, centre, normal, b, n_clusters)
     # Barth-Jespersen: L within the neighbours' range at every member corner.
@@ -631,10 +647,9 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
     # L depends on the corner only through its (cluster, point): evaluated once per distinct pair.
     point_count = len(scene.points)
     corner_point = scene.triangles[tri].reshape(-1)
-    pair, corner_pair = np.unique(
-        np.repeat(cluster_of_face[scene.triangle_face[tri]], 3) * point_count + corner_point, return_inverse=True
+    pair, corner_pair = _unique(
+        np.repeat(cluster_of_face[scene.triangle_face[tri]], 3) * point_count + corner_point, inverse=True
     )
-    corner_pair = corner_pair.reshape(-1)
     pair_k, pair_point = pair // point_count, pair % point_count
     limiter = np.ones_like(b)
     for part in _chunks(len(pair)):
