@@ -115,9 +115,9 @@ def bake(
         with timer.stage("refine_pilot"):
             refinement = _pilot_refinement(scene, settings, device, patch_size)
         if refinement is not None:
-            preflight.check_bake_memory(
-                scene, settings, patch_size, budget, refinement, _face_clusters(scene, settings, patch_size, refinement)
-            )
+            with timer.stage("clusters"):
+                refined_clusters = _face_clusters(scene, settings, patch_size, refinement)
+            preflight.check_bake_memory(scene, settings, patch_size, budget, refinement, refined_clusters)
     solved = _solve(scene, settings, device, patch_size, refinement, timer, progress)
     result = _finish(solved, timer)
     result.summary["refined_faces"] = 0 if refinement is None else int((refinement > 1).sum())
