@@ -342,7 +342,7 @@ def test_a_textured_cluster_reads_its_texture_averaged_over_its_members(tmp_path
     stage.Save()
     scene = read_scene(path)
     assert scene.textures
-    patches, rho, _ = _make_patches(scene, BakeSettings(), 0.3, None)
+    patches, rho, emission = _make_patches(scene, BakeSettings(), 0.3, None)
     per_triangle = _make_patches(scene, BakeSettings(cluster_cone_deg=None), 0.3, None)
     c = patches.clusters
     assert c is not None and patches.count < 100
@@ -355,16 +355,9 @@ def test_a_textured_cluster_reads_its_texture_averaged_over_its_members(tmp_path
     expected /= np.bincount(k, weights=member_area)[:, None]
     np.testing.assert_allclose(rho[c.first_cluster :], expected, rtol=1e-9, atol=1e-12)
     assert rho[c.first_cluster :, 0].min() < 0.05 and rho[c.first_cluster :, 0].max() > 0.95  # the detail survives
+    # A transport-cache hit re-reads the materials of stored patches: the same numbers, bit for bit.
+    from warprad.clusters import patch_materials
 
-
-def test_the_transport_cache_is_bypassed_where_clusters_form(tmp_path):
-    """The cache does not store Patches.clusters yet: a clustered bake traces as without it and writes no entry."""
-    from warprad.transport_cache import SUFFIX
-
-    path = contact_stage(tmp_path / "contact.usda", n=20)
-    cached = warprad.bake(path, patch_size=0.25, refine_threshold=None, rays_per_patch=64, cache=tmp_path / "cache")
-    plain = warprad.bake(path, patch_size=0.25, refine_threshold=None, rays_per_patch=64)
-    assert cached.patches.clusters is not None and "transport_cache" not in cached.summary
-    entries = list((tmp_path / "cache").glob(f"*{SUFFIX}")) if (tmp_path / "cache").exists() else []
-    assert not entries
-    np.testing.assert_array_equal(cached.face_radiosity, plain.face_radiosity)
+    again_rho, again_emission = patch_materials(scene, patches)
+    np.testing.assert_array_equal(again_rho, rho)
+    np.testing.assert_array_equal(again_emission, emission)

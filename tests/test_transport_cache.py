@@ -406,3 +406,123 @@ def test_a_textured_dome_is_traced_once_and_its_map_is_in_the_key(scene_dir, tmp
     brighter = over("sky", '    over "Sky"\n    {\n        float inputs:intensity = 2\n    }')
     missed = bake(brighter, cache=folder, **FAST)
     assert missed.summary["transport_cache"]["reason"] == "a textured dome changed: /CornellBox/Sky"
+
+
+# --- clustered patches (warprad.clusters): dense meshes relight too --------------------------------------------
+
+DENSE = {"patch_size": 0.25, "rays_per_patch": 64, "refine_threshold": None}
+DENSE_KEY = """#usda 1.0
+(
+    subLayers = [@./contact.usda@]
+)
+
+over "World"
+{
+    def RectLight "Key"
+    {
+        float inputs:width = 0.2
+        float inputs:height = 0.2
+        float inputs:intensity = 50
+        double3 xformOp:translate = (1.5, 1.2, -1.5)
+        float xformOp:rotateX = -90
+        uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateX"]
+    }
+}
+"""
+DENSE_CHANGES = {
+    "light colour": 'over "Key" {\ncolor3f inputs:color = (1, 0.4, 0.2)\n}',
+    "floor albedo": 'over "Looks" {\nover "Floor" {\nover "Surface" {\ncolor3f inputs:diffuseColor = (0.3, 0.6, 0.45)'
+    "\n}\n}\n}",
+    "everything twice as bright": 'over "Key" {\nfloat inputs:intensity = 100\n}\n'
+    'over "Looks" {\nover "Lamp" {\nover "Surface" {\ncolor3f inputs:emissiveColor = (200, 200, 200)\n}\n}\n}',
+}
+
+
+@pytest.fixture(scope="module")
+def dense_dir(tmp_path_factory):
+    """tests/test_dense.py's contact stage (a 2 m floor of 40 x 40 quads, a block, a small emissive lamp) with a
+    RectLight: at patch size 0.25 the floor's quads form clusters."""
+    from test_dense import contact_stage
+
+    folder = tmp_path_factory.mktemp("dense_relight")
+    contact_stage(folder / "contact.usda", n=40)
+    (folder / "base.usda").write_text(DENSE_KEY)
+    return folder
+
+
+def _dense_variant(folder: Path, name: str, body: str) -> Path:
+    path = folder / f"{name.replace(' ', '_')}.usda"
+    path.write_text(f'#usda 1.0\n(\n    subLayers = [@./base.usda@]\n)\n\nover "World"\n{{\n{body}\n}}\n')
+    return path
+
+
+@pytest.mark.parametrize("change", ["light colour", "floor albedo"])
+def test_a_clustered_bake_relights_as_a_full_bake(change, dense_dir, tmp_path):
+    """The entry keeps Patches.clusters; a relight re-reads each cluster's material (clusters.patch_materials)
+    and writes what a full bake writes: face, noise and point values and the layer within 1e-6 relative."""
+    folder = tmp_path / "cache"
+    made = bake(dense_dir / "base.usda", cache=folder, **DENSE)
+    assert made.patches.clusters is not None and made.summary["transport_cache"]["hit"] is False
+    assert len(list(folder.glob(f"*{tc.SUFFIX}"))) == 1
+    stage = _dense_variant(dense_dir, change, DENSE_CHANGES[change])
+    relit = bake(stage, cache=folder, **DENSE)
+    status = relit.summary["transport_cache"]
+    assert status["hit"] is True and relit.summary["rays_cast"] == 0, status
+    assert status["solve"] == ("full" if change == "floor albedo" else "from stored iterates")
+    fc, stored = relit.patches.clusters, made.patches.clusters
+    assert fc is not None and fc.first_cluster == stored.first_cluster
+    for name in ("face_patch", "member_start", "member_triangle", "member_source_triangle", "face_pairs"):
+        np.testing.assert_array_equal(getattr(fc, name), getattr(stored, name))
+    full = bake(stage, **DENSE)
+    np.testing.assert_array_equal(relit.patch_rho, full.patch_rho)
+    np.testing.assert_array_equal(relit.patch_emission, full.patch_emission)
+    _assert_same_bake(relit, full)
+    lit = ~np.any(full.scene.face_emission > 0, axis=1)
+    change_seen = np.abs(made.face_radiosity - relit.face_radiosity)[lit].max()
+    assert change_seen > 0.01 * made.face_radiosity[lit].max()  # it changed
+    written, expected = _layer_radiosity(relit, tmp_path / "relit.usda"), _layer_radiosity(full, tmp_path / "full.usda")
+    assert written.keys() == expected.keys()
+    for path in written:
+        np.testing.assert_allclose(
+            written[path], expected[path], rtol=RTOL, atol=1e-7 * np.abs(full.face_radiosity).max()
+        )
+
+
+@pytest.mark.parametrize("cone", [20.0, None])
+def test_a_changed_cluster_cone_misses_and_says_why(cone, dense_dir, tmp_path):
+    """The cone decides the patches (None: clustering off, one patch per triangle): in the key."""
+    folder = tmp_path / "cache"
+    bake(dense_dir / "base.usda", cache=folder, **DENSE)
+    missed = bake(dense_dir / "base.usda", cache=folder, **dict(DENSE, cluster_cone_deg=cone))
+    assert missed.summary["transport_cache"]["reason"] == "settings changed: cluster_cone_deg"
+    again = bake(dense_dir / "base.usda", cache=folder, **dict(DENSE, cluster_cone_deg=cone))
+    assert again.summary["transport_cache"]["hit"] is True
+    _assert_same_bake(again, missed)
+
+
+def test_a_clustered_hit_judges_refinement_with_the_clusters_rule(dense_dir, tmp_path):
+    """The entry's refinement flags are clusters.faces_to_refine on the storing bake's solution (the rule its
+    pilot ran; warprad.refine's rule reads clusters as their largest triangle and flags other faces), and every
+    light twice as bright is a hit that refines the same faces as a full bake and equals it."""
+    from warprad import clusters
+    from warprad.refine import faces_to_refine
+
+    settings = dict(DENSE, refine_threshold=0.2)
+    folder = tmp_path / "cache"
+    made = bake(dense_dir / "base.usda", cache=folder, **settings)
+    assert made.patches.clusters is not None and made.summary["refined_faces"] > 0
+    (entry,) = folder.glob(f"*{tc.SUFFIX}")
+    header, start = tc.read_header(entry)
+    stored = tc.read_arrays(entry, header, start)["refine_flags"]
+    level = 1.0 / made.display_scale
+    rule = clusters.faces_to_refine(made.scene, made.patches, made.patch_radiosity, made.patch_emission, level, 0.2)
+    np.testing.assert_array_equal(stored, rule)
+    plain = faces_to_refine(made.patches, made.patch_radiosity, made.patch_emission, level, 0.2, made.scene.face_count)
+    assert (plain != rule).any()  # the two rules differ here, so the check above can tell which one ran
+    stage = _dense_variant(dense_dir, "everything twice as bright", DENSE_CHANGES["everything twice as bright"])
+    relit = bake(stage, cache=folder, **settings)
+    status = relit.summary["transport_cache"]
+    assert status["hit"] and status["refinement_reused"] and status["refine_test_changed_faces"] == 0, status
+    full = bake(stage, **settings)
+    assert full.summary["refined_faces"] == relit.summary["refined_faces"] == made.summary["refined_faces"]
+    _assert_same_bake(relit, full)

@@ -481,6 +481,36 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     return patches, np.concatenate([rho, cluster_rho]), np.concatenate([emission, cluster_emission])
 
 
+def patch_materials(scene: Scene, patches: Patches):
+    """(rho (n, 3), emission (n, 3)) of a clustered Patches from ``scene``'s current materials, as build_patches
+    gives them: plain patches by warprad.materials, each cluster its faces' or its texture's area mean over
+    its members. For patches made earlier (a transport-cache entry) on a stage whose materials changed since."""
+    from .materials import patch_materials as plain_materials
+
+    fc = patches.clusters
+    plain = plain_patches(patches)
+    subset = replace(
+        patches,
+        corners=patches.corners[plain],
+        face=patches.face[plain],
+        triangle=patches.triangle[plain],
+        bary=patches.bary[plain],
+        clusters=None,
+    )
+    plain_rho, plain_emission = plain_materials(scene, subset)
+    tris = fc.member_source_triangle
+    cluster = np.repeat(np.arange(patches.count - fc.first_cluster), np.diff(fc.member_start[fc.first_cluster :]))
+    pos = scene.points[scene.triangles[tris]]
+    area = np.linalg.norm(0.5 * np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0]), axis=1)
+    cluster_area = _bincount(cluster, weights=area, minlength=patches.count - fc.first_cluster)
+    largest = patches.triangle[fc.first_cluster :]
+    cluster_rho, cluster_emission = _cluster_materials(scene, tris, cluster, area, cluster_area, largest)
+    rho, emission = np.zeros((patches.count, 3)), np.zeros((patches.count, 3))
+    rho[plain], emission[plain] = plain_rho, plain_emission
+    rho[fc.first_cluster :], emission[fc.first_cluster :] = cluster_rho, cluster_emission
+    return rho, emission
+
+
 def _cluster_materials(scene, tris, cluster, area, cluster_area, largest):
     """(K, 3) rho and emission per cluster: its faces' (equal by construction), or a bound texture's area mean."""
     face = scene.triangle_face[largest]

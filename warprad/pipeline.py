@@ -100,7 +100,7 @@ def bake(
         load_kernels(device)
     # --- transport cache hook (warprad.transport_cache) ---
     store = None
-    if cache is not None and face_cluster is None:  # the cache does not keep clusters (Patches.clusters) yet
+    if cache is not None:
         from .transport_cache import TransportCache
 
         store = TransportCache(cache, cache_max_gb)

@@ -48,7 +48,7 @@ import numpy as np
 from . import __version__
 from .errors import WarpradError
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3  # 3: clustered patches (Patches.clusters) kept in the entry
 MAGIC = b"WARPRAD-TRANSPORT\n"
 SUFFIX = ".wrtc"
 ALIGN = 64
@@ -91,6 +91,7 @@ RAY_SETTINGS = (
     "link_threshold",
     "refine_threshold",
     "refine_factor",
+    "cluster_cone_deg",  # None: clustering off (one patch per triangle); else the clusters' normal cone
     "device",
 )
 
@@ -413,6 +414,12 @@ def _arrays_of(transport: Transport, refine_flags) -> tuple[dict, dict]:
         if isinstance(value, np.ndarray):
             arrays[f"patches.{f.name}"] = value
     scalars["patches.patch_size"] = float(p.patch_size)
+    if p.clusters is not None:
+        for f in fields(p.clusters):
+            value = getattr(p.clusters, f.name)
+            if isinstance(value, np.ndarray):
+                arrays[f"clusters.{f.name}"] = value
+        scalars["clusters.first_cluster"] = int(p.clusters.first_cluster)
     for name in ("indptr", "indices", "values", "escaped", "blocked", "covered", "dropped", "analytic"):
         if getattr(ff, name) is not None:
             arrays[f"ff.{name}"] = getattr(ff, name)
@@ -545,6 +552,7 @@ def read_arrays(path: Path, header: dict, start: int) -> dict:
 
 
 def transport_from(arrays: dict, scalars: dict) -> Transport:
+    from .clusters import FaceClusters
     from .direct import DirectCoefficients, EmitterSampling
     from .patches import Patches
     from .sparse import EmitterHits, FormFactors
@@ -553,6 +561,8 @@ def transport_from(arrays: dict, scalars: dict) -> Transport:
         return {name.split(".", 1)[1]: a for name, a in arrays.items() if name.startswith(prefix + ".")}
 
     patches = Patches(patch_size=scalars["patches.patch_size"], **group("patches"))
+    if "clusters.first_cluster" in scalars:
+        patches.clusters = FaceClusters(first_cluster=scalars["clusters.first_cluster"], **group("clusters"))
     hits = group("hits")
     ff = FormFactors(
         rays_per_patch=scalars["ff.rays_per_patch"],
@@ -606,6 +616,7 @@ class TransportCache:
 
     def lookup(self, scene, settings, patch_size: float) -> Hit | None:
         """The entry for this scene and these settings, checked and read back, or None (status says why)."""
+        from . import clusters
         from .materials import patch_materials
 
         self.components = key_components(scene, settings, patch_size)
@@ -628,7 +639,10 @@ class TransportCache:
             scene.warnings.append(f"transport cache {path}: {exc}; traced anew")
             self.status = {"hit": False, "reason": f"bad entry: {exc}"}
             return None
-        patch_rho, patch_emission = patch_materials(scene, transport.patches)
+        if transport.patches.clusters is not None:
+            patch_rho, patch_emission = clusters.patch_materials(scene, transport.patches)
+        else:
+            patch_rho, patch_emission = patch_materials(scene, transport.patches)
         changed, balance = self._emitters_changed(scene, transport, patch_emission)
         if changed:
             self.status = {"hit": False, "reason": f"the small emitters changed: {changed}"}
@@ -666,7 +680,6 @@ class TransportCache:
         """The bake of ``scene`` from the entry's transport: the same shading a full bake runs."""
         from .pipeline import _finish, shade_solve
         from .raytrace import RayScene
-        from .refine import faces_to_refine
 
         with timer.stage("bvh_build"):
             ray_scene = RayScene(hit.transport.patches, device)
@@ -692,15 +705,28 @@ class TransportCache:
         if hit.resample:
             status["emitters_resampled"] = hit.resample
         if settings.refine_threshold and hit.refine_flags is not None:
-            flags = self._refine_flags(result, settings, faces_to_refine)
+            flags = self._refine_flags(result, settings)
             status["refine_test_changed_faces"] = int((flags != hit.refine_flags).sum())
         self.status = status
         result.summary["transport_cache"] = status
         return result
 
     @staticmethod
-    def _refine_flags(result, settings, faces_to_refine):
-        """The refinement test (warprad.refine) on the bake's own solution: which faces show steep steps."""
+    def _refine_flags(result, settings):
+        """The refinement test on the bake's own solution, the one its pilot ran (clusters.faces_to_refine
+        where clusters exist, else warprad.refine): which faces show steep steps."""
+        from . import clusters
+        from .refine import faces_to_refine
+
+        if result.patches.clusters is not None:
+            return clusters.faces_to_refine(
+                result.scene,
+                result.patches,
+                result.patch_radiosity,
+                result.patch_emission,
+                1.0 / result.display_scale,
+                settings.refine_threshold,
+            )
         return faces_to_refine(
             result.patches,
             result.patch_radiosity,
@@ -712,9 +738,7 @@ class TransportCache:
 
     def store(self, transport: Transport, scene, settings, patch_size: float, result):
         """Keep ``transport`` under this bake's key (the key lookup computed); then prune."""
-        from .refine import faces_to_refine
-
-        flags = self._refine_flags(result, settings, faces_to_refine) if settings.refine_threshold else None
+        flags = self._refine_flags(result, settings) if settings.refine_threshold else None
         arrays, scalars = _arrays_of(transport, flags)
         arrays.update(build_basis(scene, transport, result, settings) or {})
         path = self.folder / f"{self.key}{SUFFIX}"
