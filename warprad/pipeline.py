@@ -93,21 +93,22 @@ def bake(
     preflight.check_float32_range(scene, RAY_OFFSET_REL)
     if not emits_light(scene):
         return _dark_result(scene, settings, patch_size, timer)
-    face_cluster = _face_clusters(scene, settings, patch_size)
-    preflight.check_bake_memory(scene, settings, patch_size, budget, face_cluster=face_cluster)
-    with timer.stage("kernel_load"):
-        device = init_warp(settings.device)
-        load_kernels(device)
     # --- transport cache hook (warprad.transport_cache) ---
-    store = None
+    store = hit = None
     if cache is not None:
         from .transport_cache import TransportCache
 
         store = TransportCache(cache, cache_max_gb)
         with timer.stage("cache_lookup"):
             hit = store.lookup(scene, settings, patch_size)
-        if hit is not None:
-            return store.relight(hit, scene, settings, device, timer)
+    # A hit's clusters are the entry's: clustering the faces again would cost more than the relight.
+    face_cluster = _face_clusters(scene, settings, patch_size) if hit is None else hit.face_cluster()
+    preflight.check_bake_memory(scene, settings, patch_size, budget, face_cluster=face_cluster)
+    with timer.stage("kernel_load"):
+        device = init_warp(settings.device)
+        load_kernels(device)
+    if hit is not None:
+        return store.relight(hit, scene, settings, device, timer)
     # --- end of the hook ---
     refinement = None
     if settings.refine_threshold:

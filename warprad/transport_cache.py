@@ -597,6 +597,14 @@ class Hit:
     basis: dict
     resample: str = ""  # the small emitters whose share of power changed: their shadow rays are cast anew
 
+    def face_cluster(self) -> np.ndarray | None:
+        """(F,) cluster of each face in the entry's patches, -1 outside clusters (as clusters.cluster_faces
+        numbers them), or None without clusters: for preflight's patch count."""
+        fc = self.transport.patches.clusters
+        if fc is None:
+            return None
+        return np.where(fc.face_patch >= 0, fc.face_patch - fc.first_cluster, -1)
+
 
 class TransportCache:
     """A folder of entries, one per key; ``max_gb`` prunes the least recently used beyond that size."""
