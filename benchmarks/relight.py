@@ -1,9 +1,10 @@
 """Warm bake vs transport-cache relight, side by side (issue 16).
 
-    python -m benchmarks.relight [--repeats N] [--big-patch-size 11] [--big-repeats N] [--device cpu]
+    python -m benchmarks.relight [--repeats N] [--big-patch-size 11] [--big-repeats N] [--dense-mm 10] [--device cpu]
 
-For each scene (the bundled Cornell box at its default patches, and the same box
-at a small patch size, ~100 k patches): the median of N warm bakes without a
+For each scene (the bundled Cornell box at its default patches, the same box
+at a small patch size, ~100 k patches, and the box in ~N mm quads, whose small
+faces form clusters: tools/make_cornell_dense.py, docs/dense-meshes.md): the median of N warm bakes without a
 cache, the cache-making bake (a miss: it traces and stores), then the median of
 N relights that each change the light's emission (a hit: no rays, the solve
 from stored iterates) and N that change a wall's albedo (a hit that runs the
@@ -30,9 +31,9 @@ ALBEDO = (
 )
 
 
-def _variant(folder: Path, name: str, body: str) -> Path:
+def _variant(folder: Path, name: str, body: str, stage: Path = BOX) -> Path:
     path = folder / f"{name}.usda"
-    path.write_text(f"#usda 1.0\n(\n    subLayers = [@{BOX.as_posix()}@]\n)\n\n{body}")
+    path.write_text(f"#usda 1.0\n(\n    subLayers = [@{stage.as_posix()}@]\n)\n\n{body}")
     return path
 
 
@@ -42,14 +43,17 @@ def _timed(fn):
     return time.perf_counter() - start, result
 
 
-def run_scene(label, settings, repeats, folder: Path):
-    cache = folder / f"cache-{label.split()[0]}"
-    bakes = [_timed(lambda: bake(BOX, **settings)) for _ in range(repeats)]
+def run_scene(label, settings, repeats, folder: Path, stage: Path = BOX):
+    name = label.replace(" ", "_")
+    cache = folder / f"cache-{name}"
+    bakes = [_timed(lambda: bake(stage, **settings)) for _ in range(repeats)]
     patches = bakes[-1][1].patches.count
-    store_s, _ = _timed(lambda: bake(BOX, cache=cache, **settings))
-    lights = [_variant(folder, f"light{k}", LIGHT.format(r=17, g=12 - k, b=4 + k)) for k in range(repeats)]
+    store_s, _ = _timed(lambda: bake(stage, cache=cache, **settings))
+    lights = [
+        _variant(folder, f"{name}-light{k}", LIGHT.format(r=17, g=12 - k, b=4 + k), stage) for k in range(repeats)
+    ]
     relights = [_timed(lambda s=s: bake(s, cache=cache, **settings)) for s in lights]
-    albedos = [_variant(folder, f"albedo{k}", ALBEDO.format(r=0.5 + 0.05 * k)) for k in range(repeats)]
+    albedos = [_variant(folder, f"{name}-albedo{k}", ALBEDO.format(r=0.5 + 0.05 * k), stage) for k in range(repeats)]
     recolours = [_timed(lambda s=s: bake(s, cache=cache, **settings)) for s in albedos]
     for _, r in relights + recolours:
         assert r.summary["transport_cache"]["hit"], r.summary["transport_cache"]
@@ -59,6 +63,8 @@ def run_scene(label, settings, repeats, folder: Path):
     last = relights[-1][1]
     return {
         "scene": label,
+        "faces": bakes[-1][1].scene.face_count,
+        "clusters": 0 if last.patches.clusters is None else last.patches.count - last.patches.clusters.first_cluster,
         "patches": patches,
         "links": last.form_factors.nnz,
         "bake_s": bake_s,
@@ -70,11 +76,31 @@ def run_scene(label, settings, repeats, folder: Path):
     }
 
 
+def _dense_box(folder, args) -> Path | None:
+    """The box's faces cut into ~args.dense_mm mm quads (tools/make_cornell_dense.py); None (a note printed)
+    without the shared Cornell data the tool reads."""
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "tools"))
+    from make_cornell_dense import DATA, write
+
+    if not Path(DATA).exists():
+        print(f"dense box skipped: {DATA} is missing")
+        return None
+    stage = Path(folder) / "dense.usda"
+    write(stage, size_mm=args.dense_mm, data_path=DATA)
+    return stage
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=3, help="bakes and relights per scene (medians)")
     parser.add_argument("--big-patch-size", type=float, default=11.0, help="patch size of the big box (mm); 0 skips it")
     parser.add_argument("--big-repeats", type=int, default=None, help="bakes of the big box (default --repeats)")
+    parser.add_argument(
+        "--dense-mm", type=float, default=10.0, help="quad size of the dense box (mm, clustered); 0 skips it"
+    )
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args(argv)
     base = {"device": args.device}
@@ -87,17 +113,22 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as folder:
         for label, settings, repeats in scenes:
             rows.append(run_scene(label, settings, repeats, Path(folder)))
+        dense = _dense_box(folder, args) if args.dense_mm else None
+        if dense is not None:
+            rows.append(run_scene(f"box in {args.dense_mm:g} mm quads", base, args.repeats, Path(folder), dense))
     print(
         f"device {args.device}; medians of {args.repeats} (big box: {args.big_repeats or args.repeats}); "
         "seconds of warprad.bake"
     )
     print(
-        f"{'scene':<28} {'patches':>8} {'links':>10} {'warm bake':>10} {'cache miss':>11} {'relight light':>14} "
+        f"{'scene':<28} {'faces':>8} {'clusters':>8} {'patches':>8} {'links':>10} {'warm bake':>10} "
+        f"{'cache miss':>11} {'relight light':>14} "
         f"{'speed-up':>9} {'relight albedo':>15} {'speed-up':>9} {'entry MB':>9}"
     )
     for r in rows:
         print(
-            f"{r['scene']:<28} {r['patches']:>8} {r['links']:>10} {r['bake_s']:>10.3f} {r['store_s']:>11.3f} "
+            f"{r['scene']:<28} {r['faces']:>8} {r['clusters']:>8} {r['patches']:>8} {r['links']:>10} "
+            f"{r['bake_s']:>10.3f} {r['store_s']:>11.3f} "
             f"{r['relight_s']:>14.4f} {r['bake_s'] / r['relight_s']:>8.1f}x {r['albedo_s']:>15.4f} "
             f"{r['bake_s'] / r['albedo_s']:>8.1f}x {r['entry_mb']:>9.1f}"
         )
