@@ -526,3 +526,53 @@ def test_a_clustered_hit_judges_refinement_with_the_clusters_rule(dense_dir, tmp
     full = bake(stage, **settings)
     assert full.summary["refined_faces"] == relit.summary["refined_faces"] == made.summary["refined_faces"]
     _assert_same_bake(relit, full)
+
+
+def test_a_clustered_floor_with_a_new_texture_relights_as_a_full_bake(dense_dir, tmp_path):
+    """The floor's diffuseColor from a texture (u = x / 2, v = -z / 2), then another image: a hit (reflectance is
+    not in the key) whose clusters read the new texture's area mean over their members, as a full bake's do."""
+    from PIL import Image
+    from pxr import Sdf, UsdShade, Vt
+
+    for name, left, right in (("albedo.png", 40, 220), ("albedo2.png", 230, 30)):
+        pixels = np.full((4, 8, 3), left, dtype=np.uint8)
+        pixels[:, 4:] = right
+        Image.fromarray(pixels).save(tmp_path / name)
+    textured = tmp_path / "textured.usda"
+    Usd.Stage.Open(str(dense_dir / "base.usda")).Export(str(textured))
+    stage = Usd.Stage.Open(str(textured))
+    floor = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Floor"))
+    points = np.array(floor.GetPointsAttr().Get())[np.array(floor.GetFaceVertexIndicesAttr().Get())]
+    st = UsdGeom.PrimvarsAPI(floor).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+    st.Set(Vt.Vec2fArray([(float(x / 2), float(-z / 2)) for x, _, z in points]))
+    material = UsdShade.Material.Define(stage, "/World/Looks/Albedo")
+    surface = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Surface")
+    surface.CreateIdAttr("UsdPreviewSurface")
+    texture = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Texture")
+    texture.CreateIdAttr("UsdUVTexture")
+    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set("albedo.png")
+    reader = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/UV")
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
+    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(texture.ConnectableAPI(), "rgb")
+    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+    UsdShade.MaterialBindingAPI.Apply(floor.GetPrim()).Bind(material)
+    stage.Save()
+    folder = tmp_path / "cache"
+    made = bake(textured, cache=folder, **DENSE)
+    assert made.patches.clusters is not None and made.scene.textures
+    swapped = tmp_path / "swapped.usda"
+    swapped.write_text(
+        '#usda 1.0\n(\n    subLayers = [@./textured.usda@]\n)\n\nover "World"\n{\nover "Looks" {\nover "Albedo" {\n'
+        'over "Texture" {\nasset inputs:file = @albedo2.png@\n}\n}\n}\n}\n'
+    )
+    relit = bake(swapped, cache=folder, **DENSE)
+    status = relit.summary["transport_cache"]
+    assert status["hit"] is True and status["solve"] == "full" and relit.summary["rays_cast"] == 0, status
+    full = bake(swapped, **DENSE)
+    np.testing.assert_array_equal(relit.patch_rho, full.patch_rho)
+    clusters = slice(full.patches.clusters.first_cluster, None)
+    assert np.ptp(full.patch_rho[clusters, 0]) > 0.5  # the clusters read the texture (dark and light halves)
+    assert np.abs(full.patch_rho - made.patch_rho).max() > 0.5  # and the new one
+    _assert_same_bake(relit, full)
