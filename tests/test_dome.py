@@ -10,6 +10,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
 
 import warprad
 from warprad import cli
+from warprad.dome import radiance_pyramid
 
 ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
 RHO = 0.5
@@ -166,6 +167,57 @@ def test_bright_disc_in_the_map_matches_a_distant_light(tmp_path):
     stage.Save()
     sun_result = bake_plates(path)
     np.testing.assert_allclose(dome_result.face_radiosity[:3, 0], sun_result.face_radiosity[:3, 0], rtol=0.02)
+
+
+@pytest.mark.parametrize("height, width", [(64, 128), (48, 96)])  # 48 x 96 stops at 3 x 6 (an odd side)
+def test_pyramid_levels_keep_the_maps_solid_angle_weighted_mean(height, width):
+    rng = np.random.default_rng(3)
+    radiance = rng.lognormal(0.0, 1.5, (height, width, 3))
+    texels, offsets, widths, heights = radiance_pyramid(radiance)
+    assert [(h, w) for h, w in zip(heights, widths)][:2] == [(height, width), (height // 2, width // 2)]
+    assert heights[-1] % 2 or widths[-1] % 2 or heights[-1] == 1  # it halves while both sides are even
+    texels = texels.astype(np.float64)
+
+    def weighted_mean(level, h):  # solid angle of a lat-long row: proportional to sin(theta) at its centre
+        sin_theta = np.sin(np.pi * (np.arange(h) + 0.5) / h)
+        return (level * sin_theta[:, None, None]).sum(axis=(0, 1)) / (sin_theta.sum() * level.shape[1])
+
+    expected = weighted_mean(radiance, height)
+    edges = np.cos(np.pi * np.arange(height + 1) / height)
+    band = edges[:-1] - edges[1:]  # each level-0 row's exact solid angle / (2 pi / W)
+    for offset, h, w in zip(offsets, heights, widths):
+        level = texels[offset : offset + h * w].reshape(h, w, 3)
+        np.testing.assert_allclose(weighted_mean(level, h), expected, rtol=1e-6)
+        # and each texel is the exact-area mean of the level-0 pixels under it
+        fy, fx = height // h, width // w
+        area = np.repeat(band[:, None], width, axis=1)[..., None]
+        exact = (radiance * area).reshape(h, fy, w, fx, 3).sum(axis=(1, 3)) / area.reshape(h, fy, w, fx, 1).sum(
+            axis=(1, 3)
+        )
+        np.testing.assert_allclose(level, exact, rtol=1e-5)
+
+
+def test_filtering_a_pixel_checkerboard_keeps_its_mean_and_lowers_the_noise(tmp_path, monkeypatch):
+    # 0.5 / 1.5 alternating pixels: every row's mean is 1.0, so H = 1.0 facing up (and down)
+    rows, columns = np.indices((64, 128))
+    sky = np.where((rows + columns) % 2 == 0, 0.5, 1.5)[..., None].repeat(3, axis=2).astype(np.float32)
+    path = add_dome(plates_stage(tmp_path / "plates.usda", [(0, 1, 0)], "Y"), write_exr(tmp_path / "checker.exr", sky))
+
+    def bakes(filtered):  # independent rays, 16 seeds: each patch's spread over seeds is its noise
+        monkeypatch.setattr("warprad.dome.MAP_FILTERING", filtered)
+        runs = [bake_plates(path, sampler="random", seed=seed, dome_rays_per_patch=64) for seed in range(16)]
+        return np.array([r.face_radiosity[0, 0] for r in runs]), np.array([r.patch_radiosity[:, 0] for r in runs])
+
+    filtered_faces, filtered_patches = bakes(True)
+    nearest_faces, nearest_patches = bakes(False)
+    # the mean over seeds: a face's own noise is 1 % (64 rays x 16 patches)
+    np.testing.assert_allclose(filtered_faces.mean() / RHO, 1.0, rtol=0.01)  # measured 0.9985
+    np.testing.assert_allclose(nearest_faces.mean() / RHO, 1.0, rtol=0.01)
+    filtered_spread = np.median(filtered_patches.std(axis=0, ddof=1))
+    nearest_spread = np.median(nearest_patches.std(axis=0, ddof=1))
+    # measured 0.0310 against 0.0432 (0.72x; 0.71x over 64 seeds): the cosine rays read the texels' mean, the
+    # map rays' weights still follow the level-0 pdf
+    assert filtered_spread < 0.85 * nearest_spread
 
 
 def test_dome_noise_estimate_matches_the_seed_to_seed_spread(tmp_path, half_sky):

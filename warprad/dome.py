@@ -60,6 +60,9 @@ from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, concatenated_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
 
+# Escaping rays read the map filtered to their solid angle (sky_radiance); False reads the nearest pixel.
+MAP_FILTERING = True
+HORIZON_FRACTION = wp.constant(1.0)
 HANDLED_ATTRIBUTES = ("inputs:texture:file", "inputs:texture:format")
 LATLONG_FORMATS = ("latlong", "automatic")
 # Row-vector rotation of +90 degrees about X: the dome's +Y pole onto +Z.
@@ -80,7 +83,12 @@ class TexturedDome:
 class DomeMap:
     """A lat-long radiance map as the sky kernel reads it, with its sampling distribution."""
 
-    radiance: wp.array(dtype=wp.vec3)  # (H W,) row-major, row 0 at the top pole
+    radiance: wp.array(dtype=wp.vec3)  # the MIP pyramid (radiance_pyramid), level 0 first: (H W,) row-major
+    level_offsets: wp.array(dtype=int)  # each level's first texel in ``radiance``
+    level_widths: wp.array(dtype=int)
+    level_heights: wp.array(dtype=int)
+    top_level: int  # the coarsest level; 0 reads level 0 at the nearest pixel (no filtering)
+    density_bound: wp.array(dtype=float)  # per pyramid texel: the map pdf's maximum around it (1/sr), map_pdf_bounds
     pixel_probability: wp.array(dtype=float)  # (H W,) probability of drawing each pixel
     row_cdf: wp.array(dtype=float)  # (H,) cumulative probability of the rows
     column_cdf: wp.array(dtype=float)  # (H W,) cumulative probability within each row
@@ -109,6 +117,78 @@ def map_pdf(sky: DomeMap, pixel: int, sin_theta: float) -> float:
     """Solid-angle pdf of the map strategy at a direction in ``pixel`` at polar angle theta (1/sr)."""
     scale = float(sky.width * sky.height) / (2.0 * wp.pi * wp.pi)
     return sky.pixel_probability[pixel] * scale / wp.max(sin_theta, 1.0e-7)
+
+
+@wp.func
+def bilinear_texel(sky: DomeMap, level: int, u: float, v: float) -> wp.vec3:
+    """Level ``level`` of the pyramid at map coordinates (u, v) in [0, 1]^2, bilinear between texel centres:
+    longitude wraps around, latitude is clamped at the poles."""
+    width = sky.level_widths[level]
+    height = sky.level_heights[level]
+    offset = sky.level_offsets[level]
+    x = u * float(width) - 0.5
+    y = v * float(height) - 0.5
+    x0 = wp.floor(x)
+    y0 = wp.floor(y)
+    fx = x - x0
+    fy = y - y0
+    c0 = int(x0) % width
+    if c0 < 0:
+        c0 += width
+    c1 = (c0 + 1) % width
+    r0 = wp.clamp(int(y0), 0, height - 1)
+    r1 = wp.clamp(int(y0) + 1, 0, height - 1)
+    top = sky.radiance[offset + r0 * width + c0] * (1.0 - fx) + sky.radiance[offset + r0 * width + c1] * fx
+    bottom = sky.radiance[offset + r1 * width + c0] * (1.0 - fx) + sky.radiance[offset + r1 * width + c1] * fx
+    return top * (1.0 - fy) + bottom * fy
+
+
+@wp.func
+def sky_radiance(
+    sky: DomeMap, pixel: int, d: wp.vec3, cos_t: float, cosine_rays: float, map_rays: float, pdf: float
+) -> wp.vec3:
+    """The map's radiance towards world direction ``d`` (in level-0 ``pixel``), filtered to the ray's solid angle
+    (sr): the pyramid level 0.5 log2(ray_solid_angle / level-0 texel solid angle) clamped to [0, top], bilinear
+    within a level and linear between the two nearest. With no levels above 0 it is the nearest pixel."""
+    if sky.top_level == 0:
+        return sky.radiance[pixel]
+    local = wp.normalize(sky.to_dome * d)
+    u = (wp.pi - wp.atan2(local[0], local[2])) / (2.0 * wp.pi)
+    v = wp.acos(wp.clamp(local[1], -1.0, 1.0)) / wp.pi
+    sin_t = wp.sqrt(wp.max(0.0, 1.0 - local[1] * local[1]))
+    texel = (2.0 * wp.pi / float(sky.width)) * (wp.pi / float(sky.height)) * wp.max(sin_t, 1.0e-7)
+    cosine_density = cosine_rays * cos_t / wp.pi
+    # the footprint stays above the patch's horizon (its side at most the ray's elevation): what lies below
+    # is not lit by the patch, and blurring it in would add light the patch cannot see
+    elevation = wp.asin(wp.clamp(cos_t, 0.0, 1.0))
+    horizon = elevation * elevation * HORIZON_FRACTION
+    ray_solid_angle = wp.min(1.0 / (cosine_density + map_rays * pdf), horizon)
+    level = wp.clamp(0.5 * wp.log2(wp.max(ray_solid_angle / texel, 1.0e-30)), 0.0, float(sky.top_level))
+    # Where the map strategy sends its rays close by (a sun next to this ray), this ray stands for less sky:
+    # the footprint is shrunk until the densest map pdf among the texels it reads gives it a level no higher.
+    # Otherwise a cosine ray beside a sun would read the sun blurred into its footprint, light the map's own
+    # rays already count.
+    for _ in range(sky.top_level + 1):
+        reads = wp.min(int(level) + 1, sky.top_level)
+        width = sky.level_widths[reads]
+        height = sky.level_heights[reads]
+        column = wp.clamp(int(u * float(width)), 0, width - 1)
+        row = wp.clamp(int(v * float(height)), 0, height - 1)
+        bound = sky.density_bound[sky.level_offsets[reads] + row * width + column]
+        shrunk = wp.min(1.0 / (cosine_density + map_rays * wp.max(pdf, bound)), horizon)
+        bounded = wp.clamp(0.5 * wp.log2(wp.max(shrunk / texel, 1.0e-30)), 0.0, float(sky.top_level))
+        if bounded >= level:
+            break
+        level = bounded
+    below = wp.min(int(level), sky.top_level)
+    above = wp.min(below + 1, sky.top_level)
+    blend = level - float(below)
+    # level 0 is read as the piecewise-constant map the sampling CDF describes: no light leaks into pixels
+    # the map strategy never draws (beside a sun), where only the cosine rays would find it
+    lower = sky.radiance[pixel]
+    if below > 0:
+        lower = bilinear_texel(sky, below, u, v)
+    return lower * (1.0 - blend) + bilinear_texel(sky, above, u, v) * blend
 
 
 @wp.func
@@ -170,8 +250,11 @@ def dome_sky_light(
                 pixel = pixel_towards(sky, d)
                 local_d = wp.normalize(sky.to_dome * d)
                 sin_t = wp.sqrt(wp.max(0.0, 1.0 - local_d[1] * local_d[1]))
-                weight = cos_t / (n_c * cos_t + wp.pi * n_m * map_pdf(sky, pixel, sin_t))
-                sample = sky.radiance[pixel] * weight
+                # n_c pdf_c + n_m pdf_m (x pi) is the balance heuristic's combined density of the patch's rays:
+                # each ray stands for the solid angle 1 / (n_c pdf_c + n_m pdf_m)
+                pdf = map_pdf(sky, pixel, sin_t)
+                density = n_c * cos_t + wp.pi * n_m * pdf
+                sample = sky_radiance(sky, pixel, d, cos_t, n_c, n_m, pdf) * (cos_t / density)
                 total += sample
                 square += wp.cw_mul(sample, sample)
     cosine_sum[local] = total
@@ -209,8 +292,11 @@ def dome_sky_light(
         cos_t = wp.dot(n, d)
         if cos_t > 0.0:
             if not wp.mesh_query_ray_anyhit(geo.mesh, p + n * geo.ray_offset, d, geo.max_distance):
-                weight = cos_t / (n_c * cos_t + wp.pi * n_m * map_pdf(sky, pixel, sin_t))
-                sample = sky.radiance[pixel] * weight
+                # n_c pdf_c + n_m pdf_m (x pi) is the balance heuristic's combined density of the patch's rays:
+                # each ray stands for the solid angle 1 / (n_c pdf_c + n_m pdf_m)
+                pdf = map_pdf(sky, pixel, sin_t)
+                density = n_c * cos_t + wp.pi * n_m * pdf
+                sample = sky_radiance(sky, pixel, d, cos_t, n_c, n_m, pdf) * (cos_t / density)
                 total += sample
                 square += wp.cw_mul(sample, sample)
     map_sum[local] = total
@@ -218,14 +304,21 @@ def dome_sky_light(
 
 
 def dome_incident(
-    dome: TexturedDome, ray_scene: RayScene, covered, rays_per_patch: int, seed: int, sampler: str = "sobol"
+    dome: TexturedDome,
+    ray_scene: RayScene,
+    covered,
+    rays_per_patch: int,
+    seed: int,
+    sampler: str = "sobol",
+    filtered: bool | None = None,
 ):
     """((n, 3) incident radiance H from the dome per patch, per visible area; (n, 3) its estimate's variance).
 
-    ``rays_per_patch`` is split evenly between the two strategies; ``covered``: each patch's buried fraction or None.
+    ``rays_per_patch`` is split evenly between the two strategies; ``covered``: each patch's buried fraction or None;
+    ``filtered``: read the map filtered to each ray's solid angle (default MAP_FILTERING) or at the nearest pixel.
     """
     dev = ray_scene.device
-    sky = _kernel_map(dome, dev)
+    sky = _kernel_map(dome, dev, MAP_FILTERING if filtered is None else filtered)
     if sky is None:  # a black map: nothing arrives
         return np.zeros((ray_scene.count, 3)), np.zeros((ray_scene.count, 3))
     map_rays = rays_per_patch // 2
@@ -249,8 +342,50 @@ def dome_incident(
     return (c_sum + m_sum) / part * seen, variance / part**2 * seen
 
 
-def _kernel_map(dome: TexturedDome, device):
-    """The map and its sampling CDFs on ``device``; None when it is black everywhere."""
+def radiance_pyramid(radiance: np.ndarray):
+    """The MIP pyramid of an (H, W, 3) lat-long map (row 0 at the top pole), as the sky kernel reads it.
+
+    Returns (texels (sum of H_l W_l, 3) float32, level by level, each row-major; offsets, widths, heights: (levels,)
+    int32). Level 0 is the map. Each level above halves both sides, while both are even: a texel is the mean of
+    its 2 x 2 texels below weighted by their solid angle, (2 pi / W_l)(pi / H_l) sin(theta) at the row's centre
+    (the exact band area is that times 2 sin(half the row height) / (pi / H_l), one factor per level). So every
+    level has the map's solid-angle-weighted mean, i.e. the same irradiance from a uniform-cosine view.
+    """
+    level = np.asarray(radiance, dtype=np.float64)
+    levels = [level]
+    while level.shape[0] % 2 == 0 and level.shape[1] % 2 == 0 and level.shape[0] > 1 and level.shape[1] > 1:
+        h, w = level.shape[:2]
+        sin_theta = np.sin(np.pi * (np.arange(h) + 0.5) / h)
+        weighted = (level * sin_theta[:, None, None]).reshape(h // 2, 2, w // 2, 2, 3).sum(axis=(1, 3))
+        level = weighted / (2.0 * sin_theta.reshape(h // 2, 2).sum(axis=1))[:, None, None]
+        levels.append(level)
+    heights = np.array([lv.shape[0] for lv in levels], dtype=np.int32)
+    widths = np.array([lv.shape[1] for lv in levels], dtype=np.int32)
+    offsets = np.concatenate([[0], np.cumsum(heights * widths)[:-1]]).astype(np.int32)
+    texels = np.concatenate([lv.reshape(-1, 3) for lv in levels]).astype(np.float32)
+    return texels, offsets, widths, heights
+
+
+def map_pdf_bounds(texels, offsets, widths, heights) -> np.ndarray:
+    """Per texel of a radiance_pyramid: the largest summed RGB of the level-0 pixels under it and its 8 neighbours
+    at its level (longitude wraps, latitude stops at the poles): a bound on the map strategy's pdf, which is
+    proportional to the summed RGB (map_pdf), over every texel a bilinear lookup in that texel reads."""
+    brightness = np.asarray(texels, dtype=np.float64).sum(axis=1)
+    level0 = brightness[: widths[0] * heights[0]].reshape(heights[0], widths[0])
+    bounds, largest = [], level0
+    for k in range(len(offsets)):
+        if k:
+            h, w = int(heights[k]), int(widths[k])
+            largest = largest.reshape(h, 2, w, 2).max(axis=(1, 3))
+        padded = np.pad(largest, ((1, 1), (0, 0)), mode="edge")
+        rows = np.maximum(np.maximum(padded[:-2], padded[1:-1]), padded[2:])
+        bounds.append(np.maximum(np.maximum(np.roll(rows, 1, axis=1), rows), np.roll(rows, -1, axis=1)).reshape(-1))
+    return np.concatenate(bounds)
+
+
+def _kernel_map(dome: TexturedDome, device, filtered: bool):
+    """The map's pyramid (level 0 alone unless ``filtered``) and its sampling CDFs on ``device``; None when it is
+    black everywhere."""
     h, w = dome.radiance.shape[:2]
     radiance = np.maximum(dome.radiance.astype(np.float64), 0.0)
     sin_theta = np.sin(np.pi * (np.arange(h) + 0.5) / h)
@@ -262,8 +397,17 @@ def _kernel_map(dome: TexturedDome, device):
     row_cdf = np.cumsum(row_weight) / total
     safe_rows = np.where(row_weight > 0, row_weight, 1.0)[:, None]
     column_cdf = np.where(row_weight[:, None] > 0, np.cumsum(weight, axis=1) / safe_rows, (np.arange(w) + 1.0) / w)
+    texels, offsets, widths, heights = radiance_pyramid(radiance)
+    if not filtered:
+        texels, offsets, widths, heights = texels[: h * w], offsets[:1], widths[:1], heights[:1]
     sky = DomeMap()
-    sky.radiance = wp.array(radiance.reshape(-1, 3).astype(np.float32), dtype=wp.vec3, device=device)
+    sky.radiance = wp.array(texels, dtype=wp.vec3, device=device)
+    sky.level_offsets = wp.array(offsets, dtype=int, device=device)
+    sky.level_widths = wp.array(widths, dtype=int, device=device)
+    sky.level_heights = wp.array(heights, dtype=int, device=device)
+    sky.top_level = len(offsets) - 1
+    bound = map_pdf_bounds(texels, offsets, widths, heights) * (w * h / (2.0 * np.pi**2 * total))
+    sky.density_bound = wp.array(bound.astype(np.float32), dtype=float, device=device)
     sky.pixel_probability = wp.array((weight / total).reshape(-1).astype(np.float32), dtype=float, device=device)
     sky.row_cdf = wp.array(row_cdf.astype(np.float32), dtype=float, device=device)
     sky.column_cdf = wp.array(column_cdf.reshape(-1).astype(np.float32), dtype=float, device=device)
