@@ -29,11 +29,30 @@ the map (a pixel with probability proportional to its summed RGB x
 sin(theta), then uniform within it: pdf p_pixel W H / (2 pi^2 sin theta) per
 steradian). Each sample, whichever strategy drew it, contributes
 L cos V / (n_c cos + pi n_m pdf_map) and H_i is their sum; the visibility V is an
-any-hit shadow ray against the bake's BVH. The map is read nearest-pixel, which
-is exactly the piecewise-constant radiance the sampling pdf describes, so the
-estimate is unbiased for that map; the map strategy keeps the noise of small
-bright areas (a sun in an HDRI) low, the cosine strategy that of broad ones
-near the horizon. Each strategy's estimate is a mean of independent samples
+any-hit shadow ray against the bake's BVH. The map strategy keeps the noise of
+small bright areas (a sun in an HDRI) low, the cosine strategy that of broad ones
+near the horizon.
+
+The radiance L a ray reads is the map filtered to the solid angle the ray stands
+for, Omega_ray = 1 / (n_c pdf_cos + n_m pdf_map) sr (1 / (N pdf) for the balance
+heuristic's combined density), from a MIP pyramid (radiance_pyramid: each level
+the solid-angle-weighted mean of 2 x 2 texels below, so every level keeps the
+map's irradiance): level = clamp(0.5 log2(Omega_ray / Omega_texel), 0, top), with
+Omega_texel = (2 pi / W)(pi / H) sin(theta) the level-0 texel's solid angle; bilinear
+within a level (longitude wraps), linear between the two nearest levels, level 0
+read at the nearest pixel. Two bounds keep the filter from adding light:
+Omega_ray uses the largest map pdf among the texels the lookup reads
+(map_pdf_bounds), so a ray beside a sun does not read the sun blurred into its
+footprint (light the map's own rays count already); and Omega_ray is at most the
+square of the ray's elevation above the patch's horizon, so the footprint does not
+reach below it (light the patch cannot see). The sampling CDF stays on level 0, so
+the draw is exactly the map's; only the radiance looked up is filtered. That lowers
+the noise of fine texture (the cosine rays read its local mean), at the cost of a
+bias where the map has structure at the footprint's scale, kept small by the two
+bounds (docs/textures-and-domes.md). MAP_FILTERING = False reads the nearest pixel:
+the unbiased estimate for the piecewise-constant map.
+
+Each strategy's estimate is a mean of independent samples
 (for random rays), so its variance is ``noise.variance_of_mean`` of them; the
 pass returns their sum, which warprad.noise adds to each patch's variance. As
 for the form factors, the estimate is per visible area (buried parts left out).
@@ -62,7 +81,6 @@ wp.set_module_options(FORWARD_ONLY)
 
 # Escaping rays read the map filtered to their solid angle (sky_radiance); False reads the nearest pixel.
 MAP_FILTERING = True
-HORIZON_FRACTION = wp.constant(1.0)
 HANDLED_ATTRIBUTES = ("inputs:texture:file", "inputs:texture:format")
 LATLONG_FORMATS = ("latlong", "automatic")
 # Row-vector rotation of +90 degrees about X: the dome's +Y pole onto +Z.
@@ -147,9 +165,9 @@ def bilinear_texel(sky: DomeMap, level: int, u: float, v: float) -> wp.vec3:
 def sky_radiance(
     sky: DomeMap, pixel: int, d: wp.vec3, cos_t: float, cosine_rays: float, map_rays: float, pdf: float
 ) -> wp.vec3:
-    """The map's radiance towards world direction ``d`` (in level-0 ``pixel``), filtered to the ray's solid angle
-    (sr): the pyramid level 0.5 log2(ray_solid_angle / level-0 texel solid angle) clamped to [0, top], bilinear
-    within a level and linear between the two nearest. With no levels above 0 it is the nearest pixel."""
+    """The map's radiance towards world direction ``d`` (in level-0 ``pixel``), filtered to the solid angle the ray
+    stands for (module docstring): ``cos_t`` its cosine at the patch, ``pdf`` the map strategy's pdf there (1/sr),
+    ``cosine_rays`` and ``map_rays`` each strategy's rays per patch. Without levels above 0, the nearest pixel."""
     if sky.top_level == 0:
         return sky.radiance[pixel]
     local = wp.normalize(sky.to_dome * d)
@@ -161,7 +179,7 @@ def sky_radiance(
     # the footprint stays above the patch's horizon (its side at most the ray's elevation): what lies below
     # is not lit by the patch, and blurring it in would add light the patch cannot see
     elevation = wp.asin(wp.clamp(cos_t, 0.0, 1.0))
-    horizon = elevation * elevation * HORIZON_FRACTION
+    horizon = elevation * elevation
     ray_solid_angle = wp.min(1.0 / (cosine_density + map_rays * pdf), horizon)
     level = wp.clamp(0.5 * wp.log2(wp.max(ray_solid_angle / texel, 1.0e-30)), 0.0, float(sky.top_level))
     # Where the map strategy sends its rays close by (a sun next to this ray), this ray stands for less sky:
@@ -346,10 +364,12 @@ def radiance_pyramid(radiance: np.ndarray):
     """The MIP pyramid of an (H, W, 3) lat-long map (row 0 at the top pole), as the sky kernel reads it.
 
     Returns (texels (sum of H_l W_l, 3) float32, level by level, each row-major; offsets, widths, heights: (levels,)
-    int32). Level 0 is the map. Each level above halves both sides, while both are even: a texel is the mean of
-    its 2 x 2 texels below weighted by their solid angle, (2 pi / W_l)(pi / H_l) sin(theta) at the row's centre
-    (the exact band area is that times 2 sin(half the row height) / (pi / H_l), one factor per level). So every
-    level has the map's solid-angle-weighted mean, i.e. the same irradiance from a uniform-cosine view.
+    int32). Level 0 is the map. Each level above halves both sides, while both are even (a 2^k x 2^(k+1) map goes
+    down to 1 x 2): a texel is the mean of its 2 x 2 texels below weighted by sin(theta) at their row's centre.
+    Within a level that is proportional to a texel's exact solid angle, (2 pi / W_l)(cos theta_top - cos
+    theta_bottom), and two rows' bands add up to their parent's, so every level has the map's
+    solid-angle-weighted mean radiance (its irradiance from every direction at once), and each texel is the
+    exact-area mean of the level-0 pixels under it.
     """
     level = np.asarray(radiance, dtype=np.float64)
     levels = [level]
