@@ -375,7 +375,7 @@ def test_an_emitting_face_that_stops_emitting_misses(scene_dir, cache, tmp_path)
     )
 
 
-def test_a_textured_dome_is_traced_once_and_its_map_is_in_the_key(scene_dir, tmp_path):
+def test_a_textured_dome_is_traced_once_and_its_map_is_in_the_key(scene_dir, tmp_path, monkeypatch):
     """Its light goes through its map (warprad.dome): other lights relight, the dome's own change misses."""
     import OpenImageIO as oiio
 
@@ -406,3 +406,6 @@ def test_a_textured_dome_is_traced_once_and_its_map_is_in_the_key(scene_dir, tmp
     brighter = over("sky", '    over "Sky"\n    {\n        float inputs:intensity = 2\n    }')
     missed = bake(brighter, cache=folder, **FAST)
     assert missed.summary["transport_cache"]["reason"] == "a textured dome changed: /CornellBox/Sky"
+    monkeypatch.setattr("warprad.dome.MAP_FILTERING", False)  # the same map read another way: traced anew
+    nearest = bake(textured, cache=folder, **FAST)
+    assert nearest.summary["transport_cache"]["reason"] == "a textured dome changed: /CornellBox/Sky"

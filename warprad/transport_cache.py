@@ -154,8 +154,12 @@ def key_components(scene, settings, patch_size: float) -> dict:
         components[f"sun:{sun.prim_path}"] = _digest(
             np.asarray(sun.to_light, dtype=np.float64), float(sun.cos_half_angle)
         )
+    if scene.textured_domes:
+        from . import dome as dome_light  # brings in Warp: only where a dome was traced
+
+        lookup = "filtered" if dome_light.MAP_FILTERING else "nearest"  # how its rays read the map
     for dome in scene.textured_domes:  # traced through its map: its colour and intensity are in the key too
-        components[f"dome:{dome.prim_path}"] = _digest(np.asarray(dome.radiance), np.asarray(dome.to_world))
+        components[f"dome:{dome.prim_path}"] = _digest(np.asarray(dome.radiance), np.asarray(dome.to_world), lookup)
     return components
 
 
