@@ -220,6 +220,13 @@ def test_filtering_a_pixel_checkerboard_keeps_its_mean_and_lowers_the_noise(tmp_
     assert filtered_spread < 0.85 * nearest_spread
 
 
+def test_filtering_blurs_no_light_in_from_below_a_plates_horizon(tmp_path, half_sky):
+    # the sky's edge lies on both plates' horizons: a footprint reaching across it would read the other half
+    # (measured: the downward plate 0.5037 without the horizon bound on the footprint, 0.5001 with it)
+    path = add_dome(plates_stage(tmp_path / "plates.usda", [(0, 1, 0), (0, -1, 0)], "Y"), half_sky)
+    np.testing.assert_allclose(bake_plates(path).face_radiosity[:, 0] / RHO, [2.0, 0.5], rtol=2e-3)
+
+
 def test_dome_noise_estimate_matches_the_seed_to_seed_spread(tmp_path, half_sky):
     # independent rays: a patch's standard error from its own samples should be the spread of its value over seeds
     path = add_dome(plates_stage(tmp_path / "plates.usda", [(1, 0, 0), (0.6, 0.8, 0)], "Y"), half_sky)
