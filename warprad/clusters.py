@@ -47,7 +47,7 @@ import scipy.sparse
 import warp as wp
 from scipy.sparse.csgraph import connected_components
 
-from .patches import Patches, _seed_keys, _subdivisions
+from .patches import Patches, empty_patches, face_subdivisions, patch_seed_keys
 from .raytrace import RAY_OFFSET_REL
 from .scene import Scene
 from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
@@ -118,7 +118,7 @@ def eligible_faces(scene: Scene, patch_size: float) -> np.ndarray:
     tri_pos = scene.points[scene.triangles]
     k_face = np.zeros(scene.face_count, dtype=np.int64)
     np.maximum.at(
-        k_face, scene.triangle_face, _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size)
+        k_face, scene.triangle_face, face_subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size)
     )
     area = _bincount(scene.triangle_face, weights=_triangle_areas(tri_pos), minlength=scene.face_count)
     ok = (k_face == 1) & (area > 0)
@@ -491,7 +491,7 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
         plain.triangle = outside[plain.triangle]  # scene triangles, for UVs, normals and textures
         rho, emission = patch_materials(scene, plain)
     else:
-        plain, rho, emission = _no_patches(patch_size), np.zeros((0, 3)), np.zeros((0, 3))
+        plain, rho, emission = empty_patches(patch_size), np.zeros((0, 3)), np.zeros((0, 3))
     tris = np.flatnonzero(in_cluster)
     cluster = face_cluster[scene.triangle_face[tris]]
     order = np.argsort(cluster, kind="stable")
@@ -506,7 +506,7 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     normal = np.divide(normal, length[:, None], out=np.zeros_like(normal), where=length[:, None] > 0)
     starts = np.searchsorted(cluster, np.arange(n_clusters))
     largest = tris[np.lexsort((-area, cluster))[starts]]  # stands in where a triangle is asked for
-    seed_key = _seed_keys(scene, np.minimum.reduceat(tris, starts), np.zeros(n_clusters, dtype=np.int64))
+    seed_key = patch_seed_keys(scene, np.minimum.reduceat(tris, starts), np.zeros(n_clusters, dtype=np.int64))
     corners = len(plain.vertices) + np.arange(3 * n_clusters).reshape(-1, 3)
     patches = Patches(
         np.concatenate([plain.vertices, scene.points[scene.triangles[largest]].reshape(-1, 3)]),
@@ -604,28 +604,6 @@ def _cluster_materials(scene, tris, cluster, area, cluster_area, largest):
         has = _unique(k)
         target[has] = mean[has] / cluster_area[has, None]
     return rho, emission
-
-
-def _no_patches(patch_size) -> Patches:
-    p = Patches(
-        np.zeros((0, 3)),
-        np.zeros((0, 3), np.int64),
-        np.zeros(0, np.int64),
-        np.zeros(0),
-        np.zeros((0, 3)),
-        np.zeros(0, np.int64),
-        patch_size,
-        np.zeros(0, np.uint32),
-        twin=np.zeros(0, np.int64),
-        triangle=np.zeros(0, np.int64),
-        bary=np.zeros((0, 3, 3)),
-    )
-    p.ray_triangles, p.ray_first_patch, p.ray_subdivisions = (
-        np.zeros((0, 3, 3)),
-        np.zeros(0, np.int64),
-        np.zeros(0, np.int64),
-    )
-    return p
 
 
 def plain_patches(patches: Patches) -> np.ndarray:

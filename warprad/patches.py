@@ -64,7 +64,7 @@ def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0
         else np.asarray(face_refinement, dtype=np.int64)
     )
     k_per_tri = (
-        _subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size) * refinement[scene.triangle_face]
+        face_subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size) * refinement[scene.triangle_face]
     )
     grid_patches = np.bincount(scene.triangle_face, weights=k_per_tri**2, minlength=scene.face_count)
     remeshed, lattice_pieces = lattice_remesh(scene, patch_size / refinement, grid_patches)
@@ -85,7 +85,7 @@ def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0
     cross = np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
     length = np.linalg.norm(cross, axis=1)
     normal = np.divide(cross, length[:, None], out=np.zeros_like(cross), where=length[:, None] > 0)
-    seed_key = _seed_keys(scene, patch_tri, join("sub_index"))
+    seed_key = patch_seed_keys(scene, patch_tri, join("sub_index"))
     patches = Patches(
         vertices, corners, scene.triangle_face[patch_tri], 0.5 * length, normal, vertex_source, patch_size, seed_key
     )
@@ -136,7 +136,9 @@ def _add_back_sides(p: Patches, front):
     p.twin[front] = n + np.arange(len(front))
 
 
-def _seed_keys(scene: Scene, patch_tri, sub_index):
+def patch_seed_keys(scene: Scene, patch_tri, sub_index):
+    """(n,) uint32 sample-stream key of each patch from its prim path, triangle and sub-triangle: the same
+    patch draws the same rays whatever the mesh order."""
     first_faces = np.array([m.first_face for m in scene.meshes])
     tri_mesh = np.searchsorted(first_faces, scene.triangle_face, side="right") - 1
     first_tri = np.searchsorted(tri_mesh, np.arange(len(scene.meshes)))  # triangles are grouped by mesh
@@ -156,7 +158,8 @@ def _splitmix64(x):
         return x ^ (x >> np.uint64(31))
 
 
-def _subdivisions(tri_pos, triangle_face, face_count, patch_size):
+def face_subdivisions(tri_pos, triangle_face, face_count, patch_size):
+    """(T,) k of each triangle's k x k grid: its face's longest edge over ``patch_size``, rounded up."""
     edges = np.linalg.norm(tri_pos - np.roll(tri_pos, 1, axis=1), axis=2).max(axis=1)
     face_edge = np.zeros(face_count)
     np.maximum.at(face_edge, triangle_face, edges)
@@ -233,3 +236,26 @@ def _weld(points, group, source_point, diagonal):
 def corner_attribute(patches: Patches, per_triangle_corner) -> np.ndarray:
     """Interpolate a (T, 3, d) per-triangle-corner attribute to the patches' corners: (n, 3, d)."""
     return np.einsum("nck,nkd->ncd", patches.bary, per_triangle_corner[patches.triangle])
+
+
+def empty_patches(patch_size: float) -> Patches:
+    """No patches (and an empty ray surface): what a stage with nothing to trace, or a scene of clusters only, holds."""
+    p = Patches(
+        np.zeros((0, 3)),
+        np.zeros((0, 3), np.int64),
+        np.zeros(0, np.int64),
+        np.zeros(0),
+        np.zeros((0, 3)),
+        np.zeros(0, np.int64),
+        patch_size,
+        np.zeros(0, np.uint32),
+        twin=np.zeros(0, np.int64),
+        triangle=np.zeros(0, np.int64),
+        bary=np.zeros((0, 3, 3)),
+    )
+    p.ray_triangles, p.ray_first_patch, p.ray_subdivisions = (
+        np.zeros((0, 3, 3)),
+        np.zeros(0, np.int64),
+        np.zeros(0, np.int64),
+    )
+    return p

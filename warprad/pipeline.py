@@ -17,7 +17,7 @@ from .errors import WarpradError
 from .formfactors import compute_form_factors
 from .interpolate import face_values, source_point_values, vertex_radiosity, vertex_stencil
 from .materials import patch_materials
-from .patches import Patches, make_patches
+from .patches import Patches, empty_patches, make_patches
 from .raytrace import RAY_OFFSET_REL, RayScene
 from .refine import faces_to_refine
 from .report import display_scale, summarize
@@ -109,7 +109,7 @@ def bake(
         device = init_warp(settings.device)
         load_kernels(device)
     if hit is not None:
-        return store.relight(hit, scene, settings, device, timer)
+        return _relight(store, hit, scene, settings, device, timer)
     # --- end of the hook ---
     refinement = None
     if settings.refine_threshold:
@@ -125,6 +125,18 @@ def bake(
     if store is not None:  # the cache hook again: keep what the rays found
         with timer.stage("cache_store"):
             store.store(solved.transport, scene, settings, patch_size, result)
+    return result
+
+
+def _relight(store, hit, scene: Scene, settings: BakeSettings, device, timer) -> BakeResult:
+    """The bake of ``scene`` from a cache entry's transport: no rays (but where the small emitters' balance
+    changed), then the same shading, solve and finish a full bake runs."""
+    with timer.stage("bvh_build"):
+        ray_scene = RayScene(hit.transport.patches, device)
+    transport, relit_solve, report = store.relight_inputs(hit, ray_scene, scene, settings, timer)
+    solved = shade_solve(scene, settings, transport, ray_scene, hit.patch_rho, hit.patch_emission, timer, relit_solve)
+    result = _finish(solved, timer)
+    report(result)
     return result
 
 
@@ -144,19 +156,7 @@ def _dark_result(scene: Scene, settings: BakeSettings, patch_size: float, timer)
     the result holds no patches and no form factors, and the preview is black.
     """
     with timer.stage("dark"):
-        patches = Patches(
-            np.zeros((0, 3)),
-            np.zeros((0, 3), np.int64),
-            np.zeros(0, np.int64),
-            np.zeros(0),
-            np.zeros((0, 3)),
-            np.zeros(0, np.int64),
-            patch_size,
-            np.zeros(0, np.uint32),
-            twin=np.zeros(0, np.int64),
-            triangle=np.zeros(0, np.int64),
-            bary=np.zeros((0, 3, 3)),
-        )
+        patches = empty_patches(patch_size)
         ff = FormFactors(
             np.zeros(1, np.int64),
             np.zeros(0, np.int32),
@@ -288,7 +288,7 @@ def _trace(scene, settings, device, patch_size, refinement, timer, progress):
     with timer.stage("form_factors"):
         report = (lambda f: progress("form factors", f)) if progress else None
         plan = direct.plan_emitter_sampling(
-            scene, patches, patch_emission, _light_samples(settings), settings.rays_per_patch, device
+            scene, patches, patch_emission, settings.emitter_samples(), settings.rays_per_patch, device
         )
         ff = compute_form_factors(ray_scene, patches, settings, plan.kernel_view if plan else None, report)
         if settings.form_factors == "analytic":
@@ -388,7 +388,13 @@ def _finish(s: _Solved, timer) -> BakeResult:
         if s.transport.vertex_stencil is None and s.patches.clusters is None:
             s.transport.vertex_stencil = vertex_stencil(s.patches.corners, s.patches.vertices)
         faces, vertices, points = _smooth_values(
-            s.scene, s.patches, s.form_factors, s.patch_radiosity, s.patch_emission, s.transport.vertex_stencil
+            s.scene,
+            s.patches,
+            s.form_factors,
+            s.patch_radiosity,
+            s.patch_emission,
+            s.transport.vertex_stencil,
+            s.settings.cluster_cone_deg,
         )
     result = BakeResult(
         s.scene,
@@ -435,11 +441,6 @@ def _make_patches(scene, settings, patch_size, refinement):
     return (patches, *patch_materials(scene, patches))
 
 
-def _light_samples(settings: BakeSettings) -> int:
-    samples = settings.emitter_samples_per_patch
-    return max(1, settings.rays_per_patch // 2) if samples is None else samples
-
-
 def _solver_sources(plan, coefficients, ff, patch_emission, external, external_variance):
     """(emission to solve for, incident light, its estimate's variance, small-emitter mask or None).
 
@@ -455,14 +456,15 @@ def _solver_sources(plan, coefficients, ff, patch_emission, external, external_v
     return np.where(plan.small[:, None], 0.0, patch_emission), incident, variance, plan.small
 
 
-def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None):
+def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None, cone_deg=None):
     """Face values (buried parts keep B = E: they receive nothing), patch-vertex and scene-point values.
 
     Clustered faces and their points take the clusters' linear reconstruction (clusters.source_values).
     """
     covered = ff.covered[:, None]
     if patches.clusters is not None:
-        return _clustered_smooth_values(scene, patches, (1 - covered) * patch_b + covered * patch_emission, patch_b)
+        mixed = (1 - covered) * patch_b + covered * patch_emission
+        return _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg)
     faces = face_values(
         patches.face, patches.area, (1 - covered) * patch_b + covered * patch_emission, scene.face_count
     )
@@ -470,7 +472,7 @@ def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None):
     return faces, vertices, source_point_values(patches.vertex_source_point, vertices, len(scene.points))
 
 
-def _clustered_smooth_values(scene, patches, mixed, patch_b):
+def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None):
     plain = clusters.plain_patches(patches)
     faces = face_values(patches.face[plain], patches.area[plain], mixed[plain], scene.face_count)
     if len(plain):
@@ -483,8 +485,10 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b):
     plain_count = np.bincount(
         patches.vertex_source_point[used & (patches.vertex_source_point >= 0)], minlength=len(scene.points)
     )
+    # The gradient's neighbours are those the clustering itself would join: the bake's cone.
+    cone = clusters.CONE_DEG if cone_deg is None else cone_deg
     cluster_faces, cluster_points, weight = clusters.source_values(
-        scene, patches, np.concatenate([mixed, patch_b], axis=1)
+        scene, patches, np.concatenate([mixed, patch_b], axis=1), cone
     )
     clustered = patches.clusters.face_patch >= 0
     faces[clustered] = cluster_faces[clustered, :3]

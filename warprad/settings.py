@@ -131,6 +131,11 @@ class BakeSettings:
         if not isinstance(self.strict, bool):
             _refuse("strict", "must be True or False", self.strict)
 
+    def emitter_samples(self) -> int:
+        """Shadow rays per patch to small emitters: ``emitter_samples_per_patch``, or half the rays (at least 1)."""
+        samples = self.emitter_samples_per_patch
+        return max(1, self.rays_per_patch // 2) if samples is None else samples
+
     def as_dict(self) -> dict:
         return {k: v for k, v in asdict(self).items() if v is not None}
 

@@ -9,7 +9,7 @@ were traced on. A cache folder holds one entry per key: a hash of everything
 those rays depend on (``key_components``). A bake whose key matches an entry
 skips patching, the pilot and every ray, reads the stage's current emission,
 lights and reflectance, and runs the same shading a full bake runs
-(pipeline.shade_solve, _finish), so it writes the layer a full bake with the
+(pipeline.shade_solve and its finish), so it writes the layer a full bake with the
 same patches writes.
 
 Two things follow the light rather than the geometry:
@@ -119,11 +119,9 @@ def key_components(scene, settings, patch_size: float) -> dict:
     light's shape and placement), ``sun:<path>`` (a DistantLight's direction
     and angle). Visibility and purpose decide which prims are read: ``meshes``.
     """
-    from .pipeline import _light_samples
-
     values = {name: getattr(settings, name) for name in RAY_SETTINGS}
     values["patch_size"] = float(patch_size)
-    values["emitter_samples_per_patch"] = _light_samples(settings)
+    values["emitter_samples_per_patch"] = settings.emitter_samples()
     components = {f"settings:{name}": _digest(value) for name, value in values.items()}
     components["meshes"] = _digest([(m.prim_path, m.output) for m in scene.meshes])
     emitting = np.any(scene.face_emission > 0, axis=1)
@@ -391,11 +389,10 @@ def resampled(transport: Transport, ray_scene, patch_emission, scene, settings) 
     from dataclasses import replace
 
     from . import direct
-    from .pipeline import _light_samples
 
     p, ff = transport.patches, transport.form_factors
     plan = direct.plan_emitter_sampling(
-        scene, p, patch_emission, _light_samples(settings), settings.rays_per_patch, ray_scene.device
+        scene, p, patch_emission, settings.emitter_samples(), settings.rays_per_patch, ray_scene.device
     )
     ff = replace(ff, emitter_hits=direct.reweighted_hits(plan, ff.emitter_hits))
     return replace(
@@ -688,13 +685,10 @@ class TransportCache:
         )
         return "", ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
 
-    def relight(self, hit: Hit, scene, settings, device, timer):
-        """The bake of ``scene`` from the entry's transport: the same shading a full bake runs."""
-        from .pipeline import _finish, shade_solve
-        from .raytrace import RayScene
-
-        with timer.stage("bvh_build"):
-            ray_scene = RayScene(hit.transport.patches, device)
+    def relight_inputs(self, hit: Hit, ray_scene, scene, settings, timer):
+        """What a relight of ``scene`` from the entry needs (warprad.pipeline runs it): the transport (its
+        small emitters resampled if their power balance changed), the solve from stored iterates (None:
+        a full solve), and ``report(result)``, which writes the cache's status into the result's summary."""
         transport, basis, rays = hit.transport, hit.basis, 0
         if hit.resample:
             with timer.stage("direct_light"):
@@ -703,25 +697,26 @@ class TransportCache:
         solver = relit_solver(basis, scene, transport, hit.patch_rho, hit.patch_emission, settings)
         used = []
         relit = None if solver is None else (lambda rho, emission: used.append(solver(rho, emission)) or used[-1])
-        solved = shade_solve(scene, settings, transport, ray_scene, hit.patch_rho, hit.patch_emission, timer, relit)
-        result = _finish(solved, timer)
-        refinement = hit.transport.refinement
-        result.summary["refined_faces"] = 0 if refinement is None else int((np.asarray(refinement) > 1).sum())
-        result.summary["rays_cast"] = rays  # the entry's form factors were traced by the bake that stored them
-        status = {
-            "hit": True,
-            "entry": hit.path.name,
-            "refinement_reused": refinement is not None,
-            "solve": "from stored iterates" if used and used[-1] is not None else "full",
-        }
-        if hit.resample:
-            status["emitters_resampled"] = hit.resample
-        if settings.refine_threshold and hit.refine_flags is not None:
-            flags = self._refine_flags(result, settings)
-            status["refine_test_changed_faces"] = int((flags != hit.refine_flags).sum())
-        self.status = status
-        result.summary["transport_cache"] = status
-        return result
+
+        def report(result):
+            refinement = hit.transport.refinement
+            result.summary["refined_faces"] = 0 if refinement is None else int((np.asarray(refinement) > 1).sum())
+            result.summary["rays_cast"] = rays  # the entry's form factors were traced by the bake that stored them
+            status = {
+                "hit": True,
+                "entry": hit.path.name,
+                "refinement_reused": refinement is not None,
+                "solve": "from stored iterates" if used and used[-1] is not None else "full",
+            }
+            if hit.resample:
+                status["emitters_resampled"] = hit.resample
+            if settings.refine_threshold and hit.refine_flags is not None:
+                flags = self._refine_flags(result, settings)
+                status["refine_test_changed_faces"] = int((flags != hit.refine_flags).sum())
+            self.status = status
+            result.summary["transport_cache"] = status
+
+        return transport, relit, report
 
     @staticmethod
     def _refine_flags(result, settings):
