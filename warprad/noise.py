@@ -18,12 +18,11 @@ value's is sqrt(sum_i (a_i sigma_i)^2) / A_face (a_i: the patch's visible area,
 as in the face value). Rows from --form-factors analytic have no noise.
 
 Left out: the noise other patches' rows pass on through the solve, which
-averages out over the many patches each row gathers from. Measured on the
-Cornell grid over 6-8 seeds: with independent rays (``--sampler random``) the
-faces' seed-to-seed spread was 1.0-1.1x this estimate (median over faces),
-0.6-2x over the middle 80 % of faces. The default Sobol rays are not
-independent and spread less, 0.34x of it at default settings, so for them it is
-an upper estimate, not a standard error.
+averages out over the many patches each row gathers from. With independent
+rays (``--sampler random``) the seed-to-seed spread of patches and faces over
+10 seeds is 0.9-1.1x this estimate (median; tests/test_noise.py). The default
+Sobol rays are not independent and spread less, about 0.3-0.45x of it, so for
+them it is an upper estimate, not a standard error.
 """
 
 import numpy as np

@@ -21,7 +21,7 @@ Precision: F is stored as float32, which is exact for its values (hit counts
 / rays_per_patch, dyadic when rays_per_patch is a power of two, and any count
 below 2^24). B, E, rho and every sum are float64 by default: in float32 the
 rounding of B (~6e-8 B) is amplified by 1 / (1 - rho), so at rho = 0.999 the
-residual stalls near 1e-4 of E and the solve cannot reach a 1e-5 tolerance
+residual stalls around 1e-3 of E and the solve cannot reach a 1e-5 tolerance
 (``precision="float32"`` exists to show this; see tests/test_stability.py).
 """
 
