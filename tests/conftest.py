@@ -58,3 +58,23 @@ def point_polygon_ff(x, normal, polygon) -> float:
     gamma = np.arctan2(length, np.einsum("ij,ij->i", v, w))
     along_normal = cross @ np.asarray(normal, dtype=np.float64) / np.maximum(length, 1e-300)
     return abs(float(np.sum(gamma * along_normal))) / (2 * np.pi)
+
+
+def bind_albedo_texture(stage, mesh, file, varname="st"):
+    """Bind ``mesh`` a UsdPreviewSurface whose diffuseColor is a UsdUVTexture of ``file`` read through the
+    ``varname`` primvar (/World/Looks/Albedo)."""
+    from pxr import Sdf, UsdShade
+
+    material = UsdShade.Material.Define(stage, "/World/Looks/Albedo")
+    surface = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Surface")
+    surface.CreateIdAttr("UsdPreviewSurface")
+    texture = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Texture")
+    texture.CreateIdAttr("UsdUVTexture")
+    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(file)
+    reader = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/UV")
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set(varname)
+    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(texture.ConnectableAPI(), "rgb")
+    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import author_stage, box_faces, grid_quads, read_primvar
+from conftest import author_stage, bind_albedo_texture, box_faces, grid_quads, read_primvar
 from pxr import UsdGeom
 
 import warprad
@@ -315,7 +315,7 @@ def test_a_textured_cluster_reads_its_texture_averaged_over_its_members(tmp_path
     """A 20 x 20-quad floor textured black | white (u = x): each cluster's rho is the area mean of its
     member triangles' texture means, the same numbers one patch per triangle gives, merged by area."""
     from PIL import Image
-    from pxr import Sdf, Usd, UsdShade, Vt
+    from pxr import Sdf, Usd, Vt
 
     pixels = np.zeros((4, 8, 3), dtype=np.uint8)
     pixels[:, 4:] = 255
@@ -326,19 +326,7 @@ def test_a_textured_cluster_reads_its_texture_averaged_over_its_members(tmp_path
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Floor"))
     st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
     st.Set(Vt.Vec2fArray([(float(x), float(y)) for q in quads for x, y, _ in q]))
-    material = UsdShade.Material.Define(stage, "/World/Looks/Albedo")
-    surface = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Surface")
-    surface.CreateIdAttr("UsdPreviewSurface")
-    texture = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Texture")
-    texture.CreateIdAttr("UsdUVTexture")
-    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set("albedo.png")
-    reader = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/UV")
-    reader.CreateIdAttr("UsdPrimvarReader_float2")
-    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
-    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
-    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(texture.ConnectableAPI(), "rgb")
-    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
-    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+    bind_albedo_texture(stage, mesh, "albedo.png")
     stage.Save()
     scene = read_scene(path)
     assert scene.textures

@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-from conftest import author_stage, parallel_rectangles_ff
+from conftest import author_stage, bind_albedo_texture, parallel_rectangles_ff
 from PIL import Image
-from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
+from pxr import Sdf, Usd, UsdGeom, Vt
 
 import warprad
 
@@ -32,19 +32,7 @@ def textured_floor(tmp_path, pixels, varname="st"):
     st.Set(Vt.Vec2fArray([(0, 0), (1, 0), (1, 1), (0, 1)]))
     mesh.CreateNormalsAttr([(0, 0, 1)] * 4)
     mesh.SetNormalsInterpolation(UsdGeom.Tokens.faceVarying)
-    material = UsdShade.Material.Define(stage, "/World/Looks/Albedo")
-    surface = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Surface")
-    surface.CreateIdAttr("UsdPreviewSurface")
-    texture = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Texture")
-    texture.CreateIdAttr("UsdUVTexture")
-    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set("albedo.png")
-    reader = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/UV")
-    reader.CreateIdAttr("UsdPrimvarReader_float2")
-    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set(varname)
-    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
-    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(texture.ConnectableAPI(), "rgb")
-    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
-    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+    bind_albedo_texture(stage, mesh, "albedo.png", varname)
     stage.Save()
     return path
 

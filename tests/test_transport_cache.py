@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import bind_albedo_texture
 from pxr import Usd, UsdGeom
 
 from warprad import transport_cache as tc
@@ -535,7 +536,7 @@ def test_a_clustered_floor_with_a_new_texture_relights_as_a_full_bake(dense_dir,
     """The floor's diffuseColor from a texture (u = x / 2, v = -z / 2), then another image: a hit (reflectance is
     not in the key) whose clusters read the new texture's area mean over their members, as a full bake's do."""
     from PIL import Image
-    from pxr import Sdf, UsdShade, Vt
+    from pxr import Sdf, Vt
 
     for name, left, right in (("albedo.png", 40, 220), ("albedo2.png", 230, 30)):
         pixels = np.full((4, 8, 3), left, dtype=np.uint8)
@@ -548,19 +549,7 @@ def test_a_clustered_floor_with_a_new_texture_relights_as_a_full_bake(dense_dir,
     points = np.array(floor.GetPointsAttr().Get())[np.array(floor.GetFaceVertexIndicesAttr().Get())]
     st = UsdGeom.PrimvarsAPI(floor).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
     st.Set(Vt.Vec2fArray([(float(x / 2), float(-z / 2)) for x, _, z in points]))
-    material = UsdShade.Material.Define(stage, "/World/Looks/Albedo")
-    surface = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Surface")
-    surface.CreateIdAttr("UsdPreviewSurface")
-    texture = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/Texture")
-    texture.CreateIdAttr("UsdUVTexture")
-    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set("albedo.png")
-    reader = UsdShade.Shader.Define(stage, "/World/Looks/Albedo/UV")
-    reader.CreateIdAttr("UsdPrimvarReader_float2")
-    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
-    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
-    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(texture.ConnectableAPI(), "rgb")
-    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
-    UsdShade.MaterialBindingAPI.Apply(floor.GetPrim()).Bind(material)
+    bind_albedo_texture(stage, floor, "albedo.png")
     stage.Save()
     folder = tmp_path / "cache"
     made = bake(textured, cache=folder, **DENSE)

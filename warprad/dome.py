@@ -222,6 +222,16 @@ def pixel_towards(sky: DomeMap, d: wp.vec3) -> int:
     return row * sky.width + column
 
 
+@wp.func
+def balanced_sample(sky: DomeMap, pixel: int, d: wp.vec3, cos_t: float, sin_t: float, n_c: float, n_m: float):
+    """One sky ray's estimate of the patch's irradiance / pi, as either strategy draws it (balance heuristic):
+    n_c pdf_c + n_m pdf_m (x pi) is the combined density of the patch's rays, and each ray stands for the
+    solid angle 1 / (n_c pdf_c + n_m pdf_m)."""
+    pdf = map_pdf(sky, pixel, sin_t)
+    density = n_c * cos_t + wp.pi * n_m * pdf
+    return sky_radiance(sky, pixel, d, cos_t, n_c, n_m, pdf) * (cos_t / density)
+
+
 @wp.kernel
 def dome_sky_light(
     geo: PatchGeometry,
@@ -268,11 +278,7 @@ def dome_sky_light(
                 pixel = pixel_towards(sky, d)
                 local_d = wp.normalize(sky.to_dome * d)
                 sin_t = wp.sqrt(wp.max(0.0, 1.0 - local_d[1] * local_d[1]))
-                # n_c pdf_c + n_m pdf_m (x pi) is the balance heuristic's combined density of the patch's rays:
-                # each ray stands for the solid angle 1 / (n_c pdf_c + n_m pdf_m)
-                pdf = map_pdf(sky, pixel, sin_t)
-                density = n_c * cos_t + wp.pi * n_m * pdf
-                sample = sky_radiance(sky, pixel, d, cos_t, n_c, n_m, pdf) * (cos_t / density)
+                sample = balanced_sample(sky, pixel, d, cos_t, sin_t, n_c, n_m)
                 total += sample
                 square += wp.cw_mul(sample, sample)
     cosine_sum[local] = total
@@ -310,11 +316,7 @@ def dome_sky_light(
         cos_t = wp.dot(n, d)
         if cos_t > 0.0:
             if not wp.mesh_query_ray_anyhit(geo.mesh, p + n * geo.ray_offset, d, geo.max_distance):
-                # n_c pdf_c + n_m pdf_m (x pi) is the balance heuristic's combined density of the patch's rays:
-                # each ray stands for the solid angle 1 / (n_c pdf_c + n_m pdf_m)
-                pdf = map_pdf(sky, pixel, sin_t)
-                density = n_c * cos_t + wp.pi * n_m * pdf
-                sample = sky_radiance(sky, pixel, d, cos_t, n_c, n_m, pdf) * (cos_t / density)
+                sample = balanced_sample(sky, pixel, d, cos_t, sin_t, n_c, n_m)
                 total += sample
                 square += wp.cw_mul(sample, sample)
     map_sum[local] = total
