@@ -10,6 +10,13 @@ from benchmarks.analytic import coaxial_disks_ff, parallel_rectangles_ff, perpen
 from warprad.authoring import author_stage, box_faces, grid_quads  # noqa: F401
 
 ROOT = Path(__file__).resolve().parent.parent
+# A black unit square at z = 1 facing down onto the unit square at z = 0, emitting E = 1.
+EMITTER = {
+    "name": "Emitter",
+    "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]],
+    "diffuse": (0, 0, 0),
+    "emissive": (1, 1, 1),
+}
 CORNELL = ROOT / "warprad" / "data" / "cornell_box.usda"
 
 

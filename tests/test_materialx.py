@@ -3,19 +3,13 @@
 import numpy as np
 import OpenImageIO as oiio
 import pytest
-from conftest import author_stage, parallel_rectangles_ff
+from conftest import EMITTER, author_stage, parallel_rectangles_ff
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
 
 import warprad
 from warprad.usd_in import read_scene
 
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
-EMITTER = {
-    "name": "Emitter",
-    "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]],
-    "diffuse": (0, 0, 0),
-    "emissive": (1, 1, 1),
-}
 
 
 def srgb_decode(encoded):

@@ -11,6 +11,15 @@ from warprad.solver import solve_radiosity
 from warprad.sparse import FormFactors, form_factor_product
 
 
+def form_factors_of(csr) -> FormFactors:
+    """A scipy CSR matrix as FormFactors (nothing escaped or blocked)."""
+    n = csr.shape[0]
+    zeros = np.zeros(n, np.float32)
+    return FormFactors(
+        csr.indptr.astype(np.int64), csr.indices.astype(np.int32), csr.data.astype(np.float32), zeros, zeros, 0, 0
+    )
+
+
 def solve_gauss_seidel(ff, rho, emission, **settings):
     return solve_radiosity(ff, rho, emission, BakeSettings(**settings))
 
@@ -21,15 +30,7 @@ def random_system(n=60, channels=3, seed=1, rho_max=0.95):
     np.fill_diagonal(dense, 0.0)
     dense /= np.maximum(dense.sum(axis=1, keepdims=True), 1e-12) / rng.uniform(0.5, 1.0, (n, 1))
     csr = scipy.sparse.csr_matrix(dense.astype(np.float32))
-    ff = FormFactors(
-        csr.indptr.astype(np.int64),
-        csr.indices.astype(np.int32),
-        csr.data.astype(np.float32),
-        np.zeros(n, np.float32),
-        np.zeros(n, np.float32),
-        0,
-        0,
-    )
+    ff = form_factors_of(csr)
     rho = rng.uniform(0.1, rho_max, (n, channels))
     emission = rng.uniform(0, 1, (n, channels)) * (rng.random((n, 1)) < 0.3)
     return ff, csr, rho, emission
@@ -113,15 +114,7 @@ def test_progressive_refinement_solves_the_shooting_system():
     sym /= sym.sum(axis=1).max() / area.min()  # A_i F_ij = sym_ij keeps every row sum below 1
     dense = sym / area[:, None]
     csr = scipy.sparse.csr_matrix(dense.astype(np.float32))
-    ff = FormFactors(
-        csr.indptr.astype(np.int64),
-        csr.indices.astype(np.int32),
-        csr.data.astype(np.float32),
-        np.zeros(n, np.float32),
-        np.zeros(n, np.float32),
-        0,
-        0,
-    )
+    ff = form_factors_of(csr)
     rho = np.full((n, 1), 0.8)
     emission = (rng.random((n, 1)) < 0.2).astype(float)
     shot = solve_progressive(ff, rho, emission, area, tolerance=1e-10)

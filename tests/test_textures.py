@@ -2,19 +2,13 @@
 
 import numpy as np
 import pytest
-from conftest import author_stage, bind_albedo_texture, parallel_rectangles_ff
+from conftest import EMITTER, author_stage, bind_albedo_texture, parallel_rectangles_ff
 from PIL import Image
 from pxr import Sdf, Usd, UsdGeom, Vt
 
 import warprad
 
 SQUARE = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
-EMITTER = {
-    "name": "Emitter",
-    "faces": [[(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]],
-    "diffuse": (0, 0, 0),
-    "emissive": (1, 1, 1),
-}
 
 
 def srgb_encode(linear):
