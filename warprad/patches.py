@@ -158,13 +158,18 @@ def _splitmix64(x):
         return x ^ (x >> np.uint64(31))
 
 
-def face_subdivisions(tri_pos, triangle_face, face_count, patch_size):
-    """(T,) k of each triangle's k x k grid: its face's longest edge over ``patch_size``, rounded up."""
+def face_grid_sizes(tri_pos, triangle_face, face_count, patch_size) -> np.ndarray:
+    """(F,) float k of each face's k x k grids: its longest triangle edge over ``patch_size``, rounded up, at least 1
+    (float, so that an absurd patch size gives a large number rather than an int64 overflow)."""
     edges = np.linalg.norm(tri_pos - np.roll(tri_pos, 1, axis=1), axis=2).max(axis=1)
     face_edge = np.zeros(face_count)
     np.maximum.at(face_edge, triangle_face, edges)
-    k_face = np.maximum(np.ceil(face_edge / patch_size - 1e-9), 1).astype(np.int64)
-    return k_face[triangle_face]
+    return np.maximum(np.ceil(face_edge / patch_size - 1e-9), 1.0)
+
+
+def face_subdivisions(tri_pos, triangle_face, face_count, patch_size):
+    """(T,) k of each triangle's k x k grid: its face's (face_grid_sizes)."""
+    return face_grid_sizes(tri_pos, triangle_face, face_count, patch_size).astype(np.int64)[triangle_face]
 
 
 def _by_value(values, selected):

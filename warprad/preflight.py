@@ -33,6 +33,7 @@ import os
 import numpy as np
 
 from .errors import WarpradError
+from .patches import face_grid_sizes
 
 GB = 1e9
 DEFAULT_BUDGET_FRACTION = 0.8
@@ -89,11 +90,7 @@ def patch_count(scene, patch_size: float, refinement=None, face_cluster=None) ->
     """An upper estimate of the patches make_patches cuts at ``patch_size``: each triangle's k^2 grid
     (faces warprad.polygons meshes anew get fewer). A float: it may exceed int64 for absurd sizes.
     ``face_cluster``: (F,) cluster of each face or -1 (warprad.clusters): a cluster is one patch."""
-    tri_pos = scene.points[scene.triangles]
-    edges = np.linalg.norm(tri_pos - np.roll(tri_pos, 1, axis=1), axis=2).max(axis=1)
-    face_edge = np.zeros(scene.face_count)
-    np.maximum.at(face_edge, scene.triangle_face, edges)
-    k = np.maximum(np.ceil(face_edge / patch_size - 1e-9), 1.0)
+    k = face_grid_sizes(scene.points[scene.triangles], scene.triangle_face, scene.face_count, patch_size)
     if refinement is not None:
         k = k * np.asarray(refinement, dtype=np.float64)
     per_triangle = k[scene.triangle_face] ** 2
