@@ -76,8 +76,8 @@ def run_scene(label, settings, repeats, folder: Path, stage: Path = BOX):
     }
 
 
-def _dense_box(folder, args) -> Path | None:
-    """The box's faces cut into ~args.dense_mm mm quads (tools/make_cornell_dense.py); None (a note printed)
+def _dense_box(folder, size_mm: float) -> Path | None:
+    """The box's faces cut into ~size_mm mm quads (tools/make_cornell_dense.py); None (a note printed)
     without the shared Cornell data the tool reads."""
     import sys
 
@@ -89,8 +89,47 @@ def _dense_box(folder, args) -> Path | None:
         print(f"dense box skipped: {DATA} is missing")
         return None
     stage = Path(folder) / "dense.usda"
-    write(stage, size_mm=args.dense_mm, data_path=DATA)
+    write(stage, size_mm=size_mm, data_path=DATA)
     return stage
+
+
+def relight_rows(repeats=3, big_patch_size=11.0, big_repeats=None, dense_mm=10.0, device="cpu") -> list[dict]:
+    """One row per scene (run_scene): the bundled box, the box at ``big_patch_size`` mm (0: skipped) and
+    the box in ``dense_mm`` mm quads (0: skipped), every bake warm."""
+    base = {"device": device}
+    bake(BOX, **base)  # kernels compiled or loaded: every bake below is warm
+    scenes = [("bundled box", base, repeats)]
+    if big_patch_size:
+        big = dict(base, patch_size=big_patch_size)
+        scenes.append((f"box at patch size {big_patch_size:g}", big, big_repeats or repeats))
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for label, settings, count in scenes:
+            rows.append(run_scene(label, settings, count, Path(folder)))
+        dense = _dense_box(folder, dense_mm) if dense_mm else None
+        if dense is not None:
+            rows.append(run_scene(f"box in {dense_mm:g} mm quads", base, repeats, Path(folder), dense))
+    return rows
+
+
+def print_rows(rows: list[dict]) -> None:
+    print(
+        f"  {'scene':<28} {'faces':>8} {'clusters':>8} {'patches':>8} {'links':>10} {'warm bake':>10} "
+        f"{'cache miss':>11} {'relight light':>14} "
+        f"{'speed-up':>9} {'relight albedo':>15} {'speed-up':>9} {'entry MB':>9}"
+    )
+    for r in rows:
+        print(
+            f"  {r['scene']:<28} {r['faces']:>8} {r['clusters']:>8} {r['patches']:>8} {r['links']:>10} "
+            f"{r['bake_s']:>10.3f} {r['store_s']:>11.3f} "
+            f"{r['relight_s']:>14.4f} {r['bake_s'] / r['relight_s']:>8.1f}x {r['albedo_s']:>15.4f} "
+            f"{r['bake_s'] / r['albedo_s']:>8.1f}x {r['entry_mb']:>9.1f}"
+        )
+    for r in rows:
+        print(
+            f"  {r['scene']}: last light relight by stage: "
+            + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in r["stages"].items())
+        )
 
 
 def main(argv=None):
@@ -103,40 +142,12 @@ def main(argv=None):
     )
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args(argv)
-    base = {"device": args.device}
-    bake(BOX, **base)  # kernels compiled or loaded: every bake below is warm
-    scenes = [("bundled box", base, args.repeats)]
-    if args.big_patch_size:
-        big = dict(base, patch_size=args.big_patch_size)
-        scenes.append((f"box at patch size {args.big_patch_size:g}", big, args.big_repeats or args.repeats))
-    rows = []
-    with tempfile.TemporaryDirectory() as folder:
-        for label, settings, repeats in scenes:
-            rows.append(run_scene(label, settings, repeats, Path(folder)))
-        dense = _dense_box(folder, args) if args.dense_mm else None
-        if dense is not None:
-            rows.append(run_scene(f"box in {args.dense_mm:g} mm quads", base, args.repeats, Path(folder), dense))
+    rows = relight_rows(args.repeats, args.big_patch_size, args.big_repeats, args.dense_mm, args.device)
     print(
         f"device {args.device}; medians of {args.repeats} (big box: {args.big_repeats or args.repeats}); "
         "seconds of warprad.bake"
     )
-    print(
-        f"{'scene':<28} {'faces':>8} {'clusters':>8} {'patches':>8} {'links':>10} {'warm bake':>10} "
-        f"{'cache miss':>11} {'relight light':>14} "
-        f"{'speed-up':>9} {'relight albedo':>15} {'speed-up':>9} {'entry MB':>9}"
-    )
-    for r in rows:
-        print(
-            f"{r['scene']:<28} {r['faces']:>8} {r['clusters']:>8} {r['patches']:>8} {r['links']:>10} "
-            f"{r['bake_s']:>10.3f} {r['store_s']:>11.3f} "
-            f"{r['relight_s']:>14.4f} {r['bake_s'] / r['relight_s']:>8.1f}x {r['albedo_s']:>15.4f} "
-            f"{r['bake_s'] / r['albedo_s']:>8.1f}x {r['entry_mb']:>9.1f}"
-        )
-    for r in rows:
-        print(
-            f"{r['scene']}: last light relight by stage: "
-            + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in r["stages"].items())
-        )
+    print_rows(rows)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,8 @@ import warprad
 from benchmarks.links import link_storage, plot_link_storage, print_link_storage
 from benchmarks.peers import cube_head_to_head, emitter_receiver_stage, pair_cases, run_peers, warprad_rows
 from benchmarks.rays import ray_throughput
+from benchmarks.relight import print_rows as print_relight_rows
+from benchmarks.relight import relight_rows
 from benchmarks.validation import MITSUBA_REFERENCE
 from warprad.authoring import furnace_stage, glowing_wall_stage, sphere_light_stage
 from warprad.cli import DEFAULT_STAGE as CORNELL
@@ -363,14 +365,19 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="a reduced sweep (a few minutes)")
     parser.add_argument("--out", type=Path, default=Path("bench_out"))
     parser.add_argument(
-        "--only", nargs="*", default=None, help="sections: sweep stages rays peers cube solvers scaling needs links"
+        "--only",
+        nargs="*",
+        default=None,
+        help="sections: sweep stages rays peers cube solvers scaling needs links relight",
     )
     parser.add_argument(
         "--cases", nargs="*", default=None, help="sweep only the cases whose name contains one of these words"
     )
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    only = set(args.only or ["sweep", "stages", "rays", "peers", "cube", "solvers", "scaling", "needs", "links"])
+    only = set(
+        args.only or ["sweep", "stages", "rays", "peers", "cube", "solvers", "scaling", "needs", "links", "relight"]
+    )
     report = {
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
         "warprad": warprad.__version__,
@@ -445,6 +452,13 @@ def main(argv=None):
             )
             print_link_storage(report["links"])
             plot_link_storage(report["links"], args.out / "links_vs_error.png")
+        if "relight" in only:
+            print("\nrelight from the transport cache against a warm bake (medians; seconds of warprad.bake)")
+            # --quick skips the ~100 k-patch box (about a minute a bake here) and the dense box.
+            report["relight"] = relight_rows(
+                repeats=3, big_patch_size=0 if args.quick else 11.0, big_repeats=1, dense_mm=0 if args.quick else 10.0
+            )
+            print_relight_rows(report["relight"])
     (args.out / "bench.json").write_text(json.dumps(report, indent=1))
     plots = [
         name for name, section in (("error_vs_time.png", "sweep"), ("links_vs_error.png", "links")) if section in only
