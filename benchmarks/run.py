@@ -3,7 +3,8 @@
 Prints tables and writes ``bench_out/bench.json`` and ``bench_out/error_vs_time.png``.
 All timings are wall-clock seconds on this machine, medians over seeds, taken
 side by side in one run; errors are relative (|value / reference - 1|), RMS
-over seeds. ``--quick`` runs a reduced sweep.
+over seeds. ``--quick`` runs a reduced sweep. ``--only relight`` runs benchmarks.relight's rows
+(docs/relight-cache.md).
 """
 
 import argparse
