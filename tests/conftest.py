@@ -85,3 +85,20 @@ def bind_albedo_texture(stage, mesh, file, varname="st"):
     surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(texture.ConnectableAPI(), "rgb")
     material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
     UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+
+
+def write_image(path, pixels, format_name="float"):
+    """Write ``pixels`` (H, W[, C]) with OpenImageIO in ``format_name`` ("float", "half", "uint8", "uint16"),
+    the values as given (unassociated alpha: nothing is unpremultiplied on write)."""
+    import OpenImageIO as oiio
+
+    pixels = np.ascontiguousarray(pixels)
+    h, w = pixels.shape[:2]
+    channels = 1 if pixels.ndim == 2 else pixels.shape[2]
+    spec = oiio.ImageSpec(w, h, channels, format_name)
+    spec.attribute("oiio:UnassociatedAlpha", 1)
+    out = oiio.ImageOutput.create(str(path))
+    assert out.open(str(path), spec), oiio.geterror()
+    assert out.write_image(pixels), out.geterror()
+    out.close()
+    return path

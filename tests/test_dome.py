@@ -3,9 +3,8 @@
 from pathlib import Path
 
 import numpy as np
-import OpenImageIO as oiio
 import pytest
-from conftest import author_stage
+from conftest import author_stage, write_image
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
 
 import warprad
@@ -16,15 +15,6 @@ ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
 RHO = 0.5
 # Plates 40 units apart: each blocks < 1e-3 sr of the others' sky.
 SPACING = 40.0
-
-
-def write_exr(path, pixels):
-    out = oiio.ImageOutput.create(str(path))
-    h, w, c = pixels.shape
-    assert out.open(str(path), oiio.ImageSpec(w, h, c, "float"))
-    assert out.write_image(np.ascontiguousarray(pixels, dtype=np.float32))
-    out.close()
-    return path
 
 
 def pixel_directions(height, width):
@@ -84,7 +74,7 @@ def bake_plates(path, **overrides):
 def half_sky(tmp_path):
     sky = np.full((32, 64, 3), 0.5, np.float32)
     sky[:16] = 2.0  # the upper hemisphere (rows above the equator)
-    return write_exr(tmp_path / "half.exr", sky)
+    return write_image(tmp_path / "half.exr", sky)
 
 
 @pytest.mark.parametrize(
@@ -142,7 +132,7 @@ def test_bright_disc_in_the_map_matches_a_distant_light(tmp_path):
     disc = directions @ sun > np.cos(np.radians(5))
     sky = np.zeros((height, width, 3), np.float32)
     sky[disc] = 2000.0
-    texture = write_exr(tmp_path / "disc.exr", sky)
+    texture = write_image(tmp_path / "disc.exr", sky)
     normals = [(0, 1, 0), (1, 0, 0), (0, 0, 1), (-1, 0, 0)]
     dome_result = bake_plates(add_dome(plates_stage(tmp_path / "dome.usda", normals, "Y"), texture))
     # the map's own irradiance on each plate, pixel by pixel: the independent reference
@@ -201,7 +191,9 @@ def test_filtering_a_pixel_checkerboard_keeps_its_mean_and_lowers_the_noise(tmp_
     # 0.5 / 1.5 alternating pixels: every row's mean is 1.0, so H = 1.0 facing up (and down)
     rows, columns = np.indices((64, 128))
     sky = np.where((rows + columns) % 2 == 0, 0.5, 1.5)[..., None].repeat(3, axis=2).astype(np.float32)
-    path = add_dome(plates_stage(tmp_path / "plates.usda", [(0, 1, 0)], "Y"), write_exr(tmp_path / "checker.exr", sky))
+    path = add_dome(
+        plates_stage(tmp_path / "plates.usda", [(0, 1, 0)], "Y"), write_image(tmp_path / "checker.exr", sky)
+    )
 
     def bakes(filtered):  # independent rays, 16 seeds: each patch's spread over seeds is its noise
         monkeypatch.setattr("warprad.dome.MAP_FILTERING", filtered)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 import pytest
-from conftest import author_stage
+from conftest import author_stage, write_image
 from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
 import warprad
@@ -21,19 +21,6 @@ CEILING = [(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]
 # ACEScg (AP1, D60) -> linear Rec.709 (D65, Bradford): the ACES reference matrix (aces-dev, ACEScg to Rec.709 as
 # published in the ACES OCIO configs), to the 5 decimals it is usually quoted with.
 AP1_TO_REC709 = np.array([[1.70505, -0.62179, -0.08326], [-0.13026, 1.14080, -0.01055], [-0.02400, -0.12897, 1.15297]])
-
-
-def write_image(path, pixels, format_name):
-    pixels = np.ascontiguousarray(pixels)
-    h, w = pixels.shape[:2]
-    channels = 1 if pixels.ndim == 2 else pixels.shape[2]
-    spec = oiio.ImageSpec(w, h, channels, format_name)
-    spec.attribute("oiio:UnassociatedAlpha", 1)  # the values given are the file's: no unpremultiplying on write
-    out = oiio.ImageOutput.create(str(path))
-    assert out.open(str(path), spec), oiio.geterror()
-    assert out.write_image(pixels), out.geterror()
-    out.close()
-    return path
 
 
 def srgb_decode(encoded):

@@ -1,9 +1,8 @@
 """MaterialX surfaces (inlined in USD and in .mtlx documents), UsdPrimvarReader inputs, light-link warnings."""
 
 import numpy as np
-import OpenImageIO as oiio
 import pytest
-from conftest import EMITTER, author_stage, parallel_rectangles_ff
+from conftest import EMITTER, author_stage, parallel_rectangles_ff, write_image
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
 
 import warprad
@@ -39,13 +38,6 @@ def inline_surface(stage, node_id, inputs, mesh="/World/Floor", name="Mtlx"):
     material.CreateSurfaceOutput("mtlx").ConnectToSource(shader.ConnectableAPI(), "out")
     UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath(mesh)).Bind(material)
     return shader
-
-
-def write_png(path, pixels):
-    out = oiio.ImageOutput.create(str(path))
-    out.open(str(path), oiio.ImageSpec(pixels.shape[1], pixels.shape[0], pixels.shape[2], oiio.UINT8))
-    out.write_image(pixels)
-    out.close()
 
 
 C3, F1 = Sdf.ValueTypeNames.Color3f, Sdf.ValueTypeNames.Float
@@ -120,7 +112,7 @@ def test_image_node_through_a_nodegraph_is_averaged_per_patch(tmp_path):
     encoded = 128
     pixels = np.zeros((4, 8, 3), dtype=np.uint8)
     pixels[:, 4:] = encoded
-    write_png(tmp_path / "half.png", pixels)
+    write_image(tmp_path / "half.png", pixels, "uint8")
     stage = floor_stage(tmp_path)
     surface = inline_surface(stage, "ND_standard_surface_surfaceshader", {"base": (F1, 1.0)})
     graph = UsdShade.NodeGraph.Define(stage, "/World/Looks/Mtlx/Graph")
@@ -186,7 +178,7 @@ def mtlx_stage(tmp_path, arc="reference", document="looks.mtlx"):
     """
     pixels = np.zeros((2, 16, 3), dtype=np.uint8)
     pixels[:, 8:] = 255  # right half white; bilinear lookups blend over half a pixel (u +- 1/64 tiled twice)
-    write_png(tmp_path / "stripes.png", pixels)
+    write_image(tmp_path / "stripes.png", pixels, "uint8")
     (tmp_path / "looks.mtlx").write_text(MTLX_DOC)
     stage = floor_stage(tmp_path)
     scope = stage.DefinePrim("/World/Looks/mtlx")

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import EMITTER, author_stage, bind_albedo_texture, parallel_rectangles_ff
+from conftest import EMITTER, author_stage, bind_albedo_texture, parallel_rectangles_ff, write_image
 from PIL import Image
 from pxr import Sdf, Usd, UsdGeom, Vt
 
@@ -66,3 +66,26 @@ def test_refined_mesh_carries_uvs_and_normals(tmp_path):
     np.testing.assert_allclose(np.asarray(st.Get()), points[indices][:, :2], atol=1e-6)  # st = (x, y) on this floor
     normals = np.asarray(refined.GetNormalsAttr().Get())
     assert refined.GetNormalsInterpolation() == "faceVarying" and np.allclose(normals, (0, 0, 1))
+
+
+def test_reflectance_texels_above_one_are_clipped_with_a_warning(tmp_path):
+    """A float EXR albedo with texels at 2 bakes as the same texture clipped to 1 (and warns); it is not refused."""
+    texels = np.full((4, 8, 3), 0.25, np.float32)
+    texels[:, 4:] = 2.0  # right half brighter than white
+
+    def bake_with(name, pixels):
+        folder = tmp_path / name
+        folder.mkdir()
+        path = textured_floor(folder, np.zeros((1, 1, 3), np.uint8))
+        write_image(folder / "albedo.exr", pixels)
+        path.write_text(path.read_text().replace("@albedo.png@", "@albedo.exr@"))
+        return warprad.bake(path)
+
+    bright = bake_with("bright", texels)
+    clipped = bake_with("clipped", np.minimum(texels, 1.0))
+    warnings = [w for w in bright.scene.warnings if "albedo.exr" in w]
+    assert len(warnings) == 1 and "outside [0, 1]" in warnings[0], bright.scene.warnings
+    assert not [w for w in clipped.scene.warnings if "albedo.exr" in w]
+    assert bright.patch_rho.max() <= 0.999 and np.array_equal(bright.patch_rho, clipped.patch_rho)
+    assert np.array_equal(bright.face_radiosity, clipped.face_radiosity)
+    assert bright.scene.face_rho[0] == pytest.approx(clipped.scene.face_rho[0])  # the fallback: the clipped mean

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import bind_albedo_texture
+from conftest import bind_albedo_texture, write_image
 from pxr import Usd, UsdGeom
 
 from warprad import transport_cache as tc
@@ -378,13 +378,9 @@ def test_an_emitting_face_that_stops_emitting_misses(scene_dir, cache, tmp_path)
 
 def test_a_textured_dome_is_traced_once_and_its_map_is_in_the_key(scene_dir, tmp_path, monkeypatch):
     """Its light goes through its map (warprad.dome): other lights relight, the dome's own change misses."""
-    import OpenImageIO as oiio
-
     sky = np.full((16, 32, 3), 0.3, np.float32)
     sky[:8] = 1.5
-    out = oiio.ImageOutput.create(str(tmp_path / "sky.exr"))
-    assert out.open(str(tmp_path / "sky.exr"), oiio.ImageSpec(32, 16, 3, "float")) and out.write_image(sky)
-    out.close()
+    write_image(tmp_path / "sky.exr", sky)
     textured = tmp_path / "textured.usda"
     textured.write_text(
         f'#usda 1.0\n(\n    subLayers = [@{(scene_dir / "base.usda").as_posix()}@]\n)\n\nover "CornellBox"\n{{\n'

@@ -22,6 +22,7 @@ become warnings naming the asset and the prim, or errors with ``strict``.
 """
 
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import mapbox_earcut
@@ -599,7 +600,32 @@ def read_face_materials(
         bound = _bound_material(UsdShade.MaterialBindingAPI(subset.GetPrim()))
         textures = [(k, np.setdiff1d(f, faces), t) for k, f, t in textures]
         _apply_material(*bound, faces, rho, emission, textures, time_code, warnings, materials, per_face)
-    return rho, emission, [t for t in textures if len(t[1])]
+    textures = [t for t in textures if len(t[1])]
+    textures = _clamp_reflectance_textures(mesh.GetPath(), rho, textures, warnings)
+    return rho, emission, textures
+
+
+def _clamp_reflectance_textures(path, rho, textures, warnings):
+    """Reflectance textures with their texels clipped to [0, 1], one warning per texture that needed it.
+
+    A float EXR or a wide-gamut primary converted to lin_rec709 can store texels outside [0, 1];
+    a surface cannot reflect more than it receives, so each texel is clipped before lookups and
+    means (the faces' fallback is the clipped image's mean), as authored white is clipped to MAX_RHO.
+    Returns the texture list with those textures replaced (a texture read once may serve others)."""
+    clipped = []
+    for kind, faces, texture in textures:
+        texels = texture.image[..., texture.channels]
+        if kind == "rho" and (texels.max(initial=0.0) > 1.0 or texels.min(initial=0.0) < 0.0):
+            warnings.append(
+                f"{path}: diffuse texture {texture.path} has texels in [{texels.min():.3g}, {texels.max():.3g}], "
+                "outside [0, 1]; clipped to [0, 1]"
+            )
+            image = texture.image.copy()
+            image[..., texture.channels] = np.clip(texels, 0.0, 1.0)
+            texture = replace(texture, image=image)
+            rho[faces] = image[..., texture.channels].reshape(-1, 3).mean(axis=0, dtype=np.float64)
+        clipped.append((kind, faces, texture))
+    return clipped
 
 
 def _bound_material(binding):
