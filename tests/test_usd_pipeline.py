@@ -12,8 +12,8 @@ import warprad
 # Tolerances: about twice the largest error over seeds 0-4 at the test's settings (tools/measure_spreads.py,
 # docs/testing.md); the geometric ones (polygons against circles) are deterministic.
 TOL_RECT_LIGHT = 0.001  # seeds 0-4: -0.031 to +0.049 %
-TOL_DISK_POLYGONS = 0.005  # the 32-gon light over the 64-gon floor: -0.41 % from the circles' factor
-TOL_DISK_LIGHT = 0.0005  # -0.024 to +0.006 % from the polygons' own factor
+TOL_DISK_POLYGONS = 0.001  # the area-scaled 32-gon light over the 64-gon floor: +0.053 % from the circles' factor
+TOL_DISK_LIGHT = 0.0012  # -0.061 to +0.015 % from the polygons' own factor (seeds 0-9)
 TOL_ICOSPHERE = 0.003  # the area-scaled icosphere from straight below: +0.21 % from the sphere's factor
 TOL_SPHERE_LIGHT = (
     0.002  # 8192 rays: -0.098 to +0.042 % from the icosphere's factor (+0.11 to +0.25 % from the sphere's)
@@ -65,8 +65,8 @@ def test_rect_light_normalize_divides_by_area(tmp_path):
 
 
 def test_disk_light_matches_the_coaxial_disk_factor(tmp_path):
-    """The 32-gon light over a 64-gon floor, against the polygons' own factor (analytic mode, Howell's values to 1e-5 in
-    test_viewfactors); that factor is TOL_DISK_POLYGONS below the circles'."""
+    """The 32-gon light (scaled to the disk's area) over a 64-gon floor, against the polygons' own factor (analytic
+    mode, Howell's values to 1e-5 in test_viewfactors); that factor is within TOL_DISK_POLYGONS of the circles'."""
     sides = 64
     disk = [(math.cos(a), math.sin(a), 0.0) for a in np.linspace(0, 2 * math.pi, sides, endpoint=False)]
     path = author_stage(
@@ -76,6 +76,20 @@ def test_disk_light_matches_the_coaxial_disk_factor(tmp_path):
     polygons = warprad.bake(path, form_factors="analytic").face_radiosity[0, 0]
     assert polygons == pytest.approx(0.5 * (3 - math.sqrt(5)) / 2, rel=TOL_DISK_POLYGONS)  # n-gons vs circles
     assert warprad.bake(path).face_radiosity[0, 0] == pytest.approx(polygons, rel=TOL_DISK_LIGHT)
+
+
+def test_disk_and_cylinder_lights_have_their_shapes_area(tmp_path):
+    """The polygons a DiskLight and a CylinderLight become have the disk's and the tube side's area (pi r^2,
+    2 pi r length), so an unnormalized light emits the shape's power; inscribed they were 0.64 % short."""
+    disk = warprad.bake(floor_under(tmp_path, "DiskLight", radius=0.4))
+    tube = warprad.bake(floor_under(tmp_path / "..", "CylinderLight", radius=0.1, length=1.0))
+    for result, prim, area in (
+        (disk, "/World/DiskLight", math.pi * 0.4**2),
+        (tube, "/World/CylinderLight", 0.2 * math.pi),
+    ):
+        light = next(m for m in result.scene.meshes if m.prim_path == prim)
+        faces = (result.patches.face >= light.first_face) & (result.patches.face < light.first_face + light.face_count)
+        assert result.patches.area[faces].sum() == pytest.approx(area, rel=1e-6)
 
 
 def sphere_light_floor(folder):

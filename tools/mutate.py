@@ -248,6 +248,14 @@ MUTATIONS = [
         ("tests/test_usd_pipeline.py", "-k", "sphere_light"),
         "the inscribed icosphere, 1.9 % short of the sphere's area",
     ),
+    Mutation(
+        "disk-light-not-scaled",
+        "warprad/usd_lights.py",
+        " * POLYGON_TO_CIRCLE_AREA**0.5",
+        "",
+        ("tests/test_usd_pipeline.py", "-k", "disk"),
+        "the inscribed 32-gon, 0.64 % short of the disk's area",
+    ),
     Mutation("exit-status-1", "warprad/cli.py", "        return 2\n", "        return 1\n", BAD_INPUT),
     Mutation("negative-reflectance-accepted", "warprad/usd_in.py", " or np.any(rho < 0) or ", " or ", BAD_INPUT),
     Mutation(

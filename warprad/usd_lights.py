@@ -5,8 +5,9 @@ x blackbody(colorTemperature) when enableColorTemperature, x inputs:diffuse):
 
 - ``RectLight`` (width x height) and ``DiskLight`` (radius, a 32-gon) emit from
   their local -Z side; ``SphereLight`` (radius, an icosphere) and
-  ``CylinderLight`` (length along X, radius; its side) emit outwards; the
-  icosphere is scaled to the sphere's area (4 pi r^2). With
+  ``CylinderLight`` (length along X, radius; its side, a 32-sided prism) emit
+  outwards. Each polygon mesh is scaled to its shape's area (pi r^2, 4 pi r^2,
+  2 pi r length), so an unnormalized light emits the shape's power. With
   ``normalize`` their radiance is divided by their world-space area. They
   become black (rho = 0), one-sided emitter patches: they block light behind them.
 - ``DomeLight`` and ``DomeLight_1``: untextured, a uniform sky of radiance L
@@ -46,6 +47,9 @@ AREA_LIGHTS = (UsdLux.RectLight, UsdLux.DiskLight, UsdLux.SphereLight, UsdLux.Cy
 IGNORED_PREFIXES = ("inputs:texture:", "inputs:shaping:", "shaping:", "inputs:shadow:", "shadow:", "light:filters")
 IGNORED_NAMES = ("treatAsPoint", "treatAsLine", "inputs:specular")
 DISK_SIDES = 32
+# pi r^2 over the inscribed DISK_SIDES-gon's area, and 2 pi r over its perimeter.
+POLYGON_TO_CIRCLE_AREA = math.pi / (0.5 * DISK_SIDES * math.sin(2.0 * math.pi / DISK_SIDES))
+POLYGON_TO_CIRCLE_PERIMETER = math.pi / (DISK_SIDES * math.sin(math.pi / DISK_SIDES))
 
 
 @dataclass
@@ -156,7 +160,9 @@ def area_light_polygons(prim: Usd.Prim, time_code):
         points = np.array([(-w, -h, 0), (-w, h, 0), (w, h, 0), (w, -h, 0)], dtype=np.float64)  # normal -Z
         return points, np.array([4]), np.arange(4)
     if prim.IsA(UsdLux.DiskLight):
-        r = get(UsdLux.DiskLight(prim).GetRadiusAttr(), 0.5)
+        # The polygon's radius is the disk's scaled to the disk's area (pi r^2): the inscribed
+        # polygon's falls short of it, and with it the power an unnormalized light emits.
+        r = get(UsdLux.DiskLight(prim).GetRadiusAttr(), 0.5) * POLYGON_TO_CIRCLE_AREA**0.5
         a = -np.linspace(0.0, 2.0 * math.pi, DISK_SIDES, endpoint=False)  # clockwise seen from +Z: normal -Z
         return (
             np.stack([r * np.cos(a), r * np.sin(a), np.zeros_like(a)], axis=1),
@@ -172,7 +178,8 @@ def area_light_polygons(prim: Usd.Prim, time_code):
         return sphere.vertices, np.full(len(sphere.faces), 3), sphere.faces.reshape(-1)
     cyl = UsdLux.CylinderLight(prim)
     r, length = get(cyl.GetRadiusAttr(), 0.5), get(cyl.GetLengthAttr(), 1.0)
-    tube = trimesh.creation.cylinder(radius=r, height=length, sections=DISK_SIDES)
+    # The prism's radius makes its side's area the cylinder's (2 pi r length), as for the disk.
+    tube = trimesh.creation.cylinder(radius=r * POLYGON_TO_CIRCLE_PERIMETER, height=length, sections=DISK_SIDES)
     tube.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [0, 1, 0]))  # axis Z -> X
     side = np.abs(tube.face_normals[:, 0]) < 0.5  # the caps do not emit in UsdLux
     return tube.vertices, np.full(int(side.sum()), 3), tube.faces[side].reshape(-1)
