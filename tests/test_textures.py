@@ -47,6 +47,7 @@ def test_texture_detail_survives_in_the_patches(tmp_path):
     left = floor & np.all((u > 0.07) & (u < 0.43), axis=1)
     right = floor & np.all((u > 0.57) & (u < 0.93), axis=1)
     assert np.all(result.patch_rho[left] < 0.01) and np.all(result.patch_rho[right] > 0.99)
+    assert not [w for w in result.scene.warnings if "outside [0, 1]" in w]  # sRGB white decodes to 1 + 2.4e-5
     assert result.patch_radiosity[left].max() == 0.0 and result.patch_radiosity[right].min() > 0.1
     # the face value is the area mean: about half the white floor's
     assert result.face_radiosity[0, 0] == pytest.approx(0.5 * 0.999 * parallel_rectangles_ff(1, 1, 1), rel=0.05)

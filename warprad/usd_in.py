@@ -38,6 +38,9 @@ from .scene import Camera, Scene, SourceMesh
 
 DEFAULT_RHO = (0.18, 0.18, 0.18)
 MAX_RHO = 0.999  # rho = 1 makes (I - rho F) singular in a closed scene
+# Texels this far outside [0, 1] are colour-conversion rounding (8-bit sRGB white decodes to 1 + 2.4e-5):
+# clipped without a warning.
+TEXEL_ROUNDING = 1e-3
 # Radiosity is at most emission / (1 - max rho) (F's rows sum to <= 1), so emission up to
 # this keeps every output radiance within float32 (the layer's color3f).
 MAX_RADIANCE = float(np.finfo(np.float32).max) * (1.0 - MAX_RHO)
@@ -615,11 +618,14 @@ def _clamp_reflectance_textures(path, rho, textures, warnings):
     clipped = []
     for kind, faces, texture in textures:
         texels = texture.image[..., texture.channels]
-        if kind == "rho" and (texels.max(initial=0.0) > 1.0 or texels.min(initial=0.0) < 0.0):
-            warnings.append(
-                f"{path}: diffuse texture {texture.path} has texels in [{texels.min():.3g}, {texels.max():.3g}], "
-                "outside [0, 1]; clipped to [0, 1]"
-            )
+        low, high = float(texels.min(initial=0.0)), float(texels.max(initial=0.0))
+        if kind == "rho" and (high > 1.0 or low < 0.0):
+            # An 8-bit white decoded from sRGB lands just above 1 (OCIO rounding): clipped, not reported.
+            if high > 1.0 + TEXEL_ROUNDING or low < -TEXEL_ROUNDING:
+                warnings.append(
+                    f"{path}: diffuse texture {texture.path} has texels in [{low:.4g}, {high:.4g}], "
+                    "outside [0, 1]; clipped to [0, 1]"
+                )
             image = texture.image.copy()
             image[..., texture.channels] = np.clip(texels, 0.0, 1.0)
             texture = replace(texture, image=image)
