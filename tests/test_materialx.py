@@ -370,3 +370,24 @@ def test_geompropvalue_on_base_color_reads_the_primvar_per_face(tmp_path):
     surface.CreateInput("base_color", C3).ConnectToSource(reader.ConnectableAPI(), "out")
     scene = read_scene(stage)
     np.testing.assert_allclose(scene.face_rho[:2], [(0.1, 0.2, 0.3), (0.4, 0.3, 0.2)], rtol=1e-6)
+
+
+@pytest.mark.parametrize("default", [None, Gf.Vec3f(0.6, 0.4, 0.2)])
+def test_a_missing_image_gives_its_authored_default_else_the_inputs_value(tmp_path, default):
+    """MaterialX: an image that cannot be read gives the node's default; unauthored, base_color's own value."""
+    stage = floor_stage(tmp_path)
+    surface = inline_surface(
+        stage, "ND_standard_surface_surfaceshader", {"base": (F1, 1.0), "base_color": (C3, Gf.Vec3f(0.3, 0.3, 0.3))}
+    )
+    image = UsdShade.Shader.Define(stage, "/World/Looks/Mtlx/Image")
+    image.CreateIdAttr("ND_image_color3")
+    image.CreateInput("file", Sdf.ValueTypeNames.Asset).Set("missing.png")
+    if default is not None:
+        image.CreateInput("default", C3).Set(default)
+    surface.GetInput("base_color").ConnectToSource(image.ConnectableAPI(), "out")
+    stage.Save()
+    scene = read_scene(stage.GetRootLayer().realPath)
+    expected = (0.3, 0.3, 0.3) if default is None else tuple(default)
+    np.testing.assert_allclose(scene.face_rho[0], expected, rtol=1e-6)
+    warnings = [w for w in scene.warnings if "missing.png" in w]
+    assert len(warnings) == 1 and ("default" in warnings[0]) == (default is not None), scene.warnings

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from conftest import EMITTER, author_stage, bind_albedo_texture, parallel_rectangles_ff, write_image
 from PIL import Image
-from pxr import Sdf, Usd, UsdGeom, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 import warprad
 
@@ -90,3 +90,22 @@ def test_reflectance_texels_above_one_are_clipped_with_a_warning(tmp_path):
     assert bright.patch_rho.max() <= 0.999 and np.array_equal(bright.patch_rho, clipped.patch_rho)
     assert np.array_equal(bright.face_radiosity, clipped.face_radiosity)
     assert bright.scene.face_rho[0] == pytest.approx(clipped.scene.face_rho[0])  # the fallback: the clipped mean
+
+
+def test_an_unreadable_texture_gives_its_authored_fallback(tmp_path):
+    """UsdUVTexture: a missing file gives inputs:fallback (no scale or bias), baking as that constant colour."""
+    path = textured_floor(tmp_path, np.zeros((1, 1, 3), np.uint8))
+    stage = Usd.Stage.Open(str(path))
+    texture = UsdShade.Shader(stage.GetPrimAtPath("/World/Looks/Albedo/Texture"))
+    texture.GetInput("file").Set("missing.png")
+    texture.CreateInput("fallback", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(0.6, 0.4, 0.2, 1.0))
+    texture.CreateInput("scale", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(0.5, 0.5, 0.5, 1.0))
+    stage.Save()
+    result = warprad.bake(path)
+    warnings = [w for w in result.scene.warnings if "missing.png" in w]
+    assert len(warnings) == 1 and "inputs:fallback" in warnings[0], result.scene.warnings
+    np.testing.assert_allclose(result.scene.face_rho[0], (0.6, 0.4, 0.2), rtol=1e-6)
+    floor = result.patch_rho[result.patches.face == 0]
+    np.testing.assert_allclose(floor, np.broadcast_to((0.6, 0.4, 0.2), floor.shape), rtol=1e-6)
+    expected = np.array([0.6, 0.4, 0.2]) * parallel_rectangles_ff(1, 1, 1)
+    np.testing.assert_allclose(result.face_radiosity[0], expected, rtol=0.01)

@@ -41,6 +41,10 @@ untagged textures; their UV set is the ``geompropvalue`` on
 ``tiledimage`` maps uv to (uv x uvtiling - uvoffset) x realworldtilesize /
 realworldimagesize. Address modes: periodic -> repeat, clamp, mirror, and
 constant -> black (the node's ``default`` is not honoured outside [0, 1]).
+An image whose file is missing or cannot be decoded gives the node's
+``default`` where one is authored (MaterialX's rule), else the input's own
+value (the nodedef's default of 0 would turn a surface black over a missing
+file); either way with one warning per material.
 A colour made of two textures, a textured weight, or any other upstream
 node cannot be read: the input falls back to its own value (authored, else
 the nodedef's default), with one warning per material.
@@ -304,7 +308,16 @@ class _Evaluation:
         if upstream.category in IMAGE_NODES:
             if not upstream.file("file")[0]:  # no file: MaterialX gives the node's default
                 return _Affine(_as_rgb(upstream.value("default")))
-            return _Affine(np.zeros(3), self._texture(upstream, output))
+            try:
+                return _Affine(np.zeros(3), self._texture(upstream, output))
+            except Unreadable as exc:
+                # An image that cannot be read gives its authored default (MaterialX's rule); without
+                # one, the input's own value (see the module docstring).
+                if not upstream.authored("default"):
+                    raise
+                default = _as_rgb(upstream.value("default"))
+                self.reader.warn(self.key, f"{self.key}: MaterialX {exc}; using the image's default {tuple(default)}")
+                return _Affine(default)
         if upstream.category == "extract":  # one channel of a colour or vector
             inner = self._connected(upstream, "in") or _Affine(_as_rgb(upstream.value("in")))
             channel = int(upstream.value("index") or 0)
@@ -415,6 +428,9 @@ class _UsdNode:
         default = self.nodedef.getActiveInput(name)
         return default.getValue() if default is not None else None
 
+    def authored(self, name) -> bool:
+        return self._attribute(name)[0] is not None
+
     def source(self, name):
         _, output = self._attribute(name)
         if output is None:
@@ -456,6 +472,10 @@ class _MxNode:
         nodedef = self.node.getNodeDef()
         default = nodedef.getActiveInput(name) if nodedef is not None else None
         return default.getValue() if default is not None else None
+
+    def authored(self, name) -> bool:
+        port = self._input(name)
+        return port is not None and bool(port.getValueString())
 
     def source(self, name):
         port = self._input(name)

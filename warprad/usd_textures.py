@@ -66,17 +66,16 @@ def _read_texture(shader, output_name, time_code, warnings, max_megapixels) -> T
     asset = _value(shader, "file", None, time_code)
     path = asset.resolvedPath if isinstance(asset, Sdf.AssetPath) else None
     if not path or not Path(path).is_file():
-        warnings.append(f"{shader.GetPath()}: texture file {asset} not found; using the fallback")
-        return None
+        return _unread(shader, output_name, time_code, warnings, f"texture file {asset} not found")
     colour_space = str(_value(shader, "sourceColorSpace", "auto", time_code))
     file_attr = shader.GetInput("file").GetAttr()
     if colour_space == "auto" and file_attr.HasColorSpace():
         colour_space = str(file_attr.GetColorSpace())
     image_warnings = []
     pixels = read_texture_image(path, colour_space, image_warnings, max_megapixels)
-    warnings.extend(f"{shader.GetPath()}: {w}" for w in image_warnings)
     if pixels is None:
-        return None
+        return _unread(shader, output_name, time_code, warnings, "; ".join(image_warnings) or f"cannot read {path}")
+    warnings.extend(f"{shader.GetPath()}: {w}" for w in image_warnings)
     if pixels.shape[2] == 3:
         pixels = np.concatenate([pixels, np.ones(pixels.shape[:2] + (1,), dtype=np.float32)], axis=2)
     scale = np.asarray(_value(shader, "scale", (1, 1, 1, 1), time_code), dtype=np.float32)
@@ -88,6 +87,24 @@ def _read_texture(shader, output_name, time_code, warnings, max_megapixels) -> T
     return Texture(
         pixels * scale + bias, OUTPUT_CHANNELS.get(output_name, [0, 1, 2]), wrap, _uv_name(shader, time_code), path
     )
+
+
+def _unread(shader, output_name, time_code, warnings, problem) -> Texture | None:
+    """A texture that cannot be read: its authored ``inputs:fallback`` (UsdUVTexture's rule, without scale
+    and bias) as a one-texel texture, or None (the surface input's own value) where none is authored: the
+    schema's (0, 0, 0, 1) would turn a surface black over a missing file."""
+    fallback_input = shader.GetInput("fallback")
+    authored = fallback_input and any(
+        UsdShade.Utils.GetType(a.GetName()) == UsdShade.AttributeType.Input and a.HasAuthoredValue()
+        for a in fallback_input.GetValueProducingAttributes()
+    )
+    if not authored:
+        warnings.append(f"{shader.GetPath()}: {problem}; using the surface input's own value")
+        return None
+    texel = np.asarray(_value(shader, "fallback", (0, 0, 0, 1), time_code), dtype=np.float32).reshape(1, 1, 4)
+    channels = OUTPUT_CHANNELS.get(output_name, [0, 1, 2])
+    warnings.append(f"{shader.GetPath()}: {problem}; using its inputs:fallback {tuple(texel[0, 0, channels].tolist())}")
+    return Texture(texel, channels, ("clamp", "clamp"), _uv_name(shader, time_code), f"{shader.GetPath()}.fallback")
 
 
 def _uv_name(shader, time_code) -> str:
