@@ -109,3 +109,31 @@ def test_an_unreadable_texture_gives_its_authored_fallback(tmp_path):
     np.testing.assert_allclose(floor, np.broadcast_to((0.6, 0.4, 0.2), floor.shape), rtol=1e-6)
     expected = np.array([0.6, 0.4, 0.2]) * parallel_rectangles_ff(1, 1, 1)
     np.testing.assert_allclose(result.face_radiosity[0], expected, rtol=0.01)
+
+
+def test_a_material_bound_to_many_meshes_reads_its_texture_once(tmp_path):
+    """Three meshes share one textured material: one image in memory (one Texture), one warning for its texels
+    above 1, and each mesh's face value is that texture's clipped mean."""
+    texels = np.full((4, 8, 3), 0.25, np.float32)
+    texels[:, 4:] = 2.0
+    write_image(tmp_path / "albedo.exr", texels)
+    squares = [{"name": f"M{i}", "faces": [[(x + 2 * i, y, 0) for x, y, _ in SQUARE]]} for i in range(3)]
+    path = author_stage(tmp_path / "shared.usda", squares + [EMITTER])
+    stage = Usd.Stage.Open(str(path))
+    for i in range(3):
+        mesh = UsdGeom.Mesh(stage.GetPrimAtPath(f"/World/M{i}"))
+        st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(
+            "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying
+        )
+        st.Set(Vt.Vec2fArray([(0, 0), (1, 0), (1, 1), (0, 1)]))
+        if i == 0:
+            bind_albedo_texture(stage, mesh, "albedo.exr")
+        else:
+            material = UsdShade.Material(stage.GetPrimAtPath("/World/Looks/Albedo"))
+            UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+    stage.Save()
+    scene = warprad.usd_in.read_scene(path)
+    assert len(scene.textures) == 3 and all(t is scene.textures[0][2] for _, _, t in scene.textures)
+    assert scene.textures[0][2].image.max() == 1.0
+    assert len([w for w in scene.warnings if "albedo.exr" in w]) == 1
+    np.testing.assert_allclose(scene.face_rho[:3], np.full((3, 3), 0.625), rtol=1e-6)  # (0.25 + 1) / 2

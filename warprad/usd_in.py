@@ -604,34 +604,46 @@ def read_face_materials(
         textures = [(k, np.setdiff1d(f, faces), t) for k, f, t in textures]
         _apply_material(*bound, faces, rho, emission, textures, time_code, warnings, materials, per_face)
     textures = [t for t in textures if len(t[1])]
-    textures = _clamp_reflectance_textures(mesh.GetPath(), rho, textures, warnings)
+    textures = _clamp_reflectance_textures(mesh.GetPath(), rho, textures, warnings, materials.clipped_textures)
     return rho, emission, textures
 
 
-def _clamp_reflectance_textures(path, rho, textures, warnings):
+def _clamp_reflectance_textures(path, rho, textures, warnings, checked):
     """Reflectance textures with their texels clipped to [0, 1], one warning per texture that needed it.
 
     A float EXR or a wide-gamut primary converted to lin_rec709 can store texels outside [0, 1];
     a surface cannot reflect more than it receives, so each texel is clipped before lookups and
     means (the faces' fallback is the clipped image's mean), as authored white is clipped to MAX_RHO.
-    Returns the texture list with those textures replaced (a texture read once may serve others)."""
-    clipped = []
+    Returns the texture list with those textures replaced. ``checked`` (per stage: a texture read
+    once serves every mesh its material is bound to) holds id(texture) -> (texture, the texture to
+    use, its clipped mean or None where nothing was clipped)."""
+    out = []
     for kind, faces, texture in textures:
-        texels = texture.image[..., texture.channels]
-        low, high = float(texels.min(initial=0.0)), float(texels.max(initial=0.0))
-        if kind == "rho" and (high > 1.0 or low < 0.0):
-            # An 8-bit white decoded from sRGB lands just above 1 (OCIO rounding): clipped, not reported.
-            if high > 1.0 + TEXEL_ROUNDING or low < -TEXEL_ROUNDING:
-                warnings.append(
-                    f"{path}: diffuse texture {texture.path} has texels in [{low:.4g}, {high:.4g}], "
-                    "outside [0, 1]; clipped to [0, 1]"
-                )
-            image = texture.image.copy()
-            image[..., texture.channels] = np.clip(texels, 0.0, 1.0)
-            texture = replace(texture, image=image)
-            rho[faces] = image[..., texture.channels].reshape(-1, 3).mean(axis=0, dtype=np.float64)
-        clipped.append((kind, faces, texture))
-    return clipped
+        if kind == "rho":
+            if id(texture) not in checked:
+                checked[id(texture)] = (texture, *_clipped_texture(path, texture, warnings))
+            _, texture, mean = checked[id(texture)]
+            if mean is not None:
+                rho[faces] = mean
+        out.append((kind, faces, texture))
+    return out
+
+
+def _clipped_texture(path, texture, warnings):
+    """(texture with its texels clipped to [0, 1], its mean) or (texture, None) where all are inside."""
+    texels = texture.image[..., texture.channels]
+    low, high = float(texels.min(initial=0.0)), float(texels.max(initial=0.0))
+    if low >= 0.0 and high <= 1.0:
+        return texture, None
+    # An 8-bit white decoded from sRGB lands just above 1 (OCIO rounding): clipped, not reported.
+    if high > 1.0 + TEXEL_ROUNDING or low < -TEXEL_ROUNDING:
+        warnings.append(
+            f"{path}: diffuse texture {texture.path} has texels in [{low:.4g}, {high:.4g}], outside [0, 1]; "
+            "clipped to [0, 1]"
+        )
+    image = texture.image.copy()
+    image[..., texture.channels] = np.clip(texels, 0.0, 1.0)
+    return replace(texture, image=image), image[..., texture.channels].reshape(-1, 3).mean(axis=0, dtype=np.float64)
 
 
 def _bound_material(binding):
@@ -648,9 +660,7 @@ def _apply_material(material, target, faces, rho, emission, textures, time_code,
     for render_context in ("mtlx", "") if material else ():  # MaterialX first, then the universal surface
         shader = material.ComputeSurfaceSource(render_context)[0]
         if shader and shader.GetIdAttr().Get() == "UsdPreviewSurface":
-            _apply_preview_surface(
-                shader, faces, rho, emission, textures, time_code, warnings, per_face, materials.max_megapixels
-            )
+            _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face, materials)
             return
         surface = materials.usd_surface(material, shader, per_face) if shader else None
         if surface is not None:
@@ -673,9 +683,7 @@ def _apply_material(material, target, faces, rho, emission, textures, time_code,
             textures.append((kind, np.asarray(faces), texture))
 
 
-def _apply_preview_surface(
-    shader, faces, rho, emission, textures, time_code, warnings, per_face, max_texture_megapixels
-):
+def _apply_preview_surface(shader, faces, rho, emission, textures, time_code, warnings, per_face, materials):
     for kind, name, default, target in (
         ("rho", "diffuseColor", DEFAULT_RHO, rho),
         ("emission", "emissiveColor", (0.0, 0.0, 0.0), emission),
@@ -686,12 +694,21 @@ def _apply_preview_surface(
         if primvar is not None:
             target[faces] = primvar[faces] if primvar.ndim == 2 else primvar
             continue
-        texture = None
-        if shader_input:
-            texture = usd_textures.connected_texture(shader_input, time_code, warnings, max_texture_megapixels)
+        if not shader_input:
+            continue
+        # A material bound to many meshes reads its images once (and holds them once).
+        key = str(shader_input.GetAttr().GetPath())
+        if key not in materials.preview_textures:
+            texture = usd_textures.connected_texture(shader_input, time_code, warnings, materials.max_megapixels)
+            mean = None
+            if texture is not None:
+                mean = np.clip(
+                    texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0, dtype=np.float64), 0, None
+                )
+            materials.preview_textures[key] = (texture, mean)
+        texture, mean = materials.preview_textures[key]
         if texture is not None:
-            mean = texture.image[..., texture.channels].reshape(-1, 3).mean(axis=0, dtype=np.float64)
-            target[faces] = np.clip(mean, 0.0, None)
+            target[faces] = mean
             textures.append((kind, np.asarray(faces), texture))
 
 

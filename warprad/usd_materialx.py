@@ -120,6 +120,9 @@ class MaterialReader:
     surfaces: dict = field(default_factory=dict)  # material key -> SurfaceRead free of per-mesh primvars
     stage: Usd.Stage | None = None  # where bindings to uncomposed .mtlx materials are resolved
     max_megapixels: float = DEFAULT_MAX_MEGAPIXELS  # images above it are not read (warprad.images)
+    # UsdPreviewSurface input path -> (its UsdUVTexture or None, the texture's mean), read once per stage.
+    preview_textures: dict = field(default_factory=dict)
+    clipped_textures: dict = field(default_factory=dict)  # id(texture) -> usd_in._clamp_reflectance_textures'
 
     def warn(self, material_key, message):
         if material_key not in self.warned:
