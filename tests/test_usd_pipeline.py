@@ -135,6 +135,19 @@ def test_sphere_light_matches_the_factor_of_its_icosphere(tmp_path):
     assert result.face_radiosity[0, 0] == pytest.approx(0.5 * 8.0 * factor, rel=TOL_SPHERE_LIGHT)
 
 
+def test_dome_portals_guide_sampling_only(tmp_path):
+    """A PortalLight and a DomeLight's portals relationship change no value and warn nothing (UsdLux: a portal
+    guides a renderer's sampling of the dome; the sky rays see all of it)."""
+    path = floor_under(tmp_path, "DomeLight", translate=None, intensity=2.0)
+    plain = warprad.bake(path).face_radiosity
+    stage = add_light(path, "PortalLight", translate=(0, 0, 2))
+    UsdLux.DomeLight(stage.GetPrimAtPath("/World/DomeLight")).CreatePortalsRel().AddTarget("/World/PortalLight")
+    stage.Save()
+    result = warprad.bake(path)
+    np.testing.assert_array_equal(result.face_radiosity, plain)
+    assert not [w for w in result.scene.warnings if "ortal" in w], result.scene.warnings
+
+
 def test_colour_temperature_tints_the_light(tmp_path):
     path = floor_under(tmp_path, "RectLight", enableColorTemperature=True, colorTemperature=3000.0)
     value = warprad.bake(path).face_radiosity[0]

@@ -378,6 +378,10 @@ class _MeshReader:
             self._check_radiance(sun.irradiance, path)
             suns.append(sun)
             return dome
+        if prim.IsA(UsdLux.PortalLight):
+            # A portal guides a renderer's sampling of the dome (UsdLux); the sky rays see the whole
+            # dome, so the answer is the one portals converge to, and there is nothing to read.
+            return dome
         if not any(prim.IsA(t) for t in usd_lights.AREA_LIGHTS):
             self.warnings.append(f"{path}: light type {prim.GetTypeName()} is not supported and is ignored")
             return dome
