@@ -160,6 +160,10 @@ def test_dome_light_lights_an_open_plane_from_the_whole_sky(tmp_path):
     result = warprad.bake(path)
     np.testing.assert_allclose(result.face_radiosity[0], 0.5 * 2.0, rtol=1e-6)
     assert result.summary["energy"]["external"] > 0
+    from warprad.preview import render_preview, tone_map
+
+    image = render_preview(result, resolution=32)  # the sky around the plane: the dome's radiance, tone-mapped
+    assert np.array_equal(image[0, 0], tone_map(np.full(3, 2.0), result.display_scale))
 
 
 def partial_sky_stage(folder):
