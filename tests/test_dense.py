@@ -237,6 +237,162 @@ def test_a_contact_shadow_on_a_dense_floor_stays_as_sharp_as_one_patch_per_trian
     assert abs(blurred[0] / reference[0] - 1) > 0.03  # the test can tell a smeared shadow
 
 
+# The sun's shadow edge: a floating plate's straight edge, 25 degrees to the floor's grid, so the edge crosses
+# the faces (and the clusters' cells) at every offset.
+EDGE_DEG = 25.0
+SUN_ROTATE_XYZ_DEG = (-55.0, 20.0, 0.0)
+PLATE_HEIGHT = 0.3  # m above the floor: the 0.53-degree sun's penumbra is ~3 mm, well inside a face
+
+
+def sun_edge_stage(path, n):
+    """A 1 m floor of n x n quads (y up) and a 1 cm plate 0.3 m above it whose edge's shadow crosses the floor's
+    centre, under a normalized DistantLight (irradiance 3 facing it, 0.53 degrees). Returns the path, a point of the
+    shadow edge line on the floor and the unit horizontal normal of that line towards the lit side."""
+    from pxr import Gf, Usd, UsdLux
+
+    phi = math.radians(EDGE_DEG)
+    along = np.array([math.cos(phi), 0.0, -math.sin(phi)])
+    lit_side = np.array([math.sin(phi), 0.0, math.cos(phi)])
+    up = np.array([0.0, 1.0, 0.0])
+    # The direction towards the sun, from the light's own transform (a DistantLight shines along its local -Z).
+    scratch = Usd.Stage.CreateInMemory()
+    probe = UsdLux.DistantLight.Define(scratch, "/Sun")
+    probe.AddRotateXYZOp().Set(Gf.Vec3f(*SUN_ROTATE_XYZ_DEG))
+    to_sun = -np.array(probe.ComputeLocalToWorldTransform(Usd.TimeCode.Default()).TransformDir(Gf.Vec3d(0, 0, -1)))
+    to_sun /= np.linalg.norm(to_sun)
+    on_edge = np.array([0.5, 0.0, -0.5])
+    plate_edge = on_edge + PLATE_HEIGHT / to_sun[1] * to_sun  # a point of the plate's lower edge casting it
+    # The unit cube mapped to the plate (x: 0.9 m away from the lit side, y: 1 cm thick, z: 1.6 m along the edge),
+    # an orientation-keeping map, so its faces still face out.
+    plate = [
+        [plate_edge + (x - 1) * 0.9 * lit_side + 0.01 * y * up + (0.5 - z) * 1.6 * along for x, y, z in q]
+        for wall in box_faces(1.0, inward=False)
+        for q in wall
+    ]
+    path = author_stage(
+        path,
+        [
+            {"name": "Floor", "faces": grid_quads((0, 0, 0), (1, 0, 0), (0, 0, -1), n, n), "diffuse": (0.5,) * 3},
+            {"name": "Plate", "faces": plate, "diffuse": (0.5,) * 3},
+        ],
+    )
+    stage = Usd.Stage.Open(str(path))
+    sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
+    sun.CreateIntensityAttr(3.0)
+    sun.CreateAngleAttr(0.53)
+    sun.CreateNormalizeAttr(True)
+    sun.AddRotateXYZOp().Set(Gf.Vec3f(*SUN_ROTATE_XYZ_DEG))
+    stage.Save()
+    return path, on_edge, lit_side
+
+
+def lit_fractions(scene, n, on_edge, lit_side):
+    """(n n,) exact area fraction of each floor face on the lit side of the edge line (no penumbra). The signed
+    distance is linear on a flat triangle: the part beyond the line of a triangle with one vertex a on one side
+    is the fraction d_a^2 / ((d_a - d_b)(d_a - d_c)) of it."""
+    floor = scene.triangle_face < n * n
+    tri = scene.points[scene.triangles[floor]]
+    d = (tri - on_edge) @ lit_side
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    positive = d > 0
+    count = positive.sum(axis=1)
+    lone = np.where(
+        count == 1, np.argmax(positive, axis=1), np.argmin(positive, axis=1)
+    )  # the vertex alone on its side
+    rows = np.arange(len(d))
+    da, db, dc = d[rows, lone], d[rows, (lone + 1) % 3], d[rows, (lone + 2) % 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        corner = da**2 / ((da - db) * (da - dc))
+    fraction = np.select([count == 3, count == 0, count == 1], [1.0, 0.0, corner], 1.0 - corner)
+    face = scene.triangle_face[floor]
+    return np.bincount(face, weights=fraction * area, minlength=n * n) / np.bincount(
+        face, weights=area, minlength=n * n
+    )
+
+
+def floor_face_offsets(scene, n, on_edge, lit_side):
+    """(n n,) signed distance of each floor face's centroid from the edge line, in face widths (+: lit side), and
+    (n n,) bool: the face lies 5 cm or more inside the floor's border."""
+    centre = (
+        np.stack(
+            [np.bincount(scene.triangle_face, weights=c) for c in scene.points[scene.triangles].mean(axis=1).T], axis=1
+        )[: n * n]
+        / np.bincount(scene.triangle_face)[: n * n, None]
+    )
+    inner = np.all(np.abs(centre[:, [0, 2]] - [0.5, -0.5]) < 0.45, axis=1)
+    return (centre - on_edge) @ lit_side * n, inner
+
+
+def edge_width(offset, values):
+    """The 10-90 % width of the edge, in face widths: the values' means in bins 1/4 face wide across the line,
+    and where they first reach 10 % and 90 % of the step (linear between bins)."""
+    bins = np.arange(-6.0, 6.01, 0.25)
+    inside = np.abs(offset) < 6.0
+    index = np.digitize(offset[inside], bins) - 1
+    profile = np.bincount(index, weights=values[inside], minlength=len(bins) - 1) / np.maximum(
+        np.bincount(index, minlength=len(bins) - 1), 1
+    )
+    middle = 0.5 * (bins[1:] + bins[:-1])
+
+    def reach(level):
+        k = np.flatnonzero(profile >= level)[0]
+        return np.interp(level, profile[k - 1 : k + 1], middle[k - 1 : k + 1])
+
+    return reach(0.9) - reach(0.1)
+
+
+@pytest.mark.parametrize(
+    "n",
+    [
+        40,  # 25 mm quads at a 0.1 m patch size: one halving of the clusters' cell (50 mm) reaches single faces
+        pytest.param(
+            80,  # 12.5 mm quads: one halving leaves clusters of 2 x 2 faces by the edge
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="issue 14 item 3: one refinement pass divides a cluster's limits by refine_factor once, so "
+                "faces finer than patch_size / 4 keep clusters of several faces at the edge (width 1.65 faces "
+                "against 0.85 with one patch per triangle; refine_factor=4 gives 0.85)",
+            ),
+        ),
+    ],
+)
+def test_a_sun_shadow_edge_on_a_dense_floor_stays_as_sharp_as_one_patch_per_triangle(tmp_path, n):
+    """A plate's straight shadow edge across a dense floor under a small sun: the clustered bake's face values are
+    as sharp across the edge as one patch per triangle, and both follow the exact lit fraction of each face.
+
+    Measured over seeds 0-4 at n = 40 (docs/dense-meshes.md): 10-90 % width 0.812-0.835 faces clustered and
+    0.818-0.827 per triangle (ratio 0.990-1.010; the exact step's lit fractions give 0.797), RMS against the lit
+    fractions within 2 faces of the line 0.019-0.021 for both (the penumbra and the plate's bounce light, which the
+    exact step leaves out). Without refinement the width is 1.63-1.70 faces and the RMS 0.143. Tolerances: the
+    width ratio 1.02 (twice its spread over the seeds), the RMS 0.025."""
+    path, on_edge, lit_side = sun_edge_stage(tmp_path / "sun_edge.usda", n)
+    bakes = {
+        "per triangle": warprad.bake(path, patch_size=0.1, cluster_cone_deg=None, refine_threshold=None),
+        "clustered": warprad.bake(path, patch_size=0.1),
+        "unrefined": warprad.bake(path, patch_size=0.1, refine_threshold=None),
+    }
+    scene = bakes["clustered"].scene
+    exact = lit_fractions(scene, n, on_edge, lit_side)
+    offset, inner = floor_face_offsets(scene, n, on_edge, lit_side)
+    near = inner & (np.abs(offset) < 2)
+    width, error = {}, {}
+    for name, result in bakes.items():
+        b = result.face_radiosity[: n * n, 0]
+        lit, shade = np.median(b[inner & (offset > 4)]), np.median(b[inner & (offset < -4)])
+        assert shade < 0.05 * lit  # a sharp step to keep: the plate's bounce light only
+        step = (b - shade) / (lit - shade)
+        width[name] = edge_width(offset[inner], step[inner])
+        error[name] = np.sqrt(np.mean((step - exact)[near] ** 2))
+    print(", ".join(f"{name}: width {width[name]:.3f} faces, RMS {error[name]:.4f}" for name in bakes))
+    assert bakes["clustered"].patches.count < 0.6 * bakes["per triangle"].patches.count
+    assert bakes["clustered"].summary["refined_faces"] > 0
+    assert width["per triangle"] < 1.1 * edge_width(offset[inner], exact[inner])  # the reference is the exact step's
+    assert error["per triangle"] < 0.025
+    assert width["clustered"] <= 1.02 * width["per triangle"]
+    assert error["clustered"] < 0.025
+    assert width["unrefined"] > 1.5 * width["per triangle"] and error["unrefined"] > 0.1  # the test tells a blur
+
+
 @pytest.fixture(scope="module")
 def dense_boxes(tmp_path_factory):
     if not CORNELL_DATA.exists():
