@@ -12,9 +12,16 @@ Usage: python -m benchmarks.dense [--big] [--out docs/bench]
    triangle (``cluster_cone_deg=None``): time, memory, and the change of region means (each torus
    in 8 sectors x 2 halves, inner and outer; the floor in 4 x 4 cells). Target: >= 10x faster at
    <= 2 % RMS change.
+3. Scaling in source triangles: one scene (a 2 m floor and a 0.4 m block standing on it, every face cut
+   into square quads of one size, under a sun and a dome) at about 100 k and 1 M source triangles
+   (``--big`` adds 4 M), clustered bakes at the default patch size: time per stage, patches, peak
+   memory. Target: time and memory flat in the triangle count once the clusters reach the patch
+   size (the rays' cost aside: they trace the source triangles).
 
-Prints a table, writes dense.json and dense.png into ``--out``. Sizes are chosen to finish in a
-few minutes on a 2-core machine; ``--big`` runs the larger rows.
+Prints a table, writes dense.json and dense.png into ``--out``: dense.json holds each section's rows
+from its latest run (a section skipped keeps its rows there, each row names the command that made
+it), the plot all of them. Sizes are chosen to finish in a few minutes on a 2-core machine; ``--big``
+runs the larger rows.
 """
 
 import argparse
@@ -226,6 +233,104 @@ def tori_rows(folder: Path, big: bool):
     return rows
 
 
+# Stages of BakeResult.timings_s summed into the scaling table's columns (kernel loading left out).
+SCALING_STAGES = {
+    "read": ("read_usd",),
+    "clusters": ("clusters",),
+    "pilot": ("refine_pilot",),
+    "patches+BVH": ("patches", "bvh_build"),
+    "rays": ("form_factors", "external_light", "direct_light"),
+    "solve": ("solve", "noise"),
+    "reconstruction": ("interpolate",),
+}
+# Floor quads per side for about 100 k, 1 M and 4 M source triangles (2.4 n^2: the floor's 2 n^2 and the
+# block's five sides of (n / 5)^2 quads, two triangles each).
+SCALING_SIDES = (204, 645)
+SCALING_SIDES_BIG = (1291,)
+
+
+def _grid(origin, u, v, nu, nv):
+    """(points, (nu nv, 4) quad indices) of nu x nv quads spanning origin + [0,1]u + [0,1]v, counter-clockwise
+    around u x v, points shared between neighbouring quads."""
+    i, j = np.meshgrid(np.arange(nu + 1), np.arange(nv + 1), indexing="ij")
+    points = (
+        np.asarray(origin, float)
+        + (i.reshape(-1, 1) / nu) * np.asarray(u, float)
+        + (j.reshape(-1, 1) / nv) * np.asarray(v, float)
+    )
+    at = np.arange((nu + 1) * (nv + 1)).reshape(nu + 1, nv + 1)
+    quads = np.stack([at[:-1, :-1], at[1:, :-1], at[1:, 1:], at[:-1, 1:]], axis=-1).reshape(-1, 4)
+    return points, quads
+
+
+def _define_mesh(stage, name, points, quads, colour):
+    """A UsdGeom.Mesh of quads at /World/<name> bound to a UsdPreviewSurface of diffuseColor ``colour``."""
+    from pxr import Gf, Sdf, UsdGeom, UsdShade, Vt
+
+    m = UsdGeom.Mesh.Define(stage, f"/World/{name}")
+    m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, dtype=np.float32)))
+    m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(quads), 4, np.int32)))
+    m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.ascontiguousarray(quads.reshape(-1), dtype=np.int32)))
+    material = UsdShade.Material.Define(stage, f"/World/Looks/{name}")
+    shader = UsdShade.Shader.Define(stage, f"/World/Looks/{name}/Surface")
+    shader.CreateIdAttr("UsdPreviewSurface")
+    shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*colour))
+    material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+    UsdShade.MaterialBindingAPI.Apply(m.GetPrim()).Bind(material)
+
+
+def scaling_stage(path, n):
+    """A 2 m floor of n x n quads (y up) and a 0.4 m block standing on it (five sides of n/5 x n/5 quads, no
+    bottom), under a normalized sun (irradiance 3, 0.53 degrees, 55 degrees from the zenith) and a dome of
+    radiance 0.3. Written as a binary layer (.usdc), as production assets are. Returns the source triangles."""
+    from pxr import Gf, Usd, UsdGeom, UsdLux
+
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
+    _define_mesh(stage, "Floor", *_grid((0, 0, 0), (2, 0, 0), (0, 0, -2), n, n), (0.5, 0.5, 0.5))
+    m, s, x0, z0 = max(1, round(n / 5)), 0.4, 0.8, -1.2
+    sides = [  # (origin, u, v) with u x v pointing out of the block
+        ((x0, 0, z0 + s), (s, 0, 0), (0, s, 0)),
+        ((x0, 0, z0), (0, s, 0), (s, 0, 0)),
+        ((x0, s, z0), (0, 0, s), (s, 0, 0)),
+        ((x0, 0, z0), (0, 0, s), (0, s, 0)),
+        ((x0 + s, 0, z0), (0, s, 0), (0, 0, s)),
+    ]
+    points, quads = [], []
+    for origin, u, v in sides:
+        p, q = _grid(origin, u, v, m, m)
+        quads.append(q + sum(len(x) for x in points))
+        points.append(p)
+    _define_mesh(stage, "Block", np.concatenate(points), np.concatenate(quads), (0.6, 0.4, 0.3))
+    dome = UsdLux.DomeLight.Define(stage, "/World/Sky")
+    dome.CreateIntensityAttr(0.3)
+    sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
+    sun.CreateIntensityAttr(3.0)
+    sun.CreateAngleAttr(0.53)
+    sun.CreateNormalizeAttr(True)
+    UsdGeom.Xformable(sun).AddRotateXYZOp().Set(Gf.Vec3f(-55.0, 20.0, 0.0))
+    stage.GetRootLayer().Save()
+    return 2 * (n * n + 5 * m * m)
+
+
+def scaling_rows(folder: Path, big: bool):
+    rows = []
+    for n in SCALING_SIDES + (SCALING_SIDES_BIG if big else ()):
+        path = folder / f"scaling_{n}.usdc"
+        triangles = scaling_stage(path, n)
+        row = bake_in_process(path, {}, folder / "faces.npy")
+        assert row["triangles"] == triangles, (row["triangles"], triangles)
+        row["stages_s"] = {
+            column: sum(row["timings_s"].get(k, 0.0) for k in keys) for column, keys in SCALING_STAGES.items()
+        }
+        rows.append({"case": f"scaling: {triangles / 1e6:.2f} M triangles", **row})
+        stages = "  ".join(f"{k} {v:5.1f}" for k, v in row["stages_s"].items())
+        _print_row(rows[-1], stages)
+    return rows
+
+
 def _print_row(row, extra):
     print(
         f"  {row['case']:40s} {row['faces']:9d} faces {row['patches']:8d} patches {row['bake_s']:8.1f} s "
@@ -243,8 +348,8 @@ def plot(rows, out: Path):
     except ImportError:
         print("  (matplotlib not installed: no plot)")
         return
-    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
-    box = [r for r in rows if "rms" in r]
+    fig, (left, middle, right) = plt.subplots(1, 3, figsize=(16, 4.5))
+    box = [r for r in rows if r.get("section", _section(r)) == "cornell"]
     for r in box:
         left.scatter(r["bake_s"], 100 * r["rms"], s=40)
         left.annotate(
@@ -254,26 +359,59 @@ def plot(rows, out: Path):
     left.set_ylabel("RMS of region means vs Mitsuba (%)")
     left.set_title("Cornell box: 8 x 8 grid vs dense quads")
     left.set_xscale("log")
-    tori = [r for r in rows if r["case"].startswith("tori")]
-    right.bar([r["case"].split(": ")[1] for r in tori], [r["bake_s"] for r in tori])
-    right.set_ylabel("bake time (s)")
-    right.set_yscale("log")
-    right.set_title(tori[0]["case"].split(": ")[0] if tori else "tori")
+    tori = [r for r in rows if r.get("section", _section(r)) == "tori"]
+    middle.bar([r["case"].split(": ")[1] for r in tori], [r["bake_s"] for r in tori])
+    middle.set_ylabel("bake time (s)")
+    middle.set_yscale("log")
+    middle.set_title(tori[0]["case"].split(": ")[0] if tori else "tori")
+    scaling = sorted((r for r in rows if r.get("section") == "scaling"), key=lambda r: r["triangles"])
+    if scaling:
+        triangles = np.array([r["triangles"] for r in scaling], dtype=float)
+        bottom = np.zeros(len(scaling))
+        for column in SCALING_STAGES:
+            seconds = np.array([r["stages_s"][column] for r in scaling])
+            right.bar(np.arange(len(scaling)), seconds, bottom=bottom, label=column)
+            bottom += seconds
+        right.set_xticks(
+            np.arange(len(scaling)),
+            [f"{t / 1e6:.1f} M tris\n{r['patches']} patches" for t, r in zip(triangles, scaling)],
+        )
+        right.set_ylabel("bake time by stage (s)")
+        right.legend(fontsize=7, loc="upper left")
+        memory = right.twinx()
+        memory.plot(np.arange(len(scaling)), [r["peak_mb"] / 1000 for r in scaling], "ko-")
+        memory.set_ylabel("peak memory (GB, black)")
+        right.set_title("clustered bakes by source triangles")
     fig.tight_layout()
     fig.savefig(out / "dense.png", dpi=120)
     print(f"  wrote {out / 'dense.png'}")
 
 
+def _section(row):
+    """The section of a row written before rows named theirs."""
+    return "tori" if row["case"].startswith("tori") else "scaling" if row["case"].startswith("scaling") else "cornell"
+
+
+def _kept_rows(path: Path, sections_run):
+    """The rows of ``path`` (dense.json) of the sections not run this time: each section's rows are its last run's."""
+    if not path.exists():
+        return []
+    return [r for r in json.loads(path.read_text()) if r.get("section", _section(r)) not in sections_run]
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--big", action="store_true", help="add the 1 mm box and the larger tori (the lead's machine)")
+    parser.add_argument(
+        "--big", action="store_true", help="add the 1 mm box, the larger tori and the 4 M-triangle scaling row"
+    )
     parser.add_argument("--out", default=str(ROOT / "docs" / "bench"), help="folder for dense.json and dense.png")
     parser.add_argument("--skip-cornell", action="store_true")
     parser.add_argument("--skip-tori", action="store_true")
+    parser.add_argument("--skip-scaling", action="store_true")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows, sections_run = [], []
     with tempfile.TemporaryDirectory() as tmp:
         if not args.skip_cornell:
             if not CORNELL_DATA.exists():
@@ -281,6 +419,7 @@ def main(argv=None):
             else:
                 print("Cornell box (region means of the 4 x 4-grid reference faces):")
                 rows += cornell_rows(Path(tmp), args.big)
+                sections_run.append("cornell")
                 base = rows[0]
                 for r in rows[1:]:
                     print(
@@ -289,7 +428,23 @@ def main(argv=None):
                     )
         if not args.skip_tori:
             print("Tori under a dome and a sun:")
-            rows += tori_rows(Path(tmp), args.big)
+            rows += [{**r, "section": "tori"} for r in tori_rows(Path(tmp), args.big)]
+            sections_run.append("tori")
+        if not args.skip_scaling:
+            print("Scaling in source triangles (floor and block under a sun and a dome, clustered; stages in s):")
+            rows += [{**r, "section": "scaling"} for r in scaling_rows(Path(tmp), args.big)]
+            sections_run.append("scaling")
+            base = next(r for r in rows if r["case"].startswith("scaling"))
+            for r in rows:
+                if r["case"].startswith("scaling") and r is not base:
+                    print(
+                        f"  {r['case']}: {r['triangles'] / base['triangles']:.1f}x the triangles, "
+                        f"{r['bake_s'] / base['bake_s']:.2f}x the time, {r['peak_mb'] / base['peak_mb']:.2f}x the "
+                        f"memory, {r['patches'] / base['patches']:.2f}x the patches"
+                    )
+    command = "python -m benchmarks.dense " + " ".join(sys.argv[1:] if argv is None else argv)
+    rows = [{**r, "section": r.get("section", "cornell"), "command": command.strip()} for r in rows]
+    rows = _kept_rows(out / "dense.json", sections_run) + rows
     (out / "dense.json").write_text(json.dumps(rows, indent=1, default=float))
     print(f"  wrote {out / 'dense.json'}")
     if rows:
