@@ -43,13 +43,13 @@ import numpy as np
 import warprad
 from benchmarks.run import peak_rss_mb
 settings = json.loads(sys.argv[2])
-start = time.perf_counter()
+start, cpu = time.perf_counter(), time.process_time()
 r = warprad.bake(sys.argv[1], **settings)
-wall = time.perf_counter() - start
+wall, cpu = time.perf_counter() - start, time.process_time() - cpu
 np.save(sys.argv[3], r.face_radiosity)
 print(json.dumps({"faces": r.scene.face_count, "triangles": len(r.scene.triangles), "patches": r.patches.count,
                   "rays": r.summary["rays_cast"], "refined_faces": r.summary["refined_faces"],
-                  "bake_s": sum(v for k, v in r.timings_s.items() if k != "kernel_load"), "wall_s": wall,
+                  "bake_s": sum(v for k, v in r.timings_s.items() if k != "kernel_load"), "wall_s": wall, "cpu_s": cpu,
                   "peak_mb": peak_rss_mb(), "timings_s": r.timings_s}))
 """
 
@@ -220,11 +220,12 @@ def tori_rows(folder: Path, big: bool):
     change = (ours - base) / np.maximum(base, 0.1 * base.mean(axis=1, keepdims=True))
     rows[0]["rms_change"], rows[0]["max_change"] = float(np.sqrt(np.mean(change**2))), float(np.abs(change).max())
     rows[0]["speedup"] = rows[1]["bake_s"] / rows[0]["bake_s"]
+    rows[0]["cpu_speedup"] = rows[1]["cpu_s"] / rows[0]["cpu_s"]  # less moved by other jobs on the cores
     for row in rows:
         extra = (
             (
                 f"region means {100 * row['rms_change']:.2f} % RMS, {100 * row['max_change']:.2f} % max from one patch "
-                f"per triangle; {row['speedup']:.1f}x faster"
+                f"per triangle; {row['speedup']:.1f}x faster ({row['cpu_speedup']:.1f}x in CPU time)"
             )
             if "speedup" in row
             else ""
@@ -359,6 +360,7 @@ def plot(rows, out: Path):
     left.set_ylabel("RMS of region means vs Mitsuba (%)")
     left.set_title("Cornell box: 8 x 8 grid vs dense quads")
     left.set_xscale("log")
+    left.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # the minor labels overlap
     tori = [r for r in rows if r.get("section", _section(r)) == "tori"]
     middle.bar([r["case"].split(": ")[1] for r in tori], [r["bake_s"] for r in tori])
     middle.set_ylabel("bake time (s)")
@@ -374,7 +376,8 @@ def plot(rows, out: Path):
             bottom += seconds
         right.set_xticks(
             np.arange(len(scaling)),
-            [f"{t / 1e6:.1f} M tris\n{r['patches']} patches" for t, r in zip(triangles, scaling)],
+            [f"{t / 1e6:.1f} M triangles\n{r['patches']} patches" for t, r in zip(triangles, scaling)],
+            fontsize=8,
         )
         right.set_ylabel("bake time by stage (s)")
         right.legend(fontsize=7, loc="upper left")
