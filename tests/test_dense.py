@@ -521,3 +521,20 @@ def test_row_ids_rank_rows_as_numpy_unique():
         ][kind]
         rows = np.concatenate([rows, rows[:200]])
         assert np.array_equal(_row_ids(rows), np.unique(rows, axis=0, return_inverse=True)[1].reshape(-1))
+
+
+def test_the_scaling_benchmarks_stage_is_the_scene_it_names(tmp_path):
+    """benchmarks.dense's scaling scene at n = 40: 2 (n^2 + 5 (n/5)^2) source triangles, the floor facing up and the
+    block's five sides facing out of it, points shared between quads, read without a warning."""
+    from benchmarks.dense import scaling_stage
+
+    path = tmp_path / "scaling.usdc"
+    triangles = scaling_stage(path, 40)
+    scene = read_scene(path)
+    assert len(scene.triangles) == triangles == 2 * (40 * 40 + 5 * 8 * 8) and not scene.warnings
+    assert len(scene.points) < 1.1 * (41 * 41 + 5 * 9 * 9)  # shared, not one point per corner
+    p = scene.points[scene.triangles]
+    normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    floor = scene.triangle_face < 40 * 40
+    assert np.all(normal[floor, 1] > 0)
+    assert np.all(np.einsum("ij,ij->i", normal[~floor], p[~floor].mean(axis=1) - [1.0, 0.2, -1.0]) > 0)
