@@ -282,7 +282,7 @@ def _define_mesh(stage, name, points, quads, colour):
 
 def scaling_stage(path, n):
     """A 2 m floor of n x n quads (y up) and a 0.4 m block standing on it (five sides of n/5 x n/5 quads, no
-    bottom), under a normalized sun (irradiance 3, 0.53 degrees, 55 degrees from the zenith) and a dome of
+    bottom), under a normalized sun (irradiance 3, 0.53 degrees, 35 degrees from the zenith) and a dome of
     radiance 0.3. Written as a binary layer (.usdc), as production assets are. Returns the source triangles."""
     from pxr import Gf, Usd, UsdGeom, UsdLux
 
