@@ -260,6 +260,9 @@ def sun_edge_stage(path, n):
     probe.AddRotateXYZOp().Set(Gf.Vec3f(*SUN_ROTATE_XYZ_DEG))
     to_sun = -np.array(probe.ComputeLocalToWorldTransform(Usd.TimeCode.Default()).TransformDir(Gf.Vec3d(0, 0, -1)))
     to_sun /= np.linalg.norm(to_sun)
+    # The sun stands over the lit side, so the plate's lower edge casts the line (its upper edge's shadow falls
+    # behind it, under the plate).
+    assert to_sun @ lit_side > 0 and to_sun[1] > 0
     on_edge = np.array([0.5, 0.0, -0.5])
     plate_edge = on_edge + PLATE_HEIGHT / to_sun[1] * to_sun  # a point of the plate's lower edge casting it
     # The unit cube mapped to the plate (x: 0.9 m away from the lit side, y: 1 cm thick, z: 1.6 m along the edge),
