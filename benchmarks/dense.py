@@ -1,6 +1,6 @@
 """Dense meshes (docs/dense-meshes.md): the cost follows the patch size, not the triangle count.
 
-Usage: python -m benchmarks.dense [--big] [--out docs/bench]
+Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip-scaling] [--out docs/bench]
 
 1. The measured Cornell box as the 8 x 8-grid box (tools/make_cornell_dense.py, walls split 2 x 2
    per reference face, blocks whole) and with every face but the light cut into ~3 mm quads
