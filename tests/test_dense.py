@@ -219,19 +219,22 @@ def ring_means(result, n=80):
     )
 
 
-def test_a_contact_shadow_on_a_dense_floor_stays_as_sharp_as_one_patch_per_triangle(tmp_path):
+@pytest.mark.parametrize("n", [80, 160])
+def test_a_contact_shadow_on_a_dense_floor_stays_as_sharp_as_one_patch_per_triangle(tmp_path, n):
     """The pilot's steps split the clusters by the block down to single faces: the rings of faces around it
-    read as in a bake with one patch per triangle (12,898 patches; the clustered bake has about 2,000).
+    read as in a bake with one patch per triangle (n = 80, 25 mm quads: 12,898 patches against ~2,000
+    clustered; n = 160, 12.5 mm: 51,298 against ~2,340, which takes a second pilot).
 
-    Measured at seed 0: the first two rings within 0.15 % of one patch per triangle; without the refinement
-    the first ring reads 6 % high (the shadow smeared over 5 cm clusters). Tolerance 1.5 %: the rings'
-    sampling noise (face noise ~0.4 %, ~300 faces a ring) with room."""
-    path = contact_stage(tmp_path / "contact.usda")
+    Measured: n = 80, seed 0: the rings within 0.3 % of one patch per triangle; without the refinement the
+    first ring reads 6 % high (the shadow smeared over 5 cm clusters). n = 160, seeds 0-2: within 0.24 %;
+    unrefined 18-20 % high, and with one refinement pass (before the further pilots) 7.5 % high. Tolerance
+    1.5 %: the rings' sampling noise (face noise ~0.4 %, ~300 faces a ring) with room."""
+    path = contact_stage(tmp_path / "contact.usda", n)
     per_triangle = warprad.bake(path, patch_size=0.1, cluster_cone_deg=None, refine_threshold=None)
     clustered = warprad.bake(path, patch_size=0.1)
     unrefined = warprad.bake(path, patch_size=0.1, refine_threshold=None)
     assert clustered.patches.count < 0.2 * per_triangle.patches.count and clustered.summary["refined_faces"] > 0
-    reference, refined, blurred = ring_means(per_triangle), ring_means(clustered), ring_means(unrefined)
+    reference, refined, blurred = ring_means(per_triangle, n), ring_means(clustered, n), ring_means(unrefined, n)
     assert reference[0] < 0.7 * reference[3]  # a contact shadow to keep
     np.testing.assert_allclose(refined, reference, rtol=0.015)
     assert abs(blurred[0] / reference[0] - 1) > 0.03  # the test can tell a smeared shadow
@@ -345,29 +348,22 @@ def edge_width(offset, values):
 
 
 @pytest.mark.parametrize(
-    "n",
+    "n, width_ratio",
     [
-        40,  # 25 mm quads at a 0.1 m patch size: one halving of the clusters' cell (50 mm) reaches single faces
-        pytest.param(
-            80,  # 12.5 mm quads: one halving leaves clusters of 2 x 2 faces by the edge
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="issue 14 item 3: one refinement pass divides a cluster's limits by refine_factor once, so "
-                "faces finer than patch_size / 4 keep clusters of several faces at the edge (width 1.65 faces "
-                "against 0.85 with one patch per triangle; refine_factor=4 gives 0.85)",
-            ),
-        ),
+        (40, 1.02),  # 25 mm quads at a 0.1 m patch size: one halving of the clusters' cell (50 mm) reaches single faces
+        (80, 1.03),  # 12.5 mm quads: a second pilot splits the clusters by the edge again, down to single faces
     ],
 )
-def test_a_sun_shadow_edge_on_a_dense_floor_stays_as_sharp_as_one_patch_per_triangle(tmp_path, n):
+def test_a_sun_shadow_edge_on_a_dense_floor_stays_as_sharp_as_one_patch_per_triangle(tmp_path, n, width_ratio):
     """A plate's straight shadow edge across a dense floor under a small sun: the clustered bake's face values are
     as sharp across the edge as one patch per triangle, and both follow the exact lit fraction of each face.
 
     Measured over seeds 0-4 at n = 40 (docs/dense-meshes.md): 10-90 % width 0.812-0.835 faces clustered and
     0.818-0.827 per triangle (ratio 0.990-1.010; the exact step's lit fractions give 0.797), RMS against the lit
     fractions within 2 faces of the line 0.019-0.021 for both (the penumbra and the plate's bounce light, which the
-    exact step leaves out). Without refinement the width is 1.63-1.70 faces and the RMS 0.143. Tolerances: the
-    width ratio 1.02 (twice its spread over the seeds), the RMS 0.025."""
+    exact step leaves out). Without refinement the width is 1.63-1.70 faces and the RMS 0.143. At n = 80 (seeds 0-4):
+    width ratio 0.986-1.015, RMS 0.019-0.020 for both, 2,860 patches against 14,380. Tolerances: the width ratio
+    twice its spread over the seeds (1.02, 1.03), the RMS 0.025."""
     path, on_edge, lit_side = sun_edge_stage(tmp_path / "sun_edge.usda", n)
     bakes = {
         "per triangle": warprad.bake(path, patch_size=0.1, cluster_cone_deg=None, refine_threshold=None),
@@ -391,7 +387,7 @@ def test_a_sun_shadow_edge_on_a_dense_floor_stays_as_sharp_as_one_patch_per_tria
     assert bakes["clustered"].summary["refined_faces"] > 0
     assert width["per triangle"] < 1.1 * edge_width(offset[inner], exact[inner])  # the reference is the exact step's
     assert error["per triangle"] < 0.025
-    assert width["clustered"] <= 1.02 * width["per triangle"]
+    assert width["clustered"] <= width_ratio * width["per triangle"]
     assert error["clustered"] < 0.025
     assert width["unrefined"] > 1.5 * width["per triangle"] and error["unrefined"] > 0.1  # the test tells a blur
 

@@ -20,6 +20,7 @@ BAD = {
     "emitter_samples_per_patch": (-1, "--emitter-samples must be an integer >= 0"),
     "refine_threshold": (0, "--refine-threshold must be > 0"),
     "refine_factor": (1, "--refine-factor must be an integer >= 2"),
+    "refine_depth": (-1, "--refine-depth must be an integer >= 0"),
     "link_threshold": (-1.0, "--link-threshold must be > 0"),
     "sun_rays_per_patch": (0, "--sun-rays-per-patch must be an integer >= 1"),
     "dome_rays_per_patch": (0, "--dome-rays-per-patch must be an integer >= 1"),

@@ -75,6 +75,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     q.add_argument("--no-refine", action="store_true", help="no adaptive refinement (and no pilot bake)")
     q.add_argument(
+        "--refine-depth",
+        type=int,
+        default=d.refine_depth,
+        help="further pilots that split refined clusters of small faces again, down to single faces "
+        "(0: one refinement pass; faster, contact shadows on dense meshes blurred)",
+    )
+    q.add_argument(
         "--link-threshold",
         type=float,
         default=None,
@@ -205,6 +212,7 @@ def _settings(args) -> BakeSettings:
         emitter_samples_per_patch=args.emitter_samples,
         link_threshold=args.link_threshold,
         refine_threshold=None if args.no_refine else args.refine_threshold,
+        refine_depth=args.refine_depth,
         tolerance=args.tolerance,
         max_iterations=args.max_iterations,
         seed=args.seed,

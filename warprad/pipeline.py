@@ -122,6 +122,8 @@ def bake(
     solved = _solve(scene, settings, device, patch_size, refinement, timer, progress)
     result = _finish(solved, timer)
     result.summary["refined_faces"] = 0 if refinement is None else int((refinement > 1).sum())
+    # The finest refinement reached: a face's patches (or its cluster's size limits) divided by it.
+    result.summary["refine_max_factor"] = 1 if refinement is None else int(refinement.max())
     if store is not None:  # the cache hook again: keep what the rays found
         with timer.stage("cache_store"):
             store.store(solved.transport, scene, settings, patch_size, result)
@@ -210,8 +212,14 @@ def _dark_result(scene: Scene, settings: BakeSettings, patch_size: float, timer)
         "display_scale": 1.0,
         "warnings": len(scene.warnings),
         "refined_faces": 0,
+        "refine_max_factor": 1,
     }
     return result
+
+
+# A further pilot costs about as much as the first whatever it splits, so where it would split fewer
+# than this share of the faces refined so far, the splitting stops: those faces keep the clusters reached.
+MIN_SPLIT_SHARE = 0.05
 
 
 def _pilot_refinement(scene, settings, device, patch_size):
@@ -220,6 +228,8 @@ def _pilot_refinement(scene, settings, device, patch_size):
     The pilot only has to find steep steps (20 % of the display level by
     default), well above its noise, so it also stops at a 1e-3 residual, and
     it ends with its solve: no noise estimate, interpolation or summary.
+    Faces of clusters get further pilots at the refinement so far (``refine_depth`` at most), each
+    dividing a still-steep multi-face cluster's size limits by refine_factor again.
     """
     pilot_rays = max(
         settings.rays_per_patch // 8, min(settings.rays_per_patch, 32)
@@ -232,21 +242,39 @@ def _pilot_refinement(scene, settings, device, patch_size):
         link_threshold=None,
     )
     pilot = _solve(scene, pilot_settings, device, patch_size, None, _Timer(), None)
+    refine = _steep_faces(scene, pilot, settings.refine_threshold)
+    if not refine.any():
+        return None
+    factor = np.where(refine, settings.refine_factor, 1)
+    if pilot.patches.clusters is None:
+        return factor
+    # A refined cluster is only refine_factor times smaller; where it is still steep and holds more
+    # than one face, a pilot at the refinement so far splits it again, down to single faces.
+    for _ in range(settings.refine_depth):
+        face_cluster = _face_clusters(scene, settings, patch_size, factor)
+        if face_cluster is None:
+            break
+        faces_per_cluster = np.bincount(face_cluster[face_cluster >= 0])
+        splittable = (factor > 1) & (face_cluster >= 0) & (faces_per_cluster[np.maximum(face_cluster, 0)] > 1)
+        if not splittable.any():
+            break
+        pilot = _solve(scene, pilot_settings, device, patch_size, factor, _Timer(), None)
+        deeper = splittable & _steep_faces(scene, pilot, settings.refine_threshold)
+        if deeper.sum() < MIN_SPLIT_SHARE * (factor > 1).sum():
+            break
+        factor = np.where(deeper, factor * settings.refine_factor, factor)
+    return factor
+
+
+def _steep_faces(scene, pilot, threshold) -> np.ndarray:
+    """(F,) bool: faces the pilot solution shows a step above ``threshold`` x the display level on
+    (warprad.refine's rule; warprad.clusters' where the pilot has clusters)."""
     level = 1.0 / display_scale(pilot.patch_radiosity, pilot.patch_emission, pilot.patches.area)
     if pilot.patches.clusters is None:
-        refine = faces_to_refine(
-            pilot.patches,
-            pilot.patch_radiosity,
-            pilot.patch_emission,
-            level,
-            settings.refine_threshold,
-            scene.face_count,
+        return faces_to_refine(
+            pilot.patches, pilot.patch_radiosity, pilot.patch_emission, level, threshold, scene.face_count
         )
-    else:
-        refine = clusters.faces_to_refine(
-            scene, pilot.patches, pilot.patch_radiosity, pilot.patch_emission, level, settings.refine_threshold
-        )
-    return np.where(refine, settings.refine_factor, 1) if refine.any() else None
+    return clusters.faces_to_refine(scene, pilot.patches, pilot.patch_radiosity, pilot.patch_emission, level, threshold)
 
 
 @dataclass

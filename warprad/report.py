@@ -122,7 +122,9 @@ def print_summary(result: BakeResult, stream=sys.stdout, output_timings_s=None):
     lines = [
         f"patches            {s['patches']} (from {s['faces']} faces in {s['meshes']} meshes, patch size "
         f"{s['patch_size']:.4g}, "
-        f"{s.get('refined_faces', 0)} faces refined)",
+        f"{s.get('refined_faces', 0)} faces refined"
+        + (f", down to 1/{s['refine_max_factor']}" if s.get("refine_max_factor", 1) > 1 else "")
+        + ")",
         f"form-factor links  {s['form_factor_links']} ({s['form_factor_links'] / max(s['patches'], 1):.1f} per patch)"
         + (
             f", links below the threshold dropped: |dB|/max B <= {s['link_threshold_error_bound']:.2e}"

@@ -56,6 +56,9 @@ class BakeSettings:
     # None turns it off.
     refine_threshold: float | None = 0.2
     refine_factor: int = 2
+    # Further pilots that split refined clusters of small faces again where they are still steep,
+    # each by refine_factor, down to single faces (warprad.pipeline); 0: one refinement pass.
+    refine_depth: int = 6
     # Drop form-factor links below this F (dimensionless) to save memory; the
     # bound on the change of B is reported (summary "link_threshold_error_bound").
     # None keeps every link: below one ray (1 / rays_per_patch) nothing is stored
@@ -109,6 +112,7 @@ class BakeSettings:
         _at_least(self, "emitter_samples_per_patch", 0, optional=True)
         _positive(self, "refine_threshold", optional=True)
         _at_least(self, "refine_factor", 2)
+        _at_least(self, "refine_depth", 0)
         _positive(self, "link_threshold", optional=True)
         _at_least(self, "sun_rays_per_patch", 1)
         _at_least(self, "dome_rays_per_patch", 1)

@@ -91,6 +91,7 @@ RAY_SETTINGS = (
     "link_threshold",
     "refine_threshold",
     "refine_factor",
+    "refine_depth",
     "cluster_cone_deg",  # None: clustering off (one patch per triangle); else the clusters' normal cone
     "device",
 )
