@@ -4,7 +4,7 @@ Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip
 
 1. The measured Cornell box as the 8 x 8-grid box (tools/make_cornell_dense.py, walls split 2 x 2
    per reference face, blocks whole) and with every face but the light cut into ~3 mm quads
-   (``--big`` adds 1 mm): bake time (all stages but kernel loading), peak memory (VmHWM of a
+   (``--big`` adds 1 mm; the 3 mm box also at ``refine_depth=0``, one refinement pass): bake time (all stages but kernel loading), peak memory (VmHWM of a
    process of its own), patches, and RMS / max of the region means against Mitsuba
    (benchmarks/data/cornell_grid_mitsuba.json, benchmarks.validation's error). Target: the dense
    boxes within 2x of the 8 x 8 box's time and within the targets (RMS <= 1 %, max <= 3 %).
@@ -74,14 +74,21 @@ def cornell_rows(folder: Path, big: bool):
     from warprad.usd_in import read_scene
 
     reference = json.loads(MITSUBA_REFERENCE.read_text())
-    cases = [("8x8 grid", {"walls_split": 2}), ("3 mm quads", {"size_mm": 3.0})] + (
-        [("1 mm quads", {"size_mm": 1.0})] if big else []
-    )
-    rows = []
-    for name, kw in cases:
-        path = folder / f"cornell_{name.replace(' ', '_')}.usda"
-        regions = write(path, data_path=CORNELL_DATA, **kw)
-        row = bake_in_process(path, {}, folder / "faces.npy")
+    # (case, the stage's make_cornell_dense arguments, bake settings): the 3 mm box also with one refinement
+    # pass (refine_depth 0), the speed the further pilots cost against what they sharpen.
+    cases = [
+        ("8x8 grid", {"walls_split": 2}, {}),
+        ("3 mm quads", {"size_mm": 3.0}, {}),
+        ("3 mm quads, --refine-depth 0", {"size_mm": 3.0}, {"refine_depth": 0}),
+    ] + ([("1 mm quads", {"size_mm": 1.0}, {})] if big else [])
+    rows, written = [], {}
+    for name, kw, settings in cases:
+        key = json.dumps(kw, sort_keys=True)
+        if key not in written:
+            path = folder / f"cornell_{len(written)}.usda"
+            written[key] = (path, write(path, data_path=CORNELL_DATA, **kw))
+        path, regions = written[key]
+        row = bake_in_process(path, settings, folder / "faces.npy")
         faces = np.load(folder / "faces.npy")
         rel = _region_errors(read_scene(path), faces, regions, reference, FLOOR)
         row["rms"], row["max"] = rms_and_max(rel)

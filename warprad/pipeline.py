@@ -217,9 +217,10 @@ def _dark_result(scene: Scene, settings: BakeSettings, patch_size: float, timer)
     return result
 
 
-# A further pilot costs about as much as the first whatever it splits, so where it would split fewer
-# than this share of the faces refined so far, the splitting stops: those faces keep the clusters reached.
-MIN_SPLIT_SHARE = 0.05
+# A further pilot costs what a pilot over all the patches costs, whatever it splits: it runs only
+# where the faces it may split (refined by the last pilot, still in clusters of several faces) are at
+# least this share of the patch count; the others keep the clusters reached.
+MIN_SPLIT_SHARE = 0.1
 
 
 def _pilot_refinement(scene, settings, device, patch_size):
@@ -250,19 +251,18 @@ def _pilot_refinement(scene, settings, device, patch_size):
         return factor
     # A refined cluster is only refine_factor times smaller; where it is still steep and holds more
     # than one face, a pilot at the refinement so far splits it again, down to single faces.
+    candidates = refine
     for _ in range(settings.refine_depth):
         face_cluster = _face_clusters(scene, settings, patch_size, factor)
         if face_cluster is None:
             break
         faces_per_cluster = np.bincount(face_cluster[face_cluster >= 0])
-        splittable = (factor > 1) & (face_cluster >= 0) & (faces_per_cluster[np.maximum(face_cluster, 0)] > 1)
-        if not splittable.any():
+        splittable = candidates & (face_cluster >= 0) & (faces_per_cluster[np.maximum(face_cluster, 0)] > 1)
+        if splittable.sum() < MIN_SPLIT_SHARE * pilot.patches.count:
             break
         pilot = _solve(scene, pilot_settings, device, patch_size, factor, _Timer(), None)
-        deeper = splittable & _steep_faces(scene, pilot, settings.refine_threshold)
-        if deeper.sum() < MIN_SPLIT_SHARE * (factor > 1).sum():
-            break
-        factor = np.where(deeper, factor * settings.refine_factor, factor)
+        candidates = splittable & _steep_faces(scene, pilot, settings.refine_threshold)
+        factor = np.where(candidates, factor * settings.refine_factor, factor)
     return factor
 
 
