@@ -324,6 +324,48 @@ def bounds(folder, seeds):
     return out
 
 
+@family
+def dense(folder, seeds):
+    """tests/test_dense.py: the sun's shadow edge (clustered / per-triangle 10-90 % width) and the contact
+    shadow's rings (clustered / per-triangle - 1), at the floor sizes the tests run."""
+    import test_dense as t
+
+    out = {}
+    for n in (40, 80):
+        path, on_edge, lit_side = t.sun_edge_stage(folder / f"edge{n}.usda", n)
+        ratios, errors = [], []
+        for s in seeds:
+            bakes = [
+                warprad.bake(path, patch_size=0.1, cluster_cone_deg=None, refine_threshold=None, seed=s),
+                warprad.bake(path, patch_size=0.1, seed=s),
+            ]
+            scene = bakes[1].scene
+            exact = t.lit_fractions(scene, n, on_edge, lit_side)
+            offset, inner = t.floor_face_offsets(scene, n, on_edge, lit_side)
+            near = inner & (np.abs(offset) < 2)
+            widths = []
+            for result in bakes:
+                b = result.face_radiosity[: n * n, 0]
+                lit, shade = np.median(b[inner & (offset > 4)]), np.median(b[inner & (offset < -4)])
+                step = (b - shade) / (lit - shade)
+                widths.append(t.edge_width(offset[inner], step[inner]))
+                errors.append(float(np.sqrt(np.mean((step - exact)[near] ** 2))))
+            ratios.append(widths[1] / widths[0] - 1)
+        out[f"sun edge, {n} x {n} quads: clustered / per-triangle width - 1"] = ratios
+        out[f"sun edge, {n} x {n} quads: RMS vs lit fractions (both bakes)"] = errors
+    for n in (80, 160):
+        path = t.contact_stage(folder / f"contact{n}.usda", n)
+        worst = []
+        for s in seeds:
+            reference = t.ring_means(
+                warprad.bake(path, patch_size=0.1, cluster_cone_deg=None, refine_threshold=None, seed=s), n
+            )
+            refined = t.ring_means(warprad.bake(path, patch_size=0.1, seed=s), n)
+            worst.append(float(np.abs(refined / reference - 1).max()))
+        out[f"contact shadow, {n} x {n} quads: worst ring vs per triangle"] = worst
+    return out
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5)
