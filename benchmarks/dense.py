@@ -4,9 +4,10 @@ Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip
 
 1. The measured Cornell box as the 8 x 8-grid box (tools/make_cornell_dense.py, walls split 2 x 2
    per reference face, blocks whole) and with every face but the light cut into ~3 mm quads
-   (``--big`` adds 1 mm; the 3 mm box also at ``refine_depth=0``, one refinement pass): bake time (all stages but kernel loading), peak memory (VmHWM of a
-   process of its own), patches, and RMS / max of the region means against Mitsuba
-   (benchmarks/data/cornell_grid_mitsuba.json, benchmarks.validation's error). Target: the dense
+   (``--big`` adds 1 mm; the 3 mm box also at ``refine_depth=0``, one refinement pass): bake time
+   (all stages but kernel loading), peak memory (VmHWM of a process of its own), patches, and RMS / max
+   of the region means against Mitsuba (benchmarks/data/cornell_grid_mitsuba.json, benchmarks.validation's
+   error). Target: the dense
    boxes within 2x of the 8 x 8 box's time and within the targets (RMS <= 1 %, max <= 3 %).
 2. Subdivided tori on a floor under a dome and a sun, clustered against one patch per source
    triangle (``cluster_cone_deg=None``): time, memory, and the change of region means (each torus
@@ -154,7 +155,7 @@ def torus_quads(centre, major, minor, n_around, n_tube):
 
 def tori_stage(path, n_around, n_tube):
     """Three tori (major 0.3 m, minor 0.1 m) resting on a 3 m floor, under a dome and a sun; regions per face."""
-    from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
+    from pxr import Gf, Usd, UsdGeom, UsdLux
 
     stage = Usd.Stage.CreateNew(str(path))
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
@@ -164,16 +165,7 @@ def tori_stage(path, n_around, n_tube):
 
     def mesh(name, quads, colour):
         points, index = np.unique(np.round(quads.reshape(-1, 3), 9), axis=0, return_inverse=True)
-        m = UsdGeom.Mesh.Define(stage, f"/World/{name}")
-        m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
-        m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(quads), 4, np.int32)))
-        m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(index.reshape(-1).astype(np.int32)))
-        material = UsdShade.Material.Define(stage, f"/World/Looks/{name}")
-        shader = UsdShade.Shader.Define(stage, f"/World/Looks/{name}/Surface")
-        shader.CreateIdAttr("UsdPreviewSurface")
-        shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*colour))
-        material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
-        UsdShade.MaterialBindingAPI.Apply(m.GetPrim()).Bind(material)
+        _define_mesh(stage, name, points, index.reshape(-1, 4), colour)
 
     floor = np.array([[[-1.5, 0, 1.5], [1.5, 0, 1.5], [1.5, 0, -1.5], [-1.5, 0, -1.5]]])
     mesh("Floor", floor, (0.5, 0.5, 0.5))
