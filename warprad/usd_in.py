@@ -26,7 +26,6 @@ from pathlib import Path
 
 import mapbox_earcut
 import numpy as np
-import trimesh
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade
 
 from . import dome as domes
@@ -397,17 +396,14 @@ class _MeshReader:
         return dome
 
     def _warn_degenerate(self, path, points, tris, tri_face, face_count):
-        p = points[tris]
-        area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+        a, b, c = (points[tris[:, k]].T for k in range(3))
+        area = 0.5 * np.sqrt((_cross(b - a, c - a) ** 2).sum(axis=0))
         extent = np.ptp(points, axis=0).max() if len(points) else 0.0
         face_area = np.bincount(tri_face, weights=area, minlength=face_count)
         flat = int(np.count_nonzero(face_area <= 1e-12 * extent**2))
         if flat:
             self.warnings.append(f"{path}: {flat} face(s) have zero area; they get values but exchange no light")
-        welded = trimesh.Trimesh(points, tris, process=False, validate=False)
-        with np.errstate(invalid="ignore"):  # trimesh rounds coordinates to int64, which huge scenes overflow
-            welded.merge_vertices()
-        if not welded.is_winding_consistent:
+        if not winding_consistent(points, tris):
             self.warnings.append(
                 f"{path}: neighbouring faces wind in opposite directions (flipped normals?); "
                 "each face is lit on its front side only"
@@ -452,6 +448,36 @@ class _MeshReader:
             textures=self.textures,
             warnings=self.warnings,
         )
+
+
+def winding_consistent(points, tris) -> bool:
+    """Whether every edge that exactly two triangles share is run in opposite directions by them, points
+    welded where their coordinates agree to 1e-8 (rounded, as trimesh's ``merge_vertices`` and
+    ``is_winding_consistent`` judge it). Edges of one or of three and more triangles are not judged;
+    no points at all is inconsistent, as trimesh's empty mesh is."""
+    if len(points) == 0:
+        return False
+    if len(tris) == 0:
+        return True
+    with np.errstate(invalid="ignore"):  # rounded to int64, which huge coordinates overflow
+        rounded = (np.asarray(points, dtype=np.float64) * 1e8).round().astype(np.int64)
+    order = np.lexsort(rounded.T[::-1])
+    changes = np.any(rounded[order[1:]] != rounded[order[:-1]], axis=1)
+    welded = np.empty(len(points), dtype=np.int64)
+    welded[order] = np.concatenate([[0], np.cumsum(changes)])
+    corners = welded[tris]
+    start, end = corners.reshape(-1), corners[:, [1, 2, 0]].reshape(-1)
+    # One int64 per directed edge: its unordered pair, then 1 where it runs from the higher point.
+    count = int(welded.max()) + 1
+    lo, hi = np.minimum(start, end), np.maximum(start, end)
+    edge = np.sort((lo * count + hi) * 2 + (start > end))
+    pair = edge >> 1
+    first = np.flatnonzero(np.concatenate([[True], pair[1:] != pair[:-1]]))
+    size = np.diff(np.append(first, len(edge)))
+    shared = first[size == 2]
+    opposite = (edge[shared] & 1) != (edge[shared + 1] & 1)
+    degenerate = (pair[shared] // count) == (pair[shared] % count)  # an edge from a point to itself
+    return bool(np.all(opposite | degenerate))
 
 
 def _show_rgb(values) -> str:
