@@ -47,7 +47,7 @@ import scipy.sparse
 import warp as wp
 from scipy.sparse.csgraph import connected_components
 
-from .patches import Patches, empty_patches, face_subdivisions, patch_seed_keys
+from .patches import Patches, empty_patches, face_grid_sizes, patch_seed_keys
 from .raytrace import RAY_OFFSET_REL
 from .scene import Scene
 from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
@@ -116,10 +116,8 @@ class FaceClusters:
 def eligible_faces(scene: Scene, patch_size: float) -> np.ndarray:
     """(F,) bool: faces the grid gives k = 1 at ``patch_size``, single-sided, with area, not a UsdLux light."""
     tri_pos = scene.points[scene.triangles]
-    k_face = np.zeros(scene.face_count, dtype=np.int64)
-    np.maximum.at(
-        k_face, scene.triangle_face, face_subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size)
-    )
+    # k of faces without triangles is 1, but their area is 0: they are not eligible either way.
+    k_face = face_grid_sizes(tri_pos, scene.triangle_face, scene.face_count, patch_size)
     area = _bincount(scene.triangle_face, weights=_triangle_areas(tri_pos), minlength=scene.face_count)
     ok = (k_face == 1) & (area > 0)
     if scene.face_double_sided is not None:

@@ -161,10 +161,27 @@ def _splitmix64(x):
 def face_grid_sizes(tri_pos, triangle_face, face_count, patch_size) -> np.ndarray:
     """(F,) float k of each face's k x k grids: its longest triangle edge over ``patch_size``, rounded up, at least 1
     (float, so that an absurd patch size gives a large number rather than an int64 overflow)."""
-    edges = np.linalg.norm(tri_pos - np.roll(tri_pos, 1, axis=1), axis=2).max(axis=1)
     face_edge = np.zeros(face_count)
-    np.maximum.at(face_edge, triangle_face, edges)
+    if len(triangle_face):
+        edges = longest_edges(tri_pos)
+        starts = np.flatnonzero(np.concatenate([[True], triangle_face[1:] != triangle_face[:-1]]))
+        if np.all(triangle_face[starts[1:]] > triangle_face[starts[:-1]]):  # grouped by face, in order
+            face_edge[triangle_face[starts]] = np.maximum.reduceat(edges, starts)
+        else:
+            np.maximum.at(face_edge, triangle_face, edges)
     return np.maximum(np.ceil(face_edge / patch_size - 1e-9), 1.0)
+
+
+def longest_edges(tri_pos) -> np.ndarray:
+    """(T,) length of each triangle's longest edge, (T, 3, 3) corner positions in; the value np.linalg.norm
+    gives (the squares summed x, y, z), from coordinate columns rather than a (T, 3, 3) difference."""
+    x, y, z = np.moveaxis(tri_pos, 2, 0)
+
+    def squared(i, j):
+        dx, dy, dz = x[:, i] - x[:, j], y[:, i] - y[:, j], z[:, i] - z[:, j]
+        return dx * dx + dy * dy + dz * dz
+
+    return np.sqrt(np.maximum(np.maximum(squared(0, 2), squared(1, 0)), squared(2, 1)))
 
 
 def face_subdivisions(tri_pos, triangle_face, face_count, patch_size):
