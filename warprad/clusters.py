@@ -623,7 +623,7 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
     faces = np.flatnonzero(fc.face_patch >= 0)
     n_clusters = patches.count - first
     tri = np.flatnonzero(fc.face_patch[scene.triangle_face] >= 0)
-    g = _face_geometry(scene, tri, scene.face_count, bounds=False)
+    g = _clustered_face_geometry(scene, tri, patches.patch_size)
     k_face = cluster_of_face[faces]
     area = g.area[faces]
     cluster_area = _bincount(k_face, weights=area, minlength=n_clusters)
@@ -687,6 +687,22 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
             )
     point_out /= np.maximum(weight, 1e-300)[:, None]
     return np.maximum(face_out, 0.0), np.maximum(point_out, 0.0), weight
+
+
+def _clustered_face_geometry(scene: Scene, tri, patch_size) -> _FaceGeometry:
+    """_face_geometry of the clustered triangles ``tri``: the clustering's own (``_face_data``, over the eligible
+    faces' triangles, a superset) where it is at hand for this scene and patch size, else computed. A face's
+    sums run over the same triangles in the same order either way, so the values are the same."""
+    cached = _last_face_data.get("value")
+    if cached is not None and cached[0]() is scene and cached[1][0] == float(patch_size):
+        faces, geometry, _, _ = cached[2]
+        eligible = np.zeros(scene.face_count, dtype=bool)
+        eligible[faces] = True
+        eligible_tri = np.flatnonzero(eligible[scene.triangle_face])
+        at = np.searchsorted(eligible_tri, tri)
+        if len(eligible_tri) and np.array_equal(eligible_tri[np.minimum(at, len(eligible_tri) - 1)], tri):
+            return replace(geometry, triangle_area=geometry.triangle_area[at])
+    return _face_geometry(scene, tri, scene.face_count, bounds=False)
 
 
 def _chunks(count, size=1 << 18):
