@@ -12,7 +12,7 @@ def patch_materials(scene: Scene, patches: Patches):
     """Per-patch rho and E: the face's, or the mean of its texture over the patch."""
     rho = scene.face_rho[patches.face]
     emission = scene.face_emission[patches.face]
-    if scene.textures:
+    if scene.textures and scene.triangle_uv is not None:  # without UVs no texture is read (as with NaN UVs)
         uv = corner_attribute(patches, scene.triangle_uv)
         for kind, faces, texture in scene.textures:
             sel = np.flatnonzero(np.isin(patches.face, faces) & np.all(np.isfinite(uv), axis=(1, 2)))

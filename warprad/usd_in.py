@@ -302,9 +302,11 @@ class _MeshReader:
         flip = left_handed != (np.linalg.det(world[:3, :3]) < 0)
         tris, tri_face, tri_fv = triangulate(points, counts, indices, flip, holes)
         uv_name = next((t.uv_primvar for _, _, t in textures), "st")
-        self.uvs.append(_corner_values(mesh, uv_name, counts, indices, tri_face, tri_fv, 2, self.time_code))
+        self.uvs.append(
+            (len(tris), _corner_values(mesh, uv_name, counts, indices, tri_face, tri_fv, 2, self.time_code))
+        )
         normals = _corner_values(mesh, "normals", counts, indices, tri_face, tri_fv, 3, self.time_code)
-        self.normals.append(_to_world_normals(normals, world))
+        self.normals.append((len(tris), _to_world_normals(normals, world)))
         for kind, faces, texture in textures:
             self.textures.append((kind, faces + self.face_total, texture))
         self.meshes.append(info)
@@ -443,8 +445,8 @@ class _MeshReader:
             face_rho=np.concatenate(self.rho),
             face_emission=np.concatenate(self.emission),
             face_double_sided=np.concatenate(self.double_sided),
-            triangle_uv=np.concatenate(self.uvs),
-            triangle_normal=np.concatenate(self.normals),
+            triangle_uv=_joined_corner_values(self.uvs, 2),
+            triangle_normal=_joined_corner_values(self.normals, 3),
             textures=self.textures,
             warnings=self.warnings,
         )
@@ -703,18 +705,26 @@ def _shader_color(shader, name, default, time_code):
     return np.asarray(value, dtype=np.float64).reshape(3)
 
 
+def _joined_corner_values(parts, dim):
+    """The meshes' (T, 3, dim) corner values in one array, NaN for a mesh without them (``parts``: (triangles,
+    values or None) per mesh); None where no mesh has them, so a stage without UVs or normals holds no
+    per-corner array."""
+    if all(values is None for _, values in parts):
+        return None
+    return np.concatenate([np.full((count, 3, dim), np.nan) if values is None else values for count, values in parts])
+
+
 def _corner_values(mesh, name, counts, indices, tri_face, tri_fv, dim, time_code):
-    """(T, 3, dim) values of a primvar (or the normals attribute) at triangle corners; NaN if absent."""
-    out = np.full((len(tri_face), 3, dim), np.nan)
+    """(T, 3, dim) values of a primvar (or the normals attribute) at triangle corners; None if absent."""
     if mesh is None:
-        return out
+        return None
     primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar(name)
     if primvar and primvar.HasValue():
         values, interp = primvar.ComputeFlattened(time_code), primvar.GetInterpolation()
     elif name == "normals" and mesh.GetNormalsAttr().HasValue():
         values, interp = mesh.GetNormalsAttr().Get(time_code), mesh.GetNormalsInterpolation()
     else:
-        return out
+        return None
     values = np.asarray(values, dtype=np.float64).reshape(-1, dim) if values is not None else np.zeros((0, dim))
     if interp in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying) and indices.size and len(values) > indices.max():
         return values[indices[tri_fv]]
@@ -723,14 +733,14 @@ def _corner_values(mesh, name, counts, indices, tri_face, tri_fv, dim, time_code
     if interp == UsdGeom.Tokens.uniform and len(values) == len(counts):
         return np.repeat(values[tri_face][:, None], 3, axis=1)
     if interp == UsdGeom.Tokens.constant and len(values) >= 1:
-        return np.broadcast_to(values[0], out.shape).copy()
-    return out
+        return np.broadcast_to(values[0], (len(tri_face), 3, dim)).copy()
+    return None
 
 
 def _to_world_normals(normals, world):
     """Normals transform by the inverse transpose of the linear part (row vectors: n @ inv(M)^T)."""
-    if np.isnan(normals).all():  # no authored normals (_corner_values' NaN): nothing to transform
-        return normals
+    if normals is None:  # no authored normals: nothing to transform
+        return None
     n = normals.reshape(-1, 3) @ np.linalg.inv(world[:3, :3]).T
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, length, out=np.full_like(n, np.nan), where=length > 0).reshape(normals.shape)
