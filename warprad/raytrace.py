@@ -151,7 +151,7 @@ class RayScene:
         local = (patches.vertices - self.centre).astype(np.float32)
         ray_triangles, ray_first_patch, ray_subdivisions = ray_surface(patches)
         self.points = wp.array(
-            (ray_triangles.reshape(-1, 3) - self.centre).astype(np.float32), dtype=wp.vec3, device=self.device
+            _centred_float32(ray_triangles.reshape(-1, 3), self.centre), dtype=wp.vec3, device=self.device
         )
         self.mesh = wp.Mesh(
             points=self.points,
@@ -179,14 +179,37 @@ class RayScene:
         g.member_cdf = wp.array(cdf, dtype=float, device=self.device)
 
 
+def _centred_float32(points, centre, rows_per_chunk=1 << 18):
+    """(N, 3) float32 ``points - centre``, rounded from the float64 difference as ``astype`` rounds it, a chunk of
+    rows at a time: no float64 temporary the size of the ray surface."""
+    out = np.empty(points.shape, dtype=np.float32)
+    for lo in range(0, len(points), rows_per_chunk):
+        np.subtract(points[lo : lo + rows_per_chunk], centre, out=out[lo : lo + rows_per_chunk], casting="same_kind")
+    return out
+
+
+def _triangle_areas(ray_triangles, rows):
+    """(len(rows),) areas of the (m, 3, 3) ``ray_triangles[rows]``, np.cross's and np.linalg.norm's arithmetic
+    from coordinate columns: a slice of rows is read in place, without the (m, 3, 3) gather."""
+    if len(rows) and rows[-1] - rows[0] == len(rows) - 1 and np.all(np.diff(rows) == 1):
+        pos = ray_triangles[int(rows[0]) : int(rows[-1]) + 1]
+    else:
+        pos = ray_triangles[rows]
+    a = [pos[:, 1, c] - pos[:, 0, c] for c in range(3)]
+    b = [pos[:, 2, c] - pos[:, 0, c] for c in range(3)]
+    x = a[1] * b[2] - a[2] * b[1]
+    y = a[2] * b[0] - a[0] * b[2]
+    z = a[0] * b[1] - a[1] * b[0]
+    return 0.5 * np.sqrt(x * x + y * y + z * z)
+
+
 def _members(patches: Patches, ray_triangles):
     """(member_start (n + 1,), member ray triangle (M,), area CDF within each patch (M,)) for the kernels;
     one dummy member where no patch is a cluster (Warp arrays cannot be empty here)."""
     c = patches.clusters
     if c is None:
         return np.zeros(patches.count + 1, np.int32), np.zeros(1, np.int32), np.ones(1, np.float32)
-    pos = ray_triangles[c.member_triangle]
-    area = 0.5 * np.linalg.norm(np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0]), axis=1)
+    area = _triangle_areas(ray_triangles, c.member_triangle)
     owner = np.repeat(np.arange(patches.count), np.diff(c.member_start))
     running = np.cumsum(area)
     before = np.concatenate([[0.0], running])[c.member_start[:-1]][owner]  # running total before each patch's first
