@@ -495,15 +495,21 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     order = np.argsort(cluster, kind="stable")
     tris, cluster = tris[order], cluster[order]
     n_clusters, n_plain = int(face_cluster.max()) + 1, plain.count
-    pos = scene.points[scene.triangles[tris]]
-    cross = 0.5 * _cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
-    area = np.linalg.norm(cross, axis=1)
+    # The ray surface: the plain patches' triangles, then the members', written in place (no second copy).
+    first_ray = len(plain.ray_triangles)
+    ray_triangles = np.empty((first_ray + len(tris), 3, 3))
+    ray_triangles[:first_ray] = plain.ray_triangles
+    pos = ray_triangles[first_ray:]
+    np.take(scene.points, scene.triangles[tris], axis=0, out=pos)
+    cross = 0.5 * _corner_cross(pos)
+    area = np.sqrt(cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2])  # np.linalg.norm's sum
     cluster_area = _bincount(cluster, weights=area, minlength=n_clusters)
-    normal = np.stack([_bincount(cluster, weights=cross[:, c], minlength=n_clusters) for c in range(3)], axis=1)
+    normal = np.stack([_bincount(cluster, weights=cross[c], minlength=n_clusters) for c in range(3)], axis=1)
+    del cross
     length = np.linalg.norm(normal, axis=1)
     normal = np.divide(normal, length[:, None], out=np.zeros_like(normal), where=length[:, None] > 0)
     starts = np.searchsorted(cluster, np.arange(n_clusters))
-    largest = tris[np.lexsort((-area, cluster))[starts]]  # stands in where a triangle is asked for
+    largest = tris[_first_largest(area, cluster, starts)]  # stands in where a triangle is asked for
     seed_key = patch_seed_keys(scene, np.minimum.reduceat(tris, starts), np.zeros(n_clusters, dtype=np.int64))
     corners = len(plain.vertices) + np.arange(3 * n_clusters).reshape(-1, 3)
     patches = Patches(
@@ -519,8 +525,7 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
         triangle=np.concatenate([plain.triangle, largest]),
         bary=np.concatenate([plain.bary, np.tile(np.eye(3), (n_clusters, 1, 1))]),
     )
-    first_ray = len(plain.ray_triangles)
-    patches.ray_triangles = np.concatenate([plain.ray_triangles, pos])
+    patches.ray_triangles = ray_triangles
     patches.ray_first_patch = np.concatenate([plain.ray_first_patch, n_plain + cluster]).astype(np.int64)
     patches.ray_subdivisions = np.concatenate([plain.ray_subdivisions, np.ones(len(tris), dtype=np.int64)]).astype(
         np.int64
@@ -540,6 +545,24 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     )
     cluster_rho, cluster_emission = _cluster_materials(scene, tris, cluster, area, cluster_area, largest)
     return patches, np.concatenate([rho, cluster_rho]), np.concatenate([emission, cluster_emission])
+
+
+def _corner_cross(pos):
+    """(3, m) rows of _cross(b - a, c - a) for the (m, 3, 3) corners ``pos``, from coordinate columns
+    (the same arithmetic, without (m, 3) differences)."""
+    a = [pos[:, 1, c] - pos[:, 0, c] for c in range(3)]
+    b = [pos[:, 2, c] - pos[:, 0, c] for c in range(3)]
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _first_largest(area, group, starts):
+    """(G,) index of each group's largest ``area``, the first of equals (``np.lexsort((-area, group))[starts]``)
+    by a reduceat over the groups' runs (``group`` sorted, ``starts`` the runs' first rows, none empty)."""
+    if not np.all(np.isfinite(area)) or np.any(np.diff(starts) <= 0):
+        return np.lexsort((-area, group))[starts]
+    top = np.maximum.reduceat(area, starts)
+    candidate = np.flatnonzero(area == top[group])
+    return candidate[np.searchsorted(group[candidate], np.arange(len(starts)))]
 
 
 def patch_materials(scene: Scene, patches: Patches):
