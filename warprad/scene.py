@@ -63,7 +63,7 @@ class Scene:
     # Faces of doubleSided meshes reflect and receive on both sides (None: none do).
     face_double_sided: np.ndarray | None = None
     # Per triangle corner: UVs (the texture's primvar, else "st") and world-space
-    # authored normals; NaN where the mesh has none.
+    # authored normals; NaN where a mesh has none, None where no mesh has them.
     triangle_uv: np.ndarray | None = None  # (T, 3, 2)
     triangle_normal: np.ndarray | None = None  # (T, 3, 3)
     # Textured inputs: (kind "rho" | "emission", global face indices, usd_textures.Texture).
@@ -88,7 +88,8 @@ class Scene:
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         used = np.zeros(len(self.points), dtype=bool)
         used[self.triangles] = True
-        return self.points[used].min(axis=0), self.points[used].max(axis=0)
+        points = self.points if used.all() else self.points[used]  # no copy where every point is used
+        return points.min(axis=0), points.max(axis=0)
 
     def diagonal(self) -> float:
         lo, hi = self.bounds()
