@@ -113,9 +113,10 @@ class FaceClusters:
     first_cluster: int  # patches from this index on are clusters
 
 
-def eligible_faces(scene: Scene, patch_size: float) -> np.ndarray:
-    """(F,) bool: faces the grid gives k = 1 at ``patch_size``, single-sided, with area, not a UsdLux light."""
-    tri_pos = scene.points[scene.triangles]
+def eligible_faces(scene: Scene, patch_size: float, tri_pos=None) -> np.ndarray:
+    """(F,) bool: faces the grid gives k = 1 at ``patch_size``, single-sided, with area, not a UsdLux light.
+    ``tri_pos``: the scene's (T, 3, 3) triangle corners, where the caller has them."""
+    tri_pos = scene.points[scene.triangles] if tri_pos is None else tri_pos
     # k of faces without triangles is 1, but their area is 0: they are not eligible either way.
     k_face = face_grid_sizes(tri_pos, scene.triangle_face, scene.face_count, patch_size)
     area = _bincount(scene.triangle_face, weights=_triangle_areas(tri_pos), minlength=scene.face_count)
@@ -179,10 +180,12 @@ def _face_data(scene: Scene, patch_size, device):
     cached = _last_face_data.get("value")
     if cached is not None and cached[0]() is scene and cached[1] == key:
         return cached[2]
-    eligible = eligible_faces(scene, patch_size)
+    tri_pos = scene.points[scene.triangles]  # one gather for the eligibility test and the geometry
+    eligible = eligible_faces(scene, patch_size, tri_pos)
     faces = np.flatnonzero(eligible)
     tri = np.flatnonzero(eligible[scene.triangle_face])
-    geometry = _face_geometry(scene, tri, scene.face_count)
+    geometry = _face_geometry(scene, tri, scene.face_count, pos=tri_pos if len(tri) == len(tri_pos) else tri_pos[tri])
+    del tri_pos
     pairs = _face_pairs(scene, tri)
     buried = _buried(scene, geometry.centroid[faces], geometry.normal[faces], device)
     kind = _row_ids(np.column_stack([_material_key(scene)[faces], buried]))
@@ -239,8 +242,9 @@ def _triangle_areas(tri_pos):
     return 0.5 * np.linalg.norm(_cross(tri_pos[:, 1] - tri_pos[:, 0], tri_pos[:, 2] - tri_pos[:, 0]), axis=1)
 
 
-def _face_geometry(scene: Scene, tri, face_count, bounds=True) -> _FaceGeometry:
-    pos = scene.points[scene.triangles[tri]]
+def _face_geometry(scene: Scene, tri, face_count, bounds=True, pos=None) -> _FaceGeometry:
+    """``pos``: the (len(tri), 3, 3) corners of ``tri``, where the caller has them."""
+    pos = scene.points[scene.triangles[tri]] if pos is None else pos
     face = scene.triangle_face[tri]
     cross = 0.5 * _cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
     area = np.linalg.norm(cross, axis=1)
