@@ -187,3 +187,34 @@ def test_stage_metadata_carries_to_the_output(tmp_path):
     stage = Usd.Stage.Open(str(out))
     assert UsdGeom.GetStageMetersPerUnit(stage) == 0.001 and UsdGeom.GetStageUpAxis(stage) == "Z"
     assert stage.GetDefaultPrim().GetPath() == "/World"
+
+
+def _grid_triangles(n):
+    """(points, triangles) of an n x n grid of unit quads in z = 0, each cut in two, wound +z."""
+    u, v = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+    points = np.stack([u.ravel(), v.ravel(), np.zeros(u.size)], axis=1).astype(float)
+    i, j = (a.ravel() for a in np.meshgrid(np.arange(n), np.arange(n), indexing="ij"))
+    q = np.stack([i * (n + 1) + j, (i + 1) * (n + 1) + j, (i + 1) * (n + 1) + j + 1, i * (n + 1) + j + 1], axis=1)
+    return points, np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+
+
+@pytest.mark.parametrize("case", ["consistent", "one_flipped", "unwelded", "unwelded_flipped", "three_way_edge"])
+def test_winding_check_agrees_with_trimesh(case):
+    """usd_in.winding_consistent against trimesh's is_winding_consistent after merge_vertices (its rule)."""
+    trimesh = pytest.importorskip("trimesh")
+    from warprad.usd_in import winding_consistent
+
+    points, tris = _grid_triangles(5)
+    if case == "one_flipped":
+        tris[7] = tris[7][::-1]
+    if case.startswith("unwelded"):  # every triangle its own points, equal positions to weld
+        points, tris = points[tris.reshape(-1)], np.arange(3 * len(tris)).reshape(-1, 3)
+        if case == "unwelded_flipped":
+            tris[3] = tris[3][::-1]
+    if case == "three_way_edge":  # a third triangle on an edge (and reversed): that edge is not judged
+        tris = np.concatenate([tris, tris[:1, ::-1], tris[:1]])
+    mesh = trimesh.Trimesh(points, tris, process=False, validate=False)
+    mesh.merge_vertices()
+    expected = bool(mesh.is_winding_consistent)
+    assert expected == (case in ("consistent", "unwelded", "three_way_edge"))  # the cases test both answers
+    assert winding_consistent(points, tris) == expected
