@@ -680,9 +680,7 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
     # L depends on the corner only through its (cluster, point): evaluated once per distinct pair.
     point_count = len(scene.points)
     corner_point = scene.triangles[tri].reshape(-1)
-    pair, corner_pair = _unique(
-        np.repeat(cluster_of_face[scene.triangle_face[tri]], 3) * point_count + corner_point, inverse=True
-    )
+    pair, corner_pair = _distinct_pairs(cluster_of_face[scene.triangle_face[tri]], corner_point, point_count)
     pair_k, pair_point = pair // point_count, pair % point_count
     limiter = np.ones_like(b)
     for part in _chunks(len(pair)):
@@ -695,7 +693,9 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
         np.minimum.at(limiter, k[starts], np.minimum.reduceat(np.clip(room, 0.0, 1.0), starts, axis=0))
     gradient *= limiter[:, None, :]
     face_out = np.zeros((scene.face_count, b.shape[1]))
-    face_out[faces] = b[k_face] + _linear_step(g.centroid[faces], centre, gradient, k_face)
+    for part in _chunks(len(faces)):  # in chunks: (faces, c) temporaries were ~5 x 92 MB on 1.9 M faces
+        k = k_face[part]
+        face_out[faces[part]] = b[k] + _linear_step(g.centroid[faces[part]], centre, gradient, k)
     # Points: area-weighted mean over the clustered triangles around each of their cluster's L.
     pair_value = np.zeros((len(pair), b.shape[1]))
     for part in _chunks(len(pair)):
@@ -714,6 +714,28 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
             )
     point_out /= np.maximum(weight, 1e-300)[:, None]
     return np.maximum(face_out, 0.0), np.maximum(point_out, 0.0), weight
+
+
+def _distinct_pairs(triangle_cluster, corner_point, point_count):
+    """(sorted distinct keys cluster x point_count + point, (3T,) index of each corner's key among them):
+    ``_unique(key, inverse=True)`` with the key built in place and each corner-sized temporary freed
+    as soon as it is used, so at most four of them are alive at once."""
+    key = np.repeat(triangle_cluster, 3)
+    key *= point_count
+    key += corner_point
+    order = np.argsort(key)
+    ordered = key[order]
+    del key
+    new = np.empty(len(ordered), dtype=bool)
+    new[:1] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=new[1:])
+    distinct = ordered[new]
+    rank = np.cumsum(new, out=ordered)  # the sorted keys are no longer needed: their buffer takes the ranks
+    del new
+    rank -= 1
+    index = np.empty(len(order), dtype=np.int64)
+    index[order] = rank
+    return distinct, index
 
 
 def _clustered_face_geometry(scene: Scene, tri, patch_size) -> _FaceGeometry:
