@@ -288,9 +288,16 @@ def _face_pairs(scene: Scene, tri) -> np.ndarray:
     used = np.zeros(len(scene.points), dtype=bool)
     used[corners] = True
     welded = _welded_points(scene, np.flatnonzero(used))[corners]
+    del corners, used
     a, b = welded.reshape(-1), welded[:, [1, 2, 0]].reshape(-1)
     width = int(welded.max()) + 1
-    edge = np.minimum(a, b) * width + np.maximum(a, b)
+    # edge = min(a, b) * width + max(a, b), in place: corner-sized temporaries are 92 MB at 3.8 M triangles.
+    edge = np.minimum(a, b)
+    np.maximum(a, b, out=b)
+    del welded, a
+    edge *= width
+    edge += b
+    del b
     face = np.repeat(scene.triangle_face[tri], 3)
     order = np.lexsort((face, edge))
     edge, face = edge[order], face[order]
