@@ -246,14 +246,20 @@ def _face_geometry(scene: Scene, tri, face_count, bounds=True, pos=None) -> _Fac
     """``pos``: the (len(tri), 3, 3) corners of ``tri``, where the caller has them."""
     pos = scene.points[scene.triangles[tri]] if pos is None else pos
     face = scene.triangle_face[tri]
-    cross = 0.5 * _cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
-    area = np.linalg.norm(cross, axis=1)
+    cross = 0.5 * _corner_cross(pos)  # (3, T)
+    area = np.sqrt(cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2])  # np.linalg.norm's sum
     face_area = _bincount(face, weights=area, minlength=face_count)
-    summed = np.stack([_bincount(face, weights=cross[:, c], minlength=face_count) for c in range(3)], axis=1)
+    summed = np.stack([_bincount(face, weights=cross[c], minlength=face_count) for c in range(3)], axis=1)
+    del cross
     length = np.linalg.norm(summed, axis=1)
     normal = np.divide(summed, length[:, None], out=np.zeros_like(summed), where=length[:, None] > 0)
-    centre = (pos[:, 0] + pos[:, 1] + pos[:, 2]) / 3
-    centroid = np.stack([_bincount(face, weights=area * centre[:, c], minlength=face_count) for c in range(3)], axis=1)
+    centroid = np.stack(
+        [
+            _bincount(face, weights=area * ((pos[:, 0, c] + pos[:, 1, c] + pos[:, 2, c]) / 3), minlength=face_count)
+            for c in range(3)
+        ],
+        axis=1,
+    )
     centroid /= np.maximum(face_area, 1e-300)[:, None]
     lo, hi = np.full((face_count, 3), np.inf), np.full((face_count, 3), -np.inf)
     if bounds:
