@@ -690,10 +690,19 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
     np.maximum.at(high, links[:, 0], b[links[:, 1]])
     by_cluster = np.argsort(cluster_of_face[scene.triangle_face[tri]], kind="stable")  # corners grouped by cluster
     tri, tri_area = tri[by_cluster], g.triangle_area[by_cluster]
+    del by_cluster
+    g.triangle_area = None  # this call's own copy (or array): the reordered tri_area replaces it
     # L depends on the corner only through its (cluster, point): evaluated once per distinct pair.
     point_count = len(scene.points)
     corner_point = scene.triangles[tri].reshape(-1)
     pair, corner_pair = _distinct_pairs(cluster_of_face[scene.triangle_face[tri]], corner_point, point_count)
+    triangle_count = len(tri)
+    del tri
+    # The per-corner index arrays are held to the end: int32 where the indices fit halves them.
+    if point_count < 1 << 31:
+        corner_point = corner_point.astype(np.int32)
+    if len(pair) < 1 << 31:
+        corner_pair = corner_pair.astype(np.int32)
     pair_k, pair_point = pair // point_count, pair % point_count
     limiter = np.ones_like(b)
     for part in _chunks(len(pair)):
@@ -716,7 +725,7 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
         pair_value[part] = b[k] + _linear_step(scene.points[pair_point[part]], centre, gradient, k)
     weight = np.zeros(point_count)
     point_out = np.zeros((point_count, b.shape[1]))
-    for part in _chunks(len(tri)):
+    for part in _chunks(triangle_count):
         corners = slice(3 * part.start, 3 * part.stop)
         at_point = pair_value[corner_pair[corners]]
         corner_area = np.repeat(tri_area[part], 3)
@@ -726,7 +735,7 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
                 corner_point[corners], weights=corner_area * at_point[:, c], minlength=point_count
             )
     point_out /= np.maximum(weight, 1e-300)[:, None]
-    return np.maximum(face_out, 0.0), np.maximum(point_out, 0.0), weight
+    return np.maximum(face_out, 0.0, out=face_out), np.maximum(point_out, 0.0, out=point_out), weight
 
 
 def _distinct_pairs(triangle_cluster, corner_point, point_count):
