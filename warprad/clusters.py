@@ -651,11 +651,19 @@ def plain_patches(patches: Patches) -> np.ndarray:
     return np.flatnonzero(np.diff(patches.clusters.member_start) == 0)
 
 
-def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: float = CONE_DEG):
+def source_values(
+    scene: Scene,
+    patches: Patches,
+    values: np.ndarray,
+    cone_deg: float = CONE_DEG,
+    face_channels=slice(None),
+    point_channels=slice(None),
+):
     """Values (n, c) per patch carried onto the clustered source faces and points (see the module doc).
 
-    Returns ((F, c) face values, (P, c) point values, (P,) weight of each point's value:
-    the area of the clustered triangles around it, 0 where it has none).
+    Returns ((F, c_f) face values of the channels ``face_channels``, (P, c_p) point values of the channels
+    ``point_channels``, (P,) weight of each point's value: the area of the clustered triangles around it,
+    0 where it has none). Channels are independent: asking for fewer changes none of the values.
     """
     fc = patches.clusters
     first = fc.first_cluster
@@ -714,23 +722,25 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
         starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
         np.minimum.at(limiter, k[starts], np.minimum.reduceat(np.clip(room, 0.0, 1.0), starts, axis=0))
     gradient *= limiter[:, None, :]
-    face_out = np.zeros((scene.face_count, b.shape[1]))
+    b_face, gradient_face = b[:, face_channels], gradient[:, :, face_channels]
+    face_out = np.zeros((scene.face_count, b_face.shape[1]))
     for part in _chunks(len(faces)):  # in chunks: (faces, c) temporaries were ~5 x 92 MB on 1.9 M faces
         k = k_face[part]
-        face_out[faces[part]] = b[k] + _linear_step(g.centroid[faces[part]], centre, gradient, k)
+        face_out[faces[part]] = b_face[k] + _linear_step(g.centroid[faces[part]], centre, gradient_face, k)
     # Points: area-weighted mean over the clustered triangles around each of their cluster's L.
-    pair_value = np.zeros((len(pair), b.shape[1]))
+    b_point, gradient_point = b[:, point_channels], gradient[:, :, point_channels]
+    pair_value = np.zeros((len(pair), b_point.shape[1]))
     for part in _chunks(len(pair)):
         k = pair_k[part]
-        pair_value[part] = b[k] + _linear_step(scene.points[pair_point[part]], centre, gradient, k)
+        pair_value[part] = b_point[k] + _linear_step(scene.points[pair_point[part]], centre, gradient_point, k)
     weight = np.zeros(point_count)
-    point_out = np.zeros((point_count, b.shape[1]))
+    point_out = np.zeros((point_count, b_point.shape[1]))
     for part in _chunks(triangle_count):
         corners = slice(3 * part.start, 3 * part.stop)
         at_point = pair_value[corner_pair[corners]]
         corner_area = np.repeat(tri_area[part], 3)
         weight += _bincount(corner_point[corners], weights=corner_area, minlength=point_count)
-        for c in range(b.shape[1]):
+        for c in range(b_point.shape[1]):
             point_out[:, c] += _bincount(
                 corner_point[corners], weights=corner_area * at_point[:, c], minlength=point_count
             )

@@ -487,17 +487,16 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None):
     )
     # The gradient's neighbours are those the clustering itself would join: the bake's cone.
     cone = clusters.CONE_DEG if cone_deg is None else cone_deg
+    # Faces read the mixed values (channels 0-2), points the radiosity (3-5).
     cluster_faces, cluster_points, weight = clusters.source_values(
-        scene, patches, np.concatenate([mixed, patch_b], axis=1), cone
+        scene, patches, np.concatenate([mixed, patch_b], axis=1), cone, slice(0, 3), slice(3, 6)
     )
     clustered = patches.clusters.face_patch >= 0
-    faces[clustered] = cluster_faces[clustered, :3]
+    faces[clustered] = cluster_faces[clustered]
     # A point on both takes the mean of the plain vertices on it and the clusters' value, one vote each.
     near = weight > 0
     points = plain_points.copy()
-    points[near] = (plain_points[near] * plain_count[near, None] + cluster_points[near, 3:]) / (
-        plain_count[near, None] + 1
-    )
+    points[near] = (plain_points[near] * plain_count[near, None] + cluster_points[near]) / (plain_count[near, None] + 1)
     on_point = patches.vertex_source_point >= 0
     vertices[~used & on_point] = points[patches.vertex_source_point[~used & on_point]]
     return faces, vertices, points
