@@ -47,7 +47,7 @@ import scipy.sparse
 import warp as wp
 from scipy.sparse.csgraph import connected_components
 
-from .patches import Patches, empty_patches, face_subdivisions, patch_seed_keys
+from .patches import Patches, empty_patches, face_grid_sizes, patch_seed_keys
 from .raytrace import RAY_OFFSET_REL
 from .scene import Scene
 from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
@@ -113,13 +113,12 @@ class FaceClusters:
     first_cluster: int  # patches from this index on are clusters
 
 
-def eligible_faces(scene: Scene, patch_size: float) -> np.ndarray:
-    """(F,) bool: faces the grid gives k = 1 at ``patch_size``, single-sided, with area, not a UsdLux light."""
-    tri_pos = scene.points[scene.triangles]
-    k_face = np.zeros(scene.face_count, dtype=np.int64)
-    np.maximum.at(
-        k_face, scene.triangle_face, face_subdivisions(tri_pos, scene.triangle_face, scene.face_count, patch_size)
-    )
+def eligible_faces(scene: Scene, patch_size: float, tri_pos=None) -> np.ndarray:
+    """(F,) bool: faces the grid gives k = 1 at ``patch_size``, single-sided, with area, not a UsdLux light.
+    ``tri_pos``: the scene's (T, 3, 3) triangle corners, where the caller has them."""
+    tri_pos = scene.points[scene.triangles] if tri_pos is None else tri_pos
+    # k of faces without triangles is 1, but their area is 0: they are not eligible either way.
+    k_face = face_grid_sizes(tri_pos, scene.triangle_face, scene.face_count, patch_size)
     area = _bincount(scene.triangle_face, weights=_triangle_areas(tri_pos), minlength=scene.face_count)
     ok = (k_face == 1) & (area > 0)
     if scene.face_double_sided is not None:
@@ -181,10 +180,12 @@ def _face_data(scene: Scene, patch_size, device):
     cached = _last_face_data.get("value")
     if cached is not None and cached[0]() is scene and cached[1] == key:
         return cached[2]
-    eligible = eligible_faces(scene, patch_size)
+    tri_pos = scene.points[scene.triangles]  # one gather for the eligibility test and the geometry
+    eligible = eligible_faces(scene, patch_size, tri_pos)
     faces = np.flatnonzero(eligible)
     tri = np.flatnonzero(eligible[scene.triangle_face])
-    geometry = _face_geometry(scene, tri, scene.face_count)
+    geometry = _face_geometry(scene, tri, scene.face_count, pos=tri_pos if len(tri) == len(tri_pos) else tri_pos[tri])
+    del tri_pos
     pairs = _face_pairs(scene, tri)
     buried = _buried(scene, geometry.centroid[faces], geometry.normal[faces], device)
     kind = _row_ids(np.column_stack([_material_key(scene)[faces], buried]))
@@ -241,17 +242,24 @@ def _triangle_areas(tri_pos):
     return 0.5 * np.linalg.norm(_cross(tri_pos[:, 1] - tri_pos[:, 0], tri_pos[:, 2] - tri_pos[:, 0]), axis=1)
 
 
-def _face_geometry(scene: Scene, tri, face_count, bounds=True) -> _FaceGeometry:
-    pos = scene.points[scene.triangles[tri]]
+def _face_geometry(scene: Scene, tri, face_count, bounds=True, pos=None) -> _FaceGeometry:
+    """``pos``: the (len(tri), 3, 3) corners of ``tri``, where the caller has them."""
+    pos = scene.points[scene.triangles[tri]] if pos is None else pos
     face = scene.triangle_face[tri]
-    cross = 0.5 * _cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
-    area = np.linalg.norm(cross, axis=1)
+    cross = 0.5 * _corner_cross(pos)  # (3, T)
+    area = np.sqrt(cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2])  # np.linalg.norm's sum
     face_area = _bincount(face, weights=area, minlength=face_count)
-    summed = np.stack([_bincount(face, weights=cross[:, c], minlength=face_count) for c in range(3)], axis=1)
+    summed = np.stack([_bincount(face, weights=cross[c], minlength=face_count) for c in range(3)], axis=1)
+    del cross
     length = np.linalg.norm(summed, axis=1)
     normal = np.divide(summed, length[:, None], out=np.zeros_like(summed), where=length[:, None] > 0)
-    centre = (pos[:, 0] + pos[:, 1] + pos[:, 2]) / 3
-    centroid = np.stack([_bincount(face, weights=area * centre[:, c], minlength=face_count) for c in range(3)], axis=1)
+    centroid = np.stack(
+        [
+            _bincount(face, weights=area * ((pos[:, 0, c] + pos[:, 1, c] + pos[:, 2, c]) / 3), minlength=face_count)
+            for c in range(3)
+        ],
+        axis=1,
+    )
     centroid /= np.maximum(face_area, 1e-300)[:, None]
     lo, hi = np.full((face_count, 3), np.inf), np.full((face_count, 3), -np.inf)
     if bounds:
@@ -286,9 +294,16 @@ def _face_pairs(scene: Scene, tri) -> np.ndarray:
     used = np.zeros(len(scene.points), dtype=bool)
     used[corners] = True
     welded = _welded_points(scene, np.flatnonzero(used))[corners]
+    del corners, used
     a, b = welded.reshape(-1), welded[:, [1, 2, 0]].reshape(-1)
     width = int(welded.max()) + 1
-    edge = np.minimum(a, b) * width + np.maximum(a, b)
+    # edge = min(a, b) * width + max(a, b), in place: corner-sized temporaries are 92 MB at 3.8 M triangles.
+    edge = np.minimum(a, b)
+    np.maximum(a, b, out=b)
+    del welded, a
+    edge *= width
+    edge += b
+    del b
     face = np.repeat(scene.triangle_face[tri], 3)
     order = np.lexsort((face, edge))
     edge, face = edge[order], face[order]
@@ -497,15 +512,21 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     order = np.argsort(cluster, kind="stable")
     tris, cluster = tris[order], cluster[order]
     n_clusters, n_plain = int(face_cluster.max()) + 1, plain.count
-    pos = scene.points[scene.triangles[tris]]
-    cross = 0.5 * _cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
-    area = np.linalg.norm(cross, axis=1)
+    # The ray surface: the plain patches' triangles, then the members', written in place (no second copy).
+    first_ray = len(plain.ray_triangles)
+    ray_triangles = np.empty((first_ray + len(tris), 3, 3))
+    ray_triangles[:first_ray] = plain.ray_triangles
+    pos = ray_triangles[first_ray:]
+    np.take(scene.points, scene.triangles[tris], axis=0, out=pos)
+    cross = 0.5 * _corner_cross(pos)
+    area = np.sqrt(cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2])  # np.linalg.norm's sum
     cluster_area = _bincount(cluster, weights=area, minlength=n_clusters)
-    normal = np.stack([_bincount(cluster, weights=cross[:, c], minlength=n_clusters) for c in range(3)], axis=1)
+    normal = np.stack([_bincount(cluster, weights=cross[c], minlength=n_clusters) for c in range(3)], axis=1)
+    del cross
     length = np.linalg.norm(normal, axis=1)
     normal = np.divide(normal, length[:, None], out=np.zeros_like(normal), where=length[:, None] > 0)
     starts = np.searchsorted(cluster, np.arange(n_clusters))
-    largest = tris[np.lexsort((-area, cluster))[starts]]  # stands in where a triangle is asked for
+    largest = tris[_first_largest(area, cluster, starts)]  # stands in where a triangle is asked for
     seed_key = patch_seed_keys(scene, np.minimum.reduceat(tris, starts), np.zeros(n_clusters, dtype=np.int64))
     corners = len(plain.vertices) + np.arange(3 * n_clusters).reshape(-1, 3)
     patches = Patches(
@@ -521,8 +542,7 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
         triangle=np.concatenate([plain.triangle, largest]),
         bary=np.concatenate([plain.bary, np.tile(np.eye(3), (n_clusters, 1, 1))]),
     )
-    first_ray = len(plain.ray_triangles)
-    patches.ray_triangles = np.concatenate([plain.ray_triangles, pos])
+    patches.ray_triangles = ray_triangles
     patches.ray_first_patch = np.concatenate([plain.ray_first_patch, n_plain + cluster]).astype(np.int64)
     patches.ray_subdivisions = np.concatenate([plain.ray_subdivisions, np.ones(len(tris), dtype=np.int64)]).astype(
         np.int64
@@ -542,6 +562,24 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     )
     cluster_rho, cluster_emission = _cluster_materials(scene, tris, cluster, area, cluster_area, largest)
     return patches, np.concatenate([rho, cluster_rho]), np.concatenate([emission, cluster_emission])
+
+
+def _corner_cross(pos):
+    """(3, m) rows of _cross(b - a, c - a) for the (m, 3, 3) corners ``pos``, from coordinate columns
+    (the same arithmetic, without (m, 3) differences)."""
+    a = [pos[:, 1, c] - pos[:, 0, c] for c in range(3)]
+    b = [pos[:, 2, c] - pos[:, 0, c] for c in range(3)]
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _first_largest(area, group, starts):
+    """(G,) index of each group's largest ``area``, the first of equals (``np.lexsort((-area, group))[starts]``)
+    by a reduceat over the groups' runs (``group`` sorted, ``starts`` the runs' first rows, none empty)."""
+    if not np.all(np.isfinite(area)) or np.any(np.diff(starts) <= 0):
+        return np.lexsort((-area, group))[starts]
+    top = np.maximum.reduceat(area, starts)
+    candidate = np.flatnonzero(area == top[group])
+    return candidate[np.searchsorted(group[candidate], np.arange(len(starts)))]
 
 
 def patch_materials(scene: Scene, patches: Patches):
@@ -613,11 +651,19 @@ def plain_patches(patches: Patches) -> np.ndarray:
     return np.flatnonzero(np.diff(patches.clusters.member_start) == 0)
 
 
-def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: float = CONE_DEG):
+def source_values(
+    scene: Scene,
+    patches: Patches,
+    values: np.ndarray,
+    cone_deg: float = CONE_DEG,
+    face_channels=slice(None),
+    point_channels=slice(None),
+):
     """Values (n, c) per patch carried onto the clustered source faces and points (see the module doc).
 
-    Returns ((F, c) face values, (P, c) point values, (P,) weight of each point's value:
-    the area of the clustered triangles around it, 0 where it has none).
+    Returns ((F, c_f) face values of the channels ``face_channels``, (P, c_p) point values of the channels
+    ``point_channels``, (P,) weight of each point's value: the area of the clustered triangles around it,
+    0 where it has none). Channels are independent: asking for fewer changes none of the values.
     """
     fc = patches.clusters
     first = fc.first_cluster
@@ -625,7 +671,7 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
     faces = np.flatnonzero(fc.face_patch >= 0)
     n_clusters = patches.count - first
     tri = np.flatnonzero(fc.face_patch[scene.triangle_face] >= 0)
-    g = _face_geometry(scene, tri, scene.face_count, bounds=False)
+    g = _clustered_face_geometry(scene, tri, patches.patch_size)
     k_face = cluster_of_face[faces]
     area = g.area[faces]
     cluster_area = _bincount(k_face, weights=area, minlength=n_clusters)
@@ -652,12 +698,19 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
     np.maximum.at(high, links[:, 0], b[links[:, 1]])
     by_cluster = np.argsort(cluster_of_face[scene.triangle_face[tri]], kind="stable")  # corners grouped by cluster
     tri, tri_area = tri[by_cluster], g.triangle_area[by_cluster]
+    del by_cluster
+    g.triangle_area = None  # this call's own copy (or array): the reordered tri_area replaces it
     # L depends on the corner only through its (cluster, point): evaluated once per distinct pair.
     point_count = len(scene.points)
     corner_point = scene.triangles[tri].reshape(-1)
-    pair, corner_pair = _unique(
-        np.repeat(cluster_of_face[scene.triangle_face[tri]], 3) * point_count + corner_point, inverse=True
-    )
+    pair, corner_pair = _distinct_pairs(cluster_of_face[scene.triangle_face[tri]], corner_point, point_count)
+    triangle_count = len(tri)
+    del tri
+    # The per-corner index arrays are held to the end: int32 where the indices fit halves them.
+    if point_count < 1 << 31:
+        corner_point = corner_point.astype(np.int32)
+    if len(pair) < 1 << 31:
+        corner_pair = corner_pair.astype(np.int32)
     pair_k, pair_point = pair // point_count, pair % point_count
     limiter = np.ones_like(b)
     for part in _chunks(len(pair)):
@@ -669,26 +722,68 @@ def source_values(scene: Scene, patches: Patches, values: np.ndarray, cone_deg: 
         starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
         np.minimum.at(limiter, k[starts], np.minimum.reduceat(np.clip(room, 0.0, 1.0), starts, axis=0))
     gradient *= limiter[:, None, :]
-    face_out = np.zeros((scene.face_count, b.shape[1]))
-    face_out[faces] = b[k_face] + _linear_step(g.centroid[faces], centre, gradient, k_face)
+    b_face, gradient_face = b[:, face_channels], gradient[:, :, face_channels]
+    face_out = np.zeros((scene.face_count, b_face.shape[1]))
+    for part in _chunks(len(faces)):  # in chunks: (faces, c) temporaries were ~5 x 92 MB on 1.9 M faces
+        k = k_face[part]
+        face_out[faces[part]] = b_face[k] + _linear_step(g.centroid[faces[part]], centre, gradient_face, k)
     # Points: area-weighted mean over the clustered triangles around each of their cluster's L.
-    pair_value = np.zeros((len(pair), b.shape[1]))
+    b_point, gradient_point = b[:, point_channels], gradient[:, :, point_channels]
+    pair_value = np.zeros((len(pair), b_point.shape[1]))
     for part in _chunks(len(pair)):
         k = pair_k[part]
-        pair_value[part] = b[k] + _linear_step(scene.points[pair_point[part]], centre, gradient, k)
+        pair_value[part] = b_point[k] + _linear_step(scene.points[pair_point[part]], centre, gradient_point, k)
     weight = np.zeros(point_count)
-    point_out = np.zeros((point_count, b.shape[1]))
-    for part in _chunks(len(tri)):
+    point_out = np.zeros((point_count, b_point.shape[1]))
+    for part in _chunks(triangle_count):
         corners = slice(3 * part.start, 3 * part.stop)
         at_point = pair_value[corner_pair[corners]]
         corner_area = np.repeat(tri_area[part], 3)
         weight += _bincount(corner_point[corners], weights=corner_area, minlength=point_count)
-        for c in range(b.shape[1]):
+        for c in range(b_point.shape[1]):
             point_out[:, c] += _bincount(
                 corner_point[corners], weights=corner_area * at_point[:, c], minlength=point_count
             )
     point_out /= np.maximum(weight, 1e-300)[:, None]
-    return np.maximum(face_out, 0.0), np.maximum(point_out, 0.0), weight
+    return np.maximum(face_out, 0.0, out=face_out), np.maximum(point_out, 0.0, out=point_out), weight
+
+
+def _distinct_pairs(triangle_cluster, corner_point, point_count):
+    """(sorted distinct keys cluster x point_count + point, (3T,) index of each corner's key among them):
+    ``_unique(key, inverse=True)`` with the key built in place and each corner-sized temporary freed
+    as soon as it is used, so at most four of them are alive at once."""
+    key = np.repeat(triangle_cluster, 3)
+    key *= point_count
+    key += corner_point
+    order = np.argsort(key)
+    ordered = key[order]
+    del key
+    new = np.empty(len(ordered), dtype=bool)
+    new[:1] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=new[1:])
+    distinct = ordered[new]
+    rank = np.cumsum(new, out=ordered)  # the sorted keys are no longer needed: their buffer takes the ranks
+    del new
+    rank -= 1
+    index = np.empty(len(order), dtype=np.int64)
+    index[order] = rank
+    return distinct, index
+
+
+def _clustered_face_geometry(scene: Scene, tri, patch_size) -> _FaceGeometry:
+    """_face_geometry of the clustered triangles ``tri``: the clustering's own (``_face_data``, over the eligible
+    faces' triangles, a superset) where it is at hand for this scene and patch size, else computed. A face's
+    sums run over the same triangles in the same order either way, so the values are the same."""
+    cached = _last_face_data.get("value")
+    if cached is not None and cached[0]() is scene and cached[1][0] == float(patch_size):
+        faces, geometry, _, _ = cached[2]
+        eligible = np.zeros(scene.face_count, dtype=bool)
+        eligible[faces] = True
+        eligible_tri = np.flatnonzero(eligible[scene.triangle_face])
+        at = np.searchsorted(eligible_tri, tri)
+        if len(eligible_tri) and np.array_equal(eligible_tri[np.minimum(at, len(eligible_tri) - 1)], tri):
+            return replace(geometry, triangle_area=geometry.triangle_area[at])
+    return _face_geometry(scene, tri, scene.face_count, bounds=False)
 
 
 def _chunks(count, size=1 << 18):

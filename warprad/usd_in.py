@@ -27,7 +27,6 @@ from pathlib import Path
 
 import mapbox_earcut
 import numpy as np
-import trimesh
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade
 
 from . import dome as domes
@@ -307,9 +306,11 @@ class _MeshReader:
         flip = left_handed != (np.linalg.det(world[:3, :3]) < 0)
         tris, tri_face, tri_fv = triangulate(points, counts, indices, flip, holes)
         uv_name = next((t.uv_primvar for _, _, t in textures), "st")
-        self.uvs.append(_corner_values(mesh, uv_name, counts, indices, tri_face, tri_fv, 2, self.time_code))
+        self.uvs.append(
+            (len(tris), _corner_values(mesh, uv_name, counts, indices, tri_face, tri_fv, 2, self.time_code))
+        )
         normals = _corner_values(mesh, "normals", counts, indices, tri_face, tri_fv, 3, self.time_code)
-        self.normals.append(_to_world_normals(normals, world))
+        self.normals.append((len(tris), _to_world_normals(normals, world)))
         for kind, faces, texture in textures:
             self.textures.append((kind, faces + self.face_total, texture))
         self.meshes.append(info)
@@ -405,17 +406,14 @@ class _MeshReader:
         return dome
 
     def _warn_degenerate(self, path, points, tris, tri_face, face_count):
-        p = points[tris]
-        area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+        a, b, c = (points[tris[:, k]].T for k in range(3))
+        area = 0.5 * np.sqrt((_cross(b - a, c - a) ** 2).sum(axis=0))
         extent = np.ptp(points, axis=0).max() if len(points) else 0.0
         face_area = np.bincount(tri_face, weights=area, minlength=face_count)
         flat = int(np.count_nonzero(face_area <= 1e-12 * extent**2))
         if flat:
             self.warnings.append(f"{path}: {flat} face(s) have zero area; they get values but exchange no light")
-        welded = trimesh.Trimesh(points, tris, process=False, validate=False)
-        with np.errstate(invalid="ignore"):  # trimesh rounds coordinates to int64, which huge scenes overflow
-            welded.merge_vertices()
-        if not welded.is_winding_consistent:
+        if not winding_consistent(points, tris):
             self.warnings.append(
                 f"{path}: neighbouring faces wind in opposite directions (flipped normals?); "
                 "each face is lit on its front side only"
@@ -455,11 +453,41 @@ class _MeshReader:
             face_rho=np.concatenate(self.rho),
             face_emission=np.concatenate(self.emission),
             face_double_sided=np.concatenate(self.double_sided),
-            triangle_uv=np.concatenate(self.uvs),
-            triangle_normal=np.concatenate(self.normals),
+            triangle_uv=_joined_corner_values(self.uvs, 2),
+            triangle_normal=_joined_corner_values(self.normals, 3),
             textures=self.textures,
             warnings=self.warnings,
         )
+
+
+def winding_consistent(points, tris) -> bool:
+    """Whether every edge that exactly two triangles share is run in opposite directions by them, points
+    welded where their coordinates agree to 1e-8 (rounded, as trimesh's ``merge_vertices`` and
+    ``is_winding_consistent`` judge it). Edges of one or of three and more triangles are not judged;
+    no points at all is inconsistent, as trimesh's empty mesh is."""
+    if len(points) == 0:
+        return False
+    if len(tris) == 0:
+        return True
+    with np.errstate(invalid="ignore"):  # rounded to int64, which huge coordinates overflow
+        rounded = (np.asarray(points, dtype=np.float64) * 1e8).round().astype(np.int64)
+    order = np.lexsort(rounded.T[::-1])
+    changes = np.any(rounded[order[1:]] != rounded[order[:-1]], axis=1)
+    welded = np.empty(len(points), dtype=np.int64)
+    welded[order] = np.concatenate([[0], np.cumsum(changes)])
+    corners = welded[tris]
+    start, end = corners.reshape(-1), corners[:, [1, 2, 0]].reshape(-1)
+    # One int64 per directed edge: its unordered pair, then 1 where it runs from the higher point.
+    count = int(welded.max()) + 1
+    lo, hi = np.minimum(start, end), np.maximum(start, end)
+    edge = np.sort((lo * count + hi) * 2 + (start > end))
+    pair = edge >> 1
+    first = np.flatnonzero(np.concatenate([[True], pair[1:] != pair[:-1]]))
+    size = np.diff(np.append(first, len(edge)))
+    shared = first[size == 2]
+    opposite = (edge[shared] & 1) != (edge[shared + 1] & 1)
+    degenerate = (pair[shared] // count) == (pair[shared] % count)  # an edge from a point to itself
+    return bool(np.all(opposite | degenerate))
 
 
 def _show_rgb(values) -> str:
@@ -730,18 +758,26 @@ def _shader_color(shader, name, default, time_code):
     return np.asarray(value, dtype=np.float64).reshape(3)
 
 
+def _joined_corner_values(parts, dim):
+    """The meshes' (T, 3, dim) corner values in one array, NaN for a mesh without them (``parts``: (triangles,
+    values or None) per mesh); None where no mesh has them, so a stage without UVs or normals holds no
+    per-corner array."""
+    if all(values is None for _, values in parts):
+        return None
+    return np.concatenate([np.full((count, 3, dim), np.nan) if values is None else values for count, values in parts])
+
+
 def _corner_values(mesh, name, counts, indices, tri_face, tri_fv, dim, time_code):
-    """(T, 3, dim) values of a primvar (or the normals attribute) at triangle corners; NaN if absent."""
-    out = np.full((len(tri_face), 3, dim), np.nan)
+    """(T, 3, dim) values of a primvar (or the normals attribute) at triangle corners; None if absent."""
     if mesh is None:
-        return out
+        return None
     primvar = UsdGeom.PrimvarsAPI(mesh.GetPrim()).GetPrimvar(name)
     if primvar and primvar.HasValue():
         values, interp = primvar.ComputeFlattened(time_code), primvar.GetInterpolation()
     elif name == "normals" and mesh.GetNormalsAttr().HasValue():
         values, interp = mesh.GetNormalsAttr().Get(time_code), mesh.GetNormalsInterpolation()
     else:
-        return out
+        return None
     values = np.asarray(values, dtype=np.float64).reshape(-1, dim) if values is not None else np.zeros((0, dim))
     if interp in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying) and indices.size and len(values) > indices.max():
         return values[indices[tri_fv]]
@@ -750,14 +786,14 @@ def _corner_values(mesh, name, counts, indices, tri_face, tri_fv, dim, time_code
     if interp == UsdGeom.Tokens.uniform and len(values) == len(counts):
         return np.repeat(values[tri_face][:, None], 3, axis=1)
     if interp == UsdGeom.Tokens.constant and len(values) >= 1:
-        return np.broadcast_to(values[0], out.shape).copy()
-    return out
+        return np.broadcast_to(values[0], (len(tri_face), 3, dim)).copy()
+    return None
 
 
 def _to_world_normals(normals, world):
     """Normals transform by the inverse transpose of the linear part (row vectors: n @ inv(M)^T)."""
-    if np.isnan(normals).all():  # no authored normals (_corner_values' NaN): nothing to transform
-        return normals
+    if normals is None:  # no authored normals: nothing to transform
+        return None
     n = normals.reshape(-1, 3) @ np.linalg.inv(world[:3, :3]).T
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, length, out=np.full_like(n, np.nan), where=length > 0).reshape(normals.shape)
