@@ -260,7 +260,13 @@ def warprad_rows(folder, quick: bool = False) -> list:
         )
         for name, setting in settings.items():
             runs = [
-                warprad.bake(path, refine_threshold=None, patch_size=1.01 * math.sqrt(2) / n, **setting)
+                warprad.bake(
+                    path,
+                    refine_threshold=None,
+                    patch_size=1.01 * math.sqrt(2) / n,
+                    trace_without_light=True,  # an unlit cube: its view factors are the product
+                    **setting,
+                )
                 for _ in range(3)
             ]
             rows.append(
@@ -297,6 +303,7 @@ def cube_head_to_head(folder, n: int = 16, rounds: int = 3) -> dict:
         "patch_size": 1.01 * math.sqrt(2) / n,
         "form_factors": "analytic",
         "rays_per_patch": 64,
+        "trace_without_light": True,  # nothing emits in the cube: the view factors are the product
     }
     warprad.bake(path, **settings)  # compile and warm up both
     _warmup("pyviewfactor")

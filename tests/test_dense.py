@@ -40,6 +40,31 @@ def test_a_stage_where_nothing_emits_bakes_black_without_a_ray(tmp_path):
     assert not np.asarray(Image.open(tmp_path / "dark.png")).any()
 
 
+def test_view_factors_of_a_stage_where_nothing_emits_are_traced_when_asked_for(tmp_path):
+    """trace_without_light (and --export-form-factors) trace an unlit stage's form factors: two facing unit squares
+    1 apart read Howell's 0.199825; without it the view factors are refused with a clear error, not returned empty."""
+    from conftest import parallel_rectangles_ff
+
+    from warprad.errors import WarpradError
+
+    square = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
+    facing = [(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)]
+    path = author_stage(tmp_path / "unlit.usda", [{"name": "A", "faces": [square]}, {"name": "B", "faces": [facing]}])
+    traced = warprad.bake(path, trace_without_light=True, form_factors="analytic", refine_threshold=None)
+    assert traced.face_form_factors()[0, 1] == pytest.approx(parallel_rectangles_ff(1, 1, 1), rel=1e-4)
+    assert not traced.face_radiosity.any()  # still black: nothing emits
+    with pytest.raises(WarpradError, match="trace_without_light"):
+        warprad.bake(path).face_form_factors()
+    from warprad import cli
+
+    out = tmp_path / "ff.npz"
+    assert (
+        cli.main([str(path), "-o", str(tmp_path / "o.usda"), "--no-preview", "-q", "--export-form-factors", str(out)])
+        == 0
+    )
+    assert np.load(out)["values"].size > 0
+
+
 # --- clusters: the triangle -> patch table, the rules a cluster keeps ---------------------------------------
 
 

@@ -32,6 +32,7 @@ BAD = {
     "device": ("", "--device must name a Warp device"),
     "max_memory_gb": (0.0, "--max-memory must be > 0"),
     "strict": ("no", "--strict must be True or False"),
+    "trace_without_light": ("no", "--trace-without-light must be True or False"),
 }
 
 

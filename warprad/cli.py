@@ -157,7 +157,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--export-form-factors",
         metavar="FILE.npz",
-        help="also write the sparse patch form factors, patch areas and patch -> face map (numpy .npz)",
+        help="also write the sparse patch form factors, patch areas and patch -> face map (numpy .npz); "
+        "traced even where nothing emits",
+    )
+    p.add_argument(
+        "--trace-without-light",
+        action="store_true",
+        help="trace the form factors of a stage where nothing emits (it bakes black without rays otherwise)",
     )
     p.add_argument("--resolution", type=int, default=512, help="preview width in pixels")
     p.add_argument(
@@ -226,6 +232,7 @@ def _settings(args) -> BakeSettings:
         solver_precision=args.solver_precision,
         max_memory_gb=args.max_memory,
         strict=args.strict,
+        trace_without_light=args.trace_without_light or args.export_form_factors is not None,
         max_texture_megapixels=args.max_texture_megapixels,
         dome_rays_per_patch=args.dome_rays_per_patch,
     )

@@ -91,7 +91,7 @@ def bake(
     if not patch_size > 0:
         raise WarpradError(scene.source_path, "the scene has no extent (all points coincide)")
     preflight.check_float32_range(scene, RAY_OFFSET_REL)
-    if not emits_light(scene):
+    if not settings.trace_without_light and not emits_light(scene):
         return _dark_result(scene, settings, patch_size, timer)
     # --- transport cache hook (warprad.transport_cache) ---
     store = hit = None

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import WarpradError
 from .files import write_atomic
 from .patches import Patches
 from .raytrace import RayScene
@@ -58,6 +59,7 @@ class BakeResult:
         """
         import scipy.sparse
 
+        self._require_traced()
         ff, p = self.form_factors, self.patches
         if p.clusters is not None:  # a cluster's row and column spread over its faces by area (warprad.clusters)
             return self._clustered_face_form_factors()
@@ -83,6 +85,13 @@ class BakeResult:
         area = np.asarray(weighted.sum(axis=1)).reshape(-1)
         return scipy.sparse.diags(np.divide(1.0, area, out=np.zeros(len(area)), where=area > 0)) @ flow.tocsr()
 
+    def _require_traced(self):
+        if self.patches.count == 0 and self.scene.face_count > 0:
+            raise WarpradError(
+                self.scene.source_path,
+                "nothing emits, so no form factors were traced; bake with trace_without_light=True for view factors",
+            )
+
     def export_form_factors(self, path):
         """Write the patch form factors (CSR), patch areas and the patch -> face map as .npz.
 
@@ -94,6 +103,7 @@ class BakeResult:
         ``meters_per_unit``. With clusters (warprad.clusters) also ``face_patch``: the patch of each
         clustered face, -1 elsewhere (a cluster's ``patch_face`` is its largest member's). Written whole or not at all.
         """
+        self._require_traced()
         npz = self.form_factors_npz()
         write_atomic(path, lambda f: f.write(npz), "form factors")
 

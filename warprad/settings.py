@@ -92,6 +92,10 @@ class BakeSettings:
     # USD composition problems (unresolved references, payloads, sublayers, assets) are
     # warnings; strict makes them errors.
     strict: bool = False
+    # A stage where nothing emits bakes black at once, without patches or rays. True traces its
+    # form factors anyway: for view factors (BakeResult.face_form_factors, --export-form-factors,
+    # which sets it).
+    trace_without_light: bool = False
 
     def __post_init__(self):
         _positive(self, "patch_size_rel")
@@ -106,6 +110,8 @@ class BakeSettings:
             _refuse("sor_omega", "must be in (0, 2)", self.sor_omega)
         if not isinstance(self.coarse_correction, bool):
             _refuse("coarse_correction", "must be True or False", self.coarse_correction)
+        if not isinstance(self.trace_without_light, bool):
+            _refuse("trace_without_light", "must be True or False", self.trace_without_light)
         _one_of(self, "solver_precision", SOLVER_PRECISIONS)
         if not _is_integer(self.seed):
             _refuse("seed", "must be an integer", self.seed)
