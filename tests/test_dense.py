@@ -562,3 +562,21 @@ def test_the_scaling_benchmarks_stage_is_the_scene_it_names(tmp_path):
     floor = scene.triangle_face < 40 * 40
     assert np.all(normal[floor, 1] > 0)
     assert np.all(np.einsum("ij,ij->i", normal[~floor], p[~floor].mean(axis=1) - [1.0, 0.2, -1.0]) > 0)
+
+
+def test_the_memory_estimate_follows_the_refinement_into_clusters(tmp_path):
+    """preflight's patch count after a refinement that split clusters down to single faces (factor 4 and more on
+    the 12.5 mm contact floor) is an upper bound within 2x of the patches made: a refined clustered face shrinks
+    its cluster, it is not cut k x factor times (which estimated 35 GB for a 1 M-triangle floor)."""
+    from warprad import pipeline, preflight
+    from warprad.warp_setup import init_warp
+
+    path = contact_stage(tmp_path / "contact.usda", 160)
+    settings = BakeSettings(patch_size=0.1)
+    scene = read_scene(path)
+    refinement = pipeline._pilot_refinement(scene, settings, init_warp("cpu"), 0.1)
+    assert refinement is not None and refinement.max() >= 4
+    face_cluster, plain = pipeline._clusters_and_plain_refinement(scene, settings, 0.1, refinement)
+    estimate = preflight.patch_count(scene, 0.1, plain, face_cluster)
+    made = _make_patches(scene, settings, 0.1, refinement)[0].count
+    assert made <= estimate <= 2 * made

@@ -117,8 +117,8 @@ def bake(
             refinement = _pilot_refinement(scene, settings, device, patch_size)
         if refinement is not None:
             with timer.stage("clusters"):
-                refined_clusters = _face_clusters(scene, settings, patch_size, refinement)
-            preflight.check_bake_memory(scene, settings, patch_size, budget, refinement, refined_clusters)
+                refined_clusters, plain = _clusters_and_plain_refinement(scene, settings, patch_size, refinement)
+            preflight.check_bake_memory(scene, settings, patch_size, budget, plain, refined_clusters)
     solved = _solve(scene, settings, device, patch_size, refinement, timer, progress)
     result = _finish(solved, timer)
     result.summary["refined_faces"] = 0 if refinement is None else int((refinement > 1).sum())
@@ -449,12 +449,18 @@ def _finish(s: _Solved, timer) -> BakeResult:
 
 def _face_clusters(scene, settings, patch_size, refinement=None):
     """(F,) cluster of each face for the bake at ``refinement`` (clusters.final_face_clusters), or None."""
+    return _clusters_and_plain_refinement(scene, settings, patch_size, refinement)[0]
+
+
+def _clusters_and_plain_refinement(scene, settings, patch_size, refinement):
+    """(the faces' clusters or None, the refinement left for the plain patches) of the bake at ``refinement``:
+    a clustered face's factor shrinks its cluster, not its triangles (clusters.final_face_clusters)."""
     if settings.cluster_cone_deg is None or settings.form_factors == "analytic":
-        return None
-    face_cluster, _, _ = clusters.final_face_clusters(
+        return None, refinement
+    face_cluster, _, plain = clusters.final_face_clusters(
         scene, patch_size, settings.cluster_cone_deg, refinement, settings.device
     )
-    return face_cluster if (face_cluster >= 0).any() else None
+    return (face_cluster if (face_cluster >= 0).any() else None), plain
 
 
 def _make_patches(scene, settings, patch_size, refinement):
