@@ -54,10 +54,11 @@ def test_reciprocity_within_estimator_error(tmp_path):
     path = author_stage(
         tmp_path / "mixed.usda", [{"name": "Box", "faces": [q for w in walls for q in w], "diffuse": (0.5,) * 3}]
     )
-    result = warprad.bake(path)
+    result = warprad.bake(path, trace_without_light=True)  # nothing emits: the view factors are the subject
     F, area = face_form_factors(result)
     flow = area[:, None] * F
     big = flow > 0.002 * area.max()
+    assert big.sum() >= 40  # the floor's 16 faces against the 5 walls, both ways: not an empty matrix
     np.testing.assert_allclose(flow[big], flow.T[big], rtol=0.03)
 
 
