@@ -93,15 +93,11 @@ def _unread(shader, output_name, time_code, warnings, problem) -> Texture | None
     """A texture that cannot be read: its authored ``inputs:fallback`` (UsdUVTexture's rule, without scale
     and bias) as a one-texel texture, or None (the surface input's own value) where none is authored: the
     schema's (0, 0, 0, 1) would turn a surface black over a missing file."""
-    fallback_input = shader.GetInput("fallback")
-    authored = fallback_input and any(
-        UsdShade.Utils.GetType(a.GetName()) == UsdShade.AttributeType.Input and a.HasAuthoredValue()
-        for a in fallback_input.GetValueProducingAttributes()
-    )
-    if not authored:
+    fallback = _value(shader, "fallback", None, time_code)  # a shader input has no schema fallback: authored
+    if fallback is None:
         warnings.append(f"{shader.GetPath()}: {problem}; using the surface input's own value")
         return None
-    texel = np.asarray(_value(shader, "fallback", (0, 0, 0, 1), time_code), dtype=np.float32).reshape(1, 1, 4)
+    texel = np.asarray(fallback, dtype=np.float32).reshape(1, 1, 4)
     channels = OUTPUT_CHANNELS.get(output_name, [0, 1, 2])
     warnings.append(f"{shader.GetPath()}: {problem}; using its inputs:fallback {tuple(texel[0, 0, channels].tolist())}")
     return Texture(texel, channels, ("clamp", "clamp"), _uv_name(shader, time_code), f"{shader.GetPath()}.fallback")
