@@ -286,25 +286,26 @@ def test_mcusd_bakes_with_its_dome_texture(tmp_path, capsys):
 
 @pytest.mark.parametrize("rotate_x", [None, 90.0])
 def test_the_preview_reads_the_dome_as_the_sky_pass_does(tmp_path, rotate_x):
-    """warprad.preview.dome_radiance_towards at each texel centre's direction returns that texel (OpenEXR lat-long in
-    the dome's frame, the light's transform included); a preview shows it where primary rays leave the scene."""
-    from warprad.preview import dome_radiance_towards, render_preview, tone_map
+    """warprad.dome.radiance_towards at each texel centre's direction returns that texel (OpenEXR lat-long in the
+    dome's frame, the light's transform included); a preview shows it where primary rays leave the scene."""
+    from warprad.dome import radiance_towards
+    from warprad.preview import auto_camera, render_preview, tone_map
 
     sky = np.random.default_rng(3).random((16, 32, 3)).astype(np.float32)
     texture = write_image(tmp_path / "sky.exr", sky)
     path = add_dome(plates_stage(tmp_path / "plates.usda", [(0, 1, 0)], "Y"), texture, rotate_x=rotate_x)
     result = warprad.bake(path, rays_per_patch=64)
-    (dome,) = result.scene.textured_domes
+    scene = result.scene
+    (dome,) = scene.textured_domes
     directions = pixel_directions(16, 32).reshape(-1, 3) @ dome.to_world.T  # dome frame -> world
-    np.testing.assert_allclose(dome_radiance_towards(result.scene, directions), sky.reshape(-1, 3), rtol=1e-6)
+    np.testing.assert_allclose(radiance_towards(None, [dome], directions), sky.reshape(-1, 3), rtol=1e-6)
     image = render_preview(result, resolution=64)
-    corner = dome_radiance_towards(result.scene, _corner_ray(result)[None])
-    assert np.array_equal(image[0, 0], tone_map(corner, result.display_scale)[0])
-
-
-def _corner_ray(result):
-    """The world direction of the preview's top-left pixel (it misses the plate)."""
-    from warprad.preview import _pixel_directions, auto_camera
-
-    camera = result.scene.camera or auto_camera(*result.scene.bounds(), result.scene.up_axis)
-    return _pixel_directions(camera, 64, 64)[0, 0]
+    # The top-left pixel's primary ray (it misses the plate): through the pixel's centre of a 64 x 64 image.
+    camera = scene.camera or auto_camera(*scene.bounds(), scene.up_axis)
+    corner = (
+        np.asarray(camera.forward)
+        + (1 / 64 - 1) * camera.tan_half_width * np.asarray(camera.right)
+        + (1 - 1 / 64) * camera.tan_half_height * np.asarray(camera.up)
+    )
+    expected = radiance_towards(None, [dome], (corner / np.linalg.norm(corner))[None])
+    assert np.array_equal(image[0, 0], tone_map(expected, result.display_scale)[0])

@@ -222,6 +222,25 @@ def pixel_towards(sky: DomeMap, d: wp.vec3) -> int:
     return row * sky.width + column
 
 
+def radiance_towards(uniform_radiance, textured_domes, directions) -> np.ndarray:
+    """(n, 3) radiance the domes send back along world ``directions`` (n, 3): the uniform domes' radiance
+    (``Scene.dome_radiance``, or None) plus each TexturedDome's texel in that direction, read as
+    pixel_towards reads the map (OpenEXR lat-long in the dome's frame, nearest texel)."""
+    out = np.zeros((len(directions), 3))
+    if uniform_radiance is not None:
+        out += np.asarray(uniform_radiance, dtype=np.float64).reshape(-1)[:3]
+    for dome in textured_domes:
+        local = directions @ dome.to_world  # rows: to_world.T @ d
+        local /= np.linalg.norm(local, axis=1, keepdims=True)
+        latitude = np.arcsin(np.clip(local[:, 1], -1.0, 1.0))
+        longitude = np.arctan2(local[:, 0], local[:, 2])
+        height, width = dome.radiance.shape[:2]
+        column = np.clip(((np.pi - longitude) / (2.0 * np.pi) * width).astype(int), 0, width - 1)
+        row = np.clip(((0.5 * np.pi - latitude) / np.pi * height).astype(int), 0, height - 1)
+        out += dome.radiance[row, column]
+    return out
+
+
 @wp.func
 def balanced_sample(sky: DomeMap, pixel: int, d: wp.vec3, cos_t: float, sin_t: float, n_c: float, n_m: float):
     """One sky ray's estimate of the patch's irradiance / pi, as either strategy draws it (balance heuristic):

@@ -16,6 +16,7 @@ import math
 import numpy as np
 import warp as wp
 
+from .dome import radiance_towards
 from .raytrace import PatchGeometry, is_cluster, patch_at
 from .scene import Camera
 from .warp_setup import FORWARD_ONLY
@@ -43,7 +44,7 @@ def render_radiosity(
     max_distance: float,
     skip_distance: float,
     image: wp.array2d(dtype=wp.vec3),
-    escaped: wp.array2d(dtype=wp.int32),
+    sky_direction: wp.array2d(dtype=wp.vec3),
 ):
     y, x = wp.tid()
     height = image.shape[0]
@@ -57,7 +58,7 @@ def render_radiosity(
     for _layer in range(MAX_BACK_FACES):
         query = wp.mesh_query_ray(geo.mesh, origin, d, remaining)
         if not query.result:
-            escaped[y, x] = 1  # the sky shows here
+            sky_direction[y, x] = d  # the sky shows here: its radiance along d
             break
         f = patch_at(geo, query.face, query.u, query.v)
         if query.sign <= 0.0:
@@ -130,7 +131,7 @@ def render_preview(result, resolution=512) -> np.ndarray:
     values = [wp.array(np.ascontiguousarray(corner_values[:, c]), dtype=wp.vec3, device=dev) for c in range(3)]
     values += [wp.array(np.ascontiguousarray(v), dtype=wp.vec3, device=dev) for v in _member_corner_values(result)]
     image = wp.zeros((height, width), dtype=wp.vec3, device=dev)
-    escaped = wp.zeros((height, width), dtype=wp.int32, device=dev)
+    sky_direction = wp.zeros((height, width), dtype=wp.vec3, device=dev)  # zero where a surface is seen
     distance_to_scene = float(np.linalg.norm(camera.position - rs.centre))
     wp.launch(
         render_radiosity,
@@ -147,45 +148,15 @@ def render_preview(result, resolution=512) -> np.ndarray:
             distance_to_scene + 2.0 * rs.diagonal,
             rs.ray_offset,
         ],
-        outputs=[image, escaped],
+        outputs=[image, sky_direction],
         device=dev,
     )
     linear = image.numpy()
-    sky = escaped.numpy().astype(bool)
-    if sky.any() and (scene.dome_radiance is not None or scene.textured_domes):
-        linear[sky] = dome_radiance_towards(scene, _pixel_directions(camera, height, width)[sky])
+    if scene.dome_radiance is not None or scene.textured_domes:
+        directions = sky_direction.numpy().astype(np.float64)
+        sky = np.any(directions != 0.0, axis=2)
+        linear[sky] = radiance_towards(scene.dome_radiance, scene.textured_domes, directions[sky])
     return tone_map(linear, result.display_scale)
-
-
-def _pixel_directions(camera: Camera, height: int, width: int) -> np.ndarray:
-    """(H, W, 3) unit world direction of each pixel's primary ray, as render_radiosity makes it."""
-    sx = (2.0 * (np.arange(width) + 0.5) / width - 1.0) * camera.tan_half_width
-    sy = (1.0 - 2.0 * (np.arange(height) + 0.5) / height) * camera.tan_half_height
-    d = (
-        np.asarray(camera.forward)[None, None]
-        + sx[None, :, None] * np.asarray(camera.right)[None, None]
-        + sy[:, None, None] * np.asarray(camera.up)[None, None]
-    )
-    return d / np.linalg.norm(d, axis=2, keepdims=True)
-
-
-def dome_radiance_towards(scene, directions) -> np.ndarray:
-    """(n, 3) radiance the stage's domes send along world ``directions`` (n, 3) (towards the viewer looking
-    that way): the uniform domes' sum plus each textured dome's texel in that direction, read as the sky
-    kernel reads the map (warprad.dome.pixel_towards: OpenEXR lat-long in the dome's frame, nearest texel)."""
-    out = np.zeros((len(directions), 3))
-    if scene.dome_radiance is not None:
-        out += np.asarray(scene.dome_radiance, dtype=np.float64).reshape(-1)[:3]
-    for dome in scene.textured_domes:
-        local = directions @ dome.to_world  # rows: to_world.T @ d
-        local /= np.linalg.norm(local, axis=1, keepdims=True)
-        latitude = np.arcsin(np.clip(local[:, 1], -1.0, 1.0))
-        longitude = np.arctan2(local[:, 0], local[:, 2])
-        height, width = dome.radiance.shape[:2]
-        column = np.clip(((np.pi - longitude) / (2.0 * np.pi) * width).astype(int), 0, width - 1)
-        row = np.clip(((0.5 * np.pi - latitude) / np.pi * height).astype(int), 0, height - 1)
-        out += dome.radiance[row, column]
-    return out
 
 
 def _member_corner_values(result):
