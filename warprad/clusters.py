@@ -47,7 +47,7 @@ import scipy.sparse
 import warp as wp
 from scipy.sparse.csgraph import connected_components
 
-from .patches import Patches, empty_patches, face_grid_sizes, patch_seed_keys
+from .patches import Patches, corner_cross, empty_patches, face_grid_sizes, patch_seed_keys
 from .raytrace import RAY_OFFSET_REL
 from .scene import Scene
 from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
@@ -246,7 +246,7 @@ def _face_geometry(scene: Scene, tri, face_count, bounds=True, pos=None) -> _Fac
     """``pos``: the (len(tri), 3, 3) corners of ``tri``, where the caller has them."""
     pos = scene.points[scene.triangles[tri]] if pos is None else pos
     face = scene.triangle_face[tri]
-    cross = 0.5 * _corner_cross(pos)  # (3, T)
+    cross = 0.5 * corner_cross(pos)  # (3, T)
     area = np.sqrt(cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2])  # np.linalg.norm's sum
     face_area = _bincount(face, weights=area, minlength=face_count)
     summed = np.stack([_bincount(face, weights=cross[c], minlength=face_count) for c in range(3)], axis=1)
@@ -518,7 +518,7 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     ray_triangles[:first_ray] = plain.ray_triangles
     pos = ray_triangles[first_ray:]
     np.take(scene.points, scene.triangles[tris], axis=0, out=pos)
-    cross = 0.5 * _corner_cross(pos)
+    cross = 0.5 * corner_cross(pos)
     area = np.sqrt(cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2])  # np.linalg.norm's sum
     cluster_area = _bincount(cluster, weights=area, minlength=n_clusters)
     normal = np.stack([_bincount(cluster, weights=cross[c], minlength=n_clusters) for c in range(3)], axis=1)
@@ -562,14 +562,6 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     )
     cluster_rho, cluster_emission = _cluster_materials(scene, tris, cluster, area, cluster_area, largest)
     return patches, np.concatenate([rho, cluster_rho]), np.concatenate([emission, cluster_emission])
-
-
-def _corner_cross(pos):
-    """(3, m) rows of _cross(b - a, c - a) for the (m, 3, 3) corners ``pos``, from coordinate columns
-    (the same arithmetic, without (m, 3) differences)."""
-    a = [pos[:, 1, c] - pos[:, 0, c] for c in range(3)]
-    b = [pos[:, 2, c] - pos[:, 0, c] for c in range(3)]
-    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _first_largest(area, group, starts):

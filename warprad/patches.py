@@ -184,6 +184,14 @@ def longest_edges(tri_pos) -> np.ndarray:
     return np.sqrt(np.maximum(np.maximum(squared(0, 2), squared(1, 0)), squared(2, 1)))
 
 
+def corner_cross(pos) -> np.ndarray:
+    """(3, m) x, y, z of (b - a) x (c - a) for the (m, 3, 3) triangle corners ``pos`` (a, b, c), from
+    coordinate columns: np.cross's arithmetic without (m, 3) difference temporaries."""
+    a = [pos[:, 1, c] - pos[:, 0, c] for c in range(3)]
+    b = [pos[:, 2, c] - pos[:, 0, c] for c in range(3)]
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def face_subdivisions(tri_pos, triangle_face, face_count, patch_size):
     """(T,) k of each triangle's k x k grid: its face's (face_grid_sizes)."""
     return face_grid_sizes(tri_pos, triangle_face, face_count, patch_size).astype(np.int64)[triangle_face]

@@ -12,7 +12,7 @@ the scene through ``PatchGeometry``.
 import numpy as np
 import warp as wp
 
-from .patches import Patches, ray_surface
+from .patches import Patches, corner_cross, ray_surface
 from .sampling import point_on_triangle
 from .warp_setup import FORWARD_ONLY, init_warp
 
@@ -195,11 +195,7 @@ def _triangle_areas(ray_triangles, rows):
         pos = ray_triangles[int(rows[0]) : int(rows[-1]) + 1]
     else:
         pos = ray_triangles[rows]
-    a = [pos[:, 1, c] - pos[:, 0, c] for c in range(3)]
-    b = [pos[:, 2, c] - pos[:, 0, c] for c in range(3)]
-    x = a[1] * b[2] - a[2] * b[1]
-    y = a[2] * b[0] - a[0] * b[2]
-    z = a[0] * b[1] - a[1] * b[0]
+    x, y, z = corner_cross(pos)
     return 0.5 * np.sqrt(x * x + y * y + z * z)
 
 
