@@ -171,7 +171,13 @@ def region_errors(result, regions, reference):
 
 
 if __name__ == "__main__":
-    size = float(sys.argv[1]) if len(sys.argv) > 1 else 3.0
-    out = Path(sys.argv[2]) if len(sys.argv) > 2 else Path(f"cornell_dense_{size:g}mm.usda")
-    faces = write(out, size, sys.argv[3] if len(sys.argv) > 3 else DATA)
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("size_mm", nargs="?", type=float, default=3.0, help="quad side, mm (default 3)")
+    parser.add_argument("out", nargs="?", help="stage to write (default cornell_dense_<SIZE>mm.usda)")
+    parser.add_argument("data", nargs="?", default=str(DATA), help="the measured box (default %(default)s)")
+    args = parser.parse_args()
+    out = Path(args.out or f"cornell_dense_{args.size_mm:g}mm.usda")
+    faces = write(out, args.size_mm, args.data)
     print(f"wrote {out}: {sum(len(r) for r in faces.values())} faces")
