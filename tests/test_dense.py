@@ -151,9 +151,12 @@ def test_a_crease_inside_the_cone_is_clustered_across(tmp_path):
 
 def test_the_triangle_to_patch_table(sheets):
     """Every source triangle lies in exactly one patch; a clustered face's triangles all in its cluster;
-    the patch areas sum to the meshes'; each cluster within the patch size; the members' CSR matches the table."""
+    the patch areas sum to the meshes'; each cluster within the patch size; the members' CSR matches the table.
+    Traced through the source triangles (``merge_coplanar_rays=False``), the ray surface is the source triangles
+    and each ray triangle's patch is its source triangle's; merged, each cluster's ray members are the rows
+    that point at it and cover its area."""
     scene = sheets
-    patches, rho, emission = _make_patches(scene, BakeSettings(), 0.3, None)
+    patches, rho, emission = _make_patches(scene, BakeSettings(merge_coplanar_rays=False), 0.3, None)
     c = patches.clusters
     assert c is not None and patches.count < 0.1 * len(scene.triangles)
     tri_pos = scene.points[scene.triangles]
@@ -161,10 +164,11 @@ def test_the_triangle_to_patch_table(sheets):
     assert patches.area.sum() == pytest.approx(area.sum(), rel=1e-12)
     # All faces have k = 1 here: the ray surface is the source triangles, each once, in some order.
     assert len(patches.ray_triangles) == len(scene.triangles) and np.all(patches.ray_subdivisions == 1)
+    np.testing.assert_array_equal(c.ray_member_start, c.member_start)
     source = patches.triangle[patches.ray_first_patch]  # a plain patch's own triangle
     member = np.zeros(len(patches.ray_triangles), dtype=bool)
-    member[c.member_triangle] = True
-    source[c.member_triangle] = c.member_source_triangle
+    member[c.ray_member_triangle] = True
+    source[c.ray_member_triangle] = c.member_source_triangle
     np.testing.assert_array_equal(np.sort(source), np.arange(len(scene.triangles)))
     np.testing.assert_allclose(patches.ray_triangles, tri_pos[source])
     table = np.empty(len(scene.triangles), dtype=np.int64)  # source triangle -> patch
@@ -175,14 +179,30 @@ def test_the_triangle_to_patch_table(sheets):
     assert len(np.unique(table[~clustered])) == (~clustered).sum() and np.all(table[~clustered] < c.first_cluster)
     np.testing.assert_allclose(np.bincount(table, weights=area, minlength=patches.count), patches.area, rtol=1e-9)
     owner = np.repeat(np.arange(patches.count), np.diff(c.member_start))
-    np.testing.assert_array_equal(patches.ray_first_patch[c.member_triangle], owner)
-    tri_pos_of_member = patches.ray_triangles[c.member_triangle]
+    np.testing.assert_array_equal(patches.ray_first_patch[c.ray_member_triangle], owner)
+    tri_pos_of_member = patches.ray_triangles[c.ray_member_triangle]
     for k in range(c.first_cluster, patches.count):
         corners = tri_pos_of_member[owner == k].reshape(-1, 3)
         assert np.linalg.norm(np.ptp(corners, axis=0)) <= 0.3 + 1e-9
     # One material per cluster: its rho and emission are its faces'.
     np.testing.assert_allclose(rho[table], scene.face_rho[scene.triangle_face], rtol=1e-12)
     np.testing.assert_allclose(emission[table], scene.face_emission[scene.triangle_face], rtol=1e-12)
+    # Merged (the default): the same patches and source members; fewer ray rows, each pointing at its cluster.
+    merged, merged_rho, _ = _make_patches(scene, BakeSettings(), 0.3, None)
+    m = merged.clusters
+    for name in ("face_patch", "member_start", "member_source_triangle", "face_pairs"):
+        np.testing.assert_array_equal(getattr(m, name), getattr(c, name))
+    np.testing.assert_array_equal(merged.area, patches.area)
+    np.testing.assert_array_equal(merged_rho, rho)
+    assert len(merged.ray_triangles) < len(patches.ray_triangles)
+    ray_owner = np.repeat(np.arange(merged.count), np.diff(m.ray_member_start))
+    np.testing.assert_array_equal(merged.ray_first_patch[m.ray_member_triangle], ray_owner)
+    rows = np.zeros(len(merged.ray_triangles), dtype=bool)
+    rows[m.ray_member_triangle] = True
+    assert rows.sum() == len(m.ray_member_triangle) and np.all(merged.ray_first_patch[~rows] < m.first_cluster)
+    ray_pos = merged.ray_triangles
+    ray_area = 0.5 * np.linalg.norm(np.cross(ray_pos[:, 1] - ray_pos[:, 0], ray_pos[:, 2] - ray_pos[:, 0]), axis=1)
+    np.testing.assert_allclose(np.bincount(merged.ray_first_patch, weights=ray_area), patches.area, rtol=1e-9)
 
 
 def test_faces_larger_than_the_patch_size_keep_todays_patches():

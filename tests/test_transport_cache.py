@@ -471,7 +471,14 @@ def test_a_clustered_bake_relights_as_a_full_bake(change, dense_dir, tmp_path):
     assert status["solve"] == ("full" if change == "floor albedo" else "from stored iterates")
     fc, stored = relit.patches.clusters, made.patches.clusters
     assert fc is not None and fc.first_cluster == stored.first_cluster
-    for name in ("face_patch", "member_start", "member_triangle", "member_source_triangle", "face_pairs"):
+    for name in (
+        "face_patch",
+        "member_start",
+        "member_source_triangle",
+        "ray_member_start",
+        "ray_member_triangle",
+        "face_pairs",
+    ):
         np.testing.assert_array_equal(getattr(fc, name), getattr(stored, name))
     full = bake(stage, **DENSE)
     np.testing.assert_array_equal(relit.patch_rho, full.patch_rho)

@@ -141,6 +141,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="degrees; neighbouring faces smaller than the patch size, normals within this cone, share a patch",
     )
     q.add_argument("--no-clusters", action="store_true", help="one patch per source triangle where faces are small")
+    q.add_argument(
+        "--no-ray-merge",
+        action="store_true",
+        help="trace clusters through their source triangles, not a triangulation of a coplanar cluster's union",
+    )
     p.add_argument(
         "--max-texture-megapixels",
         type=float,
@@ -225,6 +230,7 @@ def _settings(args) -> BakeSettings:
         time=args.time,
         crease_angle_deg=args.crease_angle,
         cluster_cone_deg=None if args.no_clusters else args.cluster_cone,
+        merge_coplanar_rays=not args.no_ray_merge,
         device=args.device,
         solver=args.solver,
         sor_omega=args.sor_omega,

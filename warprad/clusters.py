@@ -102,13 +102,21 @@ def buried_faces(
 
 @dataclass
 class FaceClusters:
-    """The clusters of a Patches (``Patches.clusters``); patch indices are the Patches' own."""
+    """The clusters of a Patches (``Patches.clusters``); patch indices are the Patches' own.
+
+    Two CSRs per patch (empty rows for the plain patches): the **source** members, the scene
+    triangles a cluster is made of (what the reconstruction, the refinement, the materials and
+    ``--refined-mesh`` read), and the **ray** members, the rows of ``Patches.ray_triangles``
+    that trace the cluster and that its ray origins are drawn over: its source triangles, or
+    where they are coplanar a triangulation of their union with fewer triangles
+    (warprad.ray_merge), the same surface.
+    """
 
     face_patch: np.ndarray  # (F,) int64 cluster patch of each clustered source face, -1 elsewhere
-    # CSR patch -> member ray triangles (rows of patches.ray_triangles); empty rows for other patches.
-    member_start: np.ndarray  # (n + 1,) int64
-    member_triangle: np.ndarray  # (M,) int64 ray triangle of each member
-    member_source_triangle: np.ndarray  # (M,) int64 scene triangle of each member (the same triangle)
+    member_start: np.ndarray  # (n + 1,) int64 CSR patch -> source members
+    member_source_triangle: np.ndarray  # (M,) int64 scene triangle of each source member
+    ray_member_start: np.ndarray  # (n + 1,) int64 CSR patch -> ray members
+    ray_member_triangle: np.ndarray  # (R,) int64 ray triangle (row of Patches.ray_triangles) of each ray member
     face_pairs: np.ndarray  # (E, 2) int64 clustered faces sharing an edge, in different clusters
     first_cluster: int  # patches from this index on are clusters
 
@@ -433,14 +441,21 @@ def _label_extremes(lab, values, ufunc, n_labels):
 
 
 def make_clustered_patches(
-    scene: Scene, patch_size: float, cone_deg: float, crease_angle_deg: float, face_refinement=None, device="cpu"
+    scene: Scene,
+    patch_size: float,
+    cone_deg: float,
+    crease_angle_deg: float,
+    face_refinement=None,
+    device="cpu",
+    merge_coplanar_rays=True,
 ):
     """(Patches, rho (n, 3), emission (n, 3)): neighbouring small faces clustered, the other faces patched by
-    warprad.patches as before (in the same order); None where no cluster forms, for the caller to patch as before."""
+    warprad.patches as before (in the same order); None where no cluster forms, for the caller to patch as before.
+    ``merge_coplanar_rays``: trace coplanar clusters through a triangulation of their union (warprad.ray_merge)."""
     face_cluster, pairs, face_refinement = final_face_clusters(scene, patch_size, cone_deg, face_refinement, device)
     if not (face_cluster >= 0).any():
         return None
-    return build_patches(scene, patch_size, crease_angle_deg, face_refinement, face_cluster, pairs)
+    return build_patches(scene, patch_size, crease_angle_deg, face_refinement, face_cluster, pairs, merge_coplanar_rays)
 
 
 def final_face_clusters(scene: Scene, patch_size: float, cone_deg: float, face_refinement=None, device="cpu"):
@@ -483,10 +498,14 @@ def _forget(scene_ref):
             del cache[key]
 
 
-def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, face_cluster, face_pairs):
+def build_patches(
+    scene: Scene, patch_size, crease_angle_deg, face_refinement, face_cluster, face_pairs, merge_coplanar_rays=True
+):
     """(Patches, rho, emission): the faces outside clusters patched by warprad.patches, then one patch per cluster.
 
-    A cluster patch's ray triangles are its member source triangles, appended to the ray surface;
+    A cluster patch's ray triangles, appended to the ray surface, are its member source triangles, or with
+    ``merge_coplanar_rays`` where the members are coplanar (within ray_merge.MERGE_TOLERANCE_REL x the scene
+    diagonal) a triangulation of their union (warprad.ray_merge.merge_coplanar);
     its rho and emission are its faces' (one material), or its texture's area mean over the members.
     """
     from .materials import patch_materials
@@ -542,26 +561,76 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
         triangle=np.concatenate([plain.triangle, largest]),
         bary=np.concatenate([plain.bary, np.tile(np.eye(3), (n_clusters, 1, 1))]),
     )
-    patches.ray_triangles = ray_triangles
-    patches.ray_first_patch = np.concatenate([plain.ray_first_patch, n_plain + cluster]).astype(np.int64)
-    patches.ray_subdivisions = np.concatenate([plain.ray_subdivisions, np.ones(len(tris), dtype=np.int64)]).astype(
-        np.int64
-    )
     member_start = np.concatenate(
         [np.zeros(n_plain + 1, dtype=np.int64), np.cumsum(np.bincount(cluster, minlength=n_clusters))]
+    )
+    ray_cluster = cluster
+    if merge_coplanar_rays:
+        ray_triangles, ray_cluster = _merged_ray_surface(scene, ray_triangles, first_ray, tris, cluster, n_clusters)
+    patches.ray_triangles = ray_triangles
+    patches.ray_first_patch = np.concatenate([plain.ray_first_patch, n_plain + ray_cluster]).astype(np.int64)
+    patches.ray_subdivisions = np.concatenate(
+        [plain.ray_subdivisions, np.ones(len(ray_cluster), dtype=np.int64)]
+    ).astype(np.int64)
+    ray_member_start = np.concatenate(
+        [np.zeros(n_plain + 1, dtype=np.int64), np.cumsum(np.bincount(ray_cluster, minlength=n_clusters))]
     )
     pairs = face_pairs[(face_cluster[face_pairs[:, 0]] >= 0) & (face_cluster[face_pairs[:, 1]] >= 0)]
     pairs = pairs[face_cluster[pairs[:, 0]] != face_cluster[pairs[:, 1]]]
     patches.clusters = FaceClusters(
         np.where(face_cluster >= 0, n_plain + face_cluster, -1),
         member_start,
-        first_ray + np.arange(len(tris)),
         tris,
+        ray_member_start,
+        first_ray + np.arange(len(ray_cluster)),
         pairs,
         n_plain,
     )
     cluster_rho, cluster_emission = _cluster_materials(scene, tris, cluster, area, cluster_area, largest)
     return patches, np.concatenate([rho, cluster_rho]), np.concatenate([emission, cluster_emission])
+
+
+def _merged_ray_surface(scene: Scene, ray_triangles, first_ray, tris, cluster, n_clusters):
+    """(ray triangles, (R,) cluster of each row from ``first_ray`` on): the members' rows ``ray_triangles[first_ray:]``
+    (scene triangles ``tris`` of clusters ``cluster``, sorted) with each coplanar cluster's members replaced by
+    the triangulation of their union (warprad.ray_merge); the rows stay grouped by cluster, in cluster order."""
+    from .ray_merge import MERGE_TOLERANCE_REL, merge_coplanar
+
+    corners = scene.triangles[tris]
+    welded = _welded_points(scene, _unique(corners))[corners]
+    tolerance = MERGE_TOLERANCE_REL * scene.diagonal()
+    merged, triangles, owner = merge_coplanar(ray_triangles[first_ray:], welded, cluster, n_clusters, tolerance)
+    if not merged.any():
+        return ray_triangles, cluster
+    kept = np.flatnonzero(~merged[cluster])
+    row_cluster = np.concatenate([cluster[kept], owner])
+    order = np.argsort(row_cluster, kind="stable")
+    out = np.empty((first_ray + len(order), 3, 3))
+    out[:first_ray] = ray_triangles[:first_ray]
+    out[first_ray:] = np.concatenate([ray_triangles[first_ray + kept], triangles])[order]
+    return out, row_cluster[order]
+
+
+def source_ray_surface(scene: Scene, patches: Patches) -> Patches:
+    """``patches`` with each cluster traced through its member source triangles again (the ray members
+    the source members, in their order): the surface ``build_patches(..., merge_coplanar_rays=False)`` gives,
+    for what needs the source triangle a ray meets (the preview's per-point shading). ``patches`` itself
+    where no cluster was merged."""
+    c = patches.clusters
+    if c is None or len(c.ray_member_triangle) == len(c.member_source_triangle):
+        return patches
+    plain_rows = len(patches.ray_triangles) - len(c.ray_member_triangle)
+    members = len(c.member_source_triangle)
+    owner = np.repeat(np.arange(patches.count), np.diff(c.member_start))
+    return replace(
+        patches,
+        ray_triangles=np.concatenate(
+            [patches.ray_triangles[:plain_rows], scene.points[scene.triangles[c.member_source_triangle]]]
+        ),
+        ray_first_patch=np.concatenate([patches.ray_first_patch[:plain_rows], owner]),
+        ray_subdivisions=np.concatenate([patches.ray_subdivisions[:plain_rows], np.ones(members, dtype=np.int64)]),
+        clusters=replace(c, ray_member_start=c.member_start, ray_member_triangle=plain_rows + np.arange(members)),
+    )
 
 
 def _first_largest(area, group, starts):

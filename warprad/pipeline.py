@@ -467,7 +467,13 @@ def _make_patches(scene, settings, patch_size, refinement):
     """(Patches, rho, emission): neighbouring small faces clustered (warprad.clusters), the rest by warprad.patches."""
     if settings.cluster_cone_deg is not None and settings.form_factors != "analytic":
         made = clusters.make_clustered_patches(
-            scene, patch_size, settings.cluster_cone_deg, settings.crease_angle_deg, refinement, settings.device
+            scene,
+            patch_size,
+            settings.cluster_cone_deg,
+            settings.crease_angle_deg,
+            refinement,
+            settings.device,
+            settings.merge_coplanar_rays,
         )
         if made is not None:
             return made

@@ -16,8 +16,9 @@ import math
 import numpy as np
 import warp as wp
 
+from .clusters import source_ray_surface
 from .dome import radiance_towards
-from .raytrace import PatchGeometry, is_cluster, patch_at
+from .raytrace import PatchGeometry, RayScene, is_cluster, patch_at
 from .scene import Camera
 from .warp_setup import FORWARD_ONLY
 
@@ -128,8 +129,15 @@ def render_preview(result, resolution=512) -> np.ndarray:
         return tone_map(np.zeros((height, width, 3)), result.display_scale)
     corner_values = result.vertex_radiosity[result.patches.corners].astype(np.float32)
     dev = rs.device
+    # A cluster is painted from its source points on the source triangle a pixel's ray meets: where coplanar
+    # members were merged for the bake's rays, the preview traces a BVH of the source triangles of its own.
+    patches = source_ray_surface(scene, result.patches) if result.patches.clusters is not None else result.patches
+    if patches is not result.patches:
+        rs = RayScene(patches, dev)
     values = [wp.array(np.ascontiguousarray(corner_values[:, c]), dtype=wp.vec3, device=dev) for c in range(3)]
-    values += [wp.array(np.ascontiguousarray(v), dtype=wp.vec3, device=dev) for v in _member_corner_values(result)]
+    values += [
+        wp.array(np.ascontiguousarray(v), dtype=wp.vec3, device=dev) for v in _member_corner_values(result, patches)
+    ]
     image = wp.zeros((height, width), dtype=wp.vec3, device=dev)
     sky_direction = wp.zeros((height, width), dtype=wp.vec3, device=dev)  # zero where a surface is seen
     distance_to_scene = float(np.linalg.norm(camera.position - rs.centre))
@@ -159,16 +167,16 @@ def render_preview(result, resolution=512) -> np.ndarray:
     return tone_map(linear, result.display_scale)
 
 
-def _member_corner_values(result):
-    """Per ray triangle of a cluster: the point values at its corners, (3, m, 3) float32 (one dummy without
-    clusters)."""
-    c = result.patches.clusters
+def _member_corner_values(result, patches):
+    """Per ray triangle of a cluster of ``patches`` (whose ray members are its source members,
+    clusters.source_ray_surface): the point values at its corners, (3, m, 3) float32 (one dummy without clusters)."""
+    c = patches.clusters
     if c is None:
         return np.zeros((3, 1, 3), np.float32)
-    out = np.zeros((3, len(result.patches.ray_triangles), 3), np.float32)
+    out = np.zeros((3, len(patches.ray_triangles), 3), np.float32)
     corners = result.scene.triangles[c.member_source_triangle]  # the member's corners, in its ray triangle's order
     for k in range(3):
-        out[k, c.member_triangle] = result.point_radiosity[corners[:, k]]
+        out[k, c.ray_member_triangle] = result.point_radiosity[corners[:, k]]
     return out
 
 

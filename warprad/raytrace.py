@@ -42,8 +42,8 @@ class PatchGeometry:
     normals: wp.array(dtype=wp.vec3)
     seed_keys: wp.array(dtype=wp.int32)
     twins: wp.array(dtype=wp.int32)
-    # Cluster patches (warprad.clusters): CSR patch -> member ray triangles (empty rows for
-    # the other patches), the members' area CDF within each cluster, and the ray surface's
+    # Cluster patches (warprad.clusters): CSR patch -> ray members (FaceClusters.ray_member_*; empty rows
+    # for the other patches), the ray members' area CDF within each cluster, and the ray surface's
     # corners (ray triangle t: ray_points[3t .. 3t + 2]).
     member_start: wp.array(dtype=wp.int32)
     member_triangle: wp.array(dtype=wp.int32)
@@ -200,16 +200,18 @@ def _triangle_areas(ray_triangles, rows):
 
 
 def _members(patches: Patches, ray_triangles):
-    """(member_start (n + 1,), member ray triangle (M,), area CDF within each patch (M,)) for the kernels;
+    """(ray member start (n + 1,), ray member triangle (R,), area CDF within each patch (R,)) for the kernels:
+    a cluster's ray members (clusters.FaceClusters: its source triangles, or their coplanar union re-triangulated);
     one dummy member where no patch is a cluster (Warp arrays cannot be empty here)."""
     c = patches.clusters
     if c is None:
         return np.zeros(patches.count + 1, np.int32), np.zeros(1, np.int32), np.ones(1, np.float32)
-    area = _triangle_areas(ray_triangles, c.member_triangle)
-    owner = np.repeat(np.arange(patches.count), np.diff(c.member_start))
+    start = c.ray_member_start
+    area = _triangle_areas(ray_triangles, c.ray_member_triangle)
+    owner = np.repeat(np.arange(patches.count), np.diff(start))
     running = np.cumsum(area)
-    before = np.concatenate([[0.0], running])[c.member_start[:-1]][owner]  # running total before each patch's first
+    before = np.concatenate([[0.0], running])[start[:-1]][owner]  # running total before each patch's first
     total = np.bincount(owner, weights=area, minlength=patches.count)[owner]
     cdf = np.divide(running - before, total, out=np.ones_like(area), where=total > 0)
-    cdf[c.member_start[1:][np.diff(c.member_start) > 0] - 1] = 1.0  # the last member closes each CDF exactly
-    return c.member_start.astype(np.int32), c.member_triangle.astype(np.int32), cdf.astype(np.float32)
+    cdf[start[1:][np.diff(start) > 0] - 1] = 1.0  # the last member closes each CDF exactly
+    return start.astype(np.int32), c.ray_member_triangle.astype(np.int32), cdf.astype(np.float32)

@@ -80,6 +80,10 @@ class BakeSettings:
     # when their normals lie within a cone of this full angle (warprad.clusters,
     # docs/dense-meshes.md). None: one patch per source triangle, as before clustering.
     cluster_cone_deg: float | None = 12.0
+    # A cluster whose member triangles are coplanar is traced through a triangulation of their union,
+    # fewer triangles covering the same region (warprad.ray_merge, docs/dense-meshes.md). False: through
+    # its member source triangles.
+    merge_coplanar_rays: bool = True
     # Texture images (warprad.images) larger than this many megapixels (10^6 pixels) are
     # refused from their header (or read at their largest MIP level within it): a
     # 64-Mpx RGBA image is 1 GB as float32, and a PNG of a few hundred KB can claim gigapixels.
@@ -135,6 +139,8 @@ class BakeSettings:
                 "must be in (0, 180) degrees, or None for one patch per source triangle",
                 self.cluster_cone_deg,
             )
+        if not isinstance(self.merge_coplanar_rays, bool):
+            _refuse("merge_coplanar_rays", "must be True or False", self.merge_coplanar_rays)
         if not isinstance(self.device, str) or not self.device:
             _refuse("device", "must name a Warp device, e.g. cpu or cuda:0", self.device)
         _positive(self, "max_memory_gb", optional=True)
@@ -157,6 +163,7 @@ CLI_FLAGS = {
     "coarse_correction": "--no-coarse-correction",
     "max_memory_gb": "--max-memory",
     "cluster_cone_deg": "--cluster-cone",
+    "merge_coplanar_rays": "--no-ray-merge",
 }
 
 

@@ -48,7 +48,7 @@ import numpy as np
 from . import __version__
 from .errors import WarpradError
 
-FORMAT_VERSION = 3  # 3: clustered patches (Patches.clusters) kept in the entry
+FORMAT_VERSION = 4  # 3: clustered patches (Patches.clusters) kept in the entry; 4: their ray members apart
 MAGIC = b"WARPRAD-TRANSPORT\n"
 SUFFIX = ".wrtc"
 ALIGN = 64
@@ -93,6 +93,7 @@ RAY_SETTINGS = (
     "refine_factor",
     "refine_depth",
     "cluster_cone_deg",  # None: clustering off (one patch per triangle); else the clusters' normal cone
+    "merge_coplanar_rays",  # the ray surface of coplanar clusters: their members or their union re-triangulated
     "device",
 )
 
