@@ -1,11 +1,14 @@
 """Dense meshes (docs/dense-meshes.md): the cost follows the patch size, not the triangle count.
 
-Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip-scaling] [--out docs/bench]
+Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip-scaling] [--repeat N]
+       [--out docs/bench]
 
 1. The measured Cornell box as the 8 x 8-grid box (tools/make_cornell_dense.py, walls split 2 x 2
    per reference face, blocks whole) and with every face but the light cut into ~3 mm quads
-   (``--big`` adds 1 mm; the 3 mm box also at ``refine_depth=0``, one refinement pass): bake time
-   (all stages but kernel loading), peak memory (VmHWM of a process of its own), patches, and RMS / max
+   (``--big`` adds 1 mm; the 3 mm box also at ``refine_depth=0``, one refinement pass, and both traced
+   through their source triangles, ``merge_coplanar_rays=False``): bake time (all stages but kernel
+   loading; ``--repeat N``: the median of N runs), peak memory (VmHWM of a process of its own), patches,
+   ray triangles, and RMS / max
    of the region means against Mitsuba (benchmarks/data/cornell_grid_mitsuba.json, benchmarks.validation's
    error). Target: the dense
    boxes within 2x of the 8 x 8 box's time and within the targets (RMS <= 1 %, max <= 3 %).
@@ -49,6 +52,7 @@ r = warprad.bake(sys.argv[1], **settings)
 wall, cpu = time.perf_counter() - start, time.process_time() - cpu
 np.save(sys.argv[3], r.face_radiosity)
 print(json.dumps({"faces": r.scene.face_count, "triangles": len(r.scene.triangles), "patches": r.patches.count,
+                  "ray_triangles": len(r.patches.ray_triangles),
                   "rays": r.summary["rays_cast"], "refined_faces": r.summary["refined_faces"],
                   "bake_s": sum(v for k, v in r.timings_s.items() if k != "kernel_load"), "wall_s": wall, "cpu_s": cpu,
                   "peak_mb": peak_rss_mb(), "timings_s": r.timings_s}))
@@ -67,7 +71,9 @@ def bake_in_process(path, settings, faces_out):
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def cornell_rows(folder: Path, big: bool):
+def cornell_rows(folder: Path, big: bool, repeat: int = 1):
+    """The Cornell rows; with ``repeat`` > 1 each case is baked that many times (cases interleaved, so the load
+    falls on all alike) and the row is the run of median bake time, with every run's bake time in ``bake_s_runs``."""
     sys.path.insert(0, str(ROOT / "tools"))
     from make_cornell_dense import write
 
@@ -76,25 +82,41 @@ def cornell_rows(folder: Path, big: bool):
 
     reference = json.loads(MITSUBA_REFERENCE.read_text())
     # (case, the stage's make_cornell_dense arguments, bake settings): the 3 mm box also with one refinement
-    # pass (refine_depth 0), the speed the further pilots cost against what they sharpen.
+    # pass (refine_depth 0), the speed the further pilots cost against what they sharpen, and each also traced
+    # through its source triangles (merge_coplanar_rays False), what the merged ray surface saves.
     cases = [
         ("8x8 grid", {"walls_split": 2}, {}),
         ("3 mm quads", {"size_mm": 3.0}, {}),
+        ("3 mm quads, --no-ray-merge", {"size_mm": 3.0}, {"merge_coplanar_rays": False}),
         ("3 mm quads, --refine-depth 0", {"size_mm": 3.0}, {"refine_depth": 0}),
+        (
+            "3 mm quads, --refine-depth 0 --no-ray-merge",
+            {"size_mm": 3.0},
+            {"refine_depth": 0, "merge_coplanar_rays": False},
+        ),
     ] + ([("1 mm quads", {"size_mm": 1.0}, {})] if big else [])
-    rows, written = [], {}
-    for name, kw, settings in cases:
-        key = json.dumps(kw, sort_keys=True)
-        if key not in written:
-            path = folder / f"cornell_{len(written)}.usda"
-            written[key] = (path, write(path, data_path=CORNELL_DATA, **kw))
-        path, regions = written[key]
-        row = bake_in_process(path, settings, folder / "faces.npy")
-        faces = np.load(folder / "faces.npy")
-        rel = _region_errors(read_scene(path), faces, regions, reference, FLOOR)
-        row["rms"], row["max"] = rms_and_max(rel)
-        rows.append({"case": name, **row})
-        _print_row(rows[-1], f"RMS {100 * row['rms']:.2f} %  max {100 * row['max']:.2f} %")
+    runs, written = {name: [] for name, _, _ in cases}, {}
+    for _ in range(repeat):
+        for name, kw, settings in cases:
+            key = json.dumps(kw, sort_keys=True)
+            if key not in written:
+                path = folder / f"cornell_{len(written)}.usda"
+                written[key] = (path, write(path, data_path=CORNELL_DATA, **kw))
+            path, regions = written[key]
+            row = bake_in_process(path, settings, folder / "faces.npy")
+            faces = np.load(folder / "faces.npy")
+            row["rms"], row["max"] = rms_and_max(_region_errors(read_scene(path), faces, regions, reference, FLOOR))
+            runs[name].append(row)
+    rows = []
+    for name, _, _ in cases:
+        ordered = sorted(runs[name], key=lambda r: r["bake_s"])
+        row = {"case": name, **ordered[(len(ordered) - 1) // 2]}
+        if repeat > 1:
+            row["bake_s_runs"] = [r["bake_s"] for r in runs[name]]
+        rows.append(row)
+        _print_row(
+            row, f"{row['ray_triangles']:8d} ray triangles  RMS {100 * row['rms']:.2f} %  max {100 * row['max']:.2f} %"
+        )
     return rows
 
 
@@ -410,6 +432,9 @@ def main(argv=None):
     parser.add_argument("--skip-cornell", action="store_true")
     parser.add_argument("--skip-tori", action="store_true")
     parser.add_argument("--skip-scaling", action="store_true")
+    parser.add_argument(
+        "--repeat", type=int, default=1, help="bake each Cornell case this many times and keep the median's run"
+    )
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -420,7 +445,7 @@ def main(argv=None):
                 print(f"  {CORNELL_DATA} missing: no Cornell rows")
             else:
                 print("Cornell box (region means of the 4 x 4-grid reference faces):")
-                rows += cornell_rows(Path(tmp), args.big)
+                rows += cornell_rows(Path(tmp), args.big, args.repeat)
                 sections_run.append("cornell")
                 base = rows[0]
                 for r in rows[1:]:

@@ -188,3 +188,56 @@ def test_a_closed_dense_box_leaks_no_more_merged_than_unmerged(tmp_path):
     assert rows[True] < 0.2 * rows[False]
     assert escaped[True] <= escaped[False] + 1e-5, escaped
     assert imbalance[True] <= max(2 * imbalance[False], 1e-3), imbalance
+
+
+def test_the_preview_paints_a_merged_cluster_from_its_source_points(tmp_path):
+    """A lit 30 x 30-quad floor whose clusters merged: each pixel that sees the floor shows the point values
+    interpolated on the source triangle its primary ray meets (found here by brute force in NumPy), not on the
+    merged triangle (whose corners are not source points of that triangle)."""
+    from warprad.preview import auto_camera, render_preview, tone_map
+
+    floor = grid_quads((0, 0, 0), (1, 0, 0), (0, 0, -1), 30, 30)  # y = 0, facing +y
+    lamp = [[(0.4, 0.8, -0.6), (0.6, 0.8, -0.6), (0.6, 0.8, -0.4), (0.4, 0.8, -0.4)]]
+    path = author_stage(
+        tmp_path / "lit.usda",
+        [
+            {"name": "Floor", "faces": floor, "diffuse": (0.5,) * 3},
+            {"name": "Lamp", "faces": lamp, "emissive": (5,) * 3},
+        ],
+    )
+    result = warprad.bake(path, patch_size=0.3, rays_per_patch=64)
+    c = result.patches.clusters
+    assert c is not None and len(c.ray_member_triangle) < len(c.member_source_triangle)  # merged
+    size = 24
+    image = render_preview(result, resolution=size)
+    scene = result.scene
+    camera = scene.camera or auto_camera(*scene.bounds(), scene.up_axis)
+    floor_tris = np.flatnonzero(scene.triangle_face < 900)
+    pos = scene.points[scene.triangles[floor_tris]]
+    checked = 0
+    for y in range(size):
+        for x in range(size):
+            sx = (2 * (x + 0.5) / size - 1) * camera.tan_half_width
+            sy = (1 - 2 * (y + 0.5) / size) * camera.tan_half_height
+            d = np.asarray(camera.forward) + sx * np.asarray(camera.right) + sy * np.asarray(camera.up)
+            d /= np.linalg.norm(d)
+            if d[1] >= 0:
+                continue
+            hit = np.asarray(camera.position) + d * (-camera.position[1] / d[1])  # on the floor's plane
+            if not (0 < hit[0] < 1 and -1 < hit[2] < 0) or abs(hit[0] - 0.5) < 0.15 and abs(hit[2] + 0.5) < 0.15:
+                continue  # off the floor, or where the lamp may stand in front of it
+            a, b, cc = pos[:, 0], pos[:, 1], pos[:, 2]
+            n = np.cross(b - a, cc - a)[:, 1]
+            wa = np.cross(b - hit, cc - hit)[:, 1] / n
+            wb = np.cross(cc - hit, a - hit)[:, 1] / n
+            wc = 1 - wa - wb
+            inside = np.flatnonzero((wa > 1e-3) & (wb > 1e-3) & (wc > 1e-3))  # away from edges: one triangle
+            if len(inside) != 1:
+                continue
+            t = inside[0]
+            values = result.point_radiosity[scene.triangles[floor_tris[t]]]
+            expected = wa[t] * values[0] + wb[t] * values[1] + wc[t] * values[2]
+            got = tone_map(expected[None], result.display_scale)[0]
+            assert np.all(np.abs(image[y, x].astype(int) - got.astype(int)) <= 1), (y, x)
+            checked += 1
+    assert checked > 50

@@ -514,7 +514,9 @@ def test_a_clustered_hit_judges_refinement_with_the_clusters_rule(dense_dir, tmp
     from warprad import clusters
     from warprad.refine import faces_to_refine
 
-    settings = dict(DENSE, refine_threshold=0.2)
+    # A threshold where the two rules flag different faces on this 64-ray bake (at 0.2 the merged ray surface's
+    # samples happen to give equal flags; 0.25 differs merged or not).
+    settings = dict(DENSE, refine_threshold=0.25)
     folder = tmp_path / "cache"
     made = bake(dense_dir / "base.usda", cache=folder, **settings)
     assert made.patches.clusters is not None and made.summary["refined_faces"] > 0
@@ -522,9 +524,9 @@ def test_a_clustered_hit_judges_refinement_with_the_clusters_rule(dense_dir, tmp
     header, start = tc.read_header(entry)
     stored = tc.read_arrays(entry, header, start)["refine_flags"]
     level = 1.0 / made.display_scale
-    rule = clusters.faces_to_refine(made.scene, made.patches, made.patch_radiosity, made.patch_emission, level, 0.2)
+    rule = clusters.faces_to_refine(made.scene, made.patches, made.patch_radiosity, made.patch_emission, level, 0.25)
     np.testing.assert_array_equal(stored, rule)
-    plain = faces_to_refine(made.patches, made.patch_radiosity, made.patch_emission, level, 0.2, made.scene.face_count)
+    plain = faces_to_refine(made.patches, made.patch_radiosity, made.patch_emission, level, 0.25, made.scene.face_count)
     assert (plain != rule).any()  # the two rules differ here, so the check above can tell which one ran
     stage = _dense_variant(dense_dir, "everything twice as bright", DENSE_CHANGES["everything twice as bright"])
     relit = bake(stage, cache=folder, **settings)
