@@ -338,18 +338,22 @@ def scaling_stage(path, n):
 
 
 def scaling_rows(folder: Path, big: bool):
+    """Each size at the defaults, then traced through its source triangles (``merge_coplanar_rays=False``,
+    the case named ``... --no-ray-merge``; the plot shows the default rows)."""
     rows = []
     for n in SCALING_SIDES + (SCALING_SIDES_BIG if big else ()):
         path = folder / f"scaling_{n}.usdc"
         triangles = scaling_stage(path, n)
-        row = bake_in_process(path, {}, folder / "faces.npy")
-        assert row["triangles"] == triangles, (row["triangles"], triangles)
-        row["stages_s"] = {
-            column: sum(row["timings_s"].get(k, 0.0) for k in keys) for column, keys in SCALING_STAGES.items()
-        }
-        rows.append({"case": f"scaling: {triangles / 1e6:.2f} M triangles", **row})
-        stages = "  ".join(f"{k} {v:5.1f}" for k, v in row["stages_s"].items())
-        _print_row(rows[-1], stages)
+        for merge in (True, False):
+            row = bake_in_process(path, {} if merge else {"merge_coplanar_rays": False}, folder / "faces.npy")
+            assert row["triangles"] == triangles, (row["triangles"], triangles)
+            row["stages_s"] = {
+                column: sum(row["timings_s"].get(k, 0.0) for k in keys) for column, keys in SCALING_STAGES.items()
+            }
+            case = f"scaling: {triangles / 1e6:.2f} M triangles" + ("" if merge else ", --no-ray-merge")
+            rows.append({"case": case, "merge_coplanar_rays": merge, **row})
+            stages = "  ".join(f"{k} {v:5.1f}" for k, v in row["stages_s"].items())
+            _print_row(rows[-1], f"{row['ray_triangles']:8d} ray triangles  {stages}")
     return rows
 
 
@@ -387,7 +391,10 @@ def plot(rows, out: Path):
     middle.set_ylabel("bake time (s)")
     middle.set_yscale("log")
     middle.set_title(tori[0]["case"].split(": ")[0] if tori else "tori")
-    scaling = sorted((r for r in rows if r.get("section") == "scaling"), key=lambda r: r["triangles"])
+    scaling = sorted(
+        (r for r in rows if r.get("section") == "scaling" and r.get("merge_coplanar_rays", True)),
+        key=lambda r: r["triangles"],
+    )
     if scaling:
         triangles = np.array([r["triangles"] for r in scaling], dtype=float)
         bottom = np.zeros(len(scaling))
@@ -463,7 +470,7 @@ def main(argv=None):
             sections_run.append("scaling")
             base = next(r for r in rows if r["case"].startswith("scaling"))
             for r in rows:
-                if r["case"].startswith("scaling") and r is not base:
+                if r["case"].startswith("scaling") and r is not base and r["merge_coplanar_rays"]:
                     print(
                         f"  {r['case']}: {r['triangles'] / base['triangles']:.1f}x the triangles, "
                         f"{r['bake_s'] / base['bake_s']:.2f}x the time, {r['peak_mb'] / base['peak_mb']:.2f}x the "

@@ -241,3 +241,35 @@ def test_the_preview_paints_a_merged_cluster_from_its_source_points(tmp_path):
             assert np.all(np.abs(image[y, x].astype(int) - got.astype(int)) <= 1), (y, x)
             checked += 1
     assert checked > 50
+
+
+def test_a_later_merge_reuses_the_unchanged_clusters_bit_for_bit(tmp_path, monkeypatch):
+    """The pilots and the bake share most clusters: a merge after another on the same scene takes the unchanged
+    clusters' triangles from the last one (clusters._last_merge); the ray surface is the one a fresh merge gives."""
+    from warprad import clusters, ray_merge
+
+    merged_counts = []
+    original = ray_merge.merge_coplanar
+
+    def counting(pos, welded, cluster, cluster_count, tolerance):
+        merged_counts.append(cluster_count)
+        return original(pos, welded, cluster, cluster_count, tolerance)
+
+    monkeypatch.setattr(ray_merge, "merge_coplanar", counting)
+
+    quads = grid_quads((0.1, 0.2, 0.3), TILT_U, TILT_V, 40, 40)
+    scene = read_scene(author_stage(tmp_path / "floor.usda", [{"name": "Floor", "faces": quads}]))
+    refinement = np.ones(scene.face_count, dtype=np.int64)
+    refinement[: scene.face_count // 3] = 2  # a third of the faces in smaller clusters
+    clusters._last_merge.clear()
+    _make_patches(scene, BakeSettings(), 0.3, None)
+    assert "value" in clusters._last_merge
+    reused, _, _ = _make_patches(scene, BakeSettings(), 0.3, refinement)
+    clusters._last_merge.clear()
+    fresh, _, _ = _make_patches(scene, BakeSettings(), 0.3, refinement)
+    assert len(fresh.ray_triangles) < len(scene.triangles)
+    np.testing.assert_array_equal(reused.ray_triangles, fresh.ray_triangles)
+    np.testing.assert_array_equal(reused.ray_first_patch, fresh.ray_first_patch)
+    np.testing.assert_array_equal(reused.clusters.ray_member_start, fresh.clusters.ray_member_start)
+    _, second, third = merged_counts  # the reusing merge traced only the changed clusters; the fresh one all
+    assert 0 < second < third == fresh.count - fresh.clusters.first_cluster

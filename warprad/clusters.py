@@ -493,7 +493,7 @@ def _cached_clusters(scene, patch_size, cone_deg, face_refinement, device):
 
 def _forget(scene_ref):
     """Drop the caches' entries of a scene that is gone (their arrays are the size of its faces)."""
-    for cache in (_last_clusters, _last_face_data):
+    for cache in (_last_clusters, _last_face_data, _last_merge):
         for key in [k for k, v in cache.items() if v[0] is scene_ref]:
             del cache[key]
 
@@ -590,16 +590,63 @@ def build_patches(
     return patches, np.concatenate([rho, cluster_rho]), np.concatenate([emission, cluster_emission])
 
 
+_last_merge: dict = {}  # the last ray merge's clusters and triangles: a pilot's clusters a later bake keeps, reused
+
+
 def _merged_ray_surface(scene: Scene, ray_triangles, first_ray, tris, cluster, n_clusters):
     """(ray triangles, (R,) cluster of each row from ``first_ray`` on): the members' rows ``ray_triangles[first_ray:]``
-    (scene triangles ``tris`` of clusters ``cluster``, sorted) with each coplanar cluster's members replaced by
-    the triangulation of their union (warprad.ray_merge); the rows stay grouped by cluster, in cluster order."""
+    (scene triangles ``tris`` of clusters ``cluster``, sorted, each cluster's in ascending order) with each coplanar
+    cluster's members replaced by the triangulation of their union (warprad.ray_merge); the rows stay grouped by
+    cluster, in cluster order.
+
+    A cluster whose members are those of a cluster of the last merge on this scene takes that one's result:
+    merge_coplanar's result for a cluster depends on its members alone, and the pilots and the bake share most
+    of their clusters (only the refined ones change)."""
     from .ray_merge import MERGE_TOLERANCE_REL, merge_coplanar
 
-    corners = scene.triangles[tris]
-    welded = _welded_points(scene, _unique(corners))[corners]
     tolerance = MERGE_TOLERANCE_REL * scene.diagonal()
-    merged, triangles, owner = merge_coplanar(ray_triangles[first_ray:], welded, cluster, n_clusters, tolerance)
+    start = np.searchsorted(cluster, np.arange(n_clusters + 1))
+    reused = np.zeros(n_clusters, dtype=bool)
+    merged = np.zeros(n_clusters, dtype=bool)
+    cached = _last_merge.get("value")
+    if cached is not None and cached[0]() is scene and cached[1] == tolerance and len(tris):
+        old_tris, old_start, old_merged, old_owner, old_triangles = cached[2]
+        # Clusters are disjoint: a cluster's first (lowest) triangle names the one old cluster it may equal.
+        old_first = old_tris[old_start[:-1]]
+        at = np.minimum(np.searchsorted(old_first, tris[start[:-1]]), len(old_first) - 1)
+        same = (old_first[at] == tris[start[:-1]]) & (np.diff(old_start)[at] == np.diff(start))
+        rows = np.flatnonzero(same[cluster])
+        offset = rows - start[cluster[rows]]
+        differs = old_tris[old_start[at[cluster[rows]]] + offset] != tris[rows]
+        same &= np.bincount(cluster[rows], weights=differs, minlength=n_clusters) == 0
+        reused = same
+        merged[reused] = old_merged[at[reused]]
+    fresh = np.flatnonzero(~reused[cluster])
+    new_merged, new_triangles, new_owner = np.zeros(0, bool), np.zeros((0, 3, 3)), np.zeros(0, np.int64)
+    if len(fresh):
+        # The clusters not reused, numbered 0.. in order.
+        fresh_clusters, local = _unique(cluster[fresh], inverse=True)
+        corners = scene.triangles[tris[fresh]]
+        welded = _welded_points(scene, _unique(corners))[corners]
+        new_merged, new_triangles, new_owner = merge_coplanar(
+            ray_triangles[first_ray + fresh], welded, local, len(fresh_clusters), tolerance
+        )
+        merged[fresh_clusters] = new_merged
+        new_owner = fresh_clusters[new_owner]
+    parts, owners = [new_triangles], [new_owner]
+    if reused.any():
+        old_tris, old_start, old_merged, old_owner, old_triangles = cached[2]
+        take = np.flatnonzero(merged & reused)
+        old_of = np.full(len(old_merged), -1)
+        old_of[at[take]] = take
+        pick = np.flatnonzero(old_of[old_owner] >= 0)
+        parts.append(old_triangles[pick])
+        owners.append(old_of[old_owner[pick]])
+    triangles, owner = np.concatenate(parts), np.concatenate(owners)
+    by_cluster = np.argsort(owner, kind="stable")
+    triangles, owner = triangles[by_cluster], owner[by_cluster]
+    if len(tris):
+        _last_merge["value"] = (weakref.ref(scene, _forget), tolerance, (tris, start, merged, owner, triangles))
     if not merged.any():
         return ray_triangles, cluster
     kept = np.flatnonzero(~merged[cluster])

@@ -181,9 +181,18 @@ def _boundary_edges(welded, cluster, pos, cluster_count, ok):
     edge_cluster = np.repeat(cluster, 3)
     point = pos.reshape(-1, 3)
     low, high = np.minimum(start, end), np.maximum(start, end)
-    order = np.lexsort((high, low, edge_cluster))
-    key = np.stack([edge_cluster[order], low[order], high[order]], axis=1)
-    new = np.r_[True, np.any(key[1:] != key[:-1], axis=1)]
+    # One int64 key per undirected edge within its cluster: (cluster, low, high) as mixed-radix digits where
+    # they fit (one argsort), else a lexicographic sort of the three.
+    width = int(max(start.max(), end.max())) + 1
+    if cluster_count * width * width < 1 << 62:
+        key = (edge_cluster * width + low) * width + high
+        order = np.argsort(key)
+        key = key[order]
+        new = np.r_[True, key[1:] != key[:-1]]
+    else:
+        order = np.lexsort((high, low, edge_cluster))
+        rows = np.stack([edge_cluster[order], low[order], high[order]], axis=1)
+        new = np.r_[True, np.any(rows[1:] != rows[:-1], axis=1)]
     group = np.cumsum(new) - 1
     count = np.bincount(group)
     # Used twice: once each way (the second's start is the first's end).
@@ -193,7 +202,7 @@ def _boundary_edges(welded, cluster, pos, cluster_count, ok):
     manifold = np.ones(len(count), dtype=bool)
     manifold[twice] = start[a] == end[b]
     manifold &= count <= 2
-    np.logical_and.at(ok, key[first, 0], manifold)
+    np.logical_and.at(ok, edge_cluster[order[first]], manifold)
     boundary = order[first[count == 1]]
     boundary = boundary[ok[edge_cluster[boundary]]]
     if not len(boundary):
