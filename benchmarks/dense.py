@@ -19,8 +19,8 @@ Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip
 3. Scaling in source triangles: one scene (a 2 m floor and a 0.4 m block standing on it, every face cut
    into square quads of one size, under a sun and a dome) at about 100 k and 1 M source triangles
    (``--big`` adds 4 M), clustered bakes at the default patch size: time per stage, patches, peak
-   memory. Target: time and memory flat in the triangle count once the clusters reach the patch
-   size (the rays' cost aside: they trace the source triangles).
+   memory, each also traced through its source triangles (``merge_coplanar_rays=False``). Target: time
+   and memory flat in the triangle count once the clusters reach the patch size.
 
 Prints a table, writes dense.json and dense.png into ``--out``: dense.json holds each section's rows
 from its latest run (a section skipped keeps its rows there, each row names the command that made

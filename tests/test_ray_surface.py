@@ -273,3 +273,47 @@ def test_a_later_merge_reuses_the_unchanged_clusters_bit_for_bit(tmp_path, monke
     np.testing.assert_array_equal(reused.clusters.ray_member_start, fresh.clusters.ray_member_start)
     _, second, third = merged_counts  # the reusing merge traced only the changed clusters; the fresh one all
     assert 0 < second < third == fresh.count - fresh.clusters.first_cluster
+
+
+def test_pinched_or_non_manifold_clusters_keep_their_members():
+    """merge_coplanar's fallbacks, each on a planar cluster that a triangulation could otherwise shrink:
+    two 2 x 2-quad squares touching at one corner (the boundary pinched there), a square with two more
+    triangles on one of its edges, one overlapping it (an edge used three times), and a square with one
+    triangle flipped (facing away; its edges used twice one way). The unspoilt 3 x 3-quad square beside them
+    merges into 2 triangles."""
+
+    def square(n, x0=0.0, y0=0.0, first=0):
+        xs = np.arange(n + 1, dtype=float)
+        points = np.array([[x0 + x, y0 + y, 0.0] for y in xs for x in xs])
+        quads = [
+            (j * (n + 1) + i, j * (n + 1) + i + 1, (j + 1) * (n + 1) + i + 1, (j + 1) * (n + 1) + i)
+            for j in range(n)
+            for i in range(n)
+        ]
+        return points, np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))]) + first
+
+    pinched_a, tri_a = square(2)
+    pinched_b, tri_b = square(2, 2.0, 2.0, first=len(pinched_a))
+    points = np.concatenate([pinched_a, pinched_b])
+    triangles = np.concatenate([tri_a, tri_b])
+    welded = np.round(points[triangles] * 1000).astype(np.int64) @ np.array([1, 10**6, 10**12])  # weld by position
+    clusters = [(points[triangles], welded)]
+    fan_points, fan = square(2)
+    below, inside = len(fan_points), len(fan_points) + 1
+    fan_points = np.concatenate([fan_points, [[0.5, -1.0, 0.0], [0.5, 0.3, 0.0]]])
+    # A triangle below the edge 0-1 (a valid neighbour) and one over the square on the same edge (overlapping
+    # the first quad): the edge is used three times.
+    triangles = np.concatenate([fan, [[1, 0, below], [0, 1, inside]]])
+    clusters.append((fan_points[triangles], triangles))
+    flip_points, flipped = square(2)
+    flipped = flipped.copy()
+    flipped[3] = flipped[3, ::-1]
+    clusters.append((flip_points[flipped], flipped))
+    good_points, good = square(3)
+    clusters.append((good_points[good] + [10.0, 0.0, 0.0], good + 1000))
+    pos = np.concatenate([p for p, _ in clusters])
+    ids = np.concatenate([w for _, w in clusters])
+    cluster = np.repeat(np.arange(len(clusters)), [len(p) for p, _ in clusters])
+    merged, rays, owner = merge_coplanar(pos, ids, cluster, len(clusters), 1e-6)
+    assert merged.tolist() == [False, False, False, True]
+    assert len(rays) == 2 and np.all(owner == 3)

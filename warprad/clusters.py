@@ -18,14 +18,15 @@ Faces that are doubleSided, belong to a UsdLux light or have no area are not
 clustered, and a cluster of a single face keeps today's patches (one per
 triangle), so a scene without neighbouring small faces bakes bit-identically.
 
-Rays still trace the source triangles (patches.ray_surface): a clustered
-triangle's ray triangle points at its cluster, so the triangle -> patch table
-is ``ray_first_patch`` and patch_at is unchanged. A cluster patch's ray
-origins are drawn over its member triangles, one chosen by its area (a CDF over
-the members), then a uniform point in it, with the member's own normal: the
-exact estimator of the cluster's area-mean form factor. The cluster's
-``corners`` are those of its largest member triangle and its ``normal`` the
-area-weighted mean; both only stand in for the patch where a triangle is asked for.
+A cluster is traced through its ray members (``FaceClusters.ray_member_*``): its member source
+triangles, or where they are coplanar a triangulation of their union with fewer triangles, the same
+surface (warprad.ray_merge; ``merge_coplanar_rays``). Each ray triangle points at its cluster, so the
+triangle -> patch table is ``ray_first_patch`` and patch_at is unchanged. A cluster patch's ray
+origins are drawn over its ray members, one chosen by its area (a CDF over them), then a uniform
+point in it, with its own normal: the exact estimator of the cluster's area-mean form factor (the
+merged triangles are uniform over the same union). The cluster's ``corners`` are those of its largest
+member triangle and its ``normal`` the area-weighted mean; both only stand in for the patch where a
+triangle is asked for.
 
 Output per source face and point (``source_values``): a linear function per
 cluster, L(x) = B + g . (x - c) on the cluster's area centroid c, its gradient
