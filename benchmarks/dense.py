@@ -1,11 +1,14 @@
 """Dense meshes (docs/dense-meshes.md): the cost follows the patch size, not the triangle count.
 
-Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip-scaling] [--out docs/bench]
+Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip-scaling] [--repeat N]
+       [--out docs/bench]
 
 1. The measured Cornell box as the 8 x 8-grid box (tools/make_cornell_dense.py, walls split 2 x 2
    per reference face, blocks whole) and with every face but the light cut into ~3 mm quads
-   (``--big`` adds 1 mm; the 3 mm box also at ``refine_depth=0``, one refinement pass): bake time
-   (all stages but kernel loading), peak memory (VmHWM of a process of its own), patches, and RMS / max
+   (``--big`` adds 1 mm; the 3 mm box also at ``refine_depth=0``, one refinement pass, and both traced
+   through their source triangles, ``merge_coplanar_rays=False``): bake time (all stages but kernel
+   loading; ``--repeat N``: the median of N runs), peak memory (VmHWM of a process of its own), patches,
+   ray triangles, and RMS / max
    of the region means against Mitsuba (benchmarks/data/cornell_grid_mitsuba.json, benchmarks.validation's
    error). Target: the dense
    boxes within 2x of the 8 x 8 box's time and within the targets (RMS <= 1 %, max <= 3 %).
@@ -16,8 +19,8 @@ Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip
 3. Scaling in source triangles: one scene (a 2 m floor and a 0.4 m block standing on it, every face cut
    into square quads of one size, under a sun and a dome) at about 100 k and 1 M source triangles
    (``--big`` adds 4 M), clustered bakes at the default patch size: time per stage, patches, peak
-   memory. Target: time and memory flat in the triangle count once the clusters reach the patch
-   size (the rays' cost aside: they trace the source triangles).
+   memory, each also traced through its source triangles (``merge_coplanar_rays=False``). Target: time
+   and memory flat in the triangle count once the clusters reach the patch size.
 
 Prints a table, writes dense.json and dense.png into ``--out``: dense.json holds each section's rows
 from its latest run (a section skipped keeps its rows there, each row names the command that made
@@ -49,6 +52,7 @@ r = warprad.bake(sys.argv[1], **settings)
 wall, cpu = time.perf_counter() - start, time.process_time() - cpu
 np.save(sys.argv[3], r.face_radiosity)
 print(json.dumps({"faces": r.scene.face_count, "triangles": len(r.scene.triangles), "patches": r.patches.count,
+                  "ray_triangles": len(r.patches.ray_triangles),
                   "rays": r.summary["rays_cast"], "refined_faces": r.summary["refined_faces"],
                   "bake_s": sum(v for k, v in r.timings_s.items() if k != "kernel_load"), "wall_s": wall, "cpu_s": cpu,
                   "peak_mb": peak_rss_mb(), "timings_s": r.timings_s}))
@@ -67,7 +71,9 @@ def bake_in_process(path, settings, faces_out):
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def cornell_rows(folder: Path, big: bool):
+def cornell_rows(folder: Path, big: bool, repeat: int = 1):
+    """The Cornell rows; with ``repeat`` > 1 each case is baked that many times (cases interleaved, so the load
+    falls on all alike) and the row is the run of median bake time, with every run's bake time in ``bake_s_runs``."""
     sys.path.insert(0, str(ROOT / "tools"))
     from make_cornell_dense import write
 
@@ -76,25 +82,41 @@ def cornell_rows(folder: Path, big: bool):
 
     reference = json.loads(MITSUBA_REFERENCE.read_text())
     # (case, the stage's make_cornell_dense arguments, bake settings): the 3 mm box also with one refinement
-    # pass (refine_depth 0), the speed the further pilots cost against what they sharpen.
+    # pass (refine_depth 0), the speed the further pilots cost against what they sharpen, and each also traced
+    # through its source triangles (merge_coplanar_rays False), what the merged ray surface saves.
     cases = [
         ("8x8 grid", {"walls_split": 2}, {}),
         ("3 mm quads", {"size_mm": 3.0}, {}),
+        ("3 mm quads, --no-ray-merge", {"size_mm": 3.0}, {"merge_coplanar_rays": False}),
         ("3 mm quads, --refine-depth 0", {"size_mm": 3.0}, {"refine_depth": 0}),
+        (
+            "3 mm quads, --refine-depth 0 --no-ray-merge",
+            {"size_mm": 3.0},
+            {"refine_depth": 0, "merge_coplanar_rays": False},
+        ),
     ] + ([("1 mm quads", {"size_mm": 1.0}, {})] if big else [])
-    rows, written = [], {}
-    for name, kw, settings in cases:
-        key = json.dumps(kw, sort_keys=True)
-        if key not in written:
-            path = folder / f"cornell_{len(written)}.usda"
-            written[key] = (path, write(path, data_path=CORNELL_DATA, **kw))
-        path, regions = written[key]
-        row = bake_in_process(path, settings, folder / "faces.npy")
-        faces = np.load(folder / "faces.npy")
-        rel = _region_errors(read_scene(path), faces, regions, reference, FLOOR)
-        row["rms"], row["max"] = rms_and_max(rel)
-        rows.append({"case": name, **row})
-        _print_row(rows[-1], f"RMS {100 * row['rms']:.2f} %  max {100 * row['max']:.2f} %")
+    runs, written = {name: [] for name, _, _ in cases}, {}
+    for _ in range(repeat):
+        for name, kw, settings in cases:
+            key = json.dumps(kw, sort_keys=True)
+            if key not in written:
+                path = folder / f"cornell_{len(written)}.usda"
+                written[key] = (path, write(path, data_path=CORNELL_DATA, **kw))
+            path, regions = written[key]
+            row = bake_in_process(path, settings, folder / "faces.npy")
+            faces = np.load(folder / "faces.npy")
+            row["rms"], row["max"] = rms_and_max(_region_errors(read_scene(path), faces, regions, reference, FLOOR))
+            runs[name].append(row)
+    rows = []
+    for name, _, _ in cases:
+        ordered = sorted(runs[name], key=lambda r: r["bake_s"])
+        row = {"case": name, **ordered[(len(ordered) - 1) // 2]}
+        if repeat > 1:
+            row["bake_s_runs"] = [r["bake_s"] for r in runs[name]]
+        rows.append(row)
+        _print_row(
+            row, f"{row['ray_triangles']:8d} ray triangles  RMS {100 * row['rms']:.2f} %  max {100 * row['max']:.2f} %"
+        )
     return rows
 
 
@@ -316,18 +338,22 @@ def scaling_stage(path, n):
 
 
 def scaling_rows(folder: Path, big: bool):
+    """Each size at the defaults, then traced through its source triangles (``merge_coplanar_rays=False``,
+    the case named ``... --no-ray-merge``; the plot shows the default rows)."""
     rows = []
     for n in SCALING_SIDES + (SCALING_SIDES_BIG if big else ()):
         path = folder / f"scaling_{n}.usdc"
         triangles = scaling_stage(path, n)
-        row = bake_in_process(path, {}, folder / "faces.npy")
-        assert row["triangles"] == triangles, (row["triangles"], triangles)
-        row["stages_s"] = {
-            column: sum(row["timings_s"].get(k, 0.0) for k in keys) for column, keys in SCALING_STAGES.items()
-        }
-        rows.append({"case": f"scaling: {triangles / 1e6:.2f} M triangles", **row})
-        stages = "  ".join(f"{k} {v:5.1f}" for k, v in row["stages_s"].items())
-        _print_row(rows[-1], stages)
+        for merge in (True, False):
+            row = bake_in_process(path, {} if merge else {"merge_coplanar_rays": False}, folder / "faces.npy")
+            assert row["triangles"] == triangles, (row["triangles"], triangles)
+            row["stages_s"] = {
+                column: sum(row["timings_s"].get(k, 0.0) for k in keys) for column, keys in SCALING_STAGES.items()
+            }
+            case = f"scaling: {triangles / 1e6:.2f} M triangles" + ("" if merge else ", --no-ray-merge")
+            rows.append({"case": case, "merge_coplanar_rays": merge, **row})
+            stages = "  ".join(f"{k} {v:5.1f}" for k, v in row["stages_s"].items())
+            _print_row(rows[-1], f"{row['ray_triangles']:8d} ray triangles  {stages}")
     return rows
 
 
@@ -365,7 +391,10 @@ def plot(rows, out: Path):
     middle.set_ylabel("bake time (s)")
     middle.set_yscale("log")
     middle.set_title(tori[0]["case"].split(": ")[0] if tori else "tori")
-    scaling = sorted((r for r in rows if r.get("section") == "scaling"), key=lambda r: r["triangles"])
+    scaling = sorted(
+        (r for r in rows if r.get("section") == "scaling" and r.get("merge_coplanar_rays", True)),
+        key=lambda r: r["triangles"],
+    )
     if scaling:
         triangles = np.array([r["triangles"] for r in scaling], dtype=float)
         bottom = np.zeros(len(scaling))
@@ -410,6 +439,9 @@ def main(argv=None):
     parser.add_argument("--skip-cornell", action="store_true")
     parser.add_argument("--skip-tori", action="store_true")
     parser.add_argument("--skip-scaling", action="store_true")
+    parser.add_argument(
+        "--repeat", type=int, default=1, help="bake each Cornell case this many times and keep the median's run"
+    )
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -420,7 +452,7 @@ def main(argv=None):
                 print(f"  {CORNELL_DATA} missing: no Cornell rows")
             else:
                 print("Cornell box (region means of the 4 x 4-grid reference faces):")
-                rows += cornell_rows(Path(tmp), args.big)
+                rows += cornell_rows(Path(tmp), args.big, args.repeat)
                 sections_run.append("cornell")
                 base = rows[0]
                 for r in rows[1:]:
@@ -438,7 +470,7 @@ def main(argv=None):
             sections_run.append("scaling")
             base = next(r for r in rows if r["case"].startswith("scaling"))
             for r in rows:
-                if r["case"].startswith("scaling") and r is not base:
+                if r["case"].startswith("scaling") and r is not base and r["merge_coplanar_rays"]:
                     print(
                         f"  {r['case']}: {r['triangles'] / base['triangles']:.1f}x the triangles, "
                         f"{r['bake_s'] / base['bake_s']:.2f}x the time, {r['peak_mb'] / base['peak_mb']:.2f}x the "
