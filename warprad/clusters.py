@@ -14,9 +14,12 @@ size, not the triangle count. A cluster is a set of source faces that is
   at most the patch size (a cluster breaking either is split in two, again
   and again, along its longest axis or its normals' spread).
 
-Faces that are doubleSided, belong to a UsdLux light or have no area are not
-clustered, and a cluster of a single face keeps today's patches (one per
-triangle), so a scene without neighbouring small faces bakes bit-identically.
+Faces that belong to a UsdLux light or have no area are not clustered, and a
+cluster of a single face keeps today's patches (one per triangle), so a scene
+without neighbouring small faces bakes bit-identically. doubleSided faces
+cluster by the same rules but never with single-sided ones; each doubleSided
+cluster gets a back twin (reversed corners, negated normal, the same members,
+its own seed key), as warprad.patches gives each plain doubleSided patch.
 
 Rays still trace the source triangles (patches.ray_surface): a clustered
 triangle's ray triangle points at its cluster, so the triangle -> patch table
@@ -104,8 +107,11 @@ def buried_faces(
 class FaceClusters:
     """The clusters of a Patches (``Patches.clusters``); patch indices are the Patches' own."""
 
-    face_patch: np.ndarray  # (F,) int64 cluster patch of each clustered source face, -1 elsewhere
+    # (F,) int64 cluster patch of each clustered source face, -1 elsewhere; for a doubleSided face the
+    # front cluster, its back twin being patches.twin of it (twins follow all the front clusters).
+    face_patch: np.ndarray
     # CSR patch -> member ray triangles (rows of patches.ray_triangles); empty rows for other patches.
+    # A back twin's row holds its front's members again (the ray surface holds the fronts only).
     member_start: np.ndarray  # (n + 1,) int64
     member_triangle: np.ndarray  # (M,) int64 ray triangle of each member
     member_source_triangle: np.ndarray  # (M,) int64 scene triangle of each member (the same triangle)
@@ -114,15 +120,14 @@ class FaceClusters:
 
 
 def eligible_faces(scene: Scene, patch_size: float, tri_pos=None) -> np.ndarray:
-    """(F,) bool: faces the grid gives k = 1 at ``patch_size``, single-sided, with area, not a UsdLux light.
-    ``tri_pos``: the scene's (T, 3, 3) triangle corners, where the caller has them."""
+    """(F,) bool: faces the grid gives k = 1 at ``patch_size``, with area, not a UsdLux light (doubleSided
+    faces too: ``_face_data``'s kind keeps them apart from single-sided ones). ``tri_pos``: the scene's
+    (T, 3, 3) triangle corners, where the caller has them."""
     tri_pos = scene.points[scene.triangles] if tri_pos is None else tri_pos
     # k of faces without triangles is 1, but their area is 0: they are not eligible either way.
     k_face = face_grid_sizes(tri_pos, scene.triangle_face, scene.face_count, patch_size)
     area = _bincount(scene.triangle_face, weights=_triangle_areas(tri_pos), minlength=scene.face_count)
     ok = (k_face == 1) & (area > 0)
-    if scene.face_double_sided is not None:
-        ok &= ~scene.face_double_sided
     for mesh in scene.meshes:
         if mesh.output == "light":
             ok[mesh.first_face : mesh.first_face + mesh.face_count] = False
@@ -175,7 +180,7 @@ _last_face_data: dict = {}  # what clustering needs of the faces, whatever the r
 
 def _face_data(scene: Scene, patch_size, device):
     """(eligible faces, their _FaceGeometry (F rows), (E, 2) pairs sharing an edge, (len(faces),) int64 kind:
-    equal for faces of one mesh, material, texture binding and buried state)."""
+    equal for faces of one mesh, material, texture binding, buried state and sidedness)."""
     key = (float(patch_size), str(device))
     cached = _last_face_data.get("value")
     if cached is not None and cached[0]() is scene and cached[1] == key:
@@ -188,7 +193,11 @@ def _face_data(scene: Scene, patch_size, device):
     del tri_pos
     pairs = _face_pairs(scene, tri)
     buried = _buried(scene, geometry.centroid[faces], geometry.normal[faces], device)
-    kind = _row_ids(np.column_stack([_material_key(scene)[faces], buried]))
+    columns = [_material_key(scene)[faces], buried]
+    if scene.face_double_sided is not None and scene.face_double_sided[faces].any():
+        # A doubleSided cluster gets a back twin (build_patches), a single-sided one none: never mixed.
+        columns.append(scene.face_double_sided[faces].astype(np.int64))
+    kind = _row_ids(np.column_stack(columns))
     value = (faces, geometry, pairs, kind)
     _last_face_data["value"] = (weakref.ref(scene, _forget), key, value)
     return value
@@ -528,40 +537,67 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     starts = np.searchsorted(cluster, np.arange(n_clusters))
     largest = tris[_first_largest(area, cluster, starts)]  # stands in where a triangle is asked for
     seed_key = patch_seed_keys(scene, np.minimum.reduceat(tris, starts), np.zeros(n_clusters, dtype=np.int64))
-    corners = len(plain.vertices) + np.arange(3 * n_clusters).reshape(-1, 3)
+    # Clusters of doubleSided faces (one sidedness per cluster: _face_data's kind) get a back twin each,
+    # as patches._add_back_sides gives plain patches: after all the fronts, same members, reversed corners,
+    # negated normal, its own seed key.
+    double_sided = np.zeros(n_clusters, dtype=bool)
+    if scene.face_double_sided is not None:
+        double_sided[face_cluster[(face_cluster >= 0) & scene.face_double_sided]] = True
+    back = np.flatnonzero(double_sided)  # the front clusters with a twin, in order
+    n_back = len(back)
+    front_twin = np.full(n_clusters, -1, dtype=np.int64)
+    front_twin[back] = n_plain + n_clusters + np.arange(n_back)
+    corner_points = scene.triangles[largest]
+    first_vertex = len(plain.vertices)
+    corners = first_vertex + np.arange(3 * (n_clusters + n_back)).reshape(-1, 3)
     patches = Patches(
-        np.concatenate([plain.vertices, scene.points[scene.triangles[largest]].reshape(-1, 3)]),
+        np.concatenate(
+            [
+                plain.vertices,
+                scene.points[corner_points].reshape(-1, 3),
+                scene.points[corner_points[back, ::-1]].reshape(-1, 3),
+            ]
+        ),
         np.concatenate([plain.corners, corners]),
-        np.concatenate([plain.face, scene.triangle_face[largest]]),
-        np.concatenate([plain.area, cluster_area]),
-        np.concatenate([plain.normal, normal]),
-        np.concatenate([plain.vertex_source_point, scene.triangles[largest].reshape(-1)]),
+        np.concatenate([plain.face, scene.triangle_face[largest], scene.triangle_face[largest[back]]]),
+        np.concatenate([plain.area, cluster_area, cluster_area[back]]),
+        np.concatenate([plain.normal, normal, -normal[back]]),
+        np.concatenate([plain.vertex_source_point, corner_points.reshape(-1), corner_points[back, ::-1].reshape(-1)]),
         patch_size,
-        np.concatenate([plain.seed_key, seed_key]),
-        twin=np.concatenate([plain.twin, np.full(n_clusters, -1)]),
-        triangle=np.concatenate([plain.triangle, largest]),
-        bary=np.concatenate([plain.bary, np.tile(np.eye(3), (n_clusters, 1, 1))]),
+        np.concatenate([plain.seed_key, seed_key, seed_key[back] ^ np.uint32(0x5BD1E995)]),
+        twin=np.concatenate([plain.twin, front_twin, n_plain + back]),
+        triangle=np.concatenate([plain.triangle, largest, largest[back]]),
+        bary=np.concatenate(
+            [plain.bary, np.tile(np.eye(3), (n_clusters, 1, 1)), np.tile(np.eye(3)[::-1], (n_back, 1, 1))]
+        ),
     )
     patches.ray_triangles = ray_triangles
     patches.ray_first_patch = np.concatenate([plain.ray_first_patch, n_plain + cluster]).astype(np.int64)
     patches.ray_subdivisions = np.concatenate([plain.ray_subdivisions, np.ones(len(tris), dtype=np.int64)]).astype(
         np.int64
     )
+    members = np.bincount(cluster, minlength=n_clusters)
     member_start = np.concatenate(
-        [np.zeros(n_plain + 1, dtype=np.int64), np.cumsum(np.bincount(cluster, minlength=n_clusters))]
+        [np.zeros(n_plain + 1, dtype=np.int64), np.cumsum(np.concatenate([members, members[back]]))]
     )
+    # A twin's members are its front's, rows again: the front's rows of each twin, in the twins' order.
+    back_rows = np.flatnonzero(double_sided[cluster])
     pairs = face_pairs[(face_cluster[face_pairs[:, 0]] >= 0) & (face_cluster[face_pairs[:, 1]] >= 0)]
     pairs = pairs[face_cluster[pairs[:, 0]] != face_cluster[pairs[:, 1]]]
     patches.clusters = FaceClusters(
         np.where(face_cluster >= 0, n_plain + face_cluster, -1),
         member_start,
-        first_ray + np.arange(len(tris)),
-        tris,
+        first_ray + np.concatenate([np.arange(len(tris)), back_rows]),
+        np.concatenate([tris, tris[back_rows]]),
         pairs,
         n_plain,
     )
     cluster_rho, cluster_emission = _cluster_materials(scene, tris, cluster, area, cluster_area, largest)
-    return patches, np.concatenate([rho, cluster_rho]), np.concatenate([emission, cluster_emission])
+    return (
+        patches,
+        np.concatenate([rho, cluster_rho, cluster_rho[back]]),
+        np.concatenate([emission, cluster_emission, cluster_emission[back]]),
+    )
 
 
 def _first_largest(area, group, starts):
@@ -643,6 +679,16 @@ def plain_patches(patches: Patches) -> np.ndarray:
     return np.flatnonzero(np.diff(patches.clusters.member_start) == 0)
 
 
+def cluster_twins(patches: Patches) -> np.ndarray:
+    """(K,) the back twin of each cluster (cluster numbers: patch - first_cluster), -1 where it has none:
+    a front of a doubleSided cluster names its twin, the twin its front (patches.twin)."""
+    fc = patches.clusters
+    twin = (
+        patches.twin[fc.first_cluster :] if patches.twin is not None else np.full(patches.count - fc.first_cluster, -1)
+    )
+    return np.where(twin >= 0, twin - fc.first_cluster, -1)
+
+
 def source_values(
     scene: Scene,
     patches: Patches,
@@ -650,18 +696,28 @@ def source_values(
     cone_deg: float = CONE_DEG,
     face_channels=slice(None),
     point_channels=slice(None),
+    sides=False,
 ):
     """Values (n, c) per patch carried onto the clustered source faces and points (see the module doc).
 
     Returns ((F, c_f) face values of the channels ``face_channels``, (P, c_p) point values of the channels
     ``point_channels``, (P,) weight of each point's value: the area of the clustered triangles around it,
     0 where it has none). Channels are independent: asking for fewer changes none of the values.
+
+    A doubleSided cluster's back twin has its own L (the front's centroid, its own value, its gradient from
+    the twins of the front's neighbours): a face or point reads the mean of its two sides, as the area-weighted
+    mean over a doubleSided face's patches, both sides, is its value elsewhere (warprad.interpolate). With
+    ``sides``, also ((2, F, c_f), (2, P, c_p)): each side's values, front then back (both the one value on
+    single-sided faces and their points).
     """
     fc = patches.clusters
     first = fc.first_cluster
     cluster_of_face = fc.face_patch - first
     faces = np.flatnonzero(fc.face_patch >= 0)
     n_clusters = patches.count - first
+    twin = cluster_twins(patches)
+    n_fronts = int(np.count_nonzero((twin < 0) | (twin > np.arange(n_clusters))))  # twins follow all the fronts
+    has_twin = np.flatnonzero(twin[:n_fronts] >= 0)
     tri = np.flatnonzero(fc.face_patch[scene.triangle_face] >= 0)
     g = _clustered_face_geometry(scene, tri, patches.patch_size)
     k_face = cluster_of_face[faces]
@@ -670,10 +726,13 @@ def source_values(
     centre = np.stack(
         [_bincount(k_face, weights=area * g.centroid[faces, c], minlength=n_clusters) for c in range(3)], axis=1
     )
+    centre[twin[has_twin]] = centre[has_twin]
+    cluster_area[twin[has_twin]] = cluster_area[has_twin]
     centre /= np.maximum(cluster_area, 1e-300)[:, None]
     b = np.asarray(values, dtype=np.float64)[first:]
     normal = patches.normal[first:]
-    # Neighbouring clusters of one material, normals within the cone: both directions.
+    # Neighbouring clusters of one material, normals within the cone: both directions; and the same
+    # between their back twins.
     ka, kb = cluster_of_face[fc.face_pairs[:, 0]], cluster_of_face[fc.face_pairs[:, 1]]
     a_face, b_face = fc.face_pairs[:, 0], fc.face_pairs[:, 1]
     same = (
@@ -681,23 +740,35 @@ def source_values(
         & np.all(scene.face_emission[a_face] == scene.face_emission[b_face], axis=1)
         & ((normal[ka] * normal[kb]).sum(axis=1) >= math.cos(math.radians(cone_deg)))
     )
-    key = _unique(np.concatenate([ka[same] * n_clusters + kb[same], kb[same] * n_clusters + ka[same]]))
+    ka, kb = ka[same], kb[same]
+    if len(has_twin):
+        backs = (twin[ka] >= 0) & (twin[kb] >= 0)
+        ka, kb = np.concatenate([ka, twin[ka[backs]]]), np.concatenate([kb, twin[kb[backs]]])
+    key = _unique(np.concatenate([ka * n_clusters + kb, kb * n_clusters + ka]))
     links = np.stack([key // n_clusters, key % n_clusters], axis=1)
     gradient = _gradients(links, centre, normal, b, n_clusters)
     # Barth-Jespersen: L within the neighbours' range at every member corner.
     low, high = b.copy(), b.copy()
     np.minimum.at(low, links[:, 0], b[links[:, 1]])
     np.maximum.at(high, links[:, 0], b[links[:, 1]])
-    by_cluster = np.argsort(cluster_of_face[scene.triangle_face[tri]], kind="stable")  # corners grouped by cluster
-    tri, tri_area = tri[by_cluster], g.triangle_area[by_cluster]
-    del by_cluster
+    tri_cluster = cluster_of_face[scene.triangle_face[tri]]
+    tri_area = g.triangle_area
     g.triangle_area = None  # this call's own copy (or array): the reordered tri_area replaces it
+    if len(has_twin):  # a twin's triangles are its front's again, after all the fronts' (sorted below)
+        again = np.flatnonzero(twin[tri_cluster] >= 0)
+        tri, tri_area = np.concatenate([tri, tri[again]]), np.concatenate([tri_area, tri_area[again]])
+        tri_cluster = np.concatenate([tri_cluster, twin[tri_cluster[again]]])
+        del again
+    by_cluster = np.argsort(tri_cluster, kind="stable")  # corners grouped by cluster
+    tri, tri_area, tri_cluster = tri[by_cluster], tri_area[by_cluster], tri_cluster[by_cluster]
+    del by_cluster
+    front_triangles = int(np.searchsorted(tri_cluster, n_fronts))  # the backs' rows come last
     # L depends on the corner only through its (cluster, point): evaluated once per distinct pair.
     point_count = len(scene.points)
     corner_point = scene.triangles[tri].reshape(-1)
-    pair, corner_pair = _distinct_pairs(cluster_of_face[scene.triangle_face[tri]], corner_point, point_count)
+    pair, corner_pair = _distinct_pairs(tri_cluster, corner_point, point_count)
     triangle_count = len(tri)
-    del tri
+    del tri, tri_cluster
     # The per-corner index arrays are held to the end: int32 where the indices fit halves them.
     if point_count < 1 << 31:
         corner_point = corner_point.astype(np.int32)
@@ -719,25 +790,59 @@ def source_values(
     for part in _chunks(len(faces)):  # in chunks: (faces, c) temporaries were ~5 x 92 MB on 1.9 M faces
         k = k_face[part]
         face_out[faces[part]] = b_face[k] + _linear_step(g.centroid[faces[part]], centre, gradient_face, k)
+    face_back = None
+    if len(has_twin):  # the back side's L at the centroid of each doubleSided clustered face
+        two = faces[twin[k_face] >= 0]
+        face_back = face_out.copy()
+        for part in _chunks(len(two)):
+            k = twin[cluster_of_face[two[part]]]
+            face_back[two[part]] = b_face[k] + _linear_step(g.centroid[two[part]], centre, gradient_face, k)
     # Points: area-weighted mean over the clustered triangles around each of their cluster's L.
     b_point, gradient_point = b[:, point_channels], gradient[:, :, point_channels]
     pair_value = np.zeros((len(pair), b_point.shape[1]))
     for part in _chunks(len(pair)):
         k = pair_k[part]
         pair_value[part] = b_point[k] + _linear_step(scene.points[pair_point[part]], centre, gradient_point, k)
-    weight = np.zeros(point_count)
-    point_out = np.zeros((point_count, b_point.shape[1]))
-    for part in _chunks(triangle_count):
-        corners = slice(3 * part.start, 3 * part.stop)
-        at_point = pair_value[corner_pair[corners]]
-        corner_area = np.repeat(tri_area[part], 3)
-        weight += _bincount(corner_point[corners], weights=corner_area, minlength=point_count)
-        for c in range(b_point.shape[1]):
-            point_out[:, c] += _bincount(
-                corner_point[corners], weights=corner_area * at_point[:, c], minlength=point_count
+
+    def point_sums(rows):
+        weight = np.zeros(point_count)
+        total = np.zeros((point_count, b_point.shape[1]))
+        for part in _chunks(rows.stop - rows.start, rows.start):
+            corners = slice(3 * part.start, 3 * part.stop)
+            at_point = pair_value[corner_pair[corners]]
+            corner_area = np.repeat(tri_area[part], 3)
+            weight += _bincount(corner_point[corners], weights=corner_area, minlength=point_count)
+            for c in range(b_point.shape[1]):
+                total[:, c] += _bincount(
+                    corner_point[corners], weights=corner_area * at_point[:, c], minlength=point_count
+                )
+        return weight, total
+
+    weight, point_out = point_sums(slice(0, front_triangles))
+    point_front = point_back = None
+    if front_triangles < triangle_count:
+        back_weight, back_total = point_sums(slice(front_triangles, triangle_count))
+        if sides:
+            point_front = point_out / np.maximum(weight, 1e-300)[:, None]
+            point_back = np.where(
+                back_weight[:, None] > 0, back_total / np.maximum(back_weight, 1e-300)[:, None], point_front
             )
+        weight += back_weight
+        point_out += back_total
+        del back_weight, back_total
     point_out /= np.maximum(weight, 1e-300)[:, None]
-    return np.maximum(face_out, 0.0, out=face_out), np.maximum(point_out, 0.0, out=point_out), weight
+    if face_back is not None:
+        if sides:
+            face_front = face_out.copy()
+        face_out = 0.5 * (face_out + face_back)
+    out = np.maximum(face_out, 0.0, out=face_out), np.maximum(point_out, 0.0, out=point_out), weight
+    if not sides:
+        return out
+    if face_back is None:
+        return (*out, (np.stack([face_out, face_out]), np.stack([point_out, point_out])))
+    face_sides = np.maximum(np.stack([face_front, face_back]), 0.0)
+    point_sides = np.maximum(np.stack([point_front, point_back]), 0.0)
+    return (*out, (face_sides, point_sides))
 
 
 def _distinct_pairs(triangle_cluster, corner_point, point_count):
@@ -778,9 +883,10 @@ def _clustered_face_geometry(scene: Scene, tri, patch_size) -> _FaceGeometry:
     return _face_geometry(scene, tri, scene.face_count, bounds=False)
 
 
-def _chunks(count, size=1 << 18):
-    """Slices of ``size`` triangles: per-corner temporaries stay tens of MB however large the mesh."""
-    return [slice(lo, min(lo + size, count)) for lo in range(0, count, size)]
+def _chunks(count, start=0, size=1 << 18):
+    """Slices of ``size`` rows of ``start .. start + count``: per-corner temporaries stay tens of MB however
+    large the mesh."""
+    return [slice(lo, min(lo + size, start + count)) for lo in range(start, start + count, size)]
 
 
 def _linear_step(x, centre, gradient, k):
@@ -810,8 +916,10 @@ def faces_to_refine(
     scene: Scene, patches: Patches, patch_b, patch_emission, level: float, threshold: float
 ) -> np.ndarray:
     """(F,) bool: warprad.refine's rule on a clustered bake. A cluster is steep where its value differs
-    by more than threshold x level from a neighbouring cluster's (sharing an edge) or from a patch
-    with a vertex on one of its source points; the plain patches keep refine.faces_to_refine."""
+    by more than threshold x level from a neighbouring cluster's (sharing an edge) or from a patch of its
+    side with a vertex on one of its source points; the plain patches keep refine.faces_to_refine. A
+    doubleSided face is refined where either side's cluster is steep (its back twin against the twins of
+    its front's neighbours)."""
     from dataclasses import replace
 
     from .refine import faces_to_refine as plain_faces_to_refine
@@ -824,25 +932,38 @@ def faces_to_refine(
         np.any(patch_emission > 0, axis=1), np.nan, np.asarray(patch_b).max(axis=1)
     )  # emitters: no gradient
     steep = np.zeros(patches.count, dtype=bool)
+    twin = patches.twin if patches.twin is not None else np.full(patches.count, -1)
+    back = (twin >= 0) & (twin < np.arange(patches.count))  # the back side of a doubleSided patch or cluster
     a, b = fc.face_patch[fc.face_pairs[:, 0]], fc.face_patch[fc.face_pairs[:, 1]]
+    if back.any():  # the back twins of neighbouring doubleSided clusters are neighbours too
+        both = (twin[a] >= 0) & (twin[b] >= 0)
+        a, b = np.concatenate([a, twin[a[both]]]), np.concatenate([b, twin[b[both]]])
     jump = np.abs(value[a] - value[b]) > threshold * level  # NaN (an emitter) compares False
     steep[a[jump]] = steep[b[jump]] = True
-    # Against the plain patches, through the scene points they share.
-    lowest, highest = np.full(len(scene.points), np.inf), np.full(len(scene.points), -np.inf)
-    corner_point = patches.vertex_source_point[patches.corners[plain]]
+    # Against the plain patches, through the scene points they share, on the same side (a front is
+    # not compared with the back of the sheet it lies on).
+    sides = 2 if back.any() else 1
+    lowest, highest = np.full((sides, len(scene.points)), np.inf), np.full((sides, len(scene.points)), -np.inf)
+    corner_point = patches.vertex_source_point[patches.corners[plain]].reshape(-1)
+    corner_side = np.repeat(back[plain], 3).astype(np.int64)
     corner_value = np.repeat(value[plain], 3)
-    on = (corner_point.reshape(-1) >= 0) & np.isfinite(corner_value)
-    np.minimum.at(lowest, corner_point.reshape(-1)[on], corner_value[on])
-    np.maximum.at(highest, corner_point.reshape(-1)[on], corner_value[on])
+    on = (corner_point >= 0) & np.isfinite(corner_value)
+    np.minimum.at(lowest, (corner_side[on], corner_point[on]), corner_value[on])
+    np.maximum.at(highest, (corner_side[on], corner_point[on]), corner_value[on])
     owner = np.repeat(np.arange(patches.count), np.diff(fc.member_start))
     member_points = scene.triangles[fc.member_source_triangle]  # (M, 3)
+    member_side = back[owner].astype(np.int64)[:, None]
     member_value = value[owner][:, None]
     far = np.isfinite(member_value) & (
-        np.maximum(highest[member_points] - member_value, member_value - lowest[member_points]) > threshold * level
+        np.maximum(
+            highest[member_side, member_points] - member_value, member_value - lowest[member_side, member_points]
+        )
+        > threshold * level
     )
     steep[owner[far.any(axis=1)]] = True
     clustered = np.flatnonzero(fc.face_patch >= 0)
-    refine[clustered] |= steep[fc.face_patch[clustered]]
+    front = fc.face_patch[clustered]
+    refine[clustered] |= steep[front] | ((twin[front] >= 0) & steep[np.maximum(twin[front], 0)])
     return refine
 
 
@@ -859,9 +980,12 @@ def patch_face_shares(scene: Scene, patches: Patches):
         minlength=scene.face_count,
     )
     owner = fc.face_patch[faces]
-    rows = np.concatenate([plain, owner])
-    cols = np.concatenate([patches.face[plain], faces])
-    share = np.concatenate([np.ones(len(plain)), face_area[faces] / np.maximum(patches.area[owner], 1e-300)])
+    twin = patches.twin[owner] if patches.twin is not None else np.full(len(owner), -1)
+    two = twin >= 0  # a doubleSided face's back twin covers it too
+    rows = np.concatenate([plain, owner, twin[two]])
+    cols = np.concatenate([patches.face[plain], faces, faces[two]])
+    share = face_area[faces] / np.maximum(patches.area[owner], 1e-300)
+    share = np.concatenate([np.ones(len(plain)), share, share[two]])
     return scipy.sparse.csr_matrix((share, (rows, cols)), shape=(patches.count, scene.face_count))
 
 
@@ -880,7 +1004,9 @@ class RefinedElements:
 
 
 def refined_elements(result) -> RefinedElements:
-    """``result``: a BakeResult whose patches have clusters."""
+    """``result``: a BakeResult whose patches have clusters. A doubleSided cluster's back twin is written as
+    its members reversed, on a second copy of the scene points, with the back side's values
+    (``result.clustered_sides``), as a plain doubleSided patch's twin is written with its own."""
     p, scene = result.patches, result.scene
     fc = p.clusters
     plain = plain_patches(p)
@@ -890,13 +1016,26 @@ def refined_elements(result) -> RefinedElements:
     noise = (
         None if result.patch_noise is None else np.concatenate([result.patch_noise[plain], result.patch_noise[owner]])
     )
+    member_corners = scene.triangles[tri]
+    member_bary = np.tile(np.eye(3), (len(tri), 1, 1))
+    vertices, vertex_values = [p.vertices, scene.points], [result.vertex_radiosity, result.point_radiosity]
+    member_values = result.face_radiosity[member_face]
+    if result.clustered_sides is not None:
+        face_sides, point_sides = result.clustered_sides
+        twin = p.twin[owner]
+        back = (twin >= 0) & (twin < owner)
+        member_values = np.where(back[:, None], face_sides[1][member_face], face_sides[0][member_face])
+        member_corners = np.where(back[:, None], member_corners[:, ::-1] + len(scene.points), member_corners)
+        member_bary[back] = member_bary[back][:, ::-1]
+        vertices.append(scene.points)
+        vertex_values = [result.vertex_radiosity, point_sides[0], point_sides[1]]
     return RefinedElements(
-        np.concatenate([p.vertices, scene.points]),
-        np.concatenate([p.corners[plain], len(p.vertices) + scene.triangles[tri]]),
+        np.concatenate(vertices),
+        np.concatenate([p.corners[plain], len(p.vertices) + member_corners]),
         np.concatenate([p.face[plain], member_face]),
-        np.concatenate([result.patch_radiosity[plain], result.face_radiosity[member_face]]),
+        np.concatenate([result.patch_radiosity[plain], member_values]),
         noise,
-        np.concatenate([result.vertex_radiosity, result.point_radiosity]),
+        np.concatenate(vertex_values),
         np.concatenate([p.triangle[plain], tri]),
-        np.concatenate([p.bary[plain], np.tile(np.eye(3), (len(tri), 1, 1))]),
+        np.concatenate([p.bary[plain], member_bary]),
     )

@@ -411,11 +411,16 @@ def _finish(s: _Solved, timer) -> BakeResult:
             s.patches.clusters is not None
         ):  # a clustered face reads its cluster (a linear function of it and its neighbours)
             clustered_faces = np.flatnonzero(s.patches.clusters.face_patch >= 0)
-            face_sigma[clustered_faces] = sigma[s.patches.clusters.face_patch[clustered_faces]]
+            front = s.patches.clusters.face_patch[clustered_faces]
+            face_sigma[clustered_faces] = sigma[front]
+            # A doubleSided one the mean of its two sides, independent estimates: sqrt(s_f^2 + s_b^2) / 2.
+            back = s.patches.twin[front]
+            two = back >= 0
+            face_sigma[clustered_faces[two]] = 0.5 * np.hypot(sigma[front[two]], sigma[back[two]])
     with timer.stage("interpolate"):
         if s.transport.vertex_stencil is None and s.patches.clusters is None:
             s.transport.vertex_stencil = vertex_stencil(s.patches.corners, s.patches.vertices)
-        faces, vertices, points = _smooth_values(
+        faces, vertices, points, sides = _smooth_values(
             s.scene,
             s.patches,
             s.form_factors,
@@ -442,6 +447,7 @@ def _finish(s: _Solved, timer) -> BakeResult:
         patch_noise=sigma,
         face_noise=face_sigma,
         timings_s=timer.timings_s,
+        clustered_sides=sides,
     )
     result.summary = summarize(result, s.channels, s.absorption)
     return result
@@ -491,7 +497,8 @@ def _solver_sources(plan, coefficients, ff, patch_emission, external, external_v
 
 
 def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None, cone_deg=None):
-    """Face values (buried parts keep B = E: they receive nothing), patch-vertex and scene-point values.
+    """Face values (buried parts keep B = E: they receive nothing), patch-vertex and scene-point values, and
+    each side's values of doubleSided clustered faces and their points (BakeResult.clustered_sides) or None.
 
     Clustered faces and their points take the clusters' linear reconstruction (clusters.source_values).
     """
@@ -503,7 +510,7 @@ def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None, co
         patches.face, patches.area, (1 - covered) * patch_b + covered * patch_emission, scene.face_count
     )
     vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b, stencil)
-    return faces, vertices, source_point_values(patches.vertex_source_point, vertices, len(scene.points))
+    return faces, vertices, source_point_values(patches.vertex_source_point, vertices, len(scene.points)), None
 
 
 def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None):
@@ -522,18 +529,37 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None):
     # The gradient's neighbours are those the clustering itself would join: the bake's cone.
     cone = clusters.CONE_DEG if cone_deg is None else cone_deg
     # Faces read the mixed values (channels 0-2), points the radiosity (3-5).
-    cluster_faces, cluster_points, weight = clusters.source_values(
-        scene, patches, np.concatenate([mixed, patch_b], axis=1), cone, slice(0, 3), slice(3, 6)
+    twin = clusters.cluster_twins(patches)
+    two_sided = bool((twin >= 0).any())
+    cluster_faces, cluster_points, weight, *sides = clusters.source_values(
+        scene, patches, np.concatenate([mixed, patch_b], axis=1), cone, slice(0, 3), slice(3, 6), sides=two_sided
     )
     clustered = patches.clusters.face_patch >= 0
     faces[clustered] = cluster_faces[clustered]
     # A point on both takes the mean of the plain vertices on it and the clusters' value, one vote each.
     near = weight > 0
-    points = plain_points.copy()
-    points[near] = (plain_points[near] * plain_count[near, None] + cluster_points[near]) / (plain_count[near, None] + 1)
+
+    def blend(cluster_value):
+        out = plain_points.copy()
+        out[near] = (plain_points[near] * plain_count[near, None] + cluster_value[near]) / (plain_count[near, None] + 1)
+        return out
+
+    points = blend(cluster_points)
     on_point = patches.vertex_source_point >= 0
     vertices[~used & on_point] = points[patches.vertex_source_point[~used & on_point]]
-    return faces, vertices, points
+    if not two_sided:
+        return faces, vertices, points, None
+    face_sides, point_sides = sides[0]
+    point_sides = np.stack([blend(point_sides[0]), blend(point_sides[1])])
+    # A cluster patch's own vertices (its largest member's corners) read its side's point values.
+    back = np.zeros(patches.count, dtype=bool)
+    back[patches.clusters.first_cluster :] = twin >= 0
+    back &= patches.twin < np.arange(patches.count)
+    on_back = np.zeros(len(patches.vertices), dtype=bool)
+    on_back[patches.corners[back]] = True
+    write = ~used & on_point & on_back
+    vertices[write] = point_sides[1][patches.vertex_source_point[write]]
+    return faces, vertices, points, (face_sides, point_sides)
 
 
 def _patch_channels(rho, emission, external=None):

@@ -89,7 +89,8 @@ def bake_bytes(patches: float, rays_per_patch: int) -> float:
 def patch_count(scene, patch_size: float, refinement=None, face_cluster=None) -> float:
     """An upper estimate of the patches make_patches cuts at ``patch_size``: each triangle's k^2 grid
     (faces warprad.polygons meshes anew get fewer). A float: it may exceed int64 for absurd sizes.
-    ``face_cluster``: (F,) cluster of each face or -1 (warprad.clusters): a cluster is one patch."""
+    ``face_cluster``: (F,) cluster of each face or -1 (warprad.clusters): a cluster is one patch, a
+    doubleSided one two (its back twin)."""
     k = face_grid_sizes(scene.points[scene.triangles], scene.triangle_face, scene.face_count, patch_size)
     if refinement is not None:
         k = k * np.asarray(refinement, dtype=np.float64)
@@ -98,7 +99,10 @@ def patch_count(scene, patch_size: float, refinement=None, face_cluster=None) ->
         per_triangle = per_triangle * np.where(scene.face_double_sided[scene.triangle_face], 2.0, 1.0)
     if face_cluster is not None:
         per_triangle = np.where(face_cluster[scene.triangle_face] >= 0, 0.0, per_triangle)
-        return float(per_triangle.sum()) + float(np.max(face_cluster, initial=-1) + 1)
+        clusters = float(np.max(face_cluster, initial=-1) + 1)
+        if scene.face_double_sided is not None:
+            clusters += len(np.unique(face_cluster[(face_cluster >= 0) & scene.face_double_sided]))
+        return float(per_triangle.sum()) + clusters
     return float(per_triangle.sum())
 
 

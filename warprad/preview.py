@@ -35,6 +35,7 @@ def render_radiosity(
     ray_value0: wp.array(dtype=wp.vec3),
     ray_value1: wp.array(dtype=wp.vec3),
     ray_value2: wp.array(dtype=wp.vec3),
+    back_offset: int,
     position: wp.vec3,
     forward: wp.vec3,
     right: wp.vec3,
@@ -65,6 +66,8 @@ def render_radiosity(
             f = geo.twins[f]
         if f >= 0 and is_cluster(geo, f):  # a cluster: its hit member triangle's source point values
             t = query.face
+            if query.sign <= 0.0:  # a doubleSided cluster's back: the back side's values
+                t = t + back_offset
             colour = ray_value0[t] * query.u + ray_value1[t] * query.v + ray_value2[t] * (1.0 - query.u - query.v)
             break
         if f >= 0:
@@ -139,6 +142,7 @@ def render_preview(result, resolution=512) -> np.ndarray:
         inputs=[
             rs.geometry,
             *values,
+            len(result.patches.ray_triangles) if result.clustered_sides is not None else 0,
             wp.vec3(*(camera.position - rs.centre)),
             wp.vec3(*camera.forward),
             wp.vec3(*camera.right),
@@ -161,14 +165,18 @@ def render_preview(result, resolution=512) -> np.ndarray:
 
 def _member_corner_values(result):
     """Per ray triangle of a cluster: the point values at its corners, (3, m, 3) float32 (one dummy without
-    clusters)."""
+    clusters); where doubleSided faces cluster, (3, 2m, 3): the front side's values, then the back's
+    (result.clustered_sides)."""
     c = result.patches.clusters
     if c is None:
         return np.zeros((3, 1, 3), np.float32)
-    out = np.zeros((3, len(result.patches.ray_triangles), 3), np.float32)
+    m = len(result.patches.ray_triangles)
+    sides = [result.point_radiosity] if result.clustered_sides is None else list(result.clustered_sides[1])
+    out = np.zeros((3, len(sides) * m, 3), np.float32)
     corners = result.scene.triangles[c.member_source_triangle]  # the member's corners, in its ray triangle's order
-    for k in range(3):
-        out[k, c.member_triangle] = result.point_radiosity[corners[:, k]]
+    for side, point_values in enumerate(sides):
+        for k in range(3):
+            out[k, side * m + c.member_triangle] = point_values[corners[:, k]]
     return out
 
 

@@ -63,7 +63,7 @@ def patch_point(geo: PatchGeometry, i: int, u: float, v: float):
     """(a point uniform over patch i for (u, v) uniform over the unit square, the unit normal there, a unit tangent).
 
     A triangle patch: its corners and its normal. A cluster: the member triangle holding u in the
-    members' area CDF, u rescaled within its bin, and that triangle's own normal.
+    members' area CDF, u rescaled within its bin, and that triangle's own normal (negated on a back twin).
     """
     a = geo.corner0[i]
     b = geo.corner1[i]
@@ -88,7 +88,12 @@ def patch_point(geo: PatchGeometry, i: int, u: float, v: float):
         a = geo.ray_points[3 * t]
         b = geo.ray_points[3 * t + 1]
         c = geo.ray_points[3 * t + 2]
-        n = wp.normalize(wp.cross(b - a, c - a))
+        m = wp.normalize(wp.cross(b - a, c - a))
+        # The ray surface holds the front: a back twin's member faces the other way (its normal is the
+        # front's negated, and the members lie within the cone of it).
+        if wp.dot(m, n) < 0.0:
+            m = -m
+        n = m
     return point_on_triangle(a, b, c, w, v), n, wp.normalize(b - a)
 
 
@@ -101,7 +106,8 @@ def front_hit_distance(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3):
 
 @wp.func
 def front_hit(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3):
-    """``front_hit_distance`` and the surface normal there: the patch's, or for a cluster its hit member triangle's."""
+    """``front_hit_distance`` and the surface normal there: the patch's, or for a cluster its hit member
+    triangle's (reversed where the ray meets a doubleSided cluster's back, its twin)."""
     query = wp.mesh_query_ray(geo.mesh, origin, d, geo.max_distance)
     hit = RAY_ESCAPED
     distance = float(0.0)
@@ -115,7 +121,10 @@ def front_hit(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3):
         if wp.dot(d, normal) >= 0.0:
             hit = geo.twins[hit]  # the back of a double-sided patch is its twin
             if hit >= 0:
-                normal = geo.normals[hit]
+                if is_cluster(geo, hit):
+                    normal = -normal  # a twin cluster: the hit member's back
+                else:
+                    normal = geo.normals[hit]
         if hit < 0:
             hit = RAY_BLOCKED
     return hit, distance, normal

@@ -41,6 +41,10 @@ class BakeResult:
     patch_emission: np.ndarray | None = None  # (n, 3) emitted radiance per patch
     timings_s: dict = field(default_factory=dict)
     summary: dict = field(default_factory=dict)
+    # Where doubleSided faces cluster (warprad.clusters): ((2, F, 3) face values, (2, P, 3) point values),
+    # front side then back, of the clustered faces and their points (face_radiosity and point_radiosity
+    # are the mean of the two); for the preview and --refined-mesh, which show each side. None elsewhere.
+    clustered_sides: tuple | None = None
 
     def write(self, output_path, preview_path=None, refined_mesh=False, resolution=512, form_factors_path=None) -> dict:
         """Write the USD layer (and the PNG preview, and the form factors as by :meth:`export_form_factors`):

@@ -48,7 +48,7 @@ import numpy as np
 from . import __version__
 from .errors import WarpradError
 
-FORMAT_VERSION = 3  # 3: clustered patches (Patches.clusters) kept in the entry
+FORMAT_VERSION = 4  # 3: clustered patches (Patches.clusters) kept in the entry; 4: doubleSided clusters and twins
 MAGIC = b"WARPRAD-TRANSPORT\n"
 SUFFIX = ".wrtc"
 ALIGN = 64
