@@ -1006,7 +1006,7 @@ class RefinedElements:
 def refined_elements(result) -> RefinedElements:
     """``result``: a BakeResult whose patches have clusters. A doubleSided cluster's back twin is written as
     its members reversed, on a second copy of the scene points, with the back side's values
-    (``result.clustered_sides``), as a plain doubleSided patch's twin is written with its own."""
+    (``result.side_values``), as a plain doubleSided patch's twin is written with its own."""
     p, scene = result.patches, result.scene
     fc = p.clusters
     plain = plain_patches(p)
@@ -1020,8 +1020,8 @@ def refined_elements(result) -> RefinedElements:
     member_bary = np.tile(np.eye(3), (len(tri), 1, 1))
     vertices, vertex_values = [p.vertices, scene.points], [result.vertex_radiosity, result.point_radiosity]
     member_values = result.face_radiosity[member_face]
-    if result.clustered_sides is not None:
-        face_sides, point_sides = result.clustered_sides
+    if result.side_values is not None:
+        face_sides, point_sides = result.side_values
         twin = p.twin[owner]
         back = (twin >= 0) & (twin < owner)
         member_values = np.where(back[:, None], face_sides[1][member_face], face_sides[0][member_face])

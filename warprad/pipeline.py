@@ -447,7 +447,7 @@ def _finish(s: _Solved, timer) -> BakeResult:
         patch_noise=sigma,
         face_noise=face_sigma,
         timings_s=timer.timings_s,
-        clustered_sides=sides,
+        side_values=sides,
     )
     result.summary = summarize(result, s.channels, s.absorption)
     return result
@@ -498,7 +498,7 @@ def _solver_sources(plan, coefficients, ff, patch_emission, external, external_v
 
 def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None, cone_deg=None):
     """Face values (buried parts keep B = E: they receive nothing), patch-vertex and scene-point values, and
-    each side's values of doubleSided clustered faces and their points (BakeResult.clustered_sides) or None.
+    each side's values of doubleSided clustered faces and their points (BakeResult.side_values) or None.
 
     Clustered faces and their points take the clusters' linear reconstruction (clusters.source_values).
     """
@@ -549,12 +549,27 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None):
     vertices[~used & on_point] = points[patches.vertex_source_point[~used & on_point]]
     if not two_sided:
         return faces, vertices, points, None
-    face_sides, point_sides = sides[0]
-    point_sides = np.stack([blend(point_sides[0]), blend(point_sides[1])])
+    face_sides, cluster_sides = sides[0]
+    back = (patches.twin >= 0) & (patches.twin < np.arange(patches.count))  # back sides, plain or cluster
+    point_sides = np.empty((2, *points.shape))
+    for side, of_side in enumerate((~back[plain], back[plain])):
+        # As ``blend``, with the plain patches of this side only: a front is not averaged with its back.
+        side_used = np.zeros(len(patches.vertices), dtype=bool)
+        side_used[patches.corners[plain[of_side]]] = True
+        on = side_used & (patches.vertex_source_point >= 0)
+        side_points = source_point_values(np.where(side_used, patches.vertex_source_point, -1), vertices, len(points))
+        count = np.bincount(patches.vertex_source_point[on], minlength=len(points))
+        point_sides[side] = np.where(count[:, None] > 0, side_points, points)
+        point_sides[side][near] = (side_points[near] * count[near, None] + cluster_sides[side][near]) / (
+            count[near, None] + 1
+        )
+    # Plain faces: each side's patches (a single-sided face's one value on both).
+    for side, of_side in enumerate((~back[plain], back[plain])):
+        chosen = plain[of_side]
+        side_faces = face_values(patches.face[chosen], patches.area[chosen], mixed[chosen], scene.face_count)
+        has = np.bincount(patches.face[chosen], minlength=scene.face_count) > 0
+        face_sides[side][~clustered] = np.where(has[:, None], side_faces, faces)[~clustered]
     # A cluster patch's own vertices (its largest member's corners) read its side's point values.
-    back = np.zeros(patches.count, dtype=bool)
-    back[patches.clusters.first_cluster :] = twin >= 0
-    back &= patches.twin < np.arange(patches.count)
     on_back = np.zeros(len(patches.vertices), dtype=bool)
     on_back[patches.corners[back]] = True
     write = ~used & on_point & on_back

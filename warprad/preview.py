@@ -142,7 +142,7 @@ def render_preview(result, resolution=512) -> np.ndarray:
         inputs=[
             rs.geometry,
             *values,
-            len(result.patches.ray_triangles) if result.clustered_sides is not None else 0,
+            len(result.patches.ray_triangles) if result.side_values is not None else 0,
             wp.vec3(*(camera.position - rs.centre)),
             wp.vec3(*camera.forward),
             wp.vec3(*camera.right),
@@ -166,12 +166,12 @@ def render_preview(result, resolution=512) -> np.ndarray:
 def _member_corner_values(result):
     """Per ray triangle of a cluster: the point values at its corners, (3, m, 3) float32 (one dummy without
     clusters); where doubleSided faces cluster, (3, 2m, 3): the front side's values, then the back's
-    (result.clustered_sides)."""
+    (result.side_values)."""
     c = result.patches.clusters
     if c is None:
         return np.zeros((3, 1, 3), np.float32)
     m = len(result.patches.ray_triangles)
-    sides = [result.point_radiosity] if result.clustered_sides is None else list(result.clustered_sides[1])
+    sides = [result.point_radiosity] if result.side_values is None else list(result.side_values[1])
     out = np.zeros((3, len(sides) * m, 3), np.float32)
     corners = result.scene.triangles[c.member_source_triangle]  # the member's corners, in its ray triangle's order
     for side, point_values in enumerate(sides):

@@ -42,9 +42,10 @@ class BakeResult:
     timings_s: dict = field(default_factory=dict)
     summary: dict = field(default_factory=dict)
     # Where doubleSided faces cluster (warprad.clusters): ((2, F, 3) face values, (2, P, 3) point values),
-    # front side then back, of the clustered faces and their points (face_radiosity and point_radiosity
-    # are the mean of the two); for the preview and --refined-mesh, which show each side. None elsewhere.
-    clustered_sides: tuple | None = None
+    # front side then back (a doubleSided face's face_radiosity and point_radiosity are the mean of its two
+    # sides; a single-sided face has its one value on both); for the preview and --refined-mesh, which
+    # show each side. None elsewhere.
+    side_values: tuple | None = None
 
     def write(self, output_path, preview_path=None, refined_mesh=False, resolution=512, form_factors_path=None) -> dict:
         """Write the USD layer (and the PNG preview, and the form factors as by :meth:`export_form_factors`):
