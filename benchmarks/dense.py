@@ -1,6 +1,7 @@
 """Dense meshes (docs/dense-meshes.md): the cost follows the patch size, not the triangle count.
 
-Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip-scaling] [--out docs/bench]
+Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip-scaling] [--double-sided-tori]
+                                  [--out docs/bench]
 
 1. The measured Cornell box as the 8 x 8-grid box (tools/make_cornell_dense.py, walls split 2 x 2
    per reference face, blocks whole) and with every face but the light cut into ~3 mm quads
@@ -12,7 +13,8 @@ Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip
 2. Subdivided tori on a floor under a dome and a sun, clustered against one patch per source
    triangle (``cluster_cone_deg=None``): time, memory, and the change of region means (each torus
    in 8 sectors x 2 halves, inner and outer; the floor in 4 x 4 cells). Target: >= 10x faster at
-   <= 2 % RMS change.
+   <= 2 % RMS change. ``--double-sided-tori`` runs the same with the tori doubleSided (their faces
+   cluster too, each cluster with a back twin; a face value is the mean of its two sides).
 3. Scaling in source triangles: one scene (a 2 m floor and a 0.4 m block standing on it, every face cut
    into square quads of one size, under a sun and a dome) at about 100 k and 1 M source triangles
    (``--big`` adds 4 M), clustered bakes at the default patch size: time per stage, patches, peak
@@ -153,8 +155,9 @@ def torus_quads(centre, major, minor, n_around, n_tube):
     return quads
 
 
-def tori_stage(path, n_around, n_tube):
-    """Three tori (major 0.3 m, minor 0.1 m) resting on a 3 m floor, under a dome and a sun; regions per face."""
+def tori_stage(path, n_around, n_tube, double_sided=False):
+    """Three tori (major 0.3 m, minor 0.1 m) resting on a 3 m floor, under a dome and a sun; regions per face.
+    ``double_sided``: the tori are doubleSided (each face a back, inside the tube, that nothing lights)."""
     from pxr import Gf, Usd, UsdGeom, UsdLux
 
     stage = Usd.Stage.CreateNew(str(path))
@@ -176,6 +179,8 @@ def tori_stage(path, n_around, n_tube):
         centre = np.array([x, 0.1, z])
         quads = torus_quads(centre, 0.3, 0.1, n_around, n_tube)
         mesh(f"Torus{k}", quads, colour)
+        if double_sided:
+            UsdGeom.Mesh(stage.GetPrimAtPath(f"/World/Torus{k}")).CreateDoubleSidedAttr(True)
         c = quads.mean(axis=1) - centre
         sector = np.floor((np.arctan2(c[:, 2], c[:, 0]) + np.pi) / (2 * np.pi) * 8).astype(np.int64) % 8
         outer = (np.hypot(c[:, 0], c[:, 2]) > 0.3).astype(np.int64)
@@ -203,18 +208,19 @@ def tori_region_means(scene, faces, regions):
     return np.concatenate(out)
 
 
-def tori_rows(folder: Path, big: bool):
+def tori_rows(folder: Path, big: bool, double_sided=False):
     from warprad.usd_in import read_scene
 
     n_around, n_tube = (400, 160) if big else (256, 96)
     path = folder / "tori.usda"
-    regions = tori_stage(path, n_around, n_tube)
+    regions = tori_stage(path, n_around, n_tube, double_sided)
     scene = read_scene(path)
     rows, means = [], {}
+    label = f"tori {n_around}x{n_tube}" + (" doubleSided" if double_sided else "")
     for name, settings in (("clustered", {}), ("one patch per triangle", {"cluster_cone_deg": None})):
         row = bake_in_process(path, settings, folder / "faces.npy")
         means[name] = tori_region_means(scene, np.load(folder / "faces.npy"), regions)
-        rows.append({"case": f"tori {n_around}x{n_tube}: {name}", **row})
+        rows.append({"case": f"{label}: {name}", **row})
     base, ours = means["one patch per triangle"], means["clustered"]
     change = (ours - base) / np.maximum(base, 0.1 * base.mean(axis=1, keepdims=True))
     rows[0]["rms_change"], rows[0]["max_change"] = float(np.sqrt(np.mean(change**2))), float(np.abs(change).max())
@@ -360,8 +366,16 @@ def plot(rows, out: Path):
     left.set_title("Cornell box: 8 x 8 grid vs dense quads")
     left.set_xscale("log")
     left.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # the minor labels overlap
-    tori = [r for r in rows if r.get("section", _section(r)) == "tori"]
-    middle.bar([r["case"].split(": ")[1] for r in tori], [r["bake_s"] for r in tori])
+    tori = [r for r in rows if r.get("section", _section(r)) in ("tori", "tori_double_sided")]
+    middle.bar(
+        [
+            ("clustered" if r["case"].endswith("clustered") else "per triangle")
+            + ("\ndoubleSided" if "doubleSided" in r["case"] else "")
+            for r in tori
+        ],
+        [r["bake_s"] for r in tori],
+    )
+    middle.tick_params(axis="x", labelsize=8)
     middle.set_ylabel("bake time (s)")
     middle.set_yscale("log")
     middle.set_title(tori[0]["case"].split(": ")[0] if tori else "tori")
@@ -410,6 +424,9 @@ def main(argv=None):
     parser.add_argument("--skip-cornell", action="store_true")
     parser.add_argument("--skip-tori", action="store_true")
     parser.add_argument("--skip-scaling", action="store_true")
+    parser.add_argument(
+        "--double-sided-tori", action="store_true", help="also the tori section with the tori doubleSided"
+    )
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -432,6 +449,10 @@ def main(argv=None):
             print("Tori under a dome and a sun:")
             rows += [{**r, "section": "tori"} for r in tori_rows(Path(tmp), args.big)]
             sections_run.append("tori")
+        if args.double_sided_tori:
+            print("The tori doubleSided (each face a back twin inside the tube):")
+            rows += [{**r, "section": "tori_double_sided"} for r in tori_rows(Path(tmp), args.big, double_sided=True)]
+            sections_run.append("tori_double_sided")
         if not args.skip_scaling:
             print("Scaling in source triangles (floor and block under a sun and a dome, clustered; stages in s):")
             rows += [{**r, "section": "scaling"} for r in scaling_rows(Path(tmp), args.big)]
