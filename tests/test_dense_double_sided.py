@@ -231,6 +231,19 @@ def test_a_double_sided_dense_sheet_under_a_parallel_emitter_reads_howells_facto
     )
     np.testing.assert_allclose(0.5 * (face_sides[0][sheet] + face_sides[1][sheet]), r.face_radiosity[sheet])
     assert abs(r.summary["energy"]["relative_imbalance"]) < 1e-3
+    # --refined-mesh writes both sides, each with its own values: the up-facing triangles read the front.
+    out = tmp_path / "facing.radiosity.usda"
+    r.write(out, refined_mesh=True)
+    layer = Usd.Stage.Open(str(out))
+    mesh = UsdGeom.Mesh(layer.GetPrimAtPath("/WarpradRefined/World_Sheet"))
+    points = np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64)
+    corners = points[np.asarray(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)]
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    values = np.asarray(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("radiosity").Get(), dtype=np.float64)[:, 0]
+    up, down = cross[:, 1] > 0, cross[:, 1] < 0
+    assert up.sum() == down.sum() == 2 * n * n and values[down].max() == 0.0
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    assert (area[up] * values[up]).sum() / area[up].sum() == pytest.approx(front, rel=1e-3)
 
 
 def test_the_preview_shows_each_side_of_a_double_sided_cluster(tmp_path):

@@ -564,3 +564,28 @@ def test_a_clustered_floor_with_a_new_texture_relights_as_a_full_bake(dense_dir,
     assert np.ptp(full.patch_rho[clusters, 0]) > 0.5  # the clusters read the texture (dark and light halves)
     assert np.abs(full.patch_rho - made.patch_rho).max() > 0.5  # and the new one
     _assert_same_bake(relit, full)
+
+
+def test_a_double_sided_clustered_bake_relights_as_a_full_bake(dense_dir, tmp_path):
+    """The contact stage's floor doubleSided: the entry keeps the twin clusters (Patches.twin, the members' rows
+    repeated), and a relight writes each side's values (BakeResult.side_values) as a full bake does."""
+    (dense_dir / "double_sided.usda").write_text(
+        '#usda 1.0\n(\n    subLayers = [@./base.usda@]\n)\n\nover "World"\n{\n'
+        '    over "Floor"\n    {\n        uniform bool doubleSided = 1\n    }\n}\n'
+    )
+    folder = tmp_path / "cache"
+    made = bake(dense_dir / "double_sided.usda", cache=folder, **DENSE)
+    p = made.patches
+    assert p.clusters is not None and made.side_values is not None
+    assert np.any(p.twin[p.clusters.first_cluster :] >= 0)
+    body = DENSE_CHANGES["light colour"]
+    stage = dense_dir / "double_sided_light.usda"
+    stage.write_text(f'#usda 1.0\n(\n    subLayers = [@./double_sided.usda@]\n)\n\nover "World"\n{{\n{body}\n}}\n')
+    relit = bake(stage, cache=folder, **DENSE)
+    assert relit.summary["transport_cache"]["hit"] is True and relit.summary["rays_cast"] == 0
+    np.testing.assert_array_equal(relit.patches.twin, p.twin)
+    full = bake(stage, **DENSE)
+    _assert_same_bake(relit, full)
+    scale = np.abs(full.face_radiosity).max()
+    for got, expected in zip(relit.side_values, full.side_values):
+        np.testing.assert_allclose(got, expected, rtol=RTOL, atol=1e-12 * scale)
