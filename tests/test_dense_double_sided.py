@@ -336,3 +336,29 @@ def test_a_sun_shadow_edge_on_the_back_of_a_double_sided_floor_is_refined_as_on_
     assert error["per triangle"] < 0.025 and error["clustered"] < 0.025
     assert width["clustered"] <= 1.02 * width["per triangle"]
     assert width["unrefined"] > 1.5 * width["per triangle"] and error["unrefined"] > 0.1
+
+
+def test_a_twin_reconstructs_its_own_values_as_its_front_does(tmp_path):
+    """clusters.source_values on a doubleSided floor with each twin's value twice its front's (random values, three
+    channels): the twins' centroids, links and limiter are their fronts', and the reconstruction is linear and
+    scale-free in the values, so each side's face and point values are the front's, times two on the back; a face
+    reads the mean of its sides."""
+    from warprad.clusters import cluster_twins, source_values
+
+    scene = read_scene(floor_stage(tmp_path / "double.usda", 48, True))
+    p, _, _ = _make_patches(scene, BakeSettings(), 0.1, None)
+    twin = p.twin
+    back = (twin >= 0) & (twin < np.arange(p.count))
+    assert np.any(cluster_twins(p) >= 0)
+    values = np.random.default_rng(7).uniform(0.2, 1.0, (p.count, 3))
+    values[back] = 2.0 * values[twin[back]]
+    faces, points, _, (face_sides, point_sides) = source_values(scene, p, values, sides=True)
+    clustered = p.clusters.face_patch >= 0
+    assert clustered.sum() > 0.9 * 48 * 48
+    np.testing.assert_allclose(face_sides[1][clustered], 2.0 * face_sides[0][clustered], rtol=1e-9)
+    np.testing.assert_allclose(faces[clustered], 1.5 * face_sides[0][clustered], rtol=1e-9)
+    on = np.unique(scene.triangles[clustered[scene.triangle_face]])
+    np.testing.assert_allclose(point_sides[1][on], 2.0 * point_sides[0][on], rtol=1e-9)
+    np.testing.assert_allclose(points[on], 1.5 * point_sides[0][on], rtol=1e-9)
+    # The values do vary over a side (the check is not of constants).
+    assert np.ptp(face_sides[0][clustered, 0]) > 0.3
