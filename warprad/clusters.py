@@ -752,18 +752,13 @@ def source_values(
     np.minimum.at(low, links[:, 0], b[links[:, 1]])
     np.maximum.at(high, links[:, 0], b[links[:, 1]])
     tri_cluster = cluster_of_face[scene.triangle_face[tri]]
-    tri_area = g.triangle_area
-    g.triangle_area = None  # this call's own copy (or array): the reordered tri_area replaces it
-    if len(has_twin):  # a twin's triangles are its front's again, after all the fronts' (sorted below)
-        again = np.flatnonzero(twin[tri_cluster] >= 0)
-        tri, tri_area = np.concatenate([tri, tri[again]]), np.concatenate([tri_area, tri_area[again]])
-        tri_cluster = np.concatenate([tri_cluster, twin[tri_cluster[again]]])
-        del again
     by_cluster = np.argsort(tri_cluster, kind="stable")  # corners grouped by cluster
-    tri, tri_area, tri_cluster = tri[by_cluster], tri_area[by_cluster], tri_cluster[by_cluster]
+    tri, tri_area, tri_cluster = tri[by_cluster], g.triangle_area[by_cluster], tri_cluster[by_cluster]
     del by_cluster
-    front_triangles = int(np.searchsorted(tri_cluster, n_fronts))  # the backs' rows come last
-    # L depends on the corner only through its (cluster, point): evaluated once per distinct pair.
+    g.triangle_area = None  # this call's own copy (or array): the reordered tri_area replaces it
+    # L depends on the corner only through its (cluster, point): evaluated once per distinct pair. A back
+    # twin's pairs are its front's, with the twin's cluster: indexed through the fronts' (no second set of
+    # per-corner arrays).
     point_count = len(scene.points)
     corner_point = scene.triangles[tri].reshape(-1)
     pair, corner_pair = _distinct_pairs(tri_cluster, corner_point, point_count)
@@ -775,15 +770,18 @@ def source_values(
     if len(pair) < 1 << 31:
         corner_pair = corner_pair.astype(np.int32)
     pair_k, pair_point = pair // point_count, pair % point_count
+    twin_pairs = np.flatnonzero(twin[pair_k] >= 0) if len(has_twin) else np.zeros(0, dtype=np.int64)
+    twin_pair_k, twin_pair_point = twin[pair_k[twin_pairs]], pair_point[twin_pairs]
     limiter = np.ones_like(b)
-    for part in _chunks(len(pair)):
-        k = pair_k[part]
-        step = _linear_step(scene.points[pair_point[part]], centre, gradient, k)
-        room = np.full_like(step, np.inf)
-        np.divide(high[k] - b[k], step, out=room, where=step > 0)
-        np.divide(low[k] - b[k], step, out=room, where=step < 0)
-        starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
-        np.minimum.at(limiter, k[starts], np.minimum.reduceat(np.clip(room, 0.0, 1.0), starts, axis=0))
+    for side_k, side_point in ((pair_k, pair_point), (twin_pair_k, twin_pair_point)):
+        for part in _chunks(len(side_k)):
+            k = side_k[part]
+            step = _linear_step(scene.points[side_point[part]], centre, gradient, k)
+            room = np.full_like(step, np.inf)
+            np.divide(high[k] - b[k], step, out=room, where=step > 0)
+            np.divide(low[k] - b[k], step, out=room, where=step < 0)
+            starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+            np.minimum.at(limiter, k[starts], np.minimum.reduceat(np.clip(room, 0.0, 1.0), starts, axis=0))
     gradient *= limiter[:, None, :]
     b_face, gradient_face = b[:, face_channels], gradient[:, :, face_channels]
     face_out = np.zeros((scene.face_count, b_face.shape[1]))
@@ -799,29 +797,40 @@ def source_values(
             face_back[two[part]] = b_face[k] + _linear_step(g.centroid[two[part]], centre, gradient_face, k)
     # Points: area-weighted mean over the clustered triangles around each of their cluster's L.
     b_point, gradient_point = b[:, point_channels], gradient[:, :, point_channels]
-    pair_value = np.zeros((len(pair), b_point.shape[1]))
-    for part in _chunks(len(pair)):
-        k = pair_k[part]
-        pair_value[part] = b_point[k] + _linear_step(scene.points[pair_point[part]], centre, gradient_point, k)
 
-    def point_sums(rows):
+    def values_at(side_k, side_point):
+        out = np.zeros((len(side_k), b_point.shape[1]))
+        for part in _chunks(len(side_k)):
+            k = side_k[part]
+            out[part] = b_point[k] + _linear_step(scene.points[side_point[part]], centre, gradient_point, k)
+        return out
+
+    def point_sums(pair_value, index_of_pair=None):
+        """Per point: the clustered triangles' area around it and its sum of area x their L there; with
+        ``index_of_pair`` ((pairs,) row of each pair in ``pair_value``, -1: none) over those corners only."""
         weight = np.zeros(point_count)
         total = np.zeros((point_count, b_point.shape[1]))
-        for part in _chunks(rows.stop - rows.start, rows.start):
+        for part in _chunks(triangle_count):
             corners = slice(3 * part.start, 3 * part.stop)
-            at_point = pair_value[corner_pair[corners]]
+            index, point = corner_pair[corners], corner_point[corners]
             corner_area = np.repeat(tri_area[part], 3)
-            weight += _bincount(corner_point[corners], weights=corner_area, minlength=point_count)
+            if index_of_pair is not None:
+                index = index_of_pair[index]
+                keep = index >= 0
+                index, point, corner_area = index[keep], point[keep], corner_area[keep]
+            at_point = pair_value[index]
+            weight += _bincount(point, weights=corner_area, minlength=point_count)
             for c in range(b_point.shape[1]):
-                total[:, c] += _bincount(
-                    corner_point[corners], weights=corner_area * at_point[:, c], minlength=point_count
-                )
+                total[:, c] += _bincount(point, weights=corner_area * at_point[:, c], minlength=point_count)
         return weight, total
 
-    weight, point_out = point_sums(slice(0, front_triangles))
+    weight, point_out = point_sums(values_at(pair_k, pair_point))
     point_front = point_back = None
-    if front_triangles < triangle_count:
-        back_weight, back_total = point_sums(slice(front_triangles, triangle_count))
+    if len(twin_pairs):
+        index_of_pair = np.full(len(pair), -1, dtype=np.int64)
+        index_of_pair[twin_pairs] = np.arange(len(twin_pairs))
+        back_weight, back_total = point_sums(values_at(twin_pair_k, twin_pair_point), index_of_pair)
+        del index_of_pair
         if sides:
             point_front = point_out / np.maximum(weight, 1e-300)[:, None]
             point_back = np.where(

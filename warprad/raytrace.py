@@ -214,7 +214,10 @@ def _members(patches: Patches, ray_triangles):
     c = patches.clusters
     if c is None:
         return np.zeros(patches.count + 1, np.int32), np.zeros(1, np.int32), np.ones(1, np.float32)
-    area = _triangle_areas(ray_triangles, c.member_triangle)
+    # The members' rows are one block of the ray surface (a doubleSided cluster's twin lists its front's rows
+    # again): areas over the block, read in place, then gathered per member.
+    lo, hi = int(c.member_triangle.min()), int(c.member_triangle.max()) + 1
+    area = _triangle_areas(ray_triangles, np.arange(lo, hi))[c.member_triangle - lo]
     owner = np.repeat(np.arange(patches.count), np.diff(c.member_start))
     running = np.cumsum(area)
     before = np.concatenate([[0.0], running])[c.member_start[:-1]][owner]  # running total before each patch's first
