@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # this checkout's warprad, not an installed one (the venv's may be another tree's)
 STAGE = ROOT / "warprad" / "data" / "cornell_box.usda"
 CASES = {
     "box": {},
