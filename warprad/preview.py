@@ -36,6 +36,7 @@ def render_radiosity(
     ray_value0: wp.array(dtype=wp.vec3),
     ray_value1: wp.array(dtype=wp.vec3),
     ray_value2: wp.array(dtype=wp.vec3),
+    back_offset: int,
     position: wp.vec3,
     forward: wp.vec3,
     right: wp.vec3,
@@ -66,6 +67,8 @@ def render_radiosity(
             f = geo.twins[f]
         if f >= 0 and is_cluster(geo, f):  # a cluster: its hit member triangle's source point values
             t = query.face
+            if query.sign <= 0.0:  # a doubleSided cluster's back: the back side's values
+                t = t + back_offset
             colour = ray_value0[t] * query.u + ray_value1[t] * query.v + ray_value2[t] * (1.0 - query.u - query.v)
             break
         if f >= 0:
@@ -147,6 +150,7 @@ def render_preview(result, resolution=512) -> np.ndarray:
         inputs=[
             rs.geometry,
             *values,
+            len(patches.ray_triangles) if result.side_values is not None else 0,
             wp.vec3(*(camera.position - rs.centre)),
             wp.vec3(*camera.forward),
             wp.vec3(*camera.right),
@@ -169,14 +173,19 @@ def render_preview(result, resolution=512) -> np.ndarray:
 
 def _member_corner_values(result, patches):
     """Per ray triangle of a cluster of ``patches`` (whose ray members are its source members,
-    clusters.source_ray_surface): the point values at its corners, (3, m, 3) float32 (one dummy without clusters)."""
+    clusters.source_ray_surface): the point values at its corners, (3, m, 3) float32 (one dummy without
+    clusters); where doubleSided faces cluster, (3, 2m, 3): the front side's values, then the back's
+    (result.side_values)."""
     c = patches.clusters
     if c is None:
         return np.zeros((3, 1, 3), np.float32)
-    out = np.zeros((3, len(patches.ray_triangles), 3), np.float32)
+    m = len(patches.ray_triangles)
+    sides = [result.point_radiosity] if result.side_values is None else list(result.side_values[1])
+    out = np.zeros((3, len(sides) * m, 3), np.float32)
     corners = result.scene.triangles[c.member_source_triangle]  # the member's corners, in its ray triangle's order
-    for k in range(3):
-        out[k, c.ray_member_triangle] = result.point_radiosity[corners[:, k]]
+    for side, point_values in enumerate(sides):
+        for k in range(3):
+            out[k, side * m + c.ray_member_triangle] = point_values[corners[:, k]]
     return out
 
 

@@ -48,7 +48,7 @@ import numpy as np
 from . import __version__
 from .errors import WarpradError
 
-FORMAT_VERSION = 4  # 3: clustered patches (Patches.clusters) kept in the entry; 4: their ray members apart
+FORMAT_VERSION = 5  # 3: clustered patches kept in the entry; 4: their ray members apart; 5: doubleSided clusters
 MAGIC = b"WARPRAD-TRANSPORT\n"
 SUFFIX = ".wrtc"
 ALIGN = 64
