@@ -1,7 +1,7 @@
 """Dense meshes (docs/dense-meshes.md): the cost follows the patch size, not the triangle count.
 
 Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip-scaling] [--double-sided-tori]
-                                  [--out docs/bench]
+                                  [--double-sided-scaling] [--out docs/bench]
 
 1. The measured Cornell box as the 8 x 8-grid box (tools/make_cornell_dense.py, walls split 2 x 2
    per reference face, blocks whole) and with every face but the light cut into ~3 mm quads
@@ -19,7 +19,8 @@ Usage: python -m benchmarks.dense [--big] [--skip-cornell] [--skip-tori] [--skip
    into square quads of one size, under a sun and a dome) at about 100 k and 1 M source triangles
    (``--big`` adds 4 M), clustered bakes at the default patch size: time per stage, patches, peak
    memory. Target: time and memory flat in the triangle count once the clusters reach the patch
-   size (the rays' cost aside: they trace the source triangles).
+   size (the rays' cost aside: they trace the source triangles). ``--double-sided-scaling`` runs it again
+   with the floor doubleSided.
 
 Prints a table, writes dense.json and dense.png into ``--out``: dense.json holds each section's rows
 from its latest run (a section skipped keeps its rows there, each row names the command that made
@@ -285,7 +286,7 @@ def _define_mesh(stage, name, points, quads, colour):
     UsdShade.MaterialBindingAPI.Apply(m.GetPrim()).Bind(material)
 
 
-def scaling_stage(path, n):
+def scaling_stage(path, n, double_sided_floor=False):
     """A 2 m floor of n x n quads (y up) and a 0.4 m block standing on it (five sides of n/5 x n/5 quads, no
     bottom), under a normalized sun (irradiance 3, 0.53 degrees, 35 degrees from the zenith) and a dome of
     radiance 0.3. Written as a binary layer (.usdc), as production assets are. Returns the source triangles."""
@@ -296,6 +297,8 @@ def scaling_stage(path, n):
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
     _define_mesh(stage, "Floor", *_grid((0, 0, 0), (2, 0, 0), (0, 0, -2), n, n), (0.5, 0.5, 0.5))
+    if double_sided_floor:
+        UsdGeom.Mesh(stage.GetPrimAtPath("/World/Floor")).CreateDoubleSidedAttr(True)
     m, s, x0, z0 = max(1, round(n / 5)), 0.4, 0.8, -1.2
     sides = [  # (origin, u, v) with u x v pointing out of the block
         ((x0, 0, z0 + s), (s, 0, 0), (0, s, 0)),
@@ -321,17 +324,18 @@ def scaling_stage(path, n):
     return 2 * (n * n + 5 * m * m)
 
 
-def scaling_rows(folder: Path, big: bool):
+def scaling_rows(folder: Path, big: bool, double_sided_floor=False):
     rows = []
     for n in SCALING_SIDES + (SCALING_SIDES_BIG if big else ()):
         path = folder / f"scaling_{n}.usdc"
-        triangles = scaling_stage(path, n)
+        triangles = scaling_stage(path, n, double_sided_floor)
         row = bake_in_process(path, {}, folder / "faces.npy")
         assert row["triangles"] == triangles, (row["triangles"], triangles)
         row["stages_s"] = {
             column: sum(row["timings_s"].get(k, 0.0) for k in keys) for column, keys in SCALING_STAGES.items()
         }
-        rows.append({"case": f"scaling: {triangles / 1e6:.2f} M triangles", **row})
+        label = "doubleSided floor scaling" if double_sided_floor else "scaling"
+        rows.append({"case": f"{label}: {triangles / 1e6:.2f} M triangles", **row})
         stages = "  ".join(f"{k} {v:5.1f}" for k, v in row["stages_s"].items())
         _print_row(rows[-1], stages)
     return rows
@@ -427,6 +431,9 @@ def main(argv=None):
     parser.add_argument(
         "--double-sided-tori", action="store_true", help="also the tori section with the tori doubleSided"
     )
+    parser.add_argument(
+        "--double-sided-scaling", action="store_true", help="also the scaling section with its floor doubleSided"
+    )
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -465,6 +472,13 @@ def main(argv=None):
                         f"{r['bake_s'] / base['bake_s']:.2f}x the time, {r['peak_mb'] / base['peak_mb']:.2f}x the "
                         f"memory, {r['patches'] / base['patches']:.2f}x the patches"
                     )
+        if args.double_sided_scaling:
+            print("The scaling stage with its floor doubleSided (each floor cluster a back twin):")
+            rows += [
+                {**r, "section": "scaling_double_sided"}
+                for r in scaling_rows(Path(tmp), args.big, double_sided_floor=True)
+            ]
+            sections_run.append("scaling_double_sided")
     command = "python -m benchmarks.dense " + " ".join(sys.argv[1:] if argv is None else argv)
     rows = [{**r, "section": r.get("section", "cornell"), "command": command.strip()} for r in rows]
     rows = _kept_rows(out / "dense.json", sections_run) + rows
