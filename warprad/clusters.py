@@ -150,6 +150,13 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     (faces of different factors never share a cluster). The pairs are the eligible faces sharing an edge.
     Faces whose centroid is buried under other geometry (``buried_faces``: the floor under a block)
     never share a cluster with open ones, so a cluster's buried fraction is 0 or 1 but at its edge faces.
+    Clusters are numbered by their lowest face (cluster 0 holds the lowest clustered face, and so on).
+
+    The first cut's cells split into connected components; every later split is per label, so the
+    final partition of a component depends on its faces and their factors alone. A call on the scene
+    of the last call (same patch size, cone and device) keeps that call's partition of every component
+    whose faces and factors are unchanged and splits only the others (``_last_partition``): the result
+    equals a fresh call's.
     """
     faces, geometry, pairs, kind = _face_data(scene, patch_size, device)
     factor = np.ones(scene.face_count) if face_refinement is None else np.asarray(face_refinement, dtype=np.float64)
@@ -159,30 +166,83 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     key = np.column_stack([kind, np.round(np.log2(factor[faces]) * 64).astype(np.int64), cell])
     labels = np.full(scene.face_count, -1, dtype=np.int64)
     labels[faces] = _row_ids(key)
-    labels = _components(labels, pairs, scene.face_count)
-    limit = (patch_size / factor)[faces]
-    member = _FaceGeometry(*(getattr(geometry, name)[faces] for name in ("area", "normal", "centroid", "lo", "hi")))
-    for _ in range(MAX_SPLITS):
-        side, bad = _split(labels[faces], member, limit, cos_half)
-        if not bad.any():
-            break
-        lab = labels[faces]
-        ones = np.bincount(lab, weights=side, minlength=len(bad))
-        stuck = bad & ((ones == 0) | (ones == np.bincount(lab, minlength=len(bad))))
-        labels[faces] = 2 * lab + side
-        alone = faces[stuck[lab]]  # no split separates them (coincident centroids, equal normals): single faces
-        labels[alone] = labels.max() + 1 + np.arange(len(alone))
-        labels = _components(labels, pairs, scene.face_count)
-    else:  # still breaking a rule: those faces stay alone
-        _, bad = _split(labels[faces], member, limit, cos_half)
-        alone = faces[bad[labels[faces]]]
-        labels[alone] = labels.max() + 1 + np.arange(len(alone))
-    size = _bincount(labels[faces], minlength=labels.max() + 1)
-    grouped = faces[size[labels[faces]] >= 2]
+    component = _components(labels, pairs, scene.face_count)[faces]  # (len(faces),) initial component
+    face_factor = factor[faces]
+    state_key = (float(patch_size), float(cone_deg), str(device))
+    dirty = np.ones(len(faces), dtype=bool)
+    final = np.zeros(len(faces), dtype=np.int64)  # partition label of each eligible face
+    cached = _last_partition.get("value")
+    if cached is not None and cached[0]() is scene and cached[1] == state_key:
+        old_component, old_factor, old_final = cached[2]
+        dirty = ~_unchanged_components(component, old_component, face_factor != old_factor)[component]
+        final[~dirty] = old_final[~dirty]
+    run = np.flatnonzero(dirty)
+    if len(run):
+        limit = (patch_size / factor)[faces[run]]
+        member = _FaceGeometry(
+            *(getattr(geometry, name)[faces[run]] for name in ("area", "normal", "centroid", "lo", "hi"))
+        )
+        local = np.full(scene.face_count, -1, dtype=np.int64)
+        local[faces[run]] = np.arange(len(run))
+        run_pairs = local[pairs]
+        run_pairs = run_pairs[(run_pairs[:, 0] >= 0) & (run_pairs[:, 1] >= 0)]
+        del local
+        parts = _split_rounds(_unique(component[run], inverse=True)[1], member, limit, run_pairs, cos_half)
+        final[run] = parts + (int(final.max()) + 1 if len(run) < len(faces) else 0)
+    # Canonical numbering: by each part's lowest face (faces ascend, so a part's first row is its lowest).
+    values, part = _unique(final, inverse=True)
+    _last_partition["value"] = (weakref.ref(scene, _forget), state_key, (component, face_factor, part))
+    size = np.bincount(part, minlength=len(values))
+    grouped = size[part] >= 2
+    first_row = np.full(len(values), len(faces), dtype=np.int64)
+    np.minimum.at(first_row, part[grouped], np.flatnonzero(grouped))
+    rank = np.full(len(values), -1, dtype=np.int64)
+    kept = np.flatnonzero(size >= 2)
+    rank[kept[np.argsort(first_row[kept], kind="stable")]] = np.arange(len(kept))
     cluster = np.full(scene.face_count, -1, dtype=np.int64)
-    cluster[grouped] = _unique(labels[grouped], inverse=True)[1]
+    cluster[faces] = rank[part]
     return cluster, pairs
 
+
+def _unchanged_components(component, old_component, factor_changed) -> np.ndarray:
+    """(C,) bool per component of ``component`` (labels 0 .. C - 1 per eligible face): its faces are exactly
+    one component of ``old_component`` (the last call's, row for row) and none changed its factor."""
+    count = np.bincount(component)
+    some_face = np.zeros(len(count), dtype=np.int64)
+    some_face[component] = np.arange(len(component))  # any one face of each component
+    old_of = old_component[some_face]
+    elsewhere = old_component != old_of[component]
+    old_count = np.bincount(old_component)
+    # All faces in one old component of the same size: that component, face for face.
+    return (np.bincount(component, weights=elsewhere | factor_changed, minlength=len(count)) == 0) & (
+        old_count[old_of] == count
+    )
+
+
+def _split_rounds(labels, member: "_FaceGeometry", limit, pairs, cos_half) -> np.ndarray:
+    """(N,) int64 final part of each of N faces (``labels``: connected parts, 0 .. L - 1; geometry and
+    limits row for row; ``pairs`` (E, 2) rows sharing an edge): labels split (``_split``) and re-split
+    into connected parts until no part breaks the cone or the extent rule, MAX_SPLITS rounds at most;
+    faces no split separates, or still in a part breaking a rule after them, become parts of their own."""
+    n = len(labels)
+    for _ in range(MAX_SPLITS):
+        side, bad = _split(labels, member, limit, cos_half)
+        if not bad.any():
+            break
+        ones = np.bincount(labels, weights=side, minlength=len(bad))
+        stuck = bad & ((ones == 0) | (ones == np.bincount(labels, minlength=len(bad))))
+        alone = np.flatnonzero(stuck[labels])  # no split separates them (coincident centroids, equal normals)
+        labels = 2 * labels + side
+        labels[alone] = labels.max() + 1 + np.arange(len(alone))
+        labels = _components(labels, pairs, n)
+    else:  # still breaking a rule: those faces stay alone
+        _, bad = _split(labels, member, limit, cos_half)
+        alone = np.flatnonzero(bad[labels])
+        labels[alone] = labels.max() + 1 + np.arange(len(alone))
+    return labels
+
+
+_last_partition: dict = {}  # the last cluster_faces call's components, factors and partition: one scene's
 
 _last_face_data: dict = {}  # what clustering needs of the faces, whatever the refinement: one scene's, reused
 
@@ -503,7 +563,7 @@ def _cached_clusters(scene, patch_size, cone_deg, face_refinement, device):
 
 def _forget(scene_ref):
     """Drop the caches' entries of a scene that is gone (their arrays are the size of its faces)."""
-    for cache in (_last_clusters, _last_face_data, _last_merge):
+    for cache in (_last_clusters, _last_face_data, _last_merge, _last_partition):
         for key in [k for k, v in cache.items() if v[0] is scene_ref]:
             del cache[key]
 
