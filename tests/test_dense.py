@@ -600,3 +600,53 @@ def test_the_memory_estimate_follows_the_refinement_into_clusters(tmp_path):
     estimate = preflight.patch_count(scene, 0.1, plain, face_cluster)
     made = _make_patches(scene, settings, 0.1, refinement)[0].count
     assert made <= estimate <= 2 * made
+
+
+def test_reclustering_after_a_refinement_splits_only_what_changed_and_equals_a_fresh_call(dense_boxes, monkeypatch):
+    """cluster_faces on the 10 mm box (19,743 faces) at a sequence of refinements (none; a band of faces x 2, as a
+    pilot refines the faces of a shadow edge; part of it x 4; a random pattern of 1, 2 and 4; none again): each call
+    after the first re-splits only the initial components whose faces or factors changed (fewer faces than a fresh
+    call splits), yet equals a fresh call bit for bit, clusters numbered by their lowest face."""
+    from warprad import clusters
+
+    path, _ = dense_boxes["quads10mm"]
+    scene = read_scene(path)
+    patch_size = BakeSettings().patch_size_rel * scene.diagonal()
+    centroid = (
+        np.stack(
+            [
+                np.bincount(scene.triangle_face, weights=scene.points[scene.triangles][:, :, c].mean(axis=1))
+                for c in range(3)
+            ],
+            axis=1,
+        )
+        / np.bincount(scene.triangle_face)[:, None]
+    )
+    lo, hi = scene.bounds()
+    x = (centroid[:, 0] - lo[0]) / (hi[0] - lo[0])
+    band = np.where((x > 0.4) & (x < 0.5), 2.0, 1.0)
+    deeper = np.where((x > 0.42) & (x < 0.45), 4.0, band)
+    rng = np.random.default_rng(5)
+    random = rng.choice([1.0, 2.0, 4.0], size=scene.face_count, p=[0.85, 0.1, 0.05])
+    split_sizes = []
+    split_rounds = clusters._split_rounds
+    monkeypatch.setattr(
+        clusters, "_split_rounds", lambda labels, *rest: split_sizes.append(len(labels)) or split_rounds(labels, *rest)
+    )
+    clusters._last_partition.clear()
+    # Share of a fresh call's split faces each call after the first may re-split: the band's and the deeper
+    # part's components are a tenth of the faces or fewer (measured 8.5 % and 1.7 %); the random pattern, 15 %
+    # of the faces scattered, touches half the components (measured 53 %), and so does the return to none.
+    for refinement, share in ((None, 1.0), (band, 0.2), (deeper, 0.2), (random, 0.8), (None, 0.8)):
+        split_sizes.clear()
+        incremental, _ = cluster_faces(scene, patch_size, face_refinement=refinement)
+        incremental_split = sum(split_sizes)
+        clusters._last_partition.clear()
+        split_sizes.clear()
+        fresh, _ = cluster_faces(scene, patch_size, face_refinement=refinement)
+        np.testing.assert_array_equal(incremental, fresh)
+        assert split_sizes[0] >= (fresh >= 0).sum() and fresh.max() > 1000  # a fresh call splits every clustered face
+        assert incremental_split <= share * split_sizes[0], (incremental_split, split_sizes[0])
+        first_face = np.full(fresh.max() + 1, scene.face_count)
+        np.minimum.at(first_face, fresh[fresh >= 0], np.flatnonzero(fresh >= 0))
+        assert np.all(np.diff(first_face) > 0)  # canonical: cluster k + 1's lowest face above cluster k's
