@@ -354,25 +354,29 @@ def _cross(a, b):
     return np.stack([x, y, z], axis=1)
 
 
-def _welded_points(scene: Scene, used) -> np.ndarray:
-    """(P,) id per scene point, equal for points of one mesh at one position (a 1e-7 x diagonal quantum)."""
+def _welded_points(scene: Scene) -> np.ndarray:
+    """(P,) int64 id per scene point, equal for points of one mesh at one position (a 1e-7 x diagonal quantum):
+    its rank among the distinct (mesh, quantised position) keys in lexicographic order, so the ids of any subset
+    of the points order and compare as that subset's own ranks would (what the callers read of them). One
+    scene's, reused: the pilots' and the bake's ray merges weld the same points."""
+    cached = _last_welded.get("value")
+    if cached is not None and cached[0]() is scene:
+        return cached[1]
     quantum = max(scene.diagonal(), 1e-30) * 1e-7
     mesh = np.repeat(np.arange(len(scene.meshes)), [m.point_count for m in scene.meshes])
-    ids = np.full(len(scene.points), -1, dtype=np.int64)
-    key = np.column_stack([mesh[used], np.round(scene.points[used] / quantum).astype(np.int64)])
-    ids[used] = _row_ids(key)
+    ids = _row_ids(np.column_stack([mesh, np.round(scene.points / quantum).astype(np.int64)]))
+    _last_welded["value"] = (weakref.ref(scene, _forget), ids)
     return ids
+
+
+_last_welded: dict = {}
 
 
 def _face_pairs(scene: Scene, tri) -> np.ndarray:
     """(E, 2) distinct faces whose triangles ``tri`` share an edge (welded), each pair once, lower face first."""
     if tri.size == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    corners = scene.triangles[tri]
-    used = np.zeros(len(scene.points), dtype=bool)
-    used[corners] = True
-    welded = _welded_points(scene, np.flatnonzero(used))[corners]
-    del corners, used
+    welded = _welded_points(scene)[scene.triangles[tri]]
     a, b = welded.reshape(-1), welded[:, [1, 2, 0]].reshape(-1)
     width = int(welded.max()) + 1
     # edge = min(a, b) * width + max(a, b), in place: corner-sized temporaries are 92 MB at 3.8 M triangles.
@@ -563,7 +567,7 @@ def _cached_clusters(scene, patch_size, cone_deg, face_refinement, device):
 
 def _forget(scene_ref):
     """Drop the caches' entries of a scene that is gone (their arrays are the size of its faces)."""
-    for cache in (_last_clusters, _last_face_data, _last_merge, _last_partition):
+    for cache in (_last_clusters, _last_face_data, _last_merge, _last_partition, _last_welded):
         for key in [k for k, v in cache.items() if v[0] is scene_ref]:
             del cache[key]
 
@@ -727,7 +731,7 @@ def _merged_ray_surface(scene: Scene, ray_triangles, first_ray, tris, cluster, n
         # The clusters not reused, numbered 0.. in order.
         fresh_clusters, local = _unique(cluster[fresh], inverse=True)
         corners = scene.triangles[tris[fresh]]
-        welded = _welded_points(scene, _unique(corners))[corners]
+        welded = _welded_points(scene)[corners]
         new_merged, new_triangles, new_owner = merge_coplanar(
             ray_triangles[first_ray + fresh], welded, local, len(fresh_clusters), tolerance
         )
