@@ -355,16 +355,21 @@ def _cross(a, b):
 
 
 def _welded_points(scene: Scene) -> np.ndarray:
-    """(P,) int64 id per scene point, equal for points of one mesh at one position (a 1e-7 x diagonal quantum):
-    its rank among the distinct (mesh, quantised position) keys in lexicographic order, so the ids of any subset
-    of the points order and compare as that subset's own ranks would (what the callers read of them). One
-    scene's, reused: the pilots' and the bake's ray merges weld the same points."""
+    """(P,) int64 id per scene point a triangle uses (-1 elsewhere: unused points may lie anywhere), equal for
+    points of one mesh at one position (a 1e-7 x diagonal quantum): its rank among the distinct (mesh, quantised
+    position) keys in lexicographic order, so the ids of any subset of the points order and compare as that
+    subset's own ranks would (what the callers read of them). One scene's, reused: the pilots' and the bake's
+    ray merges weld the same points."""
     cached = _last_welded.get("value")
     if cached is not None and cached[0]() is scene:
         return cached[1]
     quantum = max(scene.diagonal(), 1e-30) * 1e-7
     mesh = np.repeat(np.arange(len(scene.meshes)), [m.point_count for m in scene.meshes])
-    ids = _row_ids(np.column_stack([mesh, np.round(scene.points / quantum).astype(np.int64)]))
+    used = np.zeros(len(scene.points), dtype=bool)
+    used[scene.triangles] = True
+    used = np.flatnonzero(used)
+    ids = np.full(len(scene.points), -1, dtype=np.int64)
+    ids[used] = _row_ids(np.column_stack([mesh[used], np.round(scene.points[used] / quantum).astype(np.int64)]))
     _last_welded["value"] = (weakref.ref(scene, _forget), ids)
     return ids
 
