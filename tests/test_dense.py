@@ -392,24 +392,11 @@ def edge_width(offset, values):
     return reach(0.9) - reach(0.1)
 
 
-@pytest.mark.parametrize(
-    "n, width_ratio",
-    [
-        (40, 1.02),  # 25 mm quads at a 0.1 m patch size: one halving of the clusters' cell (50 mm) reaches single faces
-        (80, 1.03),  # 12.5 mm quads: a second pilot splits the clusters by the edge again, down to single faces
-    ],
-)
-def test_a_sun_shadow_edge_on_a_dense_floor_stays_as_sharp_as_one_patch_per_triangle(tmp_path, n, width_ratio):
-    """A plate's straight shadow edge across a dense floor under a small sun: the clustered bake's face values are
-    as sharp across the edge as one patch per triangle, and both follow the exact lit fraction of each face.
-
-    Measured over seeds 0-4 at n = 40 (docs/dense-meshes.md): 10-90 % width 0.812-0.835 faces clustered and
-    0.818-0.827 per triangle (ratio 0.990-1.010; the exact step's lit fractions give 0.797), RMS against the lit
-    fractions within 2 faces of the line 0.019-0.021 for both (the penumbra and the plate's bounce light, which the
-    exact step leaves out). Without refinement the width is 1.63-1.70 faces and the RMS 0.143. At n = 80 (seeds 0-4):
-    width ratio 0.986-1.015, RMS 0.019-0.020 for both, 2,860 patches against 14,380. Tolerances: the width ratio
-    twice its spread over the seeds (1.02, 1.03), the RMS 0.025."""
-    path, on_edge, lit_side = sun_edge_stage(tmp_path / "sun_edge.usda", n)
+def sun_edge_bakes(path, n, on_edge, lit_side):
+    """The sun-edge stage baked per triangle, clustered and clustered without refinement: (bakes, 10-90 % width
+    of each bake's step in faces, RMS of its step against the exact lit fractions within 2 faces of the line,
+    the exact step's own width). The step is each face's value between the medians of the lit and the shaded
+    side (the first ``n * n`` faces are the floor's; on a doubleSided floor a face value is its sides' mean)."""
     bakes = {
         "per triangle": warprad.bake(path, patch_size=0.1, cluster_cone_deg=None, refine_threshold=None),
         "clustered": warprad.bake(path, patch_size=0.1),
@@ -428,9 +415,31 @@ def test_a_sun_shadow_edge_on_a_dense_floor_stays_as_sharp_as_one_patch_per_tria
         width[name] = edge_width(offset[inner], step[inner])
         error[name] = np.sqrt(np.mean((step - exact)[near] ** 2))
     print(", ".join(f"{name}: width {width[name]:.3f} faces, RMS {error[name]:.4f}" for name in bakes))
+    return bakes, width, error, edge_width(offset[inner], exact[inner])
+
+
+@pytest.mark.parametrize(
+    "n, width_ratio",
+    [
+        (40, 1.02),  # 25 mm quads at a 0.1 m patch size: one halving of the clusters' cell (50 mm) reaches single faces
+        (80, 1.03),  # 12.5 mm quads: a second pilot splits the clusters by the edge again, down to single faces
+    ],
+)
+def test_a_sun_shadow_edge_on_a_dense_floor_stays_as_sharp_as_one_patch_per_triangle(tmp_path, n, width_ratio):
+    """A plate's straight shadow edge across a dense floor under a small sun: the clustered bake's face values are
+    as sharp across the edge as one patch per triangle, and both follow the exact lit fraction of each face.
+
+    Measured over seeds 0-4 at n = 40 (docs/dense-meshes.md): 10-90 % width 0.812-0.835 faces clustered and
+    0.818-0.827 per triangle (ratio 0.990-1.010; the exact step's lit fractions give 0.797), RMS against the lit
+    fractions within 2 faces of the line 0.019-0.021 for both (the penumbra and the plate's bounce light, which the
+    exact step leaves out). Without refinement the width is 1.63-1.70 faces and the RMS 0.143. At n = 80 (seeds 0-4):
+    width ratio 0.986-1.015, RMS 0.019-0.020 for both, 2,860 patches against 14,380. Tolerances: the width ratio
+    twice its spread over the seeds (1.02, 1.03), the RMS 0.025."""
+    path, on_edge, lit_side = sun_edge_stage(tmp_path / "sun_edge.usda", n)
+    bakes, width, error, exact_width = sun_edge_bakes(path, n, on_edge, lit_side)
     assert bakes["clustered"].patches.count < 0.6 * bakes["per triangle"].patches.count
     assert bakes["clustered"].summary["refined_faces"] > 0
-    assert width["per triangle"] < 1.1 * edge_width(offset[inner], exact[inner])  # the reference is the exact step's
+    assert width["per triangle"] < 1.1 * exact_width  # the reference is the exact step's
     assert error["per triangle"] < 0.025
     assert width["clustered"] <= width_ratio * width["per triangle"]
     assert error["clustered"] < 0.025

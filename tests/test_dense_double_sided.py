@@ -308,7 +308,7 @@ def test_a_sun_shadow_edge_on_the_back_of_a_double_sided_floor_is_refined_as_on_
     Measured over seeds 0-4: 10-90 % width 0.805-0.819 faces clustered, 0.813-0.827 per triangle (ratio
     0.982-1.005), RMS against the exact lit fractions 0.019-0.021 for both; unrefined 1.66-1.69 faces, RMS 0.143
     (3,108 patches clustered, 2,380 unrefined, 7,980 per triangle). Tolerances as the front's test: 1.02, 0.025."""
-    from test_dense import edge_width, floor_face_offsets, lit_fractions, sun_edge_stage
+    from test_dense import sun_edge_bakes, sun_edge_stage
 
     n = 40
     path, on_edge, lit_side = sun_edge_stage(tmp_path / "sun_edge.usda", n)
@@ -317,23 +317,7 @@ def test_a_sun_shadow_edge_on_the_back_of_a_double_sided_floor_is_refined_as_on_
     floor.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
     floor.CreateDoubleSidedAttr(True)
     stage.Save()
-    bakes = {
-        "per triangle": warprad.bake(path, patch_size=0.1, cluster_cone_deg=None, refine_threshold=None),
-        "clustered": warprad.bake(path, patch_size=0.1),
-        "unrefined": warprad.bake(path, patch_size=0.1, refine_threshold=None),
-    }
-    scene = bakes["clustered"].scene
-    exact = lit_fractions(scene, n, on_edge, lit_side)
-    offset, inner = floor_face_offsets(scene, n, on_edge, lit_side)
-    near = inner & (np.abs(offset) < 2)
-    width, error = {}, {}
-    for name, result in bakes.items():
-        b = result.face_radiosity[: n * n, 0]  # the mean of the sides: the front's 0 and the back
-        lit, shade = np.median(b[inner & (offset > 4)]), np.median(b[inner & (offset < -4)])
-        assert shade < 0.05 * lit
-        step = (b - shade) / (lit - shade)
-        width[name] = edge_width(offset[inner], step[inner])
-        error[name] = np.sqrt(np.mean((step - exact)[near] ** 2))
+    bakes, width, error, _ = sun_edge_bakes(path, n, on_edge, lit_side)  # a face value: its sides' mean
     clustered = bakes["clustered"]
     fronts = clustered.side_values[0][0][: n * n]
     assert fronts.max() == 0.0  # the lit side is the back
