@@ -385,11 +385,12 @@ def plot(rows, out: Path):
         return
     fig, (left, middle, right) = plt.subplots(1, 3, figsize=(16, 4.5))
     box = [r for r in rows if r.get("section", _section(r)) == "cornell"]
-    for r in box:
-        left.scatter(r["bake_s"], 100 * r["rms"], s=40)
-        left.annotate(
-            f"{r['case']} ({r['patches']} patches, {r['peak_mb']:.0f} MB)", (r["bake_s"], 100 * r["rms"]), fontsize=8
+    for r in box:  # a legend, not annotations: the 3 mm cases lie close together
+        left.scatter(
+            r["bake_s"], 100 * r["rms"], s=40, label=f"{r['case']} ({r['patches']} patches, {r['peak_mb']:.0f} MB)"
         )
+    if box:
+        left.legend(fontsize=7, loc="lower right")
     left.set_xlabel("bake time (s)")
     left.set_ylabel("RMS of region means vs Mitsuba (%)")
     left.set_title("Cornell box: 8 x 8 grid vs dense quads")
