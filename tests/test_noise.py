@@ -139,3 +139,19 @@ def test_noise_is_in_the_summary_and_the_layer(tmp_path):
     np.testing.assert_allclose(
         written, result.face_noise[mesh.first_face : mesh.first_face + mesh.face_count], rtol=1e-6
     )
+
+
+def test_a_dark_face_is_judged_against_one_percent_of_white_not_its_own_value():
+    """relative_face_noise: a face at 1e-9 of white carrying 1 % of white as its standard error (a face at a block's
+    foot that carries its cluster's noise) reads 100 % against the 1 % floor, not 1e9 %; a face brighter than the
+    floor keeps its own relative error; emitters and unlit faces are left out."""
+    from warprad.noise import relative_face_noise
+
+    white = 2.0
+    values = np.array([[1.0, 0.5, 0.2], [1e-9 * white, 0.0, 0.0], [5.0, 5.0, 5.0], [0.0, 0.0, 0.0]])
+    sigma = np.array([[0.01, 0.02, 0.0], [0.01 * white, 0.0, 0.0], [9.0, 9.0, 9.0], [1.0, 1.0, 1.0]])
+    emitting = np.array([False, False, True, False])
+    median, worst = relative_face_noise(sigma, values, emitting, white)
+    assert worst == pytest.approx(1.0)  # 0.01 white / (0.01 white)
+    assert median == pytest.approx(0.5 * (0.02 + 1.0))  # the bright face: its largest sigma over its largest value
+    assert relative_face_noise(sigma, values, emitting)[1] == pytest.approx(1e7)  # without a display level: unbounded

@@ -86,11 +86,17 @@ def face_noise(face, area, covered, sigma, face_count: int) -> np.ndarray:
     return np.sqrt(spread) / np.maximum(total, 1e-300)[:, None]
 
 
-def relative_face_noise(face_noise_values, face_radiosity, emitting) -> tuple[float, float]:
-    """(median, max) over non-emitting faces of the face noise relative to the face's brightest channel."""
+DARK_FRACTION = 0.01  # faces darker than this fraction of the display level are judged against it
+
+
+def relative_face_noise(face_noise_values, face_radiosity, emitting, display_level=0.0) -> tuple[float, float]:
+    """(median, max) over non-emitting lit faces of the face noise (standard error, brightest channel) relative to
+    the face's brightest channel, or to DARK_FRACTION x ``display_level`` (the radiance displayed as white) where
+    the face is darker than that: a relative error grows without bound as a value goes to 0 (a face at a block's
+    foot whose cluster's noise it carries), and below 1 % of white it is not what a viewer sees."""
     level = face_radiosity.max(axis=1)
     lit = ~emitting & (level > 0)
     if not lit.any():
         return 0.0, 0.0
-    relative = face_noise_values[lit].max(axis=1) / level[lit]
+    relative = face_noise_values[lit].max(axis=1) / np.maximum(level[lit], DARK_FRACTION * display_level)
     return float(np.median(relative)), float(relative.max())

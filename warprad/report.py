@@ -78,7 +78,9 @@ def link_threshold_error_bound(result: BakeResult) -> float:
 def summarize(result: BakeResult, channels: int, absorption=None) -> dict:
     s = result.solve
     emitting = np.any(result.scene.face_emission > 0, axis=1)
-    noise_median, noise_max = noise.relative_face_noise(result.face_noise, result.face_radiosity, emitting)
+    noise_median, noise_max = noise.relative_face_noise(
+        result.face_noise, result.face_radiosity, emitting, 1.0 / result.display_scale
+    )
     return {
         "meshes": len(result.scene.meshes),
         "faces": result.scene.face_count,
@@ -138,7 +140,7 @@ def print_summary(result: BakeResult, stream=sys.stdout, output_timings_s=None):
         f"{s['solver_relative_residual']:.2e}, error bound {s['solver_relative_error_bound']:.2e}",
         f"sampling noise     face standard error {100 * s['face_noise_relative_median']:.2g} % median, "
         f"{100 * s['face_noise_relative_max']:.2g} % max (independent-ray estimate: an upper one for the default "
-        "Sobol rays)",
+        "Sobol rays; faces below 1 % of white against 1 % of white)",
         f"energy balance     emitted {e['emitted']:.4g}"
         + (f" + sky/sun {e['external']:.4g}" if e["external"] else "")
         + f" = absorbed {e['absorbed']:.4g} + escaped {e['escaped']:.4g} "
