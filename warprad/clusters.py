@@ -171,9 +171,9 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     state_key = (float(patch_size), float(cone_deg), str(device))
     dirty = np.ones(len(faces), dtype=bool)
     final = np.zeros(len(faces), dtype=np.int64)  # partition label of each eligible face
-    cached = _last_partition.get("value")
-    if cached is not None and cached[0]() is scene and cached[1] == state_key:
-        old_component, old_factor, old_final = cached[2]
+    cached = _recall(_last_partition, scene, state_key)
+    if cached is not None:
+        old_component, old_factor, old_final = cached
         dirty = ~_unchanged_components(component, old_component, face_factor != old_factor)[component]
         final[~dirty] = old_final[~dirty]
     run = np.flatnonzero(dirty)
@@ -191,7 +191,7 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
         final[run] = parts + (int(final.max()) + 1 if len(run) < len(faces) else 0)
     # Canonical numbering: by each part's lowest face (faces ascend, so a part's first row is its lowest).
     values, part = _unique(final, inverse=True)
-    _last_partition["value"] = (weakref.ref(scene, _forget), state_key, (component, face_factor, part))
+    _remember(_last_partition, scene, (component, face_factor, part), state_key)
     size = np.bincount(part, minlength=len(values))
     grouped = size[part] >= 2
     first_row = np.full(len(values), len(faces), dtype=np.int64)
@@ -251,9 +251,9 @@ def _face_data(scene: Scene, patch_size, device):
     """(eligible faces, their _FaceGeometry (F rows), (E, 2) pairs sharing an edge, (len(faces),) int64 kind:
     equal for faces of one mesh, material, texture binding, buried state and sidedness)."""
     key = (float(patch_size), str(device))
-    cached = _last_face_data.get("value")
-    if cached is not None and cached[0]() is scene and cached[1] == key:
-        return cached[2]
+    cached = _recall(_last_face_data, scene, key)
+    if cached is not None:
+        return cached
     tri_pos = scene.points[scene.triangles]  # one gather for the eligibility test and the geometry
     eligible = eligible_faces(scene, patch_size, tri_pos)
     faces = np.flatnonzero(eligible)
@@ -267,9 +267,7 @@ def _face_data(scene: Scene, patch_size, device):
         # A doubleSided cluster gets a back twin (build_patches), a single-sided one none: never mixed.
         columns.append(scene.face_double_sided[faces].astype(np.int64))
     kind = _row_ids(np.column_stack(columns))
-    value = (faces, geometry, pairs, kind)
-    _last_face_data["value"] = (weakref.ref(scene, _forget), key, value)
-    return value
+    return _remember(_last_face_data, scene, (faces, geometry, pairs, kind), key)
 
 
 def _buried(scene: Scene, centroid, normal, device) -> np.ndarray:
@@ -360,9 +358,9 @@ def _welded_points(scene: Scene) -> np.ndarray:
     position) keys in lexicographic order, so the ids of any subset of the points order and compare as that
     subset's own ranks would (what the callers read of them). One scene's, reused: the pilots' and the bake's
     ray merges weld the same points."""
-    cached = _last_welded.get("value")
-    if cached is not None and cached[0]() is scene:
-        return cached[1]
+    cached = _recall(_last_welded, scene)
+    if cached is not None:
+        return cached
     quantum = max(scene.diagonal(), 1e-30) * 1e-7
     mesh = np.repeat(np.arange(len(scene.meshes)), [m.point_count for m in scene.meshes])
     used = np.zeros(len(scene.points), dtype=bool)
@@ -370,8 +368,7 @@ def _welded_points(scene: Scene) -> np.ndarray:
     used = np.flatnonzero(used)
     ids = np.full(len(scene.points), -1, dtype=np.int64)
     ids[used] = _row_ids(np.column_stack([mesh[used], np.round(scene.points[used] / quantum).astype(np.int64)]))
-    _last_welded["value"] = (weakref.ref(scene, _forget), ids)
-    return ids
+    return _remember(_last_welded, scene, ids)
 
 
 _last_welded: dict = {}
@@ -570,6 +567,18 @@ def _cached_clusters(scene, patch_size, cone_deg, face_refinement, device):
     return result
 
 
+def _recall(cache, scene, key=None):
+    """What ``_remember`` last kept in the one-entry ``cache`` for ``scene`` under ``key``, or None."""
+    entry = cache.get("value")
+    return entry[2] if entry is not None and entry[0]() is scene and entry[1] == key else None
+
+
+def _remember(cache, scene, value, key=None):
+    """``value``, kept as the one-entry ``cache``'s for ``scene`` under ``key`` (dropped with the scene: _forget)."""
+    cache["value"] = (weakref.ref(scene, _forget), key, value)
+    return value
+
+
 def _forget(scene_ref):
     """Drop the caches' entries of a scene that is gone (their arrays are the size of its faces)."""
     for cache in (_last_clusters, _last_face_data, _last_merge, _last_partition, _last_welded):
@@ -717,9 +726,9 @@ def _merged_ray_surface(scene: Scene, ray_triangles, first_ray, tris, cluster, n
     start = np.searchsorted(cluster, np.arange(n_clusters + 1))
     reused = np.zeros(n_clusters, dtype=bool)
     merged = np.zeros(n_clusters, dtype=bool)
-    cached = _last_merge.get("value")
-    if cached is not None and cached[0]() is scene and cached[1] == tolerance and len(tris):
-        old_tris, old_start, old_merged, old_owner, old_triangles = cached[2]
+    cached = _recall(_last_merge, scene, tolerance) if len(tris) else None
+    if cached is not None:
+        old_tris, old_start, old_merged, old_owner, old_triangles = cached
         # Clusters are disjoint: a cluster's first (lowest) triangle names the one old cluster it may equal.
         old_first = old_tris[old_start[:-1]]
         at = np.minimum(np.searchsorted(old_first, tris[start[:-1]]), len(old_first) - 1)
@@ -744,7 +753,7 @@ def _merged_ray_surface(scene: Scene, ray_triangles, first_ray, tris, cluster, n
         new_owner = fresh_clusters[new_owner]
     parts, owners = [new_triangles], [new_owner]
     if reused.any():
-        old_tris, old_start, old_merged, old_owner, old_triangles = cached[2]
+        old_tris, old_start, old_merged, old_owner, old_triangles = cached
         take = np.flatnonzero(merged & reused)
         old_of = np.full(len(old_merged), -1)
         old_of[at[take]] = take
@@ -755,7 +764,7 @@ def _merged_ray_surface(scene: Scene, ray_triangles, first_ray, tris, cluster, n
     by_cluster = np.argsort(owner, kind="stable")
     triangles, owner = triangles[by_cluster], owner[by_cluster]
     if len(tris):
-        _last_merge["value"] = (weakref.ref(scene, _forget), tolerance, (tris, start, merged, owner, triangles))
+        _remember(_last_merge, scene, (tris, start, merged, owner, triangles), tolerance)
     if not merged.any():
         return ray_triangles, cluster
     kept = np.flatnonzero(~merged[cluster])
