@@ -51,7 +51,7 @@ import scipy.sparse
 import warp as wp
 from scipy.sparse.csgraph import connected_components
 
-from .patches import Patches, corner_cross, empty_patches, face_grid_sizes, patch_seed_keys
+from .patches import BACK_SEED, Patches, corner_cross, empty_patches, face_grid_sizes, patch_seed_keys
 from .raytrace import RAY_OFFSET_REL
 from .scene import Scene
 from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
@@ -662,7 +662,7 @@ def build_patches(
         np.concatenate([plain.normal, normal, -normal[back]]),
         np.concatenate([plain.vertex_source_point, corner_points.reshape(-1), corner_points[back, ::-1].reshape(-1)]),
         patch_size,
-        np.concatenate([plain.seed_key, seed_key, seed_key[back] ^ np.uint32(0x5BD1E995)]),
+        np.concatenate([plain.seed_key, seed_key, seed_key[back] ^ BACK_SEED]),
         twin=np.concatenate([plain.twin, front_twin, n_plain + back]),
         triangle=np.concatenate([plain.triangle, largest, largest[back]]),
         bary=np.concatenate(

@@ -55,6 +55,10 @@ class Patches:
         return int(self.face.shape[0])
 
 
+# A back twin's sample-stream key: its front's with these bits flipped, so the two sides draw their own rays.
+BACK_SEED = np.uint32(0x5BD1E995)
+
+
 def make_patches(scene: Scene, patch_size: float, crease_angle_deg: float = 30.0, face_refinement=None) -> Patches:
     """``face_refinement``: optional (F,) integer factor on each face's subdivision count."""
     tri_pos = scene.points[scene.triangles]  # (T, 3, 3)
@@ -129,7 +133,7 @@ def _add_back_sides(p: Patches, front):
     p.face = np.concatenate([p.face, p.face[front]])
     p.area = np.concatenate([p.area, p.area[front]])
     p.normal = np.concatenate([p.normal, -p.normal[front]])
-    p.seed_key = np.concatenate([p.seed_key, p.seed_key[front] ^ np.uint32(0x5BD1E995)])
+    p.seed_key = np.concatenate([p.seed_key, p.seed_key[front] ^ BACK_SEED])
     p.triangle = np.concatenate([p.triangle, p.triangle[front]])
     p.bary = np.concatenate([p.bary, p.bary[front][:, ::-1]])
     p.twin = np.concatenate([p.twin, front])
