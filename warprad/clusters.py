@@ -51,7 +51,7 @@ import scipy.sparse
 import warp as wp
 from scipy.sparse.csgraph import connected_components
 
-from .patches import BACK_SEED, Patches, corner_cross, empty_patches, face_grid_sizes, patch_seed_keys
+from .patches import BACK_SEED, Patches, column_lengths, corner_cross, empty_patches, face_grid_sizes, patch_seed_keys
 from .raytrace import RAY_OFFSET_REL
 from .scene import Scene
 from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
@@ -323,7 +323,7 @@ def _face_geometry(scene: Scene, tri, face_count, bounds=True, pos=None) -> _Fac
     pos = scene.points[scene.triangles[tri]] if pos is None else pos
     face = scene.triangle_face[tri]
     cross = 0.5 * corner_cross(pos)  # (3, T)
-    area = np.sqrt(cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2])  # np.linalg.norm's sum
+    area = column_lengths(cross)
     face_area = _bincount(face, weights=area, minlength=face_count)
     summed = np.stack([_bincount(face, weights=cross[c], minlength=face_count) for c in range(3)], axis=1)
     del cross
@@ -626,7 +626,7 @@ def build_patches(
     pos = ray_triangles[first_ray:]
     np.take(scene.points, scene.triangles[tris], axis=0, out=pos)
     cross = 0.5 * corner_cross(pos)
-    area = np.sqrt(cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2])  # np.linalg.norm's sum
+    area = column_lengths(cross)
     cluster_area = _bincount(cluster, weights=area, minlength=n_clusters)
     normal = np.stack([_bincount(cluster, weights=cross[c], minlength=n_clusters) for c in range(3)], axis=1)
     del cross

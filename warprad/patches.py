@@ -196,6 +196,11 @@ def corner_cross(pos) -> np.ndarray:
     return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
+def column_lengths(v) -> np.ndarray:
+    """(m,) Euclidean length of each column of the (3, m) ``v`` (``corner_cross``'s layout): np.linalg.norm's sum."""
+    return np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+
+
 def face_subdivisions(tri_pos, triangle_face, face_count, patch_size):
     """(T,) k of each triangle's k x k grid: its face's (face_grid_sizes)."""
     return face_grid_sizes(tri_pos, triangle_face, face_count, patch_size).astype(np.int64)[triangle_face]

@@ -12,7 +12,7 @@ the scene through ``PatchGeometry``.
 import numpy as np
 import warp as wp
 
-from .patches import Patches, corner_cross, ray_surface
+from .patches import Patches, column_lengths, corner_cross, ray_surface
 from .sampling import point_on_triangle
 from .warp_setup import FORWARD_ONLY, init_warp
 
@@ -197,15 +197,10 @@ def _centred_float32(points, centre, rows_per_chunk=1 << 18):
     return out
 
 
-def _triangle_areas(ray_triangles, rows):
-    """(len(rows),) areas of the (m, 3, 3) ``ray_triangles[rows]``, np.cross's and np.linalg.norm's arithmetic
-    from coordinate columns: a slice of rows is read in place, without the (m, 3, 3) gather."""
-    if len(rows) and rows[-1] - rows[0] == len(rows) - 1 and np.all(np.diff(rows) == 1):
-        pos = ray_triangles[int(rows[0]) : int(rows[-1]) + 1]
-    else:
-        pos = ray_triangles[rows]
-    x, y, z = corner_cross(pos)
-    return 0.5 * np.sqrt(x * x + y * y + z * z)
+def _triangle_areas(ray_triangles, lo, hi):
+    """(hi - lo,) areas of the (m, 3, 3) ``ray_triangles[lo:hi]``, np.cross's and np.linalg.norm's arithmetic
+    from coordinate columns, the rows read in place (no (m, 3, 3) gather)."""
+    return 0.5 * column_lengths(corner_cross(ray_triangles[lo:hi]))
 
 
 def _members(patches: Patches, ray_triangles):
@@ -219,7 +214,7 @@ def _members(patches: Patches, ray_triangles):
     # The ray members' rows are one block of the ray surface (a doubleSided cluster's twin lists its front's
     # rows again): areas over the block, read in place, then gathered per member.
     lo, hi = int(c.ray_member_triangle.min()), int(c.ray_member_triangle.max()) + 1
-    area = _triangle_areas(ray_triangles, np.arange(lo, hi))[c.ray_member_triangle - lo]
+    area = _triangle_areas(ray_triangles, lo, hi)[c.ray_member_triangle - lo]
     owner = np.repeat(np.arange(patches.count), np.diff(start))
     running = np.cumsum(area)
     before = np.concatenate([[0.0], running])[start[:-1]][owner]  # running total before each patch's first
