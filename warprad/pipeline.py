@@ -545,12 +545,13 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None):
     # A point on both takes the mean of the plain vertices on it and the clusters' value, one vote each.
     near = weight > 0
 
-    def blend(cluster_value):
-        out = plain_points.copy()
-        out[near] = (plain_points[near] * plain_count[near, None] + cluster_value[near]) / (plain_count[near, None] + 1)
+    def blend(base, plain_value, count, cluster_value):
+        """``base`` with the points near clusters the mean of ``count`` plain votes and the cluster's one."""
+        out = base.copy()
+        out[near] = (plain_value[near] * count[near, None] + cluster_value[near]) / (count[near, None] + 1)
         return out
 
-    points = blend(cluster_points)
+    points = blend(plain_points, plain_points, plain_count, cluster_points)
     on_point = patches.vertex_source_point >= 0
     vertices[~used & on_point] = points[patches.vertex_source_point[~used & on_point]]
     if not two_sided:
@@ -559,18 +560,16 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None):
     back = (patches.twin >= 0) & (patches.twin < np.arange(patches.count))  # back sides, plain or cluster
     point_sides = np.empty((2, *points.shape))
     for side, of_side in enumerate((~back[plain], back[plain])):
-        # As ``blend``, with the plain patches of this side only: a front is not averaged with its back.
+        # Points: as above, with the plain patches of this side only (a front is not averaged with its back).
         side_used = np.zeros(len(patches.vertices), dtype=bool)
         side_used[patches.corners[plain[of_side]]] = True
         on = side_used & (patches.vertex_source_point >= 0)
         side_points = source_point_values(np.where(side_used, patches.vertex_source_point, -1), vertices, len(points))
         count = np.bincount(patches.vertex_source_point[on], minlength=len(points))
-        point_sides[side] = np.where(count[:, None] > 0, side_points, points)
-        point_sides[side][near] = (side_points[near] * count[near, None] + cluster_sides[side][near]) / (
-            count[near, None] + 1
+        point_sides[side] = blend(
+            np.where(count[:, None] > 0, side_points, points), side_points, count, cluster_sides[side]
         )
-    # Plain faces: each side's patches (a single-sided face's one value on both).
-    for side, of_side in enumerate((~back[plain], back[plain])):
+        # Plain faces: each side's patches (a single-sided face's one value on both).
         chosen = plain[of_side]
         side_faces = face_values(patches.face[chosen], patches.area[chosen], mixed[chosen], scene.face_count)
         has = np.bincount(patches.face[chosen], minlength=scene.face_count) > 0

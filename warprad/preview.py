@@ -134,7 +134,7 @@ def render_preview(result, resolution=512) -> np.ndarray:
     dev = rs.device
     # A cluster is painted from its source points on the source triangle a pixel's ray meets: where coplanar
     # members were merged for the bake's rays, the preview traces a BVH of the source triangles of its own.
-    patches = source_ray_surface(scene, result.patches) if result.patches.clusters is not None else result.patches
+    patches = source_ray_surface(scene, result.patches)
     if patches is not result.patches:
         rs = RayScene(patches, dev)
     values = [wp.array(np.ascontiguousarray(corner_values[:, c]), dtype=wp.vec3, device=dev) for c in range(3)]
