@@ -315,7 +315,8 @@ def _bincount(index, weights=None, minlength=0):
 
 
 def _triangle_areas(tri_pos):
-    return 0.5 * np.linalg.norm(_cross(tri_pos[:, 1] - tri_pos[:, 0], tri_pos[:, 2] - tri_pos[:, 0]), axis=1)
+    """(T,) areas of the (T, 3, 3) triangle corners ``tri_pos``."""
+    return 0.5 * column_lengths(corner_cross(tri_pos))
 
 
 def _face_geometry(scene: Scene, tri, face_count, bounds=True, pos=None) -> _FaceGeometry:
@@ -342,14 +343,6 @@ def _face_geometry(scene: Scene, tri, face_count, bounds=True, pos=None) -> _Fac
         lo = _label_extremes(face, np.minimum(np.minimum(pos[:, 0], pos[:, 1]), pos[:, 2]), np.minimum, face_count)
         hi = _label_extremes(face, np.maximum(np.maximum(pos[:, 0], pos[:, 1]), pos[:, 2]), np.maximum, face_count)
     return _FaceGeometry(face_area, normal, centroid, lo, hi, area)
-
-
-def _cross(a, b):
-    """Row-wise cross products of (N, 3) arrays: np.cross's arithmetic, without its temporaries."""
-    x = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    y = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    z = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return np.stack([x, y, z], axis=1)
 
 
 def _welded_points(scene: Scene) -> np.ndarray:
