@@ -112,10 +112,8 @@ class BakeSettings:
         _one_of(self, "solver", SOLVER_METHODS)
         if not (_is_real(self.sor_omega) and 0 < self.sor_omega < 2):
             _refuse("sor_omega", "must be in (0, 2)", self.sor_omega)
-        if not isinstance(self.coarse_correction, bool):
-            _refuse("coarse_correction", "must be True or False", self.coarse_correction)
-        if not isinstance(self.trace_without_light, bool):
-            _refuse("trace_without_light", "must be True or False", self.trace_without_light)
+        _boolean(self, "coarse_correction")
+        _boolean(self, "trace_without_light")
         _one_of(self, "solver_precision", SOLVER_PRECISIONS)
         if not _is_integer(self.seed):
             _refuse("seed", "must be an integer", self.seed)
@@ -139,13 +137,11 @@ class BakeSettings:
                 "must be in (0, 180) degrees, or None for one patch per source triangle",
                 self.cluster_cone_deg,
             )
-        if not isinstance(self.merge_coplanar_rays, bool):
-            _refuse("merge_coplanar_rays", "must be True or False", self.merge_coplanar_rays)
+        _boolean(self, "merge_coplanar_rays")
         if not isinstance(self.device, str) or not self.device:
             _refuse("device", "must name a Warp device, e.g. cpu or cuda:0", self.device)
         _positive(self, "max_memory_gb", optional=True)
-        if not isinstance(self.strict, bool):
-            _refuse("strict", "must be True or False", self.strict)
+        _boolean(self, "strict")
 
     def emitter_samples(self) -> int:
         """Shadow rays per patch to small emitters: ``emitter_samples_per_patch``, or half the rays (at least 1)."""
@@ -197,6 +193,12 @@ def _at_least(settings, name, low, optional=False):
         return
     if not (_is_integer(value) and value >= low):
         _refuse(name, f"must be an integer >= {low}", value)
+
+
+def _boolean(settings, name):
+    value = getattr(settings, name)
+    if not isinstance(value, bool):
+        _refuse(name, "must be True or False", value)
 
 
 def _one_of(settings, name, allowed):
