@@ -29,7 +29,7 @@ def measure(path, repeat):
     from warprad.usd_in import read_scene
 
     scene = read_scene(path)
-    patch_size = scene.diagonal() / 24
+    patch_size = BakeSettings().patch_size_rel * scene.diagonal()  # the default bake's
     load_kernels("cpu")
     made = {m: _make_patches(scene, BakeSettings(merge_coplanar_rays=m), patch_size, None)[0] for m in (False, True)}
     rays, bvh, rays_cast = {False: [], True: []}, {False: [], True: []}, 0
