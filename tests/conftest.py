@@ -55,16 +55,19 @@ def power_received(tmp_path, variants: dict, light: dict) -> list:
     return received
 
 
-def point_polygon_ff(x, normal, polygon) -> float:
+def point_polygon_ff(x, normal, polygon):
     """Lambert's contour integral: the factor from a differential area at ``x`` (unit ``normal``) to a planar
-    polygon (k, 3) wholly in front of it and unoccluded, 1/(2 pi) |sum_k gamma_k n . (v_k x v_k+1) / |v_k x v_k+1||."""
-    v = np.asarray(polygon, dtype=np.float64) - np.asarray(x, dtype=np.float64)
-    w = np.roll(v, -1, axis=0)
+    polygon (k, 3) wholly in front of it and unoccluded, 1/(2 pi) |sum_k gamma_k n . (v_k x v_k+1) / |v_k x v_k+1||.
+    ``x`` (3,) gives a float; (N, 3) points give (N,) factors."""
+    x = np.asarray(x, dtype=np.float64)
+    v = np.asarray(polygon, dtype=np.float64) - x[..., None, :]
+    w = np.roll(v, -1, axis=-2)
     cross = np.cross(v, w)
-    length = np.linalg.norm(cross, axis=1)
-    gamma = np.arctan2(length, np.einsum("ij,ij->i", v, w))
+    length = np.linalg.norm(cross, axis=-1)
+    gamma = np.arctan2(length, np.einsum("...ij,...ij->...i", v, w))
     along_normal = cross @ np.asarray(normal, dtype=np.float64) / np.maximum(length, 1e-300)
-    return abs(float(np.sum(gamma * along_normal))) / (2 * np.pi)
+    factor = np.abs(np.sum(gamma * along_normal, axis=-1)) / (2 * np.pi)
+    return float(factor) if x.ndim == 1 else factor
 
 
 def bind_albedo_texture(stage, mesh, file, varname="st"):

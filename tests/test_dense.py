@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import author_stage, bind_albedo_texture, box_faces, grid_quads, read_primvar
+from conftest import author_stage, bind_albedo_texture, box_faces, grid_quads, point_polygon_ff, read_primvar
 from pxr import UsdGeom
 
 import warprad
@@ -203,6 +203,77 @@ def test_the_triangle_to_patch_table(sheets):
     ray_pos = merged.ray_triangles
     ray_area = 0.5 * np.linalg.norm(np.cross(ray_pos[:, 1] - ray_pos[:, 0], ray_pos[:, 2] - ray_pos[:, 0]), axis=1)
     np.testing.assert_allclose(np.bincount(merged.ray_first_patch, weights=ray_area), patches.area, rtol=1e-9)
+
+
+def _patch_to_square_errors(tmp_path, lower_quads, seeds, rays=512, patch_size=0.2):
+    """Relative errors, over ``seeds``, of each lower patch's traced factor to a unit square 0.5 above the unit
+    square at z = 0 (cut into ``lower_quads``^2 quads), against its exact factor: Lambert's point factor
+    averaged over the patch's triangles (a cluster's members) by 6 x 6 sub-triangle centroids; and the
+    number of cluster patches."""
+    from warprad.formfactors import compute_form_factors
+    from warprad.raytrace import RayScene
+
+    upper = np.array([(0, 0, 0.5), (1, 0, 0.5), (1, 1, 0.5), (0, 1, 0.5)])
+    lower = grid_quads((0, 0, 0), (1, 0, 0), (0, 1, 0), lower_quads, lower_quads)
+    path = author_stage(
+        tmp_path / f"lower{lower_quads}.usda",
+        [
+            {"name": "Lower", "faces": lower, "diffuse": (0.5,) * 3},
+            {"name": "Upper", "faces": [upper[::-1].tolist()], "diffuse": (0.5,) * 3, "emissive": (1,) * 3},
+        ],
+    )
+    scene = read_scene(path)
+    n = 6
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    keep = (i + j) < n
+    down = np.stack([i[keep] + 1 / 3, j[keep] + 1 / 3], axis=1)
+    up = np.stack([i + 2 / 3, j + 2 / 3], axis=-1)[(i + j) < n - 1]
+    steps = np.concatenate([down, up]) / n  # the n^2 sub-triangles' centroids, in edge coordinates
+
+    def exact(triangles):  # (m, 3, 3) -> area-mean factor
+        a, e1, e2 = triangles[:, 0], triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
+        points = a[:, None] + steps[None, :, :1] * e1[:, None] + steps[None, :, 1:] * e2[:, None]
+        mean = point_polygon_ff(points.reshape(-1, 3), (0, 0, 1), upper).reshape(len(a), -1).mean(axis=1)
+        area = np.linalg.norm(np.cross(e1, e2), axis=1)
+        return float((area * mean).sum() / area.sum())
+
+    errors, reference = [], None
+    for seed in seeds:
+        settings = BakeSettings(rays_per_patch=rays, seed=seed, patch_size=patch_size)
+        patches, _, _ = _make_patches(scene, settings, patch_size, None)
+        ff = compute_form_factors(RayScene(patches, "cpu"), patches, settings)
+        on_lower = patches.face < len(lower)
+        rows = np.repeat(np.arange(patches.count), np.diff(ff.indptr))
+        traced = np.bincount(rows, weights=ff.values * ~on_lower[ff.indices], minlength=patches.count)[on_lower]
+        c = patches.clusters
+        if reference is None:
+            members = lambda k: c.member_source_triangle[c.member_start[k] : c.member_start[k + 1]]  # noqa: E731
+            reference = np.array(
+                [
+                    exact(scene.points[scene.triangles[members(k)]])
+                    if c is not None and c.member_start[k + 1] > c.member_start[k]
+                    else exact(patches.vertices[patches.corners[k]][None])
+                    for k in np.flatnonzero(on_lower)
+                ]
+            )
+        errors.append(traced / reference - 1)
+    clusters = 0 if patches.clusters is None else int((np.diff(patches.clusters.member_start) > 0).sum())
+    return np.concatenate(errors), clusters
+
+
+def test_a_cluster_draws_its_rays_as_well_stratified_as_a_triangle_patch(tmp_path):
+    """A unit square in 40 x 40 quads (100 clusters of 4 x 4 quads) under a parallel unit square 0.5 above, 512 rays,
+    seeds 0-4: each cluster's traced factor against its exact one has the RMS error of triangle patches of about
+    the same size on the square as one quad (128 patches). Measured: 1.60 % against 1.59 %. A cluster whose
+    rays turn their tangent frame with each member's first edge scrambles its QMC directions: 2.40 % there."""
+    seeds = range(5)
+    cluster_errors, clusters = _patch_to_square_errors(tmp_path, 40, seeds)
+    triangle_errors, none = _patch_to_square_errors(tmp_path, 1, seeds)
+    assert clusters == 100 and none == 0
+    cluster_rms, triangle_rms = np.sqrt(np.mean(cluster_errors**2)), np.sqrt(np.mean(triangle_errors**2))
+    print(f"RMS: clusters {100 * cluster_rms:.2f} %, triangle patches {100 * triangle_rms:.2f} %")
+    assert abs(np.mean(cluster_errors)) < 0.005  # unbiased
+    assert cluster_rms <= 1.15 * triangle_rms
 
 
 def test_faces_larger_than_the_patch_size_keep_todays_patches():
@@ -464,7 +535,7 @@ def test_a_dense_cornell_box_bakes_like_the_8x8_box(dense_boxes):
     """Every face of the box but the light in ~10 mm quads (19,743 faces) against the 8 x 8-grid box (363 faces):
     both within the issue's targets against Mitsuba (RMS <= 1 %, max <= 3 % over the reference faces' region
     means), with no more patches than the 8 x 8 box. Measured at seed 0: 8 x 8 RMS 0.26 %, max 1.10 %, 7,898
-    patches; 10 mm RMS 0.46 %, max 2.21 %, 6,000 patches; region means 0.4 % RMS apart. (The 10 mm box with
+    patches; 10 mm RMS 0.26 %, max 1.29 %, 6,036 patches. (The 10 mm box with
     one patch per triangle, 39,534 patches, reads RMS 0.14 %, max 0.54 %, in 88 s.)"""
     from make_cornell_dense import region_errors
 

@@ -33,10 +33,11 @@ from scipy.sparse.csgraph import connected_components
 from .raytrace import RAY_OFFSET_REL
 
 # A cluster merges where every member corner lies within this fraction of the scene diagonal of its plane:
-# a tenth of the ray offset, so a ray leaving the merged surface starts at least 0.9 offsets in front of the
-# source triangles, and ~16 x the float32 rounding of stored USD points (~6e-8 x extent), so faces authored
-# exactly planar in any orientation merge (docs/dense-meshes.md).
-MERGE_TOLERANCE_REL = 0.1 * RAY_OFFSET_REL
+# a quarter of the ray offset, so a ray leaving the merged surface starts at least 0.75 offsets in front of the
+# source triangles, and ~40 x the float32 rounding of stored USD points (~6e-8 x extent), so faces authored
+# exactly planar in any orientation merge, and so do gently warped ones (the measured box's bilinear wall,
+# its clusters 0.4-1.2e-6 x the diagonal off their planes; docs/dense-meshes.md).
+MERGE_TOLERANCE_REL = 0.25 * RAY_OFFSET_REL
 AREA_REL = 1e-9  # relative mismatch of the triangulated area that rejects a merge
 MAX_KEEP_ROUNDS = 16  # rounds of putting back dropped vertices that stray from their kept neighbours' line
 

@@ -62,13 +62,19 @@ def is_cluster(geo: PatchGeometry, i: int) -> bool:
 def patch_point(geo: PatchGeometry, i: int, u: float, v: float):
     """(a point uniform over patch i for (u, v) uniform over the unit square, the unit normal there, a unit tangent).
 
-    A triangle patch: its corners and its normal. A cluster: the member triangle holding u in the
-    members' area CDF, u rescaled within its bin, and that triangle's own normal (negated on a back twin).
+    A triangle patch: its corners, its normal and its first edge. A cluster: the member triangle holding u
+    in the members' area CDF, u rescaled within its bin, that triangle's own normal (negated on a back twin),
+    and the patch's first edge laid into the member's plane: one tangent frame for every ray of the patch,
+    so the patch's low-discrepancy directions keep their stratification across its members (a frame turning
+    from member to member scrambles them into independent rays). Where that edge stands along the member's
+    normal, the member's own first edge.
     """
     a = geo.corner0[i]
     b = geo.corner1[i]
     c = geo.corner2[i]
     n = geo.normals[i]
+    edge = b - a
+    tangent = edge
     w = u
     if is_cluster(geo, i):
         lo = geo.member_start[i]
@@ -94,7 +100,10 @@ def patch_point(geo: PatchGeometry, i: int, u: float, v: float):
         if wp.dot(m, n) < 0.0:
             m = -m
         n = m
-    return point_on_triangle(a, b, c, w, v), n, wp.normalize(b - a)
+        tangent = edge - m * wp.dot(edge, m)
+        if wp.length_sq(tangent) <= 1.0e-6 * wp.length_sq(edge):
+            tangent = b - a
+    return point_on_triangle(a, b, c, w, v), n, wp.normalize(tangent)
 
 
 @wp.func

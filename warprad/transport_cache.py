@@ -48,7 +48,8 @@ import numpy as np
 from . import __version__
 from .errors import WarpradError
 
-FORMAT_VERSION = 5  # 3: clustered patches kept in the entry; 4: their ray members apart; 5: doubleSided clusters
+FORMAT_VERSION = 6  # 3: clustered patches kept in the entry; 4: their ray members apart; 5: doubleSided clusters;
+# 6: a cluster's rays in one tangent frame and the coarser merge tolerance (the same key traces other rays)
 MAGIC = b"WARPRAD-TRANSPORT\n"
 SUFFIX = ".wrtc"
 ALIGN = 64
