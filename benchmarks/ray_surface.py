@@ -36,7 +36,7 @@ def measure(path, repeat):
     for _ in range(repeat):
         for merge in (False, True):
             start = time.perf_counter()
-            ray_scene = RayScene(made[merge], "cpu")
+            ray_scene = RayScene(made[merge], "cpu", scene)
             bvh[merge].append(time.perf_counter() - start)
             start = time.perf_counter()
             ff = compute_form_factors(ray_scene, made[merge], BakeSettings(merge_coplanar_rays=merge))

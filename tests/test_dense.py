@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import warp as wp
 from conftest import author_stage, bind_albedo_texture, box_faces, grid_quads, point_polygon_ff, read_primvar
 from pxr import UsdGeom
 
@@ -14,6 +15,7 @@ import warprad
 from benchmarks.validation import MITSUBA_REFERENCE, rms_and_max
 from warprad.clusters import CONE_DEG, cluster_faces
 from warprad.pipeline import _make_patches
+from warprad.raytrace import PatchGeometry, RayScene, front_hit_distance
 from warprad.settings import BakeSettings
 from warprad.usd_in import read_scene
 
@@ -149,12 +151,36 @@ def test_a_crease_inside_the_cone_is_clustered_across(tmp_path):
     assert across
 
 
+@wp.kernel
+def _hit_patches(
+    geo: PatchGeometry, origin: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3), hit: wp.array(dtype=int)
+):
+    found, distance = front_hit_distance(geo, origin[wp.tid()], d[wp.tid()])
+    hit[wp.tid()] = found
+
+
+def hit_patches(scene, patches, points, normals):
+    """(N,) the patch each ray from ``points`` + 1e-3 ``normals`` along -``normals`` meets first (traced on the
+    patches' ray surface, as the bake's rays are)."""
+    rs = RayScene(patches, "cpu", scene)
+    vec3 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.float32), dtype=wp.vec3)  # noqa: E731
+    out = wp.zeros(len(points), dtype=int)
+    wp.launch(
+        _hit_patches,
+        dim=len(points),
+        inputs=[rs.geometry, vec3(points + 1e-3 * normals - rs.centre), vec3(-normals)],
+        outputs=[out],
+    )
+    return out.numpy()
+
+
 def test_the_triangle_to_patch_table(sheets):
     """Every source triangle lies in exactly one patch; a clustered face's triangles all in its cluster;
     the patch areas sum to the meshes'; each cluster within the patch size; the members' CSR matches the table.
     Traced through the source triangles (``merge_coplanar_rays=False``), the ray surface is the source triangles
-    and each ray triangle's patch is its source triangle's; merged, each cluster's ray members are the rows
-    that point at it and cover its area."""
+    and each ray triangle's patch is its source triangle's. Through planar regions (the default) the clustered
+    triangles are the regions' located triangles or rows of their own, and a ray meeting any source triangle
+    at its centroid, or near a corner, finds that triangle's patch on either surface."""
     scene = sheets
     patches, rho, emission = _make_patches(scene, BakeSettings(merge_coplanar_rays=False), 0.3, None)
     c = patches.clusters
@@ -164,11 +190,10 @@ def test_the_triangle_to_patch_table(sheets):
     assert patches.area.sum() == pytest.approx(area.sum(), rel=1e-12)
     # All faces have k = 1 here: the ray surface is the source triangles, each once, in some order.
     assert len(patches.ray_triangles) == len(scene.triangles) and np.all(patches.ray_subdivisions == 1)
-    np.testing.assert_array_equal(c.ray_member_start, c.member_start)
-    source = patches.triangle[patches.ray_first_patch]  # a plain patch's own triangle
-    member = np.zeros(len(patches.ray_triangles), dtype=bool)
-    member[c.ray_member_triangle] = True
-    source[c.ray_member_triangle] = c.member_source_triangle
+    assert patches.ray_regions is None
+    member = patches.ray_first_patch >= c.first_cluster
+    np.testing.assert_array_equal(member, patches.ray_source_triangle >= 0)
+    source = np.where(member, patches.ray_source_triangle, patches.triangle[patches.ray_first_patch])
     np.testing.assert_array_equal(np.sort(source), np.arange(len(scene.triangles)))
     np.testing.assert_allclose(patches.ray_triangles, tri_pos[source])
     table = np.empty(len(scene.triangles), dtype=np.int64)  # source triangle -> patch
@@ -179,30 +204,51 @@ def test_the_triangle_to_patch_table(sheets):
     assert len(np.unique(table[~clustered])) == (~clustered).sum() and np.all(table[~clustered] < c.first_cluster)
     np.testing.assert_allclose(np.bincount(table, weights=area, minlength=patches.count), patches.area, rtol=1e-9)
     owner = np.repeat(np.arange(patches.count), np.diff(c.member_start))
-    np.testing.assert_array_equal(patches.ray_first_patch[c.ray_member_triangle], owner)
-    tri_pos_of_member = patches.ray_triangles[c.ray_member_triangle]
+    np.testing.assert_array_equal(table[c.member_source_triangle], owner)
     for k in range(c.first_cluster, patches.count):
-        corners = tri_pos_of_member[owner == k].reshape(-1, 3)
+        corners = tri_pos[c.member_source_triangle[owner == k]].reshape(-1, 3)
         assert np.linalg.norm(np.ptp(corners, axis=0)) <= 0.3 + 1e-9
     # One material per cluster: its rho and emission are its faces'.
     np.testing.assert_allclose(rho[table], scene.face_rho[scene.triangle_face], rtol=1e-12)
     np.testing.assert_allclose(emission[table], scene.face_emission[scene.triangle_face], rtol=1e-12)
-    # Merged (the default): the same patches and source members; fewer ray rows, each pointing at its cluster.
+    # Through planar regions (the default): the same patches and source members; the sheets' planar halves are
+    # a few regions, every clustered triangle located there, their triangles covering the same area.
     merged, merged_rho, _ = _make_patches(scene, BakeSettings(), 0.3, None)
-    m = merged.clusters
+    m, regions = merged.clusters, merged.ray_regions
     for name in ("face_patch", "member_start", "member_source_triangle", "face_pairs"):
         np.testing.assert_array_equal(getattr(m, name), getattr(c, name))
     np.testing.assert_array_equal(merged.area, patches.area)
     np.testing.assert_array_equal(merged_rho, rho)
-    assert len(merged.ray_triangles) < len(patches.ray_triangles)
-    ray_owner = np.repeat(np.arange(merged.count), np.diff(m.ray_member_start))
-    np.testing.assert_array_equal(merged.ray_first_patch[m.ray_member_triangle], ray_owner)
-    rows = np.zeros(len(merged.ray_triangles), dtype=bool)
-    rows[m.ray_member_triangle] = True
-    assert rows.sum() == len(m.ray_member_triangle) and np.all(merged.ray_first_patch[~rows] < m.first_cluster)
-    ray_pos = merged.ray_triangles
+    assert regions is not None and regions.count <= 8 and len(merged.ray_triangles) < 0.05 * len(scene.triangles)
+    np.testing.assert_array_equal(regions.located_triangle, np.flatnonzero(clustered))
+    np.testing.assert_array_equal(merged.ray_located_patch, table[regions.located_triangle])
+    on_region = merged.ray_first_patch < 0
+    np.testing.assert_array_equal(-1 - merged.ray_first_patch[on_region], regions.triangle_region)
+    np.testing.assert_array_equal(merged.ray_triangles[on_region], regions.triangles)
+    assert np.all(merged.ray_first_patch[~on_region] < m.first_cluster)  # the rest: plain patches' rows
+    ray_pos = regions.triangles
     ray_area = 0.5 * np.linalg.norm(np.cross(ray_pos[:, 1] - ray_pos[:, 0], ray_pos[:, 2] - ray_pos[:, 0]), axis=1)
-    np.testing.assert_allclose(np.bincount(merged.ray_first_patch, weights=ray_area), patches.area, rtol=1e-9)
+    located_area = np.bincount(
+        np.repeat(np.arange(regions.count), np.bincount(regions.triangle_region, minlength=regions.count)),
+        weights=ray_area,
+    )
+    region_of_located = np.full(len(scene.triangles), -1)
+    for g in range(regions.count):  # each region's located triangles are those in its cells
+        cells = slice(regions.cell_first[g], regions.cell_first[g] + regions.cells_u[g] * regions.cells_v[g] + 1)
+        entries = regions.cell_entry[regions.cell_start[cells][0] : regions.cell_start[cells][-1]]
+        region_of_located[regions.located_triangle[entries]] = g
+    np.testing.assert_allclose(
+        np.bincount(region_of_located[clustered], weights=area[clustered], minlength=regions.count),
+        located_area,
+        rtol=1e-9,
+    )
+    # Point location: rays onto each triangle's centroid and onto points near its corners meet its patch.
+    normal = np.cross(tri_pos[:, 1] - tri_pos[:, 0], tri_pos[:, 2] - tri_pos[:, 0])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    for weights in ((1 / 3, 1 / 3, 1 / 3), (0.9, 0.05, 0.05), (0.05, 0.9, 0.05), (0.05, 0.05, 0.9)):
+        points = np.einsum("c,tcd->td", np.asarray(weights), tri_pos)
+        for surface in (patches, merged):
+            np.testing.assert_array_equal(hit_patches(scene, surface, points, normal), table)
 
 
 def _patch_to_square_errors(tmp_path, lower_quads, seeds, rays=512, patch_size=0.2):
@@ -241,7 +287,7 @@ def _patch_to_square_errors(tmp_path, lower_quads, seeds, rays=512, patch_size=0
     for seed in seeds:
         settings = BakeSettings(rays_per_patch=rays, seed=seed, patch_size=patch_size)
         patches, _, _ = _make_patches(scene, settings, patch_size, None)
-        ff = compute_form_factors(RayScene(patches, "cpu"), patches, settings)
+        ff = compute_form_factors(RayScene(patches, "cpu", scene), patches, settings)
         on_lower = patches.face < len(lower)
         rows = np.repeat(np.arange(patches.count), np.diff(ff.indptr))
         traced = np.bincount(rows, weights=ff.values * ~on_lower[ff.indices], minlength=patches.count)[on_lower]

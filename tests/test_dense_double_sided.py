@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from conftest import author_stage, grid_quads, parallel_rectangles_ff
 from pxr import Usd, UsdGeom
+from test_dense import hit_patches
 
 import warprad
-from warprad.clusters import cluster_faces, source_ray_surface
+from warprad.clusters import cluster_faces
 from warprad.pipeline import _make_patches
 from warprad.settings import BakeSettings
 from warprad.usd_in import read_scene
@@ -61,30 +62,33 @@ def test_a_dense_double_sided_floor_clusters_as_the_single_sided_one_with_a_twin
     back = np.flatnonzero((twin >= 0) & (twin < np.arange(p.count)))
     assert len(back) == one.count - lamp and np.all(p.face[back] < 64 * 64)
     np.testing.assert_array_equal(twin[twin[back]], back)
-    # The triangle -> patch table: the source-triangle ray surface (the bake's merges coplanar members) holds
-    # each source triangle once, its patch a front.
-    surface = source_ray_surface(double, p)
+    # The triangle -> patch table, from the fronts' members: each source triangle once, in a front patch; the
+    # planar regions locate each clustered triangle to that front patch (a back hit takes its twin).
     owner = np.repeat(np.arange(p.count), np.diff(c.member_start))
     front_rows = np.isin(owner, front)
-    source = surface.triangle[surface.ray_first_patch]  # a plain patch's own triangle
-    source[surface.clusters.ray_member_triangle[front_rows]] = c.member_source_triangle[front_rows]
-    np.testing.assert_array_equal(np.sort(source), np.arange(len(double.triangles)))
-    table = np.empty(len(double.triangles), dtype=np.int64)
-    table[source] = surface.ray_first_patch
+    table = np.full(len(double.triangles), -1, dtype=np.int64)
+    plain = np.setdiff1d(front, np.arange(c.first_cluster, p.count))
+    table[p.triangle[plain]] = plain
+    table[c.member_source_triangle[front_rows]] = owner[front_rows]
     assert np.all(np.isin(table, front))
+    regions = p.ray_regions
+    assert regions is not None and len(p.ray_triangles) < 0.01 * len(double.triangles)
+    np.testing.assert_array_equal(p.ray_located_patch, table[regions.located_triangle])
     area = triangle_areas(double)
     covered = np.bincount(table, weights=area, minlength=p.count)
-    on_floor = front[p.face[front] < 64 * 64]  # one patch per ray triangle (the lamp's hold k x k)
+    on_floor = front[p.face[front] < 64 * 64]
     np.testing.assert_allclose(covered[on_floor], p.area[on_floor], rtol=1e-9)
     assert p.area[front].sum() == pytest.approx(area.sum(), rel=1e-12)
     assert p.area[back].sum() == pytest.approx(area[double.triangle_face < 64 * 64].sum(), rel=1e-12)
+    # Rays at every floor triangle's centroid find its front patch from above and that patch's twin from below.
+    floor = np.flatnonzero(double.triangle_face < 64 * 64)
+    centroid = double.points[double.triangles[floor]].mean(axis=1)
+    up = np.broadcast_to([0.0, 1.0, 0.0], centroid.shape)
+    np.testing.assert_array_equal(hit_patches(double, p, centroid, up), table[floor])
+    np.testing.assert_array_equal(hit_patches(double, p, centroid, -up), twin[table[floor]])
     # A twin: the front's members and area, its normal negated, its corners reversed, its own seed key.
-    ray_owner = np.repeat(np.arange(p.count), np.diff(c.ray_member_start))
     for k in back[back >= c.first_cluster][:50]:
         np.testing.assert_array_equal(c.member_source_triangle[owner == k], c.member_source_triangle[owner == twin[k]])
-        np.testing.assert_array_equal(
-            c.ray_member_triangle[ray_owner == k], c.ray_member_triangle[ray_owner == twin[k]]
-        )
     np.testing.assert_allclose(p.normal[back], -p.normal[twin[back]])
     np.testing.assert_array_equal(p.vertices[p.corners[back]], p.vertices[p.corners[twin[back]]][:, ::-1])
     assert len(np.unique(p.seed_key)) == p.count

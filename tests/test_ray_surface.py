@@ -47,43 +47,57 @@ def _inside(points, triangles, normal, slack):
     return np.any((wa >= -slack) & (wb >= -slack) & (wc >= -slack), axis=1)
 
 
+def _region_parts(regions, scene):
+    """Per region: (its ray triangles (R, 3, 3), its located source triangles' corners (L, 3, 3))."""
+    located_region = np.empty(len(regions.located_triangle), dtype=np.int64)
+    for g in range(regions.count):
+        cells = slice(regions.cell_first[g], regions.cell_first[g] + regions.cells_u[g] * regions.cells_v[g] + 1)
+        start, stop = regions.cell_start[cells][0], regions.cell_start[cells][-1]
+        located_region[regions.cell_entry[start:stop]] = g
+    tri_pos = scene.points[scene.triangles[regions.located_triangle]].astype(np.float64)
+    return [
+        (regions.triangles[regions.triangle_region == g], tri_pos[located_region == g]) for g in range(regions.count)
+    ]
+
+
 def test_a_flat_dense_floor_traces_fewer_triangles_covering_the_same_region(tmp_path):
-    """40 x 40 quads on a tilted plane, four left out: each cluster's ray triangles are fewer than its members,
-    their area is the members' (1e-9), every member centroid lies inside them and no hole's centroid does."""
+    """40 x 40 quads on a tilted plane, four left out: the whole floor is one planar region, traced as a few
+    triangles whose area is the source triangles' (to the tolerance over the boundary), facing the plane's normal;
+    every source centroid lies inside them and no hole's centroid does."""
     quads = grid_quads((0.1, 0.2, 0.3), TILT_U, TILT_V, 40, 40)
     kept = [q for n, q in enumerate(quads) if (n % 40, n // 40) not in HOLES]
     holes = [np.mean(quads[j * 40 + i], axis=0) for i, j in HOLES]
     scene = read_scene(author_stage(tmp_path / "floor.usda", [{"name": "Floor", "faces": kept}]))
     patches, _, _ = _make_patches(scene, BakeSettings(), 0.3, None)
-    c = patches.clusters
-    assert c is not None
+    regions = patches.ray_regions
+    assert patches.clusters is not None and regions is not None
     normal = np.cross(TILT_U, TILT_V)
-    tri_pos = scene.points[scene.triangles]
-    merged_clusters = 0
     tolerance = MERGE_TOLERANCE_REL * scene.diagonal()
-    for k in range(c.first_cluster, patches.count):
-        members = tri_pos[c.member_source_triangle[c.member_start[k] : c.member_start[k + 1]]]
-        rays = patches.ray_triangles[c.ray_member_triangle[c.ray_member_start[k] : c.ray_member_start[k + 1]]]
-        # The union's area: exact but for the dropped boundary vertices, each within the tolerance of its chord
-        # (float32 points are off the tilted plane's lines by ~1e-7 m): at most tolerance x the boundary length.
-        bound = 1e-9 * _areas(members).sum() + tolerance * _boundary_length(members)
-        assert abs(_areas(rays).sum() - _areas(members).sum()) <= bound
-        # Front faces stay front faces: each ray triangle's normal is the plane's, to the float32 rounding of its
-        # corners (~1e-7 m) over its height (a few mm or more, the slivers being dropped).
-        ray_normal = np.cross(rays[:, 1] - rays[:, 0], rays[:, 2] - rays[:, 0])
-        np.testing.assert_allclose(
-            ray_normal / np.linalg.norm(ray_normal, axis=1)[:, None],
-            np.broadcast_to(normal, ray_normal.shape),
-            atol=1e-4,
-        )
-        # Centroids on a staircase's diagonal lie on a ray triangle's edge, to float32 rounding: barycentric slack
-        # 1e-4 (under 3 um on these triangles); the holes' centroids are half a quad from every edge.
-        assert _inside(members.mean(axis=1), rays, normal, 1e-4).all()
-        assert not _inside(np.array(holes), rays, normal, -1e-4).any()
-        merged_clusters += len(rays) < len(members)
-    count = patches.count - c.first_cluster
-    assert merged_clusters == count  # the plane is planar to float32 rounding: every cluster merges
-    assert len(patches.ray_triangles) < 0.5 * len(scene.triangles)  # cells cut the tilted plane in staircases
+    # Every clustered face's triangles are located; the faces the clustering leaves alone (a diagonal of single
+    # faces, pinching the region at their corners) stay holes of the one region.
+    clustered = patches.clusters.face_patch[scene.triangle_face] >= 0
+    assert 0 < (~clustered).sum() < 0.05 * len(clustered)
+    np.testing.assert_array_equal(regions.located_triangle, np.flatnonzero(clustered))
+    assert regions.count == 1
+    ((rays, members),) = _region_parts(regions, scene)
+    # The union's area: exact but for the dropped boundary vertices, each within the tolerance of its chord
+    # (float32 points are off the tilted plane's lines by ~1e-7 m): at most tolerance x the boundary length.
+    bound = 1e-9 * _areas(members).sum() + tolerance * _boundary_length(members)
+    assert abs(_areas(rays).sum() - _areas(members).sum()) <= bound
+    # Front faces stay front faces: each ray triangle's normal is the plane's, to the float32 rounding of its
+    # corners (~1e-7 m) over its height.
+    ray_normal = np.cross(rays[:, 1] - rays[:, 0], rays[:, 2] - rays[:, 0])
+    np.testing.assert_allclose(
+        ray_normal / np.linalg.norm(ray_normal, axis=1)[:, None], np.broadcast_to(normal, ray_normal.shape), atol=1e-4
+    )
+    # Centroids on a long triangle's edge lie there to float32 rounding: barycentric slack 1e-4; the holes'
+    # centroids are half a quad from every edge.
+    assert _inside(members.mean(axis=1), rays, normal, 1e-4).all()
+    assert not _inside(np.array(holes), rays, normal, -1e-4).any()
+    # One polygon with about thirty holes (the four left out, the faces left alone): V + 2 H - 2 triangles, a few
+    # per hole, where its source triangles are 3,144; the faces left alone trace their own triangles.
+    assert len(rays) < 0.05 * len(members)
+    assert len(patches.ray_triangles) == len(rays) + (~clustered).sum()
 
 
 def test_a_cluster_bent_beyond_the_tolerance_keeps_its_members():
@@ -115,28 +129,63 @@ def test_a_cluster_bent_beyond_the_tolerance_keeps_its_members():
     assert merged.tolist() == [False, True] and np.all(owner == 1) and len(rays) == 2
 
 
-def test_a_fold_beyond_the_tolerance_inside_the_cone_keeps_the_members_across_it(tmp_path):
-    """A sheet folded by 8 degrees (inside the 12-degree cone, so clusters span the fold): the clusters on the fold
-    trace their source triangles, the flat ones fewer; the tolerance is the scene's."""
+def test_a_fold_beyond_the_tolerance_inside_the_cone_splits_the_regions_there(tmp_path):
+    """A sheet folded by 8 degrees (inside the 12-degree cone, so clusters span the fold): no region spans the
+    fold, each half is covered by few regions, and every region is planar to the tolerance (the scene's)."""
     from test_dense import folded_sheet
 
     scene = read_scene(author_stage(tmp_path / "fold.usda", [{"name": "Folded", "faces": folded_sheet(20, 8.0)}]))
     patches, _, _ = _make_patches(scene, BakeSettings(), 0.3, None)
-    c = patches.clusters
-    tri_pos = scene.points[scene.triangles]
-    spanning = flat = 0
+    c, regions = patches.clusters, patches.ray_regions
+    tolerance = MERGE_TOLERANCE_REL * scene.diagonal()
+    assert tolerance < 1e-4  # the fold lifts the corners centimetres off a plane
+    spanning_clusters = 0
     for k in range(c.first_cluster, patches.count):
-        members = tri_pos[c.member_source_triangle[c.member_start[k] : c.member_start[k + 1]]]
-        rays = patches.ray_triangles[c.ray_member_triangle[c.ray_member_start[k] : c.ray_member_start[k + 1]]]
-        across = len(np.unique(members.mean(axis=1)[:, 0] > 1.0)) == 2
-        if across:
-            spanning += 1
-            np.testing.assert_array_equal(rays, members)
-        elif len(members) > 2:
-            flat += 1
-            assert len(rays) < len(members)
-    assert spanning and flat
-    assert MERGE_TOLERANCE_REL * scene.diagonal() < 1e-4  # the fold lifts the corners centimetres off a plane
+        members = scene.points[scene.triangles[c.member_source_triangle[c.member_start[k] : c.member_start[k + 1]]]]
+        spanning_clusters += len(np.unique(members.mean(axis=1)[:, 0] > 1.0)) == 2
+    assert spanning_clusters  # the clusters do span the fold: the regions must not
+    sides = []
+    for rays, members in _region_parts(regions, scene):
+        right = np.unique(members.mean(axis=1)[:, 0] > 1.0)
+        assert len(right) == 1
+        sides.append(right[0])
+        assert _plane_residual(members.reshape(-1, 3)) <= tolerance
+    assert 2 <= len(sides) <= 8 and set(sides) == {False, True}
+    assert len(regions.located_triangle) == len(scene.triangles)  # every face clustered and located
+
+
+def _plane_residual(points):
+    """Largest distance of (P, 3) points from their least-squares plane."""
+    centred = points - points.mean(axis=0)
+    normal = np.linalg.svd(centred, full_matrices=False)[2][-1]
+    return float(np.abs(centred @ normal).max())
+
+
+def test_a_warped_sheet_is_cut_into_planar_regions(tmp_path):
+    """A 1 m sheet of 48 x 48 quads on a saddle z = A (2x - 1)(2y - 1), A = 5e-5 m (its corners A off any plane,
+    14 x the tolerance; the clusters never see it): bisected into regions each planar to the tolerance (a square
+    of side s is A s^2 off its plane: sides of ~0.26 m, some 16 to 64 regions), locating nearly every triangle."""
+    n = 48
+    xs = np.linspace(0.0, 1.0, n + 1)
+
+    def corner(i, j):
+        x, y = xs[i], xs[j]
+        return (x, y, 5e-5 * (2 * x - 1) * (2 * y - 1))
+
+    quads = [
+        [corner(i, j), corner(i + 1, j), corner(i + 1, j + 1), corner(i, j + 1)] for j in range(n) for i in range(n)
+    ]
+    scene = read_scene(author_stage(tmp_path / "warp.usda", [{"name": "Warped", "faces": quads}]))
+    tolerance = MERGE_TOLERANCE_REL * scene.diagonal()
+    assert 10 * tolerance < 5e-5
+    patches, _, _ = _make_patches(scene, BakeSettings(), 0.3, None)
+    regions = patches.ray_regions
+    parts = _region_parts(regions, scene)
+    assert 8 <= len(parts) <= 64
+    for rays, members in parts:
+        assert _plane_residual(members.reshape(-1, 3)) <= tolerance
+    assert len(regions.located_triangle) >= 0.95 * len(scene.triangles)
+    assert len(patches.ray_triangles) < 0.2 * len(scene.triangles)
 
 
 @pytest.mark.parametrize("layout", ["parallel", "perpendicular"])
@@ -206,8 +255,8 @@ def test_the_preview_paints_a_merged_cluster_from_its_source_points(tmp_path):
         ],
     )
     result = warprad.bake(path, patch_size=0.3, rays_per_patch=64)
-    c = result.patches.clusters
-    assert c is not None and len(c.ray_member_triangle) < len(c.member_source_triangle)  # merged
+    assert result.patches.ray_regions is not None
+    assert len(result.patches.ray_triangles) < 0.1 * len(result.scene.triangles)  # merged
     size = 24
     image = render_preview(result, resolution=size)
     scene = result.scene
@@ -243,36 +292,48 @@ def test_the_preview_paints_a_merged_cluster_from_its_source_points(tmp_path):
     assert checked > 50
 
 
-def test_a_later_merge_reuses_the_unchanged_clusters_bit_for_bit(tmp_path, monkeypatch):
-    """The pilots and the bake share most clusters: a merge after another on the same scene takes the unchanged
-    clusters' triangles from the last one (clusters._last_merge); the ray surface is the one a fresh merge gives."""
-    from warprad import clusters, ray_merge
+def test_the_pilots_and_the_bake_share_one_region_surface(tmp_path, monkeypatch):
+    """The regions are the scene's (the unrefined clustering's faces): a refined bake builds them once, and its
+    ray surface and cell grids are what a fresh build gives; only the located triangles' patches change."""
+    from warprad import clusters, ray_regions
 
-    merged_counts = []
-    original = ray_merge.merge_coplanar
+    builds = []
+    original = ray_regions.ray_regions
 
-    def counting(pos, welded, cluster, cluster_count, tolerance):
-        merged_counts.append(cluster_count)
-        return original(pos, welded, cluster, cluster_count, tolerance)
+    def counting(*args):
+        builds.append(1)
+        return original(*args)
 
-    monkeypatch.setattr(ray_merge, "merge_coplanar", counting)
-
-    quads = grid_quads((0.1, 0.2, 0.3), TILT_U, TILT_V, 40, 40)
-    scene = read_scene(author_stage(tmp_path / "floor.usda", [{"name": "Floor", "faces": quads}]))
+    monkeypatch.setattr(ray_regions, "ray_regions", counting)
+    floor = grid_quads((0, 0, 0), (1, 0, 0), (0, 0, -1), 40, 40)  # y = 0, facing +y
+    lamp = [[(0.4, 0.3, -0.6), (0.6, 0.3, -0.6), (0.6, 0.3, -0.4), (0.4, 0.3, -0.4)]]  # low: a sharp pool of light
+    path = author_stage(
+        tmp_path / "floor.usda",
+        [
+            {"name": "Floor", "faces": floor, "diffuse": (0.5,) * 3},
+            {"name": "Lamp", "faces": lamp, "emissive": (5,) * 3},
+        ],
+    )
+    clusters._last_regions.clear()
+    result = warprad.bake(path, patch_size=0.3, rays_per_patch=64)
+    assert result.summary["refined_faces"] > 0 and len(builds) == 1
+    scene = result.scene
     refinement = np.ones(scene.face_count, dtype=np.int64)
     refinement[: scene.face_count // 3] = 2  # a third of the faces in smaller clusters
-    clusters._last_merge.clear()
-    _make_patches(scene, BakeSettings(), 0.3, None)
-    assert "value" in clusters._last_merge
-    reused, _, _ = _make_patches(scene, BakeSettings(), 0.3, refinement)
-    clusters._last_merge.clear()
+    clusters._last_regions.clear()
     fresh, _, _ = _make_patches(scene, BakeSettings(), 0.3, refinement)
-    assert len(fresh.ray_triangles) < len(scene.triangles)
-    np.testing.assert_array_equal(reused.ray_triangles, fresh.ray_triangles)
-    np.testing.assert_array_equal(reused.ray_first_patch, fresh.ray_first_patch)
-    np.testing.assert_array_equal(reused.clusters.ray_member_start, fresh.clusters.ray_member_start)
-    _, second, third = merged_counts  # the reusing merge traced only the changed clusters; the fresh one all
-    assert 0 < second < third == fresh.count - fresh.clusters.first_cluster
+    assert len(builds) == 2
+    regions, again = result.patches.ray_regions, fresh.ray_regions
+    for name in ("triangles", "triangle_region", "origin", "cell_size", "cell_start", "cell_entry", "located_xy"):
+        np.testing.assert_array_equal(getattr(regions, name), getattr(again, name))
+    assert fresh.count != result.patches.count
+    # Each located triangle's patch holds it in both: its cluster, or the patch of one triangle a refined face's became.
+    for p in (result.patches, fresh):
+        table = np.full(len(scene.triangles), -1)
+        table[p.triangle[: p.clusters.first_cluster]] = np.arange(p.clusters.first_cluster)  # one triangle each
+        owner = np.repeat(np.arange(p.count), np.diff(p.clusters.member_start))
+        table[p.clusters.member_source_triangle] = owner
+        np.testing.assert_array_equal(p.ray_located_patch, table[regions.located_triangle])
 
 
 def test_pinched_or_non_manifold_clusters_keep_their_members():
@@ -317,3 +378,57 @@ def test_pinched_or_non_manifold_clusters_keep_their_members():
     merged, rays, owner = merge_coplanar(pos, ids, cluster, len(clusters), 1e-6)
     assert merged.tolist() == [False, False, False, True]
     assert len(rays) == 2 and np.all(owner == 3)
+
+
+def test_every_point_of_a_region_finds_its_triangle_in_its_cell():
+    """A tilted 1 m square Delaunay-triangulated over 500 random points (slivers and triangles crossing cells
+    at any angle): the cell of each of 10,000 random points of the square lists the triangle that holds it
+    (found by brute force), so point location never misses a triangle (RayRegions' cells)."""
+    from scipy.spatial import Delaunay
+
+    from warprad.ray_regions import _with_cells
+
+    rng = np.random.default_rng(7)
+    uv = np.concatenate([rng.random((500, 2)), [[0, 0], [1, 0], [1, 1], [0, 1]]])
+    index = Delaunay(uv).simplices
+    flat = uv[index]
+    ccw = _signed_2d(flat) > 0
+    index[~ccw] = index[~ccw][:, ::-1]
+    origin = np.array([0.1, 0.2, 0.3])
+    world = origin + uv[:, :1] * TILT_U + uv[:, 1:] * TILT_V
+    pos = world[index]
+    square = np.array([[0, 1, 2], [0, 2, 3]])
+    corners = origin + np.array([[0, 0], [1, 0], [1, 1], [0, 1]])[:, :1] * TILT_U
+    corners = corners + np.array([[0, 0], [1, 0], [1, 1], [0, 1]])[:, 1:] * TILT_V
+    regions = _with_cells(
+        corners[square], np.zeros(2, np.int64), pos, np.zeros(len(pos), np.int64), np.arange(len(pos)), 1
+    )
+    points = rng.random((10000, 2))
+    p = origin + points[:, :1] * TILT_U + points[:, 1:] * TILT_V
+    rel = p - regions.origin[0]
+    h = regions.cell_size[0]
+    i = np.clip(np.floor(rel @ regions.axis_u[0] / h).astype(int), 0, regions.cells_u[0] - 1)
+    j = np.clip(np.floor(rel @ regions.axis_v[0] / h).astype(int), 0, regions.cells_v[0] - 1)
+    cell = regions.cell_first[0] + j * regions.cells_u[0] + i
+    # Brute force: the triangle whose barycentrics are all non-negative (points on an edge: either).
+    a, b, c = flat[:, 0], flat[:, 1], flat[:, 2]
+    entry_cell = np.repeat(np.arange(len(regions.cell_start) - 1), np.diff(regions.cell_start))
+    listed = entry_cell * len(pos) + regions.cell_entry
+    checked = 0
+    for start in range(0, len(points), 2000):
+        x = points[start : start + 2000, None, :]
+        wa = _cross_2d(b - x, c - x) / _cross_2d(b - a, c - a)
+        wb = _cross_2d(c - x, a - x) / _cross_2d(b - a, c - a)
+        row, holder = np.nonzero(np.minimum(np.minimum(wa, wb), 1 - wa - wb) > 1e-9)
+        assert np.isin(cell[start + row] * len(pos) + holder, listed).all()
+        checked += len(row)
+    assert checked > 0.99 * len(points)
+    assert len(regions.cell_entry) < 12 * len(pos)  # and the cells stay small: a few entries per triangle (7.9)
+
+
+def _cross_2d(p, q):
+    return p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
+
+
+def _signed_2d(t):
+    return _cross_2d(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])

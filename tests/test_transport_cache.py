@@ -475,11 +475,16 @@ def test_a_clustered_bake_relights_as_a_full_bake(change, dense_dir, tmp_path):
         "face_patch",
         "member_start",
         "member_source_triangle",
-        "ray_member_start",
-        "ray_member_triangle",
         "face_pairs",
     ):
         np.testing.assert_array_equal(getattr(fc, name), getattr(stored, name))
+    # The regions' ray surface and cell grids come back as they were stored (the relight traces none, but its
+    # preview locates hits through them).
+    assert made.patches.ray_regions is not None
+    for name in ("triangles", "triangle_region", "origin", "cell_size", "cell_start", "cell_entry", "located_xy"):
+        np.testing.assert_array_equal(getattr(relit.patches.ray_regions, name), getattr(made.patches.ray_regions, name))
+    for name in ("ray_located_patch", "ray_cell_patch", "ray_source_triangle", "ray_first_patch"):
+        np.testing.assert_array_equal(getattr(relit.patches, name), getattr(made.patches, name))
     full = bake(stage, **DENSE)
     np.testing.assert_array_equal(relit.patch_rho, full.patch_rho)
     np.testing.assert_array_equal(relit.patch_emission, full.patch_emission)

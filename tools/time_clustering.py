@@ -3,7 +3,7 @@
     python tools/time_clustering.py CHECKOUT STAGE OUT.json
 
 Prints and writes (OUT.json) the bake's total wall time, its stage timings and the time and call count of
-``clusters.cluster_faces``, ``build_patches``, ``_merged_ray_surface``, ``faces_to_refine`` and
+``clusters.cluster_faces``, ``build_patches``, ``scene_ray_regions``, ``faces_to_refine`` and
 ``source_values``; OUT.json.npz holds the face and point radiosity and the ray triangles, to check two
 checkouts' bakes are bit-identical. Run each checkout in a process of its own, alternating, on one machine.
 """
@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-TIMED = ("cluster_faces", "build_patches", "_merged_ray_surface", "faces_to_refine", "source_values")
+TIMED = ("cluster_faces", "build_patches", "scene_ray_regions", "faces_to_refine", "source_values")
 
 
 def main(checkout, stage, out):

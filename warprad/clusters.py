@@ -21,15 +21,14 @@ cluster by the same rules but never with single-sided ones; each doubleSided
 cluster gets a back twin (reversed corners, negated normal, the same members,
 its own seed key), as warprad.patches gives each plain doubleSided patch.
 
-A cluster is traced through its ray members (``FaceClusters.ray_member_*``): its member source
-triangles, or where they are coplanar a triangulation of their union with fewer triangles, the same
-surface (warprad.ray_merge; ``merge_coplanar_rays``). Each ray triangle points at its cluster, so the
-triangle -> patch table is ``ray_first_patch`` and patch_at is unchanged. A cluster patch's ray
-origins are drawn over its ray members, one chosen by its area (a CDF over them), then a uniform
-point in it, with its own normal: the exact estimator of the cluster's area-mean form factor (the
-merged triangles are uniform over the same union). The cluster's ``corners`` are those of its largest
-member triangle and its ``normal`` the area-weighted mean; both only stand in for the patch where a
-triangle is asked for.
+A cluster is traced through its member source triangles, or where clustered faces are coplanar
+through their planar region's few triangles (warprad.ray_regions; ``merge_coplanar_rays``), a hit
+there located to the source triangle under it. Each member row and each located triangle points at
+its cluster, so the triangle -> patch table is ``ray_first_patch`` with ``ray_located_patch``. A
+cluster patch's ray origins are drawn over its member source triangles, one chosen by its area (a
+CDF over them), then a uniform point in it, with its own normal: the exact estimator of the cluster's
+area-mean form factor. The cluster's ``corners`` are those of its largest member triangle and its
+``normal`` the area-weighted mean; both only stand in for the patch where a triangle is asked for.
 
 Output per source face and point (``source_values``): a linear function per
 cluster, L(x) = B + g . (x - c) on the cluster's area centroid c, its gradient
@@ -108,22 +107,17 @@ def buried_faces(
 class FaceClusters:
     """The clusters of a Patches (``Patches.clusters``); patch indices are the Patches' own.
 
-    Two CSRs per patch (empty rows for the plain patches): the **source** members, the scene
-    triangles a cluster is made of (what the reconstruction, the refinement, the materials and
-    ``--refined-mesh`` read), and the **ray** members, the rows of ``Patches.ray_triangles``
-    that trace the cluster and that its ray origins are drawn over: its source triangles, or
-    where they are coplanar a triangulation of their union with fewer triangles
-    (warprad.ray_merge), the same surface.
+    A CSR per patch (empty rows for the plain patches) of its source members: the scene triangles a
+    cluster is made of, what its ray origins are drawn over and what the reconstruction, the refinement,
+    the materials and ``--refined-mesh`` read.
     """
 
     # (F,) int64 cluster patch of each clustered source face, -1 elsewhere; for a doubleSided face the
     # front cluster, its back twin being patches.twin of it (twins follow all the front clusters).
-    # A back twin's rows in both CSRs hold its front's members again (the ray surface holds the fronts only).
+    # A back twin's row holds its front's members again (the ray surface holds the fronts only).
     face_patch: np.ndarray
     member_start: np.ndarray  # (n + 1,) int64 CSR patch -> source members
     member_source_triangle: np.ndarray  # (M,) int64 scene triangle of each source member
-    ray_member_start: np.ndarray  # (n + 1,) int64 CSR patch -> ray members
-    ray_member_triangle: np.ndarray  # (R,) int64 ray triangle (row of Patches.ray_triangles) of each ray member
     face_pairs: np.ndarray  # (E, 2) int64 clustered faces sharing an edge, in different clusters
     first_cluster: int  # patches from this index on are clusters
 
@@ -182,11 +176,7 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
         member = _FaceGeometry(
             *(getattr(geometry, name)[faces[run]] for name in ("area", "normal", "centroid", "lo", "hi"))
         )
-        local = np.full(scene.face_count, -1, dtype=np.int64)
-        local[faces[run]] = np.arange(len(run))
-        run_pairs = local[pairs]
-        run_pairs = run_pairs[(run_pairs[:, 0] >= 0) & (run_pairs[:, 1] >= 0)]
-        del local
+        run_pairs = _pairs_among(pairs, faces[run], scene.face_count)
         parts = _split_rounds(_unique(component[run], inverse=True)[1], member, limit, run_pairs, cos_half)
         final[run] = parts + (int(final.max()) + 1 if len(run) < len(faces) else 0)
     # Canonical numbering: by each part's lowest face (faces ascend, so a part's first row is its lowest).
@@ -202,6 +192,15 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     cluster = np.full(scene.face_count, -1, dtype=np.int64)
     cluster[faces] = rank[part]
     return cluster, pairs
+
+
+def _pairs_among(pairs, rows, count) -> np.ndarray:
+    """The (E, 2) ``pairs`` (of indices below ``count``) between two of ``rows`` (ascending), renumbered to
+    positions in ``rows``."""
+    local = np.full(count, -1, dtype=np.int64)
+    local[rows] = np.arange(len(rows))
+    inner = local[pairs]
+    return inner[(inner[:, 0] >= 0) & (inner[:, 1] >= 0)]
 
 
 def _unchanged_components(component, old_component, factor_changed) -> np.ndarray:
@@ -520,11 +519,49 @@ def make_clustered_patches(
 ):
     """(Patches, rho (n, 3), emission (n, 3)): neighbouring small faces clustered, the other faces patched by
     warprad.patches as before (in the same order); None where no cluster forms, for the caller to patch as before.
-    ``merge_coplanar_rays``: trace coplanar clusters through a triangulation of their union (warprad.ray_merge)."""
+    ``merge_coplanar_rays``: trace the planar regions of clustered faces through their union's triangles
+    (warprad.ray_regions)."""
     face_cluster, pairs, face_refinement = final_face_clusters(scene, patch_size, cone_deg, face_refinement, device)
     if not (face_cluster >= 0).any():
         return None
-    return build_patches(scene, patch_size, crease_angle_deg, face_refinement, face_cluster, pairs, merge_coplanar_rays)
+    regions = scene_ray_regions(scene, patch_size, cone_deg, device) if merge_coplanar_rays else None
+    return build_patches(scene, patch_size, crease_angle_deg, face_refinement, face_cluster, pairs, regions)
+
+
+def scene_ray_regions(scene: Scene, patch_size: float, cone_deg: float, device="cpu"):
+    """The planar regions (warprad.ray_regions.RayRegions, or None) of the faces the unrefined clustering puts in
+    clusters, within ray_merge.MERGE_TOLERANCE_REL x the scene diagonal of their planes: one scene's, reused by
+    the pilots and the bake (at any refinement those faces stay clustered or become one patch per triangle)."""
+    from .ray_merge import MERGE_TOLERANCE_REL
+    from .ray_regions import ray_regions
+
+    tolerance = MERGE_TOLERANCE_REL * scene.diagonal()
+    key = (float(patch_size), float(cone_deg), str(device), tolerance)
+    cached = _recall(_last_regions, scene, key)
+    if cached is not None:
+        return cached[0]
+    face_cluster, pairs = _cached_clusters(scene, patch_size, cone_deg, None, device)
+    _, geometry, _, _ = _face_data(scene, patch_size, device)
+    faces = np.flatnonzero(face_cluster >= 0)
+    tri = np.flatnonzero(face_cluster[scene.triangle_face] >= 0)
+    row = np.full(scene.face_count, -1, dtype=np.int64)
+    row[faces] = np.arange(len(faces))
+    corners = scene.triangles[tri]
+    regions = ray_regions(
+        scene.points[corners],
+        _welded_points(scene)[corners],
+        row[scene.triangle_face[tri]],
+        geometry.area[faces],
+        geometry.normal[faces],
+        geometry.centroid[faces],
+        _pairs_among(pairs, faces, scene.face_count),
+        tri,
+        tolerance,
+    )
+    return _remember(_last_regions, scene, (regions,), key)[0]
+
+
+_last_regions: dict = {}  # the planar regions of the unrefined clusters' faces: one scene's, reused
 
 
 def final_face_clusters(scene: Scene, patch_size: float, cone_deg: float, face_refinement=None, device="cpu"):
@@ -574,23 +611,23 @@ def _remember(cache, scene, value, key=None):
 
 def _forget(scene_ref):
     """Drop the caches' entries of a scene that is gone (their arrays are the size of its faces)."""
-    for cache in (_last_clusters, _last_face_data, _last_merge, _last_partition, _last_welded):
+    for cache in (_last_clusters, _last_face_data, _last_partition, _last_regions, _last_welded):
         for key in [k for k, v in cache.items() if v[0] is scene_ref]:
             del cache[key]
 
 
-def build_patches(
-    scene: Scene, patch_size, crease_angle_deg, face_refinement, face_cluster, face_pairs, merge_coplanar_rays=True
-):
+def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, face_cluster, face_pairs, regions=None):
     """(Patches, rho, emission): the faces outside clusters patched by warprad.patches, then one patch per cluster.
 
-    A cluster patch's ray triangles, appended to the ray surface, are its member source triangles, or with
-    ``merge_coplanar_rays`` where the members are coplanar (within ray_merge.MERGE_TOLERANCE_REL x the scene
-    diagonal) a triangulation of their union (warprad.ray_merge.merge_coplanar);
-    its rho and emission are its faces' (one material), or its texture's area mean over the members.
+    A cluster patch is traced through its member source triangles, appended to the ray surface, but where
+    ``regions`` (warprad.ray_regions.RayRegions of this scene) stand for them: then the regions' triangles are
+    appended once, and a hit there is located to the source triangle under it (``Patches.ray_located_patch``:
+    its cluster, or the single-face patch it has become). Its rho and emission are its faces' (one material),
+    or its texture's area mean over the members.
     """
     from .materials import patch_materials
     from .patches import make_patches
+    from .ray_regions import cell_patches, covered
 
     in_cluster = face_cluster[scene.triangle_face] >= 0
     outside = np.flatnonzero(~in_cluster)
@@ -612,12 +649,7 @@ def build_patches(
     order = np.argsort(cluster, kind="stable")
     tris, cluster = tris[order], cluster[order]
     n_clusters, n_plain = int(face_cluster.max()) + 1, plain.count
-    # The ray surface: the plain patches' triangles, then the members', written in place (no second copy).
-    first_ray = len(plain.ray_triangles)
-    ray_triangles = np.empty((first_ray + len(tris), 3, 3))
-    ray_triangles[:first_ray] = plain.ray_triangles
-    pos = ray_triangles[first_ray:]
-    np.take(scene.points, scene.triangles[tris], axis=0, out=pos)
+    pos = scene.points[scene.triangles[tris]]
     cross = 0.5 * corner_cross(pos)
     area = column_lengths(cross)
     cluster_area = _bincount(cluster, weights=area, minlength=n_clusters)
@@ -666,30 +698,39 @@ def build_patches(
     member_start = np.concatenate(
         [np.zeros(n_plain + 1, dtype=np.int64), np.cumsum(np.concatenate([members, members[back]]))]
     )
-    ray_cluster = cluster
-    if merge_coplanar_rays:
-        ray_triangles, ray_cluster = _merged_ray_surface(scene, ray_triangles, first_ray, tris, cluster, n_clusters)
-    patches.ray_triangles = ray_triangles
-    patches.ray_first_patch = np.concatenate([plain.ray_first_patch, n_plain + ray_cluster]).astype(np.int64)
+    # The ray surface: the plain patches' rows, the members' rows, the regions' triangles; a source triangle a
+    # region stands for is traced there only (a single-face patch's row and a member's row are left out).
+    located = covered(regions, len(scene.triangles))
+    plain_rows = np.flatnonzero(~((plain.ray_subdivisions == 1) & located[plain.triangle[plain.ray_first_patch]]))
+    member_rows = np.flatnonzero(~located[tris])
+    row_parts = [plain.ray_triangles[plain_rows], pos[member_rows]]
+    first_parts = [plain.ray_first_patch[plain_rows], n_plain + cluster[member_rows]]
+    if regions is not None:
+        row_parts.append(regions.triangles)
+        first_parts.append(-1 - regions.triangle_region)
+        # Each located triangle's patch: its cluster, or the one patch its single face's triangle now is.
+        triangle_patch = np.full(len(scene.triangles), -1, dtype=np.int64)
+        single = np.flatnonzero(plain.ray_subdivisions == 1)
+        triangle_patch[plain.triangle[plain.ray_first_patch[single]]] = plain.ray_first_patch[single]
+        triangle_patch[tris] = n_plain + cluster
+        patches.ray_regions = regions
+        patches.ray_located_patch = triangle_patch[regions.located_triangle]
+        patches.ray_cell_patch = cell_patches(regions, patches.ray_located_patch)
+    patches.ray_triangles = np.concatenate(row_parts)
+    patches.ray_first_patch = np.concatenate(first_parts).astype(np.int64)
     patches.ray_subdivisions = np.concatenate(
-        [plain.ray_subdivisions, np.ones(len(ray_cluster), dtype=np.int64)]
-    ).astype(np.int64)
-    ray_members = np.bincount(ray_cluster, minlength=n_clusters)
-    ray_member_start = np.concatenate(
-        [np.zeros(n_plain + 1, dtype=np.int64), np.cumsum(np.concatenate([ray_members, ray_members[back]]))]
+        [plain.ray_subdivisions[plain_rows], np.ones(len(patches.ray_triangles) - len(plain_rows), dtype=np.int64)]
     )
-    # A twin's members are its front's, rows again (source and ray): the front's rows of each twin, in the
-    # twins' order (both lists are sorted by cluster).
-    back_rows = np.flatnonzero(double_sided[cluster])
-    back_ray_rows = np.flatnonzero(double_sided[ray_cluster])
+    patches.ray_source_triangle = np.full(len(patches.ray_triangles), -1, dtype=np.int64)
+    patches.ray_source_triangle[len(plain_rows) : len(plain_rows) + len(member_rows)] = tris[member_rows]
     pairs = face_pairs[(face_cluster[face_pairs[:, 0]] >= 0) & (face_cluster[face_pairs[:, 1]] >= 0)]
     pairs = pairs[face_cluster[pairs[:, 0]] != face_cluster[pairs[:, 1]]]
+    # A twin's members are its front's, rows again, in the twins' order (the list is sorted by cluster).
+    back_rows = np.flatnonzero(double_sided[cluster])
     patches.clusters = FaceClusters(
         np.where(face_cluster >= 0, n_plain + face_cluster, -1),
         member_start,
         np.concatenate([tris, tris[back_rows]]),
-        ray_member_start,
-        first_ray + np.concatenate([np.arange(len(ray_cluster)), back_ray_rows]),
         pairs,
         n_plain,
     )
@@ -698,102 +739,6 @@ def build_patches(
         patches,
         np.concatenate([rho, cluster_rho, cluster_rho[back]]),
         np.concatenate([emission, cluster_emission, cluster_emission[back]]),
-    )
-
-
-_last_merge: dict = {}  # the last ray merge's clusters and triangles: a pilot's clusters a later bake keeps, reused
-
-
-def _merged_ray_surface(scene: Scene, ray_triangles, first_ray, tris, cluster, n_clusters):
-    """(ray triangles, (R,) cluster of each row from ``first_ray`` on): the members' rows ``ray_triangles[first_ray:]``
-    (scene triangles ``tris`` of clusters ``cluster``, sorted, each cluster's in ascending order) with each coplanar
-    cluster's members replaced by the triangulation of their union (warprad.ray_merge); the rows stay grouped by
-    cluster, in cluster order.
-
-    A cluster whose members are those of a cluster of the last merge on this scene takes that one's result:
-    merge_coplanar's result for a cluster depends on its members alone, and the pilots and the bake share most
-    of their clusters (only the refined ones change)."""
-    from .ray_merge import MERGE_TOLERANCE_REL, merge_coplanar
-
-    tolerance = MERGE_TOLERANCE_REL * scene.diagonal()
-    start = np.searchsorted(cluster, np.arange(n_clusters + 1))
-    reused = np.zeros(n_clusters, dtype=bool)
-    merged = np.zeros(n_clusters, dtype=bool)
-    cached = _recall(_last_merge, scene, tolerance) if len(tris) else None
-    if cached is not None:
-        old_tris, old_start, old_merged, old_owner, old_triangles = cached
-        # Clusters are disjoint: a cluster's first (lowest) triangle names the one old cluster it may equal.
-        old_first = old_tris[old_start[:-1]]
-        at = np.minimum(np.searchsorted(old_first, tris[start[:-1]]), len(old_first) - 1)
-        same = (old_first[at] == tris[start[:-1]]) & (np.diff(old_start)[at] == np.diff(start))
-        rows = np.flatnonzero(same[cluster])
-        offset = rows - start[cluster[rows]]
-        differs = old_tris[old_start[at[cluster[rows]]] + offset] != tris[rows]
-        same &= np.bincount(cluster[rows], weights=differs, minlength=n_clusters) == 0
-        reused = same
-        merged[reused] = old_merged[at[reused]]
-    fresh = np.flatnonzero(~reused[cluster])
-    new_merged, new_triangles, new_owner = np.zeros(0, bool), np.zeros((0, 3, 3)), np.zeros(0, np.int64)
-    if len(fresh):
-        # The clusters not reused, numbered 0.. in order.
-        fresh_clusters, local = _unique(cluster[fresh], inverse=True)
-        corners = scene.triangles[tris[fresh]]
-        welded = _welded_points(scene)[corners]
-        new_merged, new_triangles, new_owner = merge_coplanar(
-            ray_triangles[first_ray + fresh], welded, local, len(fresh_clusters), tolerance
-        )
-        merged[fresh_clusters] = new_merged
-        new_owner = fresh_clusters[new_owner]
-    parts, owners = [new_triangles], [new_owner]
-    if reused.any():
-        old_tris, old_start, old_merged, old_owner, old_triangles = cached
-        take = np.flatnonzero(merged & reused)
-        old_of = np.full(len(old_merged), -1)
-        old_of[at[take]] = take
-        pick = np.flatnonzero(old_of[old_owner] >= 0)
-        parts.append(old_triangles[pick])
-        owners.append(old_of[old_owner[pick]])
-    triangles, owner = np.concatenate(parts), np.concatenate(owners)
-    by_cluster = np.argsort(owner, kind="stable")
-    triangles, owner = triangles[by_cluster], owner[by_cluster]
-    if len(tris):
-        _remember(_last_merge, scene, (tris, start, merged, owner, triangles), tolerance)
-    if not merged.any():
-        return ray_triangles, cluster
-    kept = np.flatnonzero(~merged[cluster])
-    row_cluster = np.concatenate([cluster[kept], owner])
-    order = np.argsort(row_cluster, kind="stable")
-    out = np.empty((first_ray + len(order), 3, 3))
-    out[:first_ray] = ray_triangles[:first_ray]
-    out[first_ray:] = np.concatenate([ray_triangles[first_ray + kept], triangles])[order]
-    return out, row_cluster[order]
-
-
-def source_ray_surface(scene: Scene, patches: Patches) -> Patches:
-    """``patches`` with each cluster traced through its member source triangles again (the ray members
-    the source members, in their order): the surface ``build_patches(..., merge_coplanar_rays=False)`` gives,
-    for what needs the source triangle a ray meets (the preview's per-point shading). ``patches`` itself
-    where no cluster was merged."""
-    c = patches.clusters
-    if c is None or len(c.ray_member_triangle) == len(c.member_source_triangle):
-        return patches
-    plain_rows = int(c.ray_member_triangle.min())  # the clusters' ray rows follow the plain patches'
-    owner = np.repeat(np.arange(patches.count), np.diff(c.member_start))
-    twin = patches.twin[owner] if patches.twin is not None else np.full(len(owner), -1)
-    front = np.flatnonzero((twin < 0) | (twin > owner))  # a back twin's rows repeat its front's
-    # Each source triangle is in one front cluster: its row among the fronts' is its ray row, a twin's too.
-    row_of = np.zeros(len(scene.triangles), dtype=np.int64)
-    row_of[c.member_source_triangle[front]] = np.arange(len(front))
-    return replace(
-        patches,
-        ray_triangles=np.concatenate(
-            [patches.ray_triangles[:plain_rows], scene.points[scene.triangles[c.member_source_triangle[front]]]]
-        ),
-        ray_first_patch=np.concatenate([patches.ray_first_patch[:plain_rows], owner[front]]),
-        ray_subdivisions=np.concatenate([patches.ray_subdivisions[:plain_rows], np.ones(len(front), dtype=np.int64)]),
-        clusters=replace(
-            c, ray_member_start=c.member_start, ray_member_triangle=plain_rows + row_of[c.member_source_triangle]
-        ),
     )
 
 

@@ -47,6 +47,16 @@ class Patches:
     ray_triangles: np.ndarray | None = None  # (m, 3, 3) float64 world positions
     ray_first_patch: np.ndarray | None = None  # (m,) int64
     ray_subdivisions: np.ndarray | None = None  # (m,) int64
+    # Planar regions of clustered faces (warprad.ray_regions.RayRegions): a ray triangle with
+    # ray_first_patch -1 - g is region g's, and a hit there is located to the source triangle under it,
+    # whose patch ray_located_patch holds (one per located triangle), or where the regions' cell holding
+    # the hit lists triangles of one patch only, ray_cell_patch (one per cell, else -1); None: no region.
+    ray_regions: object | None = None
+    ray_located_patch: np.ndarray | None = None  # (L,) int64
+    ray_cell_patch: np.ndarray | None = None  # (C,) int64
+    # The scene triangle a ray triangle of a cluster's members is, -1 for the other rows (the preview's
+    # per-point shading); None: no cluster.
+    ray_source_triangle: np.ndarray | None = None  # (m,) int64
     # Clusters of small source faces, each one patch (warprad.clusters.FaceClusters); None: none.
     clusters: object | None = None
 

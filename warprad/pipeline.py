@@ -134,7 +134,7 @@ def _relight(store, hit, scene: Scene, settings: BakeSettings, device, timer) ->
     """The bake of ``scene`` from a cache entry's transport: no rays (but where the small emitters' balance
     changed), then the same shading, solve and finish a full bake runs."""
     with timer.stage("bvh_build"):
-        ray_scene = RayScene(hit.transport.patches, device)
+        ray_scene = RayScene(hit.transport.patches, device, scene)
     transport, relit_solve, report = store.relight_inputs(hit, ray_scene, scene, settings, timer)
     solved = shade_solve(scene, settings, transport, ray_scene, hit.patch_rho, hit.patch_emission, timer, relit_solve)
     result = _finish(solved, timer)
@@ -312,7 +312,7 @@ def _trace(scene, settings, device, patch_size, refinement, timer, progress):
     with timer.stage("patches"):
         patches, patch_rho, patch_emission = _make_patches(scene, settings, patch_size, refinement)
     with timer.stage("bvh_build"):
-        ray_scene = RayScene(patches, device)
+        ray_scene = RayScene(patches, device, scene)
     with timer.stage("form_factors"):
         report = (lambda f: progress("form factors", f)) if progress else None
         plan = direct.plan_emitter_sampling(

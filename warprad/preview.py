@@ -16,9 +16,8 @@ import math
 import numpy as np
 import warp as wp
 
-from .clusters import source_ray_surface
 from .dome import radiance_towards
-from .raytrace import PatchGeometry, RayScene, is_cluster, patch_at
+from .raytrace import PatchGeometry, is_cluster, locate, patch_at, ray_point
 from .scene import Camera
 from .warp_setup import FORWARD_ONLY
 
@@ -33,9 +32,7 @@ def render_radiosity(
     corner_value0: wp.array(dtype=wp.vec3),
     corner_value1: wp.array(dtype=wp.vec3),
     corner_value2: wp.array(dtype=wp.vec3),
-    ray_value0: wp.array(dtype=wp.vec3),
-    ray_value1: wp.array(dtype=wp.vec3),
-    ray_value2: wp.array(dtype=wp.vec3),
+    point_value: wp.array(dtype=wp.vec3),
     back_offset: int,
     position: wp.vec3,
     forward: wp.vec3,
@@ -48,6 +45,8 @@ def render_radiosity(
     image: wp.array2d(dtype=wp.vec3),
     sky_direction: wp.array2d(dtype=wp.vec3),
 ):
+    """``point_value``: the scene points' values (clusters' per-point shading), then where doubleSided faces
+    cluster the back side's, ``back_offset`` on (0 otherwise)."""
     y, x = wp.tid()
     height = image.shape[0]
     width = image.shape[1]
@@ -63,13 +62,30 @@ def render_radiosity(
             sky_direction[y, x] = d  # the sky shows here: its radiance along d
             break
         f = patch_at(geo, query.face, query.u, query.v)
-        if query.sign <= 0.0:
+        if f >= 0 and query.sign <= 0.0:
             f = geo.twins[f]
-        if f >= 0 and is_cluster(geo, f):  # a cluster: its hit member triangle's source point values
-            t = query.face
+        t = int(-1)
+        wa = float(0.0)
+        wb = float(0.0)
+        if f >= 0 and is_cluster(geo, f):  # a cluster: its source points' values on the source triangle hit
+            t = geo.ray_source_triangle[query.face]
+            wa = query.u
+            wb = query.v
+            first = geo.ray_first_patch[query.face]
+            if first < 0:
+                located, wa, wb = locate(geo, -1 - first, ray_point(geo, query.face, query.u, query.v))
+                t = -1
+                if located >= 0:
+                    t = geo.located_triangle[located]
+        if f >= 0 and is_cluster(geo, f) and t >= 0:
+            offset = int(0)
             if query.sign <= 0.0:  # a doubleSided cluster's back: the back side's values
-                t = t + back_offset
-            colour = ray_value0[t] * query.u + ray_value1[t] * query.v + ray_value2[t] * (1.0 - query.u - query.v)
+                offset = back_offset
+            colour = (
+                point_value[offset + geo.source_triangles[3 * t]] * wa
+                + point_value[offset + geo.source_triangles[3 * t + 1]] * wb
+                + point_value[offset + geo.source_triangles[3 * t + 2]] * (1.0 - wa - wb)
+            )
             break
         if f >= 0:
             w = patch_weights(geo, f, origin + d * query.t)
@@ -132,15 +148,11 @@ def render_preview(result, resolution=512) -> np.ndarray:
         return tone_map(np.zeros((height, width, 3)), result.display_scale)
     corner_values = result.vertex_radiosity[result.patches.corners].astype(np.float32)
     dev = rs.device
-    # A cluster is painted from its source points on the source triangle a pixel's ray meets: where coplanar
-    # members were merged for the bake's rays, the preview traces a BVH of the source triangles of its own.
-    patches = source_ray_surface(scene, result.patches)
-    if patches is not result.patches:
-        rs = RayScene(patches, dev)
     values = [wp.array(np.ascontiguousarray(corner_values[:, c]), dtype=wp.vec3, device=dev) for c in range(3)]
-    values += [
-        wp.array(np.ascontiguousarray(v), dtype=wp.vec3, device=dev) for v in _member_corner_values(result, patches)
-    ]
+    # A cluster is painted from its source points on the source triangle a pixel's ray meets.
+    sides = [result.point_radiosity] if result.side_values is None else list(result.side_values[1])
+    point_values = np.concatenate(sides) if result.patches.clusters is not None else np.zeros((1, 3))
+    values.append(wp.array(point_values.astype(np.float32), dtype=wp.vec3, device=dev))
     image = wp.zeros((height, width), dtype=wp.vec3, device=dev)
     sky_direction = wp.zeros((height, width), dtype=wp.vec3, device=dev)  # zero where a surface is seen
     distance_to_scene = float(np.linalg.norm(camera.position - rs.centre))
@@ -150,7 +162,7 @@ def render_preview(result, resolution=512) -> np.ndarray:
         inputs=[
             rs.geometry,
             *values,
-            len(patches.ray_triangles) if result.side_values is not None else 0,
+            len(scene.points) if result.side_values is not None else 0,
             wp.vec3(*(camera.position - rs.centre)),
             wp.vec3(*camera.forward),
             wp.vec3(*camera.right),
@@ -169,24 +181,6 @@ def render_preview(result, resolution=512) -> np.ndarray:
         sky = np.any(directions != 0.0, axis=2)
         linear[sky] = radiance_towards(scene.dome_radiance, scene.textured_domes, directions[sky])
     return tone_map(linear, result.display_scale)
-
-
-def _member_corner_values(result, patches):
-    """Per ray triangle of a cluster of ``patches`` (whose ray members are its source members,
-    clusters.source_ray_surface): the point values at its corners, (3, m, 3) float32 (one dummy without
-    clusters); where doubleSided faces cluster, (3, 2m, 3): the front side's values, then the back's
-    (result.side_values)."""
-    c = patches.clusters
-    if c is None:
-        return np.zeros((3, 1, 3), np.float32)
-    m = len(patches.ray_triangles)
-    sides = [result.point_radiosity] if result.side_values is None else list(result.side_values[1])
-    out = np.zeros((3, len(sides) * m, 3), np.float32)
-    corners = result.scene.triangles[c.member_source_triangle]  # the member's corners, in its ray triangle's order
-    for side, point_values in enumerate(sides):
-        for k in range(3):
-            out[k, side * m + c.ray_member_triangle] = point_values[corners[:, k]]
-    return out
 
 
 def tone_map(linear, scale) -> np.ndarray:

@@ -9,8 +9,9 @@ the same occlusion and the same hits. ``merge_coplanar`` builds it:
 1. boundary edges: the members' directed edges on welded points that no other member of
    the cluster uses (an interior edge is used twice, once each way: windings are
    consistent, usd_in checks; an edge used otherwise marks the cluster non-manifold);
-2. chained into loops (each boundary vertex starts exactly one boundary edge, else the
-   boundary is pinched), ordered by pointer jumping;
+2. chained into loops, ordered by pointer jumping; at a pinched vertex (two holes, or a hole
+   and the outer boundary, touching at a corner) an arriving edge takes the leaving edge that
+   turns least clockwise, so the loops stay simple;
 3. collinear vertices dropped: a vertex within ``tolerance`` of the line through the
    kept vertices before and after it;
 4. one loop of positive signed area (the outer boundary) and the rest negative (holes),
@@ -21,7 +22,7 @@ the same occlusion and the same hits. ``merge_coplanar`` builds it:
    ``AREA_REL`` plus ``tolerance`` x the kept perimeter (what the dropped vertices, each within
    ``tolerance`` of its chord, can move), and the count is fewer than the members'.
 
-Anything off (non-planar, non-manifold, pinched, two outer loops, an earcut failure or
+Anything off (non-planar, non-manifold, two outer loops, an earcut failure or
 overlap) keeps the cluster's members. Units: positions and ``tolerance`` in stage units.
 """
 
@@ -90,7 +91,7 @@ def merge_coplanar(pos, welded, cluster, cluster_count, tolerance):
     bitangent = np.cross(n, tangent)
     rel = e_point - centre[e_cluster]
     xy = np.stack([(rel * tangent).sum(axis=1), (rel * bitangent).sum(axis=1)], axis=1)
-    loops = _loops(e_cluster, e_start, e_end, ok)
+    loops = _loops(e_cluster, e_start, e_end, xy, ok)
     if loops is None:
         return none
     order, loop, ok = loops
@@ -212,21 +213,39 @@ def _boundary_edges(welded, cluster, pos, cluster_count, ok):
     return edge_cluster[boundary], start[boundary], end[boundary], point[boundary]
 
 
-def _loops(e_cluster, e_start, e_end, ok):
+def _loops(e_cluster, e_start, e_end, xy, ok):
     """(order of the edges loop by loop, each in boundary order; (E,) loop of each ordered edge; ``ok`` with
-    pinched clusters cleared), or None where no cluster is left. Pinched: a boundary vertex starting or
-    ending more than one boundary edge."""
+    clusters whose boundary does not chain cleared), or None where no cluster is left.
+
+    Where the boundary is pinched (a vertex starting several boundary edges: two holes, or a hole and the outer
+    boundary, touching at a corner) an edge arriving there continues along the edge leaving it that turns
+    least clockwise from the way back (``xy`` (E, 2): each edge's start in the plane): the loops stay simple,
+    touching at the vertex, each with the members on its left."""
     count = len(e_cluster)
-    start_key = np.stack([e_cluster, e_start], axis=1)
     order = np.lexsort((e_start, e_cluster))
-    sorted_key = start_key[order]
-    repeat = np.all(sorted_key[1:] == sorted_key[:-1], axis=1)
-    np.logical_and.at(ok, sorted_key[1:, 0][repeat], False)
-    # The edge starting where each edge ends, within its cluster.
-    at = np.minimum(_search_rows(sorted_key, np.stack([e_cluster, e_end], axis=1)), count - 1)
-    found = np.all(sorted_key[at] == np.stack([e_cluster, e_end], axis=1), axis=1)
+    sorted_key = np.stack([e_cluster, e_start], axis=1)[order]
+    end_key = np.stack([e_cluster, e_end], axis=1)
+    lo = _search_rows(sorted_key, end_key)
+    hi = _search_rows(sorted_key, end_key, side="right")
+    found = hi > lo
     np.logical_and.at(ok, e_cluster[~found], False)
-    nxt = np.where(found, order[at], np.arange(count))
+    nxt = np.where(found, order[np.minimum(lo, count - 1)], np.arange(count))
+    pinched = np.flatnonzero(hi - lo > 1)
+    if len(pinched):
+        # Every (arriving edge, leaving edge) pair at a pinched vertex; the least clockwise turn wins.
+        width = (hi - lo)[pinched]
+        arriving = np.repeat(pinched, width)
+        leaving = order[
+            np.arange(width.sum()) - np.repeat(np.cumsum(width) - width, width) + np.repeat(lo[pinched], width)
+        ]
+        vertex = xy[leaving]
+        back = xy[arriving] - vertex
+        out = xy[nxt[leaving]] - vertex  # a leaving edge's end: where its successor starts (same welded point)
+        turn = np.mod(np.arctan2(back[:, 1], back[:, 0]) - np.arctan2(out[:, 1], out[:, 0]), 2 * np.pi)
+        turn[turn == 0] = 2 * np.pi
+        best = np.lexsort((turn, arriving))
+        first = np.r_[True, arriving[best][1:] != arriving[best][:-1]]
+        nxt[arriving[best][first]] = leaving[best][first]
     ends = np.bincount(nxt[found], minlength=count)
     np.logical_and.at(ok, e_cluster, ends == 1)
     keep = ok[e_cluster]
@@ -262,12 +281,12 @@ def _loops(e_cluster, e_start, e_end, ok):
     return edges[ordered], loop[ordered], ok
 
 
-def _search_rows(sorted_rows, rows):
+def _search_rows(sorted_rows, rows, side="left"):
     """Index of each (cluster, point) row of ``rows`` in the lexicographically sorted ``sorted_rows``
-    (where it would go if absent)."""
+    (where it would go if absent; ``side`` as np.searchsorted's)."""
     width = int(max(sorted_rows[:, 1].max(), rows[:, 1].max())) + 1
     flat = sorted_rows[:, 0] * width + sorted_rows[:, 1]
-    return np.searchsorted(flat, rows[:, 0] * width + rows[:, 1])
+    return np.searchsorted(flat, rows[:, 0] * width + rows[:, 1], side=side)
 
 
 def _drop_collinear(xy, loop, tolerance):

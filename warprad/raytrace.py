@@ -3,8 +3,11 @@ and the lookup from a ray's hit to the patch it lands on.
 
 Rays are traced against the ray surface (patches.ray_surface): the source
 triangles, each holding its k x k patches, so a ray's cost does not grow with
-the patch count where faces are large. The hit point's barycentrics give the
-patch (``patch_at``). Coordinates are centred on the scene for float32 precision.
+the patch count where faces are large; and where clustered faces are coplanar,
+their regions' few triangles (warprad.ray_regions). The hit point's barycentrics
+give the patch (``patch_at``): on a source triangle by its k x k grid, on a region
+by point location, the source triangle under the hit point through the region's
+cell grid (``locate``). Coordinates are centred on the scene for float32 precision.
 Every ray kernel (form factors, direct light, sky, view factors, preview) reads
 the scene through ``PatchGeometry``.
 """
@@ -20,6 +23,9 @@ wp.set_module_options(FORWARD_ONLY)
 
 RAY_ESCAPED = -1  # the ray met nothing
 RAY_BLOCKED = -2  # the ray met a back face (absorbed behind the surface)
+# A hit on a region that no located triangle contains: float rounding on the region's rim, within the merge
+# tolerance of the source triangles; the kernels count it as blocked.
+RAY_UNLOCATED = -4
 # Triangles per BVH leaf: Warp's default. Smaller leaves trace a little faster but change
 # which of two coplanar overlapping faces a ray meets first (docs/benchmarks.md).
 BVH_LEAF_SIZE = 4
@@ -42,13 +48,35 @@ class PatchGeometry:
     normals: wp.array(dtype=wp.vec3)
     seed_keys: wp.array(dtype=wp.int32)
     twins: wp.array(dtype=wp.int32)
-    # Cluster patches (warprad.clusters): CSR patch -> ray members (FaceClusters.ray_member_*; empty rows
-    # for the other patches), the ray members' area CDF within each cluster, and the ray surface's
-    # corners (ray triangle t: ray_points[3t .. 3t + 2]).
+    # Cluster patches (warprad.clusters): CSR patch -> source members (FaceClusters.member_*; empty rows for
+    # the other patches) with their area CDF within each cluster, and the scene's points (centred) and
+    # triangles (triangle t: source_points[source_triangles[3t .. 3t + 2]]).
     member_start: wp.array(dtype=wp.int32)
     member_triangle: wp.array(dtype=wp.int32)
     member_cdf: wp.array(dtype=float)
+    source_points: wp.array(dtype=wp.vec3)
+    source_triangles: wp.array(dtype=wp.int32)
+    # The ray surface's corners (ray triangle t: ray_points[3t .. 3t + 2]), and the scene triangle each row
+    # of a cluster's members is (-1 for other rows).
     ray_points: wp.array(dtype=wp.vec3)
+    ray_source_triangle: wp.array(dtype=wp.int32)
+    # Planar regions (warprad.ray_regions.RayRegions): a row whose ray_first_patch is -1 - g is region g's;
+    # its cell grid (origin, axes, cell side and counts, first cell), the cells' CSR of located triangles,
+    # their scene triangles, corners in the region's frame (3 per triangle) and patches, and per cell the
+    # one patch of all its located triangles (-1 where they have several).
+    region_origin: wp.array(dtype=wp.vec3)
+    region_u: wp.array(dtype=wp.vec3)
+    region_v: wp.array(dtype=wp.vec3)
+    region_cell_size: wp.array(dtype=float)
+    region_cells_u: wp.array(dtype=wp.int32)
+    region_cells_v: wp.array(dtype=wp.int32)
+    region_cell_first: wp.array(dtype=wp.int32)
+    cell_start: wp.array(dtype=wp.int32)
+    cell_entry: wp.array(dtype=wp.int32)
+    located_triangle: wp.array(dtype=wp.int32)
+    located_xy: wp.array(dtype=wp.vec2)
+    located_patch: wp.array(dtype=wp.int32)
+    cell_patch: wp.array(dtype=wp.int32)
     ray_offset: float
     max_distance: float
 
@@ -91,12 +119,12 @@ def patch_point(geo: PatchGeometry, i: int, u: float, v: float):
             previous = geo.member_cdf[lo - 1]
         w = wp.clamp((u - previous) / wp.max(geo.member_cdf[lo] - previous, 1.0e-12), 0.0, 1.0)
         t = geo.member_triangle[lo]
-        a = geo.ray_points[3 * t]
-        b = geo.ray_points[3 * t + 1]
-        c = geo.ray_points[3 * t + 2]
+        a = geo.source_points[geo.source_triangles[3 * t]]
+        b = geo.source_points[geo.source_triangles[3 * t + 1]]
+        c = geo.source_points[geo.source_triangles[3 * t + 2]]
         m = wp.normalize(wp.cross(b - a, c - a))
-        # The ray surface holds the front: a back twin's member faces the other way (its normal is the
-        # front's negated, and the members lie within the cone of it).
+        # A back twin's members are its front's: they face the other way (its normal is the front's negated,
+        # and the members lie within the cone of it).
         if wp.dot(m, n) < 0.0:
             m = -m
         n = m
@@ -124,6 +152,9 @@ def front_hit(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3):
     if query.result:
         hit = patch_at(geo, query.face, query.u, query.v)
         distance = query.t
+    if hit == RAY_UNLOCATED:
+        hit = RAY_BLOCKED
+    elif query.result:
         normal = geo.normals[hit]
         if is_cluster(geo, hit):
             normal = wp.normalize(query.normal)
@@ -141,9 +172,20 @@ def front_hit(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3):
 
 @wp.func
 def patch_at(geo: PatchGeometry, face: int, u: float, v: float) -> int:
-    """The patch under the point (u, v) of ray triangle ``face`` (Warp's barycentrics: weights of corners 0 and 1)."""
-    k = geo.ray_subdivisions[face]
+    """The patch under the point (u, v) of ray triangle ``face`` (Warp's barycentrics: weights of corners 0 and 1),
+    or RAY_UNLOCATED on a region's rim outside every located triangle."""
     first = geo.ray_first_patch[face]
+    if first < 0:
+        region = -1 - first
+        hit_point = ray_point(geo, face, u, v)
+        alone = geo.cell_patch[region_cell(geo, region, hit_point)]
+        if alone >= 0:
+            return alone
+        located, wa, wb = locate(geo, region, hit_point)
+        if located < 0:
+            return RAY_UNLOCATED
+        return geo.located_patch[located]
+    k = geo.ray_subdivisions[face]
     if k == 1:
         return first
     # Grid coordinates of patches._template: i steps towards corner 1, j towards corner 2.
@@ -157,11 +199,73 @@ def patch_at(geo: PatchGeometry, face: int, u: float, v: float) -> int:
     return first + i * (2 * k - i) + 2 * j + upper
 
 
+@wp.func
+def ray_point(geo: PatchGeometry, face: int, u: float, v: float) -> wp.vec3:
+    """The point of ray triangle ``face`` at Warp's barycentrics (u, v): weights of corners 0 and 1."""
+    return (
+        geo.ray_points[3 * face] * u + geo.ray_points[3 * face + 1] * v + geo.ray_points[3 * face + 2] * (1.0 - u - v)
+    )
+
+
+@wp.func
+def region_cell(geo: PatchGeometry, region: int, x: wp.vec3) -> int:
+    """The cell of region ``region``'s grid holding the point ``x`` of its plane (the nearest where x is outside)."""
+    r = x - geo.region_origin[region]
+    size = geo.region_cell_size[region]
+    cells_u = geo.region_cells_u[region]
+    iu = wp.clamp(int(wp.floor(wp.dot(r, geo.region_u[region]) / size)), 0, cells_u - 1)
+    iv = wp.clamp(int(wp.floor(wp.dot(r, geo.region_v[region]) / size)), 0, geo.region_cells_v[region] - 1)
+    return geo.region_cell_first[region] + iv * cells_u + iu
+
+
+@wp.func
+def locate(geo: PatchGeometry, region: int, x: wp.vec3):
+    """(located triangle under ``x`` on region ``region``, or -1; its barycentric weights of corners 0 and 1 there).
+
+    The cell holding x lists the triangles overlapping it; the first that contains x (every weight >= 0) is
+    taken, else the one x lies least outside of (x within float rounding of two triangles' shared edge, or of
+    the rim: a merged region's outline is the members' within the merge tolerance).
+    """
+    r = x - geo.region_origin[region]
+    px = wp.dot(r, geo.region_u[region])
+    py = wp.dot(r, geo.region_v[region])
+    cell = region_cell(geo, region, x)
+    best = int(-1)
+    best_score = float(-1.0e30)
+    best_a = float(0.0)
+    best_b = float(0.0)
+    e = geo.cell_start[cell]
+    end = geo.cell_start[cell + 1]
+    while e < end:
+        t = geo.cell_entry[e]
+        a = geo.located_xy[3 * t]
+        b = geo.located_xy[3 * t + 1]
+        c = geo.located_xy[3 * t + 2]
+        det = (b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1])
+        if det != 0.0:
+            wb = ((px - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (py - a[1])) / det
+            wc = ((b[0] - a[0]) * (py - a[1]) - (px - a[0]) * (b[1] - a[1])) / det
+            wa = 1.0 - wb - wc
+            score = wp.min(wa, wp.min(wb, wc))
+            if score > best_score:
+                best = t
+                best_score = score
+                best_a = wa
+                best_b = wb
+                if score >= 0.0:
+                    e = end
+        e += 1
+    return best, best_a, best_b
+
+
 class RayScene:
     """The patches on a Warp device, centred on the origin for float32 precision, with
-    the BVH of their ray surface (``mesh``) and the kernels' view of both (``geometry``)."""
+    the BVH of their ray surface (``mesh``) and the kernels' view of both (``geometry``).
 
-    def __init__(self, patches: Patches, device):
+    ``scene``: the Scene the patches were made from, needed where they have clusters (a cluster's
+    rays start on its member source triangles)."""
+
+    def __init__(self, patches: Patches, device, scene=None):
         self.device = init_warp(device)
         lo, hi = patches.vertices.min(axis=0), patches.vertices.max(axis=0)
         self.centre = 0.5 * (lo + hi)
@@ -182,19 +286,57 @@ class RayScene:
         corners = local[patches.corners]
         twin = patches.twin if patches.twin is not None else np.full(patches.count, -1)
         as_vec3 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.float32), dtype=wp.vec3, device=self.device)  # noqa: E731
+        as_int32 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=wp.int32, device=self.device)  # noqa: E731
         g = self.geometry = PatchGeometry()
         g.mesh, g.ray_offset, g.max_distance = self.mesh.id, self.ray_offset, self.max_distance
-        g.ray_first_patch = wp.array(ray_first_patch.astype(np.int32), dtype=wp.int32, device=self.device)
-        g.ray_subdivisions = wp.array(ray_subdivisions.astype(np.int32), dtype=wp.int32, device=self.device)
+        g.ray_first_patch = as_int32(ray_first_patch)
+        g.ray_subdivisions = as_int32(ray_subdivisions)
         g.corner0, g.corner1, g.corner2 = (as_vec3(corners[:, c]) for c in range(3))
         g.normals = as_vec3(patches.normal)
         g.seed_keys = wp.array(patches.seed_key.view(np.int32), dtype=wp.int32, device=self.device)
-        g.twins = wp.array(twin.astype(np.int32), dtype=wp.int32, device=self.device)
+        g.twins = as_int32(twin)
         g.ray_points = self.points
-        start, member, cdf = _members(patches, ray_triangles)
-        g.member_start = wp.array(start, dtype=wp.int32, device=self.device)
-        g.member_triangle = wp.array(member, dtype=wp.int32, device=self.device)
+        source = patches.ray_source_triangle if patches.ray_source_triangle is not None else np.full(1, -1)
+        g.ray_source_triangle = as_int32(source)
+        start, member, cdf = _members(patches, scene)
+        g.member_start, g.member_triangle = as_int32(start), as_int32(member)
         g.member_cdf = wp.array(cdf, dtype=float, device=self.device)
+        if patches.clusters is not None:
+            if scene is None:
+                raise ValueError("RayScene: patches with clusters need the scene they were made from")
+            g.source_points = as_vec3(_centred_float32(scene.points, self.centre))
+            g.source_triangles = as_int32(scene.triangles.reshape(-1))
+        else:
+            g.source_points, g.source_triangles = as_vec3(np.zeros((1, 3))), as_int32(np.zeros(3))
+        _set_regions(g, patches, self.centre, as_vec3, as_int32, self.device)
+
+
+def _set_regions(g: PatchGeometry, patches: Patches, centre, as_vec3, as_int32, device):
+    """The planar regions' cell grids and located triangles (warprad.ray_regions) on ``g``; one dummy each
+    without regions (Warp arrays cannot be empty here)."""
+    r = patches.ray_regions
+    if r is None:
+        g.region_origin = g.region_u = g.region_v = as_vec3(np.zeros((1, 3)))
+        g.region_cell_size = wp.array(np.ones(1, np.float32), dtype=float, device=device)
+        g.region_cells_u = g.region_cells_v = g.region_cell_first = as_int32(np.zeros(1))
+        g.cell_start, g.cell_entry = as_int32(np.zeros(2)), as_int32(np.zeros(1))
+        g.located_triangle = g.located_patch = g.cell_patch = as_int32(np.full(1, -1))
+        g.located_xy = wp.array(np.zeros((3, 2), np.float32), dtype=wp.vec2, device=device)
+        return
+    if len(r.cell_entry) >= 1 << 31 or len(r.cell_start) >= 1 << 31:
+        raise ValueError("RayScene: the regions' cell grids exceed int32 indices")
+    g.region_origin = as_vec3(r.origin - centre)
+    g.region_u, g.region_v = as_vec3(r.axis_u), as_vec3(r.axis_v)
+    g.region_cell_size = wp.array(r.cell_size.astype(np.float32), dtype=float, device=device)
+    g.region_cells_u, g.region_cells_v = as_int32(r.cells_u), as_int32(r.cells_v)
+    g.region_cell_first = as_int32(r.cell_first)
+    g.cell_start, g.cell_entry = as_int32(r.cell_start), as_int32(r.cell_entry)
+    g.located_triangle = as_int32(r.located_triangle)
+    g.located_xy = wp.array(
+        np.ascontiguousarray(r.located_xy.reshape(-1, 2), dtype=np.float32), dtype=wp.vec2, device=device
+    )
+    g.located_patch = as_int32(patches.ray_located_patch)
+    g.cell_patch = as_int32(patches.ray_cell_patch)
 
 
 def _centred_float32(points, centre, rows_per_chunk=1 << 18):
@@ -206,28 +348,24 @@ def _centred_float32(points, centre, rows_per_chunk=1 << 18):
     return out
 
 
-def _triangle_areas(ray_triangles, lo, hi):
-    """(hi - lo,) areas of the (m, 3, 3) ``ray_triangles[lo:hi]``, np.cross's and np.linalg.norm's arithmetic
-    from coordinate columns, the rows read in place (no (m, 3, 3) gather)."""
-    return 0.5 * column_lengths(corner_cross(ray_triangles[lo:hi]))
-
-
-def _members(patches: Patches, ray_triangles):
-    """(ray member start (n + 1,), ray member triangle (R,), area CDF within each patch (R,)) for the kernels:
-    a cluster's ray members (clusters.FaceClusters: its source triangles, or their coplanar union re-triangulated);
-    one dummy member where no patch is a cluster (Warp arrays cannot be empty here)."""
+def _members(patches: Patches, scene):
+    """(member start (n + 1,), member scene triangle (M,), area CDF within each patch (M,)) for the kernels:
+    a cluster's source members (clusters.FaceClusters); one dummy member where no patch is a cluster (Warp
+    arrays cannot be empty here)."""
     c = patches.clusters
     if c is None:
         return np.zeros(patches.count + 1, np.int32), np.zeros(1, np.int32), np.ones(1, np.float32)
-    start = c.ray_member_start
-    # The ray members' rows are one block of the ray surface (a doubleSided cluster's twin lists its front's
-    # rows again): areas over the block, read in place, then gathered per member.
-    lo, hi = int(c.ray_member_triangle.min()), int(c.ray_member_triangle.max()) + 1
-    area = _triangle_areas(ray_triangles, lo, hi)[c.ray_member_triangle - lo]
+    start = c.member_start
+    area = np.concatenate(  # a chunk of members at a time: no (M, 3, 3) gather the size of a dense mesh
+        [
+            0.5 * column_lengths(corner_cross(scene.points[scene.triangles[part]]))
+            for part in np.array_split(c.member_source_triangle, max(1, len(c.member_source_triangle) >> 18))
+        ]
+    )
     owner = np.repeat(np.arange(patches.count), np.diff(start))
     running = np.cumsum(area)
     before = np.concatenate([[0.0], running])[start[:-1]][owner]  # running total before each patch's first
     total = np.bincount(owner, weights=area, minlength=patches.count)[owner]
     cdf = np.divide(running - before, total, out=np.ones_like(area), where=total > 0)
     cdf[start[1:][np.diff(start) > 0] - 1] = 1.0  # the last member closes each CDF exactly
-    return start.astype(np.int32), c.ray_member_triangle.astype(np.int32), cdf.astype(np.float32)
+    return start.astype(np.int32), c.member_source_triangle.astype(np.int32), cdf.astype(np.float32)

@@ -48,8 +48,9 @@ import numpy as np
 from . import __version__
 from .errors import WarpradError
 
-FORMAT_VERSION = 6  # 3: clustered patches kept in the entry; 4: their ray members apart; 5: doubleSided clusters;
-# 6: a cluster's rays in one tangent frame and the coarser merge tolerance (the same key traces other rays)
+FORMAT_VERSION = 7  # 3: clustered patches kept in the entry; 4: their ray members apart; 5: doubleSided clusters;
+# 6: a cluster's rays in one tangent frame and the coarser merge tolerance (the same key traces other rays);
+# 7: planar regions on the ray surface (warprad.ray_regions) in place of the clusters' ray members
 MAGIC = b"WARPRAD-TRANSPORT\n"
 SUFFIX = ".wrtc"
 ALIGN = 64
@@ -94,7 +95,7 @@ RAY_SETTINGS = (
     "refine_factor",
     "refine_depth",
     "cluster_cone_deg",  # None: clustering off (one patch per triangle); else the clusters' normal cone
-    "merge_coplanar_rays",  # the ray surface of coplanar clusters: their members or their union re-triangulated
+    "merge_coplanar_rays",  # the ray surface of clustered faces: their source triangles or their planar regions
     "device",
 )
 
@@ -424,6 +425,9 @@ def _arrays_of(transport: Transport, refine_flags) -> tuple[dict, dict]:
             if isinstance(value, np.ndarray):
                 arrays[f"clusters.{f.name}"] = value
         scalars["clusters.first_cluster"] = int(p.clusters.first_cluster)
+    if p.ray_regions is not None:
+        for f in fields(p.ray_regions):
+            arrays[f"regions.{f.name}"] = getattr(p.ray_regions, f.name)
     for name in ("indptr", "indices", "values", "escaped", "blocked", "covered", "dropped", "analytic"):
         if getattr(ff, name) is not None:
             arrays[f"ff.{name}"] = getattr(ff, name)
@@ -559,6 +563,7 @@ def transport_from(arrays: dict, scalars: dict) -> Transport:
     from .clusters import FaceClusters
     from .direct import DirectCoefficients, EmitterSampling
     from .patches import Patches
+    from .ray_regions import RayRegions
     from .sparse import EmitterHits, FormFactors
 
     def group(prefix):
@@ -567,6 +572,9 @@ def transport_from(arrays: dict, scalars: dict) -> Transport:
     patches = Patches(patch_size=scalars["patches.patch_size"], **group("patches"))
     if "clusters.first_cluster" in scalars:
         patches.clusters = FaceClusters(first_cluster=scalars["clusters.first_cluster"], **group("clusters"))
+    regions = group("regions")
+    if regions:
+        patches.ray_regions = RayRegions(**regions)
     hits = group("hits")
     ff = FormFactors(
         rays_per_patch=scalars["ff.rays_per_patch"],

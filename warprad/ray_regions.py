@@ -1,0 +1,327 @@
+"""Planar regions of clustered faces, traced as the few triangles of their union, and the point location
+that finds the source triangle under a hit.
+
+Rays cost what the BVH they traverse costs, and a dense mesh's BVH is deep. Where clustered source
+faces are coplanar their union is a planar polygon, possibly with holes, and any triangulation of it
+is the same surface: the same occlusion and the same hits. Its triangles need not follow the clusters'
+staircase outlines (a cluster is a set of whole source faces): a region spans many clusters, its
+triangles are few and well shaped, and a hit on it finds its patch by point location instead: the
+source triangle under the hit point, through a uniform grid of cells over the region's plane, and that
+triangle's patch (``Patches.ray_located_patch``).
+
+The regions are the scene's, not a bake's: they cover the faces that the unrefined clustering puts in
+clusters (warprad.clusters), which stay in clusters or become single-face patches of one triangle each
+at any refinement, so the pilots and the bake share one region surface and only the located
+triangles' patches change.
+
+``planar_regions`` cuts those faces into regions: connected over shared edges whose faces lie within
+the tolerance of each other's planes, then bisected until every member corner lies within the
+tolerance of its region's plane (through its area centroid, along its area-weighted normal) and every
+member faces that normal. ``ray_regions`` triangulates them (warprad.ray_merge.merge_coplanar, which
+checks the result covers exactly the members' union; a region it refuses is bisected and tried again)
+and builds the cell grids. Units: positions, tolerances and cell sizes in stage units.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .clusters import _bincount, _components, _label_extremes, _pairs_among, _unique
+from .patches import column_lengths, corner_cross
+
+MAX_SPLIT_ROUNDS = 40  # bisections of regions not yet planar; faces still in one after them are traced as they are
+MAX_MERGE_ROUNDS = 4  # bisections of regions the triangulation refuses (a pinched or non-manifold boundary)
+CELL_SCALE = 0.5  # cell side / the side of a square of a located triangle's mean area x 2 (half a quad's side)
+MAX_CELLS_PER_TRIANGLE = 8  # a region whose bounding box holds more cells than this per triangle gets larger cells
+
+
+@dataclass
+class RayRegions:
+    """The merged planar regions of a scene's clustered faces: their triangles (rows of the ray surface)
+    and, per region, a uniform grid of square cells in its plane listing the located triangles (scene
+    triangles) that overlap each cell. Plain data, the same for every Patches of one scene and patch size."""
+
+    triangles: np.ndarray  # (R, 3, 3) float64 world positions: the regions' triangulations
+    triangle_region: np.ndarray  # (R,) int64 region of each
+    origin: np.ndarray  # (G, 3) float64: the corner of each region's cell grid
+    axis_u: np.ndarray  # (G, 3) float64 unit, in the region's plane
+    axis_v: np.ndarray  # (G, 3) float64 unit, in the plane, normal x axis_u
+    cell_size: np.ndarray  # (G,) float64 side of a cell
+    cells_u: np.ndarray  # (G,) int64 cells along axis_u
+    cells_v: np.ndarray  # (G,) int64 cells along axis_v
+    cell_first: np.ndarray  # (G,) int64 index of each region's first cell (row-major, v rows of u cells)
+    cell_start: np.ndarray  # (C + 1,) int64 CSR cell -> entries
+    cell_entry: np.ndarray  # (E,) int64 located triangle (index into located_triangle) of each entry
+    located_triangle: np.ndarray  # (L,) int64 scene triangle, ascending
+    located_xy: np.ndarray  # (L, 3, 2) float64 its corners in its region's (axis_u, axis_v) frame from origin
+
+    @property
+    def count(self) -> int:
+        return int(len(self.origin))
+
+
+def planar_regions(area, normal, centroid, pairs, corner_points, corner_face, tolerance) -> np.ndarray:
+    """(N,) int64 region of each of N faces (0 .. G - 1): connected over ``pairs`` (E, 2) of rows sharing an
+    edge where each face's centroid lies within ``tolerance`` of the other's plane, then bisected until each
+    region is planar (every corner within ``tolerance`` of its plane, every face facing its normal).
+
+    ``area`` (N,), ``normal`` (N, 3) unit and ``centroid`` (N, 3): the faces' own; ``corner_points`` (K, 3)
+    the positions of their triangles' corners and ``corner_face`` (K,) the face (row) of each. Faces that no
+    bisection makes planar end in regions of one face."""
+    n = len(area)
+    d = centroid[pairs[:, 1]] - centroid[pairs[:, 0]]
+    level = (np.abs((d * normal[pairs[:, 0]]).sum(axis=1)) <= tolerance) & (
+        np.abs((d * normal[pairs[:, 1]]).sum(axis=1)) <= tolerance
+    )
+    level &= (normal[pairs[:, 0]] * normal[pairs[:, 1]]).sum(axis=1) > 0
+    pairs = pairs[level]
+    # Each face's reach and own bend: its corners' largest distance from its centroid and from its own plane.
+    offset = corner_points - centroid[corner_face]
+    reach = np.zeros(n)
+    np.maximum.at(reach, corner_face, column_lengths(offset.T))
+    bend = np.zeros(n)
+    np.maximum.at(bend, corner_face, np.abs(np.einsum("kd,kd->k", offset, normal[corner_face])))
+    labels = _components(np.zeros(n, dtype=np.int64), pairs, n)
+    for _ in range(MAX_SPLIT_ROUNDS):
+        bad = _not_planar(labels, area, normal, centroid, reach, bend, tolerance)
+        if not bad.any():
+            break
+        labels = _bisect(labels, bad, area, centroid, pairs)
+    else:
+        bad = _not_planar(labels, area, normal, centroid, reach, bend, tolerance)
+        alone = np.flatnonzero(bad[labels])
+        labels[alone] = labels.max() + 1 + np.arange(len(alone))
+    return _unique(labels, inverse=True)[1]
+
+
+def _planes(labels, area, normal, centroid):
+    """((G, 3) unit area-weighted normal, (G, 3) area centroid) of each label."""
+    count = int(labels.max()) + 1
+    total = np.maximum(_bincount(labels, weights=area, minlength=count), 1e-300)
+    mean = np.stack([_bincount(labels, weights=area * normal[:, c], minlength=count) for c in range(3)], axis=1)
+    length = np.linalg.norm(mean, axis=1)
+    mean = np.divide(mean, length[:, None], out=np.zeros_like(mean), where=length[:, None] > 0)
+    centre = np.stack([_bincount(labels, weights=area * centroid[:, c], minlength=count) for c in range(3)], axis=1)
+    return mean, centre / total[:, None]
+
+
+def _not_planar(labels, area, normal, centroid, reach, bend, tolerance) -> np.ndarray:
+    """(G,) bool: labels of two or more faces with a corner possibly off their plane by more than ``tolerance``,
+    or a face not facing the plane's normal.
+
+    A corner p of face f (centroid c_f, normal n_f) lies off the plane (n, c) by |n . (p - c)|, at most
+    |n . (c_f - c)| + |n - n_f| ``reach``_f + ``bend``_f: a bound per face, not per corner, and within a
+    rounding of the exact height on the small faces this is for (|n - n_f| ~ 1e-7 on planar ones)."""
+    count = int(labels.max()) + 1
+    plane_normal, centre = _planes(labels, area, normal, centroid)
+    n = plane_normal[labels]
+    height = np.abs(np.einsum("fd,fd->f", centroid - centre[labels], n))
+    height += column_lengths((n - normal).T) * reach + bend
+    worst = np.zeros(count)
+    np.maximum.at(worst, labels, height)
+    bad = worst > tolerance
+    np.logical_or.at(bad, labels, np.einsum("fd,fd->f", normal, n) <= 0)
+    return bad & (np.bincount(labels, minlength=count) >= 2)
+
+
+def _bisect(labels, bad, area, centroid, pairs) -> np.ndarray:
+    """Labels with each ``bad`` one cut at its area centroid across the axis its face centroids spread most
+    along, then split into connected parts; faces no cut separates (coincident centroids) become their own."""
+    count = len(bad)
+    lo = _label_extremes(labels, centroid, np.minimum, count)
+    hi = _label_extremes(labels, centroid, np.maximum, count)
+    axis = np.argmax(hi - lo, axis=1)
+    total = np.maximum(_bincount(labels, weights=area, minlength=count), 1e-300)
+    along = centroid[np.arange(len(labels)), axis[labels]]
+    centre = _bincount(labels, weights=area * along, minlength=count) / total
+    side = (along > centre[labels]) & bad[labels]
+    ones = np.bincount(labels, weights=side, minlength=count)
+    stuck = bad & ((ones == 0) | (ones == np.bincount(labels, minlength=count)))
+    out = 2 * labels + side
+    alone = np.flatnonzero(stuck[labels])
+    out[alone] = out.max() + 1 + np.arange(len(alone))
+    return _components(out, pairs, len(labels))
+
+
+def ray_regions(pos, welded, face_row, area, normal, centroid, pairs, triangle, tolerance):
+    """(RayRegions or None where no region merges): the planar regions of N faces, triangulated.
+
+    ``pos`` (T, 3, 3): the faces' triangles' corners (counter-clockwise from the front), ``welded`` (T, 3)
+    their welded point ids, ``face_row`` (T,) the face (0 .. N - 1) of each, ``triangle`` (T,) its scene
+    triangle (ascending); ``area``, ``normal``, ``centroid`` (N, ...) and ``pairs`` (E, 2) the faces' own, as
+    ``planar_regions`` reads them."""
+    from .ray_merge import merge_coplanar
+
+    labels = planar_regions(area, normal, centroid, pairs, pos.reshape(-1, 3), np.repeat(face_row, 3), tolerance)
+    merged_parts, owner_parts, region_of_triangle = [], [], np.full(len(triangle), -1, dtype=np.int64)
+    regions = 0
+    todo = np.arange(len(area))
+    for attempt in range(MAX_MERGE_ROUNDS + 1):
+        rows = np.flatnonzero(np.isin(face_row, todo, assume_unique=False)) if attempt else np.arange(len(face_row))
+        group_of_face = np.full(len(area), -1, dtype=np.int64)
+        values, group_of_face[todo] = _unique(labels[todo], inverse=True)
+        group = group_of_face[face_row[rows]]
+        order = np.argsort(group, kind="stable")
+        rows, group = rows[order], group[order]
+        merged, triangles, owner = merge_coplanar(pos[rows], welded[rows], group, len(values), tolerance)
+        done = np.flatnonzero(merged)
+        if len(done):
+            number = np.full(len(values), -1, dtype=np.int64)
+            number[done] = regions + np.arange(len(done))
+            merged_parts.append(triangles)
+            owner_parts.append(number[owner])
+            region_of_triangle[rows[merged[group]]] = number[group[merged[group]]]
+            regions += len(done)
+        # What the triangulation refused and holds enough faces to be worth cutting again: bisected.
+        refused = ~merged & (np.bincount(group_of_face[todo], minlength=len(values)) >= 4)
+        if attempt == MAX_MERGE_ROUNDS or not refused.any():
+            break
+        todo = todo[refused[group_of_face[todo]]]
+        sub = _bisect(
+            _unique(labels[todo], inverse=True)[1],
+            np.ones(len(_unique(labels[todo])), dtype=bool),
+            area[todo],
+            centroid[todo],
+            _pairs_among(pairs, todo, len(area)),
+        )
+        labels[todo] = labels.max() + 1 + sub
+    if not regions:
+        return None
+    located = np.flatnonzero(region_of_triangle >= 0)
+    return _with_cells(
+        np.concatenate(merged_parts),
+        np.concatenate(owner_parts),
+        pos[located],
+        region_of_triangle[located],
+        triangle[located],
+        regions,
+    )
+
+
+def _with_cells(triangles, triangle_region, located_pos, located_region, located_triangle, count) -> RayRegions:
+    """RayRegions of the merged ``triangles`` and the located (source) triangles they stand for, with each
+    region's cell grid: square cells of ``CELL_SCALE`` x sqrt(2 x its located triangles' mean area) (at most
+    ``MAX_CELLS_PER_TRIANGLE`` cells per triangle over its bounding box), each listing the located triangles
+    overlapping it."""
+    order = np.argsort(triangle_region, kind="stable")
+    triangles, triangle_region = triangles[order], triangle_region[order]
+    # Each region's frame: its merged triangles' normal (they are its plane's), and two axes in the plane.
+    cross = 0.5 * corner_cross(triangles)
+    normal = np.stack([_bincount(triangle_region, weights=cross[c], minlength=count) for c in range(3)], axis=1)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    helper = np.where(np.abs(normal[:, :1]) > 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
+    axis_u = np.cross(normal, helper)
+    axis_u /= np.linalg.norm(axis_u, axis=1, keepdims=True)
+    axis_v = np.cross(normal, axis_u)
+    some_row = np.empty(count, dtype=np.int64)
+    some_row[located_region] = np.arange(len(located_region))
+    anchor = located_pos[some_row, 0]  # a point of each region
+    rel = located_pos - anchor[located_region][:, None]
+    xy = np.stack(
+        [
+            np.einsum("tcd,td->tc", rel, axis_u[located_region]),
+            np.einsum("tcd,td->tc", rel, axis_v[located_region]),
+        ],
+        axis=2,
+    )
+    lo, hi = np.full((count, 2), np.inf), np.full((count, 2), -np.inf)
+    for c in range(2):
+        np.minimum.at(lo[:, c], located_region, xy[:, :, c].min(axis=1))
+        np.maximum.at(hi[:, c], located_region, xy[:, :, c].max(axis=1))
+    located_area = 0.5 * column_lengths(corner_cross(located_pos))
+    mean_area = _bincount(located_region, weights=located_area, minlength=count) / np.maximum(
+        np.bincount(located_region, minlength=count), 1
+    )
+    size = CELL_SCALE * np.sqrt(2.0 * mean_area)
+    extent = np.maximum(hi - lo, 1e-300)
+    budget = MAX_CELLS_PER_TRIANGLE * np.bincount(located_region, minlength=count)
+    size = np.maximum(size, np.sqrt(extent[:, 0] * extent[:, 1] / budget))
+    size = np.maximum(size, extent.max(axis=1) / (1 << 20))  # keeps the cell counts within int32 in any case
+    cells_u = np.maximum(np.ceil(extent[:, 0] / size).astype(np.int64), 1)
+    cells_v = np.maximum(np.ceil(extent[:, 1] / size).astype(np.int64), 1)
+    cell_first = np.concatenate([[0], np.cumsum(cells_u * cells_v)])
+    xy -= lo[located_region][:, None]
+    origin = anchor + lo[:, :1] * axis_u + lo[:, 1:] * axis_v
+    entry_cell, entry_triangle = _overlapping_cells(xy, located_region, size, cells_u, cells_v, cell_first[:-1])
+    order = np.argsort(entry_cell, kind="stable")
+    cell_start = np.concatenate([[0], np.cumsum(np.bincount(entry_cell, minlength=int(cell_first[-1])))])
+    return RayRegions(
+        triangles,
+        triangle_region,
+        origin,
+        axis_u,
+        axis_v,
+        size,
+        cells_u,
+        cells_v,
+        cell_first[:-1],
+        cell_start,
+        entry_triangle[order],
+        located_triangle,
+        xy,
+    )
+
+
+def _overlapping_cells(xy, region, size, cells_u, cells_v, cell_first, chunk=1 << 17):
+    """((P,) cell, (P,) located triangle) of each triangle's cells: those its bounding box overlaps with positive
+    area that no edge of it separates (2-D separating axes), a chunk of triangles at a time. A cell a triangle only
+    touches along its border does not list it: a point of the cell's interior in it is in the cell's own triangles."""
+    cells, owners = [], []
+    for start in range(0, len(xy), chunk):
+        t = xy[start : start + chunk]
+        r = region[start : start + chunk]
+        h = size[r]
+        i0 = np.clip(np.floor(t[:, :, 0].min(axis=1) / h), 0, cells_u[r] - 1).astype(np.int64)
+        i1 = np.clip(np.ceil(t[:, :, 0].max(axis=1) / h) - 1, i0, cells_u[r] - 1).astype(np.int64)
+        j0 = np.clip(np.floor(t[:, :, 1].min(axis=1) / h), 0, cells_v[r] - 1).astype(np.int64)
+        j1 = np.clip(np.ceil(t[:, :, 1].max(axis=1) / h) - 1, j0, cells_v[r] - 1).astype(np.int64)
+        # Each edge's inward normal (for either winding) and offset: a point x is inside where n . x >= offset.
+        twice_area = (t[:, 1, 0] - t[:, 0, 0]) * (t[:, 2, 1] - t[:, 0, 1]) - (t[:, 2, 0] - t[:, 0, 0]) * (
+            t[:, 1, 1] - t[:, 0, 1]
+        )
+        orient = np.sign(twice_area)
+        edges = []
+        for k in range(3):
+            p, q = t[:, k], t[:, (k + 1) % 3]
+            nx, ny = -(q[:, 1] - p[:, 1]) * orient, (q[:, 0] - p[:, 0]) * orient
+            edges.append((nx, ny, nx * p[:, 0] + ny * p[:, 1], np.abs(nx) + np.abs(ny)))
+        width, height = i1 - i0 + 1, j1 - j0 + 1
+        for a in range(int(width.max())):
+            for b in range(int(height.max())):
+                some = np.flatnonzero((width > a) & (height > b))
+                i, j = i0[some] + a, j0[some] + b
+                hs = h[some]
+                cx, cy = (i + 0.5) * hs, (j + 0.5) * hs
+                # The box overlaps the triangle unless, for some edge, even its corner farthest along the inward
+                # normal is not strictly inside; a degenerate triangle is listed in its whole box.
+                keep = orient[some] == 0
+                inside = np.ones(len(some), dtype=bool)
+                for nx, ny, offset, spread in edges:
+                    reach = nx[some] * cx + ny[some] * cy + 0.5 * hs * spread[some] - offset[some]
+                    inside &= reach > 1e-9 * hs * spread[some]
+                keep |= inside
+                cells.append(cell_first[r[some[keep]]] + j[keep] * cells_u[r[some[keep]]] + i[keep])
+                owners.append(start + some[keep])
+    return np.concatenate(cells), np.concatenate(owners)
+
+
+def cell_patches(regions: RayRegions, located_patch) -> np.ndarray:
+    """(C,) int64 per cell the patch all its located triangles belong to (``located_patch`` (L,): each one's),
+    -1 where they belong to several or the cell lists none: a hit in such a cell is located triangle by triangle."""
+    entry_patch = np.asarray(located_patch)[regions.cell_entry]
+    out = np.full(len(regions.cell_start) - 1, -1, dtype=np.int64)
+    listed = np.flatnonzero(np.diff(regions.cell_start) > 0)
+    if len(listed):
+        starts = regions.cell_start[listed]
+        lowest = np.minimum.reduceat(entry_patch, starts)
+        one = lowest == np.maximum.reduceat(entry_patch, starts)
+        out[listed[one]] = lowest[one]
+    return out
+
+
+def covered(regions: RayRegions | None, triangle_count: int) -> np.ndarray:
+    """(T,) bool: scene triangles a region stands for (traced through its triangles, located there)."""
+    out = np.zeros(triangle_count, dtype=bool)
+    if regions is not None:
+        out[regions.located_triangle] = True
+    return out
