@@ -6,6 +6,7 @@ albedo per RGB channel in [0, 1); ``emission`` is the outgoing radiance the
 face emits (the units of UsdPreviewSurface ``emissiveColor``).
 """
 
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -80,16 +81,25 @@ class Scene:
     # Files of the layers the stage is composed of (sublayers, references, payloads): no output may replace them.
     input_layers: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    # bounds() with weak references to the points and triangles arrays it was measured on (a dead reference
+    # matches no array): not an init field, so a dataclasses.replace copy starts without it.
+    _bounds: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def face_count(self) -> int:
         return int(self.face_rho.shape[0])
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        used = np.zeros(len(self.points), dtype=bool)
-        used[self.triangles] = True
-        points = self.points if used.all() else self.points[used]  # no copy where every point is used
-        return points.min(axis=0), points.max(axis=0)
+        """(lo, hi) of the points the triangles use, computed once per ``points`` and ``triangles`` array (a new
+        array of either, assigned or through dataclasses.replace, is measured anew; neither is changed in place)."""
+        cached = self._bounds
+        if cached is None or cached[0]() is not self.points or cached[1]() is not self.triangles:
+            used = np.zeros(len(self.points), dtype=bool)
+            used[self.triangles] = True
+            points = self.points if used.all() else self.points[used]  # no copy where every point is used
+            lo, hi = points.min(axis=0), points.max(axis=0)
+            cached = self._bounds = (weakref.ref(self.points), weakref.ref(self.triangles), lo, hi)
+        return cached[2].copy(), cached[3].copy()
 
     def diagonal(self) -> float:
         lo, hi = self.bounds()
