@@ -97,7 +97,7 @@ def build_layer(result, output_path, refined_mesh=False, output_timings_s=None) 
     layer.subLayerPaths.append(
         Path(os.path.relpath(Path(source).resolve(), Path(output_path).resolve().parent)).as_posix()
     )
-    _copy_stage_metadata(Sdf.Layer.FindOrOpen(source), layer)
+    _copy_stage_metadata(_source_metadata(source), layer)
     display = np.clip(result.point_radiosity * result.display_scale, 0.0, 1.0)
     for mesh in scene.meshes:
         if mesh.output == "light":
@@ -165,6 +165,12 @@ def _scope(layer, path):
     spec.specifier = Sdf.SpecifierDef
     spec.typeName = "Scope"
     return spec
+
+
+def _source_metadata(source) -> Sdf.Layer:
+    """The source layer where it is open (its metadata as held in memory), else a layer of the file's metadata
+    alone: the copy reads nothing else, so the file's prims (all of a dense stage's geometry) are not parsed again."""
+    return Sdf.Layer.Find(source) or Sdf.Layer.OpenAsAnonymous(source, metadataOnly=True)
 
 
 def _copy_stage_metadata(source_layer, layer):
