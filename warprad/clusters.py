@@ -929,10 +929,7 @@ def source_values(
     key = _unique(np.concatenate([ka * n_clusters + kb, kb * n_clusters + ka]))
     links = np.stack([key // n_clusters, key % n_clusters], axis=1)
     gradient = _gradients(links, centre, normal, b, n_clusters)
-    # Barth-Jespersen: L within the neighbours' range at every member corner.
-    low, high = b.copy(), b.copy()
-    np.minimum.at(low, links[:, 0], b[links[:, 1]])
-    np.maximum.at(high, links[:, 0], b[links[:, 1]])
+    low, high = _neighbour_range(links, b)
     tri_cluster = cluster_of_face[scene.triangle_face[tri]]
     by_cluster = np.argsort(tri_cluster, kind="stable")  # corners grouped by cluster
     tri, tri_area, tri_cluster = tri[by_cluster], g.triangle_area[by_cluster], tri_cluster[by_cluster]
@@ -954,56 +951,72 @@ def source_values(
     pair_k, pair_point = pair // point_count, pair % point_count
     twin_pairs = np.flatnonzero(twin[pair_k] >= 0) if len(has_twin) else np.zeros(0, dtype=np.int64)
     twin_pair_k, twin_pair_point = twin[pair_k[twin_pairs]], pair_point[twin_pairs]
-    limiter = np.ones_like(b)
+    # Barth-Jespersen: L within the neighbours' range at every member corner. A corner stepping up by s > 0
+    # leaves room (high - b) / s, which is smallest at the largest s (division rounds monotonically), so each
+    # cluster's limiter needs only its largest step up and down. Values and steps are channel-major, (c, n):
+    # a channel's work runs over contiguous rows.
+    rise, fall = np.zeros(b.shape[::-1]), np.zeros(b.shape[::-1])
     for side_k, side_point in ((pair_k, pair_point), (twin_pair_k, twin_pair_point)):
         for part in _chunks(len(side_k)):
             k = side_k[part]
             step = _linear_step(scene.points[side_point[part]], centre, gradient, k)
-            room = np.full_like(step, np.inf)
-            np.divide(high[k] - b[k], step, out=room, where=step > 0)
-            np.divide(low[k] - b[k], step, out=room, where=step < 0)
             starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
-            np.minimum.at(limiter, k[starts], np.minimum.reduceat(np.clip(room, 0.0, 1.0), starts, axis=0))
-    gradient *= limiter[:, None, :]
-    b_face, gradient_face = b[:, face_channels], gradient[:, :, face_channels]
-    face_out = np.zeros((scene.face_count, b_face.shape[1]))
-    for part in _chunks(len(faces)):  # in chunks: (faces, c) temporaries were ~5 x 92 MB on 1.9 M faces
+            # fmax, fmin: a NaN step (no room to judge) is passed over, as the comparisons s > 0 and s < 0 pass it
+            _combine_columns(np.fmax, rise, k[starts], np.fmax.reduceat(step, starts, axis=1))
+            _combine_columns(np.fmin, fall, k[starts], np.fmin.reduceat(step, starts, axis=1))
+    b = np.ascontiguousarray(b.T)
+    limiter = np.ones_like(b)
+    for bound, largest in ((high.T, rise), (low.T, fall)):
+        room = np.full_like(b, np.inf)
+        np.divide(bound - b, largest, out=room, where=largest != 0)
+        np.minimum(limiter, np.clip(room, 0.0, 1.0), out=limiter)
+    gradient *= limiter.T[:, None, :]
+    b_face, gradient_face = b[face_channels], gradient[:, :, face_channels]
+    face_out = np.zeros((b_face.shape[0], scene.face_count))
+    for part in _chunks(len(faces)):  # in chunks: the (c, faces) temporaries stay tens of MB
         k = k_face[part]
-        face_out[faces[part]] = b_face[k] + _linear_step(g.centroid[faces[part]], centre, gradient_face, k)
+        face_out[:, faces[part]] = b_face.take(k, axis=1) + _linear_step(
+            g.centroid[faces[part]], centre, gradient_face, k
+        )
     face_back = None
     if len(has_twin):  # the back side's L at the centroid of each doubleSided clustered face
         two = faces[twin[k_face] >= 0]
         face_back = face_out.copy()
         for part in _chunks(len(two)):
             k = twin[cluster_of_face[two[part]]]
-            face_back[two[part]] = b_face[k] + _linear_step(g.centroid[two[part]], centre, gradient_face, k)
+            face_back[:, two[part]] = b_face.take(k, axis=1) + _linear_step(
+                g.centroid[two[part]], centre, gradient_face, k
+            )
     # Points: area-weighted mean over the clustered triangles around each of their cluster's L.
-    b_point, gradient_point = b[:, point_channels], gradient[:, :, point_channels]
+    b_point, gradient_point = b[point_channels], gradient[:, :, point_channels]
 
     def values_at(side_k, side_point):
-        out = np.zeros((len(side_k), b_point.shape[1]))
+        out = np.zeros((b_point.shape[0], len(side_k)))
         for part in _chunks(len(side_k)):
             k = side_k[part]
-            out[part] = b_point[k] + _linear_step(scene.points[side_point[part]], centre, gradient_point, k)
+            out[:, part] = b_point.take(k, axis=1) + _linear_step(
+                scene.points[side_point[part]], centre, gradient_point, k
+            )
         return out
 
     def point_sums(pair_value, index_of_pair=None):
-        """Per point: the clustered triangles' area around it and its sum of area x their L there; with
-        ``index_of_pair`` ((pairs,) row of each pair in ``pair_value``, -1: none) over those corners only."""
+        """Per point: the clustered triangles' area around it and its (c, P) sum of area x their L there; with
+        ``index_of_pair`` ((pairs,) column of each pair in ``pair_value``, -1: none) over those corners only."""
         weight = np.zeros(point_count)
-        total = np.zeros((point_count, b_point.shape[1]))
+        total = np.zeros((b_point.shape[0], point_count))
         for part in _chunks(triangle_count):
             corners = slice(3 * part.start, 3 * part.stop)
-            index, point = corner_pair[corners], corner_point[corners]
+            index, point = corner_pair[corners], corner_point[corners].astype(np.intp)  # np.bincount's own type
             corner_area = np.repeat(tri_area[part], 3)
             if index_of_pair is not None:
                 index = index_of_pair[index]
                 keep = index >= 0
                 index, point, corner_area = index[keep], point[keep], corner_area[keep]
-            at_point = pair_value[index]
             weight += _bincount(point, weights=corner_area, minlength=point_count)
-            for c in range(b_point.shape[1]):
-                total[:, c] += _bincount(point, weights=corner_area * at_point[:, c], minlength=point_count)
+            for c, channel in enumerate(pair_value):
+                at_point = channel.take(index)
+                at_point *= corner_area
+                total[c] += _bincount(point, weights=at_point, minlength=point_count)
         return weight, total
 
     weight, point_out = point_sums(values_at(pair_k, pair_point))
@@ -1014,25 +1027,26 @@ def source_values(
         back_weight, back_total = point_sums(values_at(twin_pair_k, twin_pair_point), index_of_pair)
         del index_of_pair
         if sides:
-            point_front = point_out / np.maximum(weight, 1e-300)[:, None]
-            point_back = np.where(
-                back_weight[:, None] > 0, back_total / np.maximum(back_weight, 1e-300)[:, None], point_front
-            )
+            point_front = point_out / np.maximum(weight, 1e-300)
+            point_back = np.where(back_weight > 0, back_total / np.maximum(back_weight, 1e-300), point_front)
         weight += back_weight
         point_out += back_total
         del back_weight, back_total
-    point_out /= np.maximum(weight, 1e-300)[:, None]
+    point_out /= np.maximum(weight, 1e-300)
     if face_back is not None:
         if sides:
             face_front = face_out.copy()
         face_out = 0.5 * (face_out + face_back)
-    out = np.maximum(face_out, 0.0, out=face_out), np.maximum(point_out, 0.0, out=point_out), weight
+    face_out, point_out = (np.ascontiguousarray(np.maximum(v, 0.0, out=v).T) for v in (face_out, point_out))
+    out = face_out, point_out, weight
     if not sides:
         return out
     if face_back is None:
         return (*out, (np.stack([face_out, face_out]), np.stack([point_out, point_out])))
-    face_sides = np.maximum(np.stack([face_front, face_back]), 0.0)
-    point_sides = np.maximum(np.stack([point_front, point_back]), 0.0)
+    face_sides, point_sides = (
+        np.ascontiguousarray(np.maximum(np.stack(both), 0.0).transpose(0, 2, 1))
+        for both in ((face_front, face_back), (point_front, point_back))
+    )
     return (*out, (face_sides, point_sides))
 
 
@@ -1043,7 +1057,7 @@ def _distinct_pairs(triangle_cluster, corner_point, point_count):
     key = np.repeat(triangle_cluster, 3)
     key *= point_count
     key += corner_point
-    order = np.argsort(key)
+    order = np.argsort(key, kind="stable")  # the keys come in runs of one cluster, which a merge sort keeps
     ordered = key[order]
     del key
     new = np.empty(len(ordered), dtype=bool)
@@ -1081,11 +1095,41 @@ def _chunks(count, start=0, size=1 << 18):
 
 
 def _linear_step(x, centre, gradient, k):
-    """(len(x), c) g_k . (x - c_k), one coordinate at a time (no (len(x), 3, c) temporary)."""
-    out = np.zeros((len(x), gradient.shape[2]))
+    """(c, len(x)) g_k . (x - c_k), channel-major, one coordinate at a time (no (3, c, len(x)) temporary)."""
+    out = np.zeros((gradient.shape[2], len(x)))
     for axis in range(3):
-        out += (x[:, axis] - centre[k, axis])[:, None] * gradient[k, axis]
+        term = np.ascontiguousarray(gradient[:, axis].T).take(k, axis=1)
+        term *= x[:, axis] - centre[:, axis].take(k)
+        out += term
     return out
+
+
+def _combine_columns(ufunc, target, columns, values):
+    """``ufunc.at(target, (slice(None), columns), values)`` for a C-contiguous (c, K) ``target``, through one
+    ufunc.at on its flat view (1-D ufunc.at is the fast one)."""
+    c, width = target.shape
+    flat = (np.arange(c)[:, None] * width + columns).reshape(-1)
+    ufunc.at(target.reshape(-1), flat, values.reshape(-1))
+
+
+def _sum_rows(index, values, count):
+    """(count, ...) the rows of ``values`` summed by ``index``, each sum in the rows' order from 0 (np.add.at
+    into zeros, bit for bit), as one np.bincount over the flattened entries."""
+    width = math.prod(values.shape[1:])
+    flat = (np.asarray(index, dtype=np.int64)[:, None] * width + np.arange(width)).reshape(-1)
+    return _bincount(flat, weights=values.reshape(-1), minlength=count * width).reshape(count, *values.shape[1:])
+
+
+def _neighbour_range(links, b):
+    """(K, c) lowest and highest value over each cluster and its linked clusters (``links`` sorted by their
+    first column, as _unique leaves them)."""
+    low, high = b.copy(), b.copy()
+    if len(links):
+        starts = np.flatnonzero(np.r_[True, links[1:, 0] != links[:-1, 0]])
+        at, linked = links[starts, 0], b[links[:, 1]]
+        low[at] = np.minimum(low[at], np.minimum.reduceat(linked, starts, axis=0))
+        high[at] = np.maximum(high[at], np.maximum.reduceat(linked, starts, axis=0))
+    return low, high
 
 
 def _gradients(links, centre, normal, b, n_clusters):
@@ -1093,10 +1137,8 @@ def _gradients(links, centre, normal, b, n_clusters):
     d = centre[links[:, 1]] - centre[links[:, 0]]
     n = normal[links[:, 0]]
     d -= n * (d * n).sum(axis=1, keepdims=True)
-    moment = np.zeros((n_clusters, 3, 3))
-    np.add.at(moment, links[:, 0], d[:, :, None] * d[:, None, :])
-    rhs = np.zeros((n_clusters, 3, b.shape[1]))
-    np.add.at(rhs, links[:, 0], d[:, :, None] * (b[links[:, 1]] - b[links[:, 0]])[:, None, :])
+    moment = _sum_rows(links[:, 0], d[:, :, None] * d[:, None, :], n_clusters)
+    rhs = _sum_rows(links[:, 0], d[:, :, None] * (b[links[:, 1]] - b[links[:, 0]])[:, None, :], n_clusters)
     scale = np.trace(moment, axis1=1, axis2=2)[:, None, None]
     # The normal direction and a direction with one neighbour only get no slope (Tikhonov, 1e-3 of the trace).
     moment += scale * normal[:, :, None] * normal[:, None, :] + (1e-3 * scale + 1e-300) * np.eye(3)[None]
