@@ -75,23 +75,50 @@ def planar_regions(area, normal, centroid, pairs, corner_points, corner_face, to
     )
     level &= (normal[pairs[:, 0]] * normal[pairs[:, 1]]).sum(axis=1) > 0
     pairs = pairs[level]
-    # Each face's reach and own bend: its corners' largest distance from its centroid and from its own plane.
-    offset = corner_points - centroid[corner_face]
-    reach = np.zeros(n)
-    np.maximum.at(reach, corner_face, column_lengths(offset.T))
-    bend = np.zeros(n)
-    np.maximum.at(bend, corner_face, np.abs(np.einsum("kd,kd->k", offset, normal[corner_face])))
+    reach, bend = _reach_and_bend(normal, centroid, corner_points, corner_face)
     labels = _components(np.zeros(n, dtype=np.int64), pairs, n)
-    for _ in range(MAX_SPLIT_ROUNDS):
-        bad = _not_planar(labels, area, normal, centroid, reach, bend, tolerance)
+    # Only the faces of labels cut in the last round can be in a bad label: each round looks at those alone.
+    active, active_pairs = np.arange(n), pairs
+    for _ in range(MAX_SPLIT_ROUNDS + 1):
+        local = _unique(labels[active], inverse=True)[1]
+        bad = _not_planar(local, area[active], normal[active], centroid[active], reach[active], bend[active], tolerance)
         if not bad.any():
             break
-        labels = _bisect(labels, bad, area, centroid, pairs)
-    else:
-        bad = _not_planar(labels, area, normal, centroid, reach, bend, tolerance)
-        alone = np.flatnonzero(bad[labels])
-        labels[alone] = labels.max() + 1 + np.arange(len(alone))
-    return _unique(labels, inverse=True)[1]
+        keep = bad[local]
+        rows = np.flatnonzero(keep)
+        active_pairs = _pairs_among(active_pairs, rows, len(active))
+        active = active[rows]
+        if _ == MAX_SPLIT_ROUNDS:  # still not planar: each face alone
+            labels[active] = labels.max() + 1 + np.arange(len(active))
+            break
+        cut = _bisect(_unique(local[rows], inverse=True)[1], None, area[active], centroid[active], active_pairs)
+        labels[active] = labels.max() + 1 + cut
+    # Numbered by each region's lowest face, as connected components are.
+    labels = _unique(labels, inverse=True)[1]
+    lowest = np.full(int(labels.max()) + 1, n, dtype=np.int64)
+    np.minimum.at(lowest, labels, np.arange(n))
+    rank = np.empty_like(lowest)
+    rank[np.argsort(lowest)] = np.arange(len(lowest))
+    return rank[labels]
+
+
+def _reach_and_bend(normal, centroid, corner_points, corner_face):
+    """((N,), (N,)): each face's corners' largest distance from its centroid and from its own plane."""
+    offset = corner_points - centroid[corner_face]
+    distance = column_lengths(offset.T)
+    height = np.abs(np.einsum("kd,kd->k", offset, normal[corner_face]))
+    n = len(normal)
+    if len(corner_face) and np.all(corner_face[1:] >= corner_face[:-1]):  # the faces' corners in runs
+        starts = np.searchsorted(corner_face, np.arange(n))
+        has = np.bincount(corner_face, minlength=n) > 0
+        reach, bend = np.zeros(n), np.zeros(n)
+        reach[has] = np.maximum.reduceat(distance, starts[has])
+        bend[has] = np.maximum.reduceat(height, starts[has])
+        return reach, bend
+    reach, bend = np.zeros(n), np.zeros(n)
+    np.maximum.at(reach, corner_face, distance)
+    np.maximum.at(bend, corner_face, height)
+    return reach, bend
 
 
 def _planes(labels, area, normal, centroid):
@@ -127,7 +154,8 @@ def _not_planar(labels, area, normal, centroid, reach, bend, tolerance) -> np.nd
 def _bisect(labels, bad, area, centroid, pairs) -> np.ndarray:
     """Labels with each ``bad`` one cut at its area centroid across the axis its face centroids spread most
     along, then split into connected parts; faces no cut separates (coincident centroids) become their own."""
-    count = len(bad)
+    count = int(labels.max()) + 1 if bad is None else len(bad)
+    bad = np.ones(count, dtype=bool) if bad is None else bad
     lo = _label_extremes(labels, centroid, np.minimum, count)
     hi = _label_extremes(labels, centroid, np.maximum, count)
     axis = np.argmax(hi - lo, axis=1)
@@ -224,10 +252,8 @@ def _with_cells(triangles, triangle_region, located_pos, located_region, located
         ],
         axis=2,
     )
-    lo, hi = np.full((count, 2), np.inf), np.full((count, 2), -np.inf)
-    for c in range(2):
-        np.minimum.at(lo[:, c], located_region, xy[:, :, c].min(axis=1))
-        np.maximum.at(hi[:, c], located_region, xy[:, :, c].max(axis=1))
+    lo = np.stack([_run_extreme(_min3(xy[:, :, c]), located_region, count, np.minimum) for c in range(2)], axis=1)
+    hi = np.stack([_run_extreme(_max3(xy[:, :, c]), located_region, count, np.maximum) for c in range(2)], axis=1)
     located_area = 0.5 * column_lengths(corner_cross(located_pos))
     mean_area = _bincount(located_region, weights=located_area, minlength=count) / np.maximum(
         np.bincount(located_region, minlength=count), 1
@@ -243,7 +269,7 @@ def _with_cells(triangles, triangle_region, located_pos, located_region, located
     xy -= lo[located_region][:, None]
     origin = anchor + lo[:, :1] * axis_u + lo[:, 1:] * axis_v
     entry_cell, entry_triangle = _overlapping_cells(xy, located_region, size, cells_u, cells_v, cell_first[:-1])
-    order = np.argsort(entry_cell, kind="stable")
+    order = np.argsort(entry_cell * len(located_region) + entry_triangle)  # by cell, then triangle
     cell_start = np.concatenate([[0], np.cumsum(np.bincount(entry_cell, minlength=int(cell_first[-1])))])
     return RayRegions(
         triangles,
@@ -271,38 +297,59 @@ def _overlapping_cells(xy, region, size, cells_u, cells_v, cell_first, chunk=1 <
         t = xy[start : start + chunk]
         r = region[start : start + chunk]
         h = size[r]
-        i0 = np.clip(np.floor(t[:, :, 0].min(axis=1) / h), 0, cells_u[r] - 1).astype(np.int64)
-        i1 = np.clip(np.ceil(t[:, :, 0].max(axis=1) / h) - 1, i0, cells_u[r] - 1).astype(np.int64)
-        j0 = np.clip(np.floor(t[:, :, 1].min(axis=1) / h), 0, cells_v[r] - 1).astype(np.int64)
-        j1 = np.clip(np.ceil(t[:, :, 1].max(axis=1) / h) - 1, j0, cells_v[r] - 1).astype(np.int64)
-        # Each edge's inward normal (for either winding) and offset: a point x is inside where n . x >= offset.
-        twice_area = (t[:, 1, 0] - t[:, 0, 0]) * (t[:, 2, 1] - t[:, 0, 1]) - (t[:, 2, 0] - t[:, 0, 0]) * (
-            t[:, 1, 1] - t[:, 0, 1]
-        )
-        orient = np.sign(twice_area)
+        x, y = t[:, :, 0], t[:, :, 1]
+        i0 = np.clip(np.floor(_min3(x) / h), 0, cells_u[r] - 1).astype(np.int64)
+        i1 = np.clip(np.ceil(_max3(x) / h) - 1, i0, cells_u[r] - 1).astype(np.int64)
+        j0 = np.clip(np.floor(_min3(y) / h), 0, cells_v[r] - 1).astype(np.int64)
+        j1 = np.clip(np.ceil(_max3(y) / h) - 1, j0, cells_v[r] - 1).astype(np.int64)
+        width, height = i1 - i0 + 1, j1 - j0 + 1
+        # Widest boxes first: the triangles with a column a are a prefix, so each column works on slices.
+        order = np.argsort(-width, kind="stable")
+        i0, j0, width, height, h, r = i0[order], j0[order], width[order], height[order], h[order], r[order]
+        x, y = x[order], y[order]
+        orient = np.sign((x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0]))
+        # Per edge, for a point p inside where n . p >= offset (n the inward normal, for either winding): the
+        # reach n . (cell centre) + h/2 (|n_x| + |n_y|) - offset of the box's first cell, and its steps per cell.
         edges = []
         for k in range(3):
-            p, q = t[:, k], t[:, (k + 1) % 3]
-            nx, ny = -(q[:, 1] - p[:, 1]) * orient, (q[:, 0] - p[:, 0]) * orient
-            edges.append((nx, ny, nx * p[:, 0] + ny * p[:, 1], np.abs(nx) + np.abs(ny)))
-        width, height = i1 - i0 + 1, j1 - j0 + 1
+            px, py, qx, qy = x[:, k], y[:, k], x[:, (k + 1) % 3], y[:, (k + 1) % 3]
+            nx, ny = -(qy - py) * orient, (qx - px) * orient
+            spread = np.abs(nx) + np.abs(ny)
+            first = nx * (i0 + 0.5) * h + ny * (j0 + 0.5) * h + 0.5 * h * spread - (nx * px + ny * py)
+            edges.append((first, nx * h, ny * h, 1e-9 * h * spread))
+        degenerate = orient == 0
+        row_first = cell_first[r] + j0 * cells_u[r] + i0
         for a in range(int(width.max())):
-            for b in range(int(height.max())):
-                some = np.flatnonzero((width > a) & (height > b))
-                i, j = i0[some] + a, j0[some] + b
-                hs = h[some]
-                cx, cy = (i + 0.5) * hs, (j + 0.5) * hs
+            m = int(np.searchsorted(-width, -a, side="left"))  # rows with width > a
+            for b in range(int(height[:m].max())):
                 # The box overlaps the triangle unless, for some edge, even its corner farthest along the inward
                 # normal is not strictly inside; a degenerate triangle is listed in its whole box.
-                keep = orient[some] == 0
-                inside = np.ones(len(some), dtype=bool)
-                for nx, ny, offset, spread in edges:
-                    reach = nx[some] * cx + ny[some] * cy + 0.5 * hs * spread[some] - offset[some]
-                    inside &= reach > 1e-9 * hs * spread[some]
-                keep |= inside
-                cells.append(cell_first[r[some[keep]]] + j[keep] * cells_u[r[some[keep]]] + i[keep])
-                owners.append(start + some[keep])
+                keep = height[:m] > b
+                inside = keep.copy()
+                for first, step_u, step_v, slack in edges:
+                    inside &= first[:m] + a * step_u[:m] + b * step_v[:m] > slack[:m]
+                keep &= inside | degenerate[:m]
+                rows = np.flatnonzero(keep)
+                cells.append(row_first[rows] + b * cells_u[r[rows]] + a)
+                owners.append(start + order[rows])
     return np.concatenate(cells), np.concatenate(owners)
+
+
+def _run_extreme(values, label, count, ufunc):
+    """(count,) ``ufunc`` (np.minimum or np.maximum) of ``values`` per ``label``: reduced over runs of equal
+    consecutive labels first (a region's triangles mostly come in runs), then over the runs."""
+    starts = np.flatnonzero(np.r_[True, label[1:] != label[:-1]])
+    out = np.full(count, np.inf if ufunc is np.minimum else -np.inf)
+    ufunc.at(out, label[starts], ufunc.reduceat(values, starts))
+    return out
+
+
+def _min3(v):
+    return np.minimum(np.minimum(v[:, 0], v[:, 1]), v[:, 2])
+
+
+def _max3(v):
+    return np.maximum(np.maximum(v[:, 0], v[:, 1]), v[:, 2])
 
 
 def cell_patches(regions: RayRegions, located_patch) -> np.ndarray:
