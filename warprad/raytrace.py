@@ -12,6 +12,8 @@ Every ray kernel (form factors, direct light, sky, view factors, preview) reads
 the scene through ``PatchGeometry``.
 """
 
+import weakref
+
 import numpy as np
 import warp as wp
 
@@ -298,24 +300,86 @@ class RayScene:
         g.ray_points = self.points
         source = patches.ray_source_triangle if patches.ray_source_triangle is not None else np.full(1, -1)
         g.ray_source_triangle = as_int32(source)
-        start, member, cdf = _members(patches, scene)
+        if patches.clusters is not None and scene is None:
+            raise ValueError("RayScene: patches with clusters need the scene they were made from")
+        # What depends on the scene (and its regions) alone is the same for the pilots and the bake: kept.
+        shared = _scene_arrays(patches, scene, self.centre, as_vec3, as_int32, self.device)
+        start, member, cdf = _members(patches, shared.get("triangle_area"))
         g.member_start, g.member_triangle = as_int32(start), as_int32(member)
         g.member_cdf = wp.array(cdf, dtype=float, device=self.device)
-        if patches.clusters is not None:
-            if scene is None:
-                raise ValueError("RayScene: patches with clusters need the scene they were made from")
-            g.source_points = as_vec3(_centred_float32(scene.points, self.centre))
-            g.source_triangles = as_int32(scene.triangles.reshape(-1))
-        else:
-            g.source_points, g.source_triangles = as_vec3(np.zeros((1, 3))), as_int32(np.zeros(3))
-        _set_regions(g, patches, self.centre, as_vec3, as_int32, self.device)
+        g.source_points, g.source_triangles = shared["source_points"], shared["source_triangles"]
+        _set_regions(g, patches, shared, as_vec3, as_int32, self.device)
 
 
-def _set_regions(g: PatchGeometry, patches: Patches, centre, as_vec3, as_int32, device):
-    """The planar regions' cell grids and located triangles (warprad.ray_regions) on ``g``; one dummy each
-    without regions (Warp arrays cannot be empty here)."""
-    r = patches.ray_regions
-    if r is None:
+def _scene_arrays(patches: Patches, scene, centre, as_vec3, as_int32, device) -> dict:
+    """The device arrays of ``scene`` (its points centred on ``centre``, its triangles, their areas) and of the
+    patches' regions (warprad.ray_regions) that every RayScene of one scene shares: made once, kept (one entry,
+    dropped with the scene) while the scene, the centre, the device and the regions are the same. Dummies where
+    the patches have no clusters or no regions (Warp arrays cannot be empty here)."""
+    regions = patches.ray_regions if patches.clusters is not None else None
+    key = (centre.tobytes(), str(device), id(regions))
+    if patches.clusters is None:
+        return {"source_points": as_vec3(np.zeros((1, 3))), "source_triangles": as_int32(np.zeros(3)), "regions": None}
+    entry = _last_scene_arrays.get("value")
+    if entry is not None and entry[0]() is scene and entry[1] == key and entry[2]["regions"] is regions:
+        return entry[2]
+    shared = {
+        "source_points": as_vec3(_centred_float32(scene.points, centre)),
+        "source_triangles": as_int32(scene.triangles.reshape(-1)),
+        "triangle_area": np.concatenate(  # a chunk at a time: no (T, 3, 3) gather the size of a dense mesh
+            [
+                0.5 * column_lengths(corner_cross(scene.points[part]))
+                for part in np.array_split(scene.triangles, max(1, len(scene.triangles) >> 18))
+            ]
+        ),
+        "regions": regions,
+    }
+    if regions is not None:
+        if len(regions.cell_entry) >= 1 << 31 or len(regions.cell_start) >= 1 << 31:
+            raise ValueError("RayScene: the regions' cell grids exceed int32 indices")
+        shared["region_origin"] = as_vec3(regions.origin - centre)
+        shared["region_u"], shared["region_v"] = as_vec3(regions.axis_u), as_vec3(regions.axis_v)
+        shared["region_cell_size"] = wp.array(regions.cell_size.astype(np.float32), dtype=float, device=device)
+        shared["region_cells_u"], shared["region_cells_v"] = as_int32(regions.cells_u), as_int32(regions.cells_v)
+        shared["region_cell_first"] = as_int32(regions.cell_first)
+        shared["cell_start"], shared["cell_entry"] = as_int32(regions.cell_start), as_int32(regions.cell_entry)
+        shared["located_triangle"] = as_int32(regions.located_triangle)
+        shared["located_xy"] = wp.array(
+            np.ascontiguousarray(regions.located_xy.reshape(-1, 2), dtype=np.float32), dtype=wp.vec2, device=device
+        )
+    _last_scene_arrays["value"] = (weakref.ref(scene, _drop_scene_arrays), key, shared)
+    return shared
+
+
+_last_scene_arrays: dict = {}  # the last scene's shared device arrays (see _scene_arrays)
+
+
+def _drop_scene_arrays(scene_ref):
+    """Drop the kept arrays of a scene that is gone (they are the size of its triangles)."""
+    entry = _last_scene_arrays.get("value")
+    if entry is not None and entry[0] is scene_ref:
+        del _last_scene_arrays["value"]
+
+
+REGION_FIELDS = (
+    "region_origin",
+    "region_u",
+    "region_v",
+    "region_cell_size",
+    "region_cells_u",
+    "region_cells_v",
+    "region_cell_first",
+    "cell_start",
+    "cell_entry",
+    "located_triangle",
+    "located_xy",
+)
+
+
+def _set_regions(g: PatchGeometry, patches: Patches, shared, as_vec3, as_int32, device):
+    """The planar regions' cell grids and located triangles (warprad.ray_regions) on ``g``: the scene's shared
+    arrays and the patches' own located and cell patches; one dummy each without regions."""
+    if shared["regions"] is None:
         g.region_origin = g.region_u = g.region_v = as_vec3(np.zeros((1, 3)))
         g.region_cell_size = wp.array(np.ones(1, np.float32), dtype=float, device=device)
         g.region_cells_u = g.region_cells_v = g.region_cell_first = as_int32(np.zeros(1))
@@ -323,18 +387,8 @@ def _set_regions(g: PatchGeometry, patches: Patches, centre, as_vec3, as_int32, 
         g.located_triangle = g.located_patch = g.cell_patch = as_int32(np.full(1, -1))
         g.located_xy = wp.array(np.zeros((3, 2), np.float32), dtype=wp.vec2, device=device)
         return
-    if len(r.cell_entry) >= 1 << 31 or len(r.cell_start) >= 1 << 31:
-        raise ValueError("RayScene: the regions' cell grids exceed int32 indices")
-    g.region_origin = as_vec3(r.origin - centre)
-    g.region_u, g.region_v = as_vec3(r.axis_u), as_vec3(r.axis_v)
-    g.region_cell_size = wp.array(r.cell_size.astype(np.float32), dtype=float, device=device)
-    g.region_cells_u, g.region_cells_v = as_int32(r.cells_u), as_int32(r.cells_v)
-    g.region_cell_first = as_int32(r.cell_first)
-    g.cell_start, g.cell_entry = as_int32(r.cell_start), as_int32(r.cell_entry)
-    g.located_triangle = as_int32(r.located_triangle)
-    g.located_xy = wp.array(
-        np.ascontiguousarray(r.located_xy.reshape(-1, 2), dtype=np.float32), dtype=wp.vec2, device=device
-    )
+    for name in REGION_FIELDS:
+        setattr(g, name, shared[name])
     g.located_patch = as_int32(patches.ray_located_patch)
     g.cell_patch = as_int32(patches.ray_cell_patch)
 
@@ -348,20 +402,15 @@ def _centred_float32(points, centre, rows_per_chunk=1 << 18):
     return out
 
 
-def _members(patches: Patches, scene):
+def _members(patches: Patches, triangle_area):
     """(member start (n + 1,), member scene triangle (M,), area CDF within each patch (M,)) for the kernels:
-    a cluster's source members (clusters.FaceClusters); one dummy member where no patch is a cluster (Warp
-    arrays cannot be empty here)."""
+    a cluster's source members (clusters.FaceClusters), ``triangle_area`` (T,) the scene triangles' areas; one
+    dummy member where no patch is a cluster (Warp arrays cannot be empty here)."""
     c = patches.clusters
     if c is None:
         return np.zeros(patches.count + 1, np.int32), np.zeros(1, np.int32), np.ones(1, np.float32)
     start = c.member_start
-    area = np.concatenate(  # a chunk of members at a time: no (M, 3, 3) gather the size of a dense mesh
-        [
-            0.5 * column_lengths(corner_cross(scene.points[scene.triangles[part]]))
-            for part in np.array_split(c.member_source_triangle, max(1, len(c.member_source_triangle) >> 18))
-        ]
-    )
+    area = triangle_area[c.member_source_triangle]
     owner = np.repeat(np.arange(patches.count), np.diff(start))
     running = np.cumsum(area)
     before = np.concatenate([[0.0], running])[start[:-1]][owner]  # running total before each patch's first
