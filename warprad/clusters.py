@@ -366,6 +366,22 @@ def _welded_points(scene: Scene) -> np.ndarray:
 _last_welded: dict = {}
 
 
+def _half_cross(scene: Scene) -> np.ndarray:
+    """(3, T) half the corner cross product of every scene triangle (its area times its unit normal), a chunk
+    of triangles at a time (no (T, 3, 3) gather the size of a dense mesh). One scene's, reused by every
+    build_patches (the pilots' and the bake's)."""
+    cached = _recall(_last_half_cross, scene)
+    if cached is not None:
+        return cached
+    out = np.empty((3, len(scene.triangles)))
+    for lo in range(0, len(scene.triangles), 1 << 18):
+        out[:, lo : lo + (1 << 18)] = 0.5 * corner_cross(scene.points[scene.triangles[lo : lo + (1 << 18)]])
+    return _remember(_last_half_cross, scene, out)
+
+
+_last_half_cross: dict = {}
+
+
 def _face_pairs(scene: Scene, tri) -> np.ndarray:
     """(E, 2) distinct faces whose triangles ``tri`` share an edge (welded), each pair once, lower face first."""
     if tri.size == 0:
@@ -651,7 +667,7 @@ def _remember(cache, scene, value, key=None):
 
 def _forget(scene_ref):
     """Drop the caches' entries of a scene that is gone (their arrays are the size of its faces)."""
-    for cache in (_last_clusters, _last_face_data, _last_partition, _last_regions, _last_welded):
+    for cache in (_last_clusters, _last_face_data, _last_partition, _last_regions, _last_welded, _last_half_cross):
         for key in [k for k, v in cache.items() if v[0] is scene_ref]:
             del cache[key]
 
@@ -689,8 +705,7 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     order = np.argsort(cluster, kind="stable")
     tris, cluster = tris[order], cluster[order]
     n_clusters, n_plain = int(face_cluster.max()) + 1, plain.count
-    pos = scene.points[scene.triangles[tris]]
-    cross = 0.5 * corner_cross(pos)
+    cross = _half_cross(scene)[:, tris]
     area = column_lengths(cross)
     cluster_area = _bincount(cluster, weights=area, minlength=n_clusters)
     normal = np.stack([_bincount(cluster, weights=cross[c], minlength=n_clusters) for c in range(3)], axis=1)
@@ -743,7 +758,7 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     located = covered(regions, len(scene.triangles))
     plain_rows = np.flatnonzero(~((plain.ray_subdivisions == 1) & located[plain.triangle[plain.ray_first_patch]]))
     member_rows = np.flatnonzero(~located[tris])
-    row_parts = [plain.ray_triangles[plain_rows], pos[member_rows]]
+    row_parts = [plain.ray_triangles[plain_rows], scene.points[scene.triangles[tris[member_rows]]]]
     first_parts = [plain.ray_first_patch[plain_rows], n_plain + cluster[member_rows]]
     if regions is not None:
         row_parts.append(regions.triangles)

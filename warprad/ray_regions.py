@@ -356,13 +356,17 @@ def cell_patches(regions: RayRegions, located_patch) -> np.ndarray:
     """(C,) int64 per cell the patch all its located triangles belong to (``located_patch`` (L,): each one's),
     -1 where they belong to several or the cell lists none: a hit in such a cell is located triangle by triangle."""
     entry_patch = np.asarray(located_patch)[regions.cell_entry]
-    out = np.full(len(regions.cell_start) - 1, -1, dtype=np.int64)
-    listed = np.flatnonzero(np.diff(regions.cell_start) > 0)
-    if len(listed):
-        starts = regions.cell_start[listed]
-        lowest = np.minimum.reduceat(entry_patch, starts)
-        one = lowest == np.maximum.reduceat(entry_patch, starts)
-        out[listed[one]] = lowest[one]
+    start = regions.cell_start
+    out = np.full(len(start) - 1, -1, dtype=np.int64)
+    if not len(entry_patch):
+        return out
+    listed = start[1:] > start[:-1]
+    out[listed] = entry_patch[start[:-1][listed]]
+    # A cell is mixed where its patch changes between two consecutive entries of it (few: patch borders).
+    change = np.flatnonzero(entry_patch[1:] != entry_patch[:-1]) + 1  # entry starting a new run
+    mixed = np.searchsorted(start, change, side="right") - 1  # the cell of that entry
+    within = start[mixed] < change  # not the cell's first entry: the change is inside the cell
+    out[mixed[within]] = -1
     return out
 
 
