@@ -401,7 +401,13 @@ def test_every_point_of_a_region_finds_its_triangle_in_its_cell():
     corners = origin + np.array([[0, 0], [1, 0], [1, 1], [0, 1]])[:, :1] * TILT_U
     corners = corners + np.array([[0, 0], [1, 0], [1, 1], [0, 1]])[:, 1:] * TILT_V
     regions = _with_cells(
-        corners[square], np.zeros(2, np.int64), pos, np.zeros(len(pos), np.int64), np.arange(len(pos)), 1
+        corners[square],
+        np.zeros(2, np.int64),
+        pos,
+        np.arange(len(pos)),
+        np.zeros(len(pos), np.int64),
+        np.arange(len(pos)),
+        1,
     )
     points = rng.random((10000, 2))
     p = origin + points[:, :1] * TILT_U + points[:, 1:] * TILT_V

@@ -33,6 +33,7 @@ MAX_SPLIT_ROUNDS = 40  # bisections of regions not yet planar; faces still in on
 MAX_MERGE_ROUNDS = 4  # bisections of regions the triangulation refuses (a pinched or non-manifold boundary)
 CELL_SCALE = 0.5  # cell side / the side of a square of a located triangle's mean area x 2 (half a quad's side)
 MAX_CELLS_PER_TRIANGLE = 8  # a region whose bounding box holds more cells than this per triangle gets larger cells
+MERGE_CHUNK = 1 << 19  # triangles per merge_coplanar call (whole regions): bounds its temporaries on dense meshes
 
 
 @dataclass
@@ -51,7 +52,7 @@ class RayRegions:
     cells_v: np.ndarray  # (G,) int64 cells along axis_v
     cell_first: np.ndarray  # (G,) int64 index of each region's first cell (row-major, v rows of u cells)
     cell_start: np.ndarray  # (C + 1,) int64 CSR cell -> entries
-    cell_entry: np.ndarray  # (E,) int64 located triangle (index into located_triangle) of each entry
+    cell_entry: np.ndarray  # (E,) int32 located triangle (index into located_triangle) of each entry
     located_triangle: np.ndarray  # (L,) int64 scene triangle, ascending
     located_xy: np.ndarray  # (L, 3, 2) float64 its corners in its region's (axis_u, axis_v) frame from origin
 
@@ -60,14 +61,14 @@ class RayRegions:
         return int(len(self.origin))
 
 
-def planar_regions(area, normal, centroid, pairs, corner_points, corner_face, tolerance) -> np.ndarray:
+def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> np.ndarray:
     """(N,) int64 region of each of N faces (0 .. G - 1): connected over ``pairs`` (E, 2) of rows sharing an
     edge where each face's centroid lies within ``tolerance`` of the other's plane, then bisected until each
     region is planar (every corner within ``tolerance`` of its plane, every face facing its normal).
 
-    ``area`` (N,), ``normal`` (N, 3) unit and ``centroid`` (N, 3): the faces' own; ``corner_points`` (K, 3)
-    the positions of their triangles' corners and ``corner_face`` (K,) the face (row) of each. Faces that no
-    bisection makes planar end in regions of one face."""
+    ``area`` (N,), ``normal`` (N, 3) unit and ``centroid`` (N, 3): the faces' own; ``pos`` (T, 3, 3) the corners
+    of their triangles and ``face_row`` (T,) the face (row) of each. Faces that no bisection makes planar end in
+    regions of one face."""
     n = len(area)
     d = centroid[pairs[:, 1]] - centroid[pairs[:, 0]]
     level = (np.abs((d * normal[pairs[:, 0]]).sum(axis=1)) <= tolerance) & (
@@ -75,7 +76,7 @@ def planar_regions(area, normal, centroid, pairs, corner_points, corner_face, to
     )
     level &= (normal[pairs[:, 0]] * normal[pairs[:, 1]]).sum(axis=1) > 0
     pairs = pairs[level]
-    reach, bend = _reach_and_bend(normal, centroid, corner_points, corner_face)
+    reach, bend = _reach_and_bend(normal, centroid, pos, face_row)
     labels = _components(np.zeros(n, dtype=np.int64), pairs, n)
     # Only the faces of labels cut in the last round can be in a bad label: each round looks at those alone.
     active, active_pairs = np.arange(n), pairs
@@ -102,22 +103,25 @@ def planar_regions(area, normal, centroid, pairs, corner_points, corner_face, to
     return rank[labels]
 
 
-def _reach_and_bend(normal, centroid, corner_points, corner_face):
-    """((N,), (N,)): each face's corners' largest distance from its centroid and from its own plane."""
-    offset = corner_points - centroid[corner_face]
-    distance = column_lengths(offset.T)
-    height = np.abs(np.einsum("kd,kd->k", offset, normal[corner_face]))
+def _reach_and_bend(normal, centroid, pos, face_row, chunk=1 << 18):
+    """((N,), (N,)): each face's corners' largest distance from its centroid and from its own plane, over its
+    triangles ``pos`` (T, 3, 3) (``face_row`` (T,) the face of each), a chunk of triangles at a time."""
     n = len(normal)
-    if len(corner_face) and np.all(corner_face[1:] >= corner_face[:-1]):  # the faces' corners in runs
-        starts = np.searchsorted(corner_face, np.arange(n))
-        has = np.bincount(corner_face, minlength=n) > 0
-        reach, bend = np.zeros(n), np.zeros(n)
-        reach[has] = np.maximum.reduceat(distance, starts[has])
-        bend[has] = np.maximum.reduceat(height, starts[has])
-        return reach, bend
+    reach_t, bend_t = np.empty(len(pos)), np.empty(len(pos))
+    for first in range(0, len(pos), chunk):
+        rows = slice(first, first + chunk)
+        offset = pos[rows] - centroid[face_row[rows]][:, None]
+        reach_t[rows] = np.sqrt(offset[..., 0] ** 2 + offset[..., 1] ** 2 + offset[..., 2] ** 2).max(axis=1)
+        bend_t[rows] = np.abs(np.einsum("tcd,td->tc", offset, normal[face_row[rows]])).max(axis=1)
     reach, bend = np.zeros(n), np.zeros(n)
-    np.maximum.at(reach, corner_face, distance)
-    np.maximum.at(bend, corner_face, height)
+    if len(face_row) and np.all(face_row[1:] >= face_row[:-1]):  # the faces' triangles in runs
+        starts = np.searchsorted(face_row, np.arange(n))
+        has = np.bincount(face_row, minlength=n) > 0
+        reach[has] = np.maximum.reduceat(reach_t, starts[has])
+        bend[has] = np.maximum.reduceat(bend_t, starts[has])
+    else:
+        np.maximum.at(reach, face_row, reach_t)
+        np.maximum.at(bend, face_row, bend_t)
     return reach, bend
 
 
@@ -178,9 +182,7 @@ def ray_regions(pos, welded, face_row, area, normal, centroid, pairs, triangle, 
     their welded point ids, ``face_row`` (T,) the face (0 .. N - 1) of each, ``triangle`` (T,) its scene
     triangle (ascending); ``area``, ``normal``, ``centroid`` (N, ...) and ``pairs`` (E, 2) the faces' own, as
     ``planar_regions`` reads them."""
-    from .ray_merge import merge_coplanar
-
-    labels = planar_regions(area, normal, centroid, pairs, pos.reshape(-1, 3), np.repeat(face_row, 3), tolerance)
+    labels = planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance)
     merged_parts, owner_parts, region_of_triangle = [], [], np.full(len(triangle), -1, dtype=np.int64)
     regions = 0
     todo = np.arange(len(area))
@@ -191,7 +193,7 @@ def ray_regions(pos, welded, face_row, area, normal, centroid, pairs, triangle, 
         group = group_of_face[face_row[rows]]
         order = np.argsort(group, kind="stable")
         rows, group = rows[order], group[order]
-        merged, triangles, owner = merge_coplanar(pos[rows], welded[rows], group, len(values), tolerance)
+        merged, triangles, owner = _merge_in_chunks(pos, welded, rows, group, len(values), tolerance)
         done = np.flatnonzero(merged)
         if len(done):
             number = np.full(len(values), -1, dtype=np.int64)
@@ -219,18 +221,42 @@ def ray_regions(pos, welded, face_row, area, normal, centroid, pairs, triangle, 
     return _with_cells(
         np.concatenate(merged_parts),
         np.concatenate(owner_parts),
-        pos[located],
+        pos,
+        located,
         region_of_triangle[located],
         triangle[located],
         regions,
     )
 
 
-def _with_cells(triangles, triangle_region, located_pos, located_region, located_triangle, count) -> RayRegions:
-    """RayRegions of the merged ``triangles`` and the located (source) triangles they stand for, with each
-    region's cell grid: square cells of ``CELL_SCALE`` x sqrt(2 x its located triangles' mean area) (at most
-    ``MAX_CELLS_PER_TRIANGLE`` cells per triangle over its bounding box), each listing the located triangles
-    overlapping it."""
+def _merge_in_chunks(pos, welded, rows, group, count, tolerance, chunk=MERGE_CHUNK):
+    """ray_merge.merge_coplanar of the triangles ``rows`` of ``pos`` and ``welded`` in ``group`` (sorted, 0 ..
+    ``count`` - 1), a run of whole groups of about ``chunk`` triangles at a time: each group's result is its own,
+    and the edge keys and sorts of a dense mesh stay the size of a chunk."""
+    from .ray_merge import merge_coplanar
+
+    edges = np.searchsorted(group, np.arange(count + 1))
+    cuts = [0]
+    while cuts[-1] < count:  # the next cut: the first group boundary at least a chunk of rows on
+        cuts.append(max(cuts[-1] + 1, int(np.searchsorted(edges, edges[cuts[-1]] + chunk, side="right")) - 1))
+        cuts[-1] = min(cuts[-1], count)
+    merged, triangles, owner = [], [], []
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        part = rows[edges[lo] : edges[hi]]
+        m, t, o = merge_coplanar(pos[part], welded[part], group[edges[lo] : edges[hi]] - lo, hi - lo, tolerance)
+        merged.append(m)
+        triangles.append(t)
+        owner.append(o + lo)
+    return np.concatenate(merged), np.concatenate(triangles), np.concatenate(owner)
+
+
+def _with_cells(
+    triangles, triangle_region, pos, located, located_region, located_triangle, count, chunk=1 << 18
+) -> RayRegions:
+    """RayRegions of the merged ``triangles`` and the located (source) triangles they stand for (rows ``located``
+    of the corners ``pos``), with each region's cell grid: square cells of ``CELL_SCALE`` x sqrt(2 x its located
+    triangles' mean area) (at most ``MAX_CELLS_PER_TRIANGLE`` cells per triangle over its bounding box), each
+    listing the located triangles overlapping it. The located corners are read a chunk of rows at a time."""
     order = np.argsort(triangle_region, kind="stable")
     triangles, triangle_region = triangles[order], triangle_region[order]
     # Each region's frame: its merged triangles' normal (they are its plane's), and two axes in the plane.
@@ -243,18 +269,17 @@ def _with_cells(triangles, triangle_region, located_pos, located_region, located
     axis_v = np.cross(normal, axis_u)
     some_row = np.empty(count, dtype=np.int64)
     some_row[located_region] = np.arange(len(located_region))
-    anchor = located_pos[some_row, 0]  # a point of each region
-    rel = located_pos - anchor[located_region][:, None]
-    xy = np.stack(
-        [
-            np.einsum("tcd,td->tc", rel, axis_u[located_region]),
-            np.einsum("tcd,td->tc", rel, axis_v[located_region]),
-        ],
-        axis=2,
-    )
+    anchor = pos[located[some_row], 0]  # a point of each region
+    xy, located_area = np.empty((len(located), 3, 2)), np.empty(len(located))
+    for first in range(0, len(located), chunk):
+        rows = slice(first, first + chunk)
+        corners, region = pos[located[rows]], located_region[rows]
+        rel = corners - anchor[region][:, None]
+        xy[rows, :, 0] = np.einsum("tcd,td->tc", rel, axis_u[region])
+        xy[rows, :, 1] = np.einsum("tcd,td->tc", rel, axis_v[region])
+        located_area[rows] = 0.5 * column_lengths(corner_cross(corners))
     lo = np.stack([_run_extreme(_min3(xy[:, :, c]), located_region, count, np.minimum) for c in range(2)], axis=1)
     hi = np.stack([_run_extreme(_max3(xy[:, :, c]), located_region, count, np.maximum) for c in range(2)], axis=1)
-    located_area = 0.5 * column_lengths(corner_cross(located_pos))
     mean_area = _bincount(located_region, weights=located_area, minlength=count) / np.maximum(
         np.bincount(located_region, minlength=count), 1
     )
@@ -268,9 +293,13 @@ def _with_cells(triangles, triangle_region, located_pos, located_region, located
     cell_first = np.concatenate([[0], np.cumsum(cells_u * cells_v)])
     xy -= lo[located_region][:, None]
     origin = anchor + lo[:, :1] * axis_u + lo[:, 1:] * axis_v
-    entry_cell, entry_triangle = _overlapping_cells(xy, located_region, size, cells_u, cells_v, cell_first[:-1])
-    order = np.argsort(entry_cell * len(located_region) + entry_triangle)  # by cell, then triangle
-    cell_start = np.concatenate([[0], np.cumsum(np.bincount(entry_cell, minlength=int(cell_first[-1])))])
+    # Each entry as one key, cell x L + located triangle, sorted in place: by cell, then triangle.
+    key = _overlapping_cells(xy, located_region, size, cells_u, cells_v, cell_first[:-1])
+    key.sort()
+    cell_entry = (key % len(located)).astype(np.int32)
+    key //= len(located)  # the cells, in place
+    cell_start = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=int(cell_first[-1])))])
+    del key
     return RayRegions(
         triangles,
         triangle_region,
@@ -282,17 +311,18 @@ def _with_cells(triangles, triangle_region, located_pos, located_region, located
         cells_v,
         cell_first[:-1],
         cell_start,
-        entry_triangle[order],
+        cell_entry,
         located_triangle,
         xy,
     )
 
 
 def _overlapping_cells(xy, region, size, cells_u, cells_v, cell_first, chunk=1 << 17):
-    """((P,) cell, (P,) located triangle) of each triangle's cells: those its bounding box overlaps with positive
-    area that no edge of it separates (2-D separating axes), a chunk of triangles at a time. A cell a triangle only
+    """(P,) int64 key, cell x L + located triangle (L = len(``xy``)), of each triangle's cells: those its bounding
+    box overlaps with positive area that no edge of it separates (2-D separating axes), a chunk of triangles at a
+    time. A cell a triangle only
     touches along its border does not list it: a point of the cell's interior in it is in the cell's own triangles."""
-    cells, owners = [], []
+    keys = []
     for start in range(0, len(xy), chunk):
         t = xy[start : start + chunk]
         r = region[start : start + chunk]
@@ -330,9 +360,8 @@ def _overlapping_cells(xy, region, size, cells_u, cells_v, cell_first, chunk=1 <
                     inside &= first[:m] + a * step_u[:m] + b * step_v[:m] > slack[:m]
                 keep &= inside | degenerate[:m]
                 rows = np.flatnonzero(keep)
-                cells.append(row_first[rows] + b * cells_u[r[rows]] + a)
-                owners.append(start + order[rows])
-    return np.concatenate(cells), np.concatenate(owners)
+                keys.append((row_first[rows] + b * cells_u[r[rows]] + a) * len(xy) + start + order[rows])
+    return np.concatenate(keys)
 
 
 def _run_extreme(values, label, count, ufunc):
