@@ -580,9 +580,10 @@ def dense_boxes(tmp_path_factory):
 def test_a_dense_cornell_box_bakes_like_the_8x8_box(dense_boxes):
     """Every face of the box but the light in ~10 mm quads (19,743 faces) against the 8 x 8-grid box (363 faces):
     both within the issue's targets against Mitsuba (RMS <= 1 %, max <= 3 % over the reference faces' region
-    means), with no more patches than the 8 x 8 box. Measured at seed 0: 8 x 8 RMS 0.26 %, max 1.10 %, 7,898
-    patches; 10 mm RMS 0.26 %, max 1.29 %, 6,036 patches. (The 10 mm box with
-    one patch per triangle, 39,534 patches, reads RMS 0.14 %, max 0.54 %, in 88 s.)"""
+    means), with no more patches than the 8 x 8 box. Measured at seed 0: 8 x 8 RMS 0.26 %, max 1.09 %, 7,898
+    patches; 10 mm RMS 0.30 %, max 1.65 %, 6,013 patches, as traced through its source triangles (seeds 1 and
+    2: 0.29 / 1.55 %, 0.30 / 1.71 %). (The 10 mm box with one patch per triangle, 39,534 patches, reads RMS
+    0.14 %, max 0.54 %, in 88 s.)"""
     from make_cornell_dense import region_errors
 
     reference = json.loads(MITSUBA_REFERENCE.read_text())
