@@ -231,23 +231,36 @@ def ray_regions(pos, welded, face_row, area, normal, centroid, pairs, triangle, 
 
 def _merge_in_chunks(pos, welded, rows, group, count, tolerance, chunk=MERGE_CHUNK):
     """ray_merge.merge_coplanar of the triangles ``rows`` of ``pos`` and ``welded`` in ``group`` (sorted, 0 ..
-    ``count`` - 1), a run of whole groups of about ``chunk`` triangles at a time: each group's result is its own,
-    and the edge keys and sorts of a dense mesh stay the size of a chunk."""
+    ``count`` - 1), a run of whole groups of at most about ``chunk`` triangles (and a share of them per CPU core)
+    at a time, the runs on one thread per core (NumPy's loops and sorts release the GIL): each group's result is
+    its own, so the result is the one call's, and the edge keys and sorts of a dense mesh stay a chunk's size."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
     from .ray_merge import merge_coplanar
 
+    workers = os.cpu_count() or 1
+    chunk = max(1, min(chunk, -(-len(rows) // workers)))
     edges = np.searchsorted(group, np.arange(count + 1))
     cuts = [0]
-    while cuts[-1] < count:  # the next cut: the first group boundary at least a chunk of rows on
-        cuts.append(max(cuts[-1] + 1, int(np.searchsorted(edges, edges[cuts[-1]] + chunk, side="right")) - 1))
-        cuts[-1] = min(cuts[-1], count)
-    merged, triangles, owner = [], [], []
-    for lo, hi in zip(cuts[:-1], cuts[1:]):
+    while cuts[-1] < count:  # the next cut: the last group boundary within a chunk of rows (one group at least)
+        cut = int(np.searchsorted(edges, edges[cuts[-1]] + chunk, side="right")) - 1
+        cuts.append(min(max(cuts[-1] + 1, cut), count))
+
+    def merge(lo, hi):
         part = rows[edges[lo] : edges[hi]]
-        m, t, o = merge_coplanar(pos[part], welded[part], group[edges[lo] : edges[hi]] - lo, hi - lo, tolerance)
-        merged.append(m)
-        triangles.append(t)
-        owner.append(o + lo)
-    return np.concatenate(merged), np.concatenate(triangles), np.concatenate(owner)
+        merged, triangles, owner = merge_coplanar(
+            pos[part], welded[part], group[edges[lo] : edges[hi]] - lo, hi - lo, tolerance
+        )
+        return merged, triangles, owner + lo
+
+    runs = list(zip(cuts[:-1], cuts[1:]))
+    if workers > 1 and len(runs) > 1:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            parts = list(pool.map(lambda run: merge(*run), runs))
+    else:
+        parts = [merge(*run) for run in runs]
+    return tuple(np.concatenate([part[k] for part in parts]) for k in range(3))
 
 
 def _with_cells(
@@ -320,10 +333,13 @@ def _with_cells(
 def _overlapping_cells(xy, region, size, cells_u, cells_v, cell_first, chunk=1 << 17):
     """(P,) int64 key, cell x L + located triangle (L = len(``xy``)), of each triangle's cells: those its bounding
     box overlaps with positive area that no edge of it separates (2-D separating axes), a chunk of triangles at a
-    time. A cell a triangle only
-    touches along its border does not list it: a point of the cell's interior in it is in the cell's own triangles."""
-    keys = []
-    for start in range(0, len(xy), chunk):
+    time (the chunks on one thread per core). A cell a triangle only touches along its border does not list it: a
+    point of the cell's interior in it is in the cell's own triangles."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    def chunk_keys(start):
+        keys = []
         t = xy[start : start + chunk]
         r = region[start : start + chunk]
         h = size[r]
@@ -361,7 +377,16 @@ def _overlapping_cells(xy, region, size, cells_u, cells_v, cell_first, chunk=1 <
                 keep &= inside | degenerate[:m]
                 rows = np.flatnonzero(keep)
                 keys.append((row_first[rows] + b * cells_u[r[rows]] + a) * len(xy) + start + order[rows])
-    return np.concatenate(keys)
+        return keys
+
+    starts = range(0, len(xy), chunk)
+    workers = min(os.cpu_count() or 1, len(starts))
+    if workers > 1:  # the chunks on one thread per core: NumPy's loops release the GIL
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            parts = list(pool.map(chunk_keys, starts))
+    else:
+        parts = [chunk_keys(start) for start in starts]
+    return np.concatenate([key for part in parts for key in part])
 
 
 def _run_extreme(values, label, count, ufunc):
