@@ -22,6 +22,8 @@ checks the result covers exactly the members' union; a region it refuses is bise
 and builds the cell grids. Units: positions, tolerances and cell sizes in stage units.
 """
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,14 +107,18 @@ def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> n
 
 def _reach_and_bend(normal, centroid, pos, face_row, chunk=1 << 18):
     """((N,), (N,)): each face's corners' largest distance from its centroid and from its own plane, over its
-    triangles ``pos`` (T, 3, 3) (``face_row`` (T,) the face of each), a chunk of triangles at a time."""
+    triangles ``pos`` (T, 3, 3) (``face_row`` (T,) the face of each), a chunk of triangles at a time (on one
+    thread per core)."""
     n = len(normal)
     reach_t, bend_t = np.empty(len(pos)), np.empty(len(pos))
-    for first in range(0, len(pos), chunk):
+
+    def measure(first):  # writes its own rows only
         rows = slice(first, first + chunk)
         offset = pos[rows] - centroid[face_row[rows]][:, None]
         reach_t[rows] = np.sqrt(offset[..., 0] ** 2 + offset[..., 1] ** 2 + offset[..., 2] ** 2).max(axis=1)
         bend_t[rows] = np.abs(np.einsum("tcd,td->tc", offset, normal[face_row[rows]])).max(axis=1)
+
+    _on_threads(measure, range(0, len(pos), chunk))
     reach, bend = np.zeros(n), np.zeros(n)
     if len(face_row) and np.all(face_row[1:] >= face_row[:-1]):  # the faces' triangles in runs
         starts = np.searchsorted(face_row, np.arange(n))
@@ -234,13 +240,9 @@ def _merge_in_chunks(pos, welded, rows, group, count, tolerance, chunk=MERGE_CHU
     ``count`` - 1), a run of whole groups of at most about ``chunk`` triangles (and a share of them per CPU core)
     at a time, the runs on one thread per core (NumPy's loops and sorts release the GIL): each group's result is
     its own, so the result is the one call's, and the edge keys and sorts of a dense mesh stay a chunk's size."""
-    import os
-    from concurrent.futures import ThreadPoolExecutor
-
     from .ray_merge import merge_coplanar
 
-    workers = os.cpu_count() or 1
-    chunk = max(1, min(chunk, -(-len(rows) // workers)))
+    chunk = max(1, min(chunk, -(-len(rows) // (os.cpu_count() or 1))))
     edges = np.searchsorted(group, np.arange(count + 1))
     cuts = [0]
     while cuts[-1] < count:  # the next cut: the last group boundary within a chunk of rows (one group at least)
@@ -254,12 +256,7 @@ def _merge_in_chunks(pos, welded, rows, group, count, tolerance, chunk=MERGE_CHU
         )
         return merged, triangles, owner + lo
 
-    runs = list(zip(cuts[:-1], cuts[1:]))
-    if workers > 1 and len(runs) > 1:
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            parts = list(pool.map(lambda run: merge(*run), runs))
-    else:
-        parts = [merge(*run) for run in runs]
+    parts = _on_threads(lambda run: merge(*run), list(zip(cuts[:-1], cuts[1:])))
     return tuple(np.concatenate([part[k] for part in parts]) for k in range(3))
 
 
@@ -335,8 +332,6 @@ def _overlapping_cells(xy, region, size, cells_u, cells_v, cell_first, chunk=1 <
     box overlaps with positive area that no edge of it separates (2-D separating axes), a chunk of triangles at a
     time (the chunks on one thread per core). A cell a triangle only touches along its border does not list it: a
     point of the cell's interior in it is in the cell's own triangles."""
-    import os
-    from concurrent.futures import ThreadPoolExecutor
 
     def chunk_keys(start):
         keys = []
@@ -379,14 +374,19 @@ def _overlapping_cells(xy, region, size, cells_u, cells_v, cell_first, chunk=1 <
                 keys.append((row_first[rows] + b * cells_u[r[rows]] + a) * len(xy) + start + order[rows])
         return keys
 
-    starts = range(0, len(xy), chunk)
-    workers = min(os.cpu_count() or 1, len(starts))
-    if workers > 1:  # the chunks on one thread per core: NumPy's loops release the GIL
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            parts = list(pool.map(chunk_keys, starts))
-    else:
-        parts = [chunk_keys(start) for start in starts]
+    parts = _on_threads(chunk_keys, range(0, len(xy), chunk))
     return np.concatenate([key for part in parts for key in part])
+
+
+def _on_threads(work, items) -> list:
+    """[work(item) for item in items], the items on one thread per CPU core where there are several: NumPy's
+    loops and sorts release the GIL, so chunks of array work overlap. Each call must write only its own rows."""
+    items = list(items)
+    workers = min(os.cpu_count() or 1, len(items))
+    if workers <= 1:
+        return [work(item) for item in items]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(work, items))
 
 
 def _run_extreme(values, label, count, ufunc):
