@@ -275,8 +275,8 @@ MUTATIONS = [
     Mutation(
         "cell-drops-grazing-triangles",
         "warprad/ray_regions.py",
-        "inside &= reach > 1e-9 * hs * spread[some]",
-        "inside &= reach > 0.25 * hs * spread[some]",
+        "edges.append((first, nx * h, ny * h, 1e-9 * h * spread))",
+        "edges.append((first, nx * h, ny * h, 0.25 * h * spread))",
         ("tests/test_ray_surface.py", "-k", "every_point"),
         "a cell misses the triangles that cross only its corner: hits there find no patch or the wrong one",
     ),

@@ -82,7 +82,7 @@ def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> n
     labels = _components(np.zeros(n, dtype=np.int64), pairs, n)
     # Only the faces of labels cut in the last round can be in a bad label: each round looks at those alone.
     active, active_pairs = np.arange(n), pairs
-    for _ in range(MAX_SPLIT_ROUNDS + 1):
+    for cut_round in range(MAX_SPLIT_ROUNDS + 1):
         local = _unique(labels[active], inverse=True)[1]
         bad = _not_planar(local, area[active], normal[active], centroid[active], reach[active], bend[active], tolerance)
         if not bad.any():
@@ -91,7 +91,7 @@ def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> n
         rows = np.flatnonzero(keep)
         active_pairs = _pairs_among(active_pairs, rows, len(active))
         active = active[rows]
-        if _ == MAX_SPLIT_ROUNDS:  # still not planar: each face alone
+        if cut_round == MAX_SPLIT_ROUNDS:  # still not planar: each face alone
             labels[active] = labels.max() + 1 + np.arange(len(active))
             break
         cut = _bisect(_unique(local[rows], inverse=True)[1], None, area[active], centroid[active], active_pairs)
@@ -162,8 +162,9 @@ def _not_planar(labels, area, normal, centroid, reach, bend, tolerance) -> np.nd
 
 
 def _bisect(labels, bad, area, centroid, pairs) -> np.ndarray:
-    """Labels with each ``bad`` one cut at its area centroid across the axis its face centroids spread most
-    along, then split into connected parts; faces no cut separates (coincident centroids) become their own."""
+    """Labels with each ``bad`` one (every one where ``bad`` is None) cut at its area centroid across the axis its
+    face centroids spread most along, then split into connected parts; faces no cut separates (coincident
+    centroids) become their own."""
     count = int(labels.max()) + 1 if bad is None else len(bad)
     bad = np.ones(count, dtype=bool) if bad is None else bad
     lo = _label_extremes(labels, centroid, np.minimum, count)
@@ -213,13 +214,8 @@ def ray_regions(pos, welded, face_row, area, normal, centroid, pairs, triangle, 
         if attempt == MAX_MERGE_ROUNDS or not refused.any():
             break
         todo = todo[refused[group_of_face[todo]]]
-        sub = _bisect(
-            _unique(labels[todo], inverse=True)[1],
-            np.ones(len(_unique(labels[todo])), dtype=bool),
-            area[todo],
-            centroid[todo],
-            _pairs_among(pairs, todo, len(area)),
-        )
+        local = _unique(labels[todo], inverse=True)[1]
+        sub = _bisect(local, None, area[todo], centroid[todo], _pairs_among(pairs, todo, len(area)))
         labels[todo] = labels.max() + 1 + sub
     if not regions:
         return None
