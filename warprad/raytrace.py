@@ -17,7 +17,7 @@ import weakref
 import numpy as np
 import warp as wp
 
-from .patches import Patches, column_lengths, corner_cross, ray_surface
+from .patches import Patches, column_lengths, ray_surface
 from .sampling import point_on_triangle
 from .warp_setup import FORWARD_ONLY, init_warp
 
@@ -304,7 +304,7 @@ class RayScene:
             raise ValueError("RayScene: patches with clusters need the scene they were made from")
         # What depends on the scene (and its regions) alone is the same for the pilots and the bake: kept.
         shared = _scene_arrays(patches, scene, self.centre, as_vec3, as_int32, self.device)
-        start, member, cdf = _members(patches, shared.get("triangle_area"))
+        start, member, cdf = _members(patches, scene)
         g.member_start, g.member_triangle = as_int32(start), as_int32(member)
         g.member_cdf = wp.array(cdf, dtype=float, device=self.device)
         g.source_points, g.source_triangles = shared["source_points"], shared["source_triangles"]
@@ -312,7 +312,7 @@ class RayScene:
 
 
 def _scene_arrays(patches: Patches, scene, centre, as_vec3, as_int32, device) -> dict:
-    """The device arrays of ``scene`` (its points centred on ``centre``, its triangles, their areas) and of the
+    """The device arrays of ``scene`` (its points centred on ``centre``, its triangles) and of the
     patches' regions (warprad.ray_regions) that every RayScene of one scene shares: made once, kept (one entry,
     dropped with the scene) while the scene, the centre, the device and the regions are the same. Dummies where
     the patches have no clusters or no regions (Warp arrays cannot be empty here)."""
@@ -326,12 +326,6 @@ def _scene_arrays(patches: Patches, scene, centre, as_vec3, as_int32, device) ->
     shared = {
         "source_points": as_vec3(_centred_float32(scene.points, centre)),
         "source_triangles": as_int32(scene.triangles.reshape(-1)),
-        "triangle_area": np.concatenate(  # a chunk at a time: no (T, 3, 3) gather the size of a dense mesh
-            [
-                0.5 * column_lengths(corner_cross(scene.points[part]))
-                for part in np.array_split(scene.triangles, max(1, len(scene.triangles) >> 18))
-            ]
-        ),
         "regions": regions,
     }
     if regions is not None:
@@ -402,15 +396,18 @@ def _centred_float32(points, centre, rows_per_chunk=1 << 18):
     return out
 
 
-def _members(patches: Patches, triangle_area):
+def _members(patches: Patches, scene):
     """(member start (n + 1,), member scene triangle (M,), area CDF within each patch (M,)) for the kernels:
-    a cluster's source members (clusters.FaceClusters), ``triangle_area`` (T,) the scene triangles' areas; one
-    dummy member where no patch is a cluster (Warp arrays cannot be empty here)."""
+    a cluster's source members (clusters.FaceClusters), their areas from the scene's triangle cross products
+    (clusters._half_cross, the ones build_patches sums); one dummy member where no patch is a cluster (Warp
+    arrays cannot be empty here)."""
     c = patches.clusters
     if c is None:
         return np.zeros(patches.count + 1, np.int32), np.zeros(1, np.int32), np.ones(1, np.float32)
+    from .clusters import _half_cross
+
     start = c.member_start
-    area = triangle_area[c.member_source_triangle]
+    area = column_lengths(_half_cross(scene)[:, c.member_source_triangle])
     owner = np.repeat(np.arange(patches.count), np.diff(start))
     running = np.cumsum(area)
     before = np.concatenate([[0.0], running])[start[:-1]][owner]  # running total before each patch's first
