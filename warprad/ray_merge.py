@@ -1,7 +1,8 @@
-"""A coarser ray surface that is the same surface: coplanar cluster members re-triangulated.
+"""A coarser ray surface that is the same surface: groups of coplanar triangles re-triangulated.
 
-A cluster patch (warprad.clusters) is traced through ray triangles. Where every member
-corner lies within ``tolerance`` of the cluster's plane (through its area centroid, along
+warprad.ray_regions cuts the clustered faces into planar regions and passes each one's triangles
+here as a group (the "cluster" below: any group of member triangles). Where every member
+corner lies within ``tolerance`` of the group's plane (through its area centroid, along
 its area-weighted normal), the members' union is a planar polygon, possibly with holes,
 and a triangulation of that polygon with fewer triangles covers exactly the same region:
 the same occlusion and the same hits. ``merge_coplanar`` builds it:
@@ -23,7 +24,7 @@ the same occlusion and the same hits. ``merge_coplanar`` builds it:
    ``tolerance`` of its chord, can move), and the count is fewer than the members'.
 
 Anything off (non-planar, non-manifold, two outer loops, an earcut failure or
-overlap) keeps the cluster's members. Units: positions and ``tolerance`` in stage units.
+overlap) refuses the group: its members are traced. Units: positions and ``tolerance`` in stage units.
 """
 
 import mapbox_earcut

@@ -107,8 +107,8 @@ def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> n
 
 def _reach_and_bend(normal, centroid, pos, face_row, chunk=1 << 18):
     """((N,), (N,)): each face's corners' largest distance from its centroid and from its own plane, over its
-    triangles ``pos`` (T, 3, 3) (``face_row`` (T,) the face of each), a chunk of triangles at a time (on one
-    thread per core)."""
+    triangles ``pos`` (T, 3, 3) (``face_row`` (T,) the face of each, every face having some), a chunk of
+    triangles at a time (on one thread per core)."""
     n = len(normal)
     reach_t, bend_t = np.empty(len(pos)), np.empty(len(pos))
 
@@ -119,16 +119,7 @@ def _reach_and_bend(normal, centroid, pos, face_row, chunk=1 << 18):
         bend_t[rows] = np.abs(np.einsum("tcd,td->tc", offset, normal[face_row[rows]])).max(axis=1)
 
     _on_threads(measure, range(0, len(pos), chunk))
-    reach, bend = np.zeros(n), np.zeros(n)
-    if len(face_row) and np.all(face_row[1:] >= face_row[:-1]):  # the faces' triangles in runs
-        starts = np.searchsorted(face_row, np.arange(n))
-        has = np.bincount(face_row, minlength=n) > 0
-        reach[has] = np.maximum.reduceat(reach_t, starts[has])
-        bend[has] = np.maximum.reduceat(bend_t, starts[has])
-    else:
-        np.maximum.at(reach, face_row, reach_t)
-        np.maximum.at(bend, face_row, bend_t)
-    return reach, bend
+    return _run_extreme(reach_t, face_row, n, np.maximum), _run_extreme(bend_t, face_row, n, np.maximum)
 
 
 def _planes(labels, area, normal, centroid):
