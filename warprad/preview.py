@@ -64,29 +64,26 @@ def render_radiosity(
         f = patch_at(geo, query.face, query.u, query.v)
         if f >= 0 and query.sign <= 0.0:
             f = geo.twins[f]
-        t = int(-1)
-        wa = float(0.0)
-        wb = float(0.0)
         if f >= 0 and is_cluster(geo, f):  # a cluster: its source points' values on the source triangle hit
             t = geo.ray_source_triangle[query.face]
             wa = query.u
             wb = query.v
             first = geo.ray_first_patch[query.face]
-            if first < 0:
+            if first < 0:  # a region's triangle: the located one under the hit
                 located, wa, wb = locate(geo, -1 - first, ray_point(geo, query.face, query.u, query.v))
                 t = -1
                 if located >= 0:
                     t = geo.located_triangle[located]
-        if f >= 0 and is_cluster(geo, f) and t >= 0:
-            offset = int(0)
-            if query.sign <= 0.0:  # a doubleSided cluster's back: the back side's values
-                offset = back_offset
-            colour = (
-                point_value[offset + geo.source_triangles[3 * t]] * wa
-                + point_value[offset + geo.source_triangles[3 * t + 1]] * wb
-                + point_value[offset + geo.source_triangles[3 * t + 2]] * (1.0 - wa - wb)
-            )
-            break
+            if t >= 0:
+                offset = int(0)
+                if query.sign <= 0.0:  # a doubleSided cluster's back: the back side's values
+                    offset = back_offset
+                colour = (
+                    point_value[offset + geo.source_triangles[3 * t]] * wa
+                    + point_value[offset + geo.source_triangles[3 * t + 1]] * wb
+                    + point_value[offset + geo.source_triangles[3 * t + 2]] * (1.0 - wa - wb)
+                )
+                break
         if f >= 0:
             w = patch_weights(geo, f, origin + d * query.t)
             colour = corner_value0[f] * w[0] + corner_value1[f] * w[1] + corner_value2[f] * w[2]
