@@ -70,6 +70,16 @@ def point_polygon_ff(x, normal, polygon):
     return float(factor) if x.ndim == 1 else factor
 
 
+def located_regions(regions) -> np.ndarray:
+    """(L,) the region of each located triangle of a warprad.ray_regions.RayRegions: the one whose cells list it
+    (a region's cells are one block of the grid, ``cell_first`` on)."""
+    out = np.full(len(regions.located_triangle), -1, dtype=np.int64)
+    for g in range(regions.count):
+        first, last = regions.cell_first[g], regions.cell_first[g] + regions.cells_u[g] * regions.cells_v[g]
+        out[regions.cell_entry[regions.cell_start[first] : regions.cell_start[last]]] = g
+    return out
+
+
 def bind_albedo_texture(stage, mesh, file, varname="st"):
     """Bind ``mesh`` a UsdPreviewSurface whose diffuseColor is a UsdUVTexture of ``file`` read through the
     ``varname`` primvar (/World/Looks/Albedo)."""

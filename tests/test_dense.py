@@ -8,7 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import warp as wp
-from conftest import author_stage, bind_albedo_texture, box_faces, grid_quads, point_polygon_ff, read_primvar
+from conftest import (
+    author_stage,
+    bind_albedo_texture,
+    box_faces,
+    grid_quads,
+    located_regions,
+    point_polygon_ff,
+    read_primvar,
+)
 from pxr import UsdGeom
 
 import warprad
@@ -233,10 +241,7 @@ def test_the_triangle_to_patch_table(sheets):
         weights=ray_area,
     )
     region_of_located = np.full(len(scene.triangles), -1)
-    for g in range(regions.count):  # each region's located triangles are those in its cells
-        cells = slice(regions.cell_first[g], regions.cell_first[g] + regions.cells_u[g] * regions.cells_v[g] + 1)
-        entries = regions.cell_entry[regions.cell_start[cells][0] : regions.cell_start[cells][-1]]
-        region_of_located[regions.located_triangle[entries]] = g
+    region_of_located[regions.located_triangle] = located_regions(regions)  # the region whose cells list each
     np.testing.assert_allclose(
         np.bincount(region_of_located[clustered], weights=area[clustered], minlength=regions.count),
         located_area,
@@ -257,7 +262,6 @@ def _patch_to_square_errors(tmp_path, lower_quads, seeds, rays=512, patch_size=0
     averaged over the patch's triangles (a cluster's members) by 6 x 6 sub-triangle centroids; and the
     number of cluster patches."""
     from warprad.formfactors import compute_form_factors
-    from warprad.raytrace import RayScene
 
     upper = np.array([(0, 0, 0.5), (1, 0, 0.5), (1, 1, 0.5), (0, 1, 0.5)])
     lower = grid_quads((0, 0, 0), (1, 0, 0), (0, 1, 0), lower_quads, lower_quads)

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import author_stage, box_faces, grid_quads
+from conftest import author_stage, box_faces, grid_quads, located_regions
 
 import warprad
 from benchmarks.analytic import parallel_rectangles_ff, perpendicular_rectangles_ff
@@ -49,11 +49,7 @@ def _inside(points, triangles, normal, slack):
 
 def _region_parts(regions, scene):
     """Per region: (its ray triangles (R, 3, 3), its located source triangles' corners (L, 3, 3))."""
-    located_region = np.empty(len(regions.located_triangle), dtype=np.int64)
-    for g in range(regions.count):
-        cells = slice(regions.cell_first[g], regions.cell_first[g] + regions.cells_u[g] * regions.cells_v[g] + 1)
-        start, stop = regions.cell_start[cells][0], regions.cell_start[cells][-1]
-        located_region[regions.cell_entry[start:stop]] = g
+    located_region = located_regions(regions)
     tri_pos = scene.points[scene.triangles[regions.located_triangle]].astype(np.float64)
     return [
         (regions.triangles[regions.triangle_region == g], tri_pos[located_region == g]) for g in range(regions.count)
