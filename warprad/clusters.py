@@ -1198,8 +1198,11 @@ def faces_to_refine(
     on = (corner_point >= 0) & np.isfinite(corner_value)
     np.minimum.at(lowest, (corner_side[on], corner_point[on]), corner_value[on])
     np.maximum.at(highest, (corner_side[on], corner_point[on]), corner_value[on])
-    owner = np.repeat(np.arange(patches.count), np.diff(fc.member_start))
-    member_points = scene.triangles[fc.member_source_triangle]  # (M, 3)
+    # Only members with a corner on a point some plain patch touches can differ from one.
+    touched = np.isfinite(lowest).any(axis=0)
+    rows = np.flatnonzero(touched[scene.triangles].any(axis=1)[fc.member_source_triangle])
+    owner = np.repeat(np.arange(patches.count), np.diff(fc.member_start))[rows]
+    member_points = scene.triangles[fc.member_source_triangle[rows]]  # (M', 3)
     member_side = back[owner].astype(np.int64)[:, None]
     member_value = value[owner][:, None]
     far = np.isfinite(member_value) & (

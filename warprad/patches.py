@@ -256,6 +256,9 @@ def _subdivide(tri_pos, tri_points, k, triangles) -> PatchPiece:
 
 
 def _smoothing_groups(scene: Scene, crease_rad: float) -> np.ndarray:
+    """(T,) int64 smoothing group of each triangle: connected over shared edges (vertex indices) whose
+    faces' normals differ by less than ``crease_rad``, within one mesh. trimesh's functions, not a
+    Trimesh: its cached properties re-hash the corner arrays on every access."""
     group = np.zeros(len(scene.triangles), dtype=np.int64)
     next_label = 0
     for mesh in scene.meshes:
@@ -264,8 +267,12 @@ def _smoothing_groups(scene: Scene, crease_rad: float) -> np.ndarray:
         )
         if sel.size == 0:
             continue
-        tm = trimesh.Trimesh(scene.points, scene.triangles[sel], process=False, validate=False)
-        smooth = tm.face_adjacency[tm.face_adjacency_angles < crease_rad]
+        corners = scene.triangles[sel]
+        adjacency = trimesh.graph.face_adjacency(faces=corners)
+        unit, valid = trimesh.triangles.normals(scene.points[corners])
+        normals = np.zeros((len(sel), 3))  # a degenerate triangle's is zero, as in Trimesh.face_normals
+        normals[valid] = unit
+        smooth = adjacency[trimesh.geometry.vector_angle(normals[adjacency]) < crease_rad]
         labels = trimesh.graph.connected_component_labels(smooth, node_count=len(sel))
         group[sel] = labels + next_label
         next_label += int(labels.max()) + 1
