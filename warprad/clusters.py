@@ -155,17 +155,17 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     faces, geometry, pairs, kind = _face_data(scene, patch_size, device)
     factor = np.ones(scene.face_count) if face_refinement is None else np.asarray(face_refinement, dtype=np.float64)
     cos_half = math.cos(math.radians(cone_deg) / 2.0)
-    # First cut: one cell per (mesh, material, buried or not, refinement, grid cell of the centroid).
-    cell = np.floor(geometry.centroid[faces] / (CELL_FRACTION * patch_size / factor[faces, None])).astype(np.int64)
-    key = np.column_stack([kind, np.round(np.log2(factor[faces]) * 64).astype(np.int64), cell])
-    labels = np.full(scene.face_count, -1, dtype=np.int64)
-    labels[faces] = _row_ids(key)
-    component = _components(labels, pairs, scene.face_count)[faces]  # (len(faces),) initial component
     face_factor = factor[faces]
     state_key = (float(patch_size), float(cone_deg), str(device))
+    cached = _recall(_last_partition, scene, state_key)
+    if cached is None:
+        component = _initial_components(
+            geometry.centroid[faces], kind, face_factor, patch_size, pairs, scene.face_count, faces
+        )
+    else:
+        component = _updated_components(scene, faces, geometry, pairs, kind, factor, patch_size, cached[:2])
     dirty = np.ones(len(faces), dtype=bool)
     final = np.zeros(len(faces), dtype=np.int64)  # partition label of each eligible face
-    cached = _recall(_last_partition, scene, state_key)
     if cached is not None:
         old_component, old_factor, old_final = cached
         dirty = ~_unchanged_components(component, old_component, face_factor != old_factor)[component]
@@ -192,6 +192,47 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     cluster = np.full(scene.face_count, -1, dtype=np.int64)
     cluster[faces] = rank[part]
     return cluster, pairs
+
+
+def _initial_components(centroid, kind, factor, patch_size, pairs, count, rows) -> np.ndarray:
+    """(len(rows),) initial component of each of the faces ``rows`` (of ``count``; centroid, kind and factor
+    row for row): connected over ``pairs`` within one cell of the first cut (mesh, material, buried or not,
+    refinement, grid cell of the centroid). Labels are ids only (equal within a component)."""
+    cell = np.floor(centroid / (CELL_FRACTION * patch_size / factor[:, None])).astype(np.int64)
+    key = np.column_stack([kind, np.round(np.log2(factor) * 64).astype(np.int64), cell])
+    labels = np.full(count, -1, dtype=np.int64)
+    labels[rows] = _row_ids(key)
+    return _components(labels, pairs, count)[rows]
+
+
+def _updated_components(scene, faces, geometry, pairs, kind, factor, patch_size, last) -> np.ndarray:
+    """The initial components of the eligible ``faces`` given the ``last`` call's (components, factors):
+    only the last components holding or bordering a face whose factor changed are cut again. Elsewhere
+    every face keeps its cell and every pair its equal or unequal cells, so those components neither split
+    nor meet another (a pair joining one to a re-cut face would border a changed face or have joined it)."""
+    old_component, old_factor = last
+    changed = np.flatnonzero(factor[faces] != old_factor)
+    if not len(changed):
+        return old_component
+    row = np.full(scene.face_count, -1, dtype=np.int64)
+    row[faces] = np.arange(len(faces))
+    is_changed = np.zeros(scene.face_count, dtype=bool)
+    is_changed[faces[changed]] = True
+    recut = np.zeros(int(old_component.max()) + 1, dtype=bool)
+    recut[old_component[changed]] = True
+    recut[old_component[row[pairs[is_changed[pairs].any(axis=1)]].reshape(-1)]] = True
+    redo = np.flatnonzero(recut[old_component])
+    component = old_component.copy()
+    component[redo] = len(recut) + _initial_components(
+        geometry.centroid[faces[redo]],
+        kind[redo],
+        factor[faces[redo]],
+        patch_size,
+        _pairs_among(pairs, faces[redo], scene.face_count),
+        len(redo),
+        np.arange(len(redo)),
+    )
+    return _unique(component, inverse=True)[1]
 
 
 def _pairs_among(pairs, rows, count) -> np.ndarray:
