@@ -129,7 +129,7 @@ def eligible_faces(scene: Scene, patch_size: float, tri_pos=None) -> np.ndarray:
     tri_pos = scene.points[scene.triangles] if tri_pos is None else tri_pos
     # k of faces without triangles is 1, but their area is 0: they are not eligible either way.
     k_face = face_grid_sizes(tri_pos, scene.triangle_face, scene.face_count, patch_size)
-    area = _bincount(scene.triangle_face, weights=_triangle_areas(tri_pos), minlength=scene.face_count)
+    area = _bincount(scene.triangle_face, weights=_scene_triangle_areas(scene), minlength=scene.face_count)
     ok = (k_face == 1) & (area > 0)
     for mesh in scene.meshes:
         if mesh.output == "light":
@@ -354,17 +354,13 @@ def _bincount(index, weights=None, minlength=0):
     return counts.astype(np.float64) if weights is not None else counts
 
 
-def _triangle_areas(tri_pos):
-    """(T,) areas of the (T, 3, 3) triangle corners ``tri_pos``."""
-    return 0.5 * column_lengths(corner_cross(tri_pos))
-
-
 def _face_geometry(scene: Scene, tri, face_count, bounds=True, pos=None) -> _FaceGeometry:
     """``pos``: the (len(tri), 3, 3) corners of ``tri``, where the caller has them."""
     pos = scene.points[scene.triangles[tri]] if pos is None else pos
     face = scene.triangle_face[tri]
-    cross = 0.5 * corner_cross(pos)  # (3, T)
-    area = column_lengths(cross)
+    every = len(tri) == len(scene.triangles)  # tri is then every triangle, in order
+    cross = _half_cross(scene) if every else _half_cross(scene)[:, tri]  # (3, T)
+    area = _scene_triangle_areas(scene)[tri]
     face_area = _bincount(face, weights=area, minlength=face_count)
     summed = np.stack([_bincount(face, weights=cross[c], minlength=face_count) for c in range(3)], axis=1)
     del cross
@@ -421,6 +417,18 @@ def _half_cross(scene: Scene) -> np.ndarray:
 
 
 _last_half_cross: dict = {}
+
+
+def _scene_triangle_areas(scene: Scene) -> np.ndarray:
+    """(T,) area of every scene triangle: the lengths of ``_half_cross``. One scene's, reused; callers gather
+    from it and never write to it."""
+    cached = _recall(_last_triangle_area, scene)
+    if cached is not None:
+        return cached
+    return _remember(_last_triangle_area, scene, column_lengths(_half_cross(scene)))
+
+
+_last_triangle_area: dict = {}
 
 
 def _face_pairs(scene: Scene, tri) -> np.ndarray:
@@ -708,7 +716,15 @@ def _remember(cache, scene, value, key=None):
 
 def _forget(scene_ref):
     """Drop the caches' entries of a scene that is gone (their arrays are the size of its faces)."""
-    for cache in (_last_clusters, _last_face_data, _last_partition, _last_regions, _last_welded, _last_half_cross):
+    for cache in (
+        _last_clusters,
+        _last_face_data,
+        _last_partition,
+        _last_regions,
+        _last_welded,
+        _last_half_cross,
+        _last_triangle_area,
+    ):
         for key in [k for k, v in cache.items() if v[0] is scene_ref]:
             del cache[key]
 
@@ -747,7 +763,7 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     tris, cluster = tris[order], cluster[order]
     n_clusters, n_plain = int(face_cluster.max()) + 1, plain.count
     cross = _half_cross(scene)[:, tris]
-    area = column_lengths(cross)
+    area = _scene_triangle_areas(scene)[tris]
     cluster_area = _bincount(cluster, weights=area, minlength=n_clusters)
     normal = np.stack([_bincount(cluster, weights=cross[c], minlength=n_clusters) for c in range(3)], axis=1)
     del cross
@@ -1268,7 +1284,7 @@ def patch_face_shares(scene: Scene, patches: Patches):
     tri = np.flatnonzero(fc.face_patch[scene.triangle_face] >= 0)
     face_area = _bincount(
         scene.triangle_face[tri],
-        weights=_triangle_areas(scene.points[scene.triangles[tri]]),
+        weights=_scene_triangle_areas(scene)[tri],
         minlength=scene.face_count,
     )
     owner = fc.face_patch[faces]
