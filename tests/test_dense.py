@@ -1,5 +1,6 @@
 """Dense meshes (docs/dense-meshes.md): no light, no work; patches from clusters of small source faces."""
 
+import dataclasses
 import json
 import math
 import sys
@@ -404,6 +405,71 @@ def test_a_contact_shadow_on_a_dense_floor_stays_as_sharp_as_one_patch_per_trian
     assert reference[0] < 0.7 * reference[3]  # a contact shadow to keep
     np.testing.assert_allclose(refined, reference, rtol=0.015)
     assert abs(blurred[0] / reference[0] - 1) > 0.03  # the test can tell a smeared shadow
+
+
+def test_the_clustered_refinement_rule_against_a_patch_by_patch_reading(tmp_path):
+    """clusters.faces_to_refine on a floor whose clusters by the block were refined into single-face plain
+    patches, with random patch values: a face is refined where its plain patch has a step (refine's rule), or
+    where its cluster differs by more than the threshold from a neighbouring cluster or from a plain patch
+    with a corner where one of its member triangles has one, as read here patch by patch."""
+    from warprad import clusters
+    from warprad.refine import faces_to_refine as plain_rule
+
+    path = contact_stage(tmp_path / "contact.usda", 40)
+    scene = read_scene(path)
+    lo, hi = scene.bounds()
+    centroid = (
+        np.stack(
+            [
+                np.bincount(scene.triangle_face, weights=scene.points[scene.triangles][:, :, c].mean(axis=1))
+                for c in range(3)
+            ],
+            axis=1,
+        )
+        / np.bincount(scene.triangle_face)[:, None]
+    )
+    near_block = np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < 0.3
+    patches, _, emission = _make_patches(scene, BakeSettings(), 0.2, np.where(near_block, 8, 1))
+    fc = patches.clusters
+    plain = clusters.plain_patches(patches)
+    assert 100 < len(plain) < patches.count - 20  # plain single faces beside clusters
+    # Plain patches anywhere in [0, 1]; clusters at 0.5 but a tenth at 1, so both kinds of step occur.
+    rng = np.random.default_rng(3)
+    b = rng.uniform(0.0, 1.0, (patches.count, 3))
+    b[fc.first_cluster :] = np.where(rng.uniform(size=(patches.count - fc.first_cluster, 1)) < 0.1, 1.0, 0.5)
+    level, threshold = 1.0, 0.35
+    got = clusters.faces_to_refine(scene, patches, b, emission, level, threshold)
+
+    value = np.where(np.any(emission > 0, axis=1), np.nan, b.max(axis=1))
+    steep = set()
+    for f, g in fc.face_pairs:
+        p, q = fc.face_patch[f], fc.face_patch[g]
+        if abs(value[p] - value[q]) > threshold * level:
+            steep |= {p, q}
+
+    # The floor's faces do not share their points (author_stage): plain patches meet clusters by position.
+    def place(point):
+        return tuple(np.round(scene.points[point], 9))
+
+    plain_at = {}
+    for p in plain:
+        for corner in patches.corners[p]:
+            point = patches.vertex_source_point[corner]
+            if point >= 0 and np.isfinite(value[p]):
+                plain_at.setdefault(place(point), []).append(value[p])
+    by_pairs = len(steep)
+    for k in range(fc.first_cluster, patches.count):
+        for t in fc.member_source_triangle[fc.member_start[k] : fc.member_start[k + 1]]:
+            for point in scene.triangles[t]:
+                if any(abs(v - value[k]) > threshold * level for v in plain_at.get(place(point), [])):
+                    steep.add(k)
+    assert 10 < by_pairs < len(steep) - 10  # clusters steep against clusters, and more against plain patches
+    subset = dataclasses.replace(patches, corners=patches.corners[plain], face=patches.face[plain], clusters=None)
+    expected = plain_rule(subset, b[plain], emission[plain], level, threshold, scene.face_count)
+    clustered = fc.face_patch >= 0
+    expected[clustered] |= np.isin(fc.face_patch[clustered], sorted(steep))
+    assert expected[clustered].sum() < 0.9 * clustered.sum()  # not every cluster steep
+    np.testing.assert_array_equal(got, expected)
 
 
 # The sun's shadow edge: a floating plate's straight edge, 25 degrees to the floor's grid, so the edge crosses

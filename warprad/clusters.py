@@ -1222,9 +1222,9 @@ def faces_to_refine(
 ) -> np.ndarray:
     """(F,) bool: warprad.refine's rule on a clustered bake. A cluster is steep where its value differs
     by more than threshold x level from a neighbouring cluster's (sharing an edge) or from a patch of its
-    side with a vertex on one of its source points; the plain patches keep refine.faces_to_refine. A
-    doubleSided face is refined where either side's cluster is steep (its back twin against the twins of
-    its front's neighbours)."""
+    side with a vertex on one of its source points (welded positions); the plain patches keep
+    refine.faces_to_refine. A doubleSided face is refined where either side's cluster is steep (its back
+    twin against the twins of its front's neighbours)."""
     from dataclasses import replace
 
     from .refine import faces_to_refine as plain_faces_to_refine
@@ -1245,21 +1245,23 @@ def faces_to_refine(
         a, b = np.concatenate([a, twin[a[both]]]), np.concatenate([b, twin[b[both]]])
     jump = np.abs(value[a] - value[b]) > threshold * level  # NaN (an emitter) compares False
     steep[a[jump]] = steep[b[jump]] = True
-    # Against the plain patches, through the scene points they share, on the same side (a front is
-    # not compared with the back of the sheet it lies on).
-    sides = 2 if back.any() else 1
-    lowest, highest = np.full((sides, len(scene.points)), np.inf), np.full((sides, len(scene.points)), -np.inf)
+    # Against the plain patches, through the points they share (welded: a mesh's faces need not share
+    # their points), on the same side (a front is not compared with the back of the sheet it lies on).
+    welded = _welded_points(scene)
+    sides, point_count = (2 if back.any() else 1), int(welded.max(initial=-1)) + 1
+    lowest, highest = np.full((sides, point_count), np.inf), np.full((sides, point_count), -np.inf)
     corner_point = patches.vertex_source_point[patches.corners[plain]].reshape(-1)
     corner_side = np.repeat(back[plain], 3).astype(np.int64)
     corner_value = np.repeat(value[plain], 3)
     on = (corner_point >= 0) & np.isfinite(corner_value)
-    np.minimum.at(lowest, (corner_side[on], corner_point[on]), corner_value[on])
-    np.maximum.at(highest, (corner_side[on], corner_point[on]), corner_value[on])
+    corner_point = welded[corner_point[on]]
+    np.minimum.at(lowest, (corner_side[on], corner_point), corner_value[on])
+    np.maximum.at(highest, (corner_side[on], corner_point), corner_value[on])
     # Only members with a corner on a point some plain patch touches can differ from one.
-    touched = np.isfinite(lowest).any(axis=0)
+    touched = np.isfinite(lowest).any(axis=0)[np.maximum(welded, 0)] & (welded >= 0)  # per scene point
     rows = np.flatnonzero(touched[scene.triangles].any(axis=1)[fc.member_source_triangle])
     owner = np.repeat(np.arange(patches.count), np.diff(fc.member_start))[rows]
-    member_points = scene.triangles[fc.member_source_triangle[rows]]  # (M', 3)
+    member_points = welded[scene.triangles[fc.member_source_triangle[rows]]]  # (M', 3)
     member_side = back[owner].astype(np.int64)[:, None]
     member_value = value[owner][:, None]
     far = np.isfinite(member_value) & (
