@@ -835,8 +835,11 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     )
     patches.ray_source_triangle = np.full(len(patches.ray_triangles), -1, dtype=np.int64)
     patches.ray_source_triangle[len(plain_rows) : len(plain_rows) + len(member_rows)] = tris[member_rows]
-    pairs = face_pairs[(face_cluster[face_pairs[:, 0]] >= 0) & (face_cluster[face_pairs[:, 1]] >= 0)]
-    pairs = pairs[face_cluster[pairs[:, 0]] != face_cluster[pairs[:, 1]]]
+    pair_cluster = face_cluster[face_pairs]
+    pairs = face_pairs[
+        (pair_cluster[:, 0] >= 0) & (pair_cluster[:, 1] >= 0) & (pair_cluster[:, 0] != pair_cluster[:, 1])
+    ]
+    del pair_cluster
     # A twin's members are its front's, rows again, in the twins' order (the list is sorted by cluster).
     back_rows = np.flatnonzero(double_sided[cluster])
     patches.clusters = FaceClusters(

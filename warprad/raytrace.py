@@ -17,7 +17,7 @@ import weakref
 import numpy as np
 import warp as wp
 
-from .patches import Patches, column_lengths, ray_surface
+from .patches import Patches, ray_surface
 from .sampling import point_on_triangle
 from .warp_setup import FORWARD_ONLY, init_warp
 
@@ -398,16 +398,16 @@ def _centred_float32(points, centre, rows_per_chunk=1 << 18):
 
 def _members(patches: Patches, scene):
     """(member start (n + 1,), member scene triangle (M,), area CDF within each patch (M,)) for the kernels:
-    a cluster's source members (clusters.FaceClusters), their areas from the scene's triangle cross products
-    (clusters._half_cross, the ones build_patches sums); one dummy member where no patch is a cluster (Warp
-    arrays cannot be empty here)."""
+    a cluster's source members (clusters.FaceClusters), their areas the scene's triangle areas (clusters'
+    per-scene cache, the ones build_patches sums); one dummy member where no patch is a cluster (Warp arrays
+    cannot be empty here)."""
     c = patches.clusters
     if c is None:
         return np.zeros(patches.count + 1, np.int32), np.zeros(1, np.int32), np.ones(1, np.float32)
-    from .clusters import _half_cross
+    from .clusters import _scene_triangle_areas
 
     start = c.member_start
-    area = column_lengths(_half_cross(scene)[:, c.member_source_triangle])
+    area = _scene_triangle_areas(scene)[c.member_source_triangle]
     owner = np.repeat(np.arange(patches.count), np.diff(start))
     running = np.cumsum(area)
     before = np.concatenate([[0.0], running])[start[:-1]][owner]  # running total before each patch's first
