@@ -764,6 +764,28 @@ def test_row_ids_rank_rows_as_numpy_unique():
         assert np.array_equal(_row_ids(rows), np.unique(rows, axis=0, return_inverse=True)[1].reshape(-1))
 
 
+def test_face_pairs_are_the_faces_meeting_on_each_welded_edge(tmp_path):
+    """clusters._face_pairs on a floor of unwelded quads with a fin standing on a grid line (its bottom edges
+    shared by three faces): per edge of welded positions, its faces in ascending order, each next pair."""
+    from warprad.clusters import _face_pairs
+
+    floor = grid_quads((0, 0, 0), (1, 0, 0), (0, 0, -1), 6, 6)
+    fin = [[(0.5, 0, -z0), (0.5, 0, -z0 - 1 / 6), (0.5, 0.2, -z0 - 1 / 6), (0.5, 0.2, -z0)] for z0 in (0, 1 / 6)]
+    scene = read_scene(author_stage(tmp_path / "fin.usda", [{"name": "Floor", "faces": floor + fin}]))
+    faces_at = {}
+    for t, corners in enumerate(scene.triangles):
+        at = [tuple(np.round(scene.points[c], 9)) for c in corners]
+        for i in range(3):
+            faces_at.setdefault(frozenset((at[i], at[(i + 1) % 3])), set()).add(int(scene.triangle_face[t]))
+    expected = set()
+    for faces in faces_at.values():
+        ordered = sorted(faces)
+        expected |= set(zip(ordered[:-1], ordered[1:]))
+    pairs = _face_pairs(scene, np.arange(len(scene.triangles)))
+    assert sorted(map(tuple, pairs.tolist())) == sorted(expected)
+    assert len(expected) == 2 * 6 * 5 + 1 + 2  # the floor's inner edges, the fin's, the fin on the floor
+
+
 def test_the_scaling_benchmarks_stage_is_the_scene_it_names(tmp_path):
     """benchmarks.dense's scaling scene at n = 40: 2 (n^2 + 5 (n/5)^2) source triangles, the floor facing up and the
     block's five sides facing out of it, points shared between quads, read without a warning."""

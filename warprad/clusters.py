@@ -446,8 +446,17 @@ def _face_pairs(scene: Scene, tri) -> np.ndarray:
     edge += b
     del b
     face = np.repeat(scene.triangle_face[tri], 3)
-    order = np.lexsort((face, edge))
-    edge, face = edge[order], face[order]
+    count = np.uint64(scene.face_count)
+    if width * width * scene.face_count < 1 << 64:  # (edge, face) as one uint64 key: one sort, no gathers
+        key = edge.view(np.uint64)  # in place: edge is this call's own
+        key *= count
+        key += face.view(np.uint64)
+        key.sort()
+        edge, face = (key // count).view(np.int64), (key % count).view(np.int64)
+        del key
+    else:
+        order = np.lexsort((face, edge))
+        edge, face = edge[order], face[order]
     same = (edge[1:] == edge[:-1]) & (face[1:] != face[:-1])
     pairs = np.stack([face[:-1][same], face[1:][same]], axis=1)
     pairs.sort(axis=1)
