@@ -406,8 +406,7 @@ class _MeshReader:
         return dome
 
     def _warn_degenerate(self, path, points, tris, tri_face, face_count):
-        a, b, c = (points[tris[:, k]].T for k in range(3))
-        area = 0.5 * np.sqrt((_cross(b - a, c - a) ** 2).sum(axis=0))
+        area = _triangle_areas(points, tris)
         extent = np.ptp(points, axis=0).max() if len(points) else 0.0
         face_area = np.bincount(tri_face, weights=area, minlength=face_count)
         flat = int(np.count_nonzero(face_area <= 1e-12 * extent**2))
@@ -472,22 +471,39 @@ def winding_consistent(points, tris) -> bool:
     with np.errstate(invalid="ignore"):  # rounded to int64, which huge coordinates overflow
         rounded = (np.asarray(points, dtype=np.float64) * 1e8).round().astype(np.int64)
     order = np.lexsort(rounded.T[::-1])
-    changes = np.any(rounded[order[1:]] != rounded[order[:-1]], axis=1)
+    rounded = rounded[order]
+    changes = np.any(rounded[1:] != rounded[:-1], axis=1)
     welded = np.empty(len(points), dtype=np.int64)
     welded[order] = np.concatenate([[0], np.cumsum(changes)])
     corners = welded[tris]
-    start, end = corners.reshape(-1), corners[:, [1, 2, 0]].reshape(-1)
+    start = corners.reshape(-1)
+    end = np.empty_like(start)  # each corner's next in its triangle
+    end[:-1], end[2::3] = start[1:], start[::3]
     # One int64 per directed edge: its unordered pair, then 1 where it runs from the higher point.
     count = int(welded.max()) + 1
-    lo, hi = np.minimum(start, end), np.maximum(start, end)
-    edge = np.sort((lo * count + hi) * 2 + (start > end))
-    pair = edge >> 1
-    first = np.flatnonzero(np.concatenate([[True], pair[1:] != pair[:-1]]))
-    size = np.diff(np.append(first, len(edge)))
-    shared = first[size == 2]
-    opposite = (edge[shared] & 1) != (edge[shared + 1] & 1)
-    degenerate = (pair[shared] // count) == (pair[shared] % count)  # an edge from a point to itself
-    return bool(np.all(opposite | degenerate))
+    edge = np.minimum(start, end)
+    edge *= count
+    edge += np.maximum(start, end)
+    edge *= 2
+    edge += start > end
+    edge.sort()
+    # Sorted, an edge that two triangles run the same way is two equal neighbours; it is judged where no
+    # third triangle shares its pair (the edges either side are of other pairs), and where it joins two points.
+    same_pair = np.zeros(len(edge) + 1, dtype=bool)  # [k]: edges k - 1 and k share their pair
+    np.equal(edge[1:] >> 1, edge[:-1] >> 1, out=same_pair[1:-1])
+    twice = np.flatnonzero(edge[1:] == edge[:-1])
+    pair = edge[twice] >> 1
+    return not np.any(~same_pair[twice] & ~same_pair[twice + 2] & (pair // count != pair % count))
+
+
+def _triangle_areas(points, tris) -> np.ndarray:
+    """(T,) area of each triangle, half the length of the cross product of its edges from the first corner."""
+    columns = np.ascontiguousarray(points.T)
+    area = np.empty(len(tris))
+    for lo in range(0, len(tris), 65536):  # in chunks: whole-mesh temporaries fault their pages in
+        a, b, c = np.take(columns, tris[lo : lo + 65536].T, axis=1).transpose(1, 0, 2)  # each (3, triangles)
+        area[lo : lo + 65536] = 0.5 * np.sqrt((_cross(b - a, c - a) ** 2).sum(axis=0))
+    return area
 
 
 def _show_rgb(values) -> str:
@@ -525,20 +541,49 @@ def _concave_faces(points, counts, starts, indices, hole_mask=None) -> np.ndarra
     """(F,) True for polygons with a corner turning against their Newell normal (``starts``: each face's first
     face-vertex)."""
     concave = np.zeros(len(counts), dtype=bool)
-    polygons = np.flatnonzero(counts > 3)
+    polygons = counts > 3
     if hole_mask is not None:
-        polygons = polygons[~hole_mask[polygons]]
-    # In chunks: whole-mesh temporaries took 4.7 s of page faults on 500 k quads, chunks 0.6 s.
-    for chunk in np.array_split(polygons, -(-polygons.size // 65536)) if polygons.size else ():
-        concave[chunk] = _turns_against_normal(points, indices, starts[chunk], counts[chunk])
+        polygons &= ~hole_mask
+    quads = np.flatnonzero(polygons & (counts == 4))
+    others = np.flatnonzero(polygons & (counts > 4))
+    columns = np.ascontiguousarray(points.T)
+    # In chunks: whole-mesh temporaries cost more in page faults than the arithmetic itself.
+    for chunk in _chunks(quads, 16384):
+        concave[chunk] = _quad_turns_against_normal(columns, indices, starts[chunk])
+    for chunk in _chunks(others, 65536):
+        concave[chunk] = _turns_against_normal(columns, indices, starts[chunk], counts[chunk])
     return concave
 
 
-def _turns_against_normal(points, indices, starts, size) -> np.ndarray:
+def _chunks(items, size):
+    """``items`` in consecutive pieces of at most ``size``."""
+    return (items[i : i + size] for i in range(0, len(items), size))
+
+
+def _quad_turns_against_normal(columns, indices, starts) -> np.ndarray:
+    """_turns_against_normal for quads (``columns``: the points as (3, P)) in (3, 4 corners, quads) arrays: the
+    same products and sums in the same order, so the same faces, without per-corner index arithmetic."""
+    p = np.take(columns, indices[np.arange(4)[:, None] + starts], axis=1)
+    p_next = np.roll(p, -1, axis=1)
+    c = _cross(p, p_next)
+    newell = 0.0 + c[:, 0] + c[:, 1] + c[:, 2] + c[:, 3]  # bincount's sum: from 0.0, corner by corner
+    edge_out = p_next - p
+    edge_in = np.roll(edge_out, 1, axis=1)
+    turn = (_cross(edge_in, edge_out) * newell[:, None]).sum(axis=0)
+    scale = np.sqrt((edge_in**2).sum(axis=0) * (edge_out**2).sum(axis=0) * (newell**2).sum(axis=0))
+    return np.any(turn < -1e-9 * scale, axis=0)
+
+
+def _turns_against_normal(columns, indices, starts, size) -> np.ndarray:
+    """(faces,) True where a corner of the polygon turns against its Newell normal (``columns``: the points
+    as (3, P); ``starts``, ``size``: each face's first face-vertex and corner count)."""
     face = np.repeat(np.arange(len(size)), size)
-    at = np.arange(size.sum()) - np.repeat(np.cumsum(size) - size, size)
-    corner = lambda shift: points[indices[starts[face] + (at + shift) % size[face]]].T  # noqa: E731  (3, corners)
-    p, p_next, p_prev = corner(0), corner(1), corner(-1)
+    first = np.cumsum(size) - size  # each face's first corner
+    at = np.arange(size.sum())
+    p = np.take(columns, indices[at + np.repeat(starts - first, size)], axis=1)  # (3, corners)
+    following, preceding = at + 1, at - 1
+    following[first + size - 1], preceding[first] = first, first + size - 1
+    p_next, p_prev = np.take(p, following, axis=1), np.take(p, preceding, axis=1)
     newell = np.stack([np.bincount(face, weights=c, minlength=len(size)) for c in _cross(p, p_next)])[:, face]
     turn = (_cross(p - p_prev, p_next - p) * newell).sum(axis=0)
     scale = np.sqrt(((p - p_prev) ** 2).sum(axis=0) * ((p_next - p) ** 2).sum(axis=0) * (newell**2).sum(axis=0))
