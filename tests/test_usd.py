@@ -116,6 +116,25 @@ def test_concave_polygons_are_ear_clipped_not_fanned(tmp_path, orientation):
     assert make_patches(scene, 0.25).area.sum() == pytest.approx(3.0, rel=1e-9)
 
 
+# A dart listed from its tip: the fan from (0, 0) folds over the notch at (1, 1), covering area 3 for 1.
+DART = [(0, 0, 0), (2, 1, 0), (0, 2, 0), (1, 1, 0)]
+
+
+@pytest.mark.parametrize("orientation", ["rightHanded", "leftHanded"])
+def test_a_concave_quad_is_ear_clipped_and_convex_quads_fanned(tmp_path, orientation):
+    faces = [SQUARE, DART, SQUARE[1:] + SQUARE[:1]]
+    path = author_stage(tmp_path / "d.usda", [{"name": "D", "faces": faces, "orientation": orientation}])
+    scene = read_scene(path)
+    corners = scene.points[scene.triangles]
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    area = np.bincount(scene.triangle_face, weights=0.5 * np.linalg.norm(cross, axis=1))
+    assert area.tolist() == pytest.approx([1.0, 1.0, 1.0], rel=1e-12)  # the dart's own area: no fold
+    assert len(set(np.sign(cross[:, 2]))) == 1  # one winding
+    fan = [[0, 1, 2], [0, 2, 3]] if orientation == "rightHanded" else [[0, 2, 1], [0, 3, 2]]
+    convex = np.isin(scene.triangle_face, [0, 2])
+    assert scene.triangles[convex].tolist() == fan + (np.array(fan) + 8).tolist()  # Hydra's fan, first corner
+
+
 def test_concave_face_bakes_like_its_convex_halves(tmp_path):
     """Light received by an L-shaped face, exact view factors: as one concave face, as two rectangles."""
     light = {

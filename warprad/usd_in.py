@@ -406,8 +406,9 @@ class _MeshReader:
         return dome
 
     def _warn_degenerate(self, path, points, tris, tri_face, face_count):
-        area = _triangle_areas(points, tris)
-        extent = np.ptp(points, axis=0).max() if len(points) else 0.0
+        columns = np.ascontiguousarray(points.T)  # (3, P): each coordinate contiguous
+        area = _triangle_areas(columns, tris)
+        extent = np.ptp(columns, axis=1).max() if len(points) else 0.0
         face_area = np.bincount(tri_face, weights=area, minlength=face_count)
         flat = int(np.count_nonzero(face_area <= 1e-12 * extent**2))
         if flat:
@@ -468,11 +469,13 @@ def winding_consistent(points, tris) -> bool:
         return False
     if len(tris) == 0:
         return True
+    columns = np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)  # (3, P): each coordinate contiguous
     with np.errstate(invalid="ignore"):  # rounded to int64, which huge coordinates overflow
-        rounded = (np.asarray(points, dtype=np.float64) * 1e8).round().astype(np.int64)
-    order = np.lexsort(rounded.T[::-1])
-    rounded = rounded[order]
-    changes = np.any(rounded[1:] != rounded[:-1], axis=1)
+        rounded = (columns * 1e8).round().astype(np.int64)
+    order = np.lexsort(rounded[::-1])
+    rounded = np.take(rounded, order, axis=1)
+    x, y, z = (axis[1:] != axis[:-1] for axis in rounded)
+    changes = x | y | z
     welded = np.empty(len(points), dtype=np.int64)
     welded[order] = np.concatenate([[0], np.cumsum(changes)])
     corners = welded[tris]
@@ -489,20 +492,23 @@ def winding_consistent(points, tris) -> bool:
     edge.sort()
     # Sorted, an edge that two triangles run the same way is two equal neighbours; it is judged where no
     # third triangle shares its pair (the edges either side are of other pairs), and where it joins two points.
+    pair = edge >> 1
     same_pair = np.zeros(len(edge) + 1, dtype=bool)  # [k]: edges k - 1 and k share their pair
-    np.equal(edge[1:] >> 1, edge[:-1] >> 1, out=same_pair[1:-1])
+    np.equal(pair[1:], pair[:-1], out=same_pair[1:-1])
     twice = np.flatnonzero(edge[1:] == edge[:-1])
-    pair = edge[twice] >> 1
+    pair = pair[twice]
     return not np.any(~same_pair[twice] & ~same_pair[twice + 2] & (pair // count != pair % count))
 
 
-def _triangle_areas(points, tris) -> np.ndarray:
-    """(T,) area of each triangle, half the length of the cross product of its edges from the first corner."""
-    columns = np.ascontiguousarray(points.T)
+def _triangle_areas(columns, tris) -> np.ndarray:
+    """(T,) area of each triangle, half the length of the cross product of its edges from the first corner
+    (``columns``: the points as (3, P))."""
     area = np.empty(len(tris))
     for lo in range(0, len(tris), 65536):  # in chunks: whole-mesh temporaries fault their pages in
-        a, b, c = np.take(columns, tris[lo : lo + 65536].T, axis=1).transpose(1, 0, 2)  # each (3, triangles)
-        area[lo : lo + 65536] = 0.5 * np.sqrt((_cross(b - a, c - a) ** 2).sum(axis=0))
+        (ax, bx, cx), (ay, by, cy), (az, bz, cz) = np.take(columns, tris[lo : lo + 65536].T, axis=1)
+        ux, uy, uz, vx, vy, vz = bx - ax, by - ay, bz - az, cx - ax, cy - ay, cz - az
+        nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        area[lo : lo + 65536] = 0.5 * np.sqrt(nx * nx + ny * ny + nz * nz)
     return area
 
 
@@ -546,7 +552,9 @@ def _concave_faces(points, counts, starts, indices, hole_mask=None) -> np.ndarra
         polygons &= ~hole_mask
     quads = np.flatnonzero(polygons & (counts == 4))
     others = np.flatnonzero(polygons & (counts > 4))
-    columns = np.ascontiguousarray(points.T)
+    if quads.size == 0 and others.size == 0:
+        return concave
+    columns = np.ascontiguousarray(points.T)  # (3, P): each coordinate contiguous
     # In chunks: whole-mesh temporaries cost more in page faults than the arithmetic itself.
     for chunk in _chunks(quads, 16384):
         concave[chunk] = _quad_turns_against_normal(columns, indices, starts[chunk])
@@ -561,16 +569,23 @@ def _chunks(items, size):
 
 
 def _quad_turns_against_normal(columns, indices, starts) -> np.ndarray:
-    """_turns_against_normal for quads (``columns``: the points as (3, P)) in (3, 4 corners, quads) arrays: the
-    same products and sums in the same order, so the same faces, without per-corner index arithmetic."""
-    p = np.take(columns, indices[np.arange(4)[:, None] + starts], axis=1)
-    p_next = np.roll(p, -1, axis=1)
-    c = _cross(p, p_next)
-    newell = 0.0 + c[:, 0] + c[:, 1] + c[:, 2] + c[:, 3]  # bincount's sum: from 0.0, corner by corner
-    edge_out = p_next - p
-    edge_in = np.roll(edge_out, 1, axis=1)
-    turn = (_cross(edge_in, edge_out) * newell[:, None]).sum(axis=0)
-    scale = np.sqrt((edge_in**2).sum(axis=0) * (edge_out**2).sum(axis=0) * (newell**2).sum(axis=0))
+    """_turns_against_normal for quads (``columns``: the points as (3, P)), coordinate by coordinate in
+    (4 corners, quads) arrays. Each turn and scale is formed from the same products, summed in the same order
+    (corner by corner for the Newell normal, x + y + z for dot products), so it is the same number (a zero's
+    sign aside, which the comparison does not see) and the same quads are concave."""
+    x, y, z = np.take(columns, indices[np.arange(4)[:, None] + starts], axis=1)
+    x_next, y_next, z_next = (np.roll(v, -1, axis=0) for v in (x, y, z))
+    nx, ny, nz = (  # the Newell normal
+        c[0] + c[1] + c[2] + c[3] for c in (y * z_next - z * y_next, z * x_next - x * z_next, x * y_next - y * x_next)
+    )
+    out_x, out_y, out_z = x_next - x, y_next - y, z_next - z  # the edge leaving each corner
+    in_x, in_y, in_z = (np.roll(v, 1, axis=0) for v in (out_x, out_y, out_z))  # and the edge arriving
+    turn = (in_y * out_z - in_z * out_y) * nx + (in_z * out_x - in_x * out_z) * ny + (in_x * out_y - in_y * out_x) * nz
+    scale = np.sqrt(
+        (in_x * in_x + in_y * in_y + in_z * in_z)
+        * (out_x * out_x + out_y * out_y + out_z * out_z)
+        * (nx * nx + ny * ny + nz * nz)
+    )
     return np.any(turn < -1e-9 * scale, axis=0)
 
 
@@ -629,7 +644,7 @@ def fan_triangulate(counts, indices, flip: bool, hole_mask=None):
     k = np.arange(tri_count.sum()) - np.repeat(np.cumsum(tri_count) - tri_count, tri_count)
     base = starts[face]
     fv = np.stack([base, base + k + 2, base + k + 1] if flip else [base, base + k + 1, base + k + 2], axis=1)
-    return indices[fv].astype(np.int64), face.astype(np.int64), fv.astype(np.int64)
+    return indices[fv].astype(np.int64, copy=False), face.astype(np.int64, copy=False), fv.astype(np.int64, copy=False)
 
 
 def _clamp_rho(rho, path, warnings):
