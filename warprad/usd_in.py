@@ -302,7 +302,7 @@ class _MeshReader:
         mesh=None,
         textures=(),
     ):
-        points_world = points @ world[:3, :3] + world[3, :3]
+        points_world = _points_to_world(points, world)
         flip = left_handed != (np.linalg.det(world[:3, :3]) < 0)
         tris, tri_face, tri_fv = triangulate(points, counts, indices, flip, holes)
         uv_name = next((t.uv_primvar for _, _, t in textures), "st")
@@ -458,6 +458,23 @@ class _MeshReader:
             textures=self.textures,
             warnings=self.warnings,
         )
+
+
+def _points_to_world(points, world) -> np.ndarray:
+    """``points @ world[:3, :3] + world[3, :3]``: (P, 3) row vectors through a row-vector transform."""
+    linear, offset = world[:3, :3], world[3, :3]
+    # Through a diagonal linear part (translations, scales, mirrors) each coordinate is one product plus exact
+    # zeros: the number the matrix product forms in whatever order it sums, without BLAS. Only a zero's sign
+    # can differ before the offset is added, and adding it makes that +0.0 unless the offset is -0.0.
+    diagonal = np.diag(linear)
+    if (
+        np.all(linear == np.diag(diagonal))
+        and np.all(np.isfinite(world))
+        and np.all(np.isfinite(points))
+        and not np.any(np.signbit(offset) & (offset == 0))
+    ):
+        return points * diagonal + offset
+    return points @ linear + offset
 
 
 def winding_consistent(points, tris) -> bool:
