@@ -501,15 +501,16 @@ def winding_consistent(points, tris) -> bool:
     end[:-1], end[2::3] = start[1:], start[::3]
     # One int64 per directed edge: its unordered pair, then 1 where it runs from the higher point.
     count = int(welded.max()) + 1
+    backwards = start > end
     edge = np.minimum(start, end)
     edge *= count
-    edge += np.maximum(start, end)
+    edge += np.maximum(start, end, out=end)
     edge *= 2
-    edge += start > end
+    edge += backwards
     edge.sort()
     # Sorted, an edge that two triangles run the same way is two equal neighbours; it is judged where no
     # third triangle shares its pair (the edges either side are of other pairs), and where it joins two points.
-    pair = edge >> 1
+    pair = np.right_shift(edge, 1, out=end)
     same_pair = np.zeros(len(edge) + 1, dtype=bool)  # [k]: edges k - 1 and k share their pair
     np.equal(pair[1:], pair[:-1], out=same_pair[1:-1])
     twice = np.flatnonzero(edge[1:] == edge[:-1])
