@@ -43,6 +43,7 @@ clustered triangles around it of their cluster's L at the point.
 import math
 import os
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -294,14 +295,26 @@ def _face_data(scene: Scene, patch_size, device):
     cached = _recall(_last_face_data, scene, key)
     if cached is not None:
         return cached
-    tri_pos = scene.points[scene.triangles]  # one gather for the eligibility test and the geometry
-    eligible = eligible_faces(scene, patch_size, tri_pos)
-    faces = np.flatnonzero(eligible)
-    tri = np.flatnonzero(eligible[scene.triangle_face])
-    geometry = _face_geometry(scene, tri, scene.face_count, pos=tri_pos if len(tri) == len(tri_pos) else tri_pos[tri])
-    del tri_pos
-    pairs = _face_pairs(scene, tri)
-    buried = _buried(scene, geometry.centroid[faces], geometry.normal[faces], device)
+    # Three chains of array work that release the GIL overlap on the cores: the welded points and the
+    # edge pairs; the BVH of the buried test; the geometry, then the buried test's rays.
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        welded = pool.submit(_welded_points, scene)
+        tri_pos = scene.points[scene.triangles]  # one gather for the eligibility test and the geometry
+        eligible = eligible_faces(scene, patch_size, tri_pos)
+        faces = np.flatnonzero(eligible)
+        tri = np.flatnonzero(eligible[scene.triangle_face])
+        mesh = pool.submit(_scene_mesh, scene, device) if len(faces) else None
+
+        def edge_pairs():
+            welded.result()  # _face_pairs reads the welded points (cached): wait for them, not weld twice
+            return _face_pairs(scene, tri)
+
+        pairs = pool.submit(edge_pairs)
+        pos = tri_pos if len(tri) == len(tri_pos) else tri_pos[tri]
+        geometry = _face_geometry(scene, tri, scene.face_count, pos=pos)
+        del tri_pos, pos
+        buried = _buried(mesh, geometry.centroid[faces], geometry.normal[faces], device)
+        pairs = pairs.result()
     columns = [_material_key(scene)[faces], buried]
     if scene.face_double_sided is not None and scene.face_double_sided[faces].any():
         # A doubleSided cluster gets a back twin (build_patches), a single-sided one none: never mixed.
@@ -310,15 +323,24 @@ def _face_data(scene: Scene, patch_size, device):
     return _remember(_last_face_data, scene, (faces, geometry, pairs, kind), key)
 
 
-def _buried(scene: Scene, centroid, normal, device) -> np.ndarray:
-    """(len(centroid),) int64: 1 where a face centroid is buried (kernel buried_faces) among the scene's triangles."""
-    if len(centroid) == 0:
-        return np.zeros(0, dtype=np.int64)
+def _scene_mesh(scene: Scene, device):
+    """(wp.Mesh of every scene triangle, its points' centre, the scene diagonal), in coordinates centred on
+    the scene's bounds (float32 keeps its precision there), for ``_buried``."""
     device = init_warp(device)
     lo, hi = scene.bounds()
     centre, diagonal = 0.5 * (lo + hi), float(np.linalg.norm(hi - lo)) or 1.0
     points = wp.array((scene.points - centre).astype(np.float32), dtype=wp.vec3, device=device)
-    mesh = wp.Mesh(points=points, indices=wp.array(scene.triangles.astype(np.int32).reshape(-1), device=device))
+    indices = wp.array(scene.triangles.astype(np.int32).reshape(-1), device=device)
+    return wp.Mesh(points=points, indices=indices), centre, diagonal
+
+
+def _buried(scene_mesh, centroid, normal, device) -> np.ndarray:
+    """(len(centroid),) int64: 1 where a face centroid is buried (kernel buried_faces) among the scene's
+    triangles (``scene_mesh``: a future of _scene_mesh's, or None where there are no centroids)."""
+    if len(centroid) == 0:
+        return np.zeros(0, dtype=np.int64)
+    device = init_warp(device)
+    mesh, centre, diagonal = scene_mesh.result()
     out = wp.zeros(len(centroid), dtype=wp.int32, device=device)
     centroid_wp = wp.array((centroid - centre).astype(np.float32), dtype=wp.vec3, device=device)
     normal_wp = wp.array(normal.astype(np.float32), dtype=wp.vec3, device=device)
