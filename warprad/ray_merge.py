@@ -32,6 +32,7 @@ import numpy as np
 import scipy.sparse
 from scipy.sparse.csgraph import connected_components
 
+from .patches import column_lengths, corner_cross
 from .raytrace import RAY_OFFSET_REL
 
 # A cluster merges where every member corner lies within this fraction of the scene diagonal of its plane:
@@ -55,32 +56,41 @@ def merge_coplanar(pos, welded, cluster, cluster_count, tolerance):
     none = (np.zeros(cluster_count, dtype=bool), np.zeros((0, 3, 3)), np.zeros(0, dtype=np.int64))
     if len(pos) == 0:
         return none
-    cross = np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
-    twice_area = np.linalg.norm(cross, axis=1)
-    normal = np.stack([np.bincount(cluster, weights=cross[:, c], minlength=cluster_count) for c in range(3)], axis=1)
+    cross = corner_cross(pos)  # (3, M)
+    twice_area = column_lengths(cross)
+    normal = np.stack([np.bincount(cluster, weights=cross[c], minlength=cluster_count) for c in range(3)], axis=1)
     length = np.linalg.norm(normal, axis=1)
     ok = length > 0
     normal = np.divide(normal, length[:, None], out=np.zeros_like(normal), where=ok[:, None])
     weight = np.maximum(np.bincount(cluster, weights=twice_area, minlength=cluster_count), 1e-300)
     centre = np.stack(
         [
-            np.bincount(cluster, weights=twice_area * pos[:, :, c].mean(axis=1), minlength=cluster_count)
+            np.bincount(
+                cluster,
+                weights=twice_area * ((pos[:, 0, c] + pos[:, 1, c] + pos[:, 2, c]) / 3),
+                minlength=cluster_count,
+            )
             for c in range(3)
         ],
         axis=1,
     )
     centre /= weight[:, None]
     # Planar: every corner within the tolerance of the plane; every member facing the plane's front.
-    height = np.abs(np.einsum("mcd,md->mc", pos - centre[cluster][:, None], normal[cluster])).max(axis=1)
-    facing = (cross * normal[cluster]).sum(axis=1) > 0
-    bad = np.zeros(cluster_count, dtype=bool)
-    np.logical_or.at(bad, cluster, (height > tolerance) | ~facing)
-    ok &= ~bad
+    member_normal = normal[cluster]
+    height = np.abs(np.einsum("mcd,md->mc", corner_offsets(pos, centre[cluster]), member_normal)).max(axis=1)
+    # Twice each member's area along the plane's normal.
+    projected = cross[0] * member_normal[:, 0] + cross[1] * member_normal[:, 1] + cross[2] * member_normal[:, 2]
+    del member_normal, cross
+    facing = projected > 0
+    ok[cluster[(height > tolerance) | ~facing]] = False
     ok &= np.bincount(cluster, minlength=cluster_count) >= 3  # two triangles (a quad) cannot get fewer
     rows = np.flatnonzero(ok[cluster])
     if not len(rows):
         return none
-    edges = _boundary_edges(welded[rows], cluster[rows], pos[rows], cluster_count, ok)
+    if len(rows) < len(pos):
+        edges = _boundary_edges(welded[rows], cluster[rows], pos[rows], cluster_count, ok)
+    else:  # every member's cluster is left: the arrays as they are, not copies
+        edges = _boundary_edges(welded, cluster, pos, cluster_count, ok)
     if edges is None:
         return none
     e_cluster, e_start, e_end, e_point = edges
@@ -111,7 +121,7 @@ def merge_coplanar(pos, welded, cluster, cluster_count, tolerance):
     outer = signed > 0
     outers = np.bincount(loop_cluster[outer], minlength=cluster_count)
     ok &= outers == 1
-    member_area = 0.5 * np.bincount(cluster, weights=(cross * normal[cluster]).sum(axis=1), minlength=cluster_count)
+    member_area = 0.5 * np.bincount(cluster, weights=projected, minlength=cluster_count)
     member_count = np.bincount(cluster, minlength=cluster_count)
     # The rings earcut reads: per cluster its outer loop's kept vertices in order, then each hole's.
     vertex = np.flatnonzero(kept & ok[e_cluster])
@@ -169,6 +179,12 @@ def merge_coplanar(pos, welded, cluster, cluster_count, tolerance):
     return ok, e_point[vertex[index[keep]]], owner[keep]
 
 
+def corner_offsets(corners, point):
+    """(T, 3, 3) ``corners`` less each row's (T, 3) ``point``: corners - point[:, None], the same differences,
+    subtracted as contiguous (T, 9) rows (a broadcast over the short corner axis is slow)."""
+    return (corners.reshape(-1, 9) - np.tile(point, 3)).reshape(-1, 3, 3)
+
+
 def _signed_areas(t):
     """(T,) signed areas of (T, 3, 2) triangles, positive counter-clockwise."""
     return 0.5 * (
@@ -186,26 +202,27 @@ def _boundary_edges(welded, cluster, pos, cluster_count, ok):
     low, high = np.minimum(start, end), np.maximum(start, end)
     # One int64 key per undirected edge within its cluster: (cluster, low, high) as mixed-radix digits where
     # they fit (one argsort), else a lexicographic sort of the three.
-    width = int(max(start.max(), end.max())) + 1
+    width = int(start.max()) + 1  # each row's ends are its starts, rotated
     if cluster_count * width * width < 1 << 62:
         key = (edge_cluster * width + low) * width + high
-        order = np.argsort(key)
+        # Stable: the members' edges come in mesh order, nearly sorted, which the stable sort runs through faster;
+        # the order within a key is immaterial (the tests below read a group's edges either way round).
+        order = np.argsort(key, kind="stable")
         key = key[order]
         new = np.r_[True, key[1:] != key[:-1]]
     else:
         order = np.lexsort((high, low, edge_cluster))
         rows = np.stack([edge_cluster[order], low[order], high[order]], axis=1)
         new = np.r_[True, np.any(rows[1:] != rows[:-1], axis=1)]
-    group = np.cumsum(new) - 1
-    count = np.bincount(group)
-    # Used twice: once each way (the second's start is the first's end).
     first = np.flatnonzero(new)
+    count = np.diff(np.r_[first, len(new)])
+    # Used twice: once each way (the second's start is the first's end).
     twice = count == 2
     a, b = order[first[twice]], order[first[twice] + 1]
     manifold = np.ones(len(count), dtype=bool)
     manifold[twice] = start[a] == end[b]
     manifold &= count <= 2
-    np.logical_and.at(ok, edge_cluster[order[first]], manifold)
+    ok[edge_cluster[order[first[~manifold]]]] = False
     boundary = order[first[count == 1]]
     boundary = boundary[ok[edge_cluster[boundary]]]
     if not len(boundary):
