@@ -28,8 +28,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .clusters import _bincount, _components, _label_extremes, _pairs_among, _unique
+from .clusters import _bincount, _components, _pairs_among, _unique
 from .patches import column_lengths, corner_cross
+from .ray_merge import corner_offsets
 
 MAX_SPLIT_ROUNDS = 40  # bisections of regions not yet planar; faces still in one after them are traced as they are
 MAX_MERGE_ROUNDS = 4  # bisections of regions the triangulation refuses (a pinched or non-manifold boundary)
@@ -72,11 +73,16 @@ def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> n
     of their triangles and ``face_row`` (T,) the face (row) of each. Faces that no bisection makes planar end in
     regions of one face."""
     n = len(area)
-    d = centroid[pairs[:, 1]] - centroid[pairs[:, 0]]
-    level = (np.abs((d * normal[pairs[:, 0]]).sum(axis=1)) <= tolerance) & (
-        np.abs((d * normal[pairs[:, 1]]).sum(axis=1)) <= tolerance
-    )
-    level &= (normal[pairs[:, 0]] * normal[pairs[:, 1]]).sum(axis=1) > 0
+    level = np.empty(len(pairs), dtype=bool)
+
+    def test(first, chunk=1 << 18):  # writes its own rows only
+        a, b = pairs[first : first + chunk, 0], pairs[first : first + chunk, 1]
+        d = centroid[b] - centroid[a]
+        normal_a, normal_b = normal[a], normal[b]
+        near = (np.abs((d * normal_a).sum(axis=1)) <= tolerance) & (np.abs((d * normal_b).sum(axis=1)) <= tolerance)
+        level[first : first + chunk] = near & ((normal_a * normal_b).sum(axis=1) > 0)
+
+    _on_threads(test, range(0, len(pairs), 1 << 18))
     pairs = pairs[level]
     reach, bend = _reach_and_bend(normal, centroid, pos, face_row)
     labels = _components(np.zeros(n, dtype=np.int64), pairs, n)
@@ -98,8 +104,9 @@ def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> n
         labels[active] = labels.max() + 1 + cut
     # Numbered by each region's lowest face, as connected components are.
     labels = _unique(labels, inverse=True)[1]
+    starts = _run_starts(labels)  # a run's first face is its lowest
     lowest = np.full(int(labels.max()) + 1, n, dtype=np.int64)
-    np.minimum.at(lowest, labels, np.arange(n))
+    np.minimum.at(lowest, labels[starts], starts)
     rank = np.empty_like(lowest)
     rank[np.argsort(lowest)] = np.arange(len(lowest))
     return rank[labels]
@@ -114,8 +121,9 @@ def _reach_and_bend(normal, centroid, pos, face_row, chunk=1 << 18):
 
     def measure(first):  # writes its own rows only
         rows = slice(first, first + chunk)
-        offset = pos[rows] - centroid[face_row[rows]][:, None]
-        reach_t[rows] = np.sqrt(offset[..., 0] ** 2 + offset[..., 1] ** 2 + offset[..., 2] ** 2).max(axis=1)
+        offset = corner_offsets(pos[rows], centroid[face_row[rows]])
+        # The square root of the largest square: the root is monotonic, so the same as the largest root.
+        reach_t[rows] = np.sqrt((offset[..., 0] ** 2 + offset[..., 1] ** 2 + offset[..., 2] ** 2).max(axis=1))
         bend_t[rows] = np.abs(np.einsum("tcd,td->tc", offset, normal[face_row[rows]])).max(axis=1)
 
     _on_threads(measure, range(0, len(pos), chunk))
@@ -145,10 +153,8 @@ def _not_planar(labels, area, normal, centroid, reach, bend, tolerance) -> np.nd
     n = plane_normal[labels]
     height = np.abs(np.einsum("fd,fd->f", centroid - centre[labels], n))
     height += column_lengths((n - normal).T) * reach + bend
-    worst = np.zeros(count)
-    np.maximum.at(worst, labels, height)
-    bad = worst > tolerance
-    np.logical_or.at(bad, labels, np.einsum("fd,fd->f", normal, n) <= 0)
+    bad = _run_extreme(height, labels, count, np.maximum) > tolerance
+    bad[labels[np.einsum("fd,fd->f", normal, n) <= 0]] = True
     return bad & (np.bincount(labels, minlength=count) >= 2)
 
 
@@ -158,9 +164,13 @@ def _bisect(labels, bad, area, centroid, pairs) -> np.ndarray:
     centroids) become their own."""
     count = int(labels.max()) + 1 if bad is None else len(bad)
     bad = np.ones(count, dtype=bool) if bad is None else bad
-    lo = _label_extremes(labels, centroid, np.minimum, count)
-    hi = _label_extremes(labels, centroid, np.maximum, count)
-    axis = np.argmax(hi - lo, axis=1)
+    starts = _run_starts(labels)
+    spread = np.empty((count, 3))
+    for c in range(3):
+        along = np.ascontiguousarray(centroid[:, c])
+        spread[:, c] = _run_extreme(along, labels, count, np.maximum, starts)
+        spread[:, c] -= _run_extreme(along, labels, count, np.minimum, starts)
+    axis = np.argmax(spread, axis=1)
     total = np.maximum(_bincount(labels, weights=area, minlength=count), 1e-300)
     along = centroid[np.arange(len(labels)), axis[labels]]
     centre = _bincount(labels, weights=area * along, minlength=count) / total
@@ -376,12 +386,24 @@ def _on_threads(work, items) -> list:
         return list(pool.map(work, items))
 
 
-def _run_extreme(values, label, count, ufunc):
-    """(count,) ``ufunc`` (np.minimum or np.maximum) of ``values`` per ``label``: reduced over runs of equal
-    consecutive labels first (a region's triangles mostly come in runs), then over the runs."""
-    starts = np.flatnonzero(np.r_[True, label[1:] != label[:-1]])
+def _run_starts(label):
+    """Indices where a run of equal consecutive ``label`` values starts."""
+    return np.flatnonzero(np.r_[True, label[1:] != label[:-1]])
+
+
+def _run_extreme(values, label, count, ufunc, starts=None):
+    """(count,) ``ufunc`` (np.minimum or np.maximum) of ``values`` per ``label`` (+-inf for a label without
+    rows): reduced over runs of equal consecutive labels first (a region's triangles and a bisected label's
+    faces mostly come in runs), then over the runs; ``starts``: _run_starts(label), where the caller has it.
+    Where the runs' labels increase (sorted labels) each label has one run and takes it as it is: ufunc.at is
+    slow, and the extreme of one value and the infinity is that value."""
+    starts = _run_starts(label) if starts is None else starts
     out = np.full(count, np.inf if ufunc is np.minimum else -np.inf)
-    ufunc.at(out, label[starts], ufunc.reduceat(values, starts))
+    run_label, reduced = label[starts], ufunc.reduceat(values, starts)
+    if np.all(run_label[1:] > run_label[:-1]):
+        out[run_label] = reduced
+    else:
+        ufunc.at(out, run_label, reduced)
     return out
 
 
