@@ -278,35 +278,55 @@ def _with_cells(
     some_row[located_region] = np.arange(len(located_region))
     anchor = pos[located[some_row], 0]  # a point of each region
     xy, located_area = np.empty((len(located), 3, 2)), np.empty(len(located))
-    for first in range(0, len(located), chunk):
+    # Located rows that are one run of scene rows (every clustered face merged) are read as slices of pos.
+    run = len(located) > 0 and int(located[-1] - located[0]) + 1 == len(located)
+
+    def measure(first):  # writes its own rows only; returns their least and most (u, v) per region
         rows = slice(first, first + chunk)
-        corners, region = pos[located[rows]], located_region[rows]
-        rel = corners - anchor[region][:, None]
+        end = min(first + chunk, len(located))
+        corners = pos[located[0] + first : located[0] + end] if run else pos[located[rows]]
+        region = located_region[rows]
+        rel = corner_offsets(corners, anchor[region])
         xy[rows, :, 0] = np.einsum("tcd,td->tc", rel, axis_u[region])
         xy[rows, :, 1] = np.einsum("tcd,td->tc", rel, axis_v[region])
         located_area[rows] = 0.5 * column_lengths(corner_cross(corners))
-    lo = np.stack([_run_extreme(_min3(xy[:, :, c]), located_region, count, np.minimum) for c in range(2)], axis=1)
-    hi = np.stack([_run_extreme(_max3(xy[:, :, c]), located_region, count, np.maximum) for c in range(2)], axis=1)
-    mean_area = _bincount(located_region, weights=located_area, minlength=count) / np.maximum(
-        np.bincount(located_region, minlength=count), 1
-    )
+        starts = _run_starts(region)
+        lo = [_run_extreme(_min3(xy[rows, :, c]), region, count, np.minimum, starts) for c in range(2)]
+        hi = [_run_extreme(_max3(xy[rows, :, c]), region, count, np.maximum, starts) for c in range(2)]
+        return np.stack(lo, axis=1), np.stack(hi, axis=1)
+
+    bounds = _on_threads(measure, range(0, len(located), chunk))
+    lo = np.minimum.reduce([chunk_lo for chunk_lo, _ in bounds])
+    hi = np.maximum.reduce([chunk_hi for _, chunk_hi in bounds])
+    located_count = np.bincount(located_region, minlength=count)
+    mean_area = _bincount(located_region, weights=located_area, minlength=count) / np.maximum(located_count, 1)
     size = CELL_SCALE * np.sqrt(2.0 * mean_area)
     extent = np.maximum(hi - lo, 1e-300)
-    budget = MAX_CELLS_PER_TRIANGLE * np.bincount(located_region, minlength=count)
+    budget = MAX_CELLS_PER_TRIANGLE * located_count
     size = np.maximum(size, np.sqrt(extent[:, 0] * extent[:, 1] / budget))
     size = np.maximum(size, extent.max(axis=1) / (1 << 20))  # keeps the cell counts within int32 in any case
     cells_u = np.maximum(np.ceil(extent[:, 0] / size).astype(np.int64), 1)
     cells_v = np.maximum(np.ceil(extent[:, 1] / size).astype(np.int64), 1)
     cell_first = np.concatenate([[0], np.cumsum(cells_u * cells_v)])
-    xy -= lo[located_region][:, None]
+
+    def shift(first):  # writes its own rows only
+        rows = slice(first, first + chunk)
+        xy[rows] -= lo[located_region[rows]][:, None]
+
+    _on_threads(shift, range(0, len(located), chunk))
     origin = anchor + lo[:, :1] * axis_u + lo[:, 1:] * axis_v
     # Each entry as one key, cell x L + located triangle, sorted in place: by cell, then triangle.
     key = _overlapping_cells(xy, located_region, size, cells_u, cells_v, cell_first[:-1])
     key.sort()
-    cell_entry = (key % len(located)).astype(np.int32)
-    key //= len(located)  # the cells, in place
+    cell_entry = np.empty(len(key), dtype=np.int32)
+
+    def split(first, chunk=1 << 20):  # writes its own rows only: the entry's triangle, and its cell in place
+        rows = slice(first, first + chunk)
+        cell_entry[rows] = key[rows] % len(located)
+        key[rows] //= len(located)
+
+    _on_threads(split, range(0, len(key), 1 << 20))
     cell_start = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=int(cell_first[-1])))])
-    del key
     return RayRegions(
         triangles,
         triangle_region,
@@ -335,40 +355,48 @@ def _overlapping_cells(xy, region, size, cells_u, cells_v, cell_first, chunk=1 <
         t = xy[start : start + chunk]
         r = region[start : start + chunk]
         h = size[r]
-        x, y = t[:, :, 0], t[:, :, 1]
-        i0 = np.clip(np.floor(_min3(x) / h), 0, cells_u[r] - 1).astype(np.int64)
-        i1 = np.clip(np.ceil(_max3(x) / h) - 1, i0, cells_u[r] - 1).astype(np.int64)
-        j0 = np.clip(np.floor(_min3(y) / h), 0, cells_v[r] - 1).astype(np.int64)
-        j1 = np.clip(np.ceil(_max3(y) / h) - 1, j0, cells_v[r] - 1).astype(np.int64)
+        # The corners' coordinates as contiguous columns: x[k], y[k] of corner k.
+        x = [np.ascontiguousarray(t[:, k, 0]) for k in range(3)]
+        y = [np.ascontiguousarray(t[:, k, 1]) for k in range(3)]
+        last_u, last_v = cells_u[r] - 1, cells_v[r] - 1
+        i0 = np.clip(np.floor(np.minimum(np.minimum(x[0], x[1]), x[2]) / h), 0, last_u).astype(np.int64)
+        i1 = np.clip(np.ceil(np.maximum(np.maximum(x[0], x[1]), x[2]) / h) - 1, i0, last_u).astype(np.int64)
+        j0 = np.clip(np.floor(np.minimum(np.minimum(y[0], y[1]), y[2]) / h), 0, last_v).astype(np.int64)
+        j1 = np.clip(np.ceil(np.maximum(np.maximum(y[0], y[1]), y[2]) / h) - 1, j0, last_v).astype(np.int64)
         width, height = i1 - i0 + 1, j1 - j0 + 1
         # Widest boxes first: the triangles with a column a are a prefix, so each column works on slices.
         order = np.argsort(-width, kind="stable")
         i0, j0, width, height, h, r = i0[order], j0[order], width[order], height[order], h[order], r[order]
-        x, y = x[order], y[order]
-        orient = np.sign((x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0]))
+        x, y = [v[order] for v in x], [v[order] for v in y]
+        orient = np.sign((x[1] - x[0]) * (y[2] - y[0]) - (x[2] - x[0]) * (y[1] - y[0]))
         # Per edge, for a point p inside where n . p >= offset (n the inward normal, for either winding): the
         # reach n . (cell centre) + h/2 (|n_x| + |n_y|) - offset of the box's first cell, and its steps per cell.
+        centre_u, centre_v, half = i0 + 0.5, j0 + 0.5, 0.5 * h
         edges = []
         for k in range(3):
-            px, py, qx, qy = x[:, k], y[:, k], x[:, (k + 1) % 3], y[:, (k + 1) % 3]
+            px, py, qx, qy = x[k], y[k], x[(k + 1) % 3], y[(k + 1) % 3]
             nx, ny = -(qy - py) * orient, (qx - px) * orient
             spread = np.abs(nx) + np.abs(ny)
-            first = nx * (i0 + 0.5) * h + ny * (j0 + 0.5) * h + 0.5 * h * spread - (nx * px + ny * py)
+            first = nx * centre_u * h + ny * centre_v * h + half * spread - (nx * px + ny * py)
             edges.append((first, nx * h, ny * h, 1e-9 * h * spread))
         degenerate = orient == 0
-        row_first = cell_first[r] + j0 * cells_u[r] + i0
+        # The key of each row's first cell, and its step per row of cells: cell a, b of a box is key + b x step + a x L.
+        row_key = (cell_first[r] + j0 * cells_u[r] + i0) * len(xy) + start + order
+        row_step = cells_u[r] * len(xy)
         for a in range(int(width.max())):
             m = int(np.searchsorted(-width, -a, side="left"))  # rows with width > a
+            # Each edge's reach at column a, the rows b of it add their steps to.
+            columns = [(first[:m] + a * step_u[:m], step_v[:m], slack[:m]) for first, step_u, step_v, slack in edges]
             for b in range(int(height[:m].max())):
                 # The box overlaps the triangle unless, for some edge, even its corner farthest along the inward
                 # normal is not strictly inside; a degenerate triangle is listed in its whole box.
-                keep = height[:m] > b
-                inside = keep.copy()
-                for first, step_u, step_v, slack in edges:
-                    inside &= first[:m] + a * step_u[:m] + b * step_v[:m] > slack[:m]
-                keep &= inside | degenerate[:m]
+                keep = np.ones(m, dtype=bool)
+                for column, step_v, slack in columns:
+                    keep &= column + b * step_v > slack
+                keep |= degenerate[:m]
+                keep &= height[:m] > b
                 rows = np.flatnonzero(keep)
-                keys.append((row_first[rows] + b * cells_u[r[rows]] + a) * len(xy) + start + order[rows])
+                keys.append(row_key[rows] + (b * row_step[rows] + a * len(xy)))
         return keys
 
     parts = _on_threads(chunk_keys, range(0, len(xy), chunk))
@@ -418,13 +446,18 @@ def _max3(v):
 def cell_patches(regions: RayRegions, located_patch) -> np.ndarray:
     """(C,) int64 per cell the patch all its located triangles belong to (``located_patch`` (L,): each one's),
     -1 where they belong to several or the cell lists none: a hit in such a cell is located triangle by triangle."""
-    entry_patch = np.asarray(located_patch)[regions.cell_entry]
+    located_patch = np.asarray(located_patch)
+    if located_patch.dtype.kind in "iu" and len(located_patch) and located_patch.max() < 1 << 31:
+        if located_patch.min() >= -(1 << 31):  # the same patches as int32: half the entries' bytes to gather
+            located_patch = located_patch.astype(np.int32)
+    entry_patch = located_patch[regions.cell_entry]
     start = regions.cell_start
-    out = np.full(len(start) - 1, -1, dtype=np.int64)
     if not len(entry_patch):
-        return out
-    listed = start[1:] > start[:-1]
-    out[listed] = entry_patch[start[:-1][listed]]
+        return np.full(len(start) - 1, -1, dtype=np.int64)
+    # Each cell's first entry's patch (an empty cell's start may be the end: it reads the last entry), -1 where
+    # the cell lists none.
+    out = entry_patch[np.minimum(start[:-1], len(entry_patch) - 1)].astype(np.int64)
+    out[start[1:] == start[:-1]] = -1
     # A cell is mixed where its patch changes between two consecutive entries of it (few: patch borders).
     change = np.flatnonzero(entry_patch[1:] != entry_patch[:-1]) + 1  # entry starting a new run
     mixed = np.searchsorted(start, change, side="right") - 1  # the cell of that entry
