@@ -76,8 +76,10 @@ def merge_coplanar(pos, welded, cluster, cluster_count, tolerance):
     )
     centre /= weight[:, None]
     # Planar: every corner within the tolerance of the plane; every member facing the plane's front.
-    member_normal = normal[cluster]
-    height = np.abs(np.einsum("mcd,md->mc", corner_offsets(pos, centre[cluster]), member_normal)).max(axis=1)
+    runs = np.flatnonzero(np.r_[True, cluster[1:] != cluster[:-1]])  # each cluster's first member (sorted)
+    member_normal = rows_of(normal, cluster, runs)
+    height = np.abs(np.einsum("mcd,md->mc", corner_offsets(pos, rows_of(centre, cluster, runs)), member_normal))
+    height = np.maximum(np.maximum(height[:, 0], height[:, 1]), height[:, 2])
     # Twice each member's area along the plane's normal.
     projected = cross[0] * member_normal[:, 0] + cross[1] * member_normal[:, 1] + cross[2] * member_normal[:, 2]
     del member_normal, cross
@@ -183,6 +185,12 @@ def corner_offsets(corners, point):
     """(T, 3, 3) ``corners`` less each row's (T, 3) ``point``: corners - point[:, None], the same differences,
     subtracted as contiguous (T, 9) rows (a broadcast over the short corner axis is slow)."""
     return (corners.reshape(-1, 9) - np.tile(point, 3)).reshape(-1, 3, 3)
+
+
+def rows_of(table, label, starts):
+    """``table[label]`` for labels that come in runs (``starts``: where each run begins): each run's row of
+    ``table`` repeated along it, a copy per run rather than a gather per row."""
+    return np.repeat(table[label[starts]], np.diff(np.r_[starts, len(label)]), axis=0)
 
 
 def _signed_areas(t):

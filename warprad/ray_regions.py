@@ -30,7 +30,7 @@ import numpy as np
 
 from .clusters import _bincount, _components, _pairs_among, _unique
 from .patches import column_lengths, corner_cross
-from .ray_merge import corner_offsets
+from .ray_merge import corner_offsets, rows_of
 
 MAX_SPLIT_ROUNDS = 40  # bisections of regions not yet planar; faces still in one after them are traced as they are
 MAX_MERGE_ROUNDS = 4  # bisections of regions the triangulation refuses (a pinched or non-manifold boundary)
@@ -79,8 +79,8 @@ def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> n
         a, b = pairs[first : first + chunk, 0], pairs[first : first + chunk, 1]
         d = centroid[b] - centroid[a]
         normal_a, normal_b = normal[a], normal[b]
-        near = (np.abs((d * normal_a).sum(axis=1)) <= tolerance) & (np.abs((d * normal_b).sum(axis=1)) <= tolerance)
-        level[first : first + chunk] = near & ((normal_a * normal_b).sum(axis=1) > 0)
+        near = (np.abs(_dot3(d, normal_a)) <= tolerance) & (np.abs(_dot3(d, normal_b)) <= tolerance)
+        level[first : first + chunk] = near & (_dot3(normal_a, normal_b) > 0)
 
     _on_threads(test, range(0, len(pairs), 1 << 18))
     pairs = pairs[level]
@@ -123,8 +123,8 @@ def _reach_and_bend(normal, centroid, pos, face_row, chunk=1 << 18):
         rows = slice(first, first + chunk)
         offset = corner_offsets(pos[rows], centroid[face_row[rows]])
         # The square root of the largest square: the root is monotonic, so the same as the largest root.
-        reach_t[rows] = np.sqrt((offset[..., 0] ** 2 + offset[..., 1] ** 2 + offset[..., 2] ** 2).max(axis=1))
-        bend_t[rows] = np.abs(np.einsum("tcd,td->tc", offset, normal[face_row[rows]])).max(axis=1)
+        reach_t[rows] = np.sqrt(_max3(offset[..., 0] ** 2 + offset[..., 1] ** 2 + offset[..., 2] ** 2))
+        bend_t[rows] = _max3(np.abs(np.einsum("tcd,td->tc", offset, normal[face_row[rows]])))
 
     _on_threads(measure, range(0, len(pos), chunk))
     return _run_extreme(reach_t, face_row, n, np.maximum), _run_extreme(bend_t, face_row, n, np.maximum)
@@ -150,10 +150,11 @@ def _not_planar(labels, area, normal, centroid, reach, bend, tolerance) -> np.nd
     rounding of the exact height on the small faces this is for (|n - n_f| ~ 1e-7 on planar ones)."""
     count = int(labels.max()) + 1
     plane_normal, centre = _planes(labels, area, normal, centroid)
-    n = plane_normal[labels]
-    height = np.abs(np.einsum("fd,fd->f", centroid - centre[labels], n))
+    starts = _run_starts(labels)
+    n = rows_of(plane_normal, labels, starts)
+    height = np.abs(np.einsum("fd,fd->f", centroid - rows_of(centre, labels, starts), n))
     height += column_lengths((n - normal).T) * reach + bend
-    bad = _run_extreme(height, labels, count, np.maximum) > tolerance
+    bad = _run_extreme(height, labels, count, np.maximum, starts) > tolerance
     bad[labels[np.einsum("fd,fd->f", normal, n) <= 0]] = True
     return bad & (np.bincount(labels, minlength=count) >= 2)
 
@@ -286,11 +287,11 @@ def _with_cells(
         end = min(first + chunk, len(located))
         corners = pos[located[0] + first : located[0] + end] if run else pos[located[rows]]
         region = located_region[rows]
-        rel = corner_offsets(corners, anchor[region])
-        xy[rows, :, 0] = np.einsum("tcd,td->tc", rel, axis_u[region])
-        xy[rows, :, 1] = np.einsum("tcd,td->tc", rel, axis_v[region])
-        located_area[rows] = 0.5 * column_lengths(corner_cross(corners))
         starts = _run_starts(region)
+        rel = corner_offsets(corners, rows_of(anchor, region, starts))
+        xy[rows, :, 0] = np.einsum("tcd,td->tc", rel, rows_of(axis_u, region, starts))
+        xy[rows, :, 1] = np.einsum("tcd,td->tc", rel, rows_of(axis_v, region, starts))
+        located_area[rows] = 0.5 * column_lengths(corner_cross(corners))
         lo = [_run_extreme(_min3(xy[rows, :, c]), region, count, np.minimum, starts) for c in range(2)]
         hi = [_run_extreme(_max3(xy[rows, :, c]), region, count, np.maximum, starts) for c in range(2)]
         return np.stack(lo, axis=1), np.stack(hi, axis=1)
@@ -415,7 +416,7 @@ def _on_threads(work, items) -> list:
 
 
 def _run_starts(label):
-    """Indices where a run of equal consecutive ``label`` values starts."""
+    """Indices where a run of equal consecutive ``label`` values starts (ray_merge.rows_of's ``starts``)."""
     return np.flatnonzero(np.r_[True, label[1:] != label[:-1]])
 
 
@@ -433,6 +434,12 @@ def _run_extreme(values, label, count, ufunc, starts=None):
     else:
         ufunc.at(out, run_label, reduced)
     return out
+
+
+def _dot3(a, b):
+    """(N,) row dot products of the (N, 3) ``a`` and ``b``: (a * b).sum(axis=1)'s products and its sum's order,
+    from columns (a reduction over a short axis is slow)."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
 def _min3(v):
