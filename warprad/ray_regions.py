@@ -89,8 +89,11 @@ def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> n
     # Only the faces of labels cut in the last round can be in a bad label: each round looks at those alone.
     active, active_pairs = np.arange(n), pairs
     for cut_round in range(MAX_SPLIT_ROUNDS + 1):
-        local = _unique(labels[active], inverse=True)[1]
-        bad = _not_planar(local, area[active], normal[active], centroid[active], reach[active], bend[active], tolerance)
+        every = len(active) == n  # the first round's: every face, read in place
+        local = _unique(labels if every else labels[active], inverse=True)[1]
+        faces = [v if every else v[active] for v in (area, normal, centroid, reach, bend)]
+        bad = _not_planar(local, *faces, tolerance)
+        del faces
         if not bad.any():
             break
         keep = bad[local]
@@ -428,7 +431,16 @@ def _run_extreme(values, label, count, ufunc, starts=None):
     slow, and the extreme of one value and the infinity is that value."""
     starts = _run_starts(label) if starts is None else starts
     out = np.full(count, np.inf if ufunc is np.minimum else -np.inf)
-    run_label, reduced = label[starts], ufunc.reduceat(values, starts)
+    run_label, width = label[starts], len(values) // max(len(starts), 1)
+    even = len(values) == width * len(starts) and 1 <= width <= 4
+    if even and np.array_equal(starts, np.arange(0, len(values), width)):
+        # Runs of one short length (a face's triangles on a mesh of quads or of triangles): reduced across
+        # strided columns, as reduceat's per-run calls cost more than such runs hold.
+        reduced = values[::width].copy()
+        for k in range(1, width):
+            ufunc(reduced, values[k::width], out=reduced)
+    else:
+        reduced = ufunc.reduceat(values, starts)
     if np.all(run_label[1:] > run_label[:-1]):
         out[run_label] = reduced
     else:
