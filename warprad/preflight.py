@@ -91,19 +91,23 @@ def patch_count(scene, patch_size: float, refinement=None, face_cluster=None) ->
     (faces warprad.polygons meshes anew get fewer). A float: it may exceed int64 for absurd sizes.
     ``face_cluster``: (F,) cluster of each face or -1 (warprad.clusters): a cluster is one patch, a
     doubleSided one two (its back twin)."""
-    k = face_grid_sizes(scene.points[scene.triangles], scene.triangle_face, scene.face_count, patch_size)
+    # Only the triangles outside clusters are cut into grids: the others' edges are never read.
+    corners, tri_face = scene.triangles, scene.triangle_face
+    if face_cluster is not None:
+        outside = np.flatnonzero(face_cluster[tri_face] < 0)
+        corners, tri_face = corners[outside], tri_face[outside]
+    k = face_grid_sizes(scene.points[corners], tri_face, scene.face_count, patch_size)
     if refinement is not None:
         k = k * np.asarray(refinement, dtype=np.float64)
-    per_triangle = k[scene.triangle_face] ** 2
+    per_triangle = k[tri_face] ** 2
     if scene.face_double_sided is not None:
-        per_triangle = per_triangle * np.where(scene.face_double_sided[scene.triangle_face], 2.0, 1.0)
-    if face_cluster is not None:
-        per_triangle = np.where(face_cluster[scene.triangle_face] >= 0, 0.0, per_triangle)
-        clusters = float(np.max(face_cluster, initial=-1) + 1)
-        if scene.face_double_sided is not None:
-            clusters += len(np.unique(face_cluster[(face_cluster >= 0) & scene.face_double_sided]))
-        return float(per_triangle.sum()) + clusters
-    return float(per_triangle.sum())
+        per_triangle = per_triangle * np.where(scene.face_double_sided[tri_face], 2.0, 1.0)
+    if face_cluster is None:
+        return float(per_triangle.sum())
+    clusters = float(np.max(face_cluster, initial=-1) + 1)
+    if scene.face_double_sided is not None:
+        clusters += len(np.unique(face_cluster[(face_cluster >= 0) & scene.face_double_sided]))
+    return float(per_triangle.sum()) + clusters
 
 
 def check_stage_memory(source, triangles: int, rays_per_patch: int, budget_bytes: float | None, clustered=False):
