@@ -806,7 +806,8 @@ def test_the_scaling_benchmarks_stage_is_the_scene_it_names(tmp_path):
 def test_the_memory_estimate_follows_the_refinement_into_clusters(tmp_path):
     """preflight's patch count after a refinement that split clusters down to single faces (factor 4 and more on
     the 12.5 mm contact floor) is an upper bound within 2x of the patches made: a refined clustered face shrinks
-    its cluster, it is not cut k x factor times (which estimated 35 GB for a 1 M-triangle floor)."""
+    its cluster, it is not cut k x factor times (which estimated 35 GB for a 1 M-triangle floor). On this stage of
+    quads no face is meshed anew (warprad.polygons), so the estimate is the count made, unrefined and refined."""
     from warprad import pipeline, preflight
     from warprad.warp_setup import init_warp
 
@@ -819,6 +820,9 @@ def test_the_memory_estimate_follows_the_refinement_into_clusters(tmp_path):
     estimate = preflight.patch_count(scene, 0.1, plain, face_cluster)
     made = _make_patches(scene, settings, 0.1, refinement)[0].count
     assert made <= estimate <= 2 * made
+    assert estimate == made
+    unrefined = pipeline._face_clusters(scene, settings, 0.1)
+    assert preflight.patch_count(scene, 0.1, None, unrefined) == _make_patches(scene, settings, 0.1, None)[0].count
 
 
 def test_reclustering_after_a_refinement_splits_only_what_changed_and_equals_a_fresh_call(dense_boxes, monkeypatch):

@@ -6,9 +6,12 @@ the test suite has to catch.
 Each mutation replaces one exact snippet of one file. It is applied to a fresh copy of the working tree in its own
 temporary folder (the tree itself is never touched, so runs in parallel are safe), then
 ``python -m pytest -x -q <tests>`` runs there; the copy is deleted afterwards (``--keep`` keeps it). A mutation is
-KILLED when a test fails, SURVIVED when every test passes, STALE when its snippet is no longer in its file exactly
+KILLED when a test fails, SURVIVED when every test passes, UNTESTED when pytest ran no test (all skipped or
+deselected: the mutation proves nothing), STALE when its snippet is no longer in its file exactly
 once (the code moved or changed: retarget the snippet), ERROR when pytest could not run the tests (exit status
-other than 0 and 1), TIMEOUT past ``--timeout``. The exit status is 1 if any mutation survived or went stale.
+other than 0 and 1), TIMEOUT past ``--timeout``. The exit status is 1 if any mutation survived, went untested or
+went stale. The copy sits beside a link to the tree's ``../shared`` (where there is one), so tests that read the
+shared data and assets run in the copy as they do in the tree.
 
 Warp's kernel cache (WARP_CACHE_PATH) is shared by the copies: a mutated kernel module compiles once under its own
 hash, and the others are reused.
@@ -338,6 +341,30 @@ MUTATIONS = [
         BAD_INPUT,
     ),
     Mutation("negative-emission-accepted", "warprad/usd_in.py", "or np.any(emission < 0):", ":", BAD_INPUT),
+    Mutation(
+        "refine-compares-unwelded-points",
+        "warprad/clusters.py",
+        "    welded = _welded_points(scene)\n    sides, point_count",
+        "    welded = np.arange(len(scene.points))\n    sides, point_count",
+        ("tests/test_dense.py", "-k", "clustered_refinement_rule"),
+        "a cluster meets the plain patches beside it only through shared scene points: never on an unwelded mesh",
+    ),
+    Mutation(
+        "recut-skips-bordering-components",
+        "warprad/clusters.py",
+        "    recut[old_component[row[pairs[is_changed[pairs].any(axis=1)]].reshape(-1)]] = True\n",
+        "",
+        ("tests/test_dense.py", "-k", "reclustering_after_a_refinement"),
+        "a re-clustering keeps a component that only borders a refined face: it never merges into the re-cut one",
+    ),
+    Mutation(
+        "patch-estimate-skips-cluster-zero",
+        "warprad/preflight.py",
+        "        outside = np.flatnonzero(face_cluster[tri_face] < 0)",
+        "        outside = np.flatnonzero(face_cluster[tri_face] <= 0)",
+        ("tests/test_dense.py", "-k", "memory_estimate"),
+        "the memory estimate grids the first cluster's triangles as plain patches",
+    ),
 ]
 
 
@@ -361,6 +388,8 @@ def run(m: Mutation, timeout: float, keep: bool) -> dict:
     tree = folder / "repo"
     try:
         shutil.copytree(ROOT, tree, ignore=IGNORED)
+        if (ROOT.parent / "shared").is_dir():  # the copy's ../shared is the tree's: tests read it, never write
+            (folder / "shared").symlink_to(ROOT.parent / "shared")
         if not apply(tree, m):
             return {"status": "STALE", "detail": f"snippet not found exactly once in {m.path}", "seconds": 0.0}
         env = dict(os.environ, PYTHONPATH=str(tree), PYTHONDONTWRITEBYTECODE="1")
@@ -371,6 +400,8 @@ def run(m: Mutation, timeout: float, keep: bool) -> dict:
             return {"status": "TIMEOUT", "detail": f"over {timeout:.0f} s", "seconds": time.perf_counter() - start}
         output = proc.stdout + proc.stderr
         status = {0: "SURVIVED", 1: "KILLED"}.get(proc.returncode, "ERROR")
+        if status == "SURVIVED" and not re.search(r"\b\d+ passed\b", output):
+            status = "UNTESTED"
         detail = first_failure(output) if status == "KILLED" else (output.strip().splitlines() or [""])[-1]
         return {"status": status, "detail": detail, "seconds": time.perf_counter() - start}
     finally:
@@ -442,7 +473,7 @@ def main(argv=None) -> int:
     print(text)
     if args.markdown:
         args.markdown.write_text(text + "\n")
-    return int(any(r["status"] in ("SURVIVED", "STALE") for _, r in rows))
+    return int(any(r["status"] in ("SURVIVED", "UNTESTED", "STALE") for _, r in rows))
 
 
 if __name__ == "__main__":
