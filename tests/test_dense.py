@@ -803,6 +803,75 @@ def test_the_scaling_benchmarks_stage_is_the_scene_it_names(tmp_path):
     assert np.all(np.einsum("ij,ij->i", normal[~floor], p[~floor].mean(axis=1) - [1.0, 0.2, -1.0]) > 0)
 
 
+def _traced_fields(ff):
+    """Every array a FormFactors holds, by name (the emitter hits' too)."""
+    fields = {
+        f.name: getattr(ff, f.name) for f in dataclasses.fields(ff) if isinstance(getattr(ff, f.name), np.ndarray)
+    }
+    if ff.emitter_hits is not None:
+        fields.update({f"emitter_{k}": v for k, v in ff.emitter_hits._asdict().items()})
+    return fields
+
+
+def test_a_pilot_reusing_the_last_pilots_rays_traces_what_tracing_again_gives(tmp_path):
+    """formfactors.trace_form_factors given an earlier bake's first queries (TracedRays) equals a fresh trace bit
+    for bit. On the contact floor refined round the block (a further pilot: most patches the first pilot's, on
+    the same regions) most rows take their queries from the first pilot. On a ray surface whose rows were
+    permuted and whose lamp was moved down into the rays' paths, the rays that met the lamp or pass near where
+    it is now are traced again, the others keep theirs, and the form factors are still a fresh trace's."""
+    from warprad import formfactors, pipeline
+    from warprad.warp_setup import init_warp
+
+    device = init_warp("cpu")
+    pipeline.load_kernels(device)
+    path = contact_stage(tmp_path / "contact.usda", 80)
+    scene = read_scene(path)
+    settings = BakeSettings(patch_size=0.1, rays_per_patch=32)
+    first = _make_patches(scene, settings, 0.1, None)[0]
+    first_rays = RayScene(first, device, scene)
+    _, traced = formfactors.trace_form_factors(first_rays, first, settings, keep=True)
+    centre = scene.points[scene.triangles].mean(axis=1)
+    near_block = np.bincount(
+        scene.triangle_face,
+        weights=(np.abs(centre[:, 0] - 1.0) < 0.3) & (np.abs(centre[:, 2] + 1.0) < 0.3),
+        minlength=scene.face_count,
+    )
+    refined = _make_patches(scene, settings, 0.1, np.where(near_block > 0, 4, 1))[0]
+    assert refined.count > first.count
+    refined_rays = RayScene(refined, device, scene)
+    rows = formfactors.same_ray_rows(first, first_rays.member_cdf, refined, refined_rays.member_cdf)
+    assert 0.5 * first.count < (rows >= 0).sum() < refined.count
+    reused, _ = formfactors.trace_form_factors(refined_rays, refined, settings, earlier=traced)
+    fresh, refined_traced = formfactors.trace_form_factors(refined_rays, refined, settings, keep=True)
+    for name, value in _traced_fields(fresh).items():
+        np.testing.assert_array_equal(_traced_fields(reused)[name], value, err_msg=name)
+
+    # The same patches on a changed surface: rows reversed, the lamp's rows 0.6 m lower.
+    order = np.arange(len(refined.ray_triangles))[::-1]
+    moved = refined.ray_triangles[order].copy()
+    lamp = np.all(np.abs(moved[:, :, 1] - 1.0) < 1e-9, axis=1)
+    assert lamp.sum() == 2
+    moved[lamp, :, 1] -= 0.6
+    changed = dataclasses.replace(
+        refined,
+        ray_triangles=moved,
+        ray_first_patch=refined.ray_first_patch[order],
+        ray_subdivisions=refined.ray_subdivisions[order],
+        ray_source_triangle=refined.ray_source_triangle[order],
+    )
+    changed_rays = RayScene(changed, device, scene)
+    assert np.array_equal(changed_rays.centre, refined_rays.centre)
+    face_map, added_lo, _ = formfactors._surface_change(refined.ray_triangles, moved, changed_rays)
+    assert len(added_lo) == 2 and (face_map < 0).sum() == 2
+    reused, _ = formfactors.trace_form_factors(changed_rays, changed, settings, earlier=refined_traced)
+    fresh = formfactors.trace_form_factors(changed_rays, changed, settings)[0]
+    for name, value in _traced_fields(fresh).items():
+        np.testing.assert_array_equal(_traced_fields(reused)[name], value, err_msg=name)
+    # The lamp now shades part of the floor: the test can tell a stale query from a fresh one.
+    stale = formfactors.trace_form_factors(refined_rays, refined, settings)[0]
+    assert not np.array_equal(stale.escaped, fresh.escaped)
+
+
 def test_the_memory_estimate_follows_the_refinement_into_clusters(tmp_path):
     """preflight's patch count after a refinement that split clusters down to single faces (factor 4 and more on
     the 12.5 mm contact floor) is an upper bound within 2x of the patches made: a refined clustered face shrinks

@@ -342,6 +342,22 @@ MUTATIONS = [
     ),
     Mutation("negative-emission-accepted", "warprad/usd_in.py", "or np.any(emission < 0):", ":", BAD_INPUT),
     Mutation(
+        "earlier-query-ignores-added-triangles",
+        "warprad/formfactors.py",
+        "    return near <= far\n",
+        "    return False\n",
+        ("tests/test_dense.py", "-k", "reusing_the_last_pilots_rays"),
+        "a pilot keeps an earlier ray's query though a ray triangle added since lies in its way",
+    ),
+    Mutation(
+        "earlier-query-keeps-removed-triangles",
+        "warprad/formfactors.py",
+        "        if face < 0:\n            usable = False\n",
+        "",
+        ("tests/test_dense.py", "-k", "reusing_the_last_pilots_rays"),
+        "a pilot keeps an earlier ray's query on a ray triangle that is gone (as an escape)",
+    ),
+    Mutation(
         "refine-compares-unwelded-points",
         "warprad/clusters.py",
         "    welded = _welded_points(scene)\n    sides, point_count",

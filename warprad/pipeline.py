@@ -14,7 +14,7 @@ import warp as wp
 
 from . import clusters, direct, dome, formfactors, noise, preflight, preview, sky, solver, sparse
 from .errors import WarpradError
-from .formfactors import compute_form_factors
+from .formfactors import trace_form_factors
 from .interpolate import face_values, source_point_values, vertex_radiosity, vertex_stencil
 from .materials import patch_materials
 from .patches import Patches, empty_patches, make_patches
@@ -242,7 +242,7 @@ def _pilot_refinement(scene, settings, device, patch_size):
         form_factors="rays",
         link_threshold=None,
     )
-    pilot = _solve(scene, pilot_settings, device, patch_size, None, _Timer(), None)
+    pilot = _solve(scene, pilot_settings, device, patch_size, None, _Timer(), None, keep_rays=settings.refine_depth > 0)
     refine = _steep_faces(scene, pilot, settings.refine_threshold)
     if not refine.any():
         return None
@@ -260,7 +260,8 @@ def _pilot_refinement(scene, settings, device, patch_size):
         splittable = candidates & (face_cluster >= 0) & (faces_per_cluster[np.maximum(face_cluster, 0)] > 1)
         if splittable.sum() < MIN_SPLIT_SHARE * pilot.patches.count:
             break
-        pilot = _solve(scene, pilot_settings, device, patch_size, factor, _Timer(), None)
+        # Most patches are those of the last pilot: their rays' first queries are taken from it.
+        pilot = _solve(scene, pilot_settings, device, patch_size, factor, _Timer(), None, pilot.traced_rays, True)
         candidates = splittable & _steep_faces(scene, pilot, settings.refine_threshold)
         factor = np.where(candidates, factor * settings.refine_factor, factor)
     return factor
@@ -298,17 +299,22 @@ class _Solved:
     # From a cache hit's stored iterates: (F B, F B^2) for the noise and F (1 - rho) for the energy balance.
     moments: tuple | None = None
     absorption: np.ndarray | None = None
+    traced_rays: object | None = None  # a pilot's formfactors.TracedRays, for the next pilot
 
 
-def _solve(scene, settings, device, patch_size, refinement, timer, progress) -> _Solved:
-    """Patches -> form factors -> light -> solve, timed stage by stage."""
-    traced = _trace(scene, settings, device, patch_size, refinement, timer, progress)
-    transport, ray_scene, patch_rho, patch_emission = traced
-    return shade_solve(scene, settings, transport, ray_scene, patch_rho, patch_emission, timer)
+def _solve(scene, settings, device, patch_size, refinement, timer, progress, earlier=None, keep_rays=False) -> _Solved:
+    """Patches -> form factors -> light -> solve, timed stage by stage. ``earlier``, ``keep_rays``: the
+    pilots' (formfactors.trace_form_factors): an earlier pilot's rays, and whether to keep this one's."""
+    traced = _trace(scene, settings, device, patch_size, refinement, timer, progress, earlier, keep_rays)
+    transport, ray_scene, patch_rho, patch_emission, rays = traced
+    solved = shade_solve(scene, settings, transport, ray_scene, patch_rho, patch_emission, timer)
+    solved.traced_rays = rays
+    return solved
 
 
-def _trace(scene, settings, device, patch_size, refinement, timer, progress):
-    """(Transport: what the rays find, the RayScene, patch rho, patch emission): every ray of a bake."""
+def _trace(scene, settings, device, patch_size, refinement, timer, progress, earlier=None, keep_rays=False):
+    """(Transport: what the rays find, the RayScene, patch rho, patch emission, the kept TracedRays or None):
+    every ray of a bake."""
     with timer.stage("patches"):
         patches, patch_rho, patch_emission = _make_patches(scene, settings, patch_size, refinement)
     with timer.stage("bvh_build"):
@@ -318,7 +324,8 @@ def _trace(scene, settings, device, patch_size, refinement, timer, progress):
         plan = direct.plan_emitter_sampling(
             scene, patches, patch_emission, settings.emitter_samples(), settings.rays_per_patch, device
         )
-        ff = compute_form_factors(ray_scene, patches, settings, plan.kernel_view if plan else None, report)
+        emitters = plan.kernel_view if plan else None
+        ff, rays = trace_form_factors(ray_scene, patches, settings, emitters, report, earlier, keep_rays)
         if settings.form_factors == "analytic":
             from .viewfactors import analytic_rows  # compiled only when asked for
 
@@ -331,7 +338,7 @@ def _trace(scene, settings, device, patch_size, refinement, timer, progress):
     with timer.stage("direct_light"):
         coefficients = direct.direct_coefficients(plan, ff, ray_scene, settings) if plan else None
     transport = Transport(patches, ff, plan, coefficients, exposures, refinement, dome_light=domes)
-    return transport, ray_scene, patch_rho, patch_emission
+    return transport, ray_scene, patch_rho, patch_emission, rays
 
 
 def shade_solve(

@@ -148,18 +148,28 @@ def front_hit(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3):
     """``front_hit_distance`` and the surface normal there: the patch's, or for a cluster its hit member
     triangle's (reversed where the ray meets a doubleSided cluster's back, its twin)."""
     query = wp.mesh_query_ray(geo.mesh, origin, d, geo.max_distance)
+    face = int(-1)
+    if query.result:
+        face = query.face
+    return front_of(geo, d, face, query.u, query.v, query.t, query.normal)
+
+
+@wp.func
+def front_of(geo: PatchGeometry, d: wp.vec3, face: int, u: float, v: float, t: float, face_normal: wp.vec3):
+    """``front_hit`` of a ray along ``d`` whose query of the ray surface met ray triangle ``face`` (-1: none)
+    at Warp's barycentrics (u, v) and distance t, the triangle's normal ``face_normal`` (the query's)."""
     hit = RAY_ESCAPED
     distance = float(0.0)
     normal = wp.vec3(0.0)
-    if query.result:
-        hit = patch_at(geo, query.face, query.u, query.v)
-        distance = query.t
+    if face >= 0:
+        hit = patch_at(geo, face, u, v)
+        distance = t
     if hit == RAY_UNLOCATED:
         hit = RAY_BLOCKED
-    elif query.result:
+    elif face >= 0:
         normal = geo.normals[hit]
         if is_cluster(geo, hit):
-            normal = wp.normalize(query.normal)
+            normal = wp.normalize(face_normal)
         if wp.dot(d, normal) >= 0.0:
             hit = geo.twins[hit]  # the back of a double-sided patch is its twin
             if hit >= 0:
@@ -305,6 +315,7 @@ class RayScene:
         # What depends on the scene (and its regions) alone is the same for the pilots and the bake: kept.
         shared = _scene_arrays(patches, scene, self.centre, as_vec3, as_int32, self.device)
         start, member, cdf = _members(patches, scene)
+        self.member_cdf = cdf  # (M,) float32 area CDF of each cluster's members, as the kernels read it
         g.member_start, g.member_triangle = as_int32(start), as_int32(member)
         g.member_cdf = wp.array(cdf, dtype=float, device=self.device)
         g.source_points, g.source_triangles = shared["source_points"], shared["source_triangles"]
