@@ -863,6 +863,10 @@ def test_a_pilot_reusing_the_last_pilots_rays_traces_what_tracing_again_gives(tm
     assert np.array_equal(changed_rays.centre, refined_rays.centre)
     face_map, added_lo, _ = formfactors._surface_change(refined.ray_triangles, moved, changed_rays)
     assert len(added_lo) == 2 and (face_map < 0).sum() == 2
+    same = formfactors.same_ray_rows(refined, refined_rays.member_cdf, changed, changed_rays.member_cdf)
+    _, key_count = np.unique(refined.seed_key, return_counts=True)
+    assert (same >= 0).sum() == (key_count == 1).sum()  # every patch but those sharing a seed key
+    assert formfactors._surface_change(moved[:-1], moved, changed_rays) is None  # a row more: nothing is reused
     reused, _ = formfactors.trace_form_factors(changed_rays, changed, settings, earlier=refined_traced)
     fresh = formfactors.trace_form_factors(changed_rays, changed, settings)[0]
     for name, value in _traced_fields(fresh).items():

@@ -326,28 +326,37 @@ def _earlier_rays(earlier, scene: RayScene, patches: Patches, dummy_int, dummy_v
     return view
 
 
-# Rays re-use an earlier query only where at most this many ray triangles were added since: each such
-# ray is tested against every added triangle's box.
+# Rays re-use an earlier query only where at most this many ray triangles were added since (each such ray is
+# tested against every added triangle's box), and where the surfaces differ in at most twice as many rows.
 MAX_ADDED_RAY_TRIANGLES = 64
 
 
 def _surface_change(before: np.ndarray, now: np.ndarray, scene: RayScene):
     """How the ray surface ``now`` (ray triangles, (m, 3, 3) float64) differs from ``before``: (per row of
     ``before`` the same triangle's row in ``now`` or -1, the lower and upper corners of the boxes of the rows of
-    ``now`` that ``before`` lacks, in the RayScene's centred coordinates, padded), or None where more than
-    MAX_ADDED_RAY_TRIANGLES were added. A triangle is the same where its three corners are, in order
-    (Warp's (u, v) refer to them); a triangle held twice on either side counts as removed and added."""
-    if before is now or (before.shape == now.shape and np.array_equal(before, now)):
+    ``now`` that ``before`` lacks, in the RayScene's centred coordinates, padded), or None where the surfaces
+    differ in row count or more than MAX_ADDED_RAY_TRIANGLES rows. A triangle is the same where its three
+    corners are, in order (Warp's (u, v) refer to them). Only the rows that differ at their position are
+    matched among themselves (a pilot's refinement reorders a few rows), so this costs a comparison of the two
+    surfaces; a triangle held twice among them counts as removed and added."""
+    if before is now:
         return np.arange(len(before)), np.zeros((0, 3)), np.zeros((0, 3))
+    if before.shape != now.shape:
+        return None
+    moved = np.flatnonzero(np.any((before != now).reshape(len(now), 9), axis=1))
+    if len(moved) > 2 * MAX_ADDED_RAY_TRIANGLES:
+        return None
+    face_map = np.arange(len(before))
+    face_map[moved] = -1
     as_key = lambda a: np.ascontiguousarray(a.reshape(len(a), 9)).view(np.dtype((np.void, 9 * a.itemsize))).reshape(-1)  # noqa: E731
-    distinct, inverse = np.unique(np.concatenate([as_key(before), as_key(now)]), return_inverse=True)
+    distinct, inverse = np.unique(np.concatenate([as_key(before[moved]), as_key(now[moved])]), return_inverse=True)
     inverse = inverse.reshape(-1)
-    in_before, in_now = inverse[: len(before)], inverse[len(before) :]
+    in_before, in_now = inverse[: len(moved)], inverse[len(moved) :]
     once = (np.bincount(in_before, minlength=len(distinct)) == 1) & (np.bincount(in_now, minlength=len(distinct)) == 1)
     row_now = np.full(len(distinct), -1, dtype=np.int64)
-    row_now[in_now] = np.arange(len(now))
-    face_map = np.where(once[in_before], row_now[in_before], -1)
-    added = np.flatnonzero(~once[in_now])
+    row_now[in_now] = moved
+    face_map[moved] = np.where(once[in_before], row_now[in_before], -1)
+    added = moved[~once[in_now]]
     if len(added) > MAX_ADDED_RAY_TRIANGLES:
         return None
     corners = now[added] - scene.centre
