@@ -408,7 +408,7 @@ def plot(rows, out: Path):
     middle.tick_params(axis="x", labelsize=8)
     middle.set_ylabel("bake time (s)")
     middle.set_yscale("log")
-    middle.set_title(tori[0]["case"].split(": ")[0] if tori else "tori")
+    middle.set_title(tori[0]["case"].split(": ")[0].replace(" doubleSided", "") if tori else "tori")
     scaling = sorted(
         (r for r in rows if r.get("section") == "scaling" and r.get("merge_coplanar_rays", True)),
         key=lambda r: r["triangles"],
