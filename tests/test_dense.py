@@ -349,6 +349,13 @@ def test_faces_larger_than_the_patch_size_keep_todays_patches():
 # --- bakes: a contact shadow on a dense floor, the dense Cornell box --------------------------------------------
 
 
+def face_centroids(scene):
+    """(F, 3) mean of each face's triangles' corner means (faces of two equal triangles: their centre)."""
+    corner_mean = scene.points[scene.triangles].mean(axis=1)
+    count = np.bincount(scene.triangle_face)[:, None]
+    return np.stack([np.bincount(scene.triangle_face, weights=corner_mean[:, c]) for c in range(3)], axis=1) / count
+
+
 def contact_stage(path, n=80):
     """A 2 m floor of n x n quads, a 0.2 m block standing on it (no bottom face), a small lamp 1 m above."""
     floor = grid_quads((0, 0, 0), (2, 0, 0), (0, 0, -2), n, n)
@@ -418,16 +425,7 @@ def test_the_clustered_refinement_rule_against_a_patch_by_patch_reading(tmp_path
     path = contact_stage(tmp_path / "contact.usda", 40)
     scene = read_scene(path)
     lo, hi = scene.bounds()
-    centroid = (
-        np.stack(
-            [
-                np.bincount(scene.triangle_face, weights=scene.points[scene.triangles][:, :, c].mean(axis=1))
-                for c in range(3)
-            ],
-            axis=1,
-        )
-        / np.bincount(scene.triangle_face)[:, None]
-    )
+    centroid = face_centroids(scene)
     near_block = np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < 0.3
     patches, _, emission = _make_patches(scene, BakeSettings(), 0.2, np.where(near_block, 8, 1))
     fc = patches.clusters
@@ -830,13 +828,9 @@ def test_a_pilot_reusing_the_last_pilots_rays_traces_what_tracing_again_gives(tm
     first = _make_patches(scene, settings, 0.1, None)[0]
     first_rays = RayScene(first, device, scene)
     _, traced = formfactors.trace_form_factors(first_rays, first, settings, keep=True)
-    centre = scene.points[scene.triangles].mean(axis=1)
-    near_block = np.bincount(
-        scene.triangle_face,
-        weights=(np.abs(centre[:, 0] - 1.0) < 0.3) & (np.abs(centre[:, 2] + 1.0) < 0.3),
-        minlength=scene.face_count,
-    )
-    refined = _make_patches(scene, settings, 0.1, np.where(near_block > 0, 4, 1))[0]
+    centroid = face_centroids(scene)
+    near_block = np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < 0.3
+    refined = _make_patches(scene, settings, 0.1, np.where(near_block, 4, 1))[0]
     assert refined.count > first.count
     refined_rays = RayScene(refined, device, scene)
     rows = formfactors.same_ray_rows(first, first_rays.member_cdf, refined, refined_rays.member_cdf)
@@ -908,16 +902,7 @@ def test_reclustering_after_a_refinement_splits_only_what_changed_and_equals_a_f
     path, _ = dense_boxes["quads10mm"]
     scene = read_scene(path)
     patch_size = BakeSettings().patch_size_rel * scene.diagonal()
-    centroid = (
-        np.stack(
-            [
-                np.bincount(scene.triangle_face, weights=scene.points[scene.triangles][:, :, c].mean(axis=1))
-                for c in range(3)
-            ],
-            axis=1,
-        )
-        / np.bincount(scene.triangle_face)[:, None]
-    )
+    centroid = face_centroids(scene)
     lo, hi = scene.bounds()
     x = (centroid[:, 0] - lo[0]) / (hi[0] - lo[0])
     band = np.where((x > 0.4) & (x < 0.5), 2.0, 1.0)
