@@ -801,6 +801,31 @@ def test_the_scaling_benchmarks_stage_is_the_scene_it_names(tmp_path):
     assert np.all(np.einsum("ij,ij->i", normal[~floor], p[~floor].mean(axis=1) - [1.0, 0.2, -1.0]) > 0)
 
 
+def test_a_plain_patch_beside_clusters_draws_the_rays_it_draws_without_them(tmp_path):
+    """clusters.build_patches patches the faces outside clusters as a scene of their own; their seed keys are
+    still the whole scene's (prim path, triangle in its mesh, sub-triangle): a floor face refined out of its
+    cluster into one patch per triangle has the key, face and corners of that triangle's patch in a bake
+    without clusters, and no plain patch shares its key (its random stream) with a cluster."""
+    path = contact_stage(tmp_path / "contact.usda", 80)
+    scene = read_scene(path)
+    settings = BakeSettings(patch_size=0.1)
+    centroid = face_centroids(scene)
+    floor = np.arange(scene.face_count) < 80 * 80
+    by_block = floor & (np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < 0.3)
+    clustered = _make_patches(scene, settings, 0.1, np.where(by_block, 4, 1))[0]
+    per_triangle = _make_patches(scene, dataclasses.replace(settings, cluster_cone_deg=None), 0.1, None)[0]
+    plain = np.flatnonzero(floor[clustered.face[: clustered.clusters.first_cluster]])
+    assert len(plain) > 100
+    order = np.argsort(per_triangle.seed_key)
+    at = order[np.minimum(np.searchsorted(per_triangle.seed_key[order], clustered.seed_key[plain]), len(order) - 1)]
+    np.testing.assert_array_equal(per_triangle.seed_key[at], clustered.seed_key[plain])
+    np.testing.assert_array_equal(per_triangle.face[at], clustered.face[plain])
+    np.testing.assert_array_equal(
+        per_triangle.vertices[per_triangle.corners[at]], clustered.vertices[clustered.corners[plain]]
+    )
+    assert len(np.unique(clustered.seed_key)) == clustered.count
+
+
 def _traced_fields(ff):
     """Every array a FormFactors holds, by name (the emitter hits' too)."""
     fields = {

@@ -342,6 +342,14 @@ MUTATIONS = [
     ),
     Mutation("negative-emission-accepted", "warprad/usd_in.py", "or np.any(emission < 0):", ":", BAD_INPUT),
     Mutation(
+        "plain-seed-keys-from-the-subset",
+        "warprad/clusters.py",
+        "make_patches(rest, patch_size, crease_angle_deg, face_refinement, whole=(scene, outside))",
+        "make_patches(rest, patch_size, crease_angle_deg, face_refinement)",
+        ("tests/test_dense.py", "-k", "plain_patch_beside_clusters"),
+        "the faces outside clusters draw their seeds by their rank among them: keys shared with clusters",
+    ),
+    Mutation(
         "earlier-query-ignores-added-triangles",
         "warprad/formfactors.py",
         "    return near <= far\n",

@@ -783,7 +783,7 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
             triangle_uv=None if scene.triangle_uv is None else scene.triangle_uv[outside],
             triangle_normal=None if scene.triangle_normal is None else scene.triangle_normal[outside],
         )
-        plain = make_patches(rest, patch_size, crease_angle_deg, face_refinement)
+        plain = make_patches(rest, patch_size, crease_angle_deg, face_refinement, whole=(scene, outside))
         plain.triangle = outside[plain.triangle]  # scene triangles, for UVs, normals and textures
         rho, emission = patch_materials(scene, plain)
     else:
