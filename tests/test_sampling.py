@@ -51,3 +51,27 @@ def test_every_sampler_is_uniform_and_differs_per_patch(sampler):
     np.testing.assert_allclose(a.mean(axis=0), 0.5, atol=0.02)
     np.testing.assert_allclose(a.var(axis=0), 1 / 12, atol=0.005)
     assert not np.allclose(a, b)
+
+
+def test_every_patch_of_a_finely_cut_large_quad_draws_its_own_stream(tmp_path):
+    """A 10 m floor of one quad at patch size 0.1 m: each of its two triangles is cut 142 x 142 times, more
+    than 4096 sub-triangles, whose numbers run past the bits of the sub-triangle in the seed key
+    (patches.patch_seed_keys); the patches' keys, their random streams, are still all distinct (they were
+    16,384 fewer than the patches: the two triangles' patches shared streams pairwise)."""
+    from conftest import author_stage
+
+    from warprad.patches import make_patches
+    from warprad.usd_in import read_scene
+
+    floor = [[(0, 0, 0), (10, 0, 0), (10, 0, -10), (0, 0, -10)]]
+    lamp = [[(4.9, 3, -4.9), (4.9, 3, -5.1), (5.1, 3, -5.1), (5.1, 3, -4.9)]]
+    path = author_stage(
+        tmp_path / "floor.usda",
+        [
+            {"name": "Floor", "faces": floor, "diffuse": (0.5,) * 3},
+            {"name": "Lamp", "faces": lamp, "emissive": (10,) * 3},
+        ],
+    )
+    patches = make_patches(read_scene(path), 0.1)
+    assert patches.count > 2 * 4096
+    assert len(np.unique(patches.seed_key)) == patches.count

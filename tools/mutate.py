@@ -342,6 +342,14 @@ MUTATIONS = [
     ),
     Mutation("negative-emission-accepted", "warprad/usd_in.py", "or np.any(emission < 0):", ":", BAD_INPUT),
     Mutation(
+        "sub-triangle-bits-overlap-the-triangle",
+        "warprad/patches.py",
+        "    x ^= np.where(high > 0, _splitmix64(high), np.uint64(0))",
+        "    x ^= high << np.uint64(12)",
+        ("tests/test_sampling.py", "-k", "finely_cut_large_quad"),
+        "a triangle's sub-triangles past 4096 take the next triangles' seed keys: their patches share streams",
+    ),
+    Mutation(
         "plain-seed-keys-from-the-subset",
         "warprad/clusters.py",
         "make_patches(rest, patch_size, crease_angle_deg, face_refinement, whole=(scene, outside))",

@@ -166,7 +166,12 @@ def patch_seed_keys(scene: Scene, patch_tri, sub_index):
     mesh = tri_mesh[patch_tri]
     x = path_hash[mesh] << np.uint64(32)
     x ^= (patch_tri - first_tri[mesh]).astype(np.uint64) << np.uint64(12)
-    x ^= sub_index.astype(np.uint64)
+    sub = sub_index.astype(np.uint64)
+    x ^= sub & np.uint64(0xFFF)
+    # A triangle cut into more than 4096 patches (k > 64): the sub-triangle's higher bits would fall on the
+    # next triangles' (the patches of two triangles sharing streams), so they enter mixed instead.
+    high = sub >> np.uint64(12)
+    x ^= np.where(high > 0, _splitmix64(high), np.uint64(0))
     return (_splitmix64(x) >> np.uint64(32)).astype(np.uint32)
 
 
