@@ -235,9 +235,8 @@ class TracedRays:
     rays_per_patch: int
     seed: int
     sampler: str
-    ray_triangles: np.ndarray  # (m, 3, 3) float64 Patches.ray_triangles: the surface queried
     member_cdf: np.ndarray  # RayScene.member_cdf: where a cluster's rays start, with its members
-    surface: tuple  # RayScene.centre and diagonal, and the id of the regions (Patches.ray_regions)
+    centring: tuple  # RayScene.centre (bytes) and diagonal: the float32 coordinates and ray offset queried
 
 
 def trace_form_factors(
@@ -256,11 +255,13 @@ def trace_form_factors(
     rays_per_patch, seed, sampler = settings.rays_per_patch, settings.seed, settings.sampler
     n = patches.count
     done = [0]
-    surface = (scene.centre.tobytes(), scene.diagonal, id(patches.ray_regions))
+    centring = (scene.centre.tobytes(), scene.diagonal)
     dummy_int, dummy_vec3 = (wp.zeros(1, dtype=t, device=scene.device) for t in (wp.int32, wp.vec3))
-    this_bake = (rays_per_patch, seed, sampler, surface)
+    this_bake = (rays_per_patch, seed, sampler, centring)
     usable = (
-        earlier is not None and (earlier.rays_per_patch, earlier.seed, earlier.sampler, earlier.surface) == this_bake
+        earlier is not None
+        and (earlier.rays_per_patch, earlier.seed, earlier.sampler, earlier.centring) == this_bake
+        and earlier.patches.ray_regions is patches.ray_regions
     )
     earlier_rays = _earlier_rays(earlier if usable else None, scene, patches, dummy_int, dummy_vec3)
     rays = n * rays_per_patch
@@ -294,9 +295,8 @@ def trace_form_factors(
             rays_per_patch=rays_per_patch,
             seed=seed,
             sampler=sampler,
-            ray_triangles=patches.ray_triangles,
             member_cdf=scene.member_cdf,
-            surface=surface,
+            centring=centring,
         )
     return ff, traced
 
@@ -309,9 +309,9 @@ def _earlier_rays(earlier, scene: RayScene, patches: Patches, dummy_int, dummy_v
     view.face = view.face_map = dummy_int
     view.query = view.normal = view.added_lo = view.added_hi = dummy_vec3
     view.added = 0
-    if earlier is None or earlier.ray_triangles is None or patches.ray_triangles is None:
+    if earlier is None or earlier.patches.ray_triangles is None or patches.ray_triangles is None:
         return view
-    change = _surface_change(earlier.ray_triangles, patches.ray_triangles, scene)
+    change = _surface_change(earlier.patches.ray_triangles, patches.ray_triangles, scene)
     if change is None:
         return view
     face_map, added_lo, added_hi = change
