@@ -3,9 +3,12 @@
 import numpy as np
 import pytest
 import warp as wp
+from conftest import author_stage
 
+from warprad.patches import make_patches
 from warprad.sampling import patch_sample, shuffled_index
 from warprad.settings import SAMPLERS
+from warprad.usd_in import read_scene
 from warprad.warp_setup import init_warp
 
 
@@ -58,11 +61,6 @@ def test_every_patch_of_a_finely_cut_large_quad_draws_its_own_stream(tmp_path):
     than 4096 sub-triangles, whose numbers run past the bits of the sub-triangle in the seed key
     (patches.patch_seed_keys); the patches' keys, their random streams, are still all distinct (they were
     16,384 fewer than the patches: the two triangles' patches shared streams pairwise)."""
-    from conftest import author_stage
-
-    from warprad.patches import make_patches
-    from warprad.usd_in import read_scene
-
     floor = [[(0, 0, 0), (10, 0, 0), (10, 0, -10), (0, 0, -10)]]
     lamp = [[(4.9, 3, -4.9), (4.9, 3, -5.1), (5.1, 3, -5.1), (5.1, 3, -4.9)]]
     path = author_stage(
