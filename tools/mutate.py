@@ -351,9 +351,11 @@ MUTATIONS = [
     ),
     Mutation(
         "plain-seed-keys-from-the-subset",
-        "warprad/clusters.py",
-        "make_patches(rest, patch_size, crease_angle_deg, face_refinement, whole=(scene, outside))",
-        "make_patches(rest, patch_size, crease_angle_deg, face_refinement)",
+        "warprad/patches.py",
+        "    key_scene, patch_tri = (scene, patch_tri) if whole is None else (whole[0], whole[1][patch_tri])\n"
+        '    seed_key = patch_seed_keys(key_scene, patch_tri, join("sub_index"))',
+        '    seed_key = patch_seed_keys(scene, patch_tri, join("sub_index"))\n'
+        "    key_scene, patch_tri = (scene, patch_tri) if whole is None else (whole[0], whole[1][patch_tri])",
         ("tests/test_dense.py", "-k", "plain_patch_beside_clusters"),
         "the faces outside clusters draw their seeds by their rank among them: keys shared with clusters",
     ),

@@ -783,8 +783,8 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
             triangle_uv=None if scene.triangle_uv is None else scene.triangle_uv[outside],
             triangle_normal=None if scene.triangle_normal is None else scene.triangle_normal[outside],
         )
+        # Their triangles and seed keys the scene's: for UVs, normals and textures, and each its own rays.
         plain = make_patches(rest, patch_size, crease_angle_deg, face_refinement, whole=(scene, outside))
-        plain.triangle = outside[plain.triangle]  # scene triangles, for UVs, normals and textures
         rho, emission = patch_materials(scene, plain)
     else:
         plain, rho, emission = empty_patches(patch_size), np.zeros((0, 3)), np.zeros((0, 3))

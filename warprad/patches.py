@@ -74,8 +74,8 @@ def make_patches(
 ) -> Patches:
     """``face_refinement``: optional (F,) integer factor on each face's subdivision count. ``whole``: where
     ``scene`` holds some of another scene's triangles (clusters.build_patches: the faces outside clusters),
-    (that scene, the index there of each of ``scene``'s triangles): the seed keys are the whole scene's, so a
-    patch draws the rays it would draw there."""
+    (that scene, the index there of each of ``scene``'s triangles): the patches' triangles and seed keys are
+    the whole scene's, so a patch draws the rays it would draw there."""
     tri_pos = scene.points[scene.triangles]  # (T, 3, 3)
     refinement = (
         np.ones(scene.face_count, dtype=np.int64)
@@ -104,11 +104,10 @@ def make_patches(
     cross = np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])
     length = np.linalg.norm(cross, axis=1)
     normal = np.divide(cross, length[:, None], out=np.zeros_like(cross), where=length[:, None] > 0)
-    key_scene, key_triangle = (scene, patch_tri) if whole is None else (whole[0], whole[1][patch_tri])
-    seed_key = patch_seed_keys(key_scene, key_triangle, join("sub_index"))
-    patches = Patches(
-        vertices, corners, scene.triangle_face[patch_tri], 0.5 * length, normal, vertex_source, patch_size, seed_key
-    )
+    face = scene.triangle_face[patch_tri]
+    key_scene, patch_tri = (scene, patch_tri) if whole is None else (whole[0], whole[1][patch_tri])
+    seed_key = patch_seed_keys(key_scene, patch_tri, join("sub_index"))
+    patches = Patches(vertices, corners, face, 0.5 * length, normal, vertex_source, patch_size, seed_key)
     patches.twin = np.full(patches.count, -1, dtype=np.int64)
     patches.triangle, patches.bary = patch_tri, bary
     _set_ray_surface(patches, tri_pos, grid_groups)
