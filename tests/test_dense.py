@@ -356,9 +356,16 @@ def face_centroids(scene):
     return np.stack([np.bincount(scene.triangle_face, weights=corner_mean[:, c]) for c in range(3)], axis=1) / count
 
 
-def contact_stage(path, n=80):
-    """A 2 m floor of n x n quads, a 0.2 m block standing on it (no bottom face), a small lamp 1 m above."""
+def contact_stage(path, n=80, triangles_by_block=False):
+    """A 2 m floor of n x n quads, a 0.2 m block standing on it (no bottom face), a small lamp 1 m above.
+
+    ``triangles_by_block``: the floor's quads within 0.3 m of the block's centre (max norm) are two triangle
+    faces each, in place: refined down to single faces, those stay plain patches beside the floor's clusters
+    (a refined quad becomes a one-face cluster)."""
     floor = grid_quads((0, 0, 0), (2, 0, 0), (0, 0, -2), n, n)
+    if triangles_by_block:
+        by_block = lambda q: max(abs(np.mean([p[0] for p in q]) - 1.0), abs(np.mean([p[2] for p in q]) + 1.0)) < 0.3  # noqa: E731
+        floor = [t for q in floor for t in ([q[:3], [q[0], q[2], q[3]]] if by_block(q) else [q])]
     block = [
         [(0.9 + 0.2 * x, 0.2 * y, -1.1 + 0.2 * z) for x, y, z in q]
         for wall in box_faces(1.0, inward=False)
@@ -396,8 +403,8 @@ def ring_means(result, n=80):
 @pytest.mark.parametrize("n", [80, 160])
 def test_a_contact_shadow_on_a_dense_floor_stays_as_sharp_as_one_patch_per_triangle(tmp_path, n):
     """The pilot's steps split the clusters by the block down to single faces: the rings of faces around it
-    read as in a bake with one patch per triangle (n = 80, 25 mm quads: 12,898 patches against ~2,000
-    clustered; n = 160, 12.5 mm: 51,298 against ~2,340, which takes a second pilot).
+    read as in a bake with one patch per triangle (n = 80, 25 mm quads: 12,898 patches against ~1,800
+    clustered; n = 160, 12.5 mm: 51,298 against ~2,030, which takes a second pilot).
 
     Measured: n = 80, seed 0: the rings within 0.3 % of one patch per triangle; without the refinement the
     first ring reads 6 % high (the shadow smeared over 5 cm clusters). n = 160, seeds 0-2: within 0.24 %;
@@ -414,15 +421,49 @@ def test_a_contact_shadow_on_a_dense_floor_stays_as_sharp_as_one_patch_per_trian
     assert abs(blurred[0] / reference[0] - 1) > 0.03  # the test can tell a smeared shadow
 
 
+def test_a_cluster_refined_down_to_one_quad_is_one_patch_and_a_quad_alone_unrefined_two(tmp_path):
+    """Refinement divides a clustered face's cluster limits, down to single faces: a quad it splits off is one
+    patch (a cluster of one face, its two triangles its members), not a patch per triangle; the face's area and
+    its members are its own. A quad that no cluster takes at factor 1 (no small neighbour) keeps one patch per
+    triangle, so a scene without clusters patches as before."""
+    path = contact_stage(tmp_path / "contact.usda", 40)
+    scene = read_scene(path)
+    centroid = face_centroids(scene)
+    floor = np.abs(centroid[:, 1]) < 1e-9
+    by_block = floor & (np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < 0.3)
+    patches = _make_patches(scene, BakeSettings(), 0.2, np.where(by_block, 64, 1))[0]
+    fc = patches.clusters
+    faces_per_patch = np.bincount(fc.face_patch[fc.face_patch >= 0], minlength=patches.count)
+    single = by_block & (fc.face_patch >= 0) & (faces_per_patch[np.maximum(fc.face_patch, 0)] == 1)
+    assert single.sum() > 0.5 * by_block.sum()  # most faces by the block end as one face each
+    k = fc.face_patch[single]
+    members = fc.member_source_triangle[fc.member_start[k][:, None] + np.arange(2)]
+    assert np.all(np.diff(fc.member_start)[k] == 2)
+    np.testing.assert_array_equal(scene.triangle_face[members], np.repeat(np.flatnonzero(single)[:, None], 2, 1))
+    p = scene.points[scene.triangles[members]]
+    area = 0.5 * np.linalg.norm(np.cross(p[..., 1, :] - p[..., 0, :], p[..., 2, :] - p[..., 0, :]), axis=-1)
+    np.testing.assert_allclose(patches.area[k], area.sum(axis=1), rtol=1e-12)
+    np.testing.assert_allclose(patches.area[k], (2.0 / 40) ** 2, rtol=1e-5)  # float32 points
+    # No patch of a floor face by the block is a plain (per-triangle) patch: each is its face's cluster.
+    assert not np.isin(np.flatnonzero(by_block), patches.face[: fc.first_cluster]).any()
+    # A lone quad (the lamp: no neighbour) stays one patch per triangle, refined or not.
+    lamp = np.flatnonzero(np.abs(centroid[:, 1] - 1.0) < 1e-9)
+    refined_lamp = _make_patches(
+        scene, BakeSettings(), 0.2, np.where(by_block | (np.arange(scene.face_count) == lamp[0]), 64, 1)
+    )[0]
+    assert np.count_nonzero(refined_lamp.face[: refined_lamp.clusters.first_cluster] == lamp[0]) >= 2
+
+
 def test_the_clustered_refinement_rule_against_a_patch_by_patch_reading(tmp_path):
-    """clusters.faces_to_refine on a floor whose clusters by the block were refined into single-face plain
-    patches, with random patch values: a face is refined where its plain patch has a step (refine's rule), or
-    where its cluster differs by more than the threshold from a neighbouring cluster or from a plain patch
-    with a corner where one of its member triangles has one, as read here patch by patch."""
+    """clusters.faces_to_refine on a floor whose clusters by the block were refined into single faces (one-face
+    clusters, and plain patches where the floor's faces there are triangles), with random patch values: a face
+    is refined where its plain patch has a step (refine's rule), or where its cluster differs by more than the
+    threshold from a neighbouring cluster or from a plain patch with a corner where one of its member triangles
+    has one, as read here patch by patch."""
     from warprad import clusters
     from warprad.refine import faces_to_refine as plain_rule
 
-    path = contact_stage(tmp_path / "contact.usda", 40)
+    path = contact_stage(tmp_path / "contact.usda", 40, triangles_by_block=True)
     scene = read_scene(path)
     lo, hi = scene.bounds()
     centroid = face_centroids(scene)
@@ -806,11 +847,11 @@ def test_a_plain_patch_beside_clusters_draws_the_rays_it_draws_without_them(tmp_
     still the whole scene's (prim path, triangle in its mesh, sub-triangle): a floor face refined out of its
     cluster into one patch per triangle has the key, face and corners of that triangle's patch in a bake
     without clusters, and no plain patch shares its key (its random stream) with a cluster."""
-    path = contact_stage(tmp_path / "contact.usda", 80)
+    path = contact_stage(tmp_path / "contact.usda", 80, triangles_by_block=True)
     scene = read_scene(path)
     settings = BakeSettings(patch_size=0.1)
     centroid = face_centroids(scene)
-    floor = np.arange(scene.face_count) < 80 * 80
+    floor = np.abs(centroid[:, 1]) < 1e-9
     by_block = floor & (np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < 0.3)
     clustered = _make_patches(scene, settings, 0.1, np.where(by_block, 4, 1))[0]
     per_triangle = _make_patches(scene, dataclasses.replace(settings, cluster_cone_deg=None), 0.1, None)[0]

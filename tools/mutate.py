@@ -350,6 +350,14 @@ MUTATIONS = [
         "a triangle's sub-triangles past 4096 take the next triangles' seed keys: their patches share streams",
     ),
     Mutation(
+        "refined-single-faces-back-to-per-triangle",
+        "warprad/clusters.py",
+        "        grouped |= (face_factor > 1) & many_triangles",
+        "        grouped |= (face_factor > 1) & many_triangles & False",
+        ("tests/test_dense.py", "-k", "one_quad_is_one_patch"),
+        "a face refinement splits off alone goes back to a patch per triangle",
+    ),
+    Mutation(
         "plain-seed-keys-from-the-subset",
         "warprad/patches.py",
         "    key_scene, patch_tri = (scene, patch_tri) if whole is None else (whole[0], whole[1][patch_tri])\n"

@@ -15,8 +15,9 @@ size, not the triangle count. A cluster is a set of source faces that is
   and again, along its longest axis or its normals' spread).
 
 Faces that belong to a UsdLux light or have no area are not clustered, and a
-cluster of a single face keeps today's patches (one per triangle), so a scene
-without neighbouring small faces bakes bit-identically. doubleSided faces
+face that no cluster takes at factor 1 keeps today's patches (one per triangle), so a scene
+without neighbouring small faces bakes bit-identically. Refinement splits a cluster down to
+single faces, each then one patch (a cluster of one face, its triangles its members). doubleSided faces
 cluster by the same rules but never with single-sided ones; each doubleSided
 cluster gets a back twin (reversed corners, negated normal, the same members,
 its own seed key), as warprad.patches gives each plain doubleSided patch.
@@ -184,11 +185,19 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
     values, part = _unique(final, inverse=True)
     _remember(_last_partition, scene, (component, face_factor, part), state_key)
     size = np.bincount(part, minlength=len(values))
+    # A part of one face stays a patch where refinement split its cluster down to it and the face has more
+    # than one triangle: the face is the finest a refined cluster gets (its triangles are not cut further,
+    # and its face value is one value); a face alone at factor 1 keeps today's patches, one per triangle.
     grouped = size[part] >= 2
+    if face_refinement is not None:
+        many_triangles = np.bincount(scene.triangle_face, minlength=scene.face_count)[faces] >= 2
+        grouped |= (face_factor > 1) & many_triangles
+    kept_part = np.zeros(len(values), dtype=bool)
+    kept_part[part[grouped]] = True
     first_row = np.full(len(values), len(faces), dtype=np.int64)
     np.minimum.at(first_row, part[grouped], np.flatnonzero(grouped))
     rank = np.full(len(values), -1, dtype=np.int64)
-    kept = np.flatnonzero(size >= 2)
+    kept = np.flatnonzero(kept_part)
     rank[kept[np.argsort(first_row[kept], kind="stable")]] = np.arange(len(kept))
     cluster = np.full(scene.face_count, -1, dtype=np.int64)
     cluster[faces] = rank[part]
@@ -766,8 +775,8 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     A cluster patch is traced through its member source triangles, appended to the ray surface, but where
     ``regions`` (warprad.ray_regions.RayRegions of this scene) stand for them: then the regions' triangles are
     appended once, and a hit there is located to the source triangle under it (``Patches.ray_located_patch``:
-    its cluster, or the single-face patch it has become). Its rho and emission are its faces' (one material),
-    or its texture's area mean over the members.
+    its cluster, or the patch of its triangle where it has become a plain one). Its rho and emission are its
+    faces' (one material), or its texture's area mean over the members.
     """
     from .materials import patch_materials
     from .patches import make_patches
@@ -842,7 +851,7 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
         [np.zeros(n_plain + 1, dtype=np.int64), np.cumsum(np.concatenate([members, members[back]]))]
     )
     # The ray surface: the plain patches' rows, the members' rows, the regions' triangles; a source triangle a
-    # region stands for is traced there only (a single-face patch's row and a member's row are left out).
+    # region stands for is traced there only (a one-triangle patch's row and a member's row are left out).
     located = covered(regions, len(scene.triangles))
     plain_rows = np.flatnonzero(~((plain.ray_subdivisions == 1) & located[plain.triangle[plain.ray_first_patch]]))
     member_rows = np.flatnonzero(~located[tris])
@@ -851,7 +860,7 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
     if regions is not None:
         row_parts.append(regions.triangles)
         first_parts.append(-1 - regions.triangle_region)
-        # Each located triangle's patch: its cluster, or the one patch its single face's triangle now is.
+        # Each located triangle's patch: its cluster, or the one patch its triangle now is (a one-triangle face).
         triangle_patch = np.full(len(scene.triangles), -1, dtype=np.int64)
         single = np.flatnonzero(plain.ray_subdivisions == 1)
         triangle_patch[plain.triangle[plain.ray_first_patch[single]]] = plain.ray_first_patch[single]

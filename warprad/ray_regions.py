@@ -10,8 +10,8 @@ source triangle under the hit point, through a uniform grid of cells over the re
 triangle's patch (``Patches.ray_located_patch``).
 
 The regions are the scene's, not a bake's: they cover the faces that the unrefined clustering puts in
-clusters (warprad.clusters), which stay in clusters or become single-face patches of one triangle each
-at any refinement, so the pilots and the bake share one region surface and only the located
+clusters (warprad.clusters), which stay in clusters (down to one face) or, one-triangle faces, patches of
+their triangle at any refinement, so the pilots and the bake share one region surface and only the located
 triangles' patches change.
 
 ``planar_regions`` cuts those faces into regions: connected over shared edges whose faces lie within
