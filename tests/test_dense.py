@@ -18,7 +18,7 @@ from conftest import (
     point_polygon_ff,
     read_primvar,
 )
-from pxr import UsdGeom
+from pxr import Usd, UsdGeom
 
 import warprad
 from benchmarks.validation import MITSUBA_REFERENCE, rms_and_max
@@ -867,73 +867,155 @@ def test_a_plain_patch_beside_clusters_draws_the_rays_it_draws_without_them(tmp_
     assert len(np.unique(clustered.seed_key)) == clustered.count
 
 
-def _traced_fields(ff):
-    """Every array a FormFactors holds, by name (the emitter hits' too)."""
-    fields = {
-        f.name: getattr(ff, f.name) for f in dataclasses.fields(ff) if isinstance(getattr(ff, f.name), np.ndarray)
-    }
-    if ff.emitter_hits is not None:
-        fields.update({f"emitter_{k}": v for k, v in ff.emitter_hits._asdict().items()})
-    return fields
+def _pilot_parts(scene, settings, refinement, device):
+    """(Patches, RayScene, EmitterSampling, FormFactors, DirectCoefficients) of a pilot at ``refinement``."""
+    from warprad import direct
+    from warprad.formfactors import compute_form_factors
+
+    patches, _, emission = _make_patches(scene, settings, settings.patch_size, refinement)
+    rays = RayScene(patches, device, scene)
+    plan = direct.plan_emitter_sampling(
+        scene, patches, emission, settings.emitter_samples(), settings.rays_per_patch, device
+    )
+    ff = compute_form_factors(rays, patches, settings, plan.kernel_view)
+    return patches, rays, plan, ff, direct.direct_coefficients(plan, ff, rays, settings)
 
 
-def test_a_pilot_reusing_the_last_pilots_rays_traces_what_tracing_again_gives(tmp_path):
-    """formfactors.trace_form_factors given an earlier bake's first queries (TracedRays) equals a fresh trace bit
-    for bit. On the contact floor refined round the block (a further pilot: most patches the first pilot's, on
-    the same regions) most rows take their queries from the first pilot. On a ray surface whose rows were
-    permuted and whose lamp was moved down into the rays' paths, the rays that met the lamp or pass near where
-    it is now are traced again, the others keep theirs, and the form factors are still a fresh trace's."""
-    from warprad import formfactors, pipeline
+@pytest.mark.parametrize("double_sided", [False, True])
+def test_a_further_pilot_keeps_the_last_pilots_rows_and_traces_the_split_clusters_rows(tmp_path, double_sided):
+    """warprad.pilot_reuse on the contact floor refined round the block (a further pilot: most patches the last
+    pilot's). The rows it traces are a full trace's rows bit for bit (form factors, fractions, emitter hits,
+    direct coefficients); a kept row is the last pilot's row, its share of each split cluster carried onto the
+    cluster's parts by face area (so summed over the parts it is the last pilot's F_ij, and its row sum is the
+    last row's); every last-pilot patch's shares sum to 1. doubleSided, a back twin's shares go to its parts'
+    twins. Other emitters: no reuse. The pilot's judgement of steps is the full trace's."""
+    from warprad import direct, pilot_reuse, pipeline
+    from warprad.formfactors import compute_form_factors
+    from warprad.sparse import csr_row_index
     from warprad.warp_setup import init_warp
 
     device = init_warp("cpu")
     pipeline.load_kernels(device)
-    path = contact_stage(tmp_path / "contact.usda", 80)
+    path = contact_stage(tmp_path / "contact.usda", 80, triangles_by_block=True)
+    if double_sided:
+        stage = Usd.Stage.Open(str(path))
+        UsdGeom.Mesh(stage.GetPrimAtPath("/World/Floor")).CreateDoubleSidedAttr(True)
+        stage.Save()
     scene = read_scene(path)
     settings = BakeSettings(patch_size=0.1, rays_per_patch=32)
-    first = _make_patches(scene, settings, 0.1, None)[0]
-    first_rays = RayScene(first, device, scene)
-    _, traced = formfactors.trace_form_factors(first_rays, first, settings, keep=True)
     centroid = face_centroids(scene)
-    near_block = np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < 0.3
-    refined = _make_patches(scene, settings, 0.1, np.where(near_block, 4, 1))[0]
-    assert refined.count > first.count
-    refined_rays = RayScene(refined, device, scene)
-    rows = formfactors.same_ray_rows(first, first_rays.member_cdf, refined, refined_rays.member_cdf)
-    assert 0.5 * first.count < (rows >= 0).sum() < refined.count
-    reused, _ = formfactors.trace_form_factors(refined_rays, refined, settings, earlier=traced)
-    fresh, refined_traced = formfactors.trace_form_factors(refined_rays, refined, settings, keep=True)
-    for name, value in _traced_fields(fresh).items():
-        np.testing.assert_array_equal(_traced_fields(reused)[name], value, err_msg=name)
+    # The floor and the block round it (plain faces cut finer), not the lamp: another emitter, no reuse.
+    near_block = (np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < 0.3) & (centroid[:, 1] < 0.5)
+    last, last_rays, last_plan, last_ff, last_direct = _pilot_parts(scene, settings, None, device)
+    patches, rays, plan, full, full_direct = _pilot_parts(scene, settings, np.where(near_block, 4, 1), device)
+    reuse = pilot_reuse.row_reuse(scene, last, last_rays.member_cdf, last_plan, patches, rays.member_cdf, plan)
+    assert reuse is not None and 0.5 * last.count < len(reuse.kept) < patches.count - 100
+    _, key_count = np.unique(last.seed_key, return_counts=True)
+    assert np.all(key_count == 1)  # every patch its own stream: a kept row is the same patch
+    assert (patches.twin is not None and (patches.twin >= 0).any()) == double_sided
 
-    # The same patches on a changed surface: rows reversed, the lamp's rows 0.6 m lower.
-    order = np.arange(len(refined.ray_triangles))[::-1]
-    moved = refined.ray_triangles[order].copy()
-    lamp = np.all(np.abs(moved[:, :, 1] - 1.0) < 1e-9, axis=1)
-    assert lamp.sum() == 2
-    moved[lamp, :, 1] -= 0.6
-    changed = dataclasses.replace(
-        refined,
-        ray_triangles=moved,
-        ray_first_patch=refined.ray_first_patch[order],
-        ray_subdivisions=refined.ray_subdivisions[order],
-        ray_source_triangle=refined.ray_source_triangle[order],
-    )
-    changed_rays = RayScene(changed, device, scene)
-    assert np.array_equal(changed_rays.centre, refined_rays.centre)
-    face_map, added_lo, _ = formfactors._surface_change(refined.ray_triangles, moved, changed_rays)
-    assert len(added_lo) == 2 and (face_map < 0).sum() == 2
-    same = formfactors.same_ray_rows(refined, refined_rays.member_cdf, changed, changed_rays.member_cdf)
-    _, key_count = np.unique(refined.seed_key, return_counts=True)
-    assert (same >= 0).sum() == (key_count == 1).sum()  # every patch but those sharing a seed key
-    assert formfactors._surface_change(moved[:-1], moved, changed_rays) is None  # a row more: nothing is reused
-    reused, _ = formfactors.trace_form_factors(changed_rays, changed, settings, earlier=refined_traced)
-    fresh = formfactors.trace_form_factors(changed_rays, changed, settings)[0]
-    for name, value in _traced_fields(fresh).items():
-        np.testing.assert_array_equal(_traced_fields(reused)[name], value, err_msg=name)
-    # The lamp now shades part of the floor: the test can tell a stale query from a fresh one.
-    stale = formfactors.trace_form_factors(refined_rays, refined, settings)[0]
-    assert not np.array_equal(stale.escaped, fresh.escaped)
+    columns = reuse.columns
+    np.testing.assert_allclose(np.asarray(columns.sum(axis=1)).ravel(), 1.0, rtol=1e-12)
+    kept_last = reuse.earlier_row[reuse.kept]
+    np.testing.assert_array_equal(columns[kept_last].toarray()[np.arange(len(kept_last)), reuse.kept], 1.0)
+    owner = np.zeros(patches.count, dtype=np.int64)  # the last-pilot patch each patch is (a part of)
+    entry_row = csr_row_index(columns.indptr)
+    owner[columns.indices] = entry_row
+    assert np.bincount(columns.indices, minlength=patches.count).max() == 1  # each patch of one last patch
+    split = np.setdiff1d(np.arange(last.count), kept_last)
+    assert (np.diff(columns.indptr)[split] >= 2).sum() > 20  # split into parts (the others: the same patch anew)
+    # A split cluster's share of each part: the part's faces' area over the cluster's.
+    np.testing.assert_allclose(columns.data, patches.area[columns.indices] / last.area[entry_row], rtol=1e-9)
+    if double_sided:
+        front = split[(last.twin[split] > split)]
+        np.testing.assert_array_equal(
+            np.sort(patches.twin[columns[front].indices]), np.sort(columns[last.twin[front]].indices)
+        )
+
+    traced = compute_form_factors(rays, patches, settings, plan.kernel_view, rows=reuse.traced)
+    ff = pilot_reuse.form_factors(reuse, last_ff, traced)
+    traced_direct = direct.direct_coefficients(plan, traced, rays, settings, rows=reuse.traced)
+    coefficients = pilot_reuse.coefficients(reuse, last_direct, traced_direct)
+    dense, dense_full = _dense(ff), _dense(full)
+    np.testing.assert_array_equal(dense[reuse.traced], dense_full[reuse.traced])
+    for name in ("escaped", "blocked", "covered"):
+        np.testing.assert_array_equal(getattr(ff, name)[reuse.traced], getattr(full, name)[reuse.traced])
+        np.testing.assert_array_equal(getattr(ff, name)[reuse.kept], getattr(last_ff, name)[kept_last])
+    traced_hits = np.isin(ff.emitter_hits.row, reuse.traced)
+    full_traced_hits = np.isin(full.emitter_hits.row, reuse.traced)
+    for name in ("row", "patch", "coefficient", "geometry"):
+        np.testing.assert_array_equal(
+            getattr(ff.emitter_hits, name)[traced_hits], getattr(full.emitter_hits, name)[full_traced_hits]
+        )
+    assert np.all(np.diff(ff.emitter_hits.row) >= 0) and (~traced_hits).sum() > 0
+    d, d_full, d_last = _dense_direct(coefficients), _dense_direct(full_direct), _dense_direct(last_direct)
+    np.testing.assert_array_equal(d[reuse.traced], d_full[reuse.traced])
+    np.testing.assert_array_equal(d[reuse.kept], d_last[kept_last])
+    # A kept row is the last pilot's, carried: summed over each last patch's parts, the last row.
+    carried = np.zeros((len(reuse.kept), last.count))
+    np.add.at(carried, (slice(None), owner), dense[reuse.kept])
+    np.testing.assert_allclose(carried, _dense(last_ff)[kept_last], rtol=1e-6, atol=1e-9)
+
+    assert pilot_reuse.row_reuse(scene, last, last_rays.member_cdf, None, patches, rays.member_cdf, plan) is None
+
+
+def test_a_further_pilot_with_kept_rows_finds_the_steps_a_full_trace_finds(tmp_path):
+    """The pilot's approximation (warprad.pilot_reuse: a kept row receives a split cluster's parts by area share)
+    leaves its judgement alone: on the contact floor refined round the block, the faces it finds steep are those
+    a pilot tracing every row finds, and its patch radiosity is that pilot's within 0.2 % RMS and 2 % at most
+    over the lit patches (measured 0.016 % and 0.44 %; the same rays give both, and the patches' own sampling
+    noise at 32 rays is ~10 %)."""
+    from warprad import direct, pilot_reuse, pipeline
+    from warprad.formfactors import compute_form_factors
+    from warprad.transport_cache import Transport
+    from warprad.warp_setup import init_warp
+
+    device = init_warp("cpu")
+    pipeline.load_kernels(device)
+    scene = read_scene(contact_stage(tmp_path / "contact.usda", 80))
+    settings = BakeSettings(patch_size=0.1, rays_per_patch=32)
+    centroid = face_centroids(scene)
+    near_block = (np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < 0.3) & (centroid[:, 1] < 0.5)
+    refinement = np.where(near_block, 4, 1)
+    last, last_rays, last_plan, last_ff, last_direct = _pilot_parts(scene, settings, None, device)
+    patches, rays, plan, full, full_direct = _pilot_parts(scene, settings, refinement, device)
+    reuse = pilot_reuse.row_reuse(scene, last, last_rays.member_cdf, last_plan, patches, rays.member_cdf, plan)
+    assert reuse is not None and len(reuse.kept) > 0.5 * last.count
+    traced = compute_form_factors(rays, patches, settings, plan.kernel_view, rows=reuse.traced)
+    ff = pilot_reuse.form_factors(reuse, last_ff, traced)
+    traced_direct = direct.direct_coefficients(plan, traced, rays, settings, rows=reuse.traced)
+    coefficients = pilot_reuse.coefficients(reuse, last_direct, traced_direct)
+    rho, emission = _make_patches(scene, settings, 0.1, refinement)[1:]
+    solved = {}
+    for name, (form_factors, direct_light) in {"reuse": (ff, coefficients), "full": (full, full_direct)}.items():
+        transport = Transport(patches, form_factors, plan, direct_light, [], None)
+        solved[name] = pipeline.shade_solve(scene, settings, transport, rays, rho, emission, pipeline._Timer())
+    steep = {name: pipeline._steep_faces(scene, s, settings.refine_threshold) for name, s in solved.items()}
+    assert steep["full"].sum() > 50
+    np.testing.assert_array_equal(steep["reuse"], steep["full"])
+    lit = ~np.any(emission > 0, axis=1) & (solved["full"].patch_radiosity[:, 0] > 0)  # not buried, not a lamp
+    b_reuse, b_full = solved["reuse"].patch_radiosity[lit, 0], solved["full"].patch_radiosity[lit, 0]
+    assert np.sqrt(np.mean((b_reuse / b_full - 1) ** 2)) < 0.002 and np.abs(b_reuse / b_full - 1).max() < 0.02
+    assert not np.array_equal(b_reuse, b_full)  # kept rows: not a full trace
+
+
+def _dense(ff):
+    """(n, n) F of a FormFactors."""
+    import scipy.sparse
+
+    return scipy.sparse.csr_matrix((ff.values, ff.indices, ff.indptr), shape=(ff.count, ff.count)).toarray()
+
+
+def _dense_direct(c):
+    """(n, groups, 4) the direct coefficients' sums, per row and emitter group."""
+    from warprad.sparse import csr_row_index
+
+    n, groups = len(c.indptr) - 1, int(c.group.max()) + 1 if len(c.group) else 1
+    out = np.zeros((n, groups, 4))
+    row = csr_row_index(c.indptr)
+    for k, name in enumerate(("light", "light_square", "hemisphere", "hemisphere_square")):
+        out[row, c.group, k] = getattr(c, name)
+    return out
 
 
 def test_the_memory_estimate_follows_the_refinement_into_clusters(tmp_path):

@@ -62,6 +62,7 @@ def sample_emitters(
     seed: int,
     sampler: int,
     first: int,
+    rows: wp.array(dtype=wp.int32),
     sample_patch: wp.array(dtype=wp.int32),
     sample_coefficient: wp.array(dtype=float),
 ):
@@ -69,6 +70,8 @@ def sample_emitters(
     and its MIS weight per unit radiance (sampling.mis_coefficient)."""
     local = wp.tid()
     i = first + local
+    if rows.shape[0] > 0:
+        i = rows[i]
     n = geo.normals[i]
     samples = int(em.light_samples)
     for s_index in range(samples):
@@ -219,20 +222,24 @@ def group_radiance(plan_group, group_count: int, patch_emission) -> np.ndarray:
 
 
 def direct_coefficients(
-    plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, settings: BakeSettings
+    plan: EmitterSampling, ff: FormFactors, ray_scene: RayScene, settings: BakeSettings, rows=None
 ) -> DirectCoefficients:
     """The MIS samples of both strategies summed per receiving patch and emitter group: shadow rays to
-    points sampled on the emitters (cast here), and the form-factor pass's hemisphere rays that met them."""
+    points sampled on the emitters (cast here), and the form-factor pass's hemisphere rays that met them.
+    ``rows``: the patches of ``ff``'s rows where it holds only those (formfactors.compute_form_factors' rows);
+    the coefficients' row r is then patch rows[r]."""
     dev, seed, sampler = ray_scene.device, settings.seed, settings.sampler
     emitters = wp.array(plan.emitters, device=dev)
     cdf = wp.array(plan.cdf, device=dev)
     samples = int(plan.kernel_view.light_samples)
     groups = plan.group_count
+    row_patch = wp.array(np.zeros(0, np.int32) if rows is None else np.asarray(rows, np.int32), device=dev)
 
     def sample(lo, hi):
         patch = wp.empty((hi - lo) * samples, dtype=wp.int32, device=dev)
         coefficient = wp.zeros((hi - lo) * samples, dtype=float, device=dev)
         inputs = [ray_scene.geometry, plan.kernel_view, emitters, cdf, int(seed), SAMPLERS.index(sampler), lo]
+        inputs.append(row_patch)
         wp.launch(sample_emitters, dim=hi - lo, inputs=inputs, outputs=[patch, coefficient], device=dev)
         patch, coefficient = patch.numpy(), coefficient.numpy()
         met = np.flatnonzero(patch >= 0)

@@ -12,9 +12,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 import warp as wp
 
-from . import clusters, direct, dome, formfactors, noise, preflight, preview, sky, solver, sparse
+from . import clusters, direct, dome, formfactors, noise, pilot_reuse, preflight, preview, sky, solver, sparse
 from .errors import WarpradError
-from .formfactors import trace_form_factors
+from .formfactors import compute_form_factors
 from .interpolate import face_values, source_point_values, vertex_radiosity, vertex_stencil
 from .materials import patch_materials
 from .patches import Patches, empty_patches, make_patches
@@ -242,7 +242,7 @@ def _pilot_refinement(scene, settings, device, patch_size):
         form_factors="rays",
         link_threshold=None,
     )
-    pilot = _solve(scene, pilot_settings, device, patch_size, None, _Timer(), None, keep_rays=settings.refine_depth > 0)
+    pilot = _solve(scene, pilot_settings, device, patch_size, None, _Timer(), None)
     refine = _steep_faces(scene, pilot, settings.refine_threshold)
     if not refine.any():
         return None
@@ -260,8 +260,8 @@ def _pilot_refinement(scene, settings, device, patch_size):
         splittable = candidates & (face_cluster >= 0) & (faces_per_cluster[np.maximum(face_cluster, 0)] > 1)
         if splittable.sum() < MIN_SPLIT_SHARE * pilot.patches.count:
             break
-        # Most patches are those of the last pilot: their rays' first queries are taken from it.
-        pilot = _solve(scene, pilot_settings, device, patch_size, factor, _Timer(), None, pilot.traced_rays, True)
+        # Most patches are those of the last pilot: their rows are taken from it (warprad.pilot_reuse).
+        pilot = _solve(scene, pilot_settings, device, patch_size, factor, _Timer(), None, last=pilot)
         candidates = splittable & _steep_faces(scene, pilot, settings.refine_threshold)
         factor = np.where(candidates, factor * settings.refine_factor, factor)
     return factor
@@ -299,22 +299,20 @@ class _Solved:
     # From a cache hit's stored iterates: (F B, F B^2) for the noise and F (1 - rho) for the energy balance.
     moments: tuple | None = None
     absorption: np.ndarray | None = None
-    traced_rays: object | None = None  # a pilot's formfactors.TracedRays, for the next pilot
 
 
-def _solve(scene, settings, device, patch_size, refinement, timer, progress, earlier=None, keep_rays=False) -> _Solved:
-    """Patches -> form factors -> light -> solve, timed stage by stage. ``earlier``, ``keep_rays``: the
-    pilots' (formfactors.trace_form_factors): an earlier pilot's rays, and whether to keep this one's."""
-    traced = _trace(scene, settings, device, patch_size, refinement, timer, progress, earlier, keep_rays)
-    transport, ray_scene, patch_rho, patch_emission, rays = traced
-    solved = shade_solve(scene, settings, transport, ray_scene, patch_rho, patch_emission, timer)
-    solved.traced_rays = rays
-    return solved
+def _solve(scene, settings, device, patch_size, refinement, timer, progress, last=None) -> _Solved:
+    """Patches -> form factors -> light -> solve, timed stage by stage. ``last``: a further pilot's last pilot
+    (_Solved), whose rows it keeps where its patches are the last pilot's (warprad.pilot_reuse)."""
+    transport, ray_scene, patch_rho, patch_emission = _trace(
+        scene, settings, device, patch_size, refinement, timer, progress, last
+    )
+    return shade_solve(scene, settings, transport, ray_scene, patch_rho, patch_emission, timer)
 
 
-def _trace(scene, settings, device, patch_size, refinement, timer, progress, earlier=None, keep_rays=False):
-    """(Transport: what the rays find, the RayScene, patch rho, patch emission, the kept TracedRays or None):
-    every ray of a bake."""
+def _trace(scene, settings, device, patch_size, refinement, timer, progress, last=None):
+    """(Transport: what the rays find, the RayScene, patch rho, patch emission): every ray of a bake, or of a
+    further pilot the rows ``last`` (the last pilot) does not hold."""
     with timer.stage("patches"):
         patches, patch_rho, patch_emission = _make_patches(scene, settings, patch_size, refinement)
     with timer.stage("bvh_build"):
@@ -325,7 +323,16 @@ def _trace(scene, settings, device, patch_size, refinement, timer, progress, ear
             scene, patches, patch_emission, settings.emitter_samples(), settings.rays_per_patch, device
         )
         emitters = plan.kernel_view if plan else None
-        ff, rays = trace_form_factors(ray_scene, patches, settings, emitters, report, earlier, keep_rays)
+        reuse = None
+        if last is not None:
+            reuse = pilot_reuse.row_reuse(
+                scene, last.patches, last.ray_scene.member_cdf, last.transport.plan, patches, ray_scene.member_cdf, plan
+            )
+        if reuse is None:
+            ff = compute_form_factors(ray_scene, patches, settings, emitters, report)
+        else:
+            traced = compute_form_factors(ray_scene, patches, settings, emitters, rows=reuse.traced)
+            ff = pilot_reuse.form_factors(reuse, last.form_factors, traced)
         if settings.form_factors == "analytic":
             from .viewfactors import analytic_rows  # compiled only when asked for
 
@@ -336,9 +343,15 @@ def _trace(scene, settings, device, patch_size, refinement, timer, progress, ear
         exposures = sky.sun_exposures(scene, ray_scene, settings)
         domes = sky.textured_dome_light(scene, ff, ray_scene, settings)
     with timer.stage("direct_light"):
-        coefficients = direct.direct_coefficients(plan, ff, ray_scene, settings) if plan else None
+        if not plan:
+            coefficients = None
+        elif reuse is None:
+            coefficients = direct.direct_coefficients(plan, ff, ray_scene, settings)
+        else:
+            traced_rows = direct.direct_coefficients(plan, traced, ray_scene, settings, rows=reuse.traced)
+            coefficients = pilot_reuse.coefficients(reuse, last.transport.direct, traced_rows)
     transport = Transport(patches, ff, plan, coefficients, exposures, refinement, dome_light=domes)
-    return transport, ray_scene, patch_rho, patch_emission, rays
+    return transport, ray_scene, patch_rho, patch_emission
 
 
 def shade_solve(
