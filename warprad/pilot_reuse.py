@@ -159,12 +159,7 @@ def _plain_shares(last, patches, gone, plain_front):
     if not np.array_equal(np.unique(patches.face[candidates]), faces):
         return None
     # Containment: the gone patches on each candidate's triangle.
-    by_triangle = gone[np.argsort(last.triangle[gone], kind="stable")]
-    triangle = last.triangle[by_triangle]
-    lo = np.searchsorted(triangle, patches.triangle[candidates], side="left")
-    hi = np.searchsorted(triangle, patches.triangle[candidates], side="right")
-    pair_new = np.repeat(candidates, hi - lo)
-    pair_old = by_triangle[np.repeat(lo, hi - lo) + _ranks(hi - lo)]
+    pair_new, pair_old = _matching_pairs(gone, last.triangle[gone], candidates, patches.triangle[candidates])
     inside = _in_triangle(patches.bary[pair_new].mean(axis=1), last.bary[pair_old])
     pair_new, pair_old = pair_new[inside], pair_old[inside]
     holders = np.bincount(np.searchsorted(candidates, pair_new), minlength=len(candidates))
@@ -180,18 +175,22 @@ def _plain_shares(last, patches, gone, plain_front):
     loose_new = candidates[~nested[face_rank]]
     loose_old = gone[~nested[np.searchsorted(faces, last.face[gone])]]
     if len(loose_old):
-        loose_new = loose_new[np.argsort(patches.face[loose_new], kind="stable")]
-        new_face = patches.face[loose_new]
-        lo = np.searchsorted(new_face, last.face[loose_old], side="left")
-        hi = np.searchsorted(new_face, last.face[loose_old], side="right")
-        a = np.repeat(loose_old, hi - lo)
-        b = loose_new[np.repeat(lo, hi - lo) + _ranks(hi - lo)]
-        new_rank = np.searchsorted(faces, new_face)
+        a, b = _matching_pairs(loose_new, patches.face[loose_new], loose_old, last.face[loose_old])
+        new_rank = np.searchsorted(faces, patches.face[loose_new])
         face_total = np.bincount(new_rank, weights=patches.area[loose_new], minlength=len(faces))
         owner.append(a)
         now.append(b)
         share.append(patches.area[b] / face_total[np.searchsorted(faces, patches.face[b])])
     return np.concatenate(owner), np.concatenate(now), np.concatenate(share)
+
+
+def _matching_pairs(rows, keys, query, query_keys):
+    """(query row, row): every pair of a row of ``query`` and a row of ``rows`` whose keys are equal."""
+    order = np.argsort(keys, kind="stable")
+    rows, keys = rows[order], keys[order]
+    lo = np.searchsorted(keys, query_keys, side="left")
+    hi = np.searchsorted(keys, query_keys, side="right")
+    return np.repeat(query, hi - lo), rows[np.repeat(lo, hi - lo) + _ranks(hi - lo)]
 
 
 def _ranks(lengths) -> np.ndarray:
