@@ -868,7 +868,8 @@ def test_a_plain_patch_beside_clusters_draws_the_rays_it_draws_without_them(tmp_
 
 
 def _pilot_parts(scene, settings, refinement, device):
-    """(Patches, RayScene, EmitterSampling, FormFactors, DirectCoefficients) of a pilot at ``refinement``."""
+    """(Patches, RayScene, EmitterSampling, FormFactors, DirectCoefficients) of a pilot at ``refinement`` (no
+    emitter sampling and coefficients, None, where nothing small emits)."""
     from warprad import direct
     from warprad.formfactors import compute_form_factors
 
@@ -877,8 +878,8 @@ def _pilot_parts(scene, settings, refinement, device):
     plan = direct.plan_emitter_sampling(
         scene, patches, emission, settings.emitter_samples(), settings.rays_per_patch, device
     )
-    ff = compute_form_factors(rays, patches, settings, plan.kernel_view)
-    return patches, rays, plan, ff, direct.direct_coefficients(plan, ff, rays, settings)
+    ff = compute_form_factors(rays, patches, settings, plan.kernel_view if plan else None)
+    return patches, rays, plan, ff, direct.direct_coefficients(plan, ff, rays, settings) if plan else None
 
 
 @pytest.mark.parametrize("double_sided", [False, True])
@@ -997,6 +998,32 @@ def test_a_further_pilot_with_kept_rows_finds_the_steps_a_full_trace_finds(tmp_p
     b_reuse, b_full = solved["reuse"].patch_radiosity[lit, 0], solved["full"].patch_radiosity[lit, 0]
     assert np.sqrt(np.mean((b_reuse / b_full - 1) ** 2)) < 0.002 and np.abs(b_reuse / b_full - 1).max() < 0.02
     assert not np.array_equal(b_reuse, b_full)  # kept rows: not a full trace
+
+
+def test_a_further_pilot_keeps_the_last_pilots_sun_exposures_of_its_kept_rows(tmp_path):
+    """Under a sun, a further pilot's exposures (warprad.pilot_reuse.sun_exposures: the kept rows the last
+    pilot's, the split clusters' parts traced) are a full pass's over its patches, bit for bit: a kept patch
+    casts the same shadow rays against the same surface (the regions are the scene's)."""
+    from warprad import pilot_reuse, pipeline, sky
+    from warprad.warp_setup import init_warp
+
+    device = init_warp("cpu")
+    pipeline.load_kernels(device)
+    path, on_edge, lit_side = sun_edge_stage(tmp_path / "sun_edge.usda", 40)
+    scene = read_scene(path)
+    settings = BakeSettings(patch_size=0.1, rays_per_patch=32)
+    near_edge = np.abs((face_centroids(scene) - on_edge) @ lit_side) < 0.1
+    last, last_rays, last_plan = _pilot_parts(scene, settings, None, device)[:3]
+    patches, rays, plan = _pilot_parts(scene, settings, np.where(near_edge, 4, 1), device)[:3]
+    reuse = pilot_reuse.row_reuse(scene, last, last_rays.member_cdf, last_plan, patches, rays.member_cdf, plan)
+    assert reuse is not None and len(reuse.kept) > 0.5 * last.count and len(reuse.traced) > 20
+    last_suns = sky.sun_exposures(scene, last_rays, settings)
+    carried = pilot_reuse.sun_exposures(reuse, last_suns, sky.sun_exposures(scene, rays, settings, rows=reuse.traced))
+    full = sky.sun_exposures(scene, rays, settings)
+    assert len(full) == 1 and 0 < np.count_nonzero(full[0][0]) < patches.count  # lit and shaded patches
+    for carried_sun, full_sun in zip(carried, full):
+        for carried_part, full_part in zip(carried_sun, full_sun):
+            np.testing.assert_array_equal(carried_part, full_part)
 
 
 def _dense(ff):

@@ -392,6 +392,14 @@ MUTATIONS = [
         "the shadow rays of some rows start on the first patches instead of those rows' patches",
     ),
     Mutation(
+        "sun-rows-ignore-their-patches",
+        "warprad/sky.py",
+        "    if rows.shape[0] > 0:\n        i = rows[i]\n",
+        "",
+        ("tests/test_dense.py", "-k", "sun_exposures_of_its_kept_rows"),
+        "a further pilot's sun rays start on the first patches instead of the split clusters' parts",
+    ),
+    Mutation(
         "refine-compares-unwelded-points",
         "warprad/clusters.py",
         "    welded = _welded_points(scene)\n    sides, point_count",

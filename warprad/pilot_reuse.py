@@ -7,18 +7,17 @@ held (formfactors.same_ray_rows: the same rays from the same patch) keeps the la
 factors, its escaped, blocked and covered fractions, its hemisphere rays' emitter hits and its direct-light
 coefficients. Its columns are carried onto this pilot's patches: a column that is still a patch of its own
 stays one, a split cluster's column goes to the patches of its faces by area share (F_ij A_f / A_j for each
-face f of j, to the patch holding f), a split plain patch's to the finer patches of its triangle lying in it
-(each its area over j's; where its face was cut otherwise, to all the face's patches by area), and a back
-twin's to its parts' twins. Only the new patches' rows are traced, with the rays a full trace gives them.
+face f of j, to the patch holding f, or to each of f's own patches where f is alone now), a split plain
+patch's to the finer patches of its triangle lying in it (each its area over j's; where its face was cut
+otherwise, to all the face's patches by area), and a back twin's to its parts' twins. Only the new patches' rows are traced, with the rays a full trace gives them.
 
 That is the pilot's approximation, not a trace: a kept row receives from a split cluster the area mean of its
 parts' radiosity where tracing again would weigh each part by its own form factor. The pilot judges steps on
 the parts, whose rows are traced, against their neighbours; what it gets wrong is the second bounce through
 the kept rows. The bake traces every row.
 
-Where the patches changed otherwise (a face of a split cluster with several patches now, a split plain patch
-whose face has none, other small emitters or emitter sampling), there is no reuse (None) and the pilot traces
-every row.
+Where the patches changed otherwise (a face of a split patch with no patch now, other small emitters or
+emitter sampling), there is no reuse (None) and the pilot traces every row.
 """
 
 from dataclasses import dataclass
@@ -87,7 +86,7 @@ def _carried_columns(scene, last, patches, last_to_here):
     """(n_last x n) CSR of the column shares: a last-pilot patch that is a patch here, 1 to it; a gone cluster,
     to the patches of its faces (_cluster_shares); a gone plain patch, to the plain patches of its face here
     (_plain_shares); a gone back twin, to the twins of its front's patches here. None where a face of a gone
-    cluster has more than one patch here, a gone plain patch's face none, or a twin has none."""
+    cluster or plain patch has no patch here, or a twin has none."""
     n_last, n = last.count, patches.count
     same = np.flatnonzero(last_to_here >= 0)
     gone = np.flatnonzero(last_to_here < 0)
@@ -125,23 +124,29 @@ def _carried_columns(scene, last, patches, last_to_here):
 
 
 def _cluster_shares(scene, last, patches, gone, plain_front):
-    """(gone cluster, patch here, share) per face of the ``gone`` clusters: the face's area over the cluster's,
-    to the one patch (cluster or plain front) the face has here; None where a face has more than one."""
+    """(gone cluster, patch here, share) per face of the ``gone`` clusters and patch of that face here: the
+    face's cluster here, its area over the gone cluster's; or, where the face is no cluster's now (alone at
+    factor 1 after its cluster's other faces were refined), each of its plain patches, its area over the gone
+    cluster's (the face's patches tile the face). None where such a face has no plain patch."""
     from .clusters import _scene_triangle_areas
 
     face_area = np.bincount(scene.triangle_face, weights=_scene_triangle_areas(scene), minlength=scene.face_count)
     faces = np.flatnonzero(np.isin(last.clusters.face_patch, gone))
     owner = last.clusters.face_patch[faces]
-    now = patches.clusters.face_patch[faces].copy()
-    alone = now < 0
-    if alone.any():
-        per_face = np.bincount(patches.face[plain_front], minlength=scene.face_count)
-        if np.any(per_face[faces[alone]] != 1):
-            return None
-        patch_of_face = np.full(scene.face_count, -1, dtype=np.int64)
-        patch_of_face[patches.face[plain_front]] = plain_front
-        now[alone] = patch_of_face[faces[alone]]
-    return owner, now, face_area[faces] / last.area[owner]
+    now = patches.clusters.face_patch[faces]
+    clustered = now >= 0
+    alone = faces[~clustered]
+    face_of_patch, patch = _matching_pairs(plain_front, patches.face[plain_front], alone, alone)
+    if len(np.unique(face_of_patch)) != len(alone):
+        return None
+    alone_owner = last.clusters.face_patch[face_of_patch]
+    return (
+        np.concatenate([owner[clustered], alone_owner]),
+        np.concatenate([now[clustered], patch]),
+        np.concatenate(
+            [face_area[faces[clustered]] / last.area[owner[clustered]], patches.area[patch] / last.area[alone_owner]]
+        ),
+    )
 
 
 def _plain_shares(last, patches, gone, plain_front):
@@ -195,8 +200,9 @@ def _matching_pairs(rows, keys, query, query_keys):
 
 def _ranks(lengths) -> np.ndarray:
     """0 .. length - 1 for each of ``lengths``, one after another."""
-    start = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    return np.arange(int(np.sum(lengths))) - np.repeat(start, lengths)
+    lengths = np.asarray(lengths, dtype=np.int64)
+    start = np.cumsum(lengths) - lengths
+    return np.arange(int(lengths.sum())) - np.repeat(start, lengths)
 
 
 def _in_triangle(point, corners, tolerance=1e-9) -> np.ndarray:
@@ -264,6 +270,21 @@ def _hits(reuse: RowReuse, last: EmitterHits | None, traced: EmitterHits | None)
         np.concatenate([p[2] for p in parts])[order].astype(np.float32),
         np.concatenate([p[3] for p in parts]).reshape(-1, 2)[order].astype(np.float32),
     )
+
+
+def sun_exposures(reuse: RowReuse, last: list, traced: list) -> list:
+    """The pilot's sun exposures (sky.sun_exposures): per sun, the kept rows' the last pilot's, the traced
+    rows' ``traced``'s (sky.sun_exposures of ``reuse.traced``)."""
+    kept, last_rows = reuse.kept, reuse.earlier_row[reuse.kept]
+    out = []
+    for last_sun, traced_sun in zip(last, traced):
+        parts = []
+        for before, now in zip(last_sun, traced_sun):
+            values = np.zeros(len(reuse.earlier_row))
+            values[kept], values[reuse.traced] = before[last_rows], now
+            parts.append(values)
+        out.append(tuple(parts))
+    return out
 
 
 def coefficients(reuse: RowReuse, last: DirectCoefficients, traced: DirectCoefficients) -> DirectCoefficients:

@@ -340,7 +340,11 @@ def _trace(scene, settings, device, patch_size, refinement, timer, progress, las
         if settings.link_threshold:
             ff = drop_small_links(ff, settings.link_threshold)
     with timer.stage("external_light"):
-        exposures = sky.sun_exposures(scene, ray_scene, settings)
+        if reuse is None:
+            exposures = sky.sun_exposures(scene, ray_scene, settings)
+        else:
+            traced_suns = sky.sun_exposures(scene, ray_scene, settings, rows=reuse.traced)
+            exposures = pilot_reuse.sun_exposures(reuse, last.transport.sun_exposures, traced_suns)
         domes = sky.textured_dome_light(scene, ff, ray_scene, settings)
     with timer.stage("direct_light"):
         if not plan:

@@ -34,11 +34,15 @@ def sun_exposure(
     to_light: wp.vec3,
     cos_half_angle: float,
     first: int,
+    rows: wp.array(dtype=wp.int32),
     exposure: wp.array(dtype=float),
     exposure_square: wp.array(dtype=float),
 ):
+    """``rows``: the patch of each row of the launch (empty: row i is patch i)."""
     local = wp.tid()
     i = first + local
+    if rows.shape[0] > 0:
+        i = rows[i]
     n = geo.normals[i]
     if wp.length_sq(n) == 0.0:
         exposure[local] = 0.0
@@ -80,13 +84,14 @@ def external_incident(scene, patches, ff, ray_scene: RayScene, settings: BakeSet
     return incident_from_exposures(scene, patches.count, ff.escaped, exposures, settings.sun_rays_per_patch, domes)
 
 
-def sun_exposures(scene, ray_scene: RayScene, settings: BakeSettings) -> list:
+def sun_exposures(scene, ray_scene: RayScene, settings: BakeSettings, rows=None) -> list:
     """Per sun of ``scene.distant_lights``: ((n,) mean cos(theta) x visibility, (n,) mean of its square).
 
-    Geometry only: what the sun's colour and intensity multiply (incident_from_exposures).
+    Geometry only: what the sun's colour and intensity multiply (incident_from_exposures). ``rows``: only these
+    patches (the arrays' row r is patch rows[r]), each with the rays it casts in a full pass.
     """
     rays, seed, sampler = settings.sun_rays_per_patch, settings.seed, settings.sampler
-    return [_sun_exposure(ray_scene, sun, rays, seed, sampler) for sun in scene.distant_lights]
+    return [_sun_exposure(ray_scene, sun, rays, seed, sampler, rows) for sun in scene.distant_lights]
 
 
 def textured_dome_light(scene, ff, ray_scene: RayScene, settings: BakeSettings) -> list:
@@ -116,10 +121,11 @@ def incident_from_exposures(scene, count: int, escaped, exposures, sun_rays_per_
     return incident, variance
 
 
-def _sun_exposure(ray_scene: RayScene, sun, rays_per_patch: int, seed: int, sampler: str):
-    """((n,) mean cos(theta) x visibility of each patch towards the sun's disk, (n,) mean of its square),
-    row ranges on every core."""
+def _sun_exposure(ray_scene: RayScene, sun, rays_per_patch: int, seed: int, sampler: str, rows=None):
+    """((n,) mean cos(theta) x visibility of each patch (of ``rows``, or all) towards the sun's disk, (n,) mean
+    of its square), row ranges on every core."""
     dev = ray_scene.device
+    row_patch = wp.array(np.zeros(0, np.int32) if rows is None else np.asarray(rows, np.int32), device=dev)
 
     def expose(lo, hi):
         exposure, square = wp.zeros(hi - lo, dtype=float, device=dev), wp.zeros(hi - lo, dtype=float, device=dev)
@@ -131,11 +137,11 @@ def _sun_exposure(ray_scene: RayScene, sun, rays_per_patch: int, seed: int, samp
             wp.vec3(*sun.to_light),
             sun.cos_half_angle,
             lo,
+            row_patch,
         ]
         wp.launch(sun_exposure, dim=hi - lo, inputs=inputs, outputs=[exposure, square], device=dev)
         return exposure.numpy(), square.numpy()
 
-    rows = max(1, RAYS_PER_LAUNCH // max(1, rays_per_patch))
-    return tuple(
-        part.astype(np.float64) for part in concatenated_row_ranges(dev, __name__, ray_scene.count, rows, expose)
-    )
+    per_launch = max(1, RAYS_PER_LAUNCH // max(1, rays_per_patch))
+    count = ray_scene.count if rows is None else len(rows)
+    return tuple(part.astype(np.float64) for part in concatenated_row_ranges(dev, __name__, count, per_launch, expose))
