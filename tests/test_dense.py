@@ -359,12 +359,13 @@ def face_centroids(scene):
 def contact_stage(path, n=80, triangles_by_block=False):
     """A 2 m floor of n x n quads, a 0.2 m block standing on it (no bottom face), a small lamp 1 m above.
 
-    ``triangles_by_block``: the floor's quads within 0.3 m of the block's centre (max norm) are two triangle
-    faces each, in place: refined down to single faces, those stay plain patches beside the floor's clusters
+    ``triangles_by_block``: the floor's quads whose centre lies within 0.28 m of the block's centre (max norm;
+    not on the clusters' 5 cm cells at patch size 0.1, so some clusters hold quads and triangles) are two
+    triangle faces each, in place: refined down to single faces, those stay plain patches beside the floor's clusters
     (a refined quad becomes a one-face cluster)."""
     floor = grid_quads((0, 0, 0), (2, 0, 0), (0, 0, -2), n, n)
     if triangles_by_block:
-        by_block = lambda q: max(abs(np.mean([p[0] for p in q]) - 1.0), abs(np.mean([p[2] for p in q]) + 1.0)) < 0.3  # noqa: E731
+        by_block = lambda q: max(abs(np.mean([p[0] for p in q]) - 1.0), abs(np.mean([p[2] for p in q]) + 1.0)) < 0.28  # noqa: E731
         floor = [t for q in floor for t in ([q[:3], [q[0], q[2], q[3]]] if by_block(q) else [q])]
     block = [
         [(0.9 + 0.2 * x, 0.2 * y, -1.1 + 0.2 * z) for x, y, z in q]

@@ -301,7 +301,9 @@ def test_the_pilots_and_the_bake_share_one_region_surface(tmp_path, monkeypatch)
         return original(*args)
 
     monkeypatch.setattr(ray_regions, "ray_regions", counting)
-    floor = grid_quads((0, 0, 0), (1, 0, 0), (0, 0, -1), 40, 40)  # y = 0, facing +y
+    # y = 0, facing +y; each quad two triangle faces, so a face refinement splits off alone is a plain patch of
+    # one triangle (a quad would be a cluster of one face).
+    floor = [t for q in grid_quads((0, 0, 0), (1, 0, 0), (0, 0, -1), 40, 40) for t in (q[:3], [q[0], q[2], q[3]])]
     lamp = [[(0.4, 0.3, -0.6), (0.6, 0.3, -0.6), (0.6, 0.3, -0.4), (0.4, 0.3, -0.4)]]  # low: a sharp pool of light
     path = author_stage(
         tmp_path / "floor.usda",
@@ -315,10 +317,12 @@ def test_the_pilots_and_the_bake_share_one_region_surface(tmp_path, monkeypatch)
     assert result.summary["refined_faces"] > 0 and len(builds) == 1
     scene = result.scene
     refinement = np.ones(scene.face_count, dtype=np.int64)
-    refinement[: scene.face_count // 3] = 2  # a third of the faces in smaller clusters
+    refinement[: scene.face_count // 6] = 2  # a sixth of the faces in smaller clusters, a sixth alone
+    refinement[scene.face_count // 6 : scene.face_count // 3] = 64
     clusters._last_regions.clear()
     fresh, _, _ = _make_patches(scene, BakeSettings(), 0.3, refinement)
     assert len(builds) == 2
+    assert fresh.clusters.first_cluster > 500  # the faces alone: a plain patch of one triangle each
     regions, again = result.patches.ray_regions, fresh.ray_regions
     for name in ("triangles", "triangle_region", "origin", "cell_size", "cell_start", "cell_entry", "located_xy"):
         np.testing.assert_array_equal(getattr(regions, name), getattr(again, name))

@@ -370,8 +370,8 @@ MUTATIONS = [
     Mutation(
         "pilot-shares-split-clusters-by-face-count",
         "warprad/pilot_reuse.py",
-        "    return owner, now, face_area[faces] / last.area[owner]",
-        "    return owner, now, np.ones(len(faces)) / np.bincount(owner)[owner]",
+        "[face_area[faces[clustered]] / last.area[owner[clustered]],",
+        "[1.0 / np.bincount(owner[clustered])[owner[clustered]],",
         ("tests/test_dense.py", "-k", "further_pilot_keeps"),
         "a further pilot's kept row shares a split cluster's column among its faces equally, not by area",
     ),
