@@ -9,7 +9,8 @@ coefficients. Its columns are carried onto this pilot's patches: a column that i
 stays one, a split cluster's column goes to the patches of its faces by area share (F_ij A_f / A_j for each
 face f of j, to the patch holding f, or to each of f's own patches where f is alone now), a split plain
 patch's to the finer patches of its triangle lying in it (each its area over j's; where its face was cut
-otherwise, to all the face's patches by area), and a back twin's to its parts' twins. Only the new patches' rows are traced, with the rays a full trace gives them.
+otherwise, to all the face's patches by area), and a back twin's to its parts' twins. The suns' exposures of
+a kept row are kept too. Only the new patches' rows are traced, with the rays a full trace gives them.
 
 That is the pilot's approximation, not a trace: a kept row receives from a split cluster the area mean of its
 parts' radiosity where tracing again would weigh each part by its own form factor. The pilot judges steps on
