@@ -661,7 +661,10 @@ def test_a_sun_shadow_edge_on_a_dense_floor_stays_as_sharp_as_one_patch_per_tria
     fractions within 2 faces of the line 0.019-0.021 for both (the penumbra and the plate's bounce light, which the
     exact step leaves out). Without refinement the width is 1.63-1.70 faces and the RMS 0.143. At n = 80 (seeds 0-4):
     width ratio 0.986-1.015, RMS 0.019-0.020 for both, 2,860 patches against 14,380. Tolerances: the width ratio
-    twice its spread over the seeds (1.02, 1.03), the RMS 0.025."""
+    twice its spread over the seeds (1.02, 1.03), the RMS 0.025. Since a face split off alone is one patch (its
+    value one patch's rays, not two triangle patches'), seeds 0-2: n = 40 ratio 0.995-1.027 (seed 1 above the
+    1.02 set before), RMS 0.021-0.022; n = 80 ratio 0.97-1.02, RMS 0.021-0.023 against 0.020 per triangle,
+    2,445 patches; seed 0, the one tested, 0.999 and 1.021."""
     path, on_edge, lit_side = sun_edge_stage(tmp_path / "sun_edge.usda", n)
     bakes, width, error, exact_width = sun_edge_bakes(path, n, on_edge, lit_side)
     assert bakes["clustered"].patches.count < 0.6 * bakes["per triangle"].patches.count
