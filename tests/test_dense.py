@@ -17,6 +17,7 @@ from conftest import (
     located_regions,
     point_polygon_ff,
     read_primvar,
+    write_image,
 )
 from pxr import Usd, UsdGeom
 
@@ -1004,30 +1005,50 @@ def test_a_further_pilot_with_kept_rows_finds_the_steps_a_full_trace_finds(tmp_p
     assert not np.array_equal(b_reuse, b_full)  # kept rows: not a full trace
 
 
-def test_a_further_pilot_keeps_the_last_pilots_sun_exposures_of_its_kept_rows(tmp_path):
-    """Under a sun, a further pilot's exposures (warprad.pilot_reuse.sun_exposures: the kept rows the last
-    pilot's, the split clusters' parts traced) are a full pass's over its patches, bit for bit: a kept patch
-    casts the same shadow rays against the same surface (the regions are the scene's)."""
+def test_a_further_pilot_keeps_the_last_pilots_sun_and_dome_light_of_its_kept_rows(tmp_path):
+    """Under a sun and a textured dome, a further pilot's light from outside (warprad.pilot_reuse.per_light_rows:
+    the kept rows the last pilot's, the split clusters' parts traced) is a full pass's over its patches, bit for
+    bit: a kept patch casts the same shadow and sky rays against the same surface (the regions are the scene's)."""
+    from pxr import Sdf, UsdLux
+
     from warprad import pilot_reuse, pipeline, sky
     from warprad.warp_setup import init_warp
 
     device = init_warp("cpu")
     pipeline.load_kernels(device)
     path, on_edge, lit_side = sun_edge_stage(tmp_path / "sun_edge.usda", 40)
+    half_sky = np.full((32, 64, 3), 0.5, np.float32)
+    half_sky[:16] = 2.0  # the upper hemisphere brighter
+    stage = Usd.Stage.Open(str(path))
+    dome = UsdLux.DomeLight.Define(stage, "/World/Sky")
+    dome.CreateTextureFileAttr(Sdf.AssetPath(str(write_image(tmp_path / "half.exr", half_sky))))
+    dome.CreateTextureFormatAttr("latlong")
+    stage.Save()
     scene = read_scene(path)
-    settings = BakeSettings(patch_size=0.1, rays_per_patch=32)
+    assert len(scene.distant_lights) == 1 and len(scene.textured_domes) == 1
+    settings = BakeSettings(patch_size=0.1, rays_per_patch=32, dome_rays_per_patch=16)
     near_edge = np.abs((face_centroids(scene) - on_edge) @ lit_side) < 0.1
-    last, last_rays, last_plan = _pilot_parts(scene, settings, None, device)[:3]
-    patches, rays, plan = _pilot_parts(scene, settings, np.where(near_edge, 4, 1), device)[:3]
+    last, last_rays, last_plan, last_ff = _pilot_parts(scene, settings, None, device)[:4]
+    patches, rays, plan, ff = _pilot_parts(scene, settings, np.where(near_edge, 4, 1), device)[:4]
     reuse = pilot_reuse.row_reuse(scene, last, last_rays.member_cdf, last_plan, patches, rays.member_cdf, plan)
     assert reuse is not None and len(reuse.kept) > 0.5 * last.count and len(reuse.traced) > 20
-    last_suns = sky.sun_exposures(scene, last_rays, settings)
-    carried = pilot_reuse.sun_exposures(reuse, last_suns, sky.sun_exposures(scene, rays, settings, rows=reuse.traced))
-    full = sky.sun_exposures(scene, rays, settings)
-    assert len(full) == 1 and 0 < np.count_nonzero(full[0][0]) < patches.count  # lit and shaded patches
-    for carried_sun, full_sun in zip(carried, full):
-        for carried_part, full_part in zip(carried_sun, full_sun):
-            np.testing.assert_array_equal(carried_part, full_part)
+    suns = pilot_reuse.per_light_rows(
+        reuse,
+        sky.sun_exposures(scene, last_rays, settings),
+        sky.sun_exposures(scene, rays, settings, rows=reuse.traced),
+    )
+    domes = pilot_reuse.per_light_rows(
+        reuse,
+        sky.textured_dome_light(scene, last_ff, last_rays, settings),
+        sky.textured_dome_light(scene, ff, rays, settings, rows=reuse.traced),
+    )
+    full_suns, full_domes = sky.sun_exposures(scene, rays, settings), sky.textured_dome_light(scene, ff, rays, settings)
+    assert 0 < np.count_nonzero(full_suns[0][0]) < patches.count  # lit and shaded patches
+    assert np.count_nonzero(full_domes[0][0][:, 0]) > 0.5 * patches.count  # the sky seen (not under the plate)
+    for carried, full in ((suns, full_suns), (domes, full_domes)):
+        for carried_light, full_light in zip(carried, full, strict=True):
+            for carried_part, full_part in zip(carried_light, full_light, strict=True):
+                np.testing.assert_array_equal(carried_part, full_part)
 
 
 def _dense(ff):

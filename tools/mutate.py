@@ -396,8 +396,16 @@ MUTATIONS = [
         "warprad/sky.py",
         "    if rows.shape[0] > 0:\n        i = rows[i]\n",
         "",
-        ("tests/test_dense.py", "-k", "sun_exposures_of_its_kept_rows"),
+        ("tests/test_dense.py", "-k", "sun_and_dome_light_of_its_kept_rows"),
         "a further pilot's sun rays start on the first patches instead of the split clusters' parts",
+    ),
+    Mutation(
+        "dome-rows-ignore-their-patches",
+        "warprad/dome.py",
+        "    if rows.shape[0] > 0:\n        i = rows[i]\n",
+        "",
+        ("tests/test_dense.py", "-k", "sun_and_dome_light_of_its_kept_rows"),
+        "a further pilot's sky rays start on the first patches instead of the split clusters' parts",
     ),
     Mutation(
         "refine-compares-unwelded-points",

@@ -260,15 +260,18 @@ def dome_sky_light(
     cosine_rays: int,
     map_rays: int,
     first: int,
+    rows: wp.array(dtype=wp.int32),
     cosine_sum: wp.array(dtype=wp.vec3),
     cosine_square: wp.array(dtype=wp.vec3),
     map_sum: wp.array(dtype=wp.vec3),
     map_square: wp.array(dtype=wp.vec3),
 ):
     """Per patch, each strategy's sum of sample contributions L cos V / (n_c cos + pi n_m pdf_map), and of
-    their squares."""
+    their squares. ``rows``: the patch of each row of the launch (empty: row i is patch i)."""
     local = wp.tid()
     i = first + local
+    if rows.shape[0] > 0:
+        i = rows[i]
     n = geo.normals[i]
     zero = wp.vec3(0.0)
     cosine_sum[local] = zero
@@ -350,33 +353,40 @@ def dome_incident(
     seed: int,
     sampler: str = "sobol",
     filtered: bool | None = None,
+    rows=None,
 ):
     """((n, 3) incident radiance H from the dome per patch, per visible area; (n, 3) its estimate's variance).
 
     ``rays_per_patch`` is split evenly between the two strategies; ``covered``: each patch's buried fraction or None;
-    ``filtered``: read the map filtered to each ray's solid angle (default MAP_FILTERING) or at the nearest pixel.
+    ``filtered``: read the map filtered to each ray's solid angle (default MAP_FILTERING) or at the nearest pixel;
+    ``rows``: only these patches (row r is patch rows[r], ``covered`` still per patch), each with the rays it
+    casts in a full pass.
     """
     dev = ray_scene.device
+    count = ray_scene.count if rows is None else len(rows)
+    row_patch = wp.array(np.zeros(0, np.int32) if rows is None else np.asarray(rows, np.int32), device=dev)
     sky = _kernel_map(dome, dev, MAP_FILTERING if filtered is None else filtered)
     if sky is None:  # a black map: nothing arrives
-        return np.zeros((ray_scene.count, 3)), np.zeros((ray_scene.count, 3))
+        return np.zeros((count, 3)), np.zeros((count, 3))
     map_rays = rays_per_patch // 2
     cosine_rays = max(1, rays_per_patch - map_rays)
 
     def light(lo, hi):
         outputs = [wp.zeros(hi - lo, dtype=wp.vec3, device=dev) for _ in range(4)]
-        inputs = [ray_scene.geometry, sky, int(seed), SAMPLERS.index(sampler), cosine_rays, map_rays, lo]
+        inputs = [ray_scene.geometry, sky, int(seed), SAMPLERS.index(sampler), cosine_rays, map_rays, lo, row_patch]
         wp.launch(dome_sky_light, dim=hi - lo, inputs=inputs, outputs=outputs, device=dev)
         return tuple(o.numpy() for o in outputs)
 
-    rows = max(1, RAYS_PER_LAUNCH // max(1, rays_per_patch))
-    parts = concatenated_row_ranges(dev, __name__, ray_scene.count, rows, light)
+    per_launch = max(1, RAYS_PER_LAUNCH // max(1, rays_per_patch))
+    parts = concatenated_row_ranges(dev, __name__, count, per_launch, light)
     c_sum, c_square, m_sum, m_square = (part.astype(np.float64) for part in parts)
     # each strategy's estimate is the mean of its n samples X = n x contribution
     variance = variance_of_mean(c_sum, cosine_rays * c_square, cosine_rays)
     if map_rays:
         variance += variance_of_mean(m_sum, map_rays * m_square, map_rays)
-    visible = np.ones(ray_scene.count) if covered is None else 1.0 - np.asarray(covered, dtype=np.float64)
+    visible = np.ones(count) if covered is None else 1.0 - np.asarray(covered, dtype=np.float64)
+    if covered is not None and rows is not None:
+        visible = visible[rows]
     seen, part = (visible > 0)[:, None], np.maximum(visible, 1e-12)[:, None]
     return (c_sum + m_sum) / part * seen, variance / part**2 * seen
 

@@ -9,8 +9,9 @@ coefficients. Its columns are carried onto this pilot's patches: a column that i
 stays one, a split cluster's column goes to the patches of its faces by area share (F_ij A_f / A_j for each
 face f of j, to the patch holding f, or to each of f's own patches where f is alone now), a split plain
 patch's to the finer patches of its triangle lying in it (each its area over j's; where its face was cut
-otherwise, to all the face's patches by area), and a back twin's to its parts' twins. The suns' exposures of
-a kept row are kept too. Only the new patches' rows are traced, with the rays a full trace gives them.
+otherwise, to all the face's patches by area), and a back twin's to its parts' twins. The suns' exposures and
+textured domes' light of a kept row are kept too. Only the new patches' rows are traced, with the rays a full
+trace gives them.
 
 That is the pilot's approximation, not a trace: a kept row receives from a split cluster the area mean of its
 parts' radiosity where tracing again would weigh each part by its own form factor. The pilot judges steps on
@@ -273,15 +274,16 @@ def _hits(reuse: RowReuse, last: EmitterHits | None, traced: EmitterHits | None)
     )
 
 
-def sun_exposures(reuse: RowReuse, last: list, traced: list) -> list:
-    """The pilot's sun exposures (sky.sun_exposures): per sun, the kept rows' the last pilot's, the traced
-    rows' ``traced``'s (sky.sun_exposures of ``reuse.traced``)."""
+def per_light_rows(reuse: RowReuse, last: list, traced: list) -> list:
+    """The pilot's per-patch light from outside (sky.sun_exposures, sky.textured_dome_light: per light a tuple of
+    per-patch arrays): the kept rows the last pilot's, the traced rows ``traced``'s (the same of
+    ``reuse.traced``)."""
     kept, last_rows = reuse.kept, reuse.earlier_row[reuse.kept]
     out = []
-    for last_sun, traced_sun in zip(last, traced):
+    for last_light, traced_light in zip(last, traced):
         parts = []
-        for before, now in zip(last_sun, traced_sun):
-            values = np.zeros(len(reuse.earlier_row))
+        for before, now in zip(last_light, traced_light):
+            values = np.zeros((len(reuse.earlier_row),) + np.shape(now)[1:])
             values[kept], values[reuse.traced] = before[last_rows], now
             parts.append(values)
         out.append(tuple(parts))

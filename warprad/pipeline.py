@@ -342,10 +342,12 @@ def _trace(scene, settings, device, patch_size, refinement, timer, progress, las
     with timer.stage("external_light"):
         if reuse is None:
             exposures = sky.sun_exposures(scene, ray_scene, settings)
+            domes = sky.textured_dome_light(scene, ff, ray_scene, settings)
         else:
             traced_suns = sky.sun_exposures(scene, ray_scene, settings, rows=reuse.traced)
-            exposures = pilot_reuse.sun_exposures(reuse, last.transport.sun_exposures, traced_suns)
-        domes = sky.textured_dome_light(scene, ff, ray_scene, settings)
+            exposures = pilot_reuse.per_light_rows(reuse, last.transport.sun_exposures, traced_suns)
+            traced_domes = sky.textured_dome_light(scene, ff, ray_scene, settings, rows=reuse.traced)
+            domes = pilot_reuse.per_light_rows(reuse, last.transport.dome_light, traced_domes)
     with timer.stage("direct_light"):
         if not plan:
             coefficients = None

@@ -94,11 +94,11 @@ def sun_exposures(scene, ray_scene: RayScene, settings: BakeSettings, rows=None)
     return [_sun_exposure(ray_scene, sun, rays, seed, sampler, rows) for sun in scene.distant_lights]
 
 
-def textured_dome_light(scene, ff, ray_scene: RayScene, settings: BakeSettings) -> list:
+def textured_dome_light(scene, ff, ray_scene: RayScene, settings: BakeSettings, rows=None) -> list:
     """Per textured dome of ``scene.textured_domes``: ((n, 3) its incident radiance, (n, 3) that estimate's
-    variance)."""
+    variance). ``rows``: only these patches (row r is patch rows[r]; ``ff`` the whole bake's)."""
     rays, seed, sampler = settings.dome_rays_per_patch, settings.seed, settings.sampler
-    return [dome_incident(dome, ray_scene, ff.covered, rays, seed, sampler) for dome in scene.textured_domes]
+    return [dome_incident(dome, ray_scene, ff.covered, rays, seed, sampler, rows=rows) for dome in scene.textured_domes]
 
 
 def incident_from_exposures(scene, count: int, escaped, exposures, sun_rays_per_patch: int, domes=()):
