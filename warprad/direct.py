@@ -35,7 +35,7 @@ import numpy as np
 import warp as wp
 
 from .noise import variance_of_mean
-from .raytrace import PatchGeometry, RayScene, patch_point
+from .raytrace import PatchGeometry, RayScene, patch_point, row_patch
 from .sampling import (
     DIRECT_LIGHT_STREAM,
     SAMPLERS,
@@ -46,7 +46,7 @@ from .sampling import (
 )
 from .settings import BakeSettings
 from .sparse import EmitterHits, FormFactors
-from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, over_row_ranges
+from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, over_row_ranges, row_list
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -69,9 +69,7 @@ def sample_emitters(
     """Per shadow sample (row-major, light_samples per patch): the emitter patch met (-1: none)
     and its MIS weight per unit radiance (sampling.mis_coefficient)."""
     local = wp.tid()
-    i = first + local
-    if rows.shape[0] > 0:
-        i = rows[i]
+    i = row_patch(rows, first + local)
     n = geo.normals[i]
     samples = int(em.light_samples)
     for s_index in range(samples):
@@ -233,13 +231,13 @@ def direct_coefficients(
     cdf = wp.array(plan.cdf, device=dev)
     samples = int(plan.kernel_view.light_samples)
     groups = plan.group_count
-    row_patch = wp.array(np.zeros(0, np.int32) if rows is None else np.asarray(rows, np.int32), device=dev)
+    launch_rows = row_list(rows, dev)
 
     def sample(lo, hi):
         patch = wp.empty((hi - lo) * samples, dtype=wp.int32, device=dev)
         coefficient = wp.zeros((hi - lo) * samples, dtype=float, device=dev)
         inputs = [ray_scene.geometry, plan.kernel_view, emitters, cdf, int(seed), SAMPLERS.index(sampler), lo]
-        inputs.append(row_patch)
+        inputs.append(launch_rows)
         wp.launch(sample_emitters, dim=hi - lo, inputs=inputs, outputs=[patch, coefficient], device=dev)
         patch, coefficient = patch.numpy(), coefficient.numpy()
         met = np.flatnonzero(patch >= 0)

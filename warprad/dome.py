@@ -66,7 +66,7 @@ from pxr import UsdLux
 
 from .images import read_texture_image
 from .noise import variance_of_mean
-from .raytrace import PatchGeometry, RayScene, patch_point
+from .raytrace import PatchGeometry, RayScene, patch_point, row_patch
 from .sampling import (
     DOME_COSINE_STREAM,
     DOME_MAP_STREAM,
@@ -75,7 +75,7 @@ from .sampling import (
     rotated_sample,
     sequence_rotation,
 )
-from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, concatenated_row_ranges
+from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, concatenated_row_ranges, row_list
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -269,9 +269,7 @@ def dome_sky_light(
     """Per patch, each strategy's sum of sample contributions L cos V / (n_c cos + pi n_m pdf_map), and of
     their squares. ``rows``: the patch of each row of the launch (empty: row i is patch i)."""
     local = wp.tid()
-    i = first + local
-    if rows.shape[0] > 0:
-        i = rows[i]
+    i = row_patch(rows, first + local)
     n = geo.normals[i]
     zero = wp.vec3(0.0)
     cosine_sum[local] = zero
@@ -364,7 +362,7 @@ def dome_incident(
     """
     dev = ray_scene.device
     count = ray_scene.count if rows is None else len(rows)
-    row_patch = wp.array(np.zeros(0, np.int32) if rows is None else np.asarray(rows, np.int32), device=dev)
+    launch_rows = row_list(rows, dev)
     sky = _kernel_map(dome, dev, MAP_FILTERING if filtered is None else filtered)
     if sky is None:  # a black map: nothing arrives
         return np.zeros((count, 3)), np.zeros((count, 3))
@@ -373,7 +371,7 @@ def dome_incident(
 
     def light(lo, hi):
         outputs = [wp.zeros(hi - lo, dtype=wp.vec3, device=dev) for _ in range(4)]
-        inputs = [ray_scene.geometry, sky, int(seed), SAMPLERS.index(sampler), cosine_rays, map_rays, lo, row_patch]
+        inputs = [ray_scene.geometry, sky, int(seed), SAMPLERS.index(sampler), cosine_rays, map_rays, lo, launch_rows]
         wp.launch(dome_sky_light, dim=hi - lo, inputs=inputs, outputs=outputs, device=dev)
         return tuple(o.numpy() for o in outputs)
 

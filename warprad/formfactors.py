@@ -34,7 +34,7 @@ import numpy as np
 import warp as wp
 
 from .patches import Patches
-from .raytrace import RAY_BLOCKED, RAY_ESCAPED, PatchGeometry, RayScene, front_hit, patch_point
+from .raytrace import RAY_BLOCKED, RAY_ESCAPED, PatchGeometry, RayScene, front_hit, patch_point, row_patch
 from .sampling import (
     SAMPLERS,
     SampledEmitters,
@@ -45,7 +45,7 @@ from .sampling import (
 )
 from .settings import BakeSettings
 from .sparse import EmitterHits, FormFactors
-from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, iter_row_ranges
+from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, iter_row_ranges, row_list
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -71,9 +71,7 @@ def cast_patch_rays(
     (empty: row i is patch i)."""
     tid = wp.tid()
     local = tid // rays_per_patch
-    i = first_patch + local
-    if rows.shape[0] > 0:
-        i = rows[i]
+    i = row_patch(rows, first_patch + local)
     n = geo.normals[i]
     if wp.length_sq(n) == 0.0:
         hit_patch[tid] = RAY_BLOCKED
@@ -139,11 +137,11 @@ def compute_form_factors(
     emitters = emitters or no_sampled_emitters(scene.device)
     rays_per_patch, seed, sampler = settings.rays_per_patch, settings.seed, settings.sampler
     n = patches.count if rows is None else len(rows)
-    row_patch = wp.array(np.zeros(0, np.int32) if rows is None else np.asarray(rows, np.int32), device=scene.device)
+    launch_rows = row_list(rows, scene.device)
     done = [0]
 
     def run(lo, hi):
-        result = _cast_range(scene, (lo, hi), rays_per_patch, seed, SAMPLERS.index(sampler), emitters, row_patch)
+        result = _cast_range(scene, (lo, hi), rays_per_patch, seed, SAMPLERS.index(sampler), emitters, launch_rows)
         done[0] += hi - lo
         if progress:
             progress(done[0] / n)
@@ -218,7 +216,7 @@ class RangeRays(NamedTuple):
     emitter_geometry: np.ndarray
 
 
-def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emitters, row_patch) -> RangeRays:
+def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emitters, rows) -> RangeRays:
     lo, hi = bounds
     hits = wp.empty((hi - lo) * rays_per_patch, dtype=wp.int32, device=scene.device)
     coefficient = wp.zeros(hits.shape[0], dtype=float, device=scene.device)
@@ -226,7 +224,7 @@ def _cast_range(scene: RayScene, bounds, rays_per_patch, seed, sampler: int, emi
     wp.launch(
         cast_patch_rays,
         dim=hits.shape[0],
-        inputs=[scene.geometry, lo, rays_per_patch, seed, sampler, emitters, row_patch],
+        inputs=[scene.geometry, lo, rays_per_patch, seed, sampler, emitters, rows],
         outputs=[hits, coefficient, geometry],
         device=scene.device,
     )

@@ -84,6 +84,15 @@ class PatchGeometry:
 
 
 @wp.func
+def row_patch(rows: wp.array(dtype=wp.int32), row: int) -> int:
+    """The patch of row ``row`` of a launch over the row list ``rows`` (warp_setup.row_list; empty: the row is
+    the patch)."""
+    if rows.shape[0] > 0:
+        return rows[row]
+    return row
+
+
+@wp.func
 def is_cluster(geo: PatchGeometry, i: int) -> bool:
     return geo.member_start[i + 1] > geo.member_start[i]
 
@@ -148,28 +157,18 @@ def front_hit(geo: PatchGeometry, origin: wp.vec3, d: wp.vec3):
     """``front_hit_distance`` and the surface normal there: the patch's, or for a cluster its hit member
     triangle's (reversed where the ray meets a doubleSided cluster's back, its twin)."""
     query = wp.mesh_query_ray(geo.mesh, origin, d, geo.max_distance)
-    face = int(-1)
-    if query.result:
-        face = query.face
-    return front_of(geo, d, face, query.u, query.v, query.t, query.normal)
-
-
-@wp.func
-def front_of(geo: PatchGeometry, d: wp.vec3, face: int, u: float, v: float, t: float, face_normal: wp.vec3):
-    """``front_hit`` of a ray along ``d`` whose query of the ray surface met ray triangle ``face`` (-1: none)
-    at Warp's barycentrics (u, v) and distance t, the triangle's normal ``face_normal`` (the query's)."""
     hit = RAY_ESCAPED
     distance = float(0.0)
     normal = wp.vec3(0.0)
-    if face >= 0:
-        hit = patch_at(geo, face, u, v)
-        distance = t
+    if query.result:
+        hit = patch_at(geo, query.face, query.u, query.v)
+        distance = query.t
     if hit == RAY_UNLOCATED:
         hit = RAY_BLOCKED
-    elif face >= 0:
+    elif query.result:
         normal = geo.normals[hit]
         if is_cluster(geo, hit):
-            normal = wp.normalize(face_normal)
+            normal = wp.normalize(query.normal)
         if wp.dot(d, normal) >= 0.0:
             hit = geo.twins[hit]  # the back of a double-sided patch is its twin
             if hit >= 0:

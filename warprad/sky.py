@@ -17,10 +17,10 @@ import warp as wp
 
 from .dome import dome_incident
 from .noise import variance_of_mean
-from .raytrace import PatchGeometry, RayScene, patch_point
+from .raytrace import PatchGeometry, RayScene, patch_point, row_patch
 from .sampling import SAMPLERS, SUN_STREAM, rotated_sample, sequence_rotation
 from .settings import BakeSettings
-from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, concatenated_row_ranges
+from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, concatenated_row_ranges, row_list
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -40,9 +40,7 @@ def sun_exposure(
 ):
     """``rows``: the patch of each row of the launch (empty: row i is patch i)."""
     local = wp.tid()
-    i = first + local
-    if rows.shape[0] > 0:
-        i = rows[i]
+    i = row_patch(rows, first + local)
     n = geo.normals[i]
     if wp.length_sq(n) == 0.0:
         exposure[local] = 0.0
@@ -125,7 +123,7 @@ def _sun_exposure(ray_scene: RayScene, sun, rays_per_patch: int, seed: int, samp
     """((n,) mean cos(theta) x visibility of each patch (of ``rows``, or all) towards the sun's disk, (n,) mean
     of its square), row ranges on every core."""
     dev = ray_scene.device
-    row_patch = wp.array(np.zeros(0, np.int32) if rows is None else np.asarray(rows, np.int32), device=dev)
+    launch_rows = row_list(rows, dev)
 
     def expose(lo, hi):
         exposure, square = wp.zeros(hi - lo, dtype=float, device=dev), wp.zeros(hi - lo, dtype=float, device=dev)
@@ -137,7 +135,7 @@ def _sun_exposure(ray_scene: RayScene, sun, rays_per_patch: int, seed: int, samp
             wp.vec3(*sun.to_light),
             sun.cos_half_angle,
             lo,
-            row_patch,
+            launch_rows,
         ]
         wp.launch(sun_exposure, dim=hi - lo, inputs=inputs, outputs=[exposure, square], device=dev)
         return exposure.numpy(), square.numpy()

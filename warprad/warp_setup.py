@@ -18,6 +18,12 @@ FORWARD_ONLY = {"enable_backward": False}
 RAYS_PER_LAUNCH = 1 << 18
 
 
+def row_list(rows, device) -> "wp.array":
+    """The kernels' view of a list of patches to launch over (raytrace.row_patch): ``rows`` as int32, or an
+    empty array where ``rows`` is None (every patch, row i patch i)."""
+    return wp.array(np.zeros(0, np.int32) if rows is None else np.asarray(rows, np.int32), device=device)
+
+
 def init_warp(device: str = "cpu") -> "wp.Device":
     """Initialise Warp once, quietly, and return the device (clear error if absent)."""
     global _ready
