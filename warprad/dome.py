@@ -382,8 +382,8 @@ def dome_incident(
     variance = variance_of_mean(c_sum, cosine_rays * c_square, cosine_rays)
     if map_rays:
         variance += variance_of_mean(m_sum, map_rays * m_square, map_rays)
-    visible = np.ones(count) if covered is None else 1.0 - np.asarray(covered, dtype=np.float64)
-    if covered is not None and rows is not None:
+    visible = np.ones(ray_scene.count) if covered is None else 1.0 - np.asarray(covered, dtype=np.float64)
+    if rows is not None:
         visible = visible[rows]
     seen, part = (visible > 0)[:, None], np.maximum(visible, 1e-12)[:, None]
     return (c_sum + m_sum) / part * seen, variance / part**2 * seen

@@ -44,7 +44,7 @@ from .sampling import (
     patch_sample,
 )
 from .settings import BakeSettings
-from .sparse import EmitterHits, FormFactors
+from .sparse import EmitterHits, FormFactors, csr_entries
 from .warp_setup import FORWARD_ONLY, RAYS_PER_LAUNCH, iter_row_ranges, row_list
 
 wp.set_module_options(FORWARD_ONLY)
@@ -174,7 +174,7 @@ def same_ray_rows(earlier: Patches, earlier_cdf, patches: Patches, cdf) -> np.nd
     rows, old = rows[same], old[same]
     if earlier.clusters is not None and patches.clusters is not None:
         a, b = earlier.clusters, patches.clusters
-        flat_a, flat_b = _csr_rows(a.member_start, old), _csr_rows(b.member_start, rows)
+        flat_a, flat_b = csr_entries(a.member_start, old), csr_entries(b.member_start, rows)
         differs = (a.member_source_triangle[flat_a] != b.member_source_triangle[flat_b]) | (
             earlier_cdf[flat_a] != cdf[flat_b]
         )
@@ -190,13 +190,6 @@ def _members_of(patches: Patches, rows) -> np.ndarray:
     if patches.clusters is None:
         return np.zeros(len(rows), dtype=np.int64)
     return np.diff(patches.clusters.member_start)[rows]
-
-
-def _csr_rows(start, rows) -> np.ndarray:
-    """The entries of CSR rows ``rows`` (``start``: (n + 1,) row starts), row after row."""
-    length = start[rows + 1] - start[rows]
-    first = np.repeat(start[rows] - np.concatenate([[0], np.cumsum(length)[:-1]]), length)
-    return first + np.arange(int(length.sum()))
 
 
 class RangeRays(NamedTuple):

@@ -23,30 +23,54 @@ emitter sampling), there is no reuse (None) and the pilot traces every row.
 """
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse
 
 from .direct import DirectCoefficients
-from .formfactors import _csr_rows, same_ray_rows
-from .sparse import EmitterHits, FormFactors
+from .formfactors import same_ray_rows
+from .sparse import EmitterHits, FormFactors, csr_entries, ranks
 
 
 @dataclass
 class RowReuse:
-    """How a pilot's rows come from the last pilot's: (n,) ``earlier_row`` per patch (-1: traced), the
-    ``traced`` patches (ascending), ``columns`` (n_last x n CSR): each last-pilot patch's share of each
-    patch here (1 where it is the same patch; a split cluster's faces' area shares), and (n_last,)
-    ``last_to_here``: each last-pilot patch that is a patch here, its index here (-1: split)."""
+    """How a pilot's rows come from the last pilot's: (n,) ``earlier_row`` per patch (-1: traced) and
+    ``columns`` (n_last x n CSR): each last-pilot patch's share of each patch here (1 where it is the same
+    patch; a split cluster's faces' area shares)."""
 
     earlier_row: np.ndarray
-    traced: np.ndarray
     columns: scipy.sparse.csr_matrix
-    last_to_here: np.ndarray
 
-    @property
+    @cached_property
     def kept(self) -> np.ndarray:
+        """The patches whose row is the last pilot's (ascending)."""
         return np.flatnonzero(self.earlier_row >= 0)
+
+    @cached_property
+    def traced(self) -> np.ndarray:
+        """The patches whose row is traced (ascending)."""
+        return np.flatnonzero(self.earlier_row < 0)
+
+    @cached_property
+    def last_to_here(self) -> np.ndarray:
+        """(n_last,) each last-pilot patch that is a patch here, its index here (-1: split)."""
+        return _last_to_here(self.earlier_row, self.columns.shape[0])
+
+    def rows(self, last_values, traced_values, dtype=np.float64) -> np.ndarray:
+        """Per-patch values (n, ...): the kept rows' from the last pilot's ``last_values`` (n_last, ...), the traced
+        rows' ``traced_values`` (len(traced), ...)."""
+        out = np.zeros((len(self.earlier_row),) + np.shape(traced_values)[1:], dtype=dtype)
+        out[self.kept] = last_values[self.earlier_row[self.kept]]
+        out[self.traced] = traced_values
+        return out
+
+
+def _last_to_here(earlier_row, last_count) -> np.ndarray:
+    kept = np.flatnonzero(earlier_row >= 0)
+    out = np.full(last_count, -1, dtype=np.int64)
+    out[earlier_row[kept]] = kept
+    return out
 
 
 def row_reuse(scene, last_patches, last_cdf, last_plan, patches, cdf, plan) -> RowReuse | None:
@@ -56,15 +80,13 @@ def row_reuse(scene, last_patches, last_cdf, last_plan, patches, cdf, plan) -> R
     if last_patches.clusters is None or patches.clusters is None:
         return None
     earlier_row = same_ray_rows(last_patches, last_cdf, patches, cdf)
-    kept = np.flatnonzero(earlier_row >= 0)
-    last_to_here = np.full(last_patches.count, -1, dtype=np.int64)
-    last_to_here[earlier_row[kept]] = kept
+    last_to_here = _last_to_here(earlier_row, last_patches.count)
     if not _same_emitters(last_plan, plan, last_to_here):
         return None
     columns = _carried_columns(scene, last_patches, patches, last_to_here)
     if columns is None:
         return None
-    return RowReuse(earlier_row, np.flatnonzero(earlier_row < 0), columns, last_to_here)
+    return RowReuse(earlier_row, columns)
 
 
 def _same_emitters(last_plan, plan, last_to_here) -> bool:
@@ -197,14 +219,7 @@ def _matching_pairs(rows, keys, query, query_keys):
     rows, keys = rows[order], keys[order]
     lo = np.searchsorted(keys, query_keys, side="left")
     hi = np.searchsorted(keys, query_keys, side="right")
-    return np.repeat(query, hi - lo), rows[np.repeat(lo, hi - lo) + _ranks(hi - lo)]
-
-
-def _ranks(lengths) -> np.ndarray:
-    """0 .. length - 1 for each of ``lengths``, one after another."""
-    lengths = np.asarray(lengths, dtype=np.int64)
-    start = np.cumsum(lengths) - lengths
-    return np.arange(int(lengths.sum())) - np.repeat(start, lengths)
+    return np.repeat(query, hi - lo), rows[np.repeat(lo, hi - lo) + ranks(hi - lo)]
 
 
 def _in_triangle(point, corners, tolerance=1e-9) -> np.ndarray:
@@ -234,10 +249,7 @@ def form_factors(reuse: RowReuse, last: FormFactors, traced: FormFactors) -> For
     whole.sort_indices()
 
     def per_row(name):
-        out = np.zeros(n, dtype=np.float32)
-        out[kept] = getattr(last, name)[last_rows]
-        out[reuse.traced] = getattr(traced, name)
-        return out
+        return reuse.rows(getattr(last, name), getattr(traced, name), np.float32)
 
     return FormFactors(
         indptr=whole.indptr.astype(np.int64),
@@ -278,31 +290,22 @@ def per_light_rows(reuse: RowReuse, last: list, traced: list) -> list:
     """The pilot's per-patch light from outside (sky.sun_exposures, sky.textured_dome_light: per light a tuple of
     per-patch arrays): the kept rows the last pilot's, the traced rows ``traced``'s (the same of
     ``reuse.traced``)."""
-    kept, last_rows = reuse.kept, reuse.earlier_row[reuse.kept]
-    out = []
-    for last_light, traced_light in zip(last, traced):
-        parts = []
-        for before, now in zip(last_light, traced_light):
-            values = np.zeros((len(reuse.earlier_row),) + np.shape(now)[1:])
-            values[kept], values[reuse.traced] = before[last_rows], now
-            parts.append(values)
-        out.append(tuple(parts))
-    return out
+    return [
+        tuple(reuse.rows(before, now) for before, now in zip(last_light, traced_light))
+        for last_light, traced_light in zip(last, traced)
+    ]
 
 
 def coefficients(reuse: RowReuse, last: DirectCoefficients, traced: DirectCoefficients) -> DirectCoefficients:
     """The pilot's direct coefficients: the kept rows the last pilot's (same emitter groups), the traced rows
     ``traced``'s (direct_coefficients of ``reuse.traced``)."""
-    n = len(reuse.earlier_row)
     kept, last_rows = reuse.kept, reuse.earlier_row[reuse.kept]
-    length = np.zeros(n, dtype=np.int64)
-    length[kept] = np.diff(last.indptr)[last_rows]
-    length[reuse.traced] = np.diff(traced.indptr)
+    length = reuse.rows(np.diff(last.indptr), np.diff(traced.indptr), np.int64)
     indptr = np.concatenate([[0], np.cumsum(length)]).astype(np.int64)
-    source_last = _csr_rows(last.indptr, last_rows)
-    source_traced = _csr_rows(traced.indptr, np.arange(len(reuse.traced)))
-    at_last = _csr_rows(indptr, kept)
-    at_traced = _csr_rows(indptr, reuse.traced)
+    source_last = csr_entries(last.indptr, last_rows)
+    source_traced = csr_entries(traced.indptr, np.arange(len(reuse.traced)))
+    at_last = csr_entries(indptr, kept)
+    at_traced = csr_entries(indptr, reuse.traced)
 
     def joined(name, dtype):
         out = np.zeros(int(indptr[-1]), dtype=dtype)

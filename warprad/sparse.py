@@ -28,6 +28,19 @@ def csr_row_index(indptr: np.ndarray) -> np.ndarray:
     return np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
 
 
+def csr_entries(indptr: np.ndarray, rows) -> np.ndarray:
+    """The entry indices of CSR rows ``rows`` (``indptr``: (n + 1,) row starts), row after row."""
+    length = indptr[rows + 1] - indptr[rows]
+    return np.repeat(indptr[rows], length) + ranks(length)
+
+
+def ranks(lengths) -> np.ndarray:
+    """0 .. length - 1 for each of ``lengths``, one after another."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    start = np.cumsum(lengths) - lengths
+    return np.arange(int(lengths.sum())) - np.repeat(start, lengths)
+
+
 class EmitterHits(NamedTuple):
     """The hemisphere rays that met a sampled emitter patch: one entry per ray, in row order."""
 
