@@ -385,6 +385,14 @@ def contact_stage(path, n=80, triangles_by_block=False):
     )
 
 
+def _near_block(scene, reach=0.3):
+    """(F,) faces whose centroid lies within ``reach`` (max norm, horizontally) of the contact block's centre
+    and below the lamp: the floor and the block round it (plain faces cut finer), not the lamp (another emitter:
+    no reuse)."""
+    centroid = face_centroids(scene)
+    return (np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < reach) & (centroid[:, 1] < 0.5)
+
+
 def ring_means(result, n=80):
     """Mean floor face value in rings one face wide around the block's footprint, nearest first."""
     s = result.scene
@@ -432,7 +440,7 @@ def test_a_cluster_refined_down_to_one_quad_is_one_patch_and_a_quad_alone_unrefi
     scene = read_scene(path)
     centroid = face_centroids(scene)
     floor = np.abs(centroid[:, 1]) < 1e-9
-    by_block = floor & (np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < 0.3)
+    by_block = floor & _near_block(scene)
     patches = _make_patches(scene, BakeSettings(), 0.2, np.where(by_block, 64, 1))[0]
     fc = patches.clusters
     faces_per_patch = np.bincount(fc.face_patch[fc.face_patch >= 0], minlength=patches.count)
@@ -857,7 +865,7 @@ def test_a_plain_patch_beside_clusters_draws_the_rays_it_draws_without_them(tmp_
     settings = BakeSettings(patch_size=0.1)
     centroid = face_centroids(scene)
     floor = np.abs(centroid[:, 1]) < 1e-9
-    by_block = floor & (np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < 0.3)
+    by_block = floor & _near_block(scene)
     clustered = _make_patches(scene, settings, 0.1, np.where(by_block, 4, 1))[0]
     per_triangle = _make_patches(scene, dataclasses.replace(settings, cluster_cone_deg=None), 0.1, None)[0]
     plain = np.flatnonzero(floor[clustered.face[: clustered.clusters.first_cluster]])
@@ -872,36 +880,41 @@ def test_a_plain_patch_beside_clusters_draws_the_rays_it_draws_without_them(tmp_
     assert len(np.unique(clustered.seed_key)) == clustered.count
 
 
-def _pilot_parts(scene, settings, refinement, device):
-    """(Patches, RayScene, EmitterSampling, FormFactors, DirectCoefficients) of a pilot at ``refinement`` (no
-    emitter sampling and coefficients, None, where nothing small emits)."""
-    from warprad import direct
-    from warprad.formfactors import compute_form_factors
+def _further_pilot(scene, settings, refinement):
+    """(the last pilot, a further pilot at ``refinement`` keeping its rows, the same pilot tracing every row, the
+    RowReuse between them): pipeline._solve's _Solved each, as pipeline._pilot_refinement makes them."""
+    from warprad import pilot_reuse, pipeline
+    from warprad.warp_setup import init_warp
 
-    patches, _, emission = _make_patches(scene, settings, settings.patch_size, refinement)
-    rays = RayScene(patches, device, scene)
-    plan = direct.plan_emitter_sampling(
-        scene, patches, emission, settings.emitter_samples(), settings.rays_per_patch, device
+    device = init_warp("cpu")
+    pipeline.load_kernels(device)
+    last = pipeline._solve(scene, settings, device, settings.patch_size, None, pipeline._Timer(), None)
+    reused = pipeline._solve(scene, settings, device, settings.patch_size, refinement, pipeline._Timer(), None, last)
+    full = pipeline._solve(scene, settings, device, settings.patch_size, refinement, pipeline._Timer(), None)
+    reuse = pilot_reuse.row_reuse(
+        scene,
+        last.patches,
+        last.ray_scene.member_cdf,
+        last.transport.plan,
+        full.patches,
+        full.ray_scene.member_cdf,
+        full.transport.plan,
     )
-    ff = compute_form_factors(rays, patches, settings, plan.kernel_view if plan else None)
-    return patches, rays, plan, ff, direct.direct_coefficients(plan, ff, rays, settings) if plan else None
+    return last, reused, full, reuse
 
 
 @pytest.mark.parametrize("double_sided", [False, True])
 def test_a_further_pilot_keeps_the_last_pilots_rows_and_traces_the_split_clusters_rows(tmp_path, double_sided):
     """warprad.pilot_reuse on the contact floor refined round the block (a further pilot: most patches the last
-    pilot's). The rows it traces are a full trace's rows bit for bit (form factors, fractions, emitter hits,
-    direct coefficients); a kept row is the last pilot's row, its share of each split cluster carried onto the
-    cluster's parts by face area (so summed over the parts it is the last pilot's F_ij, and its row sum is the
-    last row's); every last-pilot patch's shares sum to 1. doubleSided, a back twin's shares go to its parts'
-    twins. Other emitters: no reuse. The pilot's judgement of steps is the full trace's."""
-    from warprad import direct, pilot_reuse, pipeline
-    from warprad.formfactors import compute_form_factors
+    pilot's), through pipeline._solve. The rows it traces are a full trace's rows bit for bit (form factors,
+    fractions, emitter hits, direct coefficients); a kept row is the last pilot's row, its share of each split
+    cluster carried onto the cluster's parts by face area (so summed over the parts it is the last pilot's F_ij,
+    and its row sum is the last row's); every last-pilot patch's shares sum to 1. doubleSided, a back twin's
+    shares go to its parts' twins. Other emitters: no reuse. The floor's faces by the block are triangles (half a
+    quad's area): a split cluster's faces differ in area, and those split off alone become plain patches."""
+    from warprad import pilot_reuse
     from warprad.sparse import csr_row_index
-    from warprad.warp_setup import init_warp
 
-    device = init_warp("cpu")
-    pipeline.load_kernels(device)
     path = contact_stage(tmp_path / "contact.usda", 80, triangles_by_block=True)
     if double_sided:
         stage = Usd.Stage.Open(str(path))
@@ -909,12 +922,8 @@ def test_a_further_pilot_keeps_the_last_pilots_rows_and_traces_the_split_cluster
         stage.Save()
     scene = read_scene(path)
     settings = BakeSettings(patch_size=0.1, rays_per_patch=32)
-    centroid = face_centroids(scene)
-    # The floor and the block round it (plain faces cut finer), not the lamp: another emitter, no reuse.
-    near_block = (np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < 0.3) & (centroid[:, 1] < 0.5)
-    last, last_rays, last_plan, last_ff, last_direct = _pilot_parts(scene, settings, None, device)
-    patches, rays, plan, full, full_direct = _pilot_parts(scene, settings, np.where(near_block, 4, 1), device)
-    reuse = pilot_reuse.row_reuse(scene, last, last_rays.member_cdf, last_plan, patches, rays.member_cdf, plan)
+    last_pilot, reused, full_pilot, reuse = _further_pilot(scene, settings, np.where(_near_block(scene), 4, 1))
+    last, patches = last_pilot.patches, full_pilot.patches
     assert reuse is not None and 0.5 * last.count < len(reuse.kept) < patches.count - 100
     _, key_count = np.unique(last.seed_key, return_counts=True)
     assert np.all(key_count == 1)  # every patch its own stream: a kept row is the same patch
@@ -938,10 +947,7 @@ def test_a_further_pilot_keeps_the_last_pilots_rows_and_traces_the_split_cluster
             np.sort(patches.twin[columns[front].indices]), np.sort(columns[last.twin[front]].indices)
         )
 
-    traced = compute_form_factors(rays, patches, settings, plan.kernel_view, rows=reuse.traced)
-    ff = pilot_reuse.form_factors(reuse, last_ff, traced)
-    traced_direct = direct.direct_coefficients(plan, traced, rays, settings, rows=reuse.traced)
-    coefficients = pilot_reuse.coefficients(reuse, last_direct, traced_direct)
+    ff, full, last_ff = reused.form_factors, full_pilot.form_factors, last_pilot.form_factors
     dense, dense_full = _dense(ff), _dense(full)
     np.testing.assert_array_equal(dense[reuse.traced], dense_full[reuse.traced])
     for name in ("escaped", "blocked", "covered"):
@@ -954,7 +960,7 @@ def test_a_further_pilot_keeps_the_last_pilots_rows_and_traces_the_split_cluster
             getattr(ff.emitter_hits, name)[traced_hits], getattr(full.emitter_hits, name)[full_traced_hits]
         )
     assert np.all(np.diff(ff.emitter_hits.row) >= 0) and (~traced_hits).sum() > 0
-    d, d_full, d_last = _dense_direct(coefficients), _dense_direct(full_direct), _dense_direct(last_direct)
+    d, d_full, d_last = (_dense_direct(s.transport.direct) for s in (reused, full_pilot, last_pilot))
     np.testing.assert_array_equal(d[reuse.traced], d_full[reuse.traced])
     np.testing.assert_array_equal(d[reuse.kept], d_last[kept_last])
     # A kept row is the last pilot's, carried: summed over each last patch's parts, the last row.
@@ -962,7 +968,16 @@ def test_a_further_pilot_keeps_the_last_pilots_rows_and_traces_the_split_cluster
     np.add.at(carried, (slice(None), owner), dense[reuse.kept])
     np.testing.assert_allclose(carried, _dense(last_ff)[kept_last], rtol=1e-6, atol=1e-9)
 
-    assert pilot_reuse.row_reuse(scene, last, last_rays.member_cdf, None, patches, rays.member_cdf, plan) is None
+    no_plan = pilot_reuse.row_reuse(
+        scene,
+        last,
+        last_pilot.ray_scene.member_cdf,
+        None,
+        patches,
+        full_pilot.ray_scene.member_cdf,
+        reused.transport.plan,
+    )
+    assert no_plan is None
 
 
 def test_a_further_pilot_with_kept_rows_finds_the_steps_a_full_trace_finds(tmp_path):
@@ -971,36 +986,20 @@ def test_a_further_pilot_with_kept_rows_finds_the_steps_a_full_trace_finds(tmp_p
     a pilot tracing every row finds, and its patch radiosity is that pilot's within 0.2 % RMS and 2 % at most
     over the lit patches (measured 0.016 % and 0.44 %; the same rays give both, and the patches' own sampling
     noise at 32 rays is ~10 %)."""
-    from warprad import direct, pilot_reuse, pipeline
-    from warprad.formfactors import compute_form_factors
-    from warprad.transport_cache import Transport
-    from warprad.warp_setup import init_warp
+    from warprad import pipeline
 
-    device = init_warp("cpu")
-    pipeline.load_kernels(device)
     scene = read_scene(contact_stage(tmp_path / "contact.usda", 80))
     settings = BakeSettings(patch_size=0.1, rays_per_patch=32)
-    centroid = face_centroids(scene)
-    near_block = (np.maximum(np.abs(centroid[:, 0] - 1.0), np.abs(centroid[:, 2] + 1.0)) < 0.3) & (centroid[:, 1] < 0.5)
-    refinement = np.where(near_block, 4, 1)
-    last, last_rays, last_plan, last_ff, last_direct = _pilot_parts(scene, settings, None, device)
-    patches, rays, plan, full, full_direct = _pilot_parts(scene, settings, refinement, device)
-    reuse = pilot_reuse.row_reuse(scene, last, last_rays.member_cdf, last_plan, patches, rays.member_cdf, plan)
-    assert reuse is not None and len(reuse.kept) > 0.5 * last.count
-    traced = compute_form_factors(rays, patches, settings, plan.kernel_view, rows=reuse.traced)
-    ff = pilot_reuse.form_factors(reuse, last_ff, traced)
-    traced_direct = direct.direct_coefficients(plan, traced, rays, settings, rows=reuse.traced)
-    coefficients = pilot_reuse.coefficients(reuse, last_direct, traced_direct)
-    rho, emission = _make_patches(scene, settings, 0.1, refinement)[1:]
-    solved = {}
-    for name, (form_factors, direct_light) in {"reuse": (ff, coefficients), "full": (full, full_direct)}.items():
-        transport = Transport(patches, form_factors, plan, direct_light, [], None)
-        solved[name] = pipeline.shade_solve(scene, settings, transport, rays, rho, emission, pipeline._Timer())
-    steep = {name: pipeline._steep_faces(scene, s, settings.refine_threshold) for name, s in solved.items()}
+    last, reused, full, reuse = _further_pilot(scene, settings, np.where(_near_block(scene), 4, 1))
+    assert reuse is not None and len(reuse.kept) > 0.5 * last.patches.count
+    steep = {
+        name: pipeline._steep_faces(scene, s, settings.refine_threshold)
+        for name, s in (("reuse", reused), ("full", full))
+    }
     assert steep["full"].sum() > 50
     np.testing.assert_array_equal(steep["reuse"], steep["full"])
-    lit = ~np.any(emission > 0, axis=1) & (solved["full"].patch_radiosity[:, 0] > 0)  # not buried, not a lamp
-    b_reuse, b_full = solved["reuse"].patch_radiosity[lit, 0], solved["full"].patch_radiosity[lit, 0]
+    lit = ~np.any(full.patch_emission > 0, axis=1) & (full.patch_radiosity[:, 0] > 0)  # not buried, not a lamp
+    b_reuse, b_full = reused.patch_radiosity[lit, 0], full.patch_radiosity[lit, 0]
     assert np.sqrt(np.mean((b_reuse / b_full - 1) ** 2)) < 0.002 and np.abs(b_reuse / b_full - 1).max() < 0.02
     assert not np.array_equal(b_reuse, b_full)  # kept rows: not a full trace
 
@@ -1011,11 +1010,6 @@ def test_a_further_pilot_keeps_the_last_pilots_sun_and_dome_light_of_its_kept_ro
     bit: a kept patch casts the same shadow and sky rays against the same surface (the regions are the scene's)."""
     from pxr import Sdf, UsdLux
 
-    from warprad import pilot_reuse, pipeline, sky
-    from warprad.warp_setup import init_warp
-
-    device = init_warp("cpu")
-    pipeline.load_kernels(device)
     path, on_edge, lit_side = sun_edge_stage(tmp_path / "sun_edge.usda", 40)
     half_sky = np.full((32, 64, 3), 0.5, np.float32)
     half_sky[:16] = 2.0  # the upper hemisphere brighter
@@ -1028,27 +1022,17 @@ def test_a_further_pilot_keeps_the_last_pilots_sun_and_dome_light_of_its_kept_ro
     assert len(scene.distant_lights) == 1 and len(scene.textured_domes) == 1
     settings = BakeSettings(patch_size=0.1, rays_per_patch=32, dome_rays_per_patch=16)
     near_edge = np.abs((face_centroids(scene) - on_edge) @ lit_side) < 0.1
-    last, last_rays, last_plan, last_ff = _pilot_parts(scene, settings, None, device)[:4]
-    patches, rays, plan, ff = _pilot_parts(scene, settings, np.where(near_edge, 4, 1), device)[:4]
-    reuse = pilot_reuse.row_reuse(scene, last, last_rays.member_cdf, last_plan, patches, rays.member_cdf, plan)
-    assert reuse is not None and len(reuse.kept) > 0.5 * last.count and len(reuse.traced) > 20
-    suns = pilot_reuse.per_light_rows(
-        reuse,
-        sky.sun_exposures(scene, last_rays, settings),
-        sky.sun_exposures(scene, rays, settings, rows=reuse.traced),
-    )
-    domes = pilot_reuse.per_light_rows(
-        reuse,
-        sky.textured_dome_light(scene, last_ff, last_rays, settings),
-        sky.textured_dome_light(scene, ff, rays, settings, rows=reuse.traced),
-    )
-    full_suns, full_domes = sky.sun_exposures(scene, rays, settings), sky.textured_dome_light(scene, ff, rays, settings)
-    assert 0 < np.count_nonzero(full_suns[0][0]) < patches.count  # lit and shaded patches
-    assert np.count_nonzero(full_domes[0][0][:, 0]) > 0.5 * patches.count  # the sky seen (not under the plate)
-    for carried, full in ((suns, full_suns), (domes, full_domes)):
-        for carried_light, full_light in zip(carried, full, strict=True):
+    last, reused, full, reuse = _further_pilot(scene, settings, np.where(near_edge, 4, 1))
+    assert reuse is not None and len(reuse.kept) > 0.5 * last.patches.count and len(reuse.traced) > 20
+    suns, full_suns = reused.transport.sun_exposures, full.transport.sun_exposures
+    domes, full_domes = reused.transport.dome_light, full.transport.dome_light
+    assert 0 < np.count_nonzero(full_suns[0][0]) < full.patches.count  # lit and shaded patches
+    assert np.count_nonzero(full_domes[0][0][:, 0]) > 0.5 * full.patches.count  # the sky seen (not under the plate)
+    for carried, whole in ((suns, full_suns), (domes, full_domes)):
+        for carried_light, full_light in zip(carried, whole, strict=True):
             for carried_part, full_part in zip(carried_light, full_light, strict=True):
                 np.testing.assert_array_equal(carried_part, full_part)
+    assert not np.array_equal(reused.form_factors.values, full.form_factors.values)  # the rows were kept
 
 
 def _dense(ff):
