@@ -801,8 +801,8 @@ def test_a_textured_cluster_reads_its_texture_averaged_over_its_members(tmp_path
 
 
 def test_row_ids_rank_rows_as_numpy_unique():
-    """clusters._row_ids (1-D sorts, mixed-radix keys) gives np.unique(axis=0)'s ranks, narrow and wide columns."""
-    from warprad.clusters import _row_ids
+    """ranking.row_ids (1-D sorts, mixed-radix keys) gives np.unique(axis=0)'s ranks, narrow and wide columns."""
+    from warprad.ranking import row_ids
 
     rng = np.random.default_rng(3)
     for kind in range(4):
@@ -813,7 +813,7 @@ def test_row_ids_rank_rows_as_numpy_unique():
             np.column_stack([rng.integers(0, 3, 500), rng.integers(-(10**15), 10**15, 500), rng.integers(0, 9, 500)]),
         ][kind]
         rows = np.concatenate([rows, rows[:200]])
-        assert np.array_equal(_row_ids(rows), np.unique(rows, axis=0, return_inverse=True)[1].reshape(-1))
+        assert np.array_equal(row_ids(rows), np.unique(rows, axis=0, return_inverse=True)[1].reshape(-1))
 
 
 def test_face_pairs_are_the_faces_meeting_on_each_welded_edge(tmp_path):

@@ -147,19 +147,24 @@ def small_emitter_stage(path, receiver, emitter, floor_half_width: float = 0.6):
 
 def author_stage(path, meshes, meters_per_unit=1.0, up_axis="Y"):
     """Write a stage of meshes: dicts with name, faces, and optional diffuse,
-    emissive, display_color, orientation, translate, scale."""
+    emissive, display_color, orientation, translate, scale, and shared_points (True: faces share the points
+    at equal positions; by default each face has points of its own, as a triangle soup)."""
     stage = Usd.Stage.CreateNew(str(path))
     UsdGeom.SetStageMetersPerUnit(stage, meters_per_unit)
     UsdGeom.SetStageUpAxis(stage, up_axis)
     root = UsdGeom.Xform.Define(stage, "/World")
     stage.SetDefaultPrim(root.GetPrim())
     for m in meshes:
-        points, counts, indices = [], [], []
+        points, counts, indices, index_of = [], [], [], {}
         for face in m["faces"]:
             counts.append(len(face))
             for p in face:
-                indices.append(len(points))
-                points.append(Gf.Vec3f(*map(float, p)))
+                point = Gf.Vec3f(*map(float, p))
+                key = tuple(point) if m.get("shared_points") else len(points)
+                if key not in index_of:
+                    index_of[key] = len(points)
+                    points.append(point)
+                indices.append(index_of[key])
         mesh = UsdGeom.Mesh.Define(stage, f"/World/{m['name']}")
         mesh.CreatePointsAttr(points)
         mesh.CreateFaceVertexCountsAttr(counts)

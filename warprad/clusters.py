@@ -38,7 +38,8 @@ and normal cone and limited (Barth and Jespersen 1989) so that L stays within
 the neighbours' values at every member corner. A face reads L at its centroid
 (the area-weighted mean of its face values is the cluster's B, exactly, where the
 limiter leaves L alone); a source point reads the area-weighted mean over the
-clustered triangles around it of their cluster's L at the point.
+clustered triangles around it of their cluster's L at the point, around it by position:
+coincident points of one mesh that meet smoothly (Scene.smooth_point_copies) are one point.
 """
 
 import math
@@ -53,6 +54,7 @@ import warp as wp
 from scipy.sparse.csgraph import connected_components
 
 from .patches import BACK_SEED, Patches, column_lengths, corner_cross, empty_patches, face_grid_sizes, patch_seed_keys
+from .ranking import row_ids, unique_ints
 from .raytrace import RAY_OFFSET_REL
 from .scene import Scene
 from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
@@ -179,10 +181,10 @@ def cluster_faces(scene: Scene, patch_size: float, cone_deg: float = CONE_DEG, f
             *(getattr(geometry, name)[faces[run]] for name in ("area", "normal", "centroid", "lo", "hi"))
         )
         run_pairs = _pairs_among(pairs, faces[run], scene.face_count)
-        parts = _split_rounds(_unique(component[run], inverse=True)[1], member, limit, run_pairs, cos_half)
+        parts = _split_rounds(unique_ints(component[run], inverse=True)[1], member, limit, run_pairs, cos_half)
         final[run] = parts + (int(final.max()) + 1 if len(run) < len(faces) else 0)
     # Canonical numbering: by each part's lowest face (faces ascend, so a part's first row is its lowest).
-    values, part = _unique(final, inverse=True)
+    values, part = unique_ints(final, inverse=True)
     _remember(_last_partition, scene, (component, face_factor, part), state_key)
     size = np.bincount(part, minlength=len(values))
     # A part of one face stays a patch where refinement split its cluster down to it and the face has more
@@ -211,7 +213,7 @@ def _initial_components(centroid, kind, factor, patch_size, pairs, count, rows) 
     cell = np.floor(centroid / (CELL_FRACTION * patch_size / factor[:, None])).astype(np.int64)
     key = np.column_stack([kind, np.round(np.log2(factor) * 64).astype(np.int64), cell])
     labels = np.full(count, -1, dtype=np.int64)
-    labels[rows] = _row_ids(key)
+    labels[rows] = row_ids(key)
     return _components(labels, pairs, count)[rows]
 
 
@@ -242,7 +244,7 @@ def _updated_components(scene, faces, geometry, pairs, kind, factor, patch_size,
         len(redo),
         np.arange(len(redo)),
     )
-    return _unique(component, inverse=True)[1]
+    return unique_ints(component, inverse=True)[1]
 
 
 def _pairs_among(pairs, rows, count) -> np.ndarray:
@@ -307,7 +309,7 @@ def _face_data(scene: Scene, patch_size, device):
     # Three chains of array work that release the GIL overlap on the cores: the welded points and the
     # edge pairs; the BVH of the buried test; the geometry, then the buried test's rays.
     with ThreadPoolExecutor(max_workers=2) as pool:
-        welded = pool.submit(_welded_points, scene)
+        welded = pool.submit(scene.welded_point_ids)
         tri_pos = scene.points[scene.triangles]  # one gather for the eligibility test and the geometry
         eligible = eligible_faces(scene, patch_size, tri_pos)
         faces = np.flatnonzero(eligible)
@@ -328,7 +330,7 @@ def _face_data(scene: Scene, patch_size, device):
     if scene.face_double_sided is not None and scene.face_double_sided[faces].any():
         # A doubleSided cluster gets a back twin (build_patches), a single-sided one none: never mixed.
         columns.append(scene.face_double_sided[faces].astype(np.int64))
-    kind = _row_ids(np.column_stack(columns))
+    kind = row_ids(np.column_stack(columns))
     return _remember(_last_face_data, scene, (faces, geometry, pairs, kind), key)
 
 
@@ -412,28 +414,6 @@ def _face_geometry(scene: Scene, tri, face_count, bounds=True, pos=None) -> _Fac
     return _FaceGeometry(face_area, normal, centroid, lo, hi, area)
 
 
-def _welded_points(scene: Scene) -> np.ndarray:
-    """(P,) int64 id per scene point a triangle uses (-1 elsewhere: unused points may lie anywhere), equal for
-    points of one mesh at one position (a 1e-7 x diagonal quantum): its rank among the distinct (mesh, quantised
-    position) keys in lexicographic order, so the ids of any subset of the points order and compare as that
-    subset's own ranks would (what the callers read of them). One scene's, reused: the pilots' and the bake's
-    ray merges weld the same points."""
-    cached = _recall(_last_welded, scene)
-    if cached is not None:
-        return cached
-    quantum = max(scene.diagonal(), 1e-30) * 1e-7
-    mesh = np.repeat(np.arange(len(scene.meshes)), [m.point_count for m in scene.meshes])
-    used = np.zeros(len(scene.points), dtype=bool)
-    used[scene.triangles] = True
-    used = np.flatnonzero(used)
-    ids = np.full(len(scene.points), -1, dtype=np.int64)
-    ids[used] = _row_ids(np.column_stack([mesh[used], np.round(scene.points[used] / quantum).astype(np.int64)]))
-    return _remember(_last_welded, scene, ids)
-
-
-_last_welded: dict = {}
-
-
 def _half_cross(scene: Scene) -> np.ndarray:
     """(3, T) half the corner cross product of every scene triangle (its area times its unit normal), a chunk
     of triangles at a time (no (T, 3, 3) gather the size of a dense mesh). One scene's, reused by every
@@ -466,7 +446,7 @@ def _face_pairs(scene: Scene, tri) -> np.ndarray:
     """(E, 2) distinct faces whose triangles ``tri`` share an edge (welded), each pair once, lower face first."""
     if tri.size == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    welded = _welded_points(scene)[scene.triangles[tri]]
+    welded = scene.welded_point_ids()[scene.triangles[tri]]
     a, b = welded.reshape(-1), welded[:, [1, 2, 0]].reshape(-1)
     width = int(welded.max()) + 1
     # edge = min(a, b) * width + max(a, b), in place: corner-sized temporaries are 92 MB at 3.8 M triangles.
@@ -493,7 +473,7 @@ def _face_pairs(scene: Scene, tri) -> np.ndarray:
     pairs.sort(axis=1)
     if not len(pairs):
         return pairs.reshape(0, 2)
-    key = _unique(pairs[:, 0] * scene.face_count + pairs[:, 1])  # lexicographic order of (lower, upper)
+    key = unique_ints(pairs[:, 0] * scene.face_count + pairs[:, 1])  # lexicographic order of (lower, upper)
     return np.stack([key // scene.face_count, key % scene.face_count], axis=1)
 
 
@@ -505,87 +485,7 @@ def _material_key(scene: Scene) -> np.ndarray:
         texture[faces] = texture[faces] * (len(scene.textures) + 1) + index + 1
     bits = lambda a: np.ascontiguousarray(a, dtype=np.float64).view(np.int64)  # noqa: E731  (exact equality)
     rows = np.column_stack([mesh, bits(scene.face_rho), bits(scene.face_emission), texture])
-    return _row_ids(rows)
-
-
-def _unique(values, inverse=False):
-    """np.unique of a 1-D integer array (sorted distinct values; with ``inverse``, also each value's index
-    among them) without NumPy 2's hashing of integers, which is many times slower at a million: a presence
-    table over the values' range where it is at most twice their count, else one sort, of each value packed
-    with its row into one int64 where both fit (np.sort is several times faster than np.argsort)."""
-    values = np.asarray(values).reshape(-1)
-    count = len(values)
-    low = int(values.min()) if count else 0
-    span = int(values.max()) - low + 1 if count else 0
-    if span <= 2 * count:
-        offset = np.subtract(values, low, dtype=np.int64)
-        present = np.zeros(span, dtype=bool)
-        present[offset] = True
-        distinct = (np.flatnonzero(present) + low).astype(values.dtype, copy=False)
-        if not inverse:
-            return distinct
-        rank = np.cumsum(present, dtype=np.int64)
-        rank -= 1
-        return distinct, rank[offset]
-    if not inverse:
-        ordered = np.sort(values)
-    else:
-        row_bits = (count - 1).bit_length()
-        if span - 1 < 1 << (63 - row_bits):
-            packed = np.subtract(values, low, dtype=np.int64)
-            packed <<= row_bits
-            packed |= np.arange(count)
-            packed.sort()
-            order = packed & ((1 << row_bits) - 1)
-            ordered = (packed >> row_bits) + low
-            del packed
-        else:
-            order = np.argsort(values)
-            ordered = values[order]
-    new = np.empty(len(ordered), dtype=bool)
-    new[:1] = True
-    np.not_equal(ordered[1:], ordered[:-1], out=new[1:])
-    distinct = ordered[new].astype(values.dtype, copy=False)
-    if not inverse:
-        return distinct
-    rank = np.empty(count, dtype=np.int64)
-    rank[order] = np.cumsum(new) - 1
-    return distinct, rank
-
-
-def _row_ids(rows) -> np.ndarray:
-    """(N,) int64 rank of each row of the (N, C) int64 ``rows`` among the distinct rows in lexicographic order:
-    ``np.unique(rows, axis=0, return_inverse=True)[1]``, by 1-D sorts. Where runs of equal consecutive rows
-    (the faces of one mesh and material, of one grid cell) make at most half the rows, one row per run is
-    ranked. Each column becomes an order-keeping code (its offset from its minimum where its span is at most
-    N, else its rank among its values); the codes are combined as mixed-radix digits while the key stays below
-    2^62, re-ranked where it would not."""
-    rows = np.asarray(rows)
-    run = None
-    if len(rows) > 1:
-        new = np.ones(len(rows), dtype=bool)
-        np.any(rows[1:] != rows[:-1], axis=1, out=new[1:])
-        if np.count_nonzero(new) <= len(rows) // 2:
-            run = np.cumsum(new) - 1
-            rows = rows[new]
-        del new
-    ids, size = np.zeros(len(rows), dtype=np.int64), 1
-    for column in rows.T:
-        if not len(column):
-            break
-        low = int(column.min())
-        span = int(column.max()) - low + 1
-        if span <= len(column):
-            code = column - low
-        else:
-            values, code = _unique(column, inverse=True)
-            span = len(values)
-        if size * span >= 1 << 62:
-            values, ids = _unique(ids, inverse=True)
-            size = len(values)
-        ids, size = ids * span + code, size * span
-    ids = _unique(ids, inverse=True)[1]
-    return ids if run is None else ids[run]
+    return row_ids(rows)
 
 
 def _components(labels, pairs, face_count) -> np.ndarray:
@@ -596,7 +496,7 @@ def _components(labels, pairs, face_count) -> np.ndarray:
     _, parts = connected_components(graph, directed=False)
     out = np.full(face_count, -1, dtype=np.int64)
     used = labels >= 0
-    out[used] = _unique(parts[used], inverse=True)[1]
+    out[used] = unique_ints(parts[used], inverse=True)[1]
     return out
 
 
@@ -694,7 +594,7 @@ def scene_ray_regions(scene: Scene, patch_size: float, cone_deg: float, device="
     corners = scene.triangles[tri]
     regions = ray_regions(
         scene.points[corners],
-        _welded_points(scene)[corners],
+        scene.welded_point_ids()[corners],
         row[scene.triangle_face[tri]],
         geometry.area[faces],
         geometry.normal[faces],
@@ -761,7 +661,6 @@ def _forget(scene_ref):
         _last_face_data,
         _last_partition,
         _last_regions,
-        _last_welded,
         _last_half_cross,
         _last_triangle_area,
     ):
@@ -845,6 +744,7 @@ def build_patches(scene: Scene, patch_size, crease_angle_deg, face_refinement, f
         bary=np.concatenate(
             [plain.bary, np.tile(np.eye(3), (n_clusters, 1, 1)), np.tile(np.eye(3)[::-1], (n_back, 1, 1))]
         ),
+        vertex_more_points=plain.vertex_more_points,  # the plain vertices keep their indices
     )
     members = np.bincount(cluster, minlength=n_clusters)
     member_start = np.concatenate(
@@ -964,7 +864,7 @@ def _cluster_materials(scene, tris, cluster, area, cluster_area, largest):
         mean = np.stack(
             [_bincount(k, weights=area[textured] * values[:, c], minlength=len(rho)) for c in range(3)], axis=1
         )
-        has = _unique(k)
+        has = unique_ints(k)
         target[has] = mean[has] / cluster_area[has, None]
     return rho, emission
 
@@ -994,6 +894,7 @@ def source_values(
     face_channels=slice(None),
     point_channels=slice(None),
     sides=False,
+    crease_angle_deg: float = 30.0,
 ):
     """Values (n, c) per patch carried onto the clustered source faces and points (see the module doc).
 
@@ -1041,7 +942,7 @@ def source_values(
     if len(has_twin):
         backs = (twin[ka] >= 0) & (twin[kb] >= 0)
         ka, kb = np.concatenate([ka, twin[ka[backs]]]), np.concatenate([kb, twin[kb[backs]]])
-    key = _unique(np.concatenate([ka * n_clusters + kb, kb * n_clusters + ka]))
+    key = unique_ints(np.concatenate([ka * n_clusters + kb, kb * n_clusters + ka]))
     links = np.stack([key // n_clusters, key % n_clusters], axis=1)
     gradient = _gradients(links, centre, normal, b, n_clusters)
     low, high = _neighbour_range(links, b)
@@ -1054,7 +955,10 @@ def source_values(
     # twin's pairs are its front's, with the twin's cluster: indexed through the fronts' (no second set of
     # per-corner arrays).
     point_count = len(scene.points)
-    corner_point = scene.triangles[tri].reshape(-1)
+    # Points by position: a mesh's faces need not share points, and what L reads at a corner is read at every
+    # smooth copy of the point there (Scene.smooth_point_copies: gathered on the lowest, given to all at the end).
+    canon = scene.smooth_point_copies(crease_angle_deg)
+    corner_point = scene.triangles[tri].reshape(-1) if canon is None else canon[scene.triangles[tri].reshape(-1)]
     pair, corner_pair = _distinct_pairs(tri_cluster, corner_point, point_count)
     triangle_count = len(tri)
     del tri, tri_cluster
@@ -1148,6 +1052,10 @@ def source_values(
         point_out += back_total
         del back_weight, back_total
     point_out /= np.maximum(weight, 1e-300)
+    if canon is not None:
+        point_out, weight = point_out[:, canon], weight[canon]
+        if point_front is not None:
+            point_front, point_back = point_front[:, canon], point_back[:, canon]
     if face_back is not None:
         if sides:
             face_front = face_out.copy()
@@ -1167,7 +1075,7 @@ def source_values(
 
 def _distinct_pairs(triangle_cluster, corner_point, point_count):
     """(sorted distinct keys cluster x point_count + point, (3T,) index of each corner's key among them):
-    ``_unique(key, inverse=True)`` with the key built in place and each corner-sized temporary freed
+    ``unique_ints(key, inverse=True)`` with the key built in place and each corner-sized temporary freed
     as soon as it is used, so at most four of them are alive at once."""
     key = np.repeat(triangle_cluster, 3)
     key *= point_count
@@ -1237,7 +1145,7 @@ def _sum_rows(index, values, count):
 
 def _neighbour_range(links, b):
     """(K, c) lowest and highest value over each cluster and its linked clusters (``links`` sorted by their
-    first column, as _unique leaves them)."""
+    first column, as unique_ints leaves them)."""
     low, high = b.copy(), b.copy()
     if len(links):
         starts = np.flatnonzero(np.r_[True, links[1:, 0] != links[:-1, 0]])
@@ -1290,7 +1198,7 @@ def faces_to_refine(
     steep[a[jump]] = steep[b[jump]] = True
     # Against the plain patches, through the points they share (welded: a mesh's faces need not share
     # their points), on the same side (a front is not compared with the back of the sheet it lies on).
-    welded = _welded_points(scene)
+    welded = scene.welded_point_ids()
     sides, point_count = (2 if back.any() else 1), int(welded.max(initial=-1)) + 1
     lowest, highest = np.full((sides, point_count), np.inf), np.full((sides, point_count), -np.inf)
     corner_point = patches.vertex_source_point[patches.corners[plain]].reshape(-1)

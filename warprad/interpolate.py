@@ -78,10 +78,10 @@ def _nearest_interior_neighbour(corners, boundary, vertices):
     return candidates[first, 0], candidates[first, 1]
 
 
-def source_point_values(vertex_source_point, vertex_values, point_count) -> np.ndarray:
-    """Per scene point: mean of the patch vertices sitting on it (across creases)."""
-    has = vertex_source_point >= 0
+def source_point_values(vertex, point, vertex_values, point_count) -> np.ndarray:
+    """Per scene point: mean of the patch vertices sitting on it (across creases), from the (K,) ``vertex`` and
+    ``point`` pairs of patches.vertex_point_pairs; 0 where none sits."""
     out = np.zeros((point_count, vertex_values.shape[1]))
-    np.add.at(out, vertex_source_point[has], vertex_values[has])
-    counts = np.bincount(vertex_source_point[has], minlength=point_count)
+    np.add.at(out, point, vertex_values[vertex])
+    counts = np.bincount(point, minlength=point_count)
     return out / np.maximum(counts, 1)[:, None]

@@ -59,6 +59,10 @@ class Patches:
     ray_source_triangle: np.ndarray | None = None  # (m,) int64
     # Clusters of small source faces, each one patch (warprad.clusters.FaceClusters); None: none.
     clusters: object | None = None
+    # The further scene points a vertex sits on, beyond vertex_source_point: (K, 2) int64 rows (vertex, point),
+    # where one smoothing group joins faces that do not share their points (Scene.welded_point_ids: one vertex
+    # on their coincident points); None: none. vertex_point_pairs lists both.
+    vertex_more_points: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -88,7 +92,8 @@ def make_patches(
     grid_patches = np.bincount(scene.triangle_face, weights=k_per_tri**2, minlength=scene.face_count)
     remeshed, lattice_pieces = lattice_remesh(scene, patch_size / refinement, grid_patches)
     gridded = ~remeshed[scene.triangle_face]
-    group = _smoothing_groups(scene, math.radians(crease_angle_deg))
+    welded = (scene if whole is None else whole[0]).welded_point_ids()  # the whole scene's: its points are ours
+    group = _smoothing_groups(scene, math.radians(crease_angle_deg), welded)
     grid_groups = list(_by_value(k_per_tri, gridded))
     pieces = [_subdivide(tri_pos[sel], scene.triangles[sel], int(k), sel) for k, sel in grid_groups] + lattice_pieces
     points = np.concatenate([p.points for p in pieces])
@@ -96,7 +101,7 @@ def make_patches(
     corners = np.concatenate([p.corners + offset for p, offset in zip(pieces, offsets)])
     join = lambda field: np.concatenate([getattr(p, field) for p in pieces])  # noqa: E731
     patch_tri, bary = join("patch_triangle"), join("bary")
-    vertices, remap, vertex_source = _weld(
+    vertices, remap, vertex_source, more_points = _weld(
         points, group[join("point_triangle")], join("source_point"), scene.diagonal()
     )
     corners = remap[corners]
@@ -110,6 +115,7 @@ def make_patches(
     patches = Patches(vertices, corners, face, 0.5 * length, normal, vertex_source, patch_size, seed_key)
     patches.twin = np.full(patches.count, -1, dtype=np.int64)
     patches.triangle, patches.bary = patch_tri, bary
+    patches.vertex_more_points = more_points
     _set_ray_surface(patches, tri_pos, grid_groups)
     if scene.face_double_sided is not None and scene.face_double_sided.any():
         _add_back_sides(patches, np.flatnonzero(scene.face_double_sided[patches.face]))
@@ -144,6 +150,11 @@ def _add_back_sides(p: Patches, front):
     n, v = p.count, len(p.vertices)
     p.vertices = np.concatenate([p.vertices, p.vertices[used]])
     p.vertex_source_point = np.concatenate([p.vertex_source_point, p.vertex_source_point[used]])
+    if p.vertex_more_points is not None:  # the back vertices sit on their fronts' points too
+        more = p.vertex_more_points
+        copied = more[np.isin(more[:, 0], used)]
+        copied = np.column_stack([v + np.searchsorted(used, copied[:, 0]), copied[:, 1]])
+        p.vertex_more_points = np.concatenate([more, copied])
     p.corners = np.concatenate([p.corners, v + local.reshape(-1, 3)[:, ::-1]])
     p.face = np.concatenate([p.face, p.face[front]])
     p.area = np.concatenate([p.area, p.area[front]])
@@ -265,10 +276,11 @@ def _subdivide(tri_pos, tri_points, k, triangles) -> PatchPiece:
     )
 
 
-def _smoothing_groups(scene: Scene, crease_rad: float) -> np.ndarray:
-    """(T,) int64 smoothing group of each triangle: connected over shared edges (vertex indices) whose
-    faces' normals differ by less than ``crease_rad``, within one mesh. trimesh's functions, not a
-    Trimesh: its cached properties re-hash the corner arrays on every access."""
+def _smoothing_groups(scene: Scene, crease_rad: float, welded_point_ids) -> np.ndarray:
+    """(T,) int64 smoothing group of each triangle: connected over shared edges whose faces' normals differ
+    by less than ``crease_rad``, within one mesh. An edge is shared where its corners' ``welded_point_ids``
+    (Scene.welded_point_ids) are: faces that do not share their points smooth into each other as faces that
+    do. trimesh's functions, not a Trimesh: its cached properties re-hash the corner arrays on every access."""
     group = np.zeros(len(scene.triangles), dtype=np.int64)
     next_label = 0
     for mesh in scene.meshes:
@@ -278,7 +290,7 @@ def _smoothing_groups(scene: Scene, crease_rad: float) -> np.ndarray:
         if sel.size == 0:
             continue
         corners = scene.triangles[sel]
-        adjacency = trimesh.graph.face_adjacency(faces=corners)
+        adjacency = trimesh.graph.face_adjacency(faces=welded_point_ids[corners])
         unit, valid = trimesh.triangles.normals(scene.points[corners])
         normals = np.zeros((len(sel), 3))  # a degenerate triangle's is zero, as in Trimesh.face_normals
         normals[valid] = unit
@@ -290,13 +302,35 @@ def _smoothing_groups(scene: Scene, crease_rad: float) -> np.ndarray:
 
 
 def _weld(points, group, source_point, diagonal):
+    """(vertices, remap of ``points`` onto them, (V,) one scene point per vertex or -1, (K, 2) (vertex, point)
+    rows of the further scene points a vertex sits on, or None): ``points`` welded within each smoothing group
+    at a 1e-7 x ``diagonal`` quantum. A vertex sits on several scene points where its group joins faces that do
+    not share their points."""
     quantum = max(diagonal, 1e-30) * 1e-7
     key = np.concatenate([group[:, None], np.round(points / quantum).astype(np.int64)], axis=1)
     _, first, remap = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    remap = remap.reshape(-1)
     vertex_source = np.full(len(first), -1, dtype=np.int64)
     has_source = source_point >= 0
-    vertex_source[remap[has_source]] = source_point[has_source]
-    return points[first], remap.reshape(-1), vertex_source
+    on, point = remap[has_source], source_point[has_source]
+    vertex_source[on] = point
+    more = point != vertex_source[on]
+    more_points = np.unique(np.column_stack([on[more], point[more]]), axis=0) if more.any() else None
+    return points[first], remap, vertex_source, more_points
+
+
+def vertex_point_pairs(patches: Patches, vertices=None) -> tuple[np.ndarray, np.ndarray]:
+    """((K,) vertex, (K,) scene point): every scene point each patch vertex sits on (vertex_source_point and
+    vertex_more_points), of the vertices where the (V,) bool ``vertices`` is set, or of all."""
+    vertex = np.flatnonzero(patches.vertex_source_point >= 0)
+    point = patches.vertex_source_point[vertex]
+    if patches.vertex_more_points is not None:
+        vertex = np.concatenate([vertex, patches.vertex_more_points[:, 0]])
+        point = np.concatenate([point, patches.vertex_more_points[:, 1]])
+    if vertices is not None:
+        keep = vertices[vertex]
+        vertex, point = vertex[keep], point[keep]
+    return vertex, point
 
 
 def corner_attribute(patches: Patches, per_triangle_corner) -> np.ndarray:

@@ -17,7 +17,7 @@ from .errors import WarpradError
 from .formfactors import compute_form_factors
 from .interpolate import face_values, source_point_values, vertex_radiosity, vertex_stencil
 from .materials import patch_materials
-from .patches import Patches, empty_patches, make_patches
+from .patches import Patches, empty_patches, make_patches, vertex_point_pairs
 from .raytrace import RAY_OFFSET_REL, RayScene
 from .refine import faces_to_refine
 from .report import display_scale, summarize
@@ -454,6 +454,7 @@ def _finish(s: _Solved, timer) -> BakeResult:
             s.patch_emission,
             s.transport.vertex_stencil,
             s.settings.cluster_cone_deg,
+            s.settings.crease_angle_deg,
         )
     result = BakeResult(
         s.scene,
@@ -528,7 +529,7 @@ def _solver_sources(plan, coefficients, ff, patch_emission, external, external_v
     return np.where(plan.small[:, None], 0.0, patch_emission), incident, variance, plan.small
 
 
-def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None, cone_deg=None):
+def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None, cone_deg=None, crease_angle_deg=30.0):
     """Face values (buried parts keep B = E: they receive nothing), patch-vertex and scene-point values, and
     each side's values of doubleSided clustered faces and their points (BakeResult.side_values) or None.
 
@@ -537,15 +538,15 @@ def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None, co
     covered = ff.covered[:, None]
     if patches.clusters is not None:
         mixed = (1 - covered) * patch_b + covered * patch_emission
-        return _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg)
+        return _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg, crease_angle_deg)
     faces = face_values(
         patches.face, patches.area, (1 - covered) * patch_b + covered * patch_emission, scene.face_count
     )
     vertices = vertex_radiosity(patches.corners, patches.vertices, patch_b, stencil)
-    return faces, vertices, source_point_values(patches.vertex_source_point, vertices, len(scene.points)), None
+    return faces, vertices, source_point_values(*vertex_point_pairs(patches), vertices, len(scene.points)), None
 
 
-def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None):
+def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None, crease_angle_deg=30.0):
     plain = clusters.plain_patches(patches)
     faces = face_values(patches.face[plain], patches.area[plain], mixed[plain], scene.face_count)
     if len(plain):
@@ -554,17 +555,24 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None):
         vertices = np.zeros((len(patches.vertices), patch_b.shape[1]))
     used = np.zeros(len(patches.vertices), dtype=bool)
     used[patches.corners[plain]] = True
-    plain_points = source_point_values(np.where(used, patches.vertex_source_point, -1), vertices, len(scene.points))
-    plain_count = np.bincount(
-        patches.vertex_source_point[used & (patches.vertex_source_point >= 0)], minlength=len(scene.points)
-    )
+    plain_vertex, plain_point = vertex_point_pairs(patches, used)
+    plain_points = source_point_values(plain_vertex, plain_point, vertices, len(scene.points))
+    canon = scene.smooth_point_copies(crease_angle_deg)
+    near_plain, near_count = _coincident_votes(canon, plain_vertex, plain_point, vertices, len(scene.points))
     # The gradient's neighbours are those the clustering itself would join: the bake's cone.
     cone = clusters.CONE_DEG if cone_deg is None else cone_deg
     # Faces read the mixed values (channels 0-2), points the radiosity (3-5).
     twin = clusters.cluster_twins(patches)
     two_sided = bool((twin >= 0).any())
     cluster_faces, cluster_points, weight, *sides = clusters.source_values(
-        scene, patches, np.concatenate([mixed, patch_b], axis=1), cone, slice(0, 3), slice(3, 6), sides=two_sided
+        scene,
+        patches,
+        np.concatenate([mixed, patch_b], axis=1),
+        cone,
+        slice(0, 3),
+        slice(3, 6),
+        sides=two_sided,
+        crease_angle_deg=crease_angle_deg,
     )
     clustered = patches.clusters.face_patch >= 0
     faces[clustered] = cluster_faces[clustered]
@@ -577,7 +585,7 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None):
         out[near] = (plain_value[near] * count[near, None] + cluster_value[near]) / (count[near, None] + 1)
         return out
 
-    points = blend(plain_points, plain_points, plain_count, cluster_points)
+    points = blend(plain_points, near_plain, near_count, cluster_points)
     on_point = patches.vertex_source_point >= 0
     vertices[~used & on_point] = points[patches.vertex_source_point[~used & on_point]]
     if not two_sided:
@@ -589,11 +597,12 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None):
         # Points: as above, with the plain patches of this side only (a front is not averaged with its back).
         side_used = np.zeros(len(patches.vertices), dtype=bool)
         side_used[patches.corners[plain[of_side]]] = True
-        on = side_used & (patches.vertex_source_point >= 0)
-        side_points = source_point_values(np.where(side_used, patches.vertex_source_point, -1), vertices, len(points))
-        count = np.bincount(patches.vertex_source_point[on], minlength=len(points))
+        side_vertex, side_point = vertex_point_pairs(patches, side_used)
+        side_points = source_point_values(side_vertex, side_point, vertices, len(points))
+        count = np.bincount(side_point, minlength=len(points))
+        near_side, near_side_count = _coincident_votes(canon, side_vertex, side_point, vertices, len(points))
         point_sides[side] = blend(
-            np.where(count[:, None] > 0, side_points, points), side_points, count, cluster_sides[side]
+            np.where(count[:, None] > 0, side_points, points), near_side, near_side_count, cluster_sides[side]
         )
         # Plain faces: each side's patches (a single-sided face's one value on both).
         chosen = plain[of_side]
@@ -606,6 +615,21 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None):
     write = ~used & on_point & on_back
     vertices[write] = point_sides[1][patches.vertex_source_point[write]]
     return faces, vertices, points, (face_sides, point_sides)
+
+
+def _coincident_votes(canon, vertex, point, vertex_values, point_count):
+    """((P, c) mean, (P,) count) per scene point of the plain patch vertices on it or on a coincident point (each
+    vertex once), from the (vertex, point) pairs; ``canon``: Scene.smooth_point_copies (None: each point
+    alone). Where clusters meet, a point reads what the one point of a mesh sharing its points would."""
+    if canon is None:
+        values = source_point_values(vertex, point, vertex_values, point_count)
+        return values, np.bincount(point, minlength=point_count)
+    welded = canon[point]
+    _, first = np.unique(np.column_stack([vertex, welded]), axis=0, return_index=True)
+    first.sort()  # the pairs' own order, each (vertex, position) once
+    vertex, welded = vertex[first], welded[first]
+    values = source_point_values(vertex, welded, vertex_values, point_count)
+    return values[canon], np.bincount(welded, minlength=point_count)[canon]
 
 
 def _patch_channels(rho, emission, external=None):

@@ -28,8 +28,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .clusters import _bincount, _components, _pairs_among, _unique
+from .clusters import _bincount, _components, _pairs_among
 from .patches import column_lengths, corner_cross
+from .ranking import unique_ints
 from .ray_merge import corner_offsets, rows_of
 
 MAX_SPLIT_ROUNDS = 40  # bisections of regions not yet planar; faces still in one after them are traced as they are
@@ -90,7 +91,7 @@ def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> n
     active, active_pairs = np.arange(n), pairs
     for cut_round in range(MAX_SPLIT_ROUNDS + 1):
         every = len(active) == n  # the first round's: every face, read in place
-        local = _unique(labels if every else labels[active], inverse=True)[1]
+        local = unique_ints(labels if every else labels[active], inverse=True)[1]
         faces = [v if every else v[active] for v in (area, normal, centroid, reach, bend)]
         bad = _not_planar(local, *faces, tolerance)
         del faces
@@ -103,10 +104,10 @@ def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> n
         if cut_round == MAX_SPLIT_ROUNDS:  # still not planar: each face alone
             labels[active] = labels.max() + 1 + np.arange(len(active))
             break
-        cut = _bisect(_unique(local[rows], inverse=True)[1], None, area[active], centroid[active], active_pairs)
+        cut = _bisect(unique_ints(local[rows], inverse=True)[1], None, area[active], centroid[active], active_pairs)
         labels[active] = labels.max() + 1 + cut
     # Numbered by each region's lowest face, as connected components are.
-    labels = _unique(labels, inverse=True)[1]
+    labels = unique_ints(labels, inverse=True)[1]
     starts = _run_starts(labels)  # a run's first face is its lowest
     lowest = np.full(int(labels.max()) + 1, n, dtype=np.int64)
     np.minimum.at(lowest, labels[starts], starts)
@@ -201,7 +202,7 @@ def ray_regions(pos, welded, face_row, area, normal, centroid, pairs, triangle, 
     for attempt in range(MAX_MERGE_ROUNDS + 1):
         rows = np.flatnonzero(np.isin(face_row, todo, assume_unique=False)) if attempt else np.arange(len(face_row))
         group_of_face = np.full(len(area), -1, dtype=np.int64)
-        values, group_of_face[todo] = _unique(labels[todo], inverse=True)
+        values, group_of_face[todo] = unique_ints(labels[todo], inverse=True)
         group = group_of_face[face_row[rows]]
         order = np.argsort(group, kind="stable")
         rows, group = rows[order], group[order]
@@ -219,7 +220,7 @@ def ray_regions(pos, welded, face_row, area, normal, centroid, pairs, triangle, 
         if attempt == MAX_MERGE_ROUNDS or not refused.any():
             break
         todo = todo[refused[group_of_face[todo]]]
-        local = _unique(labels[todo], inverse=True)[1]
+        local = unique_ints(labels[todo], inverse=True)[1]
         sub = _bisect(local, None, area[todo], centroid[todo], _pairs_among(pairs, todo, len(area)))
         labels[todo] = labels.max() + 1 + sub
     if not regions:

@@ -6,10 +6,18 @@ albedo per RGB channel in [0, 1); ``emission`` is the outgoing radiance the
 face emits (the units of UsdPreviewSurface ``emissiveColor``).
 """
 
+import math
 import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse
+from scipy.sparse.csgraph import connected_components
+
+from .ranking import row_ids
+
+# Points of one mesh closer than this x the scene diagonal (per coordinate, after rounding) are one point.
+WELD_QUANTUM_REL = 1e-7
 
 
 @dataclass
@@ -84,6 +92,8 @@ class Scene:
     # bounds() with weak references to the points and triangles arrays it was measured on (a dead reference
     # matches no array): not an init field, so a dataclasses.replace copy starts without it.
     _bounds: tuple | None = field(default=None, init=False, repr=False, compare=False)
+    _welded: tuple | None = field(default=None, init=False, repr=False, compare=False)  # welded_point_ids, as _bounds
+    _smooth_copies: tuple | None = field(default=None, init=False, repr=False, compare=False)  # the same
 
     @property
     def face_count(self) -> int:
@@ -104,3 +114,84 @@ class Scene:
     def diagonal(self) -> float:
         lo, hi = self.bounds()
         return float(np.linalg.norm(hi - lo))
+
+    def welded_point_ids(self) -> np.ndarray:
+        """(P,) int64 id per point a triangle uses (-1 elsewhere: unused points may lie anywhere), equal for points
+        of one mesh at one position (quantised to WELD_QUANTUM_REL x the diagonal): a mesh's faces need not share
+        their points (a triangle soup, points split at UV seams), and what connects over an edge or a vertex
+        connects over these ids. An id is its key's rank among the distinct (mesh, quantised position) keys in
+        lexicographic order, so the ids of any subset of the points order and compare as that subset's own ranks
+        would. Computed once per ``points`` and ``triangles`` array, as bounds()."""
+        cached = self._welded
+        if cached is None or cached[0]() is not self.points or cached[1]() is not self.triangles:
+            quantum = max(self.diagonal(), 1e-30) * WELD_QUANTUM_REL
+            mesh = np.repeat(np.arange(len(self.meshes)), [m.point_count for m in self.meshes])
+            used = np.zeros(len(self.points), dtype=bool)
+            used[self.triangles] = True
+            used = np.flatnonzero(used)
+            ids = np.full(len(self.points), -1, dtype=np.int64)
+            key = np.column_stack([mesh[used], np.round(self.points[used] / quantum).astype(np.int64)])
+            ids[used] = row_ids(key)
+            cached = self._welded = (weakref.ref(self.points), weakref.ref(self.triangles), ids)
+        return cached[2]
+
+    def smooth_point_copies(self, crease_angle_deg: float) -> np.ndarray | None:
+        """(P,) int64 per point the lowest index among its smooth copies, the point itself where it has none or
+        is unused; None where no point has one. Two points of one mesh at one position (welded_point_ids) are
+        smooth copies where the faces meeting at them meet within ``crease_angle_deg`` (the area-weighted normals
+        of each point's triangles; copies linked so are copies too): a soup's or a UV seam's split points are
+        one point, points split at a hard edge stay apart. What a point is where values gather by position.
+        Computed once per ``points`` and ``triangles`` array and angle, as bounds()."""
+        cached = self._smooth_copies
+        if (
+            cached is None
+            or cached[0]() is not self.points
+            or cached[1]() is not self.triangles
+            or cached[2] != crease_angle_deg
+        ):
+            canon = self._smooth_copies_of(crease_angle_deg)
+            cached = self._smooth_copies = (
+                weakref.ref(self.points),
+                weakref.ref(self.triangles),
+                crease_angle_deg,
+                canon,
+            )
+        return cached[3]
+
+    def _smooth_copies_of(self, crease_angle_deg):
+        ids = self.welded_point_ids()
+        used = np.flatnonzero(ids >= 0)
+        copies = np.bincount(ids[used])
+        if not (copies > 1).any():
+            return None
+        # The points with copies, grouped by position; each point's normal from the triangles using it.
+        split = used[copies[ids[used]] > 1]
+        split = split[np.argsort(ids[split], kind="stable")]
+        row = np.full(len(self.points), -1, dtype=np.int64)
+        row[split] = np.arange(len(split))
+        tri = np.flatnonzero((row[self.triangles] >= 0).any(axis=1))
+        pos = self.points[self.triangles[tri]]
+        cross = np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])  # twice the area x the unit normal
+        at = row[self.triangles[tri]].reshape(-1)
+        on = at >= 0
+        corner_cross = np.repeat(cross, 3, axis=0)[on]
+        normal = np.stack([np.bincount(at[on], corner_cross[:, c], len(split)) for c in range(3)], axis=1)
+        normal /= np.maximum(np.linalg.norm(normal, axis=1), 1e-300)[:, None]
+        # Every pair of copies at one position, by group size (a few sizes: 2 to a fan's count).
+        start = np.flatnonzero(np.r_[True, ids[split[1:]] != ids[split[:-1]]])
+        size = np.diff(np.r_[start, len(split)])
+        a_parts, b_parts = [], []
+        for k in np.unique(size):
+            first = start[size == k]
+            i, j = np.triu_indices(int(k), 1)
+            a_parts.append((first[:, None] + i).reshape(-1))
+            b_parts.append((first[:, None] + j).reshape(-1))
+        a, b = np.concatenate(a_parts), np.concatenate(b_parts)
+        smooth = (normal[a] * normal[b]).sum(axis=1) > math.cos(math.radians(crease_angle_deg))
+        graph = scipy.sparse.coo_matrix((np.ones(int(smooth.sum())), (a[smooth], b[smooth])), (len(split),) * 2)
+        _, part = connected_components(graph, directed=False)
+        lowest = np.full(len(split), len(self.points), dtype=np.int64)
+        np.minimum.at(lowest, part, split)
+        canon = np.arange(len(self.points), dtype=np.int64)
+        canon[split] = lowest[part]
+        return None if np.array_equal(canon[split], split) else canon

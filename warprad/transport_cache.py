@@ -48,12 +48,13 @@ import numpy as np
 from . import __version__
 from .errors import WarpradError
 
-FORMAT_VERSION = 10  # 3: clustered patches kept in the entry; 4: their ray members apart; 5: doubleSided clusters;
+FORMAT_VERSION = 11  # 3: clustered patches kept in the entry; 4: their ray members apart; 5: doubleSided clusters;
 # 6: a cluster's rays in one tangent frame and the coarser merge tolerance (the same key traces other rays);
 # 7: planar regions on the ray surface (warprad.ray_regions) in place of the clusters' ray members;
 # 8: the seed keys of the patches beside clusters are the whole scene's (the same key traces other rays);
 # 9: a triangle's sub-triangles past 4096 keyed apart from the next triangles' (the same);
 # 10: a clustered face that refinement leaves alone is one patch, not one per triangle
+# 11: smoothing groups (and the plain refinement rule) join faces over welded points, not shared point indices
 MAGIC = b"WARPRAD-TRANSPORT\n"
 SUFFIX = ".wrtc"
 ALIGN = 64
