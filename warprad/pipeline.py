@@ -529,6 +529,9 @@ def _solver_sources(plan, coefficients, ff, patch_emission, external, external_v
     return np.where(plan.small[:, None], 0.0, patch_emission), incident, variance, plan.small
 
 
+BLEND_CHUNK = 1 << 18  # points per chunk of the clustered points' blend with the plain votes
+
+
 def _smooth_values(scene, patches, ff, patch_b, patch_emission, stencil=None, cone_deg=None, crease_angle_deg=30.0):
     """Face values (buried parts keep B = E: they receive nothing), patch-vertex and scene-point values, and
     each side's values of doubleSided clustered faces and their points (BakeResult.side_values) or None.
@@ -557,8 +560,6 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None, crea
     used[patches.corners[plain]] = True
     plain_vertex, plain_point = vertex_point_pairs(patches, used)
     plain_points = source_point_values(plain_vertex, plain_point, vertices, len(scene.points))
-    canon = scene.smooth_point_copies(crease_angle_deg)
-    near_plain, near_count = _coincident_votes(canon, plain_vertex, plain_point, vertices, len(scene.points))
     # The gradient's neighbours are those the clustering itself would join: the bake's cone.
     cone = clusters.CONE_DEG if cone_deg is None else cone_deg
     # Faces read the mixed values (channels 0-2), points the radiosity (3-5).
@@ -576,16 +577,25 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None, crea
     )
     clustered = patches.clusters.face_patch >= 0
     faces[clustered] = cluster_faces[clustered]
-    # A point on both takes the mean of the plain vertices on it and the clusters' value, one vote each.
-    near = weight > 0
+    # A point on both takes the mean of the plain vertices on it (or on its smooth copies) and the clusters'
+    # value, one vote each.
+    canon = scene.smooth_point_copies(crease_angle_deg)
+    near = np.flatnonzero(weight > 0)
+    near_at = near if canon is None else canon[near]  # their rows in _coincident_votes' tables
 
-    def blend(base, plain_value, count, cluster_value):
-        """``base`` with the points near clusters the mean of ``count`` plain votes and the cluster's one."""
+    def blend(base, votes, cluster_value):
+        """``base`` with the points near clusters the mean of the plain ``votes`` and the cluster's one."""
+        value, count = votes
         out = base.copy()
-        out[near] = (plain_value[near] * count[near, None] + cluster_value[near]) / (count[near, None] + 1)
+        for start in range(0, len(near), BLEND_CHUNK):  # in chunks: a dense mesh's (P, 3) temporaries stay small
+            rows, at = near[start : start + BLEND_CHUNK], near_at[start : start + BLEND_CHUNK]
+            votes_at = count[at, None]
+            out[rows] = (value[at] * votes_at + cluster_value[rows]) / (votes_at + 1)
         return out
 
-    points = blend(plain_points, near_plain, near_count, cluster_points)
+    plain_votes = _coincident_votes(canon, plain_vertex, plain_point, vertices, len(scene.points))
+    points = blend(plain_points, plain_votes, cluster_points)
+    del plain_votes
     on_point = patches.vertex_source_point >= 0
     vertices[~used & on_point] = points[patches.vertex_source_point[~used & on_point]]
     if not two_sided:
@@ -600,9 +610,10 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None, crea
         side_vertex, side_point = vertex_point_pairs(patches, side_used)
         side_points = source_point_values(side_vertex, side_point, vertices, len(points))
         count = np.bincount(side_point, minlength=len(points))
-        near_side, near_side_count = _coincident_votes(canon, side_vertex, side_point, vertices, len(points))
         point_sides[side] = blend(
-            np.where(count[:, None] > 0, side_points, points), near_side, near_side_count, cluster_sides[side]
+            np.where(count[:, None] > 0, side_points, points),
+            _coincident_votes(canon, side_vertex, side_point, vertices, len(points)),
+            cluster_sides[side],
         )
         # Plain faces: each side's patches (a single-sided face's one value on both).
         chosen = plain[of_side]
@@ -618,18 +629,16 @@ def _clustered_smooth_values(scene, patches, mixed, patch_b, cone_deg=None, crea
 
 
 def _coincident_votes(canon, vertex, point, vertex_values, point_count):
-    """((P, c) mean, (P,) count) per scene point of the plain patch vertices on it or on a coincident point (each
-    vertex once), from the (vertex, point) pairs; ``canon``: Scene.smooth_point_copies (None: each point
-    alone). Where clusters meet, a point reads what the one point of a mesh sharing its points would."""
-    if canon is None:
-        values = source_point_values(vertex, point, vertex_values, point_count)
-        return values, np.bincount(point, minlength=point_count)
-    welded = canon[point]
-    _, first = np.unique(np.column_stack([vertex, welded]), axis=0, return_index=True)
-    first.sort()  # the pairs' own order, each (vertex, position) once
-    vertex, welded = vertex[first], welded[first]
-    values = source_point_values(vertex, welded, vertex_values, point_count)
-    return values[canon], np.bincount(welded, minlength=point_count)[canon]
+    """((point_count, c) mean, (point_count,) count) of the plain patch vertices on each scene point, from the
+    (vertex, point) pairs, or with ``canon`` (Scene.smooth_point_copies) on each point's lowest smooth copy, over
+    all its copies (each vertex once); None: each point alone. Where clusters meet, a point reads what the one
+    point of a mesh sharing its points would."""
+    if canon is not None:
+        point = canon[point]
+        _, first = np.unique(np.column_stack([vertex, point]), axis=0, return_index=True)
+        first.sort()  # the pairs' own order, each (vertex, lowest copy) once
+        vertex, point = vertex[first], point[first]
+    return source_point_values(vertex, point, vertex_values, point_count), np.bincount(point, minlength=point_count)
 
 
 def _patch_channels(rho, emission, external=None):

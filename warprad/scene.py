@@ -18,6 +18,7 @@ from .ranking import row_ids
 
 # Points of one mesh closer than this x the scene diagonal (per coordinate, after rounding) are one point.
 WELD_QUANTUM_REL = 1e-7
+SMOOTH_COPIES_CHUNK = 1 << 18  # triangles per chunk of the point normals in Scene.smooth_point_copies
 
 
 @dataclass
@@ -164,34 +165,62 @@ class Scene:
         copies = np.bincount(ids[used])
         if not (copies > 1).any():
             return None
-        # The points with copies, grouped by position; each point's normal from the triangles using it.
+        # The points with copies, grouped by position (each group in index order, its lowest first).
         split = used[copies[ids[used]] > 1]
         split = split[np.argsort(ids[split], kind="stable")]
         row = np.full(len(self.points), -1, dtype=np.int64)
         row[split] = np.arange(len(split))
-        tri = np.flatnonzero((row[self.triangles] >= 0).any(axis=1))
-        pos = self.points[self.triangles[tri]]
-        cross = np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0])  # twice the area x the unit normal
-        at = row[self.triangles[tri]].reshape(-1)
-        on = at >= 0
-        corner_cross = np.repeat(cross, 3, axis=0)[on]
-        normal = np.stack([np.bincount(at[on], corner_cross[:, c], len(split)) for c in range(3)], axis=1)
-        normal /= np.maximum(np.linalg.norm(normal, axis=1), 1e-300)[:, None]
-        # Every pair of copies at one position, by group size (a few sizes: 2 to a fan's count).
         start = np.flatnonzero(np.r_[True, ids[split[1:]] != ids[split[:-1]]])
         size = np.diff(np.r_[start, len(split)])
-        a_parts, b_parts = [], []
+        # Each point's normal: the sum of its triangles' corner cross products (area-weighted), a chunk of
+        # triangles and a column at a time (no (T, 3, 3) gather the size of a dense mesh).
+        tri = np.flatnonzero((row[self.triangles] >= 0).any(axis=1))
+        normal = np.zeros((3, len(split)))
+        for chunk in range(0, len(tri), SMOOTH_COPIES_CHUNK):
+            corners = self.triangles[tri[chunk : chunk + SMOOTH_COPIES_CHUNK]]
+            at = row[corners].reshape(-1)
+            on = np.flatnonzero(at >= 0)
+            at = at[on]
+            u, v = (self.points[corners[:, c]] - self.points[corners[:, 0]] for c in (1, 2))
+            for c in range(3):
+                c1, c2 = (c + 1) % 3, (c + 2) % 3
+                cross = u[:, c1] * v[:, c2] - u[:, c2] * v[:, c1]
+                normal[c] += np.bincount(at, np.repeat(cross, 3)[on], len(split))
+        del row, tri
+        normal /= np.maximum(np.sqrt((normal * normal).sum(axis=0)), 1e-300)
+        normal = normal.astype(np.float32)  # 1-D takes of float32 below: the pairs outnumber the points
+        # Every pair of copies at one position, by group size (a few sizes: 2 to a fan's count).
+        a_parts, b_parts, group_parts = [], [], []
         for k in np.unique(size):
-            first = start[size == k]
+            groups = np.flatnonzero(size == k)
             i, j = np.triu_indices(int(k), 1)
-            a_parts.append((first[:, None] + i).reshape(-1))
-            b_parts.append((first[:, None] + j).reshape(-1))
-        a, b = np.concatenate(a_parts), np.concatenate(b_parts)
-        smooth = (normal[a] * normal[b]).sum(axis=1) > math.cos(math.radians(crease_angle_deg))
-        graph = scipy.sparse.coo_matrix((np.ones(int(smooth.sum())), (a[smooth], b[smooth])), (len(split),) * 2)
-        _, part = connected_components(graph, directed=False)
-        lowest = np.full(len(split), len(self.points), dtype=np.int64)
-        np.minimum.at(lowest, part, split)
+            a_parts.append((start[groups][:, None] + i).reshape(-1))
+            b_parts.append((start[groups][:, None] + j).reshape(-1))
+            group_parts.append(np.repeat(groups, len(i)))
+        index = np.int32 if len(split) < 1 << 31 else np.int64
+        a, b, pair_group = (np.concatenate(parts).astype(index) for parts in (a_parts, b_parts, group_parts))
+        del a_parts, b_parts, group_parts
+        cos_between = np.zeros(len(a), dtype=np.float32)
+        for column in normal:
+            cos_between += column.take(a) * column.take(b)
+        del normal
+        smooth = cos_between > math.cos(math.radians(crease_angle_deg))
+        del cos_between
+        # A group whose pairs all meet smoothly is one point, its lowest; the others part by connected components.
+        rough = np.zeros(len(start), dtype=bool)
+        rough[pair_group[~smooth]] = True
+        group_of_row = np.repeat(np.arange(len(start)), size)
+        lowest = split[start][group_of_row]
+        if rough.any():
+            keep = smooth & rough[pair_group]
+            graph = scipy.sparse.coo_matrix((np.ones(int(keep.sum())), (a[keep], b[keep])), (len(split),) * 2)
+            _, part = connected_components(graph, directed=False)
+            rows = np.flatnonzero(rough[group_of_row])
+            first_of_part = np.full(int(part.max()) + 1, len(self.points), dtype=np.int64)
+            np.minimum.at(first_of_part, part[rows], split[rows])
+            lowest[rows] = first_of_part[part[rows]]
+        if np.array_equal(lowest, split):
+            return None
         canon = np.arange(len(self.points), dtype=np.int64)
-        canon[split] = lowest[part]
-        return None if np.array_equal(canon[split], split) else canon
+        canon[split] = lowest
+        return canon
