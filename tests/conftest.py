@@ -7,7 +7,7 @@ import pytest
 from pxr import Usd, UsdGeom
 
 from benchmarks.analytic import coaxial_disks_ff, parallel_rectangles_ff, perpendicular_rectangles_ff  # noqa: F401
-from warprad.authoring import author_stage, box_faces, grid_quads  # noqa: F401
+from warprad.authoring import author_stage, block_on_floor, box_faces, grid_quads  # noqa: F401
 
 ROOT = Path(__file__).resolve().parent.parent
 # A black unit square at z = 1 facing down onto the unit square at z = 0, emitting E = 1.

@@ -12,6 +12,7 @@ import warp as wp
 from conftest import (
     author_stage,
     bind_albedo_texture,
+    block_on_floor,
     box_faces,
     grid_quads,
     located_regions,
@@ -368,12 +369,7 @@ def contact_stage(path, n=80, triangles_by_block=False):
     if triangles_by_block:
         by_block = lambda q: max(abs(np.mean([p[0] for p in q]) - 1.0), abs(np.mean([p[2] for p in q]) + 1.0)) < 0.28  # noqa: E731
         floor = [t for q in floor for t in ([q[:3], [q[0], q[2], q[3]]] if by_block(q) else [q])]
-    block = [
-        [(0.9 + 0.2 * x, 0.2 * y, -1.1 + 0.2 * z) for x, y, z in q]
-        for wall in box_faces(1.0, inward=False)
-        for q in wall
-    ]
-    block = [f for f in block if not all(abs(p[1]) < 1e-12 for p in f)]
+    block = block_on_floor((0.9, 0.0, -1.1), 0.2)
     lamp = [[(0.85, 1.0, -0.85), (0.85, 1.0, -0.95), (0.95, 1.0, -0.95), (0.95, 1.0, -0.85)]]
     return author_stage(
         path,

@@ -55,15 +55,10 @@ def _floor_block_lamp(path, shared_points, block_shared_points=True, n=8, double
     refinement follows across the floor's faces. ``double_sided``: the floor is doubleSided."""
     from pxr import Usd, UsdGeom
 
-    from warprad.authoring import author_stage, box_faces, grid_quads
+    from warprad.authoring import author_stage, block_on_floor, grid_quads
 
     floor = grid_quads((0, 0, 0), (2, 0, 0), (0, 0, -2), n, n)
-    block = [
-        [(0.8 + 0.4 * x, 0.4 * y, -1.2 + 0.4 * z) for x, y, z in q]
-        for wall in box_faces(1.0, inward=False)
-        for q in wall
-    ]
-    block = [f for f in block if not all(abs(p[1]) < 1e-12 for p in f)]
+    block = block_on_floor((0.8, 0.0, -1.2), 0.4)
     lamp = [[(0.75, 1.2, -0.65), (0.75, 1.2, -0.75), (0.85, 1.2, -0.75), (0.85, 1.2, -0.65)]]
     path = author_stage(
         path,

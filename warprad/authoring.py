@@ -45,6 +45,14 @@ def box_faces(size=1.0, inward=True, n=1):
     return faces
 
 
+def block_on_floor(corner, size):
+    """The five outward quads of a cube of side ``size`` whose lowest corner is ``corner``, standing on the plane
+    y = corner's y: no bottom face (it would lie on the floor)."""
+    x0, y0, z0 = map(float, corner)
+    quads = [[(x0 + size * x, y0 + size * y, z0 + size * z) for x, y, z in q] for w in box_faces(1.0, False) for q in w]
+    return [q for q in quads if not all(abs(p[1] - y0) < 1e-12 for p in q)]
+
+
 def uv_sphere(n_lon: int, n_lat: int, radius=1.0, inward=True):
     """Faces of a UV sphere inscribed in the given radius, ring by ring from +y (triangles at the poles)."""
 
