@@ -378,6 +378,11 @@ def test_pinched_or_non_manifold_clusters_keep_their_members():
     merged, rays, owner = merge_coplanar(pos, ids, cluster, len(clusters), 1e-6)
     assert merged.tolist() == [False, False, False, True]
     assert len(rays) == 2 and np.all(owner == 3)
+    # Without the good square nothing merges, and that is no error (the Open Chess Set met it: a chunk of
+    # planar regions each pinched or non-manifold).
+    spoilt = cluster < 3
+    merged, rays, owner = merge_coplanar(pos[spoilt], ids[spoilt], cluster[spoilt], 3, 1e-6)
+    assert merged.tolist() == [False, False, False] and len(rays) == 0 and len(owner) == 0
 
 
 def test_every_point_of_a_region_finds_its_triangle_in_its_cell():

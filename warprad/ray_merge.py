@@ -127,6 +127,8 @@ def merge_coplanar(pos, welded, cluster, cluster_count, tolerance):
     member_count = np.bincount(cluster, minlength=cluster_count)
     # The rings earcut reads: per cluster its outer loop's kept vertices in order, then each hole's.
     vertex = np.flatnonzero(kept & ok[e_cluster])
+    if not len(vertex):  # no cluster left to merge (each pinched, non-manifold or degenerate)
+        return none
     vertex = vertex[np.lexsort((vertex, loop[vertex], ~outer[loop[vertex]], e_cluster[vertex]))]
     ring_cluster, ring_loop = e_cluster[vertex], loop[vertex]
     ring_xy = xy[vertex]
