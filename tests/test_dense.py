@@ -1111,3 +1111,64 @@ def test_reclustering_after_a_refinement_splits_only_what_changed_and_equals_a_f
         first_face = np.full(fresh.max() + 1, scene.face_count)
         np.minimum.at(first_face, fresh[fresh >= 0], np.flatnonzero(fresh >= 0))
         assert np.all(np.diff(first_face) > 0)  # canonical: cluster k + 1's lowest face above cluster k's
+
+
+def _v_faces(height=0.05, alpha_deg=4.5, beta_deg=4.5):
+    """Three faces meeting in a shallow valley along x = 0.41 (0.05 m above the floor, in one clustering cell at
+    patch size 0.1): A (x 0.40-0.41, tilted alpha, a pentagon with a vertex at the middle of its right edge) and
+    B, C (x 0.41-0.44, z halves, tilted beta the other way). All three break the 12-degree cone (A, a quarter
+    of the area, 6.75 degrees off their mean), which splits off A alone; A with C alone is within it (5.4)."""
+    ya = (0.41 - 0.40) * math.tan(math.radians(alpha_deg))
+    yb = (0.44 - 0.41) * math.tan(math.radians(beta_deg))
+    h = height
+    a = [(0.40, h + ya, 0.40), (0.40, h + ya, 0.44), (0.41, h, 0.44), (0.41, h, 0.42), (0.41, h, 0.40)]
+    b = [(0.41, h, 0.40), (0.41, h, 0.42), (0.44, h + yb, 0.42), (0.44, h + yb, 0.40)]
+    c = [(0.41, h, 0.42), (0.41, h, 0.44), (0.44, h + yb, 0.44), (0.44, h + yb, 0.42)]
+    return [a, b, c]
+
+
+def test_a_further_pilot_keeps_its_rows_where_a_face_alone_joins_a_cluster(tmp_path):
+    """A face no cluster takes at one refinement can join one at the next: the cone split A off B and C, and
+    with B refined (and so apart) A and C make a cluster. A further pilot still keeps the last pilot's rows
+    (without this, no reuse: the usd-wg Open Chess Set under a sky traced every row of every further pilot,
+    17 s each instead of 1.3-1.8): the column of each of A's last plain patches goes whole to the cluster holding
+    A now, every last-pilot patch's shares sum to 1, and the pilot finds the steps (9 faces) and the radiosity a
+    pilot tracing every row finds (within the contact floor's 0.2 % RMS and 2 %; measured equal: it traces 2
+    of 3,210 rows, and the 4 cm valley is small for the kept rows' 32 rays)."""
+    from warprad import pipeline
+
+    floor = grid_quads((0, 0, 0), (2, 0, 0), (0, 0, 2), 40, 40)
+    floor = [q[::-1] for q in floor]  # facing up
+    lamp = [[(0.35, 1.0, 0.35), (0.45, 1.0, 0.35), (0.45, 1.0, 0.45), (0.35, 1.0, 0.45)]]  # facing down
+    path = author_stage(
+        tmp_path / "valley.usda",
+        [
+            {"name": "Floor", "faces": floor, "diffuse": (0.5,) * 3},
+            {"name": "Valley", "faces": _v_faces(), "diffuse": (0.5,) * 3, "shared_points": True},
+            {"name": "Lamp", "faces": lamp, "emissive": (100,) * 3, "diffuse": (0,) * 3},
+        ],
+    )
+    scene = read_scene(path)
+    valley = next(m for m in scene.meshes if m.prim_path.endswith("Valley"))
+    a, b, c = valley.first_face + np.arange(3)
+    unrefined, _ = cluster_faces(scene, 0.1, CONE_DEG)
+    assert unrefined[a] < 0 <= unrefined[b] == unrefined[c]
+    refinement = np.ones(scene.face_count, dtype=np.int64)
+    refinement[b] = 2
+    settings = BakeSettings(patch_size=0.1, rays_per_patch=32)
+    last, reused, full, reuse = _further_pilot(scene, settings, refinement)
+    holder = full.patches.clusters.face_patch
+    assert holder[a] >= 0 and holder[a] == holder[c] != holder[b]
+    assert reuse is not None and len(reuse.kept) > 0.9 * last.patches.count
+    columns = reuse.columns
+    np.testing.assert_allclose(np.asarray(columns.sum(axis=1)).ravel(), 1.0, rtol=1e-12)
+    a_patches = np.flatnonzero(last.patches.face == a)
+    assert len(a_patches) == 3  # one per triangle of the pentagon: plain
+    np.testing.assert_array_equal(columns[a_patches].toarray()[:, holder[a]], 1.0)
+    steep = [pipeline._steep_faces(scene, s, settings.refine_threshold) for s in (reused, full)]
+    assert steep[1].sum() > 0
+    np.testing.assert_array_equal(steep[0], steep[1])
+    lit = ~np.any(full.patch_emission > 0, axis=1) & (full.patch_radiosity[:, 0] > 0)
+    ratio = reused.patch_radiosity[lit, 0] / full.patch_radiosity[lit, 0]
+    assert np.sqrt(np.mean((ratio - 1) ** 2)) < 0.002 and np.abs(ratio - 1).max() < 0.02
+    assert np.sqrt(np.mean((ratio - 1) ** 2)) < 0.002 and np.abs(ratio - 1).max() < 0.02

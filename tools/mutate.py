@@ -479,6 +479,14 @@ MUTATIONS = [
         ("tests/test_interpolate.py", "-k", "clustered_point_split_at_a_crease"),
         "the clusters' reconstruction gathers the copies of a point split at a hard edge: the edge smeared",
     ),
+    Mutation(
+        "reuse-misses-faces-joining-clusters",
+        "warprad/pilot_reuse.py",
+        "    holder = patches.clusters.face_patch[last.face[gone]]\n",
+        "    holder = np.full(len(gone), -1)\n",
+        ("tests/test_dense.py", "-k", "face_alone_joins"),
+        "a further pilot traces every row where a face no cluster took joins one (a production asset's pilots)",
+    ),
 ]
 
 

@@ -9,9 +9,9 @@ coefficients. Its columns are carried onto this pilot's patches: a column that i
 stays one, a split cluster's column goes to the patches of its faces by area share (F_ij A_f / A_j for each
 face f of j, to the patch holding f, or to each of f's own patches where f is alone now), a split plain
 patch's to the finer patches of its triangle lying in it (each its area over j's; where its face was cut
-otherwise, to all the face's patches by area), and a back twin's to its parts' twins. The suns' exposures and
-textured domes' light of a kept row are kept too. Only the new patches' rows are traced, with the rays a full
-trace gives them.
+otherwise, to all the face's patches by area; where a cluster holds its face now, to that cluster whole), and a
+back twin's to its parts' twins. The suns' exposures and textured domes' light of a kept row are kept too. Only
+the new patches' rows are traced, with the rays a full trace gives them.
 
 That is the pilot's approximation, not a trace: a kept row receives from a split cluster the area mean of its
 parts' radiosity where tracing again would weigh each part by its own form factor. The pilot judges steps on
@@ -178,11 +178,16 @@ def _plain_shares(last, patches, gone, plain_front):
     Where the face's patches here are a finer cut of its gone ones (each centroid, in barycentric weights of
     its triangle, in one gone patch on that triangle, and every gone patch holding one), each goes to the gone
     patch holding it, its area over that patch's; on another face (cut otherwise: a small quad's diagonal
-    turned), every gone patch of the face goes to all its patches here, each its area over theirs. None where
-    a gone patch's face has no plain patch here."""
-    empty = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    turned), every gone patch of the face goes to all its patches here, each its area over theirs; where a
+    cluster here holds the face, the gone patch goes to it, share 1. None where a gone patch's face has no
+    patch here."""
+    # A gone patch whose face a cluster holds now (a face no cluster took at the last pilot's refinement that
+    # one takes at this one's) lies wholly in that cluster: its column goes there whole.
+    holder = patches.clusters.face_patch[last.face[gone]]
+    into_cluster = gone[holder >= 0], holder[holder >= 0], np.ones(int(np.count_nonzero(holder >= 0)))
+    gone = gone[holder < 0]
     if len(gone) == 0:
-        return empty
+        return into_cluster
     faces = np.unique(last.face[gone])
     candidates = plain_front[np.isin(patches.face[plain_front], faces)]
     if not np.array_equal(np.unique(patches.face[candidates]), faces):
@@ -210,6 +215,9 @@ def _plain_shares(last, patches, gone, plain_front):
         owner.append(a)
         now.append(b)
         share.append(patches.area[b] / face_total[np.searchsorted(faces, patches.face[b])])
+    owner.append(into_cluster[0])
+    now.append(into_cluster[1])
+    share.append(into_cluster[2])
     return np.concatenate(owner), np.concatenate(now), np.concatenate(share)
 
 
