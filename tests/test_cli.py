@@ -158,3 +158,13 @@ def test_white_reflectance_is_clamped_with_a_warning(tmp_path):
     )
     proc = run_cli(str(stage), "--no-preview", "-q", cwd=tmp_path)
     assert proc.returncode == 0 and "clamped to 0.999" in proc.stderr
+
+
+def test_a_warning_met_again_prints_once_with_its_count():
+    """The instances of one prototype (a PointInstancer's pawns) each warn of the same prim: the CLI prints each
+    distinct warning once, first-met order, with its count where it came more than once."""
+    from warprad.cli import distinct_warnings
+
+    a, b = "/P/Render: reflectance above 0.999 clamped to 0.999", "/Q: 100 face(s) have zero area"
+    assert distinct_warnings([a, b, a, a]) == [f"{a} (3 times)", b]
+    assert distinct_warnings([]) == []

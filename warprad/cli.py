@@ -347,7 +347,7 @@ def _run(args) -> int:
     output_targets(output, preview, args.export_form_factors, stage)  # refused now, not after the bake
     progress = None if args.quiet else _Progress(sys.stderr)
     result = bake(stage, settings, progress=progress, cache=args.cache, cache_max_gb=args.cache_max_gb)
-    for warning in result.scene.warnings:
+    for warning in distinct_warnings(result.scene.warnings):
         print(f"warprad: warning: {stage}: {warning}", file=sys.stderr)
     output_timings_s = result.write(
         output,
@@ -361,3 +361,12 @@ def _run(args) -> int:
         written = [str(p) for p in (output, preview, args.export_form_factors) if p]
         print(f"wrote              {', '.join(written)}")
     return 0
+
+
+def distinct_warnings(warnings) -> list[str]:
+    """Each distinct warning once, in the order first met, with how often it came where more than once (the
+    instances of one prototype each warn of the same prim)."""
+    counts: dict[str, int] = {}
+    for warning in warnings:
+        counts[warning] = counts.get(warning, 0) + 1
+    return [warning if count == 1 else f"{warning} ({count} times)" for warning, count in counts.items()]
