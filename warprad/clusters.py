@@ -663,6 +663,7 @@ def _forget(scene_ref):
         _last_regions,
         _last_half_cross,
         _last_triangle_area,
+        _last_member_materials,
     ):
         for key in [k for k, v in cache.items() if v[0] is scene_ref]:
             del cache[key]
@@ -843,22 +844,8 @@ def _cluster_materials(scene, tris, cluster, area, cluster_area, largest):
     rho, emission = scene.face_rho[face].copy(), scene.face_emission[face].copy()
     if not scene.textures:
         return rho, emission
-    from .materials import patch_materials
-
     textured = np.isin(scene.triangle_face[tris], np.concatenate([faces for _, faces, _ in scene.textures]))
-    members = Patches(
-        np.zeros((0, 3)),
-        np.zeros((0, 3), np.int64),
-        scene.triangle_face[tris[textured]],
-        area[textured],
-        np.zeros((0, 3)),
-        np.zeros(0, np.int64),
-        0.0,
-        np.zeros(0, np.uint32),
-        triangle=tris[textured],
-        bary=np.tile(np.eye(3), (int(textured.sum()), 1, 1)),
-    )
-    member_rho, member_emission = patch_materials(scene, members)
+    member_rho, member_emission = _member_materials(scene, tris[textured])
     k = cluster[textured]
     for target, values in ((rho, member_rho), (emission, member_emission)):
         mean = np.stack(
@@ -867,6 +854,41 @@ def _cluster_materials(scene, tris, cluster, area, cluster_area, largest):
         has = unique_ints(k)
         target[has] = mean[has] / cluster_area[has, None]
     return rho, emission
+
+
+def _member_materials(scene, tris):
+    """((m, 3) rho, (m, 3) emission) of the scene triangles ``tris``, each as a patch of its own (its face's,
+    or its texture's mean over it: materials.patch_materials). One scene's, kept per triangle as asked for:
+    the pilots and the bake ask again for most of the same members, and the texture lookups are the cost."""
+    from .materials import patch_materials
+
+    cached = _recall(_last_member_materials, scene)
+    if cached is None:
+        count = len(scene.triangles)
+        cached = _remember(
+            _last_member_materials, scene, (np.zeros(count, dtype=bool), np.zeros((count, 3)), np.zeros((count, 3)))
+        )
+    done, rho, emission = cached
+    todo = unique_ints(tris[~done[tris]]) if len(tris) else tris
+    if len(todo):
+        members = Patches(
+            np.zeros((0, 3)),
+            np.zeros((0, 3), np.int64),
+            scene.triangle_face[todo],
+            np.zeros(len(todo)),
+            np.zeros((0, 3)),
+            np.zeros(0, np.int64),
+            0.0,
+            np.zeros(0, np.uint32),
+            triangle=todo,
+            bary=np.tile(np.eye(3), (len(todo), 1, 1)),
+        )
+        rho[todo], emission[todo] = patch_materials(scene, members)
+        done[todo] = True
+    return rho[tris], emission[tris]
+
+
+_last_member_materials: dict = {}  # per scene triangle, its rho and emission as a member (textures' means)
 
 
 def plain_patches(patches: Patches) -> np.ndarray:
