@@ -291,9 +291,13 @@ def _grid(origin, u, v, nu, nv):
     return points, quads
 
 
-def _define_mesh(stage, name, points, quads, colour):
-    """A UsdGeom.Mesh of quads at /World/<name> bound to a UsdPreviewSurface of diffuseColor ``colour``."""
+def _define_mesh(stage, name, points, quads, colour, soup=False):
+    """A UsdGeom.Mesh of quads at /World/<name> bound to a UsdPreviewSurface of diffuseColor ``colour``;
+    ``soup``: each quad with four points of its own (a triangle soup's layout: the same surface)."""
     from pxr import Gf, Sdf, UsdGeom, UsdShade, Vt
+
+    if soup:
+        points, quads = points[quads.reshape(-1)], np.arange(quads.size).reshape(quads.shape)
 
     m = UsdGeom.Mesh.Define(stage, f"/World/{name}")
     m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, dtype=np.float32)))
@@ -307,17 +311,18 @@ def _define_mesh(stage, name, points, quads, colour):
     UsdShade.MaterialBindingAPI.Apply(m.GetPrim()).Bind(material)
 
 
-def scaling_stage(path, n, double_sided_floor=False):
+def scaling_stage(path, n, double_sided_floor=False, soup=False):
     """A 2 m floor of n x n quads (y up) and a 0.4 m block standing on it (five sides of n/5 x n/5 quads, no
     bottom), under a normalized sun (irradiance 3, 0.53 degrees, 35 degrees from the zenith) and a dome of
-    radiance 0.3. Written as a binary layer (.usdc), as production assets are. Returns the source triangles."""
+    radiance 0.3. Written as a binary layer (.usdc), as production assets are. ``soup``: every quad has its own
+    four points. Returns the source triangles."""
     from pxr import Gf, Usd, UsdGeom, UsdLux
 
     stage = Usd.Stage.CreateNew(str(path))
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
-    _define_mesh(stage, "Floor", *_grid((0, 0, 0), (2, 0, 0), (0, 0, -2), n, n), (0.5, 0.5, 0.5))
+    _define_mesh(stage, "Floor", *_grid((0, 0, 0), (2, 0, 0), (0, 0, -2), n, n), (0.5, 0.5, 0.5), soup)
     if double_sided_floor:
         UsdGeom.Mesh(stage.GetPrimAtPath("/World/Floor")).CreateDoubleSidedAttr(True)
     m, s, x0, z0 = max(1, round(n / 5)), 0.4, 0.8, -1.2
@@ -333,7 +338,7 @@ def scaling_stage(path, n, double_sided_floor=False):
         p, q = _grid(origin, u, v, m, m)
         quads.append(q + sum(len(x) for x in points))
         points.append(p)
-    _define_mesh(stage, "Block", np.concatenate(points), np.concatenate(quads), (0.6, 0.4, 0.3))
+    _define_mesh(stage, "Block", np.concatenate(points), np.concatenate(quads), (0.6, 0.4, 0.3), soup)
     dome = UsdLux.DomeLight.Define(stage, "/World/Sky")
     dome.CreateIntensityAttr(0.3)
     sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
@@ -363,6 +368,25 @@ def scaling_rows(folder: Path, big: bool, double_sided_floor=False):
             rows.append({"case": case, "merge_coplanar_rays": merge, **row})
             stages = "  ".join(f"{k} {v:5.1f}" for k, v in row["stages_s"].items())
             _print_row(rows[-1], f"{row['ray_triangles']:8d} ray triangles  {stages}")
+    return rows
+
+
+def soup_scaling_rows(folder: Path, big: bool):
+    """Each size with its points shared and as a triangle soup (every quad its own four points): what welding
+    the soup costs, and that it bakes the same face values (their largest difference printed)."""
+    rows = []
+    for n in SCALING_SIDES + (SCALING_SIDES_BIG if big else ()):
+        faces = {}
+        for soup in (False, True):
+            path = folder / f"scaling_{n}_{'soup' if soup else 'shared'}.usdc"
+            triangles = scaling_stage(path, n, soup=soup)
+            row = bake_in_process(path, {}, folder / "faces.npy")
+            faces[soup] = np.load(folder / "faces.npy")
+            points = "a triangle soup" if soup else "shared points"
+            rows.append({"case": f"scaling, {points}: {triangles / 1e6:.2f} M triangles", **row})
+            _print_row(rows[-1], f"reconstruction {row['timings_s'].get('interpolate', 0.0):5.2f} s")
+        difference = np.abs(faces[True] - faces[False]).max()
+        print(f"  faces' largest difference, soup against shared points: {difference:.3g}")
     return rows
 
 
@@ -466,6 +490,11 @@ def main(argv=None):
     parser.add_argument(
         "--double-sided-scaling", action="store_true", help="also the scaling section with its floor doubleSided"
     )
+    parser.add_argument(
+        "--soup-scaling",
+        action="store_true",
+        help="also the scaling stage as a triangle soup beside it sharing its points (the weld's cost)",
+    )
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -511,6 +540,10 @@ def main(argv=None):
                 for r in scaling_rows(Path(tmp), args.big, double_sided_floor=True)
             ]
             sections_run.append("scaling_double_sided")
+        if args.soup_scaling:
+            print("The scaling stage as a triangle soup against it sharing its points:")
+            rows += [{**r, "section": "scaling_soup"} for r in soup_scaling_rows(Path(tmp), args.big)]
+            sections_run.append("scaling_soup")
     command = "python -m benchmarks.dense " + " ".join(sys.argv[1:] if argv is None else argv)
     rows = [{**r, "section": r.get("section", "cornell"), "command": command.strip()} for r in rows]
     rows = _kept_rows(out / "dense.json", sections_run) + rows
