@@ -4,6 +4,7 @@ import argparse
 import os
 import signal
 import sys
+from collections import Counter
 from importlib import resources
 from pathlib import Path
 
@@ -366,7 +367,4 @@ def _run(args) -> int:
 def distinct_warnings(warnings) -> list[str]:
     """Each distinct warning once, in the order first met, with how often it came where more than once (the
     instances of one prototype each warn of the same prim)."""
-    counts: dict[str, int] = {}
-    for warning in warnings:
-        counts[warning] = counts.get(warning, 0) + 1
-    return [warning if count == 1 else f"{warning} ({count} times)" for warning, count in counts.items()]
+    return [warning if count == 1 else f"{warning} ({count} times)" for warning, count in Counter(warnings).items()]

@@ -869,7 +869,7 @@ def _member_materials(scene, tris):
             _last_member_materials, scene, (np.zeros(count, dtype=bool), np.zeros((count, 3)), np.zeros((count, 3)))
         )
     done, rho, emission = cached
-    todo = unique_ints(tris[~done[tris]]) if len(tris) else tris
+    todo = unique_ints(tris[~done[tris]])
     if len(todo):
         members = Patches(
             np.zeros((0, 3)),

@@ -18,7 +18,7 @@ import numpy as np
 import trimesh
 
 from .polygons import PatchPiece, lattice_remesh
-from .scene import Scene
+from .scene import WELD_QUANTUM_REL, Scene
 
 
 @dataclass
@@ -304,9 +304,9 @@ def _smoothing_groups(scene: Scene, crease_rad: float, welded_point_ids) -> np.n
 def _weld(points, group, source_point, diagonal):
     """(vertices, remap of ``points`` onto them, (V,) one scene point per vertex or -1, (K, 2) (vertex, point)
     rows of the further scene points a vertex sits on, or None): ``points`` welded within each smoothing group
-    at a 1e-7 x ``diagonal`` quantum. A vertex sits on several scene points where its group joins faces that do
-    not share their points."""
-    quantum = max(diagonal, 1e-30) * 1e-7
+    at a WELD_QUANTUM_REL x ``diagonal`` quantum, as Scene.welded_point_ids. A vertex sits on several scene points
+    where its group joins faces that do not share their points."""
+    quantum = max(diagonal, 1e-30) * WELD_QUANTUM_REL
     key = np.concatenate([group[:, None], np.round(points / quantum).astype(np.int64)], axis=1)
     _, first, remap = np.unique(key, axis=0, return_index=True, return_inverse=True)
     remap = remap.reshape(-1)

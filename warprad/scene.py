@@ -90,27 +90,39 @@ class Scene:
     # Files of the layers the stage is composed of (sublayers, references, payloads): no output may replace them.
     input_layers: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
-    # bounds() with weak references to the points and triangles arrays it was measured on (a dead reference
-    # matches no array): not an init field, so a dataclasses.replace copy starts without it.
-    _bounds: tuple | None = field(default=None, init=False, repr=False, compare=False)
-    _welded: tuple | None = field(default=None, init=False, repr=False, compare=False)  # welded_point_ids, as _bounds
-    _smooth_copies: tuple | None = field(default=None, init=False, repr=False, compare=False)  # the same
+    # What bounds(), welded_point_ids() and smooth_point_copies() computed, by name: (weak references to the
+    # points and triangles arrays it was computed on (a dead reference matches no array), its argument, the
+    # value). Not an init field, so a dataclasses.replace copy starts without it.
+    _computed: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def face_count(self) -> int:
         return int(self.face_rho.shape[0])
 
+    def _once(self, name, compute, argument=None):
+        """``compute(argument)``, computed once per ``points`` and ``triangles`` array and argument (a new array of
+        either, assigned or through dataclasses.replace, is computed anew; neither is changed in place)."""
+        cached = self._computed.get(name)
+        if (
+            cached is None
+            or cached[0]() is not self.points
+            or cached[1]() is not self.triangles
+            or cached[2] != argument
+        ):
+            cached = (weakref.ref(self.points), weakref.ref(self.triangles), argument, compute(argument))
+            self._computed[name] = cached
+        return cached[3]
+
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """(lo, hi) of the points the triangles use, computed once per ``points`` and ``triangles`` array (a new
-        array of either, assigned or through dataclasses.replace, is measured anew; neither is changed in place)."""
-        cached = self._bounds
-        if cached is None or cached[0]() is not self.points or cached[1]() is not self.triangles:
-            used = np.zeros(len(self.points), dtype=bool)
-            used[self.triangles] = True
-            points = self.points if used.all() else self.points[used]  # no copy where every point is used
-            lo, hi = points.min(axis=0), points.max(axis=0)
-            cached = self._bounds = (weakref.ref(self.points), weakref.ref(self.triangles), lo, hi)
-        return cached[2].copy(), cached[3].copy()
+        """(lo, hi) of the points the triangles use, computed once per ``points`` and ``triangles`` array."""
+        lo, hi = self._once("bounds", self._bounds_of)
+        return lo.copy(), hi.copy()
+
+    def _bounds_of(self, _):
+        used = np.zeros(len(self.points), dtype=bool)
+        used[self.triangles] = True
+        points = self.points if used.all() else self.points[used]  # no copy where every point is used
+        return points.min(axis=0), points.max(axis=0)
 
     def diagonal(self) -> float:
         lo, hi = self.bounds()
@@ -123,18 +135,18 @@ class Scene:
         connects over these ids. An id is its key's rank among the distinct (mesh, quantised position) keys in
         lexicographic order, so the ids of any subset of the points order and compare as that subset's own ranks
         would. Computed once per ``points`` and ``triangles`` array, as bounds()."""
-        cached = self._welded
-        if cached is None or cached[0]() is not self.points or cached[1]() is not self.triangles:
-            quantum = max(self.diagonal(), 1e-30) * WELD_QUANTUM_REL
-            mesh = np.repeat(np.arange(len(self.meshes)), [m.point_count for m in self.meshes])
-            used = np.zeros(len(self.points), dtype=bool)
-            used[self.triangles] = True
-            used = np.flatnonzero(used)
-            ids = np.full(len(self.points), -1, dtype=np.int64)
-            key = np.column_stack([mesh[used], np.round(self.points[used] / quantum).astype(np.int64)])
-            ids[used] = row_ids(key)
-            cached = self._welded = (weakref.ref(self.points), weakref.ref(self.triangles), ids)
-        return cached[2]
+        return self._once("welded_point_ids", self._welded_point_ids_of)
+
+    def _welded_point_ids_of(self, _):
+        quantum = max(self.diagonal(), 1e-30) * WELD_QUANTUM_REL
+        mesh = np.repeat(np.arange(len(self.meshes)), [m.point_count for m in self.meshes])
+        used = np.zeros(len(self.points), dtype=bool)
+        used[self.triangles] = True
+        used = np.flatnonzero(used)
+        ids = np.full(len(self.points), -1, dtype=np.int64)
+        key = np.column_stack([mesh[used], np.round(self.points[used] / quantum).astype(np.int64)])
+        ids[used] = row_ids(key)
+        return ids
 
     def smooth_point_copies(self, crease_angle_deg: float) -> np.ndarray | None:
         """(P,) int64 per point the lowest index among its smooth copies, the point itself where it has none or
@@ -143,21 +155,7 @@ class Scene:
         of each point's triangles; copies linked so are copies too): a soup's or a UV seam's split points are
         one point, points split at a hard edge stay apart. What a point is where values gather by position.
         Computed once per ``points`` and ``triangles`` array and angle, as bounds()."""
-        cached = self._smooth_copies
-        if (
-            cached is None
-            or cached[0]() is not self.points
-            or cached[1]() is not self.triangles
-            or cached[2] != crease_angle_deg
-        ):
-            canon = self._smooth_copies_of(crease_angle_deg)
-            cached = self._smooth_copies = (
-                weakref.ref(self.points),
-                weakref.ref(self.triangles),
-                crease_angle_deg,
-                canon,
-            )
-        return cached[3]
+        return self._once("smooth_point_copies", self._smooth_copies_of, crease_angle_deg)
 
     def _smooth_copies_of(self, crease_angle_deg):
         ids = self.welded_point_ids()
@@ -182,10 +180,9 @@ class Scene:
             on = np.flatnonzero(at >= 0)
             at = at[on]
             u, v = (self.points[corners[:, c]] - self.points[corners[:, 0]] for c in (1, 2))
+            cross = np.repeat(np.cross(u, v), 3, axis=0)[on]
             for c in range(3):
-                c1, c2 = (c + 1) % 3, (c + 2) % 3
-                cross = u[:, c1] * v[:, c2] - u[:, c2] * v[:, c1]
-                normal[c] += np.bincount(at, np.repeat(cross, 3)[on], len(split))
+                normal[c] += np.bincount(at, cross[:, c], len(split))
         del row, tri
         normal /= np.maximum(np.sqrt((normal * normal).sum(axis=0)), 1e-300)
         normal = normal.astype(np.float32)  # 1-D takes of float32 below: the pairs outnumber the points
