@@ -53,7 +53,7 @@ import scipy.sparse
 import warp as wp
 from scipy.sparse.csgraph import connected_components
 
-from .patches import BACK_SEED, Patches, column_lengths, corner_cross, empty_patches, face_grid_sizes, patch_seed_keys
+from .patches import BACK_SEED, Patches, empty_patches, grid_sizes_of_edges, patch_seed_keys
 from .ranking import row_ids, unique_ints
 from .raytrace import RAY_OFFSET_REL
 from .scene import Scene
@@ -107,6 +107,43 @@ def buried_faces(
     buried[i] = result
 
 
+@wp.kernel
+def face_triangle_sums(
+    points: wp.array(dtype=wp.vec3d),
+    triangles: wp.array2d(dtype=wp.int64),
+    triangle_face: wp.array(dtype=wp.int64),
+    half_cross: wp.array2d(dtype=wp.float64),
+    triangle_area: wp.array(dtype=wp.float64),
+    face_area: wp.array(dtype=wp.float64),
+    face_cross: wp.array(dtype=wp.vec3d),
+    face_moment: wp.array(dtype=wp.vec3d),
+    face_lo: wp.array(dtype=wp.vec3d),
+    face_hi: wp.array(dtype=wp.vec3d),
+    face_edge: wp.array(dtype=wp.float64),
+):
+    """Per triangle: half its corner cross product (area x unit normal; (3, T) out) and its area; summed into its
+    face: area, cross product, area x corner mean (the centroid's moment), corner bounds, longest edge.
+    One serial launch on a CPU (its adds run in triangle order, as np.bincount's), atomic on a GPU."""
+    t = wp.tid()
+    a = points[triangles[t, 0]]
+    b = points[triangles[t, 1]]
+    c = points[triangles[t, 2]]
+    h = wp.float64(0.5) * wp.cross(b - a, c - a)
+    area = wp.length(h)
+    half_cross[0, t] = h[0]
+    half_cross[1, t] = h[1]
+    half_cross[2, t] = h[2]
+    triangle_area[t] = area
+    f = triangle_face[t]
+    wp.atomic_add(face_area, f, area)
+    wp.atomic_add(face_cross, f, h)
+    wp.atomic_add(face_moment, f, area * ((a + b + c) / wp.float64(3.0)))
+    wp.atomic_min(face_lo, f, wp.min(wp.min(a, b), c))
+    wp.atomic_max(face_hi, f, wp.max(wp.max(a, b), c))
+    edge = wp.max(wp.max(wp.length_sq(a - c), wp.length_sq(b - a)), wp.length_sq(c - b))
+    wp.atomic_max(face_edge, f, wp.sqrt(edge))
+
+
 @dataclass
 class FaceClusters:
     """The clusters of a Patches (``Patches.clusters``); patch indices are the Patches' own.
@@ -126,15 +163,12 @@ class FaceClusters:
     first_cluster: int  # patches from this index on are clusters
 
 
-def eligible_faces(scene: Scene, patch_size: float, tri_pos=None) -> np.ndarray:
+def eligible_faces(scene: Scene, patch_size: float, device="cpu") -> np.ndarray:
     """(F,) bool: faces the grid gives k = 1 at ``patch_size``, with area, not a UsdLux light (doubleSided
-    faces too: ``_face_data``'s kind keeps them apart from single-sided ones). ``tri_pos``: the scene's
-    (T, 3, 3) triangle corners, where the caller has them."""
-    tri_pos = scene.points[scene.triangles] if tri_pos is None else tri_pos
+    faces too: ``_face_data``'s kind keeps them apart from single-sided ones)."""
+    geometry, longest_edge, _ = _scene_geometry(scene, device)
     # k of faces without triangles is 1, but their area is 0: they are not eligible either way.
-    k_face = face_grid_sizes(tri_pos, scene.triangle_face, scene.face_count, patch_size)
-    area = _bincount(scene.triangle_face, weights=_scene_triangle_areas(scene), minlength=scene.face_count)
-    ok = (k_face == 1) & (area > 0)
+    ok = (grid_sizes_of_edges(longest_edge, patch_size) == 1) & (geometry.area > 0)
     for mesh in scene.meshes:
         if mesh.output == "light":
             ok[mesh.first_face : mesh.first_face + mesh.face_count] = False
@@ -306,24 +340,23 @@ def _face_data(scene: Scene, patch_size, device):
     cached = _recall(_last_face_data, scene, key)
     if cached is not None:
         return cached
-    # Three chains of array work that release the GIL overlap on the cores: the welded points and the
-    # edge pairs; the BVH of the buried test; the geometry, then the buried test's rays.
+    # Three chains of work that release the GIL overlap on the cores: the welded points and the edge
+    # pairs; the BVH of the buried test; the geometry, then the buried test's rays. The BVH starts before
+    # the eligible faces are known (it is the longest chain): where none is, it costs one BVH build of the
+    # scene's triangles, as the bake's own ray surface then is.
     with ThreadPoolExecutor(max_workers=2) as pool:
         welded = pool.submit(scene.welded_point_ids)
-        tri_pos = scene.points[scene.triangles]  # one gather for the eligibility test and the geometry
-        eligible = eligible_faces(scene, patch_size, tri_pos)
+        mesh = pool.submit(_scene_mesh, scene, device) if len(scene.triangles) else None
+        geometry = _scene_geometry(scene, device)[0]
+        eligible = eligible_faces(scene, patch_size, device)
         faces = np.flatnonzero(eligible)
         tri = np.flatnonzero(eligible[scene.triangle_face])
-        mesh = pool.submit(_scene_mesh, scene, device) if len(faces) else None
 
         def edge_pairs():
             welded.result()  # _face_pairs reads the welded points (cached): wait for them, not weld twice
             return _face_pairs(scene, tri)
 
         pairs = pool.submit(edge_pairs)
-        pos = tri_pos if len(tri) == len(tri_pos) else tri_pos[tri]
-        geometry = _face_geometry(scene, tri, scene.face_count, pos=pos)
-        del tri_pos, pos
         buried = _buried(mesh, geometry.centroid[faces], geometry.normal[faces], device)
         pairs = pairs.result()
     columns = [_material_key(scene)[faces], buried]
@@ -387,59 +420,57 @@ def _bincount(index, weights=None, minlength=0):
     return counts.astype(np.float64) if weights is not None else counts
 
 
-def _face_geometry(scene: Scene, tri, face_count, bounds=True, pos=None) -> _FaceGeometry:
-    """``pos``: the (len(tri), 3, 3) corners of ``tri``, where the caller has them."""
-    pos = scene.points[scene.triangles[tri]] if pos is None else pos
-    face = scene.triangle_face[tri]
-    every = len(tri) == len(scene.triangles)  # tri is then every triangle, in order
-    cross = _half_cross(scene) if every else _half_cross(scene)[:, tri]  # (3, T)
-    area = _scene_triangle_areas(scene)[tri]
-    face_area = _bincount(face, weights=area, minlength=face_count)
-    summed = np.stack([_bincount(face, weights=cross[c], minlength=face_count) for c in range(3)], axis=1)
-    del cross
+def _scene_geometry(scene: Scene, device="cpu"):
+    """(_FaceGeometry of every face over all its triangles, ``triangle_area`` (T,) every triangle's; (F,) longest
+    triangle edge of each face; (3, T) half the corner cross product of every triangle: area x unit normal),
+    from one launch of ``face_triangle_sums``. A face's values are its own triangles' alone, so they serve any
+    subset of whole faces. One scene's, reused (the clustering, every build_patches, the reconstruction)."""
+    cached = _recall(_last_scene_geometry, scene)
+    if cached is not None:
+        return cached
+    device = init_warp(device)
+    count, faces = len(scene.triangles), scene.face_count
+    half_cross = wp.zeros((3, count), dtype=wp.float64, device=device)
+    triangle_area = wp.zeros(count, dtype=wp.float64, device=device)
+    area = wp.zeros(faces, dtype=wp.float64, device=device)
+    cross = wp.zeros(faces, dtype=wp.vec3d, device=device)
+    moment = wp.zeros(faces, dtype=wp.vec3d, device=device)
+    lo = wp.array(np.full((faces, 3), np.inf), dtype=wp.vec3d, device=device)
+    hi = wp.array(np.full((faces, 3), -np.inf), dtype=wp.vec3d, device=device)
+    edge = wp.zeros(faces, dtype=wp.float64, device=device)
+    if count:
+        wp.launch(
+            face_triangle_sums,
+            dim=count,
+            inputs=[
+                wp.array(np.ascontiguousarray(scene.points, dtype=np.float64), dtype=wp.vec3d, device=device),
+                wp.array(np.ascontiguousarray(scene.triangles, dtype=np.int64), dtype=wp.int64, device=device),
+                wp.array(np.ascontiguousarray(scene.triangle_face, dtype=np.int64), dtype=wp.int64, device=device),
+            ],
+            outputs=[half_cross, triangle_area, area, cross, moment, lo, hi, edge],
+            device=device,
+        )
+    face_area, summed = area.numpy(), cross.numpy()
     length = np.linalg.norm(summed, axis=1)
     normal = np.divide(summed, length[:, None], out=np.zeros_like(summed), where=length[:, None] > 0)
-    centroid = np.stack(
-        [
-            _bincount(face, weights=area * ((pos[:, 0, c] + pos[:, 1, c] + pos[:, 2, c]) / 3), minlength=face_count)
-            for c in range(3)
-        ],
-        axis=1,
-    )
-    centroid /= np.maximum(face_area, 1e-300)[:, None]
-    lo, hi = np.full((face_count, 3), np.inf), np.full((face_count, 3), -np.inf)
-    if bounds:
-        lo = _label_extremes(face, np.minimum(np.minimum(pos[:, 0], pos[:, 1]), pos[:, 2]), np.minimum, face_count)
-        hi = _label_extremes(face, np.maximum(np.maximum(pos[:, 0], pos[:, 1]), pos[:, 2]), np.maximum, face_count)
-    return _FaceGeometry(face_area, normal, centroid, lo, hi, area)
+    centroid = moment.numpy() / np.maximum(face_area, 1e-300)[:, None]
+    geometry = _FaceGeometry(face_area, normal, centroid, lo.numpy(), hi.numpy(), triangle_area.numpy())
+    return _remember(_last_scene_geometry, scene, (geometry, edge.numpy(), half_cross.numpy()))
+
+
+_last_scene_geometry: dict = {}
 
 
 def _half_cross(scene: Scene) -> np.ndarray:
-    """(3, T) half the corner cross product of every scene triangle (its area times its unit normal), a chunk
-    of triangles at a time (no (T, 3, 3) gather the size of a dense mesh). One scene's, reused by every
-    build_patches (the pilots' and the bake's)."""
-    cached = _recall(_last_half_cross, scene)
-    if cached is not None:
-        return cached
-    out = np.empty((3, len(scene.triangles)))
-    for lo in range(0, len(scene.triangles), 1 << 18):
-        out[:, lo : lo + (1 << 18)] = 0.5 * corner_cross(scene.points[scene.triangles[lo : lo + (1 << 18)]])
-    return _remember(_last_half_cross, scene, out)
-
-
-_last_half_cross: dict = {}
+    """(3, T) half the corner cross product of every scene triangle (its area times its unit normal):
+    ``_scene_geometry``'s; callers gather from it and never write to it."""
+    return _scene_geometry(scene)[2]
 
 
 def _scene_triangle_areas(scene: Scene) -> np.ndarray:
-    """(T,) area of every scene triangle: the lengths of ``_half_cross``. One scene's, reused; callers gather
+    """(T,) area of every scene triangle (the lengths of ``_half_cross``): ``_scene_geometry``'s; callers gather
     from it and never write to it."""
-    cached = _recall(_last_triangle_area, scene)
-    if cached is not None:
-        return cached
-    return _remember(_last_triangle_area, scene, column_lengths(_half_cross(scene)))
-
-
-_last_triangle_area: dict = {}
+    return _scene_geometry(scene)[0].triangle_area
 
 
 def _face_pairs(scene: Scene, tri) -> np.ndarray:
@@ -661,8 +692,7 @@ def _forget(scene_ref):
         _last_face_data,
         _last_partition,
         _last_regions,
-        _last_half_cross,
-        _last_triangle_area,
+        _last_scene_geometry,
         _last_member_materials,
     ):
         for key in [k for k, v in cache.items() if v[0] is scene_ref]:
@@ -939,7 +969,7 @@ def source_values(
     n_fronts = int(np.count_nonzero((twin < 0) | (twin > np.arange(n_clusters))))  # twins follow all the fronts
     has_twin = np.flatnonzero(twin[:n_fronts] >= 0)
     tri = np.flatnonzero(fc.face_patch[scene.triangle_face] >= 0)
-    g = _clustered_face_geometry(scene, tri, patches.patch_size)
+    g = _clustered_face_geometry(scene, tri)
     k_face = cluster_of_face[faces]
     area = g.area[faces]
     cluster_area = _bincount(k_face, weights=area, minlength=n_clusters)
@@ -1117,20 +1147,11 @@ def _distinct_pairs(triangle_cluster, corner_point, point_count):
     return distinct, index
 
 
-def _clustered_face_geometry(scene: Scene, tri, patch_size) -> _FaceGeometry:
-    """_face_geometry of the clustered triangles ``tri``: the clustering's own (``_face_data``, over the eligible
-    faces' triangles, a superset) where it is at hand for this scene and patch size, else computed. A face's
-    sums run over the same triangles in the same order either way, so the values are the same."""
-    cached = _last_face_data.get("value")
-    if cached is not None and cached[0]() is scene and cached[1][0] == float(patch_size):
-        faces, geometry, _, _ = cached[2]
-        eligible = np.zeros(scene.face_count, dtype=bool)
-        eligible[faces] = True
-        eligible_tri = np.flatnonzero(eligible[scene.triangle_face])
-        at = np.searchsorted(eligible_tri, tri)
-        if len(eligible_tri) and np.array_equal(eligible_tri[np.minimum(at, len(eligible_tri) - 1)], tri):
-            return replace(geometry, triangle_area=geometry.triangle_area[at])
-    return _face_geometry(scene, tri, scene.face_count, bounds=False)
+def _clustered_face_geometry(scene: Scene, tri) -> _FaceGeometry:
+    """The scene's face geometry (``_scene_geometry``) with ``triangle_area`` the areas of the triangles ``tri``
+    (whole faces: a face's values are its own triangles'), a copy of this call's own."""
+    geometry = _scene_geometry(scene)[0]
+    return replace(geometry, triangle_area=geometry.triangle_area[tri])
 
 
 def _chunks(count, start=0, size=1 << 18):

@@ -204,7 +204,12 @@ def face_grid_sizes(tri_pos, triangle_face, face_count, patch_size) -> np.ndarra
             face_edge[triangle_face[starts]] = np.maximum.reduceat(edges, starts)
         else:
             np.maximum.at(face_edge, triangle_face, edges)
-    return np.maximum(np.ceil(face_edge / patch_size - 1e-9), 1.0)
+    return grid_sizes_of_edges(face_edge, patch_size)
+
+
+def grid_sizes_of_edges(longest_edge, patch_size) -> np.ndarray:
+    """(F,) float k of the faces' k x k grids from each face's longest triangle edge (``face_grid_sizes``' rule)."""
+    return np.maximum(np.ceil(longest_edge / patch_size - 1e-9), 1.0)
 
 
 def longest_edges(tri_pos) -> np.ndarray:
