@@ -73,3 +73,29 @@ def test_every_patch_of_a_finely_cut_large_quad_draws_its_own_stream(tmp_path):
     patches = make_patches(read_scene(path), 0.1)
     assert patches.count > 2 * 4096
     assert len(np.unique(patches.seed_key)) == patches.count
+
+
+def test_warp_is_initialised_once_when_threads_need_it_at_once(monkeypatch):
+    """Threads of one bake (the clustering's BVH build beside its geometry launch) may be first to need Warp at
+    the same time: a second wp.init() racing the first breaks the module load (a KeyError in Warp's module
+    hashers). init_warp must initialise once."""
+    import threading
+    import time
+
+    from warprad import warp_setup
+
+    calls = []
+
+    def slow_init():
+        calls.append(threading.get_ident())
+        time.sleep(0.05)  # the window a second thread used to enter
+
+    monkeypatch.setattr(warp_setup, "_ready", False)
+    monkeypatch.setattr(warp_setup, "_init_without_driver_warning", slow_init)
+    monkeypatch.setattr(warp_setup.wp, "init", slow_init)
+    threads = [threading.Thread(target=warp_setup.init_warp, args=("cpu",)) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1

@@ -2,12 +2,14 @@
 
 import logging
 import os
+import threading
 
 import numpy as np
 import warp as wp
 
 wp.config.log_level = logging.WARNING
 _ready = False
+_init_lock = threading.Lock()  # threads of one bake may be first to need Warp at once: one initialises it
 # Module options for every warprad kernel module (wp.set_module_options(FORWARD_ONLY)):
 # nothing warprad launches is differentiated, and without adjoint code a cold
 # compile takes less than half the time. warp.config is left alone: it belongs to
@@ -28,11 +30,13 @@ def init_warp(device: str = "cpu") -> "wp.Device":
     """Initialise Warp once, quietly, and return the device (clear error if absent)."""
     global _ready
     if not _ready:
-        if str(device).startswith("cpu"):
-            _init_without_driver_warning()
-        else:
-            wp.init()
-        _ready = True
+        with _init_lock:
+            if not _ready:
+                if str(device).startswith("cpu"):
+                    _init_without_driver_warning()
+                else:
+                    wp.init()
+                _ready = True
     try:
         return wp.get_device(device)
     except Exception as exc:  # Warp raises a bare RuntimeError for unknown devices
