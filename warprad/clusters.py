@@ -57,7 +57,7 @@ from .patches import BACK_SEED, Patches, empty_patches, grid_sizes_of_edges, pat
 from .ranking import row_ids, unique_ints
 from .raytrace import RAY_OFFSET_REL
 from .scene import Scene
-from .warp_setup import FORWARD_ONLY, init_warp, over_row_ranges
+from .warp_setup import FORWARD_ONLY, host_array, init_warp, over_row_ranges
 
 wp.set_module_options(FORWARD_ONLY)
 
@@ -443,9 +443,9 @@ def _scene_geometry(scene: Scene, device="cpu"):
             face_triangle_sums,
             dim=count,
             inputs=[
-                wp.array(np.ascontiguousarray(scene.points, dtype=np.float64), dtype=wp.vec3d, device=device),
-                wp.array(np.ascontiguousarray(scene.triangles, dtype=np.int64), dtype=wp.int64, device=device),
-                wp.array(np.ascontiguousarray(scene.triangle_face, dtype=np.int64), dtype=wp.int64, device=device),
+                host_array(np.ascontiguousarray(scene.points, dtype=np.float64), wp.vec3d, device),
+                host_array(np.ascontiguousarray(scene.triangles, dtype=np.int64), wp.int64, device),
+                host_array(np.ascontiguousarray(scene.triangle_face, dtype=np.int64), wp.int64, device),
             ],
             outputs=[half_cross, triangle_area, area, cross, moment, lo, hi, edge],
             device=device,

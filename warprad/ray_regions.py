@@ -27,11 +27,15 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+import warp as wp
 
 from .clusters import _bincount, _components, _pairs_among
 from .patches import column_lengths, corner_cross
 from .ranking import unique_ints
 from .ray_merge import corner_offsets, rows_of
+from .warp_setup import FORWARD_ONLY, host_array, init_warp, over_row_ranges
+
+wp.set_module_options(FORWARD_ONLY)
 
 MAX_SPLIT_ROUNDS = 40  # bisections of regions not yet planar; faces still in one after them are traced as they are
 MAX_MERGE_ROUNDS = 4  # bisections of regions the triangulation refuses (a pinched or non-manifold boundary)
@@ -463,27 +467,49 @@ def _max3(v):
     return np.maximum(np.maximum(v[:, 0], v[:, 1]), v[:, 2])
 
 
-def cell_patches(regions: RayRegions, located_patch) -> np.ndarray:
+@wp.kernel
+def patch_of_cells(
+    located_patch: wp.array(dtype=wp.int64),
+    cell_entry: wp.array(dtype=wp.int32),
+    cell_start: wp.array(dtype=wp.int64),
+    first: int,
+    cell_patch: wp.array(dtype=wp.int64),
+):
+    """Cell ``first + tid``: the patch all its listed located triangles belong to, -1 where they belong to
+    several or it lists none (a launch covers a range of cells)."""
+    c = first + wp.tid()
+    e = cell_start[c]
+    end = cell_start[c + 1]
+    patch = wp.int64(-1)
+    if e < end:
+        patch = located_patch[cell_entry[e]]
+        e += wp.int64(1)
+        while e < end:
+            if located_patch[cell_entry[e]] != patch:
+                patch = wp.int64(-1)
+                e = end
+            e += wp.int64(1)
+    cell_patch[c] = patch
+
+
+CELLS_PER_LAUNCH = 1 << 20  # cells per launch of patch_of_cells: the launches balance across the CPU threads
+
+
+def cell_patches(regions: RayRegions, located_patch, device="cpu") -> np.ndarray:
     """(C,) int64 per cell the patch all its located triangles belong to (``located_patch`` (L,): each one's),
     -1 where they belong to several or the cell lists none: a hit in such a cell is located triangle by triangle."""
-    located_patch = np.asarray(located_patch)
-    if located_patch.dtype.kind in "iu" and len(located_patch) and located_patch.max() < 1 << 31:
-        if located_patch.min() >= -(1 << 31):  # the same patches as int32: half the entries' bytes to gather
-            located_patch = located_patch.astype(np.int32)
-    entry_patch = located_patch[regions.cell_entry]
-    start = regions.cell_start
-    if not len(entry_patch):
-        return np.full(len(start) - 1, -1, dtype=np.int64)
-    # Each cell's first entry's patch (an empty cell's start may be the end: it reads the last entry), -1 where
-    # the cell lists none.
-    out = entry_patch[np.minimum(start[:-1], len(entry_patch) - 1)].astype(np.int64)
-    out[start[1:] == start[:-1]] = -1
-    # A cell is mixed where its patch changes between two consecutive entries of it (few: patch borders).
-    change = np.flatnonzero(entry_patch[1:] != entry_patch[:-1]) + 1  # entry starting a new run
-    mixed = np.searchsorted(start, change, side="right") - 1  # the cell of that entry
-    within = start[mixed] < change  # not the cell's first entry: the change is inside the cell
-    out[mixed[within]] = -1
-    return out
+    device = init_warp(device)
+    count = len(regions.cell_start) - 1
+    out = wp.empty(count, dtype=wp.int64, device=device)
+    patch = host_array(np.ascontiguousarray(located_patch, dtype=np.int64), wp.int64, device)
+    entry = host_array(np.ascontiguousarray(regions.cell_entry, dtype=np.int32), wp.int32, device)
+    start = host_array(np.ascontiguousarray(regions.cell_start, dtype=np.int64), wp.int64, device)
+
+    def launch(lo, hi):
+        wp.launch(patch_of_cells, dim=hi - lo, inputs=[patch, entry, start, lo], outputs=[out], device=device)
+
+    over_row_ranges(device, __name__, count, CELLS_PER_LAUNCH, launch)
+    return out.numpy()
 
 
 def covered(regions: RayRegions | None, triangle_count: int) -> np.ndarray:
