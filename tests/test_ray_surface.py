@@ -435,6 +435,28 @@ def test_every_point_of_a_region_finds_its_triangle_in_its_cell():
         checked += len(row)
     assert checked > 0.99 * len(points)
     assert len(regions.cell_entry) < 12 * len(pos)  # and the cells stay small: a few entries per triangle (7.9)
+    # Each cell lists its triangles once, in ascending order (the CPU's counting sort keeps its ranges' order).
+    same_cell = entry_cell[1:] == entry_cell[:-1]
+    assert (np.diff(regions.cell_entry.astype(np.int64))[same_cell] > 0).all()
+
+
+def test_cell_lists_sort_as_numpy_sorts_them():
+    """A GPU lists a cell's triangles in any order and sorts each list after (ray_regions.sort_cell_lists): the
+    kernel, run here on the CPU, on shuffled lists of 0 to 40 entries."""
+    import warp as wp
+
+    from warprad.ray_regions import sort_cell_lists
+    from warprad.warp_setup import init_warp
+
+    rng = np.random.default_rng(3)
+    sizes = rng.integers(0, 41, 5000)
+    start = np.concatenate([[0], np.cumsum(sizes)])
+    entry = rng.integers(0, 1 << 30, start[-1]).astype(np.int32)
+    device = init_warp("cpu")
+    listed = wp.array(entry, dtype=wp.int32, device=device)
+    sort_cell_lists(start, listed, device)
+    expected = np.concatenate([np.sort(entry[a:b]) for a, b in zip(start[:-1], start[1:])])
+    assert np.array_equal(listed.numpy(), expected)
 
 
 def _cross_2d(p, q):

@@ -324,18 +324,7 @@ def _with_cells(
 
     _on_threads(shift, range(0, len(located), chunk))
     origin = anchor + lo[:, :1] * axis_u + lo[:, 1:] * axis_v
-    # Each entry as one key, cell x L + located triangle, sorted in place: by cell, then triangle.
-    key = _overlapping_cells(xy, located_region, size, cells_u, cells_v, cell_first[:-1])
-    key.sort()
-    cell_entry = np.empty(len(key), dtype=np.int32)
-
-    def split(first, chunk=1 << 20):  # writes its own rows only: the entry's triangle, and its cell in place
-        rows = slice(first, first + chunk)
-        cell_entry[rows] = key[rows] % len(located)
-        key[rows] //= len(located)
-
-    _on_threads(split, range(0, len(key), 1 << 20))
-    cell_start = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=int(cell_first[-1])))])
+    cell_start, cell_entry = _overlapping_cells(xy, located_region, size, cells_u, cells_v, cell_first)
     return RayRegions(
         triangles,
         triangle_region,
@@ -353,63 +342,192 @@ def _with_cells(
     )
 
 
-def _overlapping_cells(xy, region, size, cells_u, cells_v, cell_first, chunk=1 << 17):
-    """(P,) int64 key, cell x L + located triangle (L = len(``xy``)), of each triangle's cells: those its bounding
-    box overlaps with positive area that no edge of it separates (2-D separating axes), a chunk of triangles at a
-    time (the chunks on one thread per core). A cell a triangle only touches along its border does not list it: a
-    point of the cell's interior in it is in the cell's own triangles."""
+@wp.func
+def _triangle_cells(
+    xy: wp.array(dtype=wp.vec2d),
+    region: wp.array(dtype=wp.int64),
+    cell_size: wp.array(dtype=wp.float64),
+    cells_u: wp.array(dtype=wp.int64),
+    cells_v: wp.array(dtype=wp.int64),
+    cell_first: wp.array(dtype=wp.int64),
+    t: int,
+    cell_count: wp.array(dtype=wp.int32),
+    cursor: wp.array(dtype=wp.int64),
+    cell_entry: wp.array(dtype=wp.int32),
+    fill: int,
+):
+    """Located triangle ``t``'s cells (see _overlapping_cells): counted into ``cell_count``, or with ``fill``,
+    listed at ``cursor`` (each cell's next free entry) in ``cell_entry``."""
+    r = region[t]
+    h = cell_size[r]
+    last_u = wp.float64(cells_u[r] - wp.int64(1))
+    last_v = wp.float64(cells_v[r] - wp.int64(1))
+    p0 = xy[3 * t]
+    p1 = xy[3 * t + 1]
+    p2 = xy[3 * t + 2]
+    zero = wp.float64(0.0)
+    i0 = wp.clamp(wp.floor(wp.min(wp.min(p0[0], p1[0]), p2[0]) / h), zero, last_u)
+    i1 = wp.clamp(wp.ceil(wp.max(wp.max(p0[0], p1[0]), p2[0]) / h) - wp.float64(1.0), i0, last_u)
+    j0 = wp.clamp(wp.floor(wp.min(wp.min(p0[1], p1[1]), p2[1]) / h), zero, last_v)
+    j1 = wp.clamp(wp.ceil(wp.max(wp.max(p0[1], p1[1]), p2[1]) / h) - wp.float64(1.0), j0, last_v)
+    signed = (p1[0] - p0[0]) * (p2[1] - p0[1]) - (p2[0] - p0[0]) * (p1[1] - p0[1])
+    orient = wp.sign(signed)
+    degenerate = signed == zero
+    centre_u = i0 + wp.float64(0.5)
+    centre_v = j0 + wp.float64(0.5)
+    half = wp.float64(0.5) * h
+    # Per edge, for a point p inside where n . p >= offset (n the inward normal, for either winding): the
+    # reach n . (cell centre) + h/2 (|n_x| + |n_y|) - offset at the box's first cell, and its steps per cell.
+    first = wp.vec3d()
+    step_u = wp.vec3d()
+    step_v = wp.vec3d()
+    slack = wp.vec3d()
+    for k in range(3):
+        p = p0
+        q = p1
+        if k == 1:
+            p = p1
+            q = p2
+        elif k == 2:
+            p = p2
+            q = p0
+        nx = -(q[1] - p[1]) * orient
+        ny = (q[0] - p[0]) * orient
+        spread = wp.abs(nx) + wp.abs(ny)
+        first[k] = nx * centre_u * h + ny * centre_v * h + half * spread - (nx * p[0] + ny * p[1])
+        step_u[k] = nx * h
+        step_v[k] = ny * h
+        slack[k] = wp.float64(1e-9) * h * spread
+    width = wp.int64(i1 - i0) + wp.int64(1)
+    height = wp.int64(j1 - j0) + wp.int64(1)
+    row_first = cell_first[r] + wp.int64(j0) * cells_u[r] + wp.int64(i0)
+    for a_index in range(int(width)):
+        a = wp.float64(a_index)
+        c0 = first[0] + a * step_u[0]
+        c1 = first[1] + a * step_u[1]
+        c2 = first[2] + a * step_u[2]
+        for b_index in range(int(height)):
+            b = wp.float64(b_index)
+            # The box overlaps the triangle unless, for some edge, even its corner farthest along the inward
+            # normal is not strictly inside; a degenerate triangle is listed in its whole box.
+            keep = c0 + b * step_v[0] > slack[0] and c1 + b * step_v[1] > slack[1] and c2 + b * step_v[2] > slack[2]
+            if keep or degenerate:
+                cell = row_first + wp.int64(b_index) * cells_u[r] + wp.int64(a_index)
+                if fill == 0:
+                    wp.atomic_add(cell_count, cell, 1)
+                else:
+                    cell_entry[wp.atomic_add(cursor, cell, wp.int64(1))] = wp.int32(t)
 
-    def chunk_keys(start):
-        keys = []
-        t = xy[start : start + chunk]
-        r = region[start : start + chunk]
-        h = size[r]
-        # The corners' coordinates as contiguous columns: x[k], y[k] of corner k.
-        x = [np.ascontiguousarray(t[:, k, 0]) for k in range(3)]
-        y = [np.ascontiguousarray(t[:, k, 1]) for k in range(3)]
-        last_u, last_v = cells_u[r] - 1, cells_v[r] - 1
-        i0 = np.clip(np.floor(np.minimum(np.minimum(x[0], x[1]), x[2]) / h), 0, last_u).astype(np.int64)
-        i1 = np.clip(np.ceil(np.maximum(np.maximum(x[0], x[1]), x[2]) / h) - 1, i0, last_u).astype(np.int64)
-        j0 = np.clip(np.floor(np.minimum(np.minimum(y[0], y[1]), y[2]) / h), 0, last_v).astype(np.int64)
-        j1 = np.clip(np.ceil(np.maximum(np.maximum(y[0], y[1]), y[2]) / h) - 1, j0, last_v).astype(np.int64)
-        width, height = i1 - i0 + 1, j1 - j0 + 1
-        # Widest boxes first: the triangles with a column a are a prefix, so each column works on slices.
-        order = np.argsort(-width, kind="stable")
-        i0, j0, width, height, h, r = i0[order], j0[order], width[order], height[order], h[order], r[order]
-        x, y = [v[order] for v in x], [v[order] for v in y]
-        orient = np.sign((x[1] - x[0]) * (y[2] - y[0]) - (x[2] - x[0]) * (y[1] - y[0]))
-        # Per edge, for a point p inside where n . p >= offset (n the inward normal, for either winding): the
-        # reach n . (cell centre) + h/2 (|n_x| + |n_y|) - offset of the box's first cell, and its steps per cell.
-        centre_u, centre_v, half = i0 + 0.5, j0 + 0.5, 0.5 * h
-        edges = []
-        for k in range(3):
-            px, py, qx, qy = x[k], y[k], x[(k + 1) % 3], y[(k + 1) % 3]
-            nx, ny = -(qy - py) * orient, (qx - px) * orient
-            spread = np.abs(nx) + np.abs(ny)
-            first = nx * centre_u * h + ny * centre_v * h + half * spread - (nx * px + ny * py)
-            edges.append((first, nx * h, ny * h, 1e-9 * h * spread))
-        degenerate = orient == 0
-        # The key of each row's first cell, and its step per row of cells: cell a, b of a box is key + b x step + a x L.
-        row_key = (cell_first[r] + j0 * cells_u[r] + i0) * len(xy) + start + order
-        row_step = cells_u[r] * len(xy)
-        for a in range(int(width.max())):
-            m = int(np.searchsorted(-width, -a, side="left"))  # rows with width > a
-            # Each edge's reach at column a, the rows b of it add their steps to.
-            columns = [(first[:m] + a * step_u[:m], step_v[:m], slack[:m]) for first, step_u, step_v, slack in edges]
-            for b in range(int(height[:m].max())):
-                # The box overlaps the triangle unless, for some edge, even its corner farthest along the inward
-                # normal is not strictly inside; a degenerate triangle is listed in its whole box.
-                keep = np.ones(m, dtype=bool)
-                for column, step_v, slack in columns:
-                    keep &= column + b * step_v > slack
-                keep |= degenerate[:m]
-                keep &= height[:m] > b
-                rows = np.flatnonzero(keep)
-                keys.append(row_key[rows] + (b * row_step[rows] + a * len(xy)))
-        return keys
 
-    parts = _on_threads(chunk_keys, range(0, len(xy), chunk))
-    return np.concatenate([key for part in parts for key in part])
+@wp.kernel
+def list_triangle_cells(
+    xy: wp.array(dtype=wp.vec2d),
+    region: wp.array(dtype=wp.int64),
+    cell_size: wp.array(dtype=wp.float64),
+    cells_u: wp.array(dtype=wp.int64),
+    cells_v: wp.array(dtype=wp.int64),
+    cell_first: wp.array(dtype=wp.int64),
+    first: int,
+    cell_count: wp.array(dtype=wp.int32),
+    cursor: wp.array(dtype=wp.int64),
+    cell_entry: wp.array(dtype=wp.int32),
+    fill: int,
+):
+    """Located triangle ``first + tid``'s cells, counted (``fill`` 0) or listed (a launch covers a range of
+    triangles: on a CPU one serial loop, so a range lists its triangles in ascending order; on a GPU in any)."""
+    _triangle_cells(
+        xy, region, cell_size, cells_u, cells_v, cell_first, first + wp.tid(), cell_count, cursor, cell_entry, fill
+    )
+
+
+@wp.kernel
+def sort_cell_entries(cell_start: wp.array(dtype=wp.int64), first: int, cell_entry: wp.array(dtype=wp.int32)):
+    """Cell ``first + tid``'s entries in ascending order (insertion sort: a cell lists a few triangles)."""
+    c = first + wp.tid()
+    lo = cell_start[c]
+    end = cell_start[c + 1]
+    i = lo + wp.int64(1)
+    while i < end:
+        value = cell_entry[i]
+        j = i
+        while j > lo and cell_entry[j - wp.int64(1)] > value:
+            cell_entry[j] = cell_entry[j - wp.int64(1)]
+            j -= wp.int64(1)
+        cell_entry[j] = value
+        i += wp.int64(1)
+
+
+def _overlapping_cells(xy, region, size, cells_u, cells_v, cell_first, device="cpu"):
+    """((C + 1,) int64 cell starts, (E,) int32 located triangle of each entry): each cell's located triangles,
+    ascending, where a triangle lists the cells its bounding box (``xy`` (L, 3, 2) corners in its region's cell
+    frame; ``region`` (L,) its region; cell ``size``, ``cells_u`` x ``cells_v`` cells from ``cell_first`` (G + 1,)
+    per region) overlaps with positive area that no edge of it separates (2-D separating axes). A cell a triangle
+    only touches along its border does not list it: a point of the cell's interior in it is in the cell's own
+    triangles.
+
+    A counting sort (kernel list_triangle_cells): on a CPU one range of triangles per core, each counted into
+    its own counts and listed from its own cursors, after the ranges before it, so the lists come out ascending;
+    on a GPU one range with atomic cursors, then each cell's list sorted (kernel sort_cell_entries)."""
+    device = init_warp(device)
+    count, cells = len(xy), int(cell_first[-1])
+    if count >= 1 << 31:
+        raise ValueError("ray_regions: more located triangles than int32 entries hold")
+    inputs = [
+        host_array(np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2), wp.vec2d, device),
+        host_array(np.ascontiguousarray(region, dtype=np.int64), wp.int64, device),
+        host_array(np.ascontiguousarray(size, dtype=np.float64), wp.float64, device),
+        host_array(np.ascontiguousarray(cells_u, dtype=np.int64), wp.int64, device),
+        host_array(np.ascontiguousarray(cells_v, dtype=np.int64), wp.int64, device),
+        host_array(np.ascontiguousarray(cell_first, dtype=np.int64), wp.int64, device),
+    ]
+    per_range = max(1, -(-count // ((os.cpu_count() or 1) if device.is_cpu else 1)))
+    firsts = list(range(0, count, per_range))
+    counts = {lo: wp.zeros(cells, dtype=wp.int32, device=device) for lo in firsts}
+    # What a pass does not use (Warp arrays cannot be None): the counting pass's cursors and entries, the
+    # listing pass's counts.
+    unused_int64, unused_int32 = wp.zeros(1, dtype=wp.int64, device=device), wp.zeros(1, dtype=wp.int32, device=device)
+
+    def count_range(lo, hi):
+        wp.launch(
+            list_triangle_cells,
+            dim=hi - lo,
+            inputs=[*inputs, lo, counts[lo], unused_int64, unused_int32, 0],
+            device=device,
+        )
+
+    over_row_ranges(device, __name__, count, per_range, count_range)
+    range_counts = [counts.pop(lo).numpy().astype(np.int64) for lo in firsts]
+    cell_start = np.zeros(cells + 1, dtype=np.int64)
+    np.cumsum(np.sum(range_counts, axis=0) if firsts else np.zeros(cells, np.int64), out=cell_start[1:])
+    cursors, running = {}, cell_start[:-1].copy()
+    for lo, range_count in zip(firsts, range_counts):
+        cursors[lo] = wp.array(running, dtype=wp.int64, device=device)
+        running += range_count
+    del range_counts, running
+    cell_entry = wp.empty(int(cell_start[-1]), dtype=wp.int32, device=device)
+
+    def fill_range(lo, hi):  # each range writes from its own cursors: entries no other range writes
+        wp.launch(
+            list_triangle_cells,
+            dim=hi - lo,
+            inputs=[*inputs, lo, unused_int32, cursors[lo], cell_entry, 1],
+            device=device,
+        )
+
+    over_row_ranges(device, __name__, count, per_range, fill_range)
+    if not device.is_cpu:
+        sort_cell_lists(cell_start, cell_entry, device)
+    return cell_start, cell_entry.numpy()
+
+
+def sort_cell_lists(cell_start, cell_entry, device) -> None:
+    """Sort each cell's entries of the ``cell_entry`` (Warp array) in place (kernel sort_cell_entries)."""
+    start = host_array(np.ascontiguousarray(cell_start, dtype=np.int64), wp.int64, device)
+
+    def launch(lo, hi):  # a range of cells: each sorts its own entries
+        wp.launch(sort_cell_entries, dim=hi - lo, inputs=[start, lo], outputs=[cell_entry], device=device)
+
+    over_row_ranges(device, __name__, len(cell_start) - 1, CELLS_PER_LAUNCH, launch)
 
 
 def _on_threads(work, items) -> list:
