@@ -69,6 +69,57 @@ class RayRegions:
         return int(len(self.origin))
 
 
+@wp.kernel
+def level_pairs(
+    pairs: wp.array2d(dtype=wp.int64),
+    normal: wp.array(dtype=wp.vec3d),
+    centroid: wp.array(dtype=wp.vec3d),
+    tolerance: wp.float64,
+    first: int,
+    level: wp.array(dtype=wp.int8),
+):
+    """Pair ``first + tid``: 1 where each face's centroid lies within ``tolerance`` of the other's plane and
+    the normals face the same side."""
+    i = first + wp.tid()
+    na = normal[pairs[i, 0]]
+    nb = normal[pairs[i, 1]]
+    d = centroid[pairs[i, 1]] - centroid[pairs[i, 0]]
+    near_a = wp.abs(d[0] * na[0] + d[1] * na[1] + d[2] * na[2]) <= tolerance
+    near_b = wp.abs(d[0] * nb[0] + d[1] * nb[1] + d[2] * nb[2]) <= tolerance
+    level[i] = wp.int8(0)
+    if near_a and near_b and na[0] * nb[0] + na[1] * nb[1] + na[2] * nb[2] > wp.float64(0.0):
+        level[i] = wp.int8(1)
+
+
+@wp.kernel
+def triangle_reach_and_bend(
+    corners: wp.array(dtype=wp.vec3d),
+    face_row: wp.array(dtype=wp.int64),
+    normal: wp.array(dtype=wp.vec3d),
+    centroid: wp.array(dtype=wp.vec3d),
+    first: int,
+    reach: wp.array(dtype=wp.float64),
+    bend: wp.array(dtype=wp.float64),
+):
+    """Triangle ``first + tid``: its corners' largest distance from its face's centroid and from its face's
+    plane."""
+    t = first + wp.tid()
+    f = face_row[t]
+    n = normal[f]
+    c = centroid[f]
+    far = wp.float64(0.0)
+    off = wp.float64(0.0)
+    for k in range(3):
+        o = corners[3 * t + k] - c
+        far = wp.max(far, o[0] * o[0] + o[1] * o[1] + o[2] * o[2])
+        off = wp.max(off, wp.abs(o[0] * n[0] + o[1] * n[1] + o[2] * n[2]))
+    reach[t] = wp.sqrt(far)
+    bend[t] = off
+
+
+ROWS_PER_LAUNCH = 1 << 18  # rows per launch of the per-pair and per-triangle kernels: balanced across the threads
+
+
 def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> np.ndarray:
     """(N,) int64 region of each of N faces (0 .. G - 1): connected over ``pairs`` (E, 2) of rows sharing an
     edge where each face's centroid lies within ``tolerance`` of the other's plane, then bisected until each
@@ -78,18 +129,20 @@ def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> n
     of their triangles and ``face_row`` (T,) the face (row) of each. Faces that no bisection makes planar end in
     regions of one face."""
     n = len(area)
-    level = np.empty(len(pairs), dtype=bool)
+    device = init_warp("cpu")
+    normal_wp = host_array(np.ascontiguousarray(normal, dtype=np.float64), wp.vec3d, device)
+    centroid_wp = host_array(np.ascontiguousarray(centroid, dtype=np.float64), wp.vec3d, device)
+    if len(pairs):
+        level = wp.empty(len(pairs), dtype=wp.int8, device=device)
+        pairs_wp = host_array(np.ascontiguousarray(pairs, dtype=np.int64), wp.int64, device)
 
-    def test(first, chunk=1 << 18):  # writes its own rows only
-        a, b = pairs[first : first + chunk, 0], pairs[first : first + chunk, 1]
-        d = centroid[b] - centroid[a]
-        normal_a, normal_b = normal[a], normal[b]
-        near = (np.abs(_dot3(d, normal_a)) <= tolerance) & (np.abs(_dot3(d, normal_b)) <= tolerance)
-        level[first : first + chunk] = near & (_dot3(normal_a, normal_b) > 0)
+        def test(lo, hi):  # a range of pairs: each writes its own rows
+            inputs = [pairs_wp, normal_wp, centroid_wp, float(tolerance), lo]
+            wp.launch(level_pairs, dim=hi - lo, inputs=inputs, outputs=[level], device=device)
 
-    _on_threads(test, range(0, len(pairs), 1 << 18))
-    pairs = pairs[level]
-    reach, bend = _reach_and_bend(normal, centroid, pos, face_row)
+        over_row_ranges(device, __name__, len(pairs), ROWS_PER_LAUNCH, test)
+        pairs = pairs[level.numpy().view(bool)]
+    reach, bend = _reach_and_bend(normal_wp, centroid_wp, pos, face_row, device)
     labels = _components(np.zeros(n, dtype=np.int64), pairs, n)
     # Only the faces of labels cut in the last round can be in a bad label: each round looks at those alone.
     active, active_pairs = np.arange(n), pairs
@@ -120,22 +173,25 @@ def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> n
     return rank[labels]
 
 
-def _reach_and_bend(normal, centroid, pos, face_row, chunk=1 << 18):
+def _reach_and_bend(normal, centroid, pos, face_row, device):
     """((N,), (N,)): each face's corners' largest distance from its centroid and from its own plane, over its
-    triangles ``pos`` (T, 3, 3) (``face_row`` (T,) the face of each, every face having some), a chunk of
-    triangles at a time (on one thread per core)."""
-    n = len(normal)
-    reach_t, bend_t = np.empty(len(pos)), np.empty(len(pos))
+    triangles ``pos`` (T, 3, 3) (``face_row`` (T,) the face of each, every face having some; ``normal`` and
+    ``centroid``: the faces' own, as Warp arrays), per triangle by kernel triangle_reach_and_bend."""
+    n, count = len(normal), len(pos)
+    reach_t = wp.empty(count, dtype=wp.float64, device=device)
+    bend_t = wp.empty(count, dtype=wp.float64, device=device)
+    corners = host_array(np.ascontiguousarray(pos, dtype=np.float64).reshape(-1, 3), wp.vec3d, device)
+    rows = host_array(np.ascontiguousarray(face_row, dtype=np.int64), wp.int64, device)
 
-    def measure(first):  # writes its own rows only
-        rows = slice(first, first + chunk)
-        offset = corner_offsets(pos[rows], centroid[face_row[rows]])
-        # The square root of the largest square: the root is monotonic, so the same as the largest root.
-        reach_t[rows] = np.sqrt(_max3(offset[..., 0] ** 2 + offset[..., 1] ** 2 + offset[..., 2] ** 2))
-        bend_t[rows] = _max3(np.abs(np.einsum("tcd,td->tc", offset, normal[face_row[rows]])))
+    def measure(lo, hi):  # a range of triangles: each writes its own rows
+        inputs = [corners, rows, normal, centroid, lo]
+        wp.launch(triangle_reach_and_bend, dim=hi - lo, inputs=inputs, outputs=[reach_t, bend_t], device=device)
 
-    _on_threads(measure, range(0, len(pos), chunk))
-    return _run_extreme(reach_t, face_row, n, np.maximum), _run_extreme(bend_t, face_row, n, np.maximum)
+    over_row_ranges(device, __name__, count, ROWS_PER_LAUNCH, measure)
+    return (
+        _run_extreme(reach_t.numpy(), face_row, n, np.maximum),
+        _run_extreme(bend_t.numpy(), face_row, n, np.maximum),
+    )
 
 
 def _planes(labels, area, normal, centroid):
@@ -569,12 +625,6 @@ def _run_extreme(values, label, count, ufunc, starts=None):
     else:
         ufunc.at(out, run_label, reduced)
     return out
-
-
-def _dot3(a, b):
-    """(N,) row dot products of the (N, 3) ``a`` and ``b``: (a * b).sum(axis=1)'s products and its sum's order,
-    from columns (a reduction over a short axis is slow)."""
-    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
 def _min3(v):
