@@ -398,22 +398,24 @@ def _with_cells(
     )
 
 
-@wp.func
-def _triangle_cells(
+@wp.kernel
+def list_triangle_cells(
     xy: wp.array(dtype=wp.vec2d),
     region: wp.array(dtype=wp.int64),
     cell_size: wp.array(dtype=wp.float64),
     cells_u: wp.array(dtype=wp.int64),
     cells_v: wp.array(dtype=wp.int64),
     cell_first: wp.array(dtype=wp.int64),
-    t: int,
+    first: int,
     cell_count: wp.array(dtype=wp.int32),
     cursor: wp.array(dtype=wp.int64),
     cell_entry: wp.array(dtype=wp.int32),
     fill: int,
 ):
-    """Located triangle ``t``'s cells (see _overlapping_cells): counted into ``cell_count``, or with ``fill``,
-    listed at ``cursor`` (each cell's next free entry) in ``cell_entry``."""
+    """Located triangle ``first + tid``'s cells (see _overlapping_cells): counted into ``cell_count`` (``fill``
+    0), or listed at ``cursor`` (each cell's next free entry) in ``cell_entry``. A launch covers a range of
+    triangles: on a CPU one serial loop, so a range lists its triangles in ascending order; on a GPU in any."""
+    t = first + wp.tid()
     r = region[t]
     h = cell_size[r]
     last_u = wp.float64(cells_u[r] - wp.int64(1))
@@ -434,7 +436,7 @@ def _triangle_cells(
     half = wp.float64(0.5) * h
     # Per edge, for a point p inside where n . p >= offset (n the inward normal, for either winding): the
     # reach n . (cell centre) + h/2 (|n_x| + |n_y|) - offset at the box's first cell, and its steps per cell.
-    first = wp.vec3d()
+    reach = wp.vec3d()
     step_u = wp.vec3d()
     step_v = wp.vec3d()
     slack = wp.vec3d()
@@ -450,7 +452,7 @@ def _triangle_cells(
         nx = -(q[1] - p[1]) * orient
         ny = (q[0] - p[0]) * orient
         spread = wp.abs(nx) + wp.abs(ny)
-        first[k] = nx * centre_u * h + ny * centre_v * h + half * spread - (nx * p[0] + ny * p[1])
+        reach[k] = nx * centre_u * h + ny * centre_v * h + half * spread - (nx * p[0] + ny * p[1])
         step_u[k] = nx * h
         step_v[k] = ny * h
         slack[k] = wp.float64(1e-9) * h * spread
@@ -459,9 +461,9 @@ def _triangle_cells(
     row_first = cell_first[r] + wp.int64(j0) * cells_u[r] + wp.int64(i0)
     for a_index in range(int(width)):
         a = wp.float64(a_index)
-        c0 = first[0] + a * step_u[0]
-        c1 = first[1] + a * step_u[1]
-        c2 = first[2] + a * step_u[2]
+        c0 = reach[0] + a * step_u[0]
+        c1 = reach[1] + a * step_u[1]
+        c2 = reach[2] + a * step_u[2]
         for b_index in range(int(height)):
             b = wp.float64(b_index)
             # The box overlaps the triangle unless, for some edge, even its corner farthest along the inward
@@ -473,27 +475,6 @@ def _triangle_cells(
                     wp.atomic_add(cell_count, cell, 1)
                 else:
                     cell_entry[wp.atomic_add(cursor, cell, wp.int64(1))] = wp.int32(t)
-
-
-@wp.kernel
-def list_triangle_cells(
-    xy: wp.array(dtype=wp.vec2d),
-    region: wp.array(dtype=wp.int64),
-    cell_size: wp.array(dtype=wp.float64),
-    cells_u: wp.array(dtype=wp.int64),
-    cells_v: wp.array(dtype=wp.int64),
-    cell_first: wp.array(dtype=wp.int64),
-    first: int,
-    cell_count: wp.array(dtype=wp.int32),
-    cursor: wp.array(dtype=wp.int64),
-    cell_entry: wp.array(dtype=wp.int32),
-    fill: int,
-):
-    """Located triangle ``first + tid``'s cells, counted (``fill`` 0) or listed (a launch covers a range of
-    triangles: on a CPU one serial loop, so a range lists its triangles in ascending order; on a GPU in any)."""
-    _triangle_cells(
-        xy, region, cell_size, cells_u, cells_v, cell_first, first + wp.tid(), cell_count, cursor, cell_entry, fill
-    )
 
 
 @wp.kernel
