@@ -348,6 +348,68 @@ def test_faces_larger_than_the_patch_size_keep_todays_patches():
         np.testing.assert_array_equal(rho, patch_materials(scene, today)[0])
 
 
+def test_the_face_geometry_kernel_against_numpy(tmp_path):
+    """clusters._scene_geometry (one Warp pass over the triangles) against NumPy on a warped sheet of triangles,
+    quads and pentagons in a rotated frame: every triangle's half cross product and area; every face's area,
+    unit normal, area centroid, corner bounds and longest triangle edge."""
+    from warprad.clusters import _scene_geometry
+
+    rng = np.random.default_rng(5)
+    n = 12
+    u, v = np.meshgrid(np.arange(n + 1.0), np.arange(n + 1.0), indexing="ij")
+    height = 0.3 * np.sin(u) * np.cos(0.7 * v) + 0.05 * rng.standard_normal(u.shape)
+    rotation = np.linalg.qr(rng.standard_normal((3, 3)))[0]
+    grid = np.stack([u, v, height], axis=-1).reshape(-1, 3) @ rotation.T + [3.0, -2.0, 7.0]
+    centres = np.array([[i + 0.5, j + 0.5, 0.0] for i in range(n) for j in range(n)]) @ rotation.T + [3.0, -2.0, 7.0]
+    points = np.concatenate([grid, centres])
+    counts, indices = [], []
+    for i in range(n):
+        for j in range(n):
+            a, b, c, d = i * (n + 1) + j, (i + 1) * (n + 1) + j, (i + 1) * (n + 1) + j + 1, i * (n + 1) + j + 1
+            kind = (i + 2 * j) % 3
+            if kind == 0:  # a quad
+                counts.append(4)
+                indices += [a, b, c, d]
+            elif kind == 1:  # two triangles
+                counts += [3, 3]
+                indices += [a, b, c, a, c, d]
+            else:  # a concave pentagon: the square less the triangle its corners d and a make with its centre
+                counts.append(5)
+                indices += [a, b, c, d, len(grid) + i * n + j]
+    stage = Usd.Stage.CreateNew(str(tmp_path / "sheet.usda"))
+    mesh = UsdGeom.Mesh.Define(stage, "/Sheet")
+    mesh.CreatePointsAttr(points.tolist())
+    mesh.CreateFaceVertexCountsAttr(counts)
+    mesh.CreateFaceVertexIndicesAttr(indices)
+    stage.GetRootLayer().Save()
+    scene = read_scene(tmp_path / "sheet.usda")
+    geometry, longest_edge, half_cross = _scene_geometry(scene)
+
+    corner = scene.points[scene.triangles]  # (T, 3, 3)
+    cross = 0.5 * np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0])
+    area = np.linalg.norm(cross, axis=1)
+    np.testing.assert_allclose(half_cross.T, cross, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(geometry.triangle_area, area, rtol=1e-12)
+    faces, count = scene.triangle_face, scene.face_count
+    face_area = np.bincount(faces, weights=area, minlength=count)
+    summed = np.stack([np.bincount(faces, weights=cross[:, c], minlength=count) for c in range(3)], axis=1)
+    moment = np.stack(
+        [np.bincount(faces, weights=area * corner[:, :, c].mean(axis=1), minlength=count) for c in range(3)], axis=1
+    )
+    lo, hi = np.full((count, 3), np.inf), np.full((count, 3), -np.inf)
+    np.minimum.at(lo, faces, corner.min(axis=1))
+    np.maximum.at(hi, faces, corner.max(axis=1))
+    edge = np.zeros(count)
+    np.maximum.at(edge, faces, np.linalg.norm(corner - np.roll(corner, 1, axis=1), axis=2).max(axis=1))
+    assert count == len(counts) and (face_area > 0.4).all()
+    np.testing.assert_allclose(geometry.area, face_area, rtol=1e-12)
+    np.testing.assert_allclose(geometry.normal, summed / np.linalg.norm(summed, axis=1, keepdims=True), atol=1e-12)
+    np.testing.assert_allclose(geometry.centroid, moment / face_area[:, None], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(geometry.lo, lo)
+    np.testing.assert_array_equal(geometry.hi, hi)
+    np.testing.assert_allclose(longest_edge, edge, rtol=1e-12)
+
+
 # --- bakes: a contact shadow on a dense floor, the dense Cornell box --------------------------------------------
 
 

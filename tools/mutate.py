@@ -278,8 +278,8 @@ MUTATIONS = [
     Mutation(
         "cell-drops-grazing-triangles",
         "warprad/ray_regions.py",
-        "edges.append((first, nx * h, ny * h, 1e-9 * h * spread))",
-        "edges.append((first, nx * h, ny * h, 0.25 * h * spread))",
+        "        slack[k] = wp.float64(1e-9) * h * spread\n",
+        "        slack[k] = wp.float64(0.25) * h * spread\n",
         ("tests/test_ray_surface.py", "-k", "every_point"),
         "a cell misses the triangles that cross only its corner: hits there find no patch or the wrong one",
     ),
@@ -294,8 +294,8 @@ MUTATIONS = [
     Mutation(
         "mixed-cell-taken-as-pure",
         "warprad/ray_regions.py",
-        "    out[mixed[within]] = -1\n",
-        "",
+        "            if located_patch[cell_entry[e]] != patch:\n                patch = wp.int64(-1)\n",
+        "            if located_patch[cell_entry[e]] != patch:\n                patch = patch\n",
         ("tests/test_dense.py", "-k", "triangle_to_patch"),
         "a cell holding two patches' triangles answers with its first one's: hits near cluster borders misplaced",
     ),
@@ -486,6 +486,30 @@ MUTATIONS = [
         "    holder = np.full(len(gone), -1)\n",
         ("tests/test_dense.py", "-k", "face_alone_joins"),
         "a further pilot traces every row where a face no cluster took joins one (a production asset's pilots)",
+    ),
+    Mutation(
+        "face-bounds-miss-a-corner",
+        "warprad/clusters.py",
+        "    wp.atomic_max(face_hi, f, wp.max(wp.max(a, b), c))\n",
+        "    wp.atomic_max(face_hi, f, wp.max(a, b))\n",
+        ("tests/test_dense.py", "-k", "face_geometry_kernel"),
+        "a face's bounds leave out its third corner: clusters outgrow the extent limit",
+    ),
+    Mutation(
+        "cell-ranges-share-cursors",
+        "warprad/ray_regions.py",
+        "        running += range_count\n",
+        "",
+        ("tests/test_ray_surface.py", "-k", "every_point"),
+        "each core's range of triangles lists from the first range's cursors: the later ranges overwrite its entries",
+    ),
+    Mutation(
+        "warp-initialised-twice",
+        "warprad/warp_setup.py",
+        "            if not _ready:\n                if str(device)",
+        "            if True:\n                if str(device)",
+        ("tests/test_sampling.py", "-k", "initialised_once"),
+        "two threads first to need Warp both initialise it: the second init breaks the first's module load",
     ),
 ]
 
