@@ -411,7 +411,7 @@ class _FaceGeometry:
     centroid: np.ndarray  # (F, 3) area centroid
     lo: np.ndarray  # (F, 3) bounding box
     hi: np.ndarray
-    triangle_area: np.ndarray | None = None  # (T,) area of each triangle it was built from, in their order
+    triangle_area: np.ndarray | None = None  # (T,) area of each triangle it was built from (_scene_geometry: every one)
 
 
 def _bincount(index, weights=None, minlength=0):
@@ -435,17 +435,17 @@ def _scene_geometry(scene: Scene, device="cpu"):
     area = wp.zeros(faces, dtype=wp.float64, device=device)
     cross = wp.zeros(faces, dtype=wp.vec3d, device=device)
     moment = wp.zeros(faces, dtype=wp.vec3d, device=device)
-    lo = wp.array(np.full((faces, 3), np.inf), dtype=wp.vec3d, device=device)
-    hi = wp.array(np.full((faces, 3), -np.inf), dtype=wp.vec3d, device=device)
+    lo = wp.full(faces, wp.vec3d(np.inf, np.inf, np.inf), dtype=wp.vec3d, device=device)
+    hi = wp.full(faces, wp.vec3d(-np.inf, -np.inf, -np.inf), dtype=wp.vec3d, device=device)
     edge = wp.zeros(faces, dtype=wp.float64, device=device)
     if count:
         wp.launch(
             face_triangle_sums,
             dim=count,
             inputs=[
-                host_array(np.ascontiguousarray(scene.points, dtype=np.float64), wp.vec3d, device),
-                host_array(np.ascontiguousarray(scene.triangles, dtype=np.int64), wp.int64, device),
-                host_array(np.ascontiguousarray(scene.triangle_face, dtype=np.int64), wp.int64, device),
+                host_array(scene.points, wp.vec3d, device),
+                host_array(scene.triangles, wp.int64, device),
+                host_array(scene.triangle_face, wp.int64, device),
             ],
             outputs=[half_cross, triangle_area, area, cross, moment, lo, hi, edge],
             device=device,

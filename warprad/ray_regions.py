@@ -130,11 +130,11 @@ def planar_regions(area, normal, centroid, pairs, pos, face_row, tolerance) -> n
     regions of one face."""
     n = len(area)
     device = init_warp("cpu")
-    normal_wp = host_array(np.ascontiguousarray(normal, dtype=np.float64), wp.vec3d, device)
-    centroid_wp = host_array(np.ascontiguousarray(centroid, dtype=np.float64), wp.vec3d, device)
+    normal_wp = host_array(normal, wp.vec3d, device)
+    centroid_wp = host_array(centroid, wp.vec3d, device)
     if len(pairs):
         level = wp.empty(len(pairs), dtype=wp.int8, device=device)
-        pairs_wp = host_array(np.ascontiguousarray(pairs, dtype=np.int64), wp.int64, device)
+        pairs_wp = host_array(pairs, wp.int64, device)
 
         def test(lo, hi):  # a range of pairs: each writes its own rows
             inputs = [pairs_wp, normal_wp, centroid_wp, float(tolerance), lo]
@@ -180,8 +180,8 @@ def _reach_and_bend(normal, centroid, pos, face_row, device):
     n, count = len(normal), len(pos)
     reach_t = wp.empty(count, dtype=wp.float64, device=device)
     bend_t = wp.empty(count, dtype=wp.float64, device=device)
-    corners = host_array(np.ascontiguousarray(pos, dtype=np.float64).reshape(-1, 3), wp.vec3d, device)
-    rows = host_array(np.ascontiguousarray(face_row, dtype=np.int64), wp.int64, device)
+    corners = host_array(pos.reshape(-1, 3), wp.vec3d, device)
+    rows = host_array(face_row, wp.int64, device)
 
     def measure(lo, hi):  # a range of triangles: each writes its own rows
         inputs = [corners, rows, normal, centroid, lo]
@@ -510,12 +510,12 @@ def _overlapping_cells(xy, region, size, cells_u, cells_v, cell_first, device="c
     if count >= 1 << 31:
         raise ValueError("ray_regions: more located triangles than int32 entries hold")
     inputs = [
-        host_array(np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2), wp.vec2d, device),
-        host_array(np.ascontiguousarray(region, dtype=np.int64), wp.int64, device),
-        host_array(np.ascontiguousarray(size, dtype=np.float64), wp.float64, device),
-        host_array(np.ascontiguousarray(cells_u, dtype=np.int64), wp.int64, device),
-        host_array(np.ascontiguousarray(cells_v, dtype=np.int64), wp.int64, device),
-        host_array(np.ascontiguousarray(cell_first, dtype=np.int64), wp.int64, device),
+        host_array(xy.reshape(-1, 2), wp.vec2d, device),
+        host_array(region, wp.int64, device),
+        host_array(size, wp.float64, device),
+        host_array(cells_u, wp.int64, device),
+        host_array(cells_v, wp.int64, device),
+        host_array(cell_first, wp.int64, device),
     ]
     per_range = max(1, -(-count // ((os.cpu_count() or 1) if device.is_cpu else 1)))
     firsts = list(range(0, count, per_range))
@@ -559,7 +559,7 @@ def _overlapping_cells(xy, region, size, cells_u, cells_v, cell_first, device="c
 
 def sort_cell_lists(cell_start, cell_entry, device) -> None:
     """Sort each cell's entries of the ``cell_entry`` (Warp array) in place (kernel sort_cell_entries)."""
-    start = host_array(np.ascontiguousarray(cell_start, dtype=np.int64), wp.int64, device)
+    start = host_array(cell_start, wp.int64, device)
 
     def launch(lo, hi):  # a range of cells: each sorts its own entries
         wp.launch(sort_cell_entries, dim=hi - lo, inputs=[start, lo], outputs=[cell_entry], device=device)
@@ -650,9 +650,9 @@ def cell_patches(regions: RayRegions, located_patch, device="cpu") -> np.ndarray
     device = init_warp(device)
     count = len(regions.cell_start) - 1
     out = wp.empty(count, dtype=wp.int64, device=device)
-    patch = host_array(np.ascontiguousarray(located_patch, dtype=np.int64), wp.int64, device)
-    entry = host_array(np.ascontiguousarray(regions.cell_entry, dtype=np.int32), wp.int32, device)
-    start = host_array(np.ascontiguousarray(regions.cell_start, dtype=np.int64), wp.int64, device)
+    patch = host_array(located_patch, wp.int64, device)
+    entry = host_array(regions.cell_entry, wp.int32, device)
+    start = host_array(regions.cell_start, wp.int64, device)
 
     def launch(lo, hi):
         wp.launch(patch_of_cells, dim=hi - lo, inputs=[patch, entry, start, lo], outputs=[out], device=device)

@@ -26,10 +26,12 @@ def row_list(rows, device) -> "wp.array":
     return wp.array(np.zeros(0, np.int32) if rows is None else np.asarray(rows, np.int32), device=device)
 
 
-def host_array(values: np.ndarray, dtype, device) -> "wp.array":
-    """``values`` (C-contiguous, of ``dtype``'s NumPy type) as a Warp array on ``device`` for a kernel to read:
-    the NumPy memory itself on a CPU (Warp keeps a reference to it; nothing is copied), a copy on a GPU."""
-    return wp.array(values, dtype=dtype, device=device, copy=not device.is_cpu)
+def host_array(values, dtype, device) -> "wp.array":
+    """``values`` as a Warp array of ``dtype`` on ``device`` for a kernel to read: C-contiguous in ``dtype``'s
+    NumPy scalar type, the NumPy memory itself on a CPU where it already is (Warp keeps a reference to it;
+    nothing is copied), a copy on a GPU."""
+    scalar = wp.dtype_to_numpy(getattr(dtype, "_wp_scalar_type_", dtype))
+    return wp.array(np.ascontiguousarray(values, dtype=scalar), dtype=dtype, device=device, copy=not device.is_cpu)
 
 
 def init_warp(device: str = "cpu") -> "wp.Device":
